@@ -1,0 +1,24 @@
+//! Correspondences between two prepared clouds and the matcher interface that produces them.
+//!
+//! A matcher (the classical FPFH baseline, or the learned network) turns two prepared clouds
+//! into scored putative correspondences; [`crate::estimate`] turns those into a transform.
+
+use crate::prepare::Normalised;
+
+/// A putative correspondence: index into the source's prepared points, index into the target's,
+/// and a confidence score in (0, 1] (higher is better; RANSAC samples proportionally to it).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Correspondence {
+    pub source: usize,
+    pub target: usize,
+    pub score: f32,
+}
+
+/// Anything that proposes correspondences between two prepared clouds.
+pub trait Matcher {
+    /// Short method name as used on the command line and in results ("fpfh", "network").
+    fn name(&self) -> &'static str;
+
+    /// Putative correspondences from `source` to `target`.
+    fn correspondences(&mut self, source: &Normalised, target: &Normalised) -> Vec<Correspondence>;
+}

@@ -1,0 +1,130 @@
+//! Nearest-neighbour index over 3D points (a thin, typed wrapper around kiddo).
+//!
+//! Every geometric stage (normals, FPFH, RANSAC scoring, ICP, metrics, dataset overlap) asks the
+//! same two questions: "the k nearest points to q" and "all points within r of q". This module
+//! answers both with one index type so callers never touch kiddo's generic API directly.
+
+use std::num::NonZero;
+
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use nalgebra::Point3;
+
+/// A neighbour found by a query: index into the indexed slice and *squared* distance
+/// (in the units of the indexed points).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Neighbour {
+    pub index: usize,
+    pub dist2: f64,
+}
+
+/// Immutable k-d tree over a fixed set of points. Indices returned refer to the slice the index
+/// was built from.
+pub struct KdIndex {
+    tree: Option<ImmutableKdTree<f64, 3>>,
+    len: usize,
+}
+
+impl KdIndex {
+    /// Builds the index. An empty slice gives an index whose queries return nothing.
+    pub fn new(points: &[Point3<f64>]) -> Self {
+        let raw: Vec<[f64; 3]> = points.iter().map(|p| [p.x, p.y, p.z]).collect();
+        Self::from_arrays(&raw)
+    }
+
+    /// Builds the index from raw `[x, y, z]` arrays.
+    pub fn from_arrays(raw: &[[f64; 3]]) -> Self {
+        let tree = if raw.is_empty() {
+            None
+        } else {
+            // Construction only fails for empty input or non-finite coordinates; callers validate
+            // finiteness at the cloud boundary, so a failure here degrades to an empty index.
+            ImmutableKdTree::new_from_slice(raw).ok()
+        };
+        let len = if tree.is_some() { raw.len() } else { 0 };
+        Self { tree, len }
+    }
+
+    /// Number of indexed points.
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    /// True when nothing is indexed.
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    /// The `k` nearest indexed points to `q`, closest first (fewer if the index is smaller).
+    pub fn knn(&self, q: &Point3<f64>, k: usize) -> Vec<Neighbour> {
+        let (Some(tree), Some(k)) = (&self.tree, NonZero::new(k.min(self.len))) else {
+            return Vec::new();
+        };
+        tree.query(&[q.x, q.y, q.z])
+            .nearest_n::<SquaredEuclidean<f64>>(k)
+            .execute()
+            .into_iter()
+            .map(|r| Neighbour { index: r.item as usize, dist2: r.distance })
+            .collect()
+    }
+
+    /// The nearest indexed point to `q`, if any.
+    pub fn nearest(&self, q: &Point3<f64>) -> Option<Neighbour> {
+        let tree = self.tree.as_ref()?;
+        let r = tree.query(&[q.x, q.y, q.z]).nearest_one::<SquaredEuclidean<f64>>().execute();
+        Some(Neighbour { index: r.item as usize, dist2: r.distance })
+    }
+
+    /// All indexed points within `radius` (not squared) of `q`, closest first.
+    pub fn within(&self, q: &Point3<f64>, radius: f64) -> Vec<Neighbour> {
+        let Some(tree) = &self.tree else { return Vec::new() };
+        tree.query(&[q.x, q.y, q.z])
+            .within::<SquaredEuclidean<f64>>(radius * radius)
+            .execute()
+            .into_iter()
+            .map(|r| Neighbour { index: r.item as usize, dist2: r.distance })
+            .collect()
+    }
+
+    /// Up to `k` nearest indexed points within `radius` of `q`, closest first.
+    pub fn knn_within(&self, q: &Point3<f64>, k: usize, radius: f64) -> Vec<Neighbour> {
+        let mut v = self.knn(q, k);
+        v.retain(|n| n.dist2 <= radius * radius);
+        v
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn knn_and_radius_agree_with_brute_force() {
+        let pts: Vec<Point3<f64>> = (0..500)
+            .map(|i| {
+                let f = i as f64;
+                Point3::new((f * 0.37).sin() * 3.0, (f * 0.11).cos() * 2.0, (f * 0.07).sin())
+            })
+            .collect();
+        let idx = KdIndex::new(&pts);
+        let q = Point3::new(0.1, 0.2, -0.1);
+        let mut brute: Vec<(usize, f64)> =
+            pts.iter().enumerate().map(|(i, p)| (i, (p - q).norm_squared())).collect();
+        brute.sort_by(|a, b| a.1.total_cmp(&b.1));
+        let got = idx.knn(&q, 10);
+        assert_eq!(got.len(), 10);
+        for (g, b) in got.iter().zip(&brute) {
+            assert!((g.dist2 - b.1).abs() < 1e-12);
+        }
+        let r = 0.5;
+        let n_within = brute.iter().filter(|b| b.1 <= r * r).count();
+        assert_eq!(idx.within(&q, r).len(), n_within);
+        assert_eq!(idx.nearest(&q).unwrap().index, brute[0].0);
+    }
+
+    #[test]
+    fn empty_index_answers_nothing() {
+        let idx = KdIndex::new(&[]);
+        assert!(idx.knn(&Point3::origin(), 3).is_empty());
+        assert!(idx.nearest(&Point3::origin()).is_none());
+    }
+}
