@@ -46,7 +46,15 @@ pub enum RegisterError {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RegisterOptions {
     pub mode: Mode,
+    /// Matcher name: "fpfh" (classical baseline) or "network" (learned, when weights exist).
+    pub method: String,
     pub prepare: PrepareOptions,
+}
+
+impl Default for RegisterOptions {
+    fn default() -> Self {
+        Self { mode: Mode::Se3, method: "fpfh".into(), prepare: PrepareOptions::default() }
+    }
 }
 
 /// Registers `source` onto `target` (stub signature; implementation in progress).
