@@ -1,37 +1,121 @@
-//! Subcommands of the `colabsfm` binary. (in progress)
+//! Subcommands of the `colabsfm` binary.
+//!
+//! Exit codes: 0 success, 1 no transform found (or another runtime failure), 2 bad input
+//! (unreadable or invalid map, bad arguments).
 
+mod bench;
+mod dataset;
+mod register;
+
+use std::path::Path;
 use std::process::ExitCode;
+
+use model::pipeline::RegisterError;
+use model::PointCloud;
 
 #[derive(Debug, clap::Parser)]
 #[command(name = "colabsfm", version, about = "Register SfM maps from geometry alone")]
 pub struct Cli {
+    /// Log filter (tracing EnvFilter syntax), e.g. "info" or "model=debug".
+    #[arg(long, global = true, env = "COLABSFM_LOG", default_value = "warn")]
+    pub log: String,
     #[command(subcommand)]
     pub command: Command,
 }
 
 #[derive(Debug, clap::Subcommand)]
 pub enum Command {
+    /// Register SOURCE onto TARGET and print target_from_source.
+    Register(register::RegisterArgs),
+    /// Make registration pairs from reconstructions, or generate synthetic scenes.
+    #[command(subcommand)]
+    Dataset(dataset::DatasetCommand),
+    /// Run a registration method over a pair folder and print IR / FMR / RR.
+    Bench(bench::BenchArgs),
     /// Run the map-merging server (gRPC + HTTP).
     Serve(colabsfm_server::serve::ServeArgs),
+    /// Manage tenants and API keys of the server's store.
+    Admin(colabsfm_server::admin::AdminArgs),
+}
+
+/// A failed command: message plus exit code.
+#[derive(Debug)]
+pub struct Failure {
+    pub code: u8,
+    pub message: String,
+}
+
+impl Failure {
+    /// Bad input (exit 2).
+    pub fn input(message: impl Into<String>) -> Self {
+        Self { code: 2, message: message.into() }
+    }
+
+    /// Runtime failure (exit 1).
+    pub fn runtime(message: impl Into<String>) -> Self {
+        Self { code: 1, message: message.into() }
+    }
+
+    /// Preparation errors are the input's fault; "no transform" is exit 1.
+    pub fn from_register(e: RegisterError) -> Self {
+        match e {
+            RegisterError::NoTransform(_) => Self::runtime(e.to_string()),
+            other => Self::input(other.to_string()),
+        }
+    }
+}
+
+/// Loads a map (COLMAP folder or .ply) as a descriptor-free cloud, as bad input on failure.
+pub fn load_map(path: &Path) -> Result<PointCloud, Failure> {
+    model::formats::load_cloud(path).map_err(|e| Failure::input(format!("{}: {e}", path.display())))
+}
+
+fn init_tracing(filter: &str) {
+    let filter = tracing_subscriber::EnvFilter::try_new(filter)
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
+    let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).try_init();
 }
 
 pub fn main(cli: Cli) -> ExitCode {
-    match cli.command {
-        Command::Serve(args) => {
-            let rt = match tokio::runtime::Runtime::new() {
-                Ok(rt) => rt,
-                Err(e) => {
-                    eprintln!("error: cannot start the async runtime: {e}");
-                    return ExitCode::from(1);
-                }
-            };
-            match rt.block_on(colabsfm_server::serve::run(args)) {
-                Ok(()) => ExitCode::SUCCESS,
-                Err(e) => {
-                    eprintln!("error: {e:#}");
-                    ExitCode::from(1)
-                }
-            }
+    init_tracing(&cli.log);
+    let result = match cli.command {
+        Command::Register(args) => register::run(args),
+        Command::Dataset(cmd) => dataset::run(cmd),
+        Command::Bench(args) => bench::run(args),
+        Command::Serve(args) => serve(args),
+        Command::Admin(args) => admin(args),
+    };
+    match result {
+        Ok(code) => code,
+        Err(f) => {
+            eprintln!("error: {}", f.message);
+            ExitCode::from(f.code)
         }
     }
+}
+
+fn serve(args: colabsfm_server::serve::ServeArgs) -> Result<ExitCode, Failure> {
+    let rt = tokio::runtime::Runtime::new()
+        .map_err(|e| Failure::runtime(format!("cannot start the async runtime: {e}")))?;
+    rt.block_on(colabsfm_server::serve::run(args)).map_err(|e| Failure::runtime(format!("{e:#}")))?;
+    Ok(ExitCode::SUCCESS)
+}
+
+fn admin(args: colabsfm_server::admin::AdminArgs) -> Result<ExitCode, Failure> {
+    let rt = tokio::runtime::Runtime::new()
+        .map_err(|e| Failure::runtime(format!("cannot start the async runtime: {e}")))?;
+    rt.block_on(colabsfm_server::admin::run(args)).map_err(|e| Failure::runtime(format!("{e:#}")))?;
+    Ok(ExitCode::SUCCESS)
+}
+
+/// A progress bar on stderr (hidden when stderr is not a terminal).
+pub fn progress(len: u64, what: &str) -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::new(len);
+    if let Ok(style) = indicatif::ProgressStyle::with_template(
+        "{msg:>10} [{elapsed_precise}] {wide_bar} {pos}/{len} (eta {eta})",
+    ) {
+        bar.set_style(style);
+    }
+    bar.set_message(what.to_string());
+    bar
 }

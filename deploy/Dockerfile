@@ -1,0 +1,21 @@
+# Build: docker build -f deploy/Dockerfile -t colabsfm .
+FROM rust:1.95-bookworm AS build
+WORKDIR /src
+COPY . .
+# protoc comes from the protoc-bin-vendored crate (no system package needed).
+RUN cargo build --release -p colabsfm --locked
+
+FROM debian:bookworm-slim
+RUN useradd --system --home /var/lib/colabsfm colabsfm \
+ && mkdir -p /var/lib/colabsfm && chown colabsfm /var/lib/colabsfm
+COPY --from=build /src/target/release/colabsfm /usr/local/bin/colabsfm
+COPY deploy/colabsfm.toml /etc/colabsfm/colabsfm.toml
+USER colabsfm
+ENV COLABSFM_CONFIG=/etc/colabsfm/colabsfm.toml \
+    COLABSFM_LISTEN=0.0.0.0:50051 \
+    COLABSFM_DATA_DIR=/var/lib/colabsfm
+EXPOSE 50051
+VOLUME /var/lib/colabsfm
+STOPSIGNAL SIGTERM
+ENTRYPOINT ["colabsfm"]
+CMD ["serve"]

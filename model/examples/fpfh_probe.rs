@@ -1,0 +1,379 @@
+//! Measures preparation and FPFH matching: timings on a 30k-point synthetic scene, k-d tree vs
+//! brute-force feature search, and the inlier ratio of FPFH correspondences for several feature
+//! radii on synthetic and (when present) real COLMAP maps.
+//!
+//! `cargo run --release -p colabsfm-model --example fpfh_probe [COLMAP_DIR ...]`
+//!
+//! Real-map protocol: the map is split along its main axis into two crops (below the 65th and
+//! above the 35th percentile), each keeps a random 80 % of its points, and the second is moved
+//! by a random rigid motion. The inlier ratio is the fraction of correspondences whose source
+//! point, mapped by the ground truth, lies within 0.1 normalised units of its target point.
+
+use std::path::Path;
+use std::time::Instant;
+
+use model::cloud::PointCloud;
+use model::fpfh::{describe, match_features_with, FeatureSearch, FpfhMatcher, FpfhOptions};
+use model::matching::Matcher;
+use model::prepare::{normalise_pair, prepare, PrepareOptions};
+use model::transform::{Mode, Sim3};
+use nalgebra::{Matrix3, Point3, Rotation3, SymmetricEigen, UnitQuaternion, Vector3};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    timings();
+    if args.iter().any(|a| a == "--timings-only") {
+        return Ok(());
+    }
+    let dirs: Vec<&String> = args.iter().filter(|a| !a.starts_with("--")).collect();
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let mut pairs: Vec<(String, PointCloud, PointCloud, Sim3)> = Vec::new();
+    for s in 0..2 {
+        let scene = scene(20_000, 100 + s);
+        let (a, b, t) = split_pair(&scene, &mut rng);
+        pairs.push((format!("synthetic{s}"), a, b, t));
+    }
+    for d in &dirs {
+        let cloud = read_colmap(Path::new(d))?;
+        let name = Path::new(d)
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let (a, b, t) = split_pair(&cloud, &mut rng);
+        pairs.push((name, a, b, t));
+    }
+    let radii = [0.1, 0.15, 0.2, 0.25, 0.35, 0.5];
+    println!("\ninlier ratio @0.1 (corr count), mutual NN, per radius {radii:?}");
+    for (name, a, b, t) in &pairs {
+        let opts = PrepareOptions::default();
+        let (pa, pb) = (prepare(a, &opts)?, prepare(b, &opts)?);
+        let (na, nb) = normalise_pair(&pa, &pb, Mode::Se3);
+        let gt = nb.normalised_from_map * *t * na.normalised_from_map.inverse();
+        let mut row = format!("{name:>16} {:>6}/{:<6}", a.len(), b.len());
+        for &r in &radii {
+            for mutual in [true, false] {
+                let mut m = FpfhMatcher::new(FpfhOptions {
+                    feature_radius: r,
+                    mutual,
+                    ..Default::default()
+                });
+                let corr = m.correspondences(&na, &nb);
+                let good = corr
+                    .iter()
+                    .filter(|c| {
+                        (gt.apply(&na.cloud.points()[c.source]) - nb.cloud.points()[c.target])
+                            .norm()
+                            < 0.1
+                    })
+                    .count();
+                let ir = good as f64 / corr.len().max(1) as f64;
+                if mutual {
+                    row += &format!(" | {ir:.3} ({:>4})", corr.len());
+                } else {
+                    row += &format!(" nm {ir:.3}");
+                }
+            }
+        }
+        println!("{row}");
+    }
+    Ok(())
+}
+
+fn timings() {
+    let cloud = scene(30_000, 1);
+    let moved = scene(30_000, 2).transformed(&Sim3::new(
+        1.0,
+        Rotation3::from_euler_angles(0.3, 0.2, 1.0),
+        Vector3::new(1.0, 2.0, 3.0),
+    ));
+    let opts = PrepareOptions::default();
+    // Warm-up (thread pool, page faults).
+    let _ = prepare(&cloud, &opts);
+    let reps = 5;
+    let t0 = Instant::now();
+    let mut prepared = None;
+    for _ in 0..reps {
+        prepared = prepare(&cloud, &opts).ok();
+    }
+    let prep_ms = t0.elapsed().as_secs_f64() * 1e3 / reps as f64;
+    let (Some(pa), Ok(pb)) = (prepared, prepare(&moved, &opts)) else {
+        println!("prepare failed");
+        return;
+    };
+    let t0 = Instant::now();
+    let (na, nb) = normalise_pair(&pa, &pb, Mode::Se3);
+    let norm_ms = t0.elapsed().as_secs_f64() * 1e3;
+    println!(
+        "threads {} | prepare 30k: {prep_ms:.1} ms | normalise pair: {norm_ms:.1} ms | unit {:.4}",
+        rayon::current_num_threads(),
+        pa.unit
+    );
+    for r in [0.15, 0.25, 0.35] {
+        let pts = na.cloud.points();
+        let t0 = Instant::now();
+        let total: usize = pts.par_iter().map(|p| na.index.within(p, r).len()).sum();
+        let within_ms = t0.elapsed().as_secs_f64() * 1e3;
+        let t0 = Instant::now();
+        let capped: usize = pts
+            .par_iter()
+            .map(|p| na.index.knn_within(p, 100, r).len())
+            .sum();
+        let knn_ms = t0.elapsed().as_secs_f64() * 1e3;
+        println!(
+            "radius {r}: within all {within_ms:.1} ms (mean {:.0} nbrs) | knn_within(100) {knn_ms:.1} ms (mean {:.0})",
+            total as f64 / pts.len() as f64,
+            capped as f64 / pts.len() as f64
+        );
+    }
+    let sup = model::prepare::subsample_indices(na.cloud.len(), 10_000, 0);
+    let sup_pts: Vec<Point3<f64>> = sup.iter().map(|&i| na.cloud.points()[i]).collect();
+    let sup_index = model::spatial::KdIndex::new(&sup_pts);
+    let t0 = Instant::now();
+    let total: usize = sup_pts
+        .par_iter()
+        .map(|p| sup_index.within(p, 0.3).len())
+        .sum();
+    println!(
+        "support 10k, radius 0.3: within all {:.1} ms (mean {:.0} nbrs)",
+        t0.elapsed().as_secs_f64() * 1e3,
+        total as f64 / sup_pts.len() as f64
+    );
+    let raw: Vec<[f64; 3]> = sup_pts.iter().map(|p| [p.x, p.y, p.z]).collect();
+    if let Ok(tree) = kiddo::ImmutableKdTree::<f64, 3>::new_from_slice(&raw) {
+        let t0 = Instant::now();
+        let total: usize = raw
+            .par_iter()
+            .map(|q| {
+                tree.query(q)
+                    .within::<kiddo::SquaredEuclidean<f64>>(0.09)
+                    .unsorted()
+                    .execute()
+                    .len()
+            })
+            .sum();
+        println!(
+            "support 10k, radius 0.3: kiddo within_unsorted {:.1} ms (mean {:.0})",
+            t0.elapsed().as_secs_f64() * 1e3,
+            total as f64 / raw.len() as f64
+        );
+    }
+    for (support, keypoints) in [
+        (10_000, 2000),
+        (10_000, 5000),
+        (30_000, 5000),
+        (30_000, 10_000),
+    ] {
+        let fo = FpfhOptions {
+            keypoints,
+            support_points: support,
+            ..Default::default()
+        };
+        let t0 = Instant::now();
+        let (fa, fb) = (describe(&na, &fo), describe(&nb, &fo));
+        let desc_ms = t0.elapsed().as_secs_f64() * 1e3;
+        let mut row = format!(
+            "support {support:>5} keypoints {keypoints:>5}: describe both {desc_ms:6.1} ms"
+        );
+        for search in [FeatureSearch::BruteForce, FeatureSearch::KdTree] {
+            let t0 = Instant::now();
+            let corr = match_features_with(&fa, &fb, true, fo.max_correspondences, search);
+            let ms = t0.elapsed().as_secs_f64() * 1e3;
+            row += &format!(" | {search:?} {ms:6.1} ms ({} corr)", corr.len());
+        }
+        let t0 = Instant::now();
+        let mut m = FpfhMatcher::new(fo.clone());
+        let all = m.correspondences(&na, &nb);
+        let total_ms = t0.elapsed().as_secs_f64() * 1e3;
+        println!(
+            "{row} | matcher total {total_ms:.1} ms ({} corr)",
+            all.len()
+        );
+    }
+}
+
+/// Two overlapping crops of `cloud` along its main axis, the second moved by a random rigid
+/// motion (returned as `map_b_from_map_a`).
+fn split_pair(cloud: &PointCloud, rng: &mut ChaCha8Rng) -> (PointCloud, PointCloud, Sim3) {
+    let pts = cloud.points();
+    let n = pts.len() as f64;
+    let mean = pts.iter().fold(Vector3::zeros(), |a, p| a + p.coords) / n;
+    let cov = pts.iter().fold(Matrix3::zeros(), |a, p| {
+        let c = p.coords - mean;
+        a + c * c.transpose()
+    });
+    let eig = SymmetricEigen::new(cov);
+    let axis = eig.eigenvectors.column(eig.eigenvalues.imax()).into_owned();
+    let proj: Vec<f64> = pts.iter().map(|p| p.coords.dot(&axis)).collect();
+    let mut sorted = proj.clone();
+    sorted.sort_by(f64::total_cmp);
+    let q = |f: f64| sorted[((sorted.len() - 1) as f64 * f) as usize];
+    let (lo, hi) = (q(0.35), q(0.65));
+    let a: Vec<usize> = (0..pts.len())
+        .filter(|&i| proj[i] <= hi && rng.random::<f64>() < 0.8)
+        .collect();
+    let b: Vec<usize> = (0..pts.len())
+        .filter(|&i| proj[i] >= lo && rng.random::<f64>() < 0.8)
+        .collect();
+    let rot = UnitQuaternion::from_euler_angles(
+        rng.random_range(-3.0..3.0),
+        rng.random_range(-1.5..1.5),
+        rng.random_range(-3.0..3.0),
+    );
+    let t = Sim3::new(
+        1.0,
+        rot.to_rotation_matrix(),
+        Vector3::new(rng.random(), rng.random(), rng.random()) * 10.0,
+    );
+    (cloud.select(&a), cloud.select(&b).transformed(&t), t)
+}
+
+/// Points on boxes, cylinders and a ground plane with a few far outliers; viewpoints above.
+fn scene(n: usize, seed: u64) -> PointCloud {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut layout = ChaCha8Rng::seed_from_u64(0);
+    let boxes: Vec<(Vector3<f64>, Vector3<f64>)> = (0..12)
+        .map(|_| {
+            (
+                Vector3::new(
+                    layout.random_range(-9.0..8.0),
+                    layout.random_range(-6.0..5.0),
+                    0.0,
+                ),
+                Vector3::new(
+                    layout.random_range(0.3..2.0),
+                    layout.random_range(0.3..2.0),
+                    layout.random_range(0.2..2.5),
+                ),
+            )
+        })
+        .collect();
+    let cylinders: Vec<(f64, f64, f64)> = (0..4)
+        .map(|_| {
+            (
+                layout.random_range(-9.0..9.0),
+                layout.random_range(-6.0..6.0),
+                layout.random_range(0.2..0.8),
+            )
+        })
+        .collect();
+    let mut pts = Vec::with_capacity(n);
+    while pts.len() < n {
+        let kind = rng.random_range(0..100);
+        let p = if kind < 30 {
+            Vector3::new(
+                rng.random_range(-10.0..10.0),
+                rng.random_range(-7.0..7.0),
+                rng.random_range(-0.01..0.01),
+            )
+        } else if kind < 80 {
+            let (o, s) = boxes[rng.random_range(0..boxes.len())];
+            let mut q = Vector3::new(
+                rng.random::<f64>() * s.x,
+                rng.random::<f64>() * s.y,
+                rng.random::<f64>() * s.z,
+            );
+            match rng.random_range(0..5) {
+                0 => q.x = 0.0,
+                1 => q.x = s.x,
+                2 => q.y = 0.0,
+                3 => q.y = s.y,
+                _ => q.z = s.z,
+            }
+            o + q
+        } else if kind < 99 {
+            let (cx, cy, r) = cylinders[rng.random_range(0..cylinders.len())];
+            let a: f64 = rng.random_range(0.0..std::f64::consts::TAU);
+            Vector3::new(
+                cx + r * a.cos(),
+                cy + r * a.sin(),
+                rng.random_range(0.0..3.0),
+            )
+        } else {
+            Vector3::new(
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-1.0..1.0),
+            ) * 200.0
+        };
+        let noise = Vector3::new(rng.random(), rng.random(), rng.random()) * 0.01;
+        pts.push(Point3::from(p + noise));
+    }
+    let vps = pts
+        .iter()
+        .map(|p| Point3::new(p.x * 0.5, p.y * 0.5, 6.0))
+        .collect();
+    PointCloud::new(pts, vps, None).expect("finite scene")
+}
+
+/// Minimal COLMAP binary reader: points, and as viewpoint the centre of the first image of each
+/// track.
+fn read_colmap(dir: &Path) -> Result<PointCloud, Box<dyn std::error::Error>> {
+    let images = std::fs::read(dir.join("images.bin"))?;
+    let mut r = Reader { b: &images, o: 0 };
+    let mut centres = std::collections::HashMap::new();
+    for _ in 0..r.u64()? {
+        let id = r.u32()?;
+        let q = [r.f64()?, r.f64()?, r.f64()?, r.f64()?];
+        let t = Vector3::new(r.f64()?, r.f64()?, r.f64()?);
+        let _camera = r.u32()?;
+        while r.u8()? != 0 {}
+        let n2d = r.u64()?;
+        r.o += n2d as usize * 24;
+        let rot =
+            UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q[0], q[1], q[2], q[3]));
+        centres.insert(id, Point3::from(-(rot.inverse() * t)));
+    }
+    let points = std::fs::read(dir.join("points3D.bin"))?;
+    let mut r = Reader { b: &points, o: 0 };
+    let (mut pts, mut vps) = (Vec::new(), Vec::new());
+    for _ in 0..r.u64()? {
+        let _id = r.u64()?;
+        let p = Point3::new(r.f64()?, r.f64()?, r.f64()?);
+        r.o += 3 + 8;
+        let track = r.u64()?;
+        let mut vp = p;
+        for k in 0..track {
+            let image = r.u32()?;
+            let _p2d = r.u32()?;
+            if k == 0 {
+                vp = centres.get(&image).copied().unwrap_or(p);
+            }
+        }
+        pts.push(p);
+        vps.push(vp);
+    }
+    Ok(PointCloud::new(pts, vps, None)?)
+}
+
+struct Reader<'a> {
+    b: &'a [u8],
+    o: usize,
+}
+
+impl Reader<'_> {
+    fn take<const N: usize>(&mut self) -> Result<[u8; N], String> {
+        let s = self
+            .b
+            .get(self.o..self.o + N)
+            .ok_or_else(|| format!("truncated at byte {}", self.o))?;
+        self.o += N;
+        let mut out = [0u8; N];
+        out.copy_from_slice(s);
+        Ok(out)
+    }
+    fn u8(&mut self) -> Result<u8, String> {
+        Ok(self.take::<1>()?[0])
+    }
+    fn u32(&mut self) -> Result<u32, String> {
+        Ok(u32::from_le_bytes(self.take()?))
+    }
+    fn u64(&mut self) -> Result<u64, String> {
+        Ok(u64::from_le_bytes(self.take()?))
+    }
+    fn f64(&mut self) -> Result<f64, String> {
+        Ok(f64::from_le_bytes(self.take()?))
+    }
+}

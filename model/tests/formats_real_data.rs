@@ -1,0 +1,127 @@
+//! The real COLMAP models under /work/shared/data/sfm (when present; skipped with a note
+//! otherwise): counts against each model's stats.json, then text and binary round trips.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use model::formats::{colmap, load_cloud};
+
+const DATA: &str = "/work/shared/data/sfm";
+
+fn stat_usize(stats: &serde_json::Value, key: &str) -> usize {
+    stats[key]
+        .as_u64()
+        .unwrap_or_else(|| panic!("stats.json lacks {key}")) as usize
+}
+
+#[test]
+fn real_models_read_and_round_trip() {
+    let root = Path::new(DATA);
+    let Ok(entries) = std::fs::read_dir(root) else {
+        println!("note: {DATA} absent; real-data format test skipped");
+        return;
+    };
+    let mut dirs: Vec<_> = entries
+        .filter_map(|e| e.ok())
+        .map(|e| e.path())
+        .filter(|p| p.is_dir())
+        .collect();
+    dirs.sort();
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let mut checked = 0;
+    for dir in dirs {
+        let Ok(stats_text) = std::fs::read_to_string(dir.join("stats.json")) else {
+            continue;
+        };
+        let stats: serde_json::Value =
+            serde_json::from_str(&stats_text).expect("stats.json parses");
+        let name = dir
+            .file_name()
+            .and_then(|n| n.to_str())
+            .unwrap_or("?")
+            .to_string();
+        let start = std::time::Instant::now();
+        let rec = colmap::read_model(&dir).unwrap_or_else(|e| panic!("{name}: {e}"));
+        let read_ms = start.elapsed().as_secs_f64() * 1e3;
+
+        assert_eq!(
+            rec.cameras.len(),
+            stat_usize(&stats, "num_cameras"),
+            "{name}"
+        );
+        assert_eq!(rec.images.len(), stat_usize(&stats, "num_images"), "{name}");
+        assert_eq!(
+            rec.points.len(),
+            stat_usize(&stats, "num_points3D"),
+            "{name}"
+        );
+        let observations: usize = rec.points.values().map(|p| p.track.len()).sum();
+        assert_eq!(
+            observations,
+            stat_usize(&stats, "num_observations"),
+            "{name}"
+        );
+        let linked: usize = rec
+            .images
+            .values()
+            .map(|im| {
+                im.keypoints
+                    .iter()
+                    .filter(|k| k.point3d_id.is_some())
+                    .count()
+            })
+            .sum();
+        assert_eq!(linked, observations, "{name}: 2D→3D links vs track lengths");
+        let mut models: BTreeMap<String, u64> = BTreeMap::new();
+        for c in rec.cameras.values() {
+            *models.entry(c.model.name().to_string()).or_default() += 1;
+        }
+        let expect: BTreeMap<String, u64> = stats["camera_models"]
+            .as_object()
+            .expect("camera_models")
+            .iter()
+            .map(|(k, v)| (k.clone(), v.as_u64().unwrap_or(0)))
+            .collect();
+        assert_eq!(models, expect, "{name}");
+        let mean_err = rec.points.values().map(|p| p.error).sum::<f64>() / rec.points.len() as f64;
+        let stored = stats["mean_reproj_error_stored"]
+            .as_f64()
+            .expect("mean error");
+        assert!(
+            (mean_err - stored).abs() < 1e-9,
+            "{name}: mean error {mean_err} vs {stored}"
+        );
+
+        // Binary: our encoding reads back equal.
+        let bin = colmap::to_binary_bytes(&rec).expect("encode binary");
+        let same_bytes = bin.cameras == std::fs::read(dir.join(colmap::CAMERAS_BIN)).expect("read")
+            && bin.images == std::fs::read(dir.join(colmap::IMAGES_BIN)).expect("read")
+            && bin.points3d == std::fs::read(dir.join(colmap::POINTS3D_BIN)).expect("read");
+        let from_bin =
+            colmap::read_binary_bytes(&bin.cameras, &bin.images, &bin.points3d).expect("re-read");
+        assert!(from_bin == rec, "{name}: binary round trip differs");
+
+        // Text on disk: reads back equal, and text → binary → text is byte-identical.
+        let txt_dir = tmp.path().join(&name);
+        colmap::write_text(&rec, &txt_dir).expect("write text");
+        let from_txt = colmap::read_model(&txt_dir).expect("read text");
+        assert!(from_txt == rec, "{name}: text round trip differs");
+        let text = colmap::to_text(&from_bin).expect("encode text");
+        assert_eq!(
+            text.images.as_bytes(),
+            std::fs::read(txt_dir.join(colmap::IMAGES_TXT)).expect("read")
+        );
+
+        let cloud = load_cloud(&dir).expect("cloud");
+        assert_eq!(cloud.len(), rec.points.len());
+        println!(
+            "{name}: {} cameras, {} images, {} points, {observations} observations; binary read \
+             {read_ms:.0} ms; our binary byte-identical to the original: {same_bytes}",
+            rec.cameras.len(),
+            rec.images.len(),
+            rec.points.len()
+        );
+        checked += 1;
+    }
+    println!("checked {checked} real models");
+}

@@ -1,0 +1,221 @@
+//! gRPC front end: `colabsfm.v1.MapService` over tonic, served on the same port as REST.
+
+use std::pin::Pin;
+use std::time::Duration;
+
+use colabsfm_proto::v1 as pb;
+use colabsfm_proto::v1::map_service_server::MapService;
+use tokio_stream::{Stream, StreamExt};
+use tonic::{Request, Response, Status, Streaming};
+
+use crate::app::{graph_to_pb, upload_too_large, App, RegisterInput, Side, UploadInput};
+use crate::convert;
+use crate::error::ApiError;
+use crate::ingest::{UploadData, UploadFormat};
+use crate::store::Principal;
+
+/// The MapService implementation.
+#[derive(Clone)]
+pub struct GrpcService {
+    app: App,
+}
+
+impl GrpcService {
+    pub fn new(app: App) -> Self {
+        Self { app }
+    }
+
+    async fn principal<T>(&self, req: &Request<T>) -> Result<Principal, Status> {
+        let h = req.metadata().get("authorization").and_then(|v| v.to_str().ok());
+        Ok(self.app.authenticate(h).await?)
+    }
+
+    fn side(&self, id: Option<String>, cloud: Option<pb::PackedCloud>, what: &str) -> Result<Side, ApiError> {
+        match (id, cloud) {
+            (Some(id), None) => Ok(Side::Map(id)),
+            (None, Some(c)) => convert::cloud_from_packed(&c, self.app.config.limits.max_points)
+                .map(Side::Cloud)
+                .map_err(|e| match e {
+                    convert::PackedError::TooManyPoints { .. } => ApiError::TooLarge(format!("{what}: {e}")),
+                    other => ApiError::InvalidArgument(format!("{what}: {other}")),
+                }),
+            _ => Err(ApiError::InvalidArgument(format!("{what}: give a map id or a cloud"))),
+        }
+    }
+}
+
+type EventStream = Pin<Box<dyn Stream<Item = Result<pb::GraphEvent, Status>> + Send + 'static>>;
+
+#[tonic::async_trait]
+impl MapService for GrpcService {
+    async fn upload_map(&self, request: Request<Streaming<pb::UploadMapRequest>>) -> Result<Response<pb::Map>, Status> {
+        let p = self.principal(&request).await?;
+        let limits = self.app.config.limits.clone();
+        let mut stream = request.into_inner();
+        let receive = async {
+            let first = stream
+                .message()
+                .await?
+                .ok_or_else(|| ApiError::InvalidArgument("empty upload stream".into()))?;
+            let header = match first.msg {
+                Some(pb::upload_map_request::Msg::Header(h)) => h,
+                _ => return Err(ApiError::InvalidArgument("the first upload message must be a header".into()).into()),
+            };
+            let mut data = Vec::new();
+            let mut chunks: u64 = 0;
+            while let Some(m) = stream.message().await? {
+                match m.msg {
+                    Some(pb::upload_map_request::Msg::Chunk(c)) => {
+                        chunks += 1;
+                        if chunks > limits.max_chunks {
+                            return Err(ApiError::TooLarge(format!(
+                                "upload has more than limits.max_chunks = {} chunks",
+                                limits.max_chunks
+                            ))
+                            .into());
+                        }
+                        let total = (data.len() + c.len()) as u64;
+                        if total > limits.max_upload_bytes {
+                            return Err(upload_too_large(total, limits.max_upload_bytes).into());
+                        }
+                        data.extend_from_slice(&c);
+                    }
+                    Some(pb::upload_map_request::Msg::Header(_)) => {
+                        return Err(ApiError::InvalidArgument("a second header in the upload stream".into()).into())
+                    }
+                    None => {}
+                }
+            }
+            Ok::<_, Status>((header, data))
+        };
+        let (header, data) = tokio::time::timeout(Duration::from_secs_f64(limits.request_timeout_s), receive)
+            .await
+            .map_err(|_| {
+                Status::from(ApiError::TooLarge(format!(
+                    "upload took longer than limits.request_timeout_s = {} s",
+                    limits.request_timeout_s
+                )))
+            })??;
+        let input = UploadInput {
+            name: header.name,
+            data: UploadData::Bytes { format: UploadFormat::from_pb(header.format), data },
+            auto_merge: header.options.and_then(|o| o.auto_merge),
+        };
+        Ok(Response::new(self.app.upload(&p, input).await?))
+    }
+
+    async fn get_map(&self, request: Request<pb::GetMapRequest>) -> Result<Response<pb::Map>, Status> {
+        let p = self.principal(&request).await?;
+        Ok(Response::new(self.app.get_map(&p, &request.get_ref().id).await?))
+    }
+
+    async fn list_maps(&self, request: Request<pb::ListMapsRequest>) -> Result<Response<pb::ListMapsResponse>, Status> {
+        let p = self.principal(&request).await?;
+        Ok(Response::new(self.app.list_maps(&p).await?))
+    }
+
+    async fn delete_map(
+        &self,
+        request: Request<pb::DeleteMapRequest>,
+    ) -> Result<Response<pb::DeleteMapResponse>, Status> {
+        let p = self.principal(&request).await?;
+        Ok(Response::new(self.app.delete_map(&p, &request.get_ref().id).await?))
+    }
+
+    async fn register(&self, request: Request<pb::RegisterRequest>) -> Result<Response<pb::RegisterResponse>, Status> {
+        let p = self.principal(&request).await?;
+        let r = request.into_inner();
+        let (sid, scloud) = match r.source {
+            Some(pb::register_request::Source::SourceMapId(id)) => (Some(id), None),
+            Some(pb::register_request::Source::SourceCloud(c)) => (None, Some(c)),
+            None => (None, None),
+        };
+        let (tid, tcloud) = match r.target {
+            Some(pb::register_request::Target::TargetMapId(id)) => (Some(id), None),
+            Some(pb::register_request::Target::TargetCloud(c)) => (None, Some(c)),
+            None => (None, None),
+        };
+        let input = RegisterInput {
+            source: self.side(sid, scloud, "source")?,
+            target: self.side(tid, tcloud, "target")?,
+            mode: Some(r.mode),
+            method: Some(r.method),
+            run_async: r.r#async,
+        };
+        Ok(Response::new(self.app.register(&p, input).await?))
+    }
+
+    async fn get_registration(
+        &self,
+        request: Request<pb::GetRegistrationRequest>,
+    ) -> Result<Response<pb::Registration>, Status> {
+        let p = self.principal(&request).await?;
+        Ok(Response::new(self.app.get_registration(&p, &request.get_ref().id).await?))
+    }
+
+    async fn get_graph(&self, request: Request<pb::GetGraphRequest>) -> Result<Response<pb::GetGraphResponse>, Status> {
+        let p = self.principal(&request).await?;
+        Ok(Response::new(self.app.graphs(&p, Some(&request.get_ref().tenant_id)).await?))
+    }
+
+    type WatchGraphStream = EventStream;
+
+    async fn watch_graph(
+        &self,
+        request: Request<pb::WatchGraphRequest>,
+    ) -> Result<Response<Self::WatchGraphStream>, Status> {
+        let p = self.principal(&request).await?;
+        let app = self.app.clone();
+        let mut changes = app.changes.subscribe();
+        let snapshot = app.tenant_graph(&p.tenant_id).await?;
+        let (tx, rx) = tokio::sync::mpsc::channel::<Result<pb::GraphEvent, Status>>(16);
+        let first = pb::GraphEvent {
+            kind: "snapshot".into(),
+            map_id: String::new(),
+            registration_id: String::new(),
+            graph: Some(graph_to_pb(&p.tenant_id, &snapshot)),
+        };
+        tokio::spawn(async move {
+            if tx.send(Ok(first)).await.is_err() {
+                return;
+            }
+            loop {
+                let received = tokio::select! {
+                    r = changes.recv() => r,
+                    _ = app.shutdown_started() => break,
+                };
+                let change = match received {
+                    Ok(c) => c,
+                    Err(tokio::sync::broadcast::error::RecvError::Lagged(_)) => continue,
+                    Err(tokio::sync::broadcast::error::RecvError::Closed) => break,
+                };
+                if change.tenant_id != p.tenant_id {
+                    continue;
+                }
+                let graph = match app.tenant_graph(&p.tenant_id).await {
+                    Ok(g) => g,
+                    Err(e) => {
+                        let _ = tx.send(Err(e.into())).await;
+                        break;
+                    }
+                };
+                let ev = pb::GraphEvent {
+                    kind: change.kind.to_string(),
+                    map_id: change.map_id,
+                    registration_id: change.registration_id,
+                    graph: Some(graph_to_pb(&p.tenant_id, &graph)),
+                };
+                if tx.send(Ok(ev)).await.is_err() {
+                    break;
+                }
+            }
+        });
+        let stream = tokio_stream::wrappers::ReceiverStream::new(rx).map(|x| x);
+        Ok(Response::new(Box::pin(stream)))
+    }
+
+    async fn get_job(&self, request: Request<pb::GetJobRequest>) -> Result<Response<pb::Job>, Status> {
+        let p = self.principal(&request).await?;
+        Ok(Response::new(self.app.get_job(&p, &request.get_ref().id).await?))
+    }
+}

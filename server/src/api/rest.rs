@@ -1,0 +1,379 @@
+//! REST front end (axum). JSON bodies mirror the `colabsfm.v1` messages field for field.
+//!
+//! | route | |
+//! |---|---|
+//! | `POST /maps` | upload: raw body (`?format=ply|colmap|packed&name=..&auto_merge=bool`, format detected when absent) or multipart (`name`, `format`, `auto_merge` fields; one `file`, or the COLMAP files `cameras.bin`/`images.bin`/`points3D.bin` or `.txt`) → `Map` |
+//! | `GET /maps`, `GET /maps/{id}`, `DELETE /maps/{id}` | `ListMapsResponse`, `Map`, `DeleteMapResponse` |
+//! | `GET /maps/{id}/points.ply` | the stored geometry as binary PLY |
+//! | `POST /register` | JSON `{source_map_id, target_map_id, mode?, method?, async?}` or multipart with `source` and `target` files; query `mode`, `method`, `async` → `RegisterResponse` (202 when not finished) |
+//! | `GET /registrations/{id}`, `GET /jobs/{id}` | `Registration`, `Job` |
+//! | `GET /graph?tenant=` | `GetGraphResponse` |
+//! | `GET /graph/components/{id}/merged.ply` | every map of the component in its frame |
+//! | `GET /healthz`, `GET /readyz`, `GET /metrics` | liveness, readiness, Prometheus (no key needed) |
+//!
+//! Only geometry is kept from uploads: image names, keypoints and descriptors are never stored.
+
+use std::time::Duration;
+
+use axum::body::Body;
+use axum::extract::{DefaultBodyLimit, FromRequest, Multipart, Path, Query, Request, State};
+use axum::http::{header, HeaderMap, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::{Json, Router};
+use colabsfm_proto::v1 as pb;
+use serde::Deserialize;
+use tokio_stream::StreamExt;
+
+use crate::app::{upload_too_large, App, RegisterInput, Side, UploadInput};
+use crate::error::ApiError;
+use crate::ingest::{self, UploadData, UploadFormat};
+use crate::store::Principal;
+
+/// The REST routes (state applied).
+pub fn router(app: App) -> Router {
+    Router::new()
+        .route("/maps", post(upload).get(list_maps))
+        .route("/maps/{id}", get(get_map).delete(delete_map))
+        .route("/maps/{id}/points.ply", get(map_ply))
+        .route("/register", post(register))
+        .route("/registrations/{id}", get(get_registration))
+        .route("/jobs/{id}", get(get_job))
+        .route("/graph", get(graph))
+        .route("/graph/components/{id}/merged.ply", get(merged_ply))
+        .route("/healthz", get(healthz))
+        .route("/readyz", get(readyz))
+        .route("/metrics", get(metrics))
+        .layer(DefaultBodyLimit::disable())
+        .with_state(app)
+}
+
+async fn principal(app: &App, headers: &HeaderMap) -> Result<Principal, ApiError> {
+    let h = headers.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok());
+    app.authenticate(h).await
+}
+
+fn parse_bool(v: Option<&str>, what: &str) -> Result<Option<bool>, ApiError> {
+    match v {
+        None | Some("") => Ok(None),
+        Some("1" | "true" | "yes" | "on") => Ok(Some(true)),
+        Some("0" | "false" | "no" | "off") => Ok(Some(false)),
+        Some(other) => Err(ApiError::InvalidArgument(format!("{what}={other:?} is not a boolean"))),
+    }
+}
+
+fn parse_format(v: Option<&str>) -> Result<Option<UploadFormat>, ApiError> {
+    match v.filter(|s| !s.is_empty()) {
+        None => Ok(None),
+        Some(s) => UploadFormat::from_name(s)
+            .map(Some)
+            .ok_or_else(|| ApiError::InvalidArgument(format!("unknown format {s:?} (ply, colmap, packed)"))),
+    }
+}
+
+/// Reads a whole body, refusing more than `limit` bytes (413 naming the limit).
+async fn read_body(body: Body, limit: u64) -> Result<Vec<u8>, ApiError> {
+    let mut stream = body.into_data_stream();
+    let mut out = Vec::new();
+    while let Some(chunk) = stream.next().await {
+        let chunk = chunk.map_err(|e| ApiError::InvalidArgument(format!("cannot read the request body: {e}")))?;
+        if (out.len() + chunk.len()) as u64 > limit {
+            return Err(upload_too_large((out.len() + chunk.len()) as u64, limit));
+        }
+        out.extend_from_slice(&chunk);
+    }
+    Ok(out)
+}
+
+#[derive(Default)]
+struct Form {
+    fields: Vec<(String, String)>,
+    files: Vec<(String, Option<String>, Vec<u8>)>,
+}
+
+impl Form {
+    fn field(&self, name: &str) -> Option<&str> {
+        self.fields.iter().find(|(n, _)| n == name).map(|(_, v)| v.as_str())
+    }
+}
+
+/// Reads a multipart form, counting every byte against `limit`.
+async fn read_form(mut mp: Multipart, limit: u64) -> Result<Form, ApiError> {
+    let mut form = Form::default();
+    let mut total: u64 = 0;
+    while let Some(mut field) =
+        mp.next_field().await.map_err(|e| ApiError::InvalidArgument(format!("bad multipart body: {e}")))?
+    {
+        let name = field.name().unwrap_or_default().to_string();
+        let file_name = field.file_name().map(str::to_string);
+        let mut data = Vec::new();
+        while let Some(chunk) =
+            field.chunk().await.map_err(|e| ApiError::InvalidArgument(format!("bad multipart body: {e}")))?
+        {
+            total += chunk.len() as u64;
+            if total > limit {
+                return Err(upload_too_large(total, limit));
+            }
+            data.extend_from_slice(&chunk);
+        }
+        if file_name.is_some() || data.len() > 4096 {
+            form.files.push((name, file_name, data));
+        } else {
+            let text = String::from_utf8(data)
+                .map_err(|_| ApiError::InvalidArgument(format!("form field {name:?} is not UTF-8")))?;
+            form.fields.push((name, text));
+        }
+    }
+    Ok(form)
+}
+
+fn is_multipart(headers: &HeaderMap) -> bool {
+    headers
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| v.starts_with("multipart/form-data"))
+}
+
+fn is_protobuf(headers: &HeaderMap) -> bool {
+    headers
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| v.starts_with("application/x-protobuf") || v.starts_with("application/protobuf"))
+}
+
+async fn with_timeout<T>(app: &App, fut: impl std::future::Future<Output = Result<T, ApiError>>) -> Result<T, ApiError> {
+    let secs = app.config.limits.request_timeout_s;
+    tokio::time::timeout(Duration::from_secs_f64(secs), fut)
+        .await
+        .map_err(|_| ApiError::Timeout(format!("request took longer than limits.request_timeout_s = {secs} s")))?
+}
+
+#[derive(Deserialize, Default)]
+struct UploadQuery {
+    name: Option<String>,
+    format: Option<String>,
+    auto_merge: Option<String>,
+}
+
+/// Turns the files of a form into upload data: a single `file` (or any one file), or COLMAP files.
+fn form_upload(files: Vec<(String, Option<String>, Vec<u8>)>, format: Option<UploadFormat>) -> Result<UploadData, ApiError> {
+    let colmap: Vec<(String, Vec<u8>)> = files
+        .iter()
+        .filter_map(|(n, f, d)| {
+            let name = f.clone().unwrap_or_else(|| n.clone());
+            let base = name.rsplit('/').next().unwrap_or(&name).to_string();
+            model::formats::colmap::is_model_file_name(&base).then(|| (base, d.clone()))
+        })
+        .collect();
+    if !colmap.is_empty() {
+        return Ok(UploadData::ColmapFiles(colmap));
+    }
+    let mut files = files;
+    match files.len() {
+        0 => Err(ApiError::InvalidArgument("multipart upload has no file".into())),
+        1 => Ok(UploadData::Bytes { format, data: files.remove(0).2 }),
+        _ => {
+            let pos = files.iter().position(|(n, _, _)| n == "file").ok_or_else(|| {
+                ApiError::InvalidArgument("several files but none named 'file' and no COLMAP model files".into())
+            })?;
+            Ok(UploadData::Bytes { format, data: files.swap_remove(pos).2 })
+        }
+    }
+}
+
+async fn upload(State(app): State<App>, Query(q): Query<UploadQuery>, req: Request) -> Result<Response, ApiError> {
+    let p = principal(&app, req.headers()).await?;
+    let limit = app.config.limits.max_upload_bytes;
+    let app2 = app.clone();
+    let input = with_timeout(&app, async move {
+        if is_multipart(req.headers()) {
+            let mp = Multipart::from_request(req, &())
+                .await
+                .map_err(|e| ApiError::InvalidArgument(format!("bad multipart request: {e}")))?;
+            let form = read_form(mp, limit).await?;
+            let format = parse_format(form.field("format").or(q.format.as_deref()))?;
+            let name = form.field("name").map(str::to_string).or(q.name.clone()).unwrap_or_default();
+            let auto_merge = parse_bool(form.field("auto_merge").or(q.auto_merge.as_deref()), "auto_merge")?;
+            let data = form_upload(form.files, format)?;
+            Ok(UploadInput { name, data, auto_merge })
+        } else {
+            let proto = is_protobuf(req.headers());
+            let data = read_body(req.into_body(), limit).await?;
+            let format = if proto { Some(UploadFormat::Packed) } else { parse_format(q.format.as_deref())? };
+            Ok(UploadInput {
+                name: q.name.clone().unwrap_or_default(),
+                data: UploadData::Bytes { format, data },
+                auto_merge: parse_bool(q.auto_merge.as_deref(), "auto_merge")?,
+            })
+        }
+    })
+    .await?;
+    let map = app2.upload(&p, input).await?;
+    Ok((StatusCode::CREATED, Json(map)).into_response())
+}
+
+async fn list_maps(State(app): State<App>, headers: HeaderMap) -> Result<Json<pb::ListMapsResponse>, ApiError> {
+    let p = principal(&app, &headers).await?;
+    Ok(Json(app.list_maps(&p).await?))
+}
+
+async fn get_map(State(app): State<App>, headers: HeaderMap, Path(id): Path<String>) -> Result<Json<pb::Map>, ApiError> {
+    let p = principal(&app, &headers).await?;
+    Ok(Json(app.get_map(&p, &id).await?))
+}
+
+async fn delete_map(
+    State(app): State<App>,
+    headers: HeaderMap,
+    Path(id): Path<String>,
+) -> Result<Json<pb::DeleteMapResponse>, ApiError> {
+    let p = principal(&app, &headers).await?;
+    Ok(Json(app.delete_map(&p, &id).await?))
+}
+
+fn ply_response(bytes: Vec<u8>, name: &str) -> Response {
+    (
+        [
+            (header::CONTENT_TYPE, "application/octet-stream".to_string()),
+            (header::CONTENT_DISPOSITION, format!("attachment; filename=\"{name}\"")),
+        ],
+        bytes,
+    )
+        .into_response()
+}
+
+async fn map_ply(State(app): State<App>, headers: HeaderMap, Path(id): Path<String>) -> Result<Response, ApiError> {
+    let p = principal(&app, &headers).await?;
+    Ok(ply_response(app.map_ply(&p, &id).await?, "points.ply"))
+}
+
+#[derive(Deserialize, Default)]
+struct RegisterQuery {
+    mode: Option<String>,
+    method: Option<String>,
+    #[serde(rename = "async")]
+    run_async: Option<String>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RegisterJson {
+    source_map_id: String,
+    target_map_id: String,
+    #[serde(default)]
+    mode: Option<String>,
+    #[serde(default)]
+    method: Option<String>,
+    #[serde(default, rename = "async")]
+    run_async: Option<bool>,
+}
+
+fn side_from_file(data: Vec<u8>, max_points: u64) -> Result<Side, ApiError> {
+    let (cloud, _) = ingest::parse(&UploadData::Bytes { format: None, data: data.clone() }, max_points)
+        .or_else(|_| ingest::parse(&UploadData::Bytes { format: Some(UploadFormat::Packed), data }, max_points))?;
+    Ok(Side::Cloud(cloud))
+}
+
+async fn register(State(app): State<App>, Query(q): Query<RegisterQuery>, req: Request) -> Result<Response, ApiError> {
+    let p = principal(&app, req.headers()).await?;
+    let limit = app.config.limits.max_upload_bytes;
+    let max_points = app.config.limits.max_points;
+    let query_async = parse_bool(q.run_async.as_deref(), "async")?;
+    let input = if is_multipart(req.headers()) {
+        let mp = Multipart::from_request(req, &())
+            .await
+            .map_err(|e| ApiError::InvalidArgument(format!("bad multipart request: {e}")))?;
+        let form = with_timeout(&app, read_form(mp, limit)).await?;
+        let mut source = None;
+        let mut target = None;
+        for (name, _, data) in form.files {
+            match name.as_str() {
+                "source" => source = Some(data),
+                "target" => target = Some(data),
+                _ => {}
+            }
+        }
+        let (Some(s), Some(t)) = (source, target) else {
+            return Err(ApiError::InvalidArgument("multipart register needs files 'source' and 'target'".into()));
+        };
+        let (s, t) = tokio::task::spawn_blocking(move || Ok::<_, ApiError>((side_from_file(s, max_points)?, side_from_file(t, max_points)?)))
+            .await
+            .map_err(|e| ApiError::Internal(e.to_string()))??;
+        RegisterInput {
+            source: s,
+            target: t,
+            mode: form.fields.iter().find(|(n, _)| n == "mode").map(|(_, v)| v.clone()).or(q.mode),
+            method: form.fields.iter().find(|(n, _)| n == "method").map(|(_, v)| v.clone()).or(q.method),
+            run_async: query_async.unwrap_or(false),
+        }
+    } else {
+        let body = read_body(req.into_body(), 1024 * 1024).await?;
+        let j: RegisterJson = serde_json::from_slice(&body)
+            .map_err(|e| ApiError::InvalidArgument(format!("register body: {e}")))?;
+        RegisterInput {
+            source: Side::Map(j.source_map_id),
+            target: Side::Map(j.target_map_id),
+            mode: j.mode.or(q.mode),
+            method: j.method.or(q.method),
+            run_async: j.run_async.or(query_async).unwrap_or(false),
+        }
+    };
+    let resp = app.register(&p, input).await?;
+    let done = resp.job.as_ref().is_some_and(|j| j.state == "done" || j.state == "failed");
+    let status = if done { StatusCode::OK } else { StatusCode::ACCEPTED };
+    Ok((status, Json(resp)).into_response())
+}
+
+async fn get_registration(
+    State(app): State<App>,
+    headers: HeaderMap,
+    Path(id): Path<String>,
+) -> Result<Json<pb::Registration>, ApiError> {
+    let p = principal(&app, &headers).await?;
+    Ok(Json(app.get_registration(&p, &id).await?))
+}
+
+async fn get_job(State(app): State<App>, headers: HeaderMap, Path(id): Path<String>) -> Result<Json<pb::Job>, ApiError> {
+    let p = principal(&app, &headers).await?;
+    Ok(Json(app.get_job(&p, &id).await?))
+}
+
+#[derive(Deserialize, Default)]
+struct GraphQuery {
+    tenant: Option<String>,
+}
+
+async fn graph(
+    State(app): State<App>,
+    headers: HeaderMap,
+    Query(q): Query<GraphQuery>,
+) -> Result<Json<pb::GetGraphResponse>, ApiError> {
+    let p = principal(&app, &headers).await?;
+    Ok(Json(app.graphs(&p, q.tenant.as_deref()).await?))
+}
+
+async fn merged_ply(State(app): State<App>, headers: HeaderMap, Path(id): Path<String>) -> Result<Response, ApiError> {
+    let p = principal(&app, &headers).await?;
+    Ok(ply_response(app.merged_ply(&p, &id).await?, "merged.ply"))
+}
+
+async fn healthz() -> &'static str {
+    "ok\n"
+}
+
+async fn readyz(State(app): State<App>) -> Response {
+    if app.is_shutting_down() {
+        return (StatusCode::SERVICE_UNAVAILABLE, "shutting down\n").into_response();
+    }
+    match app.store.ping().await {
+        Ok(()) => "ready\n".into_response(),
+        Err(e) => (StatusCode::SERVICE_UNAVAILABLE, format!("database unavailable: {e}\n")).into_response(),
+    }
+}
+
+async fn metrics(State(app): State<App>) -> Response {
+    let (queued, running) = app.store.job_counts().await.unwrap_or((-1, -1));
+    let (maps, regs) = app.store.totals().await.unwrap_or((-1, -1));
+    let text = app.metrics.render(queued, running, maps, regs, app.workers);
+    ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], text).into_response()
+}

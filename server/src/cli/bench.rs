@@ -1,0 +1,268 @@
+//! `colabsfm bench --pairs DIR`: run a method over a pair folder (or score an external
+//! baseline's transforms) and print per-scene and overall IR, FMR, RR, errors and time per pair.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Instant;
+
+use model::bench::{self, PairOutcome, Row};
+use model::dataset::{self, PairOnDisk};
+use model::pipeline::{self, RegisterOptions};
+use model::prepare::{normalise_pair, prepare};
+use model::{metrics, PointCloud, Sim3};
+use nalgebra::Matrix4;
+use serde::Deserialize;
+use serde_json::json;
+
+use super::{load_map, progress, Failure};
+
+#[derive(Debug, clap::Args)]
+pub struct BenchArgs {
+    /// Pair folder written by `colabsfm dataset make|synth`.
+    #[arg(long)]
+    pub pairs: PathBuf,
+    /// Correspondence method.
+    #[arg(long, default_value = "fpfh")]
+    pub method: String,
+    /// Repeat the whole run with seeds 0..RUNS (RANSAC is random) and report the mean.
+    #[arg(long, default_value_t = 1)]
+    pub runs: u64,
+    /// Score transforms written by an external baseline (benchmarks/open3d_baseline.py) instead
+    /// of running a method.
+    #[arg(long)]
+    pub external: Option<PathBuf>,
+    /// Skip the ICP refinement.
+    #[arg(long)]
+    pub no_icp: bool,
+    /// Maximum points per cloud after subsampling.
+    #[arg(long, default_value_t = 30_000)]
+    pub max_points: usize,
+    /// Print JSON (rows per run and their mean) instead of tables.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// One pair loaded once for all runs.
+struct Loaded {
+    pair: PairOnDisk,
+    source: PointCloud,
+    target: PointCloud,
+}
+
+#[derive(Deserialize)]
+struct External {
+    method: String,
+    runs: Vec<BTreeMap<String, ExternalPair>>,
+}
+
+#[derive(Deserialize)]
+struct ExternalPair {
+    matrix: [[f64; 4]; 4],
+    runtime_ms: f64,
+}
+
+pub fn run(args: BenchArgs) -> Result<ExitCode, Failure> {
+    let pairs = dataset::read_pairs(&args.pairs)
+        .map_err(|e| Failure::input(format!("{}: {e}", args.pairs.display())))?;
+    if pairs.is_empty() {
+        return Err(Failure::input(format!("{}: no pairs listed", args.pairs.display())));
+    }
+    let loaded = pairs
+        .into_iter()
+        .map(|pair| {
+            let source = load_map(&pair.source_dir)?;
+            let target = load_map(&pair.target_dir)?;
+            Ok(Loaded { pair, source, target })
+        })
+        .collect::<Result<Vec<_>, Failure>>()?;
+
+    let (label, runs) = match &args.external {
+        Some(path) => score_external(path, &loaded, args.max_points)?,
+        None => (args.method.clone(), run_method(&args, &loaded)?),
+    };
+    let per_run: Vec<Vec<Row>> = runs.iter().map(|o| bench::summarise(o)).collect();
+    let mean = mean_rows(&per_run);
+    if args.json {
+        println!("{}", json!({ "method": label, "runs": per_run, "mean": mean }));
+    } else {
+        let title = format!(
+            "method {label}: {} pair(s), mean of {} run(s)",
+            loaded.len(),
+            per_run.len()
+        );
+        print!("{}", bench::render(&title, &mean));
+        if per_run.len() > 1 {
+            for (i, rows) in per_run.iter().enumerate() {
+                let all: Vec<String> = rows
+                    .iter()
+                    .filter(|r| r.scene == "all")
+                    .map(|r| format!("{} RR {:.1}%", r.mode, 100.0 * r.registration_recall))
+                    .collect();
+                println!("  run {i}: {}", all.join(", "));
+            }
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn run_method(args: &BenchArgs, loaded: &[Loaded]) -> Result<Vec<Vec<PairOutcome>>, Failure> {
+    let mut runs = Vec::new();
+    for seed in 0..args.runs.max(1) {
+        let bar = progress(loaded.len() as u64, &format!("run {seed}"));
+        let mut outcomes = Vec::new();
+        for l in loaded {
+            let mut opts = RegisterOptions {
+                mode: l.pair.gt.mode,
+                method: args.method.clone(),
+                ..Default::default()
+            };
+            opts.prepare.max_points = args.max_points;
+            opts.prepare.seed = seed;
+            opts.ransac.seed = seed;
+            opts.icp.enabled = !args.no_icp;
+            let t0 = Instant::now();
+            let result = pipeline::register_detailed(&l.source, &l.target, &opts);
+            let ms = t0.elapsed().as_secs_f64() * 1e3;
+            let gt = &l.pair.gt.target_from_source;
+            let outcome = match result {
+                Ok(d) => {
+                    let gt_norm =
+                        d.target.normalised_from_map * *gt * d.source.normalised_from_map.inverse();
+                    let ir = metrics::inlier_ratio(
+                        d.source.cloud.points(),
+                        d.target.cloud.points(),
+                        &d.correspondences,
+                        &gt_norm,
+                        metrics::IR_TAU,
+                    );
+                    let centroid = d.source.normalised_from_map.inverse().apply(&nalgebra::Point3::origin());
+                    let unit = 1.0 / d.target.normalised_from_map.scale;
+                    PairOutcome::score(
+                        &l.pair.name,
+                        &l.pair.gt.scene,
+                        l.pair.gt.mode,
+                        Some(&d.registration.target_from_source),
+                        gt,
+                        &centroid,
+                        unit,
+                        Some(ir),
+                        ms,
+                    )
+                }
+                Err(e) => {
+                    if matches!(e, pipeline::RegisterError::UnknownMethod(..)) {
+                        return Err(Failure::input(e.to_string()));
+                    }
+                    tracing::info!(pair = %l.pair.name, "registration failed: {e}");
+                    PairOutcome::score(
+                        &l.pair.name,
+                        &l.pair.gt.scene,
+                        l.pair.gt.mode,
+                        None,
+                        gt,
+                        &nalgebra::Point3::origin(),
+                        1.0,
+                        Some(0.0),
+                        ms,
+                    )
+                }
+            };
+            outcomes.push(outcome);
+            bar.inc(1);
+        }
+        bar.finish_and_clear();
+        runs.push(outcomes);
+    }
+    Ok(runs)
+}
+
+/// Scores an external baseline's transforms with the same metrics (centroid and unit from the
+/// same preparation as colabsfm's own runs).
+fn score_external(
+    path: &PathBuf,
+    loaded: &[Loaded],
+    max_points: usize,
+) -> Result<(String, Vec<Vec<PairOutcome>>), Failure> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| Failure::input(format!("{}: {e}", path.display())))?;
+    let ext: External = serde_json::from_str(&text)
+        .map_err(|e| Failure::input(format!("{}: {e}", path.display())))?;
+    let opts = model::prepare::PrepareOptions { max_points, ..Default::default() };
+    let mut frames = Vec::new();
+    for l in loaded {
+        let ps = prepare(&l.source, &opts).map_err(|e| Failure::input(e.to_string()))?;
+        let pt = prepare(&l.target, &opts).map_err(|e| Failure::input(e.to_string()))?;
+        let (ns, nt) = normalise_pair(&ps, &pt, l.pair.gt.mode);
+        let centroid = ns.normalised_from_map.inverse().apply(&nalgebra::Point3::origin());
+        frames.push((centroid, 1.0 / nt.normalised_from_map.scale));
+    }
+    let mut runs = Vec::new();
+    for run in &ext.runs {
+        let outcomes = loaded
+            .iter()
+            .zip(&frames)
+            .map(|(l, (centroid, unit))| {
+                let p = &l.pair;
+                let est = run.get(&p.name).and_then(|e| sim3_from_matrix(&e.matrix));
+                let ms = run.get(&p.name).map_or(0.0, |e| e.runtime_ms);
+                PairOutcome::score(
+                    &p.name,
+                    &p.gt.scene,
+                    p.gt.mode,
+                    est.as_ref(),
+                    &p.gt.target_from_source,
+                    centroid,
+                    *unit,
+                    None,
+                    ms,
+                )
+            })
+            .collect();
+        runs.push(outcomes);
+    }
+    Ok((ext.method, runs))
+}
+
+/// Decomposes a 4×4 `[[sR, t], [0, 1]]` into a Sim(3) (None when it is not one).
+fn sim3_from_matrix(m: &[[f64; 4]; 4]) -> Option<Sim3> {
+    let m = Matrix4::from_fn(|r, c| m[r][c]);
+    let sr = m.fixed_view::<3, 3>(0, 0).into_owned();
+    let det = sr.determinant();
+    if !det.is_finite() || det <= 0.0 {
+        return None;
+    }
+    let scale = det.cbrt();
+    let rot = model::transform::nearest_rotation(&(sr / scale));
+    let t = m.fixed_view::<3, 1>(0, 3).into_owned();
+    let s = Sim3::new(scale, rot, t);
+    s.is_valid().then_some(s)
+}
+
+/// Mean of each (mode, scene) row over runs.
+fn mean_rows(per_run: &[Vec<Row>]) -> Vec<Row> {
+    let Some(first) = per_run.first() else { return Vec::new() };
+    let k = per_run.len() as f64;
+    first
+        .iter()
+        .enumerate()
+        .map(|(i, r0)| {
+            let rows: Vec<&Row> = per_run.iter().filter_map(|rs| rs.get(i)).collect();
+            let avg = |f: &dyn Fn(&Row) -> f64| rows.iter().map(|r| f(r)).sum::<f64>() / k;
+            let avg_opt = |f: &dyn Fn(&Row) -> Option<f64>| {
+                rows.iter().map(|r| f(r)).sum::<Option<f64>>().map(|s| s / k)
+            };
+            Row {
+                mode: r0.mode,
+                scene: r0.scene.clone(),
+                pairs: r0.pairs,
+                inlier_ratio: avg_opt(&|r| r.inlier_ratio),
+                feature_match_recall: avg_opt(&|r| r.feature_match_recall),
+                registration_recall: avg(&|r| r.registration_recall),
+                median_rotation_error_deg: bench::median(rows.iter().map(|r| r.median_rotation_error_deg)),
+                median_translation_error: bench::median(rows.iter().map(|r| r.median_translation_error)),
+                mean_ms_per_pair: avg(&|r| r.mean_ms_per_pair),
+            }
+        })
+        .collect()
+}

@@ -1,0 +1,104 @@
+//! `colabsfm register SOURCE TARGET`: register two maps from files and print the Sim(3).
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use model::pipeline::{self, RegisterOptions, Registration};
+use model::Mode;
+use serde_json::json;
+
+use super::{load_map, Failure};
+
+#[derive(Debug, clap::Args)]
+pub struct RegisterArgs {
+    /// Source map: a COLMAP model folder (binary or text) or a .ply file.
+    pub source: PathBuf,
+    /// Target map: a COLMAP model folder (binary or text) or a .ply file.
+    pub target: PathBuf,
+    /// Transform family to estimate.
+    #[arg(long, default_value = "se3")]
+    pub mode: Mode,
+    /// Correspondence method.
+    #[arg(long, default_value = "fpfh")]
+    pub method: String,
+    /// Print one JSON object instead of text.
+    #[arg(long)]
+    pub json: bool,
+    /// Skip the final ICP refinement.
+    #[arg(long)]
+    pub no_icp: bool,
+    /// Maximum points per cloud after subsampling.
+    #[arg(long, default_value_t = 30_000)]
+    pub max_points: usize,
+    /// Seed for subsampling and RANSAC.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+pub fn run(args: RegisterArgs) -> Result<ExitCode, Failure> {
+    let source = load_map(&args.source)?;
+    let target = load_map(&args.target)?;
+    let mut opts = RegisterOptions { mode: args.mode, method: args.method.clone(), ..Default::default() };
+    opts.prepare.max_points = args.max_points;
+    opts.prepare.seed = args.seed;
+    opts.ransac.seed = args.seed;
+    opts.icp.enabled = !args.no_icp;
+    let reg = pipeline::register(&source, &target, &opts).map_err(Failure::from_register)?;
+    if args.json {
+        println!("{}", registration_json(&reg));
+    } else {
+        print_text(&reg);
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// The `--json` shape of a registration (documented in README.md).
+pub fn registration_json(reg: &Registration) -> serde_json::Value {
+    let t = &reg.target_from_source;
+    let runtime: serde_json::Map<String, serde_json::Value> =
+        reg.timings.iter().map(|s| (s.stage.clone(), json!(s.ms))).collect();
+    json!({
+        "scale": t.scale,
+        "rotation": t.rotation_rows(),
+        "translation": [t.translation.x, t.translation.y, t.translation.z],
+        "matrix": t.matrix_rows(),
+        "mode": reg.mode,
+        "method": reg.method,
+        "correspondences": reg.correspondences,
+        "inliers": reg.inliers,
+        "inlier_ratio": reg.inlier_ratio,
+        "source_points": reg.source_points,
+        "target_points": reg.target_points,
+        "runtime_ms": runtime,
+    })
+}
+
+fn print_text(reg: &Registration) {
+    let t = &reg.target_from_source;
+    let m = t.matrix();
+    println!("target_from_source ({}, method {}):", reg.mode, reg.method);
+    for r in 0..4 {
+        println!(
+            "  [{:>12.6} {:>12.6} {:>12.6} {:>12.6}]",
+            m[(r, 0)],
+            m[(r, 1)],
+            m[(r, 2)],
+            m[(r, 3)]
+        );
+    }
+    let (roll, pitch, yaw) = t.rotation.euler_angles();
+    println!(
+        "scale {:.6}  rotation (roll, pitch, yaw) ({:.2}°, {:.2}°, {:.2}°)",
+        t.scale,
+        roll.to_degrees(),
+        pitch.to_degrees(),
+        yaw.to_degrees()
+    );
+    println!(
+        "correspondences {}  inliers {}  inlier ratio {:.3}  points {} / {}",
+        reg.correspondences, reg.inliers, reg.inlier_ratio, reg.source_points, reg.target_points
+    );
+    let stages: Vec<String> =
+        reg.timings.iter().map(|s| format!("{} {:.1} ms", s.stage, s.ms)).collect();
+    println!("time: {}", stages.join(", "));
+}

@@ -1,0 +1,410 @@
+//! Server configuration: embedded defaults, then a TOML file, then environment variables, then
+//! command-line flags (each later source overrides the earlier ones).
+//!
+//! - File: `--config PATH`, else `$COLABSFM_CONFIG`, else none (defaults only). See
+//!   `deploy/colabsfm.toml` for every key with its default.
+//! - Environment: `COLABSFM_<KEY>` for top-level keys and `COLABSFM_<SECTION>__<KEY>` for keys of
+//!   a section (double underscore), e.g. `COLABSFM_LISTEN=0.0.0.0:8080`,
+//!   `COLABSFM_JOBS__WORKERS=4`, `COLABSFM_LIMITS__MAX_UPLOAD_BYTES=1000000`. Values are read as
+//!   TOML literals when they parse as one (numbers, booleans), else as strings.
+//! - Flags: `--listen`, `--data-dir`, `--database-url`, `--workers`, and `--set key=value`
+//!   (dotted key, repeatable) for any other key.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+/// Why the configuration cannot be loaded.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("cannot read config file {path}: {source}")]
+    Read { path: String, source: std::io::Error },
+    #[error("config file {path} is not valid TOML: {source}")]
+    Parse { path: String, source: toml::de::Error },
+    #[error("invalid configuration: {0}")]
+    Invalid(String),
+}
+
+/// The whole configuration. Every field has a default.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct Config {
+    /// Address of the single port serving gRPC (HTTP/2) and REST (HTTP/1.1 and HTTP/2).
+    pub listen: String,
+    /// Directory for the SQLite database when `database_url` is empty.
+    pub data_dir: PathBuf,
+    /// sqlx URL; empty: `sqlite://<data_dir>/colabsfm.db`.
+    pub database_url: String,
+    pub limits: Limits,
+    pub jobs: JobsConfig,
+    pub registration: RegistrationConfig,
+    pub merge: MergeConfig,
+    pub graph: GraphConfig,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Self {
+            listen: "127.0.0.1:50051".into(),
+            data_dir: PathBuf::from("colabsfm-data"),
+            database_url: String::new(),
+            limits: Limits::default(),
+            jobs: JobsConfig::default(),
+            registration: RegistrationConfig::default(),
+            merge: MergeConfig::default(),
+            graph: GraphConfig::default(),
+        }
+    }
+}
+
+/// Request limits. Past them the client gets RESOURCE_EXHAUSTED / 413 naming the limit.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct Limits {
+    /// Bytes of one upload (all chunks or the whole HTTP body).
+    pub max_upload_bytes: u64,
+    /// Points of one map (or inline cloud).
+    pub max_points: u64,
+    /// Chunk messages of one gRPC upload.
+    pub max_chunks: u64,
+    /// Seconds an upload may take.
+    pub request_timeout_s: f64,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Self {
+            max_upload_bytes: 256 * 1024 * 1024,
+            max_points: 5_000_000,
+            max_chunks: 100_000,
+            request_timeout_s: 300.0,
+        }
+    }
+}
+
+/// Worker pool and persistent queue.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct JobsConfig {
+    /// Worker threads; absent: the number of CPU cores. 0 runs no job (queue only).
+    pub workers: Option<usize>,
+    /// Queued jobs beyond which new registration requests get 429 / RESOURCE_EXHAUSTED.
+    pub queue_capacity: usize,
+    /// Seconds a synchronous register request waits for its job.
+    pub sync_timeout_s: f64,
+    /// Seconds of a running job's lease (renewed while it runs).
+    pub lease_s: f64,
+    /// Attempts before a job is marked failed.
+    pub max_attempts: u32,
+    /// Seconds a shutdown waits for running jobs before re-queueing them.
+    pub shutdown_grace_s: f64,
+    /// Retry-After seconds sent with 429.
+    pub retry_after_s: u64,
+}
+
+impl Default for JobsConfig {
+    fn default() -> Self {
+        Self {
+            workers: None,
+            queue_capacity: 256,
+            sync_timeout_s: 120.0,
+            lease_s: 60.0,
+            max_attempts: 3,
+            shutdown_grace_s: 20.0,
+            retry_after_s: 2,
+        }
+    }
+}
+
+/// Registration defaults (overridable per request: mode, method).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct RegistrationConfig {
+    /// "se3" or "sim3".
+    pub mode: String,
+    /// Matcher name passed to the pipeline ("fpfh", "network").
+    pub method: String,
+    /// Recorded with every registration.
+    pub model_version: String,
+    /// Points kept by preparation.
+    pub prepare_max_points: usize,
+    /// Neighbours of the PCA normals.
+    pub normal_neighbours: usize,
+    /// Seed of the subsampling.
+    pub seed: u64,
+}
+
+impl Default for RegistrationConfig {
+    fn default() -> Self {
+        Self {
+            mode: "sim3".into(),
+            method: "fpfh".into(),
+            model_version: format!("colabsfm-{}", env!("CARGO_PKG_VERSION")),
+            prepare_max_points: 30_000,
+            normal_neighbours: 33,
+            seed: 0,
+        }
+    }
+}
+
+/// Automatic merging and its quality gate.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct MergeConfig {
+    /// Register uploads against candidates by default.
+    pub auto: bool,
+    /// Up to this many stored maps, every one is a candidate; beyond it, the top-K.
+    pub all_candidates_up_to: usize,
+    /// K: candidates by descriptor distance when there are many maps.
+    pub top_k: usize,
+    /// Quality gate: minimum inliers.
+    pub min_inliers: u64,
+    /// Quality gate: minimum inlier ratio.
+    pub min_inlier_ratio: f64,
+    /// Quality gate: minimum estimated overlap (fraction of source points).
+    pub min_overlap: f64,
+    /// Accepted scale range [1/max_scale_ratio, max_scale_ratio].
+    pub max_scale_ratio: f64,
+    /// Neighbour radius of the overlap estimate, in median point spacings of the target.
+    pub overlap_radius_spacings: f64,
+}
+
+impl Default for MergeConfig {
+    fn default() -> Self {
+        Self {
+            auto: true,
+            all_candidates_up_to: 16,
+            top_k: 8,
+            min_inliers: 30,
+            min_inlier_ratio: 0.05,
+            min_overlap: 0.05,
+            max_scale_ratio: 1000.0,
+            overlap_radius_spacings: 3.0,
+        }
+    }
+}
+
+/// Graph: cycle consistency thresholds and pose-graph averaging.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct GraphConfig {
+    /// A cycle-closing edge whose rotation disagrees by more than this is rejected.
+    pub max_cycle_rotation_deg: f64,
+    /// ... or whose translation disagrees by more than this fraction of the component extent.
+    pub max_cycle_translation: f64,
+    /// ... or whose |log scale| disagreement is larger.
+    pub max_cycle_log_scale: f64,
+    /// Iterations of pose-graph averaging.
+    pub averaging_iterations: usize,
+}
+
+impl Default for GraphConfig {
+    fn default() -> Self {
+        Self {
+            max_cycle_rotation_deg: 5.0,
+            max_cycle_translation: 0.05,
+            max_cycle_log_scale: 0.05,
+            averaging_iterations: 100,
+        }
+    }
+}
+
+/// Flags that override the file and environment.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct ConfigFlags {
+    /// TOML configuration file (else $COLABSFM_CONFIG, else built-in defaults).
+    #[arg(long, value_name = "PATH")]
+    pub config: Option<PathBuf>,
+    /// Data directory (SQLite database) [default: colabsfm-data].
+    #[arg(long, value_name = "DIR")]
+    pub data_dir: Option<PathBuf>,
+    /// Database URL, e.g. sqlite:///var/lib/colabsfm/colabsfm.db.
+    #[arg(long, value_name = "URL")]
+    pub database_url: Option<String>,
+    /// Any configuration key, dotted (repeatable), e.g. `--set jobs.workers=2`.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+}
+
+fn parse_value(raw: &str) -> toml::Value {
+    let wrapped = format!("v = {raw}");
+    match wrapped.parse::<toml::Table>() {
+        Ok(mut t) => t.remove("v").unwrap_or_else(|| toml::Value::String(raw.to_string())),
+        Err(_) => toml::Value::String(raw.to_string()),
+    }
+}
+
+fn set_path(root: &mut toml::Table, path: &[String], value: toml::Value) -> Result<(), ConfigError> {
+    let Some((last, parents)) = path.split_last() else {
+        return Err(ConfigError::Invalid("empty key".into()));
+    };
+    let mut table = root;
+    for p in parents {
+        let entry = table.entry(p.clone()).or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        table = entry
+            .as_table_mut()
+            .ok_or_else(|| ConfigError::Invalid(format!("{p} is not a section")))?;
+    }
+    table.insert(last.clone(), value);
+    Ok(())
+}
+
+impl Config {
+    /// Loads defaults ← file ← environment (`vars`) ← flags. `vars` is usually
+    /// `std::env::vars()`; `extra` are `key=value` overrides from specific flags.
+    pub fn load(
+        flags: &ConfigFlags,
+        vars: impl IntoIterator<Item = (String, String)>,
+        extra: &[(String, String)],
+    ) -> Result<Self, ConfigError> {
+        let vars: Vec<(String, String)> = vars.into_iter().collect();
+        let file = flags.config.clone().or_else(|| {
+            vars.iter().find(|(k, _)| k == "COLABSFM_CONFIG").map(|(_, v)| PathBuf::from(v))
+        });
+        let mut table = match &file {
+            Some(path) => Self::read_file(path)?,
+            None => toml::Table::new(),
+        };
+        for (k, v) in &vars {
+            let Some(key) = k.strip_prefix("COLABSFM_") else { continue };
+            if key == "CONFIG" || key.is_empty() {
+                continue;
+            }
+            let path: Vec<String> = key.split("__").map(|s| s.to_ascii_lowercase()).collect();
+            set_path(&mut table, &path, parse_value(v))?;
+        }
+        let mut overrides: Vec<(String, String)> = Vec::new();
+        if let Some(d) = &flags.data_dir {
+            overrides.push(("data_dir".into(), d.display().to_string()));
+        }
+        if let Some(u) = &flags.database_url {
+            overrides.push(("database_url".into(), u.clone()));
+        }
+        overrides.extend(extra.iter().cloned());
+        for s in &flags.set {
+            let (k, v) = s
+                .split_once('=')
+                .ok_or_else(|| ConfigError::Invalid(format!("--set {s:?}: expected KEY=VALUE")))?;
+            overrides.push((k.trim().to_string(), v.trim().to_string()));
+        }
+        for (k, v) in overrides {
+            let path: Vec<String> = k.split('.').map(str::to_string).collect();
+            let value = if matches!(k.as_str(), "data_dir" | "database_url" | "listen") {
+                toml::Value::String(v)
+            } else {
+                parse_value(&v)
+            };
+            set_path(&mut table, &path, value)?;
+        }
+        let config: Config = toml::Value::Table(table)
+            .try_into()
+            .map_err(|e: toml::de::Error| ConfigError::Invalid(e.to_string()))?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    fn read_file(path: &Path) -> Result<toml::Table, ConfigError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|source| ConfigError::Read { path: path.display().to_string(), source })?;
+        text.parse::<toml::Table>()
+            .map_err(|source| ConfigError::Parse { path: path.display().to_string(), source })
+    }
+
+    /// Checks values that serde cannot.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let bad = |m: String| Err(ConfigError::Invalid(m));
+        if self.registration.mode.parse::<model::Mode>().is_err() {
+            return bad(format!("registration.mode {:?}: expected se3 or sim3", self.registration.mode));
+        }
+        if self.jobs.sync_timeout_s <= 0.0 || self.jobs.lease_s <= 0.0 {
+            return bad("jobs.sync_timeout_s and jobs.lease_s must be positive".into());
+        }
+        if self.jobs.max_attempts == 0 {
+            return bad("jobs.max_attempts must be at least 1".into());
+        }
+        if self.limits.request_timeout_s <= 0.0 {
+            return bad("limits.request_timeout_s must be positive".into());
+        }
+        if self.merge.max_scale_ratio < 1.0 {
+            return bad("merge.max_scale_ratio must be at least 1".into());
+        }
+        Ok(())
+    }
+
+    /// The database URL (explicit, or the SQLite file under the data directory).
+    pub fn database_url(&self) -> String {
+        if self.database_url.is_empty() {
+            format!("sqlite://{}", self.data_dir.join("colabsfm.db").display())
+        } else {
+            self.database_url.clone()
+        }
+    }
+
+    /// Worker count (configured, or the number of cores).
+    pub fn workers(&self) -> usize {
+        self.jobs
+            .workers
+            .unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1))
+    }
+
+    /// The defaults as TOML (what `deploy/colabsfm.toml` documents).
+    pub fn defaults_toml() -> String {
+        toml::to_string_pretty(&Config::default()).unwrap_or_default()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn precedence_file_env_flags() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("c.toml");
+        std::fs::write(&path, "listen = \"0.0.0.0:1\"\n[jobs]\nworkers = 3\nqueue_capacity = 7\n")
+            .unwrap();
+        let flags = ConfigFlags {
+            config: Some(path),
+            set: vec!["merge.top_k=2".into()],
+            ..Default::default()
+        };
+        let env = vec![
+            ("COLABSFM_JOBS__WORKERS".to_string(), "5".to_string()),
+            ("COLABSFM_LIMITS__MAX_POINTS".to_string(), "10".to_string()),
+            ("UNRELATED".to_string(), "x".to_string()),
+        ];
+        let c = Config::load(&flags, env, &[("listen".into(), "127.0.0.1:0".into())]).unwrap();
+        assert_eq!(c.listen, "127.0.0.1:0");
+        assert_eq!(c.jobs.workers, Some(5));
+        assert_eq!(c.jobs.queue_capacity, 7);
+        assert_eq!(c.limits.max_points, 10);
+        assert_eq!(c.merge.top_k, 2);
+        assert!(c.database_url().ends_with("colabsfm.db"));
+    }
+
+    #[test]
+    fn rejects_unknown_and_invalid() {
+        let env = vec![("COLABSFM_JOBS__NOPE".to_string(), "1".to_string())];
+        assert!(Config::load(&ConfigFlags::default(), env, &[]).is_err());
+        let env = vec![("COLABSFM_REGISTRATION__MODE".to_string(), "affine".to_string())];
+        assert!(Config::load(&ConfigFlags::default(), env, &[]).is_err());
+        assert!(Config::load(&ConfigFlags::default(), Vec::new(), &[]).is_ok());
+        assert!(Config::defaults_toml().contains("queue_capacity"));
+    }
+}
+
+#[cfg(test)]
+mod sample_tests {
+    use super::*;
+
+    /// deploy/colabsfm.toml documents the defaults: it must load and equal them (apart from the
+    /// version-dependent model_version).
+    #[test]
+    fn sample_config_matches_defaults() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/colabsfm.toml");
+        let flags = ConfigFlags { config: Some(path), ..Default::default() };
+        let mut c = Config::load(&flags, Vec::new(), &[]).unwrap();
+        c.registration.model_version = Config::default().registration.model_version;
+        assert_eq!(c, Config::default());
+    }
+}

@@ -1,0 +1,127 @@
+//! The API error type, shared by REST and gRPC, with its mapping to HTTP statuses and gRPC
+//! codes.
+
+use axum::http::{header, HeaderValue, StatusCode};
+use axum::response::{IntoResponse, Response};
+
+use crate::store::StoreError;
+
+/// An error answered to a client.
+#[derive(Debug, thiserror::Error)]
+pub enum ApiError {
+    /// Missing or unknown API key: 401 / UNAUTHENTICATED.
+    #[error("{0}")]
+    Unauthenticated(String),
+    /// Authenticated but not allowed: 403 / PERMISSION_DENIED.
+    #[error("{0}")]
+    PermissionDenied(String),
+    /// Unknown id, or an id of another tenant: 404 / NOT_FOUND.
+    #[error("{0}")]
+    NotFound(String),
+    /// Malformed request or invalid geometry: 400 / INVALID_ARGUMENT.
+    #[error("{0}")]
+    InvalidArgument(String),
+    /// A configured limit was exceeded: 413 / RESOURCE_EXHAUSTED; the message names the limit.
+    #[error("{0}")]
+    TooLarge(String),
+    /// The job queue is full: 429 / RESOURCE_EXHAUSTED, with Retry-After.
+    #[error("job queue is full ({capacity} queued jobs, jobs.queue_capacity); retry after {retry_after_s} s")]
+    QueueFull { capacity: usize, retry_after_s: u64 },
+    /// The request took longer than allowed: 408 / DEADLINE_EXCEEDED.
+    #[error("{0}")]
+    Timeout(String),
+    /// The server is shutting down or not ready: 503 / UNAVAILABLE.
+    #[error("{0}")]
+    Unavailable(String),
+    /// Conflict with the current state: 409 / ALREADY_EXISTS.
+    #[error("{0}")]
+    Conflict(String),
+    /// A bug or a storage failure: 500 / INTERNAL (details are logged, not sent).
+    #[error("internal error: {0}")]
+    Internal(String),
+}
+
+impl From<StoreError> for ApiError {
+    fn from(e: StoreError) -> Self {
+        match e {
+            StoreError::Conflict(m) => ApiError::Conflict(m),
+            other => {
+                tracing::error!(error = %other, "store error");
+                ApiError::Internal("storage failure".into())
+            }
+        }
+    }
+}
+
+impl ApiError {
+    /// Stable machine-readable code (the gRPC code name, lower case).
+    pub fn code(&self) -> &'static str {
+        match self {
+            ApiError::Unauthenticated(_) => "unauthenticated",
+            ApiError::PermissionDenied(_) => "permission_denied",
+            ApiError::NotFound(_) => "not_found",
+            ApiError::InvalidArgument(_) => "invalid_argument",
+            ApiError::TooLarge(_) | ApiError::QueueFull { .. } => "resource_exhausted",
+            ApiError::Timeout(_) => "deadline_exceeded",
+            ApiError::Unavailable(_) => "unavailable",
+            ApiError::Conflict(_) => "already_exists",
+            ApiError::Internal(_) => "internal",
+        }
+    }
+
+    pub fn http_status(&self) -> StatusCode {
+        match self {
+            ApiError::Unauthenticated(_) => StatusCode::UNAUTHORIZED,
+            ApiError::PermissionDenied(_) => StatusCode::FORBIDDEN,
+            ApiError::NotFound(_) => StatusCode::NOT_FOUND,
+            ApiError::InvalidArgument(_) => StatusCode::BAD_REQUEST,
+            ApiError::TooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
+            ApiError::QueueFull { .. } => StatusCode::TOO_MANY_REQUESTS,
+            ApiError::Timeout(_) => StatusCode::REQUEST_TIMEOUT,
+            ApiError::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
+            ApiError::Conflict(_) => StatusCode::CONFLICT,
+            ApiError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
+        }
+    }
+
+    pub fn not_found(what: &str, id: &str) -> Self {
+        ApiError::NotFound(format!("{what} {id:?} not found"))
+    }
+}
+
+impl From<ApiError> for tonic::Status {
+    fn from(e: ApiError) -> Self {
+        let msg = e.to_string();
+        let mut status = match &e {
+            ApiError::Unauthenticated(_) => tonic::Status::unauthenticated(msg),
+            ApiError::PermissionDenied(_) => tonic::Status::permission_denied(msg),
+            ApiError::NotFound(_) => tonic::Status::not_found(msg),
+            ApiError::InvalidArgument(_) => tonic::Status::invalid_argument(msg),
+            ApiError::TooLarge(_) | ApiError::QueueFull { .. } => tonic::Status::resource_exhausted(msg),
+            ApiError::Timeout(_) => tonic::Status::deadline_exceeded(msg),
+            ApiError::Unavailable(_) => tonic::Status::unavailable(msg),
+            ApiError::Conflict(_) => tonic::Status::already_exists(msg),
+            ApiError::Internal(_) => tonic::Status::internal(msg),
+        };
+        if let ApiError::QueueFull { retry_after_s, .. } = e {
+            if let Ok(v) = retry_after_s.to_string().parse() {
+                status.metadata_mut().insert("retry-after", v);
+            }
+        }
+        status
+    }
+}
+
+impl IntoResponse for ApiError {
+    fn into_response(self) -> Response {
+        let status = self.http_status();
+        let body = serde_json::json!({ "error": { "code": self.code(), "message": self.to_string() } });
+        let mut resp = (status, axum::Json(body)).into_response();
+        if let ApiError::QueueFull { retry_after_s, .. } = self {
+            if let Ok(v) = HeaderValue::from_str(&retry_after_s.to_string()) {
+                resp.headers_mut().insert(header::RETRY_AFTER, v);
+            }
+        }
+        resp
+    }
+}

@@ -1,0 +1,796 @@
+//! The persistent store: SQLite through sqlx (WAL journal), schema in `migrations/`.
+//!
+//! Tables: tenants, API keys (SHA-256 hashes only), maps (geometry blob + prepared cache +
+//! global descriptor), registrations, jobs (+ inline clouds of jobs). Every multi-row write runs
+//! in one transaction, so a crash leaves either the whole object or nothing.
+//!
+//! Every read and write of a tenant's object takes the tenant id and matches on it: an id of
+//! another tenant's object behaves exactly like an id that does not exist.
+
+pub mod codec;
+
+use std::str::FromStr;
+use std::time::Duration;
+
+use model::cloud::PointCloud;
+use sha2::{Digest, Sha256};
+use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
+use sqlx::{Row, SqlitePool};
+
+/// Store failures.
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    #[error("database: {0}")]
+    Db(#[from] sqlx::Error),
+    #[error("migration: {0}")]
+    Migrate(#[from] sqlx::migrate::MigrateError),
+    #[error("stored data is corrupt: {0}")]
+    Corrupt(String),
+    #[error("{0}")]
+    Conflict(String),
+    #[error("cannot create the data directory {path}: {source}")]
+    DataDir { path: String, source: std::io::Error },
+}
+
+/// Milliseconds since the Unix epoch.
+pub fn now_ms() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_millis() as i64)
+        .unwrap_or(0)
+}
+
+/// A fresh random id `<prefix>_<16 hex digits>`.
+pub fn new_id(prefix: &str) -> String {
+    format!("{prefix}_{:016x}", rand::random::<u64>())
+}
+
+/// Hex SHA-256 of an API key (what the store keeps).
+pub fn hash_key(key: &str) -> String {
+    let digest = Sha256::digest(key.as_bytes());
+    digest.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// Role of an API key.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Role {
+    /// Reads and writes its own tenant's objects.
+    User,
+    /// A user that also reads every tenant's graph.
+    Operator,
+}
+
+impl Role {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Role::User => "user",
+            Role::Operator => "operator",
+        }
+    }
+}
+
+/// The caller behind an API key.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Principal {
+    pub tenant_id: String,
+    pub tenant_name: String,
+    pub role: Role,
+}
+
+#[derive(Debug, Clone, PartialEq, Eq, sqlx::FromRow)]
+pub struct Tenant {
+    pub id: String,
+    pub name: String,
+    pub created_at: i64,
+}
+
+/// Metadata of a stored map (no geometry).
+#[derive(Debug, Clone, PartialEq, sqlx::FromRow)]
+pub struct MapMeta {
+    pub id: String,
+    pub tenant_id: String,
+    pub seq: i64,
+    pub name: String,
+    pub format: String,
+    pub num_points: i64,
+    pub num_viewpoints: i64,
+    pub has_normals: bool,
+    pub created_at: i64,
+    pub stored_bytes: i64,
+}
+
+/// A map to insert.
+pub struct NewMap<'a> {
+    pub tenant_id: &'a str,
+    pub name: &'a str,
+    pub format: &'a str,
+    pub cloud: &'a PointCloud,
+    /// JSON of the global descriptor.
+    pub descriptor: &'a str,
+}
+
+/// A stored registration (one row of `registrations`).
+#[derive(Debug, Clone, PartialEq, sqlx::FromRow)]
+pub struct RegistrationRow {
+    pub id: String,
+    pub tenant_id: String,
+    pub source_map_id: Option<String>,
+    pub target_map_id: Option<String>,
+    pub origin: String,
+    pub mode: String,
+    pub method: String,
+    pub model_version: String,
+    pub scale: f64,
+    pub qw: f64,
+    pub qx: f64,
+    pub qy: f64,
+    pub qz: f64,
+    pub tx: f64,
+    pub ty: f64,
+    pub tz: f64,
+    pub correspondences: i64,
+    pub inliers: i64,
+    pub inlier_ratio: f64,
+    pub overlap: f64,
+    pub accepted: bool,
+    pub reason: String,
+    pub source_points: i64,
+    pub target_points: i64,
+    /// JSON array of `{stage, ms}`.
+    pub timings: String,
+    pub created_at: i64,
+}
+
+/// One job row.
+#[derive(Debug, Clone, PartialEq, sqlx::FromRow)]
+pub struct JobRow {
+    pub id: String,
+    pub tenant_id: String,
+    pub kind: String,
+    pub state: String,
+    pub request: Vec<u8>,
+    pub attempts: i64,
+    pub max_attempts: i64,
+    pub lease_until: Option<i64>,
+    pub error: String,
+    pub registration_id: Option<String>,
+    pub created_at: i64,
+    pub updated_at: i64,
+}
+
+/// Outcome of [`Store::enqueue_job`].
+#[derive(Debug)]
+pub enum Enqueued {
+    Job(JobRow),
+    /// The queue already holds `capacity` queued jobs.
+    Full { capacity: usize },
+}
+
+/// The prepared cache of a map.
+pub struct PreparedCache {
+    pub options: Option<String>,
+    pub blob: Option<Vec<u8>>,
+}
+
+/// Handle on the database (cheap to clone).
+#[derive(Clone)]
+pub struct Store {
+    pool: SqlitePool,
+}
+
+const MAP_META_COLUMNS: &str = "id, tenant_id, seq, name, format, num_points, num_viewpoints, \
+     has_normals, created_at, length(cloud) AS stored_bytes";
+
+impl Store {
+    /// Opens (creating when missing) the database at `url` (`sqlite://path` or `sqlite::memory:`)
+    /// in WAL mode with foreign keys on, and applies pending migrations.
+    pub async fn open(url: &str) -> Result<Self, StoreError> {
+        if let Some(path) = url.strip_prefix("sqlite://").or_else(|| url.strip_prefix("sqlite:")) {
+            let path = path.split('?').next().unwrap_or(path);
+            if !path.starts_with(':') {
+                if let Some(parent) = std::path::Path::new(path).parent() {
+                    if !parent.as_os_str().is_empty() {
+                        std::fs::create_dir_all(parent).map_err(|source| StoreError::DataDir {
+                            path: parent.display().to_string(),
+                            source,
+                        })?;
+                    }
+                }
+            }
+        }
+        let opts = SqliteConnectOptions::from_str(url)?
+            .create_if_missing(true)
+            .journal_mode(SqliteJournalMode::Wal)
+            .synchronous(SqliteSynchronous::Normal)
+            .foreign_keys(true)
+            .busy_timeout(Duration::from_secs(10));
+        let pool = SqlitePoolOptions::new().max_connections(8).connect_with(opts).await?;
+        sqlx::migrate!("../migrations").run(&pool).await?;
+        Ok(Self { pool })
+    }
+
+    /// Checks that the database answers.
+    pub async fn ping(&self) -> Result<(), StoreError> {
+        sqlx::query("SELECT 1").execute(&self.pool).await?;
+        Ok(())
+    }
+
+    /// Closes the pool (waits for connections to be returned).
+    pub async fn close(&self) {
+        self.pool.close().await;
+    }
+
+    // ---- tenants and keys ----
+
+    pub async fn create_tenant(&self, name: &str) -> Result<Tenant, StoreError> {
+        let t = Tenant { id: new_id("tn"), name: name.to_string(), created_at: now_ms() };
+        let res = sqlx::query("INSERT INTO tenants (id, name, created_at) VALUES (?, ?, ?)")
+            .bind(&t.id)
+            .bind(&t.name)
+            .bind(t.created_at)
+            .execute(&self.pool)
+            .await;
+        match res {
+            Ok(_) => Ok(t),
+            Err(sqlx::Error::Database(e)) if e.is_unique_violation() => {
+                Err(StoreError::Conflict(format!("tenant {name:?} already exists")))
+            }
+            Err(e) => Err(e.into()),
+        }
+    }
+
+    pub async fn tenant_by_name(&self, name: &str) -> Result<Option<Tenant>, StoreError> {
+        Ok(sqlx::query_as::<_, Tenant>("SELECT id, name, created_at FROM tenants WHERE name = ?")
+            .bind(name)
+            .fetch_optional(&self.pool)
+            .await?)
+    }
+
+    pub async fn list_tenants(&self) -> Result<Vec<Tenant>, StoreError> {
+        Ok(sqlx::query_as::<_, Tenant>("SELECT id, name, created_at FROM tenants ORDER BY name")
+            .fetch_all(&self.pool)
+            .await?)
+    }
+
+    /// Creates an API key for the tenant and returns the key (the store keeps only its hash).
+    pub async fn create_key(
+        &self,
+        tenant_id: &str,
+        role: Role,
+        label: &str,
+    ) -> Result<String, StoreError> {
+        let secret: [u8; 24] = rand::random();
+        let key = format!("csfm_{}", secret.iter().map(|b| format!("{b:02x}")).collect::<String>());
+        sqlx::query(
+            "INSERT INTO api_keys (key_hash, tenant_id, role, label, created_at) VALUES (?, ?, ?, ?, ?)",
+        )
+        .bind(hash_key(&key))
+        .bind(tenant_id)
+        .bind(role.as_str())
+        .bind(label)
+        .bind(now_ms())
+        .execute(&self.pool)
+        .await?;
+        Ok(key)
+    }
+
+    /// Revokes a key by its plaintext value; true when a key was revoked.
+    pub async fn revoke_key(&self, key: &str) -> Result<bool, StoreError> {
+        let r = sqlx::query("UPDATE api_keys SET revoked = 1 WHERE key_hash = ?")
+            .bind(hash_key(key))
+            .execute(&self.pool)
+            .await?;
+        Ok(r.rows_affected() > 0)
+    }
+
+    /// The principal of a key; None for unknown or revoked keys.
+    pub async fn authenticate(&self, key: &str) -> Result<Option<Principal>, StoreError> {
+        let row = sqlx::query(
+            "SELECT k.tenant_id, t.name, k.role FROM api_keys k JOIN tenants t ON t.id = k.tenant_id \
+             WHERE k.key_hash = ? AND k.revoked = 0",
+        )
+        .bind(hash_key(key))
+        .fetch_optional(&self.pool)
+        .await?;
+        let Some(row) = row else { return Ok(None) };
+        let role: String = row.try_get(2)?;
+        Ok(Some(Principal {
+            tenant_id: row.try_get(0)?,
+            tenant_name: row.try_get(1)?,
+            role: if role == "operator" { Role::Operator } else { Role::User },
+        }))
+    }
+
+    // ---- maps ----
+
+    /// Inserts a map (one statement, so atomic) and returns its metadata.
+    pub async fn insert_map(&self, m: NewMap<'_>) -> Result<MapMeta, StoreError> {
+        let id = new_id("map");
+        let blob = codec::encode(m.cloud);
+        let mut distinct: Vec<[u64; 3]> =
+            m.cloud.viewpoints().iter().map(|p| [p.x.to_bits(), p.y.to_bits(), p.z.to_bits()]).collect();
+        distinct.sort_unstable();
+        distinct.dedup();
+        let now = now_ms();
+        sqlx::query(
+            "INSERT INTO maps (id, tenant_id, seq, name, format, num_points, num_viewpoints, \
+             has_normals, created_at, cloud, descriptor) \
+             VALUES (?, ?, (SELECT COALESCE(MAX(seq), 0) + 1 FROM maps), ?, ?, ?, ?, ?, ?, ?, ?)",
+        )
+        .bind(&id)
+        .bind(m.tenant_id)
+        .bind(m.name)
+        .bind(m.format)
+        .bind(m.cloud.len() as i64)
+        .bind(distinct.len() as i64)
+        .bind(m.cloud.normals().is_some())
+        .bind(now)
+        .bind(&blob)
+        .bind(m.descriptor)
+        .execute(&self.pool)
+        .await?;
+        self.get_map(m.tenant_id, &id)
+            .await?
+            .ok_or_else(|| StoreError::Corrupt(format!("map {id} vanished after insert")))
+    }
+
+    pub async fn get_map(&self, tenant_id: &str, id: &str) -> Result<Option<MapMeta>, StoreError> {
+        let sql = sqlx::AssertSqlSafe(format!(
+            "SELECT {MAP_META_COLUMNS} FROM maps WHERE tenant_id = ? AND id = ?"
+        ));
+        Ok(sqlx::query_as::<_, MapMeta>(sql)
+            .bind(tenant_id)
+            .bind(id)
+            .fetch_optional(&self.pool)
+            .await?)
+    }
+
+    /// The tenant's maps, oldest first.
+    pub async fn list_maps(&self, tenant_id: &str) -> Result<Vec<MapMeta>, StoreError> {
+        let sql = sqlx::AssertSqlSafe(format!(
+            "SELECT {MAP_META_COLUMNS} FROM maps WHERE tenant_id = ? ORDER BY seq"
+        ));
+        Ok(sqlx::query_as::<_, MapMeta>(sql).bind(tenant_id).fetch_all(&self.pool).await?)
+    }
+
+    /// Number of maps the tenant holds.
+    pub async fn count_maps(&self, tenant_id: &str) -> Result<i64, StoreError> {
+        Ok(sqlx::query_scalar("SELECT COUNT(*) FROM maps WHERE tenant_id = ?")
+            .bind(tenant_id)
+            .fetch_one(&self.pool)
+            .await?)
+    }
+
+    /// The map's geometry.
+    pub async fn load_cloud(
+        &self,
+        tenant_id: &str,
+        id: &str,
+    ) -> Result<Option<PointCloud>, StoreError> {
+        let blob: Option<Vec<u8>> =
+            sqlx::query_scalar("SELECT cloud FROM maps WHERE tenant_id = ? AND id = ?")
+                .bind(tenant_id)
+                .bind(id)
+                .fetch_optional(&self.pool)
+                .await?;
+        blob.map(|b| codec::decode(&b).map_err(|e| StoreError::Corrupt(format!("map {id}: {e}"))))
+            .transpose()
+    }
+
+    /// The map's prepared cache, None when the map does not exist.
+    pub async fn load_prepared(
+        &self,
+        tenant_id: &str,
+        id: &str,
+    ) -> Result<Option<PreparedCache>, StoreError> {
+        let row = sqlx::query(
+            "SELECT prepared_options, prepared FROM maps WHERE tenant_id = ? AND id = ?",
+        )
+        .bind(tenant_id)
+        .bind(id)
+        .fetch_optional(&self.pool)
+        .await?;
+        row.map(|r| Ok(PreparedCache { options: r.try_get(0)?, blob: r.try_get(1)? })).transpose()
+    }
+
+    /// Stores the prepared cache of a map (no-op when the map was deleted meanwhile).
+    pub async fn store_prepared(
+        &self,
+        id: &str,
+        options: &str,
+        blob: &[u8],
+    ) -> Result<(), StoreError> {
+        sqlx::query("UPDATE maps SET prepared_options = ?, prepared = ? WHERE id = ?")
+            .bind(options)
+            .bind(blob)
+            .bind(id)
+            .execute(&self.pool)
+            .await?;
+        Ok(())
+    }
+
+    /// `(map id, descriptor JSON)` of the tenant's maps, oldest first.
+    pub async fn map_descriptors(
+        &self,
+        tenant_id: &str,
+    ) -> Result<Vec<(String, String)>, StoreError> {
+        let rows = sqlx::query("SELECT id, descriptor FROM maps WHERE tenant_id = ? ORDER BY seq")
+            .bind(tenant_id)
+            .fetch_all(&self.pool)
+            .await?;
+        rows.into_iter().map(|r| Ok((r.try_get(0)?, r.try_get(1)?))).collect()
+    }
+
+    /// Deletes a map and (by cascade) its registrations; true when it existed.
+    pub async fn delete_map(&self, tenant_id: &str, id: &str) -> Result<bool, StoreError> {
+        let mut tx = self.pool.begin().await?;
+        sqlx::query(
+            "DELETE FROM registrations WHERE tenant_id = ? AND (source_map_id = ? OR target_map_id = ?)",
+        )
+        .bind(tenant_id)
+        .bind(id)
+        .bind(id)
+        .execute(&mut *tx)
+        .await?;
+        let r = sqlx::query("DELETE FROM maps WHERE tenant_id = ? AND id = ?")
+            .bind(tenant_id)
+            .bind(id)
+            .execute(&mut *tx)
+            .await?;
+        tx.commit().await?;
+        Ok(r.rows_affected() > 0)
+    }
+
+    // ---- registrations ----
+
+    pub async fn get_registration(
+        &self,
+        tenant_id: &str,
+        id: &str,
+    ) -> Result<Option<RegistrationRow>, StoreError> {
+        Ok(sqlx::query_as::<_, RegistrationRow>(
+            "SELECT * FROM registrations WHERE tenant_id = ? AND id = ?",
+        )
+        .bind(tenant_id)
+        .bind(id)
+        .fetch_optional(&self.pool)
+        .await?)
+    }
+
+    /// Accepted registrations between two stored maps of the tenant, oldest first.
+    pub async fn accepted_edges(&self, tenant_id: &str) -> Result<Vec<RegistrationRow>, StoreError> {
+        Ok(sqlx::query_as::<_, RegistrationRow>(
+            "SELECT * FROM registrations WHERE tenant_id = ? AND accepted = 1 \
+             AND source_map_id IS NOT NULL AND target_map_id IS NOT NULL ORDER BY created_at, id",
+        )
+        .bind(tenant_id)
+        .fetch_all(&self.pool)
+        .await?)
+    }
+
+    /// Counts of all registrations and accepted ones (for metrics/tests).
+    pub async fn count_registrations(&self, tenant_id: &str) -> Result<i64, StoreError> {
+        Ok(sqlx::query_scalar("SELECT COUNT(*) FROM registrations WHERE tenant_id = ?")
+            .bind(tenant_id)
+            .fetch_one(&self.pool)
+            .await?)
+    }
+
+    // ---- jobs ----
+
+    /// Enqueues a job unless `capacity` queued jobs already wait (checked and inserted
+    /// atomically). `clouds` are inline clouds stored with it (slot, cloud).
+    pub async fn enqueue_job(
+        &self,
+        tenant_id: &str,
+        kind: &str,
+        request: &[u8],
+        clouds: &[(i64, &PointCloud)],
+        max_attempts: u32,
+        capacity: Option<usize>,
+    ) -> Result<Enqueued, StoreError> {
+        let id = new_id("job");
+        let now = now_ms();
+        let cap = capacity.map(|c| c as i64).unwrap_or(i64::MAX);
+        let mut tx = self.pool.begin().await?;
+        let r = sqlx::query(
+            "INSERT INTO jobs (id, tenant_id, kind, state, request, attempts, max_attempts, \
+             created_at, updated_at) \
+             SELECT ?, ?, ?, 'queued', ?, 0, ?, ?, ? \
+             WHERE (SELECT COUNT(*) FROM jobs WHERE state = 'queued') < ?",
+        )
+        .bind(&id)
+        .bind(tenant_id)
+        .bind(kind)
+        .bind(request)
+        .bind(i64::from(max_attempts))
+        .bind(now)
+        .bind(now)
+        .bind(cap)
+        .execute(&mut *tx)
+        .await?;
+        if r.rows_affected() == 0 {
+            tx.rollback().await?;
+            return Ok(Enqueued::Full { capacity: capacity.unwrap_or(0) });
+        }
+        for (slot, cloud) in clouds {
+            sqlx::query("INSERT INTO job_clouds (job_id, slot, cloud) VALUES (?, ?, ?)")
+                .bind(&id)
+                .bind(slot)
+                .bind(codec::encode(cloud))
+                .execute(&mut *tx)
+                .await?;
+        }
+        tx.commit().await?;
+        let job = self
+            .get_job_any(&id)
+            .await?
+            .ok_or_else(|| StoreError::Corrupt(format!("job {id} vanished after insert")))?;
+        Ok(Enqueued::Job(job))
+    }
+
+    /// Claims the oldest queued job (or a running one whose lease expired): marks it running
+    /// with a lease until `now + lease`, counts the attempt.
+    pub async fn claim_job(&self, lease: Duration) -> Result<Option<JobRow>, StoreError> {
+        let now = now_ms();
+        let until = now + lease.as_millis() as i64;
+        Ok(sqlx::query_as::<_, JobRow>(
+            "UPDATE jobs SET state = 'running', lease_until = ?, attempts = attempts + 1, \
+             updated_at = ? \
+             WHERE id = (SELECT id FROM jobs WHERE state = 'queued' \
+                         OR (state = 'running' AND lease_until < ?) \
+                         ORDER BY created_at, id LIMIT 1) \
+             RETURNING *",
+        )
+        .bind(until)
+        .bind(now)
+        .bind(now)
+        .fetch_optional(&self.pool)
+        .await?)
+    }
+
+    /// Extends a running job's lease.
+    pub async fn extend_lease(&self, id: &str, lease: Duration) -> Result<(), StoreError> {
+        let now = now_ms();
+        sqlx::query(
+            "UPDATE jobs SET lease_until = ?, updated_at = ? WHERE id = ? AND state = 'running'",
+        )
+        .bind(now + lease.as_millis() as i64)
+        .bind(now)
+        .bind(id)
+        .execute(&self.pool)
+        .await?;
+        Ok(())
+    }
+
+    /// The inline clouds of a job, by slot.
+    pub async fn job_clouds(&self, job_id: &str) -> Result<Vec<(i64, PointCloud)>, StoreError> {
+        let rows = sqlx::query("SELECT slot, cloud FROM job_clouds WHERE job_id = ? ORDER BY slot")
+            .bind(job_id)
+            .fetch_all(&self.pool)
+            .await?;
+        rows.into_iter()
+            .map(|r| {
+                let slot: i64 = r.try_get(0)?;
+                let blob: Vec<u8> = r.try_get(1)?;
+                let cloud = codec::decode(&blob)
+                    .map_err(|e| StoreError::Corrupt(format!("job {job_id} cloud {slot}: {e}")))?;
+                Ok((slot, cloud))
+            })
+            .collect()
+    }
+
+    /// Stores the registration and marks the job done, in one transaction. A job that is no
+    /// longer running (re-queued at shutdown, or reclaimed) is not touched and nothing is stored;
+    /// returns false then. Registrations naming a map deleted meanwhile are stored without it.
+    pub async fn complete_job(&self, job_id: &str, reg: &RegistrationRow) -> Result<bool, StoreError> {
+        let mut tx = self.pool.begin().await?;
+        let r = sqlx::query(
+            "UPDATE jobs SET state = 'done', registration_id = ?, lease_until = NULL, error = '', \
+             updated_at = ? WHERE id = ? AND state = 'running'",
+        )
+        .bind(&reg.id)
+        .bind(now_ms())
+        .bind(job_id)
+        .execute(&mut *tx)
+        .await?;
+        if r.rows_affected() == 0 {
+            tx.rollback().await?;
+            return Ok(false);
+        }
+        let mut source = reg.source_map_id.clone();
+        let mut target = reg.target_map_id.clone();
+        for side in [&mut source, &mut target] {
+            if let Some(id) = side.as_ref() {
+                let n: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM maps WHERE id = ?")
+                    .bind(id)
+                    .fetch_one(&mut *tx)
+                    .await?;
+                if n == 0 {
+                    *side = None;
+                }
+            }
+        }
+        // A registration whose map vanished cannot be a graph edge.
+        let accepted = reg.accepted && source.is_some() == reg.source_map_id.is_some()
+            && target.is_some() == reg.target_map_id.is_some();
+        sqlx::query(
+            "INSERT INTO registrations (id, tenant_id, source_map_id, target_map_id, origin, mode, \
+             method, model_version, scale, qw, qx, qy, qz, tx, ty, tz, correspondences, inliers, \
+             inlier_ratio, overlap, accepted, reason, source_points, target_points, timings, \
+             created_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, \
+             ?, ?, ?, ?)",
+        )
+        .bind(&reg.id)
+        .bind(&reg.tenant_id)
+        .bind(&source)
+        .bind(&target)
+        .bind(&reg.origin)
+        .bind(&reg.mode)
+        .bind(&reg.method)
+        .bind(&reg.model_version)
+        .bind(reg.scale)
+        .bind(reg.qw)
+        .bind(reg.qx)
+        .bind(reg.qy)
+        .bind(reg.qz)
+        .bind(reg.tx)
+        .bind(reg.ty)
+        .bind(reg.tz)
+        .bind(reg.correspondences)
+        .bind(reg.inliers)
+        .bind(reg.inlier_ratio)
+        .bind(reg.overlap)
+        .bind(accepted)
+        .bind(&reg.reason)
+        .bind(reg.source_points)
+        .bind(reg.target_points)
+        .bind(&reg.timings)
+        .bind(reg.created_at)
+        .execute(&mut *tx)
+        .await?;
+        sqlx::query("DELETE FROM job_clouds WHERE job_id = ?").bind(job_id).execute(&mut *tx).await?;
+        tx.commit().await?;
+        Ok(true)
+    }
+
+    /// Records a failed attempt: back to queued while attempts remain and `retry`, else failed.
+    pub async fn fail_job(&self, job_id: &str, error: &str, retry: bool) -> Result<(), StoreError> {
+        sqlx::query(
+            "UPDATE jobs SET state = CASE WHEN ? AND attempts < max_attempts THEN 'queued' \
+             ELSE 'failed' END, error = ?, lease_until = NULL, updated_at = ? \
+             WHERE id = ? AND state = 'running'",
+        )
+        .bind(retry)
+        .bind(error)
+        .bind(now_ms())
+        .bind(job_id)
+        .execute(&self.pool)
+        .await?;
+        Ok(())
+    }
+
+    /// Puts a running job back in the queue without counting the attempt (shutdown).
+    pub async fn requeue_job(&self, job_id: &str) -> Result<(), StoreError> {
+        sqlx::query(
+            "UPDATE jobs SET state = 'queued', lease_until = NULL, attempts = MAX(attempts - 1, 0), \
+             updated_at = ? WHERE id = ? AND state = 'running'",
+        )
+        .bind(now_ms())
+        .bind(job_id)
+        .execute(&self.pool)
+        .await?;
+        Ok(())
+    }
+
+    /// Re-queues every running job (at start-up of the only process using this SQLite file,
+    /// nothing can still be running them). Returns how many.
+    pub async fn requeue_all_running(&self) -> Result<u64, StoreError> {
+        let r = sqlx::query(
+            "UPDATE jobs SET state = 'queued', lease_until = NULL, updated_at = ? WHERE state = 'running'",
+        )
+        .bind(now_ms())
+        .execute(&self.pool)
+        .await?;
+        Ok(r.rows_affected())
+    }
+
+    pub async fn get_job(&self, tenant_id: &str, id: &str) -> Result<Option<JobRow>, StoreError> {
+        Ok(sqlx::query_as::<_, JobRow>("SELECT * FROM jobs WHERE tenant_id = ? AND id = ?")
+            .bind(tenant_id)
+            .bind(id)
+            .fetch_optional(&self.pool)
+            .await?)
+    }
+
+    async fn get_job_any(&self, id: &str) -> Result<Option<JobRow>, StoreError> {
+        Ok(sqlx::query_as::<_, JobRow>("SELECT * FROM jobs WHERE id = ?")
+            .bind(id)
+            .fetch_optional(&self.pool)
+            .await?)
+    }
+
+    /// `(queued, running)` job counts.
+    pub async fn job_counts(&self) -> Result<(i64, i64), StoreError> {
+        let row = sqlx::query(
+            "SELECT COALESCE(SUM(state = 'queued'), 0), COALESCE(SUM(state = 'running'), 0) FROM jobs",
+        )
+        .fetch_one(&self.pool)
+        .await?;
+        Ok((row.try_get(0)?, row.try_get(1)?))
+    }
+
+    /// Total maps and registrations in the store (for /metrics).
+    pub async fn totals(&self) -> Result<(i64, i64), StoreError> {
+        let row = sqlx::query(
+            "SELECT (SELECT COUNT(*) FROM maps), (SELECT COUNT(*) FROM registrations)",
+        )
+        .fetch_one(&self.pool)
+        .await?;
+        Ok((row.try_get(0)?, row.try_get(1)?))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::Point3;
+
+    async fn mem() -> Store {
+        Store::open("sqlite::memory:").await.unwrap()
+    }
+
+    fn cloud(n: usize) -> PointCloud {
+        let p: Vec<_> = (0..n).map(|i| Point3::new(i as f64, 0.5, -1.0)).collect();
+        PointCloud::without_viewpoints(p).unwrap()
+    }
+
+    #[tokio::test]
+    async fn keys_are_hashed_and_scoped() {
+        let s = mem().await;
+        let a = s.create_tenant("a").await.unwrap();
+        assert!(matches!(s.create_tenant("a").await, Err(StoreError::Conflict(_))));
+        let key = s.create_key(&a.id, Role::Operator, "ops").await.unwrap();
+        let p = s.authenticate(&key).await.unwrap().unwrap();
+        assert_eq!((p.tenant_id.as_str(), p.role), (a.id.as_str(), Role::Operator));
+        assert!(s.authenticate("csfm_wrong").await.unwrap().is_none());
+        let stored: String = sqlx::query_scalar("SELECT key_hash FROM api_keys")
+            .fetch_one(&s.pool)
+            .await
+            .unwrap();
+        assert_ne!(stored, key);
+        assert!(s.revoke_key(&key).await.unwrap());
+        assert!(s.authenticate(&key).await.unwrap().is_none());
+    }
+
+    #[tokio::test]
+    async fn maps_and_queue() {
+        let s = mem().await;
+        let a = s.create_tenant("a").await.unwrap();
+        let b = s.create_tenant("b").await.unwrap();
+        let c = cloud(5);
+        let m = s
+            .insert_map(NewMap { tenant_id: &a.id, name: "m", format: "ply", cloud: &c, descriptor: "[]" })
+            .await
+            .unwrap();
+        assert_eq!(m.num_points, 5);
+        assert_eq!(s.load_cloud(&a.id, &m.id).await.unwrap().unwrap(), c);
+        assert!(s.load_cloud(&b.id, &m.id).await.unwrap().is_none());
+        assert!(!s.delete_map(&b.id, &m.id).await.unwrap());
+
+        for _ in 0..2 {
+            let e = s.enqueue_job(&a.id, "register", b"{}", &[(0, &c)], 2, Some(2)).await.unwrap();
+            assert!(matches!(e, Enqueued::Job(_)));
+        }
+        let e = s.enqueue_job(&a.id, "register", b"{}", &[], 2, Some(2)).await.unwrap();
+        assert!(matches!(e, Enqueued::Full { capacity: 2 }));
+        let j = s.claim_job(Duration::from_secs(30)).await.unwrap().unwrap();
+        assert_eq!((j.state.as_str(), j.attempts), ("running", 1));
+        assert_eq!(s.job_clouds(&j.id).await.unwrap().len(), 1);
+        s.fail_job(&j.id, "boom", true).await.unwrap();
+        assert_eq!(s.get_job(&a.id, &j.id).await.unwrap().unwrap().state, "queued");
+        assert_eq!(s.job_counts().await.unwrap(), (2, 0));
+        assert!(s.delete_map(&a.id, &m.id).await.unwrap());
+        assert_eq!(s.count_maps(&a.id).await.unwrap(), 0);
+    }
+}
