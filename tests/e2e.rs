@@ -413,7 +413,7 @@ async fn bad_input_is_refused_cleanly() {
     let dir = tempfile::tempdir().expect("tempdir");
     let k = key(dir.path(), "acme", false);
     let other = key(dir.path(), "globex", false);
-    let s = Server::start(dir.path(), &["jobs.workers=1", "limits.max_upload_bytes=300000", "merge.auto=false"]);
+    let s = Server::start(dir.path(), &["jobs.workers=1", "limits.max_upload_bytes=2000000", "merge.auto=false"]);
     let c = http();
     let mut g = s.grpc().await;
     let small = map(1, pose(0)).select(&(0..500).collect::<Vec<_>>());
@@ -429,8 +429,9 @@ async fn bad_input_is_refused_cleanly() {
     let bin = model::formats::colmap::to_binary_bytes(&rec).expect("bytes");
     let cut = &bin.points3d[..bin.points3d.len() / 2];
     let tar = colabsfm_server::ingest::tar_files(&[("cameras.bin", &bin.cameras), ("images.bin", &bin.images), ("points3D.bin", cut)]).expect("tar");
+    let tar_len = tar.len();
     let r = upload_rest(&c, &s, &k, "name=cut", tar).await;
-    assert_eq!(r.status(), 400);
+    assert_eq!(r.status(), 400, "truncated model of {tar_len} bytes");
     let e = json(r).await;
     assert_eq!(e["error"]["code"], "invalid_argument");
     assert!(e["error"]["message"].as_str().unwrap_or("").contains("points3D.bin"), "{e}");
@@ -446,12 +447,17 @@ async fn bad_input_is_refused_cleanly() {
     assert_eq!(st.code(), tonic::Code::InvalidArgument, "{st:?}");
 
     // Oversized upload: 413 / RESOURCE_EXHAUSTED naming the limit.
-    let big = ply(&map(2, pose(0)));
-    assert!(big.len() > 300_000);
+    let big_cloud = {
+        let s = scene();
+        let idx: Vec<usize> = (0..100_000).map(|i| i % s.len()).collect();
+        s.select(&idx)
+    };
+    let big = ply(&big_cloud);
+    assert!(big.len() > 2_000_000);
     let r = upload_rest(&c, &s, &k, "name=big", big).await;
     assert_eq!(r.status(), 413);
     assert!(json(r).await["error"]["message"].as_str().unwrap_or("").contains("limits.max_upload_bytes"));
-    let st = upload_grpc(&mut g, &k, "big", &map(2, pose(0)), false).await.expect_err("too big");
+    let st = upload_grpc(&mut g, &k, "big", &big_cloud, false).await.expect_err("too big");
     assert_eq!(st.code(), tonic::Code::ResourceExhausted);
     assert!(st.message().contains("limits.max_upload_bytes"), "{st:?}");
 

@@ -45,50 +45,74 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let (a, b, t) = split_pair(&cloud, &mut rng);
         pairs.push((name, a, b, t));
     }
-    let radii = [0.1, 0.15, 0.2, 0.25, 0.35, 0.5];
-    println!("\ninlier ratio @0.1 (corr count), mutual NN, per radius {radii:?}");
+    let mut configs: Vec<(String, FpfhOptions)> = [0.2, 0.25, 0.3, 0.35, 0.4, 0.5]
+        .iter()
+        .map(|&r| {
+            (
+                format!("r{r}"),
+                FpfhOptions {
+                    feature_radius: r,
+                    ..Default::default()
+                },
+            )
+        })
+        .collect();
+    for max_neighbours in [50, 200] {
+        let o = FpfhOptions {
+            feature_radius: 0.35,
+            max_neighbours,
+            ..Default::default()
+        };
+        configs.push((format!("r0.35/nn{max_neighbours}"), o));
+    }
+    configs.push((
+        "r0.35/one-way".into(),
+        FpfhOptions {
+            feature_radius: 0.35,
+            mutual: false,
+            ..Default::default()
+        },
+    ));
+    let header: Vec<&str> = configs.iter().map(|c| c.0.as_str()).collect();
+    println!("\ninlier ratio @0.1 normalised (correspondences): {header:?}");
+    let mut sums = vec![0.0; configs.len()];
     for (name, a, b, t) in &pairs {
         let opts = PrepareOptions::default();
         let (pa, pb) = (prepare(a, &opts)?, prepare(b, &opts)?);
         let (na, nb) = normalise_pair(&pa, &pb, Mode::Se3);
         let gt = nb.normalised_from_map * *t * na.normalised_from_map.inverse();
         let mut row = format!("{name:>16} {:>6}/{:<6}", a.len(), b.len());
-        for &r in &radii {
-            for mutual in [true, false] {
-                let mut m = FpfhMatcher::new(FpfhOptions {
-                    feature_radius: r,
-                    mutual,
-                    ..Default::default()
-                });
-                let corr = m.correspondences(&na, &nb);
-                let good = corr
-                    .iter()
-                    .filter(|c| {
-                        (gt.apply(&na.cloud.points()[c.source]) - nb.cloud.points()[c.target])
-                            .norm()
-                            < 0.1
-                    })
-                    .count();
-                let ir = good as f64 / corr.len().max(1) as f64;
-                if mutual {
-                    row += &format!(" | {ir:.3} ({:>4})", corr.len());
-                } else {
-                    row += &format!(" nm {ir:.3}");
-                }
-            }
+        for (k, (_, o)) in configs.iter().enumerate() {
+            let corr = FpfhMatcher::new(o.clone()).correspondences(&na, &nb);
+            let good = corr
+                .iter()
+                .filter(|c| {
+                    (gt.apply(&na.cloud.points()[c.source]) - nb.cloud.points()[c.target]).norm()
+                        < 0.1
+                })
+                .count();
+            let ir = good as f64 / corr.len().max(1) as f64;
+            sums[k] += ir;
+            row += &format!(" | {ir:.3} ({:>4})", corr.len());
         }
         println!("{row}");
     }
+    let means: Vec<String> = sums
+        .iter()
+        .map(|s| format!("{:.3}", s / pairs.len() as f64))
+        .collect();
+    println!("{:>30} {}", "mean IR", means.join("        | "));
     Ok(())
 }
 
 fn timings() {
     let cloud = scene(30_000, 1);
-    let moved = scene(30_000, 2).transformed(&Sim3::new(
+    let motion = Sim3::new(
         1.0,
         Rotation3::from_euler_angles(0.3, 0.2, 1.0),
         Vector3::new(1.0, 2.0, 3.0),
-    ));
+    );
+    let moved = scene(30_000, 2).transformed(&motion);
     let opts = PrepareOptions::default();
     // Warm-up (thread pool, page faults).
     let _ = prepare(&cloud, &opts);
@@ -160,11 +184,23 @@ fn timings() {
             total as f64 / raw.len() as f64
         );
     }
+    let gt = nb.normalised_from_map * motion * na.normalised_from_map.inverse();
+    let ir = |corr: &[model::matching::Correspondence]| {
+        let good = corr
+            .iter()
+            .filter(|c| {
+                (gt.apply(&na.cloud.points()[c.source]) - nb.cloud.points()[c.target]).norm() < 0.1
+            })
+            .count();
+        good as f64 / corr.len().max(1) as f64
+    };
     for (support, keypoints) in [
+        (5000, 5000),
         (10_000, 2000),
+        (10_000, 3000),
         (10_000, 5000),
-        (30_000, 5000),
-        (30_000, 10_000),
+        (10_000, 10_000),
+        (20_000, 5000),
     ] {
         let fo = FpfhOptions {
             keypoints,
@@ -181,7 +217,11 @@ fn timings() {
             let t0 = Instant::now();
             let corr = match_features_with(&fa, &fb, true, fo.max_correspondences, search);
             let ms = t0.elapsed().as_secs_f64() * 1e3;
-            row += &format!(" | {search:?} {ms:6.1} ms ({} corr)", corr.len());
+            row += &format!(
+                " | {search:?} {ms:6.1} ms ({} corr, IR {:.3})",
+                corr.len(),
+                ir(&corr)
+            );
         }
         let t0 = Instant::now();
         let mut m = FpfhMatcher::new(fo.clone());

@@ -17,7 +17,7 @@
 //! rigid motions, and so is the feature.
 //!
 //! Neighbourhoods are the points within `feature_radius`; where there are more than
-//! `max_neighbours`, an evenly spaced (by distance rank) subset of that many is used, so the
+//! `max_neighbours`, a subset of that many evenly spaced by distance rank is used, so the
 //! neighbourhood keeps its spatial extent on dense clouds instead of shrinking to the closest
 //! points. To bound the cost, features are computed on a seeded random *support* subset of at
 //! most `support_points` points of the prepared cloud (neighbourhoods live in the support), and
@@ -48,7 +48,7 @@ use serde::{Deserialize, Serialize};
 use crate::matching::{Correspondence, Matcher};
 use crate::normals::{self, NormalOptions};
 use crate::prepare::{subsample_indices, Normalised};
-use crate::spatial::{KdIndex, Neighbour};
+use crate::spatial::Neighbour;
 
 /// Bins per angle.
 pub const FPFH_BINS: usize = 11;
@@ -225,8 +225,12 @@ pub fn fpfh_features(
     let neighbourhood = |p: &Point3<f64>| {
         let mut v = index.within(p, radius);
         if v.len() > max_neighbours {
-            // Rank by (distance, index) so the thinned subset does not depend on tree layout.
-            v.sort_unstable_by(|a, b| a.dist2.total_cmp(&b.dist2).then(a.index.cmp(&b.index)));
+            // Evenly spaced by distance rank: the thinned neighbourhood keeps the radial
+            // distribution (and always its closest points), which measured clearly better than a
+            // uniform random subset. Ranking by (distance, index) does not depend on the tree
+            // layout, so features stay rigid-motion invariant. Non-negative f64s order like
+            // their bit patterns.
+            v.sort_unstable_by_key(|nb| (nb.dist2.to_bits(), nb.index));
             let len = v.len();
             v = (0..max_neighbours)
                 .map(|k| v[k * len / max_neighbours])
@@ -296,7 +300,7 @@ pub fn fpfh_features(
         .collect()
 }
 
-/// Fixed-radius neighbour search that skips sorting. [`KdIndex::within`] sorts every result by
+/// Fixed-radius neighbour search that skips sorting. [`crate::spatial::KdIndex::within`] sorts every result by
 /// distance, which measured 3.7x slower than kiddo's unsorted query for FPFH neighbourhoods
 /// (10k points, ~180 neighbours each), and FPFH only needs the set.
 struct RadiusIndex {

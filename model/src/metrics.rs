@@ -290,7 +290,7 @@ impl Summary {
 
 /// Median (mean of the two middle values for an even count); NaN counts as infinity; empty gives
 /// infinity.
-fn median(values: impl Iterator<Item = f64>) -> f64 {
+pub fn median(values: impl Iterator<Item = f64>) -> f64 {
     let mut v: Vec<f64> = values
         .map(|x| if x.is_nan() { f64::INFINITY } else { x })
         .collect();

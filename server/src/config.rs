@@ -6,7 +6,8 @@
 //! - Environment: `COLABSFM_<KEY>` for top-level keys and `COLABSFM_<SECTION>__<KEY>` for keys of
 //!   a section (double underscore), e.g. `COLABSFM_LISTEN=0.0.0.0:8080`,
 //!   `COLABSFM_JOBS__WORKERS=4`, `COLABSFM_LIMITS__MAX_UPLOAD_BYTES=1000000`. Values are read as
-//!   TOML literals when they parse as one (numbers, booleans), else as strings.
+//!   TOML literals when they parse as one (numbers, booleans), else as strings. Variables whose
+//!   first part is not a configuration key (`COLABSFM_LOG`, `COLABSFM_CONFIG`) are ignored.
 //! - Flags: `--listen`, `--data-dir`, `--database-url`, `--workers`, and `--set key=value`
 //!   (dotted key, repeatable) for any other key.
 
@@ -226,6 +227,10 @@ pub struct ConfigFlags {
     pub set: Vec<String>,
 }
 
+/// Top-level keys of [`Config`]; environment variables naming anything else are ignored.
+const TOP_LEVEL_KEYS: &[&str] =
+    &["listen", "data_dir", "database_url", "limits", "jobs", "registration", "merge", "graph"];
+
 fn parse_value(raw: &str) -> toml::Value {
     let wrapped = format!("v = {raw}");
     match wrapped.parse::<toml::Table>() {
@@ -267,10 +272,11 @@ impl Config {
         };
         for (k, v) in &vars {
             let Some(key) = k.strip_prefix("COLABSFM_") else { continue };
-            if key == "CONFIG" || key.is_empty() {
+            let path: Vec<String> = key.split("__").map(|s| s.to_ascii_lowercase()).collect();
+            // Other COLABSFM_* variables (COLABSFM_CONFIG, COLABSFM_LOG, ...) are not keys.
+            if !TOP_LEVEL_KEYS.contains(&path[0].as_str()) {
                 continue;
             }
-            let path: Vec<String> = key.split("__").map(|s| s.to_ascii_lowercase()).collect();
             set_path(&mut table, &path, parse_value(v))?;
         }
         let mut overrides: Vec<(String, String)> = Vec::new();
@@ -372,6 +378,7 @@ mod tests {
             ("COLABSFM_JOBS__WORKERS".to_string(), "5".to_string()),
             ("COLABSFM_LIMITS__MAX_POINTS".to_string(), "10".to_string()),
             ("UNRELATED".to_string(), "x".to_string()),
+            ("COLABSFM_LOG".to_string(), "debug".to_string()),
         ];
         let c = Config::load(&flags, env, &[("listen".into(), "127.0.0.1:0".into())]).unwrap();
         assert_eq!(c.listen, "127.0.0.1:0");

@@ -8,6 +8,7 @@
 //! OUT/<pair>/train/*.npy         compact training arrays (NPY v1.0, little-endian)
 //!     source_points.npy      '<f4' (N, 3)  points of the source, in point-id order
 //!     source_viewpoints.npy  '<f4' (N, 3)  centre of the first observing image of each point
+//!     source_normals.npy     '<f4' (N, 3)  PCA normals (k = 33) oriented toward the viewpoints
 //!     source_scene_ids.npy   '<i8' (N,)    scene point each point re-triangulates
 //!     target_*.npy           the same for the target
 //! ```
@@ -26,6 +27,9 @@ use super::{sanitize, DatasetError, GroundTruth, Pair, PartialKind};
 use crate::formats::colmap;
 use crate::sfm::{ImageId, Point3DId, Reconstruction};
 use crate::transform::{Mode, Sim3};
+
+/// Neighbours of the PCA normals in the training export (as in the paper).
+pub const NORMAL_NEIGHBOURS: usize = 33;
 
 /// File name of the pair list.
 pub const INDEX_FILE: &str = "index.json";
@@ -245,6 +249,20 @@ fn write_training_arrays(
         format!("{prefix}_viewpoints.npy"),
         npy("<f4", &[n, 3], &flat(cloud.viewpoints())),
     )?;
+    let index = crate::spatial::KdIndex::new(cloud.points());
+    let normals: Vec<nalgebra::Point3<f64>> = crate::normals::estimate_normals(
+        cloud.points(),
+        cloud.viewpoints(),
+        NORMAL_NEIGHBOURS,
+        &index,
+    )
+    .into_iter()
+    .map(nalgebra::Point3::from)
+    .collect();
+    write(
+        format!("{prefix}_normals.npy"),
+        npy("<f4", &[n, 3], &flat(&normals)),
+    )?;
     // to_cloud iterates points in id order, as does this.
     let ids: Vec<u8> = rec
         .points
@@ -387,6 +405,8 @@ mod tests {
             let pts = std::fs::read(d.dir.join("train/source_points.npy")).expect("npy");
             let hlen = u16::from_le_bytes([pts[8], pts[9]]) as usize;
             assert_eq!(pts.len() - 10 - hlen, p.source.points.len() * 12);
+            let nrm = std::fs::read(d.dir.join("train/target_normals.npy")).expect("npy");
+            assert_eq!(nrm.len() - 10 - hlen, p.target.points.len() * 12);
             let ids = std::fs::read(d.dir.join("train/target_scene_ids.npy")).expect("npy");
             let hlen = u16::from_le_bytes([ids[8], ids[9]]) as usize;
             assert_eq!(ids.len() - 10 - hlen, p.target.points.len() * 8);

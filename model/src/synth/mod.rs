@@ -116,7 +116,7 @@ impl Default for SynthOptions {
             shared_camera: true,
             camera_height: 1.7,
             look_jitter_deg: 8.0,
-            surface_samples: 30_000,
+            surface_samples: 27_000,
             cluster_fraction: 0.3,
             clusters: 40,
             pixel_noise_px: 0.7,
@@ -618,6 +618,18 @@ mod tests {
                     >= 10
             );
         }
+    }
+
+    #[test]
+    fn default_scene_has_the_documented_size() {
+        let rec = generate(&SynthOptions::default(), 1);
+        assert_eq!(rec.images.len(), 120);
+        assert!(
+            (10_000..=20_000).contains(&rec.points.len()),
+            "{} points",
+            rec.points.len()
+        );
+        check_consistency(&rec);
     }
 
     #[test]

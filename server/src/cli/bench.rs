@@ -7,11 +7,12 @@ use std::process::ExitCode;
 use std::time::Instant;
 
 use model::bench::{self, PairOutcome, Row};
+use model::metrics::PairMetrics;
 use model::dataset::{self, PairOnDisk};
 use model::pipeline::{self, RegisterOptions};
-use model::prepare::{normalise_pair, prepare};
+use model::prepare::{normalise_pair, prepare, Normalised};
 use model::{metrics, PointCloud, Sim3};
-use nalgebra::Matrix4;
+use nalgebra::{Matrix4, Point3};
 use serde::Deserialize;
 use serde_json::json;
 
@@ -97,7 +98,7 @@ pub fn run(args: BenchArgs) -> Result<ExitCode, Failure> {
                 let all: Vec<String> = rows
                     .iter()
                     .filter(|r| r.scene == "all")
-                    .map(|r| format!("{} RR {:.1}%", r.mode, 100.0 * r.registration_recall))
+                    .map(|r| format!("{} RR {:.1}%", r.mode, 100.0 * r.summary.registration_recall))
                     .collect();
                 println!("  run {i}: {}", all.join(", "));
             }
@@ -125,7 +126,7 @@ fn run_method(args: &BenchArgs, loaded: &[Loaded]) -> Result<Vec<Vec<PairOutcome
             let result = pipeline::register_detailed(&l.source, &l.target, &opts);
             let ms = t0.elapsed().as_secs_f64() * 1e3;
             let gt = &l.pair.gt.target_from_source;
-            let outcome = match result {
+            let metrics = match result {
                 Ok(d) => {
                     let gt_norm =
                         d.target.normalised_from_map * *gt * d.source.normalised_from_map.inverse();
@@ -136,37 +137,33 @@ fn run_method(args: &BenchArgs, loaded: &[Loaded]) -> Result<Vec<Vec<PairOutcome
                         &gt_norm,
                         metrics::IR_TAU,
                     );
-                    let centroid = d.source.normalised_from_map.inverse().apply(&nalgebra::Point3::origin());
-                    let unit = 1.0 / d.target.normalised_from_map.scale;
-                    PairOutcome::score(
-                        &l.pair.name,
-                        &l.pair.gt.scene,
-                        l.pair.gt.mode,
+                    let (centroid, unit) = frame_of(&d.source, &d.target);
+                    PairMetrics::new(
                         Some(&d.registration.target_from_source),
                         gt,
                         &centroid,
                         unit,
-                        Some(ir),
-                        ms,
+                        ir,
+                        d.correspondences.len(),
                     )
+                }
+                Err(pipeline::RegisterError::UnknownMethod(m, known)) => {
+                    return Err(Failure::input(format!(
+                        "unknown method {m:?} (available: {known})"
+                    )))
                 }
                 Err(e) => {
-                    if matches!(e, pipeline::RegisterError::UnknownMethod(..)) {
-                        return Err(Failure::input(e.to_string()));
-                    }
                     tracing::info!(pair = %l.pair.name, "registration failed: {e}");
-                    PairOutcome::score(
-                        &l.pair.name,
-                        &l.pair.gt.scene,
-                        l.pair.gt.mode,
-                        None,
-                        gt,
-                        &nalgebra::Point3::origin(),
-                        1.0,
-                        Some(0.0),
-                        ms,
-                    )
+                    PairMetrics::failed(0.0, 0)
                 }
+            };
+            let outcome = PairOutcome {
+                pair: l.pair.name.clone(),
+                scene: l.pair.gt.scene.clone(),
+                mode: l.pair.gt.mode,
+                metrics,
+                has_correspondences: true,
+                runtime_ms: ms,
             };
             outcomes.push(outcome);
             bar.inc(1);
@@ -194,8 +191,7 @@ fn score_external(
         let ps = prepare(&l.source, &opts).map_err(|e| Failure::input(e.to_string()))?;
         let pt = prepare(&l.target, &opts).map_err(|e| Failure::input(e.to_string()))?;
         let (ns, nt) = normalise_pair(&ps, &pt, l.pair.gt.mode);
-        let centroid = ns.normalised_from_map.inverse().apply(&nalgebra::Point3::origin());
-        frames.push((centroid, 1.0 / nt.normalised_from_map.scale));
+        frames.push(frame_of(&ns, &nt));
     }
     let mut runs = Vec::new();
     for run in &ext.runs {
@@ -206,17 +202,21 @@ fn score_external(
                 let p = &l.pair;
                 let est = run.get(&p.name).and_then(|e| sim3_from_matrix(&e.matrix));
                 let ms = run.get(&p.name).map_or(0.0, |e| e.runtime_ms);
-                PairOutcome::score(
-                    &p.name,
-                    &p.gt.scene,
-                    p.gt.mode,
-                    est.as_ref(),
-                    &p.gt.target_from_source,
-                    centroid,
-                    *unit,
-                    None,
-                    ms,
-                )
+                PairOutcome {
+                    pair: p.name.clone(),
+                    scene: p.gt.scene.clone(),
+                    mode: p.gt.mode,
+                    metrics: PairMetrics::new(
+                        est.as_ref(),
+                        &p.gt.target_from_source,
+                        centroid,
+                        *unit,
+                        0.0,
+                        0,
+                    ),
+                    has_correspondences: false,
+                    runtime_ms: ms,
+                }
             })
             .collect();
         runs.push(outcomes);
@@ -239,30 +239,32 @@ fn sim3_from_matrix(m: &[[f64; 4]; 4]) -> Option<Sim3> {
     s.is_valid().then_some(s)
 }
 
-/// Mean of each (mode, scene) row over runs.
+/// Where and in which unit errors are measured: the source centroid (source map frame) and one
+/// normalised unit in target map units, from the same normalisation the pipeline uses.
+fn frame_of(source: &Normalised, target: &Normalised) -> (Point3<f64>, f64) {
+    let centroid = source.normalised_from_map.inverse().apply(&Point3::origin());
+    (centroid, 1.0 / target.normalised_from_map.scale)
+}
+
+/// Mean of each (mode, scene) row over runs (medians: the median of the runs' medians).
 fn mean_rows(per_run: &[Vec<Row>]) -> Vec<Row> {
     let Some(first) = per_run.first() else { return Vec::new() };
-    let k = per_run.len() as f64;
     first
         .iter()
         .enumerate()
         .map(|(i, r0)| {
             let rows: Vec<&Row> = per_run.iter().filter_map(|rs| rs.get(i)).collect();
-            let avg = |f: &dyn Fn(&Row) -> f64| rows.iter().map(|r| f(r)).sum::<f64>() / k;
-            let avg_opt = |f: &dyn Fn(&Row) -> Option<f64>| {
-                rows.iter().map(|r| f(r)).sum::<Option<f64>>().map(|s| s / k)
-            };
-            Row {
-                mode: r0.mode,
-                scene: r0.scene.clone(),
-                pairs: r0.pairs,
-                inlier_ratio: avg_opt(&|r| r.inlier_ratio),
-                feature_match_recall: avg_opt(&|r| r.feature_match_recall),
-                registration_recall: avg(&|r| r.registration_recall),
-                median_rotation_error_deg: bench::median(rows.iter().map(|r| r.median_rotation_error_deg)),
-                median_translation_error: bench::median(rows.iter().map(|r| r.median_translation_error)),
-                mean_ms_per_pair: avg(&|r| r.mean_ms_per_pair),
-            }
+            let k = rows.len() as f64;
+            let mean = |f: fn(&Row) -> f64| rows.iter().map(|r| f(r)).sum::<f64>() / k;
+            let mid = |f: fn(&Row) -> f64| metrics::median(rows.iter().map(|r| f(r)));
+            let mut summary = r0.summary;
+            summary.mean_inlier_ratio = mean(|r| r.summary.mean_inlier_ratio);
+            summary.feature_match_recall = mean(|r| r.summary.feature_match_recall);
+            summary.registration_recall = mean(|r| r.summary.registration_recall);
+            summary.median_rotation_error_deg = mid(|r| r.summary.median_rotation_error_deg);
+            summary.median_translation_error = mid(|r| r.summary.median_translation_error);
+            summary.median_scale_error = mid(|r| r.summary.median_scale_error);
+            Row { summary, mean_ms_per_pair: mean(|r| r.mean_ms_per_pair), ..r0.clone() }
         })
         .collect()
 }
