@@ -43,7 +43,11 @@ struct Server {
 impl Server {
     fn start(dir: &Path, sets: &[&str]) -> Server {
         let mut cmd = Command::new(BIN);
-        cmd.arg("serve").arg("--data-dir").arg(dir).arg("--listen").arg("127.0.0.1:0");
+        cmd.arg("serve")
+            .arg("--data-dir")
+            .arg(dir)
+            .arg("--listen")
+            .arg("127.0.0.1:0");
         for s in BASE.iter().chain(sets) {
             cmd.arg("--set").arg(s);
         }
@@ -63,8 +67,13 @@ impl Server {
                 }
             }
         });
-        let addr = rx.recv_timeout(Duration::from_secs(60)).expect("server did not start");
-        Server { child: Some(child), addr }
+        let addr = rx
+            .recv_timeout(Duration::from_secs(60))
+            .expect("server did not start");
+        Server {
+            child: Some(child),
+            addr,
+        }
     }
 
     fn http(&self, path: &str) -> String {
@@ -89,8 +98,13 @@ impl Server {
 
     /// SIGTERM and wait; returns whether it exited successfully.
     fn terminate(&mut self) -> bool {
-        let Some(mut c) = self.child.take() else { return false };
-        let _ = Command::new("kill").arg("-TERM").arg(c.id().to_string()).status();
+        let Some(mut c) = self.child.take() else {
+            return false;
+        };
+        let _ = Command::new("kill")
+            .arg("-TERM")
+            .arg(c.id().to_string())
+            .status();
         let deadline = Instant::now() + Duration::from_secs(30);
         loop {
             if let Ok(Some(st)) = c.try_wait() {
@@ -114,23 +128,41 @@ impl Drop for Server {
 /// `colabsfm admin create-key TENANT --create-tenant [--operator]` → the key.
 fn key(dir: &Path, tenant: &str, operator: bool) -> String {
     let mut cmd = Command::new(BIN);
-    cmd.arg("admin").arg("--data-dir").arg(dir).arg("create-key").arg(tenant).arg("--create-tenant");
+    cmd.arg("admin")
+        .arg("--data-dir")
+        .arg(dir)
+        .arg("create-key")
+        .arg(tenant)
+        .arg("--create-tenant");
     if operator {
         cmd.arg("--operator");
     }
     let out = cmd.output().expect("run admin");
-    assert!(out.status.success(), "admin failed: {}", String::from_utf8_lossy(&out.stderr));
-    String::from_utf8(out.stdout).expect("utf8").trim().to_string()
+    assert!(
+        out.status.success(),
+        "admin failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout)
+        .expect("utf8")
+        .trim()
+        .to_string()
 }
 
 fn authed<T>(msg: T, key: &str) -> tonic::Request<T> {
     let mut r = tonic::Request::new(msg);
-    r.metadata_mut().insert("authorization", format!("Bearer {key}").parse().expect("metadata"));
+    r.metadata_mut().insert(
+        "authorization",
+        format!("Bearer {key}").parse().expect("metadata"),
+    );
     r
 }
 
 fn http() -> reqwest::Client {
-    reqwest::Client::builder().timeout(Duration::from_secs(180)).build().expect("client")
+    reqwest::Client::builder()
+        .timeout(Duration::from_secs(180))
+        .build()
+        .expect("client")
 }
 
 // ---------------------------------------------------------------- maps with ground truth
@@ -157,13 +189,26 @@ fn map(seed: u64, map_from_world: Sim3) -> PointCloud {
 fn pose(i: usize) -> Sim3 {
     match i {
         0 => Sim3::identity(),
-        1 => Sim3::new(1.3, Rotation3::from_euler_angles(0.3, -0.2, 1.1), Vector3::new(4.0, -2.0, 0.5)),
-        _ => Sim3::new(0.8, Rotation3::from_euler_angles(-0.4, 0.25, -2.0), Vector3::new(-3.0, 6.0, -1.0)),
+        1 => Sim3::new(
+            1.3,
+            Rotation3::from_euler_angles(0.3, -0.2, 1.1),
+            Vector3::new(4.0, -2.0, 0.5),
+        ),
+        _ => Sim3::new(
+            0.8,
+            Rotation3::from_euler_angles(-0.4, 0.25, -2.0),
+            Vector3::new(-3.0, 6.0, -1.0),
+        ),
     }
 }
 
 fn sim3_of(v: &Value) -> Sim3 {
-    let m: Vec<f64> = v["matrix"].as_array().expect("matrix").iter().map(|x| x.as_f64().unwrap_or(f64::NAN)).collect();
+    let m: Vec<f64> = v["matrix"]
+        .as_array()
+        .expect("matrix")
+        .iter()
+        .map(|x| x.as_f64().unwrap_or(f64::NAN))
+        .collect();
     assert_eq!(m.len(), 16);
     let sr = nalgebra::Matrix3::from_fn(|r, c| m[r * 4 + c]);
     let scale = sr.determinant().cbrt();
@@ -173,11 +218,17 @@ fn sim3_of(v: &Value) -> Sim3 {
 
 /// Asserts `got` ≈ `want` on the scene's points (relative to the scene radius), rotation, scale.
 fn assert_close(got: &Sim3, want: &Sim3, what: &str) {
-    let rot = (got.rotation.inverse() * want.rotation).angle().to_degrees();
+    let rot = (got.rotation.inverse() * want.rotation)
+        .angle()
+        .to_degrees();
     let scale = (got.scale / want.scale - 1.0).abs();
     let pts = scene().points();
     let radius = pts.iter().map(|p| p.coords.norm()).fold(0.0, f64::max) * want.scale;
-    let worst = pts.iter().step_by(13).map(|p| (got.apply(p) - want.apply(p)).norm()).fold(0.0, f64::max);
+    let worst = pts
+        .iter()
+        .step_by(13)
+        .map(|p| (got.apply(p) - want.apply(p)).norm())
+        .fold(0.0, f64::max);
     assert!(
         rot < 2.0 && scale < 0.02 && worst < 0.02 * radius,
         "{what}: rotation error {rot:.3} deg, scale error {scale:.4}, worst point error {worst:.4} (radius {radius:.2})"
@@ -188,23 +239,47 @@ fn ply(c: &PointCloud) -> Vec<u8> {
     model::formats::ply::write_ply_bytes(c, model::formats::ply::PlyEncoding::BinaryLittleEndian)
 }
 
-async fn upload_grpc(client: &mut MapServiceClient<Channel>, key: &str, name: &str, cloud: &PointCloud, auto: bool) -> Result<pb::Map, tonic::Status> {
+async fn upload_grpc(
+    client: &mut MapServiceClient<Channel>,
+    key: &str,
+    name: &str,
+    cloud: &PointCloud,
+    auto: bool,
+) -> Result<pb::Map, tonic::Status> {
     let bytes = convert::packed_from_cloud(cloud).encode_to_vec();
     let mut msgs = vec![pb::UploadMapRequest {
         msg: Some(pb::upload_map_request::Msg::Header(pb::UploadHeader {
             name: name.into(),
             format: pb::MapFormat::Packed as i32,
-            options: Some(pb::UploadOptions { auto_merge: Some(auto) }),
+            options: Some(pb::UploadOptions {
+                auto_merge: Some(auto),
+            }),
         })),
     }];
     for c in bytes.chunks(16 * 1024) {
-        msgs.push(pb::UploadMapRequest { msg: Some(pb::upload_map_request::Msg::Chunk(c.to_vec())) });
+        msgs.push(pb::UploadMapRequest {
+            msg: Some(pb::upload_map_request::Msg::Chunk(c.to_vec())),
+        });
     }
-    client.upload_map(authed(tokio_stream::iter(msgs), key)).await.map(|r| r.into_inner())
+    client
+        .upload_map(authed(tokio_stream::iter(msgs), key))
+        .await
+        .map(|r| r.into_inner())
 }
 
-async fn upload_rest(c: &reqwest::Client, s: &Server, key: &str, query: &str, body: Vec<u8>) -> reqwest::Response {
-    c.post(s.http(&format!("/maps?{query}"))).bearer_auth(key).body(body).send().await.expect("POST /maps")
+async fn upload_rest(
+    c: &reqwest::Client,
+    s: &Server,
+    key: &str,
+    query: &str,
+    body: Vec<u8>,
+) -> reqwest::Response {
+    c.post(s.http(&format!("/maps?{query}")))
+        .bearer_auth(key)
+        .body(body)
+        .send()
+        .await
+        .expect("POST /maps")
 }
 
 async fn json(r: reqwest::Response) -> Value {
@@ -212,7 +287,12 @@ async fn json(r: reqwest::Response) -> Value {
 }
 
 async fn graph(c: &reqwest::Client, s: &Server, key: &str) -> Value {
-    let r = c.get(s.http("/graph")).bearer_auth(key).send().await.expect("GET /graph");
+    let r = c
+        .get(s.http("/graph"))
+        .bearer_auth(key)
+        .send()
+        .await
+        .expect("GET /graph");
     assert_eq!(r.status(), 200);
     json(r).await["graphs"][0].clone()
 }
@@ -220,7 +300,14 @@ async fn graph(c: &reqwest::Client, s: &Server, key: &str) -> Value {
 async fn wait_job(c: &reqwest::Client, s: &Server, key: &str, id: &str) -> Value {
     let deadline = Instant::now() + Duration::from_secs(180);
     loop {
-        let j = json(c.get(s.http(&format!("/jobs/{id}"))).bearer_auth(key).send().await.expect("job")).await;
+        let j = json(
+            c.get(s.http(&format!("/jobs/{id}")))
+                .bearer_auth(key)
+                .send()
+                .await
+                .expect("job"),
+        )
+        .await;
         let st = j["state"].as_str().unwrap_or_default().to_string();
         if st == "done" || st == "failed" {
             return j;
@@ -231,7 +318,12 @@ async fn wait_job(c: &reqwest::Client, s: &Server, key: &str, id: &str) -> Value
 }
 
 fn node_pose(g: &Value, map_id: &str) -> Sim3 {
-    let n = g["nodes"].as_array().expect("nodes").iter().find(|n| n["map_id"] == map_id).expect("node");
+    let n = g["nodes"]
+        .as_array()
+        .expect("nodes")
+        .iter()
+        .find(|n| n["map_id"] == map_id)
+        .expect("node");
     sim3_of(&n["component_from_map"])
 }
 
@@ -247,9 +339,12 @@ async fn upload_register_and_graph() {
     let c = http();
     let mut g = s.grpc().await;
 
-    let a = upload_grpc(&mut g, &k, "a", &map(1, pose(0)), false).await.expect("grpc upload");
+    let a = upload_grpc(&mut g, &k, "a", &map(1, pose(0)), false)
+        .await
+        .expect("grpc upload");
     assert_eq!(a.format, "packed");
-    let b = json(upload_rest(&c, &s, &k, "name=b&auto_merge=false", ply(&map(2, pose(1)))).await).await;
+    let b =
+        json(upload_rest(&c, &s, &k, "name=b&auto_merge=false", ply(&map(2, pose(1)))).await).await;
     assert_eq!(b["format"], "ply", "{b}");
     let b_id = b["id"].as_str().expect("id").to_string();
 
@@ -266,27 +361,50 @@ async fn upload_register_and_graph() {
     let q = &reg["registration"]["quality"];
     assert_eq!(q["accepted"], true, "{reg}");
     // b = pose(1)·world, a = world: a_from_b = pose(1)⁻¹.
-    assert_close(&sim3_of(&reg["registration"]["target_from_source"]), &pose(1).inverse(), "a_from_b");
+    assert_close(
+        &sim3_of(&reg["registration"]["target_from_source"]),
+        &pose(1).inverse(),
+        "a_from_b",
+    );
 
     let gr = graph(&c, &s, &k).await;
     let comps = gr["components"].as_array().expect("components");
     assert_eq!(comps.len(), 1, "{gr}");
     assert_eq!(comps[0]["anchor_map_id"], a.id.as_str());
     assert_eq!(comps[0]["map_ids"].as_array().map(Vec::len), Some(2));
-    assert_close(&node_pose(&gr, &b_id), &pose(1).inverse(), "component_from_b");
+    assert_close(
+        &node_pose(&gr, &b_id),
+        &pose(1).inverse(),
+        "component_from_b",
+    );
 
     // gRPC sees the same graph and registration.
-    let gg = g.get_graph(authed(pb::GetGraphRequest::default(), &k)).await.expect("GetGraph").into_inner();
+    let gg = g
+        .get_graph(authed(pb::GetGraphRequest::default(), &k))
+        .await
+        .expect("GetGraph")
+        .into_inner();
     assert_eq!(gg.graphs[0].components.len(), 1);
     let rid = reg["registration"]["id"].as_str().expect("reg id");
-    let rr = g.get_registration(authed(pb::GetRegistrationRequest { id: rid.into() }, &k)).await.expect("GetRegistration");
+    let rr = g
+        .get_registration(authed(pb::GetRegistrationRequest { id: rid.into() }, &k))
+        .await
+        .expect("GetRegistration");
     assert_eq!(rr.into_inner().source_map_id, b_id);
 
-    let merged = c.get(s.http(&format!("/graph/components/{}/merged.ply", a.id))).bearer_auth(&k).send().await.expect("merged");
+    let merged = c
+        .get(s.http(&format!("/graph/components/{}/merged.ply", a.id)))
+        .bearer_auth(&k)
+        .send()
+        .await
+        .expect("merged");
     assert_eq!(merged.status(), 200);
     let bytes = merged.bytes().await.expect("bytes");
     let cloud = model::formats::ply::read_ply_bytes(&bytes).expect("merged.ply parses");
-    assert_eq!(cloud.len() as u64, a.num_points + b["num_points"].as_u64().unwrap_or(0));
+    assert_eq!(
+        cloud.len() as u64,
+        a.num_points + b["num_points"].as_u64().unwrap_or(0)
+    );
 
     // COLMAP: a binary model as tar (REST) and as multipart files; only geometry is kept.
     let rec = model::synth::generate(&model::synth::SynthOptions::small(), 3);
@@ -298,22 +416,53 @@ async fn upload_register_and_graph() {
     ])
     .expect("tar");
     let m = json(upload_rest(&c, &s, &k, "name=colmap&auto_merge=false", tar).await).await;
-    assert_eq!((m["format"].as_str(), m["num_points"].as_u64()), (Some("colmap"), Some(rec.points.len() as u64)), "{m}");
+    assert_eq!(
+        (m["format"].as_str(), m["num_points"].as_u64()),
+        (Some("colmap"), Some(rec.points.len() as u64)),
+        "{m}"
+    );
     let form = reqwest::multipart::Form::new()
         .text("name", "colmap-files")
         .text("auto_merge", "false")
-        .part("cameras", reqwest::multipart::Part::bytes(bin.cameras.clone()).file_name("cameras.bin"))
-        .part("images", reqwest::multipart::Part::bytes(bin.images.clone()).file_name("images.bin"))
-        .part("points", reqwest::multipart::Part::bytes(bin.points3d.clone()).file_name("points3D.bin"));
-    let r = c.post(s.http("/maps")).bearer_auth(&k).multipart(form).send().await.expect("multipart");
+        .part(
+            "cameras",
+            reqwest::multipart::Part::bytes(bin.cameras.clone()).file_name("cameras.bin"),
+        )
+        .part(
+            "images",
+            reqwest::multipart::Part::bytes(bin.images.clone()).file_name("images.bin"),
+        )
+        .part(
+            "points",
+            reqwest::multipart::Part::bytes(bin.points3d.clone()).file_name("points3D.bin"),
+        );
+    let r = c
+        .post(s.http("/maps"))
+        .bearer_auth(&k)
+        .multipart(form)
+        .send()
+        .await
+        .expect("multipart");
     assert_eq!(r.status(), 201);
-    assert_eq!(json(r).await["num_points"].as_u64(), Some(rec.points.len() as u64));
+    assert_eq!(
+        json(r).await["num_points"].as_u64(),
+        Some(rec.points.len() as u64)
+    );
 
     // Deleting a map updates the graph.
-    let d = c.delete(s.http(&format!("/maps/{b_id}"))).bearer_auth(&k).send().await.expect("delete");
+    let d = c
+        .delete(s.http(&format!("/maps/{b_id}")))
+        .bearer_auth(&k)
+        .send()
+        .await
+        .expect("delete");
     assert_eq!(d.status(), 200);
     let gr = graph(&c, &s, &k).await;
-    assert!(gr["components"].as_array().expect("c").iter().all(|c| c["map_ids"].as_array().map(Vec::len) == Some(1)));
+    assert!(gr["components"]
+        .as_array()
+        .expect("c")
+        .iter()
+        .all(|c| c["map_ids"].as_array().map(Vec::len) == Some(1)));
 }
 
 /// Three maps merged automatically on upload form a cycle; the graph is one averaged component
@@ -327,9 +476,25 @@ async fn three_maps_cycle_is_consistent() {
     let mut ids = Vec::new();
     let mut jobs = Vec::new();
     for i in 0..3 {
-        let m = json(upload_rest(&c, &s, &k, &format!("name=m{i}&format=ply"), ply(&map(10 + i as u64, pose(i)))).await).await;
+        let m = json(
+            upload_rest(
+                &c,
+                &s,
+                &k,
+                &format!("name=m{i}&format=ply"),
+                ply(&map(10 + i as u64, pose(i))),
+            )
+            .await,
+        )
+        .await;
         ids.push(m["id"].as_str().expect("id").to_string());
-        jobs.extend(m["merge_job_ids"].as_array().expect("jobs").iter().map(|j| j.as_str().unwrap_or_default().to_string()));
+        jobs.extend(
+            m["merge_job_ids"]
+                .as_array()
+                .expect("jobs")
+                .iter()
+                .map(|j| j.as_str().unwrap_or_default().to_string()),
+        );
     }
     assert_eq!(jobs.len(), 3, "0 + 1 + 2 automatic registrations");
     for j in &jobs {
@@ -341,15 +506,35 @@ async fn three_maps_cycle_is_consistent() {
     assert_eq!(comps.len(), 1, "{gr}");
     assert_eq!(comps[0]["anchor_map_id"], ids[0].as_str());
     assert_eq!(comps[0]["averaged"], true, "{gr}");
-    let statuses: Vec<&str> = gr["edges"].as_array().expect("edges").iter().map(|e| e["status"].as_str().unwrap_or("")).collect();
-    assert_eq!(statuses.iter().filter(|s| **s == "tree").count(), 2, "{statuses:?}");
-    assert_eq!(statuses.iter().filter(|s| **s == "loop").count(), 1, "{statuses:?}");
+    let statuses: Vec<&str> = gr["edges"]
+        .as_array()
+        .expect("edges")
+        .iter()
+        .map(|e| e["status"].as_str().unwrap_or(""))
+        .collect();
+    assert_eq!(
+        statuses.iter().filter(|s| **s == "tree").count(),
+        2,
+        "{statuses:?}"
+    );
+    assert_eq!(
+        statuses.iter().filter(|s| **s == "loop").count(),
+        1,
+        "{statuses:?}"
+    );
     for e in gr["edges"].as_array().expect("edges") {
-        assert!(e["residual_rotation_deg"].as_f64().unwrap_or(99.0) < 1.0, "{e}");
+        assert!(
+            e["residual_rotation_deg"].as_f64().unwrap_or(99.0) < 1.0,
+            "{e}"
+        );
     }
     // component_from_m = m0_from_world · world_from_m = pose(i)⁻¹.
     for (i, id) in ids.iter().enumerate() {
-        assert_close(&node_pose(&gr, id), &pose(i).inverse(), &format!("component_from_m{i}"));
+        assert_close(
+            &node_pose(&gr, id),
+            &pose(i).inverse(),
+            &format!("component_from_m{i}"),
+        );
     }
 }
 
@@ -362,8 +547,12 @@ async fn restart_keeps_state_and_resumes_jobs() {
     let c = http();
     let mut s = Server::start(dir.path(), &["jobs.workers=1", "merge.auto=false"]);
     let mut g = s.grpc().await;
-    let a = upload_grpc(&mut g, &k, "a", &map(1, pose(0)), false).await.expect("upload a");
-    let b = upload_grpc(&mut g, &k, "b", &map(2, pose(1)), false).await.expect("upload b");
+    let a = upload_grpc(&mut g, &k, "a", &map(1, pose(0)), false)
+        .await
+        .expect("upload a");
+    let b = upload_grpc(&mut g, &k, "b", &map(2, pose(1)), false)
+        .await
+        .expect("upload b");
     let reg = g
         .register(authed(
             pb::RegisterRequest {
@@ -390,21 +579,50 @@ async fn restart_keeps_state_and_resumes_jobs() {
         .await
         .expect("async register");
     assert_eq!(r.status(), 202);
-    let job_id = json(r).await["job"]["id"].as_str().expect("job id").to_string();
+    let job_id = json(r).await["job"]["id"]
+        .as_str()
+        .expect("job id")
+        .to_string();
     s.kill9();
 
     let s = Server::start(dir.path(), &["jobs.workers=1"]);
-    let maps = json(c.get(s.http("/maps")).bearer_auth(&k).send().await.expect("maps")).await;
+    let maps = json(
+        c.get(s.http("/maps"))
+            .bearer_auth(&k)
+            .send()
+            .await
+            .expect("maps"),
+    )
+    .await;
     assert_eq!(maps["maps"].as_array().map(Vec::len), Some(2));
-    let r = c.get(s.http(&format!("/registrations/{reg_id}"))).bearer_auth(&k).send().await.expect("reg");
+    let r = c
+        .get(s.http(&format!("/registrations/{reg_id}")))
+        .bearer_auth(&k)
+        .send()
+        .await
+        .expect("reg");
     assert_eq!(r.status(), 200);
     let gr = graph(&c, &s, &k).await;
     assert_eq!(gr["components"].as_array().map(Vec::len), Some(1), "{gr}");
     let done = wait_job(&c, &s, &k, &job_id).await;
     assert_eq!(done["state"], "done", "{done}");
-    let r2 = json(c.get(s.http(&format!("/registrations/{}", done["registration_id"].as_str().unwrap_or("")))).bearer_auth(&k).send().await.expect("reg2")).await;
+    let r2 = json(
+        c.get(s.http(&format!(
+            "/registrations/{}",
+            done["registration_id"].as_str().unwrap_or("")
+        )))
+        .bearer_auth(&k)
+        .send()
+        .await
+        .expect("reg2"),
+    )
+    .await;
     // The resumed job registered a onto b: b_from_a = pose(1).
-    assert_close(&sim3_of(&r2["target_from_source"]), &pose(1), "b_from_a after restart");
+    assert_close(
+        &sim3_of(&r2["target_from_source"]),
+        &pose(1),
+        "b_from_a after restart",
+    );
 }
 
 /// Bad input gets the right status and leaves the store unchanged.
@@ -413,13 +631,30 @@ async fn bad_input_is_refused_cleanly() {
     let dir = tempfile::tempdir().expect("tempdir");
     let k = key(dir.path(), "acme", false);
     let other = key(dir.path(), "globex", false);
-    let s = Server::start(dir.path(), &["jobs.workers=1", "limits.max_upload_bytes=2000000", "merge.auto=false"]);
+    let s = Server::start(
+        dir.path(),
+        &[
+            "jobs.workers=1",
+            "limits.max_upload_bytes=2000000",
+            "merge.auto=false",
+        ],
+    );
     let c = http();
     let mut g = s.grpc().await;
     let small = map(1, pose(0)).select(&(0..500).collect::<Vec<_>>());
-    let a = upload_grpc(&mut g, &k, "a", &small, false).await.expect("upload");
+    let a = upload_grpc(&mut g, &k, "a", &small, false)
+        .await
+        .expect("upload");
     let count = |c: reqwest::Client, url: String, key: String| async move {
-        let v: Value = c.get(url).bearer_auth(key).send().await.expect("list").json().await.expect("json");
+        let v: Value = c
+            .get(url)
+            .bearer_auth(key)
+            .send()
+            .await
+            .expect("list")
+            .json()
+            .await
+            .expect("json");
         v["maps"].as_array().map(Vec::len).unwrap_or(usize::MAX)
     };
     assert_eq!(count(c.clone(), s.http("/maps"), k.clone()).await, 1);
@@ -428,22 +663,40 @@ async fn bad_input_is_refused_cleanly() {
     let rec = model::synth::generate(&model::synth::SynthOptions::small(), 3);
     let bin = model::formats::colmap::to_binary_bytes(&rec).expect("bytes");
     let cut = &bin.points3d[..bin.points3d.len() / 2];
-    let tar = colabsfm_server::ingest::tar_files(&[("cameras.bin", &bin.cameras), ("images.bin", &bin.images), ("points3D.bin", cut)]).expect("tar");
+    let tar = colabsfm_server::ingest::tar_files(&[
+        ("cameras.bin", &bin.cameras),
+        ("images.bin", &bin.images),
+        ("points3D.bin", cut),
+    ])
+    .expect("tar");
     let tar_len = tar.len();
     let r = upload_rest(&c, &s, &k, "name=cut", tar).await;
     assert_eq!(r.status(), 400, "truncated model of {tar_len} bytes");
     let e = json(r).await;
     assert_eq!(e["error"]["code"], "invalid_argument");
-    assert!(e["error"]["message"].as_str().unwrap_or("").contains("points3D.bin"), "{e}");
+    assert!(
+        e["error"]["message"]
+            .as_str()
+            .unwrap_or("")
+            .contains("points3D.bin"),
+        "{e}"
+    );
 
     // NaN coordinates (PLY over REST, packed over gRPC) and an empty cloud.
     let nan_ply = b"ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 0\nnan 1 2\n".to_vec();
-    assert_eq!(upload_rest(&c, &s, &k, "name=nan", nan_ply).await.status(), 400);
+    assert_eq!(
+        upload_rest(&c, &s, &k, "name=nan", nan_ply).await.status(),
+        400
+    );
     let mut nan = convert::packed_from_cloud(&small);
     nan.points[4..8].copy_from_slice(&f32::NAN.to_le_bytes());
-    let st = upload_grpc_packed(&mut g, &k, nan).await.expect_err("NaN refused");
+    let st = upload_grpc_packed(&mut g, &k, nan)
+        .await
+        .expect_err("NaN refused");
     assert_eq!(st.code(), tonic::Code::InvalidArgument, "{st:?}");
-    let st = upload_grpc_packed(&mut g, &k, pb::PackedCloud::default()).await.expect_err("empty refused");
+    let st = upload_grpc_packed(&mut g, &k, pb::PackedCloud::default())
+        .await
+        .expect_err("empty refused");
     assert_eq!(st.code(), tonic::Code::InvalidArgument, "{st:?}");
 
     // Oversized upload: 413 / RESOURCE_EXHAUSTED naming the limit.
@@ -456,25 +709,56 @@ async fn bad_input_is_refused_cleanly() {
     assert!(big.len() > 2_000_000);
     let r = upload_rest(&c, &s, &k, "name=big", big).await;
     assert_eq!(r.status(), 413);
-    assert!(json(r).await["error"]["message"].as_str().unwrap_or("").contains("limits.max_upload_bytes"));
-    let st = upload_grpc(&mut g, &k, "big", &big_cloud, false).await.expect_err("too big");
+    assert!(json(r).await["error"]["message"]
+        .as_str()
+        .unwrap_or("")
+        .contains("limits.max_upload_bytes"));
+    let st = upload_grpc(&mut g, &k, "big", &big_cloud, false)
+        .await
+        .expect_err("too big");
     assert_eq!(st.code(), tonic::Code::ResourceExhausted);
     assert!(st.message().contains("limits.max_upload_bytes"), "{st:?}");
 
     // Authentication and tenant scoping.
     let r = c.get(s.http("/maps")).send().await.expect("no key");
     assert_eq!(r.status(), 401);
-    let r = c.get(s.http("/maps")).bearer_auth("csfm_not_a_key").send().await.expect("bad key");
+    let r = c
+        .get(s.http("/maps"))
+        .bearer_auth("csfm_not_a_key")
+        .send()
+        .await
+        .expect("bad key");
     assert_eq!(r.status(), 401);
-    let r = c.get(s.http(&format!("/maps/{}", a.id))).bearer_auth(&other).send().await.expect("other tenant");
+    let r = c
+        .get(s.http(&format!("/maps/{}", a.id)))
+        .bearer_auth(&other)
+        .send()
+        .await
+        .expect("other tenant");
     assert_eq!(r.status(), 404);
-    let r = c.get(s.http("/maps/map_doesnotexist")).bearer_auth(&other).send().await.expect("missing");
+    let r = c
+        .get(s.http("/maps/map_doesnotexist"))
+        .bearer_auth(&other)
+        .send()
+        .await
+        .expect("missing");
     assert_eq!(r.status(), 404);
-    let st = g.get_map(authed(pb::GetMapRequest { id: a.id.clone() }, &other)).await.expect_err("other tenant");
+    let st = g
+        .get_map(authed(pb::GetMapRequest { id: a.id.clone() }, &other))
+        .await
+        .expect_err("other tenant");
     assert_eq!(st.code(), tonic::Code::NotFound);
-    let st = g.list_maps(tonic::Request::new(pb::ListMapsRequest {})).await.expect_err("no key");
+    let st = g
+        .list_maps(tonic::Request::new(pb::ListMapsRequest {}))
+        .await
+        .expect_err("no key");
     assert_eq!(st.code(), tonic::Code::Unauthenticated);
-    let r = c.delete(s.http(&format!("/maps/{}", a.id))).bearer_auth(&other).send().await.expect("delete other");
+    let r = c
+        .delete(s.http(&format!("/maps/{}", a.id)))
+        .bearer_auth(&other)
+        .send()
+        .await
+        .expect("delete other");
     assert_eq!(r.status(), 404);
     let r = c
         .post(s.http("/register"))
@@ -484,7 +768,13 @@ async fn bad_input_is_refused_cleanly() {
         .await
         .expect("register other");
     assert_eq!(r.status(), 404);
-    let r = c.post(s.http("/register")).bearer_auth(&k).body("{not json").send().await.expect("bad json");
+    let r = c
+        .post(s.http("/register"))
+        .bearer_auth(&k)
+        .body("{not json")
+        .send()
+        .await
+        .expect("bad json");
     assert_eq!(r.status(), 400);
     let r = c
         .post(s.http("/register?mode=affine"))
@@ -498,10 +788,21 @@ async fn bad_input_is_refused_cleanly() {
     // The store is unchanged and the server healthy.
     assert_eq!(count(c.clone(), s.http("/maps"), k.clone()).await, 1);
     assert_eq!(count(c.clone(), s.http("/maps"), other.clone()).await, 0);
-    assert_eq!(c.get(s.http("/readyz")).send().await.expect("ready").status(), 200);
+    assert_eq!(
+        c.get(s.http("/readyz"))
+            .send()
+            .await
+            .expect("ready")
+            .status(),
+        200
+    );
 }
 
-async fn upload_grpc_packed(g: &mut MapServiceClient<Channel>, key: &str, p: pb::PackedCloud) -> Result<pb::Map, tonic::Status> {
+async fn upload_grpc_packed(
+    g: &mut MapServiceClient<Channel>,
+    key: &str,
+    p: pb::PackedCloud,
+) -> Result<pb::Map, tonic::Status> {
     let msgs = vec![
         pb::UploadMapRequest {
             msg: Some(pb::upload_map_request::Msg::Header(pb::UploadHeader {
@@ -510,9 +811,13 @@ async fn upload_grpc_packed(g: &mut MapServiceClient<Channel>, key: &str, p: pb:
                 options: None,
             })),
         },
-        pb::UploadMapRequest { msg: Some(pb::upload_map_request::Msg::Chunk(p.encode_to_vec())) },
+        pb::UploadMapRequest {
+            msg: Some(pb::upload_map_request::Msg::Chunk(p.encode_to_vec())),
+        },
     ];
-    g.upload_map(authed(tokio_stream::iter(msgs), key)).await.map(|r| r.into_inner())
+    g.upload_map(authed(tokio_stream::iter(msgs), key))
+        .await
+        .map(|r| r.into_inner())
 }
 
 /// A full queue answers 429 with Retry-After / RESOURCE_EXHAUSTED; WatchGraph streams changes;
@@ -522,26 +827,58 @@ async fn full_queue_watch_and_ops() {
     let dir = tempfile::tempdir().expect("tempdir");
     let k = key(dir.path(), "acme", false);
     let op = key(dir.path(), "ops", true);
-    let s = Server::start(dir.path(), &["jobs.workers=0", "jobs.queue_capacity=2", "merge.auto=false"]);
+    let s = Server::start(
+        dir.path(),
+        &[
+            "jobs.workers=0",
+            "jobs.queue_capacity=2",
+            "merge.auto=false",
+        ],
+    );
     let c = http();
     let mut g = s.grpc().await;
 
-    let mut watch = g.watch_graph(authed(pb::WatchGraphRequest {}, &k)).await.expect("watch").into_inner();
+    let mut watch = g
+        .watch_graph(authed(pb::WatchGraphRequest {}, &k))
+        .await
+        .expect("watch")
+        .into_inner();
     let first = watch.message().await.expect("stream").expect("snapshot");
     assert_eq!(first.kind, "snapshot");
 
     let small = map(1, pose(0)).select(&(0..300).collect::<Vec<_>>());
-    let a = upload_grpc(&mut g, &k, "a", &small, false).await.expect("upload");
-    let ev = tokio::time::timeout(Duration::from_secs(10), watch.message()).await.expect("event in time").expect("ok").expect("event");
-    assert_eq!((ev.kind.as_str(), ev.map_id.as_str()), ("map_added", a.id.as_str()));
+    let a = upload_grpc(&mut g, &k, "a", &small, false)
+        .await
+        .expect("upload");
+    let ev = tokio::time::timeout(Duration::from_secs(10), watch.message())
+        .await
+        .expect("event in time")
+        .expect("ok")
+        .expect("event");
+    assert_eq!(
+        (ev.kind.as_str(), ev.map_id.as_str()),
+        ("map_added", a.id.as_str())
+    );
     assert_eq!(ev.graph.map(|g| g.nodes.len()), Some(1));
 
     let body = serde_json::json!({"source_map_id": a.id, "target_map_id": a.id, "async": true});
     for _ in 0..2 {
-        let r = c.post(s.http("/register")).bearer_auth(&k).json(&body).send().await.expect("register");
+        let r = c
+            .post(s.http("/register"))
+            .bearer_auth(&k)
+            .json(&body)
+            .send()
+            .await
+            .expect("register");
         assert_eq!(r.status(), 202);
     }
-    let r = c.post(s.http("/register")).bearer_auth(&k).json(&body).send().await.expect("register");
+    let r = c
+        .post(s.http("/register"))
+        .bearer_auth(&k)
+        .json(&body)
+        .send()
+        .await
+        .expect("register");
     assert_eq!(r.status(), 429);
     assert!(r.headers().get("retry-after").is_some());
     let st = g
@@ -559,22 +896,64 @@ async fn full_queue_watch_and_ops() {
     assert_eq!(st.code(), tonic::Code::ResourceExhausted);
 
     // Operator keys read every tenant's graph; user keys only their own.
-    let all = json(c.get(s.http("/graph")).bearer_auth(&op).send().await.expect("graph")).await;
+    let all = json(
+        c.get(s.http("/graph"))
+            .bearer_auth(&op)
+            .send()
+            .await
+            .expect("graph"),
+    )
+    .await;
     assert_eq!(all["graphs"].as_array().map(Vec::len), Some(2));
-    let r = c.get(s.http("/graph?tenant=ops")).bearer_auth(&k).send().await.expect("graph other");
+    let r = c
+        .get(s.http("/graph?tenant=ops"))
+        .bearer_auth(&k)
+        .send()
+        .await
+        .expect("graph other");
     assert_eq!(r.status(), 403);
 
-    assert_eq!(c.get(s.http("/healthz")).send().await.expect("healthz").status(), 200);
-    assert_eq!(c.get(s.http("/readyz")).send().await.expect("readyz").status(), 200);
-    let m = c.get(s.http("/metrics")).send().await.expect("metrics").text().await.expect("text");
+    assert_eq!(
+        c.get(s.http("/healthz"))
+            .send()
+            .await
+            .expect("healthz")
+            .status(),
+        200
+    );
+    assert_eq!(
+        c.get(s.http("/readyz"))
+            .send()
+            .await
+            .expect("readyz")
+            .status(),
+        200
+    );
+    let m = c
+        .get(s.http("/metrics"))
+        .send()
+        .await
+        .expect("metrics")
+        .text()
+        .await
+        .expect("text");
     assert!(m.contains("colabsfm_jobs_queued 2"), "{m}");
     assert!(m.contains("colabsfm_queue_full_total 2"), "{m}");
-    let channel = Channel::from_shared(format!("http://{}", s.addr)).expect("uri").connect().await.expect("connect");
+    let channel = Channel::from_shared(format!("http://{}", s.addr))
+        .expect("uri")
+        .connect()
+        .await
+        .expect("connect");
     let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
     let h = health
-        .check(tonic_health::pb::HealthCheckRequest { service: "colabsfm.v1.MapService".into() })
+        .check(tonic_health::pb::HealthCheckRequest {
+            service: "colabsfm.v1.MapService".into(),
+        })
         .await
         .expect("health")
         .into_inner();
-    assert_eq!(h.status, tonic_health::pb::health_check_response::ServingStatus::Serving as i32);
+    assert_eq!(
+        h.status,
+        tonic_health::pb::health_check_response::ServingStatus::Serving as i32
+    );
 }

@@ -105,6 +105,34 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     Ok(())
 }
 
+/// Process CPU time (all threads) in ms, from `/proc/self/stat` (Linux; 0 elsewhere).
+fn cpu_ms() -> f64 {
+    let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else {
+        return 0.0;
+    };
+    // Fields after the parenthesised command name; utime and stime are fields 14 and 15.
+    let Some(rest) = stat.rsplit(')').next() else {
+        return 0.0;
+    };
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
+    (ticks(11) + ticks(12)) * 10.0 // USER_HZ = 100
+}
+
+/// Runs `f` `reps` times: (minimum wall ms, mean CPU ms per run, last result).
+fn measure<T>(reps: usize, mut f: impl FnMut() -> T) -> (f64, f64, T) {
+    let mut best = f64::INFINITY;
+    let c0 = cpu_ms();
+    let mut out = None;
+    for _ in 0..reps.max(1) {
+        let t0 = Instant::now();
+        out = Some(f());
+        best = best.min(t0.elapsed().as_secs_f64() * 1e3);
+    }
+    let cpu = (cpu_ms() - c0) / reps.max(1) as f64;
+    (best, cpu, out.expect("at least one run"))
+}
+
 fn timings() {
     let cloud = scene(30_000, 1);
     let motion = Sim3::new(
@@ -114,76 +142,22 @@ fn timings() {
     );
     let moved = scene(30_000, 2).transformed(&motion);
     let opts = PrepareOptions::default();
-    // Warm-up (thread pool, page faults).
-    let _ = prepare(&cloud, &opts);
-    let reps = 5;
-    let t0 = Instant::now();
-    let mut prepared = None;
-    for _ in 0..reps {
-        prepared = prepare(&cloud, &opts).ok();
-    }
-    let prep_ms = t0.elapsed().as_secs_f64() * 1e3 / reps as f64;
-    let (Some(pa), Ok(pb)) = (prepared, prepare(&moved, &opts)) else {
+    let _ = prepare(&cloud, &opts); // warm-up: thread pool, page faults
+    println!(
+        "threads {} (wall = best of runs, cpu = all threads, mean)",
+        rayon::current_num_threads()
+    );
+    let (wall, cpu, prepared) = measure(5, || prepare(&cloud, &opts));
+    println!("prepare 30k points: wall {wall:.1} ms, cpu {cpu:.1} ms");
+    let (Ok(pa), Ok(pb)) = (prepared, prepare(&moved, &opts)) else {
         println!("prepare failed");
         return;
     };
-    let t0 = Instant::now();
-    let (na, nb) = normalise_pair(&pa, &pb, Mode::Se3);
-    let norm_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let (wall, cpu, (na, nb)) = measure(3, || normalise_pair(&pa, &pb, Mode::Se3));
     println!(
-        "threads {} | prepare 30k: {prep_ms:.1} ms | normalise pair: {norm_ms:.1} ms | unit {:.4}",
-        rayon::current_num_threads(),
+        "normalise pair: wall {wall:.1} ms, cpu {cpu:.1} ms (unit {:.4})",
         pa.unit
     );
-    for r in [0.15, 0.25, 0.35] {
-        let pts = na.cloud.points();
-        let t0 = Instant::now();
-        let total: usize = pts.par_iter().map(|p| na.index.within(p, r).len()).sum();
-        let within_ms = t0.elapsed().as_secs_f64() * 1e3;
-        let t0 = Instant::now();
-        let capped: usize = pts
-            .par_iter()
-            .map(|p| na.index.knn_within(p, 100, r).len())
-            .sum();
-        let knn_ms = t0.elapsed().as_secs_f64() * 1e3;
-        println!(
-            "radius {r}: within all {within_ms:.1} ms (mean {:.0} nbrs) | knn_within(100) {knn_ms:.1} ms (mean {:.0})",
-            total as f64 / pts.len() as f64,
-            capped as f64 / pts.len() as f64
-        );
-    }
-    let sup = model::prepare::subsample_indices(na.cloud.len(), 10_000, 0);
-    let sup_pts: Vec<Point3<f64>> = sup.iter().map(|&i| na.cloud.points()[i]).collect();
-    let sup_index = model::spatial::KdIndex::new(&sup_pts);
-    let t0 = Instant::now();
-    let total: usize = sup_pts
-        .par_iter()
-        .map(|p| sup_index.within(p, 0.3).len())
-        .sum();
-    println!(
-        "support 10k, radius 0.3: within all {:.1} ms (mean {:.0} nbrs)",
-        t0.elapsed().as_secs_f64() * 1e3,
-        total as f64 / sup_pts.len() as f64
-    );
-    let raw: Vec<[f64; 3]> = sup_pts.iter().map(|p| [p.x, p.y, p.z]).collect();
-    if let Ok(tree) = kiddo::ImmutableKdTree::<f64, 3>::new_from_slice(&raw) {
-        let t0 = Instant::now();
-        let total: usize = raw
-            .par_iter()
-            .map(|q| {
-                tree.query(q)
-                    .within::<kiddo::SquaredEuclidean<f64>>(0.09)
-                    .unsorted()
-                    .execute()
-                    .len()
-            })
-            .sum();
-        println!(
-            "support 10k, radius 0.3: kiddo within_unsorted {:.1} ms (mean {:.0})",
-            t0.elapsed().as_secs_f64() * 1e3,
-            total as f64 / raw.len() as f64
-        );
-    }
     let gt = nb.normalised_from_map * motion * na.normalised_from_map.inverse();
     let ir = |corr: &[model::matching::Correspondence]| {
         let good = corr
@@ -194,44 +168,55 @@ fn timings() {
             .count();
         good as f64 / corr.len().max(1) as f64
     };
-    for (support, keypoints) in [
-        (5000, 5000),
-        (10_000, 2000),
-        (10_000, 3000),
-        (10_000, 5000),
-        (10_000, 10_000),
-        (20_000, 5000),
+    for (support, keypoints, feature_radius, max_neighbours) in [
+        (5000, 5000, 0.35, 200),
+        (10_000, 3000, 0.35, 200),
+        (10_000, 5000, 0.3, 100),
+        (10_000, 5000, 0.35, 100),
+        (10_000, 5000, 0.35, 200),
+        (10_000, 5000, 0.35, 400),
+        (10_000, 10_000, 0.35, 200),
+        (20_000, 5000, 0.35, 200),
     ] {
         let fo = FpfhOptions {
             keypoints,
             support_points: support,
+            feature_radius,
+            max_neighbours,
             ..Default::default()
         };
-        let t0 = Instant::now();
-        let (fa, fb) = (describe(&na, &fo), describe(&nb, &fo));
-        let desc_ms = t0.elapsed().as_secs_f64() * 1e3;
+        let (dw, dc, (fa, fb)) = measure(2, || (describe(&na, &fo), describe(&nb, &fo)));
         let mut row = format!(
-            "support {support:>5} keypoints {keypoints:>5}: describe both {desc_ms:6.1} ms"
+            "support {support:>5} keys {keypoints:>5} r {feature_radius:.2} nn {max_neighbours:>3}: \
+             describe both wall {dw:6.1} cpu {dc:6.1}"
         );
         for search in [FeatureSearch::BruteForce, FeatureSearch::KdTree] {
-            let t0 = Instant::now();
-            let corr = match_features_with(&fa, &fb, true, fo.max_correspondences, search);
-            let ms = t0.elapsed().as_secs_f64() * 1e3;
+            let (w, c, corr) = measure(2, || {
+                match_features_with(&fa, &fb, true, fo.max_correspondences, search)
+            });
             row += &format!(
-                " | {search:?} {ms:6.1} ms ({} corr, IR {:.3})",
+                " | {search:?} wall {w:6.1} cpu {c:6.1} ({} corr, IR {:.3})",
                 corr.len(),
                 ir(&corr)
             );
         }
-        let t0 = Instant::now();
-        let mut m = FpfhMatcher::new(fo.clone());
-        let all = m.correspondences(&na, &nb);
-        let total_ms = t0.elapsed().as_secs_f64() * 1e3;
-        println!(
-            "{row} | matcher total {total_ms:.1} ms ({} corr)",
-            all.len()
-        );
+        println!("{row}");
     }
+    // The headline: a whole pair with default options, from raw clouds to correspondences.
+    let fo = FpfhOptions::default();
+    let (wall, cpu, corr) = measure(3, || {
+        let (Ok(pa), Ok(pb)) = (prepare(&cloud, &opts), prepare(&moved, &opts)) else {
+            return Vec::new();
+        };
+        let (na, nb) = normalise_pair(&pa, &pb, Mode::Se3);
+        FpfhMatcher::new(fo.clone()).correspondences(&na, &nb)
+    });
+    println!(
+        "default pair 30k+30k, prepare + normalise + FPFH match: wall {wall:.1} ms, cpu {cpu:.1} ms \
+         ({} corr, IR {:.3})",
+        corr.len(),
+        ir(&corr)
+    );
 }
 
 /// Two overlapping crops of `cloud` along its main axis, the second moved by a random rigid

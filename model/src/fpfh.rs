@@ -350,7 +350,7 @@ fn spfh(
         if nb.index == i {
             continue;
         }
-        let Some((alpha, phi, theta)) = pair_features(
+        let Some([a, p, t]) = pair_bins(
             &points[i],
             &normals[i],
             &points[nb.index],
@@ -358,9 +358,9 @@ fn spfh(
         ) else {
             continue;
         };
-        counts[bin(alpha, -1.0, 1.0)] += 1;
-        counts[FPFH_BINS + bin(phi, -1.0, 1.0)] += 1;
-        counts[2 * FPFH_BINS + bin(theta, -std::f64::consts::PI, std::f64::consts::PI)] += 1;
+        counts[a] += 1;
+        counts[FPFH_BINS + p] += 1;
+        counts[2 * FPFH_BINS + t] += 1;
         valid += 1;
     }
     let mut out = [0.0f32; FPFH_DIM];
@@ -403,6 +403,79 @@ pub fn pair_features(
     let phi = u.dot(&d_hat);
     let theta = w.dot(n_t).atan2(u.dot(n_t));
     (alpha.is_finite() && phi.is_finite() && theta.is_finite()).then_some((alpha, phi, theta))
+}
+
+/// The histogram bins `[α, φ, θ]` (each in `0..FPFH_BINS`) of a point pair: the same values as
+/// binning [`pair_features`], computed without `atan2` (θ is binned by a monotone pseudo-angle
+/// against precomputed bin edges) and with one normalisation less. `None` where
+/// [`pair_features`] is `None`.
+#[inline]
+pub fn pair_bins(
+    p_i: &Point3<f64>,
+    n_i: &Vector3<f64>,
+    p_j: &Point3<f64>,
+    n_j: &Vector3<f64>,
+) -> Option<[usize; 3]> {
+    let d = p_j - p_i;
+    let dist2 = d.norm_squared();
+    if !(dist2 > 0.0) {
+        return None;
+    }
+    let (u, n_t, d) = if (n_i + n_j).dot(&d) >= 0.0 {
+        (n_i, n_j, d)
+    } else {
+        (n_j, n_i, -d)
+    };
+    // v = u × d̂ unnormalised; |u × d| = |d|·|u × d̂|.
+    let v = u.cross(&d);
+    let v_norm2 = v.norm_squared();
+    if !(v_norm2 > 1e-18 * dist2) {
+        return None;
+    }
+    let inv_v = 1.0 / v_norm2.sqrt();
+    let alpha = v.dot(n_t) * inv_v;
+    let phi = u.dot(&d) / dist2.sqrt();
+    // θ = atan2(w·n_t, u·n_t) with w = u × v̂ = (u × v)/|v|.
+    let y = u.cross(&v).dot(n_t) * inv_v;
+    let x = u.dot(n_t);
+    if !(alpha.is_finite() && phi.is_finite() && y.is_finite() && x.is_finite()) {
+        return None;
+    }
+    Some([bin(alpha, -1.0, 1.0), bin(phi, -1.0, 1.0), theta_bin(y, x)])
+}
+
+/// A strictly increasing function of `atan2(y, x)` on `(−π, π]`, in `[−2, 2]`.
+#[inline]
+fn pseudo_angle(y: f64, x: f64) -> f64 {
+    let s = x.abs() + y.abs();
+    if s == 0.0 {
+        return 0.0;
+    }
+    let p = 1.0 - x / s;
+    if y < 0.0 {
+        -p
+    } else {
+        p
+    }
+}
+
+/// Pseudo-angles of the inner θ bin edges `−π + k·2π/11`, `k = 1..=10`.
+fn theta_edges() -> &'static [f64; FPFH_BINS - 1] {
+    static EDGES: std::sync::OnceLock<[f64; FPFH_BINS - 1]> = std::sync::OnceLock::new();
+    EDGES.get_or_init(|| {
+        std::array::from_fn(|k| {
+            let a =
+                -std::f64::consts::PI + (k + 1) as f64 * std::f64::consts::TAU / FPFH_BINS as f64;
+            pseudo_angle(a.sin(), a.cos())
+        })
+    })
+}
+
+/// The θ bin of `atan2(y, x)` (11 equal bins over `[−π, π]`).
+#[inline]
+fn theta_bin(y: f64, x: f64) -> usize {
+    let p = pseudo_angle(y, x);
+    theta_edges().iter().filter(|&&e| p >= e).count()
 }
 
 fn bin(x: f64, lo: f64, hi: f64) -> usize {
@@ -742,6 +815,43 @@ pub(crate) mod tests {
         assert_eq!(bin(1.0, -1.0, 1.0), FPFH_BINS - 1);
         assert_eq!(bin(-1.0, -1.0, 1.0), 0);
         assert_eq!(bin(f64::NAN, -1.0, 1.0), 0);
+    }
+
+    #[test]
+    fn pair_bins_agree_with_binned_angles() {
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let mut unit = || {
+            let v = Vector3::new(
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-1.0..1.0),
+            );
+            v.normalize()
+        };
+        let mut agree = 0;
+        for k in 0..5000 {
+            let (p, q) = (
+                Point3::from(unit() * 0.1),
+                Point3::from(unit() * 0.2 * (k as f64 / 5000.0)),
+            );
+            let (n1, n2) = (unit(), unit());
+            let (Some((a, f, t)), Some(bins)) =
+                (pair_features(&p, &n1, &q, &n2), pair_bins(&p, &n1, &q, &n2))
+            else {
+                assert!(pair_bins(&p, &n1, &q, &n2).is_none());
+                continue;
+            };
+            let reference = [
+                bin(a, -1.0, 1.0),
+                bin(f, -1.0, 1.0),
+                bin(t, -std::f64::consts::PI, std::f64::consts::PI),
+            ];
+            agree += usize::from(reference == bins);
+        }
+        assert!(agree >= 4995, "only {agree}/5000 pairs binned alike");
+        assert_eq!(theta_bin(0.0, 1.0), FPFH_BINS / 2);
+        assert_eq!(theta_bin(-1e-12, -1.0), 0);
+        assert_eq!(theta_bin(0.0, -1.0), FPFH_BINS - 1);
     }
 
     #[test]

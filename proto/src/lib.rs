@@ -10,7 +10,8 @@ pub mod v1 {
     tonic::include_proto!("colabsfm.v1");
 
     /// Encoded `FileDescriptorSet` of the API, for gRPC server reflection.
-    pub const FILE_DESCRIPTOR_SET: &[u8] = tonic::include_file_descriptor_set!("colabsfm_v1_descriptor");
+    pub const FILE_DESCRIPTOR_SET: &[u8] =
+        tonic::include_file_descriptor_set!("colabsfm_v1_descriptor");
 }
 
 pub use v1::*;

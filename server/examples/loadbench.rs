@@ -24,7 +24,13 @@ struct Args {
 }
 
 fn args() -> Result<Args, String> {
-    let mut a = Args { addr: String::new(), key: String::new(), clients: 4, seconds: 20.0, max_requests: 10_000 };
+    let mut a = Args {
+        addr: String::new(),
+        key: String::new(),
+        clients: 4,
+        seconds: 20.0,
+        max_requests: 10_000,
+    };
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
         let mut val = || it.next().ok_or(format!("{flag} needs a value"));
@@ -33,14 +39,18 @@ fn args() -> Result<Args, String> {
             "--key" => a.key = val()?,
             "--clients" => a.clients = val()?.parse().map_err(|e| format!("--clients: {e}"))?,
             "--seconds" => a.seconds = val()?.parse().map_err(|e| format!("--seconds: {e}"))?,
-            "--max-requests" => a.max_requests = val()?.parse().map_err(|e| format!("--max-requests: {e}"))?,
+            "--max-requests" => {
+                a.max_requests = val()?.parse().map_err(|e| format!("--max-requests: {e}"))?
+            }
             other => return Err(format!("unknown flag {other}")),
         }
     }
     if a.addr.is_empty() || a.key.is_empty() {
         return Err("--addr and --key are required".into());
     }
-    let local = a.addr.starts_with("127.") || a.addr.starts_with("localhost") || a.addr.starts_with("[::1]");
+    let local = a.addr.starts_with("127.")
+        || a.addr.starts_with("localhost")
+        || a.addr.starts_with("[::1]");
     if !local {
         return Err("the benchmark only targets loopback addresses".into());
     }
@@ -56,9 +66,16 @@ fn maps() -> (Vec<u8>, Vec<u8>) {
         idx.truncate(scene.len() * 3 / 4);
         idx.sort_unstable();
         let c = scene.select(&idx).transformed(&t);
-        model::formats::ply::write_ply_bytes(&c, model::formats::ply::PlyEncoding::BinaryLittleEndian)
+        model::formats::ply::write_ply_bytes(
+            &c,
+            model::formats::ply::PlyEncoding::BinaryLittleEndian,
+        )
     };
-    let t = Sim3::new(1.2, Rotation3::from_euler_angles(0.3, -0.1, 0.9), Vector3::new(2.0, 1.0, -1.0));
+    let t = Sim3::new(
+        1.2,
+        Rotation3::from_euler_angles(0.3, -0.1, 0.9),
+        Vector3::new(2.0, 1.0, -1.0),
+    );
     (part(1, Sim3::identity()), part(2, t))
 }
 
@@ -66,12 +83,16 @@ fn maps() -> (Vec<u8>, Vec<u8>) {
 async fn main() -> Result<(), Box<dyn std::error::Error>> {
     let a = args()?;
     let base = format!("http://{}", a.addr);
-    let c = reqwest::Client::builder().timeout(Duration::from_secs(300)).build()?;
+    let c = reqwest::Client::builder()
+        .timeout(Duration::from_secs(300))
+        .build()?;
     let (ma, mb) = maps();
     let mut ids = Vec::new();
     for (name, body) in [("bench-a", ma), ("bench-b", mb)] {
         let r = c
-            .post(format!("{base}/maps?name={name}&format=ply&auto_merge=false"))
+            .post(format!(
+                "{base}/maps?name={name}&format=ply&auto_merge=false"
+            ))
             .bearer_auth(&a.key)
             .body(body)
             .send()
@@ -81,7 +102,12 @@ async fn main() -> Result<(), Box<dyn std::error::Error>> {
     }
     // Warm-up (prepares and caches both maps).
     let body = serde_json::json!({"source_map_id": ids[1], "target_map_id": ids[0]});
-    c.post(format!("{base}/register")).bearer_auth(&a.key).json(&body).send().await?.error_for_status()?;
+    c.post(format!("{base}/register"))
+        .bearer_auth(&a.key)
+        .json(&body)
+        .send()
+        .await?
+        .error_for_status()?;
 
     let deadline = Instant::now() + Duration::from_secs_f64(a.seconds);
     let issued = Arc::new(AtomicU64::new(0));
@@ -96,7 +122,12 @@ async fn main() -> Result<(), Box<dyn std::error::Error>> {
             let mut lat = Vec::new();
             while Instant::now() < deadline && issued.fetch_add(1, Ordering::SeqCst) < max {
                 let t = Instant::now();
-                let r = c.post(format!("{base}/register")).bearer_auth(&key).json(&body).send().await;
+                let r = c
+                    .post(format!("{base}/register"))
+                    .bearer_auth(&key)
+                    .json(&body)
+                    .send()
+                    .await;
                 let ok = match r {
                     Ok(r) if r.status() == 200 => r
                         .json::<serde_json::Value>()
@@ -120,9 +151,17 @@ async fn main() -> Result<(), Box<dyn std::error::Error>> {
     }
     let wall = started.elapsed().as_secs_f64();
     lat.sort_by(f64::total_cmp);
-    let pct = |p: f64| lat.get(((lat.len() as f64 - 1.0) * p).round() as usize).copied().unwrap_or(f64::NAN);
+    let pct = |p: f64| {
+        lat.get(((lat.len() as f64 - 1.0) * p).round() as usize)
+            .copied()
+            .unwrap_or(f64::NAN)
+    };
     println!("clients={} seconds={wall:.1}", a.clients);
-    println!("registrations={} per_second={:.2}", lat.len(), lat.len() as f64 / wall);
+    println!(
+        "registrations={} per_second={:.2}",
+        lat.len(),
+        lat.len() as f64 / wall
+    );
     println!("p50_ms={:.1} p99_ms={:.1}", pct(0.5) * 1e3, pct(0.99) * 1e3);
     println!("errors={}", errors.load(Ordering::SeqCst));
     Ok(())

@@ -19,9 +19,7 @@ pub struct AdminArgs {
 #[derive(Debug, Clone, clap::Subcommand)]
 pub enum AdminCommand {
     /// Create a tenant; prints its id.
-    CreateTenant {
-        name: String,
-    },
+    CreateTenant { name: String },
     /// Create an API key for a tenant; prints the key (shown only this once).
     CreateKey {
         /// Tenant name.
@@ -37,9 +35,7 @@ pub enum AdminCommand {
         create_tenant: bool,
     },
     /// Revoke an API key.
-    RevokeKey {
-        key: String,
-    },
+    RevokeKey { key: String },
     /// List tenants (id, name).
     ListTenants,
 }
@@ -48,7 +44,9 @@ pub enum AdminCommand {
 pub async fn run(args: AdminArgs) -> anyhow::Result<()> {
     let config = Config::load(&args.config, std::env::vars(), &[])?;
     let url = config.database_url();
-    let store = Store::open(&url).await.with_context(|| format!("cannot open the store {url}"))?;
+    let store = Store::open(&url)
+        .await
+        .with_context(|| format!("cannot open the store {url}"))?;
     let result = command(&store, args.command).await;
     store.close().await;
     result
@@ -61,7 +59,12 @@ async fn command(store: &Store, cmd: AdminCommand) -> anyhow::Result<()> {
             let t = store.create_tenant(name.trim()).await?;
             println!("{}", t.id);
         }
-        AdminCommand::CreateKey { tenant, operator, label, create_tenant } => {
+        AdminCommand::CreateKey {
+            tenant,
+            operator,
+            label,
+            create_tenant,
+        } => {
             let t = match store.tenant_by_name(&tenant).await? {
                 Some(t) => t,
                 None if create_tenant => store.create_tenant(&tenant).await?,

@@ -81,7 +81,11 @@ pub struct PreparedCache {
 
 impl PreparedCache {
     pub fn new(capacity: usize) -> Self {
-        Self { capacity, entries: HashMap::new(), order: VecDeque::new() }
+        Self {
+            capacity,
+            entries: HashMap::new(),
+            order: VecDeque::new(),
+        }
     }
     pub fn get(&self, id: &str) -> Option<Arc<Prepared>> {
         self.entries.get(id).cloned()
@@ -130,7 +134,10 @@ pub struct AppState {
 pub type App = Arc<AppState>;
 
 fn valid_method(m: &str) -> bool {
-    !m.is_empty() && m.len() <= 64 && m.chars().all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c))
+    !m.is_empty()
+        && m.len() <= 64
+        && m.chars()
+            .all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c))
 }
 
 impl AppState {
@@ -171,14 +178,18 @@ impl AppState {
     /// Authenticates an `authorization` header value (`Bearer <key>`).
     pub async fn authenticate(&self, header: Option<&str>) -> Result<Principal, ApiError> {
         let Some(h) = header else {
-            return Err(ApiError::Unauthenticated("missing API key (authorization: Bearer <key>)".into()));
+            return Err(ApiError::Unauthenticated(
+                "missing API key (authorization: Bearer <key>)".into(),
+            ));
         };
         let key = h
             .strip_prefix("Bearer ")
             .or_else(|| h.strip_prefix("bearer "))
             .map(str::trim)
             .filter(|k| !k.is_empty())
-            .ok_or_else(|| ApiError::Unauthenticated("authorization must be 'Bearer <key>'".into()))?;
+            .ok_or_else(|| {
+                ApiError::Unauthenticated("authorization must be 'Bearer <key>'".into())
+            })?;
         self.store
             .authenticate(key)
             .await?
@@ -200,7 +211,9 @@ impl AppState {
     pub async fn upload(&self, p: &Principal, input: UploadInput) -> Result<pb::Map, ApiError> {
         let name = input.name.trim().to_string();
         if name.chars().count() > 256 {
-            return Err(ApiError::InvalidArgument("map name longer than 256 characters".into()));
+            return Err(ApiError::InvalidArgument(
+                "map name longer than 256 characters".into(),
+            ));
         }
         let bytes = input.data.len() as u64;
         if bytes > self.config.limits.max_upload_bytes {
@@ -225,7 +238,11 @@ impl AppState {
                 return Err(e.into());
             }
         };
-        let name = if name.is_empty() { format!("map-{}", crate::store::now_ms()) } else { name };
+        let name = if name.is_empty() {
+            format!("map-{}", crate::store::now_ms())
+        } else {
+            name
+        };
         let descriptor_json =
             serde_json::to_string(&descriptor).map_err(|e| ApiError::Internal(e.to_string()))?;
         let meta = self
@@ -239,7 +256,9 @@ impl AppState {
             })
             .await?;
         self.metrics.uploads.fetch_add(1, Ordering::Relaxed);
-        self.metrics.upload_bytes.fetch_add(bytes, Ordering::Relaxed);
+        self.metrics
+            .upload_bytes
+            .fetch_add(bytes, Ordering::Relaxed);
         tracing::info!(map_id = %meta.id, tenant = %p.tenant_name, points = meta.num_points, format, "map stored");
         self.emit(&p.tenant_id, "map_added", &meta.id, "");
         let jobs = if input.auto_merge.unwrap_or(self.config.merge.auto) {
@@ -266,13 +285,20 @@ impl AppState {
             .filter(|(id, _)| id != &meta.id)
             .filter_map(|(id, d)| serde_json::from_str(&d).ok().map(|d| (id, d)))
             .collect();
-        let mut candidates: Vec<(f64, String)> =
-            others.iter().map(|(id, d)| (descriptor.distance(d), id.clone())).collect();
+        let mut candidates: Vec<(f64, String)> = others
+            .iter()
+            .map(|(id, d)| (descriptor.distance(d), id.clone()))
+            .collect();
         if candidates.len() > self.config.merge.all_candidates_up_to {
             candidates.sort_by(|a, b| a.0.total_cmp(&b.0));
             candidates.truncate(self.config.merge.top_k);
         }
-        let mode: Mode = self.config.registration.mode.parse().map_err(ApiError::Internal)?;
+        let mode: Mode = self
+            .config
+            .registration
+            .mode
+            .parse()
+            .map_err(ApiError::Internal)?;
         let mut ids = Vec::new();
         for (_, target) in candidates {
             let job = RegisterJob {
@@ -285,7 +311,14 @@ impl AppState {
             let req = serde_json::to_vec(&job).map_err(|e| ApiError::Internal(e.to_string()))?;
             if let Enqueued::Job(j) = self
                 .store
-                .enqueue_job(&p.tenant_id, "register", &req, &[], self.config.jobs.max_attempts, None)
+                .enqueue_job(
+                    &p.tenant_id,
+                    "register",
+                    &req,
+                    &[],
+                    self.config.jobs.max_attempts,
+                    None,
+                )
                 .await?
             {
                 ids.push(j.id);
@@ -299,16 +332,29 @@ impl AppState {
     }
 
     pub async fn get_map(&self, p: &Principal, id: &str) -> Result<pb::Map, ApiError> {
-        let m = self.store.get_map(&p.tenant_id, id).await?.ok_or_else(|| ApiError::not_found("map", id))?;
+        let m = self
+            .store
+            .get_map(&p.tenant_id, id)
+            .await?
+            .ok_or_else(|| ApiError::not_found("map", id))?;
         Ok(convert::map_to_pb(&m, Vec::new()))
     }
 
     pub async fn list_maps(&self, p: &Principal) -> Result<pb::ListMapsResponse, ApiError> {
         let maps = self.store.list_maps(&p.tenant_id).await?;
-        Ok(pb::ListMapsResponse { maps: maps.iter().map(|m| convert::map_to_pb(m, Vec::new())).collect() })
+        Ok(pb::ListMapsResponse {
+            maps: maps
+                .iter()
+                .map(|m| convert::map_to_pb(m, Vec::new()))
+                .collect(),
+        })
     }
 
-    pub async fn delete_map(&self, p: &Principal, id: &str) -> Result<pb::DeleteMapResponse, ApiError> {
+    pub async fn delete_map(
+        &self,
+        p: &Principal,
+        id: &str,
+    ) -> Result<pb::DeleteMapResponse, ApiError> {
         if !self.store.delete_map(&p.tenant_id, id).await? {
             return Err(ApiError::not_found("map", id));
         }
@@ -323,7 +369,11 @@ impl AppState {
     /// The map's points as a binary PLY (points, normals when stored; viewpoints as extra
     /// properties when the PLY writer keeps them).
     pub async fn map_ply(&self, p: &Principal, id: &str) -> Result<Vec<u8>, ApiError> {
-        let cloud = self.store.load_cloud(&p.tenant_id, id).await?.ok_or_else(|| ApiError::not_found("map", id))?;
+        let cloud = self
+            .store
+            .load_cloud(&p.tenant_id, id)
+            .await?
+            .ok_or_else(|| ApiError::not_found("map", id))?;
         tokio::task::spawn_blocking(move || ingest::to_ply(&cloud))
             .await
             .map_err(|e| ApiError::Internal(e.to_string()))?
@@ -332,16 +382,27 @@ impl AppState {
     // ---- registration ----
 
     /// Queues a registration; waits for it unless `run_async` (or until the sync timeout).
-    pub async fn register(&self, p: &Principal, input: RegisterInput) -> Result<pb::RegisterResponse, ApiError> {
+    pub async fn register(
+        &self,
+        p: &Principal,
+        input: RegisterInput,
+    ) -> Result<pb::RegisterResponse, ApiError> {
         if self.is_shutting_down() {
             return Err(ApiError::Unavailable("server is shutting down".into()));
         }
-        let mode_s = input.mode.filter(|m| !m.is_empty()).unwrap_or_else(|| self.config.registration.mode.clone());
+        let mode_s = input
+            .mode
+            .filter(|m| !m.is_empty())
+            .unwrap_or_else(|| self.config.registration.mode.clone());
         let mode: Mode = mode_s.parse().map_err(ApiError::InvalidArgument)?;
-        let method =
-            input.method.filter(|m| !m.is_empty()).unwrap_or_else(|| self.config.registration.method.clone());
+        let method = input
+            .method
+            .filter(|m| !m.is_empty())
+            .unwrap_or_else(|| self.config.registration.method.clone());
         if !valid_method(&method) {
-            return Err(ApiError::InvalidArgument(format!("invalid method name {method:?}")));
+            return Err(ApiError::InvalidArgument(format!(
+                "invalid method name {method:?}"
+            )));
         }
         let mut clouds: Vec<(i64, PointCloud)> = Vec::new();
         let mut ids: [Option<String>; 2] = [None, None];
@@ -366,7 +427,13 @@ impl AppState {
             }
         }
         let [source_map_id, target_map_id] = ids;
-        let job = RegisterJob { source_map_id, target_map_id, mode, method, origin: "request".into() };
+        let job = RegisterJob {
+            source_map_id,
+            target_map_id,
+            mode,
+            method,
+            origin: "request".into(),
+        };
         let req = serde_json::to_vec(&job).map_err(|e| ApiError::Internal(e.to_string()))?;
         let refs: Vec<(i64, &PointCloud)> = clouds.iter().map(|(s, c)| (*s, c)).collect();
         // Subscribe before queueing so the completion cannot be missed.
@@ -383,24 +450,38 @@ impl AppState {
             )
             .await?
         {
-            Enqueued::Job(j) => j,
+            Enqueued::Job(j) => *j,
             Enqueued::Full { capacity } => {
                 self.metrics.queue_full.fetch_add(1, Ordering::Relaxed);
-                return Err(ApiError::QueueFull { capacity, retry_after_s: self.config.jobs.retry_after_s });
+                return Err(ApiError::QueueFull {
+                    capacity,
+                    retry_after_s: self.config.jobs.retry_after_s,
+                });
             }
         };
         self.queue_notify.notify_waiters();
         tracing::info!(job_id = %job.id, "registration queued");
         if input.run_async {
-            return Ok(pb::RegisterResponse { job: Some(convert::job_to_pb(&job)), registration: None });
+            return Ok(pb::RegisterResponse {
+                job: Some(convert::job_to_pb(&job)),
+                registration: None,
+            });
         }
-        let deadline = tokio::time::Instant::now() + Duration::from_secs_f64(self.config.jobs.sync_timeout_s);
+        let deadline =
+            tokio::time::Instant::now() + Duration::from_secs_f64(self.config.jobs.sync_timeout_s);
         loop {
-            let current = self.store.get_job(&p.tenant_id, &job.id).await?.ok_or_else(|| ApiError::not_found("job", &job.id))?;
+            let current = self
+                .store
+                .get_job(&p.tenant_id, &job.id)
+                .await?
+                .ok_or_else(|| ApiError::not_found("job", &job.id))?;
             if current.state == "done" || current.state == "failed" {
                 return self.job_response(p, &current).await;
             }
-            let pending = pb::RegisterResponse { job: Some(convert::job_to_pb(&current)), registration: None };
+            let pending = pb::RegisterResponse {
+                job: Some(convert::job_to_pb(&current)),
+                registration: None,
+            };
             tokio::select! {
                 r = tokio::time::timeout_at(deadline, finished.recv()) => match r {
                     Err(_) => return Ok(pending),
@@ -412,15 +493,30 @@ impl AppState {
         }
     }
 
-    async fn job_response(&self, p: &Principal, job: &JobRow) -> Result<pb::RegisterResponse, ApiError> {
+    async fn job_response(
+        &self,
+        p: &Principal,
+        job: &JobRow,
+    ) -> Result<pb::RegisterResponse, ApiError> {
         let registration = match &job.registration_id {
-            Some(id) => self.store.get_registration(&p.tenant_id, id).await?.map(|r| convert::registration_to_pb(&r)),
+            Some(id) => self
+                .store
+                .get_registration(&p.tenant_id, id)
+                .await?
+                .map(|r| convert::registration_to_pb(&r)),
             None => None,
         };
-        Ok(pb::RegisterResponse { job: Some(convert::job_to_pb(job)), registration })
+        Ok(pb::RegisterResponse {
+            job: Some(convert::job_to_pb(job)),
+            registration,
+        })
     }
 
-    pub async fn get_registration(&self, p: &Principal, id: &str) -> Result<pb::Registration, ApiError> {
+    pub async fn get_registration(
+        &self,
+        p: &Principal,
+        id: &str,
+    ) -> Result<pb::Registration, ApiError> {
         let r = self
             .store
             .get_registration(&p.tenant_id, id)
@@ -430,7 +526,11 @@ impl AppState {
     }
 
     pub async fn get_job(&self, p: &Principal, id: &str) -> Result<pb::Job, ApiError> {
-        let j = self.store.get_job(&p.tenant_id, id).await?.ok_or_else(|| ApiError::not_found("job", id))?;
+        let j = self
+            .store
+            .get_job(&p.tenant_id, id)
+            .await?
+            .ok_or_else(|| ApiError::not_found("job", id))?;
         Ok(convert::job_to_pb(&j))
     }
 
@@ -438,22 +538,50 @@ impl AppState {
 
     /// Builds a tenant's graph from the store.
     pub async fn tenant_graph(&self, tenant_id: &str) -> Result<MapGraph, ApiError> {
+        Ok(self.build_graph(tenant_id).await?.0)
+    }
+
+    /// A tenant's graph message, edges with their registration quality.
+    pub async fn graph_pb(&self, tenant_id: &str) -> Result<pb::Graph, ApiError> {
+        let (g, rows) = self.build_graph(tenant_id).await?;
+        let mut msg = graph_to_pb(tenant_id, &g);
+        let quality: HashMap<&str, pb::Quality> =
+            rows.iter().map(|r| (r.id.as_str(), convert::quality_to_pb(r))).collect();
+        for e in &mut msg.edges {
+            e.quality = quality.get(e.registration_id.as_str()).cloned();
+        }
+        Ok(msg)
+    }
+
+    async fn build_graph(
+        &self,
+        tenant_id: &str,
+    ) -> Result<(MapGraph, Vec<crate::store::RegistrationRow>), ApiError> {
         let maps = self.store.map_descriptors(tenant_id).await?;
         let metas = self.store.list_maps(tenant_id).await?;
-        let desc: HashMap<String, GlobalDescriptor> =
-            maps.into_iter().filter_map(|(id, d)| serde_json::from_str(&d).ok().map(|d| (id, d))).collect();
+        let desc: HashMap<String, GlobalDescriptor> = maps
+            .into_iter()
+            .filter_map(|(id, d)| serde_json::from_str(&d).ok().map(|d| (id, d)))
+            .collect();
         let nodes: Vec<graph::NodeIn> = metas
             .iter()
             .map(|m| {
-                let (centroid, radius) =
-                    desc.get(&m.id).map_or((nalgebra::Point3::origin(), 1.0), |d| (d.centroid(), d.radius));
-                graph::NodeIn { map_id: m.id.clone(), name: m.name.clone(), seq: m.seq, centroid, radius }
+                let (centroid, radius) = desc
+                    .get(&m.id)
+                    .map_or((nalgebra::Point3::origin(), 1.0), |d| {
+                        (d.centroid(), d.radius)
+                    });
+                graph::NodeIn {
+                    map_id: m.id.clone(),
+                    name: m.name.clone(),
+                    seq: m.seq,
+                    centroid,
+                    radius,
+                }
             })
             .collect();
-        let edges: Vec<graph::EdgeIn> = self
-            .store
-            .accepted_edges(tenant_id)
-            .await?
+        let rows = self.store.accepted_edges(tenant_id).await?;
+        let edges: Vec<graph::EdgeIn> = rows
             .iter()
             .filter_map(|r| {
                 Some(graph::EdgeIn {
@@ -466,20 +594,35 @@ impl AppState {
             })
             .collect();
         let cfg = self.config.graph.clone();
-        tokio::task::spawn_blocking(move || graph::build(&nodes, &edges, &cfg))
+        let g = tokio::task::spawn_blocking(move || graph::build(&nodes, &edges, &cfg))
             .await
-            .map_err(|e| ApiError::Internal(format!("graph build crashed: {e}")))
+            .map_err(|e| ApiError::Internal(format!("graph build crashed: {e}")))?;
+        Ok((g, rows))
     }
 
     /// The caller's graph, or (operators) another tenant's / every tenant's.
-    pub async fn graphs(&self, p: &Principal, tenant: Option<&str>) -> Result<pb::GetGraphResponse, ApiError> {
+    pub async fn graphs(
+        &self,
+        p: &Principal,
+        tenant: Option<&str>,
+    ) -> Result<pb::GetGraphResponse, ApiError> {
         let tenants: Vec<String> = match (tenant.filter(|t| !t.is_empty()), p.role) {
             (None, Role::User) => vec![p.tenant_id.clone()],
-            (Some(t), Role::User) if t == p.tenant_id || t == p.tenant_name => vec![p.tenant_id.clone()],
-            (Some(_), Role::User) => {
-                return Err(ApiError::PermissionDenied("only operator keys read other tenants' graphs".into()))
+            (Some(t), Role::User) if t == p.tenant_id || t == p.tenant_name => {
+                vec![p.tenant_id.clone()]
             }
-            (None, Role::Operator) => self.store.list_tenants().await?.into_iter().map(|t| t.id).collect(),
+            (Some(_), Role::User) => {
+                return Err(ApiError::PermissionDenied(
+                    "only operator keys read other tenants' graphs".into(),
+                ))
+            }
+            (None, Role::Operator) => self
+                .store
+                .list_tenants()
+                .await?
+                .into_iter()
+                .map(|t| t.id)
+                .collect(),
             (Some(t), Role::Operator) => {
                 let all = self.store.list_tenants().await?;
                 let found = all.into_iter().find(|x| x.id == t || x.name == t);
@@ -488,8 +631,7 @@ impl AppState {
         };
         let mut graphs = Vec::new();
         for t in tenants {
-            let g = self.tenant_graph(&t).await?;
-            graphs.push(graph_to_pb(&t, &g));
+            graphs.push(self.graph_pb(&t).await?);
         }
         Ok(pb::GetGraphResponse { graphs })
     }
@@ -497,7 +639,9 @@ impl AppState {
     /// All maps of a component in its frame, as one binary PLY.
     pub async fn merged_ply(&self, p: &Principal, component_id: &str) -> Result<Vec<u8>, ApiError> {
         let g = self.tenant_graph(&p.tenant_id).await?;
-        let comp = g.component(component_id).ok_or_else(|| ApiError::not_found("component", component_id))?;
+        let comp = g
+            .component(component_id)
+            .ok_or_else(|| ApiError::not_found("component", component_id))?;
         let mut parts = Vec::new();
         for id in &comp.map_ids {
             let Some(node) = g.node(id) else { continue };
@@ -523,7 +667,9 @@ impl AppState {
 }
 
 fn too_large_upload(got: u64, limit: u64) -> ApiError {
-    ApiError::TooLarge(format!("upload of {got} bytes exceeds limits.max_upload_bytes = {limit}"))
+    ApiError::TooLarge(format!(
+        "upload of {got} bytes exceeds limits.max_upload_bytes = {limit}"
+    ))
 }
 
 /// The graph message of a tenant.

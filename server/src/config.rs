@@ -19,9 +19,15 @@ use serde::{Deserialize, Serialize};
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
     #[error("cannot read config file {path}: {source}")]
-    Read { path: String, source: std::io::Error },
+    Read {
+        path: String,
+        source: std::io::Error,
+    },
     #[error("config file {path} is not valid TOML: {source}")]
-    Parse { path: String, source: toml::de::Error },
+    Parse {
+        path: String,
+        source: toml::de::Error,
+    },
     #[error("invalid configuration: {0}")]
     Invalid(String),
 }
@@ -228,24 +234,40 @@ pub struct ConfigFlags {
 }
 
 /// Top-level keys of [`Config`]; environment variables naming anything else are ignored.
-const TOP_LEVEL_KEYS: &[&str] =
-    &["listen", "data_dir", "database_url", "limits", "jobs", "registration", "merge", "graph"];
+const TOP_LEVEL_KEYS: &[&str] = &[
+    "listen",
+    "data_dir",
+    "database_url",
+    "limits",
+    "jobs",
+    "registration",
+    "merge",
+    "graph",
+];
 
 fn parse_value(raw: &str) -> toml::Value {
     let wrapped = format!("v = {raw}");
     match wrapped.parse::<toml::Table>() {
-        Ok(mut t) => t.remove("v").unwrap_or_else(|| toml::Value::String(raw.to_string())),
+        Ok(mut t) => t
+            .remove("v")
+            .unwrap_or_else(|| toml::Value::String(raw.to_string())),
         Err(_) => toml::Value::String(raw.to_string()),
     }
 }
 
-fn set_path(root: &mut toml::Table, path: &[String], value: toml::Value) -> Result<(), ConfigError> {
+fn set_path(
+    root: &mut toml::Table,
+    path: &[String],
+    value: toml::Value,
+) -> Result<(), ConfigError> {
     let Some((last, parents)) = path.split_last() else {
         return Err(ConfigError::Invalid("empty key".into()));
     };
     let mut table = root;
     for p in parents {
-        let entry = table.entry(p.clone()).or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        let entry = table
+            .entry(p.clone())
+            .or_insert_with(|| toml::Value::Table(toml::Table::new()));
         table = entry
             .as_table_mut()
             .ok_or_else(|| ConfigError::Invalid(format!("{p} is not a section")))?;
@@ -264,14 +286,18 @@ impl Config {
     ) -> Result<Self, ConfigError> {
         let vars: Vec<(String, String)> = vars.into_iter().collect();
         let file = flags.config.clone().or_else(|| {
-            vars.iter().find(|(k, _)| k == "COLABSFM_CONFIG").map(|(_, v)| PathBuf::from(v))
+            vars.iter()
+                .find(|(k, _)| k == "COLABSFM_CONFIG")
+                .map(|(_, v)| PathBuf::from(v))
         });
         let mut table = match &file {
             Some(path) => Self::read_file(path)?,
             None => toml::Table::new(),
         };
         for (k, v) in &vars {
-            let Some(key) = k.strip_prefix("COLABSFM_") else { continue };
+            let Some(key) = k.strip_prefix("COLABSFM_") else {
+                continue;
+            };
             let path: Vec<String> = key.split("__").map(|s| s.to_ascii_lowercase()).collect();
             // Other COLABSFM_* variables (COLABSFM_CONFIG, COLABSFM_LOG, ...) are not keys.
             if !TOP_LEVEL_KEYS.contains(&path[0].as_str()) {
@@ -310,17 +336,25 @@ impl Config {
     }
 
     fn read_file(path: &Path) -> Result<toml::Table, ConfigError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|source| ConfigError::Read { path: path.display().to_string(), source })?;
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.display().to_string(),
+            source,
+        })?;
         text.parse::<toml::Table>()
-            .map_err(|source| ConfigError::Parse { path: path.display().to_string(), source })
+            .map_err(|source| ConfigError::Parse {
+                path: path.display().to_string(),
+                source,
+            })
     }
 
     /// Checks values that serde cannot.
     pub fn validate(&self) -> Result<(), ConfigError> {
         let bad = |m: String| Err(ConfigError::Invalid(m));
         if self.registration.mode.parse::<model::Mode>().is_err() {
-            return bad(format!("registration.mode {:?}: expected se3 or sim3", self.registration.mode));
+            return bad(format!(
+                "registration.mode {:?}: expected se3 or sim3",
+                self.registration.mode
+            ));
         }
         if self.jobs.sync_timeout_s <= 0.0 || self.jobs.lease_s <= 0.0 {
             return bad("jobs.sync_timeout_s and jobs.lease_s must be positive".into());
@@ -348,9 +382,11 @@ impl Config {
 
     /// Worker count (configured, or the number of cores).
     pub fn workers(&self) -> usize {
-        self.jobs
-            .workers
-            .unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1))
+        self.jobs.workers.unwrap_or_else(|| {
+            std::thread::available_parallelism()
+                .map(|n| n.get())
+                .unwrap_or(1)
+        })
     }
 
     /// The defaults as TOML (what `deploy/colabsfm.toml` documents).
@@ -367,8 +403,11 @@ mod tests {
     fn precedence_file_env_flags() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("c.toml");
-        std::fs::write(&path, "listen = \"0.0.0.0:1\"\n[jobs]\nworkers = 3\nqueue_capacity = 7\n")
-            .unwrap();
+        std::fs::write(
+            &path,
+            "listen = \"0.0.0.0:1\"\n[jobs]\nworkers = 3\nqueue_capacity = 7\n",
+        )
+        .unwrap();
         let flags = ConfigFlags {
             config: Some(path),
             set: vec!["merge.top_k=2".into()],
@@ -393,7 +432,10 @@ mod tests {
     fn rejects_unknown_and_invalid() {
         let env = vec![("COLABSFM_JOBS__NOPE".to_string(), "1".to_string())];
         assert!(Config::load(&ConfigFlags::default(), env, &[]).is_err());
-        let env = vec![("COLABSFM_REGISTRATION__MODE".to_string(), "affine".to_string())];
+        let env = vec![(
+            "COLABSFM_REGISTRATION__MODE".to_string(),
+            "affine".to_string(),
+        )];
         assert!(Config::load(&ConfigFlags::default(), env, &[]).is_err());
         assert!(Config::load(&ConfigFlags::default(), Vec::new(), &[]).is_ok());
         assert!(Config::defaults_toml().contains("queue_capacity"));
@@ -409,7 +451,10 @@ mod sample_tests {
     #[test]
     fn sample_config_matches_defaults() {
         let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/colabsfm.toml");
-        let flags = ConfigFlags { config: Some(path), ..Default::default() };
+        let flags = ConfigFlags {
+            config: Some(path),
+            ..Default::default()
+        };
         let mut c = Config::load(&flags, Vec::new(), &[]).unwrap();
         c.registration.model_version = Config::default().registration.model_version;
         assert_eq!(c, Config::default());

@@ -12,7 +12,12 @@ use crate::store::{JobRow, MapMeta, RegistrationRow};
 #[derive(Debug, thiserror::Error)]
 pub enum PackedError {
     #[error("packed cloud: {field} has {got} bytes, expected {expected} (12 per point, {points} points)")]
-    Length { field: &'static str, got: usize, expected: usize, points: u64 },
+    Length {
+        field: &'static str,
+        got: usize,
+        expected: usize,
+        points: u64,
+    },
     #[error("packed cloud has {got} points, more than the limit limits.max_points = {limit}")]
     TooManyPoints { got: u64, limit: u64 },
     #[error("packed cloud: {0}")]
@@ -30,7 +35,10 @@ fn f32s(bytes: &[u8]) -> impl Iterator<Item = [f64; 3]> + '_ {
 /// point is its own viewpoint), checking sizes, the point limit and finiteness.
 pub fn cloud_from_packed(p: &pb::PackedCloud, max_points: u64) -> Result<PointCloud, PackedError> {
     if p.num_points > max_points {
-        return Err(PackedError::TooManyPoints { got: p.num_points, limit: max_points });
+        return Err(PackedError::TooManyPoints {
+            got: p.num_points,
+            limit: max_points,
+        });
     }
     let n = p.num_points as usize;
     let expected = n * 12;
@@ -38,15 +46,23 @@ pub fn cloud_from_packed(p: &pb::PackedCloud, max_points: u64) -> Result<PointCl
         if (optional && b.is_empty()) || b.len() == expected {
             Ok(())
         } else {
-            Err(PackedError::Length { field, got: b.len(), expected, points: p.num_points })
+            Err(PackedError::Length {
+                field,
+                got: b.len(),
+                expected,
+                points: p.num_points,
+            })
         }
     };
     check("points", &p.points, false)?;
     check("viewpoints", &p.viewpoints, true)?;
     check("normals", &p.normals, true)?;
     let points: Vec<Point3<f64>> = f32s(&p.points).map(Point3::from).collect();
-    let viewpoints =
-        if p.viewpoints.is_empty() { points.clone() } else { f32s(&p.viewpoints).map(Point3::from).collect() };
+    let viewpoints = if p.viewpoints.is_empty() {
+        points.clone()
+    } else {
+        f32s(&p.viewpoints).map(Point3::from).collect()
+    };
     let normals = (!p.normals.is_empty()).then(|| f32s(&p.normals).map(Vector3::from).collect());
     Ok(PointCloud::new(points, viewpoints, normals)?)
 }
@@ -67,7 +83,10 @@ pub fn packed_from_cloud(c: &PointCloud) -> pb::PackedCloud {
         num_points: c.len() as u64,
         points: pack(c.points().iter().map(|p| p.coords.as_slice())),
         viewpoints: pack(c.viewpoints().iter().map(|p| p.coords.as_slice())),
-        normals: c.normals().map(|n| pack(n.iter().map(|v| v.as_slice()))).unwrap_or_default(),
+        normals: c
+            .normals()
+            .map(|n| pack(n.iter().map(|v| v.as_slice())))
+            .unwrap_or_default(),
     }
 }
 
@@ -76,8 +95,17 @@ pub fn sim3_to_pb(s: &Sim3) -> pb::Sim3 {
     let q = s.quaternion();
     pb::Sim3 {
         scale: s.scale,
-        rotation: Some(pb::Quaternion { w: q.w, x: q.i, y: q.j, z: q.k }),
-        translation: Some(pb::Vec3 { x: s.translation.x, y: s.translation.y, z: s.translation.z }),
+        rotation: Some(pb::Quaternion {
+            w: q.w,
+            x: q.i,
+            y: q.j,
+            z: q.k,
+        }),
+        translation: Some(pb::Vec3 {
+            x: s.translation.x,
+            y: s.translation.y,
+            z: s.translation.z,
+        }),
         matrix: s.matrix_rows().iter().flatten().copied().collect(),
     }
 }
@@ -87,14 +115,21 @@ pub fn sim3_from_pb(s: &pb::Sim3) -> Sim3 {
     let q = s.rotation.as_ref().map_or(UnitQuaternion::identity(), |q| {
         UnitQuaternion::from_quaternion(Quaternion::new(q.w, q.x, q.y, q.z))
     });
-    let t = s.translation.as_ref().map_or(Vector3::zeros(), |t| Vector3::new(t.x, t.y, t.z));
+    let t = s
+        .translation
+        .as_ref()
+        .map_or(Vector3::zeros(), |t| Vector3::new(t.x, t.y, t.z));
     Sim3::new(s.scale, q.to_rotation_matrix(), t)
 }
 
 /// The Sim3 stored in a registration row.
 pub fn row_sim3(r: &RegistrationRow) -> Sim3 {
     let q = UnitQuaternion::from_quaternion(Quaternion::new(r.qw, r.qx, r.qy, r.qz));
-    Sim3::new(r.scale, q.to_rotation_matrix(), Vector3::new(r.tx, r.ty, r.tz))
+    Sim3::new(
+        r.scale,
+        q.to_rotation_matrix(),
+        Vector3::new(r.tx, r.ty, r.tz),
+    )
 }
 
 pub fn map_to_pb(m: &MapMeta, merge_job_ids: Vec<String>) -> pb::Map {
@@ -133,7 +168,13 @@ pub fn registration_to_pb(r: &RegistrationRow) -> pb::Registration {
         model_version: r.model_version.clone(),
         target_from_source: Some(sim3_to_pb(&row_sim3(r))),
         quality: Some(quality_to_pb(r)),
-        timings: timings.into_iter().map(|t| pb::Timing { stage: t.stage, ms: t.ms }).collect(),
+        timings: timings
+            .into_iter()
+            .map(|t| pb::Timing {
+                stage: t.stage,
+                ms: t.ms,
+            })
+            .collect(),
         source_points: r.source_points.max(0) as u64,
         target_points: r.target_points.max(0) as u64,
         created_at_ms: r.created_at,
@@ -165,20 +206,36 @@ mod tests {
         let c = PointCloud::new(pts.clone(), pts.clone(), None).unwrap();
         let p = packed_from_cloud(&c);
         assert_eq!(cloud_from_packed(&p, 10).unwrap(), c);
-        assert!(matches!(cloud_from_packed(&p, 1), Err(PackedError::TooManyPoints { .. })));
+        assert!(matches!(
+            cloud_from_packed(&p, 1),
+            Err(PackedError::TooManyPoints { .. })
+        ));
         let mut bad = p.clone();
         bad.points.pop();
-        assert!(matches!(cloud_from_packed(&bad, 10), Err(PackedError::Length { .. })));
+        assert!(matches!(
+            cloud_from_packed(&bad, 10),
+            Err(PackedError::Length { .. })
+        ));
         let mut nan = p.clone();
         nan.points[0..4].copy_from_slice(&f32::NAN.to_le_bytes());
-        assert!(matches!(cloud_from_packed(&nan, 10), Err(PackedError::Cloud(_))));
+        assert!(matches!(
+            cloud_from_packed(&nan, 10),
+            Err(PackedError::Cloud(_))
+        ));
         let empty = pb::PackedCloud::default();
-        assert!(matches!(cloud_from_packed(&empty, 10), Err(PackedError::Cloud(CloudError::Empty))));
+        assert!(matches!(
+            cloud_from_packed(&empty, 10),
+            Err(PackedError::Cloud(CloudError::Empty))
+        ));
     }
 
     #[test]
     fn sim3_roundtrip() {
-        let s = Sim3::new(1.7, Rotation3::from_euler_angles(0.1, 0.9, -2.0), Vector3::new(1.0, 2.0, 3.0));
+        let s = Sim3::new(
+            1.7,
+            Rotation3::from_euler_angles(0.1, 0.9, -2.0),
+            Vector3::new(1.0, 2.0, 3.0),
+        );
         let m = sim3_to_pb(&s);
         assert_eq!(m.matrix.len(), 16);
         let back = sim3_from_pb(&m);

@@ -21,6 +21,43 @@ const RADIAL_BINS: usize = 16;
 /// Histogram range in medians.
 const RANGE: f64 = 4.0;
 const PAIRS: usize = 20_000;
+const LOCAL_BINS: usize = 6;
+const LOCAL_SAMPLES: usize = 600;
+const LOCAL_K: usize = 16;
+
+/// Histogram of local shape (linearity, planarity) over a sample of points.
+fn local_shape(pts: &[Point3<f64>]) -> Vec<f64> {
+    let mut h = vec![0.0; LOCAL_BINS * LOCAL_BINS];
+    if pts.len() <= LOCAL_K {
+        return h;
+    }
+    let index = model::spatial::KdIndex::new(pts);
+    let step = (pts.len() / LOCAL_SAMPLES).max(1);
+    let mut count = 0.0;
+    for p in pts.iter().step_by(step) {
+        let nb = index.knn(p, LOCAL_K);
+        let n = nb.len() as f64;
+        let mean = nb.iter().fold(nalgebra::Vector3::zeros(), |a, q| a + pts[q.index].coords) / n;
+        let cov = nb.iter().fold(nalgebra::Matrix3::zeros(), |a, q| {
+            let d = pts[q.index].coords - mean;
+            a + d * d.transpose()
+        }) / n;
+        let mut ev: Vec<f64> = cov.symmetric_eigenvalues().iter().copied().collect();
+        ev.sort_by(|a, b| b.total_cmp(a));
+        if ev[0].is_nan() || ev[0] <= 0.0 {
+            continue;
+        }
+        let lin = (ev[0] - ev[1]) / ev[0];
+        let pla = (ev[1] - ev[2]) / ev[0];
+        let bin = |v: f64| ((v.clamp(0.0, 1.0) * LOCAL_BINS as f64) as usize).min(LOCAL_BINS - 1);
+        h[bin(lin) * LOCAL_BINS + bin(pla)] += 1.0;
+        count += 1.0;
+    }
+    if count > 0.0 {
+        h.iter_mut().for_each(|x| *x /= count);
+    }
+    h
+}
 
 /// The descriptor and the map statistics stored with it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -31,6 +68,10 @@ pub struct GlobalDescriptor {
     pub radius: f64,
     pub d2: Vec<f64>,
     pub radial: Vec<f64>,
+    /// 2-D histogram (row-major, LOCAL_BINS²) of local linearity × planarity from the
+    /// eigenvalues of each sampled point's k-neighbourhood covariance.
+    #[serde(default)]
+    pub local: Vec<f64>,
 }
 
 fn median(v: &mut [f64]) -> f64 {
@@ -44,12 +85,16 @@ fn median(v: &mut [f64]) -> f64 {
 
 fn histogram(values: &[f64], scale: f64, bins: usize) -> Vec<f64> {
     let mut h = vec![0.0; bins];
-    if values.is_empty() || !(scale > 0.0) {
+    if values.is_empty() || scale.is_nan() || scale <= 0.0 {
         return h;
     }
     for v in values {
         let b = ((v / scale) / RANGE * bins as f64).floor();
-        let b = if b.is_finite() { (b.max(0.0) as usize).min(bins - 1) } else { bins - 1 };
+        let b = if b.is_finite() {
+            (b.max(0.0) as usize).min(bins - 1)
+        } else {
+            bins - 1
+        };
         h[b] += 1.0;
     }
     let total = values.len() as f64;
@@ -62,8 +107,16 @@ impl GlobalDescriptor {
     pub fn compute(cloud: &PointCloud) -> Self {
         let pts = cloud.points();
         let n = pts.len().max(1) as f64;
-        let mean = pts.iter().fold(nalgebra::Vector3::zeros(), |a, p| a + p.coords) / n;
-        let radius = (pts.iter().map(|p| (p.coords - mean).norm_squared()).sum::<f64>() / n).sqrt();
+        let mean = pts
+            .iter()
+            .fold(nalgebra::Vector3::zeros(), |a, p| a + p.coords)
+            / n;
+        let radius = (pts
+            .iter()
+            .map(|p| (p.coords - mean).norm_squared())
+            .sum::<f64>()
+            / n)
+            .sqrt();
         let robust = {
             let mut c = [0.0; 3];
             for (k, ck) in c.iter_mut().enumerate() {
@@ -94,13 +147,20 @@ impl GlobalDescriptor {
             radius: if radius > 0.0 { radius } else { 1.0 },
             d2: histogram(&d2, d_med, D2_BINS),
             radial: histogram(&radial, r_med, RADIAL_BINS),
+            local: local_shape(pts),
         }
     }
 
     /// L1 distance between descriptors (0 = identical shape distributions, at most 4).
     pub fn distance(&self, other: &Self) -> f64 {
         let l1 = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| (x - y).abs()).sum::<f64>();
-        l1(&self.d2, &other.d2) + l1(&self.radial, &other.radial)
+        l1(&self.d2, &other.d2) + l1(&self.radial, &other.radial) + l1(&self.local, &other.local)
+    }
+
+    /// Distances of the three parts separately (d2, radial, local), for measurements.
+    pub fn part_distances(&self, other: &Self) -> [f64; 3] {
+        let l1 = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| (x - y).abs()).sum::<f64>();
+        [l1(&self.d2, &other.d2), l1(&self.radial, &other.radial), l1(&self.local, &other.local)]
     }
 
     pub fn centroid(&self) -> Point3<f64> {
@@ -131,12 +191,88 @@ mod tests {
     #[test]
     fn invariant_to_similarity_and_discriminative() {
         let a = cloud(1, 4.0);
-        let t = Sim3::new(3.0, Rotation3::from_euler_angles(0.5, 1.0, -2.0), Vector3::new(10.0, -3.0, 2.0));
+        let t = Sim3::new(
+            3.0,
+            Rotation3::from_euler_angles(0.5, 1.0, -2.0),
+            Vector3::new(10.0, -3.0, 2.0),
+        );
         let da = GlobalDescriptor::compute(&a);
         let db = GlobalDescriptor::compute(&a.transformed(&t));
         let dc = GlobalDescriptor::compute(&cloud(2, 1.0));
         assert!(da.distance(&db) < 0.05, "{}", da.distance(&db));
-        assert!(da.distance(&dc) > 4.0 * da.distance(&db).max(0.01), "{}", da.distance(&dc));
+        assert!(
+            da.distance(&dc) > 4.0 * da.distance(&db).max(0.01),
+            "{}",
+            da.distance(&dc)
+        );
         assert!((db.radius / da.radius - 3.0).abs() < 1e-9);
+    }
+}
+
+/// Recall of candidate selection on synthetic data: maps are spatial crops of different scenes;
+/// a query's candidates are its top-K by descriptor distance; recall@K = fraction of queries
+/// whose overlapping partner (the other crop of the same scene) is among them.
+#[cfg(test)]
+mod recall {
+    use super::*;
+    use model::synth::{generate, Layout, SynthOptions};
+    use model::Sim3;
+    use nalgebra::{Rotation3, Vector3};
+
+    fn crops(seed: u64, layout: Layout) -> [PointCloud; 2] {
+        let opts = SynthOptions { layout, ..SynthOptions::small() };
+        let cloud = generate(&opts, seed).to_cloud().expect("scene");
+        let mut idx: Vec<usize> = (0..cloud.len()).collect();
+        idx.sort_by(|&a, &b| cloud.points()[a].x.total_cmp(&cloud.points()[b].x));
+        let n = idx.len();
+        let t = Sim3::new(1.0 + seed as f64 * 0.1, Rotation3::from_euler_angles(seed as f64, 0.5, -1.0), Vector3::new(3.0, 1.0, seed as f64));
+        let mut a = idx[..n * 7 / 10].to_vec();
+        let mut b = idx[n * 3 / 10..].to_vec();
+        a.sort_unstable();
+        b.sort_unstable();
+        [cloud.select(&a), cloud.select(&b).transformed(&t)]
+    }
+
+    pub fn recall_at(k: usize) -> (f64, usize) {
+        recall_with(k, |a, b| a.distance(b))
+    }
+
+    pub fn recall_with(k: usize, dist: impl Fn(&GlobalDescriptor, &GlobalDescriptor) -> f64) -> (f64, usize) {
+        let mut maps = Vec::new();
+        for seed in 1..=4u64 {
+            for layout in [Layout::Loop, Layout::Street] {
+                let [a, b] = crops(seed, layout);
+                let scene = maps.len() / 2;
+                maps.push((scene, GlobalDescriptor::compute(&a)));
+                maps.push((scene, GlobalDescriptor::compute(&b)));
+            }
+        }
+        let mut hits = 0;
+        for (i, (scene, d)) in maps.iter().enumerate() {
+            let mut others: Vec<(f64, usize)> = maps
+                .iter()
+                .enumerate()
+                .filter(|(j, _)| *j != i)
+                .map(|(_, (s, o))| (dist(d, o), *s))
+                .collect();
+            others.sort_by(|a, b| a.0.total_cmp(&b.0));
+            if others.iter().take(k).any(|(_, s)| s == scene) {
+                hits += 1;
+            }
+        }
+        (hits as f64 / maps.len() as f64, maps.len())
+    }
+
+    #[test]
+    #[ignore = "measurement (≈ seconds in debug); run with --ignored --nocapture"]
+    fn measure_recall() {
+        for k in [1, 2, 4] {
+            let (r, n) = recall_at(k);
+            println!("descriptor recall@{k} over {n} maps (8 scenes x 2 crops, 15 candidates): {r:.3}");
+            for (part, name) in ["d2", "radial", "local"].iter().enumerate() {
+                let (r, _) = recall_with(k, |a, b| a.part_distances(b)[part]);
+                println!("  {name} alone: {r:.3}");
+            }
+        }
     }
 }

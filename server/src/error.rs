@@ -97,7 +97,9 @@ impl From<ApiError> for tonic::Status {
             ApiError::PermissionDenied(_) => tonic::Status::permission_denied(msg),
             ApiError::NotFound(_) => tonic::Status::not_found(msg),
             ApiError::InvalidArgument(_) => tonic::Status::invalid_argument(msg),
-            ApiError::TooLarge(_) | ApiError::QueueFull { .. } => tonic::Status::resource_exhausted(msg),
+            ApiError::TooLarge(_) | ApiError::QueueFull { .. } => {
+                tonic::Status::resource_exhausted(msg)
+            }
             ApiError::Timeout(_) => tonic::Status::deadline_exceeded(msg),
             ApiError::Unavailable(_) => tonic::Status::unavailable(msg),
             ApiError::Conflict(_) => tonic::Status::already_exists(msg),
@@ -115,7 +117,8 @@ impl From<ApiError> for tonic::Status {
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
         let status = self.http_status();
-        let body = serde_json::json!({ "error": { "code": self.code(), "message": self.to_string() } });
+        let body =
+            serde_json::json!({ "error": { "code": self.code(), "message": self.to_string() } });
         let mut resp = (status, axum::Json(body)).into_response();
         if let ApiError::QueueFull { retry_after_s, .. } = self {
             if let Ok(v) = HeaderValue::from_str(&retry_after_s.to_string()) {

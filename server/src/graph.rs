@@ -144,7 +144,7 @@ fn residual(a: &Sim3, b: &Sim3, centroid: &Point3<f64>, radius: f64) -> Residual
 /// quaternion mean, mean image of the centroid.
 fn mean_sim3(preds: &[(Sim3, f64)], centroid: &Point3<f64>) -> Option<Sim3> {
     let total: f64 = preds.iter().map(|(_, w)| *w).sum();
-    if preds.is_empty() || !(total > 0.0) {
+    if preds.is_empty() || total.is_nan() || total <= 0.0 {
         return None;
     }
     let log_s: f64 = preds.iter().map(|(p, w)| w * p.scale.ln()).sum::<f64>() / total;
@@ -154,7 +154,11 @@ fn mean_sim3(preds: &[(Sim3, f64)], centroid: &Point3<f64>) -> Option<Sim3> {
     for (p, w) in preds {
         let q = UnitQuaternion::from_rotation_matrix(&p.rotation);
         let v = q.as_ref().coords;
-        let sign = if v.dot(&q0.as_ref().coords) < 0.0 { -1.0 } else { 1.0 };
+        let sign = if v.dot(&q0.as_ref().coords) < 0.0 {
+            -1.0
+        } else {
+            1.0
+        };
         acc += v * (sign * w);
         pos += p.apply(centroid).coords * *w;
     }
@@ -169,8 +173,11 @@ fn mean_sim3(preds: &[(Sim3, f64)], centroid: &Point3<f64>) -> Option<Sim3> {
 /// Builds the graph (see the module docs). Edges naming unknown maps or with invalid transforms
 /// or weights are reported as rejected.
 pub fn build(nodes: &[NodeIn], edges: &[EdgeIn], cfg: &GraphConfig) -> MapGraph {
-    let index: BTreeMap<&str, usize> =
-        nodes.iter().enumerate().map(|(i, n)| (n.map_id.as_str(), i)).collect();
+    let index: BTreeMap<&str, usize> = nodes
+        .iter()
+        .enumerate()
+        .map(|(i, n)| (n.map_id.as_str(), i))
+        .collect();
     let n = nodes.len();
     // comp[i]: component label; pose[i]: label-root_from_i.
     let mut comp: Vec<usize> = (0..n).collect();
@@ -183,24 +190,27 @@ pub fn build(nodes: &[NodeIn], edges: &[EdgeIn], cfg: &GraphConfig) -> MapGraph 
     order.sort_by(|&a, &b| edges[b].weight.total_cmp(&edges[a].weight).then(a.cmp(&b)));
     for &e in &order {
         let edge = &edges[e];
-        let (Some(&s), Some(&t)) = (index.get(edge.source.as_str()), index.get(edge.target.as_str()))
-        else {
+        let (Some(&s), Some(&t)) = (
+            index.get(edge.source.as_str()),
+            index.get(edge.target.as_str()),
+        ) else {
             continue;
         };
-        if s == t || !edge.target_from_source.is_valid() || !(edge.weight > 0.0) {
+        if s == t || !edge.target_from_source.is_valid() || edge.weight.is_nan() || edge.weight <= 0.0 {
             continue;
         }
         ends[e] = Some((s, t));
         let t_from_s = edge.target_from_source;
         if comp[s] != comp[t] {
             // Move the smaller component into the larger one's frame.
-            let (moved, keep, root_from_moved_end) = if members[comp[s]].len() <= members[comp[t]].len() {
-                // root_t_from_s = P_t * T
-                (s, t, pose[t] * t_from_s)
-            } else {
-                // root_s_from_t = P_s * T^-1
-                (t, s, pose[s] * t_from_s.inverse())
-            };
+            let (moved, keep, root_from_moved_end) =
+                if members[comp[s]].len() <= members[comp[t]].len() {
+                    // root_t_from_s = P_t * T
+                    (s, t, pose[t] * t_from_s)
+                } else {
+                    // root_s_from_t = P_s * T^-1
+                    (t, s, pose[s] * t_from_s.inverse())
+                };
             let old = comp[moved];
             let new = comp[keep];
             // new_root_from_m = new_root_from_moved_end * moved_end_from_old_root * P_m
@@ -228,8 +238,8 @@ pub fn build(nodes: &[NodeIn], edges: &[EdgeIn], cfg: &GraphConfig) -> MapGraph 
 
     // Components, anchored at their oldest member.
     let mut components = Vec::new();
-    for label in 0..n {
-        let mut m = members[label].clone();
+    for (label, group) in members.iter().enumerate() {
+        let mut m = group.clone();
         if m.is_empty() {
             continue;
         }
@@ -240,10 +250,20 @@ pub fn build(nodes: &[NodeIn], edges: &[EdgeIn], cfg: &GraphConfig) -> MapGraph 
             pose[i] = anchor_inv * pose[i];
         }
         pose[anchor] = Sim3::identity();
-        let has_loop = (0..edges.len())
-            .any(|e| status[e] == EdgeStatus::Loop && ends[e].is_some_and(|(s, _)| comp[s] == label));
+        let has_loop = (0..edges.len()).any(|e| {
+            status[e] == EdgeStatus::Loop && ends[e].is_some_and(|(s, _)| comp[s] == label)
+        });
         if has_loop {
-            average(&mut pose, &m, anchor, edges, &ends, &status, nodes, cfg.averaging_iterations);
+            average(
+                &mut pose,
+                &m,
+                anchor,
+                edges,
+                &ends,
+                &status,
+                nodes,
+                cfg.averaging_iterations,
+            );
         }
         components.push((anchor, m, has_loop));
     }
@@ -264,10 +284,19 @@ pub fn build(nodes: &[NodeIn], edges: &[EdgeIn], cfg: &GraphConfig) -> MapGraph 
         .map(|(e, edge)| {
             let residual = ends[e]
                 .map(|(s, t)| {
-                    residual(&(pose[t] * edge.target_from_source), &pose[s], &nodes[s].centroid, nodes[s].radius)
+                    residual(
+                        &(pose[t] * edge.target_from_source),
+                        &pose[s],
+                        &nodes[s].centroid,
+                        nodes[s].radius,
+                    )
                 })
                 .unwrap_or_default();
-            EdgeOut { edge: edge.clone(), status: status[e], residual }
+            EdgeOut {
+                edge: edge.clone(),
+                status: status[e],
+                residual,
+            }
         })
         .collect();
     MapGraph {
@@ -350,11 +379,23 @@ mod tests {
     use nalgebra::Rotation3;
 
     fn node(id: &str, seq: i64) -> NodeIn {
-        NodeIn { map_id: id.into(), name: id.into(), seq, centroid: Point3::new(1.0, 2.0, 0.5), radius: 2.0 }
+        NodeIn {
+            map_id: id.into(),
+            name: id.into(),
+            seq,
+            centroid: Point3::new(1.0, 2.0, 0.5),
+            radius: 2.0,
+        }
     }
 
     fn edge(id: &str, s: &str, t: &str, x: Sim3, w: f64) -> EdgeIn {
-        EdgeIn { registration_id: id.into(), source: s.into(), target: t.into(), target_from_source: x, weight: w }
+        EdgeIn {
+            registration_id: id.into(),
+            source: s.into(),
+            target: t.into(),
+            target_from_source: x,
+            weight: w,
+        }
     }
 
     fn close(a: &Sim3, b: &Sim3, tol: f64) -> bool {
@@ -365,8 +406,16 @@ mod tests {
     fn truth() -> [Sim3; 3] {
         [
             Sim3::identity(),
-            Sim3::new(1.5, Rotation3::from_euler_angles(0.2, -0.4, 1.0), Vector3::new(3.0, 0.0, -1.0)),
-            Sim3::new(0.7, Rotation3::from_euler_angles(-1.0, 0.3, 0.1), Vector3::new(-2.0, 5.0, 1.0)),
+            Sim3::new(
+                1.5,
+                Rotation3::from_euler_angles(0.2, -0.4, 1.0),
+                Vector3::new(3.0, 0.0, -1.0),
+            ),
+            Sim3::new(
+                0.7,
+                Rotation3::from_euler_angles(-1.0, 0.3, 0.1),
+                Vector3::new(-2.0, 5.0, 1.0),
+            ),
         ]
     }
 
@@ -379,13 +428,20 @@ mod tests {
         let w = truth();
         let nodes = vec![node("b", 2), node("a", 1), node("c", 3), node("lonely", 4)];
         // a = map 0, b = map 1, c = map 2; edges b->a and c->b.
-        let edges = vec![edge("r1", "b", "a", rel(&w, 0, 1), 10.0), edge("r2", "c", "b", rel(&w, 1, 2), 5.0)];
+        let edges = vec![
+            edge("r1", "b", "a", rel(&w, 0, 1), 10.0),
+            edge("r2", "c", "b", rel(&w, 1, 2), 5.0),
+        ];
         let g = build(&nodes, &edges, &GraphConfig::default());
         assert_eq!(g.components.len(), 2);
         assert_eq!(g.components[0].anchor_map_id, "a");
         assert_eq!(g.components[0].map_ids, vec!["a", "b", "c"]);
         assert!(!g.components[0].averaged);
-        assert!(close(&g.node("a").unwrap().component_from_map, &Sim3::identity(), 1e-12));
+        assert!(close(
+            &g.node("a").unwrap().component_from_map,
+            &Sim3::identity(),
+            1e-12
+        ));
         assert!(close(&g.node("b").unwrap().component_from_map, &w[1], 1e-9));
         assert!(close(&g.node("c").unwrap().component_from_map, &w[2], 1e-9));
         assert_eq!(g.node("lonely").unwrap().component_id, "lonely");
@@ -397,20 +453,42 @@ mod tests {
         let w = truth();
         let nodes = vec![node("a", 1), node("b", 2), node("c", 3)];
         let noise = |x: Sim3, a: f64| {
-            Sim3::new(1.0 + a * 0.1, Rotation3::from_euler_angles(a, -a, 0.5 * a), Vector3::new(a, 0.0, -a)) * x
+            Sim3::new(
+                1.0 + a * 0.1,
+                Rotation3::from_euler_angles(a, -a, 0.5 * a),
+                Vector3::new(a, 0.0, -a),
+            ) * x
         };
         let edges = vec![
             edge("ab", "b", "a", noise(rel(&w, 0, 1), 0.004), 10.0),
             edge("bc", "c", "b", noise(rel(&w, 1, 2), -0.003), 9.0),
             edge("ca", "c", "a", noise(rel(&w, 0, 2), 0.002), 8.0),
             // Wrong by 40 degrees: must be rejected by the cycle check.
-            edge("bad", "c", "a", Sim3::new(1.0, Rotation3::from_euler_angles(0.7, 0.0, 0.0), Vector3::zeros()) * rel(&w, 0, 2), 1.0),
+            edge(
+                "bad",
+                "c",
+                "a",
+                Sim3::new(
+                    1.0,
+                    Rotation3::from_euler_angles(0.7, 0.0, 0.0),
+                    Vector3::zeros(),
+                ) * rel(&w, 0, 2),
+                1.0,
+            ),
         ];
         let g = build(&nodes, &edges, &GraphConfig::default());
         assert_eq!(g.components.len(), 1);
         assert!(g.components[0].averaged);
         let st: Vec<_> = g.edges.iter().map(|e| e.status).collect();
-        assert_eq!(st, vec![EdgeStatus::Tree, EdgeStatus::Tree, EdgeStatus::Loop, EdgeStatus::Rejected]);
+        assert_eq!(
+            st,
+            vec![
+                EdgeStatus::Tree,
+                EdgeStatus::Tree,
+                EdgeStatus::Loop,
+                EdgeStatus::Rejected
+            ]
+        );
         // Averaging spreads the loop error: all kept residuals stay small.
         for e in &g.edges[..3] {
             assert!(e.residual.rotation_deg < 1.0, "{:?}", e.residual);

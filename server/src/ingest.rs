@@ -60,7 +60,10 @@ impl UploadFormat {
 #[derive(Debug)]
 pub enum UploadData {
     /// One file; `format` None: detected.
-    Bytes { format: Option<UploadFormat>, data: Vec<u8> },
+    Bytes {
+        format: Option<UploadFormat>,
+        data: Vec<u8>,
+    },
     /// Loose files of a COLMAP model (file name, bytes): cameras/images/points3D, .bin or .txt.
     ColmapFiles(Vec<(String, Vec<u8>)>),
 }
@@ -96,7 +99,9 @@ impl From<IngestError> for ApiError {
     fn from(e: IngestError) -> Self {
         match e {
             IngestError::TooManyPoints { .. } => ApiError::TooLarge(e.to_string()),
-            IngestError::Packed(convert::PackedError::TooManyPoints { .. }) => ApiError::TooLarge(e.to_string()),
+            IngestError::Packed(convert::PackedError::TooManyPoints { .. }) => {
+                ApiError::TooLarge(e.to_string())
+            }
             other => ApiError::InvalidArgument(other.to_string()),
         }
     }
@@ -113,12 +118,22 @@ fn colmap_from_files(files: &[(String, Vec<u8>)]) -> Result<PointCloud, IngestEr
         let mut hits = files.iter().filter(|(n, _)| base_name(n) == name);
         let first = hits.next();
         if hits.next().is_some() {
-            return Err(IngestError::Invalid(format!("more than one {name} in the upload")));
+            return Err(IngestError::Invalid(format!(
+                "more than one {name} in the upload"
+            )));
         }
         Ok(first.map(|(_, b)| b.as_slice()))
     };
-    let bin = (find(colmap::CAMERAS_BIN)?, find(colmap::IMAGES_BIN)?, find(colmap::POINTS3D_BIN)?);
-    let txt = (find(colmap::CAMERAS_TXT)?, find(colmap::IMAGES_TXT)?, find(colmap::POINTS3D_TXT)?);
+    let bin = (
+        find(colmap::CAMERAS_BIN)?,
+        find(colmap::IMAGES_BIN)?,
+        find(colmap::POINTS3D_BIN)?,
+    );
+    let txt = (
+        find(colmap::CAMERAS_TXT)?,
+        find(colmap::IMAGES_TXT)?,
+        find(colmap::POINTS3D_TXT)?,
+    );
     let rec = match (bin, txt) {
         ((Some(c), Some(i), Some(p)), _) => colmap::read_binary_bytes(c, i, p)?,
         (_, (Some(c), Some(i), Some(p))) => colmap::read_text_bytes(c, i, p)?,
@@ -129,17 +144,24 @@ fn colmap_from_files(files: &[(String, Vec<u8>)]) -> Result<PointCloud, IngestEr
             )));
         }
     };
-    rec.to_cloud()
-        .map_err(|source| IngestError::Format(FormatError::Cloud { file: "COLMAP model".into(), source }))
+    rec.to_cloud().map_err(|source| {
+        IngestError::Format(FormatError::Cloud {
+            file: "COLMAP model".into(),
+            source,
+        })
+    })
 }
 
 /// Extracts the COLMAP model files from a tar archive (in memory, regular files only).
 fn untar(data: &[u8]) -> Result<Vec<(String, Vec<u8>)>, IngestError> {
     let mut archive = tar::Archive::new(data);
-    let entries = archive.entries().map_err(|e| IngestError::Invalid(format!("not a tar archive: {e}")))?;
+    let entries = archive
+        .entries()
+        .map_err(|e| IngestError::Invalid(format!("not a tar archive: {e}")))?;
     let mut files = Vec::new();
     for entry in entries {
-        let mut entry = entry.map_err(|e| IngestError::Invalid(format!("corrupt tar archive: {e}")))?;
+        let mut entry =
+            entry.map_err(|e| IngestError::Invalid(format!("corrupt tar archive: {e}")))?;
         if !entry.header().entry_type().is_file() {
             continue;
         }
@@ -163,36 +185,51 @@ fn untar(data: &[u8]) -> Result<Vec<(String, Vec<u8>)>, IngestError> {
 }
 
 /// Parses an upload; returns the cloud and the stored format name ("ply", "colmap", "packed").
-pub fn parse(data: &UploadData, max_points: u64) -> Result<(PointCloud, &'static str), IngestError> {
+pub fn parse(
+    data: &UploadData,
+    max_points: u64,
+) -> Result<(PointCloud, &'static str), IngestError> {
     let (cloud, format) = match data {
         UploadData::ColmapFiles(files) => (colmap_from_files(files)?, "colmap"),
         UploadData::Bytes { format, data } => {
             if data.is_empty() {
                 return Err(IngestError::Invalid("empty upload".into()));
             }
-            let format = format.or_else(|| UploadFormat::detect(data)).ok_or_else(|| {
-                IngestError::Invalid("unknown format: not PLY or tar; name the format (ply, colmap, packed)".into())
-            })?;
+            let format = format
+                .or_else(|| UploadFormat::detect(data))
+                .ok_or_else(|| {
+                    IngestError::Invalid(
+                        "unknown format: not PLY or tar; name the format (ply, colmap, packed)"
+                            .into(),
+                    )
+                })?;
             match format {
                 UploadFormat::Ply => (ply::read_ply_bytes(data)?, "ply"),
                 UploadFormat::ColmapTar => (colmap_from_files(&untar(data)?)?, "colmap"),
                 UploadFormat::Packed => {
-                    let msg = pb::PackedCloud::decode(data.as_slice())
-                        .map_err(|e| IngestError::Invalid(format!("not a PackedCloud message: {e}")))?;
+                    let msg = pb::PackedCloud::decode(data.as_slice()).map_err(|e| {
+                        IngestError::Invalid(format!("not a PackedCloud message: {e}"))
+                    })?;
                     (convert::cloud_from_packed(&msg, max_points)?, "packed")
                 }
             }
         }
     };
     if cloud.len() as u64 > max_points {
-        return Err(IngestError::TooManyPoints { got: cloud.len() as u64, limit: max_points });
+        return Err(IngestError::TooManyPoints {
+            got: cloud.len() as u64,
+            limit: max_points,
+        });
     }
     Ok((cloud, format))
 }
 
 /// Binary little-endian PLY of a cloud.
 pub fn to_ply(cloud: &PointCloud) -> Result<Vec<u8>, ApiError> {
-    Ok(ply::write_ply_bytes(cloud, ply::PlyEncoding::BinaryLittleEndian))
+    Ok(ply::write_ply_bytes(
+        cloud,
+        ply::PlyEncoding::BinaryLittleEndian,
+    ))
 }
 
 /// Packs files into an in-memory tar archive (for clients and tests).
@@ -215,18 +252,60 @@ mod tests {
 
     #[test]
     fn packed_and_detection() {
-        let c = PointCloud::without_viewpoints(vec![Point3::new(1.0, 2.0, 3.0), Point3::new(0.0, 1.0, 0.0)]).unwrap();
+        let c = PointCloud::without_viewpoints(vec![
+            Point3::new(1.0, 2.0, 3.0),
+            Point3::new(0.0, 1.0, 0.0),
+        ])
+        .unwrap();
         let bytes = convert::packed_from_cloud(&c).encode_to_vec();
-        let (got, f) = parse(&UploadData::Bytes { format: Some(UploadFormat::Packed), data: bytes.clone() }, 10).unwrap();
+        let (got, f) = parse(
+            &UploadData::Bytes {
+                format: Some(UploadFormat::Packed),
+                data: bytes.clone(),
+            },
+            10,
+        )
+        .unwrap();
         assert_eq!((got, f), (c, "packed"));
-        let err = parse(&UploadData::Bytes { format: Some(UploadFormat::Packed), data: bytes }, 1).unwrap_err();
+        let err = parse(
+            &UploadData::Bytes {
+                format: Some(UploadFormat::Packed),
+                data: bytes,
+            },
+            1,
+        )
+        .unwrap_err();
         assert!(matches!(ApiError::from(err), ApiError::TooLarge(_)));
-        assert!(parse(&UploadData::Bytes { format: None, data: b"hello".to_vec() }, 10).is_err());
-        assert!(parse(&UploadData::Bytes { format: None, data: vec![] }, 10).is_err());
+        assert!(parse(
+            &UploadData::Bytes {
+                format: None,
+                data: b"hello".to_vec()
+            },
+            10
+        )
+        .is_err());
+        assert!(parse(
+            &UploadData::Bytes {
+                format: None,
+                data: vec![]
+            },
+            10
+        )
+        .is_err());
         let t = tar_files(&[("sparse/0/points3D.bin", b"xx")]).unwrap();
         assert_eq!(UploadFormat::detect(&t), Some(UploadFormat::ColmapTar));
         // An incomplete model is refused with a clear message.
-        let err = parse(&UploadData::Bytes { format: None, data: t }, 10).unwrap_err();
-        assert!(err.to_string().contains("not a complete COLMAP model"), "{err}");
+        let err = parse(
+            &UploadData::Bytes {
+                format: None,
+                data: t,
+            },
+            10,
+        )
+        .unwrap_err();
+        assert!(
+            err.to_string().contains("not a complete COLMAP model"),
+            "{err}"
+        );
     }
 }

@@ -49,10 +49,14 @@ impl WorkerPool {
             let app = app.clone();
             let rt = rt.clone();
             let tx = tx.clone();
-            threads.push(std::thread::Builder::new().name(format!("colabsfm-worker-{i}")).spawn(move || {
-                worker_loop(&app, &rt, i);
-                let _ = tx.send(());
-            })?);
+            threads.push(
+                std::thread::Builder::new()
+                    .name(format!("colabsfm-worker-{i}"))
+                    .spawn(move || {
+                        worker_loop(&app, &rt, i);
+                        let _ = tx.send(());
+                    })?,
+            );
         }
         Ok(Self { threads, exited })
     }
@@ -163,7 +167,11 @@ fn run_job(app: &App, rt: &Handle, job: JobRow, lease: Duration) {
             Ok(false) => tracing::warn!("job was no longer running; result dropped"),
             Err(e) => {
                 tracing::error!(error = %e, "cannot store the result");
-                let _ = rt.block_on(app.store.fail_job(&job.id, &format!("cannot store result: {e}"), true));
+                let _ = rt.block_on(app.store.fail_job(
+                    &job.id,
+                    &format!("cannot store result: {e}"),
+                    true,
+                ));
             }
         },
         Ok(Err(e)) => {
@@ -180,7 +188,11 @@ fn run_job(app: &App, rt: &Handle, job: JobRow, lease: Duration) {
                 .or_else(|| panic.downcast_ref::<String>().cloned())
                 .unwrap_or_else(|| "unknown panic".into());
             tracing::error!(panic = %msg, "registration panicked");
-            let _ = rt.block_on(app.store.fail_job(&job.id, &format!("internal error: {msg}"), true));
+            let _ = rt.block_on(app.store.fail_job(
+                &job.id,
+                &format!("internal error: {msg}"),
+                true,
+            ));
         }
     }
     if let Ok(mut r) = app.running.lock() {
@@ -195,11 +207,22 @@ type Side = Result<Arc<Prepared>, String>;
 fn prepare_options(app: &App) -> PrepareOptions {
     let r = &app.config.registration;
     #[allow(clippy::needless_update)]
-    PrepareOptions { max_points: r.prepare_max_points, normal_neighbours: r.normal_neighbours, seed: r.seed, ..Default::default() }
+    PrepareOptions {
+        max_points: r.prepare_max_points,
+        normal_neighbours: r.normal_neighbours,
+        seed: r.seed,
+        ..Default::default()
+    }
 }
 
 /// Prepared map from the in-memory cache, the store's cache, or by preparing (and caching) it.
-fn prepared_map(app: &App, rt: &Handle, tenant: &str, id: &str, opts: &PrepareOptions) -> Result<Side, JobError> {
+fn prepared_map(
+    app: &App,
+    rt: &Handle,
+    tenant: &str,
+    id: &str,
+    opts: &PrepareOptions,
+) -> Result<Side, JobError> {
     if let Some(p) = app.prepared.lock().ok().and_then(|c| c.get(id)) {
         return Ok(Ok(p));
     }
@@ -218,7 +241,9 @@ fn prepared_map(app: &App, rt: &Handle, tenant: &str, id: &str, opts: &PrepareOp
                     }
                     return Ok(Ok(p));
                 }
-                Err(e) => tracing::warn!(map_id = %id, error = %e, "prepared cache unreadable; preparing again"),
+                Err(e) => {
+                    tracing::warn!(map_id = %id, error = %e, "prepared cache unreadable; preparing again")
+                }
             }
         }
     }
@@ -251,7 +276,9 @@ fn prepared_map(app: &App, rt: &Handle, tenant: &str, id: &str, opts: &PrepareOp
 fn execute(app: &App, rt: &Handle, job: &JobRow) -> Result<RegistrationRow, JobError> {
     let req: RegisterJob = serde_json::from_slice(&job.request)
         .map_err(|e| JobError::Permanent(format!("unreadable job request: {e}")))?;
-    let inline = rt.block_on(app.store.job_clouds(&job.id)).map_err(|e| JobError::Transient(e.to_string()))?;
+    let inline = rt
+        .block_on(app.store.job_clouds(&job.id))
+        .map_err(|e| JobError::Transient(e.to_string()))?;
     let popts = prepare_options(app);
     let mut sides: Vec<Side> = Vec::with_capacity(2);
     for (slot, map_id) in [(0i64, &req.source_map_id), (1i64, &req.target_map_id)] {
@@ -262,17 +289,30 @@ fn execute(app: &App, rt: &Handle, job: &JobRow) -> Result<RegistrationRow, JobE
                     .iter()
                     .find(|(s, _)| *s == slot)
                     .map(|(_, c)| c)
-                    .ok_or_else(|| JobError::Permanent(format!("job has no cloud in slot {slot}")))?;
-                let _s = tracing::info_span!("prepare", inline = slot, points = cloud.len()).entered();
-                model::prepare::prepare(cloud, &popts).map(Arc::new).map_err(|e| {
-                    format!("cannot prepare the {} cloud: {e}", if slot == 0 { "source" } else { "target" })
-                })
+                    .ok_or_else(|| {
+                        JobError::Permanent(format!("job has no cloud in slot {slot}"))
+                    })?;
+                let _s =
+                    tracing::info_span!("prepare", inline = slot, points = cloud.len()).entered();
+                model::prepare::prepare(cloud, &popts)
+                    .map(Arc::new)
+                    .map_err(|e| {
+                        format!(
+                            "cannot prepare the {} cloud: {e}",
+                            if slot == 0 { "source" } else { "target" }
+                        )
+                    })
             }
         };
         sides.push(side);
     }
     #[allow(clippy::needless_update)]
-    let opts = RegisterOptions { mode: req.mode, method: req.method.clone(), prepare: popts, ..Default::default() };
+    let opts = RegisterOptions {
+        mode: req.mode,
+        method: req.method.clone(),
+        prepare: popts,
+        ..Default::default()
+    };
     let mut row = RegistrationRow {
         id: new_id("reg"),
         tenant_id: job.tenant_id.clone(),
@@ -311,12 +351,18 @@ fn execute(app: &App, rt: &Handle, job: &JobRow) -> Result<RegistrationRow, JobE
     row.source_points = src.cloud.len() as i64;
     row.target_points = tgt.cloud.len() as i64;
     let result = {
-        let _s = tracing::info_span!("register", method = %opts.method, mode = %opts.mode).entered();
+        let _s =
+            tracing::info_span!("register", method = %opts.method, mode = %opts.mode).entered();
         model::pipeline::register_prepared(&src, &tgt, &opts)
     };
     match result {
         Ok(reg) => {
-            let overlap = estimate_overlap(&src, &tgt, &reg.target_from_source, app.config.merge.overlap_radius_spacings);
+            let overlap = estimate_overlap(
+                &src,
+                &tgt,
+                &reg.target_from_source,
+                app.config.merge.overlap_radius_spacings,
+            );
             fill(&mut row, &reg, overlap, &app.config.merge);
         }
         Err(e) => row.reason = format!("registration failed: {e}"),
@@ -355,23 +401,40 @@ pub fn quality_gate(reg: &Registration, overlap: f64, gate: &MergeConfig) -> Vec
     if !t.is_valid() {
         r.push("transform is not finite".to_string());
     } else if t.scale > gate.max_scale_ratio || t.scale < 1.0 / gate.max_scale_ratio {
-        r.push(format!("scale {:.4} outside merge.max_scale_ratio = {}", t.scale, gate.max_scale_ratio));
+        r.push(format!(
+            "scale {:.4} outside merge.max_scale_ratio = {}",
+            t.scale, gate.max_scale_ratio
+        ));
     }
     if (reg.inliers as u64) < gate.min_inliers {
-        r.push(format!("{} inliers < merge.min_inliers = {}", reg.inliers, gate.min_inliers));
+        r.push(format!(
+            "{} inliers < merge.min_inliers = {}",
+            reg.inliers, gate.min_inliers
+        ));
     }
-    if !(reg.inlier_ratio >= gate.min_inlier_ratio) {
-        r.push(format!("inlier ratio {:.3} < merge.min_inlier_ratio = {}", reg.inlier_ratio, gate.min_inlier_ratio));
+    if reg.inlier_ratio.is_nan() || reg.inlier_ratio < gate.min_inlier_ratio {
+        r.push(format!(
+            "inlier ratio {:.3} < merge.min_inlier_ratio = {}",
+            reg.inlier_ratio, gate.min_inlier_ratio
+        ));
     }
-    if !(overlap >= gate.min_overlap) {
-        r.push(format!("estimated overlap {overlap:.3} < merge.min_overlap = {}", gate.min_overlap));
+    if overlap.is_nan() || overlap < gate.min_overlap {
+        r.push(format!(
+            "estimated overlap {overlap:.3} < merge.min_overlap = {}",
+            gate.min_overlap
+        ));
     }
     r
 }
 
 /// Fraction of the source's prepared points that land within `spacings` median target point
 /// spacings of a target point once mapped by `target_from_source`.
-pub fn estimate_overlap(source: &Prepared, target: &Prepared, target_from_source: &Sim3, spacings: f64) -> f64 {
+pub fn estimate_overlap(
+    source: &Prepared,
+    target: &Prepared,
+    target_from_source: &Sim3,
+    spacings: f64,
+) -> f64 {
     let tp = target.cloud.points();
     let sp = source.cloud.points();
     if tp.len() < 2 || sp.is_empty() || !target_from_source.is_valid() {
@@ -392,7 +455,11 @@ pub fn estimate_overlap(source: &Prepared, target: &Prepared, target_from_source
     let radius2 = (spacings * *spacing).powi(2);
     let hits = sp
         .iter()
-        .filter(|p| index.nearest(&target_from_source.apply(p)).is_some_and(|n| n.dist2 <= radius2))
+        .filter(|p| {
+            index
+                .nearest(&target_from_source.apply(p))
+                .is_some_and(|n| n.dist2 <= radius2)
+        })
         .count();
     hits as f64 / sp.len() as f64
 }

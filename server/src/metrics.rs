@@ -6,7 +6,9 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Mutex;
 
 /// Upper bounds (seconds) of the latency histograms.
-const BUCKETS: [f64; 12] = [0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0];
+const BUCKETS: [f64; 12] = [
+    0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0,
+];
 
 /// A cumulative histogram of durations in seconds.
 #[derive(Default)]
@@ -25,7 +27,8 @@ impl Histogram {
             }
         }
         self.count.fetch_add(1, Ordering::Relaxed);
-        self.sum_us.fetch_add((seconds.max(0.0) * 1e6) as u64, Ordering::Relaxed);
+        self.sum_us
+            .fetch_add((seconds.max(0.0) * 1e6) as u64, Ordering::Relaxed);
     }
 
     fn render(&self, out: &mut String, name: &str, labels: &str) {
@@ -39,8 +42,16 @@ impl Histogram {
         }
         let c = self.count.load(Ordering::Relaxed);
         let _ = writeln!(out, "{name}_bucket{{{labels}{sep}le=\"+Inf\"}} {c}");
-        let braces = if labels.is_empty() { String::new() } else { format!("{{{labels}}}") };
-        let _ = writeln!(out, "{name}_sum{braces} {}", self.sum_us.load(Ordering::Relaxed) as f64 / 1e6);
+        let braces = if labels.is_empty() {
+            String::new()
+        } else {
+            format!("{{{labels}}}")
+        };
+        let _ = writeln!(
+            out,
+            "{name}_sum{braces} {}",
+            self.sum_us.load(Ordering::Relaxed) as f64 / 1e6
+        );
         let _ = writeln!(out, "{name}_count{braces} {c}");
     }
 }
@@ -65,13 +76,21 @@ impl Metrics {
     /// Counts one finished request.
     pub fn request(&self, protocol: &str, route: &str, status: &str, seconds: f64) {
         if let Ok(mut m) = self.requests.lock() {
-            *m.entry((protocol.into(), route.into(), status.into())).or_default() += 1;
+            *m.entry((protocol.into(), route.into(), status.into()))
+                .or_default() += 1;
         }
         self.request_seconds.observe(seconds);
     }
 
     /// Renders everything, with the current gauges.
-    pub fn render(&self, queued: i64, running: i64, maps: i64, registrations: i64, workers: usize) -> String {
+    pub fn render(
+        &self,
+        queued: i64,
+        running: i64,
+        maps: i64,
+        registrations: i64,
+        workers: usize,
+    ) -> String {
         let mut out = String::new();
         let c = |o: &mut String, name: &str, help: &str, v: u64| {
             let _ = writeln!(o, "# HELP {name} {help}\n# TYPE {name} counter\n{name} {v}");
@@ -82,26 +101,74 @@ impl Metrics {
         let _ = writeln!(out, "# HELP colabsfm_requests_total Finished requests.\n# TYPE colabsfm_requests_total counter");
         if let Ok(m) = self.requests.lock() {
             for ((p, r, s), v) in m.iter() {
-                let _ = writeln!(out, "colabsfm_requests_total{{protocol=\"{p}\",route=\"{r}\",status=\"{s}\"}} {v}");
+                let _ = writeln!(
+                    out,
+                    "colabsfm_requests_total{{protocol=\"{p}\",route=\"{r}\",status=\"{s}\"}} {v}"
+                );
             }
         }
         let _ = writeln!(out, "# HELP colabsfm_request_seconds Request latency.\n# TYPE colabsfm_request_seconds histogram");
-        self.request_seconds.render(&mut out, "colabsfm_request_seconds", "");
-        c(&mut out, "colabsfm_uploads_total", "Maps stored.", self.uploads.load(Ordering::Relaxed));
-        c(&mut out, "colabsfm_upload_bytes_total", "Bytes of stored uploads.", self.upload_bytes.load(Ordering::Relaxed));
-        c(&mut out, "colabsfm_uploads_rejected_total", "Uploads refused (invalid or over limits).", self.upload_rejected.load(Ordering::Relaxed));
+        self.request_seconds
+            .render(&mut out, "colabsfm_request_seconds", "");
+        c(
+            &mut out,
+            "colabsfm_uploads_total",
+            "Maps stored.",
+            self.uploads.load(Ordering::Relaxed),
+        );
+        c(
+            &mut out,
+            "colabsfm_upload_bytes_total",
+            "Bytes of stored uploads.",
+            self.upload_bytes.load(Ordering::Relaxed),
+        );
+        c(
+            &mut out,
+            "colabsfm_uploads_rejected_total",
+            "Uploads refused (invalid or over limits).",
+            self.upload_rejected.load(Ordering::Relaxed),
+        );
         let _ = writeln!(out, "# HELP colabsfm_registrations_total Registrations computed.\n# TYPE colabsfm_registrations_total counter");
-        let _ = writeln!(out, "colabsfm_registrations_total{{accepted=\"true\"}} {}", self.registrations_accepted.load(Ordering::Relaxed));
-        let _ = writeln!(out, "colabsfm_registrations_total{{accepted=\"false\"}} {}", self.registrations_rejected.load(Ordering::Relaxed));
+        let _ = writeln!(
+            out,
+            "colabsfm_registrations_total{{accepted=\"true\"}} {}",
+            self.registrations_accepted.load(Ordering::Relaxed)
+        );
+        let _ = writeln!(
+            out,
+            "colabsfm_registrations_total{{accepted=\"false\"}} {}",
+            self.registrations_rejected.load(Ordering::Relaxed)
+        );
         let _ = writeln!(out, "# HELP colabsfm_registration_seconds Worker time per registration.\n# TYPE colabsfm_registration_seconds histogram");
-        self.registration_seconds.render(&mut out, "colabsfm_registration_seconds", "");
-        c(&mut out, "colabsfm_jobs_failed_total", "Job attempts that failed.", self.jobs_failed.load(Ordering::Relaxed));
-        c(&mut out, "colabsfm_queue_full_total", "Requests refused because the queue was full.", self.queue_full.load(Ordering::Relaxed));
+        self.registration_seconds
+            .render(&mut out, "colabsfm_registration_seconds", "");
+        c(
+            &mut out,
+            "colabsfm_jobs_failed_total",
+            "Job attempts that failed.",
+            self.jobs_failed.load(Ordering::Relaxed),
+        );
+        c(
+            &mut out,
+            "colabsfm_queue_full_total",
+            "Requests refused because the queue was full.",
+            self.queue_full.load(Ordering::Relaxed),
+        );
         g(&mut out, "colabsfm_jobs_queued", "Jobs waiting.", queued);
         g(&mut out, "colabsfm_jobs_running", "Jobs running.", running);
         g(&mut out, "colabsfm_maps", "Stored maps.", maps);
-        g(&mut out, "colabsfm_registrations", "Stored registrations.", registrations);
-        g(&mut out, "colabsfm_workers", "Worker threads.", workers as i64);
+        g(
+            &mut out,
+            "colabsfm_registrations",
+            "Stored registrations.",
+            registrations,
+        );
+        g(
+            &mut out,
+            "colabsfm_workers",
+            "Worker threads.",
+            workers as i64,
+        );
         out
     }
 }
@@ -116,7 +183,9 @@ mod tests {
         m.request("http", "/maps", "200", 0.02);
         m.registration_seconds.observe(3.0);
         let text = m.render(1, 2, 3, 4, 5);
-        assert!(text.contains("colabsfm_requests_total{protocol=\"http\",route=\"/maps\",status=\"200\"} 1"));
+        assert!(text.contains(
+            "colabsfm_requests_total{protocol=\"http\",route=\"/maps\",status=\"200\"} 1"
+        ));
         assert!(text.contains("colabsfm_request_seconds_bucket{le=\"0.025\"} 1"));
         assert!(text.contains("colabsfm_request_seconds_bucket{le=\"0.01\"} 0"));
         assert!(text.contains("colabsfm_registration_seconds_count 1"));

@@ -54,32 +54,45 @@ fn init_tracing() {
     let filter = tracing_subscriber::EnvFilter::try_from_env("COLABSFM_LOG")
         .or_else(|_| tracing_subscriber::EnvFilter::try_from_default_env())
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).try_init();
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .try_init();
 }
 
 /// Request span (with a request id), access log and request metrics.
-async fn track(axum::extract::State(app): axum::extract::State<App>, req: Request, next: Next) -> Response {
+async fn track(
+    axum::extract::State(app): axum::extract::State<App>,
+    req: Request,
+    next: Next,
+) -> Response {
     let started = Instant::now();
     let grpc = req
         .headers()
         .get(axum::http::header::CONTENT_TYPE)
         .and_then(|v| v.to_str().ok())
         .is_some_and(|v| v.starts_with("application/grpc"));
-    let route = req
-        .extensions()
-        .get::<MatchedPath>()
-        .map(|m| m.as_str().to_string())
-        .unwrap_or_else(|| req.uri().path().to_string());
+    // gRPC: the method path; REST: the route pattern (bounded label set).
+    let route = match req.extensions().get::<MatchedPath>() {
+        Some(m) if !grpc => m.as_str().to_string(),
+        _ if grpc => req.uri().path().to_string(),
+        _ => "unmatched".to_string(),
+    };
     let request_id = format!("req_{:012x}", rand::random::<u64>() & 0xffff_ffff_ffff);
     let span = tracing::info_span!("request", request_id = %request_id, method = %req.method(), route = %route);
     let mut resp = next.run(req).instrument(span.clone()).await;
     let status = if grpc {
-        resp.headers().get("grpc-status").and_then(|v| v.to_str().ok()).unwrap_or("0").to_string()
+        resp.headers()
+            .get("grpc-status")
+            .and_then(|v| v.to_str().ok())
+            .unwrap_or("0")
+            .to_string()
     } else {
         resp.status().as_u16().to_string()
     };
     let secs = started.elapsed().as_secs_f64();
-    app.metrics.request(if grpc { "grpc" } else { "http" }, &route, &status, secs);
+    app.metrics
+        .request(if grpc { "grpc" } else { "http" }, &route, &status, secs);
     span.in_scope(|| tracing::debug!(status = %status, ms = secs * 1e3, "request done"));
     if let Ok(v) = request_id.parse() {
         resp.headers_mut().insert("x-request-id", v);
@@ -117,20 +130,33 @@ pub async fn run(args: ServeArgs) -> anyhow::Result<()> {
         return Ok(());
     }
     let url = config.database_url();
-    let store = Store::open(&url).await.with_context(|| format!("cannot open the store {url}"))?;
+    let store = Store::open(&url)
+        .await
+        .with_context(|| format!("cannot open the store {url}"))?;
     let requeued = store.requeue_all_running().await?;
     if requeued > 0 {
-        tracing::info!(jobs = requeued, "re-queued jobs left running by a previous process");
+        tracing::info!(
+            jobs = requeued,
+            "re-queued jobs left running by a previous process"
+        );
     }
     let app = AppState::new(config.clone(), store.clone());
 
-    let grpc_max = usize::try_from(config.limits.max_upload_bytes.saturating_mul(2).saturating_add(1 << 20))
-        .unwrap_or(usize::MAX);
+    let grpc_max = usize::try_from(
+        config
+            .limits
+            .max_upload_bytes
+            .saturating_mul(2)
+            .saturating_add(1 << 20),
+    )
+    .unwrap_or(usize::MAX);
     let map_service = MapServiceServer::new(GrpcService::new(app.clone()))
         .max_decoding_message_size(grpc_max)
         .max_encoding_message_size(grpc_max);
     let (health_reporter, health_service) = tonic_health::server::health_reporter();
-    health_reporter.set_serving::<MapServiceServer<GrpcService>>().await;
+    health_reporter
+        .set_serving::<MapServiceServer<GrpcService>>()
+        .await;
     let reflection = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(colabsfm_proto::v1::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
@@ -160,14 +186,18 @@ pub async fn run(args: ServeArgs) -> anyhow::Result<()> {
             shutdown_signal().await;
             tracing::info!("shutdown requested: draining");
             app_for_signal.begin_shutdown();
-            reporter.set_not_serving::<MapServiceServer<GrpcService>>().await;
+            reporter
+                .set_not_serving::<MapServiceServer<GrpcService>>()
+                .await;
         })
         .await
         .context("server failed")?;
 
     app.begin_shutdown();
     let grace = Duration::from_secs_f64(config.jobs.shutdown_grace_s.max(0.0));
-    let finished = tokio::task::spawn_blocking(move || pool.wait(grace)).await.unwrap_or(false);
+    let finished = tokio::task::spawn_blocking(move || pool.wait(grace))
+        .await
+        .unwrap_or(false);
     if !finished {
         let running: Vec<String> = app.running.lock().map(|r| r.clone()).unwrap_or_default();
         for id in &running {
@@ -175,7 +205,10 @@ pub async fn run(args: ServeArgs) -> anyhow::Result<()> {
                 tracing::error!(job_id = %id, error = %e, "cannot re-queue job");
             }
         }
-        tracing::warn!(jobs = running.len(), "shutdown grace expired; running jobs re-queued");
+        tracing::warn!(
+            jobs = running.len(),
+            "shutdown grace expired; running jobs re-queued"
+        );
     }
     store.close().await;
     tracing::info!("stopped");

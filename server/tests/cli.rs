@@ -23,7 +23,7 @@ fn stderr(o: &Output) -> String {
 fn synth_pairs(dir: &Path) -> PathBuf {
     let out = dir.to_str().unwrap();
     let o = colabsfm(&[
-        "dataset", "synth", "--out", out, "--count", "1", "--small", "--with-pairs",
+        "dataset", "synth", "--out", out, "--count", "1", "--with-pairs",
         "--pairs-per-scene", "4", "--mode", "both", "--seed", "11",
     ]);
     assert!(o.status.success(), "dataset synth failed: {}", stderr(&o));

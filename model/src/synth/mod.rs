@@ -192,7 +192,10 @@ pub fn generate_scene(opts: &SynthOptions, seed: u64) -> SynthScene {
     let observations: Vec<Vec<(u32, Point2<f64>)>> = images
         .par_iter()
         .map(|im| {
-            let cam = &cameras[&im.camera_id];
+            // Every image's camera was created above; a missing one would observe nothing.
+            let Some(cam) = cameras.get(&im.camera_id) else {
+                return Vec::new();
+            };
             let mut img_rng = ChaCha8Rng::seed_from_u64(mix(seed, u64::from(im.id)));
             observe(opts, &world, &samples, cam, im, &mut img_rng)
         })
@@ -201,7 +204,9 @@ pub fn generate_scene(opts: &SynthOptions, seed: u64) -> SynthScene {
     // Keypoints: observations (sample order) then clutter; tracks per sample.
     let mut tracks: Vec<Vec<TrackElement>> = vec![Vec::new(); samples.len()];
     for (im, obs) in images.iter_mut().zip(&observations) {
-        let cam = &cameras[&im.camera_id];
+        let (w, h) = cameras
+            .get(&im.camera_id)
+            .map_or((1, 1), |c| (c.width, c.height));
         let mut img_rng = ChaCha8Rng::seed_from_u64(mix(seed ^ 0x5eed, u64::from(im.id)));
         im.keypoints
             .reserve(obs.len() + opts.unmatched_keypoints_per_image);
@@ -217,8 +222,8 @@ pub fn generate_scene(opts: &SynthOptions, seed: u64) -> SynthScene {
         }
         for _ in 0..opts.unmatched_keypoints_per_image {
             let xy = Point2::new(
-                img_rng.random_range(0.0..cam.width.max(1) as f64),
-                img_rng.random_range(0.0..cam.height.max(1) as f64),
+                img_rng.random_range(0.0..w.max(1) as f64),
+                img_rng.random_range(0.0..h.max(1) as f64),
             );
             im.keypoints.push(Keypoint {
                 xy,

@@ -8,7 +8,7 @@ use colabsfm_proto::v1::map_service_server::MapService;
 use tokio_stream::{Stream, StreamExt};
 use tonic::{Request, Response, Status, Streaming};
 
-use crate::app::{graph_to_pb, upload_too_large, App, RegisterInput, Side, UploadInput};
+use crate::app::{upload_too_large, App, RegisterInput, Side, UploadInput};
 use crate::convert;
 use crate::error::ApiError;
 use crate::ingest::{UploadData, UploadFormat};
@@ -26,20 +26,32 @@ impl GrpcService {
     }
 
     async fn principal<T>(&self, req: &Request<T>) -> Result<Principal, Status> {
-        let h = req.metadata().get("authorization").and_then(|v| v.to_str().ok());
+        let h = req
+            .metadata()
+            .get("authorization")
+            .and_then(|v| v.to_str().ok());
         Ok(self.app.authenticate(h).await?)
     }
 
-    fn side(&self, id: Option<String>, cloud: Option<pb::PackedCloud>, what: &str) -> Result<Side, ApiError> {
+    fn side(
+        &self,
+        id: Option<String>,
+        cloud: Option<pb::PackedCloud>,
+        what: &str,
+    ) -> Result<Side, ApiError> {
         match (id, cloud) {
             (Some(id), None) => Ok(Side::Map(id)),
             (None, Some(c)) => convert::cloud_from_packed(&c, self.app.config.limits.max_points)
                 .map(Side::Cloud)
                 .map_err(|e| match e {
-                    convert::PackedError::TooManyPoints { .. } => ApiError::TooLarge(format!("{what}: {e}")),
+                    convert::PackedError::TooManyPoints { .. } => {
+                        ApiError::TooLarge(format!("{what}: {e}"))
+                    }
                     other => ApiError::InvalidArgument(format!("{what}: {other}")),
                 }),
-            _ => Err(ApiError::InvalidArgument(format!("{what}: give a map id or a cloud"))),
+            _ => Err(ApiError::InvalidArgument(format!(
+                "{what}: give a map id or a cloud"
+            ))),
         }
     }
 }
@@ -48,7 +60,10 @@ type EventStream = Pin<Box<dyn Stream<Item = Result<pb::GraphEvent, Status>> + S
 
 #[tonic::async_trait]
 impl MapService for GrpcService {
-    async fn upload_map(&self, request: Request<Streaming<pb::UploadMapRequest>>) -> Result<Response<pb::Map>, Status> {
+    async fn upload_map(
+        &self,
+        request: Request<Streaming<pb::UploadMapRequest>>,
+    ) -> Result<Response<pb::Map>, Status> {
         let p = self.principal(&request).await?;
         let limits = self.app.config.limits.clone();
         let mut stream = request.into_inner();
@@ -59,7 +74,12 @@ impl MapService for GrpcService {
                 .ok_or_else(|| ApiError::InvalidArgument("empty upload stream".into()))?;
             let header = match first.msg {
                 Some(pb::upload_map_request::Msg::Header(h)) => h,
-                _ => return Err(ApiError::InvalidArgument("the first upload message must be a header".into()).into()),
+                _ => {
+                    return Err(ApiError::InvalidArgument(
+                        "the first upload message must be a header".into(),
+                    )
+                    .into())
+                }
             };
             let mut data = Vec::new();
             let mut chunks: u64 = 0;
@@ -81,35 +101,50 @@ impl MapService for GrpcService {
                         data.extend_from_slice(&c);
                     }
                     Some(pb::upload_map_request::Msg::Header(_)) => {
-                        return Err(ApiError::InvalidArgument("a second header in the upload stream".into()).into())
+                        return Err(ApiError::InvalidArgument(
+                            "a second header in the upload stream".into(),
+                        )
+                        .into())
                     }
                     None => {}
                 }
             }
             Ok::<_, Status>((header, data))
         };
-        let (header, data) = tokio::time::timeout(Duration::from_secs_f64(limits.request_timeout_s), receive)
-            .await
-            .map_err(|_| {
-                Status::from(ApiError::TooLarge(format!(
-                    "upload took longer than limits.request_timeout_s = {} s",
-                    limits.request_timeout_s
-                )))
-            })??;
+        let (header, data) =
+            tokio::time::timeout(Duration::from_secs_f64(limits.request_timeout_s), receive)
+                .await
+                .map_err(|_| {
+                    Status::from(ApiError::TooLarge(format!(
+                        "upload took longer than limits.request_timeout_s = {} s",
+                        limits.request_timeout_s
+                    )))
+                })??;
         let input = UploadInput {
             name: header.name,
-            data: UploadData::Bytes { format: UploadFormat::from_pb(header.format), data },
+            data: UploadData::Bytes {
+                format: UploadFormat::from_pb(header.format),
+                data,
+            },
             auto_merge: header.options.and_then(|o| o.auto_merge),
         };
         Ok(Response::new(self.app.upload(&p, input).await?))
     }
 
-    async fn get_map(&self, request: Request<pb::GetMapRequest>) -> Result<Response<pb::Map>, Status> {
+    async fn get_map(
+        &self,
+        request: Request<pb::GetMapRequest>,
+    ) -> Result<Response<pb::Map>, Status> {
         let p = self.principal(&request).await?;
-        Ok(Response::new(self.app.get_map(&p, &request.get_ref().id).await?))
+        Ok(Response::new(
+            self.app.get_map(&p, &request.get_ref().id).await?,
+        ))
     }
 
-    async fn list_maps(&self, request: Request<pb::ListMapsRequest>) -> Result<Response<pb::ListMapsResponse>, Status> {
+    async fn list_maps(
+        &self,
+        request: Request<pb::ListMapsRequest>,
+    ) -> Result<Response<pb::ListMapsResponse>, Status> {
         let p = self.principal(&request).await?;
         Ok(Response::new(self.app.list_maps(&p).await?))
     }
@@ -119,10 +154,15 @@ impl MapService for GrpcService {
         request: Request<pb::DeleteMapRequest>,
     ) -> Result<Response<pb::DeleteMapResponse>, Status> {
         let p = self.principal(&request).await?;
-        Ok(Response::new(self.app.delete_map(&p, &request.get_ref().id).await?))
+        Ok(Response::new(
+            self.app.delete_map(&p, &request.get_ref().id).await?,
+        ))
     }
 
-    async fn register(&self, request: Request<pb::RegisterRequest>) -> Result<Response<pb::RegisterResponse>, Status> {
+    async fn register(
+        &self,
+        request: Request<pb::RegisterRequest>,
+    ) -> Result<Response<pb::RegisterResponse>, Status> {
         let p = self.principal(&request).await?;
         let r = request.into_inner();
         let (sid, scloud) = match r.source {
@@ -150,12 +190,21 @@ impl MapService for GrpcService {
         request: Request<pb::GetRegistrationRequest>,
     ) -> Result<Response<pb::Registration>, Status> {
         let p = self.principal(&request).await?;
-        Ok(Response::new(self.app.get_registration(&p, &request.get_ref().id).await?))
+        Ok(Response::new(
+            self.app.get_registration(&p, &request.get_ref().id).await?,
+        ))
     }
 
-    async fn get_graph(&self, request: Request<pb::GetGraphRequest>) -> Result<Response<pb::GetGraphResponse>, Status> {
+    async fn get_graph(
+        &self,
+        request: Request<pb::GetGraphRequest>,
+    ) -> Result<Response<pb::GetGraphResponse>, Status> {
         let p = self.principal(&request).await?;
-        Ok(Response::new(self.app.graphs(&p, Some(&request.get_ref().tenant_id)).await?))
+        Ok(Response::new(
+            self.app
+                .graphs(&p, Some(&request.get_ref().tenant_id))
+                .await?,
+        ))
     }
 
     type WatchGraphStream = EventStream;
@@ -167,13 +216,13 @@ impl MapService for GrpcService {
         let p = self.principal(&request).await?;
         let app = self.app.clone();
         let mut changes = app.changes.subscribe();
-        let snapshot = app.tenant_graph(&p.tenant_id).await?;
+        let snapshot = app.graph_pb(&p.tenant_id).await?;
         let (tx, rx) = tokio::sync::mpsc::channel::<Result<pb::GraphEvent, Status>>(16);
         let first = pb::GraphEvent {
             kind: "snapshot".into(),
             map_id: String::new(),
             registration_id: String::new(),
-            graph: Some(graph_to_pb(&p.tenant_id, &snapshot)),
+            graph: Some(snapshot),
         };
         tokio::spawn(async move {
             if tx.send(Ok(first)).await.is_err() {
@@ -192,7 +241,7 @@ impl MapService for GrpcService {
                 if change.tenant_id != p.tenant_id {
                     continue;
                 }
-                let graph = match app.tenant_graph(&p.tenant_id).await {
+                let graph = match app.graph_pb(&p.tenant_id).await {
                     Ok(g) => g,
                     Err(e) => {
                         let _ = tx.send(Err(e.into())).await;
@@ -203,7 +252,7 @@ impl MapService for GrpcService {
                     kind: change.kind.to_string(),
                     map_id: change.map_id,
                     registration_id: change.registration_id,
-                    graph: Some(graph_to_pb(&p.tenant_id, &graph)),
+                    graph: Some(graph),
                 };
                 if tx.send(Ok(ev)).await.is_err() {
                     break;
@@ -214,8 +263,13 @@ impl MapService for GrpcService {
         Ok(Response::new(Box::pin(stream)))
     }
 
-    async fn get_job(&self, request: Request<pb::GetJobRequest>) -> Result<Response<pb::Job>, Status> {
+    async fn get_job(
+        &self,
+        request: Request<pb::GetJobRequest>,
+    ) -> Result<Response<pb::Job>, Status> {
         let p = self.principal(&request).await?;
-        Ok(Response::new(self.app.get_job(&p, &request.get_ref().id).await?))
+        Ok(Response::new(
+            self.app.get_job(&p, &request.get_ref().id).await?,
+        ))
     }
 }

@@ -49,7 +49,9 @@ pub fn router(app: App) -> Router {
 }
 
 async fn principal(app: &App, headers: &HeaderMap) -> Result<Principal, ApiError> {
-    let h = headers.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok());
+    let h = headers
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok());
     app.authenticate(h).await
 }
 
@@ -58,16 +60,18 @@ fn parse_bool(v: Option<&str>, what: &str) -> Result<Option<bool>, ApiError> {
         None | Some("") => Ok(None),
         Some("1" | "true" | "yes" | "on") => Ok(Some(true)),
         Some("0" | "false" | "no" | "off") => Ok(Some(false)),
-        Some(other) => Err(ApiError::InvalidArgument(format!("{what}={other:?} is not a boolean"))),
+        Some(other) => Err(ApiError::InvalidArgument(format!(
+            "{what}={other:?} is not a boolean"
+        ))),
     }
 }
 
 fn parse_format(v: Option<&str>) -> Result<Option<UploadFormat>, ApiError> {
     match v.filter(|s| !s.is_empty()) {
         None => Ok(None),
-        Some(s) => UploadFormat::from_name(s)
-            .map(Some)
-            .ok_or_else(|| ApiError::InvalidArgument(format!("unknown format {s:?} (ply, colmap, packed)"))),
+        Some(s) => UploadFormat::from_name(s).map(Some).ok_or_else(|| {
+            ApiError::InvalidArgument(format!("unknown format {s:?} (ply, colmap, packed)"))
+        }),
     }
 }
 
@@ -76,7 +80,8 @@ async fn read_body(body: Body, limit: u64) -> Result<Vec<u8>, ApiError> {
     let mut stream = body.into_data_stream();
     let mut out = Vec::new();
     while let Some(chunk) = stream.next().await {
-        let chunk = chunk.map_err(|e| ApiError::InvalidArgument(format!("cannot read the request body: {e}")))?;
+        let chunk = chunk
+            .map_err(|e| ApiError::InvalidArgument(format!("cannot read the request body: {e}")))?;
         if (out.len() + chunk.len()) as u64 > limit {
             return Err(upload_too_large((out.len() + chunk.len()) as u64, limit));
         }
@@ -93,7 +98,10 @@ struct Form {
 
 impl Form {
     fn field(&self, name: &str) -> Option<&str> {
-        self.fields.iter().find(|(n, _)| n == name).map(|(_, v)| v.as_str())
+        self.fields
+            .iter()
+            .find(|(n, _)| n == name)
+            .map(|(_, v)| v.as_str())
     }
 }
 
@@ -101,14 +109,18 @@ impl Form {
 async fn read_form(mut mp: Multipart, limit: u64) -> Result<Form, ApiError> {
     let mut form = Form::default();
     let mut total: u64 = 0;
-    while let Some(mut field) =
-        mp.next_field().await.map_err(|e| ApiError::InvalidArgument(format!("bad multipart body: {e}")))?
+    while let Some(mut field) = mp
+        .next_field()
+        .await
+        .map_err(|e| ApiError::InvalidArgument(format!("bad multipart body: {e}")))?
     {
         let name = field.name().unwrap_or_default().to_string();
         let file_name = field.file_name().map(str::to_string);
         let mut data = Vec::new();
-        while let Some(chunk) =
-            field.chunk().await.map_err(|e| ApiError::InvalidArgument(format!("bad multipart body: {e}")))?
+        while let Some(chunk) = field
+            .chunk()
+            .await
+            .map_err(|e| ApiError::InvalidArgument(format!("bad multipart body: {e}")))?
         {
             total += chunk.len() as u64;
             if total > limit {
@@ -119,8 +131,9 @@ async fn read_form(mut mp: Multipart, limit: u64) -> Result<Form, ApiError> {
         if file_name.is_some() || data.len() > 4096 {
             form.files.push((name, file_name, data));
         } else {
-            let text = String::from_utf8(data)
-                .map_err(|_| ApiError::InvalidArgument(format!("form field {name:?} is not UTF-8")))?;
+            let text = String::from_utf8(data).map_err(|_| {
+                ApiError::InvalidArgument(format!("form field {name:?} is not UTF-8"))
+            })?;
             form.fields.push((name, text));
         }
     }
@@ -138,14 +151,23 @@ fn is_protobuf(headers: &HeaderMap) -> bool {
     headers
         .get(header::CONTENT_TYPE)
         .and_then(|v| v.to_str().ok())
-        .is_some_and(|v| v.starts_with("application/x-protobuf") || v.starts_with("application/protobuf"))
+        .is_some_and(|v| {
+            v.starts_with("application/x-protobuf") || v.starts_with("application/protobuf")
+        })
 }
 
-async fn with_timeout<T>(app: &App, fut: impl std::future::Future<Output = Result<T, ApiError>>) -> Result<T, ApiError> {
+async fn with_timeout<T>(
+    app: &App,
+    fut: impl std::future::Future<Output = Result<T, ApiError>>,
+) -> Result<T, ApiError> {
     let secs = app.config.limits.request_timeout_s;
     tokio::time::timeout(Duration::from_secs_f64(secs), fut)
         .await
-        .map_err(|_| ApiError::Timeout(format!("request took longer than limits.request_timeout_s = {secs} s")))?
+        .map_err(|_| {
+            ApiError::Timeout(format!(
+                "request took longer than limits.request_timeout_s = {secs} s"
+            ))
+        })?
 }
 
 #[derive(Deserialize, Default)]
@@ -156,7 +178,10 @@ struct UploadQuery {
 }
 
 /// Turns the files of a form into upload data: a single `file` (or any one file), or COLMAP files.
-fn form_upload(files: Vec<(String, Option<String>, Vec<u8>)>, format: Option<UploadFormat>) -> Result<UploadData, ApiError> {
+fn form_upload(
+    files: Vec<(String, Option<String>, Vec<u8>)>,
+    format: Option<UploadFormat>,
+) -> Result<UploadData, ApiError> {
     let colmap: Vec<(String, Vec<u8>)> = files
         .iter()
         .filter_map(|(n, f, d)| {
@@ -170,18 +195,35 @@ fn form_upload(files: Vec<(String, Option<String>, Vec<u8>)>, format: Option<Upl
     }
     let mut files = files;
     match files.len() {
-        0 => Err(ApiError::InvalidArgument("multipart upload has no file".into())),
-        1 => Ok(UploadData::Bytes { format, data: files.remove(0).2 }),
+        0 => Err(ApiError::InvalidArgument(
+            "multipart upload has no file".into(),
+        )),
+        1 => Ok(UploadData::Bytes {
+            format,
+            data: files.remove(0).2,
+        }),
         _ => {
-            let pos = files.iter().position(|(n, _, _)| n == "file").ok_or_else(|| {
-                ApiError::InvalidArgument("several files but none named 'file' and no COLMAP model files".into())
-            })?;
-            Ok(UploadData::Bytes { format, data: files.swap_remove(pos).2 })
+            let pos = files
+                .iter()
+                .position(|(n, _, _)| n == "file")
+                .ok_or_else(|| {
+                    ApiError::InvalidArgument(
+                        "several files but none named 'file' and no COLMAP model files".into(),
+                    )
+                })?;
+            Ok(UploadData::Bytes {
+                format,
+                data: files.swap_remove(pos).2,
+            })
         }
     }
 }
 
-async fn upload(State(app): State<App>, Query(q): Query<UploadQuery>, req: Request) -> Result<Response, ApiError> {
+async fn upload(
+    State(app): State<App>,
+    Query(q): Query<UploadQuery>,
+    req: Request,
+) -> Result<Response, ApiError> {
     let p = principal(&app, req.headers()).await?;
     let limit = app.config.limits.max_upload_bytes;
     let app2 = app.clone();
@@ -192,14 +234,29 @@ async fn upload(State(app): State<App>, Query(q): Query<UploadQuery>, req: Reque
                 .map_err(|e| ApiError::InvalidArgument(format!("bad multipart request: {e}")))?;
             let form = read_form(mp, limit).await?;
             let format = parse_format(form.field("format").or(q.format.as_deref()))?;
-            let name = form.field("name").map(str::to_string).or(q.name.clone()).unwrap_or_default();
-            let auto_merge = parse_bool(form.field("auto_merge").or(q.auto_merge.as_deref()), "auto_merge")?;
+            let name = form
+                .field("name")
+                .map(str::to_string)
+                .or(q.name.clone())
+                .unwrap_or_default();
+            let auto_merge = parse_bool(
+                form.field("auto_merge").or(q.auto_merge.as_deref()),
+                "auto_merge",
+            )?;
             let data = form_upload(form.files, format)?;
-            Ok(UploadInput { name, data, auto_merge })
+            Ok(UploadInput {
+                name,
+                data,
+                auto_merge,
+            })
         } else {
             let proto = is_protobuf(req.headers());
             let data = read_body(req.into_body(), limit).await?;
-            let format = if proto { Some(UploadFormat::Packed) } else { parse_format(q.format.as_deref())? };
+            let format = if proto {
+                Some(UploadFormat::Packed)
+            } else {
+                parse_format(q.format.as_deref())?
+            };
             Ok(UploadInput {
                 name: q.name.clone().unwrap_or_default(),
                 data: UploadData::Bytes { format, data },
@@ -212,12 +269,19 @@ async fn upload(State(app): State<App>, Query(q): Query<UploadQuery>, req: Reque
     Ok((StatusCode::CREATED, Json(map)).into_response())
 }
 
-async fn list_maps(State(app): State<App>, headers: HeaderMap) -> Result<Json<pb::ListMapsResponse>, ApiError> {
+async fn list_maps(
+    State(app): State<App>,
+    headers: HeaderMap,
+) -> Result<Json<pb::ListMapsResponse>, ApiError> {
     let p = principal(&app, &headers).await?;
     Ok(Json(app.list_maps(&p).await?))
 }
 
-async fn get_map(State(app): State<App>, headers: HeaderMap, Path(id): Path<String>) -> Result<Json<pb::Map>, ApiError> {
+async fn get_map(
+    State(app): State<App>,
+    headers: HeaderMap,
+    Path(id): Path<String>,
+) -> Result<Json<pb::Map>, ApiError> {
     let p = principal(&app, &headers).await?;
     Ok(Json(app.get_map(&p, &id).await?))
 }
@@ -235,14 +299,21 @@ fn ply_response(bytes: Vec<u8>, name: &str) -> Response {
     (
         [
             (header::CONTENT_TYPE, "application/octet-stream".to_string()),
-            (header::CONTENT_DISPOSITION, format!("attachment; filename=\"{name}\"")),
+            (
+                header::CONTENT_DISPOSITION,
+                format!("attachment; filename=\"{name}\""),
+            ),
         ],
         bytes,
     )
         .into_response()
 }
 
-async fn map_ply(State(app): State<App>, headers: HeaderMap, Path(id): Path<String>) -> Result<Response, ApiError> {
+async fn map_ply(
+    State(app): State<App>,
+    headers: HeaderMap,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
     let p = principal(&app, &headers).await?;
     Ok(ply_response(app.map_ply(&p, &id).await?, "points.ply"))
 }
@@ -269,12 +340,30 @@ struct RegisterJson {
 }
 
 fn side_from_file(data: Vec<u8>, max_points: u64) -> Result<Side, ApiError> {
-    let (cloud, _) = ingest::parse(&UploadData::Bytes { format: None, data: data.clone() }, max_points)
-        .or_else(|_| ingest::parse(&UploadData::Bytes { format: Some(UploadFormat::Packed), data }, max_points))?;
+    let (cloud, _) = ingest::parse(
+        &UploadData::Bytes {
+            format: None,
+            data: data.clone(),
+        },
+        max_points,
+    )
+    .or_else(|_| {
+        ingest::parse(
+            &UploadData::Bytes {
+                format: Some(UploadFormat::Packed),
+                data,
+            },
+            max_points,
+        )
+    })?;
     Ok(Side::Cloud(cloud))
 }
 
-async fn register(State(app): State<App>, Query(q): Query<RegisterQuery>, req: Request) -> Result<Response, ApiError> {
+async fn register(
+    State(app): State<App>,
+    Query(q): Query<RegisterQuery>,
+    req: Request,
+) -> Result<Response, ApiError> {
     let p = principal(&app, req.headers()).await?;
     let limit = app.config.limits.max_upload_bytes;
     let max_points = app.config.limits.max_points;
@@ -294,16 +383,33 @@ async fn register(State(app): State<App>, Query(q): Query<RegisterQuery>, req: R
             }
         }
         let (Some(s), Some(t)) = (source, target) else {
-            return Err(ApiError::InvalidArgument("multipart register needs files 'source' and 'target'".into()));
+            return Err(ApiError::InvalidArgument(
+                "multipart register needs files 'source' and 'target'".into(),
+            ));
         };
-        let (s, t) = tokio::task::spawn_blocking(move || Ok::<_, ApiError>((side_from_file(s, max_points)?, side_from_file(t, max_points)?)))
-            .await
-            .map_err(|e| ApiError::Internal(e.to_string()))??;
+        let (s, t) = tokio::task::spawn_blocking(move || {
+            Ok::<_, ApiError>((
+                side_from_file(s, max_points)?,
+                side_from_file(t, max_points)?,
+            ))
+        })
+        .await
+        .map_err(|e| ApiError::Internal(e.to_string()))??;
         RegisterInput {
             source: s,
             target: t,
-            mode: form.fields.iter().find(|(n, _)| n == "mode").map(|(_, v)| v.clone()).or(q.mode),
-            method: form.fields.iter().find(|(n, _)| n == "method").map(|(_, v)| v.clone()).or(q.method),
+            mode: form
+                .fields
+                .iter()
+                .find(|(n, _)| n == "mode")
+                .map(|(_, v)| v.clone())
+                .or(q.mode),
+            method: form
+                .fields
+                .iter()
+                .find(|(n, _)| n == "method")
+                .map(|(_, v)| v.clone())
+                .or(q.method),
             run_async: query_async.unwrap_or(false),
         }
     } else {
@@ -319,8 +425,15 @@ async fn register(State(app): State<App>, Query(q): Query<RegisterQuery>, req: R
         }
     };
     let resp = app.register(&p, input).await?;
-    let done = resp.job.as_ref().is_some_and(|j| j.state == "done" || j.state == "failed");
-    let status = if done { StatusCode::OK } else { StatusCode::ACCEPTED };
+    let done = resp
+        .job
+        .as_ref()
+        .is_some_and(|j| j.state == "done" || j.state == "failed");
+    let status = if done {
+        StatusCode::OK
+    } else {
+        StatusCode::ACCEPTED
+    };
     Ok((status, Json(resp)).into_response())
 }
 
@@ -333,7 +446,11 @@ async fn get_registration(
     Ok(Json(app.get_registration(&p, &id).await?))
 }
 
-async fn get_job(State(app): State<App>, headers: HeaderMap, Path(id): Path<String>) -> Result<Json<pb::Job>, ApiError> {
+async fn get_job(
+    State(app): State<App>,
+    headers: HeaderMap,
+    Path(id): Path<String>,
+) -> Result<Json<pb::Job>, ApiError> {
     let p = principal(&app, &headers).await?;
     Ok(Json(app.get_job(&p, &id).await?))
 }
@@ -352,7 +469,11 @@ async fn graph(
     Ok(Json(app.graphs(&p, q.tenant.as_deref()).await?))
 }
 
-async fn merged_ply(State(app): State<App>, headers: HeaderMap, Path(id): Path<String>) -> Result<Response, ApiError> {
+async fn merged_ply(
+    State(app): State<App>,
+    headers: HeaderMap,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
     let p = principal(&app, &headers).await?;
     Ok(ply_response(app.merged_ply(&p, &id).await?, "merged.ply"))
 }
@@ -367,7 +488,11 @@ async fn readyz(State(app): State<App>) -> Response {
     }
     match app.store.ping().await {
         Ok(()) => "ready\n".into_response(),
-        Err(e) => (StatusCode::SERVICE_UNAVAILABLE, format!("database unavailable: {e}\n")).into_response(),
+        Err(e) => (
+            StatusCode::SERVICE_UNAVAILABLE,
+            format!("database unavailable: {e}\n"),
+        )
+            .into_response(),
     }
 }
 

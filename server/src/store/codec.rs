@@ -72,15 +72,31 @@ pub fn decode(blob: &[u8]) -> Result<PointCloud, CodecError> {
     let expected = n
         .checked_mul(per * 8)
         .and_then(|b| b.checked_add(HEADER))
-        .ok_or(CodecError::Length { got: blob.len(), expected: usize::MAX })?;
+        .ok_or(CodecError::Length {
+            got: blob.len(),
+            expected: usize::MAX,
+        })?;
     if blob.len() != expected {
-        return Err(CodecError::Length { got: blob.len(), expected });
+        return Err(CodecError::Length {
+            got: blob.len(),
+            expected,
+        });
     }
     let body = &blob[HEADER..];
-    let points = read_f64s(&body[..n * 24]).into_iter().map(Point3::from).collect();
-    let viewpoints = read_f64s(&body[n * 24..n * 48]).into_iter().map(Point3::from).collect();
-    let normals = has_normals
-        .then(|| read_f64s(&body[n * 48..n * 72]).into_iter().map(Vector3::from).collect());
+    let points = read_f64s(&body[..n * 24])
+        .into_iter()
+        .map(Point3::from)
+        .collect();
+    let viewpoints = read_f64s(&body[n * 24..n * 48])
+        .into_iter()
+        .map(Point3::from)
+        .collect();
+    let normals = has_normals.then(|| {
+        read_f64s(&body[n * 48..n * 72])
+            .into_iter()
+            .map(Vector3::from)
+            .collect()
+    });
     Ok(PointCloud::new(points, viewpoints, normals)?)
 }
 
@@ -97,8 +113,14 @@ mod tests {
             let c = PointCloud::new(p.clone(), v.clone(), normals).unwrap();
             let blob = encode(&c);
             assert_eq!(decode(&blob).unwrap(), c);
-            assert!(matches!(decode(&blob[..blob.len() - 1]), Err(CodecError::Length { .. })));
+            assert!(matches!(
+                decode(&blob[..blob.len() - 1]),
+                Err(CodecError::Length { .. })
+            ));
         }
-        assert!(matches!(decode(b"nonsense-bytes-here"), Err(CodecError::BadMagic)));
+        assert!(matches!(
+            decode(b"nonsense-bytes-here"),
+            Err(CodecError::BadMagic)
+        ));
     }
 }

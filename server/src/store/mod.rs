@@ -29,7 +29,10 @@ pub enum StoreError {
     #[error("{0}")]
     Conflict(String),
     #[error("cannot create the data directory {path}: {source}")]
-    DataDir { path: String, source: std::io::Error },
+    DataDir {
+        path: String,
+        source: std::io::Error,
+    },
 }
 
 /// Milliseconds since the Unix epoch.
@@ -161,9 +164,11 @@ pub struct JobRow {
 /// Outcome of [`Store::enqueue_job`].
 #[derive(Debug)]
 pub enum Enqueued {
-    Job(JobRow),
+    Job(Box<JobRow>),
     /// The queue already holds `capacity` queued jobs.
-    Full { capacity: usize },
+    Full {
+        capacity: usize,
+    },
 }
 
 /// The prepared cache of a map.
@@ -185,7 +190,10 @@ impl Store {
     /// Opens (creating when missing) the database at `url` (`sqlite://path` or `sqlite::memory:`)
     /// in WAL mode with foreign keys on, and applies pending migrations.
     pub async fn open(url: &str) -> Result<Self, StoreError> {
-        if let Some(path) = url.strip_prefix("sqlite://").or_else(|| url.strip_prefix("sqlite:")) {
+        if let Some(path) = url
+            .strip_prefix("sqlite://")
+            .or_else(|| url.strip_prefix("sqlite:"))
+        {
             let path = path.split('?').next().unwrap_or(path);
             if !path.starts_with(':') {
                 if let Some(parent) = std::path::Path::new(path).parent() {
@@ -204,7 +212,10 @@ impl Store {
             .synchronous(SqliteSynchronous::Normal)
             .foreign_keys(true)
             .busy_timeout(Duration::from_secs(10));
-        let pool = SqlitePoolOptions::new().max_connections(8).connect_with(opts).await?;
+        let pool = SqlitePoolOptions::new()
+            .max_connections(8)
+            .connect_with(opts)
+            .await?;
         sqlx::migrate!("../migrations").run(&pool).await?;
         Ok(Self { pool })
     }
@@ -223,7 +234,11 @@ impl Store {
     // ---- tenants and keys ----
 
     pub async fn create_tenant(&self, name: &str) -> Result<Tenant, StoreError> {
-        let t = Tenant { id: new_id("tn"), name: name.to_string(), created_at: now_ms() };
+        let t = Tenant {
+            id: new_id("tn"),
+            name: name.to_string(),
+            created_at: now_ms(),
+        };
         let res = sqlx::query("INSERT INTO tenants (id, name, created_at) VALUES (?, ?, ?)")
             .bind(&t.id)
             .bind(&t.name)
@@ -232,24 +247,28 @@ impl Store {
             .await;
         match res {
             Ok(_) => Ok(t),
-            Err(sqlx::Error::Database(e)) if e.is_unique_violation() => {
-                Err(StoreError::Conflict(format!("tenant {name:?} already exists")))
-            }
+            Err(sqlx::Error::Database(e)) if e.is_unique_violation() => Err(StoreError::Conflict(
+                format!("tenant {name:?} already exists"),
+            )),
             Err(e) => Err(e.into()),
         }
     }
 
     pub async fn tenant_by_name(&self, name: &str) -> Result<Option<Tenant>, StoreError> {
-        Ok(sqlx::query_as::<_, Tenant>("SELECT id, name, created_at FROM tenants WHERE name = ?")
-            .bind(name)
-            .fetch_optional(&self.pool)
-            .await?)
+        Ok(
+            sqlx::query_as::<_, Tenant>("SELECT id, name, created_at FROM tenants WHERE name = ?")
+                .bind(name)
+                .fetch_optional(&self.pool)
+                .await?,
+        )
     }
 
     pub async fn list_tenants(&self) -> Result<Vec<Tenant>, StoreError> {
-        Ok(sqlx::query_as::<_, Tenant>("SELECT id, name, created_at FROM tenants ORDER BY name")
-            .fetch_all(&self.pool)
-            .await?)
+        Ok(
+            sqlx::query_as::<_, Tenant>("SELECT id, name, created_at FROM tenants ORDER BY name")
+                .fetch_all(&self.pool)
+                .await?,
+        )
     }
 
     /// Creates an API key for the tenant and returns the key (the store keeps only its hash).
@@ -260,7 +279,13 @@ impl Store {
         label: &str,
     ) -> Result<String, StoreError> {
         let secret: [u8; 24] = rand::random();
-        let key = format!("csfm_{}", secret.iter().map(|b| format!("{b:02x}")).collect::<String>());
+        let key = format!(
+            "csfm_{}",
+            secret
+                .iter()
+                .map(|b| format!("{b:02x}"))
+                .collect::<String>()
+        );
         sqlx::query(
             "INSERT INTO api_keys (key_hash, tenant_id, role, label, created_at) VALUES (?, ?, ?, ?, ?)",
         )
@@ -297,7 +322,11 @@ impl Store {
         Ok(Some(Principal {
             tenant_id: row.try_get(0)?,
             tenant_name: row.try_get(1)?,
-            role: if role == "operator" { Role::Operator } else { Role::User },
+            role: if role == "operator" {
+                Role::Operator
+            } else {
+                Role::User
+            },
         }))
     }
 
@@ -307,8 +336,12 @@ impl Store {
     pub async fn insert_map(&self, m: NewMap<'_>) -> Result<MapMeta, StoreError> {
         let id = new_id("map");
         let blob = codec::encode(m.cloud);
-        let mut distinct: Vec<[u64; 3]> =
-            m.cloud.viewpoints().iter().map(|p| [p.x.to_bits(), p.y.to_bits(), p.z.to_bits()]).collect();
+        let mut distinct: Vec<[u64; 3]> = m
+            .cloud
+            .viewpoints()
+            .iter()
+            .map(|p| [p.x.to_bits(), p.y.to_bits(), p.z.to_bits()])
+            .collect();
         distinct.sort_unstable();
         distinct.dedup();
         let now = now_ms();
@@ -350,15 +383,20 @@ impl Store {
         let sql = sqlx::AssertSqlSafe(format!(
             "SELECT {MAP_META_COLUMNS} FROM maps WHERE tenant_id = ? ORDER BY seq"
         ));
-        Ok(sqlx::query_as::<_, MapMeta>(sql).bind(tenant_id).fetch_all(&self.pool).await?)
+        Ok(sqlx::query_as::<_, MapMeta>(sql)
+            .bind(tenant_id)
+            .fetch_all(&self.pool)
+            .await?)
     }
 
     /// Number of maps the tenant holds.
     pub async fn count_maps(&self, tenant_id: &str) -> Result<i64, StoreError> {
-        Ok(sqlx::query_scalar("SELECT COUNT(*) FROM maps WHERE tenant_id = ?")
-            .bind(tenant_id)
-            .fetch_one(&self.pool)
-            .await?)
+        Ok(
+            sqlx::query_scalar("SELECT COUNT(*) FROM maps WHERE tenant_id = ?")
+                .bind(tenant_id)
+                .fetch_one(&self.pool)
+                .await?,
+        )
     }
 
     /// The map's geometry.
@@ -390,7 +428,13 @@ impl Store {
         .bind(id)
         .fetch_optional(&self.pool)
         .await?;
-        row.map(|r| Ok(PreparedCache { options: r.try_get(0)?, blob: r.try_get(1)? })).transpose()
+        row.map(|r| {
+            Ok(PreparedCache {
+                options: r.try_get(0)?,
+                blob: r.try_get(1)?,
+            })
+        })
+        .transpose()
     }
 
     /// Stores the prepared cache of a map (no-op when the map was deleted meanwhile).
@@ -418,7 +462,9 @@ impl Store {
             .bind(tenant_id)
             .fetch_all(&self.pool)
             .await?;
-        rows.into_iter().map(|r| Ok((r.try_get(0)?, r.try_get(1)?))).collect()
+        rows.into_iter()
+            .map(|r| Ok((r.try_get(0)?, r.try_get(1)?)))
+            .collect()
     }
 
     /// Deletes a map and (by cascade) its registrations; true when it existed.
@@ -458,7 +504,10 @@ impl Store {
     }
 
     /// Accepted registrations between two stored maps of the tenant, oldest first.
-    pub async fn accepted_edges(&self, tenant_id: &str) -> Result<Vec<RegistrationRow>, StoreError> {
+    pub async fn accepted_edges(
+        &self,
+        tenant_id: &str,
+    ) -> Result<Vec<RegistrationRow>, StoreError> {
         Ok(sqlx::query_as::<_, RegistrationRow>(
             "SELECT * FROM registrations WHERE tenant_id = ? AND accepted = 1 \
              AND source_map_id IS NOT NULL AND target_map_id IS NOT NULL ORDER BY created_at, id",
@@ -470,10 +519,12 @@ impl Store {
 
     /// Counts of all registrations and accepted ones (for metrics/tests).
     pub async fn count_registrations(&self, tenant_id: &str) -> Result<i64, StoreError> {
-        Ok(sqlx::query_scalar("SELECT COUNT(*) FROM registrations WHERE tenant_id = ?")
-            .bind(tenant_id)
-            .fetch_one(&self.pool)
-            .await?)
+        Ok(
+            sqlx::query_scalar("SELECT COUNT(*) FROM registrations WHERE tenant_id = ?")
+                .bind(tenant_id)
+                .fetch_one(&self.pool)
+                .await?,
+        )
     }
 
     // ---- jobs ----
@@ -511,7 +562,9 @@ impl Store {
         .await?;
         if r.rows_affected() == 0 {
             tx.rollback().await?;
-            return Ok(Enqueued::Full { capacity: capacity.unwrap_or(0) });
+            return Ok(Enqueued::Full {
+                capacity: capacity.unwrap_or(0),
+            });
         }
         for (slot, cloud) in clouds {
             sqlx::query("INSERT INTO job_clouds (job_id, slot, cloud) VALUES (?, ?, ?)")
@@ -526,7 +579,7 @@ impl Store {
             .get_job_any(&id)
             .await?
             .ok_or_else(|| StoreError::Corrupt(format!("job {id} vanished after insert")))?;
-        Ok(Enqueued::Job(job))
+        Ok(Enqueued::Job(Box::new(job)))
     }
 
     /// Claims the oldest queued job (or a running one whose lease expired): marks it running
@@ -583,7 +636,11 @@ impl Store {
     /// Stores the registration and marks the job done, in one transaction. A job that is no
     /// longer running (re-queued at shutdown, or reclaimed) is not touched and nothing is stored;
     /// returns false then. Registrations naming a map deleted meanwhile are stored without it.
-    pub async fn complete_job(&self, job_id: &str, reg: &RegistrationRow) -> Result<bool, StoreError> {
+    pub async fn complete_job(
+        &self,
+        job_id: &str,
+        reg: &RegistrationRow,
+    ) -> Result<bool, StoreError> {
         let mut tx = self.pool.begin().await?;
         let r = sqlx::query(
             "UPDATE jobs SET state = 'done', registration_id = ?, lease_until = NULL, error = '', \
@@ -612,7 +669,8 @@ impl Store {
             }
         }
         // A registration whose map vanished cannot be a graph edge.
-        let accepted = reg.accepted && source.is_some() == reg.source_map_id.is_some()
+        let accepted = reg.accepted
+            && source.is_some() == reg.source_map_id.is_some()
             && target.is_some() == reg.target_map_id.is_some();
         sqlx::query(
             "INSERT INTO registrations (id, tenant_id, source_map_id, target_map_id, origin, mode, \
@@ -649,7 +707,10 @@ impl Store {
         .bind(reg.created_at)
         .execute(&mut *tx)
         .await?;
-        sqlx::query("DELETE FROM job_clouds WHERE job_id = ?").bind(job_id).execute(&mut *tx).await?;
+        sqlx::query("DELETE FROM job_clouds WHERE job_id = ?")
+            .bind(job_id)
+            .execute(&mut *tx)
+            .await?;
         tx.commit().await?;
         Ok(true)
     }
@@ -696,18 +757,22 @@ impl Store {
     }
 
     pub async fn get_job(&self, tenant_id: &str, id: &str) -> Result<Option<JobRow>, StoreError> {
-        Ok(sqlx::query_as::<_, JobRow>("SELECT * FROM jobs WHERE tenant_id = ? AND id = ?")
-            .bind(tenant_id)
-            .bind(id)
-            .fetch_optional(&self.pool)
-            .await?)
+        Ok(
+            sqlx::query_as::<_, JobRow>("SELECT * FROM jobs WHERE tenant_id = ? AND id = ?")
+                .bind(tenant_id)
+                .bind(id)
+                .fetch_optional(&self.pool)
+                .await?,
+        )
     }
 
     async fn get_job_any(&self, id: &str) -> Result<Option<JobRow>, StoreError> {
-        Ok(sqlx::query_as::<_, JobRow>("SELECT * FROM jobs WHERE id = ?")
-            .bind(id)
-            .fetch_optional(&self.pool)
-            .await?)
+        Ok(
+            sqlx::query_as::<_, JobRow>("SELECT * FROM jobs WHERE id = ?")
+                .bind(id)
+                .fetch_optional(&self.pool)
+                .await?,
+        )
     }
 
     /// `(queued, running)` job counts.
@@ -722,11 +787,10 @@ impl Store {
 
     /// Total maps and registrations in the store (for /metrics).
     pub async fn totals(&self) -> Result<(i64, i64), StoreError> {
-        let row = sqlx::query(
-            "SELECT (SELECT COUNT(*) FROM maps), (SELECT COUNT(*) FROM registrations)",
-        )
-        .fetch_one(&self.pool)
-        .await?;
+        let row =
+            sqlx::query("SELECT (SELECT COUNT(*) FROM maps), (SELECT COUNT(*) FROM registrations)")
+                .fetch_one(&self.pool)
+                .await?;
         Ok((row.try_get(0)?, row.try_get(1)?))
     }
 }
@@ -749,10 +813,16 @@ mod tests {
     async fn keys_are_hashed_and_scoped() {
         let s = mem().await;
         let a = s.create_tenant("a").await.unwrap();
-        assert!(matches!(s.create_tenant("a").await, Err(StoreError::Conflict(_))));
+        assert!(matches!(
+            s.create_tenant("a").await,
+            Err(StoreError::Conflict(_))
+        ));
         let key = s.create_key(&a.id, Role::Operator, "ops").await.unwrap();
         let p = s.authenticate(&key).await.unwrap().unwrap();
-        assert_eq!((p.tenant_id.as_str(), p.role), (a.id.as_str(), Role::Operator));
+        assert_eq!(
+            (p.tenant_id.as_str(), p.role),
+            (a.id.as_str(), Role::Operator)
+        );
         assert!(s.authenticate("csfm_wrong").await.unwrap().is_none());
         let stored: String = sqlx::query_scalar("SELECT key_hash FROM api_keys")
             .fetch_one(&s.pool)
@@ -770,7 +840,13 @@ mod tests {
         let b = s.create_tenant("b").await.unwrap();
         let c = cloud(5);
         let m = s
-            .insert_map(NewMap { tenant_id: &a.id, name: "m", format: "ply", cloud: &c, descriptor: "[]" })
+            .insert_map(NewMap {
+                tenant_id: &a.id,
+                name: "m",
+                format: "ply",
+                cloud: &c,
+                descriptor: "[]",
+            })
             .await
             .unwrap();
         assert_eq!(m.num_points, 5);
@@ -779,16 +855,25 @@ mod tests {
         assert!(!s.delete_map(&b.id, &m.id).await.unwrap());
 
         for _ in 0..2 {
-            let e = s.enqueue_job(&a.id, "register", b"{}", &[(0, &c)], 2, Some(2)).await.unwrap();
+            let e = s
+                .enqueue_job(&a.id, "register", b"{}", &[(0, &c)], 2, Some(2))
+                .await
+                .unwrap();
             assert!(matches!(e, Enqueued::Job(_)));
         }
-        let e = s.enqueue_job(&a.id, "register", b"{}", &[], 2, Some(2)).await.unwrap();
+        let e = s
+            .enqueue_job(&a.id, "register", b"{}", &[], 2, Some(2))
+            .await
+            .unwrap();
         assert!(matches!(e, Enqueued::Full { capacity: 2 }));
         let j = s.claim_job(Duration::from_secs(30)).await.unwrap().unwrap();
         assert_eq!((j.state.as_str(), j.attempts), ("running", 1));
         assert_eq!(s.job_clouds(&j.id).await.unwrap().len(), 1);
         s.fail_job(&j.id, "boom", true).await.unwrap();
-        assert_eq!(s.get_job(&a.id, &j.id).await.unwrap().unwrap().state, "queued");
+        assert_eq!(
+            s.get_job(&a.id, &j.id).await.unwrap().unwrap().state,
+            "queued"
+        );
         assert_eq!(s.job_counts().await.unwrap(), (2, 0));
         assert!(s.delete_map(&a.id, &m.id).await.unwrap());
         assert_eq!(s.count_maps(&a.id).await.unwrap(), 0);
