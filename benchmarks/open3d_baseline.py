@@ -128,7 +128,9 @@ def main():
             s, t, mode = clouds[name]
             t0 = time.perf_counter()
             M = register(s, t, mode, args.voxel, seed=run)
-            out[name] = {"matrix": M.tolist(), "runtime_ms": (time.perf_counter() - t0) * 1e3}
+            ok = bool(np.all(np.isfinite(M)))
+            out[name] = {"matrix": M.tolist() if ok else None,
+                         "runtime_ms": (time.perf_counter() - t0) * 1e3}
         runs.append(out)
         print(f"open3d run {run + 1}/{args.runs} done", flush=True)
     args.out.write_text(json.dumps({"method": "open3d-fpfh-ransac-icp", "runs": runs}))

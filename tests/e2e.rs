@@ -406,6 +406,82 @@ async fn upload_register_and_graph() {
         a.num_points + b["num_points"].as_u64().unwrap_or(0)
     );
 
+    // The stored geometry comes back as PLY.
+    let r = c
+        .get(s.http(&format!("/maps/{b_id}/points.ply")))
+        .bearer_auth(&k)
+        .send()
+        .await
+        .expect("points.ply");
+    assert_eq!(r.status(), 200);
+    let back = model::formats::ply::read_ply_bytes(&r.bytes().await.expect("bytes")).expect("ply");
+    assert_eq!(back.len() as u64, b["num_points"].as_u64().unwrap_or(0));
+
+    // Inline clouds over gRPC (nothing stored) and two uploads as multipart over REST.
+    let inline = g
+        .register(authed(
+            pb::RegisterRequest {
+                source: Some(pb::register_request::Source::SourceCloud(
+                    convert::packed_from_cloud(&map(5, pose(2))),
+                )),
+                target: Some(pb::register_request::Target::TargetCloud(
+                    convert::packed_from_cloud(&map(6, pose(0))),
+                )),
+                mode: "sim3".into(),
+                ..Default::default()
+            },
+            &k,
+        ))
+        .await
+        .expect("inline register")
+        .into_inner();
+    let ir = inline.registration.expect("registration");
+    assert!(
+        ir.source_map_id.is_empty() && ir.quality.as_ref().is_some_and(|q| q.accepted),
+        "{ir:?}"
+    );
+    assert_close(
+        &convert::sim3_from_pb(ir.target_from_source.as_ref().expect("sim3")),
+        &pose(2).inverse(),
+        "inline",
+    );
+    let form = reqwest::multipart::Form::new()
+        .part(
+            "source",
+            reqwest::multipart::Part::bytes(ply(&map(7, pose(1)))).file_name("s.ply"),
+        )
+        .part(
+            "target",
+            reqwest::multipart::Part::bytes(ply(&map(8, pose(0)))).file_name("t.ply"),
+        );
+    let r = c
+        .post(s.http("/register?mode=sim3"))
+        .bearer_auth(&k)
+        .multipart(form)
+        .send()
+        .await
+        .expect("multipart register");
+    assert_eq!(r.status(), 200);
+    let mr = json(r).await;
+    assert_close(
+        &sim3_of(&mr["registration"]["target_from_source"]),
+        &pose(1).inverse(),
+        "multipart",
+    );
+    let maps = json(
+        c.get(s.http("/maps"))
+            .bearer_auth(&k)
+            .send()
+            .await
+            .expect("maps"),
+    )
+    .await;
+    assert_eq!(
+        maps["maps"].as_array().map(Vec::len),
+        Some(2),
+        "inline clouds are not stored"
+    );
+
     // COLMAP: a binary model as tar (REST) and as multipart files; only geometry is kept.
     let rec = model::synth::generate(&model::synth::SynthOptions::small(), 3);
     let bin = model::formats::colmap::to_binary_bytes(&rec).expect("colmap bytes");
@@ -419,6 +495,19 @@ async fn upload_register_and_graph() {
     assert_eq!(
         (m["format"].as_str(), m["num_points"].as_u64()),
         (Some("colmap"), Some(rec.points.len() as u64)),
+        "{m}"
+    );
+    let txt = model::formats::colmap::to_text(&rec).expect("colmap text");
+    let tar = colabsfm_server::ingest::tar_files(&[
+        ("model/cameras.txt", txt.cameras.as_bytes()),
+        ("model/images.txt", txt.images.as_bytes()),
+        ("model/points3D.txt", txt.points3d.as_bytes()),
+    ])
+    .expect("tar");
+    let m = json(upload_rest(&c, &s, &k, "name=colmap-text&auto_merge=false", tar).await).await;
+    assert_eq!(
+        m["num_points"].as_u64(),
+        Some(rec.points.len() as u64),
         "{m}"
     );
     let form = reqwest::multipart::Form::new()
@@ -636,6 +725,7 @@ async fn bad_input_is_refused_cleanly() {
         &[
             "jobs.workers=1",
             "limits.max_upload_bytes=2000000",
+            "limits.max_chunks=1000",
             "merge.auto=false",
         ],
     );
@@ -720,6 +810,14 @@ async fn bad_input_is_refused_cleanly() {
     assert!(st.message().contains("limits.max_upload_bytes"), "{st:?}");
 
     // Authentication and tenant scoping.
+    // Too many chunks: the small map in 1-byte chunks.
+    let bytes = convert::packed_from_cloud(&small).encode_to_vec();
+    let st = upload_grpc_chunks(&mut g, &k, &bytes, 1)
+        .await
+        .expect_err("too many chunks");
+    assert_eq!(st.code(), tonic::Code::ResourceExhausted);
+    assert!(st.message().contains("limits.max_chunks"), "{st:?}");
+
     let r = c.get(s.http("/maps")).send().await.expect("no key");
     assert_eq!(r.status(), 401);
     let r = c
@@ -785,6 +883,19 @@ async fn bad_input_is_refused_cleanly() {
         .expect("bad mode");
     assert_eq!(r.status(), 400);
 
+    let r = c
+        .post(s.http("/register?method=no-such-method"))
+        .bearer_auth(&k)
+        .json(&serde_json::json!({"source_map_id": a.id, "target_map_id": a.id}))
+        .send()
+        .await
+        .expect("bad method");
+    assert_eq!(r.status(), 400);
+    assert!(json(r).await["error"]["message"]
+        .as_str()
+        .unwrap_or("")
+        .contains("fpfh"));
+
     // The store is unchanged and the server healthy.
     assert_eq!(count(c.clone(), s.http("/maps"), k.clone()).await, 1);
     assert_eq!(count(c.clone(), s.http("/maps"), other.clone()).await, 0);
@@ -796,6 +907,27 @@ async fn bad_input_is_refused_cleanly() {
             .status(),
         200
     );
+}
+
+async fn upload_grpc_chunks(
+    g: &mut MapServiceClient<Channel>,
+    key: &str,
+    bytes: &[u8],
+    chunk: usize,
+) -> Result<pb::Map, tonic::Status> {
+    let mut msgs = vec![pb::UploadMapRequest {
+        msg: Some(pb::upload_map_request::Msg::Header(pb::UploadHeader {
+            name: "chunks".into(),
+            format: pb::MapFormat::Packed as i32,
+            options: None,
+        })),
+    }];
+    msgs.extend(bytes.chunks(chunk).map(|c| pb::UploadMapRequest {
+        msg: Some(pb::upload_map_request::Msg::Chunk(c.to_vec())),
+    }));
+    g.upload_map(authed(tokio_stream::iter(msgs), key))
+        .await
+        .map(|r| r.into_inner())
 }
 
 async fn upload_grpc_packed(
@@ -956,4 +1088,79 @@ async fn full_queue_watch_and_ops() {
         h.status,
         tonic_health::pb::health_check_response::ServingStatus::Serving as i32
     );
+    // Server reflection lists the services.
+    use tonic_reflection::pb::v1 as refl;
+    let channel = Channel::from_shared(format!("http://{}", s.addr))
+        .expect("uri")
+        .connect()
+        .await
+        .expect("connect");
+    let mut rc = refl::server_reflection_client::ServerReflectionClient::new(channel);
+    let req = refl::ServerReflectionRequest {
+        host: String::new(),
+        message_request: Some(
+            refl::server_reflection_request::MessageRequest::ListServices(String::new()),
+        ),
+    };
+    let mut replies = rc
+        .server_reflection_info(tokio_stream::iter(vec![req]))
+        .await
+        .expect("reflection")
+        .into_inner();
+    let reply = replies.message().await.expect("reply").expect("one reply");
+    let Some(refl::server_reflection_response::MessageResponse::ListServicesResponse(list)) =
+        reply.message_response
+    else {
+        panic!("unexpected reflection reply {reply:?}");
+    };
+    let names: Vec<String> = list.service.into_iter().map(|s| s.name).collect();
+    assert!(
+        names.iter().any(|n| n == "colabsfm.v1.MapService"),
+        "{names:?}"
+    );
+}
+
+/// With many maps, automatic merging registers only the top-K candidates by descriptor.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn auto_merge_uses_top_k_when_many_maps() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let k = key(dir.path(), "acme", false);
+    let s = Server::start(
+        dir.path(),
+        &[
+            "jobs.workers=0",
+            "merge.all_candidates_up_to=1",
+            "merge.top_k=1",
+            "jobs.sync_timeout_s=0.3",
+        ],
+    );
+    let c = http();
+    let mut counts = Vec::new();
+    for i in 0..3 {
+        let small = map(20 + i, pose(0)).select(&(0..400).collect::<Vec<_>>());
+        let m = json(upload_rest(&c, &s, &k, "format=ply", ply(&small)).await).await;
+        counts.push(m["merge_job_ids"].as_array().map(Vec::len).unwrap_or(99));
+    }
+    assert_eq!(counts, vec![0, 1, 1]);
+
+    // No worker runs jobs here: a synchronous request answers 202 with the queued job once
+    // jobs.sync_timeout_s has passed.
+    let maps = json(
+        c.get(s.http("/maps"))
+            .bearer_auth(&k)
+            .send()
+            .await
+            .expect("maps"),
+    )
+    .await;
+    let id = maps["maps"][0]["id"].as_str().expect("id").to_string();
+    let r = c
+        .post(s.http("/register"))
+        .bearer_auth(&k)
+        .json(&serde_json::json!({"source_map_id": id, "target_map_id": id}))
+        .send()
+        .await
+        .expect("register");
+    assert_eq!(r.status(), 202);
+    assert_eq!(json(r).await["job"]["state"], "queued");
 }

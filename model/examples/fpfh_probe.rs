@@ -20,11 +20,10 @@ use model::transform::{Mode, Sim3};
 use nalgebra::{Matrix3, Point3, Rotation3, SymmetricEigen, UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use rayon::prelude::*;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().skip(1).collect();
-    timings();
+    timings(args.iter().any(|a| a == "--no-kd"));
     if args.iter().any(|a| a == "--timings-only") {
         return Ok(());
     }
@@ -37,7 +36,15 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         pairs.push((format!("synthetic{s}"), a, b, t));
     }
     for d in &dirs {
-        let cloud = read_colmap(Path::new(d))?;
+        let cloud = model::formats::load_cloud(Path::new(d))?;
+        let robust = model::prepare::robust_scale(cloud.points())?;
+        println!(
+            "{d}: {} points, robust unit {:.3} (core {} points), plain unit {:.3}",
+            cloud.len(),
+            robust.unit,
+            robust.core_points,
+            plain_unit(cloud.points())
+        );
         let name = Path::new(d)
             .file_name()
             .map(|n| n.to_string_lossy().into_owned())
@@ -45,30 +52,26 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let (a, b, t) = split_pair(&cloud, &mut rng);
         pairs.push((name, a, b, t));
     }
-    let mut configs: Vec<(String, FpfhOptions)> = [0.2, 0.25, 0.3, 0.35, 0.4, 0.5]
-        .iter()
-        .map(|&r| {
-            (
-                format!("r{r}"),
-                FpfhOptions {
-                    feature_radius: r,
-                    ..Default::default()
-                },
-            )
-        })
-        .collect();
-    for max_neighbours in [50, 200] {
+    let mut configs: Vec<(String, FpfhOptions)> = Vec::new();
+    for (r, nn) in [
+        (0.25, 200),
+        (0.3, 100),
+        (0.3, 200),
+        (0.35, 100),
+        (0.35, 200),
+        (0.4, 200),
+        (0.5, 200),
+    ] {
         let o = FpfhOptions {
-            feature_radius: 0.35,
-            max_neighbours,
+            feature_radius: r,
+            max_neighbours: nn,
             ..Default::default()
         };
-        configs.push((format!("r0.35/nn{max_neighbours}"), o));
+        configs.push((format!("r{r}/nn{nn}"), o));
     }
     configs.push((
-        "r0.35/one-way".into(),
+        "default/one-way".into(),
         FpfhOptions {
-            feature_radius: 0.35,
             mutual: false,
             ..Default::default()
         },
@@ -133,7 +136,7 @@ fn measure<T>(reps: usize, mut f: impl FnMut() -> T) -> (f64, f64, T) {
     (best, cpu, out.expect("at least one run"))
 }
 
-fn timings() {
+fn timings(no_kd: bool) {
     let cloud = scene(30_000, 1);
     let motion = Sim3::new(
         1.0,
@@ -190,7 +193,12 @@ fn timings() {
             "support {support:>5} keys {keypoints:>5} r {feature_radius:.2} nn {max_neighbours:>3}: \
              describe both wall {dw:6.1} cpu {dc:6.1}"
         );
-        for search in [FeatureSearch::BruteForce, FeatureSearch::KdTree] {
+        let searches: &[FeatureSearch] = if no_kd {
+            &[FeatureSearch::BruteForce]
+        } else {
+            &[FeatureSearch::BruteForce, FeatureSearch::KdTree]
+        };
+        for &search in searches {
             let (w, c, corr) = measure(2, || {
                 match_features_with(&fa, &fb, true, fo.max_correspondences, search)
             });
@@ -217,6 +225,17 @@ fn timings() {
         corr.len(),
         ir(&corr)
     );
+}
+
+/// The paper's σ/√2 without any outlier handling (per-point main-axis standard deviation).
+fn plain_unit(pts: &[Point3<f64>]) -> f64 {
+    let n = pts.len() as f64;
+    let mean = pts.iter().fold(Vector3::zeros(), |a, p| a + p.coords) / n;
+    let cov = pts.iter().fold(Matrix3::zeros(), |a, p| {
+        let c = p.coords - mean;
+        a + c * c.transpose()
+    }) / n;
+    SymmetricEigen::new(cov).eigenvalues.max().sqrt() / std::f64::consts::SQRT_2
 }
 
 /// Two overlapping crops of `cloud` along its main axis, the second moved by a random rigid
@@ -331,74 +350,4 @@ fn scene(n: usize, seed: u64) -> PointCloud {
         .map(|p| Point3::new(p.x * 0.5, p.y * 0.5, 6.0))
         .collect();
     PointCloud::new(pts, vps, None).expect("finite scene")
-}
-
-/// Minimal COLMAP binary reader: points, and as viewpoint the centre of the first image of each
-/// track.
-fn read_colmap(dir: &Path) -> Result<PointCloud, Box<dyn std::error::Error>> {
-    let images = std::fs::read(dir.join("images.bin"))?;
-    let mut r = Reader { b: &images, o: 0 };
-    let mut centres = std::collections::HashMap::new();
-    for _ in 0..r.u64()? {
-        let id = r.u32()?;
-        let q = [r.f64()?, r.f64()?, r.f64()?, r.f64()?];
-        let t = Vector3::new(r.f64()?, r.f64()?, r.f64()?);
-        let _camera = r.u32()?;
-        while r.u8()? != 0 {}
-        let n2d = r.u64()?;
-        r.o += n2d as usize * 24;
-        let rot =
-            UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q[0], q[1], q[2], q[3]));
-        centres.insert(id, Point3::from(-(rot.inverse() * t)));
-    }
-    let points = std::fs::read(dir.join("points3D.bin"))?;
-    let mut r = Reader { b: &points, o: 0 };
-    let (mut pts, mut vps) = (Vec::new(), Vec::new());
-    for _ in 0..r.u64()? {
-        let _id = r.u64()?;
-        let p = Point3::new(r.f64()?, r.f64()?, r.f64()?);
-        r.o += 3 + 8;
-        let track = r.u64()?;
-        let mut vp = p;
-        for k in 0..track {
-            let image = r.u32()?;
-            let _p2d = r.u32()?;
-            if k == 0 {
-                vp = centres.get(&image).copied().unwrap_or(p);
-            }
-        }
-        pts.push(p);
-        vps.push(vp);
-    }
-    Ok(PointCloud::new(pts, vps, None)?)
-}
-
-struct Reader<'a> {
-    b: &'a [u8],
-    o: usize,
-}
-
-impl Reader<'_> {
-    fn take<const N: usize>(&mut self) -> Result<[u8; N], String> {
-        let s = self
-            .b
-            .get(self.o..self.o + N)
-            .ok_or_else(|| format!("truncated at byte {}", self.o))?;
-        self.o += N;
-        let mut out = [0u8; N];
-        out.copy_from_slice(s);
-        Ok(out)
-    }
-    fn u8(&mut self) -> Result<u8, String> {
-        Ok(self.take::<1>()?[0])
-    }
-    fn u32(&mut self) -> Result<u32, String> {
-        Ok(u32::from_le_bytes(self.take()?))
-    }
-    fn u64(&mut self) -> Result<u64, String> {
-        Ok(u64::from_le_bytes(self.take()?))
-    }
-    fn f64(&mut self) -> Result<f64, String> {
-        Ok(f64::from_le_bytes(self.take()?))
-    }
 }

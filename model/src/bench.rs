@@ -41,10 +41,16 @@ pub fn summarise(outcomes: &[PairOutcome]) -> Vec<Row> {
     let mut groups: BTreeMap<(bool, bool, &str), Vec<&PairOutcome>> = BTreeMap::new();
     for o in outcomes {
         let sim3 = o.mode == Mode::Sim3;
-        groups.entry((sim3, false, o.scene.as_str())).or_default().push(o);
+        groups
+            .entry((sim3, false, o.scene.as_str()))
+            .or_default()
+            .push(o);
         groups.entry((sim3, true, "all")).or_default().push(o);
     }
-    groups.into_iter().map(|((_, _, scene), os)| row(scene, &os)).collect()
+    groups
+        .into_iter()
+        .map(|((_, _, scene), os)| row(scene, &os))
+        .collect()
 }
 
 fn row(scene: &str, os: &[&PairOutcome]) -> Row {
@@ -121,9 +127,21 @@ mod tests {
 
     #[test]
     fn rows_group_by_scene_and_mode() {
-        let gt = Sim3::new(1.0, Rotation3::from_euler_angles(0.1, 0.2, 0.3), Vector3::x());
-        let small = Sim3::new(1.0, Rotation3::from_euler_angles(0.01, 0.0, 0.0), Vector3::zeros());
-        let big = Sim3::new(1.0, Rotation3::from_euler_angles(0.5, 0.0, 0.0), Vector3::zeros());
+        let gt = Sim3::new(
+            1.0,
+            Rotation3::from_euler_angles(0.1, 0.2, 0.3),
+            Vector3::x(),
+        );
+        let small = Sim3::new(
+            1.0,
+            Rotation3::from_euler_angles(0.01, 0.0, 0.0),
+            Vector3::zeros(),
+        );
+        let big = Sim3::new(
+            1.0,
+            Rotation3::from_euler_angles(0.5, 0.0, 0.0),
+            Vector3::zeros(),
+        );
         let (near, far) = (gt * small, gt * big);
         let os = [
             outcome("s", Some(&near), &gt, 0.3, 10.0),
@@ -131,7 +149,10 @@ mod tests {
             outcome("t", None, &gt, 0.0, 5.0),
         ];
         let rows = summarise(&os);
-        assert_eq!(rows.iter().map(|r| r.scene.as_str()).collect::<Vec<_>>(), ["s", "t", "all"]);
+        assert_eq!(
+            rows.iter().map(|r| r.scene.as_str()).collect::<Vec<_>>(),
+            ["s", "t", "all"]
+        );
         let all = &rows[2];
         assert_eq!(all.summary.count, 3);
         assert!((all.summary.registration_recall - 1.0 / 3.0).abs() < 1e-12);

@@ -11,7 +11,11 @@ pub enum CloudError {
     #[error("point cloud is empty")]
     Empty,
     #[error("{what} has {got} entries but there are {points} points")]
-    LengthMismatch { what: &'static str, got: usize, points: usize },
+    LengthMismatch {
+        what: &'static str,
+        got: usize,
+        points: usize,
+    },
     #[error("{what} {index} is not finite")]
     NotFinite { what: &'static str, index: usize },
     #[error("point cloud has {got} points, more than the limit of {limit}")]
@@ -57,16 +61,32 @@ impl PointCloud {
                 });
             }
             if let Some(i) = n.iter().position(|v| !v.iter().all(|c| c.is_finite())) {
-                return Err(CloudError::NotFinite { what: "normal", index: i });
+                return Err(CloudError::NotFinite {
+                    what: "normal",
+                    index: i,
+                });
             }
         }
         if let Some(i) = points.iter().position(|p| !p.iter().all(|c| c.is_finite())) {
-            return Err(CloudError::NotFinite { what: "point", index: i });
+            return Err(CloudError::NotFinite {
+                what: "point",
+                index: i,
+            });
         }
-        if let Some(i) = viewpoints.iter().position(|p| !p.iter().all(|c| c.is_finite())) {
-            return Err(CloudError::NotFinite { what: "viewpoint", index: i });
+        if let Some(i) = viewpoints
+            .iter()
+            .position(|p| !p.iter().all(|c| c.is_finite()))
+        {
+            return Err(CloudError::NotFinite {
+                what: "viewpoint",
+                index: i,
+            });
         }
-        Ok(Self { points, viewpoints, normals })
+        Ok(Self {
+            points,
+            viewpoints,
+            normals,
+        })
     }
 
     /// A cloud whose viewpoints are all unknown: each viewpoint is set to the point itself, which
@@ -106,7 +126,10 @@ impl PointCloud {
     /// Checks the point count against a configured limit.
     pub fn check_limit(&self, limit: usize) -> Result<(), CloudError> {
         if self.len() > limit {
-            return Err(CloudError::TooManyPoints { got: self.len(), limit });
+            return Err(CloudError::TooManyPoints {
+                got: self.len(),
+                limit,
+            });
         }
         Ok(())
     }
@@ -115,7 +138,11 @@ impl PointCloud {
     pub fn transformed(&self, new_from_old: &Sim3) -> Self {
         Self {
             points: self.points.iter().map(|p| new_from_old.apply(p)).collect(),
-            viewpoints: self.viewpoints.iter().map(|p| new_from_old.apply(p)).collect(),
+            viewpoints: self
+                .viewpoints
+                .iter()
+                .map(|p| new_from_old.apply(p))
+                .collect(),
             normals: self
                 .normals
                 .as_ref()
@@ -128,13 +155,11 @@ impl PointCloud {
         Self {
             points: indices.iter().map(|&i| self.points[i]).collect(),
             viewpoints: indices.iter().map(|&i| self.viewpoints[i]).collect(),
-            normals: self.normals.as_ref().map(|n| indices.iter().map(|&i| n[i]).collect()),
+            normals: self
+                .normals
+                .as_ref()
+                .map(|n| indices.iter().map(|&i| n[i]).collect()),
         }
-    }
-
-    /// Consumes the cloud into its arrays.
-    pub fn into_parts(self) -> (Vec<Point3<f64>>, Vec<Point3<f64>>, Option<Vec<Vector3<f64>>>) {
-        (self.points, self.viewpoints, self.normals)
     }
 }
 
@@ -145,7 +170,10 @@ mod tests {
     #[test]
     fn rejects_bad_arrays() {
         let p = vec![Point3::new(0.0, 0.0, 0.0)];
-        assert_eq!(PointCloud::new(vec![], vec![], None), Err(CloudError::Empty));
+        assert_eq!(
+            PointCloud::new(vec![], vec![], None),
+            Err(CloudError::Empty)
+        );
         assert!(matches!(
             PointCloud::new(p.clone(), vec![], None),
             Err(CloudError::LengthMismatch { .. })
@@ -153,7 +181,10 @@ mod tests {
         let nan = vec![Point3::new(f64::NAN, 0.0, 0.0)];
         assert_eq!(
             PointCloud::new(nan.clone(), p.clone(), None),
-            Err(CloudError::NotFinite { what: "point", index: 0 })
+            Err(CloudError::NotFinite {
+                what: "point",
+                index: 0
+            })
         );
         assert!(PointCloud::new(p.clone(), p, None).is_ok());
     }

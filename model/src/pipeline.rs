@@ -49,7 +49,10 @@ pub struct Registration {
 #[derive(Debug, thiserror::Error)]
 pub enum RegisterError {
     #[error("cannot prepare the {which} map: {source}")]
-    Prepare { which: &'static str, source: PrepareError },
+    Prepare {
+        which: &'static str,
+        source: PrepareError,
+    },
     #[error("unknown registration method {0:?} (available: {1})")]
     UnknownMethod(String, String),
     #[error("invalid options: {0}")]
@@ -60,7 +63,7 @@ pub enum RegisterError {
 
 /// Options of a registration.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct RegisterOptions {
     pub mode: Mode,
     /// Matcher name: "fpfh" (classical baseline) or "network" (learned, when weights exist).
@@ -99,7 +102,10 @@ pub fn matcher(opts: &RegisterOptions) -> Result<Box<dyn Matcher + Send>, Regist
             o.seed = opts.prepare.seed;
             Ok(Box::new(FpfhMatcher::new(o)))
         }
-        other => Err(RegisterError::UnknownMethod(other.to_string(), METHODS.join(", "))),
+        other => Err(RegisterError::UnknownMethod(
+            other.to_string(),
+            METHODS.join(", "),
+        )),
     }
 }
 
@@ -120,7 +126,10 @@ impl Clock {
         let _span = tracing::info_span!("stage", name = stage).entered();
         let t0 = Instant::now();
         let out = f();
-        self.0.push(StageTiming { stage: stage.to_string(), ms: t0.elapsed().as_secs_f64() * 1e3 });
+        self.0.push(StageTiming {
+            stage: stage.to_string(),
+            ms: t0.elapsed().as_secs_f64() * 1e3,
+        });
         out
     }
 }
@@ -142,10 +151,19 @@ pub fn register_detailed(
 ) -> Result<Detailed, RegisterError> {
     let mut clock = Clock(Vec::new());
     let (ps, pt) = clock.time("prepare", || {
-        rayon::join(|| prepare(source, &opts.prepare), || prepare(target, &opts.prepare))
+        rayon::join(
+            || prepare(source, &opts.prepare),
+            || prepare(target, &opts.prepare),
+        )
     });
-    let ps = ps.map_err(|e| RegisterError::Prepare { which: "source", source: e })?;
-    let pt = pt.map_err(|e| RegisterError::Prepare { which: "target", source: e })?;
+    let ps = ps.map_err(|e| RegisterError::Prepare {
+        which: "source",
+        source: e,
+    })?;
+    let pt = pt.map_err(|e| RegisterError::Prepare {
+        which: "target",
+        source: e,
+    })?;
     let mut d = register_prepared_detailed(&ps, &pt, opts)?;
     let mut timings = clock.0;
     timings.append(&mut d.registration.timings);
@@ -168,8 +186,7 @@ pub fn register_prepared_detailed(
     target: &Prepared,
     opts: &RegisterOptions,
 ) -> Result<Detailed, RegisterError> {
-    let _span =
-        tracing::info_span!("register", mode = %opts.mode, method = %opts.method).entered();
+    let _span = tracing::info_span!("register", mode = %opts.mode, method = %opts.method).entered();
     let mut matcher = matcher(opts)?;
     let mut clock = Clock(Vec::new());
     let (ns, nt) = clock.time("normalise", || normalise_pair(source, target, opts.mode));
@@ -189,8 +206,9 @@ pub fn register_prepared_detailed(
     let mut fitness = 0.0;
     if opts.icp.enabled {
         let normals = nt.cloud.normals().unwrap_or(&[]);
-        let refined =
-            clock.time("icp", || icp(sp, tp, normals, &nt.index, t, opts.mode, &opts.icp));
+        let refined = clock.time("icp", || {
+            icp(sp, tp, normals, &nt.index, t, opts.mode, &opts.icp)
+        });
         match refined {
             Ok(r) => {
                 t = r.target_from_source;
@@ -200,12 +218,15 @@ pub fn register_prepared_detailed(
         }
     }
     let th2 = opts.ransac.inlier_threshold.powi(2);
-    let inliers =
-        corrs.iter().filter(|c| (t.apply(&sp[c.source]) - tp[c.target]).norm_squared() < th2).count();
-    let target_from_source =
-        nt.normalised_from_map.inverse() * t * ns.normalised_from_map;
+    let inliers = corrs
+        .iter()
+        .filter(|c| (t.apply(&sp[c.source]) - tp[c.target]).norm_squared() < th2)
+        .count();
+    let target_from_source = nt.normalised_from_map.inverse() * t * ns.normalised_from_map;
     if !target_from_source.is_valid() {
-        return Err(RegisterError::NoTransform("the estimate is not a valid Sim(3)".into()));
+        return Err(RegisterError::NoTransform(
+            "the estimate is not a valid Sim(3)".into(),
+        ));
     }
     let registration = Registration {
         target_from_source,
@@ -213,7 +234,11 @@ pub fn register_prepared_detailed(
         method: matcher.name().to_string(),
         correspondences: corrs.len(),
         inliers,
-        inlier_ratio: if corrs.is_empty() { 0.0 } else { inliers as f64 / corrs.len() as f64 },
+        inlier_ratio: if corrs.is_empty() {
+            0.0
+        } else {
+            inliers as f64 / corrs.len() as f64
+        },
         fitness,
         source_points: ns.cloud.len(),
         target_points: nt.cloud.len(),

@@ -18,11 +18,15 @@
 //! 1. `m` = coordinate-wise median of all input points (breakdown point 50 %);
 //! 2. `d_i = |p_i − m|`, and `ρ` = median of the `d_i` (if more than half of the points coincide
 //!    with `m`, the median of the non-zero distances is used instead);
-//! 3. the core is `{ p_i : d_i ≤ 3ρ }` ([`ROBUST_RADIUS_FACTOR`]). This keeps *every* point of a
-//!    well-behaved cloud (a uniform ball, disc or segment reaches at most 1.4ρ–2ρ; a Gaussian
-//!    drops < 0.01 %), so on clean maps the unit equals the paper's, while any point farther than
-//!    three typical radii, which in SfM maps is almost always a triangulation outlier, is ignored.
-//!    It tolerates up to ~50 % outliers (ρ itself is a median);
+//! 3. the core is `{ p_i : d_i ≤ 5ρ }` ([`ROBUST_RADIUS_FACTOR`]). This keeps *every* point of a
+//!    well-behaved cloud (a uniform ball reaches 1.26ρ, a disc 1.41ρ, a segment or a flat box
+//!    about 2ρ; a Gaussian loses ~1e-12), so on clean maps the unit equals the paper's, while
+//!    points beyond five typical radii (triangulation outliers, far background shells) are
+//!    ignored. Measured on the six COLMAP maps in `shared/data/sfm`: two maps keep all points
+//!    (unit unchanged to 0.5 %), the others keep 87–98 % and their unit drops 1.8–5.5x (e.g.
+//!    7.41 → 2.39 where 2 % of the points lie 10–18ρ away). 3ρ was too aggressive on a
+//!    heavy-tailed street-like map (27 % dropped, unit still moving with k), 8ρ let a background
+//!    shell back in. It tolerates up to ~50 % outliers (ρ itself is a median);
 //! 4. centroid = mean of the core (the paper centres on the mean; on the core it is robust), and
 //!    `σ² = λ_max` of the core's covariance `1/|core| Σ (p − c)(p − c)ᵀ`; `unit = σ/√2`.
 //!
@@ -44,13 +48,14 @@ pub const MIN_POINTS: usize = 8;
 
 /// Points farther than this many median distances from the coordinate-wise median are left out
 /// of the centroid and scale statistics (see the module documentation).
-pub const ROBUST_RADIUS_FACTOR: f64 = 3.0;
+pub const ROBUST_RADIUS_FACTOR: f64 = 5.0;
 
 /// A cloud whose second principal variance is below this fraction of the first is collinear.
 const COLLINEAR_RATIO: f64 = 1e-12;
 
 /// Options of [`prepare`].
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct PrepareOptions {
     /// Maximum number of points kept after subsampling (default 30 000). Values below
     /// [`MIN_POINTS`] are raised to it.
@@ -244,20 +249,26 @@ fn median_in_place(v: &mut [f64]) -> Option<f64> {
 
 /// Deterministic uniform subsample of `0..n` without replacement: `min(n, max)` indices in
 /// increasing order, chosen by a partial Fisher–Yates shuffle driven by `ChaCha8Rng(seed)`.
-/// Returns `0..n` unchanged when `n <= max`.
+/// Returns `0..n` unchanged when `n <= max`. Memory is `O(max)` whatever `n` (the shuffle's
+/// displaced entries are kept in a map), so huge inputs are cheap to subsample.
 pub fn subsample_indices(n: usize, max: usize, seed: u64) -> Vec<usize> {
     if n <= max {
         return (0..n).collect();
     }
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let mut all: Vec<usize> = (0..n).collect();
+    // `moved[p]` is the value at position p of the virtual array 0..n, where it differs from p.
+    let mut moved: std::collections::HashMap<usize, usize> =
+        std::collections::HashMap::with_capacity(2 * max);
+    let mut out = Vec::with_capacity(max);
     for i in 0..max {
         let j = rng.random_range(i..n);
-        all.swap(i, j);
+        let at_i = moved.get(&i).copied().unwrap_or(i);
+        let at_j = moved.get(&j).copied().unwrap_or(j);
+        moved.insert(j, at_i);
+        out.push(at_j);
     }
-    all.truncate(max);
-    all.sort_unstable();
-    all
+    out.sort_unstable();
+    out
 }
 
 /// Prepares one cloud in its own frame: robust centroid and unit over all input points
@@ -407,6 +418,18 @@ mod tests {
         assert_eq!(a.len(), 100);
         assert!(a.windows(2).all(|w| w[0] < w[1]) && a[99] < 1000);
         assert_eq!(subsample_indices(10, 100, 0), (0..10).collect::<Vec<_>>());
+        let mut distinct = subsample_indices(50, 49, 3);
+        distinct.dedup();
+        assert_eq!(distinct.len(), 49);
+        // Roughly uniform: each half of the range gets about half of the picks.
+        let low = subsample_indices(100_000, 10_000, 1)
+            .iter()
+            .filter(|&&i| i < 50_000)
+            .count();
+        assert!(
+            (4_700..5_300).contains(&low),
+            "{low} picks in the lower half"
+        );
     }
 
     #[test]

@@ -59,16 +59,27 @@ impl Default for Sim3 {
 
 impl Sim3 {
     pub fn identity() -> Self {
-        Self { scale: 1.0, rotation: Rotation3::identity(), translation: Vector3::zeros() }
+        Self {
+            scale: 1.0,
+            rotation: Rotation3::identity(),
+            translation: Vector3::zeros(),
+        }
     }
 
     pub fn new(scale: f64, rotation: Rotation3<f64>, translation: Vector3<f64>) -> Self {
-        Self { scale, rotation, translation }
+        Self {
+            scale,
+            rotation,
+            translation,
+        }
     }
 
     /// A pure uniform scaling about the origin.
     pub fn from_scale(scale: f64) -> Self {
-        Self { scale, ..Self::identity() }
+        Self {
+            scale,
+            ..Self::identity()
+        }
     }
 
     /// Applies the transform to a point.
@@ -85,7 +96,11 @@ impl Sim3 {
     pub fn inverse(&self) -> Self {
         let r_inv = self.rotation.inverse();
         let s_inv = 1.0 / self.scale;
-        Self { scale: s_inv, rotation: r_inv, translation: -(s_inv * (r_inv * self.translation)) }
+        Self {
+            scale: s_inv,
+            rotation: r_inv,
+            translation: -(s_inv * (r_inv * self.translation)),
+        }
     }
 
     /// Row-major 4×4 homogeneous matrix `[[sR, t], [0, 1]]`.
@@ -148,7 +163,9 @@ impl std::ops::Mul for Sim3 {
 /// The proper rotation closest (Frobenius) to `m`, by SVD with a determinant fix.
 pub fn nearest_rotation(m: &Matrix3<f64>) -> Rotation3<f64> {
     let svd = m.svd(true, true);
-    let (Some(u), Some(v_t)) = (svd.u, svd.v_t) else { return Rotation3::identity() };
+    let (Some(u), Some(v_t)) = (svd.u, svd.v_t) else {
+        return Rotation3::identity();
+    };
     let mut d = Matrix3::identity();
     if (u * v_t).determinant() < 0.0 {
         d[(2, 2)] = -1.0;
@@ -174,7 +191,11 @@ mod tests {
         let p = Point3::new(0.3, 2.0, -1.0);
         let back = a.inverse().apply(&a.apply(&p));
         assert!((back - p).norm() < 1e-12);
-        let b = Sim3::new(0.5, Rotation3::from_euler_angles(1.0, 0.0, 0.2), Vector3::x());
+        let b = Sim3::new(
+            0.5,
+            Rotation3::from_euler_angles(1.0, 0.0, 0.2),
+            Vector3::x(),
+        );
         assert!(((a * b).apply(&p) - a.apply(&b.apply(&p))).norm() < 1e-12);
         let h = a.matrix() * p.to_homogeneous();
         assert!((Point3::from_homogeneous(h).unwrap() - a.apply(&p)).norm() < 1e-12);

@@ -12,11 +12,14 @@ use nalgebra::{Point3, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+/// A reader under test, as a function of the (possibly corrupted) file's bytes.
+type ReadFn = Box<dyn Fn(&[u8]) -> Result<(), FormatError>>;
+
 /// One reader under test: a name and a function of the (possibly corrupted) file.
 struct Target {
     name: String,
     valid: Vec<u8>,
-    read: Box<dyn Fn(&[u8]) -> Result<(), FormatError>>,
+    read: ReadFn,
     /// Binary formats with a trailing-bytes check: every strict prefix must be refused.
     prefixes_fail: bool,
     /// The file name errors must mention.

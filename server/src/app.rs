@@ -399,9 +399,10 @@ impl AppState {
             .method
             .filter(|m| !m.is_empty())
             .unwrap_or_else(|| self.config.registration.method.clone());
-        if !valid_method(&method) {
+        if !valid_method(&method) || !model::pipeline::METHODS.contains(&method.as_str()) {
             return Err(ApiError::InvalidArgument(format!(
-                "invalid method name {method:?}"
+                "unknown registration method {method:?} (available: {})",
+                model::pipeline::METHODS.join(", ")
             )));
         }
         let mut clouds: Vec<(i64, PointCloud)> = Vec::new();
@@ -545,8 +546,10 @@ impl AppState {
     pub async fn graph_pb(&self, tenant_id: &str) -> Result<pb::Graph, ApiError> {
         let (g, rows) = self.build_graph(tenant_id).await?;
         let mut msg = graph_to_pb(tenant_id, &g);
-        let quality: HashMap<&str, pb::Quality> =
-            rows.iter().map(|r| (r.id.as_str(), convert::quality_to_pb(r))).collect();
+        let quality: HashMap<&str, pb::Quality> = rows
+            .iter()
+            .map(|r| (r.id.as_str(), convert::quality_to_pb(r)))
+            .collect();
         for e in &mut msg.edges {
             e.quality = quality.get(e.registration_id.as_str()).cloned();
         }

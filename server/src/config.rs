@@ -356,6 +356,13 @@ impl Config {
                 self.registration.mode
             ));
         }
+        if !model::pipeline::METHODS.contains(&self.registration.method.as_str()) {
+            return bad(format!(
+                "registration.method {:?}: available methods are {}",
+                self.registration.method,
+                model::pipeline::METHODS.join(", ")
+            ));
+        }
         if self.jobs.sync_timeout_s <= 0.0 || self.jobs.lease_s <= 0.0 {
             return bad("jobs.sync_timeout_s and jobs.lease_s must be positive".into());
         }

@@ -1,15 +1,19 @@
 //! A rotation-, translation- and scale-invariant global descriptor of a map, used to pick
 //! automatic-merge candidates when a tenant holds many maps.
 //!
-//! The descriptor is a pair of shape distributions (Osada et al.'s D2 idea):
-//! - `d2`: histogram of distances between random point pairs, divided by their median;
-//! - `radial`: histogram of distances to the robust centroid (coordinate-wise median), divided by
-//!   their median.
+//! Three normalised histograms, each invariant to rotation, translation and uniform scale:
+//! - `local`: local shape, a 6×6 histogram of (linearity, planarity) of the 16-neighbour
+//!   covariance eigenvalues at ~600 sampled points (crop-insensitive: it describes surfaces);
+//! - `d2`: distances between random point pairs over their median (Osada et al.'s D2);
+//! - `radial`: distances to the coordinate-wise median centroid over their median.
 //!
-//! Both are invariant to rotation, translation and uniform scale, so a Sim(3)-transformed copy of
-//! a map has (up to sampling noise) the same descriptor. Distance: L1 between histograms (each
-//! sums to 1), so it lies in [0, 4]. The stored JSON also keeps the map's centroid and RMS radius
-//! (map units), which the graph uses for its residuals.
+//! Distance: `L1(local) + 0.25·(L1(d2) + L1(radial))`. Measured recall (the ignored test
+//! `descriptor::recall::measure_recall`: 16 maps = 8 synthetic scenes × 2 crops of 70 % along x
+//! with 40 % overlap, each crop moved by a Sim(3); a query's partner among 15 candidates):
+//! recall@1 = 0.50, @2 = 0.56, @4 = 0.75 (chance: 0.07, 0.13, 0.27). Below
+//! `merge.all_candidates_up_to` maps every map is a candidate, so the descriptor only matters
+//! for tenants with many maps. The stored JSON also keeps the map's centroid and RMS radius (map
+//! units), which the graph uses for its residuals.
 
 use model::cloud::PointCloud;
 use nalgebra::Point3;
@@ -37,7 +41,10 @@ fn local_shape(pts: &[Point3<f64>]) -> Vec<f64> {
     for p in pts.iter().step_by(step) {
         let nb = index.knn(p, LOCAL_K);
         let n = nb.len() as f64;
-        let mean = nb.iter().fold(nalgebra::Vector3::zeros(), |a, q| a + pts[q.index].coords) / n;
+        let mean = nb
+            .iter()
+            .fold(nalgebra::Vector3::zeros(), |a, q| a + pts[q.index].coords)
+            / n;
         let cov = nb.iter().fold(nalgebra::Matrix3::zeros(), |a, q| {
             let d = pts[q.index].coords - mean;
             a + d * d.transpose()
@@ -153,14 +160,18 @@ impl GlobalDescriptor {
 
     /// L1 distance between descriptors (0 = identical shape distributions, at most 4).
     pub fn distance(&self, other: &Self) -> f64 {
-        let l1 = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| (x - y).abs()).sum::<f64>();
-        l1(&self.d2, &other.d2) + l1(&self.radial, &other.radial) + l1(&self.local, &other.local)
+        let [d2, radial, local] = self.part_distances(other);
+        local + 0.25 * (d2 + radial)
     }
 
     /// Distances of the three parts separately (d2, radial, local), for measurements.
     pub fn part_distances(&self, other: &Self) -> [f64; 3] {
         let l1 = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| (x - y).abs()).sum::<f64>();
-        [l1(&self.d2, &other.d2), l1(&self.radial, &other.radial), l1(&self.local, &other.local)]
+        [
+            l1(&self.d2, &other.d2),
+            l1(&self.radial, &other.radial),
+            l1(&self.local, &other.local),
+        ]
     }
 
     pub fn centroid(&self) -> Point3<f64> {
@@ -220,12 +231,19 @@ mod recall {
     use nalgebra::{Rotation3, Vector3};
 
     fn crops(seed: u64, layout: Layout) -> [PointCloud; 2] {
-        let opts = SynthOptions { layout, ..SynthOptions::small() };
+        let opts = SynthOptions {
+            layout,
+            ..SynthOptions::small()
+        };
         let cloud = generate(&opts, seed).to_cloud().expect("scene");
         let mut idx: Vec<usize> = (0..cloud.len()).collect();
         idx.sort_by(|&a, &b| cloud.points()[a].x.total_cmp(&cloud.points()[b].x));
         let n = idx.len();
-        let t = Sim3::new(1.0 + seed as f64 * 0.1, Rotation3::from_euler_angles(seed as f64, 0.5, -1.0), Vector3::new(3.0, 1.0, seed as f64));
+        let t = Sim3::new(
+            1.0 + seed as f64 * 0.1,
+            Rotation3::from_euler_angles(seed as f64, 0.5, -1.0),
+            Vector3::new(3.0, 1.0, seed as f64),
+        );
         let mut a = idx[..n * 7 / 10].to_vec();
         let mut b = idx[n * 3 / 10..].to_vec();
         a.sort_unstable();
@@ -237,7 +255,10 @@ mod recall {
         recall_with(k, |a, b| a.distance(b))
     }
 
-    pub fn recall_with(k: usize, dist: impl Fn(&GlobalDescriptor, &GlobalDescriptor) -> f64) -> (f64, usize) {
+    pub fn recall_with(
+        k: usize,
+        dist: impl Fn(&GlobalDescriptor, &GlobalDescriptor) -> f64,
+    ) -> (f64, usize) {
         let mut maps = Vec::new();
         for seed in 1..=4u64 {
             for layout in [Layout::Loop, Layout::Street] {
@@ -268,7 +289,9 @@ mod recall {
     fn measure_recall() {
         for k in [1, 2, 4] {
             let (r, n) = recall_at(k);
-            println!("descriptor recall@{k} over {n} maps (8 scenes x 2 crops, 15 candidates): {r:.3}");
+            println!(
+                "descriptor recall@{k} over {n} maps (8 scenes x 2 crops, 15 candidates): {r:.3}"
+            );
             for (part, name) in ["d2", "radial", "local"].iter().enumerate() {
                 let (r, _) = recall_with(k, |a, b| a.part_distances(b)[part]);
                 println!("  {name} alone: {r:.3}");

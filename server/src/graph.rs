@@ -196,7 +196,11 @@ pub fn build(nodes: &[NodeIn], edges: &[EdgeIn], cfg: &GraphConfig) -> MapGraph 
         ) else {
             continue;
         };
-        if s == t || !edge.target_from_source.is_valid() || edge.weight.is_nan() || edge.weight <= 0.0 {
+        if s == t
+            || !edge.target_from_source.is_valid()
+            || edge.weight.is_nan()
+            || edge.weight <= 0.0
+        {
             continue;
         }
         ends[e] = Some((s, t));

@@ -371,7 +371,12 @@ fn execute(app: &App, rt: &Handle, job: &JobRow) -> Result<RegistrationRow, JobE
 }
 
 fn fill(row: &mut RegistrationRow, reg: &Registration, overlap: f64, gate: &MergeConfig) {
-    let t = &reg.target_from_source;
+    // SQLite stores NaN as NULL: a non-finite transform is recorded as identity (and rejected).
+    let t = if reg.target_from_source.is_valid() {
+        reg.target_from_source
+    } else {
+        Sim3::identity()
+    };
     let q = t.quaternion();
     row.scale = t.scale;
     row.qw = q.w;
@@ -383,8 +388,12 @@ fn fill(row: &mut RegistrationRow, reg: &Registration, overlap: f64, gate: &Merg
     row.tz = t.translation.z;
     row.correspondences = reg.correspondences as i64;
     row.inliers = reg.inliers as i64;
-    row.inlier_ratio = reg.inlier_ratio;
-    row.overlap = overlap;
+    row.inlier_ratio = if reg.inlier_ratio.is_finite() {
+        reg.inlier_ratio
+    } else {
+        0.0
+    };
+    row.overlap = if overlap.is_finite() { overlap } else { 0.0 };
     row.method = reg.method.clone();
     row.source_points = reg.source_points as i64;
     row.target_points = reg.target_points as i64;
@@ -462,4 +471,68 @@ pub fn estimate_overlap(
         })
         .count();
     hits as f64 / sp.len() as f64
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use model::cloud::PointCloud;
+    use nalgebra::{Point3, Vector3};
+
+    fn grid(n: usize, offset: f64) -> Prepared {
+        let pts: Vec<Point3<f64>> = (0..n * n)
+            .map(|i| Point3::new((i % n) as f64 + offset, (i / n) as f64, 0.0))
+            .collect();
+        let normals = vec![Vector3::z(); pts.len()];
+        let cloud = PointCloud::new(pts.clone(), pts, Some(normals)).unwrap();
+        Prepared {
+            input_indices: (0..cloud.len()).collect(),
+            cloud,
+            centroid: Point3::origin(),
+            unit: 1.0,
+        }
+    }
+
+    fn reg(inliers: usize, ratio: f64, t: Sim3) -> Registration {
+        Registration {
+            target_from_source: t,
+            mode: model::Mode::Sim3,
+            method: "fpfh".into(),
+            correspondences: 100,
+            inliers,
+            inlier_ratio: ratio,
+            fitness: 0.0,
+            source_points: 100,
+            target_points: 100,
+            timings: Vec::new(),
+        }
+    }
+
+    #[test]
+    fn overlap_counts_points_near_the_target() {
+        let target = grid(10, 0.0);
+        let source = grid(10, 0.0);
+        let shift = |dx: f64| {
+            Sim3::new(
+                1.0,
+                nalgebra::Rotation3::identity(),
+                Vector3::new(dx, 0.0, 0.0),
+            )
+        };
+        assert!((estimate_overlap(&source, &target, &Sim3::identity(), 1.5) - 1.0).abs() < 1e-12);
+        // Shifted by 5 of 10 columns, radius 1.5 spacings: columns 5..=10 land on the target.
+        assert!((estimate_overlap(&source, &target, &shift(5.0), 1.5) - 0.6).abs() < 1e-12);
+        assert_eq!(estimate_overlap(&source, &target, &shift(100.0), 1.5), 0.0);
+    }
+
+    #[test]
+    fn quality_gate_names_every_failed_check() {
+        let gate = MergeConfig::default();
+        assert!(quality_gate(&reg(100, 0.5, Sim3::identity()), 0.5, &gate).is_empty());
+        let r = quality_gate(&reg(3, 0.01, Sim3::from_scale(1e6)), 0.0, &gate);
+        assert_eq!(r.len(), 4, "{r:?}");
+        assert!(r[0].contains("max_scale_ratio") && r[1].contains("min_inliers"));
+        let nan = quality_gate(&reg(100, f64::NAN, Sim3::identity()), f64::NAN, &gate);
+        assert_eq!(nan.len(), 2, "{nan:?}");
+    }
 }

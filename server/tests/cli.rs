@@ -23,8 +23,19 @@ fn stderr(o: &Output) -> String {
 fn synth_pairs(dir: &Path) -> PathBuf {
     let out = dir.to_str().unwrap();
     let o = colabsfm(&[
-        "dataset", "synth", "--out", out, "--count", "1", "--with-pairs",
-        "--pairs-per-scene", "4", "--mode", "both", "--seed", "11",
+        "dataset",
+        "synth",
+        "--out",
+        out,
+        "--count",
+        "1",
+        "--with-pairs",
+        "--pairs-per-scene",
+        "4",
+        "--mode",
+        "both",
+        "--seed",
+        "11",
     ]);
     assert!(o.status.success(), "dataset synth failed: {}", stderr(&o));
     dir.join("pairs")
@@ -36,14 +47,29 @@ fn sim3_from_json(v: &Value) -> Sim3 {
             .as_array()
             .unwrap()
             .iter()
-            .map(|r| r.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect())
+            .map(|r| {
+                r.as_array()
+                    .unwrap()
+                    .iter()
+                    .map(|x| x.as_f64().unwrap())
+                    .collect()
+            })
             .collect()
     };
     let r = rows("rotation");
-    let t: Vec<f64> = v["translation"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+    let t: Vec<f64> = v["translation"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect();
     Sim3::from_rows(
         v["scale"].as_f64().unwrap(),
-        [[r[0][0], r[0][1], r[0][2]], [r[1][0], r[1][1], r[1][2]], [r[2][0], r[2][1], r[2][2]]],
+        [
+            [r[0][0], r[0][1], r[0][2]],
+            [r[1][0], r[1][1], r[1][2]],
+            [r[2][0], r[2][1], r[2][2]],
+        ],
         [t[0], t[1], t[2]],
     )
 }
@@ -64,11 +90,23 @@ fn register_recovers_se3_and_sim3_on_generated_pairs() {
         let mode: Mode = gt_json["mode"].as_str().unwrap().parse().unwrap();
         let (src, tgt) = (dir.join("source"), dir.join("target"));
         let o = colabsfm(&[
-            "register", src.to_str().unwrap(), tgt.to_str().unwrap(), "--mode", mode.as_str(), "--json",
+            "register",
+            src.to_str().unwrap(),
+            tgt.to_str().unwrap(),
+            "--mode",
+            mode.as_str(),
+            "--json",
         ]);
         assert!(o.status.success(), "register {name} failed: {}", stderr(&o));
         let est_json: Value = serde_json::from_slice(&o.stdout).expect("one JSON object");
-        for key in ["matrix", "correspondences", "inliers", "inlier_ratio", "source_points", "runtime_ms"] {
+        for key in [
+            "matrix",
+            "correspondences",
+            "inliers",
+            "inlier_ratio",
+            "source_points",
+            "runtime_ms",
+        ] {
             assert!(!est_json[key].is_null(), "missing {key}");
         }
         assert_eq!(est_json["mode"], mode.as_str());
@@ -80,38 +118,64 @@ fn register_recovers_se3_and_sim3_on_generated_pairs() {
         let pt = prepare(&model::formats::load_cloud(&tgt).unwrap(), &popts).unwrap();
         let (ns, nt) = normalise_pair(&ps, &pt, mode);
         let unit = 1.0 / nt.normalised_from_map.scale;
-        let centroid = ns.normalised_from_map.inverse().apply(&nalgebra::Point3::origin());
+        let centroid = ns
+            .normalised_from_map
+            .inverse()
+            .apply(&nalgebra::Point3::origin());
         let rot = model::metrics::rotation_error_deg(&est, &gt);
         let trans = model::metrics::translation_error(&est, &gt, &centroid, unit);
         assert!(rot < 1.0, "{name} ({mode}): rotation error {rot}°");
         assert!(trans < 0.01, "{name} ({mode}): translation error {trans}");
         if mode == Mode::Sim3 {
-            assert!((est.scale / gt.scale - 1.0).abs() < 0.01, "{name}: scale {} vs {}", est.scale, gt.scale);
+            assert!(
+                (est.scale / gt.scale - 1.0).abs() < 0.01,
+                "{name}: scale {} vs {}",
+                est.scale,
+                gt.scale
+            );
         } else {
             assert_eq!(est.scale, 1.0);
         }
         seen[(mode == Mode::Sim3) as usize] = true;
     }
-    assert!(seen[0] && seen[1], "expected pairs of both modes, got {seen:?}");
+    assert!(
+        seen[0] && seen[1],
+        "expected pairs of both modes, got {seen:?}"
+    );
 
     // The benchmark runs over the same folder and prints a table.
     let o = colabsfm(&["bench", "--pairs", pairs.to_str().unwrap()]);
     assert!(o.status.success(), "bench failed: {}", stderr(&o));
     let table = String::from_utf8_lossy(&o.stdout);
-    assert!(table.contains("RR %") && table.contains("all"), "unexpected table:\n{table}");
+    assert!(
+        table.contains("RR %") && table.contains("all"),
+        "unexpected table:\n{table}"
+    );
 }
 
 #[test]
 fn bad_input_exits_2_with_a_message() {
     let tmp = tempfile::tempdir().unwrap();
     let missing = tmp.path().join("nope");
-    let o = colabsfm(&["register", missing.to_str().unwrap(), missing.to_str().unwrap()]);
+    let o = colabsfm(&[
+        "register",
+        missing.to_str().unwrap(),
+        missing.to_str().unwrap(),
+    ]);
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
-    assert!(stderr(&o).contains("nope"), "error should name the path: {}", stderr(&o));
+    assert!(
+        stderr(&o).contains("nope"),
+        "error should name the path: {}",
+        stderr(&o)
+    );
 
     // A truncated PLY.
     let ply = tmp.path().join("bad.ply");
-    std::fs::write(&ply, "ply\nformat ascii 1.0\nelement vertex 10\nproperty float x\n").unwrap();
+    std::fs::write(
+        &ply,
+        "ply\nformat ascii 1.0\nelement vertex 10\nproperty float x\n",
+    )
+    .unwrap();
     let o = colabsfm(&["register", ply.to_str().unwrap(), ply.to_str().unwrap()]);
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
 
@@ -131,11 +195,27 @@ fn unrelated_sparse_clouds_exit_1() {
     // Deterministic scattered points (no structure: no features, no transform).
     for i in 0..n {
         let f = i as f64;
-        lines.push_str(&format!("{} {} {}\n", (f * 12.9898).sin() * 43.0, (f * 78.233).sin() * 37.0, (f * 3.7).cos() * 41.0));
+        lines.push_str(&format!(
+            "{} {} {}\n",
+            (f * 12.9898).sin() * 43.0,
+            (f * 78.233).sin() * 37.0,
+            (f * 3.7).cos() * 41.0
+        ));
     }
     let a = tmp.path().join("a.ply");
     std::fs::write(&a, &lines).unwrap();
-    let o = colabsfm(&["register", a.to_str().unwrap(), a.to_str().unwrap(), "--json"]);
-    assert_eq!(o.status.code(), Some(1), "stdout {} stderr {}", String::from_utf8_lossy(&o.stdout), stderr(&o));
+    let o = colabsfm(&[
+        "register",
+        a.to_str().unwrap(),
+        a.to_str().unwrap(),
+        "--json",
+    ]);
+    assert_eq!(
+        o.status.code(),
+        Some(1),
+        "stdout {} stderr {}",
+        String::from_utf8_lossy(&o.stdout),
+        stderr(&o)
+    );
     assert!(stderr(&o).contains("no transform"), "{}", stderr(&o));
 }

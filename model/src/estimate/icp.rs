@@ -33,12 +33,12 @@ use crate::transform::{Mode, Sim3};
 
 /// Options of [`icp`]. Distances are in target normalised units.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct IcpOptions {
     /// When false, [`icp`] only evaluates the initial transform (fitness, RMSE) and returns it.
     pub enabled: bool,
     /// Source points farther than this from their nearest target point are not matched
-    /// (default 0.1).
+    /// (default 0.15: matches the RANSAC threshold so ICP can pull in a coarse estimate).
     pub max_correspondence_distance: f64,
     /// Fraction in (0, 1] of the matched pairs kept each iteration, the closest ones
     /// (default 0.9).
@@ -61,7 +61,7 @@ impl Default for IcpOptions {
     fn default() -> Self {
         Self {
             enabled: true,
-            max_correspondence_distance: 0.1,
+            max_correspondence_distance: 0.15,
             trim_fraction: 0.9,
             max_iterations: 30,
             tolerance: 1e-5,

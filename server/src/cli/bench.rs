@@ -7,15 +7,16 @@ use std::process::ExitCode;
 use std::time::Instant;
 
 use model::bench::{self, PairOutcome, Row};
-use model::metrics::PairMetrics;
 use model::dataset::{self, PairOnDisk};
-use model::pipeline::{self, RegisterOptions};
+use model::metrics::PairMetrics;
+use model::pipeline;
 use model::prepare::{normalise_pair, prepare, Normalised};
 use model::{metrics, PointCloud, Sim3};
 use nalgebra::{Matrix4, Point3};
 use serde::Deserialize;
 use serde_json::json;
 
+use super::register::parse_options;
 use super::{load_map, progress, Failure};
 
 #[derive(Debug, clap::Args)]
@@ -39,6 +40,9 @@ pub struct BenchArgs {
     /// Maximum points per cloud after subsampling.
     #[arg(long, default_value_t = 30_000)]
     pub max_points: usize,
+    /// Pipeline options as JSON merged over the defaults (as for `register --options`).
+    #[arg(long)]
+    pub options: Option<String>,
     /// Print JSON (rows per run and their mean) instead of tables.
     #[arg(long)]
     pub json: bool,
@@ -59,7 +63,8 @@ struct External {
 
 #[derive(Deserialize)]
 struct ExternalPair {
-    matrix: [[f64; 4]; 4],
+    /// `None` when the baseline produced no (finite) transform.
+    matrix: Option<[[f64; 4]; 4]>,
     runtime_ms: f64,
 }
 
@@ -67,14 +72,21 @@ pub fn run(args: BenchArgs) -> Result<ExitCode, Failure> {
     let pairs = dataset::read_pairs(&args.pairs)
         .map_err(|e| Failure::input(format!("{}: {e}", args.pairs.display())))?;
     if pairs.is_empty() {
-        return Err(Failure::input(format!("{}: no pairs listed", args.pairs.display())));
+        return Err(Failure::input(format!(
+            "{}: no pairs listed",
+            args.pairs.display()
+        )));
     }
     let loaded = pairs
         .into_iter()
         .map(|pair| {
             let source = load_map(&pair.source_dir)?;
             let target = load_map(&pair.target_dir)?;
-            Ok(Loaded { pair, source, target })
+            Ok(Loaded {
+                pair,
+                source,
+                target,
+            })
         })
         .collect::<Result<Vec<_>, Failure>>()?;
 
@@ -85,7 +97,10 @@ pub fn run(args: BenchArgs) -> Result<ExitCode, Failure> {
     let per_run: Vec<Vec<Row>> = runs.iter().map(|o| bench::summarise(o)).collect();
     let mean = mean_rows(&per_run);
     if args.json {
-        println!("{}", json!({ "method": label, "runs": per_run, "mean": mean }));
+        println!(
+            "{}",
+            json!({ "method": label, "runs": per_run, "mean": mean })
+        );
     } else {
         let title = format!(
             "method {label}: {} pair(s), mean of {} run(s)",
@@ -98,7 +113,13 @@ pub fn run(args: BenchArgs) -> Result<ExitCode, Failure> {
                 let all: Vec<String> = rows
                     .iter()
                     .filter(|r| r.scene == "all")
-                    .map(|r| format!("{} RR {:.1}%", r.mode, 100.0 * r.summary.registration_recall))
+                    .map(|r| {
+                        format!(
+                            "{} RR {:.1}%",
+                            r.mode,
+                            100.0 * r.summary.registration_recall
+                        )
+                    })
                     .collect();
                 println!("  run {i}: {}", all.join(", "));
             }
@@ -108,16 +129,15 @@ pub fn run(args: BenchArgs) -> Result<ExitCode, Failure> {
 }
 
 fn run_method(args: &BenchArgs, loaded: &[Loaded]) -> Result<Vec<Vec<PairOutcome>>, Failure> {
+    let base = parse_options(args.options.as_deref())?;
     let mut runs = Vec::new();
     for seed in 0..args.runs.max(1) {
         let bar = progress(loaded.len() as u64, &format!("run {seed}"));
         let mut outcomes = Vec::new();
         for l in loaded {
-            let mut opts = RegisterOptions {
-                mode: l.pair.gt.mode,
-                method: args.method.clone(),
-                ..Default::default()
-            };
+            let mut opts = base.clone();
+            opts.mode = l.pair.gt.mode;
+            opts.method = args.method.clone();
             opts.prepare.max_points = args.max_points;
             opts.prepare.seed = seed;
             opts.ransac.seed = seed;
@@ -185,7 +205,10 @@ fn score_external(
         .map_err(|e| Failure::input(format!("{}: {e}", path.display())))?;
     let ext: External = serde_json::from_str(&text)
         .map_err(|e| Failure::input(format!("{}: {e}", path.display())))?;
-    let opts = model::prepare::PrepareOptions { max_points, ..Default::default() };
+    let opts = model::prepare::PrepareOptions {
+        max_points,
+        ..Default::default()
+    };
     let mut frames = Vec::new();
     for l in loaded {
         let ps = prepare(&l.source, &opts).map_err(|e| Failure::input(e.to_string()))?;
@@ -200,7 +223,10 @@ fn score_external(
             .zip(&frames)
             .map(|(l, (centroid, unit))| {
                 let p = &l.pair;
-                let est = run.get(&p.name).and_then(|e| sim3_from_matrix(&e.matrix));
+                let est = run
+                    .get(&p.name)
+                    .and_then(|e| e.matrix.as_ref())
+                    .and_then(sim3_from_matrix);
                 let ms = run.get(&p.name).map_or(0.0, |e| e.runtime_ms);
                 PairOutcome {
                     pair: p.name.clone(),
@@ -242,13 +268,18 @@ fn sim3_from_matrix(m: &[[f64; 4]; 4]) -> Option<Sim3> {
 /// Where and in which unit errors are measured: the source centroid (source map frame) and one
 /// normalised unit in target map units, from the same normalisation the pipeline uses.
 fn frame_of(source: &Normalised, target: &Normalised) -> (Point3<f64>, f64) {
-    let centroid = source.normalised_from_map.inverse().apply(&Point3::origin());
+    let centroid = source
+        .normalised_from_map
+        .inverse()
+        .apply(&Point3::origin());
     (centroid, 1.0 / target.normalised_from_map.scale)
 }
 
 /// Mean of each (mode, scene) row over runs (medians: the median of the runs' medians).
 fn mean_rows(per_run: &[Vec<Row>]) -> Vec<Row> {
-    let Some(first) = per_run.first() else { return Vec::new() };
+    let Some(first) = per_run.first() else {
+        return Vec::new();
+    };
     first
         .iter()
         .enumerate()
@@ -264,7 +295,11 @@ fn mean_rows(per_run: &[Vec<Row>]) -> Vec<Row> {
             summary.median_rotation_error_deg = mid(|r| r.summary.median_rotation_error_deg);
             summary.median_translation_error = mid(|r| r.summary.median_translation_error);
             summary.median_scale_error = mid(|r| r.summary.median_scale_error);
-            Row { summary, mean_ms_per_pair: mean(|r| r.mean_ms_per_pair), ..r0.clone() }
+            Row {
+                summary,
+                mean_ms_per_pair: mean(|r| r.mean_ms_per_pair),
+                ..r0.clone()
+            }
         })
         .collect()
 }

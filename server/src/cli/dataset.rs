@@ -105,7 +105,11 @@ pub fn run(cmd: DatasetCommand) -> Result<ExitCode, Failure> {
         }
         DatasetCommand::Synth(args) => {
             let opts = args.pairs.options()?;
-            let synth_opts = if args.small { SynthOptions::small() } else { SynthOptions::default() };
+            let synth_opts = if args.small {
+                SynthOptions::small()
+            } else {
+                SynthOptions::default()
+            };
             let scenes_dir = args.out.join("scenes");
             let bar = progress(args.count as u64, "synth");
             let mut scenes = Vec::new();
@@ -119,7 +123,11 @@ pub fn run(cmd: DatasetCommand) -> Result<ExitCode, Failure> {
                 bar.inc(1);
             }
             bar.finish_and_clear();
-            println!("wrote {} synthetic scene(s) under {}", scenes.len(), scenes_dir.display());
+            println!(
+                "wrote {} synthetic scene(s) under {}",
+                scenes.len(),
+                scenes_dir.display()
+            );
             if args.with_pairs {
                 make_pairs(&scenes, &opts, &args.out.join("pairs"))
             } else {
@@ -138,7 +146,10 @@ fn make_pairs(
     let mut all = Vec::new();
     for (i, (name, rec)) in scenes.iter().enumerate() {
         bar.set_message(name.clone());
-        let scene_opts = DatasetOptions { seed: opts.seed.wrapping_add(i as u64), ..opts.clone() };
+        let scene_opts = DatasetOptions {
+            seed: opts.seed.wrapping_add(i as u64),
+            ..opts.clone()
+        };
         let pairs = dataset::make_pairs(rec, name, &scene_opts)
             .map_err(|e| Failure::input(format!("scene {name}: {e}")))?;
         bar.println(format!("{name}: {} pair(s)", pairs.len()));

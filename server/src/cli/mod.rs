@@ -14,7 +14,11 @@ use model::pipeline::RegisterError;
 use model::PointCloud;
 
 #[derive(Debug, clap::Parser)]
-#[command(name = "colabsfm", version, about = "Register SfM maps from geometry alone")]
+#[command(
+    name = "colabsfm",
+    version,
+    about = "Register SfM maps from geometry alone"
+)]
 pub struct Cli {
     /// Log filter (tracing EnvFilter syntax), e.g. "info" or "model=debug".
     #[arg(long, global = true, env = "COLABSFM_LOG", default_value = "warn")]
@@ -48,12 +52,18 @@ pub struct Failure {
 impl Failure {
     /// Bad input (exit 2).
     pub fn input(message: impl Into<String>) -> Self {
-        Self { code: 2, message: message.into() }
+        Self {
+            code: 2,
+            message: message.into(),
+        }
     }
 
     /// Runtime failure (exit 1).
     pub fn runtime(message: impl Into<String>) -> Self {
-        Self { code: 1, message: message.into() }
+        Self {
+            code: 1,
+            message: message.into(),
+        }
     }
 
     /// Preparation errors are the input's fault; "no transform" is exit 1.
@@ -73,7 +83,10 @@ pub fn load_map(path: &Path) -> Result<PointCloud, Failure> {
 fn init_tracing(filter: &str) {
     let filter = tracing_subscriber::EnvFilter::try_new(filter)
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
-    let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).try_init();
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .try_init();
 }
 
 pub fn main(cli: Cli) -> ExitCode {
@@ -97,14 +110,16 @@ pub fn main(cli: Cli) -> ExitCode {
 fn serve(args: colabsfm_server::serve::ServeArgs) -> Result<ExitCode, Failure> {
     let rt = tokio::runtime::Runtime::new()
         .map_err(|e| Failure::runtime(format!("cannot start the async runtime: {e}")))?;
-    rt.block_on(colabsfm_server::serve::run(args)).map_err(|e| Failure::runtime(format!("{e:#}")))?;
+    rt.block_on(colabsfm_server::serve::run(args))
+        .map_err(|e| Failure::runtime(format!("{e:#}")))?;
     Ok(ExitCode::SUCCESS)
 }
 
 fn admin(args: colabsfm_server::admin::AdminArgs) -> Result<ExitCode, Failure> {
     let rt = tokio::runtime::Runtime::new()
         .map_err(|e| Failure::runtime(format!("cannot start the async runtime: {e}")))?;
-    rt.block_on(colabsfm_server::admin::run(args)).map_err(|e| Failure::runtime(format!("{e:#}")))?;
+    rt.block_on(colabsfm_server::admin::run(args))
+        .map_err(|e| Failure::runtime(format!("{e:#}")))?;
     Ok(ExitCode::SUCCESS)
 }
 

@@ -33,12 +33,18 @@ pub struct RegisterArgs {
     /// Seed for subsampling and RANSAC.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Pipeline options as JSON, merged over the defaults, e.g.
+    /// '{"ransac": {"inlier_threshold": 0.08}, "fpfh": {"feature_radius": 0.4}}'.
+    #[arg(long)]
+    pub options: Option<String>,
 }
 
 pub fn run(args: RegisterArgs) -> Result<ExitCode, Failure> {
     let source = load_map(&args.source)?;
     let target = load_map(&args.target)?;
-    let mut opts = RegisterOptions { mode: args.mode, method: args.method.clone(), ..Default::default() };
+    let mut opts = parse_options(args.options.as_deref())?;
+    opts.mode = args.mode;
+    opts.method = args.method.clone();
     opts.prepare.max_points = args.max_points;
     opts.prepare.seed = args.seed;
     opts.ransac.seed = args.seed;
@@ -52,11 +58,24 @@ pub fn run(args: RegisterArgs) -> Result<ExitCode, Failure> {
     Ok(ExitCode::SUCCESS)
 }
 
+/// Pipeline options from `--options` JSON (unknown fields are errors), or the defaults.
+pub fn parse_options(json: Option<&str>) -> Result<RegisterOptions, Failure> {
+    match json {
+        None => Ok(RegisterOptions::default()),
+        Some(text) => {
+            serde_json::from_str(text).map_err(|e| Failure::input(format!("--options: {e}")))
+        }
+    }
+}
+
 /// The `--json` shape of a registration (documented in README.md).
 pub fn registration_json(reg: &Registration) -> serde_json::Value {
     let t = &reg.target_from_source;
-    let runtime: serde_json::Map<String, serde_json::Value> =
-        reg.timings.iter().map(|s| (s.stage.clone(), json!(s.ms))).collect();
+    let runtime: serde_json::Map<String, serde_json::Value> = reg
+        .timings
+        .iter()
+        .map(|s| (s.stage.clone(), json!(s.ms)))
+        .collect();
     json!({
         "scale": t.scale,
         "rotation": t.rotation_rows(),
@@ -98,7 +117,10 @@ fn print_text(reg: &Registration) {
         "correspondences {}  inliers {}  inlier ratio {:.3}  points {} / {}",
         reg.correspondences, reg.inliers, reg.inlier_ratio, reg.source_points, reg.target_points
     );
-    let stages: Vec<String> =
-        reg.timings.iter().map(|s| format!("{} {:.1} ms", s.stage, s.ms)).collect();
+    let stages: Vec<String> = reg
+        .timings
+        .iter()
+        .map(|s| format!("{} {:.1} ms", s.stage, s.ms))
+        .collect();
     println!("time: {}", stages.join(", "));
 }
