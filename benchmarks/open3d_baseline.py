@@ -11,11 +11,17 @@ Recipe (per pair, on 2 cores):
   * scale normalisation as colabsfm does (centre, divide by a robust sigma/sqrt(2); SE(3) uses the
     source's unit for both clouds, Sim(3) each cloud's own), so thresholds mean the same thing;
   * voxel down-sampling, normals (hybrid radius/kNN), FPFH (radius 5 voxels);
-  * registration_ransac_based_on_feature_matching with mutual filter, edge-length (0.9) and
-    distance checkers, 100k iterations / 0.999 confidence, with_scaling for Sim(3);
+  * registration_ransac_based_on_feature_matching with mutual filter, edge-length (0.9 for SE(3),
+    0.6 for Sim(3): the normalised clouds still differ by a scale) and distance checkers, 100k
+    iterations / 0.999 confidence, with_scaling for Sim(3);
   * ICP polish: point-to-plane for SE(3), point-to-point with scaling for Sim(3).
 
-Needs: pip install open3d numpy (not part of CI).
+Parameters were chosen on held-out pairs (`colabsfm dataset make --seed 1000`), not on the pairs
+reported: voxel 0.02 / 0.05 / 0.08 / 0.1 / 0.13 / 0.17 gave SE(3) RR 5 / 20 / 32 / 41 / 34 / 24 %;
+in Sim(3) an edge-length bound of 0.9 / 0.75 / 0.6 / none gave 0 / 7 / 10 / 0 %, and dropping the
+scaled ICP polish lowered it.
+
+Needs: pip install open3d numpy (not part of CI; Debian also needs libusb-1.0-0 and libgomp1).
 """
 import argparse
 import json
@@ -66,7 +72,7 @@ def preprocess(pcd, voxel):
     return down, fpfh
 
 
-def register(src_pts, tgt_pts, mode, voxel, seed):
+def register(src_pts, tgt_pts, mode, voxel, seed, sim3_edge, sim3_icp):
     reg = o3d.pipelines.registration
     o3d.utility.random.seed(seed)
     cs, us = robust_unit(src_pts)
@@ -79,22 +85,32 @@ def register(src_pts, tgt_pts, mode, voxel, seed):
     tgt, ft = preprocess(to_pcd(t_n), voxel)
     dist = 1.5 * voxel
     scaling = mode == "sim3"
+    # The edge-length checker assumes a rigid motion; under Sim(3) the normalised clouds still
+    # differ by a scale, so its similarity bound is loosened there (--sim3-edge).
+    edge = 0.9 if mode == "se3" else sim3_edge
+    checkers = [reg.CorrespondenceCheckerBasedOnDistance(dist)]
+    if edge > 0:
+        checkers.insert(0, reg.CorrespondenceCheckerBasedOnEdgeLength(edge))
     res = reg.registration_ransac_based_on_feature_matching(
         src, tgt, fs, ft, True, dist,
         reg.TransformationEstimationPointToPoint(scaling), 3,
-        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9),
-         reg.CorrespondenceCheckerBasedOnDistance(dist)],
+        checkers,
         reg.RANSACConvergenceCriteria(100000, 0.999),
     )
     T = res.transformation
+    if scaling and not sim3_icp:
+        return back_to_maps(T, cs, us, ct, ut)
     if scaling:
         icp = reg.registration_icp(src, tgt, voxel, T, reg.TransformationEstimationPointToPoint(True),
                                    reg.ICPConvergenceCriteria(max_iteration=50))
     else:
         icp = reg.registration_icp(src, tgt, voxel, T, reg.TransformationEstimationPointToPlane(),
                                    reg.ICPConvergenceCriteria(max_iteration=50))
-    T = icp.transformation
-    # Back to map frames: target_from_source = D_t^-1 * T * D_s, D(x) = (x - c)/u.
+    return back_to_maps(icp.transformation, cs, us, ct, ut)
+
+
+def back_to_maps(T, cs, us, ct, ut):
+    """Back to map frames: target_from_source = D_t^-1 * T * D_s, D(x) = (x - c)/u."""
     Ds = np.eye(4); Ds[:3, :3] /= us; Ds[:3, 3] = -cs / us
     Dt_inv = np.eye(4); Dt_inv[:3, :3] *= ut; Dt_inv[:3, 3] = ct
     return Dt_inv @ T @ Ds
@@ -104,7 +120,13 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--pairs", required=True, type=Path)
     ap.add_argument("--out", required=True, type=Path)
-    ap.add_argument("--voxel", type=float, default=0.03, help="voxel size in normalised units")
+    # Voxel size swept on held-out pairs (`dataset make --seed 1000`): 0.02 / 0.05 / 0.08 / 0.1 /
+    # 0.13 / 0.17 gave SE(3) RR 5 / 20 / 32 / 41 / 34 / 24 %; 0.1 is Open3D's best there.
+    ap.add_argument("--voxel", type=float, default=0.1, help="voxel size in normalised units")
+    ap.add_argument("--sim3-edge", type=float, default=0.6,
+                    help="edge-length checker similarity in Sim(3) mode (0 = no checker)")
+    ap.add_argument("--sim3-icp", type=int, default=1,
+                    help="1: scaled point-to-point ICP polish in Sim(3) mode, 0: none")
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
@@ -127,7 +149,7 @@ def main():
         for name in names:
             s, t, mode = clouds[name]
             t0 = time.perf_counter()
-            M = register(s, t, mode, args.voxel, seed=run)
+            M = register(s, t, mode, args.voxel, seed=run, sim3_edge=args.sim3_edge, sim3_icp=bool(args.sim3_icp))
             ok = bool(np.all(np.isfinite(M)))
             out[name] = {"matrix": M.tolist() if ok else None,
                          "runtime_ms": (time.perf_counter() - t0) * 1e3}

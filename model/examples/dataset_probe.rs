@@ -95,7 +95,10 @@ fn main() {
         }
     }
     if dirs.is_empty() {
-        if let Ok(rd) = std::fs::read_dir("/work/shared/data/sfm") {
+        if let Ok(rd) = std::fs::read_dir(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../shared/data/sfm"
+        )) {
             let mut found: Vec<PathBuf> = rd
                 .flatten()
                 .map(|e| e.path())

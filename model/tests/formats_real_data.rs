@@ -1,12 +1,13 @@
-//! The real COLMAP models under /work/shared/data/sfm (when present; skipped with a note
-//! otherwise): counts against each model's stats.json, then text and binary round trips.
+//! The real COLMAP models under `../shared/data/sfm` beside the checkout, or `$COLABSFM_SFM_DATA`
+//! (when present; skipped with a note otherwise): counts against each model's stats.json, then text and binary round trips.
 
 use std::collections::BTreeMap;
 use std::path::Path;
 
 use model::formats::{colmap, load_cloud};
 
-const DATA: &str = "/work/shared/data/sfm";
+/// `../shared/data/sfm` relative to the repository root.
+const DATA: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared/data/sfm");
 
 fn stat_usize(stats: &serde_json::Value, key: &str) -> usize {
     stats[key]
@@ -16,9 +17,13 @@ fn stat_usize(stats: &serde_json::Value, key: &str) -> usize {
 
 #[test]
 fn real_models_read_and_round_trip() {
-    let root = Path::new(DATA);
+    let root = std::env::var("COLABSFM_SFM_DATA").unwrap_or_else(|_| DATA.to_string());
+    let root = Path::new(&root);
     let Ok(entries) = std::fs::read_dir(root) else {
-        println!("note: {DATA} absent; real-data format test skipped");
+        println!(
+            "note: {} absent; real-data format test skipped",
+            root.display()
+        );
         return;
     };
     let mut dirs: Vec<_> = entries

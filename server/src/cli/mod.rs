@@ -20,9 +20,10 @@ use model::PointCloud;
     about = "Register SfM maps from geometry alone"
 )]
 pub struct Cli {
-    /// Log filter (tracing EnvFilter syntax), e.g. "info" or "model=debug".
-    #[arg(long, global = true, env = "COLABSFM_LOG", default_value = "warn")]
-    pub log: String,
+    /// Log filter (tracing EnvFilter syntax), e.g. "info" or "model=debug" [default: "info" for
+    /// serve, "warn" otherwise].
+    #[arg(long, global = true, env = "COLABSFM_LOG")]
+    pub log: Option<String>,
     #[command(subcommand)]
     pub command: Command,
 }
@@ -90,7 +91,12 @@ fn init_tracing(filter: &str) {
 }
 
 pub fn main(cli: Cli) -> ExitCode {
-    init_tracing(&cli.log);
+    let default_log = if matches!(cli.command, Command::Serve(_)) {
+        "info"
+    } else {
+        "warn"
+    };
+    init_tracing(cli.log.as_deref().unwrap_or(default_log));
     let result = match cli.command {
         Command::Register(args) => register::run(args),
         Command::Dataset(cmd) => dataset::run(cmd),
