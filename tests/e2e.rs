@@ -1164,3 +1164,108 @@ async fn auto_merge_uses_top_k_when_many_maps() {
     assert_eq!(r.status(), 202);
     assert_eq!(json(r).await["job"]["state"], "queued");
 }
+
+/// A dense map (≈250k points: jittered copies of the scene) so that a registration job runs for
+/// seconds in a debug build and can be interrupted while running.
+fn dense_map(seed: u64, map_from_world: Sim3) -> PointCloud {
+    let s = scene();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let noise = rand_distr::Normal::new(0.0, 0.01).expect("valid sigma");
+    let (mut pts, mut vps) = (Vec::new(), Vec::new());
+    for _ in 0..200 {
+        for (p, v) in s.points().iter().zip(s.viewpoints()) {
+            let d = Vector3::from_fn(|_, _| rand_distr::Distribution::sample(&noise, &mut rng));
+            pts.push(map_from_world.apply(&(p + d)));
+            vps.push(map_from_world.apply(v));
+        }
+    }
+    PointCloud::new(pts, vps, None).expect("finite dense map")
+}
+
+async fn wait_state(c: &reqwest::Client, s: &Server, key: &str, id: &str, want: &str) {
+    let deadline = Instant::now() + Duration::from_secs(120);
+    loop {
+        let j = json(
+            c.get(s.http(&format!("/jobs/{id}")))
+                .bearer_auth(key)
+                .send()
+                .await
+                .expect("job"),
+        )
+        .await;
+        if j["state"] == want {
+            return;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "job {id} never reached {want}: {j}"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
+/// A job that is *running* when the process is killed (-9), or when a graceful shutdown's grace
+/// period expires, is re-queued and completes after the restart with the right transform.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn running_job_survives_kill9_and_shutdown() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let k = key(dir.path(), "acme", false);
+    let c = http();
+    let sets = [
+        "jobs.workers=1",
+        "merge.auto=false",
+        "registration.prepare_max_points=400000",
+    ];
+    let mut s = Server::start(dir.path(), &sets);
+    let mut g = s.grpc().await;
+    let a = upload_grpc(&mut g, &k, "a", &dense_map(1, pose(0)), false)
+        .await
+        .expect("upload a");
+    let b = upload_grpc(&mut g, &k, "b", &dense_map(2, pose(1)), false)
+        .await
+        .expect("upload b");
+    let r = c
+        .post(s.http("/register?async=true"))
+        .bearer_auth(&k)
+        .json(&serde_json::json!({"source_map_id": a.id, "target_map_id": b.id}))
+        .send()
+        .await
+        .expect("async register");
+    assert_eq!(r.status(), 202);
+    let job_id = json(r).await["job"]["id"]
+        .as_str()
+        .expect("job id")
+        .to_string();
+
+    // Killed while running: nothing of the shutdown path runs.
+    wait_state(&c, &s, &k, &job_id, "running").await;
+    s.kill9();
+
+    // Restarted with no grace: SIGTERM while the job runs again re-queues it and exits cleanly.
+    let mut s = Server::start(
+        dir.path(),
+        &[&sets[..], &["jobs.shutdown_grace_s=0"]].concat(),
+    );
+    wait_state(&c, &s, &k, &job_id, "running").await;
+    assert!(s.terminate(), "graceful shutdown exits 0");
+
+    let s = Server::start(dir.path(), &sets);
+    let done = wait_job(&c, &s, &k, &job_id).await;
+    assert_eq!(done["state"], "done", "{done}");
+    let reg = json(
+        c.get(s.http(&format!(
+            "/registrations/{}",
+            done["registration_id"].as_str().unwrap_or("")
+        )))
+        .bearer_auth(&k)
+        .send()
+        .await
+        .expect("registration"),
+    )
+    .await;
+    assert_close(
+        &sim3_of(&reg["target_from_source"]),
+        &pose(1),
+        "b_from_a after two interruptions",
+    );
+}
