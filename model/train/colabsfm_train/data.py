@@ -7,7 +7,9 @@ viewpoints,normals}.npy`` ('<f4', (N, 3), map frame, un-normalised) and ``*_scen
 ('<i8'; equal ids across source and target are ground-truth correspondences).
 
 A loaded :class:`PairSample` is in the *normalised* frames of ``prepare.normalise``; its
-``gt_*`` fields map the normalised source frame into the normalised target frame.
+``gt_*`` fields map the normalised source frame into the normalised target frame. The exported
+``*_normals.npy`` are not used: they were estimated on the full partial, whereas the Rust
+pipeline estimates normals after subsampling, so ``prepare.prepare`` recomputes them the same way.
 
 Sampling: trajectory and random-point partials are equally weighted (a kind is drawn first,
 then a pair of that kind). Training pairs get a random rotation of each cloud and, for Sim(3)
@@ -223,10 +225,14 @@ class PairSampler:
         self.rng = np.random.default_rng(seed)
 
     def sample(self) -> PairSample:
-        """One augmented training pair."""
-        group = self.by_kind[self.kinds[self.rng.integers(len(self.kinds))]]
-        return load_pair(group[self.rng.integers(len(group))], self.max_points, self.rng,
-                         augment=True)
+        """One augmented training pair (pairs whose clouds cannot be prepared are redrawn)."""
+        while True:
+            group = self.by_kind[self.kinds[self.rng.integers(len(self.kinds))]]
+            record = group[self.rng.integers(len(group))]
+            try:
+                return load_pair(record, self.max_points, self.rng, augment=True)
+            except prepare.DegenerateCloud as e:
+                print(f"skipping {record.name}: {e}", flush=True)
 
 
 def validation_pairs(records: list[PairRecord], max_points: int, seed: int = 0

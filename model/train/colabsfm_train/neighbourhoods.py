@@ -127,21 +127,3 @@ def build(points: torch.Tensor) -> Neighbourhoods:
         upsample = nearest(points, sp_points, min(UPSAMPLE_NEIGHBOURS, m))
     return Neighbourhoods(knn=knn, superpoints=sp, superpoint_knn=sp_knn, patches=patches,
                           upsample=upsample)
-
-
-def membership(patches: torch.Tensor, n: int) -> torch.Tensor:
-    """(m, n) float mask: 1 where point j lies in patch i."""
-    mask = torch.zeros(patches.shape[0], n)
-    mask.scatter_(1, patches, 1.0)
-    return mask
-
-
-def as_numpy(nb: Neighbourhoods) -> dict[str, np.ndarray]:
-    """The index inputs as int64 arrays keyed by their names in ``CONTRACT.md``."""
-    return {
-        "knn": nb.knn.numpy(),
-        "superpoints": nb.superpoints.numpy(),
-        "superpoint_knn": nb.superpoint_knn.numpy(),
-        "patches": nb.patches.numpy(),
-        "upsample": nb.upsample.numpy(),
-    }

@@ -26,8 +26,10 @@ Architecture (paper Sec. 4 and supplementary; RoITr's structure, written from it
 Sizes, chosen for a 2-core CPU and N ≤ 4096 points per cloud: point features c = 64 (forced
 by r_θ, and the point level is the costly one), superpoint features 128 (only N/16 of them, so
 width is cheap there), geometric embedding 32 (it is evaluated on all m² superpoint pairs),
-3 global blocks (RoITr's depth at the coarsest level), 20 Sinkhorn iterations (converged to
-< 1e-3 in the marginals at 64 × 64 with these score ranges; fewer would bias L_p).
+3 global blocks (RoITr's depth at the coarsest level), 20 Sinkhorn iterations (the layer is
+trained unrolled, so inference must use the same count; the row-marginal error after 20 is
+1e-4 on the smoke model's scores and 4e-2 on random N(0, 3²) scores, 100 iterations would cost
+5× in the fine stage). 1.77 M parameters.
 
 ONNX constraints honoured here (see model/train/README.md): no atan2 (angles via
 ``2·atan(|a×b| / (|a||b| + a·b))`` on the better-conditioned half), no ``x + tiny`` epsilons
@@ -142,6 +144,7 @@ class PPFAttention(nn.Module):
     def __init__(self, dim: int, heads: int, distance_scale: float) -> None:
         super().__init__()
         self.heads = heads
+        self.temperature = 1.0 / math.sqrt(dim // heads)
         self.embed = PPFEmbedding(dim, distance_scale)
         self.q, self.k, self.v = nn.Linear(dim, dim), nn.Linear(dim, dim), nn.Linear(dim, dim)
         self.mlp = MessageMLP(dim)
@@ -156,7 +159,7 @@ class PPFAttention(nn.Module):
         q = self.q(x).unflatten(-1, (self.heads, -1))  # (Q, H, d)
         k = (self.k(f) + e).unflatten(-1, (self.heads, -1))  # (Q, K, H, d)
         v = (self.v(f) + e).unflatten(-1, (self.heads, -1))
-        w = torch.softmax((q[:, None] * k).sum(-1) / math.sqrt(q.shape[-1]), dim=1)  # (Q, K, H)
+        w = torch.softmax((q[:, None] * k).sum(-1) * self.temperature, dim=1)  # (Q, K, H)
         message = (w[..., None] * v).sum(1).flatten(-2)
         return self.mlp(x, message)
 
@@ -197,6 +200,7 @@ class GeometricSelfAttention(nn.Module):
     def __init__(self, dim: int, heads: int, geometry_dim: int) -> None:
         super().__init__()
         self.heads = heads
+        self.temperature = 1.0 / math.sqrt(dim // heads)
         self.q, self.k, self.v = nn.Linear(dim, dim), nn.Linear(dim, dim), nn.Linear(dim, dim)
         self.geometry = nn.Parameter(torch.randn(heads, dim // heads, geometry_dim)
                                      / math.sqrt(dim // heads))
@@ -210,7 +214,7 @@ class GeometricSelfAttention(nn.Module):
         content = q @ k.transpose(1, 2)  # (H, M, M)
         qg = (q[:, :, None, :] @ self.geometry[:, None]).squeeze(2)  # (H, M, g)
         geometric = (qg.transpose(0, 1) @ r.transpose(1, 2)).transpose(0, 1)  # (H, M, M)
-        w = torch.softmax((content + geometric) / math.sqrt(q.shape[-1]), dim=-1)
+        w = torch.softmax((content + geometric) * self.temperature, dim=-1)
         message = (w @ v).transpose(0, 1).flatten(-2)
         return self.mlp(x, message)
 
@@ -221,6 +225,7 @@ class CrossAttention(nn.Module):
     def __init__(self, dim: int, heads: int) -> None:
         super().__init__()
         self.heads = heads
+        self.temperature = 1.0 / math.sqrt(dim // heads)
         self.q, self.k, self.v = nn.Linear(dim, dim), nn.Linear(dim, dim), nn.Linear(dim, dim)
         self.mlp = MessageMLP(dim)
 
@@ -229,7 +234,7 @@ class CrossAttention(nn.Module):
         q = self.q(x).unflatten(-1, (self.heads, -1)).transpose(-2, -3)  # (…, H, L, d)
         k = self.k(y).unflatten(-1, (self.heads, -1)).transpose(-2, -3)
         v = self.v(y).unflatten(-1, (self.heads, -1)).transpose(-2, -3)
-        w = torch.softmax(q @ k.transpose(-1, -2) / math.sqrt(q.shape[-1]), dim=-1)
+        w = torch.softmax(q @ k.transpose(-1, -2) * self.temperature, dim=-1)
         message = (w @ v).transpose(-2, -3).flatten(-2)
         return self.mlp(x, message)
 
@@ -303,13 +308,14 @@ class LocalAttention(nn.Module):
 
     def __init__(self, dim: int) -> None:
         super().__init__()
+        self.temperature = 1.0 / math.sqrt(dim)
         self.q, self.k, self.v = nn.Linear(dim, dim), nn.Linear(dim, dim), nn.Linear(dim, dim)
         self.mlp = MessageMLP(dim)
 
     def forward(self, x: Tensor, y: Tensor) -> Tensor:
         """``x`` (K, P, c), ``y`` (K, Q, c) → (K, P, c)."""
         q, k = self.q(x), self.k(y)
-        w = torch.softmax(q @ k.transpose(1, 2) / math.sqrt(q.shape[-1]), dim=-1)
+        w = torch.softmax(q @ k.transpose(1, 2) * self.temperature, dim=-1)
         return self.mlp(x, w @ self.v(y))
 
 
@@ -330,6 +336,13 @@ class RefinementTransformer(nn.Module):
             gx, gy = self_layer(gx, gx), self_layer(gy, gy)
             gx, gy = cross_layer(gx, gy), cross_layer(gy, gx)
         return self.head(gx), self.head(gy)
+
+
+def logsumexp(x: Tensor, dim: int) -> Tensor:
+    """``log Σ exp`` over ``dim``, written out: ONNX Runtime's ReduceLogSumExp was 3× slower
+    than ReduceMax + Exp + ReduceSum + Log in the Sinkhorn loop (measured, 1 thread)."""
+    m = x.amax(dim, keepdim=True)
+    return (torch.log(torch.exp(x - m).sum(dim, keepdim=True)) + m).squeeze(dim)
 
 
 def log_optimal_transport(scores: Tensor, dustbin: Tensor, iterations: int) -> Tensor:
@@ -353,8 +366,8 @@ def log_optimal_transport(scores: Tensor, dustbin: Tensor, iterations: int) -> T
     u = torch.zeros_like(z[:, :, 0])
     v = torch.zeros_like(z[:, 0, :])
     for _ in range(iterations):
-        u = log_mu - torch.logsumexp(z + v[:, None, :], dim=2)
-        v = log_nu - torch.logsumexp(z + u[:, :, None], dim=1)
+        u = log_mu - logsumexp(z + v[:, None, :], 2)
+        v = log_nu - logsumexp(z + u[:, :, None], 1)
     return z + u[:, :, None] + v[:, None, :] - norm
 
 
@@ -398,7 +411,7 @@ class RefineRoITr(nn.Module):
         """Fine features (N, c) of both clouds and the matched patches (K, P), (K, Q) point
         indices → log assignment (K, P + 1, Q + 1) (last row / column: dustbins)."""
         gx, gy = self.refinement(src_fine[src_patches], tgt_fine[tgt_patches])
-        scores = gx @ gy.transpose(1, 2) / math.sqrt(gx.shape[-1])
+        scores = gx @ gy.transpose(1, 2) * (1.0 / math.sqrt(self.cfg.point_dim))
         return log_optimal_transport(scores, self.dustbin, self.cfg.sinkhorn_iterations)
 
 

@@ -171,7 +171,7 @@ def main(argv: list[str] | None = None) -> None:
         sample = sampler.sample()
         t1 = time.perf_counter()
         out = pair_losses(model, sample, args.fine_pairs, sampler.rng)
-        if math.isfinite(float(out["loss"])):
+        if math.isfinite(float(out["loss"].detach())):
             optimiser.zero_grad(set_to_none=True)
             out["loss"].backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), args.clip)
@@ -183,7 +183,7 @@ def main(argv: list[str] | None = None) -> None:
         pairs_seen += 1
         wall += t2 - t0
         for k in ("loss", "loss_s", "loss_p"):
-            acc[k] += float(out[k])
+            acc[k] += float(out[k].detach())
         acc["data_s"] += t1 - t0
         acc["step_s"] += t2 - t1
         acc_n += 1

@@ -1,0 +1,133 @@
+"""Fast checks of the properties the training and the Rust side rely on.
+
+    cd model/train && python -m unittest discover tests
+"""
+
+from __future__ import annotations
+
+import math
+import unittest
+
+import numpy as np
+import torch
+
+from colabsfm_train import losses, neighbourhoods, prepare
+from colabsfm_train.network import RefineRoITr, angle, log_optimal_transport
+
+
+def random_cloud(n: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Points on a bumpy sheet with unit normals (float32)."""
+    g = torch.Generator().manual_seed(seed)
+    xy = torch.rand(n, 2, generator=g) * 4 - 2
+    z = 0.3 * torch.sin(2 * xy[:, :1]) * torch.cos(xy[:, 1:])
+    pts = torch.cat([xy, z], 1)
+    nrm = torch.randn(n, 3, generator=g)
+    return pts, nrm / nrm.norm(dim=1, keepdim=True)
+
+
+def random_rotation(seed: int) -> torch.Tensor:
+    q, r = torch.linalg.qr(torch.randn(3, 3, generator=torch.Generator().manual_seed(seed),
+                                       dtype=torch.float64))
+    q = q * torch.sign(torch.diag(r))
+    if torch.det(q) < 0:
+        q[:, 0] = -q[:, 0]
+    return q.float()
+
+
+class AngleTest(unittest.TestCase):
+    def test_matches_atan2_including_edge_cases(self) -> None:
+        a = torch.randn(1000, 3, dtype=torch.float64)
+        b = torch.randn(1000, 3, dtype=torch.float64)
+        b[:10] = a[:10] * 3.0  # parallel
+        b[10:20] = -a[10:20] * 0.5  # anti-parallel
+        ref = torch.atan2(torch.linalg.cross(a, b).norm(dim=1), (a * b).sum(1))
+        self.assertLess(float((angle(a, b) - ref).abs().max()), 1e-3)
+        self.assertLess(float((angle(a[10:20], b[10:20]) - math.pi).abs().max()), 1e-3)
+        zero = angle(torch.zeros(1, 3), torch.tensor([[1.0, 0.0, 0.0]]))
+        self.assertTrue(torch.isfinite(zero).all())
+
+    def test_gradients_are_finite_at_degenerate_inputs(self) -> None:
+        a = torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.0, 0.0], [1.0, 0.0, 0.0]], requires_grad=True)
+        b = torch.tensor([[2.0, 0.0, 0.0], [1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])
+        angle(a, b).sum().backward()
+        self.assertTrue(torch.isfinite(a.grad).all())
+
+
+class InvarianceTest(unittest.TestCase):
+    def test_all_stages_are_rotation_and_translation_invariant(self) -> None:
+        torch.manual_seed(0)
+        model = RefineRoITr().eval()
+        clouds = [random_cloud(400, s) for s in (1, 2)]
+        nbs = [neighbourhoods.build(p) for p, _ in clouds]
+
+        def run(rot: torch.Tensor, shift: torch.Tensor) -> list[torch.Tensor]:
+            sides = []
+            for (p, n), nb in zip(clouds, nbs):
+                side = {"points": p @ rot.T + shift, "normals": n @ rot.T, "knn": nb.knn,
+                        "superpoints": nb.superpoints, "upsample": nb.upsample}
+                side["point_features"], side["superpoint_features"] = model.encode(
+                    side["points"], side["normals"], nb.knn, nb.superpoints, nb.superpoint_knn,
+                    nb.patches)
+                sides.append(side)
+            with torch.no_grad():
+                scores, _, _, fs, ft = model.coarse(*sides)
+                la = model.fine(fs, ft, nbs[0].patches[:5], nbs[1].patches[:5])
+            return [sides[0]["point_features"], scores, fs, la]
+
+        with torch.no_grad():
+            base = run(torch.eye(3), torch.zeros(3))
+            moved = run(random_rotation(3), torch.tensor([5.0, -2.0, 1.0]))
+        for a, b in zip(base, moved):
+            self.assertLess(float((a - b).abs().max()), 1e-3)
+
+
+class SinkhornTest(unittest.TestCase):
+    def test_marginals(self) -> None:
+        scores = torch.randn(4, 64, 50, generator=torch.Generator().manual_seed(0)) * 3
+        p = log_optimal_transport(scores, torch.tensor(1.0), 100).exp()
+        self.assertLess(float((p[:, :-1, :].sum(2) - 1).abs().max()), 1e-3)
+        self.assertLess(float((p[:, :, :-1].sum(1) - 1).abs().max()), 1e-4)
+        self.assertLess(float((p[:, -1, :].sum(1) - 50).abs().max()), 1e-2)
+
+
+class LossTest(unittest.TestCase):
+    def test_circle_loss_has_finite_gradients_with_empty_rows(self) -> None:
+        fs = torch.randn(6, 8, requires_grad=True)
+        ft = torch.randn(5, 8)
+        overlap = torch.zeros(6, 5)
+        overlap[0, 1], overlap[2, 3] = 0.5, 0.05  # row 2: neither positive nor negative
+        loss = losses.circle_loss(fs / fs.norm(dim=1, keepdim=True),
+                                  ft / ft.norm(dim=1, keepdim=True), overlap)
+        loss.backward()
+        self.assertTrue(torch.isfinite(loss) and torch.isfinite(fs.grad).all())
+
+    def test_patch_overlap_of_identical_clouds(self) -> None:
+        p, _ = random_cloud(300, 4)
+        nb = neighbourhoods.build(p)
+        ident = torch.arange(300)
+        ov = losses.patch_overlaps(nb.patches, nb.patches, ident, ident)
+        self.assertTrue(torch.allclose(torch.diagonal(ov), torch.ones(ov.shape[0])))
+
+
+class PrepareTest(unittest.TestCase):
+    def test_robust_unit_of_a_clean_box_and_with_far_outliers(self) -> None:
+        rng = np.random.default_rng(1)
+        box = rng.uniform([-4, -2, -1], [4, 2, 1], (4000, 3))
+        plain = np.sqrt(np.linalg.eigvalsh(np.cov(box.T, bias=True)).max()) / np.sqrt(2)
+        self.assertAlmostEqual(prepare.robust_scale(box).unit, plain, places=9)
+        far = rng.standard_normal((100, 3))
+        far = 300 * far / np.linalg.norm(far, axis=1, keepdims=True)
+        noisy = prepare.robust_scale(np.vstack([box, far]))
+        self.assertLess(abs(noisy.unit / plain - 1), 0.05)
+
+    def test_neighbourhood_contract(self) -> None:
+        p, _ = random_cloud(500, 5)
+        nb = neighbourhoods.build(p)
+        self.assertFalse((nb.knn == torch.arange(500)[:, None]).any())
+        self.assertTrue((nb.patches[:, 0] == nb.superpoints).all())
+        self.assertEqual(tuple(nb.patches.shape), (500 // 16, 64))
+        self.assertEqual(len(set(nb.superpoints.tolist())), nb.superpoints.shape[0])
+
+
+if __name__ == "__main__":
+    unittest.main()
