@@ -10,6 +10,7 @@ pub mod formats;
 pub mod fpfh;
 pub mod matching;
 pub mod metrics;
+pub mod network;
 pub mod normals;
 pub mod pipeline;
 pub mod prepare;

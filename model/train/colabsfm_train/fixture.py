@@ -58,10 +58,21 @@ def write_fixture(arrays: dict[str, dict[str, np.ndarray]], out: Path, meta: dic
     fine = arrays["fine"]
     corr, score = registration.fine_matches(fine["log_assignment"], fine["src_patches"],
                                             fine["tgt_patches"])
+    # Also without the probability threshold, so that the extraction (mutual argmax, merging
+    # of a pair found in several blocks, order) is checked even when an untrained model's
+    # probabilities all fall below it.
+    corr_all, score_all = registration.fine_matches(fine["log_assignment"], fine["src_patches"],
+                                                    fine["tgt_patches"], threshold=0.0)
     doc = {**meta, "tolerance": RUST_TOLERANCE, "calls": calls,
            "selection": {k: store("selection", k, v) for k, v in arrays["selection"].items()},
            "correspondences": store("result", "correspondences", corr.astype(np.int64)),
-           "correspondence_scores": store("result", "scores", score.astype(np.float32))}
+           "correspondence_scores": store("result", "scores", score.astype(np.float32)),
+           "unthresholded": {
+               "match_probability": 0.0,
+               "correspondences": store("result_all", "correspondences",
+                                        corr_all.astype(np.int64)),
+               "correspondence_scores": store("result_all", "scores",
+                                              score_all.astype(np.float32))}}
     (out / "fixture.json").write_text(json.dumps(doc, indent=2) + "\n")
     return doc
 

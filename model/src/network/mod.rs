@@ -1,0 +1,363 @@
+//! The learned matcher: RefineRoITr exported as three ONNX graphs (encoder, coarse, fine) and
+//! run through ONNX Runtime (`ort`, library loaded at run time). `model/train/CONTRACT.md` is the
+//! normative description of every input, output and Rust-side step; this module implements it.
+//!
+//! No trained weights ship with the project: the network is not a default method anywhere.
+//! Use [`NetworkMatcher::load`] with a manifest path (`<name>.json` next to the three graphs).
+
+pub mod inputs;
+pub mod manifest;
+pub mod runtime;
+pub mod select;
+
+use std::path::Path;
+
+use crate::matching::{Correspondence, Matcher};
+use crate::prepare::{subsample_indices, Normalised};
+
+pub use inputs::{cloud_indices, CloudIndices, IndexMatrix, IndexSizes};
+pub use manifest::Manifest;
+pub use runtime::{library_path, F32Tensor, Graphs, Input};
+pub use select::{fine_matches, select_coarse, PointMatch};
+
+/// Everything that can go wrong loading or running the network.
+#[derive(Debug, Clone, thiserror::Error)]
+pub enum NetworkError {
+    /// The manifest or a graph file is missing, unreadable or does not match this code.
+    #[error("network model: {0}")]
+    Manifest(String),
+    /// ONNX Runtime could not be loaded or failed.
+    #[error("ONNX Runtime: {0}")]
+    Runtime(String),
+    /// The clouds cannot be fed to the network.
+    #[error("network input: {0}")]
+    Input(String),
+    /// A graph returned something the contract does not allow.
+    #[error("network output: {0}")]
+    Output(String),
+}
+
+/// One cloud as the graphs see it: normalised points and unit normals (f32, the cloud's
+/// normalised frame) and its §2 index inputs.
+#[derive(Debug, Clone)]
+pub struct CloudInput {
+    pub points: F32Tensor,
+    pub normals: F32Tensor,
+    pub indices: CloudIndices,
+}
+
+impl CloudInput {
+    /// Builds the inputs, computing the indices with `sizes`. `points` and `normals` must have
+    /// the same length.
+    pub fn new(
+        points: &[[f32; 3]],
+        normals: &[[f32; 3]],
+        sizes: &IndexSizes,
+    ) -> Result<Self, NetworkError> {
+        if points.len() != normals.len() {
+            return Err(NetworkError::Input(format!(
+                "{} points but {} normals",
+                points.len(),
+                normals.len()
+            )));
+        }
+        if let Some(i) = normals
+            .iter()
+            .position(|p| p.iter().any(|c| !c.is_finite()))
+        {
+            return Err(NetworkError::Input(format!("normal {i} is not finite")));
+        }
+        Ok(Self {
+            points: F32Tensor::from_rows3(points),
+            normals: F32Tensor::from_rows3(normals),
+            indices: cloud_indices(points, sizes)?,
+        })
+    }
+}
+
+/// The encoder's outputs for one cloud: (N, C) point and (M, Cs) superpoint features.
+#[derive(Debug, Clone)]
+pub struct Encoded {
+    pub point_features: F32Tensor,
+    pub superpoint_features: F32Tensor,
+}
+
+/// The coarse graph's outputs.
+#[derive(Debug, Clone)]
+pub struct Coarse {
+    /// (SM, TM) superpoint matching scores in (0, 1].
+    pub scores: F32Tensor,
+    /// (SN, C) decoder point features of the source.
+    pub src_fine_features: F32Tensor,
+    /// (TN, C) decoder point features of the target.
+    pub tgt_fine_features: F32Tensor,
+}
+
+/// A loaded model: manifest plus its own sessions.
+pub struct NetworkModel {
+    pub manifest: Manifest,
+    graphs: Graphs,
+}
+
+fn take3(mut v: Vec<F32Tensor>) -> Result<(F32Tensor, F32Tensor, F32Tensor), NetworkError> {
+    match (v.pop(), v.pop(), v.pop()) {
+        (Some(c), Some(b), Some(a)) => Ok((a, b, c)),
+        _ => Err(NetworkError::Output("missing coarse outputs".into())),
+    }
+}
+
+impl NetworkModel {
+    /// Loads and checks `<name>.json` and opens its three graphs (`threads` intra-op threads).
+    pub fn load(manifest: &Path, threads: usize) -> Result<Self, NetworkError> {
+        let manifest = Manifest::load(manifest)?;
+        let graphs = Graphs::open(&manifest, threads)?;
+        Ok(Self { manifest, graphs })
+    }
+
+    /// The §2 sizes of this model.
+    pub fn sizes(&self) -> IndexSizes {
+        self.manifest.preprocessing.sizes()
+    }
+
+    /// Runs the encoder on one cloud.
+    pub fn encode(&mut self, cloud: &CloudInput) -> Result<Encoded, NetworkError> {
+        let i = &cloud.indices;
+        let mut out = self.graphs.run(
+            "encoder",
+            &[
+                Input::F32(&cloud.points),
+                Input::F32(&cloud.normals),
+                Input::I64(&i.knn),
+                Input::I64Vec(&i.superpoints),
+                Input::I64(&i.superpoint_knn),
+                Input::I64(&i.patches),
+            ],
+        )?;
+        let superpoint_features = out.pop();
+        let point_features = out.pop();
+        match (point_features, superpoint_features) {
+            (Some(point_features), Some(superpoint_features)) => Ok(Encoded {
+                point_features,
+                superpoint_features,
+            }),
+            _ => Err(NetworkError::Output("missing encoder outputs".into())),
+        }
+    }
+
+    /// Runs the coarse graph on a pair.
+    pub fn coarse(
+        &mut self,
+        src: &CloudInput,
+        src_enc: &Encoded,
+        tgt: &CloudInput,
+        tgt_enc: &Encoded,
+    ) -> Result<Coarse, NetworkError> {
+        let (s, t) = (&src.indices, &tgt.indices);
+        let out = self.graphs.run(
+            "coarse",
+            &[
+                Input::F32(&src.points),
+                Input::F32(&src.normals),
+                Input::I64(&s.knn),
+                Input::I64Vec(&s.superpoints),
+                Input::I64(&s.upsample),
+                Input::F32(&src_enc.point_features),
+                Input::F32(&src_enc.superpoint_features),
+                Input::F32(&tgt.points),
+                Input::F32(&tgt.normals),
+                Input::I64(&t.knn),
+                Input::I64Vec(&t.superpoints),
+                Input::I64(&t.upsample),
+                Input::F32(&tgt_enc.point_features),
+                Input::F32(&tgt_enc.superpoint_features),
+            ],
+        )?;
+        let (scores, src_fine_features, tgt_fine_features) = take3(out)?;
+        Ok(Coarse {
+            scores,
+            src_fine_features,
+            tgt_fine_features,
+        })
+    }
+
+    /// Runs the fine graph: (Kc, SP + 1, TP + 1) log assignment.
+    pub fn fine(
+        &mut self,
+        src_fine_features: &F32Tensor,
+        tgt_fine_features: &F32Tensor,
+        src_patches: &IndexMatrix,
+        tgt_patches: &IndexMatrix,
+    ) -> Result<F32Tensor, NetworkError> {
+        self.graphs
+            .run(
+                "fine",
+                &[
+                    Input::F32(src_fine_features),
+                    Input::F32(tgt_fine_features),
+                    Input::I64(src_patches),
+                    Input::I64(tgt_patches),
+                ],
+            )?
+            .pop()
+            .ok_or_else(|| NetworkError::Output("missing log_assignment".into()))
+    }
+
+    /// The whole pair: encoder ×2, coarse, Rust selection, fine, Rust extraction. Point
+    /// indices in the result index `src` / `tgt`'s points.
+    pub fn match_pair(
+        &mut self,
+        src: &CloudInput,
+        tgt: &CloudInput,
+    ) -> Result<Vec<PointMatch>, NetworkError> {
+        let src_enc = self.encode(src)?;
+        let tgt_enc = self.encode(tgt)?;
+        let coarse = self.coarse(src, &src_enc, tgt, &tgt_enc)?;
+        let (rows, cols) = match coarse.scores.shape[..] {
+            [r, c] => (r, c),
+            _ => return Err(NetworkError::Output("coarse_scores is not 2-D".into())),
+        };
+        let k = self.manifest.preprocessing.coarse_matches;
+        let picked = select_coarse(&coarse.scores.data, rows, cols, k)?;
+        let (si, ti): (Vec<usize>, Vec<usize>) = picked.into_iter().unzip();
+        let sp = select::gather_patches(&src.indices.patches, &si)?;
+        let tp = select::gather_patches(&tgt.indices.patches, &ti)?;
+        let la = self.fine(
+            &coarse.src_fine_features,
+            &coarse.tgt_fine_features,
+            &sp,
+            &tp,
+        )?;
+        fine_matches(
+            &la.data,
+            &sp,
+            &tp,
+            self.manifest.preprocessing.match_probability,
+        )
+    }
+}
+
+/// [`Matcher`] over a loaded network model (method name "network").
+///
+/// Clouds larger than the manifest's `points_per_cloud` are uniformly subsampled (seed 0) to
+/// that size; correspondence indices refer to the full prepared clouds. A cloud without normals,
+/// or any runtime failure, yields no correspondences (logged at warn, and kept in
+/// [`NetworkMatcher::last_error`]): the [`Matcher`] interface cannot return errors.
+pub struct NetworkMatcher {
+    model: NetworkModel,
+    last_error: Option<NetworkError>,
+}
+
+impl NetworkMatcher {
+    /// Loads the model from its manifest (see [`NetworkModel::load`]).
+    pub fn load(manifest: &Path, threads: usize) -> Result<Self, NetworkError> {
+        Ok(Self {
+            model: NetworkModel::load(manifest, threads)?,
+            last_error: None,
+        })
+    }
+
+    /// A matcher over an already loaded model.
+    pub fn from_model(model: NetworkModel) -> Self {
+        Self {
+            model,
+            last_error: None,
+        }
+    }
+
+    /// The error of the last [`Matcher::correspondences`] call, if it failed.
+    pub fn last_error(&self) -> Option<&NetworkError> {
+        self.last_error.as_ref()
+    }
+
+    fn side(&self, cloud: &Normalised) -> Result<(CloudInput, Vec<usize>), NetworkError> {
+        let c = &cloud.cloud;
+        let normals = c
+            .normals()
+            .ok_or_else(|| NetworkError::Input("the network needs normals".into()))?;
+        let keep = subsample_indices(
+            c.len(),
+            self.model.manifest.preprocessing.points_per_cloud,
+            0,
+        );
+        let f = |v: [f64; 3]| [v[0] as f32, v[1] as f32, v[2] as f32];
+        let pts: Vec<[f32; 3]> = keep
+            .iter()
+            .map(|&i| f(c.points()[i].coords.into()))
+            .collect();
+        let nrm: Vec<[f32; 3]> = keep.iter().map(|&i| f(normals[i].into())).collect();
+        Ok((CloudInput::new(&pts, &nrm, &self.model.sizes())?, keep))
+    }
+
+    fn try_match(
+        &mut self,
+        source: &Normalised,
+        target: &Normalised,
+    ) -> Result<Vec<Correspondence>, NetworkError> {
+        let (src, src_keep) = self.side(source)?;
+        let (tgt, tgt_keep) = self.side(target)?;
+        let matches = self.model.match_pair(&src, &tgt)?;
+        Ok(matches
+            .into_iter()
+            .filter_map(|m| {
+                Some(Correspondence {
+                    source: *src_keep.get(m.source)?,
+                    target: *tgt_keep.get(m.target)?,
+                    score: m.probability,
+                })
+            })
+            .collect())
+    }
+}
+
+impl Matcher for NetworkMatcher {
+    fn name(&self) -> &'static str {
+        "network"
+    }
+
+    fn correspondences(&mut self, source: &Normalised, target: &Normalised) -> Vec<Correspondence> {
+        match self.try_match(source, target) {
+            Ok(c) => {
+                self.last_error = None;
+                c
+            }
+            Err(e) => {
+                tracing::warn!(error = %e, "network matcher failed; no correspondences");
+                self.last_error = Some(e);
+                Vec::new()
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The pipeline boxes matchers as `dyn Matcher + Send`: the network matcher must be `Send`.
+    #[test]
+    fn network_matcher_is_send() {
+        fn send<T: Send>() {}
+        send::<NetworkMatcher>();
+    }
+
+    #[test]
+    fn missing_manifest_is_an_error_not_a_panic() {
+        let err = NetworkMatcher::load(Path::new("/nonexistent/model.json"), 1)
+            .err()
+            .map(|e| e.to_string())
+            .unwrap_or_default();
+        assert!(err.contains("cannot read /nonexistent/model.json"), "{err}");
+    }
+
+    #[test]
+    fn mismatched_inputs_are_errors() {
+        let pts = [[0.0f32; 3], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]];
+        let sizes = IndexSizes::default();
+        assert!(CloudInput::new(&pts, &pts[..2], &sizes).is_err());
+        assert!(CloudInput::new(&pts, &[[f32::INFINITY, 0.0, 0.0]; 3], &sizes).is_err());
+        let ok = CloudInput::new(&pts, &pts, &sizes).expect("3 points are enough");
+        assert_eq!(ok.indices.knn.cols, 2);
+        assert_eq!(ok.indices.superpoints.len(), 1);
+        assert_eq!(ok.indices.superpoint_knn.data, vec![0]);
+    }
+}

@@ -1,0 +1,214 @@
+//! ONNX Runtime: the process-wide environment (loaded dynamically from the shared library) and
+//! the three graph sessions of one model.
+
+use std::path::PathBuf;
+use std::sync::OnceLock;
+
+use ort::environment::Environment;
+use ort::session::Session;
+use ort::value::{DynValue, Tensor};
+
+use super::inputs::IndexMatrix;
+use super::manifest::{Dtype, Manifest, Spec, GRAPHS};
+use super::NetworkError;
+
+/// The ONNX Runtime version the project pins (see `scripts/fetch-onnxruntime.sh`).
+pub const ONNXRUNTIME_VERSION: &str = "1.31.1";
+
+/// Where the ONNX Runtime shared library is loaded from: `$ORT_DYLIB_PATH` when set and not
+/// empty, else `<repo>/target/onnxruntime/libonnxruntime.so.1.31.1` (written by
+/// `scripts/fetch-onnxruntime.sh`).
+pub fn library_path() -> PathBuf {
+    match std::env::var_os("ORT_DYLIB_PATH") {
+        Some(p) if !p.is_empty() => PathBuf::from(p),
+        _ => PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+            .join("..")
+            .join("target")
+            .join("onnxruntime")
+            .join(format!("libonnxruntime.so.{ONNXRUNTIME_VERSION}")),
+    }
+}
+
+static ENVIRONMENT: OnceLock<Result<Environment, String>> = OnceLock::new();
+
+/// The process-wide ONNX Runtime environment, created on first use from [`library_path`].
+/// A failure (library missing or not loadable) is remembered and returned on every call.
+pub fn environment() -> Result<&'static Environment, NetworkError> {
+    let result = ENVIRONMENT.get_or_init(|| {
+        let path = library_path();
+        if !path.is_file() {
+            return Err(format!(
+                "ONNX Runtime library not found at {} (set ORT_DYLIB_PATH, or run \
+                 scripts/fetch-onnxruntime.sh)",
+                path.display()
+            ));
+        }
+        // ort's errors are not Send/Sync: keep their text only.
+        let builder = ort::init_from(&path)
+            .map_err(|e| format!("cannot load ONNX Runtime from {}: {e}", path.display()))?;
+        builder
+            .with_name("colabsfm")
+            .build()
+            .map_err(|e| format!("cannot create the ONNX Runtime environment: {e}"))
+    });
+    result
+        .as_ref()
+        .map_err(|e| NetworkError::Runtime(e.clone()))
+}
+
+fn ort_err(what: &str) -> impl Fn(ort::Error) -> NetworkError + '_ {
+    move |e| NetworkError::Runtime(format!("{what}: {e}"))
+}
+
+/// Opens one graph (sha256-checked) and checks its actual input/output names and order against
+/// `inputs` / `outputs`.
+fn open(
+    manifest: &Manifest,
+    graph: &str,
+    inputs: &[Spec],
+    outputs: &[Spec],
+    threads: usize,
+) -> Result<Session, NetworkError> {
+    let env = environment()?;
+    let bytes = manifest.read_graph(graph)?;
+    let builder = Session::builder(env).map_err(ort_err(graph))?;
+    let mut builder = builder
+        .with_intra_threads(threads.max(1))
+        .map_err(|e| NetworkError::Runtime(format!("{graph}: {e}")))?;
+    let session = builder.commit_from_memory(&bytes).map_err(ort_err(graph))?;
+    for (kind, want, have) in [
+        ("input", inputs, session.inputs()),
+        ("output", outputs, session.outputs()),
+    ] {
+        let names: Vec<&str> = have.iter().map(|o| o.name()).collect();
+        let expected: Vec<&str> = want.iter().map(|s| s.0).collect();
+        if names != expected {
+            return Err(NetworkError::Manifest(format!(
+                "{graph}.onnx {kind}s are {names:?}, expected {expected:?}"
+            )));
+        }
+    }
+    Ok(session)
+}
+
+/// A float32 tensor, row-major.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct F32Tensor {
+    pub shape: Vec<usize>,
+    pub data: Vec<f32>,
+}
+
+impl F32Tensor {
+    /// A (rows, 3) tensor of points or normals.
+    pub fn from_rows3(rows: &[[f32; 3]]) -> Self {
+        Self {
+            shape: vec![rows.len(), 3],
+            data: rows.iter().flatten().copied().collect(),
+        }
+    }
+}
+
+/// A graph input value.
+pub enum Input<'a> {
+    F32(&'a F32Tensor),
+    I64(&'a IndexMatrix),
+    I64Vec(&'a [i64]),
+}
+
+fn to_value(input: &Input<'_>, name: &str) -> Result<DynValue, NetworkError> {
+    let err = ort_err(name);
+    Ok(match input {
+        Input::F32(t) => Tensor::from_array((t.shape.clone(), t.data.clone()))
+            .map_err(err)?
+            .into_dyn(),
+        Input::I64(m) => Tensor::from_array((vec![m.rows, m.cols], m.data.clone()))
+            .map_err(err)?
+            .into_dyn(),
+        Input::I64Vec(v) => Tensor::from_array((vec![v.len()], v.to_vec()))
+            .map_err(err)?
+            .into_dyn(),
+    })
+}
+
+/// The three sessions of one model. `Session::run` takes `&mut self`: one set per matcher.
+pub struct Graphs {
+    encoder: Session,
+    coarse: Session,
+    fine: Session,
+}
+
+impl Graphs {
+    /// Opens the model's three graphs with `threads` intra-op threads each.
+    pub fn open(manifest: &Manifest, threads: usize) -> Result<Self, NetworkError> {
+        let [(e, ei, eo), (c, ci, co), (f, fi, fo)] = GRAPHS;
+        Ok(Self {
+            encoder: open(manifest, e, ei, eo, threads)?,
+            coarse: open(manifest, c, ci, co, threads)?,
+            fine: open(manifest, f, fi, fo, threads)?,
+        })
+    }
+
+    /// Runs `graph` on `inputs` (in the contract's order) and returns its float32 outputs in
+    /// the contract's order; shapes and dtypes are checked against the contract's ranks.
+    pub fn run(
+        &mut self,
+        graph: &str,
+        inputs: &[Input<'_>],
+    ) -> Result<Vec<F32Tensor>, NetworkError> {
+        let (_, in_specs, out_specs) = GRAPHS
+            .iter()
+            .find(|g| g.0 == graph)
+            .ok_or_else(|| NetworkError::Runtime(format!("no graph {graph:?}")))?;
+        if in_specs.len() != inputs.len() {
+            return Err(NetworkError::Input(format!(
+                "{graph}: {} inputs, expected {}",
+                inputs.len(),
+                in_specs.len()
+            )));
+        }
+        let mut values = Vec::with_capacity(inputs.len());
+        for ((name, dtype, rank), input) in in_specs.iter().zip(inputs) {
+            let (have_dtype, have_rank) = match input {
+                Input::F32(t) => (Dtype::F32, t.shape.len()),
+                Input::I64(_) => (Dtype::I64, 2),
+                Input::I64Vec(_) => (Dtype::I64, 1),
+            };
+            if have_dtype != *dtype || have_rank != *rank {
+                return Err(NetworkError::Input(format!(
+                    "{graph}.{name}: {} of rank {have_rank}, expected {} of rank {rank}",
+                    have_dtype.as_str(),
+                    dtype.as_str()
+                )));
+            }
+            values.push((*name, to_value(input, name)?));
+        }
+        let session = match graph {
+            "encoder" => &mut self.encoder,
+            "coarse" => &mut self.coarse,
+            _ => &mut self.fine,
+        };
+        let outputs = session.run(values).map_err(ort_err(graph))?;
+        let mut out = Vec::with_capacity(out_specs.len());
+        for (name, _, rank) in out_specs.iter() {
+            let value = outputs
+                .get(name)
+                .ok_or_else(|| NetworkError::Output(format!("{graph}: no output {name}")))?;
+            let (shape, data) = value.try_extract_tensor::<f32>().map_err(ort_err(name))?;
+            let shape: Vec<usize> = shape
+                .iter()
+                .map(|&d| usize::try_from(d).unwrap_or(0))
+                .collect();
+            if shape.len() != *rank || shape.iter().product::<usize>() != data.len() {
+                return Err(NetworkError::Output(format!(
+                    "{graph}.{name}: shape {shape:?} for {} values, expected rank {rank}",
+                    data.len()
+                )));
+            }
+            out.push(F32Tensor {
+                shape,
+                data: data.to_vec(),
+            });
+        }
+        Ok(out)
+    }
+}

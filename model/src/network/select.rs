@@ -1,0 +1,150 @@
+//! The Rust steps between and after the graphs: coarse top-k selection and fine correspondence
+//! extraction (CONTRACT.md §3 "Selection" and "Correspondences").
+
+use super::inputs::IndexMatrix;
+use super::NetworkError;
+
+/// The `k` largest entries of the row-major (rows × cols) `scores`, largest first, ties by the
+/// lower row-major index, as (row, col) pairs. `k` is clipped to the matrix size. Non-finite
+/// scores sort as `f32::total_cmp` orders them.
+pub fn select_coarse(
+    scores: &[f32],
+    rows: usize,
+    cols: usize,
+    k: usize,
+) -> Result<Vec<(usize, usize)>, NetworkError> {
+    if rows.checked_mul(cols) != Some(scores.len()) {
+        return Err(NetworkError::Output(format!(
+            "coarse_scores has {} values, expected {rows} × {cols}",
+            scores.len()
+        )));
+    }
+    let mut order: Vec<usize> = (0..scores.len()).collect();
+    order.sort_by(|&a, &b| scores[b].total_cmp(&scores[a]).then(a.cmp(&b)));
+    order.truncate(k.min(scores.len()));
+    Ok(order.into_iter().map(|i| (i / cols, i % cols)).collect())
+}
+
+/// Rows `which` of `patches`, as the (Kc, P) matrix the `fine` graph takes.
+pub fn gather_patches(patches: &IndexMatrix, which: &[usize]) -> Result<IndexMatrix, NetworkError> {
+    let mut data = Vec::with_capacity(which.len() * patches.cols);
+    for &r in which {
+        if r >= patches.rows {
+            return Err(NetworkError::Output(format!(
+                "selected superpoint {r} of {}",
+                patches.rows
+            )));
+        }
+        data.extend_from_slice(patches.row(r));
+    }
+    Ok(IndexMatrix {
+        rows: which.len(),
+        cols: patches.cols,
+        data,
+    })
+}
+
+/// A point correspondence found by the fine stage: point indices into the source and target
+/// clouds the graphs saw, and the match probability in (threshold, 1].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PointMatch {
+    pub source: usize,
+    pub target: usize,
+    pub probability: f32,
+}
+
+/// Mutual-argmax matches of the (Kc, SP + 1, TP + 1) `log_assignment` (row SP, column TP are
+/// dustbins): in block k keep (p, q) when q is p's row argmax, p is q's column argmax (first
+/// maximum on ties) and exp(log_assignment) > `threshold`. A point pair found in several blocks
+/// keeps its highest probability. Sorted by descending probability, ties in (k, p) order.
+pub fn fine_matches(
+    log_assignment: &[f32],
+    src_patches: &IndexMatrix,
+    tgt_patches: &IndexMatrix,
+    threshold: f32,
+) -> Result<Vec<PointMatch>, NetworkError> {
+    let (kc, sp, tp) = (src_patches.rows, src_patches.cols, tgt_patches.cols);
+    if tgt_patches.rows != kc || log_assignment.len() != kc * (sp + 1) * (tp + 1) {
+        return Err(NetworkError::Output(format!(
+            "log_assignment has {} values, expected {kc} × {} × {}",
+            log_assignment.len(),
+            sp + 1,
+            tp + 1
+        )));
+    }
+    let mut found = Vec::new();
+    for k in 0..kc {
+        let block = &log_assignment[k * (sp + 1) * (tp + 1)..(k + 1) * (sp + 1) * (tp + 1)];
+        let prob = |p: usize, q: usize| block[p * (tp + 1) + q].exp();
+        let mut col_best = vec![0usize; tp];
+        for (q, best) in col_best.iter_mut().enumerate() {
+            for p in 1..sp {
+                if prob(p, q) > prob(*best, q) {
+                    *best = p;
+                }
+            }
+        }
+        for p in 0..sp {
+            let mut q_best = 0;
+            for q in 1..tp {
+                if prob(p, q) > prob(p, q_best) {
+                    q_best = q;
+                }
+            }
+            let score = prob(p, q_best);
+            if tp > 0 && col_best[q_best] == p && score > threshold {
+                let to_index = |v: i64, what: &str| {
+                    usize::try_from(v)
+                        .map_err(|_| NetworkError::Output(format!("negative {what} index {v}")))
+                };
+                found.push(PointMatch {
+                    source: to_index(src_patches.row(k)[p], "source")?,
+                    target: to_index(tgt_patches.row(k)[q_best], "target")?,
+                    probability: score,
+                });
+            }
+        }
+    }
+    found.sort_by(|a, b| b.probability.total_cmp(&a.probability));
+    let mut seen = std::collections::HashSet::new();
+    found.retain(|m| seen.insert((m.source, m.target)));
+    Ok(found)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn top_k_ties_by_row_major_index() {
+        let s = [0.5, 0.9, 0.9, 0.1];
+        assert_eq!(
+            select_coarse(&s, 2, 2, 3).expect("ok"),
+            vec![(0, 1), (1, 0), (0, 0)]
+        );
+        assert_eq!(select_coarse(&s, 2, 2, 10).expect("ok").len(), 4);
+        assert!(select_coarse(&s, 3, 2, 1).is_err());
+    }
+
+    #[test]
+    fn mutual_argmax_above_threshold() {
+        // One block, SP = TP = 2 (+ dustbins): (0,0) mutual and strong, (1,1) mutual but weak.
+        let p = [[0.9f32, 0.05, 0.05], [0.05, 0.02, 0.93], [0.05, 0.93, 0.02]];
+        let la: Vec<f32> = p.iter().flatten().map(|x| x.ln()).collect();
+        let sp = IndexMatrix {
+            rows: 1,
+            cols: 2,
+            data: vec![10, 11],
+        };
+        let tp = IndexMatrix {
+            rows: 1,
+            cols: 2,
+            data: vec![20, 21],
+        };
+        let m = fine_matches(&la, &sp, &tp, 0.05).expect("ok");
+        assert_eq!(m.len(), 1);
+        assert_eq!((m[0].source, m[0].target), (10, 20));
+        assert!((m[0].probability - 0.9).abs() < 1e-6);
+        assert!(fine_matches(&la[1..], &sp, &tp, 0.05).is_err());
+    }
+}

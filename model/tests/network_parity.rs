@@ -1,0 +1,548 @@
+//! Parity of the Rust network path with PyTorch on the committed fixture
+//! (`tests/fixtures/network/`, written by `model/train/colabsfm_train/fixture.py` from the
+//! RANDOM-WEIGHT small-width export, see its README: it checks the plumbing, not a model).
+//!
+//! The index inputs are computed in Rust and compared with the fixture's; the three graphs run
+//! through ONNX Runtime on them and every output must match torch within the fixture's
+//! tolerance. Without the ONNX Runtime library the graph test FAILS (run
+//! `scripts/fetch-onnxruntime.sh`), unless `COLABSFM_SKIP_ORT=1`.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use model::matching::Matcher;
+use model::network::{
+    cloud_indices, fine_matches, library_path, select::gather_patches, select_coarse, CloudInput,
+    Encoded, F32Tensor, IndexMatrix, Manifest, NetworkMatcher, NetworkModel,
+};
+use model::prepare::Normalised;
+use model::spatial::KdIndex;
+use model::{PointCloud, Sim3};
+use nalgebra::{Point3, Vector3};
+
+fn dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/network")
+}
+
+/// A tensor read from NPY v1/v2 (little-endian float32 or int64, C order).
+#[derive(Debug)]
+enum Npy {
+    F32(Vec<usize>, Vec<f32>),
+    I64(Vec<usize>, Vec<i64>),
+}
+
+fn read_npy(path: &Path) -> Npy {
+    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    assert_eq!(&bytes[..6], b"\x93NUMPY", "{} is not NPY", path.display());
+    let (len, start) = if bytes[6] == 1 {
+        (u16::from_le_bytes([bytes[8], bytes[9]]) as usize, 10)
+    } else {
+        (
+            u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize,
+            12,
+        )
+    };
+    let header = std::str::from_utf8(&bytes[start..start + len]).expect("header");
+    assert!(header.contains("'fortran_order': False"), "{header}");
+    let shape_txt = header
+        .split("'shape': (")
+        .nth(1)
+        .and_then(|s| s.split(')').next())
+        .expect("shape");
+    let shape: Vec<usize> = shape_txt
+        .split(',')
+        .map(str::trim)
+        .filter(|s| !s.is_empty())
+        .map(|s| s.parse().expect("dim"))
+        .collect();
+    let body = &bytes[start + len..];
+    if header.contains("'<f4'") {
+        let v = body
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect();
+        Npy::F32(shape, v)
+    } else if header.contains("'<i8'") {
+        let v = body
+            .chunks_exact(8)
+            .map(|c| i64::from_le_bytes(c.try_into().expect("8 bytes")))
+            .collect();
+        Npy::I64(shape, v)
+    } else {
+        panic!("{}: unsupported dtype in {header}", path.display())
+    }
+}
+
+struct Fixture {
+    doc: serde_json::Value,
+}
+
+impl Fixture {
+    fn load() -> Self {
+        let text = std::fs::read_to_string(dir().join("fixture.json")).expect("fixture.json");
+        Self {
+            doc: serde_json::from_str(&text).expect("fixture.json parses"),
+        }
+    }
+
+    fn file(&self, call: &str, side: &str, name: &str) -> PathBuf {
+        let f = self.doc["calls"][call][side][name]
+            .as_str()
+            .unwrap_or_else(|| panic!("fixture has no {call}.{side}.{name}"));
+        dir().join(f)
+    }
+
+    fn f32(&self, call: &str, side: &str, name: &str) -> F32Tensor {
+        match read_npy(&self.file(call, side, name)) {
+            Npy::F32(shape, data) => F32Tensor { shape, data },
+            other => panic!("{call}.{name} is not float32: {other:?}"),
+        }
+    }
+
+    fn i64_at(path: &Path) -> (Vec<usize>, Vec<i64>) {
+        match read_npy(path) {
+            Npy::I64(s, d) => (s, d),
+            other => panic!("{} is not int64: {other:?}", path.display()),
+        }
+    }
+
+    fn matrix(&self, call: &str, side: &str, name: &str) -> IndexMatrix {
+        let (shape, data) = Self::i64_at(&self.file(call, side, name));
+        let (rows, cols) = match shape[..] {
+            [r, c] => (r, c),
+            [r] => (r, 1),
+            _ => panic!("{name}: shape {shape:?}"),
+        };
+        IndexMatrix { rows, cols, data }
+    }
+
+    fn rows3(&self, call: &str, name: &str) -> Vec<[f32; 3]> {
+        let t = self.f32(call, "inputs", name);
+        assert_eq!(t.shape[1], 3);
+        t.data.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()
+    }
+
+    fn cloud(&self, manifest: &Manifest, side: &str) -> CloudInput {
+        let call = format!("encoder_{side}");
+        CloudInput::new(
+            &self.rows3(&call, "points"),
+            &self.rows3(&call, "normals"),
+            &manifest.preprocessing.sizes(),
+        )
+        .expect("cloud input")
+    }
+
+    fn tolerance(&self) -> f32 {
+        self.doc["tolerance"].as_f64().expect("tolerance") as f32
+    }
+
+    fn coarse_matches(&self) -> usize {
+        self.doc["coarse_matches"].as_u64().expect("coarse_matches") as usize
+    }
+}
+
+fn manifest() -> Manifest {
+    Manifest::load(&dir().join("parity-tiny-random.json")).expect("manifest loads and checks")
+}
+
+/// `got` equals `want` except where two entries of a row are at exactly the same distance
+/// (`dist(row, value)`, squared, f64; also at the k-th place, where a tie decides which point
+/// is in): the fixture's KD-tree orders such ties arbitrarily, the
+/// contract (and Rust) by the lower index. Returns the number of tie-swapped entries.
+fn same_up_to_ties(
+    name: &str,
+    got: &IndexMatrix,
+    want: &IndexMatrix,
+    dist: impl Fn(usize, i64) -> f64,
+) -> usize {
+    assert_eq!((got.rows, got.cols), (want.rows, want.cols), "{name} shape");
+    let mut swapped = 0;
+    for r in 0..got.rows {
+        let (g, w) = (got.row(r), want.row(r));
+        for (c, (a, b)) in g.iter().zip(w).enumerate() {
+            if a != b {
+                assert_eq!(
+                    dist(r, *a),
+                    dist(r, *b),
+                    "{name}[{r}, {c}]: {a} vs {b} are not a tie"
+                );
+                swapped += 1;
+            }
+        }
+        // Lower index first among equal distances (the contract's rule), in Rust's result.
+        for c in 1..g.len() {
+            if dist(r, g[c - 1]) == dist(r, g[c]) && name != "patches" {
+                assert!(
+                    g[c - 1] < g[c],
+                    "{name}[{r}]: tie not ordered by index: {g:?}"
+                );
+            }
+        }
+    }
+    swapped
+}
+
+#[test]
+fn rust_indices_equal_the_fixture() {
+    let fx = Fixture::load();
+    let m = manifest();
+    let d2 = |a: [f32; 3], b: [f32; 3]| -> f64 {
+        (0..3)
+            .map(|k| (f64::from(a[k]) - f64::from(b[k])).powi(2))
+            .sum()
+    };
+    for side in ["src", "tgt"] {
+        let call = format!("encoder_{side}");
+        let pts = fx.rows3(&call, "points");
+        let idx = cloud_indices(&pts, &m.preprocessing.sizes()).expect("indices");
+        assert_eq!(
+            idx.superpoints,
+            fx.matrix(&call, "inputs", "superpoints").data,
+            "{side} superpoints"
+        );
+        let sp: Vec<usize> = idx.superpoints.iter().map(|&i| i as usize).collect();
+        let pt = |i: i64| pts[i as usize];
+        let mut swapped = 0;
+        swapped += same_up_to_ties(
+            "knn",
+            &idx.knn,
+            &fx.matrix(&call, "inputs", "knn"),
+            |r, v| d2(pts[r], pt(v)),
+        );
+        swapped += same_up_to_ties(
+            "superpoint_knn",
+            &idx.superpoint_knn,
+            &fx.matrix(&call, "inputs", "superpoint_knn"),
+            |r, v| d2(pts[sp[r]], pts[sp[v as usize]]),
+        );
+        let patches = fx.matrix(&call, "inputs", "patches");
+        swapped += same_up_to_ties("patches", &idx.patches, &patches, |r, v| {
+            d2(pts[sp[r]], pt(v))
+        });
+        for r in 0..patches.rows {
+            assert_eq!(
+                idx.patches.row(r)[0],
+                idx.superpoints[r],
+                "{side} patch {r} starts with its superpoint"
+            );
+        }
+        let up = fx.matrix("coarse", "inputs", &format!("{side}_upsample"));
+        swapped += same_up_to_ties("upsample", &idx.upsample, &up, |r, v| {
+            d2(pts[r], pts[sp[v as usize]])
+        });
+        eprintln!("{side}: {swapped} index entries differ from the fixture only by tie order");
+    }
+}
+
+#[test]
+fn rust_selection_and_matches_equal_the_fixture() {
+    let fx = Fixture::load();
+    let m = manifest();
+    let scores = fx.f32("coarse", "outputs", "coarse_scores");
+    let picked = select_coarse(
+        &scores.data,
+        scores.shape[0],
+        scores.shape[1],
+        fx.coarse_matches(),
+    )
+    .expect("select");
+    let sel = |k: &str| {
+        Fixture::i64_at(&dir().join(fx.doc["selection"][k].as_str().expect("selection"))).1
+    };
+    let (si, ti): (Vec<usize>, Vec<usize>) = picked.into_iter().unzip();
+    assert_eq!(
+        si.iter().map(|&i| i as i64).collect::<Vec<_>>(),
+        sel("coarse_src")
+    );
+    assert_eq!(
+        ti.iter().map(|&i| i as i64).collect::<Vec<_>>(),
+        sel("coarse_tgt")
+    );
+    let sp = gather_patches(&fx.matrix("encoder_src", "inputs", "patches"), &si).expect("patches");
+    let tp = gather_patches(&fx.matrix("encoder_tgt", "inputs", "patches"), &ti).expect("patches");
+    assert_eq!(sp, fx.matrix("fine", "inputs", "src_patches"));
+    assert_eq!(tp, fx.matrix("fine", "inputs", "tgt_patches"));
+    let la = fx.f32("fine", "outputs", "log_assignment");
+    let found =
+        fine_matches(&la.data, &sp, &tp, m.preprocessing.match_probability).expect("matches");
+    let corr = Fixture::i64_at(&dir().join(fx.doc["correspondences"].as_str().expect("c"))).1;
+    let scores = match read_npy(&dir().join(fx.doc["correspondence_scores"].as_str().expect("s"))) {
+        Npy::F32(_, d) => d,
+        other => panic!("scores: {other:?}"),
+    };
+    let got: Vec<i64> = found
+        .iter()
+        .flat_map(|m| [m.source as i64, m.target as i64])
+        .collect();
+    assert_eq!(got, corr, "correspondences");
+    for (m, s) in found.iter().zip(&scores) {
+        assert!(
+            (m.probability - s).abs() <= 1e-6,
+            "score {} vs {s}",
+            m.probability
+        );
+    }
+    // Without the threshold (random weights put every probability below 0.05).
+    let all = &fx.doc["unthresholded"];
+    let t = all["match_probability"].as_f64().expect("threshold") as f32;
+    let found = fine_matches(&la.data, &sp, &tp, t).expect("matches");
+    let corr = Fixture::i64_at(&dir().join(all["correspondences"].as_str().expect("c"))).1;
+    assert!(
+        !corr.is_empty(),
+        "the fixture should have unthresholded matches"
+    );
+    let got: Vec<i64> = found
+        .iter()
+        .flat_map(|m| [m.source as i64, m.target as i64])
+        .collect();
+    assert_eq!(got, corr, "unthresholded correspondences");
+    let scores = match read_npy(&dir().join(all["correspondence_scores"].as_str().expect("s"))) {
+        Npy::F32(_, d) => d,
+        other => panic!("scores: {other:?}"),
+    };
+    for (m, s) in found.iter().zip(&scores) {
+        assert!(
+            (m.probability - s).abs() <= 1e-6,
+            "score {} vs {s}",
+            m.probability
+        );
+    }
+}
+
+/// A fixture cloud as a prepared, normalised cloud (identity normalisation: the fixture's points
+/// are already in the normalised frame).
+fn normalised(fx: &Fixture, side: &str) -> Normalised {
+    let call = format!("encoder_{side}");
+    let to64 =
+        |v: Vec<[f32; 3]>| -> Vec<[f64; 3]> { v.into_iter().map(|p| p.map(f64::from)).collect() };
+    let points: Vec<Point3<f64>> = to64(fx.rows3(&call, "points"))
+        .into_iter()
+        .map(Point3::from)
+        .collect();
+    let normals: Vec<Vector3<f64>> = to64(fx.rows3(&call, "normals"))
+        .into_iter()
+        .map(Vector3::from)
+        .collect();
+    let cloud = PointCloud::without_viewpoints(points)
+        .and_then(|c| c.with_normals(normals))
+        .expect("fixture cloud");
+    let index = KdIndex::new(cloud.points());
+    Normalised {
+        cloud,
+        normalised_from_map: Sim3::identity(),
+        index,
+    }
+}
+
+fn max_diff(name: &str, got: &F32Tensor, want: &F32Tensor) -> f32 {
+    assert_eq!(got.shape, want.shape, "{name} shape");
+    got.data
+        .iter()
+        .zip(&want.data)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f32::max)
+}
+
+#[test]
+fn onnx_graphs_match_torch() {
+    if !library_path().is_file() {
+        if std::env::var("COLABSFM_SKIP_ORT").as_deref() == Ok("1") {
+            eprintln!(
+                "SKIPPED: no ONNX Runtime at {} (COLABSFM_SKIP_ORT=1)",
+                library_path().display()
+            );
+            return;
+        }
+        panic!(
+            "ONNX Runtime library not found at {}: run scripts/fetch-onnxruntime.sh (or set \
+             ORT_DYLIB_PATH); set COLABSFM_SKIP_ORT=1 to skip this test",
+            library_path().display()
+        );
+    }
+    let fx = Fixture::load();
+    let mut model =
+        NetworkModel::load(&dir().join("parity-tiny-random.json"), 1).expect("model loads");
+    let tol = fx.tolerance();
+    let src = fx.cloud(&model.manifest, "src");
+    let tgt = fx.cloud(&model.manifest, "tgt");
+    let mut worst: BTreeMap<String, f32> = BTreeMap::new();
+    let mut encoded: Vec<Encoded> = Vec::new();
+    for (side, cloud) in [("src", &src), ("tgt", &tgt)] {
+        let call = format!("encoder_{side}");
+        let e = model.encode(cloud).expect("encoder runs");
+        worst.insert(
+            format!("{call}.point_features"),
+            max_diff(
+                "pf",
+                &e.point_features,
+                &fx.f32(&call, "outputs", "point_features"),
+            ),
+        );
+        worst.insert(
+            format!("{call}.superpoint_features"),
+            max_diff(
+                "sf",
+                &e.superpoint_features,
+                &fx.f32(&call, "outputs", "superpoint_features"),
+            ),
+        );
+        encoded.push(e);
+    }
+    let coarse = model
+        .coarse(&src, &encoded[0], &tgt, &encoded[1])
+        .expect("coarse runs");
+    for (name, t) in [
+        ("coarse_scores", &coarse.scores),
+        ("src_fine_features", &coarse.src_fine_features),
+        ("tgt_fine_features", &coarse.tgt_fine_features),
+    ] {
+        worst.insert(
+            format!("coarse.{name}"),
+            max_diff(name, t, &fx.f32("coarse", "outputs", name)),
+        );
+    }
+    // The fine graph on the fixture's selection (a selection flip from a 1e-6 score difference
+    // must not turn a parity check into a different computation).
+    let la = model
+        .fine(
+            &fx.f32("fine", "inputs", "src_fine_features"),
+            &fx.f32("fine", "inputs", "tgt_fine_features"),
+            &fx.matrix("fine", "inputs", "src_patches"),
+            &fx.matrix("fine", "inputs", "tgt_patches"),
+        )
+        .expect("fine runs");
+    worst.insert(
+        "fine.log_assignment".into(),
+        max_diff("la", &la, &fx.f32("fine", "outputs", "log_assignment")),
+    );
+    // The whole Rust path (indices, graphs, selection, extraction) gives the fixture's matches,
+    // also through the `Matcher` interface.
+    model.manifest.preprocessing.coarse_matches = fx.coarse_matches();
+    let found = model.match_pair(&src, &tgt).expect("pair matches");
+    let corr = Fixture::i64_at(&dir().join(fx.doc["correspondences"].as_str().expect("c"))).1;
+    let got: Vec<i64> = found
+        .iter()
+        .flat_map(|m| [m.source as i64, m.target as i64])
+        .collect();
+    assert_eq!(got, corr, "match_pair correspondences");
+    // Random weights leave nothing above 0.05: the rest of the path runs unthresholded, where
+    // the fixture has matches.
+    model.manifest.preprocessing.match_probability = 0.0;
+    let all = &fx.doc["unthresholded"];
+    let corr = Fixture::i64_at(&dir().join(all["correspondences"].as_str().expect("c"))).1;
+    assert!(
+        !corr.is_empty(),
+        "the fixture should have unthresholded matches"
+    );
+    let found = model.match_pair(&src, &tgt).expect("pair matches");
+    let got: Vec<i64> = found
+        .iter()
+        .flat_map(|m| [m.source as i64, m.target as i64])
+        .collect();
+    assert_eq!(got, corr, "unthresholded match_pair correspondences");
+    let mut matcher = NetworkMatcher::from_model(model);
+    let (s, t) = (normalised(&fx, "src"), normalised(&fx, "tgt"));
+    let via_trait = matcher.correspondences(&s, &t);
+    assert!(matcher.last_error().is_none(), "{:?}", matcher.last_error());
+    assert_eq!(matcher.name(), "network");
+    let got: Vec<i64> = via_trait
+        .iter()
+        .flat_map(|m| [m.source as i64, m.target as i64])
+        .collect();
+    assert_eq!(got, corr, "Matcher correspondences");
+    // A cloud without normals yields no correspondences and an error, not a panic.
+    let bare = Normalised {
+        cloud: PointCloud::without_viewpoints(s.cloud.points().to_vec()).expect("cloud"),
+        normalised_from_map: Sim3::identity(),
+        index: KdIndex::new(s.cloud.points()),
+    };
+    assert!(matcher.correspondences(&bare, &t).is_empty());
+    assert!(matcher.last_error().is_some());
+    eprintln!("max |ort − torch| per output: {worst:?}");
+    for (name, d) in &worst {
+        assert!(
+            d.is_finite() && *d <= tol,
+            "{name}: max |ort − torch| = {d:e} > {tol:e}"
+        );
+    }
+}
+
+#[test]
+fn manifest_mismatch_is_refused_naming_the_field() {
+    let text = std::fs::read_to_string(dir().join("parity-tiny-random.json")).expect("manifest");
+    let tmp = tempfile::tempdir().expect("tmp");
+    for (from, to, field) in [
+        (
+            "\"manifest_version\": 1",
+            "\"manifest_version\": 2",
+            "manifest_version",
+        ),
+        (
+            "\"name\": \"superpoint_knn\"",
+            "\"name\": \"sp_knn\"",
+            "graphs.encoder.inputs[4].name",
+        ),
+        (
+            "\"name\": \"log_assignment\",\n          \"dtype\": \"float32\"",
+            "\"name\": \"log_assignment\",\n          \"dtype\": \"float16\"",
+            "graphs.fine.outputs[0].dtype",
+        ),
+    ] {
+        assert!(text.contains(from), "fixture manifest lacks {from:?}");
+        let p = tmp.path().join("m.json");
+        std::fs::write(&p, text.replacen(from, to, 1)).expect("write");
+        let err = Manifest::load(&p)
+            .expect_err("mismatch refused")
+            .to_string();
+        assert!(err.contains(field), "{err} should name {field}");
+    }
+    // A graph file that does not hash to the manifest's sha256 is refused.
+    let m = manifest();
+    let mut bad = m.clone();
+    bad.graphs.fine.sha256 = "00".repeat(32);
+    let err = bad
+        .read_graph("fine")
+        .expect_err("bad sha refused")
+        .to_string();
+    assert!(err.contains("graphs.fine.sha256"), "{err}");
+}
+
+/// Timing at the smoke run's cloud size (2048 points per cloud) with the fixture's small-width
+/// random model: the index computation is representative, the graphs are cheaper than the
+/// full-width network's. `cargo test -p colabsfm-model --test network_parity -- --ignored
+/// --nocapture`.
+#[test]
+#[ignore = "timing, not a check"]
+fn timing_2048_points() {
+    let n = 2048;
+    // Points on a wavy sheet, deterministic; normals +z (only the cost is measured).
+    let cloud = |phase: f32| -> (Vec<[f32; 3]>, Vec<[f32; 3]>) {
+        let side = (n as f32).sqrt() as usize + 1;
+        let pts: Vec<[f32; 3]> = (0..n)
+            .map(|i| {
+                let (u, v) = (
+                    (i % side) as f32 / side as f32,
+                    (i / side) as f32 / side as f32,
+                );
+                [3.0 * u - 1.5, 3.0 * v - 1.5, 0.2 * (6.0 * u + phase).sin()]
+            })
+            .collect();
+        (pts, vec![[0.0, 0.0, 1.0]; n])
+    };
+    let mut model = NetworkModel::load(&dir().join("parity-tiny-random.json"), 2).expect("model");
+    let sizes = model.sizes();
+    let (sp, sn) = cloud(0.0);
+    let (tp, tn) = cloud(0.5);
+    let t0 = std::time::Instant::now();
+    let src = CloudInput::new(&sp, &sn, &sizes).expect("src");
+    let tgt = CloudInput::new(&tp, &tn, &sizes).expect("tgt");
+    let t_idx = t0.elapsed();
+    let t1 = std::time::Instant::now();
+    let found = model.match_pair(&src, &tgt).expect("pair");
+    eprintln!(
+        "2048 + 2048 points: indices {:.0} ms (both clouds), graphs + selection {:.0} ms, {} matches",
+        t_idx.as_secs_f64() * 1e3,
+        t1.elapsed().as_secs_f64() * 1e3,
+        found.len()
+    );
+}
