@@ -297,7 +297,15 @@ async fn graph(c: &reqwest::Client, s: &Server, key: &str) -> Value {
     json(r).await["graphs"][0].clone()
 }
 
-async fn wait_job(c: &reqwest::Client, s: &Server, key: &str, id: &str) -> Value {
+/// Polls job `id` until `stop(state)` holds; returns the job's JSON.
+async fn poll_job(
+    c: &reqwest::Client,
+    s: &Server,
+    key: &str,
+    id: &str,
+    what: &str,
+    stop: impl Fn(&str) -> bool,
+) -> Value {
     let deadline = Instant::now() + Duration::from_secs(180);
     loop {
         let j = json(
@@ -308,13 +316,58 @@ async fn wait_job(c: &reqwest::Client, s: &Server, key: &str, id: &str) -> Value
                 .expect("job"),
         )
         .await;
-        let st = j["state"].as_str().unwrap_or_default().to_string();
-        if st == "done" || st == "failed" {
+        if stop(j["state"].as_str().unwrap_or_default()) {
             return j;
         }
-        assert!(Instant::now() < deadline, "job {id} still {st}");
-        tokio::time::sleep(Duration::from_millis(100)).await;
+        assert!(Instant::now() < deadline, "job {id} never {what}: {j}");
+        tokio::time::sleep(Duration::from_millis(20)).await;
     }
+}
+
+/// Waits until job `id` is done or failed.
+async fn wait_job(c: &reqwest::Client, s: &Server, key: &str, id: &str) -> Value {
+    poll_job(c, s, key, id, "finished", |st| {
+        st == "done" || st == "failed"
+    })
+    .await
+}
+
+/// Waits until job `id` is done and returns its registration's `target_from_source`.
+async fn job_transform(c: &reqwest::Client, s: &Server, key: &str, id: &str) -> Sim3 {
+    let done = wait_job(c, s, key, id).await;
+    assert_eq!(done["state"], "done", "{done}");
+    let reg_id = done["registration_id"].as_str().unwrap_or("");
+    let reg = json(
+        c.get(s.http(&format!("/registrations/{reg_id}")))
+            .bearer_auth(key)
+            .send()
+            .await
+            .expect("registration"),
+    )
+    .await;
+    sim3_of(&reg["target_from_source"])
+}
+
+/// `POST /register?async=true` of two stored maps; returns the queued job's id.
+async fn register_async(
+    c: &reqwest::Client,
+    s: &Server,
+    key: &str,
+    source: &str,
+    target: &str,
+) -> String {
+    let r = c
+        .post(s.http("/register?async=true"))
+        .bearer_auth(key)
+        .json(&serde_json::json!({"source_map_id": source, "target_map_id": target}))
+        .send()
+        .await
+        .expect("async register");
+    assert_eq!(r.status(), 202);
+    json(r).await["job"]["id"]
+        .as_str()
+        .expect("job id")
+        .to_string()
 }
 
 fn node_pose(g: &Value, map_id: &str) -> Sim3 {
@@ -660,18 +713,7 @@ async fn restart_keeps_state_and_resumes_jobs() {
 
     // No workers: the job stays queued; then the process is killed.
     let mut s = Server::start(dir.path(), &["jobs.workers=0"]);
-    let r = c
-        .post(s.http("/register?async=true"))
-        .bearer_auth(&k)
-        .json(&serde_json::json!({"source_map_id": a.id, "target_map_id": b.id}))
-        .send()
-        .await
-        .expect("async register");
-    assert_eq!(r.status(), 202);
-    let job_id = json(r).await["job"]["id"]
-        .as_str()
-        .expect("job id")
-        .to_string();
+    let job_id = register_async(&c, &s, &k, &a.id, &b.id).await;
     s.kill9();
 
     let s = Server::start(dir.path(), &["jobs.workers=1"]);
@@ -693,25 +735,9 @@ async fn restart_keeps_state_and_resumes_jobs() {
     assert_eq!(r.status(), 200);
     let gr = graph(&c, &s, &k).await;
     assert_eq!(gr["components"].as_array().map(Vec::len), Some(1), "{gr}");
-    let done = wait_job(&c, &s, &k, &job_id).await;
-    assert_eq!(done["state"], "done", "{done}");
-    let r2 = json(
-        c.get(s.http(&format!(
-            "/registrations/{}",
-            done["registration_id"].as_str().unwrap_or("")
-        )))
-        .bearer_auth(&k)
-        .send()
-        .await
-        .expect("reg2"),
-    )
-    .await;
     // The resumed job registered a onto b: b_from_a = pose(1).
-    assert_close(
-        &sim3_of(&r2["target_from_source"]),
-        &pose(1),
-        "b_from_a after restart",
-    );
+    let b_from_a = job_transform(&c, &s, &k, &job_id).await;
+    assert_close(&b_from_a, &pose(1), "b_from_a after restart");
 }
 
 /// Bad input gets the right status and leaves the store unchanged.
@@ -1183,25 +1209,7 @@ fn dense_map(seed: u64, map_from_world: Sim3) -> PointCloud {
 }
 
 async fn wait_state(c: &reqwest::Client, s: &Server, key: &str, id: &str, want: &str) {
-    let deadline = Instant::now() + Duration::from_secs(120);
-    loop {
-        let j = json(
-            c.get(s.http(&format!("/jobs/{id}")))
-                .bearer_auth(key)
-                .send()
-                .await
-                .expect("job"),
-        )
-        .await;
-        if j["state"] == want {
-            return;
-        }
-        assert!(
-            Instant::now() < deadline,
-            "job {id} never reached {want}: {j}"
-        );
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
+    poll_job(c, s, key, id, &format!("reached {want}"), |st| st == want).await;
 }
 
 /// A job that is *running* when the process is killed (-9), or when a graceful shutdown's grace
@@ -1224,18 +1232,7 @@ async fn running_job_survives_kill9_and_shutdown() {
     let b = upload_grpc(&mut g, &k, "b", &dense_map(2, pose(1)), false)
         .await
         .expect("upload b");
-    let r = c
-        .post(s.http("/register?async=true"))
-        .bearer_auth(&k)
-        .json(&serde_json::json!({"source_map_id": a.id, "target_map_id": b.id}))
-        .send()
-        .await
-        .expect("async register");
-    assert_eq!(r.status(), 202);
-    let job_id = json(r).await["job"]["id"]
-        .as_str()
-        .expect("job id")
-        .to_string();
+    let job_id = register_async(&c, &s, &k, &a.id, &b.id).await;
 
     // Killed while running: nothing of the shutdown path runs.
     wait_state(&c, &s, &k, &job_id, "running").await;
@@ -1250,22 +1247,6 @@ async fn running_job_survives_kill9_and_shutdown() {
     assert!(s.terminate(), "graceful shutdown exits 0");
 
     let s = Server::start(dir.path(), &sets);
-    let done = wait_job(&c, &s, &k, &job_id).await;
-    assert_eq!(done["state"], "done", "{done}");
-    let reg = json(
-        c.get(s.http(&format!(
-            "/registrations/{}",
-            done["registration_id"].as_str().unwrap_or("")
-        )))
-        .bearer_auth(&k)
-        .send()
-        .await
-        .expect("registration"),
-    )
-    .await;
-    assert_close(
-        &sim3_of(&reg["target_from_source"]),
-        &pose(1),
-        "b_from_a after two interruptions",
-    );
+    let b_from_a = job_transform(&c, &s, &k, &job_id).await;
+    assert_close(&b_from_a, &pose(1), "b_from_a after two interruptions");
 }
