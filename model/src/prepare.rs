@@ -310,9 +310,17 @@ pub fn normalise_pair(
     target: &Prepared,
     mode: Mode,
 ) -> (Normalised, Normalised) {
+    let (us, ut) = pair_units(mode, source.unit, target.unit);
+    (source.normalise(us), target.normalise(ut))
+}
+
+/// The units (map units per normalised unit) of a pair's source and target normalisation: SE(3)
+/// uses the source's unit for both, so the normalised transform stays rigid; Sim(3) each cloud's
+/// own. Evaluation measures translation errors in the target's.
+pub fn pair_units(mode: Mode, source_unit: f64, target_unit: f64) -> (f64, f64) {
     match mode {
-        Mode::Se3 => (source.normalise(source.unit), target.normalise(source.unit)),
-        Mode::Sim3 => (source.normalise(source.unit), target.normalise(target.unit)),
+        Mode::Se3 => (source_unit, source_unit),
+        Mode::Sim3 => (source_unit, target_unit),
     }
 }
 

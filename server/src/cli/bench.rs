@@ -10,7 +10,7 @@ use model::bench::{self, PairOutcome, Row};
 use model::dataset::{self, PairOnDisk};
 use model::metrics::PairMetrics;
 use model::pipeline;
-use model::prepare::{normalise_pair, prepare, Normalised};
+use model::prepare::{pair_units, robust_scale, Normalised};
 use model::{metrics, PointCloud, Sim3};
 use nalgebra::{Matrix4, Point3};
 use serde::Deserialize;
@@ -91,7 +91,7 @@ pub fn run(args: BenchArgs) -> Result<ExitCode, Failure> {
         .collect::<Result<Vec<_>, Failure>>()?;
 
     let (label, runs) = match &args.external {
-        Some(path) => score_external(path, &loaded, args.max_points)?,
+        Some(path) => score_external(path, &loaded)?,
         None => (args.method.clone(), run_method(&args, &loaded)?),
     };
     let per_run: Vec<Vec<Row>> = runs.iter().map(|o| bench::summarise(o)).collect();
@@ -199,22 +199,20 @@ fn run_method(args: &BenchArgs, loaded: &[Loaded]) -> Result<Vec<Vec<PairOutcome
 fn score_external(
     path: &PathBuf,
     loaded: &[Loaded],
-    max_points: usize,
 ) -> Result<(String, Vec<Vec<PairOutcome>>), Failure> {
     let text = std::fs::read_to_string(path)
         .map_err(|e| Failure::input(format!("{}: {e}", path.display())))?;
     let ext: External = serde_json::from_str(&text)
         .map_err(|e| Failure::input(format!("{}: {e}", path.display())))?;
-    let opts = model::prepare::PrepareOptions {
-        max_points,
-        ..Default::default()
-    };
+    // Only the robust centroid and unit matter here (they use every input point, as `prepare`
+    // does), so no normals or subsampling are computed for an external method.
+    let scale =
+        |c: &PointCloud| robust_scale(c.points()).map_err(|e| Failure::input(e.to_string()));
     let mut frames = Vec::new();
     for l in loaded {
-        let ps = prepare(&l.source, &opts).map_err(|e| Failure::input(e.to_string()))?;
-        let pt = prepare(&l.target, &opts).map_err(|e| Failure::input(e.to_string()))?;
-        let (ns, nt) = normalise_pair(&ps, &pt, l.pair.gt.mode);
-        frames.push(frame_of(&ns, &nt));
+        let (s, t) = (scale(&l.source)?, scale(&l.target)?);
+        let (_, unit) = pair_units(l.pair.gt.mode, s.unit, t.unit);
+        frames.push((s.centroid, unit));
     }
     let mut runs = Vec::new();
     for run in &ext.runs {
