@@ -1250,3 +1250,91 @@ async fn running_job_survives_kill9_and_shutdown() {
     let b_from_a = job_transform(&c, &s, &k, &job_id).await;
     assert_close(&b_from_a, &pose(1), "b_from_a after two interruptions");
 }
+
+/// The learned matcher. With the bundled model "auto" (the default) runs the network when the
+/// model's manifest says `use_as_default`, else fpfh; an explicit "network" runs it, reported as
+/// method "network" with the model's name in model_version; "fpfh" stays selectable. With
+/// `network.model=none` "auto" is fpfh and an explicit "network" is refused with 400 /
+/// INVALID_ARGUMENT saying why.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn network_method_selection() {
+    let bundled = colabsfm_server::network::bundled_manifest().expect("bundled manifest");
+    let c = http();
+    for (sets, network) in [
+        (&["jobs.workers=1"][..], true),
+        (&["network.model=none"][..], false),
+    ] {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let k = key(dir.path(), "acme", false);
+        let s = Server::start(dir.path(), sets);
+        let mut g = s.grpc().await;
+        let a =
+            json(upload_rest(&c, &s, &k, "name=a&auto_merge=false", ply(&map(1, pose(0)))).await)
+                .await;
+        let b =
+            json(upload_rest(&c, &s, &k, "name=b&auto_merge=false", ply(&map(2, pose(1)))).await)
+                .await;
+        let (a_id, b_id) = (a["id"].as_str().expect("a"), b["id"].as_str().expect("b"));
+        let register = |method: Option<&str>| {
+            let mut body = serde_json::json!({"source_map_id": b_id, "target_map_id": a_id});
+            if let Some(m) = method {
+                body["method"] = m.into();
+            }
+            c.post(s.http("/register"))
+                .bearer_auth(&k)
+                .json(&body)
+                .send()
+        };
+        let reg = json(register(None).await.expect("register")).await;
+        assert_eq!(reg["job"]["state"], "done", "{reg}");
+        let auto = if network && bundled.use_as_default {
+            "network"
+        } else {
+            "fpfh"
+        };
+        assert_eq!(reg["registration"]["method"], auto, "{reg}");
+        let reg = json(register(Some("fpfh")).await.expect("register")).await;
+        assert_eq!(reg["registration"]["method"], "fpfh", "{reg}");
+        assert!(
+            !reg["registration"]["model_version"]
+                .as_str()
+                .unwrap_or("/")
+                .contains('/'),
+            "{reg}"
+        );
+        assert_close(
+            &sim3_of(&reg["registration"]["target_from_source"]),
+            &pose(1).inverse(),
+            "fpfh a_from_b",
+        );
+        let r = register(Some("network")).await.expect("register");
+        if network {
+            assert_eq!(r.status(), 200);
+            let reg = json(r).await;
+            assert_eq!(reg["job"]["state"], "done", "{reg}");
+            assert_eq!(reg["registration"]["method"], "network", "{reg}");
+            let mv = reg["registration"]["model_version"].as_str().unwrap_or("");
+            assert!(mv.ends_with(&format!("/{}", bundled.name)), "{reg}");
+        } else {
+            assert_eq!(r.status(), 400);
+            let msg = json(r).await["error"]["message"]
+                .as_str()
+                .unwrap_or("")
+                .to_string();
+            assert!(msg.contains("\"network\" is not available"), "{msg}");
+            let e = g
+                .register(authed(
+                    pb::RegisterRequest {
+                        source: Some(pb::register_request::Source::SourceMapId(b_id.into())),
+                        target: Some(pb::register_request::Target::TargetMapId(a_id.into())),
+                        method: "network".into(),
+                        ..Default::default()
+                    },
+                    &k,
+                ))
+                .await
+                .expect_err("network is unavailable");
+            assert_eq!(e.code(), tonic::Code::InvalidArgument, "{e:?}");
+        }
+    }
+}

@@ -21,4 +21,16 @@ pub trait Matcher {
 
     /// Putative correspondences from `source` to `target`.
     fn correspondences(&mut self, source: &Normalised, target: &Normalised) -> Vec<Correspondence>;
+
+    /// Wall times (stage name, milliseconds) of the sub-stages of the last
+    /// [`Matcher::correspondences`] call, for the pipeline's timing table; empty by default.
+    fn take_timings(&mut self) -> Vec<(&'static str, f64)> {
+        Vec::new()
+    }
+
+    /// Why the last [`Matcher::correspondences`] call returned nothing, when it failed (as
+    /// opposed to finding no match); `None` by default.
+    fn take_error(&mut self) -> Option<String> {
+        None
+    }
 }

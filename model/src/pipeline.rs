@@ -13,6 +13,7 @@ use crate::cloud::PointCloud;
 use crate::estimate::{icp, ransac, IcpOptions, RansacOptions};
 use crate::fpfh::{FpfhMatcher, FpfhOptions};
 use crate::matching::{Correspondence, Matcher};
+use crate::network::NetworkMatcher;
 use crate::prepare::{normalise_pair, prepare, Normalised, PrepareError, PrepareOptions, Prepared};
 use crate::transform::{Mode, Sim3};
 
@@ -29,7 +30,11 @@ pub struct Registration {
     /// Maps source-map coordinates into target-map coordinates (both maps' own frames).
     pub target_from_source: Sim3,
     pub mode: Mode,
+    /// The matcher that ran ("fpfh" or "network"; never "auto").
     pub method: String,
+    /// Name of the network model (its manifest's `name`) when `method` is "network", else empty.
+    #[serde(default)]
+    pub model: String,
     /// Putative correspondences proposed by the matcher.
     pub correspondences: usize,
     /// Correspondences within the RANSAC inlier threshold of the final transform.
@@ -55,6 +60,10 @@ pub enum RegisterError {
     },
     #[error("unknown registration method {0:?} (available: {1})")]
     UnknownMethod(String, String),
+    #[error("registration method \"network\" is not available: {0}")]
+    NetworkUnavailable(String),
+    #[error("the {0} matcher failed: {1}")]
+    Matcher(&'static str, String),
     #[error("invalid options: {0}")]
     InvalidOptions(String),
     #[error("no transform found: {0}")]
@@ -66,7 +75,9 @@ pub enum RegisterError {
 #[serde(default, deny_unknown_fields)]
 pub struct RegisterOptions {
     pub mode: Mode,
-    /// Matcher name: "fpfh" (classical baseline) or "network" (learned, when weights exist).
+    /// Matcher name: "auto" (the network when the [`Registrar`] has one loaded whose manifest
+    /// says `use_as_default`, else fpfh), "fpfh" (classical baseline) or "network" (learned;
+    /// needs a loaded model).
     pub method: String,
     pub prepare: PrepareOptions,
     pub fpfh: FpfhOptions,
@@ -81,7 +92,7 @@ impl Default for RegisterOptions {
     fn default() -> Self {
         Self {
             mode: Mode::Se3,
-            method: "fpfh".into(),
+            method: "auto".into(),
             prepare: PrepareOptions::default(),
             fpfh: FpfhOptions::default(),
             ransac: RansacOptions::default(),
@@ -91,21 +102,161 @@ impl Default for RegisterOptions {
     }
 }
 
-/// Method names [`matcher`] knows.
-pub const METHODS: &[&str] = &["fpfh"];
+/// Method names a request may give (see [`RegisterOptions::method`]).
+pub const METHODS: &[&str] = &["auto", "fpfh", "network"];
 
-/// The matcher for a method name.
-pub fn matcher(opts: &RegisterOptions) -> Result<Box<dyn Matcher + Send>, RegisterError> {
-    match opts.method.as_str() {
-        "fpfh" => {
-            let mut o = opts.fpfh.clone();
-            o.seed = opts.prepare.seed;
-            Ok(Box::new(FpfhMatcher::new(o)))
+/// Runs registrations: owns the matchers that have state (the network's ONNX sessions and
+/// encoder cache), so a worker thread keeps one `Registrar` for its lifetime. The FPFH matcher
+/// is stateless and built per call. The free functions [`register`] and friends use a
+/// [`Registrar::classical`] (no network).
+pub struct Registrar {
+    network: Option<NetworkMatcher>,
+    /// Why the network is absent (reported when a request asks for it).
+    network_missing: String,
+}
+
+impl Default for Registrar {
+    fn default() -> Self {
+        Self::classical()
+    }
+}
+
+impl Registrar {
+    /// A registrar without a network: "auto" means "fpfh", "network" is refused.
+    pub fn classical() -> Self {
+        Self {
+            network: None,
+            network_missing: "no network model is loaded".into(),
         }
-        other => Err(RegisterError::UnknownMethod(
-            other.to_string(),
-            METHODS.join(", "),
-        )),
+    }
+
+    /// A registrar with a network ("auto" is the network when its manifest says
+    /// `use_as_default`).
+    pub fn with_network(network: NetworkMatcher) -> Self {
+        Self {
+            network: Some(network),
+            network_missing: String::new(),
+        }
+    }
+
+    /// A registrar without a network, remembering why (e.g. the model failed to load), so a
+    /// request for "network" is told.
+    pub fn without_network(why: impl Into<String>) -> Self {
+        Self {
+            network: None,
+            network_missing: why.into(),
+        }
+    }
+
+    /// The loaded network matcher, if any.
+    pub fn network(&self) -> Option<&NetworkMatcher> {
+        self.network.as_ref()
+    }
+
+    /// Methods that can run here ("fpfh", and "network" when a model is loaded).
+    pub fn available(&self) -> Vec<&'static str> {
+        if self.network.is_some() {
+            vec!["fpfh", "network"]
+        } else {
+            vec!["fpfh"]
+        }
+    }
+
+    /// The matcher a method name selects here ("auto" → "network" when a model is loaded and
+    /// its manifest says `use_as_default`, else "fpfh").
+    pub fn resolve(&self, method: &str) -> Result<&'static str, RegisterError> {
+        let network_default = self
+            .network
+            .as_ref()
+            .is_some_and(|n| n.manifest().use_as_default);
+        match method {
+            "auto" if network_default => Ok("network"),
+            "auto" | "fpfh" => Ok("fpfh"),
+            "network" if self.network.is_some() => Ok("network"),
+            "network" => Err(RegisterError::NetworkUnavailable(
+                self.network_missing.clone(),
+            )),
+            other => Err(RegisterError::UnknownMethod(
+                other.to_string(),
+                METHODS.join(", "),
+            )),
+        }
+    }
+
+    /// Registers `source` onto `target` (both in their own frames).
+    pub fn register(
+        &mut self,
+        source: &PointCloud,
+        target: &PointCloud,
+        opts: &RegisterOptions,
+    ) -> Result<Registration, RegisterError> {
+        self.register_detailed(source, target, opts)
+            .map(|d| d.registration)
+    }
+
+    /// [`Registrar::register`], also returning normalised clouds and correspondences.
+    pub fn register_detailed(
+        &mut self,
+        source: &PointCloud,
+        target: &PointCloud,
+        opts: &RegisterOptions,
+    ) -> Result<Detailed, RegisterError> {
+        self.resolve(&opts.method)?;
+        let mut clock = Clock(Vec::new());
+        let (ps, pt) = clock.time("prepare", || {
+            rayon::join(
+                || prepare(source, &opts.prepare),
+                || prepare(target, &opts.prepare),
+            )
+        });
+        let ps = ps.map_err(|e| RegisterError::Prepare {
+            which: "source",
+            source: e,
+        })?;
+        let pt = pt.map_err(|e| RegisterError::Prepare {
+            which: "target",
+            source: e,
+        })?;
+        let mut d = self.register_prepared_detailed(&ps, &pt, opts)?;
+        let mut timings = clock.0;
+        timings.append(&mut d.registration.timings);
+        d.registration.timings = timings;
+        Ok(d)
+    }
+
+    /// Registers two already-prepared maps.
+    pub fn register_prepared(
+        &mut self,
+        source: &Prepared,
+        target: &Prepared,
+        opts: &RegisterOptions,
+    ) -> Result<Registration, RegisterError> {
+        self.register_prepared_detailed(source, target, opts)
+            .map(|d| d.registration)
+    }
+
+    /// [`Registrar::register_prepared`], also returning normalised clouds and correspondences.
+    pub fn register_prepared_detailed(
+        &mut self,
+        source: &Prepared,
+        target: &Prepared,
+        opts: &RegisterOptions,
+    ) -> Result<Detailed, RegisterError> {
+        let method = self.resolve(&opts.method)?;
+        let mut fpfh;
+        let (matcher, model): (&mut dyn Matcher, String) = match (method, self.network.as_mut()) {
+            ("network", Some(n)) => {
+                let name = n.manifest().name.clone();
+                (n, name)
+            }
+            _ => {
+                let mut o = opts.fpfh.clone();
+                o.seed = opts.prepare.seed;
+                fpfh = FpfhMatcher::new(o);
+                (&mut fpfh, String::new())
+            }
+        };
+        estimate_pair(matcher, model, source, target, opts)
     }
 }
 
@@ -134,13 +285,14 @@ impl Clock {
     }
 }
 
-/// Registers `source` onto `target` (both in their own frames).
+/// Registers `source` onto `target` (both in their own frames) with a
+/// [`Registrar::classical`] (FPFH; "network" is refused).
 pub fn register(
     source: &PointCloud,
     target: &PointCloud,
     opts: &RegisterOptions,
 ) -> Result<Registration, RegisterError> {
-    register_detailed(source, target, opts).map(|d| d.registration)
+    Registrar::classical().register(source, target, opts)
 }
 
 /// [`register`], also returning normalised clouds and correspondences.
@@ -149,48 +301,40 @@ pub fn register_detailed(
     target: &PointCloud,
     opts: &RegisterOptions,
 ) -> Result<Detailed, RegisterError> {
-    let mut clock = Clock(Vec::new());
-    let (ps, pt) = clock.time("prepare", || {
-        rayon::join(
-            || prepare(source, &opts.prepare),
-            || prepare(target, &opts.prepare),
-        )
-    });
-    let ps = ps.map_err(|e| RegisterError::Prepare {
-        which: "source",
-        source: e,
-    })?;
-    let pt = pt.map_err(|e| RegisterError::Prepare {
-        which: "target",
-        source: e,
-    })?;
-    let mut d = register_prepared_detailed(&ps, &pt, opts)?;
-    let mut timings = clock.0;
-    timings.append(&mut d.registration.timings);
-    d.registration.timings = timings;
-    Ok(d)
+    Registrar::classical().register_detailed(source, target, opts)
 }
 
-/// Registers two already-prepared maps.
+/// Registers two already-prepared maps (classical registrar, see [`register`]).
 pub fn register_prepared(
     source: &Prepared,
     target: &Prepared,
     opts: &RegisterOptions,
 ) -> Result<Registration, RegisterError> {
-    register_prepared_detailed(source, target, opts).map(|d| d.registration)
+    Registrar::classical().register_prepared(source, target, opts)
 }
 
-/// [`register_prepared`], also returning normalised clouds and correspondences.
-pub fn register_prepared_detailed(
+/// Normalise → match → RANSAC → ICP with the chosen matcher.
+fn estimate_pair(
+    matcher: &mut dyn Matcher,
+    model: String,
     source: &Prepared,
     target: &Prepared,
     opts: &RegisterOptions,
 ) -> Result<Detailed, RegisterError> {
-    let _span = tracing::info_span!("register", mode = %opts.mode, method = %opts.method).entered();
-    let mut matcher = matcher(opts)?;
+    let name = matcher.name();
+    let _span = tracing::info_span!("register", mode = %opts.mode, method = name).entered();
     let mut clock = Clock(Vec::new());
     let (ns, nt) = clock.time("normalise", || normalise_pair(source, target, opts.mode));
     let corrs = clock.time("match", || matcher.correspondences(&ns, &nt));
+    for (stage, ms) in matcher.take_timings() {
+        clock.0.push(StageTiming {
+            stage: format!("match/{stage}"),
+            ms,
+        });
+    }
+    if let Some(e) = matcher.take_error() {
+        return Err(RegisterError::Matcher(name, e));
+    }
     let (sp, tp) = (ns.cloud.points(), nt.cloud.points());
     let found = clock.time("ransac", || ransac(sp, tp, &corrs, opts.mode, &opts.ransac));
     let found = found.map_err(|e| RegisterError::NoTransform(e.to_string()))?;
@@ -231,7 +375,8 @@ pub fn register_prepared_detailed(
     let registration = Registration {
         target_from_source,
         mode: opts.mode,
-        method: matcher.name().to_string(),
+        method: name.to_string(),
+        model,
         correspondences: corrs.len(),
         inliers,
         inlier_ratio: if corrs.is_empty() {
@@ -251,4 +396,27 @@ pub fn register_prepared_detailed(
         correspondences: corrs,
         normalised_target_from_source: t,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn classical_registrar_resolves_methods() {
+        let r = Registrar::classical();
+        assert_eq!(r.resolve("auto").unwrap(), "fpfh");
+        assert_eq!(r.resolve("fpfh").unwrap(), "fpfh");
+        assert!(matches!(
+            r.resolve("network"),
+            Err(RegisterError::NetworkUnavailable(_))
+        ));
+        assert!(matches!(
+            r.resolve("sift"),
+            Err(RegisterError::UnknownMethod(..))
+        ));
+        let why = Registrar::without_network("library missing");
+        let e = why.resolve("network").unwrap_err().to_string();
+        assert!(e.contains("library missing"), "{e}");
+    }
 }

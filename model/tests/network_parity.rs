@@ -450,6 +450,41 @@ fn onnx_graphs_match_torch() {
         .flat_map(|m| [m.source as i64, m.target as i64])
         .collect();
     assert_eq!(got, corr, "Matcher correspondences");
+    // Both clouds were encoded once; the same pair again is served from the encoder cache,
+    // with the same correspondences, and only the coarse-to-fine stage runs.
+    assert_eq!(matcher.cache_stats(), (0, 2));
+    let stages: Vec<&str> = matcher.take_timings().iter().map(|t| t.0).collect();
+    assert!(
+        stages.contains(&"encoder") && stages.contains(&"coarse_fine"),
+        "{stages:?}"
+    );
+    let again = matcher.correspondences(&s, &t);
+    assert_eq!(matcher.cache_stats(), (2, 2));
+    assert_eq!(
+        again, via_trait,
+        "cached encodings give the same correspondences"
+    );
+    let stages: Vec<&str> = matcher.take_timings().iter().map(|t| t.0).collect();
+    assert_eq!(stages, vec!["coarse_fine"]);
+    // A matcher without cache computes the same thing.
+    let mut unthresholded =
+        NetworkModel::load(&dir().join("parity-tiny-random.json"), 1).expect("model loads");
+    unthresholded.manifest.preprocessing.match_probability = 0.0;
+    unthresholded.manifest.preprocessing.coarse_matches = fx.coarse_matches();
+    let mut uncached = NetworkMatcher::from_model(unthresholded).with_cache_capacity(0);
+    assert_eq!(uncached.correspondences(&s, &t), via_trait);
+    assert_eq!(uncached.correspondences(&s, &t), via_trait);
+    assert_eq!(uncached.cache_stats(), (0, 4));
+    // The registrar routes "network" to it, and "auto" too when the manifest says so.
+    let registrar = model::pipeline::Registrar::with_network(uncached);
+    assert_eq!(registrar.resolve("network").expect("network"), "network");
+    assert_eq!(registrar.resolve("auto").expect("auto"), "fpfh");
+    assert_eq!(registrar.available(), vec!["fpfh", "network"]);
+    let mut preferred =
+        NetworkModel::load(&dir().join("parity-tiny-random.json"), 1).expect("model loads");
+    preferred.manifest.use_as_default = true;
+    let registrar = model::pipeline::Registrar::with_network(NetworkMatcher::from_model(preferred));
+    assert_eq!(registrar.resolve("auto").expect("auto"), "network");
     // A cloud without normals yields no correspondences and an error, not a panic.
     let bare = Normalised {
         cloud: PointCloud::without_viewpoints(s.cloud.points().to_vec()).expect("cloud"),

@@ -127,11 +127,58 @@ pub struct AppState {
     /// Jobs the workers of this process are running now.
     pub running: Mutex<Vec<String>>,
     pub workers: usize,
+    /// Whether the learned matcher could be loaded at start-up.
+    pub network: NetworkStatus,
     /// Becomes true at shutdown: long-lived streams and waits end.
     pub shutdown: tokio::sync::watch::Sender<bool>,
 }
 
 pub type App = Arc<AppState>;
+
+/// The learned matcher's availability, probed once at start-up (each worker then loads its own).
+#[derive(Debug, Clone, Default)]
+pub struct NetworkStatus {
+    /// The loaded model's name (empty when unavailable).
+    pub model: String,
+    /// Whether "auto" means the network (the manifest's `use_as_default`).
+    pub default: bool,
+    /// Why "network" cannot run (`None` when it can).
+    pub unavailable: Option<String>,
+}
+
+impl NetworkStatus {
+    /// Loads the configured model once to see whether it works.
+    pub fn probe(config: &Config) -> Self {
+        match crate::network::load_matcher(&config.network.settings()) {
+            Ok(Some(m)) => Self {
+                model: m.manifest().name.clone(),
+                default: m.manifest().use_as_default,
+                unavailable: None,
+            },
+            Ok(None) => Self {
+                model: String::new(),
+                default: false,
+                unavailable: Some(
+                    "no network model is configured (network.model = \"none\")".into(),
+                ),
+            },
+            Err(e) => Self {
+                model: String::new(),
+                default: false,
+                unavailable: Some(e.to_string()),
+            },
+        }
+    }
+
+    /// The method "auto" stands for.
+    pub fn auto_method(&self) -> &'static str {
+        if self.unavailable.is_none() && self.default {
+            "network"
+        } else {
+            "fpfh"
+        }
+    }
+}
 
 fn valid_method(m: &str) -> bool {
     !m.is_empty()
@@ -141,7 +188,7 @@ fn valid_method(m: &str) -> bool {
 }
 
 impl AppState {
-    pub fn new(config: Config, store: Store) -> App {
+    pub fn new(config: Config, store: Store, network: NetworkStatus) -> App {
         let workers = config.workers();
         Arc::new(Self {
             config,
@@ -154,6 +201,7 @@ impl AppState {
             prepared: Mutex::new(PreparedCache::new(64)),
             running: Mutex::new(Vec::new()),
             workers,
+            network,
             shutdown: tokio::sync::watch::channel(false).0,
         })
     }
@@ -404,6 +452,13 @@ impl AppState {
                 "unknown registration method {method:?} (available: {})",
                 model::pipeline::METHODS.join(", ")
             )));
+        }
+        if method == "network" {
+            if let Some(why) = &self.network.unavailable {
+                return Err(ApiError::InvalidArgument(format!(
+                    "registration method \"network\" is not available: {why}"
+                )));
+            }
         }
         let mut clouds: Vec<(i64, PointCloud)> = Vec::new();
         let mut ids: [Option<String>; 2] = [None, None];

@@ -45,6 +45,7 @@ pub struct Config {
     pub limits: Limits,
     pub jobs: JobsConfig,
     pub registration: RegistrationConfig,
+    pub network: NetworkConfig,
     pub merge: MergeConfig,
     pub graph: GraphConfig,
 }
@@ -58,6 +59,7 @@ impl Default for Config {
             limits: Limits::default(),
             jobs: JobsConfig::default(),
             registration: RegistrationConfig::default(),
+            network: NetworkConfig::default(),
             merge: MergeConfig::default(),
             graph: GraphConfig::default(),
         }
@@ -129,9 +131,9 @@ impl Default for JobsConfig {
 pub struct RegistrationConfig {
     /// "se3" or "sim3".
     pub mode: String,
-    /// Matcher name passed to the pipeline ("fpfh", "network").
+    /// Matcher name: "auto" (the network when loaded, else fpfh), "fpfh" or "network".
     pub method: String,
-    /// Recorded with every registration.
+    /// Recorded with every registration (followed by "/<model name>" when the network ran).
     pub model_version: String,
     /// Points kept by preparation.
     pub prepare_max_points: usize,
@@ -145,11 +147,45 @@ impl Default for RegistrationConfig {
     fn default() -> Self {
         Self {
             mode: "sim3".into(),
-            method: "fpfh".into(),
+            method: "auto".into(),
             model_version: format!("colabsfm-{}", env!("CARGO_PKG_VERSION")),
             prepare_max_points: 30_000,
             normal_neighbours: 33,
             seed: 0,
+        }
+    }
+}
+
+/// The learned matcher (see [`crate::network`]).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct NetworkConfig {
+    /// "bundled" (the model compiled into the binary), "none", or a path to a model manifest
+    /// `<name>.json` with its three graphs next to it.
+    pub model: String,
+    /// ONNX Runtime intra-op threads per session (each worker has its own sessions).
+    pub threads: usize,
+    /// Encoded clouds cached per worker (a map registered again skips its encoder).
+    pub encoder_cache: usize,
+}
+
+impl Default for NetworkConfig {
+    fn default() -> Self {
+        Self {
+            model: "bundled".into(),
+            threads: 1,
+            encoder_cache: model::network::DEFAULT_ENCODER_CACHE,
+        }
+    }
+}
+
+impl NetworkConfig {
+    /// The loading settings of [`crate::network`].
+    pub fn settings(&self) -> crate::network::NetworkSettings {
+        crate::network::NetworkSettings {
+            source: crate::network::ModelSource::parse(&self.model),
+            threads: self.threads.max(1),
+            encoder_cache: self.encoder_cache,
         }
     }
 }

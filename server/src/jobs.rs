@@ -13,7 +13,7 @@ use std::sync::atomic::Ordering;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use model::pipeline::{RegisterOptions, Registration};
+use model::pipeline::{RegisterOptions, Registrar, Registration};
 use model::prepare::{PrepareOptions, Prepared};
 use model::spatial::KdIndex;
 use model::Sim3;
@@ -82,7 +82,12 @@ impl WorkerPool {
 
 fn worker_loop(app: &App, rt: &Handle, index: usize) {
     let lease = Duration::from_secs_f64(app.config.jobs.lease_s);
-    tracing::debug!(worker = index, "worker started");
+    // Each worker owns its ONNX sessions and encoder cache (Session::run takes &mut self).
+    let mut registrar = match &app.network.unavailable {
+        None => crate::network::registrar(&app.config.network.settings()),
+        Some(why) => Registrar::without_network(why.clone()),
+    };
+    tracing::debug!(worker = index, methods = ?registrar.available(), "worker started");
     while !app.is_shutting_down() {
         // Register interest before claiming so a job queued in between wakes us.
         let claimed = rt.block_on(async {
@@ -99,7 +104,7 @@ fn worker_loop(app: &App, rt: &Handle, index: usize) {
             }
         });
         match claimed {
-            Ok(Some(job)) => run_job(app, rt, job, lease),
+            Ok(Some(job)) => run_job(app, rt, &mut registrar, job, lease),
             Ok(None) => {}
             Err(e) => {
                 tracing::error!(error = %e, "cannot claim a job");
@@ -110,7 +115,7 @@ fn worker_loop(app: &App, rt: &Handle, index: usize) {
     tracing::debug!(worker = index, "worker stopped");
 }
 
-fn run_job(app: &App, rt: &Handle, job: JobRow, lease: Duration) {
+fn run_job(app: &App, rt: &Handle, registrar: &mut Registrar, job: JobRow, lease: Duration) {
     let span = tracing::info_span!("job", job_id = %job.id, tenant = %job.tenant_id, attempt = job.attempts);
     let _enter = span.enter();
     if let Ok(mut r) = app.running.lock() {
@@ -134,7 +139,7 @@ fn run_job(app: &App, rt: &Handle, job: JobRow, lease: Duration) {
         });
     }
     let started = Instant::now();
-    let outcome = catch_unwind(AssertUnwindSafe(|| execute(app, rt, &job)));
+    let outcome = catch_unwind(AssertUnwindSafe(|| execute(app, rt, registrar, &job)));
     let _ = stop_tx.send(());
     let seconds = started.elapsed().as_secs_f64();
     match outcome {
@@ -273,7 +278,12 @@ fn prepared_map(
     Ok(Ok(p))
 }
 
-fn execute(app: &App, rt: &Handle, job: &JobRow) -> Result<RegistrationRow, JobError> {
+fn execute(
+    app: &App,
+    rt: &Handle,
+    registrar: &mut Registrar,
+    job: &JobRow,
+) -> Result<RegistrationRow, JobError> {
     let req: RegisterJob = serde_json::from_slice(&job.request)
         .map_err(|e| JobError::Permanent(format!("unreadable job request: {e}")))?;
     let inline = rt
@@ -313,6 +323,20 @@ fn execute(app: &App, rt: &Handle, job: &JobRow) -> Result<RegistrationRow, JobE
         prepare: popts,
         ..Default::default()
     };
+    // The matcher that will run, and the model version recorded with the result (the network's
+    // model name appended when it runs, also when it then fails).
+    let method = registrar
+        .resolve(&req.method)
+        .map(str::to_string)
+        .unwrap_or_else(|_| req.method.clone());
+    let model_version = match (method.as_str(), registrar.network()) {
+        ("network", Some(n)) => format!(
+            "{}/{}",
+            app.config.registration.model_version,
+            n.manifest().name
+        ),
+        _ => app.config.registration.model_version.clone(),
+    };
     let mut row = RegistrationRow {
         id: new_id("reg"),
         tenant_id: job.tenant_id.clone(),
@@ -320,8 +344,8 @@ fn execute(app: &App, rt: &Handle, job: &JobRow) -> Result<RegistrationRow, JobE
         target_map_id: req.target_map_id.clone(),
         origin: req.origin.clone(),
         mode: req.mode.as_str().to_string(),
-        method: req.method.clone(),
-        model_version: app.config.registration.model_version.clone(),
+        method: method.clone(),
+        model_version,
         scale: 1.0,
         qw: 1.0,
         qx: 0.0,
@@ -353,7 +377,7 @@ fn execute(app: &App, rt: &Handle, job: &JobRow) -> Result<RegistrationRow, JobE
     let result = {
         let _s =
             tracing::info_span!("register", method = %opts.method, mode = %opts.mode).entered();
-        model::pipeline::register_prepared(&src, &tgt, &opts)
+        registrar.register_prepared(&src, &tgt, &opts)
     };
     match result {
         Ok(reg) => {
@@ -498,6 +522,7 @@ mod tests {
             target_from_source: t,
             mode: model::Mode::Sim3,
             method: "fpfh".into(),
+            model: String::new(),
             correspondences: 100,
             inliers,
             inlier_ratio: ratio,

@@ -16,5 +16,6 @@ pub mod graph;
 pub mod ingest;
 pub mod jobs;
 pub mod metrics;
+pub mod network;
 pub mod serve;
 pub mod store;

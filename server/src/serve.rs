@@ -17,7 +17,7 @@ use tracing::Instrument;
 
 use crate::api::grpc::GrpcService;
 use crate::api::rest;
-use crate::app::{App, AppState};
+use crate::app::{App, AppState, NetworkStatus};
 use crate::config::{Config, ConfigFlags};
 use crate::jobs::WorkerPool;
 use crate::store::Store;
@@ -140,7 +140,18 @@ pub async fn run(args: ServeArgs) -> anyhow::Result<()> {
             "re-queued jobs left running by a previous process"
         );
     }
-    let app = AppState::new(config.clone(), store.clone());
+    let network = NetworkStatus::probe(&config);
+    match &network.unavailable {
+        None => tracing::info!(
+            model = %network.model,
+            auto = network.auto_method(),
+            "network matcher loaded"
+        ),
+        Some(why) => {
+            tracing::warn!("network matcher unavailable, method \"auto\" is \"fpfh\": {why}")
+        }
+    }
+    let app = AppState::new(config.clone(), store.clone(), network);
 
     let grpc_max = usize::try_from(
         config

@@ -167,9 +167,18 @@ pub struct Manifest {
     pub architecture: String,
     pub graphs: Graphs,
     pub preprocessing: Preprocessing,
+    /// Whether method "auto" should pick this model over FPFH: a release decision recorded
+    /// with the model, true only when its benchmark on held-out scenes (the manifest's
+    /// `benchmark` section, measured by `colabsfm bench`) beats FPFH's. Absent: false.
+    #[serde(default)]
+    pub use_as_default: bool,
     /// Folder of the manifest (graph files are relative to it); not in the JSON.
     #[serde(skip)]
     pub dir: PathBuf,
+    /// Graph bytes compiled into the binary, by graph name ("encoder", "coarse", "fine"); when
+    /// set, [`Manifest::read_graph`] takes them instead of reading files. Not in the JSON.
+    #[serde(skip)]
+    pub embedded: Option<[(&'static str, &'static [u8]); 3]>,
 }
 
 impl Manifest {
@@ -180,6 +189,19 @@ impl Manifest {
         let mut m: Manifest = serde_json::from_str(&text)
             .map_err(|e| NetworkError::Manifest(format!("{}: {e}", path.display())))?;
         m.dir = path.parent().map(Path::to_path_buf).unwrap_or_default();
+        m.check()?;
+        Ok(m)
+    }
+
+    /// A manifest and its three graphs compiled into the binary (`include_str!` /
+    /// `include_bytes!`); checked like [`Manifest::load`], graph hashes checked when read.
+    pub fn embedded(
+        json: &str,
+        graphs: [(&'static str, &'static [u8]); 3],
+    ) -> Result<Self, NetworkError> {
+        let mut m: Manifest = serde_json::from_str(json)
+            .map_err(|e| NetworkError::Manifest(format!("embedded manifest: {e}")))?;
+        m.embedded = Some(graphs);
         m.check()?;
         Ok(m)
     }
@@ -275,9 +297,25 @@ impl Manifest {
 
     /// Reads a graph file and checks its sha256 against `graphs.<graph>.sha256`.
     pub fn read_graph(&self, graph: &str) -> Result<Vec<u8>, NetworkError> {
-        let path = self.graph_path(graph)?;
-        let bytes = std::fs::read(&path)
-            .map_err(|e| NetworkError::Manifest(format!("cannot read {}: {e}", path.display())))?;
+        let (path, bytes) = match &self.embedded {
+            Some(graphs) => {
+                let bytes = graphs
+                    .iter()
+                    .find(|(g, _)| *g == graph)
+                    .map(|(_, b)| b.to_vec())
+                    .ok_or_else(|| {
+                        NetworkError::Manifest(format!("graphs.{graph}: not embedded"))
+                    })?;
+                (PathBuf::from(format!("<embedded {graph} graph>")), bytes)
+            }
+            None => {
+                let path = self.graph_path(graph)?;
+                let bytes = std::fs::read(&path).map_err(|e| {
+                    NetworkError::Manifest(format!("cannot read {}: {e}", path.display()))
+                })?;
+                (path, bytes)
+            }
+        };
         let digest: String = Sha256::digest(&bytes)
             .iter()
             .map(|b| format!("{b:02x}"))

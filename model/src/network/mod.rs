@@ -2,15 +2,22 @@
 //! run through ONNX Runtime (`ort`, library loaded at run time). `model/train/CONTRACT.md` is the
 //! normative description of every input, output and Rust-side step; this module implements it.
 //!
-//! No trained weights ship with the project: the network is not a default method anywhere.
-//! Use [`NetworkMatcher::load`] with a manifest path (`<name>.json` next to the three graphs).
+//! A model is a manifest (`<name>.json`) and three graphs, read from files
+//! ([`NetworkModel::load`]) or compiled into the binary ([`Manifest::embedded`], as the server
+//! bundles `model/weights/`). [`NetworkMatcher`] keeps one model's sessions (one matcher per
+//! worker thread: `Session::run` takes `&mut self`) and a cache of encoded clouds.
 
 pub mod inputs;
 pub mod manifest;
 pub mod runtime;
 pub mod select;
 
+use std::collections::VecDeque;
 use std::path::Path;
+use std::sync::Arc;
+use std::time::Instant;
+
+use sha2::{Digest, Sha256};
 
 use crate::matching::{Correspondence, Matcher};
 use crate::prepare::{subsample_indices, Normalised};
@@ -109,7 +116,11 @@ fn take3(mut v: Vec<F32Tensor>) -> Result<(F32Tensor, F32Tensor, F32Tensor), Net
 impl NetworkModel {
     /// Loads and checks `<name>.json` and opens its three graphs (`threads` intra-op threads).
     pub fn load(manifest: &Path, threads: usize) -> Result<Self, NetworkError> {
-        let manifest = Manifest::load(manifest)?;
+        Self::from_manifest(Manifest::load(manifest)?, threads)
+    }
+
+    /// Opens the three graphs of an already checked manifest (file-based or embedded).
+    pub fn from_manifest(manifest: Manifest, threads: usize) -> Result<Self, NetworkError> {
         let graphs = Graphs::open(&manifest, threads)?;
         Ok(Self { manifest, graphs })
     }
@@ -211,7 +222,21 @@ impl NetworkModel {
     ) -> Result<Vec<PointMatch>, NetworkError> {
         let src_enc = self.encode(src)?;
         let tgt_enc = self.encode(tgt)?;
-        let coarse = self.coarse(src, &src_enc, tgt, &tgt_enc)?;
+        self.match_encoded(src, &src_enc, tgt, &tgt_enc)
+    }
+
+    /// [`NetworkModel::match_pair`] after the encoder (its outputs computed or cached by the
+    /// caller): coarse graph, Rust selection, fine graph, Rust extraction.
+    pub fn match_encoded(
+        &mut self,
+        src: &CloudInput,
+        src_enc: &Encoded,
+        tgt: &CloudInput,
+        tgt_enc: &Encoded,
+    ) -> Result<Vec<PointMatch>, NetworkError> {
+        let t0 = Instant::now();
+        let coarse = self.coarse(src, src_enc, tgt, tgt_enc)?;
+        let coarse_ms = t0.elapsed().as_secs_f64() * 1e3;
         let (rows, cols) = match coarse.scores.shape[..] {
             [r, c] => (r, c),
             _ => return Err(NetworkError::Output("coarse_scores is not 2-D".into())),
@@ -221,20 +246,38 @@ impl NetworkModel {
         let (si, ti): (Vec<usize>, Vec<usize>) = picked.into_iter().unzip();
         let sp = select::gather_patches(&src.indices.patches, &si)?;
         let tp = select::gather_patches(&tgt.indices.patches, &ti)?;
+        let t1 = Instant::now();
         let la = self.fine(
             &coarse.src_fine_features,
             &coarse.tgt_fine_features,
             &sp,
             &tp,
         )?;
-        fine_matches(
+        let matches = fine_matches(
             &la.data,
             &sp,
             &tp,
             self.manifest.preprocessing.match_probability,
-        )
+        );
+        tracing::debug!(
+            coarse_ms,
+            fine_ms = t1.elapsed().as_secs_f64() * 1e3,
+            "network coarse-to-fine"
+        );
+        matches
     }
 }
+
+/// One cloud ready for the coarse graph: its inputs, its encoder outputs, and which prepared
+/// points it kept (`keep[i]` = index into the prepared cloud of network point `i`).
+pub struct EncodedCloud {
+    pub input: CloudInput,
+    pub encoded: Encoded,
+    pub keep: Vec<usize>,
+}
+
+/// Default number of encoded clouds a [`NetworkMatcher`] keeps (≈0.6 MB each at 2048 points).
+pub const DEFAULT_ENCODER_CACHE: usize = 64;
 
 /// [`Matcher`] over a loaded network model (method name "network").
 ///
@@ -242,26 +285,56 @@ impl NetworkModel {
 /// that size; correspondence indices refer to the full prepared clouds. A cloud without normals,
 /// or any runtime failure, yields no correspondences (logged at warn, and kept in
 /// [`NetworkMatcher::last_error`]): the [`Matcher`] interface cannot return errors.
+///
+/// Encoded clouds are cached (least recently used first out) under the SHA-256 of the exact
+/// network inputs (subsampled points and normals as f32, in the normalised frame): a map
+/// registered again with the same normalisation — the same map and unit, whatever the other
+/// map — skips its index computation and its encoder run, and a hit can never serve features
+/// of different inputs.
 pub struct NetworkMatcher {
     model: NetworkModel,
     last_error: Option<NetworkError>,
+    cache: VecDeque<([u8; 32], Arc<EncodedCloud>)>,
+    cache_capacity: usize,
+    cache_hits: u64,
+    cache_misses: u64,
+    timings: Vec<(&'static str, f64)>,
 }
 
 impl NetworkMatcher {
     /// Loads the model from its manifest (see [`NetworkModel::load`]).
     pub fn load(manifest: &Path, threads: usize) -> Result<Self, NetworkError> {
-        Ok(Self {
-            model: NetworkModel::load(manifest, threads)?,
-            last_error: None,
-        })
+        Ok(Self::from_model(NetworkModel::load(manifest, threads)?))
     }
 
-    /// A matcher over an already loaded model.
+    /// A matcher over an already loaded model, with [`DEFAULT_ENCODER_CACHE`] cache entries.
     pub fn from_model(model: NetworkModel) -> Self {
         Self {
             model,
             last_error: None,
+            cache: VecDeque::new(),
+            cache_capacity: DEFAULT_ENCODER_CACHE,
+            cache_hits: 0,
+            cache_misses: 0,
+            timings: Vec::new(),
         }
+    }
+
+    /// Sets how many encoded clouds are kept (0 disables the cache).
+    pub fn with_cache_capacity(mut self, capacity: usize) -> Self {
+        self.cache_capacity = capacity;
+        self.cache.truncate(capacity);
+        self
+    }
+
+    /// The loaded model's manifest.
+    pub fn manifest(&self) -> &Manifest {
+        &self.model.manifest
+    }
+
+    /// (hits, misses) of the encoder cache since creation.
+    pub fn cache_stats(&self) -> (u64, u64) {
+        (self.cache_hits, self.cache_misses)
     }
 
     /// The error of the last [`Matcher::correspondences`] call, if it failed.
@@ -269,7 +342,49 @@ impl NetworkMatcher {
         self.last_error.as_ref()
     }
 
-    fn side(&self, cloud: &Normalised) -> Result<(CloudInput, Vec<usize>), NetworkError> {
+    /// The network inputs of one cloud, and the encoder's outputs for them (cached).
+    pub fn encode_cloud(&mut self, cloud: &Normalised) -> Result<Arc<EncodedCloud>, NetworkError> {
+        let (pts, nrm, keep) = self.subsample(cloud)?;
+        let mut h = Sha256::new();
+        for v in pts.iter().chain(&nrm).flatten() {
+            h.update(v.to_le_bytes());
+        }
+        h.update(self.model.manifest.name.as_bytes());
+        let key: [u8; 32] = h.finalize().into();
+        if let Some(pos) = self.cache.iter().position(|(k, _)| *k == key) {
+            self.cache_hits += 1;
+            let entry = self.cache.remove(pos).map(|(_, e)| e);
+            if let Some(e) = entry {
+                self.cache.push_front((key, e.clone()));
+                return Ok(e);
+            }
+        }
+        self.cache_misses += 1;
+        let t0 = Instant::now();
+        let input = CloudInput::new(&pts, &nrm, &self.model.sizes())?;
+        let t1 = Instant::now();
+        let encoded = self.model.encode(&input)?;
+        self.timings
+            .push(("indices", (t1 - t0).as_secs_f64() * 1e3));
+        self.timings
+            .push(("encoder", t1.elapsed().as_secs_f64() * 1e3));
+        let entry = Arc::new(EncodedCloud {
+            input,
+            encoded,
+            keep,
+        });
+        if self.cache_capacity > 0 {
+            self.cache.truncate(self.cache_capacity - 1);
+            self.cache.push_front((key, entry.clone()));
+        }
+        Ok(entry)
+    }
+
+    #[allow(clippy::type_complexity)]
+    fn subsample(
+        &self,
+        cloud: &Normalised,
+    ) -> Result<(Vec<[f32; 3]>, Vec<[f32; 3]>, Vec<usize>), NetworkError> {
         let c = &cloud.cloud;
         let normals = c
             .normals()
@@ -285,7 +400,7 @@ impl NetworkMatcher {
             .map(|&i| f(c.points()[i].coords.into()))
             .collect();
         let nrm: Vec<[f32; 3]> = keep.iter().map(|&i| f(normals[i].into())).collect();
-        Ok((CloudInput::new(&pts, &nrm, &self.model.sizes())?, keep))
+        Ok((pts, nrm, keep))
     }
 
     fn try_match(
@@ -293,15 +408,20 @@ impl NetworkMatcher {
         source: &Normalised,
         target: &Normalised,
     ) -> Result<Vec<Correspondence>, NetworkError> {
-        let (src, src_keep) = self.side(source)?;
-        let (tgt, tgt_keep) = self.side(target)?;
-        let matches = self.model.match_pair(&src, &tgt)?;
+        let src = self.encode_cloud(source)?;
+        let tgt = self.encode_cloud(target)?;
+        let t0 = Instant::now();
+        let matches =
+            self.model
+                .match_encoded(&src.input, &src.encoded, &tgt.input, &tgt.encoded)?;
+        self.timings
+            .push(("coarse_fine", t0.elapsed().as_secs_f64() * 1e3));
         Ok(matches
             .into_iter()
             .filter_map(|m| {
                 Some(Correspondence {
-                    source: *src_keep.get(m.source)?,
-                    target: *tgt_keep.get(m.target)?,
+                    source: *src.keep.get(m.source)?,
+                    target: *tgt.keep.get(m.target)?,
                     score: m.probability,
                 })
             })
@@ -315,6 +435,7 @@ impl Matcher for NetworkMatcher {
     }
 
     fn correspondences(&mut self, source: &Normalised, target: &Normalised) -> Vec<Correspondence> {
+        self.timings.clear();
         match self.try_match(source, target) {
             Ok(c) => {
                 self.last_error = None;
@@ -326,6 +447,14 @@ impl Matcher for NetworkMatcher {
                 Vec::new()
             }
         }
+    }
+
+    fn take_timings(&mut self) -> Vec<(&'static str, f64)> {
+        std::mem::take(&mut self.timings)
+    }
+
+    fn take_error(&mut self) -> Option<String> {
+        self.last_error.take().map(|e| e.to_string())
     }
 }
 

@@ -5,9 +5,10 @@ training) so that no top-k runs inside a graph: top-k order among ties differs b
 ``CONTRACT.md`` is the normative description; this module is its Python implementation.
 
 All distances are squared Euclidean distances in the *normalised* frame of one cloud. Ties are
-meant to be broken by the lower index (the Rust side does so); here the KD-tree decides ties,
-which only matters for exactly duplicated points and never for the parity fixture, whose indices
-are stored.
+broken by the lower index, as the Rust side does (CONTRACT.md §2): the KD-tree is asked for a
+few extra neighbours, each row is re-sorted by (distance, index), and a row whose ties reach past
+the extra neighbours is solved exactly by brute force. Ties only occur between exactly
+duplicated points (real maps have some: re-triangulated points that coincide).
 """
 
 from __future__ import annotations
@@ -52,12 +53,33 @@ class Neighbourhoods:
     upsample: torch.Tensor
 
 
+#: Extra neighbours fetched from the KD-tree so that ties at the k-th place can be ordered.
+TIE_MARGIN = 8
+
+
 def nearest(query: torch.Tensor, points: torch.Tensor, k: int) -> torch.Tensor:
-    """Indices (len(query), k) int64 of the k nearest ``points`` of each query, nearest first
-    (KD-tree, exact)."""
-    tree = cKDTree(points.double().numpy())
-    _, idx = tree.query(query.double().numpy(), k=[i + 1 for i in range(k)])
-    return torch.from_numpy(np.asarray(idx, dtype=np.int64).reshape(query.shape[0], k))
+    """Indices (len(query), k) int64 of the k nearest ``points`` of each query, nearest first,
+    equal distances in increasing index order (exact)."""
+    pts = points.double().numpy()
+    q = query.double().numpy()
+    n = pts.shape[0]
+    kk = min(n, k + TIE_MARGIN)
+    tree = cKDTree(pts)
+    _, idx = tree.query(q, k=[i + 1 for i in range(kk)])
+    idx = np.asarray(idx, dtype=np.int64).reshape(q.shape[0], kk)
+    # Squared distances recomputed exactly as the sort key (the tree's are rounded sqrt's).
+    d2 = ((pts[idx] - q[:, None, :]) ** 2).sum(-1)
+    order = np.lexsort((idx, d2), axis=1)
+    idx = np.take_along_axis(idx, order, 1)
+    d2 = np.take_along_axis(d2, order, 1)
+    if kk < n:
+        # A row whose k-th distance equals its last fetched one may have lower-index ties
+        # beyond the fetched neighbours: solve those rows by brute force.
+        for r in np.nonzero(d2[:, k - 1] >= d2[:, -1])[0]:
+            all_d2 = ((pts - q[r]) ** 2).sum(-1)
+            full = np.lexsort((np.arange(n), all_d2))
+            idx[r, :k] = full[:k]
+    return torch.from_numpy(np.ascontiguousarray(idx[:, :k]))
 
 
 def nearest_others(points: torch.Tensor, k: int) -> torch.Tensor:

@@ -131,3 +131,20 @@ class PrepareTest(unittest.TestCase):
 
 if __name__ == "__main__":
     unittest.main()
+
+
+class TieOrderTest(unittest.TestCase):
+    def test_equal_distances_are_ordered_by_index(self) -> None:
+        # 30 copies of one point among others: every tie must come out in index order, also
+        # when the ties reach past the KD-tree's extra neighbours.
+        rng = np.random.default_rng(3)
+        pts = rng.normal(size=(200, 3))
+        dup = rng.choice(200, 30, replace=False)
+        pts[dup] = pts[dup[0]]
+        t = torch.from_numpy(pts).float()
+        got = neighbourhoods.nearest(t, t, 20).numpy()
+        p64 = t.double().numpy()
+        for r in range(200):
+            d2 = ((p64 - p64[r]) ** 2).sum(-1)
+            want = np.lexsort((np.arange(200), d2))[:20]
+            np.testing.assert_array_equal(got[r], want)

@@ -17,16 +17,18 @@ use serde::Deserialize;
 use serde_json::json;
 
 use super::register::parse_options;
-use super::{load_map, progress, Failure};
+use super::{load_map, progress, Failure, NetworkArgs};
 
 #[derive(Debug, clap::Args)]
 pub struct BenchArgs {
     /// Pair folder written by `colabsfm dataset make|synth`.
     #[arg(long)]
     pub pairs: PathBuf,
-    /// Correspondence method.
-    #[arg(long, default_value = "fpfh")]
+    /// Correspondence method: auto (the network when its model loads, else fpfh), fpfh, network.
+    #[arg(long, default_value = "auto")]
     pub method: String,
+    #[command(flatten)]
+    pub network: NetworkArgs,
     /// Repeat the whole run with seeds 0..RUNS (RANSAC is random) and report the mean.
     #[arg(long, default_value_t = 1)]
     pub runs: u64,
@@ -92,7 +94,7 @@ pub fn run(args: BenchArgs) -> Result<ExitCode, Failure> {
 
     let (label, runs) = match &args.external {
         Some(path) => score_external(path, &loaded)?,
-        None => (args.method.clone(), run_method(&args, &loaded)?),
+        None => run_method(&args, &loaded)?,
     };
     let per_run: Vec<Vec<Row>> = runs.iter().map(|o| bench::summarise(o)).collect();
     let mean = mean_rows(&per_run);
@@ -128,8 +130,23 @@ pub fn run(args: BenchArgs) -> Result<ExitCode, Failure> {
     Ok(ExitCode::SUCCESS)
 }
 
-fn run_method(args: &BenchArgs, loaded: &[Loaded]) -> Result<Vec<Vec<PairOutcome>>, Failure> {
+/// Runs the method over every pair `args.runs` times; returns its label (the resolved method,
+/// with the model name for the network) and the outcomes per run. Prints the median wall time
+/// of every pipeline stage to stderr.
+fn run_method(
+    args: &BenchArgs,
+    loaded: &[Loaded],
+) -> Result<(String, Vec<Vec<PairOutcome>>), Failure> {
     let base = parse_options(args.options.as_deref())?;
+    let mut registrar = args.network.registrar();
+    let method = registrar
+        .resolve(&args.method)
+        .map_err(|e| Failure::input(e.to_string()))?;
+    let label = match (method, registrar.network()) {
+        ("network", Some(n)) => format!("network ({})", n.manifest().name),
+        _ => method.to_string(),
+    };
+    let mut stages: BTreeMap<String, Vec<f64>> = BTreeMap::new();
     let mut runs = Vec::new();
     for seed in 0..args.runs.max(1) {
         let bar = progress(loaded.len() as u64, &format!("run {seed}"));
@@ -143,8 +160,13 @@ fn run_method(args: &BenchArgs, loaded: &[Loaded]) -> Result<Vec<Vec<PairOutcome
             opts.ransac.seed = seed;
             opts.icp.enabled = !args.no_icp;
             let t0 = Instant::now();
-            let result = pipeline::register_detailed(&l.source, &l.target, &opts);
+            let result = registrar.register_detailed(&l.source, &l.target, &opts);
             let ms = t0.elapsed().as_secs_f64() * 1e3;
+            if let Ok(d) = &result {
+                for t in &d.registration.timings {
+                    stages.entry(t.stage.clone()).or_default().push(t.ms);
+                }
+            }
             let gt = &l.pair.gt.target_from_source;
             let metrics = match result {
                 Ok(d) => {
@@ -191,7 +213,17 @@ fn run_method(args: &BenchArgs, loaded: &[Loaded]) -> Result<Vec<Vec<PairOutcome
         bar.finish_and_clear();
         runs.push(outcomes);
     }
-    Ok(runs)
+    if !args.json {
+        let line: Vec<String> = stages
+            .iter()
+            .map(|(k, v)| format!("{k} {:.1}", model::metrics::median(v.iter().copied())))
+            .collect();
+        eprintln!(
+            "median ms per stage ({label}, successful pairs): {}",
+            line.join(", ")
+        );
+    }
+    Ok((label, runs))
 }
 
 /// Scores an external baseline's transforms with the same metrics (centroid and unit from the

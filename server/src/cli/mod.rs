@@ -6,6 +6,7 @@
 mod bench;
 mod dataset;
 mod register;
+mod speed;
 
 use std::path::Path;
 use std::process::ExitCode;
@@ -37,6 +38,8 @@ pub enum Command {
     Dataset(dataset::DatasetCommand),
     /// Run a registration method over a pair folder and print IR / FMR / RR.
     Bench(bench::BenchArgs),
+    /// Time registration of two generated maps, stage by stage, against the FPFH baseline.
+    Speed(speed::SpeedArgs),
     /// Run the map-merging server (gRPC + HTTP).
     Serve(colabsfm_server::serve::ServeArgs),
     /// Manage tenants and API keys of the server's store.
@@ -70,9 +73,43 @@ impl Failure {
     /// Preparation errors are the input's fault; "no transform" is exit 1.
     pub fn from_register(e: RegisterError) -> Self {
         match e {
-            RegisterError::NoTransform(_) => Self::runtime(e.to_string()),
+            RegisterError::NoTransform(_) | RegisterError::Matcher(..) => {
+                Self::runtime(e.to_string())
+            }
             other => Self::input(other.to_string()),
         }
+    }
+}
+
+/// Which learned model the CLI loads (`register`, `bench`).
+#[derive(Debug, Clone, clap::Args)]
+pub struct NetworkArgs {
+    /// Network model: "bundled" (compiled in), "none", or a manifest `<name>.json` path.
+    #[arg(long, default_value = "bundled")]
+    pub model: String,
+    /// ONNX Runtime threads (default: all cores).
+    #[arg(long)]
+    pub threads: Option<usize>,
+}
+
+impl NetworkArgs {
+    /// A registrar with this model (classical, with a warning, when it cannot be loaded).
+    pub fn registrar(&self) -> model::pipeline::Registrar {
+        self.registrar_with_cache(model::network::DEFAULT_ENCODER_CACHE)
+    }
+
+    /// [`NetworkArgs::registrar`] with `encoder_cache` cached encodings (0: none).
+    pub fn registrar_with_cache(&self, encoder_cache: usize) -> model::pipeline::Registrar {
+        let threads = self.threads.unwrap_or_else(|| {
+            std::thread::available_parallelism()
+                .map(|n| n.get())
+                .unwrap_or(1)
+        });
+        colabsfm_server::network::registrar(&colabsfm_server::network::NetworkSettings {
+            source: colabsfm_server::network::ModelSource::parse(&self.model),
+            threads: threads.max(1),
+            encoder_cache,
+        })
     }
 }
 
@@ -101,6 +138,7 @@ pub fn main(cli: Cli) -> ExitCode {
         Command::Register(args) => register::run(args),
         Command::Dataset(cmd) => dataset::run(cmd),
         Command::Bench(args) => bench::run(args),
+        Command::Speed(args) => speed::run(args),
         Command::Serve(args) => serve(args),
         Command::Admin(args) => admin(args),
     };

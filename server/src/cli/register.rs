@@ -3,11 +3,11 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use model::pipeline::{self, RegisterOptions, Registration};
+use model::pipeline::{RegisterOptions, Registration};
 use model::Mode;
 use serde_json::json;
 
-use super::{load_map, Failure};
+use super::{load_map, Failure, NetworkArgs};
 
 #[derive(Debug, clap::Args)]
 pub struct RegisterArgs {
@@ -18,9 +18,11 @@ pub struct RegisterArgs {
     /// Transform family to estimate.
     #[arg(long, default_value = "se3")]
     pub mode: Mode,
-    /// Correspondence method.
-    #[arg(long, default_value = "fpfh")]
+    /// Correspondence method: auto (the network when its model loads, else fpfh), fpfh, network.
+    #[arg(long, default_value = "auto")]
     pub method: String,
+    #[command(flatten)]
+    pub network: NetworkArgs,
     /// Print one JSON object instead of text.
     #[arg(long)]
     pub json: bool,
@@ -49,7 +51,10 @@ pub fn run(args: RegisterArgs) -> Result<ExitCode, Failure> {
     opts.prepare.seed = args.seed;
     opts.ransac.seed = args.seed;
     opts.icp.enabled = !args.no_icp;
-    let reg = pipeline::register(&source, &target, &opts).map_err(Failure::from_register)?;
+    let mut registrar = args.network.registrar();
+    let reg = registrar
+        .register(&source, &target, &opts)
+        .map_err(Failure::from_register)?;
     if args.json {
         println!("{}", registration_json(&reg));
     } else {

@@ -1,0 +1,265 @@
+//! `colabsfm speed`: the speed benchmark. Two generated maps of `--points` points each (a
+//! synthetic scene cut into two overlapping halves, the target moved by a known Sim(3)), every
+//! configuration registered `--runs` times in the same process, median wall time per pipeline
+//! stage, and each configuration's total as a ratio of the FPFH baseline measured in the same run.
+//!
+//! Configurations: `fpfh` (everything from the raw clouds), `network cold` (everything, encoder
+//! cache off), `network warm` (maps prepared once and encoder outputs cached, as the server runs
+//! a map it has seen: preparation is cached per map, the encoder per map and unit).
+
+use std::collections::BTreeMap;
+use std::process::ExitCode;
+use std::time::Instant;
+
+use model::pipeline::{RegisterOptions, Registrar, Registration};
+use model::prepare::prepare;
+use model::synth::{self, SynthOptions};
+use model::{metrics, Mode, PointCloud, Sim3};
+use nalgebra::{Rotation3, Vector3};
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use serde_json::json;
+
+use super::{Failure, NetworkArgs};
+
+#[derive(Debug, clap::Args)]
+pub struct SpeedArgs {
+    /// Points of each map.
+    #[arg(long, default_value_t = 15_000)]
+    pub points: usize,
+    /// Timed registrations per configuration (after one warm-up).
+    #[arg(long, default_value_t = 11)]
+    pub runs: usize,
+    /// Transform family.
+    #[arg(long, default_value = "sim3")]
+    pub mode: Mode,
+    /// Seed of the scene and of the cut.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[command(flatten)]
+    pub network: NetworkArgs,
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Source and target maps (target in its own frame) and `target_from_source`.
+fn maps(points: usize, mode: Mode, seed: u64) -> Result<(PointCloud, PointCloud, Sim3), Failure> {
+    let opts = SynthOptions {
+        surface_samples: points * 4,
+        ..SynthOptions::default()
+    };
+    let scene = synth::generate(&opts, seed)
+        .to_cloud()
+        .map_err(|e| Failure::runtime(format!("generated scene: {e}")))?;
+    // Order along x; source = the first 65 %, target = the last 65 % (30 % shared).
+    let mut order: Vec<usize> = (0..scene.len()).collect();
+    order.sort_by(|&a, &b| scene.points()[a].x.total_cmp(&scene.points()[b].x));
+    let cut = scene.len() * 65 / 100;
+    if cut < points {
+        return Err(Failure::runtime(format!(
+            "the generated scene has {} points, too few for two {points}-point maps",
+            scene.len()
+        )));
+    }
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let mut pick = |range: &[usize]| {
+        let mut v = range.to_vec();
+        v.shuffle(&mut rng);
+        v.truncate(points);
+        v.sort_unstable();
+        v
+    };
+    let src = scene.select(&pick(&order[..cut]));
+    let tgt_scene = scene.select(&pick(&order[order.len() - cut..]));
+    let scale = if mode == Mode::Sim3 { 1.7 } else { 1.0 };
+    let target_from_scene = Sim3::new(
+        scale,
+        Rotation3::from_euler_angles(0.4, -0.3, 1.1),
+        Vector3::new(3.0, -1.0, 0.5),
+    );
+    let tgt = tgt_scene.transformed(&target_from_scene);
+    Ok((src, tgt, target_from_scene))
+}
+
+struct Measured {
+    label: String,
+    totals: Vec<f64>,
+    stages: BTreeMap<String, Vec<f64>>,
+    last: Option<Registration>,
+    failures: usize,
+}
+
+impl Measured {
+    fn new(label: impl Into<String>) -> Self {
+        Self {
+            label: label.into(),
+            totals: Vec::new(),
+            stages: BTreeMap::new(),
+            last: None,
+            failures: 0,
+        }
+    }
+
+    fn record(&mut self, ms: f64, extra: &[(String, f64)], r: Result<Registration, String>) {
+        self.totals.push(ms);
+        for (k, v) in extra {
+            self.stages.entry(k.clone()).or_default().push(*v);
+        }
+        match r {
+            Ok(reg) => {
+                for t in &reg.timings {
+                    self.stages.entry(t.stage.clone()).or_default().push(t.ms);
+                }
+                self.last = Some(reg);
+            }
+            Err(e) => {
+                tracing::warn!("{}: {e}", self.label);
+                self.failures += 1;
+            }
+        }
+    }
+
+    fn median(&self) -> f64 {
+        metrics::median(self.totals.iter().copied())
+    }
+}
+
+pub fn run(args: SpeedArgs) -> Result<ExitCode, Failure> {
+    if args.points < 100 || args.runs == 0 {
+        return Err(Failure::input("--points must be ≥ 100 and --runs ≥ 1"));
+    }
+    let (src, tgt, gt) = maps(args.points, args.mode, args.seed)?;
+    let opts = RegisterOptions {
+        mode: args.mode,
+        ..RegisterOptions::default()
+    };
+    let mut results = Vec::new();
+
+    let mut fpfh = Measured::new("fpfh");
+    let classical_opts = RegisterOptions {
+        method: "fpfh".into(),
+        ..opts.clone()
+    };
+    for i in 0..=args.runs {
+        let t0 = Instant::now();
+        let r = Registrar::classical().register(&src, &tgt, &classical_opts);
+        let ms = t0.elapsed().as_secs_f64() * 1e3;
+        if i > 0 {
+            fpfh.record(ms, &[], r.map_err(|e| e.to_string()));
+        }
+    }
+    results.push(fpfh);
+
+    let net_opts = RegisterOptions {
+        method: "network".into(),
+        ..opts.clone()
+    };
+    let mut cold_registrar = args.network.registrar_with_cache(0);
+    cold_registrar
+        .resolve("network")
+        .map_err(|e| Failure::input(e.to_string()))?;
+    let name = cold_registrar
+        .network()
+        .map(|n| n.manifest().name.clone())
+        .unwrap_or_default();
+    let mut cold = Measured::new(format!("network cold ({name})"));
+    for i in 0..=args.runs {
+        let t0 = Instant::now();
+        let r = cold_registrar.register(&src, &tgt, &net_opts);
+        let ms = t0.elapsed().as_secs_f64() * 1e3;
+        if i > 0 {
+            cold.record(ms, &[], r.map_err(|e| e.to_string()));
+        }
+    }
+    results.push(cold);
+
+    let mut warm_registrar = args.network.registrar();
+    let t0 = Instant::now();
+    let (ps, pt) = rayon::join(
+        || prepare(&src, &opts.prepare),
+        || prepare(&tgt, &opts.prepare),
+    );
+    let prepare_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let (ps, pt) = match (ps, pt) {
+        (Ok(a), Ok(b)) => (a, b),
+        (Err(e), _) | (_, Err(e)) => return Err(Failure::runtime(format!("prepare: {e}"))),
+    };
+    let mut warm = Measured::new(format!("network warm ({name})"));
+    for i in 0..=args.runs {
+        let t0 = Instant::now();
+        let r = warm_registrar.register_prepared(&ps, &pt, &net_opts);
+        let ms = t0.elapsed().as_secs_f64() * 1e3;
+        if i > 0 {
+            warm.record(ms, &[], r.map_err(|e| e.to_string()));
+        }
+    }
+    results.push(warm);
+
+    let base = results[0].median();
+    let rows: Vec<serde_json::Value> = results
+        .iter()
+        .map(|m| {
+            let stages: BTreeMap<&String, f64> = m
+                .stages
+                .iter()
+                .map(|(k, v)| (k, metrics::median(v.iter().copied())))
+                .collect();
+            let (rot, trans) = m
+                .last
+                .as_ref()
+                .map(|r| {
+                    let centroid = src.points()[0];
+                    (
+                        metrics::rotation_error_deg(&r.target_from_source, &gt),
+                        (r.target_from_source.apply(&centroid) - gt.apply(&centroid)).norm(),
+                    )
+                })
+                .unwrap_or((f64::NAN, f64::NAN));
+            json!({
+                "config": m.label,
+                "median_ms": m.median(),
+                "ratio_to_fpfh": m.median() / base,
+                "stages_median_ms": stages,
+                "failures": m.failures,
+                "rotation_error_deg": rot,
+                "translation_error_at_a_point": trans,
+            })
+        })
+        .collect();
+    let threads = rayon::current_num_threads();
+    if args.json {
+        println!(
+            "{}",
+            json!({"points": args.points, "mode": args.mode.as_str(), "runs": args.runs,
+                   "threads": threads, "prepare_once_ms": prepare_ms, "results": rows})
+        );
+        return Ok(ExitCode::SUCCESS);
+    }
+    println!(
+        "two generated maps of {} points ({}), {} thread(s), median of {} runs after one warm-up",
+        args.points,
+        args.mode.as_str(),
+        threads,
+        args.runs
+    );
+    for r in &rows {
+        println!(
+            "{:<34} {:>8.1} ms  ×{:.2} of fpfh  failures {}  rot err {:.2}°",
+            r["config"].as_str().unwrap_or(""),
+            r["median_ms"].as_f64().unwrap_or(f64::NAN),
+            r["ratio_to_fpfh"].as_f64().unwrap_or(f64::NAN),
+            r["failures"],
+            r["rotation_error_deg"].as_f64().unwrap_or(f64::NAN),
+        );
+        if let Some(st) = r["stages_median_ms"].as_object() {
+            let parts: Vec<String> = st
+                .iter()
+                .map(|(k, v)| format!("{k} {:.1}", v.as_f64().unwrap_or(f64::NAN)))
+                .collect();
+            println!("    {}", parts.join(", "));
+        }
+    }
+    println!("(warm: both maps prepared once beforehand in {prepare_ms:.1} ms, as the server caches them)");
+    Ok(ExitCode::SUCCESS)
+}

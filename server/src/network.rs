@@ -1,0 +1,130 @@
+//! The learned matcher as the service and the CLI load it: the bundled model (compiled into the
+//! binary from `model/weights/`), or a manifest file, or none.
+//!
+//! Every worker thread loads its own [`NetworkMatcher`] (ONNX Runtime's `Session::run` takes
+//! `&mut self`); a model that cannot be loaded (e.g. the ONNX Runtime library is missing) leaves
+//! the registrar classical, and the reason is reported to anyone asking for `network`.
+
+use std::path::Path;
+
+use model::network::{Manifest, NetworkError, NetworkMatcher, NetworkModel};
+use model::pipeline::Registrar;
+
+/// Name of the bundled model (`model/weights/<name>.json` and its three graphs).
+pub const BUNDLED_NAME: &str = "refine-roitr-v1";
+
+/// The bundled model's manifest with its graphs embedded (hashes checked when opened).
+pub fn bundled_manifest() -> Result<Manifest, NetworkError> {
+    Manifest::embedded(
+        include_str!("../../model/weights/refine-roitr-v1.json"),
+        [
+            (
+                "encoder",
+                include_bytes!("../../model/weights/refine-roitr-v1.encoder.onnx"),
+            ),
+            (
+                "coarse",
+                include_bytes!("../../model/weights/refine-roitr-v1.coarse.onnx"),
+            ),
+            (
+                "fine",
+                include_bytes!("../../model/weights/refine-roitr-v1.fine.onnx"),
+            ),
+        ],
+    )
+}
+
+/// Which network model to load: `"bundled"`, `"none"` (or empty), or a path to a manifest
+/// `<name>.json` whose graphs lie next to it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum ModelSource {
+    Bundled,
+    None,
+    File(std::path::PathBuf),
+}
+
+impl ModelSource {
+    /// Parses the configuration / flag value.
+    pub fn parse(s: &str) -> Self {
+        match s.trim() {
+            "bundled" => ModelSource::Bundled,
+            "" | "none" => ModelSource::None,
+            path => ModelSource::File(Path::new(path).to_path_buf()),
+        }
+    }
+}
+
+/// Network loading settings.
+#[derive(Debug, Clone)]
+pub struct NetworkSettings {
+    pub source: ModelSource,
+    /// ONNX Runtime intra-op threads of each session.
+    pub threads: usize,
+    /// Encoded clouds kept per matcher.
+    pub encoder_cache: usize,
+}
+
+/// Loads the network matcher (`Ok(None)` for [`ModelSource::None`]).
+pub fn load_matcher(s: &NetworkSettings) -> Result<Option<NetworkMatcher>, NetworkError> {
+    let manifest = match &s.source {
+        ModelSource::None => return Ok(None),
+        ModelSource::Bundled => bundled_manifest()?,
+        ModelSource::File(p) => Manifest::load(p)?,
+    };
+    let model = NetworkModel::from_manifest(manifest, s.threads)?;
+    Ok(Some(
+        NetworkMatcher::from_model(model).with_cache_capacity(s.encoder_cache),
+    ))
+}
+
+/// A registrar with the configured network, or a classical one that remembers why not.
+pub fn registrar(s: &NetworkSettings) -> Registrar {
+    match load_matcher(s) {
+        Ok(Some(m)) => Registrar::with_network(m),
+        Ok(None) => Registrar::without_network("no network model is configured (model = \"none\")"),
+        Err(e) => {
+            tracing::warn!("network matcher unavailable, method \"auto\" is \"fpfh\": {e}");
+            Registrar::without_network(e.to_string())
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bundled_manifest_is_valid_and_named() {
+        let m = bundled_manifest().expect("the bundled manifest checks");
+        assert!(m.embedded.is_some());
+        for g in ["encoder", "coarse", "fine"] {
+            // sha256 of the embedded bytes equals the manifest's.
+            let bytes = m.read_graph(g).expect("embedded graph hashes match");
+            assert!(bytes.len() > 1000, "{g}: {} bytes", bytes.len());
+        }
+    }
+
+    #[test]
+    fn model_source_parses() {
+        assert_eq!(ModelSource::parse("bundled"), ModelSource::Bundled);
+        assert_eq!(ModelSource::parse(""), ModelSource::None);
+        assert_eq!(ModelSource::parse("none"), ModelSource::None);
+        assert_eq!(
+            ModelSource::parse("/x/m.json"),
+            ModelSource::File("/x/m.json".into())
+        );
+    }
+
+    #[test]
+    fn missing_model_file_leaves_a_classical_registrar_that_says_why() {
+        let r = registrar(&NetworkSettings {
+            source: ModelSource::File("/nonexistent/m.json".into()),
+            threads: 1,
+            encoder_cache: 4,
+        });
+        assert_eq!(r.available(), vec!["fpfh"]);
+        assert_eq!(r.resolve("auto").unwrap(), "fpfh");
+        let e = r.resolve("network").unwrap_err().to_string();
+        assert!(e.contains("/nonexistent/m.json"), "{e}");
+    }
+}
