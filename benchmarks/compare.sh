@@ -3,7 +3,11 @@
 # Open3D's FPFH + RANSAC + ICP recipe on the same pairs, in the same run, scored by the same code
 # (`colabsfm bench`). Not part of CI (needs ../shared and Open3D).
 #
-#   benchmarks/compare.sh                  # SCENES, OUT, RUNS, SEED overridable from the environment
+#   benchmarks/compare.sh                  # SCENES, OUT, RUNS, SEED, METHODS overridable from the environment
+#
+#   # the network's validation: only the scenes it was not trained on (model/weights/README.md)
+#   SCENE_DIRS="../shared/data/sfm/megadepth_5014 ../shared/data/sfm/tello_lab_run1" \
+#     PAIRS_PER_SCENE=30 SEED=2 benchmarks/compare.sh
 #
 # Pairs come from `colabsfm dataset make` (trajectory and random-point partials, re-triangulated,
 # overlap >= 0.3, each pair in SE(3) and Sim(3)). RANSAC is random: every method runs RUNS times
@@ -16,7 +20,11 @@ RUNS=${RUNS:-3}
 SEED=${SEED:-1}
 PAIRS_PER_SCENE=${PAIRS_PER_SCENE:-8}
 VENV=${VENV:-target/bench/venv}
+METHODS=${METHODS:-fpfh network}
+# shellcheck disable=SC2086
+SCENE_DIRS=${SCENE_DIRS:-$(ls -d "$SCENES"/*/)}
 
+scripts/fetch-onnxruntime.sh >/dev/null
 cargo build --release -p colabsfm
 BIN=target/release/colabsfm
 mkdir -p "$OUT"
@@ -26,11 +34,14 @@ if [ ! -x "$VENV/bin/python" ]; then
 fi
 
 rm -rf "$OUT/pairs"
-"$BIN" dataset make --scenes "$SCENES"/*/ --out "$OUT/pairs" \
+# shellcheck disable=SC2086
+"$BIN" dataset make --scenes $SCENE_DIRS --out "$OUT/pairs" \
   --pairs-per-scene "$PAIRS_PER_SCENE" --seed "$SEED" --mode both
 
-echo "== colabsfm fpfh"
-"$BIN" bench --pairs "$OUT/pairs" --method fpfh --runs "$RUNS" | tee "$OUT/fpfh.txt"
+for m in $METHODS; do
+  echo "== colabsfm $m"
+  "$BIN" bench --pairs "$OUT/pairs" --method "$m" --runs "$RUNS" --json-out "$OUT/$m.json" | tee "$OUT/$m.txt"
+done
 echo "== Open3D FPFH + RANSAC + ICP"
 "$VENV/bin/python" benchmarks/open3d_baseline.py --pairs "$OUT/pairs" --out "$OUT/open3d.json" --runs "$RUNS"
-"$BIN" bench --pairs "$OUT/pairs" --external "$OUT/open3d.json" | tee "$OUT/open3d.txt"
+"$BIN" bench --pairs "$OUT/pairs" --external "$OUT/open3d.json" --json-out "$OUT/open3d-scored.json" | tee "$OUT/open3d.txt"

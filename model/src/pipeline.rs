@@ -13,7 +13,7 @@ use crate::cloud::PointCloud;
 use crate::estimate::{icp, ransac, IcpOptions, RansacOptions};
 use crate::fpfh::{FpfhMatcher, FpfhOptions};
 use crate::matching::{Correspondence, Matcher};
-use crate::network::NetworkMatcher;
+use crate::network::{NetworkMatcher, NetworkOptions};
 use crate::prepare::{normalise_pair, prepare, Normalised, PrepareError, PrepareOptions, Prepared};
 use crate::transform::{Mode, Sim3};
 
@@ -81,6 +81,8 @@ pub struct RegisterOptions {
     pub method: String,
     pub prepare: PrepareOptions,
     pub fpfh: FpfhOptions,
+    /// Overrides of the network model's selection constants (method "network").
+    pub network: NetworkOptions,
     pub ransac: RansacOptions,
     /// Final refinement (`icp.enabled = false` switches it off).
     pub icp: IcpOptions,
@@ -95,6 +97,7 @@ impl Default for RegisterOptions {
             method: "auto".into(),
             prepare: PrepareOptions::default(),
             fpfh: FpfhOptions::default(),
+            network: NetworkOptions::default(),
             ransac: RansacOptions::default(),
             icp: IcpOptions::default(),
             min_inliers: 6,
@@ -246,6 +249,8 @@ impl Registrar {
         let mut fpfh;
         let (matcher, model): (&mut dyn Matcher, String) = match (method, self.network.as_mut()) {
             ("network", Some(n)) => {
+                n.configure(&opts.network)
+                    .map_err(|e| RegisterError::InvalidOptions(e.to_string()))?;
                 let name = n.manifest().name.clone();
                 (n, name)
             }

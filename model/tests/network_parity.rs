@@ -1,6 +1,8 @@
-//! Parity of the Rust network path with PyTorch on the committed fixture
-//! (`tests/fixtures/network/`, written by `model/train/colabsfm_train/fixture.py` from the
-//! RANDOM-WEIGHT small-width export, see its README: it checks the plumbing, not a model).
+//! Parity of the Rust network path with PyTorch on two committed fixtures, both written by
+//! `model/train/colabsfm_train/fixture.py`: `tests/fixtures/network/` from a RANDOM-WEIGHT
+//! small-width export (its README: it checks the plumbing, not a model), and
+//! `tests/fixtures/network-bundled/` from the checkpoint of the bundled model
+//! (`model/weights/`, which the server compiles in).
 //!
 //! The index inputs are computed in Rust and compared with the fixture's; the three graphs run
 //! through ONNX Runtime on them and every output must match torch within the fixture's
@@ -20,8 +22,19 @@ use model::spatial::KdIndex;
 use model::{PointCloud, Sim3};
 use nalgebra::{Point3, Vector3};
 
+/// The random-weight fixture: its graphs and manifest lie in the fixture folder.
 fn dir() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/network")
+}
+
+/// The bundled model's fixture (`fixture.py` on the shipped checkpoint); the model is
+/// `model/weights/`.
+fn bundled_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/network-bundled")
+}
+
+fn weights_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("weights")
 }
 
 /// A tensor read from NPY v1/v2 (little-endian float32 or int64, C order).
@@ -75,21 +88,43 @@ fn read_npy(path: &Path) -> Npy {
 
 struct Fixture {
     doc: serde_json::Value,
+    /// Folder of fixture.json and its arrays.
+    dir: PathBuf,
+    /// Folder of the model's manifest and graphs.
+    model_dir: PathBuf,
 }
 
 impl Fixture {
-    fn load() -> Self {
-        let text = std::fs::read_to_string(dir().join("fixture.json")).expect("fixture.json");
+    fn load_from(dir: PathBuf, model_dir: PathBuf) -> Self {
+        let text = std::fs::read_to_string(dir.join("fixture.json")).expect("fixture.json");
         Self {
             doc: serde_json::from_str(&text).expect("fixture.json parses"),
+            dir,
+            model_dir,
         }
+    }
+
+    /// The random-weight fixture.
+    fn load() -> Self {
+        Self::load_from(dir(), dir())
+    }
+
+    /// The bundled model's fixture.
+    fn bundled() -> Self {
+        Self::load_from(bundled_dir(), weights_dir())
+    }
+
+    /// The model's manifest path (`<model>.json`).
+    fn manifest_path(&self) -> PathBuf {
+        let name = self.doc["model"].as_str().expect("fixture names its model");
+        self.model_dir.join(format!("{name}.json"))
     }
 
     fn file(&self, call: &str, side: &str, name: &str) -> PathBuf {
         let f = self.doc["calls"][call][side][name]
             .as_str()
             .unwrap_or_else(|| panic!("fixture has no {call}.{side}.{name}"));
-        dir().join(f)
+        self.dir.join(f)
     }
 
     fn f32(&self, call: &str, side: &str, name: &str) -> F32Tensor {
@@ -141,8 +176,8 @@ impl Fixture {
     }
 }
 
-fn manifest() -> Manifest {
-    Manifest::load(&dir().join("parity-tiny-random.json")).expect("manifest loads and checks")
+fn manifest(fx: &Fixture) -> Manifest {
+    Manifest::load(&fx.manifest_path()).expect("manifest loads and checks")
 }
 
 /// `got` equals `want` except where two entries of a row are at exactly the same distance
@@ -184,8 +219,16 @@ fn same_up_to_ties(
 
 #[test]
 fn rust_indices_equal_the_fixture() {
-    let fx = Fixture::load();
-    let m = manifest();
+    indices_equal(Fixture::load());
+}
+
+#[test]
+fn rust_indices_equal_the_bundled_fixture() {
+    indices_equal(Fixture::bundled());
+}
+
+fn indices_equal(fx: Fixture) {
+    let m = manifest(&fx);
     let d2 = |a: [f32; 3], b: [f32; 3]| -> f64 {
         (0..3)
             .map(|k| (f64::from(a[k]) - f64::from(b[k])).powi(2))
@@ -236,8 +279,16 @@ fn rust_indices_equal_the_fixture() {
 
 #[test]
 fn rust_selection_and_matches_equal_the_fixture() {
-    let fx = Fixture::load();
-    let m = manifest();
+    selection_equal(Fixture::load());
+}
+
+#[test]
+fn rust_selection_and_matches_equal_the_bundled_fixture() {
+    selection_equal(Fixture::bundled());
+}
+
+fn selection_equal(fx: Fixture) {
+    let m = manifest(&fx);
     let scores = fx.f32("coarse", "outputs", "coarse_scores");
     let picked = select_coarse(
         &scores.data,
@@ -247,7 +298,11 @@ fn rust_selection_and_matches_equal_the_fixture() {
     )
     .expect("select");
     let sel = |k: &str| {
-        Fixture::i64_at(&dir().join(fx.doc["selection"][k].as_str().expect("selection"))).1
+        Fixture::i64_at(
+            &fx.dir
+                .join(fx.doc["selection"][k].as_str().expect("selection")),
+        )
+        .1
     };
     let (si, ti): (Vec<usize>, Vec<usize>) = picked.into_iter().unzip();
     assert_eq!(
@@ -265,8 +320,11 @@ fn rust_selection_and_matches_equal_the_fixture() {
     let la = fx.f32("fine", "outputs", "log_assignment");
     let found =
         fine_matches(&la.data, &sp, &tp, m.preprocessing.match_probability).expect("matches");
-    let corr = Fixture::i64_at(&dir().join(fx.doc["correspondences"].as_str().expect("c"))).1;
-    let scores = match read_npy(&dir().join(fx.doc["correspondence_scores"].as_str().expect("s"))) {
+    let corr = Fixture::i64_at(&fx.dir.join(fx.doc["correspondences"].as_str().expect("c"))).1;
+    let scores = match read_npy(
+        &fx.dir
+            .join(fx.doc["correspondence_scores"].as_str().expect("s")),
+    ) {
         Npy::F32(_, d) => d,
         other => panic!("scores: {other:?}"),
     };
@@ -286,7 +344,7 @@ fn rust_selection_and_matches_equal_the_fixture() {
     let all = &fx.doc["unthresholded"];
     let t = all["match_probability"].as_f64().expect("threshold") as f32;
     let found = fine_matches(&la.data, &sp, &tp, t).expect("matches");
-    let corr = Fixture::i64_at(&dir().join(all["correspondences"].as_str().expect("c"))).1;
+    let corr = Fixture::i64_at(&fx.dir.join(all["correspondences"].as_str().expect("c"))).1;
     assert!(
         !corr.is_empty(),
         "the fixture should have unthresholded matches"
@@ -296,7 +354,10 @@ fn rust_selection_and_matches_equal_the_fixture() {
         .flat_map(|m| [m.source as i64, m.target as i64])
         .collect();
     assert_eq!(got, corr, "unthresholded correspondences");
-    let scores = match read_npy(&dir().join(all["correspondence_scores"].as_str().expect("s"))) {
+    let scores = match read_npy(
+        &fx.dir
+            .join(all["correspondence_scores"].as_str().expect("s")),
+    ) {
         Npy::F32(_, d) => d,
         other => panic!("scores: {other:?}"),
     };
@@ -345,6 +406,16 @@ fn max_diff(name: &str, got: &F32Tensor, want: &F32Tensor) -> f32 {
 
 #[test]
 fn onnx_graphs_match_torch() {
+    graphs_match(Fixture::load());
+}
+
+/// The bundled model (`model/weights/`, what the server compiles in) on its own fixture.
+#[test]
+fn bundled_model_matches_torch() {
+    graphs_match(Fixture::bundled());
+}
+
+fn graphs_match(fx: Fixture) {
     if !library_path().is_file() {
         if std::env::var("COLABSFM_SKIP_ORT").as_deref() == Ok("1") {
             eprintln!(
@@ -359,9 +430,7 @@ fn onnx_graphs_match_torch() {
             library_path().display()
         );
     }
-    let fx = Fixture::load();
-    let mut model =
-        NetworkModel::load(&dir().join("parity-tiny-random.json"), 1).expect("model loads");
+    let mut model = NetworkModel::load(&fx.manifest_path(), 1).expect("model loads");
     let tol = fx.tolerance();
     let src = fx.cloud(&model.manifest, "src");
     let tgt = fx.cloud(&model.manifest, "tgt");
@@ -419,7 +488,7 @@ fn onnx_graphs_match_torch() {
     // also through the `Matcher` interface.
     model.manifest.preprocessing.coarse_matches = fx.coarse_matches();
     let found = model.match_pair(&src, &tgt).expect("pair matches");
-    let corr = Fixture::i64_at(&dir().join(fx.doc["correspondences"].as_str().expect("c"))).1;
+    let corr = Fixture::i64_at(&fx.dir.join(fx.doc["correspondences"].as_str().expect("c"))).1;
     let got: Vec<i64> = found
         .iter()
         .flat_map(|m| [m.source as i64, m.target as i64])
@@ -429,7 +498,7 @@ fn onnx_graphs_match_torch() {
     // the fixture has matches.
     model.manifest.preprocessing.match_probability = 0.0;
     let all = &fx.doc["unthresholded"];
-    let corr = Fixture::i64_at(&dir().join(all["correspondences"].as_str().expect("c"))).1;
+    let corr = Fixture::i64_at(&fx.dir.join(all["correspondences"].as_str().expect("c"))).1;
     assert!(
         !corr.is_empty(),
         "the fixture should have unthresholded matches"
@@ -467,8 +536,7 @@ fn onnx_graphs_match_torch() {
     let stages: Vec<&str> = matcher.take_timings().iter().map(|t| t.0).collect();
     assert_eq!(stages, vec!["coarse_fine"]);
     // A matcher without cache computes the same thing.
-    let mut unthresholded =
-        NetworkModel::load(&dir().join("parity-tiny-random.json"), 1).expect("model loads");
+    let mut unthresholded = NetworkModel::load(&fx.manifest_path(), 1).expect("model loads");
     unthresholded.manifest.preprocessing.match_probability = 0.0;
     unthresholded.manifest.preprocessing.coarse_matches = fx.coarse_matches();
     let mut uncached = NetworkMatcher::from_model(unthresholded).with_cache_capacity(0);
@@ -480,8 +548,7 @@ fn onnx_graphs_match_torch() {
     assert_eq!(registrar.resolve("network").expect("network"), "network");
     assert_eq!(registrar.resolve("auto").expect("auto"), "fpfh");
     assert_eq!(registrar.available(), vec!["fpfh", "network"]);
-    let mut preferred =
-        NetworkModel::load(&dir().join("parity-tiny-random.json"), 1).expect("model loads");
+    let mut preferred = NetworkModel::load(&fx.manifest_path(), 1).expect("model loads");
     preferred.manifest.use_as_default = true;
     let registrar = model::pipeline::Registrar::with_network(NetworkMatcher::from_model(preferred));
     assert_eq!(registrar.resolve("auto").expect("auto"), "network");
@@ -532,7 +599,7 @@ fn manifest_mismatch_is_refused_naming_the_field() {
         assert!(err.contains(field), "{err} should name {field}");
     }
     // A graph file that does not hash to the manifest's sha256 is refused.
-    let m = manifest();
+    let m = manifest(&Fixture::load());
     let mut bad = m.clone();
     bad.graphs.fine.sha256 = "00".repeat(32);
     let err = bad

@@ -24,6 +24,7 @@ use crate::prepare::{subsample_indices, Normalised};
 
 pub use inputs::{cloud_indices, CloudIndices, IndexMatrix, IndexSizes};
 pub use manifest::Manifest;
+
 pub use runtime::{library_path, F32Tensor, Graphs, Input};
 pub use select::{fine_matches, select_coarse, PointMatch};
 
@@ -276,6 +277,19 @@ pub struct EncodedCloud {
     pub keep: Vec<usize>,
 }
 
+/// Per-registration overrides of the model's selection constants (the manifest's values when
+/// absent): `coarse_matches` patch pairs refined by the fine graph, and the Sinkhorn probability
+/// `match_probability` a fine correspondence needs.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct NetworkOptions {
+    pub coarse_matches: Option<usize>,
+    pub match_probability: Option<f32>,
+}
+
+/// Most coarse patch pairs a registration may refine.
+pub const MAX_COARSE_MATCHES: usize = 4096;
+
 /// Default number of encoded clouds a [`NetworkMatcher`] keeps (≈0.6 MB each at 2048 points).
 pub const DEFAULT_ENCODER_CACHE: usize = 64;
 
@@ -287,7 +301,8 @@ pub const DEFAULT_ENCODER_CACHE: usize = 64;
 /// [`NetworkMatcher::last_error`]): the [`Matcher`] interface cannot return errors.
 ///
 /// Encoded clouds are cached (least recently used first out) under the SHA-256 of the exact
-/// network inputs (subsampled points and normals as f32, in the normalised frame): a map
+/// network inputs (subsampled points and normals as f32, in the normalised frame, and which
+/// prepared points they are) and the model name: a map
 /// registered again with the same normalisation — the same map and unit, whatever the other
 /// map — skips its index computation and its encoder run, and a hit can never serve features
 /// of different inputs.
@@ -299,6 +314,8 @@ pub struct NetworkMatcher {
     cache_hits: u64,
     cache_misses: u64,
     timings: Vec<(&'static str, f64)>,
+    /// The manifest's (coarse_matches, match_probability), restored when an option is absent.
+    selection_defaults: (usize, f32),
 }
 
 impl NetworkMatcher {
@@ -309,7 +326,10 @@ impl NetworkMatcher {
 
     /// A matcher over an already loaded model, with [`DEFAULT_ENCODER_CACHE`] cache entries.
     pub fn from_model(model: NetworkModel) -> Self {
+        let p = &model.manifest.preprocessing;
+        let selection_defaults = (p.coarse_matches, p.match_probability);
         Self {
+            selection_defaults,
             model,
             last_error: None,
             cache: VecDeque::new(),
@@ -325,6 +345,26 @@ impl NetworkMatcher {
         self.cache_capacity = capacity;
         self.cache.truncate(capacity);
         self
+    }
+
+    /// Applies per-registration selection overrides (absent ones take the manifest's values).
+    pub fn configure(&mut self, opts: &NetworkOptions) -> Result<(), NetworkError> {
+        let k = opts.coarse_matches.unwrap_or(self.selection_defaults.0);
+        let p = opts.match_probability.unwrap_or(self.selection_defaults.1);
+        if !(1..=MAX_COARSE_MATCHES).contains(&k) {
+            return Err(NetworkError::Input(format!(
+                "network.coarse_matches {k}: expected 1..={MAX_COARSE_MATCHES}"
+            )));
+        }
+        if !(0.0..1.0).contains(&p) {
+            return Err(NetworkError::Input(format!(
+                "network.match_probability {p}: expected a value in [0, 1)"
+            )));
+        }
+        let pre = &mut self.model.manifest.preprocessing;
+        pre.coarse_matches = k;
+        pre.match_probability = p;
+        Ok(())
     }
 
     /// The loaded model's manifest.
@@ -348,6 +388,10 @@ impl NetworkMatcher {
         let mut h = Sha256::new();
         for v in pts.iter().chain(&nrm).flatten() {
             h.update(v.to_le_bytes());
+        }
+        // The kept indices too: a hit must also map network points to the same prepared points.
+        for &i in &keep {
+            h.update((i as u64).to_le_bytes());
         }
         h.update(self.model.manifest.name.as_bytes());
         let key: [u8; 32] = h.finalize().into();

@@ -22,8 +22,12 @@ from .network import RefineRoITr
 
 #: Coarse correspondences refined per pair.
 COARSE_MATCHES = 128
-#: A fine correspondence needs at least this Sinkhorn probability.
-MATCH_PROBABILITY = 0.05
+#: A fine correspondence needs at least this Sinkhorn probability. 0: every mutual argmax of a
+#: patch pair is a (scored) correspondence and RANSAC weighs them by probability. Chosen for the
+#: bundled model on tuning pairs of its training scenes (`dataset make --seed 1000`, 32 pairs):
+#: RR SE(3) 87.5 % / Sim(3) 56.2 % at 0, 25.0 % / 25.0 % at 0.05 (CPU-trained, its Sinkhorn
+#: probabilities are low, ~0.01–0.1).
+MATCH_PROBABILITY = 0.0
 IR_TAU = 0.1
 FMR_THRESHOLD = 0.05
 RR_ROTATION_DEG = 5.0

@@ -148,3 +148,16 @@ class TieOrderTest(unittest.TestCase):
             d2 = ((p64 - p64[r]) ** 2).sum(-1)
             want = np.lexsort((np.arange(200), d2))[:20]
             np.testing.assert_array_equal(got[r], want)
+
+
+class ReleaseTest(unittest.TestCase):
+    def test_default_only_when_not_worse_in_both_modes(self) -> None:
+        from colabsfm_train import release
+
+        def res(se3: float, sim3: float) -> dict:
+            return {"modes": {"se3": {"registration_recall": se3},
+                              "sim3": {"registration_recall": sim3}}}
+
+        self.assertTrue(release.decide(res(0.6, 0.5), res(0.5, 0.5))[0])
+        self.assertFalse(release.decide(res(0.6, 0.2), res(0.5, 0.3))[0])
+        self.assertFalse(release.decide(res(0.1, 0.9), res(0.5, 0.3))[0])

@@ -48,6 +48,9 @@ pub struct BenchArgs {
     /// Print JSON (rows per run and their mean) instead of tables.
     #[arg(long)]
     pub json: bool,
+    /// Also write that JSON to this file (the tables are still printed).
+    #[arg(long)]
+    pub json_out: Option<PathBuf>,
 }
 
 /// One pair loaded once for all runs.
@@ -98,11 +101,13 @@ pub fn run(args: BenchArgs) -> Result<ExitCode, Failure> {
     };
     let per_run: Vec<Vec<Row>> = runs.iter().map(|o| bench::summarise(o)).collect();
     let mean = mean_rows(&per_run);
+    let doc = json!({ "method": label, "runs": per_run, "mean": mean });
+    if let Some(path) = &args.json_out {
+        std::fs::write(path, doc.to_string())
+            .map_err(|e| Failure::runtime(format!("{}: {e}", path.display())))?;
+    }
     if args.json {
-        println!(
-            "{}",
-            json!({ "method": label, "runs": per_run, "mean": mean })
-        );
+        println!("{doc}");
     } else {
         let title = format!(
             "method {label}: {} pair(s), mean of {} run(s)",

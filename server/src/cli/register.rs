@@ -88,6 +88,7 @@ pub fn registration_json(reg: &Registration) -> serde_json::Value {
         "matrix": t.matrix_rows(),
         "mode": reg.mode,
         "method": reg.method,
+        "model": reg.model,
         "correspondences": reg.correspondences,
         "inliers": reg.inliers,
         "inlier_ratio": reg.inlier_ratio,

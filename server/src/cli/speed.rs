@@ -38,6 +38,10 @@ pub struct SpeedArgs {
     pub seed: u64,
     #[command(flatten)]
     pub network: NetworkArgs,
+    /// Pipeline options as JSON merged over the defaults (as for `register --options`), e.g.
+    /// '{"network": {"coarse_matches": 64}}'.
+    #[arg(long)]
+    pub options: Option<String>,
     /// Print JSON instead of a table.
     #[arg(long)]
     pub json: bool,
@@ -132,7 +136,7 @@ pub fn run(args: SpeedArgs) -> Result<ExitCode, Failure> {
     let (src, tgt, gt) = maps(args.points, args.mode, args.seed)?;
     let opts = RegisterOptions {
         mode: args.mode,
-        ..RegisterOptions::default()
+        ..super::register::parse_options(args.options.as_deref())?
     };
     let mut results = Vec::new();
 
