@@ -11,7 +11,7 @@ use std::collections::BTreeMap;
 use std::process::ExitCode;
 use std::time::Instant;
 
-use model::pipeline::{RegisterOptions, Registrar, Registration};
+use model::pipeline::{RegisterError, RegisterOptions, Registrar, Registration};
 use model::prepare::prepare;
 use model::synth::{self, SynthOptions};
 use model::{metrics, Mode, PointCloud, Sim3};
@@ -105,11 +105,26 @@ impl Measured {
         }
     }
 
-    fn record(&mut self, ms: f64, extra: &[(String, f64)], r: Result<Registration, String>) {
-        self.totals.push(ms);
-        for (k, v) in extra {
-            self.stages.entry(k.clone()).or_default().push(*v);
+    /// Runs `register` once as a warm-up, then `runs` timed times.
+    fn measure(
+        label: impl Into<String>,
+        runs: usize,
+        mut register: impl FnMut() -> Result<Registration, RegisterError>,
+    ) -> Self {
+        let mut m = Self::new(label);
+        for i in 0..=runs {
+            let t0 = Instant::now();
+            let r = register();
+            let ms = t0.elapsed().as_secs_f64() * 1e3;
+            if i > 0 {
+                m.record(ms, r.map_err(|e| e.to_string()));
+            }
         }
+        m
+    }
+
+    fn record(&mut self, ms: f64, r: Result<Registration, String>) {
+        self.totals.push(ms);
         match r {
             Ok(reg) => {
                 for t in &reg.timings {
@@ -140,20 +155,13 @@ pub fn run(args: SpeedArgs) -> Result<ExitCode, Failure> {
     };
     let mut results = Vec::new();
 
-    let mut fpfh = Measured::new("fpfh");
     let classical_opts = RegisterOptions {
         method: "fpfh".into(),
         ..opts.clone()
     };
-    for i in 0..=args.runs {
-        let t0 = Instant::now();
-        let r = Registrar::classical().register(&src, &tgt, &classical_opts);
-        let ms = t0.elapsed().as_secs_f64() * 1e3;
-        if i > 0 {
-            fpfh.record(ms, &[], r.map_err(|e| e.to_string()));
-        }
-    }
-    results.push(fpfh);
+    results.push(Measured::measure("fpfh", args.runs, || {
+        Registrar::classical().register(&src, &tgt, &classical_opts)
+    }));
 
     let net_opts = RegisterOptions {
         method: "network".into(),
@@ -167,16 +175,11 @@ pub fn run(args: SpeedArgs) -> Result<ExitCode, Failure> {
         .network()
         .map(|n| n.manifest().name.clone())
         .unwrap_or_default();
-    let mut cold = Measured::new(format!("network cold ({name})"));
-    for i in 0..=args.runs {
-        let t0 = Instant::now();
-        let r = cold_registrar.register(&src, &tgt, &net_opts);
-        let ms = t0.elapsed().as_secs_f64() * 1e3;
-        if i > 0 {
-            cold.record(ms, &[], r.map_err(|e| e.to_string()));
-        }
-    }
-    results.push(cold);
+    results.push(Measured::measure(
+        format!("network cold ({name})"),
+        args.runs,
+        || cold_registrar.register(&src, &tgt, &net_opts),
+    ));
 
     let mut warm_registrar = args.network.registrar();
     let t0 = Instant::now();
@@ -189,16 +192,11 @@ pub fn run(args: SpeedArgs) -> Result<ExitCode, Failure> {
         (Ok(a), Ok(b)) => (a, b),
         (Err(e), _) | (_, Err(e)) => return Err(Failure::runtime(format!("prepare: {e}"))),
     };
-    let mut warm = Measured::new(format!("network warm ({name})"));
-    for i in 0..=args.runs {
-        let t0 = Instant::now();
-        let r = warm_registrar.register_prepared(&ps, &pt, &net_opts);
-        let ms = t0.elapsed().as_secs_f64() * 1e3;
-        if i > 0 {
-            warm.record(ms, &[], r.map_err(|e| e.to_string()));
-        }
-    }
-    results.push(warm);
+    results.push(Measured::measure(
+        format!("network warm ({name})"),
+        args.runs,
+        || warm_registrar.register_prepared(&ps, &pt, &net_opts),
+    ));
 
     let base = results[0].median();
     let rows: Vec<serde_json::Value> = results
