@@ -113,9 +113,8 @@ pub const METHODS: &[&str] = &["auto", "fpfh", "network"];
 /// is stateless and built per call. The free functions [`register`] and friends use a
 /// [`Registrar::classical`] (no network).
 pub struct Registrar {
-    network: Option<NetworkMatcher>,
-    /// Why the network is absent (reported when a request asks for it).
-    network_missing: String,
+    /// The network matcher, or why there is none (reported when a request asks for it).
+    network: Result<NetworkMatcher, String>,
 }
 
 impl Default for Registrar {
@@ -127,18 +126,14 @@ impl Default for Registrar {
 impl Registrar {
     /// A registrar without a network: "auto" means "fpfh", "network" is refused.
     pub fn classical() -> Self {
-        Self {
-            network: None,
-            network_missing: "no network model is loaded".into(),
-        }
+        Self::without_network("no network model is loaded")
     }
 
     /// A registrar with a network ("auto" is the network when its manifest says
     /// `use_as_default`).
     pub fn with_network(network: NetworkMatcher) -> Self {
         Self {
-            network: Some(network),
-            network_missing: String::new(),
+            network: Ok(network),
         }
     }
 
@@ -146,19 +141,23 @@ impl Registrar {
     /// request for "network" is told.
     pub fn without_network(why: impl Into<String>) -> Self {
         Self {
-            network: None,
-            network_missing: why.into(),
+            network: Err(why.into()),
         }
     }
 
     /// The loaded network matcher, if any.
     pub fn network(&self) -> Option<&NetworkMatcher> {
-        self.network.as_ref()
+        self.network.as_ref().ok()
+    }
+
+    /// Why there is no network matcher (`None` when one is loaded).
+    pub fn network_missing(&self) -> Option<&str> {
+        self.network.as_ref().err().map(String::as_str)
     }
 
     /// Methods that can run here ("fpfh", and "network" when a model is loaded).
     pub fn available(&self) -> Vec<&'static str> {
-        if self.network.is_some() {
+        if self.network.is_ok() {
             vec!["fpfh", "network"]
         } else {
             vec!["fpfh"]
@@ -168,18 +167,13 @@ impl Registrar {
     /// The matcher a method name selects here ("auto" → "network" when a model is loaded and
     /// its manifest says `use_as_default`, else "fpfh").
     pub fn resolve(&self, method: &str) -> Result<&'static str, RegisterError> {
-        let network_default = self
-            .network
-            .as_ref()
-            .is_some_and(|n| n.manifest().use_as_default);
-        match method {
-            "auto" if network_default => Ok("network"),
-            "auto" | "fpfh" => Ok("fpfh"),
-            "network" if self.network.is_some() => Ok("network"),
-            "network" => Err(RegisterError::NetworkUnavailable(
-                self.network_missing.clone(),
-            )),
-            other => Err(RegisterError::UnknownMethod(
+        let network_default = self.network().is_some_and(|n| n.manifest().use_as_default);
+        match (method, &self.network) {
+            ("auto", _) if network_default => Ok("network"),
+            ("auto" | "fpfh", _) => Ok("fpfh"),
+            ("network", Ok(_)) => Ok("network"),
+            ("network", Err(why)) => Err(RegisterError::NetworkUnavailable(why.clone())),
+            (other, _) => Err(RegisterError::UnknownMethod(
                 other.to_string(),
                 METHODS.join(", "),
             )),
@@ -248,7 +242,7 @@ impl Registrar {
         let method = self.resolve(&opts.method)?;
         let mut fpfh;
         let (matcher, model): (&mut dyn Matcher, String) = match (method, self.network.as_mut()) {
-            ("network", Some(n)) => {
+            ("network", Ok(n)) => {
                 n.configure(&opts.network)
                     .map_err(|e| RegisterError::InvalidOptions(e.to_string()))?;
                 let name = n.manifest().name.clone();

@@ -135,7 +135,8 @@ pub struct AppState {
 
 pub type App = Arc<AppState>;
 
-/// The learned matcher's availability, probed once at start-up (each worker then loads its own).
+/// The learned matcher's availability, read at start-up from the first worker's registrar
+/// (the other workers load their own when it is available).
 #[derive(Debug, Clone, Default)]
 pub struct NetworkStatus {
     /// The loaded model's name (empty when unavailable).
@@ -147,26 +148,13 @@ pub struct NetworkStatus {
 }
 
 impl NetworkStatus {
-    /// Loads the configured model once to see whether it works.
-    pub fn probe(config: &Config) -> Self {
-        match crate::network::load_matcher(&config.network.settings()) {
-            Ok(Some(m)) => Self {
-                model: m.manifest().name.clone(),
-                default: m.manifest().use_as_default,
-                unavailable: None,
-            },
-            Ok(None) => Self {
-                model: String::new(),
-                default: false,
-                unavailable: Some(
-                    "no network model is configured (network.model = \"none\")".into(),
-                ),
-            },
-            Err(e) => Self {
-                model: String::new(),
-                default: false,
-                unavailable: Some(e.to_string()),
-            },
+    /// What `registrar` offers.
+    pub fn of(registrar: &model::pipeline::Registrar) -> Self {
+        let manifest = registrar.network().map(|n| n.manifest());
+        Self {
+            model: manifest.map(|m| m.name.clone()).unwrap_or_default(),
+            default: manifest.is_some_and(|m| m.use_as_default),
+            unavailable: registrar.network_missing().map(str::to_string),
         }
     }
 
@@ -455,9 +443,9 @@ impl AppState {
         }
         if method == "network" {
             if let Some(why) = &self.network.unavailable {
-                return Err(ApiError::InvalidArgument(format!(
-                    "registration method \"network\" is not available: {why}"
-                )));
+                return Err(ApiError::InvalidArgument(
+                    model::pipeline::RegisterError::NetworkUnavailable(why.clone()).to_string(),
+                ));
             }
         }
         let mut clouds: Vec<(i64, PointCloud)> = Vec::new();

@@ -41,19 +41,29 @@ pub struct WorkerPool {
 }
 
 impl WorkerPool {
-    /// Starts `app.workers` worker threads that use `rt` for database calls.
-    pub fn start(app: App, rt: Handle) -> std::io::Result<Self> {
+    /// Starts `app.workers` worker threads that use `rt` for database calls. The first worker
+    /// takes `first` (loaded by the caller, whose state `app.network` describes); the others
+    /// load their own network matcher when `first` has one.
+    pub fn start(app: App, rt: Handle, first: Registrar) -> std::io::Result<Self> {
         let (tx, exited) = std::sync::mpsc::channel();
         let mut threads = Vec::new();
+        let mut first = Some(first);
         for i in 0..app.workers {
             let app = app.clone();
             let rt = rt.clone();
             let tx = tx.clone();
+            let given = first.take();
             threads.push(
                 std::thread::Builder::new()
                     .name(format!("colabsfm-worker-{i}"))
                     .spawn(move || {
-                        worker_loop(&app, &rt, i);
+                        // Each worker owns its ONNX sessions and encoder cache (Session::run
+                        // takes &mut self).
+                        let registrar = given.unwrap_or_else(|| match &app.network.unavailable {
+                            None => crate::network::registrar(&app.config.network.settings()),
+                            Some(why) => Registrar::without_network(why.clone()),
+                        });
+                        worker_loop(&app, &rt, i, registrar);
                         let _ = tx.send(());
                     })?,
             );
@@ -80,13 +90,8 @@ impl WorkerPool {
     }
 }
 
-fn worker_loop(app: &App, rt: &Handle, index: usize) {
+fn worker_loop(app: &App, rt: &Handle, index: usize, mut registrar: Registrar) {
     let lease = Duration::from_secs_f64(app.config.jobs.lease_s);
-    // Each worker owns its ONNX sessions and encoder cache (Session::run takes &mut self).
-    let mut registrar = match &app.network.unavailable {
-        None => crate::network::registrar(&app.config.network.settings()),
-        Some(why) => Registrar::without_network(why.clone()),
-    };
     tracing::debug!(worker = index, methods = ?registrar.available(), "worker started");
     while !app.is_shutting_down() {
         // Register interest before claiming so a job queued in between wakes us.

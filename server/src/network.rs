@@ -10,10 +10,7 @@ use std::path::Path;
 use model::network::{Manifest, NetworkError, NetworkMatcher, NetworkModel};
 use model::pipeline::Registrar;
 
-/// Name of the bundled model (`model/weights/<name>.json` and its three graphs).
-pub const BUNDLED_NAME: &str = "refine-roitr-v1";
-
-/// The bundled model's manifest with its graphs embedded (hashes checked when opened).
+/// The bundled model's manifest (`model/weights/refine-roitr-v1.json`) with its graphs embedded (hashes checked when opened).
 pub fn bundled_manifest() -> Result<Manifest, NetworkError> {
     Manifest::embedded(
         include_str!("../../model/weights/refine-roitr-v1.json"),

@@ -140,7 +140,9 @@ pub async fn run(args: ServeArgs) -> anyhow::Result<()> {
             "re-queued jobs left running by a previous process"
         );
     }
-    let network = NetworkStatus::probe(&config);
+    // The first worker's registrar, loaded here so start-up knows what "auto" means.
+    let first_registrar = crate::network::registrar(&config.network.settings());
+    let network = NetworkStatus::of(&first_registrar);
     match &network.unavailable {
         None => tracing::info!(
             model = %network.model,
@@ -185,7 +187,11 @@ pub async fn run(args: ServeArgs) -> anyhow::Result<()> {
         .await
         .with_context(|| format!("cannot listen on {}", config.listen))?;
     let addr = listener.local_addr()?;
-    let pool = WorkerPool::start(app.clone(), tokio::runtime::Handle::current())?;
+    let pool = WorkerPool::start(
+        app.clone(),
+        tokio::runtime::Handle::current(),
+        first_registrar,
+    )?;
     tracing::info!(%addr, workers = app.workers, database = %url, "colabsfm serving gRPC and REST");
     // Machine-readable line for scripts and tests.
     println!("colabsfm listening on {addr}");

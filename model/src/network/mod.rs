@@ -223,17 +223,21 @@ impl NetworkModel {
     ) -> Result<Vec<PointMatch>, NetworkError> {
         let src_enc = self.encode(src)?;
         let tgt_enc = self.encode(tgt)?;
-        self.match_encoded(src, &src_enc, tgt, &tgt_enc)
+        let p = &self.manifest.preprocessing;
+        let selection = (p.coarse_matches, p.match_probability);
+        self.match_encoded(src, &src_enc, tgt, &tgt_enc, selection)
     }
 
     /// [`NetworkModel::match_pair`] after the encoder (its outputs computed or cached by the
-    /// caller): coarse graph, Rust selection, fine graph, Rust extraction.
+    /// caller): coarse graph, Rust selection of `selection.0` coarse matches, fine graph, Rust
+    /// extraction of matches above probability `selection.1`.
     pub fn match_encoded(
         &mut self,
         src: &CloudInput,
         src_enc: &Encoded,
         tgt: &CloudInput,
         tgt_enc: &Encoded,
+        (k, match_probability): (usize, f32),
     ) -> Result<Vec<PointMatch>, NetworkError> {
         let t0 = Instant::now();
         let coarse = self.coarse(src, src_enc, tgt, tgt_enc)?;
@@ -242,7 +246,6 @@ impl NetworkModel {
             [r, c] => (r, c),
             _ => return Err(NetworkError::Output("coarse_scores is not 2-D".into())),
         };
-        let k = self.manifest.preprocessing.coarse_matches;
         let picked = select_coarse(&coarse.scores.data, rows, cols, k)?;
         let (si, ti): (Vec<usize>, Vec<usize>) = picked.into_iter().unzip();
         let sp = select::gather_patches(&src.indices.patches, &si)?;
@@ -254,12 +257,7 @@ impl NetworkModel {
             &sp,
             &tp,
         )?;
-        let matches = fine_matches(
-            &la.data,
-            &sp,
-            &tp,
-            self.manifest.preprocessing.match_probability,
-        );
+        let matches = fine_matches(&la.data, &sp, &tp, match_probability);
         tracing::debug!(
             coarse_ms,
             fine_ms = t1.elapsed().as_secs_f64() * 1e3,
@@ -314,8 +312,8 @@ pub struct NetworkMatcher {
     cache_hits: u64,
     cache_misses: u64,
     timings: Vec<(&'static str, f64)>,
-    /// The manifest's (coarse_matches, match_probability), restored when an option is absent.
-    selection_defaults: (usize, f32),
+    /// Per-registration overrides of the manifest's selection constants.
+    options: NetworkOptions,
 }
 
 impl NetworkMatcher {
@@ -326,10 +324,8 @@ impl NetworkMatcher {
 
     /// A matcher over an already loaded model, with [`DEFAULT_ENCODER_CACHE`] cache entries.
     pub fn from_model(model: NetworkModel) -> Self {
-        let p = &model.manifest.preprocessing;
-        let selection_defaults = (p.coarse_matches, p.match_probability);
         Self {
-            selection_defaults,
+            options: NetworkOptions::default(),
             model,
             last_error: None,
             cache: VecDeque::new(),
@@ -349,8 +345,9 @@ impl NetworkMatcher {
 
     /// Applies per-registration selection overrides (absent ones take the manifest's values).
     pub fn configure(&mut self, opts: &NetworkOptions) -> Result<(), NetworkError> {
-        let k = opts.coarse_matches.unwrap_or(self.selection_defaults.0);
-        let p = opts.match_probability.unwrap_or(self.selection_defaults.1);
+        let pre = &self.model.manifest.preprocessing;
+        let k = opts.coarse_matches.unwrap_or(pre.coarse_matches);
+        let p = opts.match_probability.unwrap_or(pre.match_probability);
         if !(1..=MAX_COARSE_MATCHES).contains(&k) {
             return Err(NetworkError::Input(format!(
                 "network.coarse_matches {k}: expected 1..={MAX_COARSE_MATCHES}"
@@ -361,10 +358,19 @@ impl NetworkMatcher {
                 "network.match_probability {p}: expected a value in [0, 1)"
             )));
         }
-        let pre = &mut self.model.manifest.preprocessing;
-        pre.coarse_matches = k;
-        pre.match_probability = p;
+        self.options = opts.clone();
         Ok(())
+    }
+
+    /// (coarse matches, match probability): the options over the manifest's values.
+    fn selection(&self) -> (usize, f32) {
+        let pre = &self.model.manifest.preprocessing;
+        (
+            self.options.coarse_matches.unwrap_or(pre.coarse_matches),
+            self.options
+                .match_probability
+                .unwrap_or(pre.match_probability),
+        )
     }
 
     /// The loaded model's manifest.
@@ -455,9 +461,14 @@ impl NetworkMatcher {
         let src = self.encode_cloud(source)?;
         let tgt = self.encode_cloud(target)?;
         let t0 = Instant::now();
-        let matches =
-            self.model
-                .match_encoded(&src.input, &src.encoded, &tgt.input, &tgt.encoded)?;
+        let selection = self.selection();
+        let matches = self.model.match_encoded(
+            &src.input,
+            &src.encoded,
+            &tgt.input,
+            &tgt.encoded,
+            selection,
+        )?;
         self.timings
             .push(("coarse_fine", t0.elapsed().as_secs_f64() * 1e3));
         Ok(matches
