@@ -83,6 +83,16 @@ async fn read_body(body: Body, limit: u64) -> Result<Vec<u8>, ApiError> {
         let chunk = chunk
             .map_err(|e| ApiError::InvalidArgument(format!("cannot read the request body: {e}")))?;
         if (out.len() + chunk.len()) as u64 > limit {
+            // Read and drop the rest (at most another `limit` bytes, within the request's
+            // timeout) so a client that sends its whole body before reading the response gets
+            // the 413 instead of a broken pipe.
+            let mut drained = 0u64;
+            while drained < limit {
+                match stream.next().await {
+                    Some(Ok(c)) => drained += c.len() as u64,
+                    _ => break,
+                }
+            }
             return Err(upload_too_large((out.len() + chunk.len()) as u64, limit));
         }
         out.extend_from_slice(&chunk);
