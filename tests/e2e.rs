@@ -1251,11 +1251,11 @@ async fn running_job_survives_kill9_and_shutdown() {
     assert_close(&b_from_a, &pose(1), "b_from_a after two interruptions");
 }
 
-/// The learned matcher. With the bundled model "auto" (the default) runs the network when the
-/// model's manifest says `use_as_default`, else fpfh; an explicit "network" runs it, reported as
-/// method "network" with the model's name in model_version; "fpfh" stays selectable. With
-/// `network.model=none` "auto" is fpfh and an explicit "network" is refused with 400 /
-/// INVALID_ARGUMENT saying why.
+/// The learned matcher. With the bundled model "auto" (the default) runs the model manifest's
+/// `default_method`; an explicit "network" runs it, reported as method "network" with the
+/// model's name in model_version; "hybrid" runs both and names the kept one ("hybrid:fpfh" or
+/// "hybrid:network"); "fpfh" stays selectable. With `network.model=none` "auto" is fpfh and an
+/// explicit "network" or "hybrid" is refused with 400 / INVALID_ARGUMENT saying why.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn network_method_selection() {
     let bundled = colabsfm_server::network::bundled_manifest().expect("bundled manifest");
@@ -1287,12 +1287,16 @@ async fn network_method_selection() {
         };
         let reg = json(register(None).await.expect("register")).await;
         assert_eq!(reg["job"]["state"], "done", "{reg}");
-        let auto = if network && bundled.use_as_default {
-            "network"
+        let auto = if network {
+            bundled.default_method.as_str()
         } else {
             "fpfh"
         };
-        assert_eq!(reg["registration"]["method"], auto, "{reg}");
+        let method = reg["registration"]["method"].as_str().unwrap_or("");
+        assert!(
+            method == auto || (auto == "hybrid" && method.starts_with("hybrid:")),
+            "auto is {auto}: {reg}"
+        );
         let reg = json(register(Some("fpfh")).await.expect("register")).await;
         assert_eq!(reg["registration"]["method"], "fpfh", "{reg}");
         assert!(
@@ -1315,7 +1319,28 @@ async fn network_method_selection() {
             assert_eq!(reg["registration"]["method"], "network", "{reg}");
             let mv = reg["registration"]["model_version"].as_str().unwrap_or("");
             assert!(mv.ends_with(&format!("/{}", bundled.name)), "{reg}");
+            // hybrid: both matchers run, the kept one is named, the model is recorded.
+            let r = register(Some("hybrid")).await.expect("register");
+            assert_eq!(r.status(), 200);
+            let reg = json(r).await;
+            assert_eq!(reg["job"]["state"], "done", "{reg}");
+            let kept = reg["registration"]["method"].as_str().unwrap_or("");
+            assert!(kept == "hybrid:fpfh" || kept == "hybrid:network", "{reg}");
+            let mv = reg["registration"]["model_version"].as_str().unwrap_or("");
+            assert!(mv.ends_with(&format!("/{}", bundled.name)), "{reg}");
+            assert_close(
+                &sim3_of(&reg["registration"]["target_from_source"]),
+                &pose(1).inverse(),
+                "hybrid a_from_b",
+            );
         } else {
+            let rh = register(Some("hybrid")).await.expect("register");
+            assert_eq!(rh.status(), 400);
+            let msg = json(rh).await["error"]["message"]
+                .as_str()
+                .unwrap_or("")
+                .to_string();
+            assert!(msg.contains("\"hybrid\" is not available"), "{msg}");
             assert_eq!(r.status(), 400);
             let msg = json(r).await["error"]["message"]
                 .as_str()

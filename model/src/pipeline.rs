@@ -10,7 +10,7 @@ use std::time::Instant;
 use serde::{Deserialize, Serialize};
 
 use crate::cloud::PointCloud;
-use crate::estimate::{icp, ransac, IcpOptions, RansacOptions};
+use crate::estimate::{icp, mutual_overlap, ransac, IcpOptions, RansacOptions};
 use crate::fpfh::{FpfhMatcher, FpfhOptions};
 use crate::matching::{Correspondence, Matcher};
 use crate::network::{NetworkMatcher, NetworkOptions};
@@ -30,11 +30,17 @@ pub struct Registration {
     /// Maps source-map coordinates into target-map coordinates (both maps' own frames).
     pub target_from_source: Sim3,
     pub mode: Mode,
-    /// The matcher that ran ("fpfh" or "network"; never "auto").
+    /// The matcher whose estimate this is ("fpfh" or "network"; never "auto" or "hybrid": a
+    /// hybrid registration reports the candidate it kept, see [`Registration::candidates`]).
     pub method: String,
-    /// Name of the network model (its manifest's `name`) when `method` is "network", else empty.
+    /// Name of the network model (its manifest's `name`) when the network ran (method
+    /// "network", or any hybrid registration), else empty.
     #[serde(default)]
     pub model: String,
+    /// Hybrid registrations only: every matcher's candidate, the kept one included, in the order
+    /// they ran (empty otherwise).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub candidates: Vec<Candidate>,
     /// Putative correspondences proposed by the matcher.
     pub correspondences: usize,
     /// Correspondences within the RANSAC inlier threshold of the final transform.
@@ -42,12 +48,53 @@ pub struct Registration {
     /// `inliers / correspondences` (0 when there are none).
     pub inlier_ratio: f64,
     /// Fraction of prepared source points with a target point within the ICP correspondence
-    /// distance after the final transform (an overlap estimate; 0 when ICP is off).
+    /// distance (`icp.max_correspondence_distance`, normalised target units) after the final
+    /// transform: an overlap estimate that does not depend on the matcher (also measured when
+    /// ICP is off).
     pub fitness: f64,
     /// Prepared (subsampled) point counts.
     pub source_points: usize,
     pub target_points: usize,
     pub timings: Vec<StageTiming>,
+}
+
+/// How method "hybrid" compares the matchers' estimates.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct HybridOptions {
+    /// Radius of the two-way overlap score ([`crate::estimate::verify`]), target normalised
+    /// units (default 0.1, the paper's overlap τ).
+    pub radius: f64,
+    /// Points per direction the score looks at, an evenly strided subset (default 5000;
+    /// 0 = all).
+    pub max_points: usize,
+}
+
+impl Default for HybridOptions {
+    fn default() -> Self {
+        Self {
+            radius: 0.1,
+            max_points: 5000,
+        }
+    }
+}
+
+/// One matcher's outcome inside a hybrid registration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Candidate {
+    /// "fpfh" or "network".
+    pub method: String,
+    /// Its two-way overlap score ([`crate::estimate::MutualOverlap::score`], 0 when it found
+    /// no transform); the hybrid keeps the higher.
+    pub score: f64,
+    /// Its [`Registration::fitness`] (0 when it found no transform).
+    pub fitness: f64,
+    /// Its [`Registration::inliers`] (0 when it found no transform).
+    pub inliers: usize,
+    /// Why it found no transform (`None` when it did).
+    pub error: Option<String>,
+    /// Whether the hybrid kept it.
+    pub kept: bool,
 }
 
 /// Why registration failed.
@@ -60,8 +107,10 @@ pub enum RegisterError {
     },
     #[error("unknown registration method {0:?} (available: {1})")]
     UnknownMethod(String, String),
-    #[error("registration method \"network\" is not available: {0}")]
-    NetworkUnavailable(String),
+    /// "network" or "hybrid" asked for (or meant by "auto") without a loaded model: the
+    /// method and why the model is missing.
+    #[error("registration method {0:?} is not available: {1}")]
+    NetworkUnavailable(String, String),
     #[error("the {0} matcher failed: {1}")]
     Matcher(&'static str, String),
     #[error("invalid options: {0}")]
@@ -75,14 +124,17 @@ pub enum RegisterError {
 #[serde(default, deny_unknown_fields)]
 pub struct RegisterOptions {
     pub mode: Mode,
-    /// Matcher name: "auto" (the network when the [`Registrar`] has one loaded whose manifest
-    /// says `use_as_default`, else fpfh), "fpfh" (classical baseline) or "network" (learned;
-    /// needs a loaded model).
+    /// Matcher name: "auto" (the loaded model's manifest's `default_method`; fpfh when no
+    /// model is loaded), "fpfh" (classical baseline), "network" (learned; needs a loaded model)
+    /// or "hybrid" (both, each through RANSAC and ICP; keeps the estimate under which the
+    /// clouds overlap more, measured both ways, see [`HybridOptions`]; needs a loaded model).
     pub method: String,
     pub prepare: PrepareOptions,
     pub fpfh: FpfhOptions,
-    /// Overrides of the network model's selection constants (method "network").
+    /// Overrides of the network model's selection constants (methods "network", "hybrid").
     pub network: NetworkOptions,
+    /// How "hybrid" picks its estimate.
+    pub hybrid: HybridOptions,
     pub ransac: RansacOptions,
     /// Final refinement (`icp.enabled = false` switches it off).
     pub icp: IcpOptions,
@@ -98,6 +150,7 @@ impl Default for RegisterOptions {
             prepare: PrepareOptions::default(),
             fpfh: FpfhOptions::default(),
             network: NetworkOptions::default(),
+            hybrid: HybridOptions::default(),
             ransac: RansacOptions::default(),
             icp: IcpOptions::default(),
             min_inliers: 6,
@@ -106,7 +159,7 @@ impl Default for RegisterOptions {
 }
 
 /// Method names a request may give (see [`RegisterOptions::method`]).
-pub const METHODS: &[&str] = &["auto", "fpfh", "network"];
+pub const METHODS: &[&str] = &["auto", "fpfh", "network", "hybrid"];
 
 /// Runs registrations: owns the matchers that have state (the network's ONNX sessions and
 /// encoder cache), so a worker thread keeps one `Registrar` for its lifetime. The FPFH matcher
@@ -129,8 +182,7 @@ impl Registrar {
         Self::without_network("no network model is loaded")
     }
 
-    /// A registrar with a network ("auto" is the network when its manifest says
-    /// `use_as_default`).
+    /// A registrar with a network ("auto" is its manifest's `default_method`).
     pub fn with_network(network: NetworkMatcher) -> Self {
         Self {
             network: Ok(network),
@@ -155,24 +207,38 @@ impl Registrar {
         self.network.as_ref().err().map(String::as_str)
     }
 
-    /// Methods that can run here ("fpfh", and "network" when a model is loaded).
+    /// Methods that can run here ("fpfh", and "network" and "hybrid" when a model is loaded).
     pub fn available(&self) -> Vec<&'static str> {
         if self.network.is_ok() {
-            vec!["fpfh", "network"]
+            vec!["fpfh", "network", "hybrid"]
         } else {
             vec!["fpfh"]
         }
     }
 
-    /// The matcher a method name selects here ("auto" → "network" when a model is loaded and
-    /// its manifest says `use_as_default`, else "fpfh").
+    /// The method "auto" stands for here: the loaded model's manifest's `default_method`
+    /// ("fpfh", "network" or "hybrid"), or "fpfh" when no model is loaded.
+    pub fn auto_method(&self) -> &'static str {
+        self.network()
+            .map_or("fpfh", |n| n.manifest().default_method.as_str())
+    }
+
+    /// The method a name selects here ("fpfh", "network" or "hybrid"; "auto" →
+    /// [`Registrar::auto_method`]).
     pub fn resolve(&self, method: &str) -> Result<&'static str, RegisterError> {
-        let network_default = self.network().is_some_and(|n| n.manifest().use_as_default);
+        let method = if method == "auto" {
+            self.auto_method()
+        } else {
+            method
+        };
         match (method, &self.network) {
-            ("auto", _) if network_default => Ok("network"),
-            ("auto" | "fpfh", _) => Ok("fpfh"),
+            ("fpfh", _) => Ok("fpfh"),
             ("network", Ok(_)) => Ok("network"),
-            ("network", Err(why)) => Err(RegisterError::NetworkUnavailable(why.clone())),
+            ("hybrid", Ok(_)) => Ok("hybrid"),
+            (m @ ("network" | "hybrid"), Err(why)) => Err(RegisterError::NetworkUnavailable(
+                m.to_string(),
+                why.clone(),
+            )),
             (other, _) => Err(RegisterError::UnknownMethod(
                 other.to_string(),
                 METHODS.join(", "),
@@ -240,23 +306,102 @@ impl Registrar {
         opts: &RegisterOptions,
     ) -> Result<Detailed, RegisterError> {
         let method = self.resolve(&opts.method)?;
-        let mut fpfh;
-        let (matcher, model): (&mut dyn Matcher, String) = match (method, self.network.as_mut()) {
-            ("network", Ok(n)) => {
+        let fpfh = || {
+            let mut o = opts.fpfh.clone();
+            o.seed = opts.prepare.seed;
+            FpfhMatcher::new(o)
+        };
+        match (method, self.network.as_mut()) {
+            (m @ ("network" | "hybrid"), Ok(n)) => {
                 n.configure(&opts.network)
                     .map_err(|e| RegisterError::InvalidOptions(e.to_string()))?;
                 let name = n.manifest().name.clone();
-                (n, name)
+                if m == "network" {
+                    return estimate_pair(n, name, source, target, opts);
+                }
+                let r = opts.hybrid.radius;
+                if !(r.is_finite() && r > 0.0) {
+                    return Err(RegisterError::InvalidOptions(format!(
+                        "hybrid.radius must be a positive number, got {r}"
+                    )));
+                }
+                let _span = tracing::info_span!("hybrid").entered();
+                let classical = estimate_pair(&mut fpfh(), String::new(), source, target, opts);
+                let learned = estimate_pair(n, name.clone(), source, target, opts);
+                hybrid(classical, learned, name, &opts.hybrid)
             }
-            _ => {
-                let mut o = opts.fpfh.clone();
-                o.seed = opts.prepare.seed;
-                fpfh = FpfhMatcher::new(o);
-                (&mut fpfh, String::new())
-            }
-        };
-        estimate_pair(matcher, model, source, target, opts)
+            _ => estimate_pair(&mut fpfh(), String::new(), source, target, opts),
+        }
     }
+}
+
+/// Keeps the candidate under which the clouds overlap more (two-way score; the network's on a
+/// tie; the one that found a transform when only one did) and records both. Timings of both
+/// are kept, prefixed with their matcher's name.
+fn hybrid(
+    classical: Result<Detailed, RegisterError>,
+    learned: Result<Detailed, RegisterError>,
+    model: String,
+    opts: &HybridOptions,
+) -> Result<Detailed, RegisterError> {
+    let summary = |method: &str, r: &Result<Detailed, RegisterError>| match r {
+        Ok(d) => Candidate {
+            method: method.into(),
+            score: mutual_overlap(
+                d.source.cloud.points(),
+                d.target.cloud.points(),
+                &d.target.index,
+                &d.normalised_target_from_source,
+                opts.radius,
+                opts.max_points,
+            )
+            .score(),
+            fitness: d.registration.fitness,
+            inliers: d.registration.inliers,
+            error: None,
+            kept: false,
+        },
+        Err(e) => Candidate {
+            method: method.into(),
+            score: 0.0,
+            fitness: 0.0,
+            inliers: 0,
+            error: Some(e.to_string()),
+            kept: false,
+        },
+    };
+    let mut candidates = vec![summary("fpfh", &classical), summary("network", &learned)];
+    let mut timings = Vec::new();
+    for (prefix, r) in [("fpfh", &classical), ("network", &learned)] {
+        if let Ok(d) = r {
+            timings.extend(d.registration.timings.iter().map(|t| StageTiming {
+                stage: format!("{prefix}/{}", t.stage),
+                ms: t.ms,
+            }));
+        }
+    }
+    let keep_network = match (&classical, &learned) {
+        (Ok(_), Ok(_)) => candidates[1].score >= candidates[0].score,
+        (Err(_), Ok(_)) => true,
+        (Ok(_), Err(_)) => false,
+        (Err(c), Err(l)) => {
+            return Err(RegisterError::NoTransform(format!(
+                "neither matcher found a transform (fpfh: {c}; network: {l})"
+            )))
+        }
+    };
+    candidates[usize::from(keep_network)].kept = true;
+    let mut kept = if keep_network { learned } else { classical }?;
+    tracing::info!(
+        kept = %kept.registration.method,
+        fpfh = candidates[0].score,
+        network = candidates[1].score,
+        "hybrid"
+    );
+    kept.registration.model = model;
+    kept.registration.candidates = candidates;
+    kept.registration.timings = timings;
+    Ok(kept)
 }
 
 /// A registration together with the intermediate data that evaluation needs.
@@ -347,18 +492,18 @@ fn estimate_pair(
     }
     let mut t = found.target_from_source;
     let mut fitness = 0.0;
-    if opts.icp.enabled {
-        let normals = nt.cloud.normals().unwrap_or(&[]);
-        let refined = clock.time("icp", || {
-            icp(sp, tp, normals, &nt.index, t, opts.mode, &opts.icp)
-        });
-        match refined {
-            Ok(r) => {
-                t = r.target_from_source;
-                fitness = r.fitness;
-            }
-            Err(e) => tracing::warn!("ICP refinement failed, keeping the RANSAC estimate: {e}"),
+    // With ICP off, `icp` only measures the fitness of the RANSAC estimate.
+    let normals = nt.cloud.normals().unwrap_or(&[]);
+    let stage = if opts.icp.enabled { "icp" } else { "fitness" };
+    let refined = clock.time(stage, || {
+        icp(sp, tp, normals, &nt.index, t, opts.mode, &opts.icp)
+    });
+    match refined {
+        Ok(r) => {
+            t = r.target_from_source;
+            fitness = r.fitness;
         }
+        Err(e) => tracing::warn!("ICP refinement failed, keeping the RANSAC estimate: {e}"),
     }
     let th2 = opts.ransac.inlier_threshold.powi(2);
     let inliers = corrs
@@ -376,6 +521,7 @@ fn estimate_pair(
         mode: opts.mode,
         method: name.to_string(),
         model,
+        candidates: Vec::new(),
         correspondences: corrs.len(),
         inliers,
         inlier_ratio: if corrs.is_empty() {
@@ -408,7 +554,7 @@ mod tests {
         assert_eq!(r.resolve("fpfh").unwrap(), "fpfh");
         assert!(matches!(
             r.resolve("network"),
-            Err(RegisterError::NetworkUnavailable(_))
+            Err(RegisterError::NetworkUnavailable(..))
         ));
         assert!(matches!(
             r.resolve("sift"),

@@ -15,7 +15,7 @@ use std::path::{Path, PathBuf};
 use model::matching::Matcher;
 use model::network::{
     cloud_indices, fine_matches, library_path, select::gather_patches, select_coarse, CloudInput,
-    Encoded, F32Tensor, IndexMatrix, Manifest, NetworkMatcher, NetworkModel,
+    DefaultMethod, Encoded, F32Tensor, IndexMatrix, Manifest, NetworkMatcher, NetworkModel,
 };
 use model::prepare::Normalised;
 use model::spatial::KdIndex;
@@ -546,12 +546,28 @@ fn graphs_match(fx: Fixture) {
     // The registrar routes "network" to it, and "auto" too when the manifest says so.
     let registrar = model::pipeline::Registrar::with_network(uncached);
     assert_eq!(registrar.resolve("network").expect("network"), "network");
-    assert_eq!(registrar.resolve("auto").expect("auto"), "fpfh");
-    assert_eq!(registrar.available(), vec!["fpfh", "network"]);
-    let mut preferred = NetworkModel::load(&fx.manifest_path(), 1).expect("model loads");
-    preferred.manifest.use_as_default = true;
-    let registrar = model::pipeline::Registrar::with_network(NetworkMatcher::from_model(preferred));
-    assert_eq!(registrar.resolve("auto").expect("auto"), "network");
+    assert_eq!(registrar.resolve("hybrid").expect("hybrid"), "hybrid");
+    assert_eq!(
+        registrar.resolve("auto").expect("auto"),
+        registrar
+            .network()
+            .expect("loaded")
+            .manifest()
+            .default_method
+            .as_str()
+    );
+    assert_eq!(registrar.available(), vec!["fpfh", "network", "hybrid"]);
+    for default in [
+        DefaultMethod::Fpfh,
+        DefaultMethod::Network,
+        DefaultMethod::Hybrid,
+    ] {
+        let mut preferred = NetworkModel::load(&fx.manifest_path(), 1).expect("model loads");
+        preferred.manifest.default_method = default;
+        let registrar =
+            model::pipeline::Registrar::with_network(NetworkMatcher::from_model(preferred));
+        assert_eq!(registrar.resolve("auto").expect("auto"), default.as_str());
+    }
     // A cloud without normals yields no correspondences and an error, not a panic.
     let bare = Normalised {
         cloud: PointCloud::without_viewpoints(s.cloud.points().to_vec()).expect("cloud"),

@@ -141,29 +141,31 @@ pub type App = Arc<AppState>;
 pub struct NetworkStatus {
     /// The loaded model's name (empty when unavailable).
     pub model: String,
-    /// Whether "auto" means the network (the manifest's `use_as_default`).
-    pub default: bool,
-    /// Why "network" cannot run (`None` when it can).
+    /// The method "auto" stands for (the manifest's `default_method`; "fpfh" without a model).
+    pub auto: &'static str,
+    /// Why "network" and "hybrid" cannot run (`None` when they can).
     pub unavailable: Option<String>,
 }
 
 impl NetworkStatus {
     /// What `registrar` offers.
     pub fn of(registrar: &model::pipeline::Registrar) -> Self {
-        let manifest = registrar.network().map(|n| n.manifest());
         Self {
-            model: manifest.map(|m| m.name.clone()).unwrap_or_default(),
-            default: manifest.is_some_and(|m| m.use_as_default),
+            model: registrar
+                .network()
+                .map(|n| n.manifest().name.clone())
+                .unwrap_or_default(),
+            auto: registrar.auto_method(),
             unavailable: registrar.network_missing().map(str::to_string),
         }
     }
 
     /// The method "auto" stands for.
     pub fn auto_method(&self) -> &'static str {
-        if self.unavailable.is_none() && self.default {
-            "network"
-        } else {
+        if self.auto.is_empty() {
             "fpfh"
+        } else {
+            self.auto
         }
     }
 }
@@ -441,10 +443,19 @@ impl AppState {
                 model::pipeline::METHODS.join(", ")
             )));
         }
-        if method == "network" {
+        let resolved = if method == "auto" {
+            self.network.auto_method()
+        } else {
+            method.as_str()
+        };
+        if matches!(resolved, "network" | "hybrid") {
             if let Some(why) = &self.network.unavailable {
                 return Err(ApiError::InvalidArgument(
-                    model::pipeline::RegisterError::NetworkUnavailable(why.clone()).to_string(),
+                    model::pipeline::RegisterError::NetworkUnavailable(
+                        resolved.to_string(),
+                        why.clone(),
+                    )
+                    .to_string(),
                 ));
             }
         }

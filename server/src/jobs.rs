@@ -335,7 +335,7 @@ fn execute(
         .map(str::to_string)
         .unwrap_or_else(|_| req.method.clone());
     let model_version = match (method.as_str(), registrar.network()) {
-        ("network", Some(n)) => format!(
+        ("network" | "hybrid", Some(n)) => format!(
             "{}/{}",
             app.config.registration.model_version,
             n.manifest().name
@@ -423,7 +423,11 @@ fn fill(row: &mut RegistrationRow, reg: &Registration, overlap: f64, gate: &Merg
         0.0
     };
     row.overlap = if overlap.is_finite() { overlap } else { 0.0 };
-    row.method = reg.method.clone();
+    row.method = if reg.candidates.is_empty() {
+        reg.method.clone()
+    } else {
+        format!("hybrid:{}", reg.method)
+    };
     row.source_points = reg.source_points as i64;
     row.target_points = reg.target_points as i64;
     row.timings = serde_json::to_string(&reg.timings).unwrap_or_else(|_| "[]".into());
@@ -528,6 +532,7 @@ mod tests {
             mode: model::Mode::Sim3,
             method: "fpfh".into(),
             model: String::new(),
+            candidates: Vec::new(),
             correspondences: 100,
             inliers,
             inlier_ratio: ratio,

@@ -110,6 +110,14 @@ fn register_recovers_se3_and_sim3_on_generated_pairs() {
             assert!(!est_json[key].is_null(), "missing {key}");
         }
         assert_eq!(est_json["mode"], mode.as_str());
+        // "auto" is the bundled model's default_method: a hybrid result lists both candidates
+        // and names the kept one as its method.
+        if let Some(cands) = est_json["candidates"].as_array() {
+            assert_eq!(cands.len(), 2, "{est_json}");
+            let kept: Vec<&Value> = cands.iter().filter(|c| c["kept"] == true).collect();
+            assert_eq!(kept.len(), 1, "{est_json}");
+            assert_eq!(kept[0]["method"], est_json["method"], "{est_json}");
+        }
         let est = sim3_from_json(&est_json);
 
         // Errors in the same units as the benchmark: at the source centroid, in normalised units.

@@ -4,6 +4,8 @@
 //! * [`ransac`]: robust `target_from_source` from scored putative correspondences
 //!   (score-weighted 3-point sampling, pre-checks, adaptive stopping, LO-RANSAC).
 //! * [`icp`]: optional point-to-plane refinement (with scale in Sim(3)) against the target cloud.
+//! * [`verify`]: the two-way overlap of the clouds under an estimate (compares estimates of
+//!   different matchers).
 //!
 //! All of them work on the *normalised* frames of [`crate::prepare`]: thresholds and distances are
 //! in target normalised units, and every transform maps the normalised source frame into the
@@ -12,10 +14,12 @@
 pub mod icp;
 pub mod ransac;
 pub mod umeyama;
+pub mod verify;
 
 pub use icp::{icp, IcpOptions, IcpResult};
 pub use ransac::{ransac, RansacOptions, RansacResult};
 pub use umeyama::umeyama;
+pub use verify::{mutual_overlap, MutualOverlap};
 
 /// Why an estimation stage could not run or produced no transform.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]

@@ -158,6 +158,30 @@ impl Preprocessing {
     }
 }
 
+/// The method "auto" stands for while a model is loaded (manifest field `default_method`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DefaultMethod {
+    /// The classical matcher: the model is only used when asked for.
+    #[default]
+    Fpfh,
+    /// The network alone.
+    Network,
+    /// Both matchers, keeping the estimate with the higher fitness.
+    Hybrid,
+}
+
+impl DefaultMethod {
+    /// The method name as requests give it.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Fpfh => "fpfh",
+            Self::Network => "network",
+            Self::Hybrid => "hybrid",
+        }
+    }
+}
+
 /// The parts of `<name>.json` the Rust side reads (other fields are ignored).
 #[derive(Debug, Clone, Deserialize)]
 pub struct Manifest {
@@ -167,11 +191,11 @@ pub struct Manifest {
     pub architecture: String,
     pub graphs: Graphs,
     pub preprocessing: Preprocessing,
-    /// Whether method "auto" should pick this model over FPFH: a release decision recorded
-    /// with the model, true only when its benchmark on held-out scenes (the manifest's
-    /// `benchmark` section, measured by `colabsfm bench`) beats FPFH's. Absent: false.
+    /// What method "auto" means while this model is loaded: a release decision recorded with
+    /// the model from its benchmark on held-out scenes (the manifest's `benchmark` section,
+    /// measured by `colabsfm bench`; see `model/train/colabsfm_train/release.py`). Absent: fpfh.
     #[serde(default)]
-    pub use_as_default: bool,
+    pub default_method: DefaultMethod,
     /// Folder of the manifest (graph files are relative to it); not in the JSON.
     #[serde(skip)]
     pub dir: PathBuf,

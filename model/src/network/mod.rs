@@ -23,7 +23,7 @@ use crate::matching::{Correspondence, Matcher};
 use crate::prepare::{subsample_indices, Normalised};
 
 pub use inputs::{cloud_indices, CloudIndices, IndexMatrix, IndexSizes};
-pub use manifest::Manifest;
+pub use manifest::{DefaultMethod, Manifest};
 
 pub use runtime::{library_path, F32Tensor, Graphs, Input};
 pub use select::{fine_matches, select_coarse, PointMatch};

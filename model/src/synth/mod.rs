@@ -145,6 +145,39 @@ impl SynthOptions {
     }
 }
 
+impl SynthOptions {
+    /// Default-sized options with the scene's shape drawn from `seed` (for training data with
+    /// more variety than one preset): layout (loop or street), number of images (40–150) and
+    /// solids, extent (8–35 m), focal length (500–1200 px), camera height (1–3 m), look jitter,
+    /// surface samples (10–30k), clustering, keypoint noise (0.3–1.5 px) and detection range.
+    /// Deterministic: equal seeds give equal options.
+    pub fn varied(seed: u64) -> Self {
+        let mut rng = ChaCha8Rng::seed_from_u64(mix(seed, 0x000a_11ed));
+        let base = Self::default();
+        Self {
+            layout: if rng.random_bool(0.5) {
+                Layout::Loop
+            } else {
+                Layout::Street
+            },
+            num_images: rng.random_range(40..=150),
+            num_buildings: rng.random_range(2..=10),
+            num_cylinders: rng.random_range(0..=5),
+            num_spheres: rng.random_range(0..=3),
+            scene_extent: rng.random_range(8.0..35.0),
+            focal_px: rng.random_range(500.0..1200.0),
+            camera_height: rng.random_range(1.0..3.0),
+            look_jitter_deg: rng.random_range(3.0..15.0),
+            surface_samples: rng.random_range(10_000..=30_000),
+            cluster_fraction: rng.random_range(0.0..0.6),
+            clusters: rng.random_range(10..=60),
+            pixel_noise_px: rng.random_range(0.3..1.5),
+            max_range: rng.random_range(30.0..80.0),
+            ..base
+        }
+    }
+}
+
 /// A generated scene with the noise-free feature positions.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SynthScene {
@@ -552,6 +585,29 @@ fn place_objects(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn varied_options_are_deterministic_and_vary() {
+        assert_eq!(SynthOptions::varied(7), SynthOptions::varied(7));
+        let all: Vec<SynthOptions> = (0..16).map(SynthOptions::varied).collect();
+        assert!(all.iter().any(|o| o.layout == Layout::Loop));
+        assert!(all.iter().any(|o| o.layout == Layout::Street));
+        assert!(all.windows(2).all(|w| w[0] != w[1]));
+        for o in &all {
+            assert!((40..=150).contains(&o.num_images), "{o:?}");
+            assert!((8.0..35.0).contains(&o.scene_extent), "{o:?}");
+            assert!((0.3..1.5).contains(&o.pixel_noise_px), "{o:?}");
+        }
+        // A varied scene reconstructs (scaled down so the test stays fast).
+        let small = SynthOptions {
+            num_images: 30,
+            surface_samples: 3_000,
+            ..SynthOptions::varied(3)
+        };
+        let rec = generate(&small, 3);
+        assert!(rec.points.len() > 200, "{} points", rec.points.len());
+        check_consistency(&rec);
+    }
 
     fn check_consistency(rec: &Reconstruction) {
         for p in rec.points.values() {

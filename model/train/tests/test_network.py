@@ -158,6 +158,16 @@ class ReleaseTest(unittest.TestCase):
             return {"modes": {"se3": {"registration_recall": se3},
                               "sim3": {"registration_recall": sim3}}}
 
-        self.assertTrue(release.decide(res(0.6, 0.5), res(0.5, 0.5))[0])
-        self.assertFalse(release.decide(res(0.6, 0.2), res(0.5, 0.3))[0])
-        self.assertFalse(release.decide(res(0.1, 0.9), res(0.5, 0.3))[0])
+        def pick(**results: dict) -> str:
+            return release.decide(results)[0]
+
+        self.assertEqual(pick(fpfh=res(0.5, 0.5), network=res(0.6, 0.5)), "network")
+        self.assertEqual(pick(fpfh=res(0.5, 0.3), network=res(0.6, 0.2)), "fpfh")
+        self.assertEqual(pick(fpfh=res(0.5, 0.3), network=res(0.1, 0.9)), "fpfh")
+        # hybrid qualifies and beats the network, which does not qualify
+        self.assertEqual(pick(fpfh=res(0.5, 0.4), network=res(0.3, 0.3),
+                              hybrid=res(0.6, 0.5)), "hybrid")
+        # equal RR: the cheaper method
+        self.assertEqual(pick(fpfh=res(0.5, 0.4), network=res(0.6, 0.5),
+                              hybrid=res(0.6, 0.5)), "network")
+        self.assertEqual(pick(fpfh=res(0.5, 0.4), hybrid=res(0.5, 0.4)), "fpfh")

@@ -24,7 +24,7 @@ pub struct BenchArgs {
     /// Pair folder written by `colabsfm dataset make|synth`.
     #[arg(long)]
     pub pairs: PathBuf,
-    /// Correspondence method: auto (the network when its model loads, else fpfh), fpfh, network.
+    /// Method: auto (the loaded model's default_method, else fpfh), fpfh, network, hybrid.
     #[arg(long, default_value = "auto")]
     pub method: String,
     #[command(flatten)]
@@ -148,7 +148,7 @@ fn run_method(
         .resolve(&args.method)
         .map_err(|e| Failure::input(e.to_string()))?;
     let label = match (method, registrar.network()) {
-        ("network", Some(n)) => format!("network ({})", n.manifest().name),
+        (m @ ("network" | "hybrid"), Some(n)) => format!("{m} ({})", n.manifest().name),
         _ => method.to_string(),
     };
     let mut stages: BTreeMap<String, Vec<f64>> = BTreeMap::new();

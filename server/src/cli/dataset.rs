@@ -54,8 +54,12 @@ pub struct SynthArgs {
     #[arg(long, default_value_t = 1)]
     pub count: usize,
     /// Use the small preset (fast, for tests).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "vary")]
     pub small: bool,
+    /// Draw each scene's shape (layout, size, cameras, noise) from its seed instead of using
+    /// one preset (`SynthOptions::varied`): more varied training data.
+    #[arg(long)]
+    pub vary: bool,
     /// Also cut the scenes into pairs (written to OUT/pairs).
     #[arg(long)]
     pub with_pairs: bool,
@@ -105,7 +109,7 @@ pub fn run(cmd: DatasetCommand) -> Result<ExitCode, Failure> {
         }
         DatasetCommand::Synth(args) => {
             let opts = args.pairs.options()?;
-            let synth_opts = if args.small {
+            let preset = if args.small {
                 SynthOptions::small()
             } else {
                 SynthOptions::default()
@@ -114,7 +118,13 @@ pub fn run(cmd: DatasetCommand) -> Result<ExitCode, Failure> {
             let bar = progress(args.count as u64, "synth");
             let mut scenes = Vec::new();
             for i in 0..args.count {
-                let rec = synth::generate(&synth_opts, args.pairs.seed.wrapping_add(i as u64));
+                let seed = args.pairs.seed.wrapping_add(i as u64);
+                let synth_opts = if args.vary {
+                    SynthOptions::varied(seed)
+                } else {
+                    preset.clone()
+                };
+                let rec = synth::generate(&synth_opts, seed);
                 let name = format!("synth_{i:03}");
                 let dir = scenes_dir.join(&name);
                 colmap::write_binary(&rec, &dir)

@@ -18,7 +18,7 @@ pub struct RegisterArgs {
     /// Transform family to estimate.
     #[arg(long, default_value = "se3")]
     pub mode: Mode,
-    /// Correspondence method: auto (the network when its model loads, else fpfh), fpfh, network.
+    /// Method: auto (the loaded model's default_method, else fpfh), fpfh, network, hybrid.
     #[arg(long, default_value = "auto")]
     pub method: String,
     #[command(flatten)]
@@ -81,7 +81,7 @@ pub fn registration_json(reg: &Registration) -> serde_json::Value {
         .iter()
         .map(|s| (s.stage.clone(), json!(s.ms)))
         .collect();
-    json!({
+    let mut doc = json!({
         "scale": t.scale,
         "rotation": t.rotation_rows(),
         "translation": [t.translation.x, t.translation.y, t.translation.z],
@@ -95,13 +95,30 @@ pub fn registration_json(reg: &Registration) -> serde_json::Value {
         "source_points": reg.source_points,
         "target_points": reg.target_points,
         "runtime_ms": runtime,
-    })
+    });
+    if !reg.candidates.is_empty() {
+        doc["candidates"] = json!(reg.candidates);
+    }
+    doc
 }
 
 fn print_text(reg: &Registration) {
     let t = &reg.target_from_source;
     let m = t.matrix();
     println!("target_from_source ({}, method {}):", reg.mode, reg.method);
+    for c in &reg.candidates {
+        println!(
+            "  hybrid candidate {:<8} overlap score {:.3}  inliers {:>5}{}{}",
+            c.method,
+            c.score,
+            c.inliers,
+            if c.kept { "  (kept)" } else { "" },
+            c.error
+                .as_deref()
+                .map(|e| format!("  ({e})"))
+                .unwrap_or_default()
+        );
+    }
     for r in 0..4 {
         println!(
             "  [{:>12.6} {:>12.6} {:>12.6} {:>12.6}]",

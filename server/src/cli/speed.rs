@@ -5,7 +5,8 @@
 //!
 //! Configurations: `fpfh` (everything from the raw clouds), `network cold` (everything, encoder
 //! cache off), `network warm` (maps prepared once and encoder outputs cached, as the server runs
-//! a map it has seen: preparation is cached per map, the encoder per map and unit).
+//! a map it has seen: preparation is cached per map, the encoder per map and unit), `hybrid
+//! warm` (the same, running both matchers and keeping the better-overlapping estimate).
 
 use std::collections::BTreeMap;
 use std::process::ExitCode;
@@ -196,6 +197,15 @@ pub fn run(args: SpeedArgs) -> Result<ExitCode, Failure> {
         format!("network warm ({name})"),
         args.runs,
         || warm_registrar.register_prepared(&ps, &pt, &net_opts),
+    ));
+    let hybrid_opts = RegisterOptions {
+        method: "hybrid".into(),
+        ..opts.clone()
+    };
+    results.push(Measured::measure(
+        format!("hybrid warm ({name})"),
+        args.runs,
+        || warm_registrar.register_prepared(&ps, &pt, &hybrid_opts),
     ));
 
     let base = results[0].median();
