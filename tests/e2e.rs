@@ -829,6 +829,36 @@ async fn bad_input_is_refused_cleanly() {
         .as_str()
         .unwrap_or("")
         .contains("limits.max_upload_bytes"));
+    // As a multipart upload of 1–2× the limit: the server reads the whole body (it reads on
+    // past the limit, up to another limit's worth), so the client, which writes its whole
+    // body before reading, gets the 413 rather than a broken pipe. (Loopback socket buffers
+    // usually hide that race, so this checks the answer, not the race.)
+    let bigger = {
+        let s = scene();
+        let idx: Vec<usize> = (0..60_000).map(|i| i % s.len()).collect();
+        ply(&s.select(&idx))
+    };
+    assert!(
+        bigger.len() > 2_000_000 && bigger.len() < 4_000_000,
+        "{}",
+        bigger.len()
+    );
+    let form = reqwest::multipart::Form::new().text("name", "big").part(
+        "file",
+        reqwest::multipart::Part::bytes(bigger).file_name("big.ply"),
+    );
+    let r = http()
+        .post(s.http("/maps"))
+        .bearer_auth(&k)
+        .multipart(form)
+        .send()
+        .await
+        .expect("multipart upload answered");
+    assert_eq!(r.status(), 413);
+    assert!(json(r).await["error"]["message"]
+        .as_str()
+        .unwrap_or("")
+        .contains("limits.max_upload_bytes"));
     let st = upload_grpc(&mut g, &k, "big", &big_cloud, false)
         .await
         .expect_err("too big");

@@ -134,6 +134,18 @@ async fn read_form(mut mp: Multipart, limit: u64) -> Result<Form, ApiError> {
         {
             total += chunk.len() as u64;
             if total > limit {
+                // Read and drop the rest (up to another `limit` bytes), as `read_body` does,
+                // so the client reads the 413 instead of a broken pipe.
+                let budget = limit.saturating_mul(2);
+                let mut read = total;
+                while read < budget {
+                    match field.chunk().await {
+                        Ok(Some(c)) => read += c.len() as u64,
+                        _ => break,
+                    }
+                }
+                drop(field);
+                drain_form(&mut mp, read, budget).await;
                 return Err(upload_too_large(total, limit));
             }
             data.extend_from_slice(&chunk);
@@ -148,6 +160,22 @@ async fn read_form(mut mp: Multipart, limit: u64) -> Result<Form, ApiError> {
         }
     }
     Ok(form)
+}
+
+/// Reads and drops the fields left in `mp` until `read` bytes reach `budget` or the body ends
+/// (the caller has read the over-limit field to its end, or to the budget).
+async fn drain_form(mp: &mut Multipart, mut read: u64, budget: u64) {
+    while read < budget {
+        let Ok(Some(mut field)) = mp.next_field().await else {
+            return;
+        };
+        while read < budget {
+            match field.chunk().await {
+                Ok(Some(c)) => read += c.len() as u64,
+                _ => break,
+            }
+        }
+    }
 }
 
 fn is_multipart(headers: &HeaderMap) -> bool {

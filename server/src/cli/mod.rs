@@ -134,6 +134,9 @@ pub fn main(cli: Cli) -> ExitCode {
         "warn"
     };
     init_tracing(cli.log.as_deref().unwrap_or(default_log));
+    if !matches!(cli.command, Command::Serve(_)) {
+        restore_sigpipe();
+    }
     let result = match cli.command {
         Command::Register(args) => register::run(args),
         Command::Dataset(cmd) => dataset::run(cmd),
@@ -148,6 +151,19 @@ pub fn main(cli: Cli) -> ExitCode {
             eprintln!("error: {}", f.message);
             ExitCode::from(f.code)
         }
+    }
+}
+
+/// One-shot commands end quietly when their output pipe closes (`colabsfm register … | head`)
+/// instead of panicking in `println!`: the default SIGPIPE action, which the Rust runtime
+/// replaces with "ignore". The server keeps ignoring it (socket errors are handled per
+/// connection).
+fn restore_sigpipe() {
+    #[cfg(unix)]
+    // SAFETY: called once at start-up, before any thread is spawned; `signal` with SIG_DFL
+    // only resets the disposition of SIGPIPE.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
 }
 
