@@ -10,22 +10,22 @@ use std::path::Path;
 use model::network::{Manifest, NetworkError, NetworkMatcher, NetworkModel};
 use model::pipeline::Registrar;
 
-/// The bundled model's manifest (`model/weights/refine-roitr-v1.json`) with its graphs embedded (hashes checked when opened).
+/// The bundled model's manifest (`model/weights/refine-roitr-v2.json`) with its graphs embedded (hashes checked when opened).
 pub fn bundled_manifest() -> Result<Manifest, NetworkError> {
     Manifest::embedded(
-        include_str!("../../model/weights/refine-roitr-v1.json"),
+        include_str!("../../model/weights/refine-roitr-v2.json"),
         [
             (
                 "encoder",
-                include_bytes!("../../model/weights/refine-roitr-v1.encoder.onnx"),
+                include_bytes!("../../model/weights/refine-roitr-v2.encoder.onnx"),
             ),
             (
                 "coarse",
-                include_bytes!("../../model/weights/refine-roitr-v1.coarse.onnx"),
+                include_bytes!("../../model/weights/refine-roitr-v2.coarse.onnx"),
             ),
             (
                 "fine",
-                include_bytes!("../../model/weights/refine-roitr-v1.fine.onnx"),
+                include_bytes!("../../model/weights/refine-roitr-v2.fine.onnx"),
             ),
         ],
     )

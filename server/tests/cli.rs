@@ -212,10 +212,14 @@ fn unrelated_sparse_clouds_exit_1() {
     }
     let a = tmp.path().join("a.ply");
     std::fs::write(&a, &lines).unwrap();
+    // fpfh finds no features on 40 scattered points, so no transform. (The network, and so
+    // "auto" = hybrid, does register this cloud onto itself: the identity, correctly.)
     let o = colabsfm(&[
         "register",
         a.to_str().unwrap(),
         a.to_str().unwrap(),
+        "--method",
+        "fpfh",
         "--json",
     ]);
     assert_eq!(
