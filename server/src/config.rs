@@ -131,7 +131,8 @@ impl Default for JobsConfig {
 pub struct RegistrationConfig {
     /// "se3" or "sim3".
     pub mode: String,
-    /// Matcher name: "auto" (the network when loaded, else fpfh), "fpfh" or "network".
+    /// Method name: "auto" (the loaded model manifest's `default_method`, else fpfh), "fpfh",
+    /// "network" or "hybrid".
     pub method: String,
     /// Recorded with every registration (followed by "/<model name>" when the network ran).
     pub model_version: String,
