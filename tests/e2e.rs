@@ -286,6 +286,14 @@ async fn json(r: reqwest::Response) -> Value {
     r.json().await.expect("json body")
 }
 
+/// The `error.message` of an error response (empty when absent).
+async fn error_message(r: reqwest::Response) -> String {
+    json(r).await["error"]["message"]
+        .as_str()
+        .unwrap_or("")
+        .to_string()
+}
+
 async fn graph(c: &reqwest::Client, s: &Server, key: &str) -> Value {
     let r = c
         .get(s.http("/graph"))
@@ -825,10 +833,7 @@ async fn bad_input_is_refused_cleanly() {
     assert!(big.len() > 2_000_000);
     let r = upload_rest(&c, &s, &k, "name=big", big).await;
     assert_eq!(r.status(), 413);
-    assert!(json(r).await["error"]["message"]
-        .as_str()
-        .unwrap_or("")
-        .contains("limits.max_upload_bytes"));
+    assert!(error_message(r).await.contains("limits.max_upload_bytes"));
     // As a multipart upload of 1–2× the limit: the server reads the whole body (it reads on
     // past the limit, up to another limit's worth), so the client, which writes its whole
     // body before reading, gets the 413 rather than a broken pipe. (Loopback socket buffers
@@ -855,10 +860,7 @@ async fn bad_input_is_refused_cleanly() {
         .await
         .expect("multipart upload answered");
     assert_eq!(r.status(), 413);
-    assert!(json(r).await["error"]["message"]
-        .as_str()
-        .unwrap_or("")
-        .contains("limits.max_upload_bytes"));
+    assert!(error_message(r).await.contains("limits.max_upload_bytes"));
     let st = upload_grpc(&mut g, &k, "big", &big_cloud, false)
         .await
         .expect_err("too big");
@@ -1364,19 +1366,13 @@ async fn network_method_selection() {
                 "hybrid a_from_b",
             );
         } else {
-            let rh = register(Some("hybrid")).await.expect("register");
-            assert_eq!(rh.status(), 400);
-            let msg = json(rh).await["error"]["message"]
-                .as_str()
-                .unwrap_or("")
-                .to_string();
-            assert!(msg.contains("\"hybrid\" is not available"), "{msg}");
             assert_eq!(r.status(), 400);
-            let msg = json(r).await["error"]["message"]
-                .as_str()
-                .unwrap_or("")
-                .to_string();
+            let msg = error_message(r).await;
             assert!(msg.contains("\"network\" is not available"), "{msg}");
+            let r = register(Some("hybrid")).await.expect("register");
+            assert_eq!(r.status(), 400);
+            let msg = error_message(r).await;
+            assert!(msg.contains("\"hybrid\" is not available"), "{msg}");
             let e = g
                 .register(authed(
                     pb::RegisterRequest {

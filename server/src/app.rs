@@ -137,7 +137,7 @@ pub type App = Arc<AppState>;
 
 /// The learned matcher's availability, read at start-up from the first worker's registrar
 /// (the other workers load their own when it is available).
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone)]
 pub struct NetworkStatus {
     /// The loaded model's name (empty when unavailable).
     pub model: String,
@@ -157,15 +157,6 @@ impl NetworkStatus {
                 .unwrap_or_default(),
             auto: registrar.auto_method(),
             unavailable: registrar.network_missing().map(str::to_string),
-        }
-    }
-
-    /// The method "auto" stands for.
-    pub fn auto_method(&self) -> &'static str {
-        if self.auto.is_empty() {
-            "fpfh"
-        } else {
-            self.auto
         }
     }
 }
@@ -444,7 +435,7 @@ impl AppState {
             )));
         }
         let resolved = if method == "auto" {
-            self.network.auto_method()
+            self.network.auto
         } else {
             method.as_str()
         };

@@ -146,7 +146,7 @@ pub async fn run(args: ServeArgs) -> anyhow::Result<()> {
     match &network.unavailable {
         None => tracing::info!(
             model = %network.model,
-            auto = network.auto_method(),
+            auto = network.auto,
             "network matcher loaded"
         ),
         Some(why) => {

@@ -137,13 +137,7 @@ async fn read_form(mut mp: Multipart, limit: u64) -> Result<Form, ApiError> {
                 // Read and drop the rest (up to another `limit` bytes), as `read_body` does,
                 // so the client reads the 413 instead of a broken pipe.
                 let budget = limit.saturating_mul(2);
-                let mut read = total;
-                while read < budget {
-                    match field.chunk().await {
-                        Ok(Some(c)) => read += c.len() as u64,
-                        _ => break,
-                    }
-                }
+                let read = skip_field(&mut field, total, budget).await;
                 drop(field);
                 drain_form(&mut mp, read, budget).await;
                 return Err(upload_too_large(total, limit));
@@ -169,13 +163,24 @@ async fn drain_form(mp: &mut Multipart, mut read: u64, budget: u64) {
         let Ok(Some(mut field)) = mp.next_field().await else {
             return;
         };
-        while read < budget {
-            match field.chunk().await {
-                Ok(Some(c)) => read += c.len() as u64,
-                _ => break,
-            }
+        read = skip_field(&mut field, read, budget).await;
+    }
+}
+
+/// Reads and drops `field`'s chunks until `read` bytes reach `budget` or the field ends;
+/// returns the new count.
+async fn skip_field(
+    field: &mut axum::extract::multipart::Field<'_>,
+    mut read: u64,
+    budget: u64,
+) -> u64 {
+    while read < budget {
+        match field.chunk().await {
+            Ok(Some(c)) => read += c.len() as u64,
+            _ => break,
         }
     }
+    read
 }
 
 fn is_multipart(headers: &HeaderMap) -> bool {
