@@ -164,7 +164,9 @@ pub struct NetworkConfig {
     /// "bundled" (the model compiled into the binary), "none", or a path to a model manifest
     /// `<name>.json` with its three graphs next to it.
     pub model: String,
-    /// ONNX Runtime intra-op threads per session (each worker has its own sessions).
+    /// Threads of the process-wide ONNX Runtime pool that every worker's sessions share (a
+    /// worker's own thread runs its graphs, the pool's others help). 1 = each worker runs its
+    /// graphs alone; more helps a single request, at the cost of throughput under load.
     pub threads: usize,
     /// Encoded clouds cached per worker (a map registered again skips its encoder).
     pub encoder_cache: usize,

@@ -55,7 +55,7 @@ impl ModelSource {
 #[derive(Debug, Clone)]
 pub struct NetworkSettings {
     pub source: ModelSource,
-    /// ONNX Runtime intra-op threads of each session.
+    /// Threads of the process-wide ONNX Runtime pool (see `model::network::runtime::environment`).
     pub threads: usize,
     /// Encoded clouds kept per matcher.
     pub encoder_cache: usize,

@@ -115,7 +115,8 @@ fn take3(mut v: Vec<F32Tensor>) -> Result<(F32Tensor, F32Tensor, F32Tensor), Net
 }
 
 impl NetworkModel {
-    /// Loads and checks `<name>.json` and opens its three graphs (`threads` intra-op threads).
+    /// Loads and checks `<name>.json` and opens its three graphs (on the process-wide pool of
+    /// `threads` threads, see [`runtime::environment`]).
     pub fn load(manifest: &Path, threads: usize) -> Result<Self, NetworkError> {
         Self::from_manifest(Manifest::load(manifest)?, threads)
     }

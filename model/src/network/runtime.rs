@@ -4,7 +4,7 @@
 use std::path::PathBuf;
 use std::sync::OnceLock;
 
-use ort::environment::Environment;
+use ort::environment::{Environment, GlobalThreadPoolOptions};
 use ort::session::Session;
 use ort::value::{DynValue, Tensor};
 
@@ -29,11 +29,20 @@ pub fn library_path() -> PathBuf {
     }
 }
 
-static ENVIRONMENT: OnceLock<Result<Environment, String>> = OnceLock::new();
+/// The environment and the size of its thread pool.
+static ENVIRONMENT: OnceLock<Result<(Environment, usize), String>> = OnceLock::new();
 
-/// The process-wide ONNX Runtime environment, created on first use from [`library_path`].
-/// A failure (library missing or not loadable) is remembered and returned on every call.
-pub fn environment() -> Result<&'static Environment, NetworkError> {
+/// The process-wide ONNX Runtime environment, created on first use from [`library_path`],
+/// with one global intra-op thread pool of `threads` threads (the caller's thread included)
+/// that every session of the process shares. Per-session pools would each keep their threads
+/// spinning after a run, and on a small machine the next graph's run (coarse, then fine, then
+/// the next worker's) competes with them: measured +30 % on the fine graph at 2 threads.
+///
+/// The first call decides the pool size; later calls asking for another size get the same
+/// environment (logged at debug). A failure (library missing or not loadable) is remembered
+/// and returned on every call.
+pub fn environment(threads: usize) -> Result<&'static Environment, NetworkError> {
+    let threads = threads.max(1);
     let result = ENVIRONMENT.get_or_init(|| {
         let path = library_path();
         if !path.is_file() {
@@ -46,14 +55,32 @@ pub fn environment() -> Result<&'static Environment, NetworkError> {
         // ort's errors are not Send/Sync: keep their text only.
         let builder = ort::init_from(&path)
             .map_err(|e| format!("cannot load ONNX Runtime from {}: {e}", path.display()))?;
-        builder
+        let pool = GlobalThreadPoolOptions::default()
+            .with_intra_threads(threads)
+            .and_then(|o| o.with_inter_threads(1))
+            .and_then(|o| o.with_spin_control(true))
+            .and_then(|o| o.with_flush_to_zero())
+            .map_err(|e| format!("cannot configure the ONNX Runtime thread pool: {e}"))?;
+        let env = builder
             .with_name("colabsfm")
+            .with_global_thread_pool(pool)
             .build()
-            .map_err(|e| format!("cannot create the ONNX Runtime environment: {e}"))
+            .map_err(|e| format!("cannot create the ONNX Runtime environment: {e}"))?;
+        Ok((env, threads))
     });
-    result
-        .as_ref()
-        .map_err(|e| NetworkError::Runtime(e.clone()))
+    match result {
+        Ok((env, size)) => {
+            if *size != threads {
+                tracing::debug!(
+                    requested = threads,
+                    pool = size,
+                    "ONNX Runtime thread pool already created"
+                );
+            }
+            Ok(env)
+        }
+        Err(e) => Err(NetworkError::Runtime(e.clone())),
+    }
 }
 
 fn ort_err(what: &str) -> impl Fn(ort::Error) -> NetworkError + '_ {
@@ -69,12 +96,10 @@ fn open(
     outputs: &[Spec],
     threads: usize,
 ) -> Result<Session, NetworkError> {
-    let env = environment()?;
+    let env = environment(threads)?;
     let bytes = manifest.read_graph(graph)?;
-    let builder = Session::builder(env).map_err(ort_err(graph))?;
-    let mut builder = builder
-        .with_intra_threads(threads.max(1))
-        .map_err(|e| NetworkError::Runtime(format!("{graph}: {e}")))?;
+    // The session runs on the environment's global thread pool (see [`environment`]).
+    let mut builder = Session::builder(env).map_err(ort_err(graph))?;
     let session = builder.commit_from_memory(&bytes).map_err(ort_err(graph))?;
     for (kind, want, have) in [
         ("input", inputs, session.inputs()),
@@ -138,7 +163,8 @@ pub struct Graphs {
 }
 
 impl Graphs {
-    /// Opens the model's three graphs with `threads` intra-op threads each.
+    /// Opens the model's three graphs on the process-wide pool of `threads` threads (see
+    /// [`environment`]).
     pub fn open(manifest: &Manifest, threads: usize) -> Result<Self, NetworkError> {
         let [(e, ei, eo), (c, ci, co), (f, fi, fo)] = GRAPHS;
         Ok(Self {

@@ -3,8 +3,9 @@
 //! A scene is procedural: boxes with window-grid facades and roofs (buildings), a textured
 //! ground plane, a few vertical cylinders and spheres. Feature locations are sampled on the
 //! surfaces with uneven density (texture-driven rejection plus Gaussian clusters). Cameras move
-//! along a path — a loop around a block of buildings ([`Layout::Loop`]) or a walk down a street
-//! lined with buildings ([`Layout::Street`]) — and look at the geometry. A feature is observed
+//! along a path — a loop around a block of buildings ([`Layout::Loop`]), a walk down a street
+//! lined with buildings ([`Layout::Street`]) or an arc in front of one monument
+//! ([`Layout::Landmark`]) — and look at the geometry. A feature is observed
 //! by a camera when it is in front of it, within `max_range`, projects inside the image, is not
 //! seen at a grazing angle and the ray to it is not blocked by a solid. Observed pixels get
 //! Gaussian noise; features observed by at least two images are triangulated from the noisy
@@ -47,6 +48,11 @@ pub enum Layout {
     /// A street along x of half length `scene_extent`, buildings on both sides; cameras walk
     /// down the middle, looking alternately forward-left and forward-right.
     Street,
+    /// One monument of size ~`scene_extent` — a main block with wings, a colonnade in front
+    /// (`num_cylinders` + 2 columns) and domes on the roof (`num_spheres`) — photographed from
+    /// an arc of 60–200° in front of its facade at varying distances and heights, like the
+    /// tourist photos of a MegaDepth landmark. The facade faces −y.
+    Landmark,
 }
 
 /// Intrinsic model of the synthetic cameras (COLMAP PINHOLE or SIMPLE_RADIAL).
@@ -199,6 +205,7 @@ pub fn generate_scene(opts: &SynthOptions, seed: u64) -> SynthScene {
     let (world, poses) = match opts.layout {
         Layout::Loop => loop_layout(opts, &mut rng),
         Layout::Street => street_layout(opts, &mut rng),
+        Layout::Landmark => landmark_layout(opts, &mut rng),
     };
     let samples = world.sample(
         opts.surface_samples,
@@ -552,6 +559,86 @@ fn street_layout(opts: &SynthOptions, rng: &mut ChaCha8Rng) -> (World, Vec<Pose>
     (world, poses)
 }
 
+/// One monument photographed from an arc in front of it (see [`Layout::Landmark`]).
+fn landmark_layout(opts: &SynthOptions, rng: &mut ChaCha8Rng) -> (World, Vec<Pose>) {
+    let r = opts.scene_extent.max(5.0);
+    let mut world = World::default();
+    let (hx, hy) = (
+        rng.random_range(0.25 * r..0.45 * r),
+        rng.random_range(0.12 * r..0.3 * r),
+    );
+    let height = rng.random_range(0.35 * r..0.8 * r).max(4.0);
+    world.add_building([0.0, 0.0], [hx, hy], height, 0.0, rng);
+    // Wings, alternately right and left, lower and set back, 0.5 m apart (no coplanar faces).
+    let mut reach = [hx, hx];
+    for k in 0..opts.num_buildings.saturating_sub(1).min(4) {
+        let side = k % 2;
+        let ax = rng.random_range(0.08 * r..0.18 * r).max(1.0);
+        let ay = hy * rng.random_range(0.6..0.95);
+        let cx = (reach[side] + 0.5 + ax) * if side == 0 { 1.0 } else { -1.0 };
+        let cy = rng.random_range(0.0..0.4) * hy;
+        let wing_height = height * rng.random_range(0.35..0.8);
+        world.add_building([cx, cy], [ax, ay], wing_height, 0.0, rng);
+        reach[side] += 0.5 + 2.0 * ax;
+    }
+    // A colonnade in front of the facade.
+    let columns = opts.num_cylinders + 2;
+    let column_radius = rng.random_range(0.3..0.8);
+    let column_height = height * rng.random_range(0.4..0.9);
+    let front = -(hy + column_radius + rng.random_range(1.0..3.0));
+    for c in 0..columns {
+        let x = -0.8 * hx + 1.6 * hx * c as f64 / (columns - 1) as f64;
+        world.add_cylinder([x, front], column_radius, column_height);
+    }
+    // Domes sitting on the roof (their lower halves inside the block, never seen).
+    for _ in 0..opts.num_spheres {
+        let radius = rng.random_range(0.15..0.35) * hx.min(hy).max(1.0);
+        let x = rng.random_range(-0.5..0.5) * hx;
+        world.add_sphere(Vector3::new(x, 0.0, height + 0.3 * radius), radius);
+    }
+    let (wx, far) = (reach[0].max(reach[1]), 2.2 * r + hy);
+    world.add_ground_rect([-wx - 0.6 * r, -far], [wx + 0.6 * r, hy + 0.3 * r]);
+
+    // Cameras on an arc around the facade's outward direction, ordered along it.
+    let n = opts.num_images;
+    let span = rng.random_range(60.0_f64..200.0).to_radians();
+    let jitter = opts.look_jitter_deg.to_radians();
+    let size = hx.max(height);
+    let mut poses = Vec::with_capacity(n);
+    let mut attempts = 0;
+    while poses.len() < n && attempts < 20 * n + 100 {
+        attempts += 1;
+        let f = (poses.len() as f64 + rng.random_range(0.0..1.0)) / n.max(1) as f64;
+        let theta = -PI / 2.0 + span * (f - 0.5);
+        let d = hy + size * rng.random_range(0.7..2.0);
+        let elevated = rng.random_bool(0.1);
+        let z = if elevated {
+            rng.random_range(opts.camera_height..0.6 * height + opts.camera_height)
+        } else {
+            opts.camera_height + rng.random_range(-0.2..0.2)
+        };
+        let centre = Vector3::new(d * theta.cos(), d * theta.sin(), z);
+        if world
+            .solids
+            .iter()
+            .any(|s| s.covers_ground(centre.x, centre.y))
+        {
+            continue;
+        }
+        let target = Vector3::new(
+            rng.random_range(-0.9..0.9) * hx,
+            -hy * rng.random_range(0.0..1.0),
+            rng.random_range(1.0..0.9 * height),
+        );
+        let yaw = rng.random_range(-jitter..=jitter);
+        let dir = nalgebra::Rotation3::from_axis_angle(&Vector3::z_axis(), yaw) * (target - centre);
+        if let Some(p) = path::look_at(&centre, &(centre + dir), rng.random_range(-0.03..0.03)) {
+            poses.push(p);
+        }
+    }
+    (world, poses)
+}
+
 /// Places the cylinders and spheres at free positions drawn by `position`.
 fn place_objects(
     opts: &SynthOptions,
@@ -585,6 +672,30 @@ fn place_objects(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn landmark_scene_reconstructs_with_cameras_in_front() {
+        let opts = SynthOptions {
+            layout: Layout::Landmark,
+            num_images: 30,
+            surface_samples: 4_000,
+            ..SynthOptions::varied(5)
+        };
+        let rec = generate(&opts, 5);
+        assert!(rec.points.len() > 300, "{} points", rec.points.len());
+        check_consistency(&rec);
+        // Every camera stands in front of the facade (y < 0 up to the arc's widest 100°)
+        // and looks roughly toward the monument.
+        for im in rec.images.values() {
+            let c = im.centre();
+            assert!(c.y < 0.2 * c.x.abs(), "camera at {c:?}");
+            let forward = im.rotation.inverse() * Vector3::z();
+            assert!(
+                forward.dot(&(-c.coords)) > 0.0,
+                "camera at {c:?} looks away"
+            );
+        }
+    }
 
     #[test]
     fn varied_options_are_deterministic_and_vary() {

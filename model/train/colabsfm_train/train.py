@@ -5,7 +5,8 @@ One command (from ``model/train``; see README.md for the dataset commands)::
     python -m colabsfm_train.train --data /tmp/pairs /tmp/synth --run runs/main \\
         --steps 20000 --points 4096 --threads 2
 
-writes ``RUN/checkpoint.pt`` (every ``--checkpoint-every`` steps and at the end),
+writes ``RUN/checkpoint.pt`` (every ``--checkpoint-every`` steps and at the end; a copy
+``RUN/checkpoint-<step>.pt`` at every validation, so the best one can be exported),
 ``RUN/train.csv`` (losses every ``--log-every`` steps) and ``RUN/val.csv`` (validation losses and
 IR / FMR / RR every ``--val-every`` steps). ``--resume`` continues ``RUN/checkpoint.pt`` up to
 ``--steps`` total steps (model, optimiser, schedule, sampler state and counters are restored;
@@ -21,6 +22,7 @@ import argparse
 import csv
 import json
 import math
+import shutil
 import time
 from pathlib import Path
 
@@ -203,7 +205,10 @@ def main(argv: list[str] | None = None) -> None:
                         "wall_s": round(wall, 2)})
             print("validation " + json.dumps({k: round(v, 4) for k, v in last_val.items()}),
                   flush=True)
-        if step % args.checkpoint_every == 0 or step == args.steps:
+            # Keep every validated checkpoint, so the best one can be exported afterwards.
+            save()
+            shutil.copyfile(ckpt_path, args.run / f"checkpoint-{step}.pt")
+        elif step % args.checkpoint_every == 0 or step == args.steps:
             save()
 
 

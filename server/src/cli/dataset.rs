@@ -5,7 +5,7 @@ use std::process::ExitCode;
 
 use model::dataset::{self, DatasetOptions, ModeChoice};
 use model::formats::colmap;
-use model::synth::{self, SynthOptions};
+use model::synth::{self, Layout, SynthOptions};
 
 use super::{progress, Failure};
 
@@ -60,6 +60,9 @@ pub struct SynthArgs {
     /// one preset (`SynthOptions::varied`): more varied training data.
     #[arg(long)]
     pub vary: bool,
+    /// Force every scene's layout (loop, street or landmark), with --vary or a preset.
+    #[arg(long)]
+    pub layout: Option<String>,
     /// Also cut the scenes into pairs (written to OUT/pairs).
     #[arg(long)]
     pub with_pairs: bool,
@@ -109,6 +112,17 @@ pub fn run(cmd: DatasetCommand) -> Result<ExitCode, Failure> {
         }
         DatasetCommand::Synth(args) => {
             let opts = args.pairs.options()?;
+            let layout = match args.layout.as_deref() {
+                None => None,
+                Some("loop") => Some(Layout::Loop),
+                Some("street") => Some(Layout::Street),
+                Some("landmark") => Some(Layout::Landmark),
+                Some(other) => {
+                    return Err(Failure::input(format!(
+                        "--layout {other:?}: expected loop, street or landmark"
+                    )))
+                }
+            };
             let preset = if args.small {
                 SynthOptions::small()
             } else {
@@ -119,11 +133,14 @@ pub fn run(cmd: DatasetCommand) -> Result<ExitCode, Failure> {
             let mut scenes = Vec::new();
             for i in 0..args.count {
                 let seed = args.pairs.seed.wrapping_add(i as u64);
-                let synth_opts = if args.vary {
+                let mut synth_opts = if args.vary {
                     SynthOptions::varied(seed)
                 } else {
                     preset.clone()
                 };
+                if let Some(layout) = layout {
+                    synth_opts.layout = layout;
+                }
                 let rec = synth::generate(&synth_opts, seed);
                 let name = format!("synth_{i:03}");
                 let dir = scenes_dir.join(&name);
