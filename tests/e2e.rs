@@ -1331,6 +1331,11 @@ async fn network_method_selection() {
         );
         let reg = json(register(Some("fpfh")).await.expect("register")).await;
         assert_eq!(reg["registration"]["method"], "fpfh", "{reg}");
+        assert_eq!(
+            reg["registration"]["candidates"],
+            serde_json::json!([]),
+            "{reg}"
+        );
         assert!(
             !reg["registration"]["model_version"]
                 .as_str()
@@ -1358,6 +1363,36 @@ async fn network_method_selection() {
             assert_eq!(reg["job"]["state"], "done", "{reg}");
             let kept = reg["registration"]["method"].as_str().unwrap_or("");
             assert!(kept == "hybrid:fpfh" || kept == "hybrid:network", "{reg}");
+            // Both matchers' outcomes are reported; the kept one is named and scored highest.
+            let cands = reg["registration"]["candidates"]
+                .as_array()
+                .expect("candidates");
+            let mut methods: Vec<&str> =
+                cands.iter().filter_map(|c| c["method"].as_str()).collect();
+            methods.sort_unstable();
+            assert_eq!(methods, ["fpfh", "network"], "{reg}");
+            let winner: Vec<_> = cands.iter().filter(|c| c["kept"] == true).collect();
+            assert_eq!(winner.len(), 1, "{reg}");
+            assert_eq!(
+                format!("hybrid:{}", winner[0]["method"].as_str().unwrap_or("")),
+                kept
+            );
+            let score = |c: &serde_json::Value| c["score"].as_f64().unwrap_or(-1.0);
+            assert!(cands.iter().all(|c| score(c) <= score(winner[0])), "{reg}");
+            assert!(score(winner[0]) > 0.5, "maps overlap fully: {reg}");
+            // The same over gRPC, read back from the store.
+            let id = reg["registration"]["id"].as_str().expect("id").to_string();
+            let got = g
+                .get_registration(authed(pb::GetRegistrationRequest { id }, &k))
+                .await
+                .expect("get_registration")
+                .into_inner();
+            assert_eq!(got.candidates.len(), 2, "{got:?}");
+            assert_eq!(
+                got.candidates.iter().filter(|c| c.kept).count(),
+                1,
+                "{got:?}"
+            );
             let mv = reg["registration"]["model_version"].as_str().unwrap_or("");
             assert!(mv.ends_with(&format!("/{}", bundled.name)), "{reg}");
             assert_close(

@@ -2,7 +2,7 @@
 
 use colabsfm_proto::v1 as pb;
 use model::cloud::{CloudError, PointCloud};
-use model::pipeline::StageTiming;
+use model::pipeline::{Candidate, StageTiming};
 use model::Sim3;
 use nalgebra::{Point3, Quaternion, UnitQuaternion, Vector3};
 
@@ -159,6 +159,7 @@ pub fn quality_to_pb(r: &RegistrationRow) -> pb::Quality {
 
 pub fn registration_to_pb(r: &RegistrationRow) -> pb::Registration {
     let timings: Vec<StageTiming> = serde_json::from_str(&r.timings).unwrap_or_default();
+    let candidates: Vec<Candidate> = serde_json::from_str(&r.candidates).unwrap_or_default();
     pb::Registration {
         id: r.id.clone(),
         source_map_id: r.source_map_id.clone().unwrap_or_default(),
@@ -179,6 +180,17 @@ pub fn registration_to_pb(r: &RegistrationRow) -> pb::Registration {
         target_points: r.target_points.max(0) as u64,
         created_at_ms: r.created_at,
         origin: r.origin.clone(),
+        candidates: candidates
+            .into_iter()
+            .map(|c| pb::Candidate {
+                method: c.method,
+                score: c.score,
+                fitness: c.fitness,
+                inliers: c.inliers as u64,
+                error: c.error.unwrap_or_default(),
+                kept: c.kept,
+            })
+            .collect(),
     }
 }
 

@@ -368,6 +368,7 @@ fn execute(
         source_points: 0,
         target_points: 0,
         timings: "[]".into(),
+        candidates: "[]".into(),
         created_at: now_ms(),
     };
     let (src, tgt) = match (&sides[0], &sides[1]) {
@@ -431,6 +432,7 @@ fn fill(row: &mut RegistrationRow, reg: &Registration, overlap: f64, gate: &Merg
     row.source_points = reg.source_points as i64;
     row.target_points = reg.target_points as i64;
     row.timings = serde_json::to_string(&reg.timings).unwrap_or_else(|_| "[]".into());
+    row.candidates = serde_json::to_string(&reg.candidates).unwrap_or_else(|_| "[]".into());
     let reasons = quality_gate(reg, overlap, gate);
     row.accepted = reasons.is_empty();
     row.reason = reasons.join("; ");

@@ -141,6 +141,8 @@ pub struct RegistrationRow {
     pub target_points: i64,
     /// JSON array of `{stage, ms}`.
     pub timings: String,
+    /// JSON array of `model::Candidate` (hybrid registrations; `[]` otherwise).
+    pub candidates: String,
     pub created_at: i64,
 }
 
@@ -676,8 +678,8 @@ impl Store {
             "INSERT INTO registrations (id, tenant_id, source_map_id, target_map_id, origin, mode, \
              method, model_version, scale, qw, qx, qy, qz, tx, ty, tz, correspondences, inliers, \
              inlier_ratio, overlap, accepted, reason, source_points, target_points, timings, \
-             created_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, \
-             ?, ?, ?, ?)",
+             candidates, created_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, \
+             ?, ?, ?, ?, ?, ?, ?, ?, ?)",
         )
         .bind(&reg.id)
         .bind(&reg.tenant_id)
@@ -704,6 +706,7 @@ impl Store {
         .bind(reg.source_points)
         .bind(reg.target_points)
         .bind(&reg.timings)
+        .bind(&reg.candidates)
         .bind(reg.created_at)
         .execute(&mut *tx)
         .await?;
@@ -807,6 +810,43 @@ mod tests {
     fn cloud(n: usize) -> PointCloud {
         let p: Vec<_> = (0..n).map(|i| Point3::new(i as f64, 0.5, -1.0)).collect();
         PointCloud::without_viewpoints(p).unwrap()
+    }
+
+    /// A database written before migration 0002 opens, gains the `candidates` column and keeps
+    /// its registrations, which read as having no candidates.
+    #[tokio::test]
+    async fn registrations_from_before_candidates_survive_the_migration() {
+        let dir = tempfile::tempdir().unwrap();
+        let url = format!("sqlite://{}", dir.path().join("v1.db").display());
+        {
+            let opts = SqliteConnectOptions::from_str(&url)
+                .unwrap()
+                .create_if_missing(true);
+            let pool = SqlitePool::connect_with(opts).await.unwrap();
+            sqlx::migrate!("../migrations")
+                .run_to(1, &pool)
+                .await
+                .unwrap();
+            sqlx::query("INSERT INTO tenants (id, name, created_at) VALUES ('t', 'old', 1)")
+                .execute(&pool)
+                .await
+                .unwrap();
+            sqlx::query(
+                "INSERT INTO registrations (id, tenant_id, origin, mode, method, model_version, \
+                 scale, qw, qx, qy, qz, tx, ty, tz, correspondences, inliers, inlier_ratio, \
+                 overlap, accepted, reason, source_points, target_points, timings, created_at) \
+                 VALUES ('r', 't', 'request', 'sim3', 'fpfh', 'v', 2.0, 1, 0, 0, 0, 1, 2, 3, \
+                 10, 5, 0.5, 0.4, 0, 'inline', 100, 200, '[]', 7)",
+            )
+            .execute(&pool)
+            .await
+            .unwrap();
+            pool.close().await;
+        }
+        let s = Store::open(&url).await.unwrap();
+        let r = s.get_registration("t", "r").await.unwrap().expect("kept");
+        assert_eq!((r.scale, r.tz, r.inliers), (2.0, 3.0, 5));
+        assert_eq!(r.candidates, "[]");
     }
 
     #[tokio::test]
