@@ -190,6 +190,25 @@ fn bad_input_exits_2_with_a_message() {
     // Unknown mode / method.
     let o = colabsfm(&["register", "a", "b", "--mode", "affine"]);
     assert_eq!(o.status.code(), Some(2));
+
+    // Unknown synthetic layout: refused with the choices, nothing written.
+    let out = tmp.path().join("synth");
+    let o = colabsfm(&[
+        "dataset",
+        "synth",
+        "--out",
+        out.to_str().unwrap(),
+        "--small",
+        "--layout",
+        "tower",
+    ]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("loop, street or landmark"),
+        "{}",
+        stderr(&o)
+    );
+    assert!(!out.exists());
 }
 
 #[test]

@@ -857,5 +857,24 @@ mod tests {
         let rec = generate(&opts, 1);
         assert_eq!(rec.images.len(), 3);
         assert!(rec.points.is_empty());
+        // Every layout with no solids, a zero extent and one image.
+        for layout in [Layout::Loop, Layout::Street, Layout::Landmark] {
+            let opts = SynthOptions {
+                layout,
+                num_images: 1,
+                num_buildings: 0,
+                num_cylinders: 0,
+                num_spheres: 0,
+                scene_extent: 0.0,
+                surface_samples: 500,
+                ..SynthOptions::small()
+            };
+            let rec = generate(&opts, 2);
+            assert!(rec.images.len() <= 1, "{layout:?}");
+            assert!(
+                rec.points.is_empty(),
+                "{layout:?}: one image triangulates nothing"
+            );
+        }
     }
 }
