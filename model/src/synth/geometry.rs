@@ -469,11 +469,16 @@ impl World {
         })
     }
 
+    /// True when a solid stands on the ground point `(x, y)`.
+    pub(crate) fn covers_ground(&self, x: f64, y: f64) -> bool {
+        self.solids.iter().any(|s| s.covers_ground(x, y))
+    }
+
     fn valid_sample(&self, patch: &Patch, p: &Vector3<f64>) -> bool {
         if p.z < -1e-9 {
             return false;
         }
-        !(patch.is_ground && self.solids.iter().any(|s| s.covers_ground(p.x, p.y)))
+        !(patch.is_ground && self.covers_ground(p.x, p.y))
     }
 
     /// Draws `count` feature locations: `cluster_fraction` of them in Gaussian clusters

@@ -55,6 +55,20 @@ pub enum Layout {
     Landmark,
 }
 
+impl std::str::FromStr for Layout {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "loop" => Ok(Layout::Loop),
+            "street" => Ok(Layout::Street),
+            "landmark" => Ok(Layout::Landmark),
+            other => Err(format!(
+                "unknown layout {other:?} (expected loop, street or landmark)"
+            )),
+        }
+    }
+}
+
 /// Intrinsic model of the synthetic cameras (COLMAP PINHOLE or SIMPLE_RADIAL).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -492,10 +506,7 @@ fn loop_layout(opts: &SynthOptions, rng: &mut ChaCha8Rng) -> (World, Vec<Pose>) 
             td * ta.sin(),
             rng.random_range(1.0..0.4 * r + 1.0),
         );
-        let yaw = rng.random_range(-jitter..=jitter);
-        let dir = nalgebra::Rotation3::from_axis_angle(&Vector3::z_axis(), yaw) * (target - centre);
-        let roll = rng.random_range(-0.03..0.03);
-        if let Some(p) = path::look_at(&centre, &(centre + dir), roll) {
+        if let Some(p) = jittered_look_at(&centre, &target, jitter, rng) {
             poses.push(p);
         }
     }
@@ -618,11 +629,7 @@ fn landmark_layout(opts: &SynthOptions, rng: &mut ChaCha8Rng) -> (World, Vec<Pos
             opts.camera_height + rng.random_range(-0.2..0.2)
         };
         let centre = Vector3::new(d * theta.cos(), d * theta.sin(), z);
-        if world
-            .solids
-            .iter()
-            .any(|s| s.covers_ground(centre.x, centre.y))
-        {
+        if world.covers_ground(centre.x, centre.y) {
             continue;
         }
         let target = Vector3::new(
@@ -630,13 +637,25 @@ fn landmark_layout(opts: &SynthOptions, rng: &mut ChaCha8Rng) -> (World, Vec<Pos
             -hy * rng.random_range(0.0..1.0),
             rng.random_range(1.0..0.9 * height),
         );
-        let yaw = rng.random_range(-jitter..=jitter);
-        let dir = nalgebra::Rotation3::from_axis_angle(&Vector3::z_axis(), yaw) * (target - centre);
-        if let Some(p) = path::look_at(&centre, &(centre + dir), rng.random_range(-0.03..0.03)) {
+        if let Some(p) = jittered_look_at(&centre, &target, jitter, rng) {
             poses.push(p);
         }
     }
     (world, poses)
+}
+
+/// A camera at `centre` looking toward `target` turned by a uniform yaw in ±`jitter` (radians)
+/// about the vertical, with a small random roll (±0.03 rad); `None` when the direction is
+/// degenerate (see [`path::look_at`]).
+fn jittered_look_at(
+    centre: &Vector3<f64>,
+    target: &Vector3<f64>,
+    jitter: f64,
+    rng: &mut ChaCha8Rng,
+) -> Option<Pose> {
+    let yaw = rng.random_range(-jitter..=jitter);
+    let dir = nalgebra::Rotation3::from_axis_angle(&Vector3::z_axis(), yaw) * (target - centre);
+    path::look_at(centre, &(centre + dir), rng.random_range(-0.03..0.03))
 }
 
 /// Places the cylinders and spheres at free positions drawn by `position`.

@@ -112,17 +112,12 @@ pub fn run(cmd: DatasetCommand) -> Result<ExitCode, Failure> {
         }
         DatasetCommand::Synth(args) => {
             let opts = args.pairs.options()?;
-            let layout = match args.layout.as_deref() {
-                None => None,
-                Some("loop") => Some(Layout::Loop),
-                Some("street") => Some(Layout::Street),
-                Some("landmark") => Some(Layout::Landmark),
-                Some(other) => {
-                    return Err(Failure::input(format!(
-                        "--layout {other:?}: expected loop, street or landmark"
-                    )))
-                }
-            };
+            let layout = args
+                .layout
+                .as_deref()
+                .map(str::parse::<Layout>)
+                .transpose()
+                .map_err(|e| Failure::input(format!("--layout: {e}")))?;
             let preset = if args.small {
                 SynthOptions::small()
             } else {
