@@ -704,6 +704,7 @@ pub fn match_features_with(
                 source: *source.indices.get(i)?,
                 target: *target.indices.get(j)?,
                 score,
+                group: None,
             })
         })
         .collect();

@@ -6,12 +6,18 @@
 use crate::prepare::Normalised;
 
 /// A putative correspondence: index into the source's prepared points, index into the target's,
-/// and a confidence score in (0, 1] (higher is better; RANSAC samples proportionally to it).
+/// a confidence score in (0, 1] (higher is better; RANSAC samples proportionally to it), and the
+/// local match that proposed it, if the matcher has such a notion.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Correspondence {
     pub source: usize,
     pub target: usize,
     pub score: f32,
+    /// The local match (the network's coarse patch pair) this correspondence came from, or
+    /// `None`. Correspondences of one group lie in one small patch of each cloud, so each group
+    /// with three or more members yields its own transform hypothesis (RANSAC's
+    /// `group_hypotheses`) without having to sample three inliers from the whole set.
+    pub group: Option<u32>,
 }
 
 /// Anything that proposes correspondences between two prepared clouds.

@@ -415,6 +415,7 @@ mod tests {
                 source: i,
                 target: i,
                 score: 1.0,
+                group: None,
             })
             .collect();
         // 16 of 64 become wrong, one more points out of range.

@@ -14,7 +14,9 @@ use crate::estimate::{icp, mutual_overlap, ransac, IcpOptions, RansacOptions};
 use crate::fpfh::{FpfhMatcher, FpfhOptions};
 use crate::matching::{Correspondence, Matcher};
 use crate::network::{NetworkMatcher, NetworkOptions};
-use crate::prepare::{normalise_pair, prepare, Normalised, PrepareError, PrepareOptions, Prepared};
+use crate::prepare::{
+    normalise_pair, pair_units, prepare, Normalised, PrepareError, PrepareOptions, Prepared,
+};
 use crate::transform::{Mode, Sim3};
 
 /// Wall time of one pipeline stage.
@@ -58,24 +60,72 @@ pub struct Registration {
     pub timings: Vec<StageTiming>,
 }
 
-/// How method "hybrid" compares the matchers' estimates.
+/// How estimates are compared by the two-way overlap of the clouds under them
+/// ([`crate::estimate::verify`]), independently of the correspondences that proposed them:
+/// every method's choice among RANSAC's distinct hypotheses (when
+/// [`RansacOptions::hypotheses`] > 1) and method "hybrid"'s choice between its two matchers.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
-pub struct HybridOptions {
-    /// Radius of the two-way overlap score ([`crate::estimate::verify`]), target normalised
-    /// units (default 0.1, the paper's overlap τ).
+pub struct VerifyOptions {
+    /// Radius of the two-way overlap score, target normalised units (default 0.1, the paper's
+    /// overlap τ).
     pub radius: f64,
     /// Points per direction the score looks at, an evenly strided subset (default 5000;
     /// 0 = all).
     pub max_points: usize,
+    /// Of RANSAC's hypotheses, how many are refined by ICP and scored again (default 3): the
+    /// best by overlap *before* refinement (on `screen_points` points per direction), so the
+    /// expensive ICP runs on few of them. At least 1.
+    pub refine: usize,
+    /// Points per direction of the screening score (default 1000; 0 = all).
+    pub screen_points: usize,
 }
 
-impl Default for HybridOptions {
+impl Default for VerifyOptions {
     fn default() -> Self {
         Self {
             radius: 0.1,
             max_points: 5000,
+            refine: 3,
+            screen_points: 1000,
         }
+    }
+}
+
+impl VerifyOptions {
+    fn validate(&self) -> Result<(), RegisterError> {
+        let r = self.radius;
+        if !(r.is_finite() && r > 0.0) {
+            return Err(RegisterError::InvalidOptions(format!(
+                "verify.radius must be a positive number, got {r}"
+            )));
+        }
+        if self.refine == 0 {
+            return Err(RegisterError::InvalidOptions(
+                "verify.refine must be at least 1".into(),
+            ));
+        }
+        Ok(())
+    }
+
+    /// The two-way overlap score of the clouds under `target_from_source`, on `max_points`.
+    fn score(
+        &self,
+        s: &Normalised,
+        t: &Normalised,
+        target_from_source: &Sim3,
+        max_points: usize,
+    ) -> f64 {
+        mutual_overlap(
+            s.cloud.points(),
+            &s.index,
+            t.cloud.points(),
+            &t.index,
+            target_from_source,
+            self.radius,
+            max_points,
+        )
+        .score()
     }
 }
 
@@ -127,19 +177,28 @@ pub struct RegisterOptions {
     /// Matcher name: "auto" (the loaded model's manifest's `default_method`; fpfh when no
     /// model is loaded), "fpfh" (classical baseline), "network" (learned; needs a loaded model)
     /// or "hybrid" (both, each through RANSAC and ICP; keeps the estimate under which the
-    /// clouds overlap more, measured both ways, see [`HybridOptions`]; needs a loaded model).
+    /// clouds overlap more, measured both ways, see [`VerifyOptions`]; needs a loaded model).
     pub method: String,
     pub prepare: PrepareOptions,
     pub fpfh: FpfhOptions,
     /// Overrides of the network model's selection constants (methods "network", "hybrid").
     pub network: NetworkOptions,
-    /// How "hybrid" picks its estimate.
-    pub hybrid: HybridOptions,
+    /// How estimates are compared by the clouds' overlap (RANSAC's hypotheses, and "hybrid"'s
+    /// two matchers). Also accepted under its former name `hybrid`.
+    #[serde(alias = "hybrid")]
+    pub verify: VerifyOptions,
     pub ransac: RansacOptions,
     /// Final refinement (`icp.enabled = false` switches it off).
     pub icp: IcpOptions,
     /// Fewer RANSAC inliers than this is reported as "no transform" (default 6).
     pub min_inliers: usize,
+    /// Sim(3) only: besides its own unit, the source is also normalised with its unit times
+    /// each of these factors and matched again, and all attempts' hypotheses compete in the
+    /// overlap verification (default none). Normalising each partial map by its own extent
+    /// leaves the two at a relative scale the matcher must bridge; a retry at another
+    /// relative scale gives scale-sensitive features a second chance, at the cost of one
+    /// more match per factor. Each factor must be positive and finite, at most 8 of them.
+    pub scale_search: Vec<f64>,
 }
 
 impl Default for RegisterOptions {
@@ -150,13 +209,17 @@ impl Default for RegisterOptions {
             prepare: PrepareOptions::default(),
             fpfh: FpfhOptions::default(),
             network: NetworkOptions::default(),
-            hybrid: HybridOptions::default(),
+            verify: VerifyOptions::default(),
             ransac: RansacOptions::default(),
             icp: IcpOptions::default(),
             min_inliers: 6,
+            scale_search: Vec::new(),
         }
     }
 }
+
+/// Most [`RegisterOptions::scale_search`] factors.
+pub const MAX_SCALE_SEARCH: usize = 8;
 
 /// Method names a request may give (see [`RegisterOptions::method`]).
 pub const METHODS: &[&str] = &["auto", "fpfh", "network", "hybrid"];
@@ -306,6 +369,18 @@ impl Registrar {
         opts: &RegisterOptions,
     ) -> Result<Detailed, RegisterError> {
         let method = self.resolve(&opts.method)?;
+        opts.verify.validate()?;
+        if opts.scale_search.len() > MAX_SCALE_SEARCH
+            || opts
+                .scale_search
+                .iter()
+                .any(|f| !(f.is_finite() && *f > 0.0))
+        {
+            return Err(RegisterError::InvalidOptions(format!(
+                "scale_search takes at most {MAX_SCALE_SEARCH} positive finite factors, got {:?}",
+                opts.scale_search
+            )));
+        }
         let fpfh = || {
             let mut o = opts.fpfh.clone();
             o.seed = opts.prepare.seed;
@@ -319,16 +394,10 @@ impl Registrar {
                 if m == "network" {
                     return estimate_pair(n, name, source, target, opts);
                 }
-                let r = opts.hybrid.radius;
-                if !(r.is_finite() && r > 0.0) {
-                    return Err(RegisterError::InvalidOptions(format!(
-                        "hybrid.radius must be a positive number, got {r}"
-                    )));
-                }
                 let _span = tracing::info_span!("hybrid").entered();
                 let classical = estimate_pair(&mut fpfh(), String::new(), source, target, opts);
                 let learned = estimate_pair(n, name.clone(), source, target, opts);
-                hybrid(classical, learned, name, &opts.hybrid)
+                hybrid(classical, learned, name, &opts.verify)
             }
             _ => estimate_pair(&mut fpfh(), String::new(), source, target, opts),
         }
@@ -342,20 +411,17 @@ fn hybrid(
     classical: Result<Detailed, RegisterError>,
     learned: Result<Detailed, RegisterError>,
     model: String,
-    opts: &HybridOptions,
+    opts: &VerifyOptions,
 ) -> Result<Detailed, RegisterError> {
     let summary = |method: &str, r: &Result<Detailed, RegisterError>| match r {
         Ok(d) => Candidate {
             method: method.into(),
-            score: mutual_overlap(
-                d.source.cloud.points(),
-                d.target.cloud.points(),
-                &d.target.index,
+            score: opts.score(
+                &d.source,
+                &d.target,
                 &d.normalised_target_from_source,
-                opts.radius,
                 opts.max_points,
-            )
-            .score(),
+            ),
             fitness: d.registration.fitness,
             inliers: d.registration.inliers,
             error: None,
@@ -457,7 +523,19 @@ pub fn register_prepared(
     Registrar::classical().register_prepared(source, target, opts)
 }
 
-/// Normalise → match → RANSAC → ICP with the chosen matcher.
+/// One matching attempt of [`estimate_pair`]: a source normalisation, its correspondences and
+/// RANSAC's hypotheses, mapped to act on the first attempt's normalised source frame.
+struct Attempt {
+    correspondences: Vec<Correspondence>,
+    hypotheses: Vec<Sim3>,
+}
+
+/// Normalise → match → RANSAC → (verify) → ICP with the chosen matcher.
+///
+/// In Sim(3) mode with [`RegisterOptions::scale_search`], the source is matched again at each
+/// extra unit factor; every attempt's hypotheses are compared by the clouds' overlap
+/// ([`VerifyOptions`]) and the reported correspondences are those of the attempt whose
+/// hypothesis won. All transforms here act on the first attempt's normalised frames.
 fn estimate_pair(
     matcher: &mut dyn Matcher,
     model: String,
@@ -469,41 +547,115 @@ fn estimate_pair(
     let _span = tracing::info_span!("register", mode = %opts.mode, method = name).entered();
     let mut clock = Clock(Vec::new());
     let (ns, nt) = clock.time("normalise", || normalise_pair(source, target, opts.mode));
-    let corrs = clock.time("match", || matcher.correspondences(&ns, &nt));
-    for (stage, ms) in matcher.take_timings() {
-        clock.0.push(StageTiming {
-            stage: format!("match/{stage}"),
-            ms,
+    let (source_unit, _) = pair_units(opts.mode, source.unit, target.unit);
+    let extra: &[f64] = match opts.mode {
+        Mode::Sim3 => &opts.scale_search,
+        Mode::Se3 => &[],
+    };
+    let (sp, tp) = (ns.cloud.points(), nt.cloud.points());
+    let mut attempts: Vec<Attempt> = Vec::new();
+    let mut failure = None;
+    for (k, factor) in std::iter::once(1.0)
+        .chain(extra.iter().copied())
+        .enumerate()
+    {
+        let tag = if k == 0 {
+            String::new()
+        } else {
+            format!("@{factor}")
+        };
+        let rescaled = (k > 0).then(|| source.normalise(source_unit * factor));
+        let src = rescaled.as_ref().unwrap_or(&ns);
+        let corrs = clock.time(&format!("match{tag}"), || matcher.correspondences(src, &nt));
+        for (stage, ms) in matcher.take_timings() {
+            clock.0.push(StageTiming {
+                stage: format!("match{tag}/{stage}"),
+                ms,
+            });
+        }
+        if let Some(e) = matcher.take_error() {
+            return Err(RegisterError::Matcher(name, e));
+        }
+        let found = clock.time(&format!("ransac{tag}"), || {
+            ransac(src.cloud.points(), tp, &corrs, opts.mode, &opts.ransac)
+        });
+        let found = match found {
+            Ok(f) if f.inliers.len() >= opts.min_inliers => f,
+            Ok(f) => {
+                failure.get_or_insert(format!(
+                    "only {} of {} correspondences agree (at least {} needed)",
+                    f.inliers.len(),
+                    corrs.len(),
+                    opts.min_inliers
+                ));
+                continue;
+            }
+            Err(e) => {
+                failure.get_or_insert(e.to_string());
+                continue;
+            }
+        };
+        // Hypotheses act on `src`'s frame; `src_from_ns` carries the first frame into it.
+        let src_from_ns = src.normalised_from_map * ns.normalised_from_map.inverse();
+        let hypotheses = std::iter::once(found.target_from_source)
+            .chain(found.alternatives)
+            .map(|h| h * src_from_ns)
+            .collect();
+        attempts.push(Attempt {
+            correspondences: corrs,
+            hypotheses,
         });
     }
-    if let Some(e) = matcher.take_error() {
-        return Err(RegisterError::Matcher(name, e));
+    if attempts.is_empty() {
+        return Err(RegisterError::NoTransform(failure.unwrap_or_default()));
     }
-    let (sp, tp) = (ns.cloud.points(), nt.cloud.points());
-    let found = clock.time("ransac", || ransac(sp, tp, &corrs, opts.mode, &opts.ransac));
-    let found = found.map_err(|e| RegisterError::NoTransform(e.to_string()))?;
-    if found.inliers.len() < opts.min_inliers {
-        return Err(RegisterError::NoTransform(format!(
-            "only {} of {} correspondences agree (at least {} needed)",
-            found.inliers.len(),
-            corrs.len(),
-            opts.min_inliers
-        )));
-    }
-    let mut t = found.target_from_source;
-    let mut fitness = 0.0;
     // With ICP off, `icp` only measures the fitness of the RANSAC estimate.
     let normals = nt.cloud.normals().unwrap_or(&[]);
     let stage = if opts.icp.enabled { "icp" } else { "fitness" };
-    let refined = clock.time(stage, || {
-        icp(sp, tp, normals, &nt.index, t, opts.mode, &opts.icp)
-    });
-    match refined {
-        Ok(r) => {
-            t = r.target_from_source;
-            fitness = r.fitness;
+    let refine = |init: Sim3| match icp(sp, tp, normals, &nt.index, init, opts.mode, &opts.icp) {
+        Ok(r) => (r.target_from_source, r.fitness),
+        Err(e) => {
+            tracing::warn!("ICP refinement failed, keeping the RANSAC estimate: {e}");
+            (init, 0.0)
         }
-        Err(e) => tracing::warn!("ICP refinement failed, keeping the RANSAC estimate: {e}"),
+    };
+    let candidates: Vec<(usize, Sim3)> = attempts
+        .iter()
+        .enumerate()
+        .flat_map(|(k, a)| a.hypotheses.iter().map(move |h| (k, *h)))
+        .collect();
+    let (winner, (t, fitness)) = clock.time(stage, || {
+        if let [(k, only)] = candidates[..] {
+            return (k, refine(only));
+        }
+        // Several distinct hypotheses: screen them by overlap on few points, refine the best
+        // `verify.refine`, keep the refined one under which the clouds overlap most (ties: the
+        // earlier, i.e. the first attempt's and the correspondences' favourite).
+        let v = &opts.verify;
+        let mut screened: Vec<(f64, usize, Sim3)> = candidates
+            .iter()
+            .map(|&(k, h)| (v.score(&ns, &nt, &h, v.screen_points), k, h))
+            .collect();
+        screened.sort_by(|a, b| b.0.total_cmp(&a.0));
+        let mut best: Option<(f64, usize, (Sim3, f64))> = None;
+        for &(_, k, init) in screened.iter().take(v.refine) {
+            let refined = refine(init);
+            let score = v.score(&ns, &nt, &refined.0, v.max_points);
+            if best.as_ref().is_none_or(|(b, ..)| score > *b) {
+                best = Some((score, k, refined));
+            }
+        }
+        match best {
+            Some((_, k, r)) => (k, r),
+            None => (candidates[0].0, refine(candidates[0].1)),
+        }
+    });
+    let corrs = attempts.swap_remove(winner).correspondences;
+    if winner > 0 {
+        tracing::debug!(
+            factor = extra[winner - 1],
+            "scale search: a rescaled source won"
+        );
     }
     let th2 = opts.ransac.inlier_threshold.powi(2);
     let inliers = corrs
@@ -546,6 +698,215 @@ fn estimate_pair(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::fpfh::tests::structured_scene;
+    use crate::metrics::rotation_error_deg;
+    use crate::prepare::{normalise_pair, prepare, PrepareOptions};
+    use nalgebra::{Rotation3, Vector3};
+
+    /// Test input for the estimation stages: correspondences made from the ground truth, one in
+    /// eight true, the others consistent with a decoy (the truth after turning the source 86°
+    /// about its vertical axis; kept where the turned point lands on the target, mostly the
+    /// ground), so the decoy has the larger consensus but a far smaller overlap.
+    struct DecoyMatcher {
+        target_from_source_map: Sim3,
+    }
+
+    impl Matcher for DecoyMatcher {
+        fn name(&self) -> &'static str {
+            "decoy"
+        }
+
+        fn correspondences(&mut self, s: &Normalised, t: &Normalised) -> Vec<Correspondence> {
+            let truth = t.normalised_from_map
+                * self.target_from_source_map
+                * s.normalised_from_map.inverse();
+            let turn = Sim3::new(
+                1.0,
+                Rotation3::from_euler_angles(0.0, 0.0, 1.5),
+                Vector3::zeros(),
+            );
+            let decoy = truth * turn;
+            s.cloud
+                .points()
+                .iter()
+                .enumerate()
+                .filter_map(|(i, p)| {
+                    let under = if i % 8 == 0 { truth } else { decoy };
+                    let n = t.index.nearest(&under.apply(p))?;
+                    if n.dist2 > 0.1f64.powi(2) {
+                        return None;
+                    }
+                    Some(Correspondence {
+                        source: i,
+                        target: n.index,
+                        score: 1.0,
+                        group: None,
+                    })
+                })
+                .collect()
+        }
+    }
+
+    /// Test input: a matcher that finds the true correspondences only when the two normalised
+    /// clouds are within 15 % of the same scale (as scale-sensitive features do), else pairs
+    /// points at random.
+    struct ScaleSensitiveMatcher {
+        target_from_source_map: Sim3,
+        calls: usize,
+    }
+
+    impl Matcher for ScaleSensitiveMatcher {
+        fn name(&self) -> &'static str {
+            "scale-sensitive"
+        }
+
+        fn correspondences(&mut self, s: &Normalised, t: &Normalised) -> Vec<Correspondence> {
+            self.calls += 1;
+            let truth = t.normalised_from_map
+                * self.target_from_source_map
+                * s.normalised_from_map.inverse();
+            let close = truth.scale.ln().abs() < 1.15f64.ln();
+            let n = t.cloud.len();
+            (0..s.cloud.len())
+                .filter_map(|i| {
+                    let target = if close {
+                        t.index.nearest(&truth.apply(&s.cloud.points()[i]))?.index
+                    } else {
+                        (i * 7919 + 13) % n
+                    };
+                    Some(Correspondence {
+                        source: i,
+                        target,
+                        score: 1.0,
+                        group: None,
+                    })
+                })
+                .collect()
+        }
+    }
+
+    #[test]
+    fn scale_search_retries_the_matcher_at_another_relative_scale() {
+        let scene = structured_scene(3000, 4);
+        // The source is a part of the scene (so its own unit is smaller), the target all of it,
+        // three times larger and turned.
+        let part: Vec<usize> = (0..scene.len())
+            .filter(|&i| {
+                let p = scene.points()[i];
+                p.x < -1.0 && p.y < 0.5
+            })
+            .collect();
+        let source = scene.select(&part);
+        let map_t_from_s = Sim3::new(
+            3.0,
+            Rotation3::from_euler_angles(0.3, -0.2, 1.0),
+            Vector3::new(-4.0, 2.0, 1.0),
+        );
+        let target = scene.transformed(&map_t_from_s);
+        let prep = PrepareOptions::default();
+        let (ps, pt) = (
+            prepare(&source, &prep).unwrap(),
+            prepare(&target, &prep).unwrap(),
+        );
+        let (ns, nt) = normalise_pair(&ps, &pt, Mode::Sim3);
+        let relative =
+            (nt.normalised_from_map * map_t_from_s * ns.normalised_from_map.inverse()).scale;
+        assert!(
+            relative.ln().abs() > 1.3f64.ln(),
+            "relative scale {relative} is too close to 1"
+        );
+        let mut matcher = ScaleSensitiveMatcher {
+            target_from_source_map: map_t_from_s,
+            calls: 0,
+        };
+        let mut opts = RegisterOptions {
+            mode: Mode::Sim3,
+            ..Default::default()
+        };
+        opts.ransac.hypotheses = 4;
+        let off = |r: &Result<Detailed, RegisterError>| match r {
+            Ok(d) => {
+                let e = &d.registration.target_from_source;
+                (
+                    rotation_error_deg(e, &map_t_from_s),
+                    (e.scale / 3.0 - 1.0).abs(),
+                )
+            }
+            Err(_) => (180.0, 1.0),
+        };
+        let (rot, scale) = off(&estimate_pair(&mut matcher, String::new(), &ps, &pt, &opts));
+        assert!(
+            rot > 10.0 || scale > 0.1,
+            "without the search: {rot}°, scale off by {scale}"
+        );
+        // A retry at the factor that brings the clouds to one scale registers them.
+        opts.scale_search = vec![0.5, 1.0 / relative];
+        let found = estimate_pair(&mut matcher, String::new(), &ps, &pt, &opts);
+        let (rot, scale) = off(&found);
+        assert!(
+            rot < 1.0 && scale < 0.01,
+            "with the search: {rot}°, scale off by {scale}"
+        );
+        let timed: Vec<String> = found
+            .unwrap()
+            .registration
+            .timings
+            .into_iter()
+            .map(|t| t.stage)
+            .collect();
+        assert!(timed.iter().any(|s| s.starts_with("match@")), "{timed:?}");
+        assert_eq!(matcher.calls, 1 + 3);
+        // SE(3) ignores it (one match); a bad factor is refused.
+        opts.mode = Mode::Se3;
+        let _ = estimate_pair(&mut matcher, String::new(), &ps, &pt, &opts);
+        assert_eq!(matcher.calls, 1 + 3 + 1);
+        opts.scale_search = vec![0.0];
+        assert!(matches!(
+            Registrar::classical().register_prepared(&ps, &pt, &opts),
+            Err(RegisterError::InvalidOptions(m)) if m.contains("scale_search")
+        ));
+    }
+
+    #[test]
+    fn overlap_verification_overrules_a_larger_wrong_consensus() {
+        let source = structured_scene(3000, 2);
+        let map_t_from_s = Sim3::new(
+            1.0,
+            Rotation3::from_euler_angles(0.2, 0.4, -2.0),
+            Vector3::new(5.0, 1.0, -2.0),
+        );
+        let target = structured_scene(3000, 3).transformed(&map_t_from_s);
+        let prep = PrepareOptions::default();
+        let (ps, pt) = (
+            prepare(&source, &prep).unwrap(),
+            prepare(&target, &prep).unwrap(),
+        );
+        let mut matcher = DecoyMatcher {
+            target_from_source_map: map_t_from_s,
+        };
+        let run = |matcher: &mut DecoyMatcher, hypotheses: usize| {
+            let mut opts = RegisterOptions::default();
+            opts.ransac.hypotheses = hypotheses;
+            let d = estimate_pair(matcher, String::new(), &ps, &pt, &opts).expect("estimate");
+            rotation_error_deg(&d.registration.target_from_source, &map_t_from_s)
+        };
+        // One hypothesis: the correspondences' favourite, the decoy.
+        let err = run(&mut matcher, 1);
+        assert!(err > 45.0, "the decoy should win on consensus, got {err}°");
+        // Several: the truth overlaps the target far better and is kept.
+        let err = run(&mut matcher, 4);
+        assert!(
+            err < 2.0,
+            "overlap verification kept an estimate {err}° off"
+        );
+        let mut bad = RegisterOptions::default();
+        bad.verify.refine = 0;
+        bad.ransac.hypotheses = 4;
+        assert!(matches!(
+            Registrar::classical().register_prepared(&ps, &pt, &bad),
+            Err(RegisterError::InvalidOptions(m)) if m.contains("verify.refine")
+        ));
+    }
 
     #[test]
     fn classical_registrar_resolves_methods() {

@@ -60,11 +60,23 @@ pub struct RansacOptions {
     pub weighted_sampling: bool,
     /// Polish each new best hypothesis by local optimisation (default true).
     pub local_optimisation: bool,
+    /// Before sampling, fit one hypothesis to each correspondence group (the network's patch
+    /// pairs; see [`Correspondence::group`]) with three or more members and start from the best
+    /// of them (default true). Groups are local, so a correct patch pair gives a correct
+    /// hypothesis even when far fewer than the ~(1/ε)³ samples RANSAC would need to draw three
+    /// inliers at inlier ratio ε have been drawn. Matchers without groups are unaffected.
+    pub group_hypotheses: bool,
     /// Re-estimation rounds of one local optimisation (default 5).
     pub lo_iterations: usize,
     /// The local optimisation starts at `lo_threshold_multiplier · inlier_threshold` and shrinks
     /// linearly to `inlier_threshold` (default 2, must be ≥ 1).
     pub lo_threshold_multiplier: f64,
+    /// Distinct hypotheses to return: the best and up to `hypotheses − 1` runners-up that differ
+    /// from it and from each other (rotation > 10°, or the source centroid moved apart by more
+    /// than twice the inlier threshold, or scale by > 10 %), each locally optimised (default 1;
+    /// at least 1). A caller that can verify estimates independently of the correspondences
+    /// (the pipeline's overlap check) picks among them.
+    pub hypotheses: usize,
     /// Seed of the sampling stream.
     pub seed: u64,
 }
@@ -82,8 +94,10 @@ impl Default for RansacOptions {
             max_scale: 20.0,
             weighted_sampling: true,
             local_optimisation: true,
+            group_hypotheses: true,
             lo_iterations: 5,
             lo_threshold_multiplier: 2.0,
+            hypotheses: 1,
             seed: 0,
         }
     }
@@ -106,6 +120,9 @@ impl RansacOptions {
         }
         if self.max_iterations == 0 {
             return bad("max_iterations", "must be at least 1");
+        }
+        if !(1..=MAX_HYPOTHESES).contains(&self.hypotheses) {
+            return bad("hypotheses", "must lie in 1..=64");
         }
         if !(self.edge_similarity > 0.0 && self.edge_similarity <= 1.0) {
             return bad("edge_similarity", "must lie in (0, 1]");
@@ -135,8 +152,13 @@ pub struct RansacResult {
     pub iterations: usize,
     /// Hypotheses that passed the pre-checks and were scored.
     pub evaluated: usize,
+    /// Runners-up to `target_from_source`, distinct from it and from each other, best first, at
+    /// most `hypotheses − 1` (see [`RansacOptions::hypotheses`]).
+    pub alternatives: Vec<Sim3>,
 }
 
+/// Largest [`RansacOptions::hypotheses`].
+pub const MAX_HYPOTHESES: usize = 64;
 /// Largest number of hypotheses scored per parallel batch.
 const MAX_BATCH: usize = 256;
 /// Below this many correspondences, scoring runs on the calling thread.
@@ -168,8 +190,36 @@ pub fn ransac(
     let mut required = usize::MAX;
     let mut drawn = 0usize;
     let mut evaluated = 0usize;
-    let mut batch = 16usize;
     let parallel = problem.len() >= PARALLEL_MIN_CORRS;
+    let mut pool = Pool::new(
+        opts.hypotheses,
+        problem.source_centroid(),
+        opts.inlier_threshold,
+    );
+    let polish = |(model, score): (Sim3, Score)| {
+        if opts.local_optimisation {
+            problem.local_optimise(model, score)
+        } else {
+            (model, score)
+        }
+    };
+    if opts.group_hypotheses {
+        let local = problem.group_hypotheses(th2, parallel);
+        evaluated += local.len();
+        let top = local
+            .iter()
+            .copied()
+            .reduce(|a, b| if b.1.msac > a.1.msac { b } else { a });
+        for h in local {
+            pool.offer(h);
+        }
+        if let Some(h) = top {
+            let polished = polish(h);
+            required = problem.required_iterations(&polished.0);
+            best = Some(polished);
+        }
+    }
+    let mut batch = 16usize;
 
     'sampling: while drawn < stop_at(required) {
         let size = batch.min(stop_at(required) - drawn);
@@ -188,12 +238,9 @@ pub fn ransac(
             drawn += 1;
             if let Some((model, score)) = hypothesis {
                 evaluated += 1;
+                pool.offer((model, score));
                 if best.as_ref().is_none_or(|(_, b)| score.msac > b.msac) {
-                    let polished = if opts.local_optimisation {
-                        problem.local_optimise(model, score)
-                    } else {
-                        (model, score)
-                    };
+                    let polished = polish((model, score));
                     required = problem.required_iterations(&polished.0);
                     best = Some(polished);
                 }
@@ -208,12 +255,28 @@ pub fn ransac(
         return Err(EstimateError::NoModel);
     };
     let inliers = problem.inliers(&model, th2);
+    // Runners-up: polished, then kept only while still distinct from the best and each other.
+    let mut alternatives = Pool::new(opts.hypotheses, pool.centre, pool.threshold);
+    alternatives.members.push((model, score));
+    for h in pool.members {
+        if !alternatives.same(&h.0, &model) {
+            alternatives.offer(polish(h));
+        }
+    }
+    let alternatives: Vec<Sim3> = alternatives
+        .members
+        .into_iter()
+        .map(|(m, _)| m)
+        .filter(|m| *m != model)
+        .take(opts.hypotheses - 1)
+        .collect();
     tracing::debug!(
         iterations = drawn,
         evaluated,
         inliers = inliers.len(),
         msac = score.msac,
         scale = model.scale,
+        alternatives = alternatives.len(),
         "ransac done"
     );
     Ok(RansacResult {
@@ -221,11 +284,58 @@ pub fn ransac(
         inliers,
         iterations: drawn,
         evaluated,
+        alternatives,
     })
 }
 
+/// The `capacity` best-scoring mutually distinct hypotheses seen so far, best first.
+struct Pool {
+    capacity: usize,
+    members: Vec<(Sim3, Score)>,
+    /// Where "moved apart" is measured: the centroid of the usable source points.
+    centre: Point3<f64>,
+    threshold: f64,
+}
+
+impl Pool {
+    fn new(capacity: usize, centre: Point3<f64>, threshold: f64) -> Self {
+        Self {
+            capacity,
+            members: Vec::with_capacity(capacity + 1),
+            centre,
+            threshold,
+        }
+    }
+
+    /// Whether two hypotheses are the same estimate for the purpose of offering alternatives.
+    fn same(&self, a: &Sim3, b: &Sim3) -> bool {
+        let angle = (a.rotation.inverse() * b.rotation).angle();
+        angle < 10f64.to_radians()
+            && (a.apply(&self.centre) - b.apply(&self.centre)).norm() < 2.0 * self.threshold
+            && (a.scale / b.scale).ln().abs() < 0.1
+    }
+
+    /// Keeps `h` if it is among the best distinct ones; replaces a worse member it duplicates.
+    fn offer(&mut self, h: (Sim3, Score)) {
+        if let Some(i) = self.members.iter().position(|m| self.same(&m.0, &h.0)) {
+            if h.1.msac > self.members[i].1.msac {
+                self.members[i] = h;
+                self.members.sort_by(|a, b| b.1.msac.total_cmp(&a.1.msac));
+            }
+            return;
+        }
+        if self.members.len() < self.capacity
+            || self.members.last().is_some_and(|l| h.1.msac > l.1.msac)
+        {
+            self.members.push(h);
+            self.members.sort_by(|a, b| b.1.msac.total_cmp(&a.1.msac));
+            self.members.truncate(self.capacity);
+        }
+    }
+}
+
 /// MSAC score of a hypothesis: `Σ_inliers (1 − r²/τ²)` (higher is better).
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 struct Score {
     msac: f64,
 }
@@ -240,6 +350,8 @@ struct Problem<'a> {
     tgt_id: Vec<usize>,
     /// Sampling weight per usable correspondence.
     weight: Vec<f64>,
+    /// Group per usable correspondence (see [`Correspondence::group`]).
+    group: Vec<Option<u32>>,
     /// Cumulative weights (`None` = uniform sampling).
     cdf: Option<Vec<f64>>,
     mode: Mode,
@@ -262,6 +374,7 @@ impl<'a> Problem<'a> {
             src_id: Vec::with_capacity(corrs.len()),
             tgt_id: Vec::with_capacity(corrs.len()),
             weight: Vec::with_capacity(corrs.len()),
+            group: Vec::with_capacity(corrs.len()),
             cdf: None,
             mode,
             opts,
@@ -278,6 +391,7 @@ impl<'a> Problem<'a> {
             problem.corr_index.push(k);
             problem.src_id.push(c.source);
             problem.tgt_id.push(c.target);
+            problem.group.push(c.group);
             let w = f64::from(c.score);
             problem
                 .weight
@@ -345,6 +459,59 @@ impl<'a> Problem<'a> {
             Mode::Se3 => true,
             Mode::Sim3 => m.scale >= self.opts.min_scale && m.scale <= self.opts.max_scale,
         }
+    }
+
+    /// One score-weighted Umeyama fit per group with at least three members whose source and
+    /// target points are not all collinear (the same flatness test as a minimal sample, on the
+    /// group's spread), each passing the scale bounds, scored over all correspondences; in
+    /// ascending group id, so the outcome is deterministic.
+    fn group_hypotheses(&self, th2: f64, parallel: bool) -> Vec<(Sim3, Score)> {
+        let mut members: std::collections::BTreeMap<u32, Vec<usize>> = Default::default();
+        for (i, g) in self.group.iter().enumerate() {
+            if let Some(g) = g {
+                members.entry(*g).or_default().push(i);
+            }
+        }
+        let groups: Vec<Vec<usize>> = members.into_values().filter(|m| m.len() >= 3).collect();
+        let fit = |m: &Vec<usize>| -> Option<(Sim3, Score)> {
+            let s: Vec<Point3<f64>> = m.iter().map(|&i| self.src[i]).collect();
+            let t: Vec<Point3<f64>> = m.iter().map(|&i| self.tgt[i]).collect();
+            if !self.spread_ok(&s) || !self.spread_ok(&t) {
+                return None;
+            }
+            let w: Vec<f64> = m.iter().map(|&i| self.weight[i].max(1e-6)).collect();
+            let model = umeyama(&s, &t, Some(&w), self.mode)?;
+            if !self.scale_ok(&model) {
+                return None;
+            }
+            Some((model, self.score(&model, th2)))
+        };
+        let fitted: Vec<Option<(Sim3, Score)>> = if parallel {
+            groups.par_iter().map(fit).collect()
+        } else {
+            groups.iter().map(fit).collect()
+        };
+        fitted.into_iter().flatten().collect()
+    }
+
+    fn source_centroid(&self) -> Point3<f64> {
+        let n = self.len().max(1) as f64;
+        Point3::from(self.src.iter().fold(Vector3::zeros(), |a, p| a + p.coords) / n)
+    }
+
+    /// Whether `points` span a plane: the two largest principal extents both exceed
+    /// `min_triangle_ratio` of the largest (and the largest is not zero).
+    fn spread_ok(&self, points: &[Point3<f64>]) -> bool {
+        let n = points.len() as f64;
+        let mean = points.iter().fold(Vector3::zeros(), |a, p| a + p.coords) / n;
+        let cov = points.iter().fold(Matrix3::zeros(), |a, p| {
+            let d = p.coords - mean;
+            a + d * d.transpose()
+        }) / n;
+        let mut ev: Vec<f64> = cov.symmetric_eigenvalues().iter().copied().collect();
+        ev.sort_by(|a, b| b.total_cmp(a));
+        let ratio = self.opts.min_triangle_ratio;
+        ev[0] > 0.0 && ev[1] >= ratio * ratio * ev[0]
     }
 
     /// Pre-checks a minimal sample and solves it.
@@ -567,6 +734,7 @@ mod tests {
                     rng.random_range(0..n)
                 },
                 score: rng.random_range(0.1..1.0),
+                group: None,
             })
             .collect();
         Case {
@@ -612,6 +780,80 @@ mod tests {
         if mode == Mode::Se3 {
             assert_eq!(est.scale, 1.0);
         }
+    }
+
+    /// 2 % inliers: far too few for 100 minimal samples, but the inliers come in groups (as the
+    /// network's patch pairs deliver them) and one group's own fit finds the transform.
+    #[test]
+    fn group_hypotheses_find_a_sparse_inlier_set() {
+        for (mode, seed) in [(Mode::Se3, 21), (Mode::Sim3, 22)] {
+            let mut case = make_case(seed, 2000, 0.02, mode, 0.003);
+            for (i, c) in case.corrs.iter_mut().enumerate() {
+                c.group = Some((i / 8) as u32);
+            }
+            let few = RansacOptions {
+                max_iterations: 100,
+                min_iterations: 100,
+                ..Default::default()
+            };
+            let grouped = ransac(&case.src, &case.tgt, &case.corrs, mode, &few).expect("model");
+            let rot = rotation_error_deg(&grouped.target_from_source, &case.gt);
+            assert!(rot < 1.0, "{mode}: rotation error {rot}° with groups");
+            assert!(grouped.inliers.len() >= case.n_inliers * 9 / 10);
+            let plain = RansacOptions {
+                group_hypotheses: false,
+                ..few
+            };
+            let r = ransac(&case.src, &case.tgt, &case.corrs, mode, &plain).expect("model");
+            let rot = rotation_error_deg(&r.target_from_source, &case.gt);
+            assert!(
+                rot > 5.0,
+                "{mode}: 100 plain samples should miss 2 % inliers ({rot}°)"
+            );
+        }
+    }
+
+    /// Two consistent subsets (40 % follow the truth, 25 % a transform rotated 90° from it):
+    /// the best hypothesis is the truth and the one alternative asked for is the other.
+    #[test]
+    fn alternatives_are_distinct_runners_up() {
+        let mut case = make_case(31, 1000, 0.4, Mode::Se3, 0.003);
+        let other = Sim3::new(
+            1.0,
+            Rotation3::from_euler_angles(0.0, 0.0, std::f64::consts::FRAC_PI_2) * case.gt.rotation,
+            case.gt.translation,
+        );
+        for i in 400..650 {
+            case.tgt[i] = other.apply(&case.src[i]);
+            case.corrs[i].target = i;
+        }
+        let two = RansacOptions {
+            hypotheses: 2,
+            ..Default::default()
+        };
+        let r = ransac(&case.src, &case.tgt, &case.corrs, Mode::Se3, &two).expect("model");
+        assert!(rotation_error_deg(&r.target_from_source, &case.gt) < 1.0);
+        assert_eq!(r.alternatives.len(), 1);
+        assert!(rotation_error_deg(&r.alternatives[0], &other) < 1.0);
+        let one = ransac(
+            &case.src,
+            &case.tgt,
+            &case.corrs,
+            Mode::Se3,
+            &Default::default(),
+        );
+        assert!(one.expect("model").alternatives.is_empty());
+        let none = RansacOptions {
+            hypotheses: 0,
+            ..Default::default()
+        };
+        assert!(matches!(
+            ransac(&case.src, &case.tgt, &case.corrs, Mode::Se3, &none),
+            Err(EstimateError::InvalidOptions {
+                name: "hypotheses",
+                ..
+            })
+        ));
     }
 
     #[test]

@@ -26,30 +26,47 @@ impl MutualOverlap {
     }
 }
 
-/// Measures [`MutualOverlap`]. `target_index` must be built over `target`. Empty clouds give 0.
+/// Measures [`MutualOverlap`]. `source_index` must be built over `source` and `target_index`
+/// over `target`: the target-to-source direction maps target points back with the inverse
+/// transform and asks for a source point within `radius / scale` (the same test, in source
+/// units), so no index is built per estimate. Empty clouds give 0.
 pub fn mutual_overlap(
     source: &[Point3<f64>],
+    source_index: &KdIndex,
     target: &[Point3<f64>],
     target_index: &KdIndex,
     target_from_source: &Sim3,
     radius: f64,
     max_points: usize,
 ) -> MutualOverlap {
-    if source.is_empty() || target.is_empty() {
+    if source.is_empty() || target.is_empty() || !target_from_source.is_valid() {
         return MutualOverlap {
             source: 0.0,
             target: 0.0,
         };
     }
-    let moved: Vec<Point3<f64>> = source.iter().map(|p| target_from_source.apply(p)).collect();
-    let moved_index = KdIndex::new(&moved);
+    let source_from_target = target_from_source.inverse();
     MutualOverlap {
-        source: near_fraction(&moved, target_index, radius, max_points),
-        target: near_fraction(target, &moved_index, radius, max_points),
+        source: near_fraction(source, target_from_source, target_index, radius, max_points),
+        target: near_fraction(
+            target,
+            &source_from_target,
+            source_index,
+            radius / target_from_source.scale,
+            max_points,
+        ),
     }
 }
 
-fn near_fraction(points: &[Point3<f64>], other: &KdIndex, radius: f64, max_points: usize) -> f64 {
+/// Fraction of (every `stride`-th of) `points`, moved by `other_from_points`, with a point of
+/// `other` within `radius`.
+fn near_fraction(
+    points: &[Point3<f64>],
+    other_from_points: &Sim3,
+    other: &KdIndex,
+    radius: f64,
+    max_points: usize,
+) -> f64 {
     let stride = if max_points == 0 {
         1
     } else {
@@ -59,7 +76,7 @@ fn near_fraction(points: &[Point3<f64>], other: &KdIndex, radius: f64, max_point
     let (near, total) = points
         .par_iter()
         .step_by(stride)
-        .map(|p| match other.nearest(p) {
+        .map(|p| match other.nearest(&other_from_points.apply(p)) {
             Some(n) if n.dist2 <= r2 => (1usize, 1usize),
             _ => (0, 1),
         })
@@ -95,7 +112,15 @@ mod tests {
     #[test]
     fn identity_on_equal_clouds_overlaps_fully() {
         let c = grid(8, 0.1, 0.0);
-        let o = mutual_overlap(&c, &c, &KdIndex::new(&c), &Sim3::identity(), 0.01, 0);
+        let o = mutual_overlap(
+            &c,
+            &KdIndex::new(&c),
+            &c,
+            &KdIndex::new(&c),
+            &Sim3::identity(),
+            0.01,
+            0,
+        );
         assert_eq!((o.source, o.target), (1.0, 1.0));
     }
 
@@ -104,7 +129,15 @@ mod tests {
         // Target spans x in [0, 0.7], source x in [0.4, 1.1]: 4 of 8 slabs shared.
         let t = grid(8, 0.1, 0.0);
         let s = grid(8, 0.1, 0.4);
-        let o = mutual_overlap(&s, &t, &KdIndex::new(&t), &Sim3::identity(), 0.01, 0);
+        let o = mutual_overlap(
+            &s,
+            &KdIndex::new(&s),
+            &t,
+            &KdIndex::new(&t),
+            &Sim3::identity(),
+            0.01,
+            0,
+        );
         assert!(
             (o.source - 0.5).abs() < 1e-9 && (o.target - 0.5).abs() < 1e-9,
             "{o:?}"
@@ -118,10 +151,26 @@ mod tests {
         let t = grid(10, 0.1, 0.0);
         let s = grid(10, 0.1, 0.0);
         let shrink = Sim3::new(0.1, Rotation3::identity(), Vector3::zeros());
-        let o = mutual_overlap(&s, &t, &KdIndex::new(&t), &shrink, 0.06, 0);
+        let o = mutual_overlap(
+            &s,
+            &KdIndex::new(&s),
+            &t,
+            &KdIndex::new(&t),
+            &shrink,
+            0.06,
+            0,
+        );
         assert!(o.source > 0.7, "{o:?}");
         assert!(o.score() < 0.05, "{o:?}");
-        let right = mutual_overlap(&s, &t, &KdIndex::new(&t), &Sim3::identity(), 0.06, 0);
+        let right = mutual_overlap(
+            &s,
+            &KdIndex::new(&s),
+            &t,
+            &KdIndex::new(&t),
+            &Sim3::identity(),
+            0.06,
+            0,
+        );
         assert!(right.score() > o.score() + 0.9);
     }
 
@@ -129,14 +178,38 @@ mod tests {
     fn subsampling_bounds_the_work_and_stays_close() {
         let t = grid(12, 0.1, 0.0);
         let s = grid(12, 0.1, 0.5);
-        let all = mutual_overlap(&s, &t, &KdIndex::new(&t), &Sim3::identity(), 0.01, 0);
-        let some = mutual_overlap(&s, &t, &KdIndex::new(&t), &Sim3::identity(), 0.01, 300);
+        let all = mutual_overlap(
+            &s,
+            &KdIndex::new(&s),
+            &t,
+            &KdIndex::new(&t),
+            &Sim3::identity(),
+            0.01,
+            0,
+        );
+        let some = mutual_overlap(
+            &s,
+            &KdIndex::new(&s),
+            &t,
+            &KdIndex::new(&t),
+            &Sim3::identity(),
+            0.01,
+            300,
+        );
         assert!(
             (all.score() - some.score()).abs() < 0.05,
             "{all:?} {some:?}"
         );
         let none: Vec<Point3<f64>> = Vec::new();
-        let o = mutual_overlap(&none, &t, &KdIndex::new(&t), &Sim3::identity(), 0.01, 0);
+        let o = mutual_overlap(
+            &none,
+            &KdIndex::new(&none),
+            &t,
+            &KdIndex::new(&t),
+            &Sim3::identity(),
+            0.01,
+            0,
+        );
         assert_eq!(o.score(), 0.0);
     }
 }

@@ -479,6 +479,7 @@ impl NetworkMatcher {
                     source: *src.keep.get(m.source)?,
                     target: *tgt.keep.get(m.target)?,
                     score: m.probability,
+                    group: u32::try_from(m.patch).ok(),
                 })
             })
             .collect())

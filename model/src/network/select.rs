@@ -45,18 +45,20 @@ pub fn gather_patches(patches: &IndexMatrix, which: &[usize]) -> Result<IndexMat
 }
 
 /// A point correspondence found by the fine stage: point indices into the source and target
-/// clouds the graphs saw, and the match probability in (threshold, 1].
+/// clouds the graphs saw, the match probability in (threshold, 1], and the coarse patch pair
+/// (row of the fine graph's batch) it was found in.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PointMatch {
     pub source: usize,
     pub target: usize,
     pub probability: f32,
+    pub patch: usize,
 }
 
 /// Mutual-argmax matches of the (Kc, SP + 1, TP + 1) `log_assignment` (row SP, column TP are
 /// dustbins): in block k keep (p, q) when q is p's row argmax, p is q's column argmax (first
 /// maximum on ties) and exp(log_assignment) > `threshold`. A point pair found in several blocks
-/// keeps its highest probability. Sorted by descending probability, ties in (k, p) order.
+/// keeps its highest probability (and that block as its `patch`). Sorted by descending probability, ties in (k, p) order.
 pub fn fine_matches(
     log_assignment: &[f32],
     src_patches: &IndexMatrix,
@@ -101,6 +103,7 @@ pub fn fine_matches(
                     source: to_index(src_patches.row(k)[p], "source")?,
                     target: to_index(tgt_patches.row(k)[q_best], "target")?,
                     probability: score,
+                    patch: k,
                 });
             }
         }
@@ -145,6 +148,7 @@ mod tests {
         assert_eq!(m.len(), 1);
         assert_eq!((m[0].source, m[0].target), (10, 20));
         assert!((m[0].probability - 0.9).abs() < 1e-6);
+        assert_eq!(m[0].patch, 0);
         assert!(fine_matches(&la[1..], &sp, &tp, 0.05).is_err());
     }
 }
