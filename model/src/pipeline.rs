@@ -73,12 +73,20 @@ pub struct VerifyOptions {
     /// Points per direction the score looks at, an evenly strided subset (default 5000;
     /// 0 = all).
     pub max_points: usize,
-    /// Of RANSAC's hypotheses, how many are refined by ICP and scored again (default 3): the
+    /// Of RANSAC's hypotheses, how many are refined by ICP and scored again (default 6): the
     /// best by overlap *before* refinement (on `screen_points` points per direction), so the
-    /// expensive ICP runs on few of them. At least 1.
+    /// expensive ICP runs on few of them (screening 20 and refining 3 scored as refining all
+    /// 20 did on held-out pairs, at a sixth of the ICP time). At least 1.
     pub refine: usize,
-    /// Points per direction of the screening score (default 1000; 0 = all).
+    /// Points per direction of the screening score (default 300; 0 = all). Sim(3) with the
+    /// default scale search screens up to 3 × 64 hypotheses: 1000 points cost ≈ 200 ms there.
     pub screen_points: usize,
+    /// The refined hypotheses get a short ICP — at most `refine_iterations` iterations on
+    /// `refine_points` source points (defaults 10 and 1000; other ICP options as `icp`) — and
+    /// only the winner the full `icp` from there: comparing 6 full ICPs cost ≈ 6 × 65 ms on two
+    /// 15 000-point maps.
+    pub refine_iterations: usize,
+    pub refine_points: usize,
 }
 
 impl Default for VerifyOptions {
@@ -86,8 +94,10 @@ impl Default for VerifyOptions {
         Self {
             radius: 0.1,
             max_points: 5000,
-            refine: 3,
-            screen_points: 1000,
+            refine: 6,
+            screen_points: 300,
+            refine_iterations: 10,
+            refine_points: 1000,
         }
     }
 }
@@ -194,10 +204,12 @@ pub struct RegisterOptions {
     pub min_inliers: usize,
     /// Sim(3) only: besides its own unit, the source is also normalised with its unit times
     /// each of these factors and matched again, and all attempts' hypotheses compete in the
-    /// overlap verification (default none). Normalising each partial map by its own extent
+    /// overlap verification. Normalising each partial map by its own extent
     /// leaves the two at a relative scale the matcher must bridge; a retry at another
     /// relative scale gives scale-sensitive features a second chance, at the cost of one
-    /// more match per factor. Each factor must be positive and finite, at most 8 of them.
+    /// more match per factor. Each factor must be positive and finite, at most 8 of them
+    /// (default `[0.7, 1.4]`: on held-out-scene pairs Sim(3) RR rose from 33 to 46 % for the
+    /// network and from 58 to 65 % for fpfh; `[]` matches once).
     pub scale_search: Vec<f64>,
 }
 
@@ -213,7 +225,7 @@ impl Default for RegisterOptions {
             ransac: RansacOptions::default(),
             icp: IcpOptions::default(),
             min_inliers: 6,
-            scale_search: Vec::new(),
+            scale_search: vec![0.7, 1.4],
         }
     }
 }
@@ -609,21 +621,34 @@ fn estimate_pair(
     if attempts.is_empty() {
         return Err(RegisterError::NoTransform(failure.unwrap_or_default()));
     }
-    // With ICP off, `icp` only measures the fitness of the RANSAC estimate.
+    // With ICP off, `icp` only measures the fitness of the RANSAC estimate. Stage "verify"
+    // (several hypotheses) includes the ICP runs of the refined ones.
     let normals = nt.cloud.normals().unwrap_or(&[]);
-    let stage = if opts.icp.enabled { "icp" } else { "fitness" };
-    let refine = |init: Sim3| match icp(sp, tp, normals, &nt.index, init, opts.mode, &opts.icp) {
+    let refine_with = |init: Sim3, icp_opts: &IcpOptions| match icp(
+        sp, tp, normals, &nt.index, init, opts.mode, icp_opts,
+    ) {
         Ok(r) => (r.target_from_source, r.fitness),
         Err(e) => {
             tracing::warn!("ICP refinement failed, keeping the RANSAC estimate: {e}");
             (init, 0.0)
         }
     };
+    let refine = |init: Sim3| refine_with(init, &opts.icp);
+    let quick = IcpOptions {
+        max_iterations: opts.icp.max_iterations.min(opts.verify.refine_iterations),
+        max_source_points: opts.verify.refine_points,
+        ..opts.icp.clone()
+    };
     let candidates: Vec<(usize, Sim3)> = attempts
         .iter()
         .enumerate()
         .flat_map(|(k, a)| a.hypotheses.iter().map(move |h| (k, *h)))
         .collect();
+    let stage = match (candidates.len(), opts.icp.enabled) {
+        (2.., _) => "verify",
+        (_, true) => "icp",
+        (_, false) => "fitness",
+    };
     let (winner, (t, fitness)) = clock.time(stage, || {
         if let [(k, only)] = candidates[..] {
             return (k, refine(only));
@@ -637,16 +662,16 @@ fn estimate_pair(
             .map(|&(k, h)| (v.score(&ns, &nt, &h, v.screen_points), k, h))
             .collect();
         screened.sort_by(|a, b| b.0.total_cmp(&a.0));
-        let mut best: Option<(f64, usize, (Sim3, f64))> = None;
+        let mut best: Option<(f64, usize, Sim3)> = None;
         for &(_, k, init) in screened.iter().take(v.refine) {
-            let refined = refine(init);
-            let score = v.score(&ns, &nt, &refined.0, v.max_points);
+            let (refined, _) = refine_with(init, &quick);
+            let score = v.score(&ns, &nt, &refined, v.max_points);
             if best.as_ref().is_none_or(|(b, ..)| score > *b) {
                 best = Some((score, k, refined));
             }
         }
         match best {
-            Some((_, k, r)) => (k, r),
+            Some((_, k, t)) => (k, refine(t)),
             None => (candidates[0].0, refine(candidates[0].1)),
         }
     });
@@ -824,6 +849,7 @@ mod tests {
             ..Default::default()
         };
         opts.ransac.hypotheses = 4;
+        opts.scale_search = Vec::new();
         let off = |r: &Result<Detailed, RegisterError>| match r {
             Ok(d) => {
                 let e = &d.registration.target_from_source;
@@ -906,6 +932,18 @@ mod tests {
             Registrar::classical().register_prepared(&ps, &pt, &bad),
             Err(RegisterError::InvalidOptions(m)) if m.contains("verify.refine")
         ));
+    }
+
+    #[test]
+    fn verify_options_parse_under_their_old_name_too() {
+        let new: RegisterOptions =
+            serde_json::from_str(r#"{"verify": {"radius": 0.2, "refine": 2}}"#).expect("parses");
+        let old: RegisterOptions =
+            serde_json::from_str(r#"{"hybrid": {"radius": 0.2, "refine": 2}}"#).expect("parses");
+        assert_eq!(new, old);
+        assert_eq!((new.verify.radius, new.verify.refine), (0.2, 2));
+        assert_eq!(new.verify.max_points, VerifyOptions::default().max_points);
+        assert!(serde_json::from_str::<RegisterOptions>(r#"{"verify": {"radious": 1}}"#).is_err());
     }
 
     #[test]

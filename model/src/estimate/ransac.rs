@@ -8,6 +8,12 @@
 //! iteratively re-weighted Umeyama on its inliers with a shrinking threshold). Sampling stops
 //! adaptively once the standard confidence bound is met.
 //!
+//! Two additions for low inlier ratios (the network's correspondences hold a few per cent):
+//! correspondences that carry a group (a patch pair of the network) each give a hypothesis
+//! fitted to their own group before any sampling, and besides the best hypothesis the search
+//! keeps the best *distinct* runners-up ([`RansacOptions::hypotheses`]), for the caller to
+//! verify by something other than the correspondences (the pipeline's two-way overlap).
+//!
 //! Frames and units: `source` and `target` points are in their *normalised* frames; the
 //! residual of a correspondence is `|T(source) − target|`, measured in the target's normalised
 //! units, so the inlier threshold means the same thing in SE(3) and Sim(3) mode.
@@ -73,9 +79,12 @@ pub struct RansacOptions {
     pub lo_threshold_multiplier: f64,
     /// Distinct hypotheses to return: the best and up to `hypotheses − 1` runners-up that differ
     /// from it and from each other (rotation > 10°, or the source centroid moved apart by more
-    /// than twice the inlier threshold, or scale by > 10 %), each locally optimised (default 1;
-    /// at least 1). A caller that can verify estimates independently of the correspondences
-    /// (the pipeline's overlap check) picks among them.
+    /// than twice the inlier threshold, or scale by > 10 %), each locally optimised (default 64;
+    /// 1 ..= [`MAX_HYPOTHESES`]). A caller that can verify estimates independently of the
+    /// correspondences (the pipeline's overlap check) picks among them: at inlier ratios of a
+    /// few per cent the true transform is often not the one with the most inliers, but among
+    /// the runners-up (held-out-scene pairs: network RR SE(3) 30 → 52 %, fpfh 54 → 64 % with 64
+    /// and the pipeline's default verification; `model/weights/README.md`).
     pub hypotheses: usize,
     /// Seed of the sampling stream.
     pub seed: u64,
@@ -97,7 +106,7 @@ impl Default for RansacOptions {
             group_hypotheses: true,
             lo_iterations: 5,
             lo_threshold_multiplier: 2.0,
-            hypotheses: 1,
+            hypotheses: 64,
             seed: 0,
         }
     }
@@ -122,7 +131,7 @@ impl RansacOptions {
             return bad("max_iterations", "must be at least 1");
         }
         if !(1..=MAX_HYPOTHESES).contains(&self.hypotheses) {
-            return bad("hypotheses", "must lie in 1..=64");
+            return bad("hypotheses", "must lie in 1..=256");
         }
         if !(self.edge_similarity > 0.0 && self.edge_similarity <= 1.0) {
             return bad("edge_similarity", "must lie in (0, 1]");
@@ -158,7 +167,7 @@ pub struct RansacResult {
 }
 
 /// Largest [`RansacOptions::hypotheses`].
-pub const MAX_HYPOTHESES: usize = 64;
+pub const MAX_HYPOTHESES: usize = 256;
 /// Largest number of hypotheses scored per parallel batch.
 const MAX_BATCH: usize = 256;
 /// Below this many correspondences, scoring runs on the calling thread.
@@ -835,13 +844,11 @@ mod tests {
         assert!(rotation_error_deg(&r.target_from_source, &case.gt) < 1.0);
         assert_eq!(r.alternatives.len(), 1);
         assert!(rotation_error_deg(&r.alternatives[0], &other) < 1.0);
-        let one = ransac(
-            &case.src,
-            &case.tgt,
-            &case.corrs,
-            Mode::Se3,
-            &Default::default(),
-        );
+        let one = RansacOptions {
+            hypotheses: 1,
+            ..Default::default()
+        };
+        let one = ransac(&case.src, &case.tgt, &case.corrs, Mode::Se3, &one);
         assert!(one.expect("model").alternatives.is_empty());
         let none = RansacOptions {
             hypotheses: 0,
