@@ -1,5 +1,12 @@
-//! The registration pipeline: prepare → normalise the pair → match → robust estimation → ICP
-//! polish, with a `tracing` span and a wall-time entry per stage.
+//! The registration pipeline: prepare → normalise the pair → match → robust estimation →
+//! verification → ICP polish, with a `tracing` span and a wall-time entry per stage.
+//!
+//! Robust estimation keeps several distinct hypotheses ([`RansacOptions::hypotheses`]); in
+//! Sim(3) the source is matched again at other relative scales
+//! ([`RegisterOptions::scale_search`]). Verification screens every hypothesis by the two-way
+//! overlap of the clouds under it, refines the best few by a short ICP, keeps the best overlap
+//! ([`VerifyOptions`]) and polishes that one by the full ICP: the correspondences propose, the
+//! geometry of the whole clouds decides.
 //!
 //! Frames: the matcher and the estimators work in the *normalised* frames of
 //! [`crate::prepare::normalise_pair`]; the result is returned in the maps' own frames:

@@ -4,8 +4,8 @@
 //! * [`ransac`]: robust `target_from_source` from scored putative correspondences
 //!   (score-weighted 3-point sampling, pre-checks, adaptive stopping, LO-RANSAC).
 //! * [`icp`]: optional point-to-plane refinement (with scale in Sim(3)) against the target cloud.
-//! * [`verify`]: the two-way overlap of the clouds under an estimate (compares estimates of
-//!   different matchers).
+//! * [`verify`]: the two-way overlap of the clouds under an estimate (compares RANSAC's
+//!   hypotheses, and the estimates of different matchers).
 //!
 //! All of them work on the *normalised* frames of [`crate::prepare`]: thresholds and distances are
 //! in target normalised units, and every transform maps the normalised source frame into the

@@ -1,6 +1,8 @@
 //! Matcher-independent verification of an estimate: how well the two clouds overlap under it,
 //! measured in both directions so that no transform can score well by shrinking one cloud onto
-//! a dense part of the other (which a one-way fitness rewards in Sim(3)).
+//! a dense part of the other (which a one-way fitness rewards in Sim(3)). The pipeline uses it
+//! to choose among RANSAC's distinct hypotheses (of one or several scale attempts) and, in
+//! method "hybrid", between the two matchers' estimates.
 
 use nalgebra::Point3;
 use rayon::prelude::*;
