@@ -218,6 +218,12 @@ pub struct RegisterOptions {
     /// (default `[0.7, 1.4]`: on held-out-scene pairs Sim(3) RR rose from 33 to 46 % for the
     /// network and from 58 to 65 % for fpfh; `[]` matches once).
     pub scale_search: Vec<f64>,
+    /// Skip the scale search's extra matches when the first match's verified best estimate
+    /// already reaches this two-way overlap score ([`VerifyOptions`], after its short ICP);
+    /// above 1 never skips (default 2). Measured on 52 held-out-scene Sim(3) pairs (one run,
+    /// network): 0.5 kept RR (44.2 %) at 19 % less time, 0.3 lost 5.7 points, because a
+    /// wrong-scale estimate often overlaps 0.3–0.5; too little evidence to turn it on.
+    pub scale_search_accept: f64,
 }
 
 impl Default for RegisterOptions {
@@ -233,6 +239,7 @@ impl Default for RegisterOptions {
             icp: IcpOptions::default(),
             min_inliers: 6,
             scale_search: vec![0.7, 1.4],
+            scale_search_accept: 2.0,
         }
     }
 }
@@ -389,6 +396,11 @@ impl Registrar {
     ) -> Result<Detailed, RegisterError> {
         let method = self.resolve(&opts.method)?;
         opts.verify.validate()?;
+        if opts.scale_search_accept.is_nan() {
+            return Err(RegisterError::InvalidOptions(
+                "scale_search_accept must be a number".into(),
+            ));
+        }
         if opts.scale_search.len() > MAX_SCALE_SEARCH
             || opts
                 .scale_search
@@ -543,10 +555,20 @@ pub fn register_prepared(
 }
 
 /// One matching attempt of [`estimate_pair`]: a source normalisation, its correspondences and
-/// RANSAC's hypotheses, mapped to act on the first attempt's normalised source frame.
+/// RANSAC's hypotheses (none when RANSAC failed), mapped to act on the first attempt's
+/// normalised source frame.
 struct Attempt {
     correspondences: Vec<Correspondence>,
     hypotheses: Vec<Sim3>,
+}
+
+impl Attempt {
+    fn failed(correspondences: Vec<Correspondence>) -> Self {
+        Self {
+            correspondences,
+            hypotheses: Vec::new(),
+        }
+    }
 }
 
 /// Normalise → match → RANSAC → (verify) → ICP with the chosen matcher.
@@ -572,12 +594,63 @@ fn estimate_pair(
         Mode::Se3 => &[],
     };
     let (sp, tp) = (ns.cloud.points(), nt.cloud.points());
+    // With ICP off, `icp` only measures the fitness of the RANSAC estimate.
+    let normals = nt.cloud.normals().unwrap_or(&[]);
+    let refine_with = |init: Sim3, icp_opts: &IcpOptions| match icp(
+        sp, tp, normals, &nt.index, init, opts.mode, icp_opts,
+    ) {
+        Ok(r) => (r.target_from_source, r.fitness),
+        Err(e) => {
+            tracing::warn!("ICP refinement failed, keeping the RANSAC estimate: {e}");
+            (init, 0.0)
+        }
+    };
+    let refine = |init: Sim3| refine_with(init, &opts.icp);
+    let quick = IcpOptions {
+        max_iterations: opts.icp.max_iterations.min(opts.verify.refine_iterations),
+        max_source_points: opts.verify.refine_points,
+        ..opts.icp.clone()
+    };
+    // Screens (attempt, hypothesis) pairs by overlap on few points, refines the best
+    // `verify.refine` by the short ICP and returns the refined one under which the clouds
+    // overlap most, with that overlap (ties: the earlier, i.e. the first attempt's and the
+    // correspondences' favourite).
+    let v = &opts.verify;
+    let verify = |candidates: &[(usize, Sim3)]| -> Option<(f64, usize, Sim3)> {
+        let mut screened: Vec<(f64, usize, Sim3)> = candidates
+            .iter()
+            .map(|&(k, h)| (v.score(&ns, &nt, &h, v.screen_points), k, h))
+            .collect();
+        screened.sort_by(|a, b| b.0.total_cmp(&a.0));
+        let mut best: Option<(f64, usize, Sim3)> = None;
+        for &(_, k, init) in screened.iter().take(v.refine) {
+            let (refined, _) = refine_with(init, &quick);
+            let score = v.score(&ns, &nt, &refined, v.max_points);
+            if best.as_ref().is_none_or(|(b, ..)| score > *b) {
+                best = Some((score, k, refined));
+            }
+        }
+        best
+    };
     let mut attempts: Vec<Attempt> = Vec::new();
     let mut failure = None;
+    // The first attempt's verified best, when it was checked against `scale_search_accept`.
+    let mut first: Option<(f64, usize, Sim3)> = None;
     for (k, factor) in std::iter::once(1.0)
         .chain(extra.iter().copied())
         .enumerate()
     {
+        if k == 1 && !attempts[0].hypotheses.is_empty() && opts.scale_search_accept <= 1.0 {
+            let candidates: Vec<(usize, Sim3)> =
+                attempts[0].hypotheses.iter().map(|h| (0, *h)).collect();
+            first = clock.time("verify", || verify(&candidates));
+            if let Some((score, ..)) = first {
+                if score >= opts.scale_search_accept {
+                    tracing::debug!(score, "scale search skipped: the first match is accepted");
+                    break;
+                }
+            }
+        }
         let tag = if k == 0 {
             String::new()
         } else {
@@ -607,10 +680,12 @@ fn estimate_pair(
                     corrs.len(),
                     opts.min_inliers
                 ));
+                attempts.push(Attempt::failed(corrs));
                 continue;
             }
             Err(e) => {
                 failure.get_or_insert(e.to_string());
+                attempts.push(Attempt::failed(corrs));
                 continue;
             }
         };
@@ -625,61 +700,41 @@ fn estimate_pair(
             hypotheses,
         });
     }
-    if attempts.is_empty() {
-        return Err(RegisterError::NoTransform(failure.unwrap_or_default()));
-    }
-    // With ICP off, `icp` only measures the fitness of the RANSAC estimate. Stage "verify"
-    // (several hypotheses) includes the ICP runs of the refined ones.
-    let normals = nt.cloud.normals().unwrap_or(&[]);
-    let refine_with = |init: Sim3, icp_opts: &IcpOptions| match icp(
-        sp, tp, normals, &nt.index, init, opts.mode, icp_opts,
-    ) {
-        Ok(r) => (r.target_from_source, r.fitness),
-        Err(e) => {
-            tracing::warn!("ICP refinement failed, keeping the RANSAC estimate: {e}");
-            (init, 0.0)
-        }
-    };
-    let refine = |init: Sim3| refine_with(init, &opts.icp);
-    let quick = IcpOptions {
-        max_iterations: opts.icp.max_iterations.min(opts.verify.refine_iterations),
-        max_source_points: opts.verify.refine_points,
-        ..opts.icp.clone()
-    };
+    // Stage "verify" (several hypotheses) includes the short ICPs of the refined ones.
     let candidates: Vec<(usize, Sim3)> = attempts
         .iter()
         .enumerate()
+        .filter(|(k, _)| first.is_none() || *k > 0)
         .flat_map(|(k, a)| a.hypotheses.iter().map(move |h| (k, *h)))
         .collect();
-    let stage = match (candidates.len(), opts.icp.enabled) {
-        (2.., _) => "verify",
-        (_, true) => "icp",
-        (_, false) => "fitness",
+    if candidates.is_empty() && first.is_none() {
+        return Err(RegisterError::NoTransform(failure.unwrap_or_default()));
+    }
+    let stage = match (candidates.len(), &first, opts.icp.enabled) {
+        (_, Some(_), _) => "verify@rest",
+        (2.., None, _) => "verify",
+        (_, None, true) => "icp",
+        (_, None, false) => "fitness",
     };
     let (winner, (t, fitness)) = clock.time(stage, || {
-        if let [(k, only)] = candidates[..] {
-            return (k, refine(only));
+        if let ([(k, only)], None) = (&candidates[..], &first) {
+            return (*k, refine(*only));
         }
-        // Several distinct hypotheses: screen them by overlap on few points, refine the best
-        // `verify.refine`, keep the refined one under which the clouds overlap most (ties: the
-        // earlier, i.e. the first attempt's and the correspondences' favourite).
-        let v = &opts.verify;
-        let mut screened: Vec<(f64, usize, Sim3)> = candidates
-            .iter()
-            .map(|&(k, h)| (v.score(&ns, &nt, &h, v.screen_points), k, h))
-            .collect();
-        screened.sort_by(|a, b| b.0.total_cmp(&a.0));
-        let mut best: Option<(f64, usize, Sim3)> = None;
-        for &(_, k, init) in screened.iter().take(v.refine) {
-            let (refined, _) = refine_with(init, &quick);
-            let score = v.score(&ns, &nt, &refined, v.max_points);
-            if best.as_ref().is_none_or(|(b, ..)| score > *b) {
-                best = Some((score, k, refined));
-            }
-        }
+        let rest = if candidates.is_empty() {
+            None
+        } else {
+            verify(&candidates)
+        };
+        let best = match (first, rest) {
+            (Some(a), Some(b)) => Some(if b.0 > a.0 { b } else { a }),
+            (a, b) => a.or(b),
+        };
         match best {
             Some((_, k, t)) => (k, refine(t)),
-            None => (candidates[0].0, refine(candidates[0].1)),
+            None => {
+                let (k, h) = candidates.first().copied().unwrap_or((0, Sim3::identity()));
+                (k, refine(h))
+            }
         }
     });
     let corrs = attempts.swap_remove(winner).correspondences;
@@ -889,10 +944,19 @@ mod tests {
             .collect();
         assert!(timed.iter().any(|s| s.starts_with("match@")), "{timed:?}");
         assert_eq!(matcher.calls, 1 + 3);
-        // SE(3) ignores it (one match); a bad factor is refused.
+        // A first match that is accepted skips the retries (threshold 0 accepts anything); a
+        // threshold the wrong first estimate does not reach lets them run.
+        opts.scale_search_accept = 0.0;
+        let _ = estimate_pair(&mut matcher, String::new(), &ps, &pt, &opts);
+        assert_eq!(matcher.calls, 4 + 1);
+        opts.scale_search_accept = 0.9;
+        let (rot, scale) = off(&estimate_pair(&mut matcher, String::new(), &ps, &pt, &opts));
+        assert_eq!(matcher.calls, 5 + 3);
+        assert!(rot < 1.0 && scale < 0.01, "{rot}°, scale off by {scale}");
+        // SE(3) ignores the search (one match); a bad factor is refused.
         opts.mode = Mode::Se3;
         let _ = estimate_pair(&mut matcher, String::new(), &ps, &pt, &opts);
-        assert_eq!(matcher.calls, 1 + 3 + 1);
+        assert_eq!(matcher.calls, 8 + 1);
         opts.scale_search = vec![0.0];
         assert!(matches!(
             Registrar::classical().register_prepared(&ps, &pt, &opts),
