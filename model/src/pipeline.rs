@@ -17,7 +17,7 @@ use std::time::Instant;
 use serde::{Deserialize, Serialize};
 
 use crate::cloud::PointCloud;
-use crate::estimate::{icp, mutual_overlap, ransac, IcpOptions, RansacOptions};
+use crate::estimate::{icp, mutual_overlap, ransac, EstimateError, IcpOptions, RansacOptions};
 use crate::fpfh::{FpfhMatcher, FpfhOptions};
 use crate::matching::{Correspondence, Matcher};
 use crate::network::{NetworkMatcher, NetworkOptions};
@@ -89,7 +89,8 @@ pub struct VerifyOptions {
     /// default scale search screens up to 3 × 64 hypotheses: 1000 points cost ≈ 200 ms there.
     pub screen_points: usize,
     /// The refined hypotheses get a short ICP — at most `refine_iterations` iterations on
-    /// `refine_points` source points (defaults 10 and 1000; other ICP options as `icp`) — and
+    /// `refine_points` source points (defaults 10 and 1000, 0 iterations = no ICP, only the
+    /// score; other ICP options as `icp`) — and
     /// only the winner the full `icp` from there: comparing 6 full ICPs cost ≈ 6 × 65 ms on two
     /// 15 000-point maps.
     pub refine_iterations: usize,
@@ -396,6 +397,10 @@ impl Registrar {
     ) -> Result<Detailed, RegisterError> {
         let method = self.resolve(&opts.method)?;
         opts.verify.validate()?;
+        // Caught here, so that they are bad input rather than "no transform" from deep inside.
+        let invalid = |e: EstimateError| RegisterError::InvalidOptions(e.to_string());
+        opts.ransac.validate().map_err(invalid)?;
+        opts.icp.validate().map_err(invalid)?;
         if opts.scale_search_accept.is_nan() {
             return Err(RegisterError::InvalidOptions(
                 "scale_search_accept must be a number".into(),
@@ -998,10 +1003,15 @@ mod tests {
         );
         let mut bad = RegisterOptions::default();
         bad.verify.refine = 0;
-        bad.ransac.hypotheses = 4;
         assert!(matches!(
             Registrar::classical().register_prepared(&ps, &pt, &bad),
             Err(RegisterError::InvalidOptions(m)) if m.contains("verify.refine")
+        ));
+        let mut bad = RegisterOptions::default();
+        bad.ransac.hypotheses = 0;
+        assert!(matches!(
+            Registrar::classical().register_prepared(&ps, &pt, &bad),
+            Err(RegisterError::InvalidOptions(m)) if m.contains("hypotheses")
         ));
     }
 
