@@ -1,9 +1,28 @@
 //! The descriptor-free map representation that every registration stage works on.
 
-use nalgebra::{Point3, Vector3};
+use nalgebra::{Matrix3, Point3, Vector3};
 use serde::{Deserialize, Serialize};
 
 use crate::transform::Sim3;
+
+/// Mean of `points` (their frame and units), `None` for no points.
+pub fn centroid(points: &[Point3<f64>]) -> Option<Point3<f64>> {
+    (!points.is_empty()).then(|| {
+        Point3::from(
+            points.iter().fold(Vector3::zeros(), |a, p| a + p.coords) / points.len() as f64,
+        )
+    })
+}
+
+/// Mean and population covariance (units squared) of `points`, `None` for no points.
+pub fn moments(points: &[Point3<f64>]) -> Option<(Point3<f64>, Matrix3<f64>)> {
+    let mean = centroid(points)?;
+    let cov = points.iter().fold(Matrix3::zeros(), |a, p| {
+        let d = p - mean;
+        a + d * d.transpose()
+    }) / points.len() as f64;
+    Some((mean, cov))
+}
 
 /// Why a set of arrays is not a valid [`PointCloud`].
 #[derive(Debug, thiserror::Error, PartialEq)]

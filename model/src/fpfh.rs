@@ -717,7 +717,7 @@ pub fn match_features_with(
 pub(crate) mod tests {
     use super::*;
     use crate::cloud::PointCloud;
-    use crate::prepare::{normalise_pair, prepare, PrepareOptions};
+    use crate::prepare::{normalise_pair, normalised_transform, prepare, PrepareOptions, Prepared};
     use crate::transform::{Mode, Sim3};
     use nalgebra::{Rotation3, Vector3};
     use rand::{Rng, SeedableRng};
@@ -870,10 +870,10 @@ pub(crate) mod tests {
         assert!(distinct > keys.len() / 2);
     }
 
-    #[test]
-    fn mutual_matches_on_a_structured_scene_are_often_right() {
+    /// Two prepared 3000-point samplings of [`structured_scene`], the target an independent
+    /// sampling moved rigidly, and that motion (`target_from_source`, map frames).
+    pub(crate) fn moved_pair() -> (Prepared, Prepared, Sim3) {
         let source = structured_scene(3000, 2);
-        // The target is an independent sampling of the same scene, moved rigidly.
         let map_t_from_s = Sim3::new(
             1.0,
             Rotation3::from_euler_angles(0.2, 0.4, -2.0),
@@ -885,8 +885,14 @@ pub(crate) mod tests {
             prepare(&source, &opts).unwrap(),
             prepare(&target, &opts).unwrap(),
         );
+        (ps, pt, map_t_from_s)
+    }
+
+    #[test]
+    fn mutual_matches_on_a_structured_scene_are_often_right() {
+        let (ps, pt, map_t_from_s) = moved_pair();
         let (ns, nt) = normalise_pair(&ps, &pt, Mode::Se3);
-        let gt = nt.normalised_from_map * map_t_from_s * ns.normalised_from_map.inverse();
+        let gt = normalised_transform(&ns, &nt, &map_t_from_s);
         let mut matcher = FpfhMatcher::default();
         assert_eq!(matcher.name(), "fpfh");
         let corr = matcher.correspondences(&ns, &nt);

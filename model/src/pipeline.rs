@@ -14,6 +14,7 @@
 
 use std::time::Instant;
 
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::cloud::PointCloud;
@@ -89,10 +90,9 @@ pub struct VerifyOptions {
     /// default scale search screens up to 3 × 64 hypotheses: 1000 points cost ≈ 200 ms there.
     pub screen_points: usize,
     /// The refined hypotheses get a short ICP — at most `refine_iterations` iterations on
-    /// `refine_points` source points (defaults 10 and 1000, 0 iterations = no ICP, only the
-    /// score; other ICP options as `icp`) — and
-    /// only the winner the full `icp` from there: comparing 6 full ICPs cost ≈ 6 × 65 ms on two
-    /// 15 000-point maps.
+    /// `refine_points` source points (defaults 10 and 1000; 0 iterations = no ICP, only the
+    /// score; other ICP options as `icp`) — and only the winner the full `icp` from there:
+    /// comparing 6 full ICPs cost ≈ 6 × 65 ms on two 15 000-point maps.
     pub refine_iterations: usize,
     pub refine_points: usize,
 }
@@ -248,6 +248,34 @@ impl Default for RegisterOptions {
 /// Most [`RegisterOptions::scale_search`] factors.
 pub const MAX_SCALE_SEARCH: usize = 8;
 
+impl RegisterOptions {
+    /// Checks the estimation options before any matching, so that a bad value is bad input
+    /// ([`RegisterError::InvalidOptions`]) rather than "no transform" from inside an attempt.
+    pub fn validate(&self) -> Result<(), RegisterError> {
+        self.verify.validate()?;
+        let invalid = |e: EstimateError| RegisterError::InvalidOptions(e.to_string());
+        self.ransac.validate().map_err(invalid)?;
+        self.icp.validate().map_err(invalid)?;
+        if self.scale_search_accept.is_nan() {
+            return Err(RegisterError::InvalidOptions(
+                "scale_search_accept must be a number".into(),
+            ));
+        }
+        if self.scale_search.len() > MAX_SCALE_SEARCH
+            || self
+                .scale_search
+                .iter()
+                .any(|f| !(f.is_finite() && *f > 0.0))
+        {
+            return Err(RegisterError::InvalidOptions(format!(
+                "scale_search takes at most {MAX_SCALE_SEARCH} positive finite factors, got {:?}",
+                self.scale_search
+            )));
+        }
+        Ok(())
+    }
+}
+
 /// Method names a request may give (see [`RegisterOptions::method`]).
 pub const METHODS: &[&str] = &["auto", "fpfh", "network", "hybrid"];
 
@@ -396,27 +424,7 @@ impl Registrar {
         opts: &RegisterOptions,
     ) -> Result<Detailed, RegisterError> {
         let method = self.resolve(&opts.method)?;
-        opts.verify.validate()?;
-        // Caught here, so that they are bad input rather than "no transform" from deep inside.
-        let invalid = |e: EstimateError| RegisterError::InvalidOptions(e.to_string());
-        opts.ransac.validate().map_err(invalid)?;
-        opts.icp.validate().map_err(invalid)?;
-        if opts.scale_search_accept.is_nan() {
-            return Err(RegisterError::InvalidOptions(
-                "scale_search_accept must be a number".into(),
-            ));
-        }
-        if opts.scale_search.len() > MAX_SCALE_SEARCH
-            || opts
-                .scale_search
-                .iter()
-                .any(|f| !(f.is_finite() && *f > 0.0))
-        {
-            return Err(RegisterError::InvalidOptions(format!(
-                "scale_search takes at most {MAX_SCALE_SEARCH} positive finite factors, got {:?}",
-                opts.scale_search
-            )));
-        }
+        opts.validate()?;
         let fpfh = || {
             let mut o = opts.fpfh.clone();
             o.seed = opts.prepare.seed;
@@ -619,11 +627,12 @@ fn estimate_pair(
     // Screens (attempt, hypothesis) pairs by overlap on few points, refines the best
     // `verify.refine` by the short ICP and returns the refined one under which the clouds
     // overlap most, with that overlap (ties: the earlier, i.e. the first attempt's and the
-    // correspondences' favourite).
+    // correspondences' favourite); `None` for no candidates.
     let v = &opts.verify;
     let verify = |candidates: &[(usize, Sim3)]| -> Option<(f64, usize, Sim3)> {
+        // In parallel over hypotheses: each score looks at only `screen_points` points.
         let mut screened: Vec<(f64, usize, Sim3)> = candidates
-            .iter()
+            .par_iter()
             .map(|&(k, h)| (v.score(&ns, &nt, &h, v.screen_points), k, h))
             .collect();
         screened.sort_by(|a, b| b.0.total_cmp(&a.0));
@@ -712,36 +721,26 @@ fn estimate_pair(
         .filter(|(k, _)| first.is_none() || *k > 0)
         .flat_map(|(k, a)| a.hypotheses.iter().map(move |h| (k, *h)))
         .collect();
-    if candidates.is_empty() && first.is_none() {
-        return Err(RegisterError::NoTransform(failure.unwrap_or_default()));
-    }
     let stage = match (candidates.len(), &first, opts.icp.enabled) {
         (_, Some(_), _) => "verify@rest",
         (2.., None, _) => "verify",
         (_, None, true) => "icp",
         (_, None, false) => "fitness",
     };
-    let (winner, (t, fitness)) = clock.time(stage, || {
+    let chosen = clock.time(stage, || {
         if let ([(k, only)], None) = (&candidates[..], &first) {
-            return (*k, refine(*only));
+            return Some((*k, refine(*only)));
         }
-        let rest = if candidates.is_empty() {
-            None
-        } else {
-            verify(&candidates)
-        };
-        let best = match (first, rest) {
-            (Some(a), Some(b)) => Some(if b.0 > a.0 { b } else { a }),
-            (a, b) => a.or(b),
-        };
-        match best {
-            Some((_, k, t)) => (k, refine(t)),
-            None => {
-                let (k, h) = candidates.first().copied().unwrap_or((0, Sim3::identity()));
-                (k, refine(h))
-            }
-        }
+        // The rescaled attempts' best replaces the first attempt's only when strictly better.
+        [first, verify(&candidates)]
+            .into_iter()
+            .flatten()
+            .reduce(|a, b| if b.0 > a.0 { b } else { a })
+            .map(|(_, k, t)| (k, refine(t)))
     });
+    let Some((winner, (t, fitness))) = chosen else {
+        return Err(RegisterError::NoTransform(failure.unwrap_or_default()));
+    };
     let corrs = attempts.swap_remove(winner).correspondences;
     if winner > 0 {
         tracing::debug!(
@@ -790,9 +789,9 @@ fn estimate_pair(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::fpfh::tests::structured_scene;
+    use crate::fpfh::tests::{moved_pair, structured_scene};
     use crate::metrics::rotation_error_deg;
-    use crate::prepare::{normalise_pair, prepare, PrepareOptions};
+    use crate::prepare::{normalise_pair, normalised_transform, prepare, PrepareOptions};
     use nalgebra::{Rotation3, Vector3};
 
     /// Test input for the estimation stages: correspondences made from the ground truth, one in
@@ -809,9 +808,7 @@ mod tests {
         }
 
         fn correspondences(&mut self, s: &Normalised, t: &Normalised) -> Vec<Correspondence> {
-            let truth = t.normalised_from_map
-                * self.target_from_source_map
-                * s.normalised_from_map.inverse();
+            let truth = normalised_transform(s, t, &self.target_from_source_map);
             let turn = Sim3::new(
                 1.0,
                 Rotation3::from_euler_angles(0.0, 0.0, 1.5),
@@ -854,9 +851,7 @@ mod tests {
 
         fn correspondences(&mut self, s: &Normalised, t: &Normalised) -> Vec<Correspondence> {
             self.calls += 1;
-            let truth = t.normalised_from_map
-                * self.target_from_source_map
-                * s.normalised_from_map.inverse();
+            let truth = normalised_transform(s, t, &self.target_from_source_map);
             let close = truth.scale.ln().abs() < 1.15f64.ln();
             let n = t.cloud.len();
             (0..s.cloud.len())
@@ -901,8 +896,7 @@ mod tests {
             prepare(&target, &prep).unwrap(),
         );
         let (ns, nt) = normalise_pair(&ps, &pt, Mode::Sim3);
-        let relative =
-            (nt.normalised_from_map * map_t_from_s * ns.normalised_from_map.inverse()).scale;
+        let relative = normalised_transform(&ns, &nt, &map_t_from_s).scale;
         assert!(
             relative.ln().abs() > 1.3f64.ln(),
             "relative scale {relative} is too close to 1"
@@ -971,18 +965,7 @@ mod tests {
 
     #[test]
     fn overlap_verification_overrules_a_larger_wrong_consensus() {
-        let source = structured_scene(3000, 2);
-        let map_t_from_s = Sim3::new(
-            1.0,
-            Rotation3::from_euler_angles(0.2, 0.4, -2.0),
-            Vector3::new(5.0, 1.0, -2.0),
-        );
-        let target = structured_scene(3000, 3).transformed(&map_t_from_s);
-        let prep = PrepareOptions::default();
-        let (ps, pt) = (
-            prepare(&source, &prep).unwrap(),
-            prepare(&target, &prep).unwrap(),
-        );
+        let (ps, pt, map_t_from_s) = moved_pair();
         let mut matcher = DecoyMatcher {
             target_from_source_map: map_t_from_s,
         };

@@ -314,6 +314,17 @@ pub fn normalise_pair(
     (source.normalise(us), target.normalise(ut))
 }
 
+/// A map-frame `target_from_source` expressed between the pair's normalised frames,
+/// `N_target ∘ T ∘ N_source⁻¹` (e.g. a ground truth, to compare with an estimate the
+/// estimators return).
+pub fn normalised_transform(
+    source: &Normalised,
+    target: &Normalised,
+    map_target_from_source: &Sim3,
+) -> Sim3 {
+    target.normalised_from_map * *map_target_from_source * source.normalised_from_map.inverse()
+}
+
 /// The units (map units per normalised unit) of a pair's source and target normalisation: SE(3)
 /// uses the source's unit for both, so the normalised transform stays rigid; Sim(3) each cloud's
 /// own. Evaluation measures translation errors in the target's.
@@ -344,12 +355,7 @@ mod tests {
     }
 
     fn plain_unit(points: &[Point3<f64>]) -> f64 {
-        let n = points.len() as f64;
-        let mean = points.iter().fold(Vector3::zeros(), |a, p| a + p.coords) / n;
-        let cov = points.iter().fold(Matrix3::zeros(), |a, p| {
-            let c = p.coords - mean;
-            a + c * c.transpose()
-        }) / n;
+        let (_, cov) = crate::cloud::moments(points).expect("points");
         SymmetricEigen::new(cov).eigenvalues.max().sqrt() / std::f64::consts::SQRT_2
     }
 

@@ -30,6 +30,7 @@ use serde::{Deserialize, Serialize};
 
 use super::umeyama::umeyama;
 use super::EstimateError;
+use crate::cloud::{centroid, moments};
 use crate::matching::Correspondence;
 use crate::transform::{Mode, Sim3};
 
@@ -326,6 +327,13 @@ impl Pool {
 
     /// Keeps `h` if it is among the best distinct ones; replaces a worse member it duplicates.
     fn offer(&mut self, h: (Sim3, Score)) {
+        // Full and no better than the last: neither new nor better than a member it duplicates
+        // (all score at least the last), so nothing changes — the common case while sampling.
+        if self.members.len() >= self.capacity
+            && self.members.last().is_some_and(|l| h.1.msac <= l.1.msac)
+        {
+            return;
+        }
         if let Some(i) = self.members.iter().position(|m| self.same(&m.0, &h.0)) {
             if h.1.msac > self.members[i].1.msac {
                 self.members[i] = h;
@@ -504,19 +512,15 @@ impl<'a> Problem<'a> {
     }
 
     fn source_centroid(&self) -> Point3<f64> {
-        let n = self.len().max(1) as f64;
-        Point3::from(self.src.iter().fold(Vector3::zeros(), |a, p| a + p.coords) / n)
+        centroid(&self.src).unwrap_or_else(Point3::origin)
     }
 
     /// Whether `points` span a plane: the two largest principal extents both exceed
     /// `min_triangle_ratio` of the largest (and the largest is not zero).
     fn spread_ok(&self, points: &[Point3<f64>]) -> bool {
-        let n = points.len() as f64;
-        let mean = points.iter().fold(Vector3::zeros(), |a, p| a + p.coords) / n;
-        let cov = points.iter().fold(Matrix3::zeros(), |a, p| {
-            let d = p.coords - mean;
-            a + d * d.transpose()
-        }) / n;
+        let Some((_, cov)) = moments(points) else {
+            return false;
+        };
         let mut ev: Vec<f64> = cov.symmetric_eigenvalues().iter().copied().collect();
         ev.sort_by(|a, b| b.total_cmp(a));
         let ratio = self.opts.min_triangle_ratio;

@@ -31,7 +31,7 @@ impl MutualOverlap {
 /// Measures [`MutualOverlap`]. `source_index` must be built over `source` and `target_index`
 /// over `target`: the target-to-source direction maps target points back with the inverse
 /// transform and asks for a source point within `radius / scale` (the same test, in source
-/// units), so no index is built per estimate. Empty clouds give 0.
+/// units), so no index is built per estimate. Empty clouds or an invalid transform give 0.
 pub fn mutual_overlap(
     source: &[Point3<f64>],
     source_index: &KdIndex,
@@ -95,6 +95,18 @@ mod tests {
     use super::*;
     use nalgebra::{Rotation3, Vector3};
 
+    /// [`mutual_overlap`] with both indices built here.
+    fn overlap(
+        s: &[Point3<f64>],
+        t: &[Point3<f64>],
+        target_from_source: &Sim3,
+        radius: f64,
+        max_points: usize,
+    ) -> MutualOverlap {
+        let (si, ti) = (KdIndex::new(s), KdIndex::new(t));
+        mutual_overlap(s, &si, t, &ti, target_from_source, radius, max_points)
+    }
+
     fn grid(n: usize, step: f64, x0: f64) -> Vec<Point3<f64>> {
         let mut v = Vec::new();
         for i in 0..n {
@@ -114,15 +126,7 @@ mod tests {
     #[test]
     fn identity_on_equal_clouds_overlaps_fully() {
         let c = grid(8, 0.1, 0.0);
-        let o = mutual_overlap(
-            &c,
-            &KdIndex::new(&c),
-            &c,
-            &KdIndex::new(&c),
-            &Sim3::identity(),
-            0.01,
-            0,
-        );
+        let o = overlap(&c, &c, &Sim3::identity(), 0.01, 0);
         assert_eq!((o.source, o.target), (1.0, 1.0));
     }
 
@@ -131,15 +135,7 @@ mod tests {
         // Target spans x in [0, 0.7], source x in [0.4, 1.1]: 4 of 8 slabs shared.
         let t = grid(8, 0.1, 0.0);
         let s = grid(8, 0.1, 0.4);
-        let o = mutual_overlap(
-            &s,
-            &KdIndex::new(&s),
-            &t,
-            &KdIndex::new(&t),
-            &Sim3::identity(),
-            0.01,
-            0,
-        );
+        let o = overlap(&s, &t, &Sim3::identity(), 0.01, 0);
         assert!(
             (o.source - 0.5).abs() < 1e-9 && (o.target - 0.5).abs() < 1e-9,
             "{o:?}"
@@ -153,26 +149,10 @@ mod tests {
         let t = grid(10, 0.1, 0.0);
         let s = grid(10, 0.1, 0.0);
         let shrink = Sim3::new(0.1, Rotation3::identity(), Vector3::zeros());
-        let o = mutual_overlap(
-            &s,
-            &KdIndex::new(&s),
-            &t,
-            &KdIndex::new(&t),
-            &shrink,
-            0.06,
-            0,
-        );
+        let o = overlap(&s, &t, &shrink, 0.06, 0);
         assert!(o.source > 0.7, "{o:?}");
         assert!(o.score() < 0.05, "{o:?}");
-        let right = mutual_overlap(
-            &s,
-            &KdIndex::new(&s),
-            &t,
-            &KdIndex::new(&t),
-            &Sim3::identity(),
-            0.06,
-            0,
-        );
+        let right = overlap(&s, &t, &Sim3::identity(), 0.06, 0);
         assert!(right.score() > o.score() + 0.9);
     }
 
@@ -180,38 +160,14 @@ mod tests {
     fn subsampling_bounds_the_work_and_stays_close() {
         let t = grid(12, 0.1, 0.0);
         let s = grid(12, 0.1, 0.5);
-        let all = mutual_overlap(
-            &s,
-            &KdIndex::new(&s),
-            &t,
-            &KdIndex::new(&t),
-            &Sim3::identity(),
-            0.01,
-            0,
-        );
-        let some = mutual_overlap(
-            &s,
-            &KdIndex::new(&s),
-            &t,
-            &KdIndex::new(&t),
-            &Sim3::identity(),
-            0.01,
-            300,
-        );
+        let all = overlap(&s, &t, &Sim3::identity(), 0.01, 0);
+        let some = overlap(&s, &t, &Sim3::identity(), 0.01, 300);
         assert!(
             (all.score() - some.score()).abs() < 0.05,
             "{all:?} {some:?}"
         );
         let none: Vec<Point3<f64>> = Vec::new();
-        let o = mutual_overlap(
-            &none,
-            &KdIndex::new(&none),
-            &t,
-            &KdIndex::new(&t),
-            &Sim3::identity(),
-            0.01,
-            0,
-        );
+        let o = overlap(&none, &t, &Sim3::identity(), 0.01, 0);
         assert_eq!(o.score(), 0.0);
     }
 }

@@ -58,7 +58,8 @@ pub struct PointMatch {
 /// Mutual-argmax matches of the (Kc, SP + 1, TP + 1) `log_assignment` (row SP, column TP are
 /// dustbins): in block k keep (p, q) when q is p's row argmax, p is q's column argmax (first
 /// maximum on ties) and exp(log_assignment) > `threshold`. A point pair found in several blocks
-/// keeps its highest probability (and that block as its `patch`). Sorted by descending probability, ties in (k, p) order.
+/// keeps its highest probability (and that block as its `patch`). Sorted by descending
+/// probability, ties in (k, p) order.
 pub fn fine_matches(
     log_assignment: &[f32],
     src_patches: &IndexMatrix,

@@ -10,7 +10,7 @@ use model::bench::{self, PairOutcome, Row};
 use model::dataset::{self, PairOnDisk};
 use model::metrics::PairMetrics;
 use model::pipeline;
-use model::prepare::{pair_units, robust_scale, Normalised};
+use model::prepare::{normalised_transform, pair_units, robust_scale, Normalised};
 use model::{metrics, PointCloud, Sim3};
 use nalgebra::{Matrix4, Point3};
 use serde::Deserialize;
@@ -175,8 +175,7 @@ fn run_method(
             let gt = &l.pair.gt.target_from_source;
             let metrics = match result {
                 Ok(d) => {
-                    let gt_norm =
-                        d.target.normalised_from_map * *gt * d.source.normalised_from_map.inverse();
+                    let gt_norm = normalised_transform(&d.source, &d.target, gt);
                     let ir = metrics::inlier_ratio(
                         d.source.cloud.points(),
                         d.target.cloud.points(),
