@@ -221,9 +221,11 @@ pub struct RegisterOptions {
     pub scale_search: Vec<f64>,
     /// Skip the scale search's extra matches when the first match's verified best estimate
     /// already reaches this two-way overlap score ([`VerifyOptions`], after its short ICP);
-    /// above 1 never skips (default 2). Measured on 52 held-out-scene Sim(3) pairs (one run,
-    /// network): 0.5 kept RR (44.2 %) at 19 % less time, 0.3 lost 5.7 points, because a
-    /// wrong-scale estimate often overlaps 0.3–0.5; too little evidence to turn it on.
+    /// above 1 never skips (default 0.5). Measured on held-out-scene Sim(3) pairs, one run
+    /// each: 0.5 kept or raised RR on all three selection sets (network 44.2 → 44.2 %,
+    /// 64.5 → 64.5 %, 65.5 → 67.3 %; fpfh 64.5 → 64.5 %, 63.6 → 65.5 %) at 15–35 % less
+    /// time; 0.3 lost 5.7 points on the first set, because a wrong-scale estimate often
+    /// overlaps 0.3–0.5.
     pub scale_search_accept: f64,
 }
 
@@ -240,7 +242,7 @@ impl Default for RegisterOptions {
             icp: IcpOptions::default(),
             min_inliers: 6,
             scale_search: vec![0.7, 1.4],
-            scale_search_accept: 2.0,
+            scale_search_accept: 0.5,
         }
     }
 }
@@ -636,15 +638,17 @@ fn estimate_pair(
             .map(|&(k, h)| (v.score(&ns, &nt, &h, v.screen_points), k, h))
             .collect();
         screened.sort_by(|a, b| b.0.total_cmp(&a.0));
-        let mut best: Option<(f64, usize, Sim3)> = None;
-        for &(_, k, init) in screened.iter().take(v.refine) {
-            let (refined, _) = refine_with(init, &quick);
-            let score = v.score(&ns, &nt, &refined, v.max_points);
-            if best.as_ref().is_none_or(|(b, ..)| score > *b) {
-                best = Some((score, k, refined));
-            }
-        }
-        best
+        // The refinements are independent: in parallel too (order kept, so the tie rule holds).
+        let refined: Vec<(f64, usize, Sim3)> = screened[..screened.len().min(v.refine)]
+            .par_iter()
+            .map(|&(_, k, init)| {
+                let (refined, _) = refine_with(init, &quick);
+                (v.score(&ns, &nt, &refined, v.max_points), k, refined)
+            })
+            .collect();
+        refined
+            .into_iter()
+            .reduce(|a, b| if b.0 > a.0 { b } else { a })
     };
     let mut attempts: Vec<Attempt> = Vec::new();
     let mut failure = None;
@@ -911,6 +915,8 @@ mod tests {
         };
         opts.ransac.hypotheses = 4;
         opts.scale_search = Vec::new();
+        // Never accept the first match early here (that path is checked below).
+        opts.scale_search_accept = 2.0;
         let off = |r: &Result<Detailed, RegisterError>| match r {
             Ok(d) => {
                 let e = &d.registration.target_from_source;

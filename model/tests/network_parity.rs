@@ -415,20 +415,86 @@ fn bundled_model_matches_torch() {
     graphs_match(Fixture::bundled());
 }
 
-fn graphs_match(fx: Fixture) {
-    if !library_path().is_file() {
-        if std::env::var("COLABSFM_SKIP_ORT").as_deref() == Ok("1") {
-            eprintln!(
-                "SKIPPED: no ONNX Runtime at {} (COLABSFM_SKIP_ORT=1)",
-                library_path().display()
-            );
-            return;
-        }
-        panic!(
-            "ONNX Runtime library not found at {}: run scripts/fetch-onnxruntime.sh (or set \
-             ORT_DYLIB_PATH); set COLABSFM_SKIP_ORT=1 to skip this test",
+/// Whether the ONNX Runtime library is there; panics when it is not, unless
+/// `COLABSFM_SKIP_ORT=1` (then the caller skips).
+fn runtime_present() -> bool {
+    if library_path().is_file() {
+        return true;
+    }
+    if std::env::var("COLABSFM_SKIP_ORT").as_deref() == Ok("1") {
+        eprintln!(
+            "SKIPPED: no ONNX Runtime at {} (COLABSFM_SKIP_ORT=1)",
             library_path().display()
         );
+        return false;
+    }
+    panic!(
+        "ONNX Runtime library not found at {}: run scripts/fetch-onnxruntime.sh (or set \
+         ORT_DYLIB_PATH); set COLABSFM_SKIP_ORT=1 to skip this test",
+        library_path().display()
+    );
+}
+
+/// `network.points_per_cloud` overrides the manifest's subsample size: the network then sees
+/// that many of the prepared points (a new encoder-cache entry, correspondences still indexing
+/// the prepared cloud), and sizes outside the accepted range are refused by name.
+#[test]
+fn points_per_cloud_option_sets_the_network_input_size() {
+    if !runtime_present() {
+        return;
+    }
+    let fx = Fixture::load();
+    let model = NetworkModel::load(&fx.manifest_path(), 1).expect("model loads");
+    let mut matcher = NetworkMatcher::from_model(model);
+    let (s, t) = (normalised(&fx, "src"), normalised(&fx, "tgt"));
+    let n = s.cloud.len().min(t.cloud.len());
+    assert!(n > 100, "fixture clouds have {n} points");
+    let full = matcher.encode_cloud(&s).expect("encodes");
+    assert_eq!(
+        full.keep.len(),
+        s.cloud
+            .len()
+            .min(matcher.manifest().preprocessing.points_per_cloud)
+    );
+    let opts = |k: usize| model::network::NetworkOptions {
+        points_per_cloud: Some(k),
+        match_probability: Some(0.0),
+        ..Default::default()
+    };
+    matcher
+        .configure(&opts(100))
+        .expect("100 points are accepted");
+    let fewer = matcher.encode_cloud(&s).expect("encodes");
+    assert_eq!(fewer.keep.len(), 100);
+    assert_eq!(fewer.input.points.shape, vec![100, 3]);
+    assert!(fewer.keep.iter().all(|&i| i < s.cloud.len()));
+    assert_eq!(
+        matcher.cache_stats(),
+        (0, 2),
+        "another size is another cache entry"
+    );
+    let corrs = matcher.correspondences(&s, &t);
+    assert!(matcher.last_error().is_none(), "{:?}", matcher.last_error());
+    assert!(!corrs.is_empty());
+    let (sk, tk) = (
+        &fewer.keep,
+        matcher.encode_cloud(&t).expect("encodes").keep.clone(),
+    );
+    for c in &corrs {
+        assert!(sk.contains(&c.source) && tk.contains(&c.target), "{c:?}");
+    }
+    for bad in [0, 63, 16_385] {
+        let err = matcher
+            .configure(&opts(bad))
+            .expect_err("refused")
+            .to_string();
+        assert!(err.contains("network.points_per_cloud"), "{err}");
+    }
+}
+
+fn graphs_match(fx: Fixture) {
+    if !runtime_present() {
+        return;
     }
     let mut model = NetworkModel::load(&fx.manifest_path(), 1).expect("model loads");
     let tol = fx.tolerance();

@@ -276,18 +276,29 @@ pub struct EncodedCloud {
     pub keep: Vec<usize>,
 }
 
-/// Per-registration overrides of the model's selection constants (the manifest's values when
-/// absent): `coarse_matches` patch pairs refined by the fine graph, and the Sinkhorn probability
-/// `match_probability` a fine correspondence needs.
+/// Per-registration overrides of the model's inference constants (the manifest's values when
+/// absent): `coarse_matches` patch pairs refined by the fine graph, the Sinkhorn probability
+/// `match_probability` a fine correspondence needs, and `points_per_cloud`, the size each
+/// prepared cloud is subsampled to before the network sees it (the superpoint count follows
+/// it: one per `points_per_superpoint` points). The network's cost grows with the last two
+/// numbers roughly linearly.
 #[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct NetworkOptions {
     pub coarse_matches: Option<usize>,
     pub match_probability: Option<f32>,
+    pub points_per_cloud: Option<usize>,
 }
 
 /// Most coarse patch pairs a registration may refine.
 pub const MAX_COARSE_MATCHES: usize = 4096;
+
+/// Fewest points per cloud the `points_per_cloud` option accepts (one default patch).
+pub const MIN_POINTS_PER_CLOUD: usize = 64;
+
+/// Most points per cloud the network may be given (the encoder's and the coarse graph's
+/// memory grows linearly with it; 16 384 points ≈ 8× the training size).
+pub const MAX_POINTS_PER_CLOUD: usize = 16_384;
 
 /// Default number of encoded clouds a [`NetworkMatcher`] keeps (≈0.6 MB each at 2048 points).
 pub const DEFAULT_ENCODER_CACHE: usize = 64;
@@ -359,6 +370,12 @@ impl NetworkMatcher {
                 "network.match_probability {p}: expected a value in [0, 1)"
             )));
         }
+        let n = opts.points_per_cloud.unwrap_or(pre.points_per_cloud);
+        if !(MIN_POINTS_PER_CLOUD..=MAX_POINTS_PER_CLOUD).contains(&n) {
+            return Err(NetworkError::Input(format!(
+                "network.points_per_cloud {n}: expected {MIN_POINTS_PER_CLOUD}..={MAX_POINTS_PER_CLOUD}"
+            )));
+        }
         self.options = opts.clone();
         Ok(())
     }
@@ -372,6 +389,13 @@ impl NetworkMatcher {
                 .match_probability
                 .unwrap_or(pre.match_probability),
         )
+    }
+
+    /// Points per cloud the network is given: the option over the manifest's value.
+    fn points_per_cloud(&self) -> usize {
+        self.options
+            .points_per_cloud
+            .unwrap_or(self.model.manifest.preprocessing.points_per_cloud)
     }
 
     /// The loaded model's manifest.
@@ -440,11 +464,7 @@ impl NetworkMatcher {
         let normals = c
             .normals()
             .ok_or_else(|| NetworkError::Input("the network needs normals".into()))?;
-        let keep = subsample_indices(
-            c.len(),
-            self.model.manifest.preprocessing.points_per_cloud,
-            0,
-        );
+        let keep = subsample_indices(c.len(), self.points_per_cloud(), 0);
         let f = |v: [f64; 3]| [v[0] as f32, v[1] as f32, v[2] as f32];
         let pts: Vec<[f32; 3]> = keep
             .iter()

@@ -154,7 +154,8 @@ def manifest(name: str, model: RefineRoITr, ckpt: dict, paths: dict[str, Path],
                        "inputs": [s.as_dict() for s in specs[g][0]],
                        "outputs": [s.as_dict() for s in specs[g][1]]}
                    for g, p in paths.items()},
-        "preprocessing": {**preprocessing_constants(), "points_per_cloud": ckpt["points"]},
+        "preprocessing": {**preprocessing_constants(),
+                          "points_per_cloud": args.inference_points or ckpt["points"]},
         "training": {
             "steps": ckpt["step"], "pairs_seen": ckpt["pairs_seen"],
             "wall_s": round(ckpt["wall_s"], 1), "points_per_cloud": ckpt["points"],
@@ -187,6 +188,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--name", default="refine-roitr-v1")
     p.add_argument("--out", type=Path, default=Path("/tmp/colabsfm-export"))
     p.add_argument("--points", type=int, default=0, help="parity cloud size (0: as trained)")
+    p.add_argument("--inference-points", type=int, default=0,
+                   help="preprocessing.points_per_cloud the Rust side subsamples each cloud to "
+                        "(0: as trained; refine-roitr-v2 ships 3072, trained at 2048)")
     p.add_argument("--tolerance", type=float, default=1e-5)
     p.add_argument("--threads", type=int, default=2)
     args = p.parse_args(argv)
