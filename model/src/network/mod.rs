@@ -281,7 +281,9 @@ pub struct EncodedCloud {
 /// `match_probability` a fine correspondence needs, and `points_per_cloud`, the size each
 /// prepared cloud is subsampled to before the network sees it (the superpoint count follows
 /// it: one per `points_per_superpoint` points). The network's cost grows with the last two
-/// numbers roughly linearly.
+/// numbers roughly linearly. For the bundled model (trained at 2048 points) 3072 raised the
+/// feature-match recall on every held-out-scene cut set tried but not the registration recall
+/// overall, at +20 % per match (`model/weights/README.md`), so the manifest keeps 2048.
 #[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct NetworkOptions {

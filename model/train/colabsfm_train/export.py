@@ -190,7 +190,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--points", type=int, default=0, help="parity cloud size (0: as trained)")
     p.add_argument("--inference-points", type=int, default=0,
                    help="preprocessing.points_per_cloud the Rust side subsamples each cloud to "
-                        "(0: as trained; refine-roitr-v2 ships 3072, trained at 2048)")
+                        "(0: as trained)")
     p.add_argument("--tolerance", type=float, default=1e-5)
     p.add_argument("--threads", type=int, default=2)
     args = p.parse_args(argv)
