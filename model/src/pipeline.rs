@@ -221,11 +221,13 @@ pub struct RegisterOptions {
     pub scale_search: Vec<f64>,
     /// Skip the scale search's extra matches when the first match's verified best estimate
     /// already reaches this two-way overlap score ([`VerifyOptions`], after its short ICP);
-    /// above 1 never skips (default 0.5). Measured on held-out-scene Sim(3) pairs, one run
-    /// each: 0.5 kept or raised RR on all three selection sets (network 44.2 → 44.2 %,
-    /// 64.5 → 64.5 %, 65.5 → 67.3 %; fpfh 64.5 → 64.5 %, 63.6 → 65.5 %) at 15–35 % less
-    /// time; 0.3 lost 5.7 points on the first set, because a wrong-scale estimate often
-    /// overlaps 0.3–0.5.
+    /// above 1 never skips (default 0.5). Chosen on held-out-scene Sim(3) cuts, one run each:
+    /// 0.5 kept or raised RR on all three sets (network 44.2 → 44.2 %, 64.5 → 64.5 %,
+    /// 65.5 → 67.3 %; fpfh 64.5 → 64.5 %, 63.6 → 65.5 %); 0.3 lost 5.7 points on the first,
+    /// because a wrong-scale estimate often overlaps 0.3–0.5. On the held-out benchmark's
+    /// pairs it then cut Sim(3) time by 23–46 % at equal RR (README). When the first match is
+    /// not accepted, its candidates and the retries' are refined in two rounds
+    /// (`verify.refine` each).
     pub scale_search_accept: f64,
 }
 
