@@ -588,6 +588,13 @@ impl Attempt {
     }
 }
 
+/// The (score, attempt, estimate) with the highest score; ties go to the earlier.
+fn highest(scored: impl IntoIterator<Item = (f64, usize, Sim3)>) -> Option<(f64, usize, Sim3)> {
+    scored
+        .into_iter()
+        .reduce(|a, b| if b.0 > a.0 { b } else { a })
+}
+
 /// Normalise → match → RANSAC → (verify) → ICP with the chosen matcher.
 ///
 /// In Sim(3) mode with [`RegisterOptions::scale_search`], the source is matched again at each
@@ -648,9 +655,7 @@ fn estimate_pair(
                 (v.score(&ns, &nt, &refined, v.max_points), k, refined)
             })
             .collect();
-        refined
-            .into_iter()
-            .reduce(|a, b| if b.0 > a.0 { b } else { a })
+        highest(refined)
     };
     let mut attempts: Vec<Attempt> = Vec::new();
     let mut failure = None;
@@ -738,11 +743,7 @@ fn estimate_pair(
             return Some((*k, refine(*only)));
         }
         // The rescaled attempts' best replaces the first attempt's only when strictly better.
-        [first, verify(&candidates)]
-            .into_iter()
-            .flatten()
-            .reduce(|a, b| if b.0 > a.0 { b } else { a })
-            .map(|(_, k, t)| (k, refine(t)))
+        highest([first, verify(&candidates)].into_iter().flatten()).map(|(_, k, t)| (k, refine(t)))
     });
     let Some((winner, (t, fitness))) = chosen else {
         return Err(RegisterError::NoTransform(failure.unwrap_or_default()));

@@ -16,6 +16,7 @@ use model::matching::Matcher;
 use model::network::{
     cloud_indices, fine_matches, library_path, select::gather_patches, select_coarse, CloudInput,
     DefaultMethod, Encoded, F32Tensor, IndexMatrix, Manifest, NetworkMatcher, NetworkModel,
+    NetworkOptions, MAX_POINTS_PER_CLOUD, MIN_POINTS_PER_CLOUD,
 };
 use model::prepare::Normalised;
 use model::spatial::KdIndex;
@@ -456,7 +457,7 @@ fn points_per_cloud_option_sets_the_network_input_size() {
             .len()
             .min(matcher.manifest().preprocessing.points_per_cloud)
     );
-    let opts = |k: usize| model::network::NetworkOptions {
+    let opts = |k: usize| NetworkOptions {
         points_per_cloud: Some(k),
         match_probability: Some(0.0),
         ..Default::default()
@@ -483,7 +484,7 @@ fn points_per_cloud_option_sets_the_network_input_size() {
     for c in &corrs {
         assert!(sk.contains(&c.source) && tk.contains(&c.target), "{c:?}");
     }
-    for bad in [0, 63, 16_385] {
+    for bad in [0, MIN_POINTS_PER_CLOUD - 1, MAX_POINTS_PER_CLOUD + 1] {
         let err = matcher
             .configure(&opts(bad))
             .expect_err("refused")

@@ -359,9 +359,7 @@ impl NetworkMatcher {
 
     /// Applies per-registration selection overrides (absent ones take the manifest's values).
     pub fn configure(&mut self, opts: &NetworkOptions) -> Result<(), NetworkError> {
-        let pre = &self.model.manifest.preprocessing;
-        let k = opts.coarse_matches.unwrap_or(pre.coarse_matches);
-        let p = opts.match_probability.unwrap_or(pre.match_probability);
+        let (k, p, n) = self.resolve(opts);
         if !(1..=MAX_COARSE_MATCHES).contains(&k) {
             return Err(NetworkError::Input(format!(
                 "network.coarse_matches {k}: expected 1..={MAX_COARSE_MATCHES}"
@@ -372,7 +370,6 @@ impl NetworkMatcher {
                 "network.match_probability {p}: expected a value in [0, 1)"
             )));
         }
-        let n = opts.points_per_cloud.unwrap_or(pre.points_per_cloud);
         if !(MIN_POINTS_PER_CLOUD..=MAX_POINTS_PER_CLOUD).contains(&n) {
             return Err(NetworkError::Input(format!(
                 "network.points_per_cloud {n}: expected {MIN_POINTS_PER_CLOUD}..={MAX_POINTS_PER_CLOUD}"
@@ -382,22 +379,25 @@ impl NetworkMatcher {
         Ok(())
     }
 
-    /// (coarse matches, match probability): the options over the manifest's values.
-    fn selection(&self) -> (usize, f32) {
+    /// (coarse matches, match probability, points per cloud): `opts` over the manifest's values.
+    fn resolve(&self, opts: &NetworkOptions) -> (usize, f32, usize) {
         let pre = &self.model.manifest.preprocessing;
         (
-            self.options.coarse_matches.unwrap_or(pre.coarse_matches),
-            self.options
-                .match_probability
-                .unwrap_or(pre.match_probability),
+            opts.coarse_matches.unwrap_or(pre.coarse_matches),
+            opts.match_probability.unwrap_or(pre.match_probability),
+            opts.points_per_cloud.unwrap_or(pre.points_per_cloud),
         )
     }
 
-    /// Points per cloud the network is given: the option over the manifest's value.
+    /// (coarse matches, match probability) of the configured options.
+    fn selection(&self) -> (usize, f32) {
+        let (k, p, _) = self.resolve(&self.options);
+        (k, p)
+    }
+
+    /// Points per cloud the network is given, of the configured options.
     fn points_per_cloud(&self) -> usize {
-        self.options
-            .points_per_cloud
-            .unwrap_or(self.model.manifest.preprocessing.points_per_cloud)
+        self.resolve(&self.options).2
     }
 
     /// The loaded model's manifest.
