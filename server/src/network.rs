@@ -10,10 +10,12 @@ use std::path::Path;
 use model::network::{Manifest, NetworkError, NetworkMatcher, NetworkModel};
 use model::pipeline::Registrar;
 
-/// The bundled model's manifest (`model/weights/refine-roitr-v2.json`) with its graphs embedded (hashes checked when opened).
+/// The bundled model's manifest (`model/weights/refine-roitr-v2-r2.json`) with its graphs
+/// embedded (hashes checked when opened). It shares the encoder and coarse graphs of
+/// `refine-roitr-v2` (the same weights; its refinement stage was distilled from v2's).
 pub fn bundled_manifest() -> Result<Manifest, NetworkError> {
     Manifest::embedded(
-        include_str!("../../model/weights/refine-roitr-v2.json"),
+        include_str!("../../model/weights/refine-roitr-v2-r2.json"),
         [
             (
                 "encoder",
@@ -25,7 +27,7 @@ pub fn bundled_manifest() -> Result<Manifest, NetworkError> {
             ),
             (
                 "fine",
-                include_bytes!("../../model/weights/refine-roitr-v2.fine.onnx"),
+                include_bytes!("../../model/weights/refine-roitr-v2-r2.fine.onnx"),
             ),
         ],
     )

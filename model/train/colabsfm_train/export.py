@@ -9,6 +9,12 @@ manifest the Rust loader checks (see CONTRACT.md). Parity: two held-out pairs of
 sizes are run through torch and through ONNX Runtime graph by graph, on identical inputs;
 the largest absolute difference of every output must be ≤ ``--tolerance`` (1e-5), else the
 command fails (exit 1) after writing the report.
+
+``--reuse-graphs encoder coarse --reuse-from ../weights/refine-roitr-v2.json`` points the new
+manifest at another model's graph files instead of writing copies (for a checkpoint that only
+retrained one stage, e.g. ``distill``): the parity check then runs on the reused files, so the
+export fails unless they compute this checkpoint's function. The new files must be placed next
+to the reused ones.
 """
 
 from __future__ import annotations
@@ -163,6 +169,7 @@ def manifest(name: str, model: RefineRoITr, ckpt: dict, paths: dict[str, Path],
             "validation_pairs": len(ckpt["validation_pairs"]),
         },
         "validation": ckpt.get("validation", {}),
+        **({"distillation": ckpt["distillation"]} if "distillation" in ckpt else {}),
         "parity": {"onnxruntime": ort.__version__, "tolerance": args.tolerance,
                    "pairs": parity_pairs, "max_abs_diff": diffs},
         "onnxruntime_ms": {"threads": args.threads, "pair": parity_pairs[0], **ms},
@@ -191,6 +198,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--inference-points", type=int, default=0,
                    help="preprocessing.points_per_cloud the Rust side subsamples each cloud to "
                         "(0: as trained)")
+    p.add_argument("--reuse-graphs", nargs="*", default=[], choices=sorted(GRAPHS),
+                   help="graphs taken from --reuse-from's manifest instead of written")
+    p.add_argument("--reuse-from", type=Path, help="manifest whose graph files are reused")
     p.add_argument("--tolerance", type=float, default=1e-5)
     p.add_argument("--threads", type=int, default=2)
     args = p.parse_args(argv)
@@ -203,6 +213,13 @@ def main(argv: list[str] | None = None) -> None:
                               registration.stage_inputs(s, "target"),
                               registration.COARSE_MATCHES) for s in samples]
     paths = export_graphs(model, arrays[0], args.out, args.name)
+    if args.reuse_graphs:
+        if args.reuse_from is None:
+            raise SystemExit("--reuse-graphs needs --reuse-from")
+        other = json.loads(args.reuse_from.read_text())
+        for g in args.reuse_graphs:
+            paths[g].unlink()
+            paths[g] = args.reuse_from.parent / other["graphs"][g]["file"]
     sess = sessions(paths, args.threads)
     diffs: dict[str, float] = {}
     for a in arrays:

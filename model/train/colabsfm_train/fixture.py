@@ -96,13 +96,14 @@ def main(argv: list[str] | None = None) -> None:
     sample = data.validation_pairs([record], args.points, seed=7)[0]
     arrays = pipeline_arrays(model, registration.stage_inputs(sample, "source"),
                              registration.stage_inputs(sample, "target"), args.coarse_matches)
+    # The graph files the manifest names (a model may reuse another's, see export --reuse-graphs).
+    graphs = json.loads((args.onnx / f"{args.name}.json").read_text())["graphs"]
+    onnx_paths = {g: args.onnx / graphs[g]["file"] for g in GRAPHS}
     meta = {"model": args.name, "pair": record.name, "points": args.points,
             "coarse_matches": args.coarse_matches,
-            "graphs": {g: {"file": f"{args.name}.{g}.onnx",
-                           "sha256": sha256(args.onnx / f"{args.name}.{g}.onnx")}
+            "graphs": {g: {"file": onnx_paths[g].name, "sha256": sha256(onnx_paths[g])}
                        for g in GRAPHS}}
     doc = write_fixture(arrays, args.out, meta)
-    onnx_paths = {g: args.onnx / f"{args.name}.{g}.onnx" for g in GRAPHS}
     worst = max(parity(sessions(onnx_paths, 1), arrays).values())
     size = sum(f.stat().st_size for f in args.out.iterdir())
     print(f"fixture for {record.name} ({args.points} points, {args.coarse_matches} coarse "

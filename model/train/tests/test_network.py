@@ -11,7 +11,7 @@ import unittest
 import numpy as np
 import torch
 
-from colabsfm_train import losses, neighbourhoods, prepare
+from colabsfm_train import distill, losses, neighbourhoods, prepare
 from colabsfm_train.network import RefineRoITr, angle, log_optimal_transport
 
 
@@ -148,6 +148,37 @@ class TieOrderTest(unittest.TestCase):
             d2 = ((p64 - p64[r]) ** 2).sum(-1)
             want = np.lexsort((np.arange(200), d2))[:20]
             np.testing.assert_array_equal(got[r], want)
+
+
+class DistillTest(unittest.TestCase):
+    def test_student_copies_the_kept_blocks_and_trains_only_its_refinement(self) -> None:
+        torch.manual_seed(0)
+        teacher = RefineRoITr().eval()
+        student = distill.student_from(teacher, 2, [0, 3])
+        self.assertEqual(student.cfg.refine_layers, 2)
+        for i, k in enumerate([0, 3]):
+            for a, b in zip(student.refinement.self_layers[i].parameters(),
+                            teacher.refinement.self_layers[k].parameters()):
+                self.assertTrue(torch.equal(a, b))
+        trainable = {n for n, p in student.named_parameters() if p.requires_grad}
+        self.assertTrue(trainable)
+        self.assertTrue(all(n.startswith("refinement.") or n == "dustbin" for n in trainable))
+        frozen = {k: v for k, v in teacher.state_dict().items()
+                  if not k.startswith("refinement.self_layers.")
+                  and not k.startswith("refinement.cross_layers.")}
+        self.assertTrue(all(torch.equal(student.state_dict()[k], v) for k, v in frozen.items()))
+        with self.assertRaises(SystemExit):
+            distill.student_from(teacher, 2, [0, 4])
+
+    def test_soft_cross_entropy_is_smallest_at_the_teacher(self) -> None:
+        g = torch.Generator().manual_seed(3)
+        scores = torch.randn(4, 6, 7, generator=g)
+        teacher = log_optimal_transport(scores, torch.tensor(0.5), 10)
+        other = log_optimal_transport(scores + torch.randn(4, 6, 7, generator=g),
+                                      torch.tensor(0.5), 10)
+        at_teacher = distill.soft_cross_entropy(teacher, teacher)
+        self.assertLess(float(at_teacher), float(distill.soft_cross_entropy(teacher, other)))
+        self.assertGreater(float(at_teacher), 0.0)  # the entropy of the teacher's rows
 
 
 class ReleaseTest(unittest.TestCase):
