@@ -78,8 +78,8 @@ pub struct VerifyOptions {
     /// Radius of the two-way overlap score, target normalised units (default 0.1, the paper's
     /// overlap τ).
     pub radius: f64,
-    /// Points per direction the score looks at, an evenly strided subset (default 5000;
-    /// 0 = all).
+    /// Points per direction the score looks at, an evenly strided subset (default 2000;
+    /// 0 = all; see `IcpOptions::max_source_points` for why not 5000).
     pub max_points: usize,
     /// Of RANSAC's hypotheses, how many are refined by ICP and scored again (default 6): the
     /// best by overlap *before* refinement (on `screen_points` points per direction), so the
@@ -101,7 +101,7 @@ impl Default for VerifyOptions {
     fn default() -> Self {
         Self {
             radius: 0.1,
-            max_points: 5000,
+            max_points: 2000,
             refine: 6,
             screen_points: 300,
             refine_iterations: 10,

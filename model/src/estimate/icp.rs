@@ -51,9 +51,11 @@ pub struct IcpOptions {
     /// Weight of the point-to-point regulariser relative to point-to-plane (default 0.05). With
     /// no target normals, ICP is point-to-point only.
     pub point_to_point_weight: f64,
-    /// Use at most this many source points, an evenly strided subset (default 5000; 0 = all),
-    /// for the iterations and for the final fitness and RMSE (a subset of 5000 estimates the
-    /// fitness to within about ±1 %).
+    /// Use at most this many source points, an evenly strided subset (default 2000; 0 = all),
+    /// for the iterations and for the final fitness and RMSE (a subset of 2000 estimates the
+    /// fitness to within about ±2 %). 2000 instead of 5000, together with the pipeline's
+    /// `VerifyOptions::max_points`, changed 0, 1 and 1 of 394 held-out registrations (network,
+    /// fpfh, hybrid) and saved ≈ 45 ms per registration of two 15 000-point maps.
     pub max_source_points: usize,
 }
 
@@ -66,7 +68,7 @@ impl Default for IcpOptions {
             max_iterations: 30,
             tolerance: 1e-5,
             point_to_point_weight: 0.05,
-            max_source_points: 5000,
+            max_source_points: 2000,
         }
     }
 }
