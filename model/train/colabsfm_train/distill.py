@@ -26,15 +26,15 @@ from __future__ import annotations
 
 import argparse
 import copy
-import csv
 import json
+import shutil
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from . import data, losses, registration
+from . import data, registration, train
 from .network import NetworkConfig, RefineRoITr, parameter_count
 
 FIELDS = ["step", "pairs_seen", "wall_s", "loss", "loss_kd", "loss_p", "lr"]
@@ -71,42 +71,16 @@ def soft_cross_entropy(teacher: torch.Tensor, student: torch.Tensor) -> torch.Te
 def pair_terms(teacher: RefineRoITr, student: RefineRoITr, sample: data.PairSample, k: int,
                fine_pairs: int, rng: np.random.Generator) -> dict[str, torch.Tensor]:
     """The distillation and L_p terms of one pair (the frozen stages run without gradients)."""
-    src = registration.stage_inputs(sample, "source")
-    tgt = registration.stage_inputs(sample, "target")
     with torch.no_grad():
-        for side in (src, tgt):
-            side["point_features"], side["superpoint_features"] = teacher.encode(
-                side["points"], side["normals"], side["knn"], side["superpoints"],
-                side["superpoint_knn"], side["patches"])
+        src, tgt = registration.encoded_inputs(teacher, sample)
         scores, _, _, fine_s, fine_t = teacher.coarse(src, tgt)
         cs, ct = registration.select_coarse(scores.numpy(), k)
         sp, tp = src["patches"][cs], tgt["patches"][ct]
         target = teacher.fine(fine_s, fine_t, sp, tp)
     loss_kd = soft_cross_entropy(target, student.fine(fine_s, fine_t, sp, tp))
-    overlap = losses.patch_overlaps(src["patches"], tgt["patches"], sample.source_nearest,
-                                    sample.target_nearest)
-    candidates = torch.nonzero(overlap > losses.POSITIVE_OVERLAP)
-    if candidates.shape[0] == 0:
-        loss_p = loss_kd * 0.0
-    else:
-        if candidates.shape[0] > fine_pairs:
-            pick = rng.choice(candidates.shape[0], fine_pairs, replace=False)
-            candidates = candidates[torch.from_numpy(np.sort(pick))]
-        gsp, gtp = src["patches"][candidates[:, 0]], tgt["patches"][candidates[:, 1]]
-        partner = torch.full((src["points"].shape[0],), -1, dtype=torch.int64)
-        partner[sample.correspondences[:, 0]] = sample.correspondences[:, 1]
-        loss_p = losses.matching_nll(student.fine(fine_s, fine_t, gsp, gtp),
-                                     losses.patch_matches(gsp, gtp, partner))
+    overlap = train.patch_overlaps(src, tgt, sample)
+    loss_p = train.fine_nll(student, sample, src, tgt, fine_s, fine_t, overlap, fine_pairs, rng)
     return {"loss_kd": loss_kd, "loss_p": loss_p}
-
-
-def append_csv(path: Path, row: dict) -> None:
-    new = not path.exists()
-    with path.open("a", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=FIELDS)
-        if new:
-            w.writeheader()
-        w.writerow({k: row.get(k, "") for k in FIELDS})
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -175,8 +149,6 @@ def main(argv: list[str] | None = None) -> None:
 
     def save(validation: dict[str, float]) -> None:
         ck = copy.copy(base)
-        for k in ("optimiser",):
-            ck.pop(k, None)
         ck.update({
             "model": student.state_dict(), "optimiser": optimiser.state_dict(),
             "config": student.cfg.as_dict(), "sampler_rng": sampler.rng.bit_generator.state,
@@ -196,7 +168,8 @@ def main(argv: list[str] | None = None) -> None:
         t = validate(teacher)  # the teacher's own terms on the validation pairs, for comparison
         print("teacher " + json.dumps({k: round(x, 4) for k, x in t.items()}), flush=True)
         v = validate(student)
-        append_csv(args.run / "val.csv", {**v, "step": 0, "pairs_seen": 0, "wall_s": 0})
+        train.append_csv(args.run / "val.csv", FIELDS,
+                         {**v, "step": 0, "pairs_seen": 0, "wall_s": 0})
         print("validation " + json.dumps({k: round(x, 4) for k, x in v.items()}), flush=True)
     acc = {"loss": 0.0, "loss_kd": 0.0, "loss_p": 0.0}
     acc_n = 0
@@ -220,18 +193,18 @@ def main(argv: list[str] | None = None) -> None:
         if step % args.log_every == 0 or step == args.steps:
             row = {k: x / acc_n for k, x in acc.items()}
             row.update(step=step, pairs_seen=step, wall_s=round(wall, 1), lr=args.lr)
-            append_csv(args.run / "train.csv", row)
+            train.append_csv(args.run / "train.csv", FIELDS, row)
             print(f"step {step} loss {row['loss']:.4f} (kd {row['loss_kd']:.4f}, p "
                   f"{row['loss_p']:.4f}) {wall / step:.3f}s/step", flush=True)
             acc, acc_n = dict.fromkeys(acc, 0.0), 0
         if step % args.val_every == 0 or step == args.steps:
             v = validate(student)
-            append_csv(args.run / "val.csv", {**v, "step": step, "pairs_seen": step,
-                                              "wall_s": round(wall, 1)})
+            train.append_csv(args.run / "val.csv", FIELDS,
+                             {**v, "step": step, "pairs_seen": step, "wall_s": round(wall, 1)})
             print("validation " + json.dumps({k: round(x, 4) for k, x in v.items()}),
                   flush=True)
             save(v)
-            (args.run / f"checkpoint-{step}.pt").write_bytes(ckpt_path.read_bytes())
+            shutil.copyfile(ckpt_path, args.run / f"checkpoint-{step}.pt")
 
 
 if __name__ == "__main__":

@@ -50,12 +50,15 @@ def load_model(checkpoint: Path) -> tuple[RefineRoITr, dict]:
 
 
 def export_graphs(model: RefineRoITr, arrays: dict[str, dict[str, np.ndarray]], out: Path,
-                  name: str) -> dict[str, Path]:
-    """Exports the three graphs, traced on the inputs in ``arrays`` (``pipeline_arrays``)."""
+                  name: str, skip: frozenset[str] = frozenset()) -> dict[str, Path]:
+    """Exports the graphs not in ``skip``, traced on the inputs in ``arrays``
+    (``pipeline_arrays``)."""
     paths = {}
     sources = {"encoder": arrays["encoder_src"], "coarse": arrays["coarse"],
                "fine": arrays["fine"]}
     for graph, (module, inputs, outputs) in GRAPHS.items():
+        if graph in skip:
+            continue
         path = out / f"{name}.{graph}.onnx"
         args = tuple(torch.from_numpy(sources[graph][s.name]) for s in inputs)
         torch.onnx.export(module(model), args, str(path), dynamo=False, opset_version=OPSET,
@@ -212,14 +215,14 @@ def main(argv: list[str] | None = None) -> None:
     arrays = [pipeline_arrays(model, registration.stage_inputs(s, "source"),
                               registration.stage_inputs(s, "target"),
                               registration.COARSE_MATCHES) for s in samples]
-    paths = export_graphs(model, arrays[0], args.out, args.name)
+    if args.reuse_graphs and args.reuse_from is None:
+        raise SystemExit("--reuse-graphs needs --reuse-from")
+    paths = export_graphs(model, arrays[0], args.out, args.name, frozenset(args.reuse_graphs))
     if args.reuse_graphs:
-        if args.reuse_from is None:
-            raise SystemExit("--reuse-graphs needs --reuse-from")
         other = json.loads(args.reuse_from.read_text())
         for g in args.reuse_graphs:
-            paths[g].unlink()
             paths[g] = args.reuse_from.parent / other["graphs"][g]["file"]
+        paths = {g: paths[g] for g in GRAPHS}  # the manifest lists the graphs in stage order
     sess = sessions(paths, args.threads)
     diffs: dict[str, float] = {}
     for a in arrays:

@@ -84,15 +84,23 @@ def fine_matches(log_assignment: np.ndarray, src_patches: np.ndarray, tgt_patche
     return np.stack([src[pick], tgt[pick]], 1), score[pick]
 
 
-@torch.no_grad()
-def infer(model: RefineRoITr, sample: PairSample, k: int = COARSE_MATCHES
-          ) -> tuple[np.ndarray, np.ndarray]:
-    """Correspondences (C, 2) (source, target point indices) and scores (C,) of a pair."""
+def encoded_inputs(model: RefineRoITr, sample: PairSample
+                   ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+    """Both sides' :func:`stage_inputs` with the encoder's ``point_features`` and
+    ``superpoint_features`` added (gradients as the caller's context decides)."""
     src, tgt = stage_inputs(sample, "source"), stage_inputs(sample, "target")
     for side in (src, tgt):
         side["point_features"], side["superpoint_features"] = model.encode(
             side["points"], side["normals"], side["knn"], side["superpoints"],
             side["superpoint_knn"], side["patches"])
+    return src, tgt
+
+
+@torch.no_grad()
+def infer(model: RefineRoITr, sample: PairSample, k: int = COARSE_MATCHES
+          ) -> tuple[np.ndarray, np.ndarray]:
+    """Correspondences (C, 2) (source, target point indices) and scores (C,) of a pair."""
+    src, tgt = encoded_inputs(model, sample)
     scores, _, _, fine_s, fine_t = model.coarse(src, tgt)
     cs, ct = select_coarse(scores.numpy(), k)
     sp, tp = src["patches"][cs], tgt["patches"][ct]

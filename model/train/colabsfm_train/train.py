@@ -38,33 +38,41 @@ VAL_FIELDS = ["step", "pairs_seen", "wall_s", "loss", "loss_s", "loss_p", "ir", 
               "rr_se3", "rr_sim3", "correspondences"]
 
 
+def fine_nll(model: RefineRoITr, sample: data.PairSample, src: dict[str, torch.Tensor],
+             tgt: dict[str, torch.Tensor], fine_s: torch.Tensor, fine_t: torch.Tensor,
+             overlap: torch.Tensor, fine_pairs: int, rng: np.random.Generator) -> torch.Tensor:
+    """``L_p``: the Sinkhorn NLL of ``model``'s fine stage on up to ``fine_pairs`` ground-truth
+    patch pairs (``overlap`` > 0.1), drawn uniformly; 0 when the pair has none."""
+    candidates = torch.nonzero(overlap > losses.POSITIVE_OVERLAP)
+    if candidates.shape[0] == 0:
+        return fine_s.sum() * 0.0
+    if candidates.shape[0] > fine_pairs:
+        pick = rng.choice(candidates.shape[0], fine_pairs, replace=False)
+        candidates = candidates[torch.from_numpy(np.sort(pick))]
+    sp = src["patches"][candidates[:, 0]]
+    tp = tgt["patches"][candidates[:, 1]]
+    partner = torch.full((src["points"].shape[0],), -1, dtype=torch.int64)
+    partner[sample.correspondences[:, 0]] = sample.correspondences[:, 1]
+    log_assignment = model.fine(fine_s, fine_t, sp, tp)
+    return losses.matching_nll(log_assignment, losses.patch_matches(sp, tp, partner))
+
+
+def patch_overlaps(src: dict[str, torch.Tensor], tgt: dict[str, torch.Tensor],
+                   sample: data.PairSample) -> torch.Tensor:
+    """Ground-truth overlap of every (source, target) patch pair."""
+    return losses.patch_overlaps(src["patches"], tgt["patches"], sample.source_nearest,
+                                 sample.target_nearest)
+
+
 def pair_losses(model: RefineRoITr, sample: data.PairSample, fine_pairs: int,
                 rng: np.random.Generator) -> dict[str, torch.Tensor]:
     """``L_s``, ``L_p`` and their sum for one pair. The fine stage is trained on up to
     ``fine_pairs`` ground-truth patch pairs (overlap > 0.1), drawn uniformly."""
-    src = registration.stage_inputs(sample, "source")
-    tgt = registration.stage_inputs(sample, "target")
-    for side in (src, tgt):
-        side["point_features"], side["superpoint_features"] = model.encode(
-            side["points"], side["normals"], side["knn"], side["superpoints"],
-            side["superpoint_knn"], side["patches"])
+    src, tgt = registration.encoded_inputs(model, sample)
     _, fs, ft, fine_s, fine_t = model.coarse(src, tgt)
-    overlap = losses.patch_overlaps(src["patches"], tgt["patches"], sample.source_nearest,
-                                    sample.target_nearest)
+    overlap = patch_overlaps(src, tgt, sample)
     loss_s = losses.circle_loss(fs, ft, overlap)
-    candidates = torch.nonzero(overlap > losses.POSITIVE_OVERLAP)
-    if candidates.shape[0] == 0:
-        loss_p = fine_s.sum() * 0.0
-    else:
-        if candidates.shape[0] > fine_pairs:
-            pick = rng.choice(candidates.shape[0], fine_pairs, replace=False)
-            candidates = candidates[torch.from_numpy(np.sort(pick))]
-        sp = src["patches"][candidates[:, 0]]
-        tp = tgt["patches"][candidates[:, 1]]
-        partner = torch.full((src["points"].shape[0],), -1, dtype=torch.int64)
-        partner[sample.correspondences[:, 0]] = sample.correspondences[:, 1]
-        log_assignment = model.fine(fine_s, fine_t, sp, tp)
-        loss_p = losses.matching_nll(log_assignment, losses.patch_matches(sp, tp, partner))
+    loss_p = fine_nll(model, sample, src, tgt, fine_s, fine_t, overlap, fine_pairs, rng)
     return {"loss": loss_s + loss_p, "loss_s": loss_s, "loss_p": loss_p}
 
 
