@@ -134,10 +134,9 @@ pub fn overlap(a: &[Point3<f64>], b: &[Point3<f64>], tau: f64) -> f64 {
 
 /// Fraction of `points` whose nearest neighbour in `index` lies within `tau` (inclusive).
 fn directional_iou(points: &[Point3<f64>], index: &KdIndex, tau: f64) -> f64 {
-    let tau2 = tau * tau;
     let hits = points
         .iter()
-        .filter(|p| index.nearest(p).is_some_and(|n| n.dist2 <= tau2))
+        .filter(|p| index.nearest_within(p, tau).is_some())
         .count();
     hits as f64 / points.len() as f64
 }

@@ -12,6 +12,7 @@
 //! [`crate::prepare::normalise_pair`]; the result is returned in the maps' own frames:
 //! `target_from_source = map_from_normalised(target) · T_normalised · normalised_from_map(source)`.
 
+use std::cell::RefCell;
 use std::time::Instant;
 
 use rayon::prelude::*;
@@ -387,7 +388,7 @@ impl Registrar {
         opts: &RegisterOptions,
     ) -> Result<Detailed, RegisterError> {
         self.resolve(&opts.method)?;
-        let mut clock = Clock(Vec::new());
+        let clock = Clock::new();
         let (ps, pt) = clock.time("prepare", || {
             rayon::join(
                 || prepare(source, &opts.prepare),
@@ -403,7 +404,7 @@ impl Registrar {
             source: e,
         })?;
         let mut d = self.register_prepared_detailed(&ps, &pt, opts)?;
-        let mut timings = clock.0;
+        let mut timings = clock.into_timings();
         timings.append(&mut d.registration.timings);
         d.registration.timings = timings;
         Ok(d)
@@ -528,18 +529,29 @@ pub struct Detailed {
     pub normalised_target_from_source: Sim3,
 }
 
-struct Clock(Vec<StageTiming>);
+/// Wall time per stage, in the order the stages end. Shared (`&self`) so that a stage can
+/// time its own sub-stages (`verify/screen` inside `verify`).
+struct Clock(RefCell<Vec<StageTiming>>);
 
 impl Clock {
-    fn time<T>(&mut self, stage: &str, f: impl FnOnce() -> T) -> T {
+    fn new() -> Self {
+        Self(RefCell::new(Vec::new()))
+    }
+
+    fn time<T>(&self, stage: &str, f: impl FnOnce() -> T) -> T {
         let _span = tracing::info_span!("stage", name = stage).entered();
         let t0 = Instant::now();
         let out = f();
-        self.0.push(StageTiming {
-            stage: stage.to_string(),
-            ms: t0.elapsed().as_secs_f64() * 1e3,
-        });
+        self.push(stage.to_string(), t0.elapsed().as_secs_f64() * 1e3);
         out
+    }
+
+    fn push(&self, stage: String, ms: f64) {
+        self.0.borrow_mut().push(StageTiming { stage, ms });
+    }
+
+    fn into_timings(self) -> Vec<StageTiming> {
+        self.0.into_inner()
     }
 }
 
@@ -610,7 +622,7 @@ fn estimate_pair(
 ) -> Result<Detailed, RegisterError> {
     let name = matcher.name();
     let _span = tracing::info_span!("register", mode = %opts.mode, method = name).entered();
-    let mut clock = Clock(Vec::new());
+    let clock = Clock::new();
     let (ns, nt) = clock.time("normalise", || normalise_pair(source, target, opts.mode));
     let (source_unit, _) = pair_units(opts.mode, source.unit, target.unit);
     let extra: &[f64] = match opts.mode {
@@ -638,23 +650,29 @@ fn estimate_pair(
     // Screens (attempt, hypothesis) pairs by overlap on few points, refines the best
     // `verify.refine` by the short ICP and returns the refined one under which the clouds
     // overlap most, with that overlap (ties: the earlier, i.e. the first attempt's and the
-    // correspondences' favourite); `None` for no candidates.
+    // correspondences' favourite); `None` for no candidates. Sub-stages `<stage>/screen` and
+    // `<stage>/refine` are timed.
     let v = &opts.verify;
-    let verify = |candidates: &[(usize, Sim3)]| -> Option<(f64, usize, Sim3)> {
+    let verify = |stage: &str, candidates: &[(usize, Sim3)]| -> Option<(f64, usize, Sim3)> {
         // In parallel over hypotheses: each score looks at only `screen_points` points.
-        let mut screened: Vec<(f64, usize, Sim3)> = candidates
-            .par_iter()
-            .map(|&(k, h)| (v.score(&ns, &nt, &h, v.screen_points), k, h))
-            .collect();
-        screened.sort_by(|a, b| b.0.total_cmp(&a.0));
+        let screened = clock.time(&format!("{stage}/screen"), || {
+            let mut screened: Vec<(f64, usize, Sim3)> = candidates
+                .par_iter()
+                .map(|&(k, h)| (v.score(&ns, &nt, &h, v.screen_points), k, h))
+                .collect();
+            screened.sort_by(|a, b| b.0.total_cmp(&a.0));
+            screened
+        });
         // The refinements are independent: in parallel too (order kept, so the tie rule holds).
-        let refined: Vec<(f64, usize, Sim3)> = screened[..screened.len().min(v.refine)]
-            .par_iter()
-            .map(|&(_, k, init)| {
-                let (refined, _) = refine_with(init, &quick);
-                (v.score(&ns, &nt, &refined, v.max_points), k, refined)
-            })
-            .collect();
+        let refined: Vec<(f64, usize, Sim3)> = clock.time(&format!("{stage}/refine"), || {
+            screened[..screened.len().min(v.refine)]
+                .par_iter()
+                .map(|&(_, k, init)| {
+                    let (refined, _) = refine_with(init, &quick);
+                    (v.score(&ns, &nt, &refined, v.max_points), k, refined)
+                })
+                .collect()
+        });
         highest(refined)
     };
     let mut attempts: Vec<Attempt> = Vec::new();
@@ -668,7 +686,7 @@ fn estimate_pair(
         if k == 1 && !attempts[0].hypotheses.is_empty() && opts.scale_search_accept <= 1.0 {
             let candidates: Vec<(usize, Sim3)> =
                 attempts[0].hypotheses.iter().map(|h| (0, *h)).collect();
-            first = clock.time("verify", || verify(&candidates));
+            first = clock.time("verify", || verify("verify", &candidates));
             if let Some((score, ..)) = first {
                 if score >= opts.scale_search_accept {
                     tracing::debug!(score, "scale search skipped: the first match is accepted");
@@ -685,10 +703,7 @@ fn estimate_pair(
         let src = rescaled.as_ref().unwrap_or(&ns);
         let corrs = clock.time(&format!("match{tag}"), || matcher.correspondences(src, &nt));
         for (stage, ms) in matcher.take_timings() {
-            clock.0.push(StageTiming {
-                stage: format!("match{tag}/{stage}"),
-                ms,
-            });
+            clock.push(format!("match{tag}/{stage}"), ms);
         }
         if let Some(e) = matcher.take_error() {
             return Err(RegisterError::Matcher(name, e));
@@ -743,7 +758,8 @@ fn estimate_pair(
             return Some((*k, refine(*only)));
         }
         // The rescaled attempts' best replaces the first attempt's only when strictly better.
-        highest([first, verify(&candidates)].into_iter().flatten()).map(|(_, k, t)| (k, refine(t)))
+        let best = highest([first, verify(stage, &candidates)].into_iter().flatten());
+        best.map(|(_, k, t)| (k, clock.time(&format!("{stage}/icp"), || refine(t))))
     });
     let Some((winner, (t, fitness))) = chosen else {
         return Err(RegisterError::NoTransform(failure.unwrap_or_default()));
@@ -782,7 +798,7 @@ fn estimate_pair(
         fitness,
         source_points: ns.cloud.len(),
         target_points: nt.cloud.len(),
-        timings: clock.0,
+        timings: clock.into_timings(),
     };
     Ok(Detailed {
         registration,

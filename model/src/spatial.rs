@@ -83,6 +83,26 @@ impl KdIndex {
         })
     }
 
+    /// The nearest indexed point to `q` if it lies within `radius` (not squared, inclusive).
+    ///
+    /// The same answer as `nearest(q).filter(|n| n.dist2 <= radius²)` up to ties, but the
+    /// search never leaves the ball: for a query far from every indexed point (a source point
+    /// moved by a wrong hypothesis) an unbounded nearest search backtracks through much of the
+    /// tree, this one stops at once.
+    pub fn nearest_within(&self, q: &Point3<f64>, radius: f64) -> Option<Neighbour> {
+        let tree = self.tree.as_ref()?;
+        tree.query(&[q.x, q.y, q.z])
+            .nearest_n::<SquaredEuclidean<f64>>(NonZero::<usize>::MIN)
+            .within(radius * radius)
+            .execute()
+            .into_iter()
+            .next()
+            .map(|r| Neighbour {
+                index: r.item as usize,
+                dist2: r.distance,
+            })
+    }
+
     /// All indexed points within `radius` (not squared) of `q`, closest first.
     pub fn within(&self, q: &Point3<f64>, radius: f64) -> Vec<Neighbour> {
         let Some(tree) = &self.tree else {
@@ -164,6 +184,44 @@ mod tests {
         sorted.sort_unstable();
         assert_eq!(unsorted, sorted);
         assert_eq!(idx.nearest(&q).unwrap().index, brute[0].0);
+    }
+
+    #[test]
+    fn nearest_within_is_the_bounded_nearest() {
+        let pts: Vec<Point3<f64>> = (0..2000)
+            .map(|i| {
+                let f = i as f64;
+                Point3::new((f * 0.37).sin(), (f * 0.11).cos(), (f * 0.07).sin() * 0.5)
+            })
+            .collect();
+        let idx = KdIndex::new(&pts);
+        // Queries near the cloud, on its edge and far outside it, radii small and large.
+        for (j, r) in [(0usize, 0.01), (1, 0.05), (2, 0.3)] {
+            for i in 0..300 {
+                let f = (i * 7 + j) as f64;
+                let q = Point3::new(
+                    (f * 0.13).sin() * 1.5,
+                    (f * 0.29).cos() * 1.5,
+                    (f * 0.05).sin() * 4.0,
+                );
+                let exact = idx.nearest(&q).unwrap();
+                match idx.nearest_within(&q, r) {
+                    Some(n) => {
+                        assert!(n.dist2 <= r * r);
+                        assert!((n.dist2 - exact.dist2).abs() < 1e-12, "{n:?} vs {exact:?}");
+                    }
+                    None => assert!(exact.dist2 > r * r, "missed {exact:?} within {r}"),
+                }
+            }
+        }
+        // Inclusive at the boundary, like the unbounded test it replaces.
+        let on = idx.nearest(&Point3::new(2.0, 0.0, 0.0)).unwrap();
+        assert!(idx
+            .nearest_within(&Point3::new(2.0, 0.0, 0.0), on.dist2.sqrt())
+            .is_some());
+        assert!(KdIndex::new(&[])
+            .nearest_within(&Point3::origin(), 1.0)
+            .is_none());
     }
 
     #[test]

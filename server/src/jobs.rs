@@ -496,13 +496,13 @@ pub fn estimate_overlap(
     }
     let mid = nn.len() / 2;
     let (_, spacing, _) = nn.select_nth_unstable_by(mid, f64::total_cmp);
-    let radius2 = (spacings * *spacing).powi(2);
+    let radius = spacings * *spacing;
     let hits = sp
         .iter()
         .filter(|p| {
             index
-                .nearest(&target_from_source.apply(p))
-                .is_some_and(|n| n.dist2 <= radius2)
+                .nearest_within(&target_from_source.apply(p), radius)
+                .is_some()
         })
         .count();
     hits as f64 / sp.len() as f64

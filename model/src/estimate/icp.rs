@@ -240,13 +240,13 @@ struct Problem<'a> {
 impl Problem<'_> {
     /// Nearest-neighbour pairs within the maximum distance, trimmed.
     fn pairs(&self, source: &[Point3<f64>], current: &Sim3) -> Vec<Pair> {
-        let max2 = self.opts.max_correspondence_distance.powi(2);
+        let max_dist = self.opts.max_correspondence_distance;
         let mut pairs: Vec<Pair> = source
             .par_iter()
             .enumerate()
             .filter_map(|(i, p)| {
-                let n = self.index.nearest(&current.apply(p))?;
-                (n.dist2 <= max2).then_some(Pair {
+                let n = self.index.nearest_within(&current.apply(p), max_dist)?;
+                Some(Pair {
                     source: i,
                     target: n.index,
                     dist2: n.dist2,
@@ -352,14 +352,14 @@ impl Problem<'_> {
 
     /// Fitness and RMSE of `current` over `source`.
     fn evaluate(&self, source: &[Point3<f64>], current: &Sim3) -> (f64, f64) {
-        let max2 = self.opts.max_correspondence_distance.powi(2);
+        let max_dist = self.opts.max_correspondence_distance;
         let (count, sum) = source
             .par_chunks(CHUNK)
             .map(|chunk| {
                 chunk.iter().fold((0usize, 0.0f64), |(c, s), p| {
-                    match self.index.nearest(&current.apply(p)) {
-                        Some(n) if n.dist2 <= max2 => (c + 1, s + n.dist2),
-                        _ => (c, s),
+                    match self.index.nearest_within(&current.apply(p), max_dist) {
+                        Some(n) => (c + 1, s + n.dist2),
+                        None => (c, s),
                     }
                 })
             })

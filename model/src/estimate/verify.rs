@@ -74,13 +74,14 @@ fn near_fraction(
     } else {
         points.len().div_ceil(max_points).max(1)
     };
-    let r2 = radius * radius;
     let (near, total) = points
         .par_iter()
         .step_by(stride)
-        .map(|p| match other.nearest(&other_from_points.apply(p)) {
-            Some(n) if n.dist2 <= r2 => (1usize, 1usize),
-            _ => (0, 1),
+        .map(|p| {
+            let near = other
+                .nearest_within(&other_from_points.apply(p), radius)
+                .is_some();
+            (usize::from(near), 1usize)
         })
         .reduce(|| (0, 0), |a, b| (a.0 + b.0, a.1 + b.1));
     if total == 0 {

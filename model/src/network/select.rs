@@ -78,11 +78,13 @@ pub fn fine_matches(
     let mut found = Vec::new();
     for k in 0..kc {
         let block = &log_assignment[k * (sp + 1) * (tp + 1)..(k + 1) * (sp + 1) * (tp + 1)];
-        let prob = |p: usize, q: usize| block[p * (tp + 1) + q].exp();
+        // Argmaxes over the log-assignment itself (exp is monotonic): one exp per kept match
+        // instead of four per entry (≈ 2 M per registration at 128 patch pairs of 64 points).
+        let log = |p: usize, q: usize| block[p * (tp + 1) + q];
         let mut col_best = vec![0usize; tp];
-        for (q, best) in col_best.iter_mut().enumerate() {
-            for p in 1..sp {
-                if prob(p, q) > prob(*best, q) {
+        for p in 1..sp {
+            for (q, best) in col_best.iter_mut().enumerate() {
+                if log(p, q) > log(*best, q) {
                     *best = p;
                 }
             }
@@ -90,11 +92,11 @@ pub fn fine_matches(
         for p in 0..sp {
             let mut q_best = 0;
             for q in 1..tp {
-                if prob(p, q) > prob(p, q_best) {
+                if log(p, q) > log(p, q_best) {
                     q_best = q;
                 }
             }
-            let score = prob(p, q_best);
+            let score = log(p, q_best).exp();
             if tp > 0 && col_best[q_best] == p && score > threshold {
                 let to_index = |v: i64, what: &str| {
                     usize::try_from(v)
