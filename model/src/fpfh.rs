@@ -49,12 +49,14 @@
 //! ratio of one-way matches).
 
 use std::num::NonZero;
+use std::sync::Arc;
 
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use nalgebra::{DMatrix, Point3, Vector3};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use crate::cache::{ContentCache, Key};
 use crate::matching::{Correspondence, Matcher};
 use crate::normals::{self, NormalOptions};
 use crate::prepare::{subsample_indices, Normalised};
@@ -137,15 +139,60 @@ pub struct FpfhFeatures {
     pub descriptors: Vec<Descriptor>,
 }
 
+/// Default number of described clouds an [`FpfhMatcher`] keeps (each at most `keypoints`
+/// descriptors and indices: ≈ 0.7 MB at the default 5000).
+pub const DEFAULT_DESCRIPTOR_CACHE: usize = 64;
+
 /// The FPFH + nearest-neighbour baseline matcher.
-#[derive(Debug, Clone, Default)]
+///
+/// Described clouds are cached ([`crate::cache`]) under the SHA-256 of everything
+/// [`describe`] reads — the normalised points, normals and viewpoints, and the options — so
+/// the target of a Sim(3) scale search is described once for all its attempts, and a worker
+/// that keeps its matcher describes a map seen before (same normalisation) not at all.
+#[derive(Debug, Clone)]
 pub struct FpfhMatcher {
     pub options: FpfhOptions,
+    cache: ContentCache<FpfhFeatures>,
+}
+
+impl Default for FpfhMatcher {
+    fn default() -> Self {
+        Self::new(FpfhOptions::default())
+    }
 }
 
 impl FpfhMatcher {
+    /// A matcher with [`DEFAULT_DESCRIPTOR_CACHE`] cache entries.
     pub fn new(options: FpfhOptions) -> Self {
-        Self { options }
+        Self {
+            options,
+            cache: ContentCache::new(DEFAULT_DESCRIPTOR_CACHE),
+        }
+    }
+
+    /// Sets how many described clouds are kept (0 disables the cache).
+    pub fn with_cache_capacity(mut self, capacity: usize) -> Self {
+        self.cache.set_capacity(capacity);
+        self
+    }
+
+    /// (hits, misses) of the descriptor cache since creation.
+    pub fn cache_stats(&self) -> (u64, u64) {
+        self.cache.stats()
+    }
+
+    /// The cache key of `cloud` described under the current options.
+    fn key(&self, cloud: &Normalised) -> [u8; 32] {
+        let c = &cloud.cloud;
+        // Serialising plain numbers, strings and enums cannot fail; an empty string would
+        // still key correctly by the other fields, it would only share entries across options.
+        let options = serde_json::to_vec(&self.options).unwrap_or_default();
+        Key::new("fpfh")
+            .points(c.points())
+            .vectors(c.normals().unwrap_or(&[]))
+            .points(c.viewpoints())
+            .bytes(&options)
+            .finish()
     }
 }
 
@@ -161,8 +208,22 @@ impl Matcher for FpfhMatcher {
             target = target.cloud.len()
         )
         .entered();
+        let (ks, kt) = (self.key(source), self.key(target));
+        let (cs, ct) = (self.cache.get(&ks), self.cache.get(&kt));
+        let (miss_s, miss_t) = (cs.is_none(), ct.is_none());
         let o = &self.options;
-        let (fs, ft) = rayon::join(|| describe(source, o), || describe(target, o));
+        // Misses are described in parallel, as both sides were before the cache.
+        let (fs, ft) = rayon::join(
+            || cs.unwrap_or_else(|| Arc::new(describe(source, o))),
+            || ct.unwrap_or_else(|| Arc::new(describe(target, o))),
+        );
+        if miss_s {
+            self.cache.insert(ks, fs.clone());
+        }
+        if miss_t {
+            self.cache.insert(kt, ft.clone());
+        }
+        let o = &self.options;
         match_features_with(&fs, &ft, o.mutual, o.max_correspondences, o.search)
     }
 }
@@ -886,6 +947,30 @@ pub(crate) mod tests {
             prepare(&target, &opts).unwrap(),
         );
         (ps, pt, map_t_from_s)
+    }
+
+    #[test]
+    fn described_clouds_are_cached_by_content_and_options() {
+        let (ps, pt, _) = moved_pair();
+        let (ns, nt) = normalise_pair(&ps, &pt, Mode::Se3);
+        let uncached = FpfhMatcher::default()
+            .with_cache_capacity(0)
+            .correspondences(&ns, &nt);
+        let mut m = FpfhMatcher::default();
+        let first = m.correspondences(&ns, &nt);
+        assert_eq!(m.cache_stats(), (0, 2));
+        let again = m.correspondences(&ns, &nt);
+        assert_eq!(m.cache_stats(), (2, 2));
+        assert_eq!(first, uncached);
+        assert_eq!(again, uncached);
+        // The target again, under a rescaled source: one hit, one miss.
+        let rescaled = ps.normalise(ps.unit * 0.7);
+        m.correspondences(&rescaled, &nt);
+        assert_eq!(m.cache_stats(), (3, 3));
+        // Other options describe differently: both miss.
+        m.options.feature_radius = 0.4;
+        m.correspondences(&ns, &nt);
+        assert_eq!(m.cache_stats(), (3, 5));
     }
 
     #[test]

@@ -2,6 +2,7 @@
 //! No networking lives here; the server and CLI are in the `colabsfm` crate.
 
 pub mod bench;
+pub mod cache;
 pub mod camera;
 pub mod cloud;
 pub mod dataset;

@@ -284,13 +284,15 @@ impl RegisterOptions {
 /// Method names a request may give (see [`RegisterOptions::method`]).
 pub const METHODS: &[&str] = &["auto", "fpfh", "network", "hybrid"];
 
-/// Runs registrations: owns the matchers that have state (the network's ONNX sessions and
-/// encoder cache), so a worker thread keeps one `Registrar` for its lifetime. The FPFH matcher
-/// is stateless and built per call. The free functions [`register`] and friends use a
-/// [`Registrar::classical`] (no network).
+/// Runs registrations: owns the matchers and their state (the network's ONNX sessions and
+/// encoder cache, the FPFH descriptor cache), so a worker thread keeps one `Registrar` for its
+/// lifetime. The free functions [`register`] and friends use a [`Registrar::classical`] (no
+/// network).
 pub struct Registrar {
     /// The network matcher, or why there is none (reported when a request asks for it).
     network: Result<NetworkMatcher, String>,
+    /// The FPFH matcher; its options are set from each registration's.
+    fpfh: FpfhMatcher,
 }
 
 impl Default for Registrar {
@@ -309,6 +311,7 @@ impl Registrar {
     pub fn with_network(network: NetworkMatcher) -> Self {
         Self {
             network: Ok(network),
+            fpfh: FpfhMatcher::default(),
         }
     }
 
@@ -317,7 +320,20 @@ impl Registrar {
     pub fn without_network(why: impl Into<String>) -> Self {
         Self {
             network: Err(why.into()),
+            fpfh: FpfhMatcher::default(),
         }
+    }
+
+    /// Sets how many FPFH-described clouds are kept (default
+    /// [`crate::fpfh::DEFAULT_DESCRIPTOR_CACHE`]; 0 disables the cache).
+    pub fn with_fpfh_cache(mut self, capacity: usize) -> Self {
+        self.fpfh = std::mem::take(&mut self.fpfh).with_cache_capacity(capacity);
+        self
+    }
+
+    /// (hits, misses) of the FPFH descriptor cache since creation.
+    pub fn fpfh_cache_stats(&self) -> (u64, u64) {
+        self.fpfh.cache_stats()
     }
 
     /// The loaded network matcher, if any.
@@ -430,11 +446,10 @@ impl Registrar {
     ) -> Result<Detailed, RegisterError> {
         let method = self.resolve(&opts.method)?;
         opts.validate()?;
-        let fpfh = || {
-            let mut o = opts.fpfh.clone();
-            o.seed = opts.prepare.seed;
-            FpfhMatcher::new(o)
-        };
+        let mut o = opts.fpfh.clone();
+        o.seed = opts.prepare.seed;
+        self.fpfh.options = o;
+        let fpfh = &mut self.fpfh;
         match (method, self.network.as_mut()) {
             (m @ ("network" | "hybrid"), Ok(n)) => {
                 n.configure(&opts.network)
@@ -444,11 +459,11 @@ impl Registrar {
                     return estimate_pair(n, name, source, target, opts);
                 }
                 let _span = tracing::info_span!("hybrid").entered();
-                let classical = estimate_pair(&mut fpfh(), String::new(), source, target, opts);
+                let classical = estimate_pair(fpfh, String::new(), source, target, opts);
                 let learned = estimate_pair(n, name.clone(), source, target, opts);
                 hybrid(classical, learned, name, &opts.verify)
             }
-            _ => estimate_pair(&mut fpfh(), String::new(), source, target, opts),
+            _ => estimate_pair(fpfh, String::new(), source, target, opts),
         }
     }
 }
@@ -1051,5 +1066,30 @@ mod tests {
         let why = Registrar::without_network("library missing");
         let e = why.resolve("network").unwrap_err().to_string();
         assert!(e.contains("library missing"), "{e}");
+    }
+
+    #[test]
+    fn the_registrar_describes_each_cloud_once() {
+        let (ps, pt, _) = moved_pair();
+        // Sim(3) with the retries always run: the source at three scales, the target once.
+        let opts = RegisterOptions {
+            mode: Mode::Sim3,
+            scale_search_accept: 2.0,
+            ..Default::default()
+        };
+        let mut r = Registrar::classical();
+        let first = r.register_prepared(&ps, &pt, &opts).expect("registers");
+        assert_eq!(r.fpfh_cache_stats(), (2, 4));
+        // A registration of the same maps again (as a server worker sees a stored map) is
+        // described from the cache only, and gives the same transform.
+        let again = r.register_prepared(&ps, &pt, &opts).expect("registers");
+        assert_eq!(r.fpfh_cache_stats(), (8, 4));
+        assert_eq!(first.target_from_source, again.target_from_source);
+        let mut uncached = Registrar::classical().with_fpfh_cache(0);
+        let cold = uncached
+            .register_prepared(&ps, &pt, &opts)
+            .expect("registers");
+        assert_eq!(cold.target_from_source, first.target_from_source);
+        assert_eq!(uncached.fpfh_cache_stats(), (0, 6));
     }
 }

@@ -142,6 +142,9 @@ pub struct RegistrationConfig {
     pub normal_neighbours: usize,
     /// Seed of the subsampling.
     pub seed: u64,
+    /// FPFH-described clouds cached per worker (a map registered again, or the target of
+    /// every attempt of a Sim(3) scale search, is described once; ≈ 0.7 MB each).
+    pub fpfh_cache: usize,
 }
 
 impl Default for RegistrationConfig {
@@ -153,6 +156,7 @@ impl Default for RegistrationConfig {
             prepare_max_points: 30_000,
             normal_neighbours: 33,
             seed: 0,
+            fpfh_cache: model::fpfh::DEFAULT_DESCRIPTOR_CACHE,
         }
     }
 }

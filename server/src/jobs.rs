@@ -57,11 +57,14 @@ impl WorkerPool {
                 std::thread::Builder::new()
                     .name(format!("colabsfm-worker-{i}"))
                     .spawn(move || {
-                        // Each worker owns its ONNX sessions and encoder cache (Session::run
-                        // takes &mut self).
-                        let registrar = given.unwrap_or_else(|| match &app.network.unavailable {
-                            None => crate::network::registrar(&app.config.network.settings()),
-                            Some(why) => Registrar::without_network(why.clone()),
+                        // Each worker owns its ONNX sessions and its encoder and FPFH
+                        // caches (Session::run takes &mut self).
+                        let registrar = given.unwrap_or_else(|| {
+                            match &app.network.unavailable {
+                                None => crate::network::registrar(&app.config.network.settings()),
+                                Some(why) => Registrar::without_network(why.clone()),
+                            }
+                            .with_fpfh_cache(app.config.registration.fpfh_cache)
                         });
                         worker_loop(&app, &rt, i, registrar);
                         let _ = tx.send(());

@@ -141,7 +141,8 @@ pub async fn run(args: ServeArgs) -> anyhow::Result<()> {
         );
     }
     // The first worker's registrar, loaded here so start-up knows what "auto" means.
-    let first_registrar = crate::network::registrar(&config.network.settings());
+    let first_registrar = crate::network::registrar(&config.network.settings())
+        .with_fpfh_cache(config.registration.fpfh_cache);
     let network = NetworkStatus::of(&first_registrar);
     match &network.unavailable {
         None => tracing::info!(

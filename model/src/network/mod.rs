@@ -12,13 +12,11 @@ pub mod manifest;
 pub mod runtime;
 pub mod select;
 
-use std::collections::VecDeque;
 use std::path::Path;
 use std::sync::Arc;
 use std::time::Instant;
 
-use sha2::{Digest, Sha256};
-
+use crate::cache::{ContentCache, Key};
 use crate::matching::{Correspondence, Matcher};
 use crate::prepare::{subsample_indices, Normalised};
 
@@ -321,10 +319,7 @@ pub const DEFAULT_ENCODER_CACHE: usize = 64;
 pub struct NetworkMatcher {
     model: NetworkModel,
     last_error: Option<NetworkError>,
-    cache: VecDeque<([u8; 32], Arc<EncodedCloud>)>,
-    cache_capacity: usize,
-    cache_hits: u64,
-    cache_misses: u64,
+    cache: ContentCache<EncodedCloud>,
     timings: Vec<(&'static str, f64)>,
     /// Per-registration overrides of the manifest's selection constants.
     options: NetworkOptions,
@@ -342,18 +337,14 @@ impl NetworkMatcher {
             options: NetworkOptions::default(),
             model,
             last_error: None,
-            cache: VecDeque::new(),
-            cache_capacity: DEFAULT_ENCODER_CACHE,
-            cache_hits: 0,
-            cache_misses: 0,
+            cache: ContentCache::new(DEFAULT_ENCODER_CACHE),
             timings: Vec::new(),
         }
     }
 
     /// Sets how many encoded clouds are kept (0 disables the cache).
     pub fn with_cache_capacity(mut self, capacity: usize) -> Self {
-        self.cache_capacity = capacity;
-        self.cache.truncate(capacity);
+        self.cache.set_capacity(capacity);
         self
     }
 
@@ -407,7 +398,7 @@ impl NetworkMatcher {
 
     /// (hits, misses) of the encoder cache since creation.
     pub fn cache_stats(&self) -> (u64, u64) {
-        (self.cache_hits, self.cache_misses)
+        self.cache.stats()
     }
 
     /// The error of the last [`Matcher::correspondences`] call, if it failed.
@@ -418,43 +409,27 @@ impl NetworkMatcher {
     /// The network inputs of one cloud, and the encoder's outputs for them (cached).
     pub fn encode_cloud(&mut self, cloud: &Normalised) -> Result<Arc<EncodedCloud>, NetworkError> {
         let (pts, nrm, keep) = self.subsample(cloud)?;
-        let mut h = Sha256::new();
-        for v in pts.iter().chain(&nrm).flatten() {
-            h.update(v.to_le_bytes());
-        }
         // The kept indices too: a hit must also map network points to the same prepared points.
-        for &i in &keep {
-            h.update((i as u64).to_le_bytes());
-        }
-        h.update(self.model.manifest.name.as_bytes());
-        let key: [u8; 32] = h.finalize().into();
-        if let Some(pos) = self.cache.iter().position(|(k, _)| *k == key) {
-            self.cache_hits += 1;
-            let entry = self.cache.remove(pos).map(|(_, e)| e);
-            if let Some(e) = entry {
-                self.cache.push_front((key, e.clone()));
-                return Ok(e);
-            }
-        }
-        self.cache_misses += 1;
-        let t0 = Instant::now();
-        let input = CloudInput::new(&pts, &nrm, &self.model.sizes())?;
-        let t1 = Instant::now();
-        let encoded = self.model.encode(&input)?;
-        self.timings
-            .push(("indices", (t1 - t0).as_secs_f64() * 1e3));
-        self.timings
-            .push(("encoder", t1.elapsed().as_secs_f64() * 1e3));
-        let entry = Arc::new(EncodedCloud {
-            input,
-            encoded,
-            keep,
-        });
-        if self.cache_capacity > 0 {
-            self.cache.truncate(self.cache_capacity - 1);
-            self.cache.push_front((key, entry.clone()));
-        }
-        Ok(entry)
+        let key = Key::new("network-encoder")
+            .f32x3(&pts)
+            .f32x3(&nrm)
+            .indices(&keep)
+            .bytes(self.model.manifest.name.as_bytes())
+            .finish();
+        let (model, timings) = (&mut self.model, &mut self.timings);
+        self.cache.get_or_insert_with(key, || {
+            let t0 = Instant::now();
+            let input = CloudInput::new(&pts, &nrm, &model.sizes())?;
+            let t1 = Instant::now();
+            let encoded = model.encode(&input)?;
+            timings.push(("indices", (t1 - t0).as_secs_f64() * 1e3));
+            timings.push(("encoder", t1.elapsed().as_secs_f64() * 1e3));
+            Ok(EncodedCloud {
+                input,
+                encoded,
+                keep,
+            })
+        })
     }
 
     #[allow(clippy::type_complexity)]

@@ -3,10 +3,12 @@
 //! configuration registered `--runs` times in the same process, median wall time per pipeline
 //! stage, and each configuration's total as a ratio of the FPFH baseline measured in the same run.
 //!
-//! Configurations: `fpfh` (everything from the raw clouds), `network cold` (everything, encoder
-//! cache off), `network warm` (maps prepared once and encoder outputs cached, as the server runs
-//! a map it has seen: preparation is cached per map, the encoder per map and unit), `hybrid
-//! warm` (the same, running both matchers and keeping the better-overlapping estimate).
+//! Configurations: `fpfh` (everything from the raw clouds; a fresh registrar per run, so only
+//! the Sim(3) scale search's attempts share the target's descriptors), `network cold`
+//! (everything, encoder cache off), then with both maps prepared once, as the server runs a map
+//! it has seen (preparation is cached per map, the encoder outputs and FPFH descriptors per map
+//! and unit in the worker's registrar): `fpfh warm`, `network warm`, and `hybrid warm` (both
+//! matchers, keeping the better-overlapping estimate).
 
 use std::collections::BTreeMap;
 use std::process::ExitCode;
@@ -193,6 +195,10 @@ pub fn run(args: SpeedArgs) -> Result<ExitCode, Failure> {
         (Ok(a), Ok(b)) => (a, b),
         (Err(e), _) | (_, Err(e)) => return Err(Failure::runtime(format!("prepare: {e}"))),
     };
+    let mut classical_warm = Registrar::classical();
+    results.push(Measured::measure("fpfh warm", args.runs, || {
+        classical_warm.register_prepared(&ps, &pt, &classical_opts)
+    }));
     results.push(Measured::measure(
         format!("network warm ({name})"),
         args.runs,
@@ -272,6 +278,9 @@ pub fn run(args: SpeedArgs) -> Result<ExitCode, Failure> {
             println!("    {}", parts.join(", "));
         }
     }
-    println!("(warm: both maps prepared once beforehand in {prepare_ms:.1} ms, as the server caches them)");
+    println!(
+        "(warm: both maps prepared once beforehand in {prepare_ms:.1} ms, and encoder outputs and \
+         FPFH descriptors cached by the registrar, as the server's workers keep them)"
+    );
     Ok(ExitCode::SUCCESS)
 }
