@@ -155,10 +155,11 @@ class PPFAttention(nn.Module):
         (N, 3) the attended set; ``neighbours`` (Q, K) int64 indices into it. → (Q, c)."""
         e = self.embed(ppf(pos[:, None, :], pos_kv[neighbours], nrm[:, None, :],
                            nrm_kv[neighbours]))  # (Q, K, c)
-        f = x_kv[neighbours]
         q = self.q(x).unflatten(-1, (self.heads, -1))  # (Q, H, d)
-        k = (self.k(f) + e).unflatten(-1, (self.heads, -1))  # (Q, K, H, d)
-        v = (self.v(f) + e).unflatten(-1, (self.heads, -1))
+        # Keys and values are projected per attended point, then gathered: the same function
+        # as projecting the gathered (Q, K, c) features, K times fewer products.
+        k = (self.k(x_kv)[neighbours] + e).unflatten(-1, (self.heads, -1))  # (Q, K, H, d)
+        v = (self.v(x_kv)[neighbours] + e).unflatten(-1, (self.heads, -1))
         w = torch.softmax((q[:, None] * k).sum(-1) * self.temperature, dim=1)  # (Q, K, H)
         message = (w[..., None] * v).sum(1).flatten(-2)
         return self.mlp(x, message)
