@@ -91,9 +91,11 @@ pub struct VerifyOptions {
     /// default scale search screens up to 3 × 64 hypotheses: 1000 points cost ≈ 200 ms there.
     pub screen_points: usize,
     /// The refined hypotheses get a short ICP — at most `refine_iterations` iterations on
-    /// `refine_points` source points (defaults 10 and 1000; 0 iterations = no ICP, only the
+    /// `refine_points` source points (defaults 10 and 500; 0 iterations = no ICP, only the
     /// score; other ICP options as `icp`) — and only the winner the full `icp` from there:
-    /// comparing 6 full ICPs cost ≈ 6 × 65 ms on two 15 000-point maps.
+    /// comparing 6 full ICPs cost ≈ 6 × 65 ms on two 15 000-point maps. 500 instead of 1000
+    /// points: on 394 held-out cuts network and fpfh registered the same pairs, hybrid one
+    /// fewer (290 vs 291), for ≈ 7 ms less on two 15 000-point maps.
     pub refine_iterations: usize,
     pub refine_points: usize,
 }
@@ -106,7 +108,7 @@ impl Default for VerifyOptions {
             refine: 6,
             screen_points: 300,
             refine_iterations: 10,
-            refine_points: 1000,
+            refine_points: 500,
         }
     }
 }

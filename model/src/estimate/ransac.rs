@@ -171,6 +171,8 @@ pub struct RansacResult {
 pub const MAX_HYPOTHESES: usize = 256;
 /// Largest number of hypotheses scored per parallel batch.
 const MAX_BATCH: usize = 256;
+/// Fewest surviving samples of a batch worth solving in parallel.
+const MIN_PARALLEL_SOLVES: usize = 16;
 /// Below this many correspondences, scoring runs on the calling thread.
 const PARALLEL_MIN_CORRS: usize = 256;
 /// Attempts at drawing three distinct correspondences before a sample counts as failed.
@@ -234,18 +236,29 @@ pub fn ransac(
     'sampling: while drawn < stop_at(required) {
         let size = batch.min(stop_at(required) - drawn);
         batch = (batch * 2).min(MAX_BATCH);
-        let samples: Vec<Option<[usize; 3]>> = (0..size).map(|_| problem.draw(&mut rng)).collect();
-        let evaluate = |s: &Option<[usize; 3]>| {
-            let model = problem.hypothesis(&(*s)?)?;
-            Some((model, problem.score(&model, th2)))
+        // Draws and the cheap geometric pre-checks run in draw order on this thread (most
+        // samples fail them at the network's inlier ratios); only the survivors are solved and
+        // scored, in parallel when there are enough of them to pay for the fork.
+        let survivors: Vec<(usize, [usize; 3])> = (0..size)
+            .filter_map(|j| {
+                let sample = problem.draw(&mut rng)?;
+                problem.plausible(&sample).then_some((j, sample))
+            })
+            .collect();
+        let evaluate = |&(j, sample): &(usize, [usize; 3])| {
+            let model = problem.solve(&sample)?;
+            Some((j, model, problem.score(&model, th2)))
         };
-        let hypotheses: Vec<Option<(Sim3, Score)>> = if parallel {
-            samples.par_iter().map(evaluate).collect()
-        } else {
-            samples.iter().map(evaluate).collect()
-        };
-        for hypothesis in hypotheses {
+        let solved: Vec<(usize, Sim3, Score)> =
+            if parallel && survivors.len() >= MIN_PARALLEL_SOLVES {
+                survivors.par_iter().filter_map(evaluate).collect()
+            } else {
+                survivors.iter().filter_map(evaluate).collect()
+            };
+        let mut solved = solved.into_iter().peekable();
+        for j in 0..size {
             drawn += 1;
+            let hypothesis = solved.next_if(|h| h.0 == j).map(|(_, m, s)| (m, s));
             if let Some((model, score)) = hypothesis {
                 evaluated += 1;
                 pool.offer((model, score));
@@ -527,8 +540,17 @@ impl<'a> Problem<'a> {
         ev[0] > 0.0 && ev[1] >= ratio * ratio * ev[0]
     }
 
-    /// Pre-checks a minimal sample and solves it.
-    fn hypothesis(&self, sample: &[usize; 3]) -> Option<Sim3> {
+    /// The transform of a minimal sample that passed [`Problem::plausible`], if it is valid.
+    fn solve(&self, sample: &[usize; 3]) -> Option<Sim3> {
+        let s = sample.map(|i| self.src[i]);
+        let t = sample.map(|i| self.tgt[i]);
+        let model = umeyama(&s, &t, None, self.mode)?;
+        self.scale_ok(&model).then_some(model)
+    }
+
+    /// The geometric pre-checks of a minimal sample: edges long enough, triangles not flat,
+    /// edge lengths consistent (exactly in SE(3), up to one plausible scale in Sim(3)).
+    fn plausible(&self, sample: &[usize; 3]) -> bool {
         let s = sample.map(|i| self.src[i]);
         let t = sample.map(|i| self.tgt[i]);
         let edges = |p: &[Point3<f64>; 3]| {
@@ -541,7 +563,7 @@ impl<'a> Problem<'a> {
         let (es, et) = (edges(&s), edges(&t));
         // Points closer than the inlier threshold cannot pin down a rotation.
         if et.iter().any(|&e| e < self.opts.inlier_threshold) || es.iter().any(|&e| e <= 0.0) {
-            return None;
+            return false;
         }
         let flat_ok = |p: &[Point3<f64>; 3], e: &[f64; 3]| {
             let longest = e[0].max(e[1]).max(e[2]);
@@ -549,26 +571,17 @@ impl<'a> Problem<'a> {
             twice_area >= self.opts.min_triangle_ratio * longest * longest
         };
         if !flat_ok(&s, &es) || !flat_ok(&t, &et) {
-            return None;
+            return false;
         }
         let sim = self.opts.edge_similarity;
         match self.mode {
-            Mode::Se3 => {
-                if (0..3).any(|k| es[k].min(et[k]) < sim * es[k].max(et[k])) {
-                    return None;
-                }
-            }
+            Mode::Se3 => (0..3).all(|k| es[k].min(et[k]) >= sim * es[k].max(et[k])),
             Mode::Sim3 => {
                 let r = [et[0] / es[0], et[1] / es[1], et[2] / es[2]];
                 let (lo, hi) = (r[0].min(r[1]).min(r[2]), r[0].max(r[1]).max(r[2]));
-                if lo < sim * hi || hi < self.opts.min_scale * sim || lo > self.opts.max_scale / sim
-                {
-                    return None;
-                }
+                !(lo < sim * hi || hi < self.opts.min_scale * sim || lo > self.opts.max_scale / sim)
             }
         }
-        let model = umeyama(&s, &t, None, self.mode)?;
-        self.scale_ok(&model).then_some(model)
     }
 
     fn residual2(a: &Matrix3<f64>, t: &Vector3<f64>, s: &Point3<f64>, q: &Point3<f64>) -> f64 {
