@@ -90,24 +90,28 @@ fn dist2(a: &[f32; 3], b: &[f32; 3]) -> f64 {
 }
 
 /// The `k` nearest of `points` to `q` (indices), nearest first, lower index first among equal
-/// distances. `k` ≤ `points.len()`.
+/// distances (distances ordered by `f64::total_cmp`). `k` is clipped to `points.len()`.
+///
+/// One pass keeping the best `k` sorted: points arrive in index order, so a point whose
+/// distance equals the current k-th best never displaces it (its index is higher), and the
+/// result is exactly the first `k` of all points sorted by (distance, index).
 fn nearest_one(q: &[f32; 3], points: &[[f32; 3]], k: usize) -> Vec<usize> {
-    let mut all: Vec<(f64, usize)> = points
-        .iter()
-        .enumerate()
-        .map(|(i, p)| (dist2(q, p), i))
-        .collect();
-    let cmp = |a: &(f64, usize), b: &(f64, usize)| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1));
-    let k = k.min(all.len());
+    let k = k.min(points.len());
     if k == 0 {
         return Vec::new();
     }
-    if k < all.len() {
-        all.select_nth_unstable_by(k - 1, cmp);
-        all.truncate(k);
+    let mut best: Vec<(f64, usize)> = Vec::with_capacity(k + 1);
+    for (i, p) in points.iter().enumerate() {
+        let d = dist2(q, p);
+        if best.len() == k && d.total_cmp(&best[k - 1].0).is_ge() {
+            continue;
+        }
+        // Equal distances already kept have lower indices: insert after them.
+        let at = best.partition_point(|b| b.0.total_cmp(&d).is_le());
+        best.insert(at, (d, i));
+        best.truncate(k);
     }
-    all.sort_by(cmp);
-    all.into_iter().map(|(_, i)| i).collect()
+    best.into_iter().map(|(_, i)| i).collect()
 }
 
 /// (len(query), k) nearest `points` of each query, nearest first.
@@ -300,6 +304,39 @@ mod tests {
         assert_eq!(idx.superpoint_knn.data, vec![1, 0]);
         assert_eq!(idx.upsample.cols, 2);
         assert_eq!(idx.knn.cols, 16);
+    }
+
+    #[test]
+    fn one_pass_knn_equals_the_full_sort() {
+        // A cloud with exact duplicates and ties on a grid, queried at points and between them.
+        let mut pts: Vec<[f32; 3]> = Vec::new();
+        for i in 0..300u32 {
+            let f = i as f32;
+            pts.push([
+                (f % 7.0) * 0.5,
+                ((f / 7.0).floor() % 5.0) * 0.5,
+                (f * 0.37).sin(),
+            ]);
+        }
+        pts.extend_from_within(..40);
+        let full = |q: &[f32; 3], k: usize| -> Vec<usize> {
+            let mut all: Vec<(f64, usize)> = pts
+                .iter()
+                .enumerate()
+                .map(|(i, p)| (dist2(q, p), i))
+                .collect();
+            all.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            all.into_iter().take(k).map(|(_, i)| i).collect()
+        };
+        for (j, q) in pts.iter().enumerate().step_by(7) {
+            let between = [q[0] + 0.25, q[1], q[2]];
+            for k in [1, 3, 17, 64, 400] {
+                assert_eq!(nearest_one(q, &pts, k), full(q, k), "query {j}, k {k}");
+                assert_eq!(nearest_one(&between, &pts, k), full(&between, k));
+            }
+        }
+        assert!(nearest_one(&[0.0; 3], &pts, 0).is_empty());
+        assert!(nearest_one(&[0.0; 3], &[], 3).is_empty());
     }
 
     #[test]
