@@ -1,7 +1,8 @@
 //! `colabsfm speed`: the speed benchmark. Two generated maps of `--points` points each (a
 //! synthetic scene cut into two overlapping halves, the target moved by a known Sim(3)), every
-//! configuration registered `--runs` times in the same process, median wall time per pipeline
-//! stage, and each configuration's total as a ratio of the FPFH baseline measured in the same run.
+//! configuration registered `--runs` times in the same process, the configurations interleaved
+//! round by round, median wall time per pipeline stage, and each configuration's total as a
+//! ratio of the FPFH baseline measured in the same run.
 //!
 //! Configurations: `fpfh` (everything from the raw clouds; a fresh registrar per run, so only
 //! the Sim(3) scale search's attempts share the target's descriptors), `network cold`
@@ -10,6 +11,7 @@
 //! and unit in the worker's registrar): `fpfh warm`, `network warm`, and `hybrid warm` (both
 //! matchers, keeping the better-overlapping estimate).
 
+use std::cell::RefCell;
 use std::collections::BTreeMap;
 use std::process::ExitCode;
 use std::time::Instant;
@@ -30,7 +32,7 @@ pub struct SpeedArgs {
     /// Points of each map.
     #[arg(long, default_value_t = 15_000)]
     pub points: usize,
-    /// Timed registrations per configuration (after one warm-up).
+    /// Timed rounds (after one warm-up round); each round registers once per configuration.
     #[arg(long, default_value_t = 11)]
     pub runs: usize,
     /// Transform family.
@@ -108,24 +110,6 @@ impl Measured {
         }
     }
 
-    /// Runs `register` once as a warm-up, then `runs` timed times.
-    fn measure(
-        label: impl Into<String>,
-        runs: usize,
-        mut register: impl FnMut() -> Result<Registration, RegisterError>,
-    ) -> Self {
-        let mut m = Self::new(label);
-        for i in 0..=runs {
-            let t0 = Instant::now();
-            let r = register();
-            let ms = t0.elapsed().as_secs_f64() * 1e3;
-            if i > 0 {
-                m.record(ms, r.map_err(|e| e.to_string()));
-            }
-        }
-        m
-    }
-
     fn record(&mut self, ms: f64, r: Result<Registration, String>) {
         self.totals.push(ms);
         match r {
@@ -147,6 +131,32 @@ impl Measured {
     }
 }
 
+/// One configuration: its label and one registration with it.
+type Config<'a> = (
+    String,
+    Box<dyn FnMut() -> Result<Registration, RegisterError> + 'a>,
+);
+
+/// One warm-up round, then `runs` timed rounds; each round registers once with every
+/// configuration in turn. Interleaving spreads the machine's slow phases (on a shared 2-core
+/// VM the same graph's median moved by ±10 % between invocations) over all configurations
+/// instead of landing on one, so the ratios to the baseline compare like with like.
+fn measure_interleaved(runs: usize, configs: Vec<Config<'_>>) -> Vec<Measured> {
+    let (labels, mut registers): (Vec<String>, Vec<_>) = configs.into_iter().unzip();
+    let mut measured: Vec<Measured> = labels.into_iter().map(Measured::new).collect();
+    for round in 0..=runs {
+        for (m, register) in measured.iter_mut().zip(registers.iter_mut()) {
+            let t0 = Instant::now();
+            let r = register();
+            let ms = t0.elapsed().as_secs_f64() * 1e3;
+            if round > 0 {
+                m.record(ms, r.map_err(|e| e.to_string()));
+            }
+        }
+    }
+    measured
+}
+
 pub fn run(args: SpeedArgs) -> Result<ExitCode, Failure> {
     if args.points < 100 || args.runs == 0 {
         return Err(Failure::input("--points must be ≥ 100 and --runs ≥ 1"));
@@ -156,18 +166,16 @@ pub fn run(args: SpeedArgs) -> Result<ExitCode, Failure> {
         mode: args.mode,
         ..super::register::parse_options(args.options.as_deref())?
     };
-    let mut results = Vec::new();
-
     let classical_opts = RegisterOptions {
         method: "fpfh".into(),
         ..opts.clone()
     };
-    results.push(Measured::measure("fpfh", args.runs, || {
-        Registrar::classical().register(&src, &tgt, &classical_opts)
-    }));
-
     let net_opts = RegisterOptions {
         method: "network".into(),
+        ..opts.clone()
+    };
+    let hybrid_opts = RegisterOptions {
+        method: "hybrid".into(),
         ..opts.clone()
     };
     let mut cold_registrar = args.network.registrar_with_cache(0);
@@ -178,13 +186,6 @@ pub fn run(args: SpeedArgs) -> Result<ExitCode, Failure> {
         .network()
         .map(|n| n.manifest().name.clone())
         .unwrap_or_default();
-    results.push(Measured::measure(
-        format!("network cold ({name})"),
-        args.runs,
-        || cold_registrar.register(&src, &tgt, &net_opts),
-    ));
-
-    let mut warm_registrar = args.network.registrar();
     let t0 = Instant::now();
     let (ps, pt) = rayon::join(
         || prepare(&src, &opts.prepare),
@@ -196,23 +197,42 @@ pub fn run(args: SpeedArgs) -> Result<ExitCode, Failure> {
         (Err(e), _) | (_, Err(e)) => return Err(Failure::runtime(format!("prepare: {e}"))),
     };
     let mut classical_warm = Registrar::classical();
-    results.push(Measured::measure("fpfh warm", args.runs, || {
-        classical_warm.register_prepared(&ps, &pt, &classical_opts)
-    }));
-    results.push(Measured::measure(
-        format!("network warm ({name})"),
+    // "network warm" and "hybrid warm" share one registrar (and its caches), as the
+    // registrations of one server worker do.
+    let warm_registrar = RefCell::new(args.network.registrar());
+    let results = measure_interleaved(
         args.runs,
-        || warm_registrar.register_prepared(&ps, &pt, &net_opts),
-    ));
-    let hybrid_opts = RegisterOptions {
-        method: "hybrid".into(),
-        ..opts.clone()
-    };
-    results.push(Measured::measure(
-        format!("hybrid warm ({name})"),
-        args.runs,
-        || warm_registrar.register_prepared(&ps, &pt, &hybrid_opts),
-    ));
+        vec![
+            (
+                "fpfh".into(),
+                Box::new(|| Registrar::classical().register(&src, &tgt, &classical_opts)),
+            ),
+            (
+                format!("network cold ({name})"),
+                Box::new(|| cold_registrar.register(&src, &tgt, &net_opts)),
+            ),
+            (
+                "fpfh warm".into(),
+                Box::new(|| classical_warm.register_prepared(&ps, &pt, &classical_opts)),
+            ),
+            (
+                format!("network warm ({name})"),
+                Box::new(|| {
+                    warm_registrar
+                        .borrow_mut()
+                        .register_prepared(&ps, &pt, &net_opts)
+                }),
+            ),
+            (
+                format!("hybrid warm ({name})"),
+                Box::new(|| {
+                    warm_registrar
+                        .borrow_mut()
+                        .register_prepared(&ps, &pt, &hybrid_opts)
+                }),
+            ),
+        ],
+    );
 
     let base = results[0].median();
     let rows: Vec<serde_json::Value> = results
