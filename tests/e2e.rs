@@ -378,6 +378,35 @@ async fn register_async(
         .to_string()
 }
 
+/// FPFH cache lookups counted by `/metrics`.
+#[derive(Debug, Clone, Copy)]
+struct CacheLookups {
+    fpfh_hits: u64,
+    fpfh_misses: u64,
+}
+
+async fn cache_lookups(c: &reqwest::Client, s: &Server) -> CacheLookups {
+    let m = c
+        .get(s.http("/metrics"))
+        .send()
+        .await
+        .expect("metrics")
+        .text()
+        .await
+        .expect("text");
+    let value = |result: &str| -> u64 {
+        let line = format!("colabsfm_cache_lookups_total{{cache=\"fpfh\",result=\"{result}\"}} ");
+        m.lines()
+            .find_map(|l| l.strip_prefix(&line))
+            .and_then(|v| v.trim().parse().ok())
+            .unwrap_or_else(|| panic!("no {line} in {m}"))
+    };
+    CacheLookups {
+        fpfh_hits: value("hit"),
+        fpfh_misses: value("miss"),
+    }
+}
+
 fn node_pose(g: &Value, map_id: &str) -> Sim3 {
     let n = g["nodes"]
         .as_array()
@@ -426,6 +455,32 @@ async fn upload_register_and_graph() {
         &sim3_of(&reg["registration"]["target_from_source"]),
         &pose(1).inverse(),
         "a_from_b",
+    );
+
+    // The same pair again: the worker's caches describe neither map a second time, and the
+    // answer is the same.
+    let before = cache_lookups(&c, &s).await;
+    let again = c
+        .post(s.http("/register"))
+        .bearer_auth(&k)
+        .json(&serde_json::json!({"source_map_id": b_id, "target_map_id": a.id, "mode": "sim3"}))
+        .send()
+        .await
+        .expect("register again");
+    assert_eq!(again.status(), 200);
+    let again = json(again).await;
+    assert_eq!(
+        again["registration"]["target_from_source"], reg["registration"]["target_from_source"],
+        "{again}"
+    );
+    let after = cache_lookups(&c, &s).await;
+    assert!(
+        after.fpfh_hits >= before.fpfh_hits + 2,
+        "{before:?} -> {after:?}"
+    );
+    assert_eq!(
+        after.fpfh_misses, before.fpfh_misses,
+        "{before:?} -> {after:?}"
     );
 
     let gr = graph(&c, &s, &k).await;

@@ -21,6 +21,7 @@ use tokio::runtime::Handle;
 
 use crate::app::{App, RegisterJob};
 use crate::config::MergeConfig;
+use crate::metrics::Cache;
 use crate::store::{new_id, now_ms, JobRow, RegistrationRow};
 
 /// How a job attempt ended without a registration.
@@ -123,6 +124,15 @@ fn worker_loop(app: &App, rt: &Handle, index: usize, mut registrar: Registrar) {
     tracing::debug!(worker = index, "worker stopped");
 }
 
+/// (hits, misses) of the registrar's per-cloud caches since it was created.
+fn cache_stats(registrar: &Registrar) -> [(Cache, (u64, u64)); 2] {
+    let encoder = registrar.network().map_or((0, 0), |n| n.cache_stats());
+    [
+        (Cache::Encoder, encoder),
+        (Cache::Fpfh, registrar.fpfh_cache_stats()),
+    ]
+}
+
 fn run_job(app: &App, rt: &Handle, registrar: &mut Registrar, job: JobRow, lease: Duration) {
     let span = tracing::info_span!("job", job_id = %job.id, tenant = %job.tenant_id, attempt = job.attempts);
     let _enter = span.enter();
@@ -147,8 +157,14 @@ fn run_job(app: &App, rt: &Handle, registrar: &mut Registrar, job: JobRow, lease
         });
     }
     let started = Instant::now();
+    let before = cache_stats(registrar);
     let outcome = catch_unwind(AssertUnwindSafe(|| execute(app, rt, registrar, &job)));
     let _ = stop_tx.send(());
+    for ((cache, (h0, m0)), (h1, m1)) in before.into_iter().zip(cache_stats(registrar).map(|c| c.1))
+    {
+        app.metrics
+            .cache_lookups(cache, h1.saturating_sub(h0), m1.saturating_sub(m0));
+    }
     let seconds = started.elapsed().as_secs_f64();
     match outcome {
         Ok(Ok(row)) => match rt.block_on(app.store.complete_job(&job.id, &row)) {

@@ -70,6 +70,17 @@ pub struct Metrics {
     pub jobs_failed: AtomicU64,
     pub queue_full: AtomicU64,
     pub registration_seconds: Histogram,
+    /// Lookups of the workers' per-cloud caches: [encoder, fpfh] × [hits, misses].
+    cache_lookups: [[AtomicU64; 2]; 2],
+}
+
+/// The per-cloud caches of a worker's registrar (see `model::cache`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Cache {
+    /// The network's encoder outputs.
+    Encoder = 0,
+    /// FPFH descriptors.
+    Fpfh = 1,
 }
 
 impl Metrics {
@@ -80,6 +91,13 @@ impl Metrics {
                 .or_default() += 1;
         }
         self.request_seconds.observe(seconds);
+    }
+
+    /// Counts cache lookups of one job (the change of a registrar's (hits, misses)).
+    pub fn cache_lookups(&self, cache: Cache, hits: u64, misses: u64) {
+        let c = &self.cache_lookups[cache as usize];
+        c[0].fetch_add(hits, Ordering::Relaxed);
+        c[1].fetch_add(misses, Ordering::Relaxed);
     }
 
     /// Renders everything, with the current gauges.
@@ -142,6 +160,16 @@ impl Metrics {
         let _ = writeln!(out, "# HELP colabsfm_registration_seconds Worker time per registration.\n# TYPE colabsfm_registration_seconds histogram");
         self.registration_seconds
             .render(&mut out, "colabsfm_registration_seconds", "");
+        let _ = writeln!(out, "# HELP colabsfm_cache_lookups_total Lookups of the workers' per-cloud caches (a hit skips the encoder or the FPFH description of a cloud).\n# TYPE colabsfm_cache_lookups_total counter");
+        for (cache, name) in [(Cache::Encoder, "encoder"), (Cache::Fpfh, "fpfh")] {
+            for (i, result) in ["hit", "miss"].iter().enumerate() {
+                let _ = writeln!(
+                    out,
+                    "colabsfm_cache_lookups_total{{cache=\"{name}\",result=\"{result}\"}} {}",
+                    self.cache_lookups[cache as usize][i].load(Ordering::Relaxed)
+                );
+            }
+        }
         c(
             &mut out,
             "colabsfm_jobs_failed_total",
@@ -190,5 +218,11 @@ mod tests {
         assert!(text.contains("colabsfm_request_seconds_bucket{le=\"0.01\"} 0"));
         assert!(text.contains("colabsfm_registration_seconds_count 1"));
         assert!(text.contains("colabsfm_jobs_running 2"));
+        m.cache_lookups(Cache::Fpfh, 3, 2);
+        m.cache_lookups(Cache::Fpfh, 1, 0);
+        let text = m.render(0, 0, 0, 0, 1);
+        assert!(text.contains("colabsfm_cache_lookups_total{cache=\"fpfh\",result=\"hit\"} 4"));
+        assert!(text.contains("colabsfm_cache_lookups_total{cache=\"fpfh\",result=\"miss\"} 2"));
+        assert!(text.contains("colabsfm_cache_lookups_total{cache=\"encoder\",result=\"hit\"} 0"));
     }
 }
