@@ -378,6 +378,32 @@ async fn register_async(
         .to_string()
 }
 
+/// `POST /register` with a JSON body, as `key`.
+async fn register_json(
+    c: &reqwest::Client,
+    s: &Server,
+    key: &str,
+    body: &Value,
+) -> reqwest::Response {
+    c.post(s.http("/register"))
+        .bearer_auth(key)
+        .json(body)
+        .send()
+        .await
+        .expect("register")
+}
+
+/// The `/metrics` exposition text.
+async fn metrics_text(c: &reqwest::Client, s: &Server) -> String {
+    c.get(s.http("/metrics"))
+        .send()
+        .await
+        .expect("metrics")
+        .text()
+        .await
+        .expect("text")
+}
+
 /// FPFH cache lookups counted by `/metrics`.
 #[derive(Debug, Clone, Copy)]
 struct CacheLookups {
@@ -386,14 +412,7 @@ struct CacheLookups {
 }
 
 async fn cache_lookups(c: &reqwest::Client, s: &Server) -> CacheLookups {
-    let m = c
-        .get(s.http("/metrics"))
-        .send()
-        .await
-        .expect("metrics")
-        .text()
-        .await
-        .expect("text");
+    let m = metrics_text(c, s).await;
     let value = |result: &str| -> u64 {
         let line = format!("colabsfm_cache_lookups_total{{cache=\"fpfh\",result=\"{result}\"}} ");
         m.lines()
@@ -438,13 +457,8 @@ async fn upload_register_and_graph() {
     assert_eq!(b["format"], "ply", "{b}");
     let b_id = b["id"].as_str().expect("id").to_string();
 
-    let r = c
-        .post(s.http("/register"))
-        .bearer_auth(&k)
-        .json(&serde_json::json!({"source_map_id": b_id, "target_map_id": a.id, "mode": "sim3"}))
-        .send()
-        .await
-        .expect("register");
+    let pair = serde_json::json!({"source_map_id": b_id, "target_map_id": a.id, "mode": "sim3"});
+    let r = register_json(&c, &s, &k, &pair).await;
     assert_eq!(r.status(), 200);
     let reg = json(r).await;
     assert_eq!(reg["job"]["state"], "done", "{reg}");
@@ -460,13 +474,7 @@ async fn upload_register_and_graph() {
     // The same pair again: the worker's caches describe neither map a second time, and the
     // answer is the same.
     let before = cache_lookups(&c, &s).await;
-    let again = c
-        .post(s.http("/register"))
-        .bearer_auth(&k)
-        .json(&serde_json::json!({"source_map_id": b_id, "target_map_id": a.id, "mode": "sim3"}))
-        .send()
-        .await
-        .expect("register again");
+    let again = register_json(&c, &s, &k, &pair).await;
     assert_eq!(again.status(), 200);
     let again = json(again).await;
     assert_eq!(
@@ -1108,22 +1116,10 @@ async fn full_queue_watch_and_ops() {
 
     let body = serde_json::json!({"source_map_id": a.id, "target_map_id": a.id, "async": true});
     for _ in 0..2 {
-        let r = c
-            .post(s.http("/register"))
-            .bearer_auth(&k)
-            .json(&body)
-            .send()
-            .await
-            .expect("register");
+        let r = register_json(&c, &s, &k, &body).await;
         assert_eq!(r.status(), 202);
     }
-    let r = c
-        .post(s.http("/register"))
-        .bearer_auth(&k)
-        .json(&body)
-        .send()
-        .await
-        .expect("register");
+    let r = register_json(&c, &s, &k, &body).await;
     assert_eq!(r.status(), 429);
     assert!(r.headers().get("retry-after").is_some());
     let st = g
@@ -1174,14 +1170,7 @@ async fn full_queue_watch_and_ops() {
             .status(),
         200
     );
-    let m = c
-        .get(s.http("/metrics"))
-        .send()
-        .await
-        .expect("metrics")
-        .text()
-        .await
-        .expect("text");
+    let m = metrics_text(&c, &s).await;
     assert!(m.contains("colabsfm_jobs_queued 2"), "{m}");
     assert!(m.contains("colabsfm_queue_full_total 2"), "{m}");
     let channel = Channel::from_shared(format!("http://{}", s.addr))

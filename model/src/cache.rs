@@ -33,21 +33,20 @@ impl Key {
     }
 
     /// Feeds points (f64, little-endian), length-prefixed.
-    pub fn points(mut self, points: &[Point3<f64>]) -> Self {
-        self.0.update((points.len() as u64).to_le_bytes());
-        for p in points {
-            for v in p.coords.iter() {
-                self.0.update(v.to_le_bytes());
-            }
-        }
-        self
+    pub fn points(self, points: &[Point3<f64>]) -> Self {
+        self.f64x3(points.iter().map(|p| &p.coords))
     }
 
     /// Feeds vectors (f64, little-endian), length-prefixed.
-    pub fn vectors(mut self, vectors: &[Vector3<f64>]) -> Self {
-        self.0.update((vectors.len() as u64).to_le_bytes());
-        for n in vectors {
-            for v in n.iter() {
+    pub fn vectors(self, vectors: &[Vector3<f64>]) -> Self {
+        self.f64x3(vectors.iter())
+    }
+
+    /// Feeds the count, then every coordinate of `rows`.
+    fn f64x3<'a>(mut self, rows: impl ExactSizeIterator<Item = &'a Vector3<f64>>) -> Self {
+        self.0.update((rows.len() as u64).to_le_bytes());
+        for row in rows {
+            for v in row.iter() {
                 self.0.update(v.to_le_bytes());
             }
         }

@@ -181,17 +181,14 @@ impl FpfhMatcher {
         self.cache.stats()
     }
 
-    /// The cache key of `cloud` described under the current options.
-    fn key(&self, cloud: &Normalised) -> [u8; 32] {
+    /// The cache key of `cloud` described under `options` (the serialised current options).
+    fn key(cloud: &Normalised, options: &[u8]) -> [u8; 32] {
         let c = &cloud.cloud;
-        // Serialising plain numbers, strings and enums cannot fail; an empty string would
-        // still key correctly by the other fields, it would only share entries across options.
-        let options = serde_json::to_vec(&self.options).unwrap_or_default();
         Key::new("fpfh")
             .points(c.points())
             .vectors(c.normals().unwrap_or(&[]))
             .points(c.viewpoints())
-            .bytes(&options)
+            .bytes(options)
             .finish()
     }
 }
@@ -208,7 +205,10 @@ impl Matcher for FpfhMatcher {
             target = target.cloud.len()
         )
         .entered();
-        let (ks, kt) = (self.key(source), self.key(target));
+        // Serialising plain numbers, strings and enums cannot fail; an empty string would
+        // still key correctly by the other fields, it would only share entries across options.
+        let options = serde_json::to_vec(&self.options).unwrap_or_default();
+        let (ks, kt) = (Self::key(source, &options), Self::key(target, &options));
         let (cs, ct) = (self.cache.get(&ks), self.cache.get(&kt));
         let (miss_s, miss_t) = (cs.is_none(), ct.is_none());
         let o = &self.options;

@@ -17,6 +17,16 @@ pub struct Neighbour {
     pub dist2: f64,
 }
 
+impl Neighbour {
+    /// A neighbour from a kiddo result (item = index into the indexed slice).
+    fn found(item: u32, dist2: f64) -> Self {
+        Self {
+            index: item as usize,
+            dist2,
+        }
+    }
+}
+
 /// Immutable k-d tree over a fixed set of points. Indices returned refer to the slice the index
 /// was built from.
 pub struct KdIndex {
@@ -63,10 +73,7 @@ impl KdIndex {
             .nearest_n::<SquaredEuclidean<f64>>(k)
             .execute()
             .into_iter()
-            .map(|r| Neighbour {
-                index: r.item as usize,
-                dist2: r.distance,
-            })
+            .map(|r| Neighbour::found(r.item, r.distance))
             .collect()
     }
 
@@ -77,10 +84,7 @@ impl KdIndex {
             .query(&[q.x, q.y, q.z])
             .nearest_one::<SquaredEuclidean<f64>>()
             .execute();
-        Some(Neighbour {
-            index: r.item as usize,
-            dist2: r.distance,
-        })
+        Some(Neighbour::found(r.item, r.distance))
     }
 
     /// The nearest indexed point to `q` if it lies within `radius` (not squared, inclusive).
@@ -97,10 +101,7 @@ impl KdIndex {
             .execute()
             .into_iter()
             .next()
-            .map(|r| Neighbour {
-                index: r.item as usize,
-                dist2: r.distance,
-            })
+            .map(|r| Neighbour::found(r.item, r.distance))
     }
 
     /// All indexed points within `radius` (not squared) of `q`, closest first.
@@ -112,10 +113,7 @@ impl KdIndex {
             .within::<SquaredEuclidean<f64>>(radius * radius)
             .execute()
             .into_iter()
-            .map(|r| Neighbour {
-                index: r.item as usize,
-                dist2: r.distance,
-            })
+            .map(|r| Neighbour::found(r.item, r.distance))
             .collect()
     }
 
@@ -131,10 +129,7 @@ impl KdIndex {
             .unsorted()
             .execute()
             .into_iter()
-            .map(|r| Neighbour {
-                index: r.item as usize,
-                dist2: r.distance,
-            })
+            .map(|r| Neighbour::found(r.item, r.distance))
             .collect()
     }
 

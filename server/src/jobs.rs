@@ -160,8 +160,8 @@ fn run_job(app: &App, rt: &Handle, registrar: &mut Registrar, job: JobRow, lease
     let before = cache_stats(registrar);
     let outcome = catch_unwind(AssertUnwindSafe(|| execute(app, rt, registrar, &job)));
     let _ = stop_tx.send(());
-    for ((cache, (h0, m0)), (h1, m1)) in before.into_iter().zip(cache_stats(registrar).map(|c| c.1))
-    {
+    let after = cache_stats(registrar);
+    for ((cache, (h0, m0)), (_, (h1, m1))) in before.into_iter().zip(after) {
         app.metrics
             .cache_lookups(cache, h1.saturating_sub(h0), m1.saturating_sub(m0));
     }
