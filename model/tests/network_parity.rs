@@ -175,6 +175,14 @@ impl Fixture {
     fn coarse_matches(&self) -> usize {
         self.doc["coarse_matches"].as_u64().expect("coarse_matches") as usize
     }
+
+    /// The limit per superpoint of the fixture's selection (absent: none, plain top-k).
+    fn coarse_per_superpoint(&self) -> Option<usize> {
+        self.doc
+            .get("coarse_per_superpoint")
+            .and_then(|v| v.as_u64())
+            .map(|v| v as usize)
+    }
 }
 
 fn manifest(fx: &Fixture) -> Manifest {
@@ -296,6 +304,7 @@ fn selection_equal(fx: Fixture) {
         scores.shape[0],
         scores.shape[1],
         fx.coarse_matches(),
+        fx.coarse_per_superpoint(),
     )
     .expect("select");
     let sel = |k: &str| {
@@ -493,6 +502,92 @@ fn points_per_cloud_option_sets_the_network_input_size() {
     }
 }
 
+/// `coarse_per_superpoint` (the bundled manifest's 1, or a request's override) reaches the
+/// coarse selection: the matcher's correspondences are the ones computed stage by stage with
+/// that limit, a limit of 1 uses each superpoint once, a limit of at least `coarse_matches` is
+/// the plain top-k, and 0 is refused by name.
+#[test]
+fn coarse_per_superpoint_limits_the_selection() {
+    if !runtime_present() {
+        return;
+    }
+    let fx = Fixture::bundled();
+    let mut model = NetworkModel::load(&fx.manifest_path(), 1).expect("model loads");
+    assert_eq!(
+        model.manifest.preprocessing.coarse_per_superpoint,
+        Some(1),
+        "the bundled model selects one-to-one"
+    );
+    let (src, tgt) = (
+        fx.cloud(&model.manifest, "src"),
+        fx.cloud(&model.manifest, "tgt"),
+    );
+    let (es, et) = (
+        model.encode(&src).expect("encodes"),
+        model.encode(&tgt).expect("encodes"),
+    );
+    let coarse = model.coarse(&src, &es, &tgt, &et).expect("coarse runs");
+    let (rows, cols) = (coarse.scores.shape[0], coarse.scores.shape[1]);
+    let k = 16;
+    let pick = |limit| select_coarse(&coarse.scores.data, rows, cols, k, limit).expect("select");
+    let stage_by_stage = |model: &mut NetworkModel, limit| -> Vec<(usize, usize)> {
+        let (si, ti): (Vec<usize>, Vec<usize>) = pick(limit).into_iter().unzip();
+        let sp = gather_patches(&src.indices.patches, &si).expect("patches");
+        let tp = gather_patches(&tgt.indices.patches, &ti).expect("patches");
+        let la = model
+            .fine(
+                &coarse.src_fine_features,
+                &coarse.tgt_fine_features,
+                &sp,
+                &tp,
+            )
+            .expect("fine runs");
+        fine_matches(&la.data, &sp, &tp, 0.0)
+            .expect("matches")
+            .iter()
+            .map(|m| (m.source, m.target))
+            .collect()
+    };
+    let (one, plain) = (pick(Some(1)), pick(None));
+    let distinct = |v: Vec<usize>| v.iter().collect::<std::collections::HashSet<_>>().len();
+    assert_eq!(distinct(one.iter().map(|p| p.0).collect()), one.len());
+    assert_eq!(distinct(one.iter().map(|p| p.1).collect()), one.len());
+    assert!(
+        distinct(plain.iter().map(|p| p.0).collect()) < plain.len()
+            || distinct(plain.iter().map(|p| p.1).collect()) < plain.len(),
+        "the fixture's plain top-{k} reuses a superpoint, so the limit changes it"
+    );
+    let expected_one = stage_by_stage(&mut model, Some(1));
+    let expected_plain = stage_by_stage(&mut model, None);
+    assert_ne!(expected_one, expected_plain);
+    let mut matcher = NetworkMatcher::from_model(model);
+    let (s, t) = (normalised(&fx, "src"), normalised(&fx, "tgt"));
+    let mut run = |limit: Option<usize>| -> Vec<(usize, usize)> {
+        matcher
+            .configure(&NetworkOptions {
+                coarse_matches: Some(k),
+                coarse_per_superpoint: limit,
+                match_probability: Some(0.0),
+                ..Default::default()
+            })
+            .expect("accepted");
+        let c = matcher.correspondences(&s, &t);
+        assert!(matcher.last_error().is_none(), "{:?}", matcher.last_error());
+        c.iter().map(|c| (c.source, c.target)).collect()
+    };
+    assert_eq!(run(None), expected_one, "the manifest's limit applies");
+    assert_eq!(run(Some(1)), expected_one);
+    assert_eq!(run(Some(k)), expected_plain, "a limit of k is no limit");
+    let err = matcher
+        .configure(&NetworkOptions {
+            coarse_per_superpoint: Some(0),
+            ..Default::default()
+        })
+        .expect_err("refused")
+        .to_string();
+    assert!(err.contains("network.coarse_per_superpoint"), "{err}");
+}
+
 fn graphs_match(fx: Fixture) {
     if !runtime_present() {
         return;
@@ -554,6 +649,7 @@ fn graphs_match(fx: Fixture) {
     // The whole Rust path (indices, graphs, selection, extraction) gives the fixture's matches,
     // also through the `Matcher` interface.
     model.manifest.preprocessing.coarse_matches = fx.coarse_matches();
+    model.manifest.preprocessing.coarse_per_superpoint = fx.coarse_per_superpoint();
     let found = model.match_pair(&src, &tgt).expect("pair matches");
     let corr = Fixture::i64_at(&fx.dir.join(fx.doc["correspondences"].as_str().expect("c"))).1;
     let got: Vec<i64> = found
@@ -606,6 +702,7 @@ fn graphs_match(fx: Fixture) {
     let mut unthresholded = NetworkModel::load(&fx.manifest_path(), 1).expect("model loads");
     unthresholded.manifest.preprocessing.match_probability = 0.0;
     unthresholded.manifest.preprocessing.coarse_matches = fx.coarse_matches();
+    unthresholded.manifest.preprocessing.coarse_per_superpoint = fx.coarse_per_superpoint();
     let mut uncached = NetworkMatcher::from_model(unthresholded).with_cache_capacity(0);
     assert_eq!(uncached.correspondences(&s, &t), via_trait);
     assert_eq!(uncached.correspondences(&s, &t), via_trait);

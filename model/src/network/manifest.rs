@@ -7,6 +7,7 @@ use serde::Deserialize;
 use sha2::{Digest, Sha256};
 
 use super::inputs::IndexSizes;
+use super::select::Selection;
 use super::NetworkError;
 
 /// The manifest version this code reads.
@@ -138,6 +139,11 @@ pub struct Preprocessing {
     pub upsample_neighbours: usize,
     /// Kc before clipping to SM·TM.
     pub coarse_matches: usize,
+    /// At most this many selected coarse matches share a source superpoint, and at most this
+    /// many a target superpoint (CONTRACT.md §3 "Selection"); absent = no limit, the plain
+    /// top-k of manifests written before the limit existed.
+    #[serde(default)]
+    pub coarse_per_superpoint: Option<usize>,
     /// Minimum fine match probability.
     pub match_probability: f32,
     /// Points per cloud the network was trained with.
@@ -145,6 +151,15 @@ pub struct Preprocessing {
 }
 
 impl Preprocessing {
+    /// The selection constants (CONTRACT.md §3).
+    pub fn selection(&self) -> Selection {
+        Selection {
+            coarse_matches: self.coarse_matches,
+            per_superpoint: self.coarse_per_superpoint,
+            match_probability: self.match_probability,
+        }
+    }
+
     /// The §2 sizes.
     pub fn sizes(&self) -> IndexSizes {
         IndexSizes {
@@ -294,6 +309,9 @@ impl Manifest {
             if v == 0 {
                 return bad(format!("preprocessing.{field}"), "0".into());
             }
+        }
+        if p.coarse_per_superpoint == Some(0) {
+            return bad("preprocessing.coarse_per_superpoint".into(), "0".into());
         }
         if !(p.superpoint_radius.is_finite() && p.superpoint_radius > 0.0) {
             return bad(

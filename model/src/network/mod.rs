@@ -24,7 +24,7 @@ pub use inputs::{cloud_indices, CloudIndices, IndexMatrix, IndexSizes};
 pub use manifest::{DefaultMethod, Manifest};
 
 pub use runtime::{library_path, F32Tensor, Graphs, Input};
-pub use select::{fine_matches, select_coarse, PointMatch};
+pub use select::{fine_matches, select_coarse, PointMatch, Selection};
 
 /// Everything that can go wrong loading or running the network.
 #[derive(Debug, Clone, thiserror::Error)]
@@ -222,21 +222,20 @@ impl NetworkModel {
     ) -> Result<Vec<PointMatch>, NetworkError> {
         let src_enc = self.encode(src)?;
         let tgt_enc = self.encode(tgt)?;
-        let p = &self.manifest.preprocessing;
-        let selection = (p.coarse_matches, p.match_probability);
+        let selection = self.manifest.preprocessing.selection();
         self.match_encoded(src, &src_enc, tgt, &tgt_enc, selection)
     }
 
     /// [`NetworkModel::match_pair`] after the encoder (its outputs computed or cached by the
-    /// caller): coarse graph, Rust selection of `selection.0` coarse matches, fine graph, Rust
-    /// extraction of matches above probability `selection.1`.
+    /// caller): coarse graph, Rust selection of the coarse matches, fine graph, Rust
+    /// extraction of the fine matches, both as `selection` says.
     pub fn match_encoded(
         &mut self,
         src: &CloudInput,
         src_enc: &Encoded,
         tgt: &CloudInput,
         tgt_enc: &Encoded,
-        (k, match_probability): (usize, f32),
+        selection: Selection,
     ) -> Result<Vec<PointMatch>, NetworkError> {
         let t0 = Instant::now();
         let coarse = self.coarse(src, src_enc, tgt, tgt_enc)?;
@@ -245,7 +244,13 @@ impl NetworkModel {
             [r, c] => (r, c),
             _ => return Err(NetworkError::Output("coarse_scores is not 2-D".into())),
         };
-        let picked = select_coarse(&coarse.scores.data, rows, cols, k)?;
+        let picked = select_coarse(
+            &coarse.scores.data,
+            rows,
+            cols,
+            selection.coarse_matches,
+            selection.per_superpoint,
+        )?;
         let (si, ti): (Vec<usize>, Vec<usize>) = picked.into_iter().unzip();
         let sp = select::gather_patches(&src.indices.patches, &si)?;
         let tp = select::gather_patches(&tgt.indices.patches, &ti)?;
@@ -256,7 +261,7 @@ impl NetworkModel {
             &sp,
             &tp,
         )?;
-        let matches = fine_matches(&la.data, &sp, &tp, match_probability);
+        let matches = fine_matches(&la.data, &sp, &tp, selection.match_probability);
         tracing::debug!(
             coarse_ms,
             fine_ms = t1.elapsed().as_secs_f64() * 1e3,
@@ -275,8 +280,10 @@ pub struct EncodedCloud {
 }
 
 /// Per-registration overrides of the model's inference constants (the manifest's values when
-/// absent): `coarse_matches` patch pairs refined by the fine graph, the Sinkhorn probability
-/// `match_probability` a fine correspondence needs, and `points_per_cloud`, the size each
+/// absent): `coarse_matches` patch pairs refined by the fine graph, at most
+/// `coarse_per_superpoint` of them sharing a source or a target superpoint (a value of at
+/// least `coarse_matches` is no limit), the Sinkhorn probability `match_probability` a fine
+/// correspondence needs, and `points_per_cloud`, the size each
 /// prepared cloud is subsampled to before the network sees it (the superpoint count follows
 /// it: one per `points_per_superpoint` points). The network's cost grows with the last two
 /// numbers roughly linearly. For the bundled model (trained at 2048 points) 3072 raised the
@@ -286,6 +293,7 @@ pub struct EncodedCloud {
 #[serde(default, deny_unknown_fields)]
 pub struct NetworkOptions {
     pub coarse_matches: Option<usize>,
+    pub coarse_per_superpoint: Option<usize>,
     pub match_probability: Option<f32>,
     pub points_per_cloud: Option<usize>,
 }
@@ -350,10 +358,19 @@ impl NetworkMatcher {
 
     /// Applies per-registration selection overrides (absent ones take the manifest's values).
     pub fn configure(&mut self, opts: &NetworkOptions) -> Result<(), NetworkError> {
-        let (k, p, n) = self.resolve(opts);
+        let (selection, n) = self.resolve(opts);
+        let (k, p) = (selection.coarse_matches, selection.match_probability);
         if !(1..=MAX_COARSE_MATCHES).contains(&k) {
             return Err(NetworkError::Input(format!(
                 "network.coarse_matches {k}: expected 1..={MAX_COARSE_MATCHES}"
+            )));
+        }
+        if let Some(l) = selection
+            .per_superpoint
+            .filter(|l| !(1..=MAX_COARSE_MATCHES).contains(l))
+        {
+            return Err(NetworkError::Input(format!(
+                "network.coarse_per_superpoint {l}: expected 1..={MAX_COARSE_MATCHES}"
             )));
         }
         if !(0.0..1.0).contains(&p) {
@@ -370,25 +387,29 @@ impl NetworkMatcher {
         Ok(())
     }
 
-    /// (coarse matches, match probability, points per cloud): `opts` over the manifest's values.
-    fn resolve(&self, opts: &NetworkOptions) -> (usize, f32, usize) {
+    /// (selection, points per cloud): `opts` over the manifest's values.
+    fn resolve(&self, opts: &NetworkOptions) -> (Selection, usize) {
         let pre = &self.model.manifest.preprocessing;
+        let manifest = pre.selection();
+        let selection = Selection {
+            coarse_matches: opts.coarse_matches.unwrap_or(manifest.coarse_matches),
+            per_superpoint: opts.coarse_per_superpoint.or(manifest.per_superpoint),
+            match_probability: opts.match_probability.unwrap_or(manifest.match_probability),
+        };
         (
-            opts.coarse_matches.unwrap_or(pre.coarse_matches),
-            opts.match_probability.unwrap_or(pre.match_probability),
+            selection,
             opts.points_per_cloud.unwrap_or(pre.points_per_cloud),
         )
     }
 
-    /// (coarse matches, match probability) of the configured options.
-    fn selection(&self) -> (usize, f32) {
-        let (k, p, _) = self.resolve(&self.options);
-        (k, p)
+    /// The selection of the configured options.
+    fn selection(&self) -> Selection {
+        self.resolve(&self.options).0
     }
 
     /// Points per cloud the network is given, of the configured options.
     fn points_per_cloud(&self) -> usize {
-        self.resolve(&self.options).2
+        self.resolve(&self.options).1
     }
 
     /// The loaded model's manifest.

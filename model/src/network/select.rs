@@ -1,17 +1,39 @@
-//! The Rust steps between and after the graphs: coarse top-k selection and fine correspondence
+//! The Rust steps between and after the graphs: coarse selection and fine correspondence
 //! extraction (CONTRACT.md §3 "Selection" and "Correspondences").
 
 use super::inputs::IndexMatrix;
 use super::NetworkError;
 
-/// The `k` largest entries of the row-major (rows × cols) `scores`, largest first, ties by the
-/// lower row-major index, as (row, col) pairs. `k` is clipped to the matrix size. Non-finite
+/// How one registration picks and reads the network's matches (the manifest's
+/// `preprocessing` values, or a request's overrides of them).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Selection {
+    /// Coarse patch pairs the fine graph refines, before clipping to the pairs available.
+    pub coarse_matches: usize,
+    /// At most this many of the selected patch pairs share a source superpoint, and at most
+    /// this many a target superpoint; `None` = no limit (plain top-k).
+    pub per_superpoint: Option<usize>,
+    /// A fine correspondence needs a match probability above this.
+    pub match_probability: f32,
+}
+
+/// The `k` coarse matches with the largest `scores` (row-major rows × cols: source ×
+/// target superpoints) such that no row and no column is used more than `per_superpoint`
+/// times, largest first, as (row, col) pairs. Greedy in descending score order, ties by the
+/// lower row-major index: an entry is taken when its row and its column are both still under
+/// the limit. `None` takes the plain top-k; `k` is clipped to what is available. Non-finite
 /// scores sort as `f32::total_cmp` orders them.
+///
+/// Why a limit: the dual-normalised scores of a CPU-trained model concentrate on a few
+/// distinctive superpoints, and plain top-k spends many of its `k` patch pairs on the same
+/// ones, so one wrong superpoint can fill the budget; with a limit of 1 (a greedy one-to-one
+/// assignment) the patch pairs spread over the overlap (`model/weights/README.md`).
 pub fn select_coarse(
     scores: &[f32],
     rows: usize,
     cols: usize,
     k: usize,
+    per_superpoint: Option<usize>,
 ) -> Result<Vec<(usize, usize)>, NetworkError> {
     if rows.checked_mul(cols) != Some(scores.len()) {
         return Err(NetworkError::Output(format!(
@@ -21,8 +43,24 @@ pub fn select_coarse(
     }
     let mut order: Vec<usize> = (0..scores.len()).collect();
     order.sort_by(|&a, &b| scores[b].total_cmp(&scores[a]).then(a.cmp(&b)));
-    order.truncate(k.min(scores.len()));
-    Ok(order.into_iter().map(|i| (i / cols, i % cols)).collect())
+    let Some(limit) = per_superpoint else {
+        order.truncate(k.min(scores.len()));
+        return Ok(order.into_iter().map(|i| (i / cols, i % cols)).collect());
+    };
+    let (mut in_row, mut in_col) = (vec![0usize; rows], vec![0usize; cols]);
+    let mut picked = Vec::with_capacity(k.min(scores.len()));
+    for i in order {
+        if picked.len() == k {
+            break;
+        }
+        let (r, c) = (i / cols, i % cols);
+        if in_row[r] < limit && in_col[c] < limit {
+            in_row[r] += 1;
+            in_col[c] += 1;
+            picked.push((r, c));
+        }
+    }
+    Ok(picked)
 }
 
 /// Rows `which` of `patches`, as the (Kc, P) matrix the `fine` graph takes.
@@ -125,11 +163,44 @@ mod tests {
     fn top_k_ties_by_row_major_index() {
         let s = [0.5, 0.9, 0.9, 0.1];
         assert_eq!(
-            select_coarse(&s, 2, 2, 3).expect("ok"),
+            select_coarse(&s, 2, 2, 3, None).expect("ok"),
             vec![(0, 1), (1, 0), (0, 0)]
         );
-        assert_eq!(select_coarse(&s, 2, 2, 10).expect("ok").len(), 4);
-        assert!(select_coarse(&s, 3, 2, 1).is_err());
+        assert_eq!(select_coarse(&s, 2, 2, 10, None).expect("ok").len(), 4);
+        assert!(select_coarse(&s, 3, 2, 1, None).is_err());
+        assert!(select_coarse(&s, 3, 2, 1, Some(1)).is_err());
+    }
+
+    #[test]
+    fn a_limit_per_superpoint_spreads_the_selection() {
+        // Source superpoint 0 is the best match of every target superpoint (a "hub").
+        #[rustfmt::skip]
+        let s = [
+            0.9, 0.8, 0.7,
+            0.6, 0.1, 0.2,
+            0.3, 0.5, 0.4,
+        ];
+        assert_eq!(
+            select_coarse(&s, 3, 3, 3, None).expect("ok"),
+            vec![(0, 0), (0, 1), (0, 2)]
+        );
+        // Greedy one-to-one: (0,0), then (1,*) and (2,*) skip row 0 and column 0.
+        assert_eq!(
+            select_coarse(&s, 3, 3, 3, Some(1)).expect("ok"),
+            vec![(0, 0), (2, 1), (1, 2)]
+        );
+        // Two per superpoint: (0,0), (0,1), then (0,2) is refused (row 0 full), (1,0) taken.
+        assert_eq!(
+            select_coarse(&s, 3, 3, 3, Some(2)).expect("ok"),
+            vec![(0, 0), (0, 1), (1, 0)]
+        );
+        // One-to-one on a 3 × 3 matrix cannot give more than 3 pairs, whatever k asks.
+        assert_eq!(select_coarse(&s, 3, 3, 9, Some(1)).expect("ok").len(), 3);
+        // A limit no row or column reaches is the plain top-k.
+        assert_eq!(
+            select_coarse(&s, 3, 3, 5, Some(5)).expect("ok"),
+            select_coarse(&s, 3, 3, 5, None).expect("ok")
+        );
     }
 
     #[test]

@@ -69,12 +69,14 @@ def soft_cross_entropy(teacher: torch.Tensor, student: torch.Tensor) -> torch.Te
 
 
 def pair_terms(teacher: RefineRoITr, student: RefineRoITr, sample: data.PairSample, k: int,
-               fine_pairs: int, rng: np.random.Generator) -> dict[str, torch.Tensor]:
+               fine_pairs: int, rng: np.random.Generator,
+               per_superpoint: int | None = registration.COARSE_PER_SUPERPOINT
+               ) -> dict[str, torch.Tensor]:
     """The distillation and L_p terms of one pair (the frozen stages run without gradients)."""
     with torch.no_grad():
         src, tgt = registration.encoded_inputs(teacher, sample)
         scores, _, _, fine_s, fine_t = teacher.coarse(src, tgt)
-        cs, ct = registration.select_coarse(scores.numpy(), k)
+        cs, ct = registration.select_coarse(scores.numpy(), k, per_superpoint)
         sp, tp = src["patches"][cs], tgt["patches"][ct]
         target = teacher.fine(fine_s, fine_t, sp, tp)
     loss_kd = soft_cross_entropy(target, student.fine(fine_s, fine_t, sp, tp))
@@ -156,7 +158,9 @@ def main(argv: list[str] | None = None) -> None:
                 "teacher": str(args.teacher), "teacher_step": base["step"],
                 "teacher_refine_layers": teacher.cfg.refine_layers,
                 "keep_layers": args.keep_layers, "steps": step, "wall_s": round(wall, 1),
-                "coarse_matches": args.coarse_matches, "p_weight": args.p_weight,
+                "coarse_matches": args.coarse_matches,
+                "coarse_per_superpoint": registration.COARSE_PER_SUPERPOINT,
+                "p_weight": args.p_weight,
                 "lr": args.lr, "validation": validation, "pairs": len(train_records),
                 "scenes": sorted({r.scene for r in train_records}),
             },

@@ -138,6 +138,7 @@ def preprocessing_constants() -> dict:
         "patch_points": neighbourhoods.PATCH_POINTS,
         "upsample_neighbours": neighbourhoods.UPSAMPLE_NEIGHBOURS,
         "coarse_matches": registration.COARSE_MATCHES,
+        "coarse_per_superpoint": registration.COARSE_PER_SUPERPOINT,
         "match_probability": registration.MATCH_PROBABILITY,
         "ransac": {"threshold": registration.RANSAC_THRESHOLD,
                    "max_correspondences": registration.RANSAC_MAX_CORRESPONDENCES,

@@ -86,6 +86,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--points", type=int, default=192)
     p.add_argument("--coarse-matches", type=int, default=6)
+    p.add_argument("--coarse-per-superpoint", type=int, default=None,
+                   help="limit of the fixture's coarse selection (default: none, plain top-k)")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
 
@@ -95,12 +97,15 @@ def main(argv: list[str] | None = None) -> None:
     record = next(r for r in records if r.name in held or not held)
     sample = data.validation_pairs([record], args.points, seed=7)[0]
     arrays = pipeline_arrays(model, registration.stage_inputs(sample, "source"),
-                             registration.stage_inputs(sample, "target"), args.coarse_matches)
+                             registration.stage_inputs(sample, "target"), args.coarse_matches,
+                             args.coarse_per_superpoint)
     # The graph files the manifest names (a model may reuse another's, see export --reuse-graphs).
     graphs = json.loads((args.onnx / f"{args.name}.json").read_text())["graphs"]
     onnx_paths = {g: args.onnx / graphs[g]["file"] for g in GRAPHS}
     meta = {"model": args.name, "pair": record.name, "points": args.points,
             "coarse_matches": args.coarse_matches,
+            **({"coarse_per_superpoint": args.coarse_per_superpoint}
+               if args.coarse_per_superpoint is not None else {}),
             "graphs": {g: {"file": onnx_paths[g].name, "sha256": sha256(onnx_paths[g])}
                        for g in GRAPHS}}
     doc = write_fixture(arrays, args.out, meta)

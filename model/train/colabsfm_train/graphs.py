@@ -136,7 +136,8 @@ def dynamic_axes(specs: list[TensorSpec]) -> dict[str, dict[int, str]]:
 
 
 def pipeline_arrays(model: RefineRoITr, src: dict[str, Tensor], tgt: dict[str, Tensor],
-                    coarse_matches: int) -> dict[str, dict[str, np.ndarray]]:
+                    coarse_matches: int, per_superpoint: int | None = None
+                    ) -> dict[str, dict[str, np.ndarray]]:
     """Runs the three stages in torch the way the Rust pipeline chains them and returns every
     graph's inputs and outputs as numpy arrays keyed by graph and tensor name. ``src`` / ``tgt``
     hold the per-cloud index and geometry tensors (``registration.stage_inputs``)."""
@@ -152,7 +153,7 @@ def pipeline_arrays(model: RefineRoITr, src: dict[str, Tensor], tgt: dict[str, T
         coarse_out = CoarseGraph(model)(*coarse_in)
         out["coarse"] = {**{s.name: t.numpy() for s, t in zip(COARSE_INPUTS, coarse_in)},
                          **{s.name: t.numpy() for s, t in zip(COARSE_OUTPUTS, coarse_out)}}
-        cs, ct = select_coarse(coarse_out[0].numpy(), coarse_matches)
+        cs, ct = select_coarse(coarse_out[0].numpy(), coarse_matches, per_superpoint)
         fine_in = [coarse_out[1], coarse_out[2], src["patches"][cs], tgt["patches"][ct]]
         fine_out = model.fine(*fine_in)
         out["fine"] = {**{s.name: t.numpy() for s, t in zip(FINE_INPUTS, fine_in)},

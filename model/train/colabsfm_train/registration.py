@@ -1,7 +1,8 @@
 """Inference as the Rust pipeline will run it, robust estimation, and the registration metrics.
 
 Inference: encoder per cloud → coarse graph → the :data:`COARSE_MATCHES` highest coarse scores
-(ties: lower row-major index) → their patches → fine graph → mutual-argmax correspondences with
+with at most :data:`COARSE_PER_SUPERPOINT` per source and per target superpoint (greedy in score
+order, ties: lower row-major index) → their patches → fine graph → mutual-argmax correspondences with
 probability above :data:`MATCH_PROBABILITY` → weighted RANSAC (+ Umeyama refit on the inliers).
 
 Metrics use the definitions of ``model/src/metrics.rs`` (the reference), evaluated between the
@@ -22,6 +23,12 @@ from .network import RefineRoITr
 
 #: Coarse correspondences refined per pair.
 COARSE_MATCHES = 128
+#: At most this many of them share a source superpoint, and at most this many a target
+#: superpoint (None: plain top-k). 1, a greedy one-to-one assignment, since session 9: plain
+#: top-k spent many patch pairs on a few "hub" superpoints; on 394 held-out-scene cuts the Rust
+#: pipeline's network RR rose from 117 / 115 to 129 / 133 (SE(3) / Sim(3); limits 2, 3, 4: 128 /
+#: 137, 129 / 124, 119 / 128; ``model/weights/README.md``).
+COARSE_PER_SUPERPOINT: int | None = 1
 #: A fine correspondence needs at least this Sinkhorn probability. 0: every mutual argmax of a
 #: patch pair is a (scored) correspondence and RANSAC weighs them by probability. Chosen for the
 #: bundled model on tuning pairs of its training scenes (`dataset make --seed 1000`, 32 pairs):
@@ -56,10 +63,26 @@ def stage_inputs(sample: PairSample, side: str) -> dict[str, torch.Tensor]:
             "patches": c.nb.patches, "upsample": c.nb.upsample}
 
 
-def select_coarse(scores: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+def select_coarse(scores: np.ndarray, k: int, per_superpoint: int | None = None
+                  ) -> tuple[np.ndarray, np.ndarray]:
     """The ``k`` highest entries of the (Ms, Mt) coarse scores as (source, target) superpoint
-    indices, highest first, ties broken by the lower row-major index."""
-    order = np.argsort(-scores.ravel(), kind="stable")[:k]
+    indices, highest first, ties broken by the lower row-major index; with ``per_superpoint``,
+    greedily in that order, an entry is taken only while its row and its column have each been
+    taken fewer than ``per_superpoint`` times (the Rust ``select_coarse``)."""
+    order = np.argsort(-scores.ravel(), kind="stable")
+    if per_superpoint is not None:
+        rows, cols = np.zeros(scores.shape[0], int), np.zeros(scores.shape[1], int)
+        picked = []
+        for i in order:
+            if len(picked) == k:
+                break
+            r, c = divmod(int(i), scores.shape[1])
+            if rows[r] < per_superpoint and cols[c] < per_superpoint:
+                rows[r] += 1
+                cols[c] += 1
+                picked.append(i)
+        order = np.asarray(picked, dtype=np.int64)
+    order = order[:k]
     return order // scores.shape[1], order % scores.shape[1]
 
 
@@ -102,7 +125,7 @@ def infer(model: RefineRoITr, sample: PairSample, k: int = COARSE_MATCHES
     """Correspondences (C, 2) (source, target point indices) and scores (C,) of a pair."""
     src, tgt = encoded_inputs(model, sample)
     scores, _, _, fine_s, fine_t = model.coarse(src, tgt)
-    cs, ct = select_coarse(scores.numpy(), k)
+    cs, ct = select_coarse(scores.numpy(), k, COARSE_PER_SUPERPOINT)
     sp, tp = src["patches"][cs], tgt["patches"][ct]
     log_assignment = model.fine(fine_s, fine_t, sp, tp)
     return fine_matches(log_assignment.numpy(), sp.numpy(), tp.numpy())

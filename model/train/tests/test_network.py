@@ -11,7 +11,7 @@ import unittest
 import numpy as np
 import torch
 
-from colabsfm_train import distill, losses, neighbourhoods, prepare
+from colabsfm_train import distill, losses, neighbourhoods, prepare, registration
 from colabsfm_train.network import RefineRoITr, angle, log_optimal_transport
 
 
@@ -148,6 +148,20 @@ class TieOrderTest(unittest.TestCase):
             d2 = ((p64 - p64[r]) ** 2).sum(-1)
             want = np.lexsort((np.arange(200), d2))[:20]
             np.testing.assert_array_equal(got[r], want)
+
+
+class SelectionTest(unittest.TestCase):
+    """The mirror of the Rust ``select_coarse`` tests (``model/src/network/select.rs``)."""
+
+    def test_a_limit_per_superpoint_spreads_the_selection(self) -> None:
+        s = np.array([[0.9, 0.8, 0.7], [0.6, 0.1, 0.2], [0.3, 0.5, 0.4]], np.float32)
+        pairs = lambda limit, k=3: list(zip(*(a.tolist() for a in
+                                              registration.select_coarse(s, k, limit))))
+        self.assertEqual(pairs(None), [(0, 0), (0, 1), (0, 2)])
+        self.assertEqual(pairs(1), [(0, 0), (2, 1), (1, 2)])
+        self.assertEqual(pairs(2), [(0, 0), (0, 1), (1, 0)])
+        self.assertEqual(len(pairs(1, 9)), 3)
+        self.assertEqual(pairs(5, 5), pairs(None, 5))
 
 
 class DistillTest(unittest.TestCase):
