@@ -769,6 +769,11 @@ fn manifest_mismatch_is_refused_naming_the_field() {
             "\"name\": \"log_assignment\",\n          \"dtype\": \"float16\"",
             "graphs.fine.outputs[0].dtype",
         ),
+        (
+            "\"coarse_matches\": 128,",
+            "\"coarse_matches\": 128, \"coarse_per_superpoint\": 0,",
+            "preprocessing.coarse_per_superpoint",
+        ),
     ] {
         assert!(text.contains(from), "fixture manifest lacks {from:?}");
         let p = tmp.path().join("m.json");
