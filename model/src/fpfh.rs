@@ -223,7 +223,6 @@ impl Matcher for FpfhMatcher {
         if miss_t {
             self.cache.insert(kt, ft.clone());
         }
-        let o = &self.options;
         match_features_with(&fs, &ft, o.mutual, o.max_correspondences, o.search)
     }
 }

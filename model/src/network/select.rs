@@ -43,10 +43,8 @@ pub fn select_coarse(
     }
     let mut order: Vec<usize> = (0..scores.len()).collect();
     order.sort_by(|&a, &b| scores[b].total_cmp(&scores[a]).then(a.cmp(&b)));
-    let Some(limit) = per_superpoint else {
-        order.truncate(k.min(scores.len()));
-        return Ok(order.into_iter().map(|i| (i / cols, i % cols)).collect());
-    };
+    // No limit: every entry passes, so the walk is the plain top-k.
+    let limit = per_superpoint.unwrap_or(usize::MAX);
     let (mut in_row, mut in_col) = (vec![0usize; rows], vec![0usize; cols]);
     let mut picked = Vec::with_capacity(k.min(scores.len()));
     for i in order {

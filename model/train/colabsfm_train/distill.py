@@ -69,14 +69,13 @@ def soft_cross_entropy(teacher: torch.Tensor, student: torch.Tensor) -> torch.Te
 
 
 def pair_terms(teacher: RefineRoITr, student: RefineRoITr, sample: data.PairSample, k: int,
-               fine_pairs: int, rng: np.random.Generator,
-               per_superpoint: int | None = registration.COARSE_PER_SUPERPOINT
-               ) -> dict[str, torch.Tensor]:
+               fine_pairs: int, rng: np.random.Generator) -> dict[str, torch.Tensor]:
     """The distillation and L_p terms of one pair (the frozen stages run without gradients)."""
     with torch.no_grad():
         src, tgt = registration.encoded_inputs(teacher, sample)
         scores, _, _, fine_s, fine_t = teacher.coarse(src, tgt)
-        cs, ct = registration.select_coarse(scores.numpy(), k, per_superpoint)
+        cs, ct = registration.select_coarse(scores.numpy(), k,
+                                            registration.COARSE_PER_SUPERPOINT)
         sp, tp = src["patches"][cs], tgt["patches"][ct]
         target = teacher.fine(fine_s, fine_t, sp, tp)
     loss_kd = soft_cross_entropy(target, student.fine(fine_s, fine_t, sp, tp))

@@ -69,20 +69,18 @@ def select_coarse(scores: np.ndarray, k: int, per_superpoint: int | None = None
     indices, highest first, ties broken by the lower row-major index; with ``per_superpoint``,
     greedily in that order, an entry is taken only while its row and its column have each been
     taken fewer than ``per_superpoint`` times (the Rust ``select_coarse``)."""
-    order = np.argsort(-scores.ravel(), kind="stable")
-    if per_superpoint is not None:
-        rows, cols = np.zeros(scores.shape[0], int), np.zeros(scores.shape[1], int)
-        picked = []
-        for i in order:
-            if len(picked) == k:
-                break
-            r, c = divmod(int(i), scores.shape[1])
-            if rows[r] < per_superpoint and cols[c] < per_superpoint:
-                rows[r] += 1
-                cols[c] += 1
-                picked.append(i)
-        order = np.asarray(picked, dtype=np.int64)
-    order = order[:k]
+    limit = per_superpoint if per_superpoint is not None else k  # k: every entry passes
+    rows, cols = np.zeros(scores.shape[0], int), np.zeros(scores.shape[1], int)
+    picked = []
+    for i in np.argsort(-scores.ravel(), kind="stable"):
+        if len(picked) == k:
+            break
+        r, c = divmod(int(i), scores.shape[1])
+        if rows[r] < limit and cols[c] < limit:
+            rows[r] += 1
+            cols[c] += 1
+            picked.append(i)
+    order = np.asarray(picked, dtype=np.int64)
     return order // scores.shape[1], order % scores.shape[1]
 
 
