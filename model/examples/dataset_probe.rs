@@ -10,10 +10,10 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+use model::dataset::synth::{self, SynthOptions};
 use model::dataset::{self, DatasetOptions, PartialKind};
-use model::formats::colmap;
+use model::sfm::formats::colmap;
 use model::sfm::Reconstruction;
-use model::synth::{self, SynthOptions};
 
 fn describe(rec: &Reconstruction) -> String {
     let obs: usize = rec.points.values().map(|p| p.track.len()).sum();

@@ -12,11 +12,13 @@
 use std::path::Path;
 use std::time::Instant;
 
-use model::cloud::PointCloud;
-use model::fpfh::{describe, match_features_with, FeatureSearch, FpfhMatcher, FpfhOptions};
-use model::matching::Matcher;
-use model::prepare::{normalise_pair, prepare, PrepareOptions};
-use model::transform::{Mode, Sim3};
+use model::geometry::cloud::PointCloud;
+use model::geometry::transform::{Mode, Sim3};
+use model::registration::fpfh::{
+    describe, match_features_with, FeatureSearch, FpfhMatcher, FpfhOptions,
+};
+use model::registration::matching::Matcher;
+use model::registration::prepare::{normalise_pair, prepare, PrepareOptions};
 use nalgebra::{Matrix3, Point3, Rotation3, SymmetricEigen, UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -36,8 +38,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         pairs.push((format!("synthetic{s}"), a, b, t));
     }
     for d in &dirs {
-        let cloud = model::formats::load_cloud(Path::new(d))?;
-        let robust = model::prepare::robust_scale(cloud.points())?;
+        let cloud = model::sfm::formats::load_cloud(Path::new(d))?;
+        let robust = model::registration::prepare::robust_scale(cloud.points())?;
         println!(
             "{d}: {} points, robust unit {:.3} (core {} points), plain unit {:.3}",
             cloud.len(),
@@ -86,7 +88,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let gt = nb.normalised_from_map * *t * na.normalised_from_map.inverse();
         let mut row = format!("{name:>16} {:>6}/{:<6}", a.len(), b.len());
         for (k, (_, o)) in configs.iter().enumerate() {
-            let corr = FpfhMatcher::new(o.clone()).correspondences(&na, &nb);
+            let corr = FpfhMatcher::new(o.clone())
+                .correspondences(&na, &nb)
+                .expect("the matcher runs");
             let good = corr
                 .iter()
                 .filter(|c| {
@@ -162,7 +166,7 @@ fn timings(no_kd: bool) {
         pa.unit
     );
     let gt = nb.normalised_from_map * motion * na.normalised_from_map.inverse();
-    let ir = |corr: &[model::matching::Correspondence]| {
+    let ir = |corr: &[model::registration::matching::Correspondence]| {
         let good = corr
             .iter()
             .filter(|c| {
@@ -217,7 +221,9 @@ fn timings(no_kd: bool) {
             return Vec::new();
         };
         let (na, nb) = normalise_pair(&pa, &pb, Mode::Se3);
-        FpfhMatcher::new(fo.clone()).correspondences(&na, &nb)
+        FpfhMatcher::new(fo.clone())
+            .correspondences(&na, &nb)
+            .expect("the matcher runs")
     });
     println!(
         "default pair 30k+30k, prepare + normalise + FPFH match: wall {wall:.1} ms, cpu {cpu:.1} ms \

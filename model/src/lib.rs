@@ -1,24 +1,22 @@
-//! colabsfm's model library: map formats, geometry, the registration pipeline and its metrics.
-//! No networking lives here; the server and CLI are in the `colabsfm` crate.
+//! colabsfm's library: everything that does not talk to a network or a database.
+//!
+//! Layers, each depending only on those above it:
+//! - [`geometry`]: transforms, point clouds, k-d trees, normals, robust statistics;
+//! - [`sfm`]: SfM reconstructions (cameras, images, tracks) and their file formats;
+//! - [`registration`]: preparation, matchers (FPFH, the learned network), robust estimation and
+//!   the pipeline that registers one map onto another;
+//! - [`merge`]: candidate retrieval, the quality gate and the merged-map graph;
+//! - [`dataset`] (partial reconstructions with ground truth, synthetic scenes) and [`eval`]
+//!   (metrics and benchmark tables), which use all of the above.
+//!
+//! The server and CLI are in the `colabsfm` crate.
 
-pub mod bench;
-pub mod cache;
-pub mod camera;
-pub mod cloud;
 pub mod dataset;
-pub mod estimate;
-pub mod formats;
-pub mod fpfh;
-pub mod matching;
-pub mod metrics;
-pub mod network;
-pub mod normals;
-pub mod pipeline;
-pub mod prepare;
+pub mod eval;
+pub mod geometry;
+pub mod merge;
+pub mod registration;
 pub mod sfm;
-pub mod spatial;
-pub mod synth;
-pub mod transform;
 
-pub use cloud::PointCloud;
-pub use transform::{Mode, Sim3};
+pub use geometry::cloud::PointCloud;
+pub use geometry::transform::{Mode, Sim3};

@@ -6,7 +6,7 @@
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::Path;
 
-use model::formats::{colmap, ply, FormatError};
+use model::sfm::formats::{colmap, ply, FormatError};
 use model::PointCloud;
 use nalgebra::{Point3, Vector3};
 use rand::{Rng, SeedableRng};

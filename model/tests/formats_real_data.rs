@@ -1,10 +1,14 @@
-//! The real COLMAP models under `../shared/data/sfm` beside the checkout, or `$COLABSFM_SFM_DATA`
-//! (when present; skipped with a note otherwise): counts against each model's stats.json, then text and binary round trips.
+//! The real COLMAP models under `../shared/data/sfm` beside the checkout, or `$COLABSFM_SFM_DATA`:
+//! counts against each model's stats.json, then text and binary round trips.
+//!
+//! Needs that data, which CI does not have, so the test is ignored by default (counted as
+//! ignored, never as passed). Run it with
+//! `cargo test -p colabsfm-model --test formats_real_data -- --ignored --nocapture`.
 
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use model::formats::{colmap, load_cloud};
+use model::sfm::formats::{colmap, load_cloud};
 
 /// `../shared/data/sfm` relative to the repository root.
 const DATA: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared/data/sfm");
@@ -16,16 +20,12 @@ fn stat_usize(stats: &serde_json::Value, key: &str) -> usize {
 }
 
 #[test]
+#[ignore = "needs ../shared/data/sfm or $COLABSFM_SFM_DATA; run: cargo test -p colabsfm-model --test formats_real_data -- --ignored"]
 fn real_models_read_and_round_trip() {
     let root = std::env::var("COLABSFM_SFM_DATA").unwrap_or_else(|_| DATA.to_string());
     let root = Path::new(&root);
-    let Ok(entries) = std::fs::read_dir(root) else {
-        println!(
-            "note: {} absent; real-data format test skipped",
-            root.display()
-        );
-        return;
-    };
+    let entries = std::fs::read_dir(root)
+        .unwrap_or_else(|e| panic!("{}: {e} (set COLABSFM_SFM_DATA)", root.display()));
     let mut dirs: Vec<_> = entries
         .filter_map(|e| e.ok())
         .map(|e| e.path())
@@ -99,9 +99,13 @@ fn real_models_read_and_round_trip() {
 
         // Binary: our encoding reads back equal.
         let bin = colmap::to_binary_bytes(&rec).expect("encode binary");
-        let same_bytes = bin.cameras == std::fs::read(dir.join(colmap::CAMERAS_BIN)).expect("read")
-            && bin.images == std::fs::read(dir.join(colmap::IMAGES_BIN)).expect("read")
-            && bin.points3d == std::fs::read(dir.join(colmap::POINTS3D_BIN)).expect("read");
+        // A binary model's files are reproduced byte for byte (a text model has none).
+        let binary = dir.join(colmap::CAMERAS_BIN).is_file();
+        let read = |f: &str| std::fs::read(dir.join(f)).expect("read");
+        let same_bytes = binary
+            && bin.cameras == read(colmap::CAMERAS_BIN)
+            && bin.images == read(colmap::IMAGES_BIN)
+            && bin.points3d == read(colmap::POINTS3D_BIN);
         let from_bin =
             colmap::read_binary_bytes(&bin.cameras, &bin.images, &bin.points3d).expect("re-read");
         assert!(from_bin == rec, "{name}: binary round trip differs");
@@ -126,7 +130,18 @@ fn real_models_read_and_round_trip() {
             rec.images.len(),
             rec.points.len()
         );
+        if binary {
+            assert!(
+                same_bytes,
+                "{name}: our binary encoding differs from the original files"
+            );
+        }
         checked += 1;
     }
     println!("checked {checked} real models");
+    assert!(
+        checked > 0,
+        "no model with a stats.json under {}",
+        root.display()
+    );
 }

@@ -4,8 +4,8 @@
 
 use std::path::{Path, PathBuf};
 
-use model::camera::CameraModel;
-use model::formats::{colmap, load_cloud, ply, FormatError};
+use model::sfm::camera::CameraModel;
+use model::sfm::formats::{colmap, load_cloud, ply, FormatError};
 use model::PointCloud;
 use nalgebra::Vector3;
 

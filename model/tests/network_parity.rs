@@ -12,14 +12,15 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use model::matching::Matcher;
-use model::network::{
+use model::geometry::spatial::KdIndex;
+use model::registration::matching::{MatchError, Matcher};
+use model::registration::method::{Method, ResolvedMethod};
+use model::registration::network::{
     cloud_indices, fine_matches, library_path, select::gather_patches, select_coarse, CloudInput,
-    DefaultMethod, Encoded, F32Tensor, IndexMatrix, Manifest, NetworkMatcher, NetworkModel,
+    Encoded, F32Tensor, IndexMatrix, Manifest, NetworkError, NetworkMatcher, NetworkModel,
     NetworkOptions, MAX_POINTS_PER_CLOUD, MIN_POINTS_PER_CLOUD,
 };
-use model::prepare::Normalised;
-use model::spatial::KdIndex;
+use model::registration::prepare::Normalised;
 use model::{PointCloud, Sim3};
 use nalgebra::{Point3, Vector3};
 
@@ -426,23 +427,17 @@ fn bundled_model_matches_torch() {
 }
 
 /// Whether the ONNX Runtime library is there; panics when it is not, unless
-/// `COLABSFM_SKIP_ORT=1` (then the caller skips).
+/// `COLABSFM_SKIP_ORT=1` (then the caller skips, saying so).
 fn runtime_present() -> bool {
-    if library_path().is_file() {
-        return true;
-    }
+    let why = match library_path() {
+        Ok(_) => return true,
+        Err(why) => why,
+    };
     if std::env::var("COLABSFM_SKIP_ORT").as_deref() == Ok("1") {
-        eprintln!(
-            "SKIPPED: no ONNX Runtime at {} (COLABSFM_SKIP_ORT=1)",
-            library_path().display()
-        );
+        eprintln!("SKIPPED: {why} (COLABSFM_SKIP_ORT=1)");
         return false;
     }
-    panic!(
-        "ONNX Runtime library not found at {}: run scripts/fetch-onnxruntime.sh (or set \
-         ORT_DYLIB_PATH); set COLABSFM_SKIP_ORT=1 to skip this test",
-        library_path().display()
-    );
+    panic!("{why}; set COLABSFM_SKIP_ORT=1 to skip this test");
 }
 
 /// `network.points_per_cloud` overrides the manifest's subsample size: the network then sees
@@ -483,8 +478,7 @@ fn points_per_cloud_option_sets_the_network_input_size() {
         (0, 2),
         "another size is another cache entry"
     );
-    let corrs = matcher.correspondences(&s, &t);
-    assert!(matcher.last_error().is_none(), "{:?}", matcher.last_error());
+    let corrs = matcher.correspondences(&s, &t).expect("the matcher runs");
     assert!(!corrs.is_empty());
     let (sk, tk) = (
         &fewer.keep,
@@ -571,8 +565,7 @@ fn coarse_per_superpoint_limits_the_selection() {
                 ..Default::default()
             })
             .expect("accepted");
-        let c = matcher.correspondences(&s, &t);
-        assert!(matcher.last_error().is_none(), "{:?}", matcher.last_error());
+        let c = matcher.correspondences(&s, &t).expect("the matcher runs");
         c.iter().map(|c| (c.source, c.target)).collect()
     };
     assert_eq!(run(None), expected_one, "the manifest's limit applies");
@@ -674,9 +667,11 @@ fn graphs_match(fx: Fixture) {
     assert_eq!(got, corr, "unthresholded match_pair correspondences");
     let mut matcher = NetworkMatcher::from_model(model);
     let (s, t) = (normalised(&fx, "src"), normalised(&fx, "tgt"));
-    let via_trait = matcher.correspondences(&s, &t);
-    assert!(matcher.last_error().is_none(), "{:?}", matcher.last_error());
-    assert_eq!(matcher.name(), "network");
+    let via_trait = matcher.correspondences(&s, &t).expect("the matcher runs");
+    assert_eq!(
+        matcher.kind(),
+        model::registration::method::MatcherKind::Network
+    );
     let got: Vec<i64> = via_trait
         .iter()
         .flat_map(|m| [m.source as i64, m.target as i64])
@@ -690,7 +685,7 @@ fn graphs_match(fx: Fixture) {
         stages.contains(&"encoder") && stages.contains(&"coarse_fine"),
         "{stages:?}"
     );
-    let again = matcher.correspondences(&s, &t);
+    let again = matcher.correspondences(&s, &t).expect("the matcher runs");
     assert_eq!(matcher.cache_stats(), (2, 2));
     assert_eq!(
         again, via_trait,
@@ -704,42 +699,64 @@ fn graphs_match(fx: Fixture) {
     unthresholded.manifest.preprocessing.coarse_matches = fx.coarse_matches();
     unthresholded.manifest.preprocessing.coarse_per_superpoint = fx.coarse_per_superpoint();
     let mut uncached = NetworkMatcher::from_model(unthresholded).with_cache_capacity(0);
-    assert_eq!(uncached.correspondences(&s, &t), via_trait);
-    assert_eq!(uncached.correspondences(&s, &t), via_trait);
+    assert_eq!(
+        uncached.correspondences(&s, &t).expect("the matcher runs"),
+        via_trait
+    );
+    assert_eq!(
+        uncached.correspondences(&s, &t).expect("the matcher runs"),
+        via_trait
+    );
     assert_eq!(uncached.cache_stats(), (0, 4));
     // The registrar routes "network" to it, and "auto" too when the manifest says so.
-    let registrar = model::pipeline::Registrar::with_network(uncached);
-    assert_eq!(registrar.resolve("network").expect("network"), "network");
-    assert_eq!(registrar.resolve("hybrid").expect("hybrid"), "hybrid");
+    let registrar = model::registration::pipeline::Registrar::with_network(uncached);
     assert_eq!(
-        registrar.resolve("auto").expect("auto"),
+        registrar.resolve(Method::Network).expect("network"),
+        ResolvedMethod::Network
+    );
+    assert_eq!(
+        registrar.resolve(Method::Hybrid).expect("hybrid"),
+        ResolvedMethod::Hybrid
+    );
+    assert_eq!(
+        registrar.resolve(Method::Auto).expect("auto"),
         registrar
             .network()
             .expect("loaded")
             .manifest()
             .default_method
-            .as_str()
     );
-    assert_eq!(registrar.available(), vec!["fpfh", "network", "hybrid"]);
+    assert_eq!(
+        registrar.available(),
+        vec![
+            ResolvedMethod::Fpfh,
+            ResolvedMethod::Network,
+            ResolvedMethod::Hybrid
+        ]
+    );
     for default in [
-        DefaultMethod::Fpfh,
-        DefaultMethod::Network,
-        DefaultMethod::Hybrid,
+        ResolvedMethod::Fpfh,
+        ResolvedMethod::Network,
+        ResolvedMethod::Hybrid,
     ] {
         let mut preferred = NetworkModel::load(&fx.manifest_path(), 1).expect("model loads");
         preferred.manifest.default_method = default;
-        let registrar =
-            model::pipeline::Registrar::with_network(NetworkMatcher::from_model(preferred));
-        assert_eq!(registrar.resolve("auto").expect("auto"), default.as_str());
+        let registrar = model::registration::pipeline::Registrar::with_network(
+            NetworkMatcher::from_model(preferred),
+        );
+        assert_eq!(registrar.resolve(Method::Auto).expect("auto"), default);
     }
-    // A cloud without normals yields no correspondences and an error, not a panic.
+    // A cloud without normals is an input error, not a panic.
     let bare = Normalised {
         cloud: PointCloud::without_viewpoints(s.cloud.points().to_vec()).expect("cloud"),
         normalised_from_map: Sim3::identity(),
         index: KdIndex::new(s.cloud.points()),
     };
-    assert!(matcher.correspondences(&bare, &t).is_empty());
-    assert!(matcher.last_error().is_some());
+    let err = matcher.correspondences(&bare, &t).expect_err("no normals");
+    assert!(
+        matches!(err, MatchError::Network(NetworkError::Input(_))),
+        "{err}"
+    );
     eprintln!("max |ort − torch| per output: {worst:?}");
     for (name, d) in &worst {
         assert!(

@@ -58,7 +58,7 @@ fn args() -> Result<Args, String> {
 }
 
 fn maps() -> (Vec<u8>, Vec<u8>) {
-    let rec = model::synth::generate(&model::synth::SynthOptions::small(), 7);
+    let rec = model::dataset::synth::generate(&model::dataset::synth::SynthOptions::small(), 7);
     let scene = rec.to_cloud().expect("synthetic scene");
     let part = |seed: u64, t: Sim3| {
         let mut idx: Vec<usize> = (0..scene.len()).collect();
@@ -66,9 +66,9 @@ fn maps() -> (Vec<u8>, Vec<u8>) {
         idx.truncate(scene.len() * 3 / 4);
         idx.sort_unstable();
         let c = scene.select(&idx).transformed(&t);
-        model::formats::ply::write_ply_bytes(
+        model::sfm::formats::ply::write_ply_bytes(
             &c,
-            model::formats::ply::PlyEncoding::BinaryLittleEndian,
+            model::sfm::formats::ply::PlyEncoding::BinaryLittleEndian,
         )
     };
     let t = Sim3::new(

@@ -13,7 +13,15 @@
 
 use std::path::{Path, PathBuf};
 
+use model::merge::gate::GateOptions;
+use model::merge::graph::GraphOptions;
+use model::merge::policy::CandidateOptions;
+use model::registration::method::Method;
+use model::Mode;
 use serde::{Deserialize, Serialize};
+
+/// The longest duration a configuration key may give (one year, in seconds).
+const MAX_SECONDS: f64 = 365.0 * 24.0 * 3600.0;
 
 /// Why the configuration cannot be loaded.
 #[derive(Debug, thiserror::Error)]
@@ -47,7 +55,7 @@ pub struct Config {
     pub registration: RegistrationConfig,
     pub network: NetworkConfig,
     pub merge: MergeConfig,
-    pub graph: GraphConfig,
+    pub graph: GraphOptions,
 }
 
 impl Default for Config {
@@ -61,7 +69,7 @@ impl Default for Config {
             registration: RegistrationConfig::default(),
             network: NetworkConfig::default(),
             merge: MergeConfig::default(),
-            graph: GraphConfig::default(),
+            graph: GraphOptions::default(),
         }
     }
 }
@@ -129,11 +137,11 @@ impl Default for JobsConfig {
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
 pub struct RegistrationConfig {
-    /// "se3" or "sim3".
-    pub mode: String,
-    /// Method name: "auto" (the loaded model manifest's `default_method`, else fpfh), "fpfh",
-    /// "network" or "hybrid".
-    pub method: String,
+    /// Transform family when a request does not name one: `se3` or `sim3`.
+    pub mode: Mode,
+    /// Method when a request does not name one: `auto` (the loaded model manifest's
+    /// `default_method`, else `fpfh`), `fpfh`, `network` or `hybrid`.
+    pub method: Method,
     /// Recorded with every registration (followed by "/<model name>" when the network ran).
     pub model_version: String,
     /// Points kept by preparation.
@@ -145,18 +153,22 @@ pub struct RegistrationConfig {
     /// FPFH-described clouds cached per worker (a map registered again, or the target of
     /// every attempt of a Sim(3) scale search, is described once; ≈ 0.7 MB each).
     pub fpfh_cache: usize,
+    /// Prepared maps kept in memory, shared by the workers (a stored map registered again is
+    /// not read and deserialised again; 0 = off).
+    pub prepared_cache: usize,
 }
 
 impl Default for RegistrationConfig {
     fn default() -> Self {
         Self {
-            mode: "sim3".into(),
-            method: "auto".into(),
+            mode: Mode::Sim3,
+            method: Method::Auto,
             model_version: format!("colabsfm-{}", env!("CARGO_PKG_VERSION")),
             prepare_max_points: 30_000,
             normal_neighbours: 33,
             seed: 0,
-            fpfh_cache: model::fpfh::DEFAULT_DESCRIPTOR_CACHE,
+            fpfh_cache: model::registration::fpfh::DEFAULT_DESCRIPTOR_CACHE,
+            prepared_cache: 64,
         }
     }
 }
@@ -181,7 +193,7 @@ impl Default for NetworkConfig {
         Self {
             model: "bundled".into(),
             threads: 1,
-            encoder_cache: model::network::DEFAULT_ENCODER_CACHE,
+            encoder_cache: model::registration::network::DEFAULT_ENCODER_CACHE,
         }
     }
 }
@@ -219,6 +231,27 @@ pub struct MergeConfig {
     pub overlap_radius_spacings: f64,
 }
 
+impl MergeConfig {
+    /// How many stored maps an upload is registered against.
+    pub fn candidates(&self) -> CandidateOptions {
+        CandidateOptions {
+            all_candidates_up_to: self.all_candidates_up_to,
+            top_k: self.top_k,
+        }
+    }
+
+    /// The quality gate's thresholds.
+    pub fn gate(&self) -> GateOptions {
+        GateOptions {
+            min_inliers: self.min_inliers,
+            min_inlier_ratio: self.min_inlier_ratio,
+            min_overlap: self.min_overlap,
+            max_scale_ratio: self.max_scale_ratio,
+            overlap_radius_spacings: self.overlap_radius_spacings,
+        }
+    }
+}
+
 impl Default for MergeConfig {
     fn default() -> Self {
         Self {
@@ -230,31 +263,6 @@ impl Default for MergeConfig {
             min_overlap: 0.05,
             max_scale_ratio: 1000.0,
             overlap_radius_spacings: 3.0,
-        }
-    }
-}
-
-/// Graph: cycle consistency thresholds and pose-graph averaging.
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
-#[serde(default, deny_unknown_fields)]
-pub struct GraphConfig {
-    /// A cycle-closing edge whose rotation disagrees by more than this is rejected.
-    pub max_cycle_rotation_deg: f64,
-    /// ... or whose translation disagrees by more than this fraction of the component extent.
-    pub max_cycle_translation: f64,
-    /// ... or whose |log scale| disagreement is larger.
-    pub max_cycle_log_scale: f64,
-    /// Iterations of pose-graph averaging.
-    pub averaging_iterations: usize,
-}
-
-impl Default for GraphConfig {
-    fn default() -> Self {
-        Self {
-            max_cycle_rotation_deg: 5.0,
-            max_cycle_translation: 0.05,
-            max_cycle_log_scale: 0.05,
-            averaging_iterations: 100,
         }
     }
 }
@@ -284,6 +292,7 @@ const TOP_LEVEL_KEYS: &[&str] = &[
     "limits",
     "jobs",
     "registration",
+    "network",
     "merge",
     "graph",
 ];
@@ -393,31 +402,31 @@ impl Config {
     /// Checks values that serde cannot.
     pub fn validate(&self) -> Result<(), ConfigError> {
         let bad = |m: String| Err(ConfigError::Invalid(m));
-        if self.registration.mode.parse::<model::Mode>().is_err() {
-            return bad(format!(
-                "registration.mode {:?}: expected se3 or sim3",
-                self.registration.mode
-            ));
-        }
-        if !model::pipeline::METHODS.contains(&self.registration.method.as_str()) {
-            return bad(format!(
-                "registration.method {:?}: available methods are {}",
-                self.registration.method,
-                model::pipeline::METHODS.join(", ")
-            ));
-        }
-        if self.jobs.sync_timeout_s <= 0.0 || self.jobs.lease_s <= 0.0 {
-            return bad("jobs.sync_timeout_s and jobs.lease_s must be positive".into());
+        // Durations become `std::time::Duration`s: finite, at most a year, positive (the
+        // shutdown grace may be 0: re-queue running jobs at once).
+        for (key, seconds, zero_ok) in [
+            ("jobs.sync_timeout_s", self.jobs.sync_timeout_s, false),
+            ("jobs.lease_s", self.jobs.lease_s, false),
+            ("jobs.shutdown_grace_s", self.jobs.shutdown_grace_s, true),
+            (
+                "limits.request_timeout_s",
+                self.limits.request_timeout_s,
+                false,
+            ),
+        ] {
+            let low_ok = seconds > 0.0 || (zero_ok && seconds == 0.0);
+            if !(seconds.is_finite() && low_ok && seconds <= MAX_SECONDS) {
+                let low = if zero_ok { "[0" } else { "(0" };
+                return bad(format!(
+                    "{key} must be a number of seconds in {low}, {MAX_SECONDS}], got {seconds}"
+                ));
+            }
         }
         if self.jobs.max_attempts == 0 {
             return bad("jobs.max_attempts must be at least 1".into());
         }
-        if self.limits.request_timeout_s <= 0.0 {
-            return bad("limits.request_timeout_s must be positive".into());
-        }
-        if self.merge.max_scale_ratio < 1.0 {
-            return bad("merge.max_scale_ratio must be at least 1".into());
-        }
+        self.merge.gate().validate().map_err(ConfigError::Invalid)?;
+        self.graph.validate().map_err(ConfigError::Invalid)?;
         Ok(())
     }
 
@@ -489,6 +498,45 @@ mod tests {
         assert!(Config::load(&ConfigFlags::default(), env, &[]).is_err());
         assert!(Config::load(&ConfigFlags::default(), Vec::new(), &[]).is_ok());
         assert!(Config::defaults_toml().contains("queue_capacity"));
+    }
+
+    /// A bad method or mode fails when the configuration loads, naming the key, not later
+    /// inside a merge job.
+    #[test]
+    fn method_and_mode_are_checked_at_load() {
+        let load = |k: &str, v: &str| {
+            let env = vec![(k.to_string(), v.to_string())];
+            Config::load(&ConfigFlags::default(), env, &[]).map_err(|e| e.to_string())
+        };
+        let e = load("COLABSFM_REGISTRATION__METHOD", "ransac").unwrap_err();
+        assert!(e.contains("unknown variant `ransac`"), "{e}");
+        assert!(e.contains("registration"), "{e}");
+        let c = load("COLABSFM_REGISTRATION__METHOD", "hybrid").unwrap();
+        assert_eq!(c.registration.method, Method::Hybrid);
+        let c = load("COLABSFM_REGISTRATION__MODE", "se3").unwrap();
+        assert_eq!(c.registration.mode, Mode::Se3);
+        let c = load("COLABSFM_NETWORK__THREADS", "3").unwrap();
+        assert_eq!(c.network.threads, 3);
+    }
+
+    #[test]
+    fn durations_must_be_finite_positive_seconds() {
+        for (key, value) in [
+            ("COLABSFM_LIMITS__REQUEST_TIMEOUT_S", "inf"),
+            ("COLABSFM_JOBS__SYNC_TIMEOUT_S", "1e300"),
+            ("COLABSFM_JOBS__LEASE_S", "nan"),
+            ("COLABSFM_JOBS__SHUTDOWN_GRACE_S", "-1"),
+        ] {
+            let env = vec![(key.to_string(), value.to_string())];
+            let e = Config::load(&ConfigFlags::default(), env, &[])
+                .err()
+                .map(|e| e.to_string())
+                .unwrap_or_default();
+            assert!(
+                e.contains("must be a number of seconds"),
+                "{key}={value}: {e}"
+            );
+        }
     }
 }
 

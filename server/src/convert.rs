@@ -1,10 +1,12 @@
 //! Conversions between the model/store types and the `colabsfm.v1` messages.
 
 use colabsfm_proto::v1 as pb;
-use model::cloud::{CloudError, PointCloud};
-use model::pipeline::{Candidate, StageTiming};
+use model::geometry::cloud::{CloudError, PointCloud};
+use model::registration::pipeline::{Candidate, StageTiming};
 use model::Sim3;
 use nalgebra::{Point3, Quaternion, UnitQuaternion, Vector3};
+
+use model::merge::graph::MapGraph;
 
 use crate::store::{JobRow, MapMeta, RegistrationRow};
 
@@ -164,8 +166,13 @@ pub fn registration_to_pb(r: &RegistrationRow) -> pb::Registration {
         id: r.id.clone(),
         source_map_id: r.source_map_id.clone().unwrap_or_default(),
         target_map_id: r.target_map_id.clone().unwrap_or_default(),
-        mode: r.mode.clone(),
-        method: r.method.clone(),
+        mode: r.mode.as_str().to_string(),
+        method: r.method.encode(),
+        matcher: r
+            .method
+            .matcher()
+            .map(|m| m.as_str().to_string())
+            .unwrap_or_default(),
         model_version: r.model_version.clone(),
         target_from_source: Some(sim3_to_pb(&row_sim3(r))),
         quality: Some(quality_to_pb(r)),
@@ -179,11 +186,11 @@ pub fn registration_to_pb(r: &RegistrationRow) -> pb::Registration {
         source_points: r.source_points.max(0) as u64,
         target_points: r.target_points.max(0) as u64,
         created_at_ms: r.created_at,
-        origin: r.origin.clone(),
+        origin: r.origin.as_str().to_string(),
         candidates: candidates
             .into_iter()
             .map(|c| pb::Candidate {
-                method: c.method,
+                method: c.method.as_str().to_string(),
                 score: c.score,
                 fitness: c.fitness,
                 inliers: c.inliers as u64,
@@ -197,13 +204,55 @@ pub fn registration_to_pb(r: &RegistrationRow) -> pb::Registration {
 pub fn job_to_pb(j: &JobRow) -> pb::Job {
     pb::Job {
         id: j.id.clone(),
-        state: j.state.clone(),
+        state: j.state.as_str().to_string(),
         attempts: j.attempts.clamp(0, i64::from(u32::MAX)) as u32,
         error: j.error.clone(),
         registration_id: j.registration_id.clone().unwrap_or_default(),
         created_at_ms: j.created_at,
         updated_at_ms: j.updated_at,
-        kind: j.kind.clone(),
+        kind: j.kind.as_str().to_string(),
+    }
+}
+
+/// The graph message of a tenant.
+pub fn graph_to_pb(tenant_id: &str, g: &MapGraph) -> pb::Graph {
+    pb::Graph {
+        tenant_id: tenant_id.to_string(),
+        nodes: g
+            .nodes
+            .iter()
+            .map(|n| pb::GraphNode {
+                map_id: n.map_id.clone(),
+                name: n.name.clone(),
+                component_id: n.component_id.clone(),
+                component_from_map: Some(sim3_to_pb(&n.component_from_map)),
+            })
+            .collect(),
+        edges: g
+            .edges
+            .iter()
+            .map(|e| pb::GraphEdge {
+                registration_id: e.edge.registration_id.clone(),
+                source_map_id: e.edge.source.clone(),
+                target_map_id: e.edge.target.clone(),
+                target_from_source: Some(sim3_to_pb(&e.edge.target_from_source)),
+                quality: None,
+                status: e.status.as_str().to_string(),
+                residual_rotation_deg: e.residual.rotation_deg,
+                residual_translation: e.residual.translation,
+                residual_log_scale: e.residual.log_scale,
+            })
+            .collect(),
+        components: g
+            .components
+            .iter()
+            .map(|c| pb::Component {
+                id: c.id.clone(),
+                anchor_map_id: c.anchor_map_id.clone(),
+                map_ids: c.map_ids.clone(),
+                averaged: c.averaged,
+            })
+            .collect(),
     }
 }
 

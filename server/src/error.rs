@@ -6,6 +6,12 @@ use axum::response::{IntoResponse, Response};
 
 use crate::store::StoreError;
 
+tokio::task_local! {
+    /// The id of the request being served (set by the request middleware of `serve.rs`), so
+    /// that an internal error's answer can name it.
+    pub static REQUEST_ID: String;
+}
+
 /// An error answered to a client.
 #[derive(Debug, thiserror::Error)]
 pub enum ApiError {
@@ -36,7 +42,8 @@ pub enum ApiError {
     /// Conflict with the current state: 409 / ALREADY_EXISTS.
     #[error("{0}")]
     Conflict(String),
-    /// A bug or a storage failure: 500 / INTERNAL (details are logged, not sent).
+    /// A bug or a storage failure: 500 / INTERNAL. The detail is logged; the client gets
+    /// [`ApiError::client_message`] (a generic text with the request id).
     #[error("internal error: {0}")]
     Internal(String),
 }
@@ -45,10 +52,8 @@ impl From<StoreError> for ApiError {
     fn from(e: StoreError) -> Self {
         match e {
             StoreError::Conflict(m) => ApiError::Conflict(m),
-            other => {
-                tracing::error!(error = %other, "store error");
-                ApiError::Internal("storage failure".into())
-            }
+            // Logged once, when answered (`client_message`).
+            other => ApiError::Internal(format!("storage failure: {other}")),
         }
     }
 }
@@ -87,11 +92,28 @@ impl ApiError {
     pub fn not_found(what: &str, id: &str) -> Self {
         ApiError::NotFound(format!("{what} {id:?} not found"))
     }
+
+    /// What the client is told. For [`ApiError::Internal`] the detail is logged here (once, at
+    /// error level, inside the request's span) and the answer only names the request id; every
+    /// other error is its own message.
+    pub fn client_message(&self) -> String {
+        match self {
+            ApiError::Internal(detail) => {
+                let id = REQUEST_ID.try_with(Clone::clone).ok();
+                tracing::error!(error = %detail, "internal error");
+                match id {
+                    Some(id) => format!("internal error (request id {id})"),
+                    None => "internal error".to_string(),
+                }
+            }
+            other => other.to_string(),
+        }
+    }
 }
 
 impl From<ApiError> for tonic::Status {
     fn from(e: ApiError) -> Self {
-        let msg = e.to_string();
+        let msg = e.client_message();
         let mut status = match &e {
             ApiError::Unauthenticated(_) => tonic::Status::unauthenticated(msg),
             ApiError::PermissionDenied(_) => tonic::Status::permission_denied(msg),
@@ -117,8 +139,7 @@ impl From<ApiError> for tonic::Status {
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
         let status = self.http_status();
-        let body =
-            serde_json::json!({ "error": { "code": self.code(), "message": self.to_string() } });
+        let body = serde_json::json!({ "error": { "code": self.code(), "message": self.client_message() } });
         let mut resp = (status, axum::Json(body)).into_response();
         if let ApiError::QueueFull { retry_after_s, .. } = self {
             if let Ok(v) = HeaderValue::from_str(&retry_after_s.to_string()) {
@@ -126,5 +147,29 @@ impl IntoResponse for ApiError {
             }
         }
         resp
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[tokio::test]
+    async fn internal_errors_answer_only_the_request_id() {
+        let e = ApiError::Internal("JoinError: task 7 panicked at src/x.rs".into());
+        let msg = REQUEST_ID
+            .scope("req_0123".to_string(), async { e.client_message() })
+            .await;
+        assert_eq!(msg, "internal error (request id req_0123)");
+        let status = REQUEST_ID
+            .scope("req_0123".to_string(), async {
+                tonic::Status::from(ApiError::Internal("serde: trailing comma".into()))
+            })
+            .await;
+        assert_eq!(status.message(), "internal error (request id req_0123)");
+        assert_eq!(
+            ApiError::InvalidArgument("bad mode".into()).client_message(),
+            "bad mode"
+        );
     }
 }

@@ -9,8 +9,8 @@
 use std::io::Read;
 
 use colabsfm_proto::v1 as pb;
-use model::cloud::PointCloud;
-use model::formats::{colmap, ply, FormatError};
+use model::geometry::cloud::PointCloud;
+use model::sfm::formats::{colmap, ply, FormatError};
 use prost::Message;
 
 use crate::convert;

@@ -13,14 +13,14 @@ use std::sync::atomic::Ordering;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use model::pipeline::{RegisterOptions, Registrar, Registration};
-use model::prepare::{PrepareOptions, Prepared};
-use model::spatial::KdIndex;
+use model::merge::policy::{self, Verdict};
+use model::registration::method::{MatcherKind, Method, RecordedMethod};
+use model::registration::pipeline::{RegisterOptions, Registrar, Registration};
+use model::registration::prepare::{PrepareOptions, Prepared};
 use model::Sim3;
 use tokio::runtime::Handle;
 
-use crate::app::{App, RegisterJob};
-use crate::config::MergeConfig;
+use crate::app::{App, ChangeKind, RegisterJob};
 use crate::metrics::Cache;
 use crate::store::{new_id, now_ms, JobRow, RegistrationRow};
 
@@ -184,13 +184,13 @@ fn run_job(app: &App, rt: &Handle, registrar: &mut Registrar, job: JobRow, lease
                     seconds,
                     "registration done"
                 );
-                if row.source_map_id.is_some() && row.target_map_id.is_some() {
-                    let _ = app.changes.send(crate::app::GraphChange {
-                        tenant_id: row.tenant_id.clone(),
-                        kind: "registration_added",
-                        map_id: row.source_map_id.clone().unwrap_or_default(),
-                        registration_id: row.id.clone(),
-                    });
+                if let (Some(source), Some(_)) = (&row.source_map_id, &row.target_map_id) {
+                    app.emit(
+                        &row.tenant_id,
+                        ChangeKind::RegistrationAdded,
+                        source,
+                        &row.id,
+                    );
                 }
             }
             Ok(false) => tracing::warn!("job was no longer running; result dropped"),
@@ -244,7 +244,7 @@ fn prepare_options(app: &App) -> PrepareOptions {
     }
 }
 
-/// Prepared map from the in-memory cache, the store's cache, or by preparing (and caching) it.
+/// Prepared map from the in-memory cache, the store's copy, or by preparing (and keeping) it.
 fn prepared_map(
     app: &App,
     rt: &Handle,
@@ -252,29 +252,14 @@ fn prepared_map(
     id: &str,
     opts: &PrepareOptions,
 ) -> Result<Side, JobError> {
-    if let Some(p) = app.prepared.lock().ok().and_then(|c| c.get(id)) {
+    let key = serde_json::to_string(opts).map_err(|e| JobError::Permanent(e.to_string()))?;
+    if let Some(p) = app.prepared.get(id, &key) {
         return Ok(Ok(p));
     }
-    let key = serde_json::to_string(opts).map_err(|e| JobError::Permanent(e.to_string()))?;
-    let cached = rt
-        .block_on(app.store.load_prepared(tenant, id))
-        .map_err(|e| JobError::Transient(e.to_string()))?
-        .ok_or_else(|| JobError::Permanent(format!("map {id} no longer exists")))?;
-    if let (Some(k), Some(blob)) = (&cached.options, &cached.blob) {
-        if k == &key {
-            match serde_json::from_slice::<Prepared>(blob) {
-                Ok(p) => {
-                    let p = Arc::new(p);
-                    if let Ok(mut c) = app.prepared.lock() {
-                        c.insert(id, p.clone());
-                    }
-                    return Ok(Ok(p));
-                }
-                Err(e) => {
-                    tracing::warn!(map_id = %id, error = %e, "prepared cache unreadable; preparing again")
-                }
-            }
-        }
+    if let Some(p) = stored_prepared(app, rt, tenant, id, &key)? {
+        let p = Arc::new(p);
+        app.prepared.insert(id, &key, p.clone());
+        return Ok(Ok(p));
     }
     let cloud = rt
         .block_on(app.store.load_cloud(tenant, id))
@@ -282,7 +267,7 @@ fn prepared_map(
         .ok_or_else(|| JobError::Permanent(format!("map {id} no longer exists")))?;
     let prepared = {
         let _s = tracing::info_span!("prepare", map_id = %id, points = cloud.len()).entered();
-        match model::prepare::prepare(&cloud, opts) {
+        match model::registration::prepare::prepare(&cloud, opts) {
             Ok(p) => p,
             Err(e) => return Ok(Err(format!("cannot prepare map {id}: {e}"))),
         }
@@ -296,79 +281,88 @@ fn prepared_map(
         Err(e) => tracing::warn!(map_id = %id, error = %e, "cannot serialise the prepared map"),
     }
     let p = Arc::new(prepared);
-    if let Ok(mut c) = app.prepared.lock() {
-        c.insert(id, p.clone());
-    }
+    app.prepared.insert(id, &key, p.clone());
     Ok(Ok(p))
 }
 
-fn execute(
+/// The store's prepared copy of a map when it was prepared with the options `key` (their
+/// JSON); `None` when there is none or it is unreadable (then it is prepared again).
+fn stored_prepared(
     app: &App,
     rt: &Handle,
-    registrar: &mut Registrar,
+    tenant: &str,
+    id: &str,
+    key: &str,
+) -> Result<Option<Prepared>, JobError> {
+    let stored = rt
+        .block_on(app.store.load_prepared(tenant, id))
+        .map_err(|e| JobError::Transient(e.to_string()))?
+        .ok_or_else(|| JobError::Permanent(format!("map {id} no longer exists")))?;
+    let (Some(options), Some(blob)) = (&stored.options, &stored.blob) else {
+        return Ok(None);
+    };
+    if options != key {
+        return Ok(None);
+    }
+    match serde_json::from_slice::<Prepared>(blob) {
+        Ok(p) => Ok(Some(p)),
+        Err(e) => {
+            tracing::warn!(map_id = %id, error = %e, "prepared cache unreadable; preparing again");
+            Ok(None)
+        }
+    }
+}
+
+/// Both sides of a job prepared: stored maps through [`prepared_map`], inline clouds (slot 0
+/// the source, 1 the target) prepared here.
+fn prepare_sides(
+    app: &App,
+    rt: &Handle,
     job: &JobRow,
-) -> Result<RegistrationRow, JobError> {
-    let req: RegisterJob = serde_json::from_slice(&job.request)
-        .map_err(|e| JobError::Permanent(format!("unreadable job request: {e}")))?;
+    req: &RegisterJob,
+    opts: &PrepareOptions,
+) -> Result<[Side; 2], JobError> {
     let inline = rt
         .block_on(app.store.job_clouds(&job.id))
         .map_err(|e| JobError::Transient(e.to_string()))?;
-    let popts = prepare_options(app);
-    let mut sides: Vec<Side> = Vec::with_capacity(2);
-    for (slot, map_id) in [(0i64, &req.source_map_id), (1i64, &req.target_map_id)] {
-        let side = match map_id {
-            Some(id) => prepared_map(app, rt, &job.tenant_id, id, &popts)?,
-            None => {
-                let cloud = inline
-                    .iter()
-                    .find(|(s, _)| *s == slot)
-                    .map(|(_, c)| c)
-                    .ok_or_else(|| {
-                        JobError::Permanent(format!("job has no cloud in slot {slot}"))
-                    })?;
-                let _s =
-                    tracing::info_span!("prepare", inline = slot, points = cloud.len()).entered();
-                model::prepare::prepare(cloud, &popts)
-                    .map(Arc::new)
-                    .map_err(|e| {
-                        format!(
-                            "cannot prepare the {} cloud: {e}",
-                            if slot == 0 { "source" } else { "target" }
-                        )
-                    })
-            }
-        };
-        sides.push(side);
-    }
-    #[allow(clippy::needless_update)]
-    let opts = RegisterOptions {
-        mode: req.mode,
-        method: req.method.clone(),
-        prepare: popts,
-        ..Default::default()
+    let side = |slot: i64, map_id: &Option<String>| -> Result<Side, JobError> {
+        if let Some(id) = map_id {
+            return prepared_map(app, rt, &job.tenant_id, id, opts);
+        }
+        let cloud = inline
+            .iter()
+            .find(|(s, _)| *s == slot)
+            .map(|(_, c)| c)
+            .ok_or_else(|| JobError::Permanent(format!("job has no cloud in slot {slot}")))?;
+        let _s = tracing::info_span!("prepare", inline = slot, points = cloud.len()).entered();
+        Ok(model::registration::prepare::prepare(cloud, opts)
+            .map(Arc::new)
+            .map_err(|e| {
+                let which = if slot == 0 { "source" } else { "target" };
+                format!("cannot prepare the {which} cloud: {e}")
+            }))
     };
-    // The matcher that will run, and the model version recorded with the result (the network's
-    // model name appended when it runs, also when it then fails).
-    let method = registrar
-        .resolve(&req.method)
-        .map(str::to_string)
-        .unwrap_or_else(|_| req.method.clone());
-    let model_version = match (method.as_str(), registrar.network()) {
-        ("network" | "hybrid", Some(n)) => format!(
-            "{}/{}",
-            app.config.registration.model_version,
-            n.manifest().name
-        ),
-        _ => app.config.registration.model_version.clone(),
+    Ok([side(0, &req.source_map_id)?, side(1, &req.target_map_id)?])
+}
+
+/// The row recorded before registration runs: identity transform, not accepted. The method is
+/// the one that will run (the request's when it cannot be resolved) and the model version
+/// names the network model when the network will run.
+fn new_row(app: &App, registrar: &Registrar, job: &JobRow, req: &RegisterJob) -> RegistrationRow {
+    let resolved = registrar.resolve(req.method).ok();
+    let version = &app.config.registration.model_version;
+    let model_version = match (resolved, registrar.network()) {
+        (Some(m), Some(n)) if m.needs_network() => format!("{version}/{}", n.manifest().name),
+        _ => version.clone(),
     };
-    let mut row = RegistrationRow {
+    RegistrationRow {
         id: new_id("reg"),
         tenant_id: job.tenant_id.clone(),
         source_map_id: req.source_map_id.clone(),
         target_map_id: req.target_map_id.clone(),
-        origin: req.origin.clone(),
-        mode: req.mode.as_str().to_string(),
-        method: method.clone(),
+        origin: req.origin,
+        mode: req.mode,
+        method: RecordedMethod::new(resolved.map_or(req.method, |m| m.method())),
         model_version,
         scale: 1.0,
         qw: 1.0,
@@ -389,16 +383,38 @@ fn execute(
         timings: "[]".into(),
         candidates: "[]".into(),
         created_at: now_ms(),
-    };
-    let (src, tgt) = match (&sides[0], &sides[1]) {
-        (Ok(s), Ok(t)) => (s.clone(), t.clone()),
-        (Err(e), _) | (_, Err(e)) => {
-            row.reason = e.clone();
+    }
+}
+
+/// Runs one register job: prepare both sides, register, gate, and return the row to store.
+/// A registration that finds no transform is a (rejected) row, not an error.
+fn execute(
+    app: &App,
+    rt: &Handle,
+    registrar: &mut Registrar,
+    job: &JobRow,
+) -> Result<RegistrationRow, JobError> {
+    let req: RegisterJob = serde_json::from_slice(&job.request)
+        .map_err(|e| JobError::Permanent(format!("unreadable job request: {e}")))?;
+    let popts = prepare_options(app);
+    let sides = prepare_sides(app, rt, job, &req, &popts)?;
+    let mut row = new_row(app, registrar, job, &req);
+    let (src, tgt) = match sides {
+        [Ok(s), Ok(t)] => (s, t),
+        [Err(e), _] | [_, Err(e)] => {
+            row.reason = e;
             return Ok(row);
         }
     };
     row.source_points = src.cloud.len() as i64;
     row.target_points = tgt.cloud.len() as i64;
+    #[allow(clippy::needless_update)]
+    let opts = RegisterOptions {
+        mode: req.mode,
+        method: req.method,
+        prepare: popts,
+        ..Default::default()
+    };
     let result = {
         let _s =
             tracing::info_span!("register", method = %opts.method, mode = %opts.mode).entered();
@@ -406,20 +422,17 @@ fn execute(
     };
     match result {
         Ok(reg) => {
-            let overlap = estimate_overlap(
-                &src,
-                &tgt,
-                &reg.target_from_source,
-                app.config.merge.overlap_radius_spacings,
-            );
-            fill(&mut row, &reg, overlap, &app.config.merge);
+            let verdict = policy::judge(&reg, &src, &tgt, &app.config.merge.gate());
+            fill(&mut row, &reg, &verdict);
         }
         Err(e) => row.reason = format!("registration failed: {e}"),
     }
     Ok(row)
 }
 
-fn fill(row: &mut RegistrationRow, reg: &Registration, overlap: f64, gate: &MergeConfig) {
+/// Records a registration and the policy's verdict in `row`.
+fn fill(row: &mut RegistrationRow, reg: &Registration, verdict: &Verdict) {
+    let overlap = verdict.overlap;
     // SQLite stores NaN as NULL: a non-finite transform is recorded as identity (and rejected).
     let t = if reg.target_from_source.is_valid() {
         reg.target_from_source
@@ -444,151 +457,20 @@ fn fill(row: &mut RegistrationRow, reg: &Registration, overlap: f64, gate: &Merg
     };
     row.overlap = if overlap.is_finite() { overlap } else { 0.0 };
     row.method = if reg.candidates.is_empty() {
-        reg.method.clone()
+        RecordedMethod::new(match reg.method {
+            MatcherKind::Fpfh => Method::Fpfh,
+            MatcherKind::Network => Method::Network,
+        })
     } else {
-        format!("hybrid:{}", reg.method)
+        RecordedMethod {
+            method: Method::Hybrid,
+            kept: Some(reg.method),
+        }
     };
     row.source_points = reg.source_points as i64;
     row.target_points = reg.target_points as i64;
     row.timings = serde_json::to_string(&reg.timings).unwrap_or_else(|_| "[]".into());
     row.candidates = serde_json::to_string(&reg.candidates).unwrap_or_else(|_| "[]".into());
-    let reasons = quality_gate(reg, overlap, gate);
-    row.accepted = reasons.is_empty();
-    row.reason = reasons.join("; ");
-}
-
-/// The quality gate: every failed check, empty when accepted.
-pub fn quality_gate(reg: &Registration, overlap: f64, gate: &MergeConfig) -> Vec<String> {
-    let mut r = Vec::new();
-    let t = &reg.target_from_source;
-    if !t.is_valid() {
-        r.push("transform is not finite".to_string());
-    } else if t.scale > gate.max_scale_ratio || t.scale < 1.0 / gate.max_scale_ratio {
-        r.push(format!(
-            "scale {:.4} outside merge.max_scale_ratio = {}",
-            t.scale, gate.max_scale_ratio
-        ));
-    }
-    if (reg.inliers as u64) < gate.min_inliers {
-        r.push(format!(
-            "{} inliers < merge.min_inliers = {}",
-            reg.inliers, gate.min_inliers
-        ));
-    }
-    if reg.inlier_ratio.is_nan() || reg.inlier_ratio < gate.min_inlier_ratio {
-        r.push(format!(
-            "inlier ratio {:.3} < merge.min_inlier_ratio = {}",
-            reg.inlier_ratio, gate.min_inlier_ratio
-        ));
-    }
-    if overlap.is_nan() || overlap < gate.min_overlap {
-        r.push(format!(
-            "estimated overlap {overlap:.3} < merge.min_overlap = {}",
-            gate.min_overlap
-        ));
-    }
-    r
-}
-
-/// Fraction of the source's prepared points that land within `spacings` median target point
-/// spacings of a target point once mapped by `target_from_source`.
-pub fn estimate_overlap(
-    source: &Prepared,
-    target: &Prepared,
-    target_from_source: &Sim3,
-    spacings: f64,
-) -> f64 {
-    let tp = target.cloud.points();
-    let sp = source.cloud.points();
-    if tp.len() < 2 || sp.is_empty() || !target_from_source.is_valid() {
-        return 0.0;
-    }
-    let index = KdIndex::new(tp);
-    let step = (tp.len() / 500).max(1);
-    let mut nn: Vec<f64> = tp
-        .iter()
-        .step_by(step)
-        .filter_map(|p| index.knn(p, 2).get(1).map(|n| n.dist2.sqrt()))
-        .collect();
-    if nn.is_empty() {
-        return 0.0;
-    }
-    let mid = nn.len() / 2;
-    let (_, spacing, _) = nn.select_nth_unstable_by(mid, f64::total_cmp);
-    let radius = spacings * *spacing;
-    let hits = sp
-        .iter()
-        .filter(|p| {
-            index
-                .nearest_within(&target_from_source.apply(p), radius)
-                .is_some()
-        })
-        .count();
-    hits as f64 / sp.len() as f64
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use model::cloud::PointCloud;
-    use nalgebra::{Point3, Vector3};
-
-    fn grid(n: usize, offset: f64) -> Prepared {
-        let pts: Vec<Point3<f64>> = (0..n * n)
-            .map(|i| Point3::new((i % n) as f64 + offset, (i / n) as f64, 0.0))
-            .collect();
-        let normals = vec![Vector3::z(); pts.len()];
-        let cloud = PointCloud::new(pts.clone(), pts, Some(normals)).unwrap();
-        Prepared {
-            input_indices: (0..cloud.len()).collect(),
-            cloud,
-            centroid: Point3::origin(),
-            unit: 1.0,
-        }
-    }
-
-    fn reg(inliers: usize, ratio: f64, t: Sim3) -> Registration {
-        Registration {
-            target_from_source: t,
-            mode: model::Mode::Sim3,
-            method: "fpfh".into(),
-            model: String::new(),
-            candidates: Vec::new(),
-            correspondences: 100,
-            inliers,
-            inlier_ratio: ratio,
-            fitness: 0.0,
-            source_points: 100,
-            target_points: 100,
-            timings: Vec::new(),
-        }
-    }
-
-    #[test]
-    fn overlap_counts_points_near_the_target() {
-        let target = grid(10, 0.0);
-        let source = grid(10, 0.0);
-        let shift = |dx: f64| {
-            Sim3::new(
-                1.0,
-                nalgebra::Rotation3::identity(),
-                Vector3::new(dx, 0.0, 0.0),
-            )
-        };
-        assert!((estimate_overlap(&source, &target, &Sim3::identity(), 1.5) - 1.0).abs() < 1e-12);
-        // Shifted by 5 of 10 columns, radius 1.5 spacings: columns 5..=10 land on the target.
-        assert!((estimate_overlap(&source, &target, &shift(5.0), 1.5) - 0.6).abs() < 1e-12);
-        assert_eq!(estimate_overlap(&source, &target, &shift(100.0), 1.5), 0.0);
-    }
-
-    #[test]
-    fn quality_gate_names_every_failed_check() {
-        let gate = MergeConfig::default();
-        assert!(quality_gate(&reg(100, 0.5, Sim3::identity()), 0.5, &gate).is_empty());
-        let r = quality_gate(&reg(3, 0.01, Sim3::from_scale(1e6)), 0.0, &gate);
-        assert_eq!(r.len(), 4, "{r:?}");
-        assert!(r[0].contains("max_scale_ratio") && r[1].contains("min_inliers"));
-        let nan = quality_gate(&reg(100, f64::NAN, Sim3::identity()), f64::NAN, &gate);
-        assert_eq!(nan.len(), 2, "{nan:?}");
-    }
+    row.accepted = verdict.accepted();
+    row.reason = verdict.reason();
 }

@@ -74,7 +74,7 @@ pub struct Metrics {
     cache_lookups: [[AtomicU64; 2]; 2],
 }
 
-/// The per-cloud caches of a worker's registrar (see `model::cache`).
+/// The per-cloud caches of a worker's registrar (see `model::registration::cache`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Cache {
     /// The network's encoder outputs.

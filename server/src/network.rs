@@ -7,8 +7,9 @@
 
 use std::path::Path;
 
-use model::network::{Manifest, NetworkError, NetworkMatcher, NetworkModel};
-use model::pipeline::Registrar;
+use model::registration::method::Method;
+use model::registration::network::{Manifest, NetworkError, NetworkMatcher, NetworkModel};
+use model::registration::pipeline::Registrar;
 
 /// The bundled model's manifest (`model/weights/refine-roitr-v2-r2.json`) with its graphs
 /// embedded (hashes checked when opened). It shares the encoder and coarse graphs of
@@ -57,7 +58,7 @@ impl ModelSource {
 #[derive(Debug, Clone)]
 pub struct NetworkSettings {
     pub source: ModelSource,
-    /// Threads of the process-wide ONNX Runtime pool (see `model::network::runtime::environment`).
+    /// Threads of the process-wide ONNX Runtime pool (see `model::registration::network::runtime::environment`).
     pub threads: usize,
     /// Encoded clouds kept per matcher.
     pub encoder_cache: usize,
@@ -76,6 +77,37 @@ pub fn load_matcher(s: &NetworkSettings) -> Result<Option<NetworkMatcher>, Netwo
     ))
 }
 
+/// The manifest `s` names, read without loading ONNX Runtime (`Ok(None)` for
+/// [`ModelSource::None`]).
+pub fn manifest(s: &NetworkSettings) -> Result<Option<Manifest>, NetworkError> {
+    match &s.source {
+        ModelSource::None => Ok(None),
+        ModelSource::Bundled => bundled_manifest().map(Some),
+        ModelSource::File(p) => Manifest::load(p).map(Some),
+    }
+}
+
+/// A registrar for runs of one `method`: the network is loaded (and with it ONNX Runtime) only
+/// when that method, with `auto` resolved by the model's manifest, uses it. Otherwise the
+/// registrar is classical and says why the network was not loaded.
+pub fn registrar_for(s: &NetworkSettings, method: Method) -> Registrar {
+    let resolved = match method.concrete() {
+        Some(m) => m,
+        None => match manifest(s) {
+            Ok(Some(m)) => m.default_method,
+            // No model, or an unreadable one: `registrar` says why.
+            Ok(None) | Err(_) => return registrar(s),
+        },
+    };
+    if resolved.needs_network() {
+        registrar(s)
+    } else {
+        Registrar::without_network(format!(
+            "the network model is not loaded for method \"{method}\""
+        ))
+    }
+}
+
 /// A registrar with the configured network, or a classical one that remembers why not.
 pub fn registrar(s: &NetworkSettings) -> Registrar {
     match load_matcher(s) {
@@ -91,6 +123,7 @@ pub fn registrar(s: &NetworkSettings) -> Registrar {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use model::registration::method::ResolvedMethod;
 
     #[test]
     fn bundled_manifest_is_valid_and_named() {
@@ -121,9 +154,25 @@ mod tests {
             threads: 1,
             encoder_cache: 4,
         });
-        assert_eq!(r.available(), vec!["fpfh"]);
-        assert_eq!(r.resolve("auto").unwrap(), "fpfh");
-        let e = r.resolve("network").unwrap_err().to_string();
+        assert_eq!(r.available(), vec![ResolvedMethod::Fpfh]);
+        assert_eq!(r.resolve(Method::Auto).unwrap(), ResolvedMethod::Fpfh);
+        let e = r.resolve(Method::Network).unwrap_err().to_string();
         assert!(e.contains("/nonexistent/m.json"), "{e}");
+    }
+
+    #[test]
+    fn the_fpfh_method_does_not_load_the_network() {
+        let settings = NetworkSettings {
+            source: ModelSource::Bundled,
+            threads: 1,
+            encoder_cache: 4,
+        };
+        let r = registrar_for(&settings, Method::Fpfh);
+        assert!(r.network().is_none());
+        let e = r.resolve(Method::Network).unwrap_err().to_string();
+        assert!(e.contains("not loaded for method \"fpfh\""), "{e}");
+        // The bundled manifest's default is read without ONNX Runtime.
+        let m = manifest(&settings).unwrap().expect("bundled");
+        assert!(m.default_method.needs_network());
     }
 }

@@ -80,7 +80,9 @@ async fn track(
     };
     let request_id = format!("req_{:012x}", rand::random::<u64>() & 0xffff_ffff_ffff);
     let span = tracing::info_span!("request", request_id = %request_id, method = %req.method(), route = %route);
-    let mut resp = next.run(req).instrument(span.clone()).await;
+    let mut resp = crate::error::REQUEST_ID
+        .scope(request_id.clone(), next.run(req).instrument(span.clone()))
+        .await;
     let status = if grpc {
         resp.headers()
             .get("grpc-status")
@@ -147,7 +149,7 @@ pub async fn run(args: ServeArgs) -> anyhow::Result<()> {
     match &network.unavailable {
         None => tracing::info!(
             model = %network.model,
-            auto = network.auto,
+            auto = %network.auto,
             "network matcher loaded"
         ),
         Some(why) => {

@@ -3,7 +3,7 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-use model::prepare::{normalise_pair, prepare, PrepareOptions};
+use model::registration::prepare::{normalise_pair, prepare, PrepareOptions};
 use model::{Mode, Sim3};
 use serde_json::Value;
 
@@ -122,16 +122,16 @@ fn register_recovers_se3_and_sim3_on_generated_pairs() {
 
         // Errors in the same units as the benchmark: at the source centroid, in normalised units.
         let popts = PrepareOptions::default();
-        let ps = prepare(&model::formats::load_cloud(&src).unwrap(), &popts).unwrap();
-        let pt = prepare(&model::formats::load_cloud(&tgt).unwrap(), &popts).unwrap();
+        let ps = prepare(&model::sfm::formats::load_cloud(&src).unwrap(), &popts).unwrap();
+        let pt = prepare(&model::sfm::formats::load_cloud(&tgt).unwrap(), &popts).unwrap();
         let (ns, nt) = normalise_pair(&ps, &pt, mode);
         let unit = 1.0 / nt.normalised_from_map.scale;
         let centroid = ns
             .normalised_from_map
             .inverse()
             .apply(&nalgebra::Point3::origin());
-        let rot = model::metrics::rotation_error_deg(&est, &gt);
-        let trans = model::metrics::translation_error(&est, &gt, &centroid, unit);
+        let rot = model::eval::metrics::rotation_error_deg(&est, &gt);
+        let trans = model::eval::metrics::translation_error(&est, &gt, &centroid, unit);
         assert!(rot < 1.0, "{name} ({mode}): rotation error {rot}°");
         assert!(trans < 0.01, "{name} ({mode}): translation error {trans}");
         if mode == Mode::Sim3 {

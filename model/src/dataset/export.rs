@@ -24,9 +24,9 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use super::{sanitize, DatasetError, GroundTruth, Pair, PartialKind};
-use crate::formats::colmap;
+use crate::geometry::transform::{Mode, Sim3};
+use crate::sfm::formats::colmap;
 use crate::sfm::{ImageId, Point3DId, Reconstruction};
-use crate::transform::{Mode, Sim3};
 
 /// Neighbours of the PCA normals in the training export (as in the paper).
 pub const NORMAL_NEIGHBOURS: usize = 33;
@@ -249,8 +249,8 @@ fn write_training_arrays(
         format!("{prefix}_viewpoints.npy"),
         npy("<f4", &[n, 3], &flat(cloud.viewpoints())),
     )?;
-    let index = crate::spatial::KdIndex::new(cloud.points());
-    let normals: Vec<nalgebra::Point3<f64>> = crate::normals::estimate_normals(
+    let index = crate::geometry::spatial::KdIndex::new(cloud.points());
+    let normals: Vec<nalgebra::Point3<f64>> = crate::geometry::normals::estimate_normals(
         cloud.points(),
         cloud.viewpoints(),
         NORMAL_NEIGHBOURS,
@@ -301,7 +301,7 @@ pub fn npy(descr: &str, shape: &[usize], data: &[u8]) -> Vec<u8> {
 /// Reads the pair list of a dataset directory: `index.json`, each pair's `gt.json` (validated,
 /// see [`GroundTruthFile`]) and the paths of its source and target models (which must be
 /// directories; the models themselves are read by the caller with
-/// [`crate::formats::colmap::read_model`]).
+/// [`crate::sfm::formats::colmap::read_model`]).
 pub fn read_pairs(dir: &Path) -> Result<Vec<PairOnDisk>, DatasetError> {
     let index_path = dir.join(INDEX_FILE);
     if !index_path.is_file() {
@@ -345,8 +345,8 @@ pub fn read_pairs(dir: &Path) -> Result<Vec<PairOnDisk>, DatasetError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::dataset::synth::{generate, SynthOptions};
     use crate::dataset::{make_pairs, DatasetOptions, ModeChoice};
-    use crate::synth::{generate, SynthOptions};
 
     #[test]
     fn npy_header_is_aligned_and_parsable() {

@@ -20,7 +20,7 @@
 //! 3. **Pairs** ([`pairs::select_pairs`]): only between partials of the same kind with
 //!    disjoint image sets, kept when the overlap of the supplementary
 //!    (`metrics::overlap`, τ = `overlap_tau` in units of the source partial's robust σ/√2 from
-//!    [`crate::prepare::robust_scale`]) is at least `min_overlap`. Quotas: `⌈pairs_per_scene/2⌉`
+//!    [`crate::registration::prepare::robust_scale`]) is at least `min_overlap`. Quotas: `⌈pairs_per_scene/2⌉`
 //!    trajectory pairs and `⌊pairs_per_scene/2⌋` random-point pairs; a kind that has fewer
 //!    qualifying pairs gives fewer (no filling from the other kind).
 //! 4. **Frames**: source and target are each moved by an independent random similarity
@@ -33,8 +33,10 @@
 //! than loop. [`export`] writes and reads the on-disk layout.
 
 pub mod export;
+pub mod fleet;
 pub mod pairs;
 pub mod partial;
+pub mod synth;
 pub mod trajectory;
 pub mod triangulate;
 
@@ -47,8 +49,8 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use crate::geometry::transform::{Mode, Sim3};
 use crate::sfm::{CameraId, ImageId, Point3DId, Reconstruction};
-use crate::transform::{Mode, Sim3};
 
 pub use export::{read_pairs, write_pairs, PairOnDisk};
 pub use partial::{retriangulate_subset, transform_reconstruction, PartialReconstruction};
@@ -140,7 +142,7 @@ impl Default for DatasetOptions {
         Self {
             pairs_per_scene: 20,
             min_overlap: 0.3,
-            overlap_tau: crate::metrics::OVERLAP_TAU,
+            overlap_tau: crate::eval::metrics::OVERLAP_TAU,
             mode: ModeChoice::Both,
             n_low: 75,
             n_high: 300,
@@ -226,7 +228,7 @@ pub enum DatasetError {
         source: serde_json::Error,
     },
     #[error("cannot write COLMAP model: {0}")]
-    Format(#[from] crate::formats::FormatError),
+    Format(#[from] crate::sfm::formats::FormatError),
     #[error("invalid pair {name:?}: {reason}")]
     InvalidPair { name: String, reason: String },
 }
@@ -294,14 +296,32 @@ pub fn make_pairs(
     .entered();
     let poses = trajectory::image_poses(scene);
     let min_images = opts.min_partial_images.max(2);
-    if poses.len() < 2 * min_images {
+    check_scene(scene, scene_name, poses.len(), min_images)?;
+    let mut rng = ChaCha8Rng::seed_from_u64(mix(opts.seed, fnv1a(scene_name.as_bytes())));
+    let specs = image_subsets(scene, &poses, min_images, opts, &mut rng);
+    let built = retriangulate_all(scene, specs, opts)?;
+    let selected = select_all(&built, opts, &mut rng);
+    let out = frame_pairs(&built, selected, scene_name, opts, &mut rng);
+    tracing::info!(
+        scene = scene_name,
+        pairs = out.len(),
+        partials = built.len(),
+        "dataset pairs"
+    );
+    Ok(out)
+}
+
+/// A scene must have `2 · min_images` posed images (two disjoint partials) and some points.
+fn check_scene(
+    scene: &Reconstruction,
+    scene_name: &str,
+    posed: usize,
+    min_images: usize,
+) -> Result<(), DatasetError> {
+    if posed < 2 * min_images {
         return Err(DatasetError::SceneTooSmall {
             scene: scene_name.to_string(),
-            reason: format!(
-                "{} posed images, need at least {}",
-                poses.len(),
-                2 * min_images
-            ),
+            reason: format!("{posed} posed images, need at least {}", 2 * min_images),
         });
     }
     if scene.points.is_empty() {
@@ -310,74 +330,95 @@ pub fn make_pairs(
             reason: "no 3D points".into(),
         });
     }
-    let mut rng = ChaCha8Rng::seed_from_u64(mix(opts.seed, fnv1a(scene_name.as_bytes())));
+    Ok(())
+}
 
-    // 1. Image subsets.
+/// Step 1: image subsets, `opts.rounds` rounds of each kind (trajectories first), at most
+/// `opts.max_partials_per_kind` per kind.
+fn image_subsets(
+    scene: &Reconstruction,
+    poses: &[trajectory::ImagePose],
+    min_images: usize,
+    opts: &DatasetOptions,
+    rng: &mut ChaCha8Rng,
+) -> Vec<(PartialKind, Vec<ImageId>)> {
+    let _s = tracing::debug_span!("subsets").entered();
     let mut specs: Vec<(PartialKind, Vec<ImageId>)> = Vec::new();
-    {
-        let _s = tracing::debug_span!("subsets").entered();
-        let scales = trajectory::DistanceScales::from_poses(&poses);
-        let (lo, hi) = trajectory::scaled_bounds(
-            poses.len(),
-            opts.n_low,
-            opts.n_high,
-            opts.max_image_fraction,
-            min_images,
-        );
-        let mut count = 0;
-        for _ in 0..opts.rounds {
-            for t in trajectory::trajectory_round(&poses, &scales, lo, hi, &mut rng) {
-                if count < opts.max_partials_per_kind {
-                    specs.push((PartialKind::Trajectory, t.images));
-                    count += 1;
-                }
-            }
-        }
-        let frac = (opts.max_image_fraction * poses.len() as f64).floor() as usize;
-        let target = opts.max_random_images.min(frac.max(min_images));
-        let mut count = 0;
-        for _ in 0..opts.rounds {
-            for set in partial::random_point_round(scene, target, min_images, &mut rng) {
-                if count < opts.max_partials_per_kind {
-                    specs.push((PartialKind::RandomPoints, set));
-                    count += 1;
-                }
+    let scales = trajectory::DistanceScales::from_poses(poses);
+    let (lo, hi) = trajectory::scaled_bounds(
+        poses.len(),
+        opts.n_low,
+        opts.n_high,
+        opts.max_image_fraction,
+        min_images,
+    );
+    let mut count = 0;
+    for _ in 0..opts.rounds {
+        for t in trajectory::trajectory_round(poses, &scales, lo, hi, rng) {
+            if count < opts.max_partials_per_kind {
+                specs.push((PartialKind::Trajectory, t.images));
+                count += 1;
             }
         }
     }
+    let frac = (opts.max_image_fraction * poses.len() as f64).floor() as usize;
+    let target = opts.max_random_images.min(frac.max(min_images));
+    let mut count = 0;
+    for _ in 0..opts.rounds {
+        for set in partial::random_point_round(scene, target, min_images, rng) {
+            if count < opts.max_partials_per_kind {
+                specs.push((PartialKind::RandomPoints, set));
+                count += 1;
+            }
+        }
+    }
+    specs
+}
 
-    // 2. Re-triangulation (parallel over partials).
-    let built: Vec<Option<Built>> = {
-        let _s = tracing::debug_span!("retriangulate", partials = specs.len()).entered();
-        specs
-            .into_par_iter()
-            .map(|(kind, order)| -> Result<Option<Built>, DatasetError> {
-                let part = partial::retriangulate_subset(scene, &order, &opts.triangulation)?;
-                if part.reconstruction.points.len() < opts.min_partial_points.max(1) {
-                    return Ok(None);
-                }
-                let points: Vec<Point3<f64>> =
-                    part.reconstruction.points.values().map(|p| p.xyz).collect();
-                let Ok(rs) = crate::prepare::robust_scale(&points) else {
-                    return Ok(None);
-                };
-                let mut sorted = order.clone();
-                sorted.sort_unstable();
-                Ok(Some(Built {
-                    kind,
-                    order,
-                    sorted,
-                    part,
-                    points,
-                    centroid: rs.centroid,
-                    unit: rs.unit,
-                }))
-            })
-            .collect::<Result<_, _>>()?
-    };
-    let built: Vec<Built> = built.into_iter().flatten().collect();
+/// Step 2: re-triangulates every subset from its own observations (in parallel); subsets with
+/// fewer than `opts.min_partial_points` points, or without a robust scale, are dropped.
+fn retriangulate_all(
+    scene: &Reconstruction,
+    specs: Vec<(PartialKind, Vec<ImageId>)>,
+    opts: &DatasetOptions,
+) -> Result<Vec<Built>, DatasetError> {
+    let _s = tracing::debug_span!("retriangulate", partials = specs.len()).entered();
+    let built: Vec<Option<Built>> = specs
+        .into_par_iter()
+        .map(|(kind, order)| -> Result<Option<Built>, DatasetError> {
+            let part = partial::retriangulate_subset(scene, &order, &opts.triangulation)?;
+            if part.reconstruction.points.len() < opts.min_partial_points.max(1) {
+                return Ok(None);
+            }
+            let points: Vec<Point3<f64>> =
+                part.reconstruction.points.values().map(|p| p.xyz).collect();
+            let Ok(rs) = crate::registration::prepare::robust_scale(&points) else {
+                return Ok(None);
+            };
+            let mut sorted = order.clone();
+            sorted.sort_unstable();
+            Ok(Some(Built {
+                kind,
+                order,
+                sorted,
+                part,
+                points,
+                centroid: rs.centroid,
+                unit: rs.unit,
+            }))
+        })
+        .collect::<Result<_, _>>()?;
+    Ok(built.into_iter().flatten().collect())
+}
 
-    // 3. Pair selection per kind.
+/// Step 3: overlapping disjoint pairs, half of `opts.pairs_per_scene` per kind (trajectories
+/// get the odd one).
+fn select_all(
+    built: &[Built],
+    opts: &DatasetOptions,
+    rng: &mut ChaCha8Rng,
+) -> Vec<(PartialKind, pairs::Selected)> {
+    let _s = tracing::debug_span!("select_pairs").entered();
     let summaries: Vec<pairs::PartialSummary> = built
         .iter()
         .map(|b| pairs::PartialSummary {
@@ -391,29 +432,36 @@ pub fn make_pairs(
         (PartialKind::RandomPoints, opts.pairs_per_scene / 2),
     ];
     let mut selected: Vec<(PartialKind, pairs::Selected)> = Vec::new();
-    {
-        let _s = tracing::debug_span!("select_pairs").entered();
-        for (kind, quota) in quotas {
-            let members: Vec<usize> = built
-                .iter()
-                .enumerate()
-                .filter(|(_, b)| b.kind == kind)
-                .map(|(i, _)| i)
-                .collect();
-            let sel = pairs::select_pairs(
-                &summaries,
-                &members,
-                quota,
-                opts.min_overlap,
-                opts.overlap_tau,
-                opts.max_overlap_evaluations,
-                &mut rng,
-            );
-            selected.extend(sel.into_iter().map(|s| (kind, s)));
-        }
+    for (kind, quota) in quotas {
+        let members: Vec<usize> = built
+            .iter()
+            .enumerate()
+            .filter(|(_, b)| b.kind == kind)
+            .map(|(i, _)| i)
+            .collect();
+        let sel = pairs::select_pairs(
+            &summaries,
+            &members,
+            quota,
+            opts.min_overlap,
+            opts.overlap_tau,
+            opts.max_overlap_evaluations,
+            rng,
+        );
+        selected.extend(sel.into_iter().map(|s| (kind, s)));
     }
+    selected
+}
 
-    // 4. Random frames and ground truth.
+/// Step 4: each selected pair in each mode, both partials moved into random frames, with
+/// ground truth.
+fn frame_pairs(
+    built: &[Built],
+    selected: Vec<(PartialKind, pairs::Selected)>,
+    scene_name: &str,
+    opts: &DatasetOptions,
+    rng: &mut ChaCha8Rng,
+) -> Vec<Pair> {
     let safe_scene = sanitize(scene_name);
     let mut out = Vec::new();
     let mut per_kind: BTreeMap<&'static str, usize> = BTreeMap::new();
@@ -429,7 +477,7 @@ pub fn make_pairs(
                 s.unit,
                 opts.scale_range,
                 opts.translation_range,
-                &mut rng,
+                rng,
             );
             let target_from_scene = pairs::random_frame(
                 mode,
@@ -437,7 +485,7 @@ pub fn make_pairs(
                 t.unit,
                 opts.scale_range,
                 opts.translation_range,
-                &mut rng,
+                rng,
             );
             let target_from_source = target_from_scene * source_from_scene.inverse();
             out.push(Pair {
@@ -460,13 +508,7 @@ pub fn make_pairs(
             });
         }
     }
-    tracing::info!(
-        scene = scene_name,
-        pairs = out.len(),
-        partials = built.len(),
-        "dataset pairs"
-    );
-    Ok(out)
+    out
 }
 
 /// A filesystem-safe version of a name: ASCII letters, digits, '-' and '_' kept, anything
@@ -507,7 +549,7 @@ fn mix(a: u64, b: u64) -> u64 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::synth::{generate_scene, SynthOptions, SynthScene};
+    use crate::dataset::synth::{generate_scene, SynthOptions, SynthScene};
     use std::collections::BTreeSet;
 
     fn scene() -> SynthScene {

@@ -6,9 +6,9 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
-use crate::metrics;
+use crate::eval::metrics;
+use crate::geometry::transform::{Mode, Sim3};
 use crate::sfm::ImageId;
-use crate::transform::{Mode, Sim3};
 
 /// A random frame for one partial, `new_from_scene`:
 /// `x_new = s·R·(x − centroid) + s·unit·v`, with `R` from ZYX Euler angles each uniform in

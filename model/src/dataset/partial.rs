@@ -10,8 +10,8 @@ use rayon::prelude::*;
 
 use super::triangulate::{triangulate_track, TriangulatedTrack, TriangulationOptions};
 use super::DatasetError;
+use crate::geometry::transform::Sim3;
 use crate::sfm::{ImageId, Point3D, Point3DId, Reconstruction, TrackElement};
-use crate::transform::Sim3;
 
 /// A re-triangulated partial reconstruction, in the scene's frame.
 #[derive(Debug, Clone, PartialEq)]
@@ -211,12 +211,12 @@ pub fn random_point_round(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::camera;
-    use crate::synth::{generate_scene, SynthOptions};
+    use crate::dataset::synth::{generate_scene, SynthOptions};
+    use crate::sfm::camera;
     use nalgebra::{Rotation3, Vector3};
     use rand::SeedableRng;
 
-    fn tiny(noise: f64) -> crate::synth::SynthScene {
+    fn tiny(noise: f64) -> crate::dataset::synth::SynthScene {
         let opts = SynthOptions {
             num_images: 20,
             surface_samples: 1500,

@@ -2,7 +2,7 @@
 //!
 //! This is the re-triangulation step of the dataset pipeline (the paper keeps the poses of the
 //! joint reconstruction and only triangulates): every observation's pixel is unprojected to a
-//! normalised ray with [`crate::camera::unproject`], a linear multi-view DLT (SVD of the stacked
+//! normalised ray with [`crate::sfm::camera::unproject`], a linear multi-view DLT (SVD of the stacked
 //! `2n × 4` system, in a frame centred on and scaled by the observing cameras for conditioning)
 //! gives the point, then observations whose reprojection error exceeds the threshold (or that
 //! see the point behind the camera) are dropped one at a time, worst first, and the point is
@@ -16,7 +16,7 @@
 use nalgebra::{DMatrix, Matrix3, Point2, Point3, Vector3};
 use serde::{Deserialize, Serialize};
 
-use crate::camera;
+use crate::sfm::camera;
 use crate::sfm::{Camera, Image, ImageId, TrackElement};
 
 /// Acceptance thresholds of [`triangulate`].
@@ -281,7 +281,7 @@ fn max_ray_angle_deg(rays: &[Ray], x: &Vector3<f64>) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::camera::CameraModel;
+    use crate::sfm::camera::CameraModel;
     use nalgebra::{Rotation3, UnitQuaternion};
 
     fn cam() -> Camera {

@@ -129,10 +129,6 @@ class PrepareTest(unittest.TestCase):
         self.assertEqual(len(set(nb.superpoints.tolist())), nb.superpoints.shape[0])
 
 
-if __name__ == "__main__":
-    unittest.main()
-
-
 class TieOrderTest(unittest.TestCase):
     def test_equal_distances_are_ordered_by_index(self) -> None:
         # 30 copies of one point among others: every tie must come out in index order, also
@@ -216,3 +212,7 @@ class ReleaseTest(unittest.TestCase):
         self.assertEqual(pick(fpfh=res(0.5, 0.4), network=res(0.6, 0.5),
                               hybrid=res(0.6, 0.5)), "network")
         self.assertEqual(pick(fpfh=res(0.5, 0.4), hybrid=res(0.5, 0.4)), "fpfh")
+
+
+if __name__ == "__main__":
+    unittest.main()

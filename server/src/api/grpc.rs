@@ -8,7 +8,7 @@ use colabsfm_proto::v1::map_service_server::MapService;
 use tokio_stream::{Stream, StreamExt};
 use tonic::{Request, Response, Status, Streaming};
 
-use crate::app::{upload_too_large, App, RegisterInput, Side, UploadInput};
+use crate::app::{upload_too_large, App, ChangeKind, RegisterInput, Side, UploadInput};
 use crate::convert;
 use crate::error::ApiError;
 use crate::ingest::{UploadData, UploadFormat};
@@ -182,7 +182,7 @@ impl MapService for GrpcService {
             method: Some(r.method),
             run_async: r.r#async,
         };
-        Ok(Response::new(self.app.register(&p, input).await?))
+        Ok(Response::new(self.app.register(&p, input).await?.to_pb()))
     }
 
     async fn get_registration(
@@ -219,7 +219,7 @@ impl MapService for GrpcService {
         let snapshot = app.graph_pb(&p.tenant_id).await?;
         let (tx, rx) = tokio::sync::mpsc::channel::<Result<pb::GraphEvent, Status>>(16);
         let first = pb::GraphEvent {
-            kind: "snapshot".into(),
+            kind: ChangeKind::Snapshot.as_str().to_string(),
             map_id: String::new(),
             registration_id: String::new(),
             graph: Some(snapshot),
@@ -249,7 +249,7 @@ impl MapService for GrpcService {
                     }
                 };
                 let ev = pb::GraphEvent {
-                    kind: change.kind.to_string(),
+                    kind: change.kind.as_str().to_string(),
                     map_id: change.map_id,
                     registration_id: change.registration_id,
                     graph: Some(graph),

@@ -230,7 +230,7 @@ fn form_upload(
         .filter_map(|(n, f, d)| {
             let name = f.clone().unwrap_or_else(|| n.clone());
             let base = name.rsplit('/').next().unwrap_or(&name).to_string();
-            model::formats::colmap::is_model_file_name(&base).then(|| (base, d.clone()))
+            model::sfm::formats::colmap::is_model_file_name(&base).then(|| (base, d.clone()))
         })
         .collect();
     if !colmap.is_empty() {
@@ -437,7 +437,7 @@ async fn register(
             ))
         })
         .await
-        .map_err(|e| ApiError::Internal(e.to_string()))??;
+        .map_err(|e| ApiError::Internal(format!("cloud parser crashed: {e}")))??;
         RegisterInput {
             source: s,
             target: t,
@@ -467,17 +467,13 @@ async fn register(
             run_async: j.run_async.or(query_async).unwrap_or(false),
         }
     };
-    let resp = app.register(&p, input).await?;
-    let done = resp
-        .job
-        .as_ref()
-        .is_some_and(|j| j.state == "done" || j.state == "failed");
-    let status = if done {
+    let outcome = app.register(&p, input).await?;
+    let status = if outcome.finished() {
         StatusCode::OK
     } else {
         StatusCode::ACCEPTED
     };
-    Ok((status, Json(resp)).into_response())
+    Ok((status, Json(outcome.to_pb())).into_response())
 }
 
 async fn get_registration(

@@ -6,27 +6,45 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Instant;
 
-use model::bench::{self, PairOutcome, Row};
 use model::dataset::{self, PairOnDisk};
-use model::metrics::PairMetrics;
-use model::pipeline;
-use model::prepare::{normalised_transform, pair_units, robust_scale, Normalised};
-use model::{metrics, PointCloud, Sim3};
-use nalgebra::{Matrix4, Point3};
+use model::eval::bench::{self, PairOutcome, Row};
+use model::eval::metrics;
+use model::eval::metrics::PairMetrics;
+use model::registration::method::Method;
+use model::registration::prepare::{normalised_transform, pair_units, robust_scale};
+use model::{PointCloud, Sim3};
+use nalgebra::Matrix4;
 use serde::Deserialize;
 use serde_json::json;
 
 use super::register::parse_options;
 use super::{load_map, progress, Failure, NetworkArgs};
 
+/// `colabsfm bench --pairs DIR …` or `colabsfm bench fleet …`.
+#[derive(Debug, clap::Args)]
+#[command(args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
+pub struct BenchCli {
+    #[command(subcommand)]
+    pub command: Option<BenchCommand>,
+    #[command(flatten)]
+    pub pairs: BenchArgs,
+}
+
+#[derive(Debug, clap::Subcommand)]
+pub enum BenchCommand {
+    /// Merge a fleet (`dataset fleet`) in random upload orders through the server's merge
+    /// policy, in-process, and print pair recall, wrong-pose pairs, false merges, components.
+    Fleet(super::fleet::FleetBenchArgs),
+}
+
 #[derive(Debug, clap::Args)]
 pub struct BenchArgs {
     /// Pair folder written by `colabsfm dataset make|synth`.
-    #[arg(long)]
-    pub pairs: PathBuf,
+    #[arg(long, required = true)]
+    pub pairs: Option<PathBuf>,
     /// Method: auto (the loaded model's default_method, else fpfh), fpfh, network, hybrid.
     #[arg(long, default_value = "auto")]
-    pub method: String,
+    pub method: Method,
     #[command(flatten)]
     pub network: NetworkArgs,
     /// Repeat the whole run with seeds 0..RUNS (RANSAC is random) and report the mean.
@@ -73,13 +91,24 @@ struct ExternalPair {
     runtime_ms: f64,
 }
 
-pub fn run(args: BenchArgs) -> Result<ExitCode, Failure> {
-    let pairs = dataset::read_pairs(&args.pairs)
-        .map_err(|e| Failure::input(format!("{}: {e}", args.pairs.display())))?;
+pub fn run(cli: BenchCli) -> Result<ExitCode, Failure> {
+    match cli.command {
+        Some(BenchCommand::Fleet(args)) => super::fleet::bench(args),
+        None => run_pairs(cli.pairs),
+    }
+}
+
+fn run_pairs(args: BenchArgs) -> Result<ExitCode, Failure> {
+    let dir = args
+        .pairs
+        .clone()
+        .ok_or_else(|| Failure::input("--pairs DIR is required"))?;
+    let pairs =
+        dataset::read_pairs(&dir).map_err(|e| Failure::input(format!("{}: {e}", dir.display())))?;
     if pairs.is_empty() {
         return Err(Failure::input(format!(
             "{}: no pairs listed",
-            args.pairs.display()
+            dir.display()
         )));
     }
     let loaded = pairs
@@ -143,12 +172,12 @@ fn run_method(
     loaded: &[Loaded],
 ) -> Result<(String, Vec<Vec<PairOutcome>>), Failure> {
     let base = parse_options(args.options.as_deref())?;
-    let mut registrar = args.network.registrar();
+    let mut registrar = args.network.registrar_for(args.method);
     let method = registrar
-        .resolve(&args.method)
+        .resolve(args.method)
         .map_err(|e| Failure::input(e.to_string()))?;
-    let label = match (method, registrar.network()) {
-        (m @ ("network" | "hybrid"), Some(n)) => format!("{m} ({})", n.manifest().name),
+    let label = match registrar.network() {
+        Some(n) if method.needs_network() => format!("{method} ({})", n.manifest().name),
         _ => method.to_string(),
     };
     let mut stages: BTreeMap<String, Vec<f64>> = BTreeMap::new();
@@ -159,7 +188,7 @@ fn run_method(
         for l in loaded {
             let mut opts = base.clone();
             opts.mode = l.pair.gt.mode;
-            opts.method = args.method.clone();
+            opts.method = args.method;
             opts.prepare.max_points = args.max_points;
             opts.prepare.seed = seed;
             opts.ransac.seed = seed;
@@ -183,7 +212,7 @@ fn run_method(
                         &gt_norm,
                         metrics::IR_TAU,
                     );
-                    let (centroid, unit) = frame_of(&d.source, &d.target);
+                    let (centroid, unit) = metrics::error_frame(&d.source, &d.target);
                     PairMetrics::new(
                         Some(&d.registration.target_from_source),
                         gt,
@@ -192,11 +221,6 @@ fn run_method(
                         ir,
                         d.correspondences.len(),
                     )
-                }
-                Err(pipeline::RegisterError::UnknownMethod(m, known)) => {
-                    return Err(Failure::input(format!(
-                        "unknown method {m:?} (available: {known})"
-                    )))
                 }
                 Err(e) => {
                     tracing::info!(pair = %l.pair.name, "registration failed: {e}");
@@ -220,7 +244,7 @@ fn run_method(
     if !args.json {
         let line: Vec<String> = stages
             .iter()
-            .map(|(k, v)| format!("{k} {:.1}", model::metrics::median(v.iter().copied())))
+            .map(|(k, v)| format!("{k} {:.1}", model::eval::metrics::median(v.iter().copied())))
             .collect();
         eprintln!(
             "median ms per stage ({label}, successful pairs): {}",
@@ -293,20 +317,10 @@ fn sim3_from_matrix(m: &[[f64; 4]; 4]) -> Option<Sim3> {
         return None;
     }
     let scale = det.cbrt();
-    let rot = model::transform::nearest_rotation(&(sr / scale));
+    let rot = model::geometry::transform::nearest_rotation(&(sr / scale));
     let t = m.fixed_view::<3, 1>(0, 3).into_owned();
     let s = Sim3::new(scale, rot, t);
     s.is_valid().then_some(s)
-}
-
-/// Where and in which unit errors are measured: the source centroid (source map frame) and one
-/// normalised unit in target map units, from the same normalisation the pipeline uses.
-fn frame_of(source: &Normalised, target: &Normalised) -> (Point3<f64>, f64) {
-    let centroid = source
-        .normalised_from_map
-        .inverse()
-        .apply(&Point3::origin());
-    (centroid, 1.0 / target.normalised_from_map.scale)
 }
 
 /// Mean of each (mode, scene) row over runs (medians: the median of the runs' medians).

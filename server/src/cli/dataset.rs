@@ -3,9 +3,9 @@
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
+use model::dataset::synth::{self, Layout, SynthOptions};
 use model::dataset::{self, DatasetOptions, ModeChoice};
-use model::formats::colmap;
-use model::synth::{self, Layout, SynthOptions};
+use model::sfm::formats::colmap;
 
 use super::{progress, Failure};
 
@@ -15,6 +15,9 @@ pub enum DatasetCommand {
     Make(MakeArgs),
     /// Generate synthetic SfM scenes (COLMAP models), optionally cut into pairs too.
     Synth(SynthArgs),
+    /// Cut places into short device-session maps, each in its own Sim(3) frame, with a truth
+    /// file (each map's place and world_from_map, and which pairs overlap).
+    Fleet(super::fleet::FleetDatasetArgs),
 }
 
 #[derive(Debug, clap::Args)]
@@ -97,6 +100,7 @@ impl PairArgs {
 
 pub fn run(cmd: DatasetCommand) -> Result<ExitCode, Failure> {
     match cmd {
+        DatasetCommand::Fleet(args) => super::fleet::dataset(args),
         DatasetCommand::Make(args) => {
             let opts = args.pairs.options()?;
             let scenes = args
@@ -186,7 +190,7 @@ fn make_pairs(
 }
 
 /// A scene's name: its folder name, or the parent's when the folder is COLMAP's `sparse/0`.
-fn scene_name(dir: &Path) -> String {
+pub(super) fn scene_name(dir: &Path) -> String {
     let comps: Vec<String> = dir
         .components()
         .filter_map(|c| c.as_os_str().to_str().map(str::to_string))

@@ -5,13 +5,16 @@
 
 mod bench;
 mod dataset;
+mod fleet;
 mod register;
 mod speed;
 
 use std::path::Path;
 use std::process::ExitCode;
 
-use model::pipeline::RegisterError;
+use colabsfm_server::network;
+use model::registration::method::Method;
+use model::registration::pipeline::{RegisterError, Registrar};
 use model::PointCloud;
 
 #[derive(Debug, clap::Parser)]
@@ -36,8 +39,9 @@ pub enum Command {
     /// Make registration pairs from reconstructions, or generate synthetic scenes.
     #[command(subcommand)]
     Dataset(dataset::DatasetCommand),
-    /// Run a registration method over a pair folder and print IR / FMR / RR.
-    Bench(bench::BenchArgs),
+    /// Run a registration method over a pair folder and print IR / FMR / RR, or merge a fleet
+    /// (`bench fleet`).
+    Bench(bench::BenchCli),
     /// Time registration of two generated maps, stage by stage, against the FPFH baseline.
     Speed(speed::SpeedArgs),
     /// Run the map-merging server (gRPC + HTTP).
@@ -94,28 +98,42 @@ pub struct NetworkArgs {
 
 impl NetworkArgs {
     /// A registrar with this model (classical, with a warning, when it cannot be loaded).
-    pub fn registrar(&self) -> model::pipeline::Registrar {
-        self.registrar_with_cache(model::network::DEFAULT_ENCODER_CACHE)
+    pub fn registrar(&self) -> Registrar {
+        self.registrar_with_cache(model::registration::network::DEFAULT_ENCODER_CACHE)
     }
 
     /// [`NetworkArgs::registrar`] with `encoder_cache` cached encodings (0: none).
-    pub fn registrar_with_cache(&self, encoder_cache: usize) -> model::pipeline::Registrar {
+    pub fn registrar_with_cache(&self, encoder_cache: usize) -> Registrar {
+        network::registrar(&self.settings(encoder_cache))
+    }
+
+    /// A registrar for runs of `method` only: ONNX Runtime is loaded only when that method
+    /// (with `auto` resolved by the model's manifest) uses the network.
+    pub fn registrar_for(&self, method: Method) -> Registrar {
+        network::registrar_for(
+            &self.settings(model::registration::network::DEFAULT_ENCODER_CACHE),
+            method,
+        )
+    }
+
+    fn settings(&self, encoder_cache: usize) -> network::NetworkSettings {
         let threads = self.threads.unwrap_or_else(|| {
             std::thread::available_parallelism()
                 .map(|n| n.get())
                 .unwrap_or(1)
         });
-        colabsfm_server::network::registrar(&colabsfm_server::network::NetworkSettings {
-            source: colabsfm_server::network::ModelSource::parse(&self.model),
+        network::NetworkSettings {
+            source: network::ModelSource::parse(&self.model),
             threads: threads.max(1),
             encoder_cache,
-        })
+        }
     }
 }
 
 /// Loads a map (COLMAP folder or .ply) as a descriptor-free cloud, as bad input on failure.
 pub fn load_map(path: &Path) -> Result<PointCloud, Failure> {
-    model::formats::load_cloud(path).map_err(|e| Failure::input(format!("{}: {e}", path.display())))
+    model::sfm::formats::load_cloud(path)
+        .map_err(|e| Failure::input(format!("{}: {e}", path.display())))
 }
 
 fn init_tracing(filter: &str) {

@@ -3,7 +3,8 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use model::pipeline::{RegisterOptions, Registration};
+use model::registration::method::Method;
+use model::registration::pipeline::{RegisterOptions, Registration};
 use model::Mode;
 use serde_json::json;
 
@@ -20,7 +21,7 @@ pub struct RegisterArgs {
     pub mode: Mode,
     /// Method: auto (the loaded model's default_method, else fpfh), fpfh, network, hybrid.
     #[arg(long, default_value = "auto")]
-    pub method: String,
+    pub method: Method,
     #[command(flatten)]
     pub network: NetworkArgs,
     /// Print one JSON object instead of text.
@@ -46,12 +47,12 @@ pub fn run(args: RegisterArgs) -> Result<ExitCode, Failure> {
     let target = load_map(&args.target)?;
     let mut opts = parse_options(args.options.as_deref())?;
     opts.mode = args.mode;
-    opts.method = args.method.clone();
+    opts.method = args.method;
     opts.prepare.max_points = args.max_points;
     opts.prepare.seed = args.seed;
     opts.ransac.seed = args.seed;
     opts.icp.enabled = !args.no_icp;
-    let mut registrar = args.network.registrar();
+    let mut registrar = args.network.registrar_for(args.method);
     let reg = registrar
         .register(&source, &target, &opts)
         .map_err(Failure::from_register)?;

@@ -16,10 +16,12 @@ use std::collections::BTreeMap;
 use std::process::ExitCode;
 use std::time::Instant;
 
-use model::pipeline::{RegisterError, RegisterOptions, Registrar, Registration};
-use model::prepare::prepare;
-use model::synth::{self, SynthOptions};
-use model::{metrics, Mode, PointCloud, Sim3};
+use model::dataset::synth::{self, SynthOptions};
+use model::eval::metrics;
+use model::registration::method::Method;
+use model::registration::pipeline::{RegisterError, RegisterOptions, Registrar, Registration};
+use model::registration::prepare::prepare;
+use model::{Mode, PointCloud, Sim3};
 use nalgebra::{Rotation3, Vector3};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
@@ -167,20 +169,20 @@ pub fn run(args: SpeedArgs) -> Result<ExitCode, Failure> {
         ..super::register::parse_options(args.options.as_deref())?
     };
     let classical_opts = RegisterOptions {
-        method: "fpfh".into(),
+        method: Method::Fpfh,
         ..opts.clone()
     };
     let net_opts = RegisterOptions {
-        method: "network".into(),
+        method: Method::Network,
         ..opts.clone()
     };
     let hybrid_opts = RegisterOptions {
-        method: "hybrid".into(),
+        method: Method::Hybrid,
         ..opts.clone()
     };
     let mut cold_registrar = args.network.registrar_with_cache(0);
     cold_registrar
-        .resolve("network")
+        .resolve(Method::Network)
         .map_err(|e| Failure::input(e.to_string()))?;
     let name = cold_registrar
         .network()

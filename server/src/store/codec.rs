@@ -4,7 +4,7 @@
 //! normals present), then `n` points, `n` viewpoints and, when flagged, `n` normals, each as three
 //! f64 (x, y, z). Decoding checks the length exactly and re-validates the cloud's invariants.
 
-use model::cloud::{CloudError, PointCloud};
+use model::geometry::cloud::{CloudError, PointCloud};
 use nalgebra::{Point3, Vector3};
 
 const MAGIC: &[u8; 8] = b"CSFMCLD1";

@@ -12,7 +12,9 @@ pub mod codec;
 use std::str::FromStr;
 use std::time::Duration;
 
-use model::cloud::PointCloud;
+use model::geometry::cloud::PointCloud;
+use model::registration::method::RecordedMethod;
+use model::Mode;
 use sha2::{Digest, Sha256};
 use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
 use sqlx::{Row, SqlitePool};
@@ -70,6 +72,76 @@ impl Role {
             Role::Operator => "operator",
         }
     }
+
+    /// The role a stored name stands for.
+    pub fn parse(s: &str) -> Option<Self> {
+        [Role::User, Role::Operator]
+            .into_iter()
+            .find(|r| r.as_str() == s)
+    }
+}
+
+/// Why a registration was run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, sqlx::Type)]
+#[serde(rename_all = "lowercase")]
+#[sqlx(rename_all = "lowercase")]
+pub enum Origin {
+    /// A client asked for it (`Register`, `POST /register`).
+    Request,
+    /// Automatic merging of an upload.
+    Auto,
+}
+
+impl Origin {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Origin::Request => "request",
+            Origin::Auto => "auto",
+        }
+    }
+}
+
+/// Where a job is in its life: `Queued → Running → Done | Failed` (a failed attempt with
+/// attempts left, or an expired lease, goes back to `Queued`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, sqlx::Type)]
+#[sqlx(rename_all = "lowercase")]
+pub enum JobState {
+    Queued,
+    Running,
+    Done,
+    Failed,
+}
+
+impl JobState {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            JobState::Queued => "queued",
+            JobState::Running => "running",
+            JobState::Done => "done",
+            JobState::Failed => "failed",
+        }
+    }
+
+    /// Done or failed: the job will not change again.
+    pub fn is_finished(self) -> bool {
+        matches!(self, JobState::Done | JobState::Failed)
+    }
+}
+
+/// What a job does.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, sqlx::Type)]
+#[sqlx(rename_all = "lowercase")]
+pub enum JobKind {
+    /// Registers two maps or inline clouds (request: [`crate::app::RegisterJob`]).
+    Register,
+}
+
+impl JobKind {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            JobKind::Register => "register",
+        }
+    }
 }
 
 /// The caller behind an API key.
@@ -119,9 +191,12 @@ pub struct RegistrationRow {
     pub tenant_id: String,
     pub source_map_id: Option<String>,
     pub target_map_id: Option<String>,
-    pub origin: String,
-    pub mode: String,
-    pub method: String,
+    pub origin: Origin,
+    #[sqlx(try_from = "String")]
+    pub mode: Mode,
+    /// How it was computed (stored as [`RecordedMethod::encode`]).
+    #[sqlx(try_from = "String")]
+    pub method: RecordedMethod,
     pub model_version: String,
     pub scale: f64,
     pub qw: f64,
@@ -141,7 +216,8 @@ pub struct RegistrationRow {
     pub target_points: i64,
     /// JSON array of `{stage, ms}`.
     pub timings: String,
-    /// JSON array of `model::Candidate` (hybrid registrations; `[]` otherwise).
+    /// JSON array of `model::registration::pipeline::Candidate` (hybrid registrations; `[]`
+    /// otherwise).
     pub candidates: String,
     pub created_at: i64,
 }
@@ -151,8 +227,8 @@ pub struct RegistrationRow {
 pub struct JobRow {
     pub id: String,
     pub tenant_id: String,
-    pub kind: String,
-    pub state: String,
+    pub kind: JobKind,
+    pub state: JobState,
     pub request: Vec<u8>,
     pub attempts: i64,
     pub max_attempts: i64,
@@ -173,8 +249,10 @@ pub enum Enqueued {
     },
 }
 
-/// The prepared cache of a map.
-pub struct PreparedCache {
+/// The prepared form of a map as the store keeps it: the options it was prepared with (JSON)
+/// and the serialised [`model::registration::prepare::Prepared`]; both `None` until a worker
+/// has prepared the map.
+pub struct StoredPrepared {
     pub options: Option<String>,
     pub blob: Option<Vec<u8>>,
 }
@@ -324,11 +402,9 @@ impl Store {
         Ok(Some(Principal {
             tenant_id: row.try_get(0)?,
             tenant_name: row.try_get(1)?,
-            role: if role == "operator" {
-                Role::Operator
-            } else {
-                Role::User
-            },
+            role: Role::parse(&role).ok_or_else(|| {
+                StoreError::Corrupt(format!("API key with unknown role {role:?}"))
+            })?,
         }))
     }
 
@@ -422,7 +498,7 @@ impl Store {
         &self,
         tenant_id: &str,
         id: &str,
-    ) -> Result<Option<PreparedCache>, StoreError> {
+    ) -> Result<Option<StoredPrepared>, StoreError> {
         let row = sqlx::query(
             "SELECT prepared_options, prepared FROM maps WHERE tenant_id = ? AND id = ?",
         )
@@ -431,7 +507,7 @@ impl Store {
         .fetch_optional(&self.pool)
         .await?;
         row.map(|r| {
-            Ok(PreparedCache {
+            Ok(StoredPrepared {
                 options: r.try_get(0)?,
                 blob: r.try_get(1)?,
             })
@@ -536,7 +612,7 @@ impl Store {
     pub async fn enqueue_job(
         &self,
         tenant_id: &str,
-        kind: &str,
+        kind: JobKind,
         request: &[u8],
         clouds: &[(i64, &PointCloud)],
         max_attempts: u32,
@@ -685,9 +761,9 @@ impl Store {
         .bind(&reg.tenant_id)
         .bind(&source)
         .bind(&target)
-        .bind(&reg.origin)
-        .bind(&reg.mode)
-        .bind(&reg.method)
+        .bind(reg.origin)
+        .bind(reg.mode.as_str())
+        .bind(reg.method.encode())
         .bind(&reg.model_version)
         .bind(reg.scale)
         .bind(reg.qw)
@@ -847,6 +923,10 @@ mod tests {
         let r = s.get_registration("t", "r").await.unwrap().expect("kept");
         assert_eq!((r.scale, r.tz, r.inliers), (2.0, 3.0, 5));
         assert_eq!(r.candidates, "[]");
+        assert_eq!(
+            (r.origin, r.mode, r.method.encode().as_str()),
+            (Origin::Request, Mode::Sim3, "fpfh")
+        );
     }
 
     #[tokio::test]
@@ -896,23 +976,23 @@ mod tests {
 
         for _ in 0..2 {
             let e = s
-                .enqueue_job(&a.id, "register", b"{}", &[(0, &c)], 2, Some(2))
+                .enqueue_job(&a.id, JobKind::Register, b"{}", &[(0, &c)], 2, Some(2))
                 .await
                 .unwrap();
             assert!(matches!(e, Enqueued::Job(_)));
         }
         let e = s
-            .enqueue_job(&a.id, "register", b"{}", &[], 2, Some(2))
+            .enqueue_job(&a.id, JobKind::Register, b"{}", &[], 2, Some(2))
             .await
             .unwrap();
         assert!(matches!(e, Enqueued::Full { capacity: 2 }));
         let j = s.claim_job(Duration::from_secs(30)).await.unwrap().unwrap();
-        assert_eq!((j.state.as_str(), j.attempts), ("running", 1));
+        assert_eq!((j.state, j.attempts), (JobState::Running, 1));
         assert_eq!(s.job_clouds(&j.id).await.unwrap().len(), 1);
         s.fail_job(&j.id, "boom", true).await.unwrap();
         assert_eq!(
             s.get_job(&a.id, &j.id).await.unwrap().unwrap().state,
-            "queued"
+            JobState::Queued
         );
         assert_eq!(s.job_counts().await.unwrap(), (2, 0));
         assert!(s.delete_map(&a.id, &m.id).await.unwrap());

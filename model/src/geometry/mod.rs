@@ -1,0 +1,8 @@
+//! Geometry layer: rigid and similarity transforms, point clouds, k-d tree queries, normal
+//! estimation and robust statistics. Depends on nothing else in the crate.
+
+pub mod cloud;
+pub mod normals;
+pub mod spatial;
+pub mod stats;
+pub mod transform;

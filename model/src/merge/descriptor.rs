@@ -1,0 +1,313 @@
+//! A rotation-, translation- and scale-invariant global descriptor of a map, used to pick
+//! automatic-merge candidates when a tenant holds many maps.
+//!
+//! Three normalised histograms, each invariant to rotation, translation and uniform scale:
+//! - `local`: local shape, a 6×6 histogram of (linearity, planarity) of the 16-neighbour
+//!   covariance eigenvalues at ~600 sampled points (crop-insensitive: it describes surfaces);
+//! - `d2`: distances between random point pairs over their median (Osada et al.'s D2);
+//! - `radial`: distances to the coordinate-wise median centroid over their median.
+//!
+//! Distance: `L1(local) + 0.25·(L1(d2) + L1(radial))`. Its recall is checked by the test
+//! `candidates_of_moved_crops_include_their_partner` (16 maps = 8 synthetic scenes × 2 crops of
+//! 70 % along x with 40 % overlap, each crop moved by a Sim(3)) and printed per part by the
+//! ignored `measure_recall`. Below `merge.all_candidates_up_to` maps every map is a candidate,
+//! so the descriptor only matters for tenants with many maps. The stored JSON also keeps the map's centroid and RMS radius (map
+//! units), which the graph uses for its residuals.
+
+use crate::geometry::cloud::PointCloud;
+use nalgebra::Point3;
+use rand::{Rng, SeedableRng};
+use serde::{Deserialize, Serialize};
+
+const D2_BINS: usize = 32;
+const RADIAL_BINS: usize = 16;
+/// Histogram range in medians.
+const RANGE: f64 = 4.0;
+const PAIRS: usize = 20_000;
+const LOCAL_BINS: usize = 6;
+const LOCAL_SAMPLES: usize = 600;
+const LOCAL_K: usize = 16;
+
+/// Histogram of local shape (linearity, planarity) over a sample of points.
+fn local_shape(pts: &[Point3<f64>]) -> Vec<f64> {
+    let mut h = vec![0.0; LOCAL_BINS * LOCAL_BINS];
+    if pts.len() <= LOCAL_K {
+        return h;
+    }
+    let index = crate::geometry::spatial::KdIndex::new(pts);
+    let step = (pts.len() / LOCAL_SAMPLES).max(1);
+    let mut count = 0.0;
+    for p in pts.iter().step_by(step) {
+        let nb = index.knn(p, LOCAL_K);
+        let n = nb.len() as f64;
+        let mean = nb
+            .iter()
+            .fold(nalgebra::Vector3::zeros(), |a, q| a + pts[q.index].coords)
+            / n;
+        let cov = nb.iter().fold(nalgebra::Matrix3::zeros(), |a, q| {
+            let d = pts[q.index].coords - mean;
+            a + d * d.transpose()
+        }) / n;
+        let mut ev: Vec<f64> = cov.symmetric_eigenvalues().iter().copied().collect();
+        ev.sort_by(|a, b| b.total_cmp(a));
+        if ev[0].is_nan() || ev[0] <= 0.0 {
+            continue;
+        }
+        let lin = (ev[0] - ev[1]) / ev[0];
+        let pla = (ev[1] - ev[2]) / ev[0];
+        let bin = |v: f64| ((v.clamp(0.0, 1.0) * LOCAL_BINS as f64) as usize).min(LOCAL_BINS - 1);
+        h[bin(lin) * LOCAL_BINS + bin(pla)] += 1.0;
+        count += 1.0;
+    }
+    if count > 0.0 {
+        h.iter_mut().for_each(|x| *x /= count);
+    }
+    h
+}
+
+/// The descriptor and the map statistics stored with it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GlobalDescriptor {
+    /// Mean of the points (map frame).
+    pub centroid: [f64; 3],
+    /// RMS distance from `centroid` (map units).
+    pub radius: f64,
+    pub d2: Vec<f64>,
+    pub radial: Vec<f64>,
+    /// 2-D histogram (row-major, LOCAL_BINS²) of local linearity × planarity from the
+    /// eigenvalues of each sampled point's k-neighbourhood covariance.
+    #[serde(default)]
+    pub local: Vec<f64>,
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    if v.is_empty() {
+        return 0.0;
+    }
+    let mid = v.len() / 2;
+    let (_, m, _) = v.select_nth_unstable_by(mid, f64::total_cmp);
+    *m
+}
+
+fn histogram(values: &[f64], scale: f64, bins: usize) -> Vec<f64> {
+    let mut h = vec![0.0; bins];
+    if values.is_empty() || scale.is_nan() || scale <= 0.0 {
+        return h;
+    }
+    for v in values {
+        let b = ((v / scale) / RANGE * bins as f64).floor();
+        let b = if b.is_finite() {
+            (b.max(0.0) as usize).min(bins - 1)
+        } else {
+            bins - 1
+        };
+        h[b] += 1.0;
+    }
+    let total = values.len() as f64;
+    h.iter_mut().for_each(|x| *x /= total);
+    h
+}
+
+impl GlobalDescriptor {
+    /// Computes the descriptor (deterministic: fixed seed).
+    pub fn compute(cloud: &PointCloud) -> Self {
+        let pts = cloud.points();
+        let n = pts.len().max(1) as f64;
+        let mean = pts
+            .iter()
+            .fold(nalgebra::Vector3::zeros(), |a, p| a + p.coords)
+            / n;
+        let radius = (pts
+            .iter()
+            .map(|p| (p.coords - mean).norm_squared())
+            .sum::<f64>()
+            / n)
+            .sqrt();
+        let robust = {
+            let mut c = [0.0; 3];
+            for (k, ck) in c.iter_mut().enumerate() {
+                let mut v: Vec<f64> = pts.iter().map(|p| p[k]).collect();
+                *ck = median(&mut v);
+            }
+            Point3::from(c)
+        };
+        let mut radial: Vec<f64> = pts.iter().map(|p| (p - robust).norm()).collect();
+        let mut sorted = radial.clone();
+        let r_med = median(&mut sorted);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0x5eed);
+        let mut d2: Vec<f64> = Vec::with_capacity(PAIRS);
+        if pts.len() >= 2 {
+            for _ in 0..PAIRS {
+                let a = rng.random_range(0..pts.len());
+                let b = rng.random_range(0..pts.len());
+                if a != b {
+                    d2.push((pts[a] - pts[b]).norm());
+                }
+            }
+        }
+        let mut sorted = d2.clone();
+        let d_med = median(&mut sorted);
+        radial.retain(|v| v.is_finite());
+        Self {
+            centroid: [mean.x, mean.y, mean.z],
+            radius: if radius > 0.0 { radius } else { 1.0 },
+            d2: histogram(&d2, d_med, D2_BINS),
+            radial: histogram(&radial, r_med, RADIAL_BINS),
+            local: local_shape(pts),
+        }
+    }
+
+    /// L1 distance between descriptors (0 = identical shape distributions, at most 4).
+    pub fn distance(&self, other: &Self) -> f64 {
+        let [d2, radial, local] = self.part_distances(other);
+        local + 0.25 * (d2 + radial)
+    }
+
+    /// Distances of the three parts separately (d2, radial, local), for measurements.
+    pub fn part_distances(&self, other: &Self) -> [f64; 3] {
+        let l1 = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| (x - y).abs()).sum::<f64>();
+        [
+            l1(&self.d2, &other.d2),
+            l1(&self.radial, &other.radial),
+            l1(&self.local, &other.local),
+        ]
+    }
+
+    pub fn centroid(&self) -> Point3<f64> {
+        Point3::from(self.centroid)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::Sim3;
+    use nalgebra::{Rotation3, Vector3};
+
+    fn cloud(seed: u64, stretch: f64) -> PointCloud {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let p: Vec<_> = (0..3000)
+            .map(|_| {
+                Point3::new(
+                    rng.random_range(-1.0..1.0) * stretch,
+                    rng.random_range(-1.0..1.0),
+                    rng.random_range(-0.2..0.2),
+                )
+            })
+            .collect();
+        PointCloud::without_viewpoints(p).unwrap()
+    }
+
+    #[test]
+    fn invariant_to_similarity_and_discriminative() {
+        let a = cloud(1, 4.0);
+        let t = Sim3::new(
+            3.0,
+            Rotation3::from_euler_angles(0.5, 1.0, -2.0),
+            Vector3::new(10.0, -3.0, 2.0),
+        );
+        let da = GlobalDescriptor::compute(&a);
+        let db = GlobalDescriptor::compute(&a.transformed(&t));
+        let dc = GlobalDescriptor::compute(&cloud(2, 1.0));
+        assert!(da.distance(&db) < 0.05, "{}", da.distance(&db));
+        assert!(
+            da.distance(&dc) > 4.0 * da.distance(&db).max(0.01),
+            "{}",
+            da.distance(&dc)
+        );
+        assert!((db.radius / da.radius - 3.0).abs() < 1e-9);
+    }
+}
+
+/// Recall of candidate selection on synthetic data: maps are spatial crops of different scenes;
+/// a query's candidates are its top-K by descriptor distance; recall@K = fraction of queries
+/// whose overlapping partner (the other crop of the same scene) is among them.
+#[cfg(test)]
+mod recall {
+    use super::*;
+    use crate::dataset::synth::{generate, Layout, SynthOptions};
+    use crate::Sim3;
+    use nalgebra::{Rotation3, Vector3};
+
+    fn crops(seed: u64, layout: Layout) -> [PointCloud; 2] {
+        let opts = SynthOptions {
+            layout,
+            ..SynthOptions::small()
+        };
+        let cloud = generate(&opts, seed).to_cloud().expect("scene");
+        let mut idx: Vec<usize> = (0..cloud.len()).collect();
+        idx.sort_by(|&a, &b| cloud.points()[a].x.total_cmp(&cloud.points()[b].x));
+        let n = idx.len();
+        let t = Sim3::new(
+            1.0 + seed as f64 * 0.1,
+            Rotation3::from_euler_angles(seed as f64, 0.5, -1.0),
+            Vector3::new(3.0, 1.0, seed as f64),
+        );
+        let mut a = idx[..n * 7 / 10].to_vec();
+        let mut b = idx[n * 3 / 10..].to_vec();
+        a.sort_unstable();
+        b.sort_unstable();
+        [cloud.select(&a), cloud.select(&b).transformed(&t)]
+    }
+
+    pub fn recall_at(k: usize) -> (f64, usize) {
+        recall_with(k, |a, b| a.distance(b))
+    }
+
+    pub fn recall_with(
+        k: usize,
+        dist: impl Fn(&GlobalDescriptor, &GlobalDescriptor) -> f64,
+    ) -> (f64, usize) {
+        let mut maps = Vec::new();
+        for seed in 1..=4u64 {
+            for layout in [Layout::Loop, Layout::Street] {
+                let [a, b] = crops(seed, layout);
+                let scene = maps.len() / 2;
+                maps.push((scene, GlobalDescriptor::compute(&a)));
+                maps.push((scene, GlobalDescriptor::compute(&b)));
+            }
+        }
+        let mut hits = 0;
+        for (i, (scene, d)) in maps.iter().enumerate() {
+            let mut others: Vec<(f64, usize)> = maps
+                .iter()
+                .enumerate()
+                .filter(|(j, _)| *j != i)
+                .map(|(_, (s, o))| (dist(d, o), *s))
+                .collect();
+            others.sort_by(|a, b| a.0.total_cmp(&b.0));
+            if others.iter().take(k).any(|(_, s)| s == scene) {
+                hits += 1;
+            }
+        }
+        (hits as f64 / maps.len() as f64, maps.len())
+    }
+
+    /// Sixteen maps: two crops of each of eight generated scenes, each crop in its own Sim(3)
+    /// frame. Its partner must be among a crop's nearest candidates for most crops.
+    #[test]
+    fn candidates_of_moved_crops_include_their_partner() {
+        let (r4, n) = recall_at(4);
+        assert_eq!(n, 16);
+        assert!(r4 >= RECALL_AT_4, "recall@4 {r4:.3} over {n} maps");
+    }
+
+    /// The recall@4 the descriptor reaches on [`recall_at`]'s maps (12 of 16 crops measured;
+    /// lower means candidate retrieval regressed).
+    const RECALL_AT_4: f64 = 0.75;
+
+    #[test]
+    #[ignore = "prints recall@1/2/4 per descriptor part; run: cargo test -p colabsfm-model --lib measure_recall -- --ignored --nocapture"]
+    fn measure_recall() {
+        for k in [1, 2, 4] {
+            let (r, n) = recall_at(k);
+            println!(
+                "descriptor recall@{k} over {n} maps (8 scenes x 2 crops, 15 candidates): {r:.3}"
+            );
+            for (part, name) in ["d2", "radial", "local"].iter().enumerate() {
+                let (r, _) = recall_with(k, |a, b| a.part_distances(b)[part]);
+                println!("  {name} alone: {r:.3}");
+            }
+        }
+    }
+}

@@ -1,0 +1,287 @@
+//! The quality gate: whether a registration is trusted enough to become a graph edge, and the
+//! overlap estimate it uses.
+//!
+//! The gate only looks at one registration. Whether an accepted edge agrees with the rest of
+//! the graph is decided by [`crate::merge::graph`].
+
+use std::fmt;
+
+use serde::{Deserialize, Serialize};
+
+use crate::geometry::spatial::KdIndex;
+use crate::geometry::transform::Sim3;
+use crate::registration::pipeline::Registration;
+use crate::registration::prepare::Prepared;
+
+/// Thresholds of the gate (the server's `merge.*` keys of the same names).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct GateOptions {
+    /// Minimum RANSAC inliers of the final transform.
+    pub min_inliers: u64,
+    /// Minimum `inliers / correspondences`.
+    pub min_inlier_ratio: f64,
+    /// Minimum estimated overlap ([`estimate_overlap`], fraction of prepared source points).
+    pub min_overlap: f64,
+    /// Accepted scales are `[1 / max_scale_ratio, max_scale_ratio]` (≥ 1).
+    pub max_scale_ratio: f64,
+    /// Neighbour radius of the overlap estimate, in median point spacings of the target.
+    pub overlap_radius_spacings: f64,
+}
+
+impl Default for GateOptions {
+    fn default() -> Self {
+        Self {
+            min_inliers: 30,
+            min_inlier_ratio: 0.05,
+            min_overlap: 0.05,
+            max_scale_ratio: 1000.0,
+            overlap_radius_spacings: 3.0,
+        }
+    }
+}
+
+impl GateOptions {
+    /// Ratios and the overlap radius non-negative numbers, the scale ratio at least 1.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.max_scale_ratio.is_nan() || self.max_scale_ratio < 1.0 {
+            return Err(format!(
+                "merge.max_scale_ratio must be at least 1, got {}",
+                self.max_scale_ratio
+            ));
+        }
+        for (key, v) in [
+            ("merge.min_inlier_ratio", self.min_inlier_ratio),
+            ("merge.min_overlap", self.min_overlap),
+            (
+                "merge.overlap_radius_spacings",
+                self.overlap_radius_spacings,
+            ),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(format!("{key} must be a non-negative number, got {v}"));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// One failed check of the gate. `Display` names the configuration key it failed against.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Rejection {
+    /// The transform has a non-finite entry or a non-positive scale.
+    NotFinite,
+    ScaleOutOfRange {
+        scale: f64,
+        max_scale_ratio: f64,
+    },
+    TooFewInliers {
+        inliers: usize,
+        min: u64,
+    },
+    LowInlierRatio {
+        ratio: f64,
+        min: f64,
+    },
+    LowOverlap {
+        overlap: f64,
+        min: f64,
+    },
+}
+
+impl fmt::Display for Rejection {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::NotFinite => write!(f, "transform is not finite"),
+            Self::ScaleOutOfRange {
+                scale,
+                max_scale_ratio,
+            } => write!(
+                f,
+                "scale {scale:.4} outside merge.max_scale_ratio = {max_scale_ratio}"
+            ),
+            Self::TooFewInliers { inliers, min } => {
+                write!(f, "{inliers} inliers < merge.min_inliers = {min}")
+            }
+            Self::LowInlierRatio { ratio, min } => {
+                write!(
+                    f,
+                    "inlier ratio {ratio:.3} < merge.min_inlier_ratio = {min}"
+                )
+            }
+            Self::LowOverlap { overlap, min } => {
+                write!(
+                    f,
+                    "estimated overlap {overlap:.3} < merge.min_overlap = {min}"
+                )
+            }
+        }
+    }
+}
+
+/// Every failed check, in a fixed order (empty: accepted). `overlap` is
+/// [`estimate_overlap`]'s value for this registration.
+pub fn quality_gate(reg: &Registration, overlap: f64, gate: &GateOptions) -> Vec<Rejection> {
+    let mut r = Vec::new();
+    let t = &reg.target_from_source;
+    if !t.is_valid() {
+        r.push(Rejection::NotFinite);
+    } else if t.scale > gate.max_scale_ratio || t.scale < 1.0 / gate.max_scale_ratio {
+        r.push(Rejection::ScaleOutOfRange {
+            scale: t.scale,
+            max_scale_ratio: gate.max_scale_ratio,
+        });
+    }
+    if (reg.inliers as u64) < gate.min_inliers {
+        r.push(Rejection::TooFewInliers {
+            inliers: reg.inliers,
+            min: gate.min_inliers,
+        });
+    }
+    if reg.inlier_ratio.is_nan() || reg.inlier_ratio < gate.min_inlier_ratio {
+        r.push(Rejection::LowInlierRatio {
+            ratio: reg.inlier_ratio,
+            min: gate.min_inlier_ratio,
+        });
+    }
+    if overlap.is_nan() || overlap < gate.min_overlap {
+        r.push(Rejection::LowOverlap {
+            overlap,
+            min: gate.min_overlap,
+        });
+    }
+    r
+}
+
+/// Fraction of the source's prepared points that land within `spacings` median target point
+/// spacings of a target point once mapped by `target_from_source` (both clouds in their maps'
+/// own frames). 0 for an invalid transform or fewer than two target points.
+pub fn estimate_overlap(
+    source: &Prepared,
+    target: &Prepared,
+    target_from_source: &Sim3,
+    spacings: f64,
+) -> f64 {
+    let tp = target.cloud.points();
+    let sp = source.cloud.points();
+    if tp.len() < 2 || sp.is_empty() || !target_from_source.is_valid() {
+        return 0.0;
+    }
+    let index = KdIndex::new(tp);
+    let step = (tp.len() / 500).max(1);
+    let mut nn: Vec<f64> = tp
+        .iter()
+        .step_by(step)
+        .filter_map(|p| index.knn(p, 2).get(1).map(|n| n.dist2.sqrt()))
+        .collect();
+    if nn.is_empty() {
+        return 0.0;
+    }
+    let mid = nn.len() / 2;
+    let (_, spacing, _) = nn.select_nth_unstable_by(mid, f64::total_cmp);
+    let radius = spacings * *spacing;
+    let hits = sp
+        .iter()
+        .filter(|p| {
+            index
+                .nearest_within(&target_from_source.apply(p), radius)
+                .is_some()
+        })
+        .count();
+    hits as f64 / sp.len() as f64
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::cloud::PointCloud;
+    use crate::registration::method::MatcherKind;
+    use nalgebra::{Point3, Vector3};
+
+    fn grid(n: usize, offset: f64) -> Prepared {
+        let pts: Vec<Point3<f64>> = (0..n * n)
+            .map(|i| Point3::new((i % n) as f64 + offset, (i / n) as f64, 0.0))
+            .collect();
+        let normals = vec![Vector3::z(); pts.len()];
+        let cloud = PointCloud::new(pts.clone(), pts, Some(normals)).unwrap();
+        Prepared {
+            input_indices: (0..cloud.len()).collect(),
+            cloud,
+            centroid: Point3::origin(),
+            unit: 1.0,
+        }
+    }
+
+    fn reg(inliers: usize, ratio: f64, t: Sim3) -> Registration {
+        Registration {
+            target_from_source: t,
+            mode: crate::Mode::Sim3,
+            method: MatcherKind::Fpfh,
+            model: String::new(),
+            candidates: Vec::new(),
+            correspondences: 100,
+            inliers,
+            inlier_ratio: ratio,
+            fitness: 0.0,
+            source_points: 100,
+            target_points: 100,
+            timings: Vec::new(),
+        }
+    }
+
+    #[test]
+    fn overlap_counts_points_near_the_target() {
+        let target = grid(10, 0.0);
+        let source = grid(10, 0.0);
+        let shift = |dx: f64| {
+            Sim3::new(
+                1.0,
+                nalgebra::Rotation3::identity(),
+                Vector3::new(dx, 0.0, 0.0),
+            )
+        };
+        assert!((estimate_overlap(&source, &target, &Sim3::identity(), 1.5) - 1.0).abs() < 1e-12);
+        // Shifted by 5 of 10 columns, radius 1.5 spacings: columns 5..=10 land on the target.
+        assert!((estimate_overlap(&source, &target, &shift(5.0), 1.5) - 0.6).abs() < 1e-12);
+        assert_eq!(estimate_overlap(&source, &target, &shift(100.0), 1.5), 0.0);
+    }
+
+    #[test]
+    fn quality_gate_names_every_failed_check() {
+        let gate = GateOptions::default();
+        assert!(quality_gate(&reg(100, 0.5, Sim3::identity()), 0.5, &gate).is_empty());
+        let r = quality_gate(&reg(3, 0.01, Sim3::from_scale(1e6)), 0.0, &gate);
+        assert_eq!(
+            r,
+            vec![
+                Rejection::ScaleOutOfRange {
+                    scale: 1e6,
+                    max_scale_ratio: 1000.0
+                },
+                Rejection::TooFewInliers {
+                    inliers: 3,
+                    min: 30
+                },
+                Rejection::LowInlierRatio {
+                    ratio: 0.01,
+                    min: 0.05
+                },
+                Rejection::LowOverlap {
+                    overlap: 0.0,
+                    min: 0.05
+                },
+            ]
+        );
+        assert_eq!(
+            r.iter().map(ToString::to_string).collect::<Vec<_>>(),
+            [
+                "scale 1000000.0000 outside merge.max_scale_ratio = 1000",
+                "3 inliers < merge.min_inliers = 30",
+                "inlier ratio 0.010 < merge.min_inlier_ratio = 0.05",
+                "estimated overlap 0.000 < merge.min_overlap = 0.05",
+            ]
+        );
+        let nan = quality_gate(&reg(100, f64::NAN, Sim3::identity()), f64::NAN, &gate);
+        assert_eq!(nan.len(), 2, "{nan:?}");
+    }
+}

@@ -1,0 +1,560 @@
+//! The merged-map graph: nodes are maps, edges are accepted Sim(3) registrations.
+//!
+//! Connected components are merged maps. Each component's frame is the frame of its oldest map
+//! (the anchor, smallest store sequence number), and every map gets `component_from_map`.
+//!
+//! Construction (deterministic for a given set of maps and edges):
+//! 1. Edges are taken by decreasing weight `w = inliers · inlier_ratio` (ties: older first).
+//! 2. An edge joining two components is a spanning-tree edge: the smaller component is moved
+//!    into the larger one's frame through it.
+//! 3. An edge inside a component closes a cycle. It is compared with the poses implied by the
+//!    edges already kept; if it disagrees by more than the configured rotation (degrees),
+//!    relative translation (displacement of the source map's centroid, over the source map's RMS
+//!    radius in the component frame) or |log scale|, it is rejected (kept in the output with
+//!    status "rejected"), else it is a loop edge.
+//! 4. Components with loop edges are refined by Sim(3) pose-graph averaging: Gauss–Seidel
+//!    sweeps, each pose replaced by the weighted mean of the poses its edges predict (scales
+//!    averaged in log space, rotations by the sign-aligned weighted quaternion mean, positions of
+//!    the map centroid averaged), the anchor fixed at identity.
+//!
+//! Transform convention: an edge's `target_from_source` maps source-map coordinates into
+//! target-map coordinates; a pose `P_m = component_from_m`, so an exact edge satisfies
+//! `P_target · target_from_source = P_source`.
+
+use std::collections::BTreeMap;
+
+use crate::Sim3;
+use nalgebra::{Point3, UnitQuaternion, Vector3, Vector4};
+
+use serde::{Deserialize, Serialize};
+
+/// Cycle-consistency thresholds and pose-graph averaging (the server's `[graph]` section).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct GraphOptions {
+    /// A cycle-closing edge whose rotation disagrees by more than this (degrees) is rejected.
+    pub max_cycle_rotation_deg: f64,
+    /// ... or whose translation disagrees by more than this fraction of the source map's RMS
+    /// radius in the component frame.
+    pub max_cycle_translation: f64,
+    /// ... or whose |log scale| disagreement is larger.
+    pub max_cycle_log_scale: f64,
+    /// Gauss–Seidel sweeps of pose-graph averaging.
+    pub averaging_iterations: usize,
+}
+
+impl Default for GraphOptions {
+    fn default() -> Self {
+        Self {
+            max_cycle_rotation_deg: 5.0,
+            max_cycle_translation: 0.05,
+            max_cycle_log_scale: 0.05,
+            averaging_iterations: 100,
+        }
+    }
+}
+
+impl GraphOptions {
+    /// Every threshold a non-negative number.
+    pub fn validate(&self) -> Result<(), String> {
+        for (name, v) in [
+            ("max_cycle_rotation_deg", self.max_cycle_rotation_deg),
+            ("max_cycle_translation", self.max_cycle_translation),
+            ("max_cycle_log_scale", self.max_cycle_log_scale),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(format!(
+                    "graph.{name} must be a non-negative number, got {v}"
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// A map as a graph node.
+#[derive(Debug, Clone)]
+pub struct NodeIn {
+    pub map_id: String,
+    pub name: String,
+    /// Store sequence number (smaller = older).
+    pub seq: i64,
+    /// Centroid of the map's points (map frame).
+    pub centroid: Point3<f64>,
+    /// RMS distance of the map's points from the centroid (map units, > 0).
+    pub radius: f64,
+}
+
+/// An accepted registration as a candidate edge.
+#[derive(Debug, Clone)]
+pub struct EdgeIn {
+    pub registration_id: String,
+    pub source: String,
+    pub target: String,
+    pub target_from_source: Sim3,
+    /// Quality weight (> 0).
+    pub weight: f64,
+}
+
+/// What the graph made of an edge.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum EdgeStatus {
+    Tree,
+    Loop,
+    Rejected,
+}
+
+impl EdgeStatus {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            EdgeStatus::Tree => "tree",
+            EdgeStatus::Loop => "loop",
+            EdgeStatus::Rejected => "rejected",
+        }
+    }
+}
+
+/// Disagreement of an edge with the poses.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Residual {
+    pub rotation_deg: f64,
+    /// Relative to the source map's RMS radius.
+    pub translation: f64,
+    pub log_scale: f64,
+}
+
+#[derive(Debug, Clone)]
+pub struct NodeOut {
+    pub map_id: String,
+    pub name: String,
+    pub component_id: String,
+    pub component_from_map: Sim3,
+}
+
+#[derive(Debug, Clone)]
+pub struct EdgeOut {
+    pub edge: EdgeIn,
+    pub status: EdgeStatus,
+    pub residual: Residual,
+}
+
+#[derive(Debug, Clone)]
+pub struct ComponentOut {
+    /// The anchor's map id.
+    pub id: String,
+    pub anchor_map_id: String,
+    /// Members, oldest first.
+    pub map_ids: Vec<String>,
+    pub averaged: bool,
+}
+
+/// The built graph.
+#[derive(Debug, Clone, Default)]
+pub struct MapGraph {
+    /// In the order of the input nodes.
+    pub nodes: Vec<NodeOut>,
+    /// In the order of the input edges.
+    pub edges: Vec<EdgeOut>,
+    /// Ordered by anchor age.
+    pub components: Vec<ComponentOut>,
+}
+
+impl MapGraph {
+    /// The component with this id.
+    pub fn component(&self, id: &str) -> Option<&ComponentOut> {
+        self.components.iter().find(|c| c.id == id)
+    }
+
+    /// A node by map id.
+    pub fn node(&self, map_id: &str) -> Option<&NodeOut> {
+        self.nodes.iter().find(|n| n.map_id == map_id)
+    }
+}
+
+/// Disagreement between two estimates `a`, `b` of the same `frame_from_map` for a map with the
+/// given centroid and radius.
+fn residual(a: &Sim3, b: &Sim3, centroid: &Point3<f64>, radius: f64) -> Residual {
+    let r = a.rotation.inverse() * b.rotation;
+    let d = (a.apply(centroid) - b.apply(centroid)).norm();
+    let size = (b.scale * radius).max(f64::MIN_POSITIVE);
+    Residual {
+        rotation_deg: r.angle().to_degrees(),
+        translation: d / size,
+        log_scale: (a.scale / b.scale).ln().abs(),
+    }
+}
+
+/// Weighted mean of similarity transforms, evaluated at `centroid`: log-mean scale, sign-aligned
+/// quaternion mean, mean image of the centroid.
+fn mean_sim3(preds: &[(Sim3, f64)], centroid: &Point3<f64>) -> Option<Sim3> {
+    let total: f64 = preds.iter().map(|(_, w)| *w).sum();
+    if preds.is_empty() || total.is_nan() || total <= 0.0 {
+        return None;
+    }
+    let log_s: f64 = preds.iter().map(|(p, w)| w * p.scale.ln()).sum::<f64>() / total;
+    let q0 = UnitQuaternion::from_rotation_matrix(&preds[0].0.rotation);
+    let mut acc = Vector4::zeros();
+    let mut pos = Vector3::zeros();
+    for (p, w) in preds {
+        let q = UnitQuaternion::from_rotation_matrix(&p.rotation);
+        let v = q.as_ref().coords;
+        let sign = if v.dot(&q0.as_ref().coords) < 0.0 {
+            -1.0
+        } else {
+            1.0
+        };
+        acc += v * (sign * w);
+        pos += p.apply(centroid).coords * *w;
+    }
+    let q = UnitQuaternion::try_new(nalgebra::Quaternion::from(acc), 1e-12)?;
+    let scale = log_s.exp();
+    let rotation = q.to_rotation_matrix();
+    let pos = pos / total;
+    let translation = pos - scale * (rotation * centroid.coords);
+    Some(Sim3::new(scale, rotation, translation))
+}
+
+/// Builds the graph (see the module docs). Edges naming unknown maps or with invalid transforms
+/// or weights are reported as rejected.
+pub fn build(nodes: &[NodeIn], edges: &[EdgeIn], cfg: &GraphOptions) -> MapGraph {
+    let index: BTreeMap<&str, usize> = nodes
+        .iter()
+        .enumerate()
+        .map(|(i, n)| (n.map_id.as_str(), i))
+        .collect();
+    let n = nodes.len();
+    // comp[i]: component label; pose[i]: label-root_from_i.
+    let mut comp: Vec<usize> = (0..n).collect();
+    let mut members: Vec<Vec<usize>> = (0..n).map(|i| vec![i]).collect();
+    let mut pose: Vec<Sim3> = vec![Sim3::identity(); n];
+    let mut status = vec![EdgeStatus::Rejected; edges.len()];
+    let mut ends: Vec<Option<(usize, usize)>> = vec![None; edges.len()];
+
+    let mut order: Vec<usize> = (0..edges.len()).collect();
+    order.sort_by(|&a, &b| edges[b].weight.total_cmp(&edges[a].weight).then(a.cmp(&b)));
+    for &e in &order {
+        let edge = &edges[e];
+        let (Some(&s), Some(&t)) = (
+            index.get(edge.source.as_str()),
+            index.get(edge.target.as_str()),
+        ) else {
+            continue;
+        };
+        if s == t
+            || !edge.target_from_source.is_valid()
+            || edge.weight.is_nan()
+            || edge.weight <= 0.0
+        {
+            continue;
+        }
+        ends[e] = Some((s, t));
+        let t_from_s = edge.target_from_source;
+        if comp[s] != comp[t] {
+            // Move the smaller component into the larger one's frame.
+            let (moved, keep, root_from_moved_end) =
+                if members[comp[s]].len() <= members[comp[t]].len() {
+                    // root_t_from_s = P_t * T
+                    (s, t, pose[t] * t_from_s)
+                } else {
+                    // root_s_from_t = P_s * T^-1
+                    (t, s, pose[s] * t_from_s.inverse())
+                };
+            let old = comp[moved];
+            let new = comp[keep];
+            // new_root_from_m = new_root_from_moved_end * moved_end_from_old_root * P_m
+            let fix = root_from_moved_end * pose[moved].inverse();
+            let moving = std::mem::take(&mut members[old]);
+            for &m in &moving {
+                pose[m] = fix * pose[m];
+                comp[m] = new;
+            }
+            members[new].extend(moving);
+            status[e] = EdgeStatus::Tree;
+        } else {
+            let predicted = pose[t] * t_from_s;
+            let r = residual(&predicted, &pose[s], &nodes[s].centroid, nodes[s].radius);
+            status[e] = if r.rotation_deg <= cfg.max_cycle_rotation_deg
+                && r.translation <= cfg.max_cycle_translation
+                && r.log_scale <= cfg.max_cycle_log_scale
+            {
+                EdgeStatus::Loop
+            } else {
+                EdgeStatus::Rejected
+            };
+        }
+    }
+
+    // Components, anchored at their oldest member.
+    let mut components = Vec::new();
+    for (label, group) in members.iter().enumerate() {
+        let mut m = group.clone();
+        if m.is_empty() {
+            continue;
+        }
+        m.sort_by_key(|&i| (nodes[i].seq, i));
+        let anchor = m[0];
+        let anchor_inv = pose[anchor].inverse();
+        for &i in &m {
+            pose[i] = anchor_inv * pose[i];
+        }
+        pose[anchor] = Sim3::identity();
+        let has_loop = (0..edges.len()).any(|e| {
+            status[e] == EdgeStatus::Loop && ends[e].is_some_and(|(s, _)| comp[s] == label)
+        });
+        if has_loop {
+            average(
+                &mut pose,
+                &m,
+                anchor,
+                edges,
+                &ends,
+                &status,
+                nodes,
+                cfg.averaging_iterations,
+            );
+        }
+        components.push((anchor, m, has_loop));
+    }
+    components.sort_by_key(|(a, _, _)| (nodes[*a].seq, *a));
+
+    let comp_id: Vec<String> = {
+        let mut ids = vec![String::new(); n];
+        for (anchor, m, _) in &components {
+            for &i in m {
+                ids[i] = nodes[*anchor].map_id.clone();
+            }
+        }
+        ids
+    };
+    let edges_out = edges
+        .iter()
+        .enumerate()
+        .map(|(e, edge)| {
+            let residual = ends[e]
+                .map(|(s, t)| {
+                    residual(
+                        &(pose[t] * edge.target_from_source),
+                        &pose[s],
+                        &nodes[s].centroid,
+                        nodes[s].radius,
+                    )
+                })
+                .unwrap_or_default();
+            EdgeOut {
+                edge: edge.clone(),
+                status: status[e],
+                residual,
+            }
+        })
+        .collect();
+    MapGraph {
+        nodes: nodes
+            .iter()
+            .enumerate()
+            .map(|(i, nd)| NodeOut {
+                map_id: nd.map_id.clone(),
+                name: nd.name.clone(),
+                component_id: comp_id[i].clone(),
+                component_from_map: pose[i],
+            })
+            .collect(),
+        edges: edges_out,
+        components: components
+            .into_iter()
+            .map(|(anchor, m, averaged)| ComponentOut {
+                id: nodes[anchor].map_id.clone(),
+                anchor_map_id: nodes[anchor].map_id.clone(),
+                map_ids: m.iter().map(|&i| nodes[i].map_id.clone()).collect(),
+                averaged,
+            })
+            .collect(),
+    }
+}
+
+/// Gauss–Seidel Sim(3) averaging of the poses of `members` over the kept edges, anchor fixed.
+#[allow(clippy::too_many_arguments)]
+fn average(
+    pose: &mut [Sim3],
+    members: &[usize],
+    anchor: usize,
+    edges: &[EdgeIn],
+    ends: &[Option<(usize, usize)>],
+    status: &[EdgeStatus],
+    nodes: &[NodeIn],
+    iterations: usize,
+) {
+    let _span = tracing::debug_span!("pose_graph_averaging", maps = members.len()).entered();
+    let kept: Vec<(usize, usize, Sim3, f64)> = (0..edges.len())
+        .filter(|&e| status[e] != EdgeStatus::Rejected)
+        .filter_map(|e| ends[e].map(|(s, t)| (s, t, edges[e].target_from_source, edges[e].weight)))
+        .filter(|(s, _, _, _)| members.contains(s))
+        .collect();
+    for _ in 0..iterations {
+        let mut change: f64 = 0.0;
+        for &i in members {
+            if i == anchor {
+                continue;
+            }
+            let preds: Vec<(Sim3, f64)> = kept
+                .iter()
+                .filter_map(|&(s, t, t_from_s, w)| {
+                    if s == i {
+                        Some((pose[t] * t_from_s, w))
+                    } else if t == i {
+                        Some((pose[s] * t_from_s.inverse(), w))
+                    } else {
+                        None
+                    }
+                })
+                .collect();
+            if let Some(new) = mean_sim3(&preds, &nodes[i].centroid) {
+                if new.is_valid() {
+                    let r = residual(&new, &pose[i], &nodes[i].centroid, nodes[i].radius);
+                    change = change.max(r.translation).max(r.rotation_deg.to_radians());
+                    pose[i] = new;
+                }
+            }
+        }
+        if change < 1e-10 {
+            break;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::Rotation3;
+
+    fn node(id: &str, seq: i64) -> NodeIn {
+        NodeIn {
+            map_id: id.into(),
+            name: id.into(),
+            seq,
+            centroid: Point3::new(1.0, 2.0, 0.5),
+            radius: 2.0,
+        }
+    }
+
+    fn edge(id: &str, s: &str, t: &str, x: Sim3, w: f64) -> EdgeIn {
+        EdgeIn {
+            registration_id: id.into(),
+            source: s.into(),
+            target: t.into(),
+            target_from_source: x,
+            weight: w,
+        }
+    }
+
+    fn close(a: &Sim3, b: &Sim3, tol: f64) -> bool {
+        (a.matrix() - b.matrix()).abs().max() < tol
+    }
+
+    /// Ground-truth world_from_map poses of three maps.
+    fn truth() -> [Sim3; 3] {
+        [
+            Sim3::identity(),
+            Sim3::new(
+                1.5,
+                Rotation3::from_euler_angles(0.2, -0.4, 1.0),
+                Vector3::new(3.0, 0.0, -1.0),
+            ),
+            Sim3::new(
+                0.7,
+                Rotation3::from_euler_angles(-1.0, 0.3, 0.1),
+                Vector3::new(-2.0, 5.0, 1.0),
+            ),
+        ]
+    }
+
+    fn rel(w: &[Sim3; 3], t: usize, s: usize) -> Sim3 {
+        w[t].inverse() * w[s]
+    }
+
+    #[test]
+    fn chain_components_and_anchor() {
+        let w = truth();
+        let nodes = vec![node("b", 2), node("a", 1), node("c", 3), node("lonely", 4)];
+        // a = map 0, b = map 1, c = map 2; edges b->a and c->b.
+        let edges = vec![
+            edge("r1", "b", "a", rel(&w, 0, 1), 10.0),
+            edge("r2", "c", "b", rel(&w, 1, 2), 5.0),
+        ];
+        let g = build(&nodes, &edges, &GraphOptions::default());
+        assert_eq!(g.components.len(), 2);
+        assert_eq!(g.components[0].anchor_map_id, "a");
+        assert_eq!(g.components[0].map_ids, vec!["a", "b", "c"]);
+        assert!(!g.components[0].averaged);
+        assert!(close(
+            &g.node("a").unwrap().component_from_map,
+            &Sim3::identity(),
+            1e-12
+        ));
+        assert!(close(&g.node("b").unwrap().component_from_map, &w[1], 1e-9));
+        assert!(close(&g.node("c").unwrap().component_from_map, &w[2], 1e-9));
+        assert_eq!(g.node("lonely").unwrap().component_id, "lonely");
+        assert!(g.edges.iter().all(|e| e.status == EdgeStatus::Tree));
+    }
+
+    #[test]
+    fn consistent_cycle_is_averaged_and_inconsistent_edge_rejected() {
+        let w = truth();
+        let nodes = vec![node("a", 1), node("b", 2), node("c", 3)];
+        let noise = |x: Sim3, a: f64| {
+            Sim3::new(
+                1.0 + a * 0.1,
+                Rotation3::from_euler_angles(a, -a, 0.5 * a),
+                Vector3::new(a, 0.0, -a),
+            ) * x
+        };
+        let edges = vec![
+            edge("ab", "b", "a", noise(rel(&w, 0, 1), 0.004), 10.0),
+            edge("bc", "c", "b", noise(rel(&w, 1, 2), -0.003), 9.0),
+            edge("ca", "c", "a", noise(rel(&w, 0, 2), 0.002), 8.0),
+            // Wrong by 40 degrees: must be rejected by the cycle check.
+            edge(
+                "bad",
+                "c",
+                "a",
+                Sim3::new(
+                    1.0,
+                    Rotation3::from_euler_angles(0.7, 0.0, 0.0),
+                    Vector3::zeros(),
+                ) * rel(&w, 0, 2),
+                1.0,
+            ),
+        ];
+        let g = build(&nodes, &edges, &GraphOptions::default());
+        assert_eq!(g.components.len(), 1);
+        assert!(g.components[0].averaged);
+        let st: Vec<_> = g.edges.iter().map(|e| e.status).collect();
+        assert_eq!(
+            st,
+            vec![
+                EdgeStatus::Tree,
+                EdgeStatus::Tree,
+                EdgeStatus::Loop,
+                EdgeStatus::Rejected
+            ]
+        );
+        // Averaging spreads the loop error: all kept residuals stay small.
+        for e in &g.edges[..3] {
+            assert!(e.residual.rotation_deg < 1.0, "{:?}", e.residual);
+        }
+        assert!(g.edges[3].residual.rotation_deg > 30.0);
+        let c = g.node("c").unwrap().component_from_map;
+        assert!((c.rotation.inverse() * w[2].rotation).angle().to_degrees() < 1.0);
+    }
+
+    #[test]
+    fn ignores_unknown_and_invalid_edges() {
+        let nodes = vec![node("a", 1), node("b", 2)];
+        let edges = vec![
+            edge("x", "a", "gone", Sim3::identity(), 1.0),
+            edge("y", "a", "b", Sim3::from_scale(0.0), 1.0),
+        ];
+        let g = build(&nodes, &edges, &GraphOptions::default());
+        assert_eq!(g.components.len(), 2);
+        assert!(g.edges.iter().all(|e| e.status == EdgeStatus::Rejected));
+    }
+}

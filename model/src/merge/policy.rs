@@ -1,0 +1,148 @@
+//! The automatic-merge policy, shared by the server and the in-process fleet simulation
+//! ([`crate::merge::simulate`]): which stored maps a new map is registered against, what one
+//! registration becomes (an accepted edge, or a rejection with its reasons), and the weight an
+//! accepted edge carries into the graph.
+
+use serde::{Deserialize, Serialize};
+
+use crate::merge::descriptor::GlobalDescriptor;
+use crate::merge::gate::{estimate_overlap, quality_gate, GateOptions, Rejection};
+use crate::registration::pipeline::Registration;
+use crate::registration::prepare::Prepared;
+
+/// How many stored maps a new map is registered against.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CandidateOptions {
+    /// Up to this many stored maps, every one is a candidate (default 16) ...
+    pub all_candidates_up_to: usize,
+    /// ... beyond it, the `top_k` nearest by global descriptor (default 8).
+    pub top_k: usize,
+}
+
+impl Default for CandidateOptions {
+    fn default() -> Self {
+        Self {
+            all_candidates_up_to: 16,
+            top_k: 8,
+        }
+    }
+}
+
+/// The stored maps to register a new map (descriptor `new`) against: all of `stored` while
+/// there are at most `all_candidates_up_to`, else the `top_k` nearest by
+/// [`GlobalDescriptor::distance`] (ties: earlier first). Returns indices into `stored`, in
+/// `stored`'s order when all are taken, nearest first otherwise.
+pub fn candidates(
+    new: &GlobalDescriptor,
+    stored: &[&GlobalDescriptor],
+    opts: &CandidateOptions,
+) -> Vec<usize> {
+    if stored.len() <= opts.all_candidates_up_to {
+        return (0..stored.len()).collect();
+    }
+    let mut by_distance: Vec<(f64, usize)> = stored
+        .iter()
+        .enumerate()
+        .map(|(i, d)| (new.distance(d), i))
+        .collect();
+    by_distance.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    by_distance.truncate(opts.top_k);
+    by_distance.into_iter().map(|(_, i)| i).collect()
+}
+
+/// What the policy makes of one registration between two stored maps.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Verdict {
+    /// [`estimate_overlap`] under the registration's transform.
+    pub overlap: f64,
+    /// Every failed gate check; empty: accepted.
+    pub rejections: Vec<Rejection>,
+}
+
+impl Verdict {
+    pub fn accepted(&self) -> bool {
+        self.rejections.is_empty()
+    }
+
+    /// The rejections as one line (`"; "`-separated), empty when accepted.
+    pub fn reason(&self) -> String {
+        self.rejections
+            .iter()
+            .map(ToString::to_string)
+            .collect::<Vec<_>>()
+            .join("; ")
+    }
+}
+
+/// Gates a registration of `source` onto `target` (both prepared, in their maps' frames).
+pub fn judge(
+    reg: &Registration,
+    source: &Prepared,
+    target: &Prepared,
+    gate: &GateOptions,
+) -> Verdict {
+    let overlap = estimate_overlap(
+        source,
+        target,
+        &reg.target_from_source,
+        gate.overlap_radius_spacings,
+    );
+    Verdict {
+        overlap,
+        rejections: quality_gate(reg, overlap, gate),
+    }
+}
+
+/// The weight of an accepted edge in the graph: `inliers · inlier_ratio` (at least 1e-9, so
+/// every accepted edge counts).
+pub fn edge_weight(inliers: u64, inlier_ratio: f64) -> f64 {
+    let ratio = if inlier_ratio.is_finite() {
+        inlier_ratio
+    } else {
+        0.0
+    };
+    (inliers as f64 * ratio).max(1e-9)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::cloud::PointCloud;
+    use nalgebra::Point3;
+
+    fn descriptor(stretch: f64) -> GlobalDescriptor {
+        let pts: Vec<Point3<f64>> = (0..400)
+            .map(|i| {
+                let t = i as f64 / 400.0;
+                Point3::new(t * stretch, (t * 37.0).sin(), (t * 11.0).cos() * 0.3)
+            })
+            .collect();
+        GlobalDescriptor::compute(&PointCloud::without_viewpoints(pts).unwrap())
+    }
+
+    #[test]
+    fn every_map_is_a_candidate_until_the_limit_then_the_nearest() {
+        let stored: Vec<GlobalDescriptor> = [1.0, 8.0, 1.1, 4.0].map(descriptor).to_vec();
+        let refs: Vec<&GlobalDescriptor> = stored.iter().collect();
+        let new = descriptor(1.05);
+        let all = CandidateOptions {
+            all_candidates_up_to: 4,
+            top_k: 1,
+        };
+        assert_eq!(candidates(&new, &refs, &all), vec![0, 1, 2, 3]);
+        let few = CandidateOptions {
+            all_candidates_up_to: 3,
+            top_k: 2,
+        };
+        let got = candidates(&new, &refs, &few);
+        assert_eq!(got.len(), 2);
+        assert!(got.contains(&0) && got.contains(&2), "{got:?}");
+    }
+
+    #[test]
+    fn edge_weights_are_positive() {
+        assert_eq!(edge_weight(100, 0.5), 50.0);
+        assert_eq!(edge_weight(0, 0.5), 1e-9);
+        assert_eq!(edge_weight(10, f64::NAN), 1e-9);
+    }
+}

@@ -1,0 +1,144 @@
+//! Merging a fleet in-process: maps arrive one by one, as uploads to one tenant do, and go
+//! through the server's merge policy — candidates by [`policy::candidates`], registration by
+//! the [`Registrar`] (the new map is the source, the stored map the target), the gate by
+//! [`policy::judge`], and the graph by [`graph::build`] over the accepted edges. No server,
+//! store or queue: what it measures is the merge decisions.
+
+use std::time::Instant;
+
+use crate::geometry::cloud::PointCloud;
+use crate::geometry::transform::Sim3;
+use crate::merge::descriptor::GlobalDescriptor;
+use crate::merge::gate::GateOptions;
+use crate::merge::graph::{self, EdgeIn, GraphOptions, MapGraph, NodeIn};
+use crate::merge::policy::{self, CandidateOptions};
+use crate::registration::pipeline::{RegisterOptions, Registrar};
+use crate::registration::prepare::{prepare, Prepared};
+
+/// The policy's settings (the server's `registration`, `merge` and `graph` sections).
+#[derive(Debug, Clone, Default)]
+pub struct MergeSettings {
+    /// Mode, method and pipeline options of every registration.
+    pub register: RegisterOptions,
+    pub candidates: CandidateOptions,
+    pub gate: GateOptions,
+    pub graph: GraphOptions,
+}
+
+/// One registration the simulation ran.
+#[derive(Debug, Clone)]
+pub struct SimEdge {
+    /// The new map (source) and the stored map it was registered onto (target).
+    pub source: String,
+    pub target: String,
+    /// `None` when no transform was found.
+    pub target_from_source: Option<Sim3>,
+    pub inliers: usize,
+    pub inlier_ratio: f64,
+    pub overlap: f64,
+    pub accepted: bool,
+    /// Why it was rejected (the gate's rejections, or why no transform was found).
+    pub reason: String,
+}
+
+/// The outcome of a simulated fleet upload.
+#[derive(Debug, Clone)]
+pub struct Simulation {
+    pub graph: MapGraph,
+    pub edges: Vec<SimEdge>,
+    /// Wall time of the whole run, seconds.
+    pub seconds: f64,
+}
+
+/// Uploads `maps` (id, cloud) in the given order and merges each as the server would.
+/// A map that cannot be prepared stays alone.
+pub fn simulate(
+    maps: &[(String, PointCloud)],
+    registrar: &mut Registrar,
+    settings: &MergeSettings,
+) -> Simulation {
+    let started = Instant::now();
+    let _span = tracing::info_span!("simulate_fleet", maps = maps.len()).entered();
+    let mut stored: Vec<(usize, GlobalDescriptor, Option<Prepared>)> = Vec::new();
+    let mut edges = Vec::new();
+    for (i, (id, cloud)) in maps.iter().enumerate() {
+        let descriptor = GlobalDescriptor::compute(cloud);
+        let prepared = prepare(cloud, &settings.register.prepare).ok();
+        let refs: Vec<&GlobalDescriptor> = stored.iter().map(|(_, d, _)| d).collect();
+        let chosen = policy::candidates(&descriptor, &refs, &settings.candidates);
+        if let Some(source) = &prepared {
+            for k in chosen {
+                let (j, _, target) = &stored[k];
+                let Some(target) = target else { continue };
+                edges.push(register_one(
+                    registrar,
+                    settings,
+                    (id, source),
+                    (&maps[*j].0, target),
+                ));
+            }
+        }
+        stored.push((i, descriptor, prepared));
+    }
+    let nodes: Vec<NodeIn> = stored
+        .iter()
+        .map(|(i, d, _)| NodeIn {
+            map_id: maps[*i].0.clone(),
+            name: maps[*i].0.clone(),
+            seq: *i as i64,
+            centroid: d.centroid(),
+            radius: d.radius,
+        })
+        .collect();
+    let accepted: Vec<EdgeIn> = edges
+        .iter()
+        .enumerate()
+        .filter(|(_, e)| e.accepted)
+        .filter_map(|(k, e)| {
+            Some(EdgeIn {
+                registration_id: format!("sim_{k}"),
+                source: e.source.clone(),
+                target: e.target.clone(),
+                target_from_source: e.target_from_source?,
+                weight: policy::edge_weight(e.inliers as u64, e.inlier_ratio),
+            })
+        })
+        .collect();
+    let graph = graph::build(&nodes, &accepted, &settings.graph);
+    Simulation {
+        graph,
+        edges,
+        seconds: started.elapsed().as_secs_f64(),
+    }
+}
+
+fn register_one(
+    registrar: &mut Registrar,
+    settings: &MergeSettings,
+    (source_id, source): (&str, &Prepared),
+    (target_id, target): (&str, &Prepared),
+) -> SimEdge {
+    let mut edge = SimEdge {
+        source: source_id.to_string(),
+        target: target_id.to_string(),
+        target_from_source: None,
+        inliers: 0,
+        inlier_ratio: 0.0,
+        overlap: 0.0,
+        accepted: false,
+        reason: String::new(),
+    };
+    match registrar.register_prepared(source, target, &settings.register) {
+        Ok(reg) => {
+            let verdict = policy::judge(&reg, source, target, &settings.gate);
+            edge.target_from_source = Some(reg.target_from_source);
+            edge.inliers = reg.inliers;
+            edge.inlier_ratio = reg.inlier_ratio;
+            edge.overlap = verdict.overlap;
+            edge.accepted = verdict.accepted();
+            edge.reason = verdict.reason();
+        }
+        Err(e) => edge.reason = format!("registration failed: {e}"),
+    }
+    edge
+}

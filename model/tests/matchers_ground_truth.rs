@@ -1,0 +1,165 @@
+//! Every registration method, checked against ground truth on real-looking maps.
+//!
+//! The maps are what the dataset pipeline makes of a generated scene: partial reconstructions
+//! cut along camera trajectories, re-triangulated from their own noisy observations (so the
+//! "same" point differs between two maps), each moved into its own random SE(3) or Sim(3)
+//! frame. Each method must register most pairs within the registration-recall tolerances
+//! (rotation < 5°, translation < 0.05 in the target's normalised units at the source centroid,
+//! [`model::eval::metrics::PairMetrics::registration_recalled`]), and the learned matcher's
+//! correspondences must be right far more often than chance.
+//!
+//! The bundled network is loaded from `model/weights/`; a missing ONNX Runtime library fails
+//! these tests (`scripts/test.sh` fetches it).
+
+use std::path::Path;
+use std::sync::OnceLock;
+
+use model::dataset::synth::{generate_scene, SynthOptions};
+use model::dataset::{make_pairs, DatasetOptions, ModeChoice, Pair};
+use model::eval::metrics::{self, error_frame, PairMetrics};
+use model::registration::method::{MatcherKind, Method};
+use model::registration::network::NetworkMatcher;
+use model::registration::pipeline::{RegisterOptions, Registrar};
+use model::registration::prepare::normalised_transform;
+
+/// Pairs of one generated scene, both modes.
+fn pairs() -> &'static [Pair] {
+    static PAIRS: OnceLock<Vec<Pair>> = OnceLock::new();
+    PAIRS.get_or_init(|| {
+        let scene = generate_scene(
+            &SynthOptions {
+                num_images: 60,
+                surface_samples: 9_000,
+                ..SynthOptions::small()
+            },
+            7,
+        );
+        let opts = DatasetOptions {
+            pairs_per_scene: 4,
+            min_overlap: 0.4,
+            mode: ModeChoice::Both,
+            min_partial_points: 150,
+            rounds: 2,
+            seed: 3,
+            ..DatasetOptions::default()
+        };
+        make_pairs(&scene.reconstruction, "matchers", &opts).expect("pairs")
+    })
+}
+
+fn registrar(method: Method) -> Registrar {
+    if method == Method::Fpfh {
+        return Registrar::classical();
+    }
+    let manifest = Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/refine-roitr-v2-r2.json");
+    let matcher = NetworkMatcher::load(&manifest, 2).unwrap_or_else(|e| {
+        panic!("the bundled network must load (run scripts/fetch-onnxruntime.sh): {e}")
+    });
+    Registrar::with_network(matcher)
+}
+
+/// Outcome of one method over every pair.
+struct Outcome {
+    metrics: Vec<PairMetrics>,
+    matchers: Vec<MatcherKind>,
+}
+
+fn run(method: Method) -> Outcome {
+    let mut registrar = registrar(method);
+    let mut out = Outcome {
+        metrics: Vec::new(),
+        matchers: Vec::new(),
+    };
+    for pair in pairs() {
+        let source = pair.source.to_cloud().expect("source cloud");
+        let target = pair.target.to_cloud().expect("target cloud");
+        let opts = RegisterOptions {
+            mode: pair.gt.mode,
+            method,
+            ..RegisterOptions::default()
+        };
+        let gt = &pair.gt.target_from_source;
+        let m = match registrar.register_detailed(&source, &target, &opts) {
+            Ok(d) => {
+                let gt_norm = normalised_transform(&d.source, &d.target, gt);
+                let ir = metrics::inlier_ratio(
+                    d.source.cloud.points(),
+                    d.target.cloud.points(),
+                    &d.correspondences,
+                    &gt_norm,
+                    metrics::IR_TAU,
+                );
+                let (centroid, unit) = error_frame(&d.source, &d.target);
+                out.matchers.push(d.registration.method);
+                PairMetrics::new(
+                    Some(&d.registration.target_from_source),
+                    gt,
+                    &centroid,
+                    unit,
+                    ir,
+                    d.correspondences.len(),
+                )
+            }
+            Err(e) => {
+                eprintln!("{}: {method} found no transform: {e}", pair.name);
+                PairMetrics::failed(0.0, 0)
+            }
+        };
+        eprintln!(
+            "{} ({}): {method} rot {:.2}° trans {:.4} IR {:.3}",
+            pair.name, pair.gt.mode, m.rotation_error_deg, m.translation_error, m.inlier_ratio
+        );
+        out.metrics.push(m);
+    }
+    out
+}
+
+fn recalled(o: &Outcome) -> usize {
+    o.metrics
+        .iter()
+        .filter(|m| m.registration_recalled())
+        .count()
+}
+
+fn mean_ir(o: &Outcome) -> f64 {
+    o.metrics.iter().map(|m| m.inlier_ratio).sum::<f64>() / o.metrics.len() as f64
+}
+
+#[test]
+fn the_pair_set_has_both_modes() {
+    let p = pairs();
+    assert!(p.len() >= 6, "only {} pairs", p.len());
+    for mode in [model::Mode::Se3, model::Mode::Sim3] {
+        assert!(p.iter().any(|x| x.gt.mode == mode), "no {mode} pair");
+    }
+}
+
+#[test]
+fn fpfh_registers_noisy_partial_maps() {
+    let o = run(Method::Fpfh);
+    let n = o.metrics.len();
+    assert!(recalled(&o) * 4 >= n * 3, "fpfh: {} of {n}", recalled(&o));
+    assert!(o.matchers.iter().all(|m| *m == MatcherKind::Fpfh));
+}
+
+#[test]
+fn network_registers_noisy_partial_maps() {
+    let o = run(Method::Network);
+    let n = o.metrics.len();
+    assert!(
+        recalled(&o) * 4 >= n * 3,
+        "network: {} of {n}",
+        recalled(&o)
+    );
+    assert!(o.matchers.iter().all(|m| *m == MatcherKind::Network));
+    // Shuffled or otherwise wrong correspondences have an inlier ratio near 0.
+    let ir = mean_ir(&o);
+    assert!(ir > 0.05, "network mean inlier ratio {ir:.3}");
+}
+
+#[test]
+fn hybrid_registers_noisy_partial_maps() {
+    let o = run(Method::Hybrid);
+    let n = o.metrics.len();
+    assert!(recalled(&o) * 4 >= n * 3, "hybrid: {} of {n}", recalled(&o));
+}

@@ -1,0 +1,183 @@
+//! The service core shared by the REST and gRPC front ends, one file per use case:
+//! [`maps`] (upload, read, delete, automatic merge), [`registrations`] (register requests through
+//! the persistent job queue, jobs) and [`graph`] (the merged-map graph and merged clouds). This
+//! file holds the shared state, authentication and graph-change events.
+//!
+//! Front ends only translate between their wire format and these calls; every check (auth,
+//! tenant scoping, limits, validation) lives here so both answer the same way.
+
+mod graph;
+mod maps;
+mod registrations;
+
+pub use maps::{upload_too_large, UploadInput};
+pub use registrations::{RegisterInput, RegisterJob, RegisterOutcome, Side};
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+
+use model::registration::method::{Method, ResolvedMethod, Unavailable};
+use tokio::sync::{broadcast, Notify};
+
+use crate::config::Config;
+use crate::error::ApiError;
+use crate::metrics::Metrics;
+use crate::prepared::PreparedMaps;
+use crate::store::{Principal, Store};
+
+/// What a graph event reports: a change of a tenant's graph, or (first event of a watch) the
+/// graph as it is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ChangeKind {
+    Snapshot,
+    MapAdded,
+    MapDeleted,
+    RegistrationAdded,
+}
+
+impl ChangeKind {
+    /// The name `WatchGraph` events carry.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            ChangeKind::Snapshot => "snapshot",
+            ChangeKind::MapAdded => "map_added",
+            ChangeKind::MapDeleted => "map_deleted",
+            ChangeKind::RegistrationAdded => "registration_added",
+        }
+    }
+}
+
+/// A change of a tenant's graph.
+#[derive(Debug, Clone)]
+pub struct GraphChange {
+    pub tenant_id: String,
+    pub kind: ChangeKind,
+    pub map_id: String,
+    pub registration_id: String,
+}
+
+/// Shared state of a running server.
+pub struct AppState {
+    pub config: Config,
+    pub store: Store,
+    pub metrics: Metrics,
+    /// Graph changes (for WatchGraph).
+    pub changes: broadcast::Sender<GraphChange>,
+    /// Ids of jobs that reached done or failed.
+    pub job_finished: broadcast::Sender<String>,
+    /// Wakes idle workers when a job is queued.
+    pub queue_notify: Notify,
+    /// Set when shutdown starts: workers stop claiming, readiness fails.
+    pub shutting_down: AtomicBool,
+    /// Prepared maps the workers keep in memory (`registration.prepared_cache` of them).
+    pub prepared: PreparedMaps,
+    /// Jobs the workers of this process are running now.
+    pub running: Mutex<Vec<String>>,
+    pub workers: usize,
+    /// Whether the learned matcher could be loaded at start-up.
+    pub network: NetworkStatus,
+    /// Becomes true at shutdown: long-lived streams and waits end.
+    pub shutdown: tokio::sync::watch::Sender<bool>,
+}
+
+pub type App = Arc<AppState>;
+
+/// The learned matcher's availability, read at start-up from the first worker's registrar
+/// (the other workers load their own when it is available).
+#[derive(Debug, Clone)]
+pub struct NetworkStatus {
+    /// The loaded model's name (empty when unavailable).
+    pub model: String,
+    /// The method `auto` stands for (the manifest's `default_method`; `fpfh` without a model).
+    pub auto: ResolvedMethod,
+    /// Why `network` and `hybrid` cannot run (`None` when they can).
+    pub unavailable: Option<String>,
+}
+
+impl NetworkStatus {
+    /// What `registrar` offers.
+    pub fn of(registrar: &model::registration::pipeline::Registrar) -> Self {
+        Self {
+            model: registrar
+                .network()
+                .map(|n| n.manifest().name.clone())
+                .unwrap_or_default(),
+            auto: registrar.auto_method(),
+            unavailable: registrar.network_missing().map(str::to_string),
+        }
+    }
+
+    /// What `method` runs on this server's workers (the rule of [`Method::resolve`]).
+    pub fn resolve(&self, method: Method) -> Result<ResolvedMethod, Unavailable> {
+        method.resolve(self.auto, self.unavailable.as_deref())
+    }
+}
+
+impl AppState {
+    pub fn new(config: Config, store: Store, network: NetworkStatus) -> App {
+        let workers = config.workers();
+        let prepared = PreparedMaps::new(config.registration.prepared_cache);
+        Arc::new(Self {
+            config,
+            store,
+            metrics: Metrics::default(),
+            changes: broadcast::channel(1024).0,
+            job_finished: broadcast::channel(4096).0,
+            queue_notify: Notify::new(),
+            shutting_down: AtomicBool::new(false),
+            prepared,
+            running: Mutex::new(Vec::new()),
+            workers,
+            network,
+            shutdown: tokio::sync::watch::channel(false).0,
+        })
+    }
+
+    pub fn is_shutting_down(&self) -> bool {
+        self.shutting_down.load(Ordering::SeqCst)
+    }
+
+    /// Starts shutdown: refuse new work, end streams and waits, wake idle workers.
+    pub fn begin_shutdown(&self) {
+        self.shutting_down.store(true, Ordering::SeqCst);
+        let _ = self.shutdown.send(true);
+        self.queue_notify.notify_waiters();
+    }
+
+    /// Resolves once shutdown has begun.
+    pub async fn shutdown_started(&self) {
+        let mut rx = self.shutdown.subscribe();
+        let _ = rx.wait_for(|v| *v).await;
+    }
+
+    /// Authenticates an `authorization` header value (`Bearer <key>`).
+    pub async fn authenticate(&self, header: Option<&str>) -> Result<Principal, ApiError> {
+        let Some(h) = header else {
+            return Err(ApiError::Unauthenticated(
+                "missing API key (authorization: Bearer <key>)".into(),
+            ));
+        };
+        let key = h
+            .strip_prefix("Bearer ")
+            .or_else(|| h.strip_prefix("bearer "))
+            .map(str::trim)
+            .filter(|k| !k.is_empty())
+            .ok_or_else(|| {
+                ApiError::Unauthenticated("authorization must be 'Bearer <key>'".into())
+            })?;
+        self.store
+            .authenticate(key)
+            .await?
+            .ok_or_else(|| ApiError::Unauthenticated("unknown or revoked API key".into()))
+    }
+
+    /// Tells graph watchers of a change.
+    pub fn emit(&self, tenant_id: &str, kind: ChangeKind, map_id: &str, registration_id: &str) {
+        let _ = self.changes.send(GraphChange {
+            tenant_id: tenant_id.to_string(),
+            kind,
+            map_id: map_id.to_string(),
+            registration_id: registration_id.to_string(),
+        });
+    }
+}

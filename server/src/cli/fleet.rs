@@ -1,0 +1,295 @@
+//! `colabsfm dataset fleet` (cut places into device maps with a truth file) and
+//! `colabsfm bench fleet` (merge them in random upload orders through the server's merge
+//! policy, in-process, or score a graph a real server produced, and print the fleet scores).
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use model::dataset::fleet::{self, FleetMap, FleetOptions, FleetTruth};
+use model::dataset::synth::{self, SynthOptions};
+use model::eval::fleet::{score, FleetScore, MapFrame, Placement};
+use model::merge::simulate::{simulate, MergeSettings};
+use model::registration::method::Method;
+use model::registration::prepare::robust_scale;
+use model::sfm::formats::colmap;
+use model::{Mode, PointCloud, Sim3};
+use nalgebra::{Matrix3, Vector3};
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use serde_json::json;
+
+use super::{load_map, Failure, NetworkArgs};
+
+#[derive(Debug, clap::Args)]
+pub struct FleetDatasetArgs {
+    /// COLMAP model folders, one per place.
+    #[arg(long, num_args = 1.., required_unless_present = "synth")]
+    pub scenes: Vec<PathBuf>,
+    /// Generate this many synthetic places instead (varied shapes, `dataset synth --vary`).
+    #[arg(long)]
+    pub synth: Option<usize>,
+    /// Output folder (truth.json, maps/<name>/).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Most maps per place.
+    #[arg(long, default_value_t = 12)]
+    pub maps_per_place: usize,
+    /// Images per map, at least ...
+    #[arg(long, default_value_t = 4)]
+    pub min_images: usize,
+    /// ... and at most.
+    #[arg(long, default_value_t = 20)]
+    pub max_images: usize,
+    /// Seed of every random choice.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Write COLMAP text models instead of binary.
+    #[arg(long)]
+    pub text: bool,
+}
+
+pub fn dataset(args: FleetDatasetArgs) -> Result<ExitCode, Failure> {
+    let opts = FleetOptions {
+        maps_per_place: args.maps_per_place,
+        min_images: args.min_images,
+        max_images: args.max_images,
+        seed: args.seed,
+        ..FleetOptions::default()
+    };
+    opts.validate().map_err(|e| Failure::input(e.to_string()))?;
+    let mut places = Vec::new();
+    for dir in &args.scenes {
+        let rec = colmap::read_model(dir)
+            .map_err(|e| Failure::input(format!("{}: {e}", dir.display())))?;
+        places.push((super::dataset::scene_name(dir), rec));
+    }
+    for i in 0..args.synth.unwrap_or(0) {
+        let seed = args.seed.wrapping_add(i as u64);
+        places.push((
+            format!("synth_{i:03}"),
+            synth::generate(&SynthOptions::varied(seed), seed),
+        ));
+    }
+    let mut maps: Vec<FleetMap> = Vec::new();
+    for (name, rec) in &places {
+        let cut = fleet::make_fleet(rec, name, &opts)
+            .map_err(|e| Failure::input(format!("place {name}: {e}")))?;
+        println!("{name}: {} map(s)", cut.len());
+        maps.extend(cut);
+    }
+    let truth = fleet::fleet_truth(&maps, opts.overlap_tau);
+    fleet::write_fleet(&args.out, &maps, &truth, args.text)
+        .map_err(|e| Failure::runtime(format!("{}: {e}", args.out.display())))?;
+    let overlapping = truth.pairs.iter().filter(|p| p.overlap >= 0.3).count();
+    println!(
+        "wrote {} map(s) of {} place(s) to {} ({overlapping} pair(s) overlap by at least 0.3)",
+        maps.len(),
+        places.len(),
+        args.out.display()
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+#[derive(Debug, clap::Args)]
+pub struct FleetBenchArgs {
+    /// Fleet folder written by `colabsfm dataset fleet`.
+    #[arg(long)]
+    pub fleet: PathBuf,
+    /// Registration method of every merge registration.
+    #[arg(long, default_value = "auto")]
+    pub method: Method,
+    #[command(flatten)]
+    pub network: NetworkArgs,
+    /// Upload orders: seeds 0..SEEDS shuffle the maps; the mean is reported.
+    #[arg(long, default_value_t = 3)]
+    pub seeds: u64,
+    /// Pairs overlapping by at least this much count for pair recall.
+    #[arg(long, default_value_t = 0.3)]
+    pub min_overlap: f64,
+    /// Score this graph (the JSON of a server's `GET /graph`, nodes named as the fleet's maps)
+    /// instead of merging in-process.
+    #[arg(long)]
+    pub graph: Option<PathBuf>,
+    /// Also write every run's scores as JSON to this file.
+    #[arg(long)]
+    pub json_out: Option<PathBuf>,
+}
+
+pub fn bench(args: FleetBenchArgs) -> Result<ExitCode, Failure> {
+    let (truth, dirs) = fleet::read_fleet(&args.fleet)
+        .map_err(|e| Failure::input(format!("{}: {e}", args.fleet.display())))?;
+    let clouds: Vec<(String, PointCloud)> = truth
+        .maps
+        .iter()
+        .zip(&dirs)
+        .map(|(m, d)| Ok((m.name.clone(), load_map(d)?)))
+        .collect::<Result<_, Failure>>()?;
+    let frames: BTreeMap<String, MapFrame> = clouds
+        .iter()
+        .filter_map(|(name, c)| {
+            let rs = robust_scale(c.points()).ok()?;
+            Some((
+                name.clone(),
+                MapFrame {
+                    centroid: rs.centroid,
+                    unit: rs.unit,
+                },
+            ))
+        })
+        .collect();
+    let mut runs = Vec::new();
+    if let Some(path) = &args.graph {
+        let placements = read_graph(path)?;
+        let s = score(&truth, &placements, &frames, args.min_overlap);
+        print_score("server graph", &s, None);
+        runs.push(json!({ "graph": path, "score": s }));
+    } else {
+        let mut registrar = args.network.registrar_for(args.method);
+        let resolved = registrar
+            .resolve(args.method)
+            .map_err(|e| Failure::input(e.to_string()))?;
+        let mut settings = MergeSettings::default();
+        settings.register.mode = Mode::Sim3;
+        settings.register.method = args.method;
+        println!(
+            "fleet {}: {} map(s), {} place(s), method {resolved}",
+            args.fleet.display(),
+            truth.maps.len(),
+            places(&truth)
+        );
+        for seed in 0..args.seeds.max(1) {
+            let mut order = clouds.clone();
+            order.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(seed));
+            let sim = simulate(&order, &mut registrar, &settings);
+            let placements: BTreeMap<String, Placement> = sim
+                .graph
+                .nodes
+                .iter()
+                .map(|n| {
+                    (
+                        n.map_id.clone(),
+                        Placement {
+                            component: n.component_id.clone(),
+                            component_from_map: n.component_from_map,
+                        },
+                    )
+                })
+                .collect();
+            let s = score(&truth, &placements, &frames, args.min_overlap);
+            let accepted = sim.edges.iter().filter(|e| e.accepted).count();
+            print_score(
+                &format!("order {seed}"),
+                &s,
+                Some((sim.edges.len(), accepted, sim.seconds)),
+            );
+            runs.push(json!({
+                "seed": seed,
+                "registrations": sim.edges.len(),
+                "accepted": accepted,
+                "seconds": sim.seconds,
+                "score": s,
+            }));
+        }
+        print_mean(&runs);
+    }
+    if let Some(path) = &args.json_out {
+        let doc = json!({ "fleet": args.fleet, "method": args.method, "runs": runs });
+        std::fs::write(path, format!("{doc:#}\n"))
+            .map_err(|e| Failure::runtime(format!("{}: {e}", path.display())))?;
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn places(truth: &FleetTruth) -> usize {
+    truth
+        .maps
+        .iter()
+        .map(|m| m.place.as_str())
+        .collect::<std::collections::BTreeSet<_>>()
+        .len()
+}
+
+fn print_score(label: &str, s: &FleetScore, run: Option<(usize, usize, f64)>) {
+    let extra = run.map_or(String::new(), |(r, a, secs)| {
+        format!("  registrations {r} (accepted {a})  {secs:.1} s")
+    });
+    println!(
+        "{label}: pair recall {:.1} % ({}/{})  wrong-pose pairs {} of {} linked ({:.1} %)  \
+         false merges {}  components {} (perfect {}, places {})  median rot err {:.2}°{extra}",
+        100.0 * s.pair_recall,
+        s.right_pairs,
+        s.overlapping_pairs,
+        s.wrong_pose_pairs,
+        s.linked_pairs,
+        100.0 * s.wrong_pose_rate,
+        s.false_merges,
+        s.components,
+        s.expected_components,
+        s.places,
+        s.median_rotation_error_deg,
+    );
+}
+
+fn print_mean(runs: &[serde_json::Value]) {
+    let n = runs.len().max(1) as f64;
+    let mean = |f: &dyn Fn(&serde_json::Value) -> f64| runs.iter().map(f).sum::<f64>() / n;
+    let field =
+        |k: &'static str| move |r: &serde_json::Value| r["score"][k].as_f64().unwrap_or(0.0);
+    println!(
+        "mean of {} order(s): pair recall {:.1} %  wrong-pose rate {:.1} %  false merges {:.2}  \
+         components {:.1}  registrations {:.1}  {:.1} s",
+        runs.len(),
+        100.0 * mean(&field("pair_recall")),
+        100.0 * mean(&field("wrong_pose_rate")),
+        mean(&field("false_merges")),
+        mean(&field("components")),
+        mean(&|r| r["registrations"].as_f64().unwrap_or(0.0)),
+        mean(&|r| r["seconds"].as_f64().unwrap_or(0.0)),
+    );
+}
+
+/// Placements by node name from a `GET /graph` response (`{"graphs": [{"nodes": [...]}]}`).
+fn read_graph(path: &std::path::Path) -> Result<BTreeMap<String, Placement>, Failure> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| Failure::input(format!("{}: {e}", path.display())))?;
+    let doc: serde_json::Value = serde_json::from_str(&text)
+        .map_err(|e| Failure::input(format!("{}: {e}", path.display())))?;
+    let mut out = BTreeMap::new();
+    let graphs = doc["graphs"].as_array().cloned().unwrap_or_default();
+    for node in graphs.iter().flat_map(|g| {
+        g["nodes"]
+            .as_array()
+            .cloned()
+            .unwrap_or_default()
+            .into_iter()
+    }) {
+        let name = node["name"].as_str().unwrap_or_default().to_string();
+        let m: Vec<f64> = node["component_from_map"]["matrix"]
+            .as_array()
+            .map(|a| a.iter().filter_map(|v| v.as_f64()).collect())
+            .unwrap_or_default();
+        if m.len() != 16 {
+            return Err(Failure::input(format!(
+                "{}: node {name:?} has no 4x4 component_from_map matrix",
+                path.display()
+            )));
+        }
+        out.insert(
+            name,
+            Placement {
+                component: node["component_id"].as_str().unwrap_or_default().into(),
+                component_from_map: sim3_from_rows(&m),
+            },
+        );
+    }
+    Ok(out)
+}
+
+/// A Sim(3) from a row-major 4×4 `[[sR, t], [0, 1]]`.
+fn sim3_from_rows(m: &[f64]) -> Sim3 {
+    let sr = Matrix3::new(m[0], m[1], m[2], m[4], m[5], m[6], m[8], m[9], m[10]);
+    let scale = sr.determinant().cbrt();
+    let rotation = model::geometry::transform::nearest_rotation(&(sr / scale));
+    Sim3::new(scale, rotation, Vector3::new(m[3], m[7], m[11]))
+}

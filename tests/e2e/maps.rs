@@ -1,0 +1,251 @@
+//! Map storage: uploads in every format (packed over gRPC, PLY, COLMAP tar / text / multipart),
+//! a synchronous registration and its graph, merged.ply, points.ply, inline clouds, deletion.
+
+use colabsfm_proto::v1 as pb;
+use colabsfm_server::convert;
+
+use crate::harness::{
+    assert_close, authed, cache_lookups, graph, http, json, key, map, node_pose, ply, pose,
+    register_json, sim3_of, upload_grpc, upload_rest, Server,
+};
+
+/// gRPC + REST uploads, a synchronous registration checked against the known Sim(3), the graph
+/// with one component, merged.ply, and COLMAP uploads (tar and multipart).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn upload_register_and_graph() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let k = key(dir.path(), "acme", false);
+    let s = Server::start(dir.path(), &["jobs.workers=1"]);
+    let c = http();
+    let mut g = s.grpc().await;
+
+    let a = upload_grpc(&mut g, &k, "a", &map(1, pose(0)), false)
+        .await
+        .expect("grpc upload");
+    assert_eq!(a.format, "packed");
+    let b =
+        json(upload_rest(&c, &s, &k, "name=b&auto_merge=false", ply(&map(2, pose(1)))).await).await;
+    assert_eq!(b["format"], "ply", "{b}");
+    let b_id = b["id"].as_str().expect("id").to_string();
+
+    let pair = serde_json::json!({"source_map_id": b_id, "target_map_id": a.id, "mode": "sim3"});
+    let r = register_json(&c, &s, &k, &pair).await;
+    assert_eq!(r.status(), 200);
+    let reg = json(r).await;
+    assert_eq!(reg["job"]["state"], "done", "{reg}");
+    let q = &reg["registration"]["quality"];
+    assert_eq!(q["accepted"], true, "{reg}");
+    // b = pose(1)·world, a = world: a_from_b = pose(1)⁻¹.
+    assert_close(
+        &sim3_of(&reg["registration"]["target_from_source"]),
+        &pose(1).inverse(),
+        "a_from_b",
+    );
+
+    // The same pair again: the worker's caches describe neither map a second time, and the
+    // answer is the same.
+    let before = cache_lookups(&c, &s).await;
+    let again = register_json(&c, &s, &k, &pair).await;
+    assert_eq!(again.status(), 200);
+    let again = json(again).await;
+    assert_eq!(
+        again["registration"]["target_from_source"], reg["registration"]["target_from_source"],
+        "{again}"
+    );
+    let after = cache_lookups(&c, &s).await;
+    assert!(
+        after.fpfh_hits >= before.fpfh_hits + 2,
+        "{before:?} -> {after:?}"
+    );
+    assert_eq!(
+        after.fpfh_misses, before.fpfh_misses,
+        "{before:?} -> {after:?}"
+    );
+
+    let gr = graph(&c, &s, &k).await;
+    let comps = gr["components"].as_array().expect("components");
+    assert_eq!(comps.len(), 1, "{gr}");
+    assert_eq!(comps[0]["anchor_map_id"], a.id.as_str());
+    assert_eq!(comps[0]["map_ids"].as_array().map(Vec::len), Some(2));
+    assert_close(
+        &node_pose(&gr, &b_id),
+        &pose(1).inverse(),
+        "component_from_b",
+    );
+
+    // gRPC sees the same graph and registration.
+    let gg = g
+        .get_graph(authed(pb::GetGraphRequest::default(), &k))
+        .await
+        .expect("GetGraph")
+        .into_inner();
+    assert_eq!(gg.graphs[0].components.len(), 1);
+    let rid = reg["registration"]["id"].as_str().expect("reg id");
+    let rr = g
+        .get_registration(authed(pb::GetRegistrationRequest { id: rid.into() }, &k))
+        .await
+        .expect("GetRegistration");
+    assert_eq!(rr.into_inner().source_map_id, b_id);
+
+    let merged = c
+        .get(s.http(&format!("/graph/components/{}/merged.ply", a.id)))
+        .bearer_auth(&k)
+        .send()
+        .await
+        .expect("merged");
+    assert_eq!(merged.status(), 200);
+    let bytes = merged.bytes().await.expect("bytes");
+    let cloud = model::sfm::formats::ply::read_ply_bytes(&bytes).expect("merged.ply parses");
+    assert_eq!(
+        cloud.len() as u64,
+        a.num_points + b["num_points"].as_u64().unwrap_or(0)
+    );
+
+    // The stored geometry comes back as PLY.
+    let r = c
+        .get(s.http(&format!("/maps/{b_id}/points.ply")))
+        .bearer_auth(&k)
+        .send()
+        .await
+        .expect("points.ply");
+    assert_eq!(r.status(), 200);
+    let back =
+        model::sfm::formats::ply::read_ply_bytes(&r.bytes().await.expect("bytes")).expect("ply");
+    assert_eq!(back.len() as u64, b["num_points"].as_u64().unwrap_or(0));
+
+    // Inline clouds over gRPC (nothing stored) and two uploads as multipart over REST.
+    let inline = g
+        .register(authed(
+            pb::RegisterRequest {
+                source: Some(pb::register_request::Source::SourceCloud(
+                    convert::packed_from_cloud(&map(5, pose(2))),
+                )),
+                target: Some(pb::register_request::Target::TargetCloud(
+                    convert::packed_from_cloud(&map(6, pose(0))),
+                )),
+                mode: "sim3".into(),
+                ..Default::default()
+            },
+            &k,
+        ))
+        .await
+        .expect("inline register")
+        .into_inner();
+    let ir = inline.registration.expect("registration");
+    assert!(
+        ir.source_map_id.is_empty() && ir.quality.as_ref().is_some_and(|q| q.accepted),
+        "{ir:?}"
+    );
+    assert_close(
+        &convert::sim3_from_pb(ir.target_from_source.as_ref().expect("sim3")),
+        &pose(2).inverse(),
+        "inline",
+    );
+    let form = reqwest::multipart::Form::new()
+        .part(
+            "source",
+            reqwest::multipart::Part::bytes(ply(&map(7, pose(1)))).file_name("s.ply"),
+        )
+        .part(
+            "target",
+            reqwest::multipart::Part::bytes(ply(&map(8, pose(0)))).file_name("t.ply"),
+        );
+    let r = c
+        .post(s.http("/register?mode=sim3"))
+        .bearer_auth(&k)
+        .multipart(form)
+        .send()
+        .await
+        .expect("multipart register");
+    assert_eq!(r.status(), 200);
+    let mr = json(r).await;
+    assert_close(
+        &sim3_of(&mr["registration"]["target_from_source"]),
+        &pose(1).inverse(),
+        "multipart",
+    );
+    let maps = json(
+        c.get(s.http("/maps"))
+            .bearer_auth(&k)
+            .send()
+            .await
+            .expect("maps"),
+    )
+    .await;
+    assert_eq!(
+        maps["maps"].as_array().map(Vec::len),
+        Some(2),
+        "inline clouds are not stored"
+    );
+
+    // COLMAP: a binary model as tar (REST) and as multipart files; only geometry is kept.
+    let rec = model::dataset::synth::generate(&model::dataset::synth::SynthOptions::small(), 3);
+    let bin = model::sfm::formats::colmap::to_binary_bytes(&rec).expect("colmap bytes");
+    let tar = colabsfm_server::ingest::tar_files(&[
+        ("sparse/0/cameras.bin", &bin.cameras),
+        ("sparse/0/images.bin", &bin.images),
+        ("sparse/0/points3D.bin", &bin.points3d),
+    ])
+    .expect("tar");
+    let m = json(upload_rest(&c, &s, &k, "name=colmap&auto_merge=false", tar).await).await;
+    assert_eq!(
+        (m["format"].as_str(), m["num_points"].as_u64()),
+        (Some("colmap"), Some(rec.points.len() as u64)),
+        "{m}"
+    );
+    let txt = model::sfm::formats::colmap::to_text(&rec).expect("colmap text");
+    let tar = colabsfm_server::ingest::tar_files(&[
+        ("model/cameras.txt", txt.cameras.as_bytes()),
+        ("model/images.txt", txt.images.as_bytes()),
+        ("model/points3D.txt", txt.points3d.as_bytes()),
+    ])
+    .expect("tar");
+    let m = json(upload_rest(&c, &s, &k, "name=colmap-text&auto_merge=false", tar).await).await;
+    assert_eq!(
+        m["num_points"].as_u64(),
+        Some(rec.points.len() as u64),
+        "{m}"
+    );
+    let form = reqwest::multipart::Form::new()
+        .text("name", "colmap-files")
+        .text("auto_merge", "false")
+        .part(
+            "cameras",
+            reqwest::multipart::Part::bytes(bin.cameras.clone()).file_name("cameras.bin"),
+        )
+        .part(
+            "images",
+            reqwest::multipart::Part::bytes(bin.images.clone()).file_name("images.bin"),
+        )
+        .part(
+            "points",
+            reqwest::multipart::Part::bytes(bin.points3d.clone()).file_name("points3D.bin"),
+        );
+    let r = c
+        .post(s.http("/maps"))
+        .bearer_auth(&k)
+        .multipart(form)
+        .send()
+        .await
+        .expect("multipart");
+    assert_eq!(r.status(), 201);
+    assert_eq!(
+        json(r).await["num_points"].as_u64(),
+        Some(rec.points.len() as u64)
+    );
+
+    // Deleting a map updates the graph.
+    let d = c
+        .delete(s.http(&format!("/maps/{b_id}")))
+        .bearer_auth(&k)
+        .send()
+        .await
+        .expect("delete");
+    assert_eq!(d.status(), 200);
+    let gr = graph(&c, &s, &k).await;
+    assert!(gr["components"]
+        .as_array()
+        .expect("c")
+        .iter()
+        .all(|c| c["map_ids"].as_array().map(Vec::len) == Some(1)));
+}

@@ -1,0 +1,161 @@
+//! Operations: a full queue (429 / RESOURCE_EXHAUSTED), WatchGraph events, operator keys,
+//! health, readiness, Prometheus metrics, gRPC health and server reflection.
+
+use std::time::Duration;
+
+use colabsfm_proto::v1 as pb;
+use tonic::transport::Channel;
+
+use crate::harness::{
+    authed, http, json, key, map, metric_value, metrics_text, pose, register_json, upload_grpc,
+    Server,
+};
+
+/// A full queue answers 429 with Retry-After / RESOURCE_EXHAUSTED; WatchGraph streams changes;
+/// health, readiness, metrics and gRPC health answer.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn full_queue_watch_and_ops() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let k = key(dir.path(), "acme", false);
+    let op = key(dir.path(), "ops", true);
+    let s = Server::start(
+        dir.path(),
+        &[
+            "jobs.workers=0",
+            "jobs.queue_capacity=2",
+            "merge.auto=false",
+        ],
+    );
+    let c = http();
+    let mut g = s.grpc().await;
+
+    let mut watch = g
+        .watch_graph(authed(pb::WatchGraphRequest {}, &k))
+        .await
+        .expect("watch")
+        .into_inner();
+    let first = watch.message().await.expect("stream").expect("snapshot");
+    assert_eq!(first.kind, "snapshot");
+
+    let small = map(1, pose(0)).select(&(0..300).collect::<Vec<_>>());
+    let a = upload_grpc(&mut g, &k, "a", &small, false)
+        .await
+        .expect("upload");
+    let ev = tokio::time::timeout(Duration::from_secs(10), watch.message())
+        .await
+        .expect("event in time")
+        .expect("ok")
+        .expect("event");
+    assert_eq!(
+        (ev.kind.as_str(), ev.map_id.as_str()),
+        ("map_added", a.id.as_str())
+    );
+    assert_eq!(ev.graph.map(|g| g.nodes.len()), Some(1));
+
+    let body = serde_json::json!({"source_map_id": a.id, "target_map_id": a.id, "async": true});
+    for _ in 0..2 {
+        let r = register_json(&c, &s, &k, &body).await;
+        assert_eq!(r.status(), 202);
+    }
+    let r = register_json(&c, &s, &k, &body).await;
+    assert_eq!(r.status(), 429);
+    assert!(r.headers().get("retry-after").is_some());
+    let st = g
+        .register(authed(
+            pb::RegisterRequest {
+                source: Some(pb::register_request::Source::SourceMapId(a.id.clone())),
+                target: Some(pb::register_request::Target::TargetMapId(a.id.clone())),
+                r#async: true,
+                ..Default::default()
+            },
+            &k,
+        ))
+        .await
+        .expect_err("queue full");
+    assert_eq!(st.code(), tonic::Code::ResourceExhausted);
+
+    // Operator keys read every tenant's graph; user keys only their own.
+    let all = json(
+        c.get(s.http("/graph"))
+            .bearer_auth(&op)
+            .send()
+            .await
+            .expect("graph"),
+    )
+    .await;
+    assert_eq!(all["graphs"].as_array().map(Vec::len), Some(2));
+    let r = c
+        .get(s.http("/graph?tenant=ops"))
+        .bearer_auth(&k)
+        .send()
+        .await
+        .expect("graph other");
+    assert_eq!(r.status(), 403);
+
+    assert_eq!(
+        c.get(s.http("/healthz"))
+            .send()
+            .await
+            .expect("healthz")
+            .status(),
+        200
+    );
+    assert_eq!(
+        c.get(s.http("/readyz"))
+            .send()
+            .await
+            .expect("readyz")
+            .status(),
+        200
+    );
+    let m = metrics_text(&c, &s).await;
+    assert_eq!(metric_value(&m, "colabsfm_jobs_queued"), 2, "{m}");
+    assert_eq!(metric_value(&m, "colabsfm_queue_full_total"), 2, "{m}");
+    let channel = Channel::from_shared(format!("http://{}", s.addr))
+        .expect("uri")
+        .connect()
+        .await
+        .expect("connect");
+    let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
+    let h = health
+        .check(tonic_health::pb::HealthCheckRequest {
+            service: "colabsfm.v1.MapService".into(),
+        })
+        .await
+        .expect("health")
+        .into_inner();
+    assert_eq!(
+        h.status,
+        tonic_health::pb::health_check_response::ServingStatus::Serving as i32
+    );
+    // Server reflection lists the services.
+    use tonic_reflection::pb::v1 as refl;
+    let channel = Channel::from_shared(format!("http://{}", s.addr))
+        .expect("uri")
+        .connect()
+        .await
+        .expect("connect");
+    let mut rc = refl::server_reflection_client::ServerReflectionClient::new(channel);
+    let req = refl::ServerReflectionRequest {
+        host: String::new(),
+        message_request: Some(
+            refl::server_reflection_request::MessageRequest::ListServices(String::new()),
+        ),
+    };
+    let mut replies = rc
+        .server_reflection_info(tokio_stream::iter(vec![req]))
+        .await
+        .expect("reflection")
+        .into_inner();
+    let reply = replies.message().await.expect("reply").expect("one reply");
+    let Some(refl::server_reflection_response::MessageResponse::ListServicesResponse(list)) =
+        reply.message_response
+    else {
+        panic!("unexpected reflection reply {reply:?}");
+    };
+    let names: Vec<String> = list.service.into_iter().map(|s| s.name).collect();
+    assert!(
+        names.iter().any(|n| n == "colabsfm.v1.MapService"),
+        "{names:?}"
+    );
+}

@@ -1,0 +1,231 @@
+//! Requests the server must refuse, leaving the store unchanged: malformed maps, upload size and
+//! chunk limits, missing / bad keys, and another tenant's maps.
+
+use colabsfm_proto::v1 as pb;
+use colabsfm_server::convert;
+use prost::Message;
+use serde_json::Value;
+
+use crate::harness::{
+    authed, error_message, http, json, key, map, ply, pose, scene, upload_grpc, upload_grpc_chunks,
+    upload_grpc_packed, upload_rest, Server,
+};
+
+/// Bad input gets the right status and leaves the store unchanged.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bad_input_is_refused_cleanly() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let k = key(dir.path(), "acme", false);
+    let other = key(dir.path(), "globex", false);
+    let s = Server::start(
+        dir.path(),
+        &[
+            "jobs.workers=1",
+            "limits.max_upload_bytes=2000000",
+            "limits.max_chunks=1000",
+            "merge.auto=false",
+        ],
+    );
+    let c = http();
+    let mut g = s.grpc().await;
+    let small = map(1, pose(0)).select(&(0..500).collect::<Vec<_>>());
+    let a = upload_grpc(&mut g, &k, "a", &small, false)
+        .await
+        .expect("upload");
+    let count = |c: reqwest::Client, url: String, key: String| async move {
+        let v: Value = c
+            .get(url)
+            .bearer_auth(key)
+            .send()
+            .await
+            .expect("list")
+            .json()
+            .await
+            .expect("json");
+        v["maps"].as_array().map(Vec::len).unwrap_or(usize::MAX)
+    };
+    assert_eq!(count(c.clone(), s.http("/maps"), k.clone()).await, 1);
+
+    // Truncated COLMAP model.
+    let rec = model::dataset::synth::generate(&model::dataset::synth::SynthOptions::small(), 3);
+    let bin = model::sfm::formats::colmap::to_binary_bytes(&rec).expect("bytes");
+    let cut = &bin.points3d[..bin.points3d.len() / 2];
+    let tar = colabsfm_server::ingest::tar_files(&[
+        ("cameras.bin", &bin.cameras),
+        ("images.bin", &bin.images),
+        ("points3D.bin", cut),
+    ])
+    .expect("tar");
+    let tar_len = tar.len();
+    let r = upload_rest(&c, &s, &k, "name=cut", tar).await;
+    assert_eq!(r.status(), 400, "truncated model of {tar_len} bytes");
+    let e = json(r).await;
+    assert_eq!(e["error"]["code"], "invalid_argument");
+    assert!(
+        e["error"]["message"]
+            .as_str()
+            .unwrap_or("")
+            .contains("points3D.bin"),
+        "{e}"
+    );
+
+    // NaN coordinates (PLY over REST, packed over gRPC) and an empty cloud.
+    let nan_ply = b"ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 0\nnan 1 2\n".to_vec();
+    assert_eq!(
+        upload_rest(&c, &s, &k, "name=nan", nan_ply).await.status(),
+        400
+    );
+    let mut nan = convert::packed_from_cloud(&small);
+    nan.points[4..8].copy_from_slice(&f32::NAN.to_le_bytes());
+    let st = upload_grpc_packed(&mut g, &k, nan)
+        .await
+        .expect_err("NaN refused");
+    assert_eq!(st.code(), tonic::Code::InvalidArgument, "{st:?}");
+    let st = upload_grpc_packed(&mut g, &k, pb::PackedCloud::default())
+        .await
+        .expect_err("empty refused");
+    assert_eq!(st.code(), tonic::Code::InvalidArgument, "{st:?}");
+
+    // Oversized upload: 413 / RESOURCE_EXHAUSTED naming the limit.
+    let big_cloud = {
+        let s = scene();
+        let idx: Vec<usize> = (0..100_000).map(|i| i % s.len()).collect();
+        s.select(&idx)
+    };
+    let big = ply(&big_cloud);
+    assert!(big.len() > 2_000_000);
+    let r = upload_rest(&c, &s, &k, "name=big", big).await;
+    assert_eq!(r.status(), 413);
+    assert!(error_message(r).await.contains("limits.max_upload_bytes"));
+    // As a multipart upload of 1–2× the limit: the server reads the whole body (it reads on
+    // past the limit, up to another limit's worth), so the client, which writes its whole
+    // body before reading, gets the 413 rather than a broken pipe. (Loopback socket buffers
+    // usually hide that race, so this checks the answer, not the race.)
+    let bigger = {
+        let s = scene();
+        let idx: Vec<usize> = (0..60_000).map(|i| i % s.len()).collect();
+        ply(&s.select(&idx))
+    };
+    assert!(
+        bigger.len() > 2_000_000 && bigger.len() < 4_000_000,
+        "{}",
+        bigger.len()
+    );
+    let form = reqwest::multipart::Form::new().text("name", "big").part(
+        "file",
+        reqwest::multipart::Part::bytes(bigger).file_name("big.ply"),
+    );
+    let r = http()
+        .post(s.http("/maps"))
+        .bearer_auth(&k)
+        .multipart(form)
+        .send()
+        .await
+        .expect("multipart upload answered");
+    assert_eq!(r.status(), 413);
+    assert!(error_message(r).await.contains("limits.max_upload_bytes"));
+    let st = upload_grpc(&mut g, &k, "big", &big_cloud, false)
+        .await
+        .expect_err("too big");
+    assert_eq!(st.code(), tonic::Code::ResourceExhausted);
+    assert!(st.message().contains("limits.max_upload_bytes"), "{st:?}");
+
+    // Authentication and tenant scoping.
+    // Too many chunks: the small map in 1-byte chunks.
+    let bytes = convert::packed_from_cloud(&small).encode_to_vec();
+    let st = upload_grpc_chunks(&mut g, &k, &bytes, 1)
+        .await
+        .expect_err("too many chunks");
+    assert_eq!(st.code(), tonic::Code::ResourceExhausted);
+    assert!(st.message().contains("limits.max_chunks"), "{st:?}");
+
+    let r = c.get(s.http("/maps")).send().await.expect("no key");
+    assert_eq!(r.status(), 401);
+    let r = c
+        .get(s.http("/maps"))
+        .bearer_auth("csfm_not_a_key")
+        .send()
+        .await
+        .expect("bad key");
+    assert_eq!(r.status(), 401);
+    let r = c
+        .get(s.http(&format!("/maps/{}", a.id)))
+        .bearer_auth(&other)
+        .send()
+        .await
+        .expect("other tenant");
+    assert_eq!(r.status(), 404);
+    let r = c
+        .get(s.http("/maps/map_doesnotexist"))
+        .bearer_auth(&other)
+        .send()
+        .await
+        .expect("missing");
+    assert_eq!(r.status(), 404);
+    let st = g
+        .get_map(authed(pb::GetMapRequest { id: a.id.clone() }, &other))
+        .await
+        .expect_err("other tenant");
+    assert_eq!(st.code(), tonic::Code::NotFound);
+    let st = g
+        .list_maps(tonic::Request::new(pb::ListMapsRequest {}))
+        .await
+        .expect_err("no key");
+    assert_eq!(st.code(), tonic::Code::Unauthenticated);
+    let r = c
+        .delete(s.http(&format!("/maps/{}", a.id)))
+        .bearer_auth(&other)
+        .send()
+        .await
+        .expect("delete other");
+    assert_eq!(r.status(), 404);
+    let r = c
+        .post(s.http("/register"))
+        .bearer_auth(&other)
+        .json(&serde_json::json!({"source_map_id": a.id, "target_map_id": a.id}))
+        .send()
+        .await
+        .expect("register other");
+    assert_eq!(r.status(), 404);
+    let r = c
+        .post(s.http("/register"))
+        .bearer_auth(&k)
+        .body("{not json")
+        .send()
+        .await
+        .expect("bad json");
+    assert_eq!(r.status(), 400);
+    let r = c
+        .post(s.http("/register?mode=affine"))
+        .bearer_auth(&k)
+        .json(&serde_json::json!({"source_map_id": a.id, "target_map_id": a.id}))
+        .send()
+        .await
+        .expect("bad mode");
+    assert_eq!(r.status(), 400);
+
+    let r = c
+        .post(s.http("/register?method=no-such-method"))
+        .bearer_auth(&k)
+        .json(&serde_json::json!({"source_map_id": a.id, "target_map_id": a.id}))
+        .send()
+        .await
+        .expect("bad method");
+    assert_eq!(r.status(), 400);
+    assert!(json(r).await["error"]["message"]
+        .as_str()
+        .unwrap_or("")
+        .contains("fpfh"));
+
+    // The store is unchanged and the server healthy.
+    assert_eq!(count(c.clone(), s.http("/maps"), k.clone()).await, 1);
+    assert_eq!(count(c.clone(), s.http("/maps"), other.clone()).await, 0);
+    assert_eq!(
+        c.get(s.http("/readyz"))
+            .send()
+            .await
+            .expect("ready")
+            .status(),
+        200
+    );
+}
