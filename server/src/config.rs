@@ -225,6 +225,11 @@ pub struct MergeConfig {
     pub min_inlier_ratio: f64,
     /// Quality gate: minimum estimated overlap (fraction of source points).
     pub min_overlap: f64,
+    /// Quality gate: minimum two-way overlap score of the transform (its confidence).
+    pub min_score: f64,
+    /// Quality gate: failing only `min_score` with at least this score, a registration is
+    /// tentative (a graph edge when a consistent triangle supports it).
+    pub min_cycle_score: f64,
     /// Accepted scale range [1/max_scale_ratio, max_scale_ratio].
     pub max_scale_ratio: f64,
     /// Neighbour radius of the overlap estimate, in median point spacings of the target.
@@ -246,6 +251,8 @@ impl MergeConfig {
             min_inliers: self.min_inliers,
             min_inlier_ratio: self.min_inlier_ratio,
             min_overlap: self.min_overlap,
+            min_score: self.min_score,
+            min_cycle_score: self.min_cycle_score,
             max_scale_ratio: self.max_scale_ratio,
             overlap_radius_spacings: self.overlap_radius_spacings,
         }
@@ -253,16 +260,21 @@ impl MergeConfig {
 }
 
 impl Default for MergeConfig {
+    /// The library's defaults ([`CandidateOptions`], [`GateOptions`]).
     fn default() -> Self {
+        let candidates = CandidateOptions::default();
+        let gate = GateOptions::default();
         Self {
             auto: true,
-            all_candidates_up_to: 16,
-            top_k: 8,
-            min_inliers: 30,
-            min_inlier_ratio: 0.05,
-            min_overlap: 0.05,
-            max_scale_ratio: 1000.0,
-            overlap_radius_spacings: 3.0,
+            all_candidates_up_to: candidates.all_candidates_up_to,
+            top_k: candidates.top_k,
+            min_inliers: gate.min_inliers,
+            min_inlier_ratio: gate.min_inlier_ratio,
+            min_overlap: gate.min_overlap,
+            min_score: gate.min_score,
+            min_cycle_score: gate.min_cycle_score,
+            max_scale_ratio: gate.max_scale_ratio,
+            overlap_radius_spacings: gate.overlap_radius_spacings,
         }
     }
 }
@@ -284,18 +296,13 @@ pub struct ConfigFlags {
     pub set: Vec<String>,
 }
 
-/// Top-level keys of [`Config`]; environment variables naming anything else are ignored.
-const TOP_LEVEL_KEYS: &[&str] = &[
-    "listen",
-    "data_dir",
-    "database_url",
-    "limits",
-    "jobs",
-    "registration",
-    "network",
-    "merge",
-    "graph",
-];
+/// Top-level keys of [`Config`] (read off the defaults, so a new section is never missed);
+/// environment variables naming anything else are ignored.
+fn top_level_keys() -> Vec<String> {
+    toml::Table::try_from(Config::default())
+        .map(|t| t.keys().cloned().collect())
+        .unwrap_or_default()
+}
 
 fn parse_value(raw: &str) -> toml::Value {
     let wrapped = format!("v = {raw}");
@@ -346,13 +353,14 @@ impl Config {
             Some(path) => Self::read_file(path)?,
             None => toml::Table::new(),
         };
+        let top_level = top_level_keys();
         for (k, v) in &vars {
             let Some(key) = k.strip_prefix("COLABSFM_") else {
                 continue;
             };
             let path: Vec<String> = key.split("__").map(|s| s.to_ascii_lowercase()).collect();
             // Other COLABSFM_* variables (COLABSFM_CONFIG, COLABSFM_LOG, ...) are not keys.
-            if !TOP_LEVEL_KEYS.contains(&path[0].as_str()) {
+            if !top_level.contains(&path[0]) {
                 continue;
             }
             set_path(&mut table, &path, parse_value(v))?;
@@ -517,6 +525,22 @@ mod tests {
         assert_eq!(c.registration.mode, Mode::Se3);
         let c = load("COLABSFM_NETWORK__THREADS", "3").unwrap();
         assert_eq!(c.network.threads, 3);
+        let mut keys = top_level_keys();
+        keys.sort();
+        assert_eq!(
+            keys,
+            [
+                "data_dir",
+                "database_url",
+                "graph",
+                "jobs",
+                "limits",
+                "listen",
+                "merge",
+                "network",
+                "registration"
+            ]
+        );
     }
 
     #[test]

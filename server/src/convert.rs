@@ -156,6 +156,8 @@ pub fn quality_to_pb(r: &RegistrationRow) -> pb::Quality {
         estimated_overlap: r.overlap,
         accepted: r.accepted,
         reason: r.reason.clone(),
+        score: r.score,
+        tentative: r.tentative,
     }
 }
 
@@ -241,6 +243,8 @@ pub fn graph_to_pb(tenant_id: &str, g: &MapGraph) -> pb::Graph {
                 residual_rotation_deg: e.residual.rotation_deg,
                 residual_translation: e.residual.translation,
                 residual_log_scale: e.residual.log_scale,
+                support: e.support as u32,
+                reason: e.reason.clone(),
             })
             .collect(),
         components: g

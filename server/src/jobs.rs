@@ -378,6 +378,8 @@ fn new_row(app: &App, registrar: &Registrar, job: &JobRow, req: &RegisterJob) ->
         overlap: 0.0,
         accepted: false,
         reason: String::new(),
+        score: 0.0,
+        tentative: false,
         source_points: 0,
         target_points: 0,
         timings: "[]".into(),
@@ -471,6 +473,12 @@ fn fill(row: &mut RegistrationRow, reg: &Registration, verdict: &Verdict) {
     row.target_points = reg.target_points as i64;
     row.timings = serde_json::to_string(&reg.timings).unwrap_or_else(|_| "[]".into());
     row.candidates = serde_json::to_string(&reg.candidates).unwrap_or_else(|_| "[]".into());
+    row.score = if reg.score.is_finite() {
+        reg.score
+    } else {
+        0.0
+    };
     row.accepted = verdict.accepted();
+    row.tentative = verdict.tentative;
     row.reason = verdict.reason();
 }

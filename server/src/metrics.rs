@@ -83,6 +83,19 @@ pub enum Cache {
     Fpfh = 1,
 }
 
+impl Cache {
+    /// Every cache, in index order.
+    pub const ALL: [Cache; 2] = [Cache::Encoder, Cache::Fpfh];
+
+    /// The `cache` label of its series.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Cache::Encoder => "encoder",
+            Cache::Fpfh => "fpfh",
+        }
+    }
+}
+
 impl Metrics {
     /// Counts one finished request.
     pub fn request(&self, protocol: &str, route: &str, status: &str, seconds: f64) {
@@ -161,7 +174,8 @@ impl Metrics {
         self.registration_seconds
             .render(&mut out, "colabsfm_registration_seconds", "");
         let _ = writeln!(out, "# HELP colabsfm_cache_lookups_total Lookups of the workers' per-cloud caches (a hit skips the encoder or the FPFH description of a cloud).\n# TYPE colabsfm_cache_lookups_total counter");
-        for (cache, name) in [(Cache::Encoder, "encoder"), (Cache::Fpfh, "fpfh")] {
+        for cache in Cache::ALL {
+            let name = cache.as_str();
             for (i, result) in ["hit", "miss"].iter().enumerate() {
                 let _ = writeln!(
                     out,

@@ -27,7 +27,6 @@ const BASE: &[&str] = &[
     "registration.mode=sim3",
     "jobs.sync_timeout_s=120",
     "jobs.shutdown_grace_s=10",
-    "merge.min_inliers=10",
 ];
 
 pub(crate) struct Server {

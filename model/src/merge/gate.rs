@@ -6,6 +6,7 @@
 
 use std::fmt;
 
+use nalgebra::Point3;
 use serde::{Deserialize, Serialize};
 
 use crate::geometry::spatial::KdIndex;
@@ -23,6 +24,13 @@ pub struct GateOptions {
     pub min_inlier_ratio: f64,
     /// Minimum estimated overlap ([`estimate_overlap`], fraction of prepared source points).
     pub min_overlap: f64,
+    /// Minimum two-way overlap score of the transform ([`Registration::score`]): the gate's
+    /// confidence, chosen for precision on fleet registrations (README, "Merging").
+    pub min_score: f64,
+    /// A registration that fails only `min_score`, with a score of at least this, is tentative:
+    /// the graph uses it only when a consistent triangle of registrations supports it
+    /// ([`crate::merge::graph`]). Equal to `min_score`: no tentative edges.
+    pub min_cycle_score: f64,
     /// Accepted scales are `[1 / max_scale_ratio, max_scale_ratio]` (≥ 1).
     pub max_scale_ratio: f64,
     /// Neighbour radius of the overlap estimate, in median point spacings of the target.
@@ -32,9 +40,11 @@ pub struct GateOptions {
 impl Default for GateOptions {
     fn default() -> Self {
         Self {
-            min_inliers: 30,
-            min_inlier_ratio: 0.05,
+            min_inliers: 10,
+            min_inlier_ratio: 0.01,
             min_overlap: 0.05,
+            min_score: 0.6,
+            min_cycle_score: 0.4,
             max_scale_ratio: 1000.0,
             overlap_radius_spacings: 3.0,
         }
@@ -42,8 +52,15 @@ impl Default for GateOptions {
 }
 
 impl GateOptions {
-    /// Ratios and the overlap radius non-negative numbers, the scale ratio at least 1.
+    /// Ratios and the overlap radius non-negative numbers, the scale ratio at least 1,
+    /// `min_cycle_score` at most `min_score`.
     pub fn validate(&self) -> Result<(), String> {
+        if self.min_cycle_score > self.min_score {
+            return Err(format!(
+                "merge.min_cycle_score ({}) must not exceed merge.min_score ({})",
+                self.min_cycle_score, self.min_score
+            ));
+        }
         if self.max_scale_ratio.is_nan() || self.max_scale_ratio < 1.0 {
             return Err(format!(
                 "merge.max_scale_ratio must be at least 1, got {}",
@@ -53,6 +70,8 @@ impl GateOptions {
         for (key, v) in [
             ("merge.min_inlier_ratio", self.min_inlier_ratio),
             ("merge.min_overlap", self.min_overlap),
+            ("merge.min_score", self.min_score),
+            ("merge.min_cycle_score", self.min_cycle_score),
             (
                 "merge.overlap_radius_spacings",
                 self.overlap_radius_spacings,
@@ -87,6 +106,10 @@ pub enum Rejection {
         overlap: f64,
         min: f64,
     },
+    LowScore {
+        score: f64,
+        min: f64,
+    },
 }
 
 impl fmt::Display for Rejection {
@@ -113,6 +136,12 @@ impl fmt::Display for Rejection {
                 write!(
                     f,
                     "estimated overlap {overlap:.3} < merge.min_overlap = {min}"
+                )
+            }
+            Self::LowScore { score, min } => {
+                write!(
+                    f,
+                    "two-way overlap score {score:.3} < merge.min_score = {min}"
                 )
             }
         }
@@ -150,7 +179,114 @@ pub fn quality_gate(reg: &Registration, overlap: f64, gate: &GateOptions) -> Vec
             min: gate.min_overlap,
         });
     }
+    if reg.score.is_nan() || reg.score < gate.min_score {
+        r.push(Rejection::LowScore {
+            score: reg.score,
+            min: gate.min_score,
+        });
+    }
     r
+}
+
+/// Median nearest-neighbour distance of the target's points (a strided subset of about 500),
+/// or `None` with fewer than two points.
+fn median_spacing(index: &KdIndex, points: &[Point3<f64>]) -> Option<f64> {
+    let step = (points.len() / 500).max(1);
+    let mut nn: Vec<f64> = points
+        .iter()
+        .step_by(step)
+        .filter_map(|p| index.knn(p, 2).get(1).map(|n| n.dist2.sqrt()))
+        .collect();
+    if nn.is_empty() {
+        return None;
+    }
+    let mid = nn.len() / 2;
+    let (_, spacing, _) = nn.select_nth_unstable_by(mid, f64::total_cmp);
+    Some(*spacing)
+}
+
+/// Visibility consistency of a registration, both ways: the larger of the two fractions of
+/// observation rays (viewpoint → point, up to 400 per map) of one map whose middle part —
+/// from 15 % to 85 % of the way to the point — passes within `spacings` median point spacings
+/// of a point of the other map under the registration. A right registration puts each map's
+/// points on the other's surfaces, behind none of its rays; a wrong one puts them in the free
+/// space the other map's cameras looked through. 1 for an invalid transform.
+pub fn free_space_violation(
+    source: &Prepared,
+    target: &Prepared,
+    target_from_source: &Sim3,
+    spacings: f64,
+) -> f64 {
+    if !target_from_source.is_valid() {
+        return 1.0;
+    }
+    let moved_source: Vec<Point3<f64>> = source
+        .cloud
+        .points()
+        .iter()
+        .map(|p| target_from_source.apply(p))
+        .collect();
+    let source_from_target = target_from_source.inverse();
+    let moved_target: Vec<Point3<f64>> = target
+        .cloud
+        .points()
+        .iter()
+        .map(|p| source_from_target.apply(p))
+        .collect();
+    let into_target = ray_violation(
+        target.cloud.points(),
+        target.cloud.viewpoints(),
+        &moved_source,
+        spacings,
+    );
+    let into_source = ray_violation(
+        source.cloud.points(),
+        source.cloud.viewpoints(),
+        &moved_target,
+        spacings,
+    );
+    into_target.max(into_source)
+}
+
+/// Fraction of the rays `viewpoints[i] → points[i]` (a strided subset) whose middle part passes
+/// within `spacings` median spacings (of `points`) of one of `others`.
+fn ray_violation(
+    points: &[Point3<f64>],
+    viewpoints: &[Point3<f64>],
+    others: &[Point3<f64>],
+    spacings: f64,
+) -> f64 {
+    const RAYS: usize = 400;
+    const SAMPLES: usize = 24;
+    if points.len() < 2 || others.is_empty() {
+        return 0.0;
+    }
+    let own = KdIndex::new(points);
+    let Some(spacing) = median_spacing(&own, points) else {
+        return 0.0;
+    };
+    let radius = spacings * spacing;
+    let index = KdIndex::new(others);
+    let step = (points.len() / RAYS).max(1);
+    let mut rays = 0usize;
+    let mut hits = 0usize;
+    for (p, v) in points.iter().zip(viewpoints).step_by(step) {
+        let d = p - v;
+        if d.norm() <= 4.0 * radius {
+            continue;
+        }
+        rays += 1;
+        let hit = (0..SAMPLES).any(|k| {
+            let f = 0.15 + 0.7 * (k as f64 + 0.5) / SAMPLES as f64;
+            index.nearest_within(&(v + d * f), radius).is_some()
+        });
+        hits += usize::from(hit);
+    }
+    if rays == 0 {
+        0.0
+    } else {
+        hits as f64 / rays as f64
+    }
 }
 
 /// Fraction of the source's prepared points that land within `spacings` median target point
@@ -168,18 +304,10 @@ pub fn estimate_overlap(
         return 0.0;
     }
     let index = KdIndex::new(tp);
-    let step = (tp.len() / 500).max(1);
-    let mut nn: Vec<f64> = tp
-        .iter()
-        .step_by(step)
-        .filter_map(|p| index.knn(p, 2).get(1).map(|n| n.dist2.sqrt()))
-        .collect();
-    if nn.is_empty() {
+    let Some(spacing) = median_spacing(&index, tp) else {
         return 0.0;
-    }
-    let mid = nn.len() / 2;
-    let (_, spacing, _) = nn.select_nth_unstable_by(mid, f64::total_cmp);
-    let radius = spacings * *spacing;
+    };
+    let radius = spacings * spacing;
     let hits = sp
         .iter()
         .filter(|p| {
@@ -212,7 +340,7 @@ mod tests {
         }
     }
 
-    fn reg(inliers: usize, ratio: f64, t: Sim3) -> Registration {
+    fn reg(inliers: usize, ratio: f64, score: f64, t: Sim3) -> Registration {
         Registration {
             target_from_source: t,
             mode: crate::Mode::Sim3,
@@ -223,6 +351,7 @@ mod tests {
             inliers,
             inlier_ratio: ratio,
             fitness: 0.0,
+            score,
             source_points: 100,
             target_points: 100,
             timings: Vec::new(),
@@ -246,11 +375,48 @@ mod tests {
         assert_eq!(estimate_overlap(&source, &target, &shift(100.0), 1.5), 0.0);
     }
 
+    /// A wall seen from cameras in front of it (z = 5); the other map is the same wall.
+    fn wall(offset_z: f64) -> Prepared {
+        let pts: Vec<Point3<f64>> = (0..400)
+            .map(|i| Point3::new((i % 20) as f64 * 0.1, (i / 20) as f64 * 0.1, offset_z))
+            .collect();
+        let vps: Vec<Point3<f64>> = pts.iter().map(|p| Point3::new(p.x, p.y, 5.0)).collect();
+        let cloud = PointCloud::new(pts, vps, Some(vec![Vector3::z(); 400])).unwrap();
+        Prepared {
+            input_indices: (0..400).collect(),
+            cloud,
+            centroid: Point3::origin(),
+            unit: 1.0,
+        }
+    }
+
+    #[test]
+    fn points_in_the_free_space_of_the_other_map_are_violations() {
+        let (a, b) = (wall(0.0), wall(0.0));
+        // Aligned: the walls coincide, no ray passes through the other's points.
+        assert_eq!(free_space_violation(&a, &b, &Sim3::identity(), 1.5), 0.0);
+        // One wall moved 2 units toward the cameras: it blocks the other's rays.
+        let forward = Sim3::new(
+            1.0,
+            nalgebra::Rotation3::identity(),
+            Vector3::new(0.0, 0.0, 2.0),
+        );
+        assert!(free_space_violation(&a, &b, &forward, 1.5) > 0.9);
+        // Moved behind the wall: hidden, but the moved map's own rays now cross the wall.
+        let back = forward.inverse();
+        assert!(free_space_violation(&a, &b, &back, 1.5) > 0.9);
+        let bad = Sim3 {
+            scale: f64::NAN,
+            ..Sim3::identity()
+        };
+        assert_eq!(free_space_violation(&a, &b, &bad, 1.5), 1.0);
+    }
+
     #[test]
     fn quality_gate_names_every_failed_check() {
         let gate = GateOptions::default();
-        assert!(quality_gate(&reg(100, 0.5, Sim3::identity()), 0.5, &gate).is_empty());
-        let r = quality_gate(&reg(3, 0.01, Sim3::from_scale(1e6)), 0.0, &gate);
+        assert!(quality_gate(&reg(100, 0.5, 0.8, Sim3::identity()), 0.5, &gate).is_empty());
+        let r = quality_gate(&reg(3, 0.001, 0.2, Sim3::from_scale(1e6)), 0.0, &gate);
         assert_eq!(
             r,
             vec![
@@ -260,15 +426,19 @@ mod tests {
                 },
                 Rejection::TooFewInliers {
                     inliers: 3,
-                    min: 30
+                    min: 10
                 },
                 Rejection::LowInlierRatio {
-                    ratio: 0.01,
-                    min: 0.05
+                    ratio: 0.001,
+                    min: 0.01
                 },
                 Rejection::LowOverlap {
                     overlap: 0.0,
                     min: 0.05
+                },
+                Rejection::LowScore {
+                    score: 0.2,
+                    min: 0.6
                 },
             ]
         );
@@ -276,12 +446,17 @@ mod tests {
             r.iter().map(ToString::to_string).collect::<Vec<_>>(),
             [
                 "scale 1000000.0000 outside merge.max_scale_ratio = 1000",
-                "3 inliers < merge.min_inliers = 30",
-                "inlier ratio 0.010 < merge.min_inlier_ratio = 0.05",
+                "3 inliers < merge.min_inliers = 10",
+                "inlier ratio 0.001 < merge.min_inlier_ratio = 0.01",
                 "estimated overlap 0.000 < merge.min_overlap = 0.05",
+                "two-way overlap score 0.200 < merge.min_score = 0.6",
             ]
         );
-        let nan = quality_gate(&reg(100, f64::NAN, Sim3::identity()), f64::NAN, &gate);
-        assert_eq!(nan.len(), 2, "{nan:?}");
+        let nan = quality_gate(
+            &reg(100, f64::NAN, f64::NAN, Sim3::identity()),
+            f64::NAN,
+            &gate,
+        );
+        assert_eq!(nan.len(), 3, "{nan:?}");
     }
 }

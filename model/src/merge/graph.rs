@@ -4,7 +4,15 @@
 //! (the anchor, smallest store sequence number), and every map gets `component_from_map`.
 //!
 //! Construction (deterministic for a given set of maps and edges):
-//! 1. Edges are taken by decreasing weight `w = inliers · inlier_ratio` (ties: older first).
+//! 0. Cycle support: an edge's support is the number of third maps `c` through which another
+//!    pair of input edges (s–c, c–t, either direction) composes to a transform that agrees with
+//!    it within the cycle thresholds below — a consistent triangle. Two wrong registrations
+//!    rarely compose into a third one, so support is evidence independent of any one edge.
+//!    A *tentative* edge (the gate found its confidence too low to stand alone) with no support
+//!    is left out, status "unconfirmed".
+//! 1. Edges are taken supported first, then by decreasing weight (the gate's confidence; ties:
+//!    older first), so a supported edge enters the spanning tree before an unsupported one
+//!    that contradicts it.
 //! 2. An edge joining two components is a spanning-tree edge: the smaller component is moved
 //!    into the larger one's frame through it.
 //! 3. An edge inside a component closes a cycle. It is compared with the poses implied by the
@@ -55,6 +63,13 @@ impl Default for GraphOptions {
 }
 
 impl GraphOptions {
+    /// Whether a disagreement is within the cycle thresholds.
+    pub fn consistent(&self, r: &Residual) -> bool {
+        r.rotation_deg <= self.max_cycle_rotation_deg
+            && r.translation <= self.max_cycle_translation
+            && r.log_scale <= self.max_cycle_log_scale
+    }
+
     /// Every threshold a non-negative number.
     pub fn validate(&self) -> Result<(), String> {
         for (name, v) in [
@@ -94,14 +109,22 @@ pub struct EdgeIn {
     pub target_from_source: Sim3,
     /// Quality weight (> 0).
     pub weight: f64,
+    /// Used only when a consistent triangle supports it (step 0 of the module docs).
+    pub tentative: bool,
 }
 
 /// What the graph made of an edge.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum EdgeStatus {
+    /// Joined two components (a spanning-tree edge).
     Tree,
+    /// Closed a cycle consistently; refines the poses.
     Loop,
+    /// Closed a cycle that contradicts the poses, or is unusable (unknown map, invalid transform
+    /// or weight); not used.
     Rejected,
+    /// Tentative and supported by no consistent triangle; not used.
+    Unconfirmed,
 }
 
 impl EdgeStatus {
@@ -110,7 +133,13 @@ impl EdgeStatus {
             EdgeStatus::Tree => "tree",
             EdgeStatus::Loop => "loop",
             EdgeStatus::Rejected => "rejected",
+            EdgeStatus::Unconfirmed => "unconfirmed",
         }
+    }
+
+    /// Whether the edge shapes the poses.
+    pub fn used(self) -> bool {
+        matches!(self, EdgeStatus::Tree | EdgeStatus::Loop)
     }
 }
 
@@ -136,6 +165,10 @@ pub struct EdgeOut {
     pub edge: EdgeIn,
     pub status: EdgeStatus,
     pub residual: Residual,
+    /// Consistent triangles through it (step 0 of the module docs).
+    pub support: usize,
+    /// Why it has its status, in words.
+    pub reason: String,
 }
 
 #[derive(Debug, Clone)]
@@ -174,11 +207,20 @@ impl MapGraph {
 /// Disagreement between two estimates `a`, `b` of the same `frame_from_map` for a map with the
 /// given centroid and radius.
 fn residual(a: &Sim3, b: &Sim3, centroid: &Point3<f64>, radius: f64) -> Residual {
-    let r = a.rotation.inverse() * b.rotation;
+    let r = (a.rotation.inverse() * b.rotation).into_inner();
+    // atan2 of the rotation's sine and cosine: `acos` of a trace rounded past 3 is NaN.
+    let cos = (r.trace() - 1.0) / 2.0;
+    let sin = 0.5
+        * Vector3::new(
+            r[(2, 1)] - r[(1, 2)],
+            r[(0, 2)] - r[(2, 0)],
+            r[(1, 0)] - r[(0, 1)],
+        )
+        .norm();
     let d = (a.apply(centroid) - b.apply(centroid)).norm();
     let size = (b.scale * radius).max(f64::MIN_POSITIVE);
     Residual {
-        rotation_deg: r.angle().to_degrees(),
+        rotation_deg: sin.atan2(cos).to_degrees(),
         translation: d / size,
         log_scale: (a.scale / b.scale).ln().abs(),
     }
@@ -230,8 +272,16 @@ pub fn build(nodes: &[NodeIn], edges: &[EdgeIn], cfg: &GraphOptions) -> MapGraph
     let mut status = vec![EdgeStatus::Rejected; edges.len()];
     let mut ends: Vec<Option<(usize, usize)>> = vec![None; edges.len()];
 
+    let support = cycle_support(nodes, &index, edges, cfg);
     let mut order: Vec<usize> = (0..edges.len()).collect();
-    order.sort_by(|&a, &b| edges[b].weight.total_cmp(&edges[a].weight).then(a.cmp(&b)));
+    order.sort_by(|&a, &b| {
+        (support[b] > 0)
+            .cmp(&(support[a] > 0))
+            .then(edges[b].weight.total_cmp(&edges[a].weight))
+            .then(a.cmp(&b))
+    });
+    let mut reason =
+        vec![String::from("unusable: unknown map, invalid transform or weight"); edges.len()];
     for &e in &order {
         let edge = &edges[e];
         let (Some(&s), Some(&t)) = (
@@ -248,6 +298,11 @@ pub fn build(nodes: &[NodeIn], edges: &[EdgeIn], cfg: &GraphOptions) -> MapGraph
             continue;
         }
         ends[e] = Some((s, t));
+        if edge.tentative && support[e] == 0 {
+            status[e] = EdgeStatus::Unconfirmed;
+            reason[e] = "tentative, and no consistent triangle supports it".into();
+            continue;
+        }
         let t_from_s = edge.target_from_source;
         if comp[s] != comp[t] {
             // Move the smaller component into the larger one's frame.
@@ -270,17 +325,32 @@ pub fn build(nodes: &[NodeIn], edges: &[EdgeIn], cfg: &GraphOptions) -> MapGraph
             }
             members[new].extend(moving);
             status[e] = EdgeStatus::Tree;
+            reason[e] = format!(
+                "joined two components ({} consistent triangle(s))",
+                support[e]
+            );
         } else {
             let predicted = pose[t] * t_from_s;
             let r = residual(&predicted, &pose[s], &nodes[s].centroid, nodes[s].radius);
-            status[e] = if r.rotation_deg <= cfg.max_cycle_rotation_deg
-                && r.translation <= cfg.max_cycle_translation
-                && r.log_scale <= cfg.max_cycle_log_scale
-            {
-                EdgeStatus::Loop
+            if cfg.consistent(&r) {
+                status[e] = EdgeStatus::Loop;
+                reason[e] = format!(
+                    "closes a consistent cycle ({} consistent triangle(s))",
+                    support[e]
+                );
             } else {
-                EdgeStatus::Rejected
-            };
+                status[e] = EdgeStatus::Rejected;
+                reason[e] = format!(
+                    "contradicts its component's poses by {:.2}°, translation {:.3}, log scale \
+                     {:.3} (graph.max_cycle_*: {}°, {}, {})",
+                    r.rotation_deg,
+                    r.translation,
+                    r.log_scale,
+                    cfg.max_cycle_rotation_deg,
+                    cfg.max_cycle_translation,
+                    cfg.max_cycle_log_scale
+                );
+            }
         }
     }
 
@@ -344,6 +414,8 @@ pub fn build(nodes: &[NodeIn], edges: &[EdgeIn], cfg: &GraphOptions) -> MapGraph
                 edge: edge.clone(),
                 status: status[e],
                 residual,
+                support: support[e],
+                reason: reason[e].clone(),
             }
         })
         .collect();
@@ -371,6 +443,67 @@ pub fn build(nodes: &[NodeIn], edges: &[EdgeIn], cfg: &GraphOptions) -> MapGraph
     }
 }
 
+/// For every edge, the number of third maps through which two other edges form a consistent
+/// triangle with it (step 0 of the module docs). Unusable edges have support 0.
+fn cycle_support(
+    nodes: &[NodeIn],
+    index: &BTreeMap<&str, usize>,
+    edges: &[EdgeIn],
+    cfg: &GraphOptions,
+) -> Vec<usize> {
+    // b_from_a for every usable edge, both directions, by ordered pair.
+    let mut between: BTreeMap<(usize, usize), Vec<(usize, Sim3)>> = BTreeMap::new();
+    let mut ends = vec![None; edges.len()];
+    for (e, edge) in edges.iter().enumerate() {
+        let (Some(&s), Some(&t)) = (
+            index.get(edge.source.as_str()),
+            index.get(edge.target.as_str()),
+        ) else {
+            continue;
+        };
+        let t_from_s = edge.target_from_source;
+        if s == t || !t_from_s.is_valid() || edge.weight.is_nan() || edge.weight <= 0.0 {
+            continue;
+        }
+        ends[e] = Some((s, t));
+        between.entry((s, t)).or_default().push((e, t_from_s));
+        between
+            .entry((t, s))
+            .or_default()
+            .push((e, t_from_s.inverse()));
+    }
+    let mut neighbours: BTreeMap<usize, Vec<usize>> = BTreeMap::new();
+    for &(a, b) in between.keys() {
+        neighbours.entry(a).or_default().push(b);
+    }
+    ends.iter()
+        .enumerate()
+        .map(|(e, ends)| {
+            let Some((s, t)) = *ends else { return 0 };
+            let direct = edges[e].target_from_source;
+            let thirds = neighbours.get(&s).map_or(&[][..], Vec::as_slice);
+            thirds
+                .iter()
+                .filter(|&&c| c != t)
+                .filter(|&&c| {
+                    let (Some(c_from_s), Some(t_from_c)) =
+                        (between.get(&(s, c)), between.get(&(c, t)))
+                    else {
+                        return false;
+                    };
+                    c_from_s.iter().filter(|(x, _)| *x != e).any(|(_, a)| {
+                        t_from_c.iter().filter(|(x, _)| *x != e).any(|(_, b)| {
+                            let r =
+                                residual(&(*b * *a), &direct, &nodes[s].centroid, nodes[s].radius);
+                            cfg.consistent(&r)
+                        })
+                    })
+                })
+                .count()
+        })
+        .collect()
+}
+
 /// Gauss–Seidel Sim(3) averaging of the poses of `members` over the kept edges, anchor fixed.
 #[allow(clippy::too_many_arguments)]
 fn average(
@@ -385,7 +518,7 @@ fn average(
 ) {
     let _span = tracing::debug_span!("pose_graph_averaging", maps = members.len()).entered();
     let kept: Vec<(usize, usize, Sim3, f64)> = (0..edges.len())
-        .filter(|&e| status[e] != EdgeStatus::Rejected)
+        .filter(|&e| status[e].used())
         .filter_map(|e| ends[e].map(|(s, t)| (s, t, edges[e].target_from_source, edges[e].weight)))
         .filter(|(s, _, _, _)| members.contains(s))
         .collect();
@@ -443,6 +576,14 @@ mod tests {
             target: t.into(),
             target_from_source: x,
             weight: w,
+            tentative: false,
+        }
+    }
+
+    fn tentative(e: EdgeIn) -> EdgeIn {
+        EdgeIn {
+            tentative: true,
+            ..e
         }
     }
 
@@ -556,5 +697,67 @@ mod tests {
         let g = build(&nodes, &edges, &GraphOptions::default());
         assert_eq!(g.components.len(), 2);
         assert!(g.edges.iter().all(|e| e.status == EdgeStatus::Rejected));
+    }
+
+    /// A wrong edge stronger than each right one still loses to a consistent triangle: supported
+    /// edges enter the tree first, and the wrong one is rejected against them.
+    #[test]
+    fn a_consistent_triangle_outranks_a_stronger_contradicting_edge() {
+        let w = truth();
+        let nodes = vec![node("a", 1), node("b", 2), node("c", 3)];
+        let wrong = Sim3::new(
+            1.3,
+            Rotation3::from_euler_angles(0.0, 1.2, 0.0),
+            Vector3::new(4.0, 0.0, 0.0),
+        ) * rel(&w, 0, 1);
+        let edges = vec![
+            edge("wrong", "b", "a", wrong, 100.0),
+            edge("ab", "b", "a", rel(&w, 0, 1), 1.0),
+            edge("bc", "c", "b", rel(&w, 1, 2), 1.0),
+            edge("ca", "c", "a", rel(&w, 0, 2), 1.0),
+        ];
+        let g = build(&nodes, &edges, &GraphOptions::default());
+        let support: Vec<usize> = g.edges.iter().map(|e| e.support).collect();
+        assert_eq!(support, vec![0, 1, 1, 1]);
+        assert_eq!(g.edges[0].status, EdgeStatus::Rejected);
+        assert!(
+            g.edges[0].reason.contains("contradicts"),
+            "{}",
+            g.edges[0].reason
+        );
+        assert!(g.edges[1..].iter().all(|e| e.status.used()));
+        assert!(close(&g.node("b").unwrap().component_from_map, &w[1], 1e-9));
+    }
+
+    /// A tentative edge is used only when a consistent triangle supports it.
+    #[test]
+    fn tentative_edges_need_a_consistent_triangle() {
+        let w = truth();
+        let nodes = vec![node("a", 1), node("b", 2), node("c", 3), node("d", 4)];
+        let edges = vec![
+            edge("ab", "b", "a", rel(&w, 0, 1), 5.0),
+            tentative(edge("bc", "c", "b", rel(&w, 1, 2), 0.5)),
+            tentative(edge("ca", "c", "a", rel(&w, 0, 2), 0.5)),
+            // d has only one tentative edge: nothing confirms it.
+            tentative(edge("da", "d", "a", Sim3::from_scale(2.0), 0.5)),
+        ];
+        let g = build(&nodes, &edges, &GraphOptions::default());
+        let st: Vec<_> = g.edges.iter().map(|e| e.status).collect();
+        assert_eq!(
+            st,
+            vec![
+                EdgeStatus::Tree,
+                EdgeStatus::Tree,
+                EdgeStatus::Loop,
+                EdgeStatus::Unconfirmed
+            ]
+        );
+        assert_eq!(g.components.len(), 2);
+        assert_eq!(g.node("d").unwrap().component_id, "d");
+        assert!(close(&g.node("c").unwrap().component_from_map, &w[2], 1e-9));
+        // Without the right edge b–a, the two tentative ones form no triangle.
+        let g = build(&nodes, &edges[1..], &GraphOptions::default());
+        assert!(g.edges.iter().all(|e| e.status == EdgeStatus::Unconfirmed));
+        assert_eq!(g.components.len(), 4);
     }
 }

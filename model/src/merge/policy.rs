@@ -57,11 +57,19 @@ pub struct Verdict {
     pub overlap: f64,
     /// Every failed gate check; empty: accepted.
     pub rejections: Vec<Rejection>,
+    /// Failed only on `merge.min_score`, with a score of at least `merge.min_cycle_score`: a
+    /// graph edge only when a consistent triangle supports it.
+    pub tentative: bool,
 }
 
 impl Verdict {
     pub fn accepted(&self) -> bool {
         self.rejections.is_empty()
+    }
+
+    /// Whether the registration goes to the graph (accepted, or tentative).
+    pub fn graph_edge(&self) -> bool {
+        self.accepted() || self.tentative
     }
 
     /// The rejections as one line (`"; "`-separated), empty when accepted.
@@ -87,21 +95,23 @@ pub fn judge(
         &reg.target_from_source,
         gate.overlap_radius_spacings,
     );
+    let rejections = quality_gate(reg, overlap, gate);
+    let tentative = matches!(&rejections[..], [Rejection::LowScore { score, .. }] if *score >= gate.min_cycle_score);
     Verdict {
         overlap,
-        rejections: quality_gate(reg, overlap, gate),
+        rejections,
+        tentative,
     }
 }
 
-/// The weight of an accepted edge in the graph: `inliers · inlier_ratio` (at least 1e-9, so
-/// every accepted edge counts).
-pub fn edge_weight(inliers: u64, inlier_ratio: f64) -> f64 {
-    let ratio = if inlier_ratio.is_finite() {
-        inlier_ratio
+/// The weight of a graph edge: its registration's two-way overlap score
+/// ([`Registration::score`], the gate's confidence; at least 1e-9, so every edge counts).
+pub fn edge_weight(score: f64) -> f64 {
+    if score.is_finite() {
+        score.max(1e-9)
     } else {
-        0.0
-    };
-    (inliers as f64 * ratio).max(1e-9)
+        1e-9
+    }
 }
 
 #[cfg(test)]
@@ -141,8 +151,8 @@ mod tests {
 
     #[test]
     fn edge_weights_are_positive() {
-        assert_eq!(edge_weight(100, 0.5), 50.0);
-        assert_eq!(edge_weight(0, 0.5), 1e-9);
-        assert_eq!(edge_weight(10, f64::NAN), 1e-9);
+        assert_eq!(edge_weight(0.5), 0.5);
+        assert_eq!(edge_weight(0.0), 1e-9);
+        assert_eq!(edge_weight(f64::NAN), 1e-9);
     }
 }

@@ -9,7 +9,7 @@ use std::time::Instant;
 use crate::geometry::cloud::PointCloud;
 use crate::geometry::transform::Sim3;
 use crate::merge::descriptor::GlobalDescriptor;
-use crate::merge::gate::GateOptions;
+use crate::merge::gate::{free_space_violation, GateOptions};
 use crate::merge::graph::{self, EdgeIn, GraphOptions, MapGraph, NodeIn};
 use crate::merge::policy::{self, CandidateOptions};
 use crate::registration::pipeline::{RegisterOptions, Registrar};
@@ -35,8 +35,21 @@ pub struct SimEdge {
     pub target_from_source: Option<Sim3>,
     pub inliers: usize,
     pub inlier_ratio: f64,
+    /// [`crate::registration::pipeline::Registration::fitness`].
+    pub fitness: f64,
     pub overlap: f64,
+    /// [`crate::merge::gate::free_space_violation`] under the transform.
+    pub violation: f64,
+    /// Hybrid only: the two matchers' overlap scores (fpfh, network; 0 when one found none).
+    pub scores: Option<(f64, f64)>,
+    /// Hybrid only, when both matchers found a transform: how far apart their estimates are
+    /// (rotation degrees, displacement of the source centroid in target units).
+    pub agreement: Option<(f64, f64)>,
     pub accepted: bool,
+    /// Failed only the confidence, above `merge.min_cycle_score` ([`policy::Verdict::tentative`]).
+    pub tentative: bool,
+    /// [`crate::registration::pipeline::Registration::score`].
+    pub score: f64,
     /// Why it was rejected (the gate's rejections, or why no transform was found).
     pub reason: String,
 }
@@ -93,14 +106,15 @@ pub fn simulate(
     let accepted: Vec<EdgeIn> = edges
         .iter()
         .enumerate()
-        .filter(|(_, e)| e.accepted)
+        .filter(|(_, e)| e.accepted || e.tentative)
         .filter_map(|(k, e)| {
             Some(EdgeIn {
                 registration_id: format!("sim_{k}"),
                 source: e.source.clone(),
                 target: e.target.clone(),
                 target_from_source: e.target_from_source?,
-                weight: policy::edge_weight(e.inliers as u64, e.inlier_ratio),
+                weight: policy::edge_weight(e.score),
+                tentative: !e.accepted,
             })
         })
         .collect();
@@ -124,8 +138,14 @@ fn register_one(
         target_from_source: None,
         inliers: 0,
         inlier_ratio: 0.0,
+        fitness: 0.0,
         overlap: 0.0,
+        violation: 1.0,
+        scores: None,
+        agreement: None,
         accepted: false,
+        tentative: false,
+        score: 0.0,
         reason: String::new(),
     };
     match registrar.register_prepared(source, target, &settings.register) {
@@ -134,8 +154,31 @@ fn register_one(
             edge.target_from_source = Some(reg.target_from_source);
             edge.inliers = reg.inliers;
             edge.inlier_ratio = reg.inlier_ratio;
+            edge.fitness = reg.fitness;
             edge.overlap = verdict.overlap;
+            edge.violation = free_space_violation(
+                source,
+                target,
+                &reg.target_from_source,
+                settings.gate.overlap_radius_spacings,
+            );
+            if let [a, b] = &reg.candidates[..] {
+                edge.scores = Some((a.score, b.score));
+                if let (Some(x), Some(y)) = (a.target_from_source, b.target_from_source) {
+                    edge.agreement = Some((
+                        crate::eval::metrics::rotation_error_deg(&x, &y),
+                        crate::eval::metrics::translation_error(
+                            &x,
+                            &y,
+                            &source.centroid,
+                            target.unit,
+                        ),
+                    ));
+                }
+            }
             edge.accepted = verdict.accepted();
+            edge.tentative = verdict.tentative;
+            edge.score = reg.score;
             edge.reason = verdict.reason();
         }
         Err(e) => edge.reason = format!("registration failed: {e}"),

@@ -185,7 +185,7 @@ impl FpfhMatcher {
     /// The cache key of `cloud` described under `options` (the serialised current options).
     fn key(cloud: &Normalised, options: &[u8]) -> [u8; 32] {
         let c = &cloud.cloud;
-        Key::new("fpfh")
+        Key::new(MatcherKind::Fpfh.as_str())
             .points(c.points())
             .vectors(c.normals().unwrap_or(&[]))
             .points(c.viewpoints())

@@ -66,6 +66,11 @@ pub struct Registration {
     /// transform: an overlap estimate that does not depend on the matcher (also measured when
     /// ICP is off).
     pub fitness: f64,
+    /// Two-way overlap score of the final transform ([`VerifyOptions`]: the smaller of the two
+    /// directions' fractions of points within `verify.radius` of the other cloud, normalised
+    /// target units). The merge gate's confidence (`merge.min_score`): on fleet registrations
+    /// it separates right from wrong poses better than inliers, inlier ratio or fitness.
+    pub score: f64,
     /// Prepared (subsampled) point counts.
     pub source_points: usize,
     pub target_points: usize,
@@ -161,6 +166,10 @@ pub struct Candidate {
     pub fitness: f64,
     /// Its [`Registration::inliers`] (0 when it found no transform).
     pub inliers: usize,
+    /// Its estimate, map frames (`None` when it found no transform): with the other candidate's,
+    /// the agreement of two independent matchers.
+    #[serde(default)]
+    pub target_from_source: Option<Sim3>,
     /// Why it found no transform (`None` when it did).
     pub error: Option<String>,
     /// Whether the hybrid kept it.
@@ -434,10 +443,10 @@ impl Registrar {
                 if method == ResolvedMethod::Network {
                     return estimate_pair(n, name, source, target, opts);
                 }
-                let _span = tracing::info_span!("hybrid").entered();
+                let _span = tracing::info_span!("hybrid_registration").entered();
                 let classical = estimate_pair(fpfh, String::new(), source, target, opts);
                 let learned = estimate_pair(n, name.clone(), source, target, opts);
-                hybrid(classical, learned, name, &opts.verify)
+                hybrid(classical, learned, name)
             }
             _ => estimate_pair(fpfh, String::new(), source, target, opts),
         }
@@ -451,19 +460,14 @@ fn hybrid(
     classical: Result<Detailed, RegisterError>,
     learned: Result<Detailed, RegisterError>,
     model: String,
-    opts: &VerifyOptions,
 ) -> Result<Detailed, RegisterError> {
     let summary = |method: MatcherKind, r: &Result<Detailed, RegisterError>| match r {
         Ok(d) => Candidate {
             method,
-            score: opts.score(
-                &d.source,
-                &d.target,
-                &d.normalised_target_from_source,
-                opts.max_points,
-            ),
+            score: d.registration.score,
             fitness: d.registration.fitness,
             inliers: d.registration.inliers,
+            target_from_source: Some(d.registration.target_from_source),
             error: None,
             kept: false,
         },
@@ -472,6 +476,7 @@ fn hybrid(
             score: 0.0,
             fitness: 0.0,
             inliers: 0,
+            target_from_source: None,
             error: Some(e.to_string()),
             kept: false,
         },
@@ -508,7 +513,7 @@ fn hybrid(
         kept = %kept.registration.method,
         fpfh = candidates[0].score,
         network = candidates[1].score,
-        "hybrid"
+        "hybrid kept the better-overlapping estimate"
     );
     kept.registration.model = model;
     kept.registration.candidates = candidates;
@@ -909,6 +914,7 @@ fn finish(
             inliers as f64 / corrs.len() as f64
         },
         fitness,
+        score: opts.verify.score(&ns, &nt, &t, opts.verify.max_points),
         source_points: ns.cloud.len(),
         target_points: nt.cloud.len(),
         timings: clock.into_timings(),

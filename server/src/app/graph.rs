@@ -71,7 +71,8 @@ impl AppState {
                     source: r.source_map_id.clone()?,
                     target: r.target_map_id.clone()?,
                     target_from_source: convert::row_sim3(r),
-                    weight: policy::edge_weight(r.inliers.max(0) as u64, r.inlier_ratio),
+                    weight: policy::edge_weight(r.score),
+                    tentative: !r.accepted && r.tentative,
                 })
             })
             .collect();

@@ -114,6 +114,10 @@ pub struct FleetBenchArgs {
     /// Also write every run's scores as JSON to this file.
     #[arg(long)]
     pub json_out: Option<PathBuf>,
+    /// Write every registration of the first order, with its evidence and whether it is right
+    /// (relative pose against the truth), as JSON lines to this file.
+    #[arg(long)]
+    pub edges_out: Option<PathBuf>,
 }
 
 pub fn bench(args: FleetBenchArgs) -> Result<ExitCode, Failure> {
@@ -178,6 +182,9 @@ pub fn bench(args: FleetBenchArgs) -> Result<ExitCode, Failure> {
                 .collect();
             let s = score(&truth, &placements, &frames, args.min_overlap);
             let accepted = sim.edges.iter().filter(|e| e.accepted).count();
+            if let (0, Some(path)) = (seed, &args.edges_out) {
+                write_edges(path, &truth, &frames, &sim.edges)?;
+            }
             print_score(
                 &format!("order {seed}"),
                 &s,
@@ -199,6 +206,59 @@ pub fn bench(args: FleetBenchArgs) -> Result<ExitCode, Failure> {
             .map_err(|e| Failure::runtime(format!("{}: {e}", path.display())))?;
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// One JSON line per registration: evidence, truth overlap and whether the pose is right.
+fn write_edges(
+    path: &std::path::Path,
+    truth: &FleetTruth,
+    frames: &BTreeMap<String, MapFrame>,
+    edges: &[model::merge::simulate::SimEdge],
+) -> Result<(), Failure> {
+    let world: BTreeMap<&str, (&str, Sim3)> = truth
+        .maps
+        .iter()
+        .map(|m| (m.name.as_str(), (m.place.as_str(), m.world_from_map)))
+        .collect();
+    let mut out = String::new();
+    for e in edges {
+        let (Some((ps, ws)), Some((pt, wt))) =
+            (world.get(e.source.as_str()), world.get(e.target.as_str()))
+        else {
+            continue;
+        };
+        let (rot, trans) = match e.target_from_source {
+            Some(est) if ps == pt => {
+                let gt = wt.inverse() * *ws;
+                let f = frames.get(&e.source);
+                let unit = frames.get(&e.target).map_or(1.0, |f| f.unit);
+                let c = f.map_or(nalgebra::Point3::origin(), |f| f.centroid);
+                (
+                    model::eval::metrics::rotation_error_deg(&est, &gt),
+                    model::eval::metrics::translation_error(&est, &gt, &c, unit),
+                )
+            }
+            _ => (f64::INFINITY, f64::INFINITY),
+        };
+        let right = rot < model::eval::metrics::RR_ROTATION_DEG
+            && trans < model::eval::metrics::RR_TRANSLATION;
+        let line = json!({
+            "source": e.source, "target": e.target, "same_place": ps == pt,
+            "truth_overlap": truth.overlap(&e.source, &e.target),
+            "found": e.target_from_source.is_some(), "right": right,
+            "rotation_error_deg": if rot.is_finite() { json!(rot) } else { json!(null) },
+            "inliers": e.inliers, "inlier_ratio": e.inlier_ratio, "fitness": e.fitness,
+            "overlap": e.overlap, "violation": e.violation,
+            "scale": e.target_from_source.map(|t| t.scale),
+            "scores": e.scores.map(|(a, b)| [a, b]),
+            "agreement": e.agreement.map(|(r, t)| [r, t]),
+            "accepted": e.accepted, "tentative": e.tentative, "score": e.score,
+            "reason": e.reason,
+        });
+        out.push_str(&line.to_string());
+        out.push('\n');
+    }
+    std::fs::write(path, out).map_err(|e| Failure::runtime(format!("{}: {e}", path.display())))
 }
 
 fn places(truth: &FleetTruth) -> usize {

@@ -206,7 +206,7 @@ pub fn run(args: SpeedArgs) -> Result<ExitCode, Failure> {
         args.runs,
         vec![
             (
-                "fpfh".into(),
+                Method::Fpfh.to_string(),
                 Box::new(|| Registrar::classical().register(&src, &tgt, &classical_opts)),
             ),
             (

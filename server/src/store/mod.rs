@@ -212,6 +212,12 @@ pub struct RegistrationRow {
     pub overlap: f64,
     pub accepted: bool,
     pub reason: String,
+    /// Two-way overlap score of the transform (the gate's confidence; 0 for rows stored before
+    /// it was recorded).
+    pub score: f64,
+    /// Failed only `merge.min_score`, above `merge.min_cycle_score`: a graph edge only when a
+    /// consistent triangle supports it.
+    pub tentative: bool,
     pub source_points: i64,
     pub target_points: i64,
     /// JSON array of `{stage, ms}`.
@@ -581,13 +587,14 @@ impl Store {
         .await?)
     }
 
-    /// Accepted registrations between two stored maps of the tenant, oldest first.
+    /// Accepted and tentative registrations between two stored maps of the tenant (the graph's
+    /// input edges), oldest first.
     pub async fn accepted_edges(
         &self,
         tenant_id: &str,
     ) -> Result<Vec<RegistrationRow>, StoreError> {
         Ok(sqlx::query_as::<_, RegistrationRow>(
-            "SELECT * FROM registrations WHERE tenant_id = ? AND accepted = 1 \
+            "SELECT * FROM registrations WHERE tenant_id = ? AND (accepted = 1 OR tentative = 1) \
              AND source_map_id IS NOT NULL AND target_map_id IS NOT NULL ORDER BY created_at, id",
         )
         .bind(tenant_id)
@@ -747,15 +754,16 @@ impl Store {
             }
         }
         // A registration whose map vanished cannot be a graph edge.
-        let accepted = reg.accepted
-            && source.is_some() == reg.source_map_id.is_some()
+        let both_kept = source.is_some() == reg.source_map_id.is_some()
             && target.is_some() == reg.target_map_id.is_some();
+        let accepted = reg.accepted && both_kept;
+        let tentative = reg.tentative && both_kept;
         sqlx::query(
             "INSERT INTO registrations (id, tenant_id, source_map_id, target_map_id, origin, mode, \
              method, model_version, scale, qw, qx, qy, qz, tx, ty, tz, correspondences, inliers, \
              inlier_ratio, overlap, accepted, reason, source_points, target_points, timings, \
-             candidates, created_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, \
-             ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+             candidates, created_at, score, tentative) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, \
+             ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
         )
         .bind(&reg.id)
         .bind(&reg.tenant_id)
@@ -784,6 +792,8 @@ impl Store {
         .bind(&reg.timings)
         .bind(&reg.candidates)
         .bind(reg.created_at)
+        .bind(reg.score)
+        .bind(tentative)
         .execute(&mut *tx)
         .await?;
         sqlx::query("DELETE FROM job_clouds WHERE job_id = ?")

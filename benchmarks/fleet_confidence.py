@@ -1,0 +1,95 @@
+#!/usr/bin/env python3
+"""Which registration evidence tells right merge registrations from wrong ones.
+
+Reads the JSON lines that `colabsfm bench fleet --edges-out FILE` writes (one per registration,
+with `right` = relative pose within 5° / 0.05 of the truth) and, for every candidate score,
+prints the precision and recall of its best thresholds and draws the precision–recall curves.
+
+    python3 benchmarks/fleet_confidence.py EDGES.jsonl [...] --png target/fleet-pr.png
+
+Needs matplotlib only for --png. Scores (higher = more confident):
+  inliers, inlier_ratio, fitness, overlap (the gate's estimate),
+  visibility = 1 - violation (free-space consistency, both ways),
+  hybrid = the kept matcher's two-way overlap score (hybrid registrations only),
+  combined = visibility * hybrid.
+"""
+
+import argparse
+import json
+import sys
+
+
+def load(paths):
+    rows = []
+    for p in paths:
+        with open(p) as f:
+            rows.extend(json.loads(line) for line in f if line.strip())
+    return [r for r in rows if r["found"]]
+
+
+def scores(r):
+    hyb = max(r["scores"]) if r.get("scores") else 0.0
+    vis = 1.0 - r["violation"]
+    return {
+        "inliers": float(r["inliers"]),
+        "inlier_ratio": r["inlier_ratio"],
+        "fitness": r["fitness"],
+        "overlap": r["overlap"],
+        "visibility": vis,
+        "hybrid": hyb,
+        "combined": vis * hyb,
+    }
+
+
+def curve(rows, name):
+    """(threshold, precision, recall) for every distinct threshold, descending."""
+    pos = sum(r["right"] for r in rows)
+    pts = sorted(((scores(r)[name], r["right"]) for r in rows), reverse=True)
+    out, tp, fp = [], 0, 0
+    for i, (s, right) in enumerate(pts):
+        tp += right
+        fp += not right
+        if i + 1 < len(pts) and pts[i + 1][0] == s:
+            continue
+        out.append((s, tp / (tp + fp), tp / pos if pos else 0.0))
+    return out
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("edges", nargs="+")
+    ap.add_argument("--png")
+    args = ap.parse_args()
+    rows = load(args.edges)
+    pos = sum(r["right"] for r in rows)
+    print(f"{len(rows)} registrations with a transform, {pos} right, {len(rows) - pos} wrong")
+    names = list(scores(rows[0]).keys()) if rows else []
+    curves = {}
+    for name in names:
+        c = curve(rows, name)
+        curves[name] = c
+        # Highest recall at precision 1, and at >= 0.95.
+        best = {p: max((rc for _, pr, rc in c if pr >= p), default=0.0) for p in (1.0, 0.95)}
+        th1 = min((t for t, pr, rc in c if pr >= 1.0 and rc == best[1.0]), default=None)
+        print(f"{name:>12}: recall at precision 1.00 {best[1.0]:.3f} (threshold {th1}), "
+              f"at >= 0.95 {best[0.95]:.3f}")
+    if args.png:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+        fig, ax = plt.subplots(figsize=(6, 4.5))
+        for name, c in curves.items():
+            ax.plot([rc for _, _, rc in c], [pr for _, pr, _ in c], label=name)
+        ax.set_xlabel("recall (right registrations accepted)")
+        ax.set_ylabel("precision")
+        ax.set_ylim(0, 1.02)
+        ax.set_title(f"merge registrations: {pos} right of {len(rows)}")
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(args.png, dpi=110)
+        print(f"wrote {args.png}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
