@@ -10,8 +10,10 @@ prints the precision and recall of its best thresholds and draws the precisionâ€
 Needs matplotlib only for --png. Scores (higher = more confident):
   inliers, inlier_ratio, fitness, overlap (the gate's estimate),
   visibility = 1 - violation (free-space consistency, both ways),
-  hybrid = the kept matcher's two-way overlap score (hybrid registrations only),
-  combined = visibility * hybrid.
+  score = the two-way overlap score of the transform (the gate's merge.min_score),
+  agreement = -(rotation between the two matchers' estimates, degrees; hybrid only),
+  combined = visibility * score.
+The chosen operating point (--min-score, default 0.6) is marked on the score curve.
 """
 
 import argparse
@@ -28,16 +30,18 @@ def load(paths):
 
 
 def scores(r):
-    hyb = max(r["scores"]) if r.get("scores") else 0.0
+    score = r.get("score", max(r["scores"]) if r.get("scores") else 0.0)
     vis = 1.0 - r["violation"]
+    agree = -r["agreement"][0] if r.get("agreement") else -180.0
     return {
         "inliers": float(r["inliers"]),
         "inlier_ratio": r["inlier_ratio"],
         "fitness": r["fitness"],
         "overlap": r["overlap"],
         "visibility": vis,
-        "hybrid": hyb,
-        "combined": vis * hyb,
+        "score": score,
+        "agreement": agree,
+        "combined": vis * score,
     }
 
 
@@ -59,6 +63,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("edges", nargs="+")
     ap.add_argument("--png")
+    ap.add_argument("--min-score", type=float, default=0.6)
     args = ap.parse_args()
     rows = load(args.edges)
     pos = sum(r["right"] for r in rows)
@@ -73,6 +78,11 @@ def main():
         th1 = min((t for t, pr, rc in c if pr >= 1.0 and rc == best[1.0]), default=None)
         print(f"{name:>12}: recall at precision 1.00 {best[1.0]:.3f} (threshold {th1}), "
               f"at >= 0.95 {best[0.95]:.3f}")
+    sel = [r for r in rows if scores(r)["score"] >= args.min_score]
+    tp = sum(r["right"] for r in sel)
+    op = (tp / len(sel) if sel else 1.0, tp / pos if pos else 0.0)
+    print(f"operating point score >= {args.min_score}: precision {op[0]:.3f}, recall {op[1]:.3f} "
+          f"({tp} right, {len(sel) - tp} wrong)")
     if args.png:
         import matplotlib
         matplotlib.use("Agg")
@@ -80,6 +90,9 @@ def main():
         fig, ax = plt.subplots(figsize=(6, 4.5))
         for name, c in curves.items():
             ax.plot([rc for _, _, rc in c], [pr for _, pr, _ in c], label=name)
+        ax.plot([op[1]], [op[0]], "ko")
+        ax.annotate(f"merge.min_score = {args.min_score}", (op[1], op[0]),
+                    textcoords="offset points", xytext=(6, -14), fontsize=8)
         ax.set_xlabel("recall (right registrations accepted)")
         ax.set_ylabel("precision")
         ax.set_ylim(0, 1.02)

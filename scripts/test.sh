@@ -1,8 +1,18 @@
 #!/usr/bin/env bash
 # The project's test command (README.md; .ci/run calls it): fetches the ONNX Runtime library that
 # the network parity test loads (from the PyPI wheel, once, into target/onnxruntime/), then runs
-# every test of the workspace. Extra arguments go to `cargo test`.
+# every test of the workspace, and the training package's Python tests that run without PyTorch
+# (test_network.py runs too where `import torch` works, else it is named as skipped: PyPI's
+# torch wheel for this platform is the CUDA build, several GB). Extra arguments go to `cargo test`.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/fetch-onnxruntime.sh >/dev/null
+echo "== python: model/train/tests"
+export PYTHONPATH=model/train
+python3 -m unittest model/train/tests/test_release.py
+if python3 -c "import torch, numpy" 2>/dev/null; then
+    python3 -m unittest model/train/tests/test_network.py
+else
+    echo "skipped: model/train/tests/test_network.py (12 tests; needs PyTorch and numpy)"
+fi
 exec cargo test --workspace "$@"

@@ -14,6 +14,7 @@
 
 mod harness;
 
+mod fleet;
 mod graph;
 mod jobs;
 mod maps;

@@ -1,0 +1,57 @@
+#!/usr/bin/env bash
+# A fleet through the real server: uploads every map of a fleet (`colabsfm dataset fleet --out
+# DIR`) to one tenant of a fresh `colabsfm serve` on loopback, in a random order, over REST with
+# automatic merging on, waits until the last merge job is done, and scores `GET /graph` with
+# `colabsfm bench fleet --graph` (pair recall, wrong-pose pairs, false merges, components).
+#
+#   benchmarks/fleet_server.sh FLEET_DIR [ORDER_SEED]
+#
+# Prints the upload-to-last-job wall time. Environment: PORT (default 50671), WORKERS (default
+# the server's), SET (extra `--set k=v` flags for serve, space-separated).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+FLEET=${1:?usage: benchmarks/fleet_server.sh FLEET_DIR [ORDER_SEED]}
+SEED=${2:-0}
+PORT=${PORT:-50671}
+cargo build --release -q --bin colabsfm
+BIN=$PWD/target/release/colabsfm
+WORK=$(mktemp -d)
+trap 'kill "$PID" 2>/dev/null || true; wait 2>/dev/null || true; rm -rf "$WORK"' EXIT
+
+KEY=$("$BIN" admin --data-dir "$WORK" create-key fleet --create-tenant)
+ARGS=(serve --data-dir "$WORK" --listen "127.0.0.1:$PORT")
+[ -n "${WORKERS:-}" ] && ARGS+=(--workers "$WORKERS")
+for kv in ${SET:-}; do ARGS+=(--set "$kv"); done
+"$BIN" "${ARGS[@]}" > "$WORK/serve.log" 2>&1 &
+PID=$!
+for _ in $(seq 100); do
+    grep -q "listening on" "$WORK/serve.log" && break
+    sleep 0.1
+done
+URL="http://127.0.0.1:$PORT"
+
+# The upload order: the fleet's map names shuffled by ORDER_SEED.
+mapfile -t NAMES < <(ls "$FLEET/maps" | python3 -c "
+import random, sys
+names = sys.stdin.read().split()
+random.Random($SEED).shuffle(names)
+print('\n'.join(names))")
+
+start=$(date +%s.%N)
+for name in "${NAMES[@]}"; do
+    tar -C "$FLEET/maps/$name" -cf "$WORK/$name.tar" .
+    curl -sf -H "authorization: Bearer $KEY" --data-binary "@$WORK/$name.tar" \
+        "$URL/maps?name=$name&format=colmap" > /dev/null
+done
+# Done when no job is queued or running.
+while true; do
+    m=$(curl -sf "$URL/metrics")
+    q=$(awk '$1 == "colabsfm_jobs_queued" { print $2 }' <<< "$m")
+    r=$(awk '$1 == "colabsfm_jobs_running" { print $2 }' <<< "$m")
+    [ "$q" = 0 ] && [ "$r" = 0 ] && break
+    sleep 0.2
+done
+end=$(date +%s.%N)
+curl -sf -H "authorization: Bearer $KEY" "$URL/graph" > "$WORK/graph.json"
+python3 -c "print(f'{len(\"${NAMES[*]}\".split())} uploads, last job done after {$end - $start:.1f} s')"
+"$BIN" bench fleet --fleet "$FLEET" --graph "$WORK/graph.json"
