@@ -816,7 +816,7 @@ fn manifest_mismatch_is_refused_naming_the_field() {
 /// full-width network's. `cargo test -p colabsfm-model --test network_parity -- --ignored
 /// --nocapture`.
 #[test]
-#[ignore = "timing, not a check"]
+#[ignore = "timing, not a check; run: cargo test -p colabsfm-model --test network_parity timing_2048_points -- --ignored --nocapture"]
 fn timing_2048_points() {
     let n = 2048;
     // Points on a wavy sheet, deterministic; normals +z (only the cost is measured).

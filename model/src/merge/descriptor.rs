@@ -258,8 +258,17 @@ mod recall {
         k: usize,
         dist: impl Fn(&GlobalDescriptor, &GlobalDescriptor) -> f64,
     ) -> (f64, usize) {
+        recall_over(4, k, dist)
+    }
+
+    /// recall@k over `2 · seeds · 2` maps: two crops of a Loop and a Street scene per seed.
+    pub fn recall_over(
+        seeds: u64,
+        k: usize,
+        dist: impl Fn(&GlobalDescriptor, &GlobalDescriptor) -> f64,
+    ) -> (f64, usize) {
         let mut maps = Vec::new();
-        for seed in 1..=4u64 {
+        for seed in 1..=seeds {
             for layout in [Layout::Loop, Layout::Street] {
                 let [a, b] = crops(seed, layout);
                 let scene = maps.len() / 2;
@@ -307,6 +316,19 @@ mod recall {
             for (part, name) in ["d2", "radial", "local"].iter().enumerate() {
                 let (r, _) = recall_with(k, |a, b| a.part_distances(b)[part]);
                 println!("  {name} alone: {r:.3}");
+            }
+        }
+    }
+
+    /// Candidate retrieval as the tenant grows: recall@8 (`merge.top_k`) and @16 at 16, 100 and
+    /// 1 000 stored maps.
+    #[test]
+    #[ignore = "minutes in release; run: cargo test --release -p colabsfm-model --lib recall_at_scale -- --ignored --nocapture"]
+    fn recall_at_scale() {
+        for seeds in [4u64, 25, 250] {
+            for k in [8, 16] {
+                let (r, n) = recall_over(seeds, k, |a, b| a.distance(b));
+                println!("descriptor recall@{k} over {n} maps: {r:.3}");
             }
         }
     }

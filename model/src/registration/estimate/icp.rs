@@ -607,7 +607,7 @@ mod tests {
     /// Timing on 30 000 source and target points; run with
     /// `cargo test --release -p colabsfm-model --lib icp_timing -- --ignored --nocapture`.
     #[test]
-    #[ignore = "timing, not a check"]
+    #[ignore = "timing, not a check; run: cargo test --release -p colabsfm-model --lib icp_timing -- --ignored --nocapture"]
     fn icp_timing() {
         for mode in [Mode::Se3, Mode::Sim3] {
             let mut rng = ChaCha8Rng::seed_from_u64(2);

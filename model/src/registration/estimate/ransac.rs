@@ -1003,7 +1003,7 @@ mod tests {
     /// Timing on 5000 correspondences; run with
     /// `cargo test --release -p colabsfm-model --lib ransac_timing -- --ignored --nocapture`.
     #[test]
-    #[ignore = "timing, not a check"]
+    #[ignore = "timing, not a check; run: cargo test --release -p colabsfm-model --lib ransac_timing -- --ignored --nocapture"]
     fn ransac_timing() {
         for (mode, frac) in [
             (Mode::Sim3, 0.5),
