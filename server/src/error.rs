@@ -89,8 +89,18 @@ impl ApiError {
         }
     }
 
+    /// "`what` `id` not found", the id cut to its first 64 characters (a client's id is not
+    /// echoed back at any length).
     pub fn not_found(what: &str, id: &str) -> Self {
-        ApiError::NotFound(format!("{what} {id:?} not found"))
+        const SHOWN: usize = 64;
+        match id.char_indices().nth(SHOWN) {
+            None => ApiError::NotFound(format!("{what} {id:?} not found")),
+            Some((cut, _)) => ApiError::NotFound(format!(
+                "{what} {:?}… ({} bytes) not found",
+                &id[..cut],
+                id.len()
+            )),
+        }
     }
 
     /// What the client is told. For [`ApiError::Internal`] the detail is logged here (once, at

@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use axum::extract::{MatchedPath, Request};
 use axum::middleware::Next;
-use axum::response::Response;
+use axum::response::{IntoResponse, Response};
 use colabsfm_proto::v1::map_service_server::MapServiceServer;
 use tracing::Instrument;
 
@@ -60,6 +60,56 @@ fn init_tracing() {
         .try_init();
 }
 
+/// Every gRPC method served (`colabsfm.v1.MapService`, health, reflection), as request paths:
+/// the only gRPC route labels of the request metrics.
+const GRPC_ROUTES: &[&str] = &[
+    "/colabsfm.v1.MapService/UploadMap",
+    "/colabsfm.v1.MapService/GetMap",
+    "/colabsfm.v1.MapService/ListMaps",
+    "/colabsfm.v1.MapService/DeleteMap",
+    "/colabsfm.v1.MapService/Register",
+    "/colabsfm.v1.MapService/GetRegistration",
+    "/colabsfm.v1.MapService/GetGraph",
+    "/colabsfm.v1.MapService/WatchGraph",
+    "/colabsfm.v1.MapService/GetJob",
+    "/grpc.health.v1.Health/Check",
+    "/grpc.health.v1.Health/Watch",
+    "/grpc.reflection.v1.ServerReflection/ServerReflectionInfo",
+];
+
+/// The metrics label of a gRPC request path: the path of a served method, else "unmatched".
+fn grpc_route(path: &str) -> &'static str {
+    GRPC_ROUTES
+        .iter()
+        .find(|r| **r == path)
+        .copied()
+        .unwrap_or("unmatched")
+}
+
+/// Whether a request is a gRPC call (its content type).
+fn is_grpc(headers: &axum::http::HeaderMap) -> bool {
+    headers
+        .get(axum::http::header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| v.starts_with("application/grpc"))
+}
+
+/// A path no route serves: gRPC callers get UNIMPLEMENTED (`grpc-status: 12`, as tonic answers
+/// an unknown method), everyone else the JSON 404 of every other error.
+async fn no_route(req: Request) -> Response {
+    if is_grpc(req.headers()) {
+        let mut resp = Response::new(axum::body::Body::empty());
+        let headers = resp.headers_mut();
+        headers.insert(
+            axum::http::header::CONTENT_TYPE,
+            axum::http::HeaderValue::from_static("application/grpc"),
+        );
+        headers.insert("grpc-status", axum::http::HeaderValue::from_static("12"));
+        return resp;
+    }
+    crate::error::ApiError::not_found("route", req.uri().path()).into_response()
+}
+
 /// Request span (with a request id), access log and request metrics.
 async fn track(
     axum::extract::State(app): axum::extract::State<App>,
@@ -67,16 +117,13 @@ async fn track(
     next: Next,
 ) -> Response {
     let started = Instant::now();
-    let grpc = req
-        .headers()
-        .get(axum::http::header::CONTENT_TYPE)
-        .and_then(|v| v.to_str().ok())
-        .is_some_and(|v| v.starts_with("application/grpc"));
-    // gRPC: the method path; REST: the route pattern (bounded label set).
+    let grpc = is_grpc(req.headers());
+    // gRPC: a served method's path; REST: the route pattern. Anything else is "unmatched", so
+    // clients cannot add labels (or quotes) to the metrics.
     let route = match req.extensions().get::<MatchedPath>() {
-        Some(m) if !grpc => m.as_str().to_string(),
-        _ if grpc => req.uri().path().to_string(),
-        _ => "unmatched".to_string(),
+        _ if grpc => grpc_route(req.uri().path()).to_string(),
+        Some(m) => m.as_str().to_string(),
+        None => "unmatched".to_string(),
     };
     let request_id = format!("req_{:012x}", rand::random::<u64>() & 0xffff_ffff_ffff);
     let span = tracing::info_span!("request", request_id = %request_id, method = %req.method(), route = %route);
@@ -184,6 +231,7 @@ pub async fn run(args: ServeArgs) -> anyhow::Result<()> {
         .into_axum_router();
     let router = rest::router(app.clone())
         .merge(grpc)
+        .fallback(no_route)
         .layer(axum::middleware::from_fn_with_state(app.clone(), track));
 
     let listener = tokio::net::TcpListener::bind(&config.listen)
@@ -233,4 +281,38 @@ pub async fn run(args: ServeArgs) -> anyhow::Result<()> {
     store.close().await;
     tracing::info!("stopped");
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every rpc of the proto's MapService has its label, and nothing else does.
+    #[test]
+    fn grpc_route_labels_are_the_served_methods() {
+        let proto = include_str!("../../proto/colabsfm/v1/colabsfm.proto");
+        let rpcs: Vec<String> = proto
+            .lines()
+            .filter_map(|l| l.trim().strip_prefix("rpc "))
+            .filter_map(|l| l.split('(').next())
+            .map(|name| format!("/colabsfm.v1.MapService/{}", name.trim()))
+            .collect();
+        assert_eq!(rpcs.len(), 9, "{rpcs:?}");
+        for r in &rpcs {
+            assert_eq!(grpc_route(r), r.as_str());
+        }
+        let ours = GRPC_ROUTES
+            .iter()
+            .filter(|r| r.starts_with("/colabsfm."))
+            .count();
+        assert_eq!(ours, rpcs.len());
+        for hostile in [
+            "/q\"x",
+            "/colabsfm.v1.MapService/Nope",
+            "/colabsfm.v1.MapService/GetMap/extra",
+            "",
+        ] {
+            assert_eq!(grpc_route(hostile), "unmatched", "{hostile}");
+        }
+    }
 }

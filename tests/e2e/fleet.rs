@@ -14,7 +14,9 @@ use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, Normal};
 
-use crate::harness::{graph, http, json, key, node_pose, ply, upload_rest, wait_job, Server};
+use crate::harness::{
+    graph, http, json, key, merge_jobs, node_pose, ply, upload_rest, wait_job, Server,
+};
 
 /// Map `k` of a place: a random 70 % of the place's scene with Gaussian noise of 0.2 % of the
 /// scene's extent on every point (each map its own draw, so no two maps share a point), moved
@@ -77,13 +79,7 @@ async fn two_places_uploaded_in_random_order_make_two_right_components() {
         let m = json(upload_rest(&c, &s, &k, &format!("format=ply&name={name}"), ply(cloud)).await)
             .await;
         ids.push(m["id"].as_str().expect("map id").to_string());
-        jobs.extend(
-            m["merge_job_ids"]
-                .as_array()
-                .expect("merge jobs")
-                .iter()
-                .map(|j| j.as_str().unwrap_or_default().to_string()),
-        );
+        jobs.extend(merge_jobs(&m));
     }
     assert_eq!(jobs.len(), 15, "0 + 1 + ... + 5 automatic registrations");
     for j in &jobs {

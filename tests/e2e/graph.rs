@@ -1,7 +1,8 @@
 //! The merge graph: automatic merging on upload, cycle averaging, top-K candidate selection.
 
 use crate::harness::{
-    assert_close, graph, http, json, key, map, node_pose, ply, pose, upload_rest, wait_job, Server,
+    assert_close, graph, http, json, key, map, merge_jobs, node_pose, ply, pose, upload_rest,
+    wait_job, Server,
 };
 
 /// Three maps merged automatically on upload form a cycle; the graph is one averaged component
@@ -27,13 +28,7 @@ async fn three_maps_cycle_is_consistent() {
         )
         .await;
         ids.push(m["id"].as_str().expect("id").to_string());
-        jobs.extend(
-            m["merge_job_ids"]
-                .as_array()
-                .expect("jobs")
-                .iter()
-                .map(|j| j.as_str().unwrap_or_default().to_string()),
-        );
+        jobs.extend(merge_jobs(&m));
     }
     assert_eq!(jobs.len(), 3, "0 + 1 + 2 automatic registrations");
     for j in &jobs {

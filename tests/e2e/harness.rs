@@ -279,6 +279,16 @@ pub(crate) async fn upload_rest(
         .expect("POST /maps")
 }
 
+/// The `merge_job_ids` of an upload's JSON answer.
+pub(crate) fn merge_jobs(upload: &Value) -> Vec<String> {
+    upload["merge_job_ids"]
+        .as_array()
+        .expect("merge_job_ids")
+        .iter()
+        .map(|j| j.as_str().unwrap_or_default().to_string())
+        .collect()
+}
+
 pub(crate) async fn json(r: reqwest::Response) -> Value {
     r.json().await.expect("json body")
 }

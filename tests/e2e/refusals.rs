@@ -7,8 +7,8 @@ use prost::Message;
 use serde_json::Value;
 
 use crate::harness::{
-    authed, error_message, http, json, key, map, ply, pose, scene, upload_grpc, upload_grpc_chunks,
-    upload_grpc_packed, upload_rest, Server,
+    authed, error_message, http, json, key, map, metrics_text, ply, pose, scene, upload_grpc,
+    upload_grpc_chunks, upload_grpc_packed, upload_rest, Server,
 };
 
 /// Bad input gets the right status and leaves the store unchanged.
@@ -228,4 +228,104 @@ async fn bad_input_is_refused_cleanly() {
             .status(),
         200
     );
+}
+
+/// Unknown gRPC paths, with quotes or by the hundred, cannot break or grow `/metrics`: they are
+/// all counted under `route="unmatched"`.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn hostile_grpc_paths_do_not_reach_the_metrics_labels() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let s = Server::start(dir.path(), &[]);
+    let c = http();
+    let series = |m: &str| {
+        m.lines()
+            .filter(|l| l.starts_with("colabsfm_requests_total"))
+            .count()
+    };
+    let before = series(&metrics_text(&c, &s).await);
+    for i in 0..200 {
+        let path = if i == 0 {
+            "/q\"x".to_string()
+        } else {
+            format!("/unknown{i}/Method")
+        };
+        // reqwest refuses a literal quote in a URL path; the server sees %22 either way.
+        let _ = c
+            .post(s.http(&path))
+            .header("content-type", "application/grpc")
+            .body(Vec::new())
+            .send()
+            .await
+            .expect("request");
+    }
+    let m = metrics_text(&c, &s).await;
+    assert!(!m.contains("unknown"), "{m}");
+    assert!(!m.contains("route=\"/q"), "{m}");
+    // At most the "unmatched" series (one per status) and /metrics itself are new.
+    assert!(
+        series(&m) <= before + 3,
+        "{} -> {} series:\n{m}",
+        before,
+        series(&m)
+    );
+    assert!(
+        m.lines().any(|l| l.starts_with("colabsfm_requests_total{protocol=\"grpc\",route=\"unmatched\"")),
+        "{m}"
+    );
+    for line in m.lines().filter(|l| !l.starts_with('#') && !l.is_empty()) {
+        let value = line.rsplit(' ').next().unwrap_or_default();
+        assert!(
+            value.parse::<f64>().is_ok(),
+            "unparseable sample line: {line}"
+        );
+        assert_eq!(
+            line.matches('"').count() % 2,
+            0,
+            "unbalanced quotes: {line}"
+        );
+    }
+}
+
+/// A path no route serves answers a JSON 404 over HTTP (not a gRPC status), an unknown gRPC
+/// method UNIMPLEMENTED; a 404 does not echo a long id back.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn unknown_paths_answer_404_or_unimplemented() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let k = key(dir.path(), "acme", false);
+    let s = Server::start(dir.path(), &[]);
+    let c = http();
+    for path in ["/", "/nope", "/maps/x/y/z"] {
+        let r = c.get(s.http(path)).send().await.expect("GET");
+        assert_eq!(r.status(), 404, "{path}");
+        assert!(r.headers().get("grpc-status").is_none(), "{path}");
+        let msg = error_message(r).await;
+        assert!(msg.contains("not found"), "{path}: {msg}");
+    }
+    let r = c
+        .post(s.http("/colabsfm.v1.MapService/Nope"))
+        .header("content-type", "application/grpc")
+        .body(Vec::new())
+        .send()
+        .await
+        .expect("POST");
+    assert_eq!(
+        r.headers().get("grpc-status").and_then(|v| v.to_str().ok()),
+        Some("12")
+    );
+    let long = "m".repeat(10_000);
+    let r = c
+        .get(s.http(&format!("/maps/{long}")))
+        .bearer_auth(&k)
+        .send()
+        .await
+        .expect("GET long id");
+    assert_eq!(r.status(), 404);
+    let msg = error_message(r).await;
+    assert!(
+        msg.len() < 200,
+        "{} bytes: {}",
+        msg.len(),
+        &msg[..200.min(msg.len())]
+    );
+    assert!(msg.contains("10000 bytes"), "{msg}");
 }

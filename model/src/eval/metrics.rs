@@ -36,16 +36,7 @@ pub const OVERLAP_TAU: f64 = 0.1;
 /// Computed from both the trace and the skew part (`atan2`), which stays accurate for tiny
 /// angles where `acos` loses precision. Scales and translations are ignored.
 pub fn rotation_error_deg(est: &Sim3, gt: &Sim3) -> f64 {
-    let m = est.rotation.matrix().transpose() * gt.rotation.matrix();
-    let cos = (m.trace() - 1.0) / 2.0;
-    let sin = 0.5
-        * nalgebra::Vector3::new(
-            m[(2, 1)] - m[(1, 2)],
-            m[(0, 2)] - m[(2, 0)],
-            m[(1, 0)] - m[(0, 1)],
-        )
-        .norm();
-    let angle = sin.atan2(cos).to_degrees();
+    let angle = crate::geometry::transform::angle_between(&est.rotation, &gt.rotation).to_degrees();
     if angle.is_finite() {
         angle
     } else {

@@ -167,6 +167,22 @@ impl std::ops::Mul for Sim3 {
     }
 }
 
+/// The angle of the rotation `a⁻¹ · b` (radians, in [0, π]), from both the trace and the skew
+/// part (`atan2`): accurate for tiny angles, where `acos` of the trace loses precision and, for a
+/// trace rounded past 3, is NaN.
+pub fn angle_between(a: &Rotation3<f64>, b: &Rotation3<f64>) -> f64 {
+    let m = a.matrix().transpose() * b.matrix();
+    let cos = (m.trace() - 1.0) / 2.0;
+    let sin = 0.5
+        * Vector3::new(
+            m[(2, 1)] - m[(1, 2)],
+            m[(0, 2)] - m[(2, 0)],
+            m[(1, 0)] - m[(0, 1)],
+        )
+        .norm();
+    sin.atan2(cos)
+}
+
 /// The proper rotation closest (Frobenius) to `m`, by SVD with a determinant fix.
 pub fn nearest_rotation(m: &Matrix3<f64>) -> Rotation3<f64> {
     let svd = m.svd(true, true);

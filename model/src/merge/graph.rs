@@ -31,6 +31,7 @@
 
 use std::collections::BTreeMap;
 
+use crate::geometry::transform::angle_between;
 use crate::Sim3;
 use nalgebra::{Point3, UnitQuaternion, Vector3, Vector4};
 
@@ -207,20 +208,10 @@ impl MapGraph {
 /// Disagreement between two estimates `a`, `b` of the same `frame_from_map` for a map with the
 /// given centroid and radius.
 fn residual(a: &Sim3, b: &Sim3, centroid: &Point3<f64>, radius: f64) -> Residual {
-    let r = (a.rotation.inverse() * b.rotation).into_inner();
-    // atan2 of the rotation's sine and cosine: `acos` of a trace rounded past 3 is NaN.
-    let cos = (r.trace() - 1.0) / 2.0;
-    let sin = 0.5
-        * Vector3::new(
-            r[(2, 1)] - r[(1, 2)],
-            r[(0, 2)] - r[(2, 0)],
-            r[(1, 0)] - r[(0, 1)],
-        )
-        .norm();
     let d = (a.apply(centroid) - b.apply(centroid)).norm();
     let size = (b.scale * radius).max(f64::MIN_POSITIVE);
     Residual {
-        rotation_deg: sin.atan2(cos).to_degrees(),
+        rotation_deg: angle_between(&a.rotation, &b.rotation).to_degrees(),
         translation: d / size,
         log_scale: (a.scale / b.scale).ln().abs(),
     }
