@@ -84,8 +84,10 @@ pub struct Limits {
     pub max_points: u64,
     /// Chunk messages of one gRPC upload.
     pub max_chunks: u64,
-    /// Seconds an upload may take.
+    /// Seconds an upload may take (also the JSON body of `POST /register`).
     pub request_timeout_s: f64,
+    /// Bytes of the JSON body of `POST /register` (two map ids and options).
+    pub max_json_bytes: u64,
 }
 
 impl Default for Limits {
@@ -95,6 +97,7 @@ impl Default for Limits {
             max_points: 5_000_000,
             max_chunks: 100_000,
             request_timeout_s: 300.0,
+            max_json_bytes: 64 * 1024,
         }
     }
 }

@@ -138,6 +138,38 @@ async fn bad_input_is_refused_cleanly() {
         .expect_err("too many chunks");
     assert_eq!(st.code(), tonic::Code::ResourceExhausted);
     assert!(st.message().contains("limits.max_chunks"), "{st:?}");
+    // Empty messages count too: the whole map in one chunk, then 1 000 empty messages.
+    let mut msgs = vec![
+        pb::UploadMapRequest {
+            msg: Some(pb::upload_map_request::Msg::Header(pb::UploadHeader {
+                name: "empties".into(),
+                format: pb::MapFormat::Packed as i32,
+                options: None,
+            })),
+        },
+        pb::UploadMapRequest {
+            msg: Some(pb::upload_map_request::Msg::Chunk(bytes.clone())),
+        },
+    ];
+    msgs.extend((0..1000).map(|_| pb::UploadMapRequest { msg: None }));
+    let st = g
+        .upload_map(authed(tokio_stream::iter(msgs), &k))
+        .await
+        .expect_err("too many messages");
+    assert_eq!(st.code(), tonic::Code::ResourceExhausted);
+    assert!(st.message().contains("limits.max_chunks"), "{st:?}");
+    // A register body over limits.max_json_bytes is refused naming that key.
+    let huge = serde_json::json!({"source_map_id": "m".repeat(70_000), "target_map_id": "x"});
+    let r = c
+        .post(s.http("/register"))
+        .bearer_auth(&k)
+        .json(&huge)
+        .send()
+        .await
+        .expect("register");
+    assert_eq!(r.status(), 413);
+    let msg = error_message(r).await;
+    assert!(msg.contains("limits.max_json_bytes = 65536"), "{msg}");
 
     let r = c.get(s.http("/maps")).send().await.expect("no key");
     assert_eq!(r.status(), 401);

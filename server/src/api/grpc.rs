@@ -84,16 +84,18 @@ impl MapService for GrpcService {
             let mut data = Vec::new();
             let mut chunks: u64 = 0;
             while let Some(m) = stream.message().await? {
+                // Every message after the header counts, empty ones too: a stream of empty
+                // messages is as long as a stream of chunks.
+                chunks += 1;
+                if chunks > limits.max_chunks {
+                    return Err(ApiError::TooLarge(format!(
+                        "upload has more than limits.max_chunks = {} messages after its header",
+                        limits.max_chunks
+                    ))
+                    .into());
+                }
                 match m.msg {
                     Some(pb::upload_map_request::Msg::Chunk(c)) => {
-                        chunks += 1;
-                        if chunks > limits.max_chunks {
-                            return Err(ApiError::TooLarge(format!(
-                                "upload has more than limits.max_chunks = {} chunks",
-                                limits.max_chunks
-                            ))
-                            .into());
-                        }
                         let total = (data.len() + c.len()) as u64;
                         if total > limits.max_upload_bytes {
                             return Err(upload_too_large(total, limits.max_upload_bytes).into());

@@ -76,7 +76,12 @@ fn parse_format(v: Option<&str>) -> Result<Option<UploadFormat>, ApiError> {
 }
 
 /// Reads a whole body, refusing more than `limit` bytes (413 naming the limit).
-async fn read_body(body: Body, limit: u64) -> Result<Vec<u8>, ApiError> {
+/// Reads a whole body of at most `limit` bytes; a longer one is `too_large(got, limit)`.
+async fn read_body(
+    body: Body,
+    limit: u64,
+    too_large: fn(u64, u64) -> ApiError,
+) -> Result<Vec<u8>, ApiError> {
     let mut stream = body.into_data_stream();
     let mut out = Vec::new();
     while let Some(chunk) = stream.next().await {
@@ -93,7 +98,7 @@ async fn read_body(body: Body, limit: u64) -> Result<Vec<u8>, ApiError> {
                     _ => break,
                 }
             }
-            return Err(upload_too_large((out.len() + chunk.len()) as u64, limit));
+            return Err(too_large((out.len() + chunk.len()) as u64, limit));
         }
         out.extend_from_slice(&chunk);
     }
@@ -294,7 +299,7 @@ async fn upload(
             })
         } else {
             let proto = is_protobuf(req.headers());
-            let data = read_body(req.into_body(), limit).await?;
+            let data = read_body(req.into_body(), limit, upload_too_large).await?;
             let format = if proto {
                 Some(UploadFormat::Packed)
             } else {
@@ -456,7 +461,19 @@ async fn register(
             run_async: query_async.unwrap_or(false),
         }
     } else {
-        let body = read_body(req.into_body(), 1024 * 1024).await?;
+        let body = with_timeout(
+            &app,
+            read_body(
+                req.into_body(),
+                app.config.limits.max_json_bytes,
+                |got, limit| {
+                    ApiError::TooLarge(format!(
+                        "register body of {got} bytes exceeds limits.max_json_bytes = {limit}"
+                    ))
+                },
+            ),
+        )
+        .await?;
         let j: RegisterJson = serde_json::from_slice(&body)
             .map_err(|e| ApiError::InvalidArgument(format!("register body: {e}")))?;
         RegisterInput {

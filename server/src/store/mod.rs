@@ -30,7 +30,7 @@ pub enum StoreError {
     Corrupt(String),
     #[error("{0}")]
     Conflict(String),
-    #[error("cannot create the data directory {path}: {source}")]
+    #[error("cannot create {path}: {source}")]
     DataDir {
         path: String,
         source: std::io::Error,
@@ -272,6 +272,30 @@ pub struct Store {
 const MAP_META_COLUMNS: &str = "id, tenant_id, seq, name, format, num_points, num_viewpoints, \
      has_normals, created_at, length(cloud) AS stored_bytes";
 
+/// Creates the database file at `path` when missing, readable by its owner only (0600; SQLite
+/// gives its `-wal` and `-shm` files the same mode), and its missing parent folders owner-only
+/// (0700). Existing files and folders keep their modes. The store holds every tenant's maps and
+/// the API key hashes: nobody else on the machine reads them.
+fn create_private(path: &std::path::Path) -> Result<(), StoreError> {
+    let data_dir = |dir: &std::path::Path, source| StoreError::DataDir {
+        path: dir.display().to_string(),
+        source,
+    };
+    if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+        let mut builder = std::fs::DirBuilder::new();
+        builder.recursive(true);
+        #[cfg(unix)]
+        std::os::unix::fs::DirBuilderExt::mode(&mut builder, 0o700);
+        builder.create(parent).map_err(|e| data_dir(parent, e))?;
+    }
+    let mut options = std::fs::OpenOptions::new();
+    options.write(true).create(true).truncate(false);
+    #[cfg(unix)]
+    std::os::unix::fs::OpenOptionsExt::mode(&mut options, 0o600);
+    options.open(path).map_err(|e| data_dir(path, e))?;
+    Ok(())
+}
+
 impl Store {
     /// Opens (creating when missing) the database at `url` (`sqlite://path` or `sqlite::memory:`)
     /// in WAL mode with foreign keys on, and applies pending migrations.
@@ -282,14 +306,7 @@ impl Store {
         {
             let path = path.split('?').next().unwrap_or(path);
             if !path.starts_with(':') {
-                if let Some(parent) = std::path::Path::new(path).parent() {
-                    if !parent.as_os_str().is_empty() {
-                        std::fs::create_dir_all(parent).map_err(|source| StoreError::DataDir {
-                            path: parent.display().to_string(),
-                            source,
-                        })?;
-                    }
-                }
+                create_private(std::path::Path::new(path))?;
             }
         }
         let opts = SqliteConnectOptions::from_str(url)?
@@ -896,6 +913,26 @@ mod tests {
     fn cloud(n: usize) -> PointCloud {
         let p: Vec<_> = (0..n).map(|i| Point3::new(i as f64, 0.5, -1.0)).collect();
         PointCloud::without_viewpoints(p).unwrap()
+    }
+
+    /// A new store's folder and database files are its owner's only.
+    #[cfg(unix)]
+    #[tokio::test]
+    async fn a_new_store_is_private() {
+        use std::os::unix::fs::PermissionsExt;
+        let dir = tempfile::tempdir().unwrap();
+        let data = dir.path().join("data");
+        let db = data.join("colabsfm.db");
+        let s = Store::open(&format!("sqlite://{}", db.display()))
+            .await
+            .unwrap();
+        s.create_tenant("t").await.unwrap();
+        let mode = |p: &std::path::Path| std::fs::metadata(p).unwrap().permissions().mode() & 0o777;
+        assert_eq!(mode(&data), 0o700);
+        let wal = data.join("colabsfm.db-wal");
+        for f in [db.clone(), wal] {
+            assert_eq!(mode(&f), 0o600, "{}", f.display());
+        }
     }
 
     /// A database written before migration 0002 opens, gains the `candidates` column and keeps
