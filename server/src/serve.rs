@@ -112,6 +112,20 @@ async fn no_route(req: Request) -> Response {
     crate::error::ApiError::not_found("route", req.uri().path()).into_response()
 }
 
+/// A unary request whose message does not decode gets a trailers-only answer from tonic with
+/// `grpc-status: 13` (INTERNAL); it is the client's input, so 3 (INVALID_ARGUMENT).
+fn undecodable_request_is_invalid(headers: &mut axum::http::HeaderMap) {
+    let internal = headers.get("grpc-status").is_some_and(|v| v == "13");
+    let undecodable = headers
+        .get("grpc-message")
+        .and_then(|v| v.to_str().ok())
+        .map(|m| m.replace("%20", " "))
+        .is_some_and(|m| m.starts_with(crate::api::grpc::UNDECODABLE));
+    if internal && undecodable {
+        headers.insert("grpc-status", axum::http::HeaderValue::from_static("3"));
+    }
+}
+
 /// Request span (with a request id), access log and request metrics.
 async fn track(
     axum::extract::State(app): axum::extract::State<App>,
@@ -132,6 +146,9 @@ async fn track(
     let mut resp = crate::error::REQUEST_ID
         .scope(request_id.clone(), next.run(req).instrument(span.clone()))
         .await;
+    if grpc {
+        undecodable_request_is_invalid(resp.headers_mut());
+    }
     let status = if grpc {
         resp.headers()
             .get("grpc-status")

@@ -138,6 +138,15 @@ async fn bad_input_is_refused_cleanly() {
         .expect_err("too many chunks");
     assert_eq!(st.code(), tonic::Code::ResourceExhausted);
     assert!(st.message().contains("limits.max_chunks"), "{st:?}");
+    // Names with control characters (NUL, an ANSI escape, CRLF) are refused, naming one.
+    for bad in ["a%00b", "%1B%5B31mred", "line%0D%0Abreak"] {
+        let r = upload_rest(&c, &s, &k, &format!("format=ply&name={bad}"), ply(&small)).await;
+        assert_eq!(r.status(), 400, "{bad}");
+        assert!(
+            error_message(r).await.contains("control character"),
+            "{bad}"
+        );
+    }
     // Empty messages count too: the whole map in one chunk, then 1 000 empty messages.
     let mut msgs = vec![
         pb::UploadMapRequest {
@@ -360,4 +369,37 @@ async fn unknown_paths_answer_404_or_unimplemented() {
         &msg[..200.min(msg.len())]
     );
     assert!(msg.contains("10000 bytes"), "{msg}");
+}
+
+/// A gRPC message that does not decode (a string field that is not UTF-8) is the client's error:
+/// INVALID_ARGUMENT, not INTERNAL.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn undecodable_grpc_messages_are_invalid_arguments() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let k = key(dir.path(), "acme", false);
+    let s = Server::start(dir.path(), &[]);
+    let h2 = reqwest::Client::builder()
+        .http2_prior_knowledge()
+        .build()
+        .expect("h2 client");
+    // GetMapRequest { id (field 1, string) = 0xff 0xfe }, in one uncompressed gRPC frame.
+    let message = [0x0a, 0x02, 0xff, 0xfe];
+    let mut frame = vec![0u8];
+    frame.extend_from_slice(&(message.len() as u32).to_be_bytes());
+    frame.extend_from_slice(&message);
+    let r = h2
+        .post(s.http("/colabsfm.v1.MapService/GetMap"))
+        .header("content-type", "application/grpc")
+        .header("te", "trailers")
+        .bearer_auth(&k)
+        .body(frame)
+        .send()
+        .await
+        .expect("GetMap");
+    let status = r
+        .headers()
+        .get("grpc-status")
+        .and_then(|v| v.to_str().ok())
+        .map(str::to_string);
+    assert_eq!(status.as_deref(), Some("3"), "{:?}", r.headers());
 }

@@ -58,6 +58,19 @@ impl GrpcService {
 
 type EventStream = Pin<Box<dyn Stream<Item = Result<pb::GraphEvent, Status>> + Send + 'static>>;
 
+/// tonic reports a message that does not decode (bad wire format, a string that is not UTF-8)
+/// as INTERNAL; it is the client's input, so INVALID_ARGUMENT with the same message.
+pub(crate) fn undecodable_is_invalid(status: Status) -> Status {
+    if status.code() == tonic::Code::Internal && status.message().starts_with(UNDECODABLE) {
+        Status::invalid_argument(status.message())
+    } else {
+        status
+    }
+}
+
+/// How tonic's prost codec starts the message of a decode failure.
+pub(crate) const UNDECODABLE: &str = "failed to decode Protobuf message";
+
 #[tonic::async_trait]
 impl MapService for GrpcService {
     async fn upload_map(
@@ -70,7 +83,8 @@ impl MapService for GrpcService {
         let receive = async {
             let first = stream
                 .message()
-                .await?
+                .await
+                .map_err(undecodable_is_invalid)?
                 .ok_or_else(|| ApiError::InvalidArgument("empty upload stream".into()))?;
             let header = match first.msg {
                 Some(pb::upload_map_request::Msg::Header(h)) => h,
@@ -83,7 +97,7 @@ impl MapService for GrpcService {
             };
             let mut data = Vec::new();
             let mut chunks: u64 = 0;
-            while let Some(m) = stream.message().await? {
+            while let Some(m) = stream.message().await.map_err(undecodable_is_invalid)? {
                 // Every message after the header counts, empty ones too: a stream of empty
                 // messages is as long as a stream of chunks.
                 chunks += 1;

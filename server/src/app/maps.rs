@@ -30,6 +30,13 @@ impl AppState {
                 "map name longer than 256 characters".into(),
             ));
         }
+        // Names end up in logs, terminals and operator pages: no NUL, escapes or line breaks.
+        if let Some(c) = name.chars().find(|c| c.is_control()) {
+            return Err(ApiError::InvalidArgument(format!(
+                "map name contains the control character {:?}",
+                c
+            )));
+        }
         let bytes = input.data.len() as u64;
         if bytes > self.config.limits.max_upload_bytes {
             self.metrics.upload_rejected.fetch_add(1, Ordering::Relaxed);
