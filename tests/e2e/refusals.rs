@@ -353,6 +353,28 @@ async fn unknown_paths_answer_404_or_unimplemented() {
         r.headers().get("grpc-status").and_then(|v| v.to_str().ok()),
         Some("12")
     );
+    // A path id or a query string that is not UTF-8: the JSON 400, not axum's plain text.
+    for path in ["/maps/%FF", "/maps?name=%FF"] {
+        let req = if path.contains('?') {
+            c.post(s.http(path))
+        } else {
+            c.get(s.http(path))
+        };
+        let r = req
+            .bearer_auth(&k)
+            .body(Vec::new())
+            .send()
+            .await
+            .expect("request");
+        assert_eq!(r.status(), 400, "{path}");
+        let ct = r
+            .headers()
+            .get("content-type")
+            .and_then(|v| v.to_str().ok())
+            .map(str::to_string);
+        assert_eq!(ct.as_deref(), Some("application/json"), "{path}");
+        assert!(!error_message(r).await.is_empty(), "{path}");
+    }
     let long = "m".repeat(10_000);
     let r = c
         .get(s.http(&format!("/maps/{long}")))

@@ -16,12 +16,16 @@
 use std::time::Duration;
 
 use axum::body::Body;
-use axum::extract::{DefaultBodyLimit, FromRequest, Multipart, Path, Query, Request, State};
+use axum::extract::{
+    DefaultBodyLimit, FromRequest, FromRequestParts, Multipart, Path, Query, Request, State,
+};
+use axum::http::request::Parts;
 use axum::http::{header, HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::{Json, Router};
 use colabsfm_proto::v1 as pb;
+use serde::de::DeserializeOwned;
 use serde::Deserialize;
 use tokio_stream::StreamExt;
 
@@ -76,6 +80,35 @@ fn parse_format(v: Option<&str>) -> Result<Option<UploadFormat>, ApiError> {
 }
 
 /// Reads a whole body, refusing more than `limit` bytes (413 naming the limit).
+/// The query string as `T`; a malformed one is the JSON 400 of every other error (axum's own
+/// rejection is plain text).
+struct QueryArgs<T>(T);
+
+impl<T: DeserializeOwned, S: Send + Sync> FromRequestParts<S> for QueryArgs<T> {
+    type Rejection = ApiError;
+
+    async fn from_request_parts(parts: &mut Parts, state: &S) -> Result<Self, ApiError> {
+        Query::<T>::from_request_parts(parts, state)
+            .await
+            .map(|Query(q)| QueryArgs(q))
+            .map_err(|e| ApiError::InvalidArgument(format!("query string: {}", e.body_text())))
+    }
+}
+
+/// The id in the path; one that is not valid UTF-8 is the JSON 400 of every other error.
+struct PathId(String);
+
+impl<S: Send + Sync> FromRequestParts<S> for PathId {
+    type Rejection = ApiError;
+
+    async fn from_request_parts(parts: &mut Parts, state: &S) -> Result<Self, ApiError> {
+        Path::<String>::from_request_parts(parts, state)
+            .await
+            .map(|Path(id)| PathId(id))
+            .map_err(|e| ApiError::InvalidArgument(format!("path: {}", e.body_text())))
+    }
+}
+
 /// Reads a whole body of at most `limit` bytes; a longer one is `too_large(got, limit)`.
 async fn read_body(
     body: Body,
@@ -269,7 +302,7 @@ fn form_upload(
 
 async fn upload(
     State(app): State<App>,
-    Query(q): Query<UploadQuery>,
+    QueryArgs(q): QueryArgs<UploadQuery>,
     req: Request,
 ) -> Result<Response, ApiError> {
     let p = principal(&app, req.headers()).await?;
@@ -328,7 +361,7 @@ async fn list_maps(
 async fn get_map(
     State(app): State<App>,
     headers: HeaderMap,
-    Path(id): Path<String>,
+    PathId(id): PathId,
 ) -> Result<Json<pb::Map>, ApiError> {
     let p = principal(&app, &headers).await?;
     Ok(Json(app.get_map(&p, &id).await?))
@@ -337,7 +370,7 @@ async fn get_map(
 async fn delete_map(
     State(app): State<App>,
     headers: HeaderMap,
-    Path(id): Path<String>,
+    PathId(id): PathId,
 ) -> Result<Json<pb::DeleteMapResponse>, ApiError> {
     let p = principal(&app, &headers).await?;
     Ok(Json(app.delete_map(&p, &id).await?))
@@ -360,7 +393,7 @@ fn ply_response(bytes: Vec<u8>, name: &str) -> Response {
 async fn map_ply(
     State(app): State<App>,
     headers: HeaderMap,
-    Path(id): Path<String>,
+    PathId(id): PathId,
 ) -> Result<Response, ApiError> {
     let p = principal(&app, &headers).await?;
     Ok(ply_response(app.map_ply(&p, &id).await?, "points.ply"))
@@ -409,7 +442,7 @@ fn side_from_file(data: Vec<u8>, max_points: u64) -> Result<Side, ApiError> {
 
 async fn register(
     State(app): State<App>,
-    Query(q): Query<RegisterQuery>,
+    QueryArgs(q): QueryArgs<RegisterQuery>,
     req: Request,
 ) -> Result<Response, ApiError> {
     let p = principal(&app, req.headers()).await?;
@@ -496,7 +529,7 @@ async fn register(
 async fn get_registration(
     State(app): State<App>,
     headers: HeaderMap,
-    Path(id): Path<String>,
+    PathId(id): PathId,
 ) -> Result<Json<pb::Registration>, ApiError> {
     let p = principal(&app, &headers).await?;
     Ok(Json(app.get_registration(&p, &id).await?))
@@ -505,7 +538,7 @@ async fn get_registration(
 async fn get_job(
     State(app): State<App>,
     headers: HeaderMap,
-    Path(id): Path<String>,
+    PathId(id): PathId,
 ) -> Result<Json<pb::Job>, ApiError> {
     let p = principal(&app, &headers).await?;
     Ok(Json(app.get_job(&p, &id).await?))
@@ -519,7 +552,7 @@ struct GraphQuery {
 async fn graph(
     State(app): State<App>,
     headers: HeaderMap,
-    Query(q): Query<GraphQuery>,
+    QueryArgs(q): QueryArgs<GraphQuery>,
 ) -> Result<Json<pb::GetGraphResponse>, ApiError> {
     let p = principal(&app, &headers).await?;
     Ok(Json(app.graphs(&p, q.tenant.as_deref()).await?))
@@ -528,7 +561,7 @@ async fn graph(
 async fn merged_ply(
     State(app): State<App>,
     headers: HeaderMap,
-    Path(id): Path<String>,
+    PathId(id): PathId,
 ) -> Result<Response, ApiError> {
     let p = principal(&app, &headers).await?;
     Ok(ply_response(app.merged_ply(&p, &id).await?, "merged.ply"))
