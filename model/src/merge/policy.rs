@@ -12,6 +12,7 @@ use crate::registration::prepare::Prepared;
 
 /// How many stored maps a new map is registered against.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct CandidateOptions {
     /// Up to this many stored maps, every one is a candidate (default 16) ...
     pub all_candidates_up_to: usize,

@@ -118,6 +118,25 @@ pub struct FleetBenchArgs {
     /// (relative pose against the truth), as JSON lines to this file.
     #[arg(long)]
     pub edges_out: Option<PathBuf>,
+    /// Candidate choice over the defaults, as JSON (the server's `merge.all_candidates_up_to`,
+    /// `merge.top_k`), e.g. `{"all_candidates_up_to": 8}`.
+    #[arg(long)]
+    pub candidates: Option<String>,
+    /// Quality gate over the defaults, as JSON (the server's `merge.*` gate keys), e.g.
+    /// `{"min_score": 0.5}`.
+    #[arg(long)]
+    pub gate: Option<String>,
+}
+
+/// `json` (if any) parsed as `T` over its defaults; unknown keys and bad values are refused.
+fn options<T: serde::de::DeserializeOwned + Default>(
+    flag: &str,
+    json: Option<&str>,
+) -> Result<T, Failure> {
+    json.map_or_else(
+        || Ok(T::default()),
+        |j| serde_json::from_str(j).map_err(|e| Failure::input(format!("--{flag}: {e}"))),
+    )
 }
 
 pub fn bench(args: FleetBenchArgs) -> Result<ExitCode, Failure> {
@@ -153,7 +172,15 @@ pub fn bench(args: FleetBenchArgs) -> Result<ExitCode, Failure> {
         let resolved = registrar
             .resolve(args.method)
             .map_err(|e| Failure::input(e.to_string()))?;
-        let mut settings = MergeSettings::default();
+        let mut settings = MergeSettings {
+            candidates: options("candidates", args.candidates.as_deref())?,
+            gate: options("gate", args.gate.as_deref())?,
+            ..MergeSettings::default()
+        };
+        settings
+            .gate
+            .validate()
+            .map_err(|e| Failure::input(format!("--gate: {e}")))?;
         settings.register.mode = Mode::Sim3;
         settings.register.method = args.method;
         println!(
