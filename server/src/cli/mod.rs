@@ -41,7 +41,7 @@ pub enum Command {
     Dataset(dataset::DatasetCommand),
     /// Run a registration method over a pair folder and print IR / FMR / RR, or merge a fleet
     /// (`bench fleet`).
-    Bench(bench::BenchCli),
+    Bench(Box<bench::BenchCli>),
     /// Time registration of two generated maps, stage by stage, against the FPFH baseline.
     Speed(speed::SpeedArgs),
     /// Run the map-merging server (gRPC + HTTP).
@@ -160,7 +160,7 @@ pub fn main(cli: Cli) -> ExitCode {
     let result = match cli.command {
         Command::Register(args) => register::run(args),
         Command::Dataset(cmd) => dataset::run(cmd),
-        Command::Bench(args) => bench::run(args),
+        Command::Bench(args) => bench::run(*args),
         Command::Speed(args) => speed::run(args),
         Command::Serve(args) => serve(args),
         Command::Admin(args) => admin(args),
