@@ -62,6 +62,10 @@ fn init_tracing() {
         .try_init();
 }
 
+/// The least time open connections get to finish once shutdown starts (more when
+/// `jobs.shutdown_grace_s` is longer).
+const CONNECTION_DRAIN: Duration = Duration::from_secs(5);
+
 /// Every gRPC method served (`colabsfm.v1.MapService`, health, reflection), as request paths:
 /// the only gRPC route labels of the request metrics.
 const GRPC_ROUTES: &[&str] = &[
@@ -268,20 +272,28 @@ pub async fn run(args: ServeArgs) -> anyhow::Result<()> {
 
     let app_for_signal = app.clone();
     let reporter = health_reporter.clone();
-    axum::serve(listener, router)
-        .with_graceful_shutdown(async move {
-            shutdown_signal().await;
-            tracing::info!("shutdown requested: draining");
-            app_for_signal.begin_shutdown();
-            reporter
-                .set_not_serving::<MapServiceServer<GrpcService>>()
-                .await;
-        })
-        .await
-        .context("server failed")?;
+    let grace = Duration::from_secs_f64(config.jobs.shutdown_grace_s.max(0.0));
+    let serve = axum::serve(listener, router).with_graceful_shutdown(async move {
+        shutdown_signal().await;
+        tracing::info!("shutdown requested: draining");
+        app_for_signal.begin_shutdown();
+        reporter
+            .set_not_serving::<MapServiceServer<GrpcService>>()
+            .await;
+    });
+    // Once shutdown starts, open connections get the grace period (at least CONNECTION_DRAIN)
+    // to finish; a client that never does (an idle socket, headers sent a byte at a time) is
+    // then dropped, so SIGTERM always completes.
+    let drain_app = app.clone();
+    tokio::select! {
+        r = serve => r.context("server failed")?,
+        () = async {
+            drain_app.shutdown_started().await;
+            tokio::time::sleep(grace.max(CONNECTION_DRAIN)).await;
+        } => tracing::warn!("connections still open after the drain period; closing them"),
+    }
 
     app.begin_shutdown();
-    let grace = Duration::from_secs_f64(config.jobs.shutdown_grace_s.max(0.0));
     let finished = tokio::task::spawn_blocking(move || pool.wait(grace))
         .await
         .unwrap_or(false);

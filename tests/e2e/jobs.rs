@@ -106,3 +106,21 @@ async fn running_job_survives_kill9_and_shutdown() {
     let b_from_a = job_transform(&c, &s, &k, &job_id).await;
     assert_close(&b_from_a, &pose(1), "b_from_a after two interruptions");
 }
+
+/// A client that never finishes its request (headers sent a byte at a time, then silence) does
+/// not hold the server up: SIGTERM exits 0 after the drain period.
+#[test]
+fn sigterm_completes_with_a_stalled_client() {
+    use std::io::Write;
+    let dir = tempfile::tempdir().expect("tempdir");
+    let mut s = Server::start(dir.path(), &["jobs.shutdown_grace_s=1"]);
+    let mut stalled = std::net::TcpStream::connect(&s.addr).expect("connect");
+    stalled
+        .write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\nX-Slow: ")
+        .expect("write");
+    let started = std::time::Instant::now();
+    assert!(s.terminate(), "graceful shutdown exits 0");
+    let took = started.elapsed();
+    assert!(took.as_secs_f64() < 20.0, "SIGTERM took {took:?}");
+    drop(stalled);
+}
