@@ -15,7 +15,8 @@ use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, Normal};
 
 use crate::harness::{
-    graph, http, json, key, merge_jobs, node_pose, ply, upload_rest, wait_job, Server,
+    graph, http, json, key, merge_jobs, node_pose, ply, register_json, upload_rest, wait_job,
+    Server,
 };
 
 /// Map `k` of a place: a random 70 % of the place's scene with Gaussian noise of 0.2 % of the
@@ -130,13 +131,9 @@ async fn two_places_uploaded_in_random_order_make_two_right_components() {
         maps.iter().position(|m| m.1 == 0).expect("place 0"),
         maps.iter().position(|m| m.1 == 1).expect("place 1"),
     );
-    let r = c
-        .post(s.http("/register?mode=sim3"))
-        .bearer_auth(&k)
-        .json(&serde_json::json!({"source_map_id": ids[x], "target_map_id": ids[y]}))
-        .send()
-        .await
-        .expect("register");
+    let body =
+        serde_json::json!({"source_map_id": ids[x], "target_map_id": ids[y], "mode": "sim3"});
+    let r = register_json(&c, &s, &k, &body).await;
     assert_eq!(r.status(), 200);
     let reg = json(r).await;
     let quality = &reg["registration"]["quality"];

@@ -19,7 +19,7 @@ use rand::SeedableRng;
 use serde_json::Value;
 use tonic::transport::Channel;
 
-pub(crate) const BIN: &str = env!("CARGO_BIN_EXE_colabsfm");
+const BIN: &str = env!("CARGO_BIN_EXE_colabsfm");
 
 /// Settings every test server gets (small, fast maps; see also each test's own).
 const BASE: &[&str] = &[
@@ -36,6 +36,17 @@ pub(crate) struct Server {
 
 impl Server {
     pub(crate) fn start(dir: &Path, sets: &[&str]) -> Server {
+        let stderr = if std::env::var_os("COLABSFM_E2E_LOG").is_some() {
+            Stdio::inherit()
+        } else {
+            Stdio::null()
+        };
+        Server::start_with_stderr(dir, sets, stderr)
+    }
+
+    /// [`Server::start`] with the server's stderr (its log) going to `stderr`; with
+    /// `Stdio::piped()`, [`Server::take_stderr`] reads it.
+    pub(crate) fn start_with_stderr(dir: &Path, sets: &[&str], stderr: Stdio) -> Server {
         let mut cmd = Command::new(BIN);
         cmd.arg("serve")
             .arg("--data-dir")
@@ -45,12 +56,9 @@ impl Server {
         for s in BASE.iter().chain(sets) {
             cmd.arg("--set").arg(s);
         }
-        cmd.stdin(Stdio::null()).stdout(Stdio::piped());
-        if std::env::var_os("COLABSFM_E2E_LOG").is_some() {
-            cmd.stderr(Stdio::inherit());
-        } else {
-            cmd.stderr(Stdio::null());
-        }
+        cmd.stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(stderr);
         let mut child = cmd.spawn().expect("spawn colabsfm serve");
         let stdout = child.stdout.take().expect("stdout");
         let (tx, rx) = std::sync::mpsc::channel();
@@ -80,6 +88,11 @@ impl Server {
             .expect("grpc connect")
             .max_decoding_message_size(64 << 20)
             .max_encoding_message_size(64 << 20)
+    }
+
+    /// The server's piped stderr (see [`Server::start_with_stderr`]).
+    pub(crate) fn take_stderr(&mut self) -> Option<std::process::ChildStderr> {
+        self.child.as_mut()?.stderr.take()
     }
 
     /// SIGKILL: no shutdown code runs.
@@ -452,19 +465,24 @@ pub(crate) fn node_pose(g: &Value, map_id: &str) -> Sim3 {
     sim3_of(&n["component_from_map"])
 }
 
+/// The header message of a gRPC upload of a packed cloud named `name`.
+pub(crate) fn packed_header(name: &str) -> pb::UploadMapRequest {
+    pb::UploadMapRequest {
+        msg: Some(pb::upload_map_request::Msg::Header(pb::UploadHeader {
+            name: name.into(),
+            format: pb::MapFormat::Packed as i32,
+            options: None,
+        })),
+    }
+}
+
 pub(crate) async fn upload_grpc_chunks(
     g: &mut MapServiceClient<Channel>,
     key: &str,
     bytes: &[u8],
     chunk: usize,
 ) -> Result<pb::Map, tonic::Status> {
-    let mut msgs = vec![pb::UploadMapRequest {
-        msg: Some(pb::upload_map_request::Msg::Header(pb::UploadHeader {
-            name: "chunks".into(),
-            format: pb::MapFormat::Packed as i32,
-            options: None,
-        })),
-    }];
+    let mut msgs = vec![packed_header("chunks")];
     msgs.extend(bytes.chunks(chunk).map(|c| pb::UploadMapRequest {
         msg: Some(pb::upload_map_request::Msg::Chunk(c.to_vec())),
     }));

@@ -163,34 +163,13 @@ async fn full_queue_watch_and_ops() {
 /// Logs written to a pipe (a file, a collector) are plain text: no ANSI colour codes.
 #[test]
 fn logs_off_a_terminal_have_no_colour_codes() {
-    use std::io::{BufRead, BufReader, Read};
-    use std::process::{Command, Stdio};
+    use std::io::Read;
     let dir = tempfile::tempdir().expect("tempdir");
-    let mut child = Command::new(crate::harness::BIN)
-        .arg("serve")
-        .arg("--data-dir")
-        .arg(dir.path())
-        .args(["--listen", "127.0.0.1:0"])
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("spawn colabsfm serve");
-    let stdout = child.stdout.take().expect("stdout");
-    let started = BufReader::new(stdout)
-        .lines()
-        .map_while(Result::ok)
-        .any(|l| l.starts_with("colabsfm listening on "));
-    assert!(started, "server did not start");
-    child.kill().expect("kill");
+    let mut s = Server::start_with_stderr(dir.path(), &[], std::process::Stdio::piped());
+    let mut stderr = s.take_stderr().expect("stderr");
+    s.kill9();
     let mut log = String::new();
-    child
-        .stderr
-        .take()
-        .expect("stderr")
-        .read_to_string(&mut log)
-        .expect("read stderr");
-    let _ = child.wait();
+    stderr.read_to_string(&mut log).expect("read stderr");
     assert!(log.contains("colabsfm serving gRPC and REST"), "{log}");
     assert!(!log.contains('\u{1b}'), "colour codes in the log:\n{log:?}");
 }

@@ -7,8 +7,8 @@ use prost::Message;
 use serde_json::Value;
 
 use crate::harness::{
-    authed, error_message, http, json, key, map, metrics_text, ply, pose, scene, upload_grpc,
-    upload_grpc_chunks, upload_grpc_packed, upload_rest, Server,
+    authed, error_message, http, json, key, map, metrics_text, packed_header, ply, pose,
+    register_json, scene, upload_grpc, upload_grpc_chunks, upload_grpc_packed, upload_rest, Server,
 };
 
 /// Bad input gets the right status and leaves the store unchanged.
@@ -149,13 +149,7 @@ async fn bad_input_is_refused_cleanly() {
     }
     // Empty messages count too: the whole map in one chunk, then 1 000 empty messages.
     let mut msgs = vec![
-        pb::UploadMapRequest {
-            msg: Some(pb::upload_map_request::Msg::Header(pb::UploadHeader {
-                name: "empties".into(),
-                format: pb::MapFormat::Packed as i32,
-                options: None,
-            })),
-        },
+        packed_header("empties"),
         pb::UploadMapRequest {
             msg: Some(pb::upload_map_request::Msg::Chunk(bytes.clone())),
         },
@@ -169,13 +163,7 @@ async fn bad_input_is_refused_cleanly() {
     assert!(st.message().contains("limits.max_chunks"), "{st:?}");
     // A register body over limits.max_json_bytes is refused naming that key.
     let huge = serde_json::json!({"source_map_id": "m".repeat(70_000), "target_map_id": "x"});
-    let r = c
-        .post(s.http("/register"))
-        .bearer_auth(&k)
-        .json(&huge)
-        .send()
-        .await
-        .expect("register");
+    let r = register_json(&c, &s, &k, &huge).await;
     assert_eq!(r.status(), 413);
     let msg = error_message(r).await;
     assert!(msg.contains("limits.max_json_bytes = 65536"), "{msg}");

@@ -20,7 +20,7 @@ use std::collections::{BTreeMap, BTreeSet};
 use nalgebra::Point3;
 use serde::Serialize;
 
-use crate::dataset::fleet::FleetTruth;
+use crate::dataset::fleet::{FleetTruth, MapTruth};
 use crate::eval::metrics::{self, median, RR_ROTATION_DEG, RR_TRANSLATION};
 use crate::geometry::transform::Sim3;
 
@@ -118,13 +118,7 @@ pub fn score(
             s.linked_pairs += 1;
             let right = a.place == b.place && {
                 let est = pb.component_from_map.inverse() * pa.component_from_map;
-                let gt = b.world_from_map.inverse() * a.world_from_map;
-                let fa = frames.get(&a.name);
-                let fb = frames.get(&b.name);
-                let centroid = fa.map_or(Point3::origin(), |f| f.centroid);
-                let unit = fb.map_or(1.0, |f| f.unit);
-                let rot = metrics::rotation_error_deg(&est, &gt);
-                let trans = metrics::translation_error(&est, &gt, &centroid, unit);
+                let (rot, trans) = relative_pose_error(a, b, &est, frames);
                 if overlapping {
                     rotation_errors.push(rot);
                 }
@@ -145,6 +139,24 @@ pub fn score(
         median(rotation_errors.into_iter())
     };
     s
+}
+
+/// The error of an estimate `b_from_a` of two maps of one place against the truth: rotation
+/// (degrees) and translation at `a`'s centroid in `b`'s units (the RR metric's; maps without a
+/// frame use the origin and unit 1).
+pub fn relative_pose_error(
+    a: &MapTruth,
+    b: &MapTruth,
+    b_from_a: &Sim3,
+    frames: &BTreeMap<String, MapFrame>,
+) -> (f64, f64) {
+    let gt = b.world_from_map.inverse() * a.world_from_map;
+    let centroid = frames.get(&a.name).map_or(Point3::origin(), |f| f.centroid);
+    let unit = frames.get(&b.name).map_or(1.0, |f| f.unit);
+    (
+        metrics::rotation_error_deg(b_from_a, &gt),
+        metrics::translation_error(b_from_a, &gt, &centroid, unit),
+    )
 }
 
 fn ratio(a: usize, b: usize) -> f64 {

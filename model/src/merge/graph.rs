@@ -261,9 +261,9 @@ pub fn build(nodes: &[NodeIn], edges: &[EdgeIn], cfg: &GraphOptions) -> MapGraph
     let mut members: Vec<Vec<usize>> = (0..n).map(|i| vec![i]).collect();
     let mut pose: Vec<Sim3> = vec![Sim3::identity(); n];
     let mut status = vec![EdgeStatus::Rejected; edges.len()];
-    let mut ends: Vec<Option<(usize, usize)>> = vec![None; edges.len()];
+    let ends = usable_ends(&index, edges);
 
-    let support = cycle_support(nodes, &index, edges, cfg);
+    let support = cycle_support(nodes, &ends, edges, cfg);
     let mut order: Vec<usize> = (0..edges.len()).collect();
     order.sort_by(|&a, &b| {
         (support[b] > 0)
@@ -275,20 +275,7 @@ pub fn build(nodes: &[NodeIn], edges: &[EdgeIn], cfg: &GraphOptions) -> MapGraph
         vec![String::from("unusable: unknown map, invalid transform or weight"); edges.len()];
     for &e in &order {
         let edge = &edges[e];
-        let (Some(&s), Some(&t)) = (
-            index.get(edge.source.as_str()),
-            index.get(edge.target.as_str()),
-        ) else {
-            continue;
-        };
-        if s == t
-            || !edge.target_from_source.is_valid()
-            || edge.weight.is_nan()
-            || edge.weight <= 0.0
-        {
-            continue;
-        }
-        ends[e] = Some((s, t));
+        let Some((s, t)) = ends[e] else { continue };
         if edge.tentative && support[e] == 0 {
             status[e] = EdgeStatus::Unconfirmed;
             reason[e] = "tentative, and no consistent triangle supports it".into();
@@ -434,29 +421,34 @@ pub fn build(nodes: &[NodeIn], edges: &[EdgeIn], cfg: &GraphOptions) -> MapGraph
     }
 }
 
+/// The (source, target) node indices of every usable edge: both maps known and distinct, a
+/// valid transform, a positive weight; `None` for the others (reported as rejected).
+fn usable_ends(index: &BTreeMap<&str, usize>, edges: &[EdgeIn]) -> Vec<Option<(usize, usize)>> {
+    edges
+        .iter()
+        .map(|edge| {
+            let s = *index.get(edge.source.as_str())?;
+            let t = *index.get(edge.target.as_str())?;
+            let usable = s != t && edge.target_from_source.is_valid() && edge.weight > 0.0;
+            usable.then_some((s, t))
+        })
+        .collect()
+}
+
 /// For every edge, the number of third maps through which two other edges form a consistent
-/// triangle with it (step 0 of the module docs). Unusable edges have support 0.
+/// triangle with it (step 0 of the module docs). Unusable edges (`ends[e]` `None`) have
+/// support 0.
 fn cycle_support(
     nodes: &[NodeIn],
-    index: &BTreeMap<&str, usize>,
+    ends: &[Option<(usize, usize)>],
     edges: &[EdgeIn],
     cfg: &GraphOptions,
 ) -> Vec<usize> {
     // b_from_a for every usable edge, both directions, by ordered pair.
     let mut between: BTreeMap<(usize, usize), Vec<(usize, Sim3)>> = BTreeMap::new();
-    let mut ends = vec![None; edges.len()];
     for (e, edge) in edges.iter().enumerate() {
-        let (Some(&s), Some(&t)) = (
-            index.get(edge.source.as_str()),
-            index.get(edge.target.as_str()),
-        ) else {
-            continue;
-        };
+        let Some((s, t)) = ends[e] else { continue };
         let t_from_s = edge.target_from_source;
-        if s == t || !t_from_s.is_valid() || edge.weight.is_nan() || edge.weight <= 0.0 {
-            continue;
-        }
-        ends[e] = Some((s, t));
         between.entry((s, t)).or_default().push((e, t_from_s));
         between
             .entry((t, s))

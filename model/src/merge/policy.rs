@@ -68,11 +68,6 @@ impl Verdict {
         self.rejections.is_empty()
     }
 
-    /// Whether the registration goes to the graph (accepted, or tentative).
-    pub fn graph_edge(&self) -> bool {
-        self.accepted() || self.tentative
-    }
-
     /// The rejections as one line (`"; "`-separated), empty when accepted.
     pub fn reason(&self) -> String {
         self.rejections

@@ -7,7 +7,7 @@
 use std::time::Instant;
 
 use crate::geometry::cloud::PointCloud;
-use crate::geometry::transform::Sim3;
+use crate::geometry::transform::{angle_between, Sim3};
 use crate::merge::descriptor::GlobalDescriptor;
 use crate::merge::gate::{free_space_violation, GateOptions};
 use crate::merge::graph::{self, EdgeIn, GraphOptions, MapGraph, NodeIn};
@@ -114,7 +114,7 @@ pub fn simulate(
                 target: e.target.clone(),
                 target_from_source: e.target_from_source?,
                 weight: policy::edge_weight(e.score),
-                tentative: !e.accepted,
+                tentative: e.tentative,
             })
         })
         .collect();
@@ -165,14 +165,10 @@ fn register_one(
             if let [a, b] = &reg.candidates[..] {
                 edge.scores = Some((a.score, b.score));
                 if let (Some(x), Some(y)) = (a.target_from_source, b.target_from_source) {
+                    let c = &source.centroid;
                     edge.agreement = Some((
-                        crate::eval::metrics::rotation_error_deg(&x, &y),
-                        crate::eval::metrics::translation_error(
-                            &x,
-                            &y,
-                            &source.centroid,
-                            target.unit,
-                        ),
+                        angle_between(&x.rotation, &y.rotation).to_degrees(),
+                        (x.apply(c) - y.apply(c)).norm() / target.unit,
                     ));
                 }
             }

@@ -24,7 +24,7 @@ from .network import RefineRoITr
 #: Coarse correspondences refined per pair.
 COARSE_MATCHES = 128
 #: At most this many of them share a source superpoint, and at most this many a target
-#: superpoint (None: plain top-k). 1, a greedy one-to-one assignment, since session 9: plain
+#: superpoint (None: plain top-k). 1, a greedy one-to-one assignment (since 2026-12-14): plain
 #: top-k spent many patch pairs on a few "hub" superpoints; on 394 held-out-scene cuts the Rust
 #: pipeline's network RR rose from 117 / 115 to 129 / 133 (SE(3) / Sim(3); limits 2, 3, 4: 128 /
 #: 137, 129 / 124, 119 / 128; ``model/weights/README.md``).

@@ -72,7 +72,7 @@ impl AppState {
                     target: r.target_map_id.clone()?,
                     target_from_source: convert::row_sim3(r),
                     weight: policy::edge_weight(r.score),
-                    tentative: !r.accepted && r.tentative,
+                    tentative: r.tentative,
                 })
             })
             .collect();

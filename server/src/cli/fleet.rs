@@ -6,9 +6,9 @@ use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use model::dataset::fleet::{self, FleetMap, FleetOptions, FleetTruth};
+use model::dataset::fleet::{self, FleetMap, FleetOptions, FleetTruth, MapTruth};
 use model::dataset::synth::{self, SynthOptions};
-use model::eval::fleet::{score, FleetScore, MapFrame, Placement};
+use model::eval::fleet::{relative_pose_error, score, FleetScore, MapFrame, Placement};
 use model::merge::simulate::{simulate, MergeSettings};
 use model::registration::method::Method;
 use model::registration::prepare::robust_scale;
@@ -242,35 +242,25 @@ fn write_edges(
     frames: &BTreeMap<String, MapFrame>,
     edges: &[model::merge::simulate::SimEdge],
 ) -> Result<(), Failure> {
-    let world: BTreeMap<&str, (&str, Sim3)> = truth
-        .maps
-        .iter()
-        .map(|m| (m.name.as_str(), (m.place.as_str(), m.world_from_map)))
-        .collect();
+    let by_name: BTreeMap<&str, &MapTruth> =
+        truth.maps.iter().map(|m| (m.name.as_str(), m)).collect();
     let mut out = String::new();
     for e in edges {
-        let (Some((ps, ws)), Some((pt, wt))) =
-            (world.get(e.source.as_str()), world.get(e.target.as_str()))
-        else {
+        let (Some(&source), Some(&target)) = (
+            by_name.get(e.source.as_str()),
+            by_name.get(e.target.as_str()),
+        ) else {
             continue;
         };
+        let same_place = source.place == target.place;
         let (rot, trans) = match e.target_from_source {
-            Some(est) if ps == pt => {
-                let gt = wt.inverse() * *ws;
-                let f = frames.get(&e.source);
-                let unit = frames.get(&e.target).map_or(1.0, |f| f.unit);
-                let c = f.map_or(nalgebra::Point3::origin(), |f| f.centroid);
-                (
-                    model::eval::metrics::rotation_error_deg(&est, &gt),
-                    model::eval::metrics::translation_error(&est, &gt, &c, unit),
-                )
-            }
+            Some(est) if same_place => relative_pose_error(source, target, &est, frames),
             _ => (f64::INFINITY, f64::INFINITY),
         };
         let right = rot < model::eval::metrics::RR_ROTATION_DEG
             && trans < model::eval::metrics::RR_TRANSLATION;
         let line = json!({
-            "source": e.source, "target": e.target, "same_place": ps == pt,
+            "source": e.source, "target": e.target, "same_place": same_place,
             "truth_overlap": truth.overlap(&e.source, &e.target),
             "found": e.target_from_source.is_some(), "right": right,
             "rotation_error_deg": if rot.is_finite() { json!(rot) } else { json!(null) },
