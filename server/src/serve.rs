@@ -172,24 +172,33 @@ async fn track(
     resp
 }
 
-async fn shutdown_signal() {
-    let ctrl_c = async {
-        let _ = tokio::signal::ctrl_c().await;
-    };
+/// Installs the SIGINT and SIGTERM handlers now and returns what resolves on the first of them.
+/// Installed before the server says it listens: a signal that arrives before the shutdown
+/// future is first polled still drains instead of killing the process.
+fn shutdown_signal() -> impl std::future::Future<Output = ()> {
     #[cfg(unix)]
-    let term = async {
-        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-            Ok(mut s) => {
-                s.recv().await;
+    {
+        use tokio::signal::unix::{signal, SignalKind};
+        let term = signal(SignalKind::terminate());
+        let int = signal(SignalKind::interrupt());
+        async move {
+            let wait = |s: std::io::Result<tokio::signal::unix::Signal>| async move {
+                match s {
+                    Ok(mut s) => {
+                        s.recv().await;
+                    }
+                    Err(_) => std::future::pending::<()>().await,
+                }
+            };
+            tokio::select! {
+                () = wait(term) => {},
+                () = wait(int) => {},
             }
-            Err(_) => std::future::pending::<()>().await,
         }
-    };
+    }
     #[cfg(not(unix))]
-    let term = std::future::pending::<()>();
-    tokio::select! {
-        _ = ctrl_c => {},
-        _ = term => {},
+    async {
+        let _ = tokio::signal::ctrl_c().await;
     }
 }
 
@@ -267,6 +276,7 @@ pub async fn run(args: ServeArgs) -> anyhow::Result<()> {
         first_registrar,
     )?;
     tracing::info!(%addr, workers = app.workers, database = %url, "colabsfm serving gRPC and REST");
+    let signal = shutdown_signal();
     // Machine-readable line for scripts and tests.
     println!("colabsfm listening on {addr}");
 
@@ -274,7 +284,7 @@ pub async fn run(args: ServeArgs) -> anyhow::Result<()> {
     let reporter = health_reporter.clone();
     let grace = Duration::from_secs_f64(config.jobs.shutdown_grace_s.max(0.0));
     let serve = axum::serve(listener, router).with_graceful_shutdown(async move {
-        shutdown_signal().await;
+        signal.await;
         tracing::info!("shutdown requested: draining");
         app_for_signal.begin_shutdown();
         reporter
