@@ -12,11 +12,13 @@
 //!   (dotted key, repeatable) for any other key.
 
 use std::path::{Path, PathBuf};
+use std::time::Duration;
 
 use model::merge::gate::GateOptions;
 use model::merge::graph::GraphOptions;
 use model::merge::policy::CandidateOptions;
 use model::registration::method::Method;
+use model::registration::pipeline::HybridScreen;
 use model::Mode;
 use serde::{Deserialize, Serialize};
 
@@ -88,6 +90,24 @@ pub struct Limits {
     pub request_timeout_s: f64,
     /// Bytes of the JSON body of `POST /register` (two map ids and options).
     pub max_json_bytes: u64,
+    /// Open client connections; beyond it new ones wait in the kernel's backlog.
+    pub max_connections: usize,
+    /// Seconds an HTTP/1.1 request's headers may take to arrive.
+    pub header_read_timeout_s: f64,
+    /// Seconds a connection with no request in flight stays open.
+    pub idle_timeout_s: f64,
+}
+
+impl Limits {
+    /// The bounds of the accept loop ([`crate::listener`]); call after [`Config::validate`].
+    pub fn connections(&self) -> crate::listener::ConnectionLimits {
+        crate::listener::ConnectionLimits {
+            max_connections: self.max_connections,
+            header_read_timeout: Duration::from_secs_f64(self.header_read_timeout_s),
+            idle_timeout: Duration::from_secs_f64(self.idle_timeout_s),
+            http2_keep_alive: Duration::from_secs(20),
+        }
+    }
 }
 
 impl Default for Limits {
@@ -98,6 +118,9 @@ impl Default for Limits {
             max_chunks: 100_000,
             request_timeout_s: 300.0,
             max_json_bytes: 64 * 1024,
+            max_connections: 1024,
+            header_read_timeout_s: 10.0,
+            idle_timeout_s: 60.0,
         }
     }
 }
@@ -222,6 +245,11 @@ pub struct MergeConfig {
     pub all_candidates_up_to: usize,
     /// K: candidates by descriptor distance when there are many maps.
     pub top_k: usize,
+    /// Method hybrid: an automatic registration runs the network only when fpfh's score is at
+    /// least this ...
+    pub screen_min_fpfh_score: f64,
+    /// ... and below this ([`model::registration::pipeline::HybridScreen`]).
+    pub screen_max_fpfh_score: f64,
     /// Quality gate: minimum inliers.
     pub min_inliers: u64,
     /// Quality gate: minimum inlier ratio.
@@ -245,6 +273,10 @@ impl MergeConfig {
         CandidateOptions {
             all_candidates_up_to: self.all_candidates_up_to,
             top_k: self.top_k,
+            screen: HybridScreen {
+                min_fpfh_score: self.screen_min_fpfh_score,
+                max_fpfh_score: self.screen_max_fpfh_score,
+            },
         }
     }
 
@@ -271,6 +303,8 @@ impl Default for MergeConfig {
             auto: true,
             all_candidates_up_to: candidates.all_candidates_up_to,
             top_k: candidates.top_k,
+            screen_min_fpfh_score: candidates.screen.min_fpfh_score,
+            screen_max_fpfh_score: candidates.screen.max_fpfh_score,
             min_inliers: gate.min_inliers,
             min_inlier_ratio: gate.min_inlier_ratio,
             min_overlap: gate.min_overlap,
@@ -424,6 +458,12 @@ impl Config {
                 self.limits.request_timeout_s,
                 false,
             ),
+            (
+                "limits.header_read_timeout_s",
+                self.limits.header_read_timeout_s,
+                false,
+            ),
+            ("limits.idle_timeout_s", self.limits.idle_timeout_s, false),
         ] {
             let low_ok = seconds > 0.0 || (zero_ok && seconds == 0.0);
             if !(seconds.is_finite() && low_ok && seconds <= MAX_SECONDS) {
@@ -433,10 +473,27 @@ impl Config {
                 ));
             }
         }
+        if self.limits.max_connections == 0 {
+            return bad("limits.max_connections must be at least 1".into());
+        }
         if self.jobs.max_attempts == 0 {
             return bad("jobs.max_attempts must be at least 1".into());
         }
         self.merge.gate().validate().map_err(ConfigError::Invalid)?;
+        for (key, v) in [
+            (
+                "merge.screen_min_fpfh_score",
+                self.merge.screen_min_fpfh_score,
+            ),
+            (
+                "merge.screen_max_fpfh_score",
+                self.merge.screen_max_fpfh_score,
+            ),
+        ] {
+            if !v.is_finite() {
+                return bad(format!("{key} must be a finite number, got {v}"));
+            }
+        }
         self.graph.validate().map_err(ConfigError::Invalid)?;
         Ok(())
     }

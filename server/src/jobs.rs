@@ -22,7 +22,7 @@ use tokio::runtime::Handle;
 
 use crate::app::{App, ChangeKind, RegisterJob};
 use crate::metrics::Cache;
-use crate::store::{new_id, now_ms, JobRow, RegistrationRow};
+use crate::store::{new_id, now_ms, JobRow, Origin, RegistrationRow};
 
 /// How a job attempt ended without a registration.
 #[derive(Debug, thiserror::Error)]
@@ -411,12 +411,15 @@ fn execute(
     row.source_points = src.cloud.len() as i64;
     row.target_points = tgt.cloud.len() as i64;
     #[allow(clippy::needless_update)]
-    let opts = RegisterOptions {
+    let mut opts = RegisterOptions {
         mode: req.mode,
         method: req.method,
         prepare: popts,
         ..Default::default()
     };
+    if req.origin == Origin::Auto {
+        opts = policy::auto_register_options(&opts, &app.config.merge.candidates());
+    }
     let result = {
         let _s =
             tracing::info_span!("register", method = %opts.method, mode = %opts.mode).entered();

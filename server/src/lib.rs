@@ -14,6 +14,7 @@ pub mod convert;
 pub mod error;
 pub mod ingest;
 pub mod jobs;
+pub mod listener;
 pub mod metrics;
 pub mod network;
 pub mod prepared;

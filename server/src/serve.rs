@@ -1,8 +1,10 @@
 //! `colabsfm serve`: gRPC (MapService, health, reflection) and REST on one port, the worker
 //! pool, and graceful shutdown.
 //!
-//! Shutdown (SIGINT or SIGTERM): readiness turns 503 and new registrations are refused, the
-//! listener stops accepting and in-flight requests finish; workers stop claiming jobs and get
+//! Connections are accepted and bounded by [`crate::listener`]. Shutdown (SIGINT or SIGTERM):
+//! readiness turns 503 and new registrations are refused, open connections are asked to
+//! finish (new ones are still served once, without keep-alive, until they have) and in-flight
+//! requests finish; workers stop claiming jobs and get
 //! `jobs.shutdown_grace_s` to finish the running ones, which are otherwise re-queued (and run
 //! again at the next start).
 
@@ -20,6 +22,7 @@ use crate::api::rest;
 use crate::app::{App, AppState, NetworkStatus};
 use crate::config::{Config, ConfigFlags};
 use crate::jobs::WorkerPool;
+use crate::listener;
 use crate::store::Store;
 
 /// Command-line arguments of `colabsfm serve`.
@@ -266,6 +269,16 @@ pub async fn run(args: ServeArgs) -> anyhow::Result<()> {
         .fallback(no_route)
         .layer(axum::middleware::from_fn_with_state(app.clone(), track));
 
+    if let Some(files) = listener::raise_open_file_limit() {
+        let needed = config.limits.max_connections as u64 + 64;
+        if files < needed {
+            tracing::warn!(
+                open_files = files,
+                max_connections = config.limits.max_connections,
+                "the open-file limit is below limits.max_connections + 64: accept may fail"
+            );
+        }
+    }
     let listener = tokio::net::TcpListener::bind(&config.listen)
         .await
         .with_context(|| format!("cannot listen on {}", config.listen))?;
@@ -283,25 +296,25 @@ pub async fn run(args: ServeArgs) -> anyhow::Result<()> {
     let app_for_signal = app.clone();
     let reporter = health_reporter.clone();
     let grace = Duration::from_secs_f64(config.jobs.shutdown_grace_s.max(0.0));
-    let serve = axum::serve(listener, router).with_graceful_shutdown(async move {
+    let shutdown = async move {
         signal.await;
         tracing::info!("shutdown requested: draining");
         app_for_signal.begin_shutdown();
         reporter
             .set_not_serving::<MapServiceServer<GrpcService>>()
             .await;
-    });
+    };
     // Once shutdown starts, open connections get the grace period (at least CONNECTION_DRAIN)
     // to finish; a client that never does (an idle socket, headers sent a byte at a time) is
     // then dropped, so SIGTERM always completes.
-    let drain_app = app.clone();
-    tokio::select! {
-        r = serve => r.context("server failed")?,
-        () = async {
-            drain_app.shutdown_started().await;
-            tokio::time::sleep(grace.max(CONNECTION_DRAIN)).await;
-        } => tracing::warn!("connections still open after the drain period; closing them"),
-    }
+    listener::serve(
+        listener,
+        router,
+        config.limits.connections(),
+        shutdown,
+        grace.max(CONNECTION_DRAIN),
+    )
+    .await;
 
     app.begin_shutdown();
     let finished = tokio::task::spawn_blocking(move || pool.wait(grace))

@@ -47,7 +47,20 @@ impl Server {
     /// [`Server::start`] with the server's stderr (its log) going to `stderr`; with
     /// `Stdio::piped()`, [`Server::take_stderr`] reads it.
     pub(crate) fn start_with_stderr(dir: &Path, sets: &[&str], stderr: Stdio) -> Server {
-        let mut cmd = Command::new(BIN);
+        Server::spawn(Command::new(BIN), dir, sets, stderr)
+    }
+
+    /// [`Server::start`] under a soft limit of `files` open files (the hard limit unchanged),
+    /// as a shell's `ulimit -S -n` sets it.
+    pub(crate) fn start_with_soft_open_files(dir: &Path, sets: &[&str], files: u32) -> Server {
+        let mut cmd = Command::new("sh");
+        cmd.arg("-c")
+            .arg(format!("ulimit -S -n {files} && exec \"$0\" \"$@\""))
+            .arg(BIN);
+        Server::spawn(cmd, dir, sets, Stdio::null())
+    }
+
+    fn spawn(mut cmd: Command, dir: &Path, sets: &[&str], stderr: Stdio) -> Server {
         cmd.arg("serve")
             .arg("--data-dir")
             .arg(dir)
@@ -105,13 +118,25 @@ impl Server {
 
     /// SIGTERM and wait; returns whether it exited successfully.
     pub(crate) fn terminate(&mut self) -> bool {
+        self.signal_term();
+        self.wait_exit()
+    }
+
+    /// Sends SIGTERM and returns at once.
+    pub(crate) fn signal_term(&self) {
+        if let Some(c) = &self.child {
+            let _ = Command::new("kill")
+                .arg("-TERM")
+                .arg(c.id().to_string())
+                .status();
+        }
+    }
+
+    /// Waits up to 30 s for the process to exit; true when it exited successfully.
+    pub(crate) fn wait_exit(&mut self) -> bool {
         let Some(mut c) = self.child.take() else {
             return false;
         };
-        let _ = Command::new("kill")
-            .arg("-TERM")
-            .arg(c.id().to_string())
-            .status();
         let deadline = Instant::now() + Duration::from_secs(30);
         loop {
             if let Ok(Some(st)) = c.try_wait() {

@@ -14,6 +14,7 @@
 
 mod harness;
 
+mod connections;
 mod fleet;
 mod graph;
 mod jobs;

@@ -10,7 +10,7 @@ use nalgebra::Point3;
 use serde::{Deserialize, Serialize};
 
 use crate::geometry::spatial::KdIndex;
-use crate::geometry::transform::Sim3;
+use crate::geometry::transform::{angle_between, Sim3};
 use crate::registration::pipeline::Registration;
 use crate::registration::prepare::Prepared;
 
@@ -146,6 +146,35 @@ impl fmt::Display for Rejection {
             }
         }
     }
+}
+
+/// How far apart the two matchers' own estimates of a hybrid registration are.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Agreement {
+    /// Rotation between the two estimates, degrees.
+    pub rotation_deg: f64,
+    /// Displacement of the source centroid between them, target normalised units.
+    pub translation: f64,
+}
+
+/// The agreement of a hybrid registration's two matchers ([`Registration::candidates`]), or
+/// `None` when it is not hybrid or one matcher found no transform. `source` and `target` are
+/// the prepared clouds it registered (for the source centroid and the target's unit).
+pub fn matcher_agreement(
+    reg: &Registration,
+    source: &Prepared,
+    target: &Prepared,
+) -> Option<Agreement> {
+    let [a, b] = &reg.candidates[..] else {
+        return None;
+    };
+    let (x, y) = (a.target_from_source?, b.target_from_source?);
+    let c = &source.centroid;
+    let agreement = Agreement {
+        rotation_deg: angle_between(&x.rotation, &y.rotation).to_degrees(),
+        translation: (x.apply(c) - y.apply(c)).norm() / target.unit,
+    };
+    (agreement.rotation_deg.is_finite() && agreement.translation.is_finite()).then_some(agreement)
 }
 
 /// Every failed check, in a fixed order (empty: accepted). `overlap` is
@@ -458,5 +487,45 @@ mod tests {
             &gate,
         );
         assert_eq!(nan.len(), 3, "{nan:?}");
+    }
+
+    fn hybrid(inliers: usize, score: f64, a: Sim3, b: Sim3) -> Registration {
+        let candidate = |method, t| crate::registration::pipeline::Candidate {
+            method,
+            score,
+            fitness: 0.0,
+            inliers,
+            target_from_source: Some(t),
+            error: None,
+            kept: false,
+        };
+        Registration {
+            candidates: vec![
+                candidate(MatcherKind::Fpfh, a),
+                candidate(MatcherKind::Network, b),
+            ],
+            ..reg(inliers, 0.1, score, a)
+        }
+    }
+
+    #[test]
+    fn the_agreement_of_two_matchers_is_measured_between_their_estimates() {
+        let (a, b) = (wall(0.0), wall(0.0));
+        let turn = |deg: f64| {
+            Sim3::new(
+                1.0,
+                nalgebra::Rotation3::from_axis_angle(&Vector3::z_axis(), deg.to_radians()),
+                Vector3::new(0.0, 0.0, 0.1),
+            )
+        };
+        let agreement = matcher_agreement(&hybrid(20, 0.5, turn(0.0), turn(0.5)), &a, &b).unwrap();
+        assert!((agreement.rotation_deg - 0.5).abs() < 1e-9, "{agreement:?}");
+        // The centroid is at the rotation axis: only the rotation differs.
+        assert!(agreement.translation < 1e-12, "{agreement:?}");
+        // A single matcher has no agreement.
+        assert_eq!(
+            matcher_agreement(&reg(20, 0.1, 0.5, turn(0.0)), &a, &b),
+            None
+        );
     }
 }

@@ -6,8 +6,10 @@
 use serde::{Deserialize, Serialize};
 
 use crate::merge::descriptor::GlobalDescriptor;
-use crate::merge::gate::{estimate_overlap, quality_gate, GateOptions, Rejection};
-use crate::registration::pipeline::Registration;
+use crate::merge::gate::{
+    estimate_overlap, matcher_agreement, quality_gate, Agreement, GateOptions, Rejection,
+};
+use crate::registration::pipeline::{HybridScreen, RegisterOptions, Registration};
 use crate::registration::prepare::Prepared;
 
 /// How many stored maps a new map is registered against.
@@ -18,6 +20,11 @@ pub struct CandidateOptions {
     pub all_candidates_up_to: usize,
     /// ... beyond it, the `top_k` nearest by global descriptor (default 8).
     pub top_k: usize,
+    /// With method `hybrid`, the network runs on a candidate only when fpfh's score lies in
+    /// `[min_fpfh_score, max_fpfh_score)` (default: always). A trade of recall for speed: with
+    /// `[0.2, 0.6)` two validation fleets merged at a pair recall of 18 and 26 % instead of 43
+    /// and 26 %, the first 3.3× faster (README, "Merging").
+    pub screen: HybridScreen,
 }
 
 impl Default for CandidateOptions {
@@ -25,7 +32,17 @@ impl Default for CandidateOptions {
         Self {
             all_candidates_up_to: 16,
             top_k: 8,
+            screen: HybridScreen::default(),
         }
+    }
+}
+
+/// The options of an automatic registration: `base` (the configured mode, method and
+/// pipeline options) with the policy's [`CandidateOptions::screen`].
+pub fn auto_register_options(base: &RegisterOptions, opts: &CandidateOptions) -> RegisterOptions {
+    RegisterOptions {
+        hybrid_screen: opts.screen.clone(),
+        ..base.clone()
     }
 }
 
@@ -61,6 +78,10 @@ pub struct Verdict {
     /// Failed only on `merge.min_score`, with a score of at least `merge.min_cycle_score`: a
     /// graph edge only when a consistent triangle supports it.
     pub tentative: bool,
+    /// Hybrid with both matchers' estimates: how far apart they are ([`matcher_agreement`]).
+    /// Recorded as evidence only: on fleets it did not separate right from wrong poses (both
+    /// matchers' estimates end in the same ICP, so they are not independent; README, "Merging").
+    pub agreement: Option<Agreement>,
 }
 
 impl Verdict {
@@ -91,12 +112,14 @@ pub fn judge(
         &reg.target_from_source,
         gate.overlap_radius_spacings,
     );
+    let agreement = matcher_agreement(reg, source, target);
     let rejections = quality_gate(reg, overlap, gate);
     let tentative = matches!(&rejections[..], [Rejection::LowScore { score, .. }] if *score >= gate.min_cycle_score);
     Verdict {
         overlap,
         rejections,
         tentative,
+        agreement,
     }
 }
 
@@ -134,11 +157,13 @@ mod tests {
         let all = CandidateOptions {
             all_candidates_up_to: 4,
             top_k: 1,
+            ..CandidateOptions::default()
         };
         assert_eq!(candidates(&new, &refs, &all), vec![0, 1, 2, 3]);
         let few = CandidateOptions {
             all_candidates_up_to: 3,
             top_k: 2,
+            ..CandidateOptions::default()
         };
         let got = candidates(&new, &refs, &few);
         assert_eq!(got.len(), 2);

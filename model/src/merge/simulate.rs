@@ -7,7 +7,7 @@
 use std::time::Instant;
 
 use crate::geometry::cloud::PointCloud;
-use crate::geometry::transform::{angle_between, Sim3};
+use crate::geometry::transform::Sim3;
 use crate::merge::descriptor::GlobalDescriptor;
 use crate::merge::gate::{free_space_violation, GateOptions};
 use crate::merge::graph::{self, EdgeIn, GraphOptions, MapGraph, NodeIn};
@@ -72,6 +72,11 @@ pub fn simulate(
 ) -> Simulation {
     let started = Instant::now();
     let _span = tracing::info_span!("simulate_fleet", maps = maps.len()).entered();
+    let auto = MergeSettings {
+        register: policy::auto_register_options(&settings.register, &settings.candidates),
+        ..settings.clone()
+    };
+    let settings = &auto;
     let mut stored: Vec<(usize, GlobalDescriptor, Option<Prepared>)> = Vec::new();
     let mut edges = Vec::new();
     for (i, (id, cloud)) in maps.iter().enumerate() {
@@ -126,13 +131,42 @@ pub fn simulate(
     }
 }
 
-fn register_one(
+/// Registers each listed pair `(source, target)` of `maps` (indices) once, each map prepared
+/// once, and gates it as [`simulate`] does; no graph. What it measures is the registrations
+/// themselves at known pairs, e.g. every overlapping pair of a fleet. A map that cannot be
+/// prepared gives an edge with no transform.
+pub fn register_pairs(
+    maps: &[(String, PointCloud)],
+    pairs: &[(usize, usize)],
     registrar: &mut Registrar,
     settings: &MergeSettings,
-    (source_id, source): (&str, &Prepared),
-    (target_id, target): (&str, &Prepared),
-) -> SimEdge {
-    let mut edge = SimEdge {
+) -> Vec<SimEdge> {
+    let _span = tracing::info_span!("register_pairs", pairs = pairs.len()).entered();
+    let prepared: Vec<Option<Prepared>> = maps
+        .iter()
+        .map(|(_, c)| prepare(c, &settings.register.prepare).ok())
+        .collect();
+    pairs
+        .iter()
+        .filter(|(a, b)| *a < maps.len() && *b < maps.len())
+        .map(|&(a, b)| match (&prepared[a], &prepared[b]) {
+            (Some(source), Some(target)) => register_one(
+                registrar,
+                settings,
+                (&maps[a].0, source),
+                (&maps[b].0, target),
+            ),
+            _ => {
+                let mut edge = unregistered(&maps[a].0, &maps[b].0);
+                edge.reason = "cannot prepare a map of the pair".to_string();
+                edge
+            }
+        })
+        .collect()
+}
+
+fn unregistered(source_id: &str, target_id: &str) -> SimEdge {
+    SimEdge {
         source: source_id.to_string(),
         target: target_id.to_string(),
         target_from_source: None,
@@ -147,7 +181,16 @@ fn register_one(
         tentative: false,
         score: 0.0,
         reason: String::new(),
-    };
+    }
+}
+
+fn register_one(
+    registrar: &mut Registrar,
+    settings: &MergeSettings,
+    (source_id, source): (&str, &Prepared),
+    (target_id, target): (&str, &Prepared),
+) -> SimEdge {
+    let mut edge = unregistered(source_id, target_id);
     match registrar.register_prepared(source, target, &settings.register) {
         Ok(reg) => {
             let verdict = policy::judge(&reg, source, target, &settings.gate);
@@ -164,14 +207,8 @@ fn register_one(
             );
             if let [a, b] = &reg.candidates[..] {
                 edge.scores = Some((a.score, b.score));
-                if let (Some(x), Some(y)) = (a.target_from_source, b.target_from_source) {
-                    let c = &source.centroid;
-                    edge.agreement = Some((
-                        angle_between(&x.rotation, &y.rotation).to_degrees(),
-                        (x.apply(c) - y.apply(c)).norm() / target.unit,
-                    ));
-                }
             }
+            edge.agreement = verdict.agreement.map(|a| (a.rotation_deg, a.translation));
             edge.accepted = verdict.accepted();
             edge.tentative = verdict.tentative;
             edge.score = reg.score;

@@ -231,6 +231,39 @@ pub struct RegisterOptions {
     /// accepted, its candidates and the retries' are refined in two rounds (`verify.refine`
     /// each).
     pub scale_search_accept: f64,
+    /// Method `hybrid` only: when the network runs, by fpfh's result (default: always).
+    pub hybrid_screen: HybridScreen,
+}
+
+/// When method `hybrid` runs its network, by the two-way score ([`Registration::score`]) of
+/// fpfh, which runs first and costs a fraction of the network. Outside `[min_fpfh_score,
+/// max_fpfh_score)` the network is skipped and fpfh's registration stands: below, the pair is
+/// taken not to overlap enough for either matcher; at or above, fpfh's estimate is already
+/// confident. The merge policy screens its automatic registrations this way (the server's
+/// `merge.screen_*` keys); the default runs the network always.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct HybridScreen {
+    /// Default 0: never skipped below.
+    pub min_fpfh_score: f64,
+    /// Default 2: never skipped above (a score is at most 1).
+    pub max_fpfh_score: f64,
+}
+
+impl Default for HybridScreen {
+    fn default() -> Self {
+        Self {
+            min_fpfh_score: 0.0,
+            max_fpfh_score: 2.0,
+        }
+    }
+}
+
+impl HybridScreen {
+    /// Whether the network runs after fpfh scored `fpfh_score` (0 when fpfh found nothing).
+    pub fn runs_network(&self, fpfh_score: f64) -> bool {
+        fpfh_score >= self.min_fpfh_score && fpfh_score < self.max_fpfh_score
+    }
 }
 
 impl Default for RegisterOptions {
@@ -247,6 +280,7 @@ impl Default for RegisterOptions {
             min_inliers: 6,
             scale_search: vec![0.7, 1.4],
             scale_search_accept: 0.5,
+            hybrid_screen: HybridScreen::default(),
         }
     }
 }
@@ -262,6 +296,12 @@ impl RegisterOptions {
         let invalid = |e: EstimateError| RegisterError::InvalidOptions(e.to_string());
         self.ransac.validate().map_err(invalid)?;
         self.icp.validate().map_err(invalid)?;
+        let screen = &self.hybrid_screen;
+        if !(screen.min_fpfh_score.is_finite() && screen.max_fpfh_score.is_finite()) {
+            return Err(RegisterError::InvalidOptions(
+                "hybrid_screen scores must be finite numbers".into(),
+            ));
+        }
         if self.scale_search_accept.is_nan() {
             return Err(RegisterError::InvalidOptions(
                 "scale_search_accept must be a number".into(),
@@ -445,7 +485,15 @@ impl Registrar {
                 }
                 let _span = tracing::info_span!("hybrid_registration").entered();
                 let classical = estimate_pair(fpfh, String::new(), source, target, opts);
-                let learned = estimate_pair(n, name.clone(), source, target, opts);
+                let fpfh_score = classical.as_ref().map_or(0.0, |d| d.registration.score);
+                let learned = if opts.hybrid_screen.runs_network(fpfh_score) {
+                    estimate_pair(n, name.clone(), source, target, opts)
+                } else {
+                    Err(RegisterError::NoTransform(format!(
+                        "not run: fpfh's score {fpfh_score:.3} is outside the screen [{}, {})",
+                        opts.hybrid_screen.min_fpfh_score, opts.hybrid_screen.max_fpfh_score
+                    )))
+                };
                 hybrid(classical, learned, name)
             }
             _ => estimate_pair(fpfh, String::new(), source, target, opts),

@@ -9,7 +9,7 @@ use std::process::ExitCode;
 use model::dataset::fleet::{self, FleetMap, FleetOptions, FleetTruth, MapTruth};
 use model::dataset::synth::{self, SynthOptions};
 use model::eval::fleet::{relative_pose_error, score, FleetScore, MapFrame, Placement};
-use model::merge::simulate::{simulate, MergeSettings};
+use model::merge::simulate::{register_pairs, simulate, MergeSettings};
 use model::registration::method::Method;
 use model::registration::prepare::robust_scale;
 use model::sfm::formats::colmap;
@@ -126,6 +126,15 @@ pub struct FleetBenchArgs {
     /// `{"min_score": 0.5}`.
     #[arg(long)]
     pub gate: Option<String>,
+    /// Registration options over the defaults, as JSON (the server's `registration.*` keys
+    /// below `mode` and `method`), e.g. `{"icp": {"max_correspondence_distance": 0.08}}`.
+    #[arg(long)]
+    pub register: Option<String>,
+    /// Instead of merging, register every pair of maps overlapping by at least
+    /// `--min-overlap` once (the later map of the truth file onto the earlier) and print how
+    /// many poses are right and how many of those the gate accepts.
+    #[arg(long)]
+    pub pairs: bool,
 }
 
 /// `json` (if any) parsed as `T` over its defaults; unknown keys and bad values are refused.
@@ -173,6 +182,7 @@ pub fn bench(args: FleetBenchArgs) -> Result<ExitCode, Failure> {
             .resolve(args.method)
             .map_err(|e| Failure::input(e.to_string()))?;
         let mut settings = MergeSettings {
+            register: options("register", args.register.as_deref())?,
             candidates: options("candidates", args.candidates.as_deref())?,
             gate: options("gate", args.gate.as_deref())?,
             ..MergeSettings::default()
@@ -183,13 +193,53 @@ pub fn bench(args: FleetBenchArgs) -> Result<ExitCode, Failure> {
             .map_err(|e| Failure::input(format!("--gate: {e}")))?;
         settings.register.mode = Mode::Sim3;
         settings.register.method = args.method;
+        settings
+            .register
+            .validate()
+            .map_err(|e| Failure::input(format!("--register: {e}")))?;
         println!(
             "fleet {}: {} map(s), {} place(s), method {resolved}",
             args.fleet.display(),
             truth.maps.len(),
             places(&truth)
         );
-        for seed in 0..args.seeds.max(1) {
+        if args.pairs {
+            let index: BTreeMap<&str, usize> = clouds
+                .iter()
+                .enumerate()
+                .map(|(i, (n, _))| (n.as_str(), i))
+                .collect();
+            let mut pairs: Vec<(usize, usize)> = truth
+                .pairs
+                .iter()
+                .filter(|p| p.overlap >= args.min_overlap)
+                .filter_map(|p| Some((*index.get(p.a.as_str())?, *index.get(p.b.as_str())?)))
+                .map(|(a, b)| (a.max(b), a.min(b)))
+                .collect();
+            pairs.sort_unstable();
+            let started = std::time::Instant::now();
+            let edges = register_pairs(&clouds, &pairs, &mut registrar, &settings);
+            let seconds = started.elapsed().as_secs_f64();
+            if let Some(path) = &args.edges_out {
+                write_edges(path, &truth, &frames, &edges)?;
+            }
+            let s = pair_summary(&truth, &frames, &edges);
+            println!(
+                "pairs: {} registered, {} right ({} accepted), {} wrong accepted, \
+                 {} near misses (rot < 5° but trans ≥ 0.05), median rot err of right {:.2}°, \
+                 {seconds:.1} s",
+                edges.len(),
+                s.right,
+                s.right_accepted,
+                s.wrong_accepted,
+                s.near_misses,
+                s.median_right_rot,
+            );
+            runs.push(json!({ "pairs": edges.len(), "right": s.right,
+                "right_accepted": s.right_accepted, "wrong_accepted": s.wrong_accepted,
+                "near_misses": s.near_misses, "seconds": seconds }));
+        }
+        for seed in 0..if args.pairs { 0 } else { args.seeds.max(1) } {
             let mut order = clouds.clone();
             order.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(seed));
             let sim = simulate(&order, &mut registrar, &settings);
@@ -225,7 +275,9 @@ pub fn bench(args: FleetBenchArgs) -> Result<ExitCode, Failure> {
                 "score": s,
             }));
         }
-        print_mean(&runs);
+        if !args.pairs {
+            print_mean(&runs);
+        }
     }
     if let Some(path) = &args.json_out {
         let doc = json!({ "fleet": args.fleet, "method": args.method, "runs": runs });
@@ -233,6 +285,57 @@ pub fn bench(args: FleetBenchArgs) -> Result<ExitCode, Failure> {
             .map_err(|e| Failure::runtime(format!("{}: {e}", path.display())))?;
     }
     Ok(ExitCode::SUCCESS)
+}
+
+struct PairSummary {
+    right: usize,
+    right_accepted: usize,
+    wrong_accepted: usize,
+    near_misses: usize,
+    median_right_rot: f64,
+}
+
+fn pair_summary(
+    truth: &FleetTruth,
+    frames: &BTreeMap<String, MapFrame>,
+    edges: &[model::merge::simulate::SimEdge],
+) -> PairSummary {
+    let by_name: BTreeMap<&str, &MapTruth> =
+        truth.maps.iter().map(|m| (m.name.as_str(), m)).collect();
+    let mut s = PairSummary {
+        right: 0,
+        right_accepted: 0,
+        wrong_accepted: 0,
+        near_misses: 0,
+        median_right_rot: f64::NAN,
+    };
+    let mut rots = Vec::new();
+    for e in edges {
+        let (Some(a), Some(b), Some(est)) = (
+            by_name.get(e.source.as_str()),
+            by_name.get(e.target.as_str()),
+            e.target_from_source,
+        ) else {
+            continue;
+        };
+        let (rot, trans) = relative_pose_error(a, b, &est, frames);
+        let right = a.place == b.place
+            && rot < model::eval::metrics::RR_ROTATION_DEG
+            && trans < model::eval::metrics::RR_TRANSLATION;
+        if right {
+            s.right += 1;
+            s.right_accepted += usize::from(e.accepted);
+            rots.push(rot);
+        } else {
+            s.wrong_accepted += usize::from(e.accepted);
+            s.near_misses += usize::from(rot < model::eval::metrics::RR_ROTATION_DEG);
+        }
+    }
+    rots.sort_by(f64::total_cmp);
+    if !rots.is_empty() {
+        s.median_right_rot = rots[rots.len() / 2];
+    }
+    s
 }
 
 /// One JSON line per registration: evidence, truth overlap and whether the pose is right.
