@@ -90,6 +90,9 @@ pub struct Limits {
     pub request_timeout_s: f64,
     /// Bytes of the JSON body of `POST /register` (two map ids and options).
     pub max_json_bytes: u64,
+    /// Uploads received, parsed and stored at once; beyond it an upload gets 429. Each holds
+    /// its body and parsed cloud in memory (about 270 MB for 2 M points).
+    pub max_concurrent_uploads: usize,
     /// Open client connections; beyond it new ones wait in the kernel's backlog.
     pub max_connections: usize,
     /// Seconds an HTTP/1.1 request's headers may take to arrive.
@@ -118,6 +121,7 @@ impl Default for Limits {
             max_chunks: 100_000,
             request_timeout_s: 300.0,
             max_json_bytes: 64 * 1024,
+            max_concurrent_uploads: 8,
             max_connections: 1024,
             header_read_timeout_s: 10.0,
             idle_timeout_s: 60.0,
@@ -133,6 +137,9 @@ pub struct JobsConfig {
     pub workers: Option<usize>,
     /// Queued jobs beyond which new registration requests get 429 / RESOURCE_EXHAUSTED.
     pub queue_capacity: usize,
+    /// Queued jobs of one tenant beyond which its registration requests and uploads with
+    /// automatic merging get 429 (above `queue_capacity` it is `queue_capacity`).
+    pub tenant_queue_capacity: usize,
     /// Seconds a synchronous register request waits for its job.
     pub sync_timeout_s: f64,
     /// Seconds of a running job's lease (renewed while it runs).
@@ -145,11 +152,22 @@ pub struct JobsConfig {
     pub retry_after_s: u64,
 }
 
+impl JobsConfig {
+    /// The queue's bounds ([`crate::store::Capacity`]).
+    pub fn capacity(&self) -> crate::store::Capacity {
+        crate::store::Capacity {
+            total: self.queue_capacity,
+            per_tenant: self.tenant_queue_capacity.min(self.queue_capacity),
+        }
+    }
+}
+
 impl Default for JobsConfig {
     fn default() -> Self {
         Self {
             workers: None,
             queue_capacity: 256,
+            tenant_queue_capacity: 128,
             sync_timeout_s: 120.0,
             lease_s: 60.0,
             max_attempts: 3,
@@ -472,6 +490,9 @@ impl Config {
                     "{key} must be a number of seconds in {low}, {MAX_SECONDS}], got {seconds}"
                 ));
             }
+        }
+        if self.limits.max_concurrent_uploads == 0 {
+            return bad("limits.max_concurrent_uploads must be at least 1".into());
         }
         if self.limits.max_connections == 0 {
             return bad("limits.max_connections must be at least 1".into());

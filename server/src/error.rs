@@ -30,9 +30,18 @@ pub enum ApiError {
     /// A configured limit was exceeded: 413 / RESOURCE_EXHAUSTED; the message names the limit.
     #[error("{0}")]
     TooLarge(String),
-    /// The job queue is full: 429 / RESOURCE_EXHAUSTED, with Retry-After.
-    #[error("job queue is full ({capacity} queued jobs, jobs.queue_capacity); retry after {retry_after_s} s")]
-    QueueFull { capacity: usize, retry_after_s: u64 },
+    /// The job queue is full: 429 / RESOURCE_EXHAUSTED, with Retry-After. `key` names the
+    /// bound (`jobs.queue_capacity` or `jobs.tenant_queue_capacity`).
+    #[error("job queue is full ({capacity} queued jobs, {key}); retry after {retry_after_s} s")]
+    QueueFull {
+        capacity: usize,
+        key: &'static str,
+        retry_after_s: u64,
+    },
+    /// A concurrency limit is reached: 429 / RESOURCE_EXHAUSTED, with Retry-After; the message
+    /// names the limit.
+    #[error("{message}; retry after {retry_after_s} s")]
+    Busy { message: String, retry_after_s: u64 },
     /// The request took longer than allowed: 408 / DEADLINE_EXCEEDED.
     #[error("{0}")]
     Timeout(String),
@@ -66,11 +75,23 @@ impl ApiError {
             ApiError::PermissionDenied(_) => "permission_denied",
             ApiError::NotFound(_) => "not_found",
             ApiError::InvalidArgument(_) => "invalid_argument",
-            ApiError::TooLarge(_) | ApiError::QueueFull { .. } => "resource_exhausted",
+            ApiError::TooLarge(_) | ApiError::QueueFull { .. } | ApiError::Busy { .. } => {
+                "resource_exhausted"
+            }
             ApiError::Timeout(_) => "deadline_exceeded",
             ApiError::Unavailable(_) => "unavailable",
             ApiError::Conflict(_) => "already_exists",
             ApiError::Internal(_) => "internal",
+        }
+    }
+
+    /// The Retry-After seconds of a 429.
+    pub fn retry_after_s(&self) -> Option<u64> {
+        match self {
+            ApiError::QueueFull { retry_after_s, .. } | ApiError::Busy { retry_after_s, .. } => {
+                Some(*retry_after_s)
+            }
+            _ => None,
         }
     }
 
@@ -81,7 +102,7 @@ impl ApiError {
             ApiError::NotFound(_) => StatusCode::NOT_FOUND,
             ApiError::InvalidArgument(_) => StatusCode::BAD_REQUEST,
             ApiError::TooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
-            ApiError::QueueFull { .. } => StatusCode::TOO_MANY_REQUESTS,
+            ApiError::QueueFull { .. } | ApiError::Busy { .. } => StatusCode::TOO_MANY_REQUESTS,
             ApiError::Timeout(_) => StatusCode::REQUEST_TIMEOUT,
             ApiError::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
             ApiError::Conflict(_) => StatusCode::CONFLICT,
@@ -129,7 +150,7 @@ impl From<ApiError> for tonic::Status {
             ApiError::PermissionDenied(_) => tonic::Status::permission_denied(msg),
             ApiError::NotFound(_) => tonic::Status::not_found(msg),
             ApiError::InvalidArgument(_) => tonic::Status::invalid_argument(msg),
-            ApiError::TooLarge(_) | ApiError::QueueFull { .. } => {
+            ApiError::TooLarge(_) | ApiError::QueueFull { .. } | ApiError::Busy { .. } => {
                 tonic::Status::resource_exhausted(msg)
             }
             ApiError::Timeout(_) => tonic::Status::deadline_exceeded(msg),
@@ -137,7 +158,7 @@ impl From<ApiError> for tonic::Status {
             ApiError::Conflict(_) => tonic::Status::already_exists(msg),
             ApiError::Internal(_) => tonic::Status::internal(msg),
         };
-        if let ApiError::QueueFull { retry_after_s, .. } = e {
+        if let Some(retry_after_s) = e.retry_after_s() {
             if let Ok(v) = retry_after_s.to_string().parse() {
                 status.metadata_mut().insert("retry-after", v);
             }
@@ -151,7 +172,7 @@ impl IntoResponse for ApiError {
         let status = self.http_status();
         let body = serde_json::json!({ "error": { "code": self.code(), "message": self.client_message() } });
         let mut resp = (status, axum::Json(body)).into_response();
-        if let ApiError::QueueFull { retry_after_s, .. } = self {
+        if let Some(retry_after_s) = self.retry_after_s() {
             if let Ok(v) = HeaderValue::from_str(&retry_after_s.to_string()) {
                 resp.headers_mut().insert(header::RETRY_AFTER, v);
             }

@@ -80,6 +80,26 @@ impl UploadData {
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }
+
+    /// SHA-256 (hex) of the bytes, file names and format included, so that two uploads have
+    /// one digest only when they are the same upload.
+    pub fn digest(&self) -> String {
+        use sha2::{Digest, Sha256};
+        let mut h = Sha256::new();
+        match self {
+            UploadData::Bytes { format, data } => {
+                h.update(format!("bytes:{format:?}:{}:", data.len()));
+                h.update(data);
+            }
+            UploadData::ColmapFiles(files) => {
+                for (name, bytes) in files {
+                    h.update(format!("file:{}:{name}:{}:", name.len(), bytes.len()));
+                    h.update(bytes);
+                }
+            }
+        }
+        h.finalize().iter().map(|b| format!("{b:02x}")).collect()
+    }
 }
 
 /// Why an upload was refused.

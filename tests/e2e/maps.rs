@@ -5,8 +5,8 @@ use colabsfm_proto::v1 as pb;
 use colabsfm_server::convert;
 
 use crate::harness::{
-    assert_close, authed, cache_lookups, graph, http, json, key, map, node_pose, ply, pose,
-    register_json, sim3_of, upload_grpc, upload_rest, Server,
+    assert_close, authed, cache_lookups, graph, http, json, key, map, merge_jobs, node_pose, ply,
+    pose, register_json, sim3_of, upload_grpc, upload_rest, Server,
 };
 
 /// gRPC + REST uploads, a synchronous registration checked against the known Sim(3), the graph
@@ -248,4 +248,86 @@ async fn upload_register_and_graph() {
         .expect("c")
         .iter()
         .all(|c| c["map_ids"].as_array().map(Vec::len) == Some(1)));
+}
+
+/// A retried upload with the same `Idempotency-Key` returns the first upload's map and merge
+/// jobs instead of storing a copy; the key with other bytes is a 409; a deleted map frees it.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn idempotent_uploads_store_one_map() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let k = key(dir.path(), "acme", false);
+    let s = Server::start(dir.path(), &["jobs.workers=0"]);
+    let c = http();
+    let post = |body: Vec<u8>, key: &'static str| {
+        c.post(s.http("/maps?format=ply&name=a"))
+            .bearer_auth(&k)
+            .header("Idempotency-Key", key)
+            .body(body)
+            .send()
+    };
+    let other = json(upload_rest(&c, &s, &k, "name=other", ply(&map(9, pose(2)))).await).await;
+    let body = ply(&map(1, pose(0)));
+    let first = post(body.clone(), "upload-7f3a").await.expect("POST");
+    assert_eq!(first.status(), 201);
+    let first = json(first).await;
+    assert_eq!(merge_jobs(&first).len(), 1, "{first}");
+    let again = json(post(body.clone(), "upload-7f3a").await.expect("POST")).await;
+    assert_eq!(again["id"], first["id"]);
+    assert_eq!(merge_jobs(&again), merge_jobs(&first));
+    let listed = json(
+        c.get(s.http("/maps"))
+            .bearer_auth(&k)
+            .send()
+            .await
+            .expect("list"),
+    )
+    .await;
+    assert_eq!(listed["maps"].as_array().map(Vec::len), Some(2), "{listed}");
+
+    // The same key with other bytes, and a malformed key.
+    let clash = post(ply(&map(2, pose(1))), "upload-7f3a")
+        .await
+        .expect("POST");
+    assert_eq!(clash.status(), 409);
+    let bad = post(body.clone(), "has space").await.expect("POST");
+    assert_eq!(bad.status(), 400);
+
+    // gRPC carries the key as metadata.
+    let mut g = s.grpc().await;
+    let cloud = map(3, pose(1));
+    let send = |g: &mut pb::map_service_client::MapServiceClient<tonic::transport::Channel>| {
+        use prost::Message;
+        let bytes = convert::packed_from_cloud(&cloud).encode_to_vec();
+        let mut msgs = vec![pb::UploadMapRequest {
+            msg: Some(pb::upload_map_request::Msg::Header(pb::UploadHeader {
+                name: "g".into(),
+                format: pb::MapFormat::Packed as i32,
+                options: None,
+            })),
+        }];
+        msgs.push(pb::UploadMapRequest {
+            msg: Some(pb::upload_map_request::Msg::Chunk(bytes)),
+        });
+        let mut req = authed(tokio_stream::iter(msgs), &k);
+        req.metadata_mut()
+            .insert("idempotency-key", "grpc-1".parse().expect("ascii"));
+        let g = g.clone();
+        async move { g.clone().upload_map(req).await }
+    };
+    let a = send(&mut g).await.expect("upload").into_inner();
+    let b = send(&mut g).await.expect("retry").into_inner();
+    assert_eq!(a.id, b.id);
+
+    // Deleting the map frees its key.
+    let id = first["id"].as_str().expect("id");
+    let del = c
+        .delete(s.http(&format!("/maps/{id}")))
+        .bearer_auth(&k)
+        .send()
+        .await
+        .expect("DELETE");
+    assert_eq!(del.status(), 200);
+    let fresh = json(post(body, "upload-7f3a").await.expect("POST")).await;
+    assert_ne!(fresh["id"], first["id"]);
+    let _ = other;
 }

@@ -173,3 +173,91 @@ fn logs_off_a_terminal_have_no_colour_codes() {
     assert!(log.contains("colabsfm serving gRPC and REST"), "{log}");
     assert!(!log.contains('\u{1b}'), "colour codes in the log:\n{log:?}");
 }
+
+/// Automatic merge jobs count against the queue: an upload whose jobs do not fit is refused
+/// with 429 and not stored; one tenant's share of the queue leaves room for the others; a
+/// server with automatic merging off refuses `auto_merge=true`.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn merge_jobs_and_tenants_share_the_queue_bounds() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let k = key(dir.path(), "acme", false);
+    let other = key(dir.path(), "globex", false);
+    let s = Server::start(
+        dir.path(),
+        &[
+            "jobs.workers=0",
+            "jobs.queue_capacity=4",
+            "jobs.tenant_queue_capacity=3",
+        ],
+    );
+    let c = http();
+    let mut g = s.grpc().await;
+    let small = |seed: u64| map(seed, pose(seed as usize)).select(&(0..300).collect::<Vec<_>>());
+    // 0 + 1 + 2 merge jobs: three uploads fill the tenant's share of 3 ...
+    for (i, name) in ["a", "b", "c"].iter().enumerate() {
+        let m = upload_grpc(&mut g, &k, name, &small(i as u64 + 1), true)
+            .await
+            .expect("upload");
+        assert_eq!(m.merge_job_ids.len(), i, "{name}");
+    }
+    // ... so a fourth, which needs 3 more, is refused and not stored.
+    let st = upload_grpc(&mut g, &k, "d", &small(4), true)
+        .await
+        .expect_err("over the tenant's share");
+    assert_eq!(st.code(), tonic::Code::ResourceExhausted);
+    assert!(
+        st.message().contains("jobs.tenant_queue_capacity"),
+        "{}",
+        st.message()
+    );
+    let maps = json(
+        c.get(s.http("/maps"))
+            .bearer_auth(&k)
+            .send()
+            .await
+            .expect("list"),
+    )
+    .await;
+    assert_eq!(maps["maps"].as_array().map(Vec::len), Some(3), "{maps}");
+    // Without merging it is stored.
+    upload_grpc(&mut g, &k, "d", &small(4), false)
+        .await
+        .expect("upload without merging");
+
+    // Another tenant still has room in the queue (one job of the 4).
+    let x = upload_grpc(&mut g, &other, "x", &small(5), false)
+        .await
+        .expect("upload");
+    let body = serde_json::json!({"source_map_id": x.id, "target_map_id": x.id, "async": true});
+    let r = register_json(&c, &s, &other, &body).await;
+    assert_eq!(r.status(), 202);
+    // Now the whole queue is full.
+    let r = register_json(&c, &s, &other, &body).await;
+    assert_eq!(r.status(), 429);
+    let text = r.text().await.expect("body");
+    assert!(text.contains("jobs.queue_capacity"), "{text}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn auto_merge_true_is_refused_when_the_server_does_not_merge() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let k = key(dir.path(), "acme", false);
+    let s = Server::start(dir.path(), &["merge.auto=false"]);
+    let mut g = s.grpc().await;
+    let small = map(1, pose(0)).select(&(0..300).collect::<Vec<_>>());
+    let st = upload_grpc(&mut g, &k, "a", &small, true)
+        .await
+        .expect_err("auto_merge=true with merge.auto=false");
+    assert_eq!(st.code(), tonic::Code::InvalidArgument);
+    assert!(st.message().contains("merge.auto"), "{}", st.message());
+    let c = http();
+    let maps = json(
+        c.get(s.http("/maps"))
+            .bearer_auth(&k)
+            .send()
+            .await
+            .expect("list"),
+    )
+    .await;
+    assert_eq!(maps["maps"].as_array().map(Vec::len), Some(0), "{maps}");
+}

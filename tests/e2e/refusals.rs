@@ -413,3 +413,51 @@ async fn undecodable_grpc_messages_are_invalid_arguments() {
         .map(str::to_string);
     assert_eq!(status.as_deref(), Some("3"), "{:?}", r.headers());
 }
+
+/// Uploads in progress are bounded (`limits.max_concurrent_uploads`): one stalled mid-body
+/// holds the only slot, so another upload gets 429 with Retry-After (REST) /
+/// RESOURCE_EXHAUSTED (gRPC) naming the limit, and is accepted once the slot is free.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn concurrent_uploads_are_bounded() {
+    use std::io::Write;
+    let dir = tempfile::tempdir().expect("tempdir");
+    let k = key(dir.path(), "acme", false);
+    let s = Server::start(
+        dir.path(),
+        &["limits.max_concurrent_uploads=1", "merge.auto=false"],
+    );
+    let body = ply(&map(1, pose(0)));
+    let mut stalled = std::net::TcpStream::connect(&s.addr).expect("connect");
+    stalled
+        .write_all(
+            format!(
+                "POST /maps?format=ply HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {k}\r\n\
+                 Content-Length: {}\r\n\r\n",
+                body.len()
+            )
+            .as_bytes(),
+        )
+        .expect("write");
+    stalled.write_all(&body[..body.len() / 2]).expect("write");
+    tokio::time::sleep(std::time::Duration::from_millis(300)).await;
+
+    let c = http();
+    let r = upload_rest(&c, &s, &k, "name=b", body.clone()).await;
+    assert_eq!(r.status(), 429);
+    assert!(r.headers().get("retry-after").is_some());
+    let msg = error_message(r).await;
+    assert!(msg.contains("limits.max_concurrent_uploads = 1"), "{msg}");
+    let mut g = s.grpc().await;
+    let st = upload_grpc(&mut g, &k, "c", &map(2, pose(1)), false)
+        .await
+        .expect_err("no slot");
+    assert_eq!(st.code(), tonic::Code::ResourceExhausted);
+
+    // The stalled upload finishes: the slot is free again.
+    stalled.write_all(&body[body.len() / 2..]).expect("write");
+    let mut answer = [0u8; 12];
+    std::io::Read::read_exact(&mut stalled, &mut answer).expect("answer");
+    assert_eq!(&answer[9..12], b"201");
+    let r = upload_rest(&c, &s, &k, "name=b", body).await;
+    assert_eq!(r.status(), 201);
+}

@@ -78,6 +78,16 @@ impl MapService for GrpcService {
         request: Request<Streaming<pb::UploadMapRequest>>,
     ) -> Result<Response<pb::Map>, Status> {
         let p = self.principal(&request).await?;
+        let _slot = self.app.upload_slot()?;
+        let idempotency_key = request
+            .metadata()
+            .get("idempotency-key")
+            .map(|v| {
+                v.to_str().map(str::to_string).map_err(|_| {
+                    Status::invalid_argument("idempotency-key must be printable ASCII")
+                })
+            })
+            .transpose()?;
         let limits = self.app.config.limits.clone();
         let mut stream = request.into_inner();
         let receive = async {
@@ -143,6 +153,7 @@ impl MapService for GrpcService {
                 data,
             },
             auto_merge: header.options.and_then(|o| o.auto_merge),
+            idempotency_key,
         };
         Ok(Response::new(self.app.upload(&p, input).await?))
     }

@@ -306,6 +306,16 @@ async fn upload(
     req: Request,
 ) -> Result<Response, ApiError> {
     let p = principal(&app, req.headers()).await?;
+    let _slot = app.upload_slot()?;
+    let idempotency_key = req
+        .headers()
+        .get("idempotency-key")
+        .map(|v| {
+            v.to_str().map(str::to_string).map_err(|_| {
+                ApiError::InvalidArgument("Idempotency-Key must be printable ASCII".into())
+            })
+        })
+        .transpose()?;
     let limit = app.config.limits.max_upload_bytes;
     let app2 = app.clone();
     let input = with_timeout(&app, async move {
@@ -329,6 +339,7 @@ async fn upload(
                 name,
                 data,
                 auto_merge,
+                idempotency_key,
             })
         } else {
             let proto = is_protobuf(req.headers());
@@ -342,6 +353,7 @@ async fn upload(
                 name: q.name.clone().unwrap_or_default(),
                 data: UploadData::Bytes { format, data },
                 auto_merge: parse_bool(q.auto_merge.as_deref(), "auto_merge")?,
+                idempotency_key,
             })
         }
     })

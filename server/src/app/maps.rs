@@ -11,7 +11,7 @@ use super::{AppState, ChangeKind, RegisterJob};
 use crate::convert;
 use crate::error::ApiError;
 use crate::ingest::{self, UploadData};
-use crate::store::{Enqueued, JobKind, MapMeta, NewMap, Origin, Principal};
+use crate::store::{Enqueued, Inserted, JobKind, MapMeta, NewMap, Origin, Principal, UploadKey};
 
 /// An upload, as received by a front end.
 #[derive(Debug)]
@@ -19,6 +19,26 @@ pub struct UploadInput {
     pub name: String,
     pub data: UploadData,
     pub auto_merge: Option<bool>,
+    /// The client's `Idempotency-Key` (header or gRPC metadata): a retry with the same key and
+    /// the same bytes returns the map the first upload stored.
+    pub idempotency_key: Option<String>,
+}
+
+/// Longest idempotency key, characters.
+pub const MAX_IDEMPOTENCY_KEY: usize = 128;
+
+/// An idempotency key: 1 to [`MAX_IDEMPOTENCY_KEY`] printable ASCII characters, no spaces.
+pub fn check_idempotency_key(key: &str) -> Result<(), ApiError> {
+    if key.is_empty()
+        || key.len() > MAX_IDEMPOTENCY_KEY
+        || !key.bytes().all(|b| b.is_ascii_graphic())
+    {
+        return Err(ApiError::InvalidArgument(format!(
+            "Idempotency-Key must be 1 to {MAX_IDEMPOTENCY_KEY} printable ASCII characters \
+             without spaces"
+        )));
+    }
+    Ok(())
 }
 
 impl AppState {
@@ -37,22 +57,45 @@ impl AppState {
                 c
             )));
         }
+        let auto_merge = match (input.auto_merge, self.config.merge.auto) {
+            (Some(true), false) => {
+                return Err(ApiError::InvalidArgument(
+                    "auto_merge=true, but automatic merging is off on this server \
+                     (merge.auto = false)"
+                        .into(),
+                ))
+            }
+            (asked, default) => asked.unwrap_or(default),
+        };
         let bytes = input.data.len() as u64;
         if bytes > self.config.limits.max_upload_bytes {
             self.metrics.upload_rejected.fetch_add(1, Ordering::Relaxed);
             return Err(too_large_upload(bytes, self.config.limits.max_upload_bytes));
         }
+        let key = input.idempotency_key;
+        if let Some(k) = &key {
+            check_idempotency_key(k)?;
+        }
         let max_points = self.config.limits.max_points;
         let data = input.data;
-        let parsed = tokio::task::spawn_blocking(move || {
+        let with_digest = key.is_some();
+        let (digest, parsed) = tokio::task::spawn_blocking(move || {
             let _span = tracing::info_span!("parse_upload", bytes).entered();
-            ingest::parse(&data, max_points).map(|(cloud, format)| {
+            let digest = with_digest.then(|| data.digest());
+            let parsed = ingest::parse(&data, max_points).map(|(cloud, format)| {
                 let d = GlobalDescriptor::compute(&cloud);
                 (cloud, format, d)
-            })
+            });
+            (digest, parsed)
         })
         .await
         .map_err(|e| ApiError::Internal(format!("upload parser crashed: {e}")))?;
+        let idempotency = key.as_deref().zip(digest.as_deref());
+        if let Some((k, d)) = idempotency {
+            if let Some(found) = self.store.upload_key(&p.tenant_id, k).await? {
+                return self.replay(p, k, d, found).await;
+            }
+        }
         let (cloud, format, descriptor) = match parsed {
             Ok(v) => v,
             Err(e) => {
@@ -75,26 +118,73 @@ impl AppState {
                 format,
                 cloud: &cloud,
                 descriptor: &descriptor_json,
+                idempotency,
             })
             .await?;
+        let meta = match meta {
+            Inserted::Map(m) => m,
+            Inserted::KeyTaken(found) => {
+                let (k, d) = idempotency.unwrap_or_default();
+                return self.replay(p, k, d, found).await;
+            }
+        };
         self.metrics.uploads.fetch_add(1, Ordering::Relaxed);
         self.metrics
             .upload_bytes
             .fetch_add(bytes, Ordering::Relaxed);
-        tracing::info!(map_id = %meta.id, tenant = %p.tenant_name, points = meta.num_points, format, "map stored");
-        self.emit(&p.tenant_id, ChangeKind::MapAdded, &meta.id, "");
-        let jobs = if input.auto_merge.unwrap_or(self.config.merge.auto) {
-            self.queue_auto_merge(p, &meta, &descriptor).await?
+        let jobs = if auto_merge {
+            match self.queue_auto_merge(p, &meta, &descriptor).await {
+                Ok(jobs) => jobs,
+                Err(e) => {
+                    // Not acknowledged: the upload is undone, so a retry stores it once.
+                    if let Err(d) = self.store.delete_map(&p.tenant_id, &meta.id).await {
+                        tracing::error!(map_id = %meta.id, error = %d, "cannot undo an upload");
+                    }
+                    return Err(e);
+                }
+            }
         } else {
             Vec::new()
         };
+        if let (Some(k), false) = (&key, jobs.is_empty()) {
+            // A failure here costs a replay only its job ids, not its map.
+            if let Err(e) = self.store.set_upload_key_jobs(&p.tenant_id, k, &jobs).await {
+                tracing::error!(map_id = %meta.id, error = %e, "cannot record the merge jobs of an idempotency key");
+            }
+        }
+        tracing::info!(map_id = %meta.id, tenant = %p.tenant_name, points = meta.num_points, format, "map stored");
+        self.emit(&p.tenant_id, ChangeKind::MapAdded, &meta.id, "");
         Ok(convert::map_to_pb(&meta, jobs))
+    }
+
+    /// The answer to a retried upload: the map its idempotency key stored, with that upload's
+    /// merge jobs; 409 when the key was used for other bytes.
+    async fn replay(
+        &self,
+        p: &Principal,
+        key: &str,
+        digest: &str,
+        found: UploadKey,
+    ) -> Result<pb::Map, ApiError> {
+        if found.body_sha256 != digest {
+            return Err(ApiError::Conflict(format!(
+                "Idempotency-Key {key:?} was used for a different upload (map {})",
+                found.map_id
+            )));
+        }
+        let meta = self
+            .store
+            .get_map(&p.tenant_id, &found.map_id)
+            .await?
+            .ok_or_else(|| ApiError::not_found("map", &found.map_id))?;
+        tracing::info!(map_id = %meta.id, "idempotent upload replayed");
+        Ok(convert::map_to_pb(&meta, found.merge_job_ids))
     }
 
     /// Queues registrations of a new map against candidate maps of its tenant: all of them
     /// while there are at most `merge.all_candidates_up_to`, else the `merge.top_k` nearest by
-    /// global descriptor. These jobs are not refused when the queue is full (they are bounded
-    /// by K per upload).
+    /// global descriptor. All of them or none: when they do not fit under the queue's bounds
+    /// (`jobs.queue_capacity`, `jobs.tenant_queue_capacity`) the answer is 429.
     async fn queue_auto_merge(
         &self,
         p: &Principal,
@@ -110,32 +200,33 @@ impl AppState {
         let refs: Vec<&GlobalDescriptor> = others.iter().map(|(_, d)| d).collect();
         let chosen = policy::candidates(descriptor, &refs, &self.config.merge.candidates());
         let mode = self.config.registration.mode;
-        let mut ids = Vec::new();
-        for k in chosen {
-            let job = RegisterJob {
-                source_map_id: Some(meta.id.clone()),
-                target_map_id: Some(others[k].0.clone()),
-                mode,
-                method: self.config.registration.method,
-                origin: Origin::Auto,
-            };
-            let req = serde_json::to_vec(&job)
-                .map_err(|e| ApiError::Internal(format!("cannot serialise a merge job: {e}")))?;
-            if let Enqueued::Job(j) = self
-                .store
-                .enqueue_job(
-                    &p.tenant_id,
-                    JobKind::Register,
-                    &req,
-                    &[],
-                    self.config.jobs.max_attempts,
-                    None,
-                )
-                .await?
-            {
-                ids.push(j.id);
-            }
-        }
+        let requests = chosen
+            .into_iter()
+            .map(|k| {
+                serde_json::to_vec(&RegisterJob {
+                    source_map_id: Some(meta.id.clone()),
+                    target_map_id: Some(others[k].0.clone()),
+                    mode,
+                    method: self.config.registration.method,
+                    origin: Origin::Auto,
+                })
+                .map_err(|e| ApiError::Internal(format!("cannot serialise a merge job: {e}")))
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        let ids: Vec<String> = match self
+            .store
+            .enqueue_jobs(
+                &p.tenant_id,
+                JobKind::Register,
+                &requests,
+                self.config.jobs.max_attempts,
+                Some(self.config.jobs.capacity()),
+            )
+            .await?
+        {
+            Enqueued::Job(jobs) => jobs.into_iter().map(|j| j.id).collect(),
+            Enqueued::Full { capacity, bound } => return Err(self.queue_full(capacity, bound)),
+        };
         if !ids.is_empty() {
             self.queue_notify.notify_waiters();
             tracing::info!(map_id = %meta.id, jobs = ids.len(), "automatic merge queued");

@@ -78,6 +78,9 @@ pub struct AppState {
     pub network: NetworkStatus,
     /// Becomes true at shutdown: long-lived streams and waits end.
     pub shutdown: tokio::sync::watch::Sender<bool>,
+    /// Uploads being received, parsed or stored (`limits.max_concurrent_uploads` permits): the
+    /// bound on the memory uploads hold.
+    pub upload_slots: Arc<tokio::sync::Semaphore>,
 }
 
 pub type App = Arc<AppState>;
@@ -118,7 +121,6 @@ impl AppState {
         let workers = config.workers();
         let prepared = PreparedMaps::new(config.registration.prepared_cache);
         Arc::new(Self {
-            config,
             store,
             metrics: Metrics::default(),
             changes: broadcast::channel(1024).0,
@@ -130,6 +132,26 @@ impl AppState {
             workers,
             network,
             shutdown: tokio::sync::watch::channel(false).0,
+            upload_slots: Arc::new(tokio::sync::Semaphore::new(
+                config.limits.max_concurrent_uploads.max(1),
+            )),
+            config,
+        })
+    }
+
+    /// A slot for one upload, held until it is stored or refused; 429 when
+    /// `limits.max_concurrent_uploads` uploads are in progress (taken before the body is read,
+    /// so a waiting client's bytes stay in its socket, not in memory).
+    pub fn upload_slot(&self) -> Result<tokio::sync::OwnedSemaphorePermit, ApiError> {
+        self.upload_slots.clone().try_acquire_owned().map_err(|_| {
+            self.metrics.upload_rejected.fetch_add(1, Ordering::Relaxed);
+            ApiError::Busy {
+                message: format!(
+                    "too many uploads in progress (limits.max_concurrent_uploads = {})",
+                    self.config.limits.max_concurrent_uploads
+                ),
+                retry_after_s: self.config.jobs.retry_after_s,
+            }
         })
     }
 

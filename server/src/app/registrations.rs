@@ -14,7 +14,7 @@ use tokio::sync::broadcast;
 use super::AppState;
 use crate::convert;
 use crate::error::ApiError;
-use crate::store::{Enqueued, JobKind, JobRow, Origin, Principal, RegistrationRow};
+use crate::store::{Enqueued, JobKind, JobRow, Origin, Principal, QueueBound, RegistrationRow};
 
 /// The request stored with a registration job (inline clouds live in `job_clouds`: slot 0 is the
 /// source, 1 the target).
@@ -156,7 +156,18 @@ impl AppState {
         Ok((ids, clouds))
     }
 
-    /// Queues a requested registration, refused with 429 when `jobs.queue_capacity` jobs wait.
+    /// The 429 of a full queue (counted in the metrics).
+    pub(crate) fn queue_full(&self, capacity: usize, bound: QueueBound) -> ApiError {
+        self.metrics.queue_full.fetch_add(1, Ordering::Relaxed);
+        ApiError::QueueFull {
+            capacity,
+            key: bound.key(),
+            retry_after_s: self.config.jobs.retry_after_s,
+        }
+    }
+
+    /// Queues a requested registration, refused with 429 when the queue or the tenant's share
+    /// of it is full (`jobs.queue_capacity`, `jobs.tenant_queue_capacity`).
     async fn enqueue_request(
         &self,
         p: &Principal,
@@ -174,17 +185,13 @@ impl AppState {
                 &req,
                 &refs,
                 self.config.jobs.max_attempts,
-                Some(self.config.jobs.queue_capacity),
+                Some(self.config.jobs.capacity()),
             )
             .await?
         {
             Enqueued::Job(j) => *j,
-            Enqueued::Full { capacity } => {
-                self.metrics.queue_full.fetch_add(1, Ordering::Relaxed);
-                return Err(ApiError::QueueFull {
-                    capacity,
-                    retry_after_s: self.config.jobs.retry_after_s,
-                });
+            Enqueued::Full { capacity, bound } => {
+                return Err(self.queue_full(capacity, bound));
             }
         };
         self.queue_notify.notify_waiters();

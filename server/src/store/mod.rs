@@ -182,6 +182,25 @@ pub struct NewMap<'a> {
     pub cloud: &'a PointCloud,
     /// JSON of the global descriptor.
     pub descriptor: &'a str,
+    /// The client's idempotency key and the upload's digest, stored with the map in one
+    /// transaction ([`Store::upload_key`]).
+    pub idempotency: Option<(&'a str, &'a str)>,
+}
+
+/// A stored idempotency key ([`Store::upload_key`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct UploadKey {
+    pub map_id: String,
+    pub body_sha256: String,
+    pub merge_job_ids: Vec<String>,
+}
+
+/// Outcome of [`Store::insert_map`].
+#[derive(Debug)]
+pub enum Inserted {
+    Map(MapMeta),
+    /// Another upload with the same idempotency key was stored first.
+    KeyTaken(UploadKey),
 }
 
 /// A stored registration (one row of `registrations`).
@@ -245,13 +264,44 @@ pub struct JobRow {
     pub updated_at: i64,
 }
 
-/// Outcome of [`Store::enqueue_job`].
+/// How many jobs may wait: in all, and per tenant (so that one tenant cannot fill the queue
+/// for the others).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Capacity {
+    pub total: usize,
+    pub per_tenant: usize,
+}
+
+/// One job to queue: its request and its inline clouds by slot.
+type NewJob<'a> = (&'a [u8], &'a [(i64, &'a PointCloud)]);
+
+/// Which [`Capacity`] bound a refused enqueue hit.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum QueueBound {
+    /// `jobs.queue_capacity`.
+    Total,
+    /// `jobs.tenant_queue_capacity`.
+    Tenant,
+}
+
+impl QueueBound {
+    /// The configuration key of the bound.
+    pub fn key(self) -> &'static str {
+        match self {
+            QueueBound::Total => "jobs.queue_capacity",
+            QueueBound::Tenant => "jobs.tenant_queue_capacity",
+        }
+    }
+}
+
+/// Outcome of [`Store::enqueue_job`] and [`Store::enqueue_jobs`].
 #[derive(Debug)]
-pub enum Enqueued {
-    Job(Box<JobRow>),
-    /// The queue already holds `capacity` queued jobs.
+pub enum Enqueued<T = Box<JobRow>> {
+    Job(T),
+    /// The jobs would take the queue past `bound`, `capacity` queued jobs; nothing was queued.
     Full {
         capacity: usize,
+        bound: QueueBound,
     },
 }
 
@@ -434,7 +484,8 @@ impl Store {
     // ---- maps ----
 
     /// Inserts a map (one statement, so atomic) and returns its metadata.
-    pub async fn insert_map(&self, m: NewMap<'_>) -> Result<MapMeta, StoreError> {
+    /// Stores a map (and its idempotency key, when it has one, in the same transaction).
+    pub async fn insert_map(&self, m: NewMap<'_>) -> Result<Inserted, StoreError> {
         let id = new_id("map");
         let blob = codec::encode(m.cloud);
         let mut distinct: Vec<[u64; 3]> = m
@@ -446,6 +497,7 @@ impl Store {
         distinct.sort_unstable();
         distinct.dedup();
         let now = now_ms();
+        let mut tx = self.pool.begin().await?;
         sqlx::query(
             "INSERT INTO maps (id, tenant_id, seq, name, format, num_points, num_viewpoints, \
              has_normals, created_at, cloud, descriptor) \
@@ -461,11 +513,85 @@ impl Store {
         .bind(now)
         .bind(&blob)
         .bind(m.descriptor)
-        .execute(&self.pool)
+        .execute(&mut *tx)
         .await?;
+        if let Some((key, digest)) = m.idempotency {
+            let r = sqlx::query(
+                "INSERT INTO upload_keys (tenant_id, key, map_id, body_sha256, created_at) \
+                 VALUES (?, ?, ?, ?, ?)",
+            )
+            .bind(m.tenant_id)
+            .bind(key)
+            .bind(&id)
+            .bind(digest)
+            .bind(now)
+            .execute(&mut *tx)
+            .await;
+            match r {
+                Ok(_) => {}
+                Err(sqlx::Error::Database(e)) if e.is_unique_violation() => {
+                    tx.rollback().await?;
+                    return match self.upload_key(m.tenant_id, key).await? {
+                        Some(k) => Ok(Inserted::KeyTaken(k)),
+                        None => Err(StoreError::Conflict(format!(
+                            "idempotency key {key:?} is being used by another upload"
+                        ))),
+                    };
+                }
+                Err(e) => return Err(e.into()),
+            }
+        }
+        tx.commit().await?;
         self.get_map(m.tenant_id, &id)
             .await?
+            .map(Inserted::Map)
             .ok_or_else(|| StoreError::Corrupt(format!("map {id} vanished after insert")))
+    }
+
+    /// The map an idempotency key of the tenant stored, if any.
+    pub async fn upload_key(
+        &self,
+        tenant_id: &str,
+        key: &str,
+    ) -> Result<Option<UploadKey>, StoreError> {
+        let row = sqlx::query(
+            "SELECT map_id, body_sha256, merge_job_ids FROM upload_keys \
+             WHERE tenant_id = ? AND key = ?",
+        )
+        .bind(tenant_id)
+        .bind(key)
+        .fetch_optional(&self.pool)
+        .await?;
+        row.map(|r| {
+            let jobs: String = r.try_get(2)?;
+            Ok(UploadKey {
+                map_id: r.try_get(0)?,
+                body_sha256: r.try_get(1)?,
+                merge_job_ids: serde_json::from_str(&jobs).map_err(|e| {
+                    StoreError::Corrupt(format!("upload key {key:?}: merge_job_ids: {e}"))
+                })?,
+            })
+        })
+        .transpose()
+    }
+
+    /// Records the automatic-merge jobs of the upload an idempotency key stored, for its
+    /// replays.
+    pub async fn set_upload_key_jobs(
+        &self,
+        tenant_id: &str,
+        key: &str,
+        jobs: &[String],
+    ) -> Result<(), StoreError> {
+        let json = serde_json::to_string(jobs)
+            .map_err(|e| StoreError::Corrupt(format!("cannot serialise job ids: {e}")))?;
+        sqlx::query("UPDATE upload_keys SET merge_job_ids = ? WHERE tenant_id = ? AND key = ?")
+            .bind(json)
+            .bind(tenant_id)
+            .bind(key)
+            .execute(&self.pool)
+            .await?;
+        Ok(())
     }
 
     pub async fn get_map(&self, tenant_id: &str, id: &str) -> Result<Option<MapMeta>, StoreError> {
@@ -640,64 +766,160 @@ impl Store {
         request: &[u8],
         clouds: &[(i64, &PointCloud)],
         max_attempts: u32,
-        capacity: Option<usize>,
+        capacity: Option<Capacity>,
     ) -> Result<Enqueued, StoreError> {
-        let id = new_id("job");
-        let now = now_ms();
-        let cap = capacity.map(|c| c as i64).unwrap_or(i64::MAX);
-        let mut tx = self.pool.begin().await?;
-        let r = sqlx::query(
-            "INSERT INTO jobs (id, tenant_id, kind, state, request, attempts, max_attempts, \
-             created_at, updated_at) \
-             SELECT ?, ?, ?, 'queued', ?, 0, ?, ?, ? \
-             WHERE (SELECT COUNT(*) FROM jobs WHERE state = 'queued') < ?",
-        )
-        .bind(&id)
-        .bind(tenant_id)
-        .bind(kind)
-        .bind(request)
-        .bind(i64::from(max_attempts))
-        .bind(now)
-        .bind(now)
-        .bind(cap)
-        .execute(&mut *tx)
-        .await?;
-        if r.rows_affected() == 0 {
-            tx.rollback().await?;
-            return Ok(Enqueued::Full {
-                capacity: capacity.unwrap_or(0),
-            });
-        }
-        for (slot, cloud) in clouds {
-            sqlx::query("INSERT INTO job_clouds (job_id, slot, cloud) VALUES (?, ?, ?)")
-                .bind(&id)
-                .bind(slot)
-                .bind(codec::encode(cloud))
-                .execute(&mut *tx)
-                .await?;
-        }
-        tx.commit().await?;
-        let job = self
-            .get_job_any(&id)
-            .await?
-            .ok_or_else(|| StoreError::Corrupt(format!("job {id} vanished after insert")))?;
-        Ok(Enqueued::Job(Box::new(job)))
+        let queued = self
+            .enqueue_in(
+                tenant_id,
+                kind,
+                &[(request, clouds)],
+                max_attempts,
+                capacity,
+            )
+            .await?;
+        Ok(match queued {
+            Enqueued::Job(mut jobs) => match jobs.pop() {
+                Some(j) => Enqueued::Job(Box::new(j)),
+                None => return Err(StoreError::Corrupt("a queued job vanished".into())),
+            },
+            Enqueued::Full { capacity, bound } => Enqueued::Full { capacity, bound },
+        })
     }
 
-    /// Claims the oldest queued job (or a running one whose lease expired): marks it running
-    /// with a lease until `now + lease`, counts the attempt.
+    /// Queues all of `requests` (jobs without inline clouds) or, when they do not fit under
+    /// `capacity`, none.
+    pub async fn enqueue_jobs(
+        &self,
+        tenant_id: &str,
+        kind: JobKind,
+        requests: &[Vec<u8>],
+        max_attempts: u32,
+        capacity: Option<Capacity>,
+    ) -> Result<Enqueued<Vec<JobRow>>, StoreError> {
+        let batch: Vec<NewJob<'_>> = requests.iter().map(|r| (r.as_slice(), &[][..])).collect();
+        self.enqueue_in(tenant_id, kind, &batch, max_attempts, capacity)
+            .await
+    }
+
+    /// One transaction: the first insert checks that the whole batch fits (a single statement,
+    /// so concurrent enqueues cannot both pass the check), the others follow under its lock.
+    async fn enqueue_in(
+        &self,
+        tenant_id: &str,
+        kind: JobKind,
+        batch: &[NewJob<'_>],
+        max_attempts: u32,
+        capacity: Option<Capacity>,
+    ) -> Result<Enqueued<Vec<JobRow>>, StoreError> {
+        if batch.is_empty() {
+            return Ok(Enqueued::Job(Vec::new()));
+        }
+        let n = batch.len() as i64;
+        let (total, per_tenant) = capacity.map_or((i64::MAX, i64::MAX), |c| {
+            (
+                i64::try_from(c.total).unwrap_or(i64::MAX),
+                i64::try_from(c.per_tenant).unwrap_or(i64::MAX),
+            )
+        });
+        let now = now_ms();
+        let ids: Vec<String> = batch.iter().map(|_| new_id("job")).collect();
+        let mut tx = self.pool.begin().await?;
+        for (k, ((request, clouds), id)) in batch.iter().zip(&ids).enumerate() {
+            let r = if k == 0 {
+                sqlx::query(
+                    "INSERT INTO jobs (id, tenant_id, kind, state, request, attempts, \
+                     max_attempts, created_at, updated_at) \
+                     SELECT ?, ?, ?, 'queued', ?, 0, ?, ?, ? \
+                     WHERE (SELECT COUNT(*) FROM jobs WHERE state = 'queued') + ? <= ? \
+                     AND (SELECT COUNT(*) FROM jobs WHERE state = 'queued' AND tenant_id = ?) \
+                     + ? <= ?",
+                )
+                .bind(id)
+                .bind(tenant_id)
+                .bind(kind)
+                .bind(*request)
+                .bind(i64::from(max_attempts))
+                .bind(now)
+                .bind(now)
+                .bind(n)
+                .bind(total)
+                .bind(tenant_id)
+                .bind(n)
+                .bind(per_tenant)
+                .execute(&mut *tx)
+                .await?
+            } else {
+                sqlx::query(
+                    "INSERT INTO jobs (id, tenant_id, kind, state, request, attempts, \
+                     max_attempts, created_at, updated_at) \
+                     VALUES (?, ?, ?, 'queued', ?, 0, ?, ?, ?)",
+                )
+                .bind(id)
+                .bind(tenant_id)
+                .bind(kind)
+                .bind(*request)
+                .bind(i64::from(max_attempts))
+                .bind(now)
+                .bind(now)
+                .execute(&mut *tx)
+                .await?
+            };
+            if r.rows_affected() == 0 {
+                // Which bound: the tenant's when it alone is over.
+                let tenant_queued: i64 = sqlx::query_scalar(
+                    "SELECT COUNT(*) FROM jobs WHERE state = 'queued' AND tenant_id = ?",
+                )
+                .bind(tenant_id)
+                .fetch_one(&mut *tx)
+                .await?;
+                tx.rollback().await?;
+                let (capacity, bound) = match capacity {
+                    Some(c) if tenant_queued + n > per_tenant => (c.per_tenant, QueueBound::Tenant),
+                    Some(c) => (c.total, QueueBound::Total),
+                    None => (0, QueueBound::Total),
+                };
+                return Ok(Enqueued::Full { capacity, bound });
+            }
+            for (slot, cloud) in clouds.iter() {
+                sqlx::query("INSERT INTO job_clouds (job_id, slot, cloud) VALUES (?, ?, ?)")
+                    .bind(id)
+                    .bind(slot)
+                    .bind(codec::encode(cloud))
+                    .execute(&mut *tx)
+                    .await?;
+            }
+        }
+        tx.commit().await?;
+        let mut jobs = Vec::with_capacity(ids.len());
+        for id in &ids {
+            jobs.push(
+                self.get_job_any(id).await?.ok_or_else(|| {
+                    StoreError::Corrupt(format!("job {id} vanished after insert"))
+                })?,
+            );
+        }
+        Ok(Enqueued::Job(jobs))
+    }
+
+    /// Claims a queued job (or a running one whose lease expired): marks it running with a
+    /// lease until `now + lease` and counts the attempt. Fair between tenants: the job of the
+    /// tenant with the fewest jobs running now, then the oldest, so one tenant's flood does not
+    /// starve another's request.
     pub async fn claim_job(&self, lease: Duration) -> Result<Option<JobRow>, StoreError> {
         let now = now_ms();
         let until = now + lease.as_millis() as i64;
         Ok(sqlx::query_as::<_, JobRow>(
             "UPDATE jobs SET state = 'running', lease_until = ?, attempts = attempts + 1, \
              updated_at = ? \
-             WHERE id = (SELECT id FROM jobs WHERE state = 'queued' \
-                         OR (state = 'running' AND lease_until < ?) \
-                         ORDER BY created_at, id LIMIT 1) \
+             WHERE id = (SELECT j.id FROM jobs j WHERE j.state = 'queued' \
+                         OR (j.state = 'running' AND j.lease_until < ?) \
+                         ORDER BY (SELECT COUNT(*) FROM jobs r WHERE r.tenant_id = j.tenant_id \
+                                   AND r.state = 'running' AND r.lease_until >= ?), \
+                                  j.created_at, j.id LIMIT 1) \
              RETURNING *",
         )
         .bind(until)
+        .bind(now)
         .bind(now)
         .bind(now)
         .fetch_optional(&self.pool)
@@ -915,6 +1137,77 @@ mod tests {
         PointCloud::without_viewpoints(p).unwrap()
     }
 
+    fn cap(total: usize, per_tenant: usize) -> Capacity {
+        Capacity { total, per_tenant }
+    }
+
+    #[tokio::test]
+    async fn one_tenant_cannot_fill_the_queue_and_batches_fit_whole_or_not_at_all() {
+        let s = mem().await;
+        let a = s.create_tenant("a").await.unwrap();
+        let b = s.create_tenant("b").await.unwrap();
+        let c = Some(cap(5, 3));
+        let three = vec![b"{}".to_vec(); 3];
+        assert!(matches!(
+            s.enqueue_jobs(&a.id, JobKind::Register, &three, 2, c).await.unwrap(),
+            Enqueued::Job(jobs) if jobs.len() == 3
+        ));
+        // A's fourth job is over its own bound; B still has room.
+        let e = s
+            .enqueue_job(&a.id, JobKind::Register, b"{}", &[], 2, c)
+            .await
+            .unwrap();
+        assert!(matches!(
+            e,
+            Enqueued::Full {
+                capacity: 3,
+                bound: QueueBound::Tenant
+            }
+        ));
+        // Three more of B's would pass B's bound of 3 but not the total of 5: none is queued.
+        let e = s
+            .enqueue_jobs(&b.id, JobKind::Register, &three, 2, c)
+            .await
+            .unwrap();
+        assert!(matches!(
+            e,
+            Enqueued::Full {
+                capacity: 5,
+                bound: QueueBound::Total
+            }
+        ));
+        assert_eq!(s.job_counts().await.unwrap(), (3, 0));
+        let two = vec![b"{}".to_vec(); 2];
+        assert!(matches!(
+            s.enqueue_jobs(&b.id, JobKind::Register, &two, 2, c).await.unwrap(),
+            Enqueued::Job(jobs) if jobs.len() == 2
+        ));
+        assert_eq!(s.job_counts().await.unwrap(), (5, 0));
+    }
+
+    #[tokio::test]
+    async fn claims_go_to_the_tenant_with_the_fewest_running_jobs() {
+        let s = mem().await;
+        let a = s.create_tenant("a").await.unwrap();
+        let b = s.create_tenant("b").await.unwrap();
+        let lease = Duration::from_secs(30);
+        let flood = vec![b"{}".to_vec(); 4];
+        s.enqueue_jobs(&a.id, JobKind::Register, &flood, 2, None)
+            .await
+            .unwrap();
+        let first = s.claim_job(lease).await.unwrap().unwrap();
+        assert_eq!(first.tenant_id, a.id);
+        // B's job, queued after all of A's, goes before A's remaining ones.
+        s.enqueue_job(&b.id, JobKind::Register, b"{}", &[], 2, None)
+            .await
+            .unwrap();
+        let second = s.claim_job(lease).await.unwrap().unwrap();
+        assert_eq!(second.tenant_id, b.id);
+        // Both have one running: the oldest again.
+        let third = s.claim_job(lease).await.unwrap().unwrap();
+        assert_eq!(third.tenant_id, a.id);
+    }
+
     /// A new store's folder and database files are its owner's only.
     #[cfg(unix)]
     #[tokio::test]
@@ -1013,9 +1306,13 @@ mod tests {
                 format: "ply",
                 cloud: &c,
                 descriptor: "[]",
+                idempotency: None,
             })
             .await
             .unwrap();
+        let Inserted::Map(m) = m else {
+            panic!("no key, no replay")
+        };
         assert_eq!(m.num_points, 5);
         assert_eq!(s.load_cloud(&a.id, &m.id).await.unwrap().unwrap(), c);
         assert!(s.load_cloud(&b.id, &m.id).await.unwrap().is_none());
@@ -1023,16 +1320,29 @@ mod tests {
 
         for _ in 0..2 {
             let e = s
-                .enqueue_job(&a.id, JobKind::Register, b"{}", &[(0, &c)], 2, Some(2))
+                .enqueue_job(
+                    &a.id,
+                    JobKind::Register,
+                    b"{}",
+                    &[(0, &c)],
+                    2,
+                    Some(cap(2, 2)),
+                )
                 .await
                 .unwrap();
             assert!(matches!(e, Enqueued::Job(_)));
         }
         let e = s
-            .enqueue_job(&a.id, JobKind::Register, b"{}", &[], 2, Some(2))
+            .enqueue_job(&a.id, JobKind::Register, b"{}", &[], 2, Some(cap(2, 9)))
             .await
             .unwrap();
-        assert!(matches!(e, Enqueued::Full { capacity: 2 }));
+        assert!(matches!(
+            e,
+            Enqueued::Full {
+                capacity: 2,
+                bound: QueueBound::Total
+            }
+        ));
         let j = s.claim_job(Duration::from_secs(30)).await.unwrap().unwrap();
         assert_eq!((j.state, j.attempts), (JobState::Running, 1));
         assert_eq!(s.job_clouds(&j.id).await.unwrap().len(), 1);
