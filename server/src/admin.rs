@@ -1,11 +1,13 @@
 //! `colabsfm admin`: tenants and API keys, straight on the store (no server needed).
 //!
-//! Keys are printed once on stdout; the store keeps only their SHA-256.
+//! Keys are printed once on stdout (their public id on stderr); the store keeps only their
+//! SHA-256. Keys are listed and revoked by id; a key may carry an expiry. Rotating a key is
+//! creating a second one, moving clients to it, and revoking the first.
 
 use anyhow::Context;
 
 use crate::config::{Config, ConfigFlags};
-use crate::store::{Role, Store};
+use crate::store::{now_ms, Role, Store};
 
 /// Arguments of `colabsfm admin`.
 #[derive(Debug, Clone, clap::Args)]
@@ -33,9 +35,18 @@ pub enum AdminCommand {
         /// Create the tenant when it does not exist.
         #[arg(long)]
         create_tenant: bool,
+        /// The key stops working after this many days (fractions allowed; default: never).
+        #[arg(long, value_name = "DAYS")]
+        expires_in_days: Option<f64>,
     },
-    /// Revoke an API key.
+    /// Revoke an API key, by its id (`admin list-keys`) or its value.
     RevokeKey { key: String },
+    /// List API keys: id, tenant, role, label, created, expires, state (never the key).
+    ListKeys {
+        /// Only this tenant's keys.
+        #[arg(long)]
+        tenant: Option<String>,
+    },
     /// List tenants (id, name).
     ListTenants,
 }
@@ -64,18 +75,61 @@ async fn command(store: &Store, cmd: AdminCommand) -> anyhow::Result<()> {
             operator,
             label,
             create_tenant,
+            expires_in_days,
         } => {
+            let expires_at = match expires_in_days {
+                None => None,
+                Some(d) if d.is_finite() && d > 0.0 && d <= 36_500.0 => {
+                    Some(now_ms() + (d * 86_400_000.0) as i64)
+                }
+                Some(d) => anyhow::bail!("--expires-in-days must be in (0, 36500], got {d}"),
+            };
             let t = match store.tenant_by_name(&tenant).await? {
                 Some(t) => t,
                 None if create_tenant => store.create_tenant(&tenant).await?,
                 None => anyhow::bail!("no tenant named {tenant:?} (use --create-tenant)"),
             };
             let role = if operator { Role::Operator } else { Role::User };
-            println!("{}", store.create_key(&t.id, role, &label).await?);
+            let k = store.create_key(&t.id, role, &label, expires_at).await?;
+            eprintln!("key id {}", k.id);
+            println!("{}", k.key);
         }
         AdminCommand::RevokeKey { key } => {
-            anyhow::ensure!(store.revoke_key(&key).await?, "no such key");
+            anyhow::ensure!(
+                store.revoke_key(&key).await?,
+                "no such key (or already revoked)"
+            );
             println!("revoked");
+        }
+        AdminCommand::ListKeys { tenant } => {
+            let tenant_id = match &tenant {
+                Some(name) => Some(
+                    store
+                        .tenant_by_name(name)
+                        .await?
+                        .with_context(|| format!("no tenant named {name:?}"))?
+                        .id,
+                ),
+                None => None,
+            };
+            println!("id\ttenant\trole\tlabel\tcreated_ms\texpires_ms\tstate");
+            let now = now_ms();
+            for k in store.list_keys(tenant_id.as_deref()).await? {
+                let state = match (k.revoked, k.expires_at) {
+                    (true, _) => "revoked",
+                    (false, Some(t)) if t <= now => "expired",
+                    _ => "active",
+                };
+                println!(
+                    "{}\t{}\t{}\t{}\t{}\t{}\t{state}",
+                    k.id,
+                    k.tenant,
+                    k.role.as_str(),
+                    k.label,
+                    k.created_at,
+                    k.expires_at.map_or("never".to_string(), |t| t.to_string()),
+                );
+            }
         }
         AdminCommand::ListTenants => {
             for t in store.list_tenants().await? {

@@ -158,6 +158,26 @@ impl Drop for Server {
 }
 
 /// `colabsfm admin create-key TENANT --create-tenant [--operator]` → the key.
+/// Runs `colabsfm admin --data-dir DIR ARGS...`; (stdout, stderr) of a successful run.
+pub(crate) fn admin(dir: &Path, args: &[&str]) -> (String, String) {
+    let out = Command::new(BIN)
+        .arg("admin")
+        .arg("--data-dir")
+        .arg(dir)
+        .args(args)
+        .output()
+        .expect("run admin");
+    assert!(
+        out.status.success(),
+        "admin {args:?} failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    (
+        String::from_utf8(out.stdout).expect("utf8"),
+        String::from_utf8(out.stderr).expect("utf8"),
+    )
+}
+
 pub(crate) fn key(dir: &Path, tenant: &str, operator: bool) -> String {
     let mut cmd = Command::new(BIN);
     cmd.arg("admin")

@@ -261,3 +261,70 @@ async fn auto_merge_true_is_refused_when_the_server_does_not_merge() {
     .await;
     assert_eq!(maps["maps"].as_array().map(Vec::len), Some(0), "{maps}");
 }
+
+/// Keys have public ids: `admin list-keys` shows them (never a secret), `admin revoke-key`
+/// takes one, a second key works beside the first during a rotation, and an expired key is
+/// refused.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn keys_are_listed_revoked_by_id_and_expire() {
+    use crate::harness::admin;
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (old, made) = admin(
+        dir.path(),
+        &["create-key", "acme", "--create-tenant", "--label", "old"],
+    );
+    let old = old.trim().to_string();
+    let old_id = made
+        .trim()
+        .strip_prefix("key id ")
+        .expect("key id line")
+        .to_string();
+    let (new, _) = admin(dir.path(), &["create-key", "acme", "--label", "new"]);
+    let new = new.trim().to_string();
+    let (short, _) = admin(
+        dir.path(),
+        &[
+            "create-key",
+            "acme",
+            "--label",
+            "short",
+            "--expires-in-days",
+            "0.00002",
+        ],
+    );
+    let short = short.trim().to_string();
+    let s = Server::start(dir.path(), &[]);
+    let c = http();
+    let status = |k: String| {
+        let c = c.clone();
+        let url = s.http("/maps");
+        async move {
+            c.get(url)
+                .bearer_auth(k)
+                .send()
+                .await
+                .expect("GET")
+                .status()
+        }
+    };
+    assert_eq!(status(old.clone()).await, 200);
+    assert_eq!(status(new.clone()).await, 200);
+
+    let (listed, _) = admin(dir.path(), &["list-keys", "--tenant", "acme"]);
+    assert!(listed.contains(&old_id), "{listed}");
+    assert_eq!(listed.lines().count(), 4, "{listed}");
+    for secret in [&old, &new, &short] {
+        assert!(!listed.contains(&secret[5..]), "a secret in the listing");
+    }
+    admin(dir.path(), &["revoke-key", &old_id]);
+    assert_eq!(status(old).await, 401);
+    assert_eq!(status(new).await, 200);
+    // 0.00002 days is 1.7 s.
+    tokio::time::sleep(std::time::Duration::from_millis(2000)).await;
+    assert_eq!(status(short).await, 401);
+    let (listed, _) = admin(dir.path(), &["list-keys"]);
+    assert!(
+        listed.contains("\trevoked") && listed.contains("\texpired"),
+        "{listed}"
+    );
+}

@@ -56,6 +56,27 @@ pub fn hash_key(key: &str) -> String {
     digest.iter().map(|b| format!("{b:02x}")).collect()
 }
 
+/// A new API key: its public id and the secret, shown once.
+#[derive(Debug, Clone)]
+pub struct NewKey {
+    pub id: String,
+    pub key: String,
+}
+
+/// What `admin list-keys` shows of a key (never the secret or its hash).
+#[derive(Debug, Clone, PartialEq)]
+pub struct KeyInfo {
+    pub id: String,
+    /// Tenant name.
+    pub tenant: String,
+    pub role: Role,
+    pub label: String,
+    /// Milliseconds since the Unix epoch.
+    pub created_at: i64,
+    pub expires_at: Option<i64>,
+    pub revoked: bool,
+}
+
 /// Role of an API key.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Role {
@@ -424,13 +445,15 @@ impl Store {
         )
     }
 
-    /// Creates an API key for the tenant and returns the key (the store keeps only its hash).
+    /// Creates an API key for the tenant and returns it (the store keeps only its hash) with
+    /// its public id. `expires_at`: milliseconds since the Unix epoch, `None` = never.
     pub async fn create_key(
         &self,
         tenant_id: &str,
         role: Role,
         label: &str,
-    ) -> Result<String, StoreError> {
+        expires_at: Option<i64>,
+    ) -> Result<NewKey, StoreError> {
         let secret: [u8; 24] = rand::random();
         let key = format!(
             "csfm_{}",
@@ -439,35 +462,72 @@ impl Store {
                 .map(|b| format!("{b:02x}"))
                 .collect::<String>()
         );
+        let id = new_id("key");
         sqlx::query(
-            "INSERT INTO api_keys (key_hash, tenant_id, role, label, created_at) VALUES (?, ?, ?, ?, ?)",
+            "INSERT INTO api_keys (key_hash, tenant_id, role, label, created_at, id, expires_at) \
+             VALUES (?, ?, ?, ?, ?, ?, ?)",
         )
         .bind(hash_key(&key))
         .bind(tenant_id)
         .bind(role.as_str())
         .bind(label)
         .bind(now_ms())
+        .bind(&id)
+        .bind(expires_at)
         .execute(&self.pool)
         .await?;
-        Ok(key)
+        Ok(NewKey { id, key })
     }
 
-    /// Revokes a key by its plaintext value; true when a key was revoked.
-    pub async fn revoke_key(&self, key: &str) -> Result<bool, StoreError> {
-        let r = sqlx::query("UPDATE api_keys SET revoked = 1 WHERE key_hash = ?")
-            .bind(hash_key(key))
-            .execute(&self.pool)
-            .await?;
+    /// Revokes a key by its id or its plaintext value; true when a key was revoked.
+    pub async fn revoke_key(&self, id_or_key: &str) -> Result<bool, StoreError> {
+        let r = sqlx::query(
+            "UPDATE api_keys SET revoked = 1 WHERE (id = ? OR key_hash = ?) AND revoked = 0",
+        )
+        .bind(id_or_key)
+        .bind(hash_key(id_or_key))
+        .execute(&self.pool)
+        .await?;
         Ok(r.rows_affected() > 0)
     }
 
-    /// The principal of a key; None for unknown or revoked keys.
+    /// Every key (never its secret), by tenant name then creation; one tenant's when given.
+    pub async fn list_keys(&self, tenant_id: Option<&str>) -> Result<Vec<KeyInfo>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT k.id, t.name, k.role, k.label, k.created_at, k.expires_at, k.revoked \
+             FROM api_keys k JOIN tenants t ON t.id = k.tenant_id \
+             WHERE ? IS NULL OR k.tenant_id = ? ORDER BY t.name, k.created_at, k.rowid",
+        )
+        .bind(tenant_id)
+        .bind(tenant_id)
+        .fetch_all(&self.pool)
+        .await?;
+        rows.into_iter()
+            .map(|r| {
+                let role: String = r.try_get(2)?;
+                Ok(KeyInfo {
+                    id: r.try_get(0)?,
+                    tenant: r.try_get(1)?,
+                    role: Role::parse(&role).ok_or_else(|| {
+                        StoreError::Corrupt(format!("API key with unknown role {role:?}"))
+                    })?,
+                    label: r.try_get(3)?,
+                    created_at: r.try_get(4)?,
+                    expires_at: r.try_get(5)?,
+                    revoked: r.try_get(6)?,
+                })
+            })
+            .collect()
+    }
+
+    /// The principal of a key; None for unknown, revoked or expired keys.
     pub async fn authenticate(&self, key: &str) -> Result<Option<Principal>, StoreError> {
         let row = sqlx::query(
             "SELECT k.tenant_id, t.name, k.role FROM api_keys k JOIN tenants t ON t.id = k.tenant_id \
-             WHERE k.key_hash = ? AND k.revoked = 0",
+             WHERE k.key_hash = ? AND k.revoked = 0 AND (k.expires_at IS NULL OR k.expires_at > ?)",
         )
         .bind(hash_key(key))
+        .bind(now_ms())
         .fetch_optional(&self.pool)
         .await?;
         let Some(row) = row else { return Ok(None) };
@@ -483,7 +543,6 @@ impl Store {
 
     // ---- maps ----
 
-    /// Inserts a map (one statement, so atomic) and returns its metadata.
     /// Stores a map (and its idempotency key, when it has one, in the same transaction).
     pub async fn insert_map(&self, m: NewMap<'_>) -> Result<Inserted, StoreError> {
         let id = new_id("map");
@@ -1277,7 +1336,11 @@ mod tests {
             s.create_tenant("a").await,
             Err(StoreError::Conflict(_))
         ));
-        let key = s.create_key(&a.id, Role::Operator, "ops").await.unwrap();
+        let key = s
+            .create_key(&a.id, Role::Operator, "ops", None)
+            .await
+            .unwrap()
+            .key;
         let p = s.authenticate(&key).await.unwrap().unwrap();
         assert_eq!(
             (p.tenant_id.as_str(), p.role),
@@ -1291,6 +1354,48 @@ mod tests {
         assert_ne!(stored, key);
         assert!(s.revoke_key(&key).await.unwrap());
         assert!(s.authenticate(&key).await.unwrap().is_none());
+        assert!(!s.revoke_key(&key).await.unwrap(), "already revoked");
+    }
+
+    #[tokio::test]
+    async fn keys_have_ids_expire_and_rotate() {
+        let s = mem().await;
+        let a = s.create_tenant("a").await.unwrap();
+        let b = s.create_tenant("b").await.unwrap();
+        let old = s.create_key(&a.id, Role::User, "old", None).await.unwrap();
+        // Rotation: a second key is valid alongside the first until the first is revoked.
+        let new = s.create_key(&a.id, Role::User, "new", None).await.unwrap();
+        let expired = s
+            .create_key(&b.id, Role::User, "gone", Some(now_ms() - 1))
+            .await
+            .unwrap();
+        let later = s
+            .create_key(&b.id, Role::User, "later", Some(now_ms() + 3_600_000))
+            .await
+            .unwrap();
+        assert!(s.authenticate(&old.key).await.unwrap().is_some());
+        assert!(s.authenticate(&new.key).await.unwrap().is_some());
+        assert!(s.authenticate(&expired.key).await.unwrap().is_none());
+        assert!(s.authenticate(&later.key).await.unwrap().is_some());
+        // Revoked by id; the listing shows ids, never secrets.
+        assert!(s.revoke_key(&old.id).await.unwrap());
+        assert!(s.authenticate(&old.key).await.unwrap().is_none());
+        assert!(s.authenticate(&new.key).await.unwrap().is_some());
+        let all = s.list_keys(None).await.unwrap();
+        let ids: Vec<&str> = all.iter().map(|k| k.id.as_str()).collect();
+        assert_eq!(
+            ids,
+            [
+                old.id.as_str(),
+                new.id.as_str(),
+                expired.id.as_str(),
+                later.id.as_str()
+            ]
+        );
+        assert!(all[0].revoked && !all[1].revoked);
+        assert_eq!(all[2].tenant, "b");
+        assert!(all.iter().all(|k| !k.id.contains(&old.key[5..])));
+        assert_eq!(s.list_keys(Some(&b.id)).await.unwrap().len(), 2);
     }
 
     #[tokio::test]
