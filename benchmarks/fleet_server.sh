@@ -38,11 +38,24 @@ random.Random($SEED).shuffle(names)
 print('\n'.join(names))")
 
 start=$(date +%s.%N)
+retries=0
 for name in "${NAMES[@]}"; do
     tar -C "$FLEET/maps/$name" -cf "$WORK/$name.tar" .
-    curl -sf -H "authorization: Bearer $KEY" --data-binary "@$WORK/$name.tar" \
-        "$URL/maps?name=$name&format=colmap" > /dev/null
+    # A full queue answers 429 with Retry-After: wait and send again, as a client should.
+    while true; do
+        code=$(curl -s -o /dev/null -D "$WORK/headers" -w '%{http_code}' \
+            -H "authorization: Bearer $KEY" --data-binary "@$WORK/$name.tar" \
+            "$URL/maps?name=$name&format=colmap")
+        [ "$code" = 201 ] && break
+        if [ "$code" != 429 ]; then
+            echo "upload of $name answered $code" >&2
+            exit 1
+        fi
+        retries=$((retries + 1))
+        sleep "$(awk 'tolower($1) == "retry-after:" { print $2 + 0 }' "$WORK/headers")"
+    done
 done
+echo "uploads retried after 429: $retries"
 # Done when no job is queued or running.
 while true; do
     m=$(curl -sf "$URL/metrics")
