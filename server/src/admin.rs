@@ -26,9 +26,16 @@ pub enum AdminCommand {
     CreateKey {
         /// Tenant name.
         tenant: String,
-        /// An operator key also reads every tenant's graph.
+        /// An operator key reads every tenant's graph, maps, registrations and jobs, and writes
+        /// nothing unless `--grant-write` is given.
         #[arg(long)]
         operator: bool,
+        /// Let an operator key also upload, delete and register (in its own tenant).
+        #[arg(long, requires = "operator")]
+        grant_write: bool,
+        /// A user key that reads its tenant and writes nothing.
+        #[arg(long, conflicts_with = "operator")]
+        read_only: bool,
         /// Free-form label stored with the key.
         #[arg(long, default_value = "")]
         label: String,
@@ -41,7 +48,7 @@ pub enum AdminCommand {
     },
     /// Revoke an API key, by its id (`admin list-keys`) or its value.
     RevokeKey { key: String },
-    /// List API keys: id, tenant, role, label, created, expires, state (never the key).
+    /// List API keys: id, tenant, role, access, label, created, expires, state (never the key).
     ListKeys {
         /// Only this tenant's keys.
         #[arg(long)]
@@ -49,6 +56,9 @@ pub enum AdminCommand {
     },
     /// List tenants (id, name).
     ListTenants,
+    /// Check the stored data (SQLite integrity and foreign keys, every map's geometry, jobs);
+    /// prints each violation and exits non-zero when there is one. Reads all geometry.
+    Check,
 }
 
 /// Runs an admin command (async: call it inside a tokio runtime).
@@ -73,6 +83,8 @@ async fn command(store: &Store, cmd: AdminCommand) -> anyhow::Result<()> {
         AdminCommand::CreateKey {
             tenant,
             operator,
+            grant_write,
+            read_only,
             label,
             create_tenant,
             expires_in_days,
@@ -89,8 +101,13 @@ async fn command(store: &Store, cmd: AdminCommand) -> anyhow::Result<()> {
                 None if create_tenant => store.create_tenant(&tenant).await?,
                 None => anyhow::bail!("no tenant named {tenant:?} (use --create-tenant)"),
             };
-            let role = if operator { Role::Operator } else { Role::User };
-            let k = store.create_key(&t.id, role, &label, expires_at).await?;
+            let (role, can_write) = match operator {
+                true => (Role::Operator, grant_write),
+                false => (Role::User, !read_only),
+            };
+            let k = store
+                .create_key(&t.id, role, can_write, &label, expires_at)
+                .await?;
             eprintln!("key id {}", k.id);
             println!("{}", k.key);
         }
@@ -112,7 +129,7 @@ async fn command(store: &Store, cmd: AdminCommand) -> anyhow::Result<()> {
                 ),
                 None => None,
             };
-            println!("id\ttenant\trole\tlabel\tcreated_ms\texpires_ms\tstate");
+            println!("id\ttenant\trole\taccess\tlabel\tcreated_ms\texpires_ms\tstate");
             let now = now_ms();
             for k in store.list_keys(tenant_id.as_deref()).await? {
                 let state = match (k.revoked, k.expires_at) {
@@ -121,15 +138,34 @@ async fn command(store: &Store, cmd: AdminCommand) -> anyhow::Result<()> {
                     _ => "active",
                 };
                 println!(
-                    "{}\t{}\t{}\t{}\t{}\t{}\t{state}",
+                    "{}\t{}\t{}\t{}\t{}\t{}\t{}\t{state}",
                     k.id,
                     k.tenant,
                     k.role.as_str(),
+                    if k.can_write {
+                        "read-write"
+                    } else {
+                        "read-only"
+                    },
                     k.label,
                     k.created_at,
                     k.expires_at.map_or("never".to_string(), |t| t.to_string()),
                 );
             }
+        }
+        AdminCommand::Check => {
+            let (bad, checked) = store.check().await?;
+            for b in &bad {
+                println!("violation: {b}");
+            }
+            println!(
+                "checked {} maps, {} registrations, {} jobs: {} violations",
+                checked.maps,
+                checked.registrations,
+                checked.jobs,
+                bad.len()
+            );
+            anyhow::ensure!(bad.is_empty(), "the store has {} violations", bad.len());
         }
         AdminCommand::ListTenants => {
             for t in store.list_tenants().await? {

@@ -58,6 +58,7 @@ pub struct Config {
     pub network: NetworkConfig,
     pub merge: MergeConfig,
     pub graph: GraphOptions,
+    pub quota: QuotaConfig,
 }
 
 impl Default for Config {
@@ -72,6 +73,35 @@ impl Default for Config {
             network: NetworkConfig::default(),
             merge: MergeConfig::default(),
             graph: GraphOptions::default(),
+            quota: QuotaConfig::default(),
+        }
+    }
+}
+
+/// What one tenant may hold and ask for. Past a bound its requests get 429 /
+/// RESOURCE_EXHAUSTED with Retry-After, naming the key; other tenants are not affected. (Queued
+/// jobs per tenant are bounded by `jobs.tenant_queue_capacity`.)
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct QuotaConfig {
+    /// Maps one tenant may store.
+    pub max_maps: u64,
+    /// Bytes of stored geometry (the encoded clouds) of one tenant.
+    pub max_stored_bytes: u64,
+    /// Sustained authenticated requests per second of one tenant (a token bucket shared by
+    /// REST and gRPC; health, readiness and metrics are not counted).
+    pub requests_per_s: f64,
+    /// Requests a tenant may make at once above the sustained rate (the bucket's size).
+    pub burst: u32,
+}
+
+impl Default for QuotaConfig {
+    fn default() -> Self {
+        Self {
+            max_maps: 10_000,
+            max_stored_bytes: 16 * 1024 * 1024 * 1024,
+            requests_per_s: 100.0,
+            burst: 200,
         }
     }
 }
@@ -354,9 +384,13 @@ pub struct ConfigFlags {
 /// Top-level keys of [`Config`] (read off the defaults, so a new section is never missed);
 /// environment variables naming anything else are ignored.
 fn top_level_keys() -> Vec<String> {
-    toml::Table::try_from(Config::default())
-        .map(|t| t.keys().cloned().collect())
-        .unwrap_or_default()
+    static KEYS: std::sync::OnceLock<Vec<String>> = std::sync::OnceLock::new();
+    KEYS.get_or_init(|| {
+        toml::Table::try_from(Config::default())
+            .map(|t| t.keys().cloned().collect())
+            .unwrap_or_default()
+    })
+    .clone()
 }
 
 fn parse_value(raw: &str) -> toml::Value {
@@ -497,6 +531,15 @@ impl Config {
         if self.limits.max_connections == 0 {
             return bad("limits.max_connections must be at least 1".into());
         }
+        if !(self.quota.requests_per_s.is_finite() && self.quota.requests_per_s > 0.0) {
+            return bad(format!(
+                "quota.requests_per_s must be a positive number, got {}",
+                self.quota.requests_per_s
+            ));
+        }
+        if self.quota.burst == 0 {
+            return bad("quota.burst must be at least 1".into());
+        }
         if self.jobs.max_attempts == 0 {
             return bad("jobs.max_attempts must be at least 1".into());
         }
@@ -619,6 +662,7 @@ mod tests {
                 "listen",
                 "merge",
                 "network",
+                "quota",
                 "registration"
             ]
         );

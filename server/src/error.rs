@@ -38,8 +38,8 @@ pub enum ApiError {
         key: &'static str,
         retry_after_s: u64,
     },
-    /// A concurrency limit is reached: 429 / RESOURCE_EXHAUSTED, with Retry-After; the message
-    /// names the limit.
+    /// A concurrency limit or a tenant quota is reached: 429 / RESOURCE_EXHAUSTED, with
+    /// Retry-After; the message names the limit.
     #[error("{message}; retry after {retry_after_s} s")]
     Busy { message: String, retry_after_s: u64 },
     /// The request took longer than allowed: 408 / DEADLINE_EXCEEDED.

@@ -18,5 +18,6 @@ pub mod listener;
 pub mod metrics;
 pub mod network;
 pub mod prepared;
+pub mod rate;
 pub mod serve;
 pub mod store;

@@ -7,7 +7,10 @@
 //!   descriptors. Start-up raises the soft `RLIMIT_NOFILE` to the hard limit and warns when the
 //!   connection limit does not fit under it.
 //! - **Header-read timeout** (`limits.header_read_timeout_s`): an HTTP/1.1 request's headers
-//!   must arrive within it (hyper's timer, also between keep-alive requests).
+//!   must arrive within it (hyper's timer, also between keep-alive requests), and on every
+//!   connection, HTTP/2 included, the first request must have begun within it: a client that
+//!   dribbles the HTTP/2 preface, its SETTINGS or its first HEADERS frame is dropped. (Later
+//!   HTTP/2 requests are bounded by the idle timeout.)
 //! - **Idle timeout** (`limits.idle_timeout_s`): a connection with no request in flight — no
 //!   handler running and no response body being sent (a `WatchGraph` stream counts as in
 //!   flight) — for this long is closed. This also closes a socket that never sends a byte,
@@ -52,6 +55,8 @@ const CLOSE_GRACE: Duration = Duration::from_secs(1);
 struct Activity {
     started: Instant,
     in_flight: AtomicUsize,
+    /// Requests begun on this connection.
+    requests: AtomicU64,
     /// Milliseconds since `started` of the last time `in_flight` became 0.
     idle_since_ms: AtomicU64,
 }
@@ -61,6 +66,7 @@ impl Activity {
         Arc::new(Self {
             started: Instant::now(),
             in_flight: AtomicUsize::new(0),
+            requests: AtomicU64::new(0),
             idle_since_ms: AtomicU64::new(0),
         })
     }
@@ -85,6 +91,7 @@ struct InFlight(Arc<Activity>);
 impl InFlight {
     fn enter(activity: &Arc<Activity>) -> Self {
         activity.in_flight.fetch_add(1, Ordering::AcqRel);
+        activity.requests.fetch_add(1, Ordering::AcqRel);
         Self(activity.clone())
     }
 }
@@ -266,7 +273,8 @@ async fn serve_one(
     let conn = builder.serve_connection_with_upgrades(TokioIo::new(stream), service);
     tokio::pin!(conn);
     let mut asked_to_close: Option<Instant> = None;
-    let check = (limits.idle_timeout / 4).clamp(Duration::from_millis(50), Duration::from_secs(1));
+    let check = (limits.idle_timeout.min(limits.header_read_timeout) / 4)
+        .clamp(Duration::from_millis(50), Duration::from_secs(1));
     loop {
         tokio::select! {
             r = conn.as_mut() => {
@@ -282,7 +290,13 @@ async fn serve_one(
                 }
             }
             () = tokio::time::sleep(check) => {
+                let first_request_late = activity.requests.load(Ordering::Acquire) == 0
+                    && activity.started.elapsed() >= limits.header_read_timeout;
                 match (asked_to_close, activity.idle_for()) {
+                    (None, Some(_)) if first_request_late => {
+                        tracing::debug!("dropping a connection whose first request did not arrive in time");
+                        return;
+                    }
                     (None, Some(idle)) if idle >= limits.idle_timeout => {
                         tracing::debug!(?idle, "closing an idle connection");
                         conn.as_mut().graceful_shutdown();

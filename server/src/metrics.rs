@@ -69,6 +69,8 @@ pub struct Metrics {
     pub registrations_rejected: AtomicU64,
     pub jobs_failed: AtomicU64,
     pub queue_full: AtomicU64,
+    /// Requests refused by a tenant quota (rate, maps, stored bytes).
+    pub quota_rejected: AtomicU64,
     pub registration_seconds: Histogram,
     /// Lookups of the workers' per-cloud caches: [encoder, fpfh] × [hits, misses].
     cache_lookups: [[AtomicU64; 2]; 2],
@@ -158,6 +160,12 @@ impl Metrics {
             "colabsfm_uploads_rejected_total",
             "Uploads refused (invalid or over limits).",
             self.upload_rejected.load(Ordering::Relaxed),
+        );
+        c(
+            &mut out,
+            "colabsfm_quota_rejected_total",
+            "Requests refused by a tenant quota (quota.*).",
+            self.quota_rejected.load(Ordering::Relaxed),
         );
         let _ = writeln!(out, "# HELP colabsfm_registrations_total Registrations computed.\n# TYPE colabsfm_registrations_total counter");
         let _ = writeln!(

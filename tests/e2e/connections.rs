@@ -92,6 +92,48 @@ fn idle_and_slow_sockets_are_closed() {
     );
 }
 
+/// HTTP/2 (gRPC's transport) is under the header-read timeout too: a client that sends the
+/// connection preface and then a SETTINGS frame a byte at a time is dropped after
+/// `limits.header_read_timeout_s`, long before the idle timeout.
+#[test]
+fn a_slow_http2_preface_is_dropped() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let s = Server::start(
+        dir.path(),
+        &[
+            "limits.idle_timeout_s=120",
+            "limits.header_read_timeout_s=1",
+        ],
+    );
+    let mut slow = TcpStream::connect(&s.addr).expect("connect");
+    slow.write_all(b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n")
+        .expect("preface");
+    // An empty SETTINGS frame (length 0, type 4, flags 0, stream 0), one byte per 300 ms.
+    let frame = [0u8, 0, 0, 4, 0, 0, 0, 0, 0];
+    let dripping = {
+        let mut slow = slow.try_clone().expect("clone");
+        std::thread::spawn(move || {
+            for b in frame.iter().cycle().take(60) {
+                if slow.write_all(&[*b]).is_err() {
+                    return;
+                }
+                std::thread::sleep(Duration::from_millis(300));
+            }
+        })
+    };
+    let t = Instant::now();
+    assert!(
+        closed_within(&mut slow, Duration::from_secs(8)),
+        "a dribbled HTTP/2 preface stays open past limits.header_read_timeout_s"
+    );
+    assert!(t.elapsed() < Duration::from_secs(8));
+    let _ = dripping.join();
+    assert_eq!(
+        get_status(&s.addr, "/healthz", Duration::from_secs(5)),
+        Some(200)
+    );
+}
+
 #[test]
 fn the_connection_limit_queues_new_connections() {
     let dir = tempfile::tempdir().expect("tempdir");

@@ -91,6 +91,11 @@ impl Server {
         }
     }
 
+    /// The server process's id (while it runs).
+    pub(crate) fn pid(&self) -> Option<u32> {
+        self.child.as_ref().map(Child::id)
+    }
+
     pub(crate) fn http(&self, path: &str) -> String {
         format!("http://{}{}", self.addr, path)
     }

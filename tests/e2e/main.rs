@@ -14,6 +14,7 @@
 
 mod harness;
 
+mod chaos;
 mod connections;
 mod fleet;
 mod graph;
@@ -22,3 +23,4 @@ mod maps;
 mod ops;
 mod refusals;
 mod register;
+mod tenancy;

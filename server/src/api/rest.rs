@@ -300,6 +300,57 @@ fn form_upload(
     }
 }
 
+/// A multipart upload's name, `auto_merge` and data (form fields over query arguments).
+async fn multipart_upload(
+    req: Request,
+    limit: u64,
+    q: &UploadQuery,
+) -> Result<(String, Option<bool>, UploadData), ApiError> {
+    let mp = Multipart::from_request(req, &())
+        .await
+        .map_err(|e| ApiError::InvalidArgument(format!("bad multipart request: {e}")))?;
+    let form = read_form(mp, limit).await?;
+    let format = parse_format(form.field("format").or(q.format.as_deref()))?;
+    let name = form
+        .field("name")
+        .map(str::to_string)
+        .or(q.name.clone())
+        .unwrap_or_default();
+    let auto_merge = parse_bool(
+        form.field("auto_merge").or(q.auto_merge.as_deref()),
+        "auto_merge",
+    )?;
+    let data = form_upload(form.files, format)?;
+    Ok((name, auto_merge, data))
+}
+
+/// The decoders of REST bodies without a server, for fuzzing (`server/fuzz`) and tests: what
+/// `POST /maps` makes of a multipart body, and `POST /register` of its JSON body.
+pub mod decode {
+    use super::*;
+
+    /// A multipart `POST /maps` body under `content_type` (with its boundary), `limit` bytes at
+    /// most: its name, `auto_merge` and upload data.
+    pub async fn multipart_upload(
+        content_type: &str,
+        body: Vec<u8>,
+        limit: u64,
+    ) -> Result<(String, Option<bool>, UploadData), ApiError> {
+        let req = Request::builder()
+            .method("POST")
+            .uri("/maps")
+            .header(header::CONTENT_TYPE, content_type)
+            .body(axum::body::Body::from(body))
+            .map_err(|e| ApiError::InvalidArgument(format!("bad request: {e}")))?;
+        super::multipart_upload(req, limit, &UploadQuery::default()).await
+    }
+
+    /// A `POST /register` JSON body.
+    pub fn register_json(body: &[u8]) -> Result<RegisterInput, ApiError> {
+        super::register_json(body, RegisterQuery::default(), None)
+    }
+}
+
 async fn upload(
     State(app): State<App>,
     QueryArgs(q): QueryArgs<UploadQuery>,
@@ -320,21 +371,7 @@ async fn upload(
     let app2 = app.clone();
     let input = with_timeout(&app, async move {
         if is_multipart(req.headers()) {
-            let mp = Multipart::from_request(req, &())
-                .await
-                .map_err(|e| ApiError::InvalidArgument(format!("bad multipart request: {e}")))?;
-            let form = read_form(mp, limit).await?;
-            let format = parse_format(form.field("format").or(q.format.as_deref()))?;
-            let name = form
-                .field("name")
-                .map(str::to_string)
-                .or(q.name.clone())
-                .unwrap_or_default();
-            let auto_merge = parse_bool(
-                form.field("auto_merge").or(q.auto_merge.as_deref()),
-                "auto_merge",
-            )?;
-            let data = form_upload(form.files, format)?;
+            let (name, auto_merge, data) = multipart_upload(req, limit, &q).await?;
             Ok(UploadInput {
                 name,
                 data,
@@ -432,6 +469,23 @@ struct RegisterJson {
     run_async: Option<bool>,
 }
 
+/// A register JSON body, with the query's `mode`, `method` and `async` as defaults.
+fn register_json(
+    body: &[u8],
+    q: RegisterQuery,
+    query_async: Option<bool>,
+) -> Result<RegisterInput, ApiError> {
+    let j: RegisterJson = serde_json::from_slice(body)
+        .map_err(|e| ApiError::InvalidArgument(format!("register body: {e}")))?;
+    Ok(RegisterInput {
+        source: Side::Map(j.source_map_id),
+        target: Side::Map(j.target_map_id),
+        mode: j.mode.or(q.mode),
+        method: j.method.or(q.method),
+        run_async: j.run_async.or(query_async).unwrap_or(false),
+    })
+}
+
 fn side_from_file(data: Vec<u8>, max_points: u64) -> Result<Side, ApiError> {
     let (cloud, _) = ingest::parse(
         &UploadData::Bytes {
@@ -519,15 +573,7 @@ async fn register(
             ),
         )
         .await?;
-        let j: RegisterJson = serde_json::from_slice(&body)
-            .map_err(|e| ApiError::InvalidArgument(format!("register body: {e}")))?;
-        RegisterInput {
-            source: Side::Map(j.source_map_id),
-            target: Side::Map(j.target_map_id),
-            mode: j.mode.or(q.mode),
-            method: j.method.or(q.method),
-            run_async: j.run_async.or(query_async).unwrap_or(false),
-        }
+        register_json(&body, q, query_async)?
     };
     let outcome = app.register(&p, input).await?;
     let status = if outcome.finished() {

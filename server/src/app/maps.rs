@@ -7,11 +7,13 @@ use colabsfm_proto::v1 as pb;
 use model::merge::descriptor::GlobalDescriptor;
 use model::merge::policy;
 
-use super::{AppState, ChangeKind, RegisterJob};
+use super::{require_write, AppState, ChangeKind, RegisterJob};
 use crate::convert;
 use crate::error::ApiError;
 use crate::ingest::{self, UploadData};
-use crate::store::{Enqueued, Inserted, JobKind, MapMeta, NewMap, Origin, Principal, UploadKey};
+use crate::store::{
+    Enqueued, Inserted, JobKind, MapMeta, NewMap, Object, Origin, Principal, QuotaBound, UploadKey,
+};
 
 /// An upload, as received by a front end.
 #[derive(Debug)]
@@ -44,6 +46,7 @@ pub fn check_idempotency_key(key: &str) -> Result<(), ApiError> {
 impl AppState {
     /// Parses, validates and stores an upload, then queues automatic merging.
     pub async fn upload(&self, p: &Principal, input: UploadInput) -> Result<pb::Map, ApiError> {
+        require_write(p)?;
         let name = input.name.trim().to_string();
         if name.chars().count() > 256 {
             return Err(ApiError::InvalidArgument(
@@ -75,6 +78,14 @@ impl AppState {
         let key = input.idempotency_key;
         if let Some(k) = &key {
             check_idempotency_key(k)?;
+        }
+        // A tenant at its map count is refused before the body is parsed (the bound itself is
+        // enforced when the map is stored; a replayed idempotent upload is not a new map).
+        if key.is_none() {
+            let usage = self.store.usage(&p.tenant_id).await?;
+            if let Some(bound) = usage.exceeded_by(0, &self.map_quota()) {
+                return Err(self.over_quota(p, bound));
+            }
         }
         let max_points = self.config.limits.max_points;
         let data = input.data;
@@ -119,10 +130,12 @@ impl AppState {
                 cloud: &cloud,
                 descriptor: &descriptor_json,
                 idempotency,
+                quota: self.map_quota(),
             })
             .await?;
         let meta = match meta {
             Inserted::Map(m) => m,
+            Inserted::OverQuota(bound) => return Err(self.over_quota(p, bound)),
             Inserted::KeyTaken(found) => {
                 let (k, d) = idempotency.unwrap_or_default();
                 return self.replay(p, k, d, found).await;
@@ -155,6 +168,31 @@ impl AppState {
         tracing::info!(map_id = %meta.id, tenant = %p.tenant_name, points = meta.num_points, format, "map stored");
         self.emit(&p.tenant_id, ChangeKind::MapAdded, &meta.id, "");
         Ok(convert::map_to_pb(&meta, jobs))
+    }
+
+    /// The 429 of an upload past the tenant's map quota.
+    fn over_quota(&self, p: &Principal, bound: QuotaBound) -> ApiError {
+        self.metrics.quota_rejected.fetch_add(1, Ordering::Relaxed);
+        self.metrics.upload_rejected.fetch_add(1, Ordering::Relaxed);
+        let message = match bound {
+            QuotaBound::Maps { limit } => format!(
+                "tenant {:?} stores {limit} maps (quota.max_maps = {limit}); delete maps first",
+                p.tenant_name
+            ),
+            QuotaBound::StoredBytes {
+                limit,
+                used,
+                needed,
+            } => format!(
+                "tenant {:?} stores {used} bytes of geometry and this map needs {needed} more \
+                 (quota.max_stored_bytes = {limit}); delete maps first",
+                p.tenant_name
+            ),
+        };
+        ApiError::Busy {
+            message,
+            retry_after_s: self.config.jobs.retry_after_s,
+        }
     }
 
     /// The answer to a retried upload: the map its idempotency key stored, with that upload's
@@ -235,9 +273,10 @@ impl AppState {
     }
 
     pub async fn get_map(&self, p: &Principal, id: &str) -> Result<pb::Map, ApiError> {
+        let tenant = self.read_scope(p, Object::Map, id).await?;
         let m = self
             .store
-            .get_map(&p.tenant_id, id)
+            .get_map(&tenant, id)
             .await?
             .ok_or_else(|| ApiError::not_found("map", id))?;
         Ok(convert::map_to_pb(&m, Vec::new()))
@@ -258,6 +297,7 @@ impl AppState {
         p: &Principal,
         id: &str,
     ) -> Result<pb::DeleteMapResponse, ApiError> {
+        require_write(p)?;
         if !self.store.delete_map(&p.tenant_id, id).await? {
             return Err(ApiError::not_found("map", id));
         }
@@ -270,9 +310,10 @@ impl AppState {
     /// The map's points as a binary PLY (points, normals when stored; viewpoints as extra
     /// properties when the PLY writer keeps them).
     pub async fn map_ply(&self, p: &Principal, id: &str) -> Result<Vec<u8>, ApiError> {
+        let tenant = self.read_scope(p, Object::Map, id).await?;
         let cloud = self
             .store
-            .load_cloud(&p.tenant_id, id)
+            .load_cloud(&tenant, id)
             .await?
             .ok_or_else(|| ApiError::not_found("map", id))?;
         tokio::task::spawn_blocking(move || ingest::to_ply(&cloud))

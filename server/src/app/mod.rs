@@ -23,7 +23,8 @@ use crate::config::Config;
 use crate::error::ApiError;
 use crate::metrics::Metrics;
 use crate::prepared::PreparedMaps;
-use crate::store::{Principal, Store};
+use crate::rate::RateLimiter;
+use crate::store::{MapQuota, Object, Principal, Role, Store};
 
 /// What a graph event reports: a change of a tenant's graph, or (first event of a watch) the
 /// graph as it is.
@@ -81,6 +82,8 @@ pub struct AppState {
     /// Uploads being received, parsed or stored (`limits.max_concurrent_uploads` permits): the
     /// bound on the memory uploads hold.
     pub upload_slots: Arc<tokio::sync::Semaphore>,
+    /// Per-tenant request rate (`quota.requests_per_s`, `quota.burst`).
+    pub rate: RateLimiter,
 }
 
 pub type App = Arc<AppState>;
@@ -135,6 +138,7 @@ impl AppState {
             upload_slots: Arc::new(tokio::sync::Semaphore::new(
                 config.limits.max_concurrent_uploads.max(1),
             )),
+            rate: RateLimiter::new(config.quota.requests_per_s, config.quota.burst),
             config,
         })
     }
@@ -187,12 +191,67 @@ impl AppState {
             .ok_or_else(|| {
                 ApiError::Unauthenticated("authorization must be 'Bearer <key>'".into())
             })?;
-        self.store
+        let p = self
+            .store
             .authenticate(key)
             .await?
-            .ok_or_else(|| ApiError::Unauthenticated("unknown or revoked API key".into()))
+            .ok_or_else(|| ApiError::Unauthenticated("unknown or revoked API key".into()))?;
+        if let Err(wait) = self.rate.check(&p.tenant_id) {
+            self.metrics.quota_rejected.fetch_add(1, Ordering::Relaxed);
+            return Err(ApiError::Busy {
+                message: format!(
+                    "tenant {:?} is over its request rate (quota.requests_per_s = {}, \
+                     quota.burst = {})",
+                    p.tenant_name, self.config.quota.requests_per_s, self.config.quota.burst
+                ),
+                retry_after_s: wait.as_secs_f64().ceil().max(1.0) as u64,
+            });
+        }
+        Ok(p)
     }
 
+    /// The tenant whose object `id` the caller reads: its own, or for operator keys the
+    /// object's owner (any tenant). Unknown ids fall back to the caller's tenant, where they
+    /// answer 404 like any other.
+    pub async fn read_scope(
+        &self,
+        p: &Principal,
+        object: Object,
+        id: &str,
+    ) -> Result<String, ApiError> {
+        if p.role == Role::Operator {
+            if let Some(owner) = self.store.owner_of(object, id).await? {
+                return Ok(owner);
+            }
+        }
+        Ok(p.tenant_id.clone())
+    }
+
+    /// The tenant's map bounds (`quota.max_maps`, `quota.max_stored_bytes`).
+    pub fn map_quota(&self) -> MapQuota {
+        MapQuota {
+            max_maps: self.config.quota.max_maps,
+            max_stored_bytes: self.config.quota.max_stored_bytes,
+        }
+    }
+}
+
+/// 403 unless the key may write (operator keys read every tenant but write only when granted).
+pub fn require_write(p: &Principal) -> Result<(), ApiError> {
+    if p.can_write {
+        return Ok(());
+    }
+    Err(ApiError::PermissionDenied(match p.role {
+        Role::Operator => "operator keys read every tenant but write nothing unless granted \
+                           (admin create-key --operator --grant-write)"
+            .into(),
+        Role::User => {
+            "this key is read-only: it cannot upload, delete or register (no writes)".into()
+        }
+    }))
+}
+
+impl AppState {
     /// Tells graph watchers of a change.
     pub fn emit(&self, tenant_id: &str, kind: ChangeKind, map_id: &str, registration_id: &str) {
         let _ = self.changes.send(GraphChange {

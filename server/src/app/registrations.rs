@@ -11,10 +11,12 @@ use model::Mode;
 use serde::{Deserialize, Serialize};
 use tokio::sync::broadcast;
 
-use super::AppState;
+use super::{require_write, AppState};
 use crate::convert;
 use crate::error::ApiError;
-use crate::store::{Enqueued, JobKind, JobRow, Origin, Principal, QueueBound, RegistrationRow};
+use crate::store::{
+    Enqueued, JobKind, JobRow, Object, Origin, Principal, QueueBound, RegistrationRow,
+};
 
 /// The request stored with a registration job (inline clouds live in `job_clouds`: slot 0 is the
 /// source, 1 the target).
@@ -74,6 +76,7 @@ impl AppState {
         p: &Principal,
         input: RegisterInput,
     ) -> Result<RegisterOutcome, ApiError> {
+        require_write(p)?;
         if self.is_shutting_down() {
             return Err(ApiError::Unavailable("server is shutting down".into()));
         }
@@ -245,18 +248,20 @@ impl AppState {
         p: &Principal,
         id: &str,
     ) -> Result<pb::Registration, ApiError> {
+        let tenant = self.read_scope(p, Object::Registration, id).await?;
         let r = self
             .store
-            .get_registration(&p.tenant_id, id)
+            .get_registration(&tenant, id)
             .await?
             .ok_or_else(|| ApiError::not_found("registration", id))?;
         Ok(convert::registration_to_pb(&r))
     }
 
     pub async fn get_job(&self, p: &Principal, id: &str) -> Result<pb::Job, ApiError> {
+        let tenant = self.read_scope(p, Object::Job, id).await?;
         let j = self
             .store
-            .get_job(&p.tenant_id, id)
+            .get_job(&tenant, id)
             .await?
             .ok_or_else(|| ApiError::not_found("job", id))?;
         Ok(convert::job_to_pb(&j))

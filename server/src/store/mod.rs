@@ -37,6 +37,24 @@ pub enum StoreError {
     },
 }
 
+/// Maps and stored geometry bytes of a tenant.
+async fn usage_in<'e, E>(db: E, tenant_id: &str) -> Result<Usage, StoreError>
+where
+    E: sqlx::Executor<'e, Database = sqlx::Sqlite>,
+{
+    // length() of a BLOB is read from the record header; the geometry is not loaded.
+    let (maps, bytes): (i64, i64) = sqlx::query_as(
+        "SELECT COUNT(*), COALESCE(SUM(LENGTH(cloud)), 0) FROM maps WHERE tenant_id = ?",
+    )
+    .bind(tenant_id)
+    .fetch_one(db)
+    .await?;
+    Ok(Usage {
+        maps: u64::try_from(maps).unwrap_or(0),
+        stored_bytes: u64::try_from(bytes).unwrap_or(0),
+    })
+}
+
 /// Milliseconds since the Unix epoch.
 pub fn now_ms() -> i64 {
     std::time::SystemTime::now()
@@ -70,6 +88,8 @@ pub struct KeyInfo {
     /// Tenant name.
     pub tenant: String,
     pub role: Role,
+    /// Whether the key may upload, delete and register.
+    pub can_write: bool,
     pub label: String,
     /// Milliseconds since the Unix epoch.
     pub created_at: i64,
@@ -80,9 +100,10 @@ pub struct KeyInfo {
 /// Role of an API key.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Role {
-    /// Reads and writes its own tenant's objects.
+    /// Reads (and, unless read-only, writes) its own tenant's objects.
     User,
-    /// A user that also reads every tenant's graph.
+    /// Reads every tenant's graph, maps, registrations and jobs; writes (its own tenant's
+    /// objects) only when granted.
     Operator,
 }
 
@@ -171,6 +192,78 @@ pub struct Principal {
     pub tenant_id: String,
     pub tenant_name: String,
     pub role: Role,
+    /// Whether the key may upload, delete and register ([`KeyInfo::can_write`]).
+    pub can_write: bool,
+}
+
+/// A kind of tenant-owned object that has an id.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Object {
+    Map,
+    Registration,
+    Job,
+}
+
+impl Object {
+    fn table(self) -> &'static str {
+        match self {
+            Object::Map => "maps",
+            Object::Registration => "registrations",
+            Object::Job => "jobs",
+        }
+    }
+}
+
+/// Per-tenant bounds [`Store::insert_map`] enforces in the transaction that stores the map.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct MapQuota {
+    pub max_maps: u64,
+    /// Bytes of encoded geometry (`maps.cloud`).
+    pub max_stored_bytes: u64,
+}
+
+impl MapQuota {
+    /// No bound.
+    pub const NONE: MapQuota = MapQuota {
+        max_maps: u64::MAX,
+        max_stored_bytes: u64::MAX,
+    };
+}
+
+/// Which bound of a [`MapQuota`] an upload would exceed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum QuotaBound {
+    /// `quota.max_maps`.
+    Maps { limit: u64 },
+    /// `quota.max_stored_bytes`: the tenant stores `used` bytes, the map needs `needed` more.
+    StoredBytes { limit: u64, used: u64, needed: u64 },
+}
+
+/// What a tenant stores.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Usage {
+    pub maps: u64,
+    /// Bytes of encoded geometry.
+    pub stored_bytes: u64,
+}
+
+impl Usage {
+    /// The bound one more map of `needed` bytes would exceed, if any.
+    pub fn exceeded_by(&self, needed: u64, quota: &MapQuota) -> Option<QuotaBound> {
+        if self.maps >= quota.max_maps {
+            return Some(QuotaBound::Maps {
+                limit: quota.max_maps,
+            });
+        }
+        if self.stored_bytes.saturating_add(needed) > quota.max_stored_bytes {
+            return Some(QuotaBound::StoredBytes {
+                limit: quota.max_stored_bytes,
+                used: self.stored_bytes,
+                needed,
+            });
+        }
+        None
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Eq, sqlx::FromRow)]
@@ -206,6 +299,8 @@ pub struct NewMap<'a> {
     /// The client's idempotency key and the upload's digest, stored with the map in one
     /// transaction ([`Store::upload_key`]).
     pub idempotency: Option<(&'a str, &'a str)>,
+    /// The tenant's bounds, checked in the same transaction.
+    pub quota: MapQuota,
 }
 
 /// A stored idempotency key ([`Store::upload_key`]).
@@ -216,12 +311,22 @@ pub struct UploadKey {
     pub merge_job_ids: Vec<String>,
 }
 
+/// What [`Store::check`] looked at.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Checked {
+    pub maps: u64,
+    pub registrations: u64,
+    pub jobs: u64,
+}
+
 /// Outcome of [`Store::insert_map`].
 #[derive(Debug)]
 pub enum Inserted {
     Map(MapMeta),
     /// Another upload with the same idempotency key was stored first.
     KeyTaken(UploadKey),
+    /// Storing the map would exceed the tenant's quota; nothing was stored.
+    OverQuota(QuotaBound),
 }
 
 /// A stored registration (one row of `registrations`).
@@ -400,6 +505,84 @@ impl Store {
         Ok(())
     }
 
+    /// Checks the stored data's invariants (`colabsfm admin check`, the crash campaign): SQLite's
+    /// integrity and foreign-key checks, every map's geometry decodes to its recorded point
+    /// count, no geometry kept for finished jobs, no running job without a lease, no job past
+    /// its attempts. Reads every map's geometry once, row by row. Returns the violations
+    /// (empty: clean) and what was checked.
+    pub async fn check(&self) -> Result<(Vec<String>, Checked), StoreError> {
+        use tokio_stream::StreamExt;
+        let mut bad = Vec::new();
+        let integrity: Vec<String> = sqlx::query_scalar("PRAGMA integrity_check")
+            .fetch_all(&self.pool)
+            .await?;
+        if integrity != ["ok"] {
+            bad.extend(
+                integrity
+                    .into_iter()
+                    .map(|m| format!("integrity_check: {m}")),
+            );
+        }
+        let fk = sqlx::query("PRAGMA foreign_key_check")
+            .fetch_all(&self.pool)
+            .await?;
+        for r in fk {
+            let table: String = r.try_get(0)?;
+            let parent: String = r.try_get(2)?;
+            bad.push(format!(
+                "foreign_key_check: a row of {table} points at a missing {parent}"
+            ));
+        }
+        let mut checked = Checked::default();
+        let mut maps = sqlx::query("SELECT id, num_points, cloud FROM maps").fetch(&self.pool);
+        while let Some(r) = maps.next().await {
+            let r = r?;
+            let id: String = r.try_get(0)?;
+            let n: i64 = r.try_get(1)?;
+            let blob: Vec<u8> = r.try_get(2)?;
+            checked.maps += 1;
+            match codec::decode(&blob) {
+                Ok(c) if c.len() as i64 == n => {}
+                Ok(c) => bad.push(format!("map {id}: {} points stored, {n} recorded", c.len())),
+                Err(e) => bad.push(format!("map {id}: geometry does not decode: {e}")),
+            }
+        }
+        drop(maps);
+        let orphans: Vec<String> = sqlx::query_scalar(
+            "SELECT DISTINCT c.job_id FROM job_clouds c JOIN jobs j ON j.id = c.job_id \
+             WHERE j.state IN ('done', 'failed')",
+        )
+        .fetch_all(&self.pool)
+        .await?;
+        bad.extend(
+            orphans
+                .into_iter()
+                .map(|j| format!("job {j}: finished, geometry kept")),
+        );
+        let jobs = sqlx::query("SELECT id, state, attempts, max_attempts, lease_until FROM jobs")
+            .fetch_all(&self.pool)
+            .await?;
+        for r in jobs {
+            let id: String = r.try_get(0)?;
+            let state: String = r.try_get(1)?;
+            let (attempts, max): (i64, i64) = (r.try_get(2)?, r.try_get(3)?);
+            let lease: Option<i64> = r.try_get(4)?;
+            checked.jobs += 1;
+            if state == "running" && lease.is_none() {
+                bad.push(format!("job {id}: running without a lease"));
+            }
+            if attempts > max {
+                bad.push(format!("job {id}: {attempts} attempts of at most {max}"));
+            }
+        }
+        checked.registrations = sqlx::query_scalar::<_, i64>("SELECT COUNT(*) FROM registrations")
+            .fetch_one(&self.pool)
+            .await?
+            .try_into()
+            .unwrap_or(0);
+        Ok((bad, checked))
+    }
+
     /// Closes the pool (waits for connections to be returned).
     pub async fn close(&self) {
         self.pool.close().await;
@@ -451,6 +634,7 @@ impl Store {
         &self,
         tenant_id: &str,
         role: Role,
+        can_write: bool,
         label: &str,
         expires_at: Option<i64>,
     ) -> Result<NewKey, StoreError> {
@@ -464,8 +648,8 @@ impl Store {
         );
         let id = new_id("key");
         sqlx::query(
-            "INSERT INTO api_keys (key_hash, tenant_id, role, label, created_at, id, expires_at) \
-             VALUES (?, ?, ?, ?, ?, ?, ?)",
+            "INSERT INTO api_keys (key_hash, tenant_id, role, label, created_at, id, expires_at, \
+             can_write) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
         )
         .bind(hash_key(&key))
         .bind(tenant_id)
@@ -474,6 +658,7 @@ impl Store {
         .bind(now_ms())
         .bind(&id)
         .bind(expires_at)
+        .bind(can_write)
         .execute(&self.pool)
         .await?;
         Ok(NewKey { id, key })
@@ -494,7 +679,7 @@ impl Store {
     /// Every key (never its secret), by tenant name then creation; one tenant's when given.
     pub async fn list_keys(&self, tenant_id: Option<&str>) -> Result<Vec<KeyInfo>, StoreError> {
         let rows = sqlx::query(
-            "SELECT k.id, t.name, k.role, k.label, k.created_at, k.expires_at, k.revoked \
+            "SELECT k.id, t.name, k.role, k.label, k.created_at, k.expires_at, k.revoked, k.can_write \
              FROM api_keys k JOIN tenants t ON t.id = k.tenant_id \
              WHERE ? IS NULL OR k.tenant_id = ? ORDER BY t.name, k.created_at, k.rowid",
         )
@@ -515,6 +700,7 @@ impl Store {
                     created_at: r.try_get(4)?,
                     expires_at: r.try_get(5)?,
                     revoked: r.try_get(6)?,
+                    can_write: r.try_get(7)?,
                 })
             })
             .collect()
@@ -523,7 +709,8 @@ impl Store {
     /// The principal of a key; None for unknown, revoked or expired keys.
     pub async fn authenticate(&self, key: &str) -> Result<Option<Principal>, StoreError> {
         let row = sqlx::query(
-            "SELECT k.tenant_id, t.name, k.role FROM api_keys k JOIN tenants t ON t.id = k.tenant_id \
+            "SELECT k.tenant_id, t.name, k.role, k.can_write FROM api_keys k \
+             JOIN tenants t ON t.id = k.tenant_id \
              WHERE k.key_hash = ? AND k.revoked = 0 AND (k.expires_at IS NULL OR k.expires_at > ?)",
         )
         .bind(hash_key(key))
@@ -538,7 +725,25 @@ impl Store {
             role: Role::parse(&role).ok_or_else(|| {
                 StoreError::Corrupt(format!("API key with unknown role {role:?}"))
             })?,
+            can_write: row.try_get(3)?,
         }))
+    }
+
+    /// The tenant owning the object with this id, if any (operators' reads across tenants).
+    pub async fn owner_of(&self, object: Object, id: &str) -> Result<Option<String>, StoreError> {
+        let sql = sqlx::AssertSqlSafe(format!(
+            "SELECT tenant_id FROM {} WHERE id = ?",
+            object.table()
+        ));
+        Ok(sqlx::query_scalar(sql)
+            .bind(id)
+            .fetch_optional(&self.pool)
+            .await?)
+    }
+
+    /// What the tenant stores now.
+    pub async fn usage(&self, tenant_id: &str) -> Result<Usage, StoreError> {
+        usage_in(&self.pool, tenant_id).await
     }
 
     // ---- maps ----
@@ -599,6 +804,17 @@ impl Store {
                 }
                 Err(e) => return Err(e.into()),
             }
+        }
+        // Counted after the insert, in its transaction: the write lock is held, so concurrent
+        // uploads of the tenant cannot both fit under the bound.
+        let after = usage_in(&mut *tx, m.tenant_id).await?;
+        let before = Usage {
+            maps: after.maps.saturating_sub(1),
+            stored_bytes: after.stored_bytes.saturating_sub(blob.len() as u64),
+        };
+        if let Some(bound) = before.exceeded_by(blob.len() as u64, &m.quota) {
+            tx.rollback().await?;
+            return Ok(Inserted::OverQuota(bound));
         }
         tx.commit().await?;
         self.get_map(m.tenant_id, &id)
@@ -964,9 +1180,31 @@ impl Store {
     /// lease until `now + lease` and counts the attempt. Fair between tenants: the job of the
     /// tenant with the fewest jobs running now, then the oldest, so one tenant's flood does not
     /// starve another's request.
+    ///
+    /// A running job whose lease expired after its last attempt (its process died each time:
+    /// a job that crashes the server is not retried forever) becomes failed instead.
     pub async fn claim_job(&self, lease: Duration) -> Result<Option<JobRow>, StoreError> {
         let now = now_ms();
         let until = now + lease.as_millis() as i64;
+        let mut tx = self.pool.begin().await?;
+        let spent: Vec<String> = sqlx::query_scalar(
+            "UPDATE jobs SET state = 'failed', lease_until = NULL, updated_at = ?, \
+             error = 'lease expired on the last attempt (the process running it stopped)' \
+             WHERE state = 'running' AND lease_until < ? AND attempts >= max_attempts \
+             RETURNING id",
+        )
+        .bind(now)
+        .bind(now)
+        .fetch_all(&mut *tx)
+        .await?;
+        for id in &spent {
+            sqlx::query("DELETE FROM job_clouds WHERE job_id = ?")
+                .bind(id)
+                .execute(&mut *tx)
+                .await?;
+            tracing::warn!(job_id = %id, "job failed: its lease expired on the last attempt");
+        }
+        tx.commit().await?;
         Ok(sqlx::query_as::<_, JobRow>(
             "UPDATE jobs SET state = 'running', lease_until = ?, attempts = attempts + 1, \
              updated_at = ? \
@@ -1104,6 +1342,7 @@ impl Store {
 
     /// Records a failed attempt: back to queued while attempts remain and `retry`, else failed.
     pub async fn fail_job(&self, job_id: &str, error: &str, retry: bool) -> Result<(), StoreError> {
+        let mut tx = self.pool.begin().await?;
         sqlx::query(
             "UPDATE jobs SET state = CASE WHEN ? AND attempts < max_attempts THEN 'queued' \
              ELSE 'failed' END, error = ?, lease_until = NULL, updated_at = ? \
@@ -1113,8 +1352,18 @@ impl Store {
         .bind(error)
         .bind(now_ms())
         .bind(job_id)
-        .execute(&self.pool)
+        .execute(&mut *tx)
         .await?;
+        // A job that will not run again keeps no geometry.
+        sqlx::query(
+            "DELETE FROM job_clouds WHERE job_id = ? \
+             AND (SELECT state FROM jobs WHERE id = ?) = 'failed'",
+        )
+        .bind(job_id)
+        .bind(job_id)
+        .execute(&mut *tx)
+        .await?;
+        tx.commit().await?;
         Ok(())
     }
 
@@ -1132,14 +1381,34 @@ impl Store {
     }
 
     /// Re-queues every running job (at start-up of the only process using this SQLite file,
-    /// nothing can still be running them). Returns how many.
+    /// nothing can still be running them) that has attempts left; one whose last attempt was
+    /// interrupted fails, so a job that kills the process is not run at every start. Returns
+    /// how many were re-queued.
     pub async fn requeue_all_running(&self) -> Result<u64, StoreError> {
+        let mut tx = self.pool.begin().await?;
+        let now = now_ms();
+        let spent: Vec<String> = sqlx::query_scalar(
+            "UPDATE jobs SET state = 'failed', lease_until = NULL, updated_at = ?, \
+             error = 'the process stopped during its last attempt' \
+             WHERE state = 'running' AND attempts >= max_attempts RETURNING id",
+        )
+        .bind(now)
+        .fetch_all(&mut *tx)
+        .await?;
+        for id in &spent {
+            sqlx::query("DELETE FROM job_clouds WHERE job_id = ?")
+                .bind(id)
+                .execute(&mut *tx)
+                .await?;
+            tracing::warn!(job_id = %id, "job failed: the process stopped during its last attempt");
+        }
         let r = sqlx::query(
             "UPDATE jobs SET state = 'queued', lease_until = NULL, updated_at = ? WHERE state = 'running'",
         )
-        .bind(now_ms())
-        .execute(&self.pool)
+        .bind(now)
+        .execute(&mut *tx)
         .await?;
+        tx.commit().await?;
         Ok(r.rows_affected())
     }
 
@@ -1337,14 +1606,25 @@ mod tests {
             Err(StoreError::Conflict(_))
         ));
         let key = s
-            .create_key(&a.id, Role::Operator, "ops", None)
+            .create_key(&a.id, Role::Operator, false, "ops", None)
             .await
             .unwrap()
             .key;
         let p = s.authenticate(&key).await.unwrap().unwrap();
         assert_eq!(
-            (p.tenant_id.as_str(), p.role),
-            (a.id.as_str(), Role::Operator)
+            (p.tenant_id.as_str(), p.role, p.can_write),
+            (a.id.as_str(), Role::Operator, false)
+        );
+        let granted = s
+            .create_key(&a.id, Role::Operator, true, "ops-rw", None)
+            .await
+            .unwrap();
+        let p = s.authenticate(&granted.key).await.unwrap().unwrap();
+        assert!(p.can_write);
+        let listed = s.list_keys(None).await.unwrap();
+        assert_eq!(
+            listed.iter().map(|k| k.can_write).collect::<Vec<_>>(),
+            [false, true]
         );
         assert!(s.authenticate("csfm_wrong").await.unwrap().is_none());
         let stored: String = sqlx::query_scalar("SELECT key_hash FROM api_keys")
@@ -1357,20 +1637,245 @@ mod tests {
         assert!(!s.revoke_key(&key).await.unwrap(), "already revoked");
     }
 
+    /// An operator key made before migration 0006 loses its writes; a user key keeps them.
+    #[tokio::test]
+    async fn old_operator_keys_become_read_only() {
+        let dir = tempfile::tempdir().unwrap();
+        let url = format!("sqlite://{}", dir.path().join("v5.db").display());
+        {
+            let opts = SqliteConnectOptions::from_str(&url)
+                .unwrap()
+                .create_if_missing(true);
+            let pool = SqlitePool::connect_with(opts).await.unwrap();
+            sqlx::migrate!("../migrations")
+                .run_to(5, &pool)
+                .await
+                .unwrap();
+            sqlx::query("INSERT INTO tenants (id, name, created_at) VALUES ('t', 'old', 1)")
+                .execute(&pool)
+                .await
+                .unwrap();
+            for (hash, role) in [
+                (hash_key("csfm_op"), "operator"),
+                (hash_key("csfm_u"), "user"),
+            ] {
+                sqlx::query(
+                    "INSERT INTO api_keys (key_hash, tenant_id, role, label, created_at) \
+                     VALUES (?, 't', ?, '', 1)",
+                )
+                .bind(hash)
+                .bind(role)
+                .execute(&pool)
+                .await
+                .unwrap();
+            }
+            pool.close().await;
+        }
+        let s = Store::open(&url).await.unwrap();
+        let op = s.authenticate("csfm_op").await.unwrap().unwrap();
+        let user = s.authenticate("csfm_u").await.unwrap().unwrap();
+        assert_eq!((op.role, op.can_write), (Role::Operator, false));
+        assert_eq!((user.role, user.can_write), (Role::User, true));
+    }
+
+    /// Quotas hold in the inserting transaction: the map that would exceed one is not stored,
+    /// other tenants are not affected, and a deletion frees its share.
+    #[tokio::test]
+    async fn map_quota_is_enforced_per_tenant() {
+        let s = mem().await;
+        let a = s.create_tenant("a").await.unwrap();
+        let b = s.create_tenant("b").await.unwrap();
+        let c = cloud(50);
+        let bytes = codec::encode(&c).len() as u64;
+        let insert = |tenant: String, quota: MapQuota| {
+            let (s, c) = (&s, &c);
+            async move {
+                s.insert_map(NewMap {
+                    tenant_id: &tenant,
+                    name: "m",
+                    format: "ply",
+                    cloud: c,
+                    descriptor: "[]",
+                    idempotency: None,
+                    quota,
+                })
+                .await
+                .unwrap()
+            }
+        };
+        let two = MapQuota {
+            max_maps: 2,
+            max_stored_bytes: u64::MAX,
+        };
+        let mut first = None;
+        for _ in 0..2 {
+            let Inserted::Map(m) = insert(a.id.clone(), two).await else {
+                panic!("under the quota")
+            };
+            first.get_or_insert(m.id);
+        }
+        assert!(matches!(
+            insert(a.id.clone(), two).await,
+            Inserted::OverQuota(QuotaBound::Maps { limit: 2 })
+        ));
+        assert_eq!(
+            s.count_maps(&a.id).await.unwrap(),
+            2,
+            "refused map not stored"
+        );
+        assert!(matches!(insert(b.id.clone(), two).await, Inserted::Map(_)));
+        let used = s.usage(&a.id).await.unwrap();
+        assert_eq!(
+            used,
+            Usage {
+                maps: 2,
+                stored_bytes: 2 * bytes
+            }
+        );
+        let tight = MapQuota {
+            max_maps: 10,
+            max_stored_bytes: 3 * bytes - 1,
+        };
+        assert_eq!(
+            match insert(a.id.clone(), tight).await {
+                Inserted::OverQuota(b) => b,
+                other => panic!("{other:?}"),
+            },
+            QuotaBound::StoredBytes {
+                limit: 3 * bytes - 1,
+                used: 2 * bytes,
+                needed: bytes
+            }
+        );
+        assert!(s
+            .delete_map(&a.id, first.as_deref().unwrap())
+            .await
+            .unwrap());
+        assert!(matches!(
+            insert(a.id.clone(), tight).await,
+            Inserted::Map(_)
+        ));
+        assert_eq!(
+            s.owner_of(Object::Map, first.as_deref().unwrap())
+                .await
+                .unwrap(),
+            None
+        );
+    }
+
+    /// `check` is clean on a consistent store and names a corrupt map and geometry kept for a
+    /// finished job; a failed job's geometry is removed.
+    #[tokio::test]
+    async fn check_finds_violations() {
+        let s = mem().await;
+        let a = s.create_tenant("a").await.unwrap();
+        let c = cloud(20);
+        let Inserted::Map(m) = s
+            .insert_map(NewMap {
+                tenant_id: &a.id,
+                name: "m",
+                format: "ply",
+                cloud: &c,
+                descriptor: "[]",
+                idempotency: None,
+                quota: MapQuota::NONE,
+            })
+            .await
+            .unwrap()
+        else {
+            panic!("stored")
+        };
+        let Enqueued::Job(j) = s
+            .enqueue_job(&a.id, JobKind::Register, b"{}", &[(0, &c)], 1, None)
+            .await
+            .unwrap()
+        else {
+            panic!("queued")
+        };
+        let (bad, checked) = s.check().await.unwrap();
+        assert!(bad.is_empty(), "{bad:?}");
+        assert_eq!((checked.maps, checked.jobs), (1, 1));
+        let claimed = s.claim_job(Duration::from_secs(30)).await.unwrap().unwrap();
+        assert_eq!(claimed.id, j.id);
+        s.fail_job(&j.id, "boom", true).await.unwrap();
+        assert!(
+            s.job_clouds(&j.id).await.unwrap().is_empty(),
+            "failed: no geometry kept"
+        );
+        sqlx::query("INSERT INTO job_clouds (job_id, slot, cloud) VALUES (?, 0, x'00')")
+            .bind(&j.id)
+            .execute(&s.pool)
+            .await
+            .unwrap();
+        sqlx::query("UPDATE maps SET cloud = x'0102' WHERE id = ?")
+            .bind(&m.id)
+            .execute(&s.pool)
+            .await
+            .unwrap();
+        let (bad, _) = s.check().await.unwrap();
+        assert_eq!(bad.len(), 2, "{bad:?}");
+        assert!(
+            bad[0].contains(&m.id) && bad[0].contains("does not decode"),
+            "{bad:?}"
+        );
+        assert!(bad[1].contains("finished, geometry kept"), "{bad:?}");
+    }
+
+    /// A job whose process died on its last attempt fails instead of running forever.
+    #[tokio::test]
+    async fn a_job_that_keeps_dying_fails() {
+        let s = mem().await;
+        let a = s.create_tenant("a").await.unwrap();
+        s.enqueue_job(&a.id, JobKind::Register, b"{}", &[], 2, None)
+            .await
+            .unwrap();
+        let short = Duration::from_millis(1);
+        for attempt in 1..=2 {
+            let j = s.claim_job(short).await.unwrap().expect("claimable");
+            assert_eq!(j.attempts, attempt);
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+        assert!(s.claim_job(short).await.unwrap().is_none());
+        // The same at start-up: a job interrupted on its last attempt is not re-queued.
+        s.enqueue_job(&a.id, JobKind::Register, b"{}", &[], 1, None)
+            .await
+            .unwrap();
+        s.claim_job(Duration::from_secs(60))
+            .await
+            .unwrap()
+            .expect("claimable");
+        assert_eq!(s.requeue_all_running().await.unwrap(), 0);
+        assert!(s.claim_job(short).await.unwrap().is_none());
+        let (bad, checked) = s.check().await.unwrap();
+        assert!(bad.is_empty(), "{bad:?}");
+        assert_eq!(checked.jobs, 2);
+        let states: Vec<String> = sqlx::query_scalar("SELECT state FROM jobs")
+            .fetch_all(&s.pool)
+            .await
+            .unwrap();
+        assert_eq!(states, ["failed", "failed"]);
+    }
+
     #[tokio::test]
     async fn keys_have_ids_expire_and_rotate() {
         let s = mem().await;
         let a = s.create_tenant("a").await.unwrap();
         let b = s.create_tenant("b").await.unwrap();
-        let old = s.create_key(&a.id, Role::User, "old", None).await.unwrap();
+        let old = s
+            .create_key(&a.id, Role::User, true, "old", None)
+            .await
+            .unwrap();
         // Rotation: a second key is valid alongside the first until the first is revoked.
-        let new = s.create_key(&a.id, Role::User, "new", None).await.unwrap();
+        let new = s
+            .create_key(&a.id, Role::User, true, "new", None)
+            .await
+            .unwrap();
         let expired = s
-            .create_key(&b.id, Role::User, "gone", Some(now_ms() - 1))
+            .create_key(&b.id, Role::User, true, "gone", Some(now_ms() - 1))
             .await
             .unwrap();
         let later = s
-            .create_key(&b.id, Role::User, "later", Some(now_ms() + 3_600_000))
+            .create_key(&b.id, Role::User, true, "later", Some(now_ms() + 3_600_000))
             .await
             .unwrap();
         assert!(s.authenticate(&old.key).await.unwrap().is_some());
@@ -1412,6 +1917,7 @@ mod tests {
                 cloud: &c,
                 descriptor: "[]",
                 idempotency: None,
+                quota: MapQuota::NONE,
             })
             .await
             .unwrap();
