@@ -263,7 +263,11 @@ pub async fn run(args: ServeArgs) -> anyhow::Result<()> {
     let grpc = tonic::service::Routes::new(map_service)
         .add_service(health_service)
         .add_service(reflection)
-        .into_axum_router();
+        .into_axum_router()
+        .layer(axum::middleware::from_fn_with_state(
+            app.clone(),
+            crate::api::deadline::grpc_body_deadline,
+        ));
     let router = rest::router(app.clone())
         .merge(grpc)
         .fallback(no_route)

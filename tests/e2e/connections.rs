@@ -226,3 +226,60 @@ fn readyz_answers_503_while_draining() {
     assert!(s.wait_exit(), "graceful shutdown exits 0");
     drop(stalled);
 }
+
+/// A unary gRPC request whose message never arrives (headers, then two bytes of the 5-byte
+/// frame header) is answered DEADLINE_EXCEEDED after `limits.request_timeout_s`, instead of
+/// holding the request open for as long as the client wants.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stalled_grpc_message_gets_deadline_exceeded() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let key = crate::harness::key(dir.path(), "acme", false);
+    let s = Server::start(
+        dir.path(),
+        &["limits.request_timeout_s=1", "limits.idle_timeout_s=120"],
+    );
+    let tcp = tokio::net::TcpStream::connect(&s.addr)
+        .await
+        .expect("connect");
+    let (client, conn) = h2::client::handshake(tcp).await.expect("h2 handshake");
+    tokio::spawn(conn);
+    let mut client = client.ready().await.expect("ready");
+    let req = http::Request::builder()
+        .method("POST")
+        .uri(format!("http://{}/colabsfm.v1.MapService/ListMaps", s.addr))
+        .header("content-type", "application/grpc")
+        .header("te", "trailers")
+        .header("authorization", format!("Bearer {key}"))
+        .body(())
+        .expect("request");
+    let (response, mut body) = client.send_request(req, false).expect("send");
+    body.send_data(axum::body::Bytes::from_static(&[0, 0]), false)
+        .expect("partial frame");
+    let t = Instant::now();
+    let response = tokio::time::timeout(Duration::from_secs(10), response)
+        .await
+        .expect("an answer within 10 s")
+        .expect("response");
+    // tonic answers errors as trailers-only responses: grpc-status in the headers.
+    let status = response
+        .headers()
+        .get("grpc-status")
+        .and_then(|v| v.to_str().ok())
+        .map(str::to_string);
+    let mut resp_body = response.into_body();
+    let trailers = if status.is_none() {
+        while resp_body.data().await.is_some() {}
+        resp_body.trailers().await.ok().flatten()
+    } else {
+        None
+    };
+    let status = status.or_else(|| {
+        trailers
+            .as_ref()
+            .and_then(|t| t.get("grpc-status"))
+            .and_then(|v| v.to_str().ok())
+            .map(str::to_string)
+    });
+    assert_eq!(status.as_deref(), Some("4"), "DEADLINE_EXCEEDED");
+    assert!(t.elapsed() < Duration::from_secs(5), "{:?}", t.elapsed());
+}
