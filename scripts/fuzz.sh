@@ -2,8 +2,8 @@
 # Coverage-guided fuzzing (cargo fuzz, libFuzzer, nightly) of the decoders clients and operators
 # reach: `upload` (ingest::parse: PLY, COLMAP tar, packed, format detection), `colmap_files`
 # (loose COLMAP binary/text files of a multipart upload), `multipart` (POST /maps multipart
-# bodies, then the upload parser), `register_json` (POST /register bodies), `config` (`--set` flags and
-# COLABSFM_* variables through Config::load).
+# bodies, then the upload parser), `register_json` (POST /register bodies), `config` (`--set`
+# flags and COLABSFM_* variables through Config::load).
 #
 #   scripts/fuzz.sh [SECONDS_PER_TARGET] [TARGET ...]     (default 60 s, every target)
 #   FUZZ_RUNS=10000000 scripts/fuzz.sh 3600 upload         (stop at that many executions)
