@@ -383,14 +383,13 @@ pub struct ConfigFlags {
 
 /// Top-level keys of [`Config`] (read off the defaults, so a new section is never missed);
 /// environment variables naming anything else are ignored.
-fn top_level_keys() -> Vec<String> {
+fn top_level_keys() -> &'static [String] {
     static KEYS: std::sync::OnceLock<Vec<String>> = std::sync::OnceLock::new();
     KEYS.get_or_init(|| {
         toml::Table::try_from(Config::default())
             .map(|t| t.keys().cloned().collect())
             .unwrap_or_default()
     })
-    .clone()
 }
 
 fn parse_value(raw: &str) -> toml::Value {
@@ -649,7 +648,7 @@ mod tests {
         assert_eq!(c.registration.mode, Mode::Se3);
         let c = load("COLABSFM_NETWORK__THREADS", "3").unwrap();
         assert_eq!(c.network.threads, 3);
-        let mut keys = top_level_keys();
+        let mut keys = top_level_keys().to_vec();
         keys.sort();
         assert_eq!(
             keys,

@@ -26,7 +26,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde_json::Value;
 
-use crate::harness::{admin, key, map, ply, pose, Server};
+use crate::harness::{admin, delete_map, key, map, map_ids, ply, pose, Server};
 
 /// What the clients were told, by map id.
 #[derive(Default)]
@@ -226,13 +226,7 @@ async fn verify(s: &Server, keys: &[String], l: &Ledger) -> HashMap<String, usiz
             .or_default() += 1;
     }
     for k in keys {
-        let listed: Value = get(&c, s, k, "/maps").await.json().await.expect("maps");
-        let listed: HashSet<String> = listed["maps"]
-            .as_array()
-            .expect("maps")
-            .iter()
-            .map(|m| m["id"].as_str().unwrap_or_default().to_string())
-            .collect();
+        let listed: HashSet<String> = map_ids(&c, s, k).await.into_iter().collect();
         let g: Value = get(&c, s, k, "/graph").await.json().await.expect("graph");
         let g = &g["graphs"][0];
         let nodes: HashSet<String> = g["nodes"]
@@ -428,13 +422,7 @@ async fn soak_rss_plateaus() {
         // Bounded data: at most 20 maps per tenant.
         while live[t].len() > 20 {
             let id = live[t].remove(0);
-            let r = c
-                .delete(s.http(&format!("/maps/{id}")))
-                .bearer_auth(k)
-                .send()
-                .await
-                .expect("delete");
-            assert_eq!(r.status(), 200);
+            assert_eq!(delete_map(&c, &s, k, &id).await.status(), 200);
         }
         ops += 1;
         tokio::time::sleep(Duration::from_millis(20)).await;

@@ -342,6 +342,38 @@ pub(crate) async fn upload_rest(
         .expect("POST /maps")
 }
 
+/// The ids of the maps `GET /maps` lists for `key`.
+pub(crate) async fn map_ids(c: &reqwest::Client, s: &Server, key: &str) -> Vec<String> {
+    let v = json(
+        c.get(s.http("/maps"))
+            .bearer_auth(key)
+            .send()
+            .await
+            .expect("GET /maps"),
+    )
+    .await;
+    v["maps"]
+        .as_array()
+        .unwrap_or_else(|| panic!("no maps in {v}"))
+        .iter()
+        .map(|m| m["id"].as_str().unwrap_or_default().to_string())
+        .collect()
+}
+
+/// `DELETE /maps/{id}` with `key`.
+pub(crate) async fn delete_map(
+    c: &reqwest::Client,
+    s: &Server,
+    key: &str,
+    id: &str,
+) -> reqwest::Response {
+    c.delete(s.http(&format!("/maps/{id}")))
+        .bearer_auth(key)
+        .send()
+        .await
+        .expect("DELETE /maps/{id}")
+}
+
 /// The `merge_job_ids` of an upload's JSON answer.
 pub(crate) fn merge_jobs(upload: &Value) -> Vec<String> {
     upload["merge_job_ids"]

@@ -4,10 +4,9 @@
 use colabsfm_proto::v1 as pb;
 use colabsfm_server::convert;
 use prost::Message;
-use serde_json::Value;
 
 use crate::harness::{
-    authed, error_message, http, json, key, map, metrics_text, packed_header, ply, pose,
+    authed, error_message, http, json, key, map, map_ids, metrics_text, packed_header, ply, pose,
     register_json, scene, upload_grpc, upload_grpc_chunks, upload_grpc_packed, upload_rest, Server,
 };
 
@@ -32,19 +31,7 @@ async fn bad_input_is_refused_cleanly() {
     let a = upload_grpc(&mut g, &k, "a", &small, false)
         .await
         .expect("upload");
-    let count = |c: reqwest::Client, url: String, key: String| async move {
-        let v: Value = c
-            .get(url)
-            .bearer_auth(key)
-            .send()
-            .await
-            .expect("list")
-            .json()
-            .await
-            .expect("json");
-        v["maps"].as_array().map(Vec::len).unwrap_or(usize::MAX)
-    };
-    assert_eq!(count(c.clone(), s.http("/maps"), k.clone()).await, 1);
+    assert_eq!(map_ids(&c, &s, &k).await.len(), 1);
 
     // Truncated COLMAP model.
     let rec = model::dataset::synth::generate(&model::dataset::synth::SynthOptions::small(), 3);
@@ -247,8 +234,8 @@ async fn bad_input_is_refused_cleanly() {
         .contains("fpfh"));
 
     // The store is unchanged and the server healthy.
-    assert_eq!(count(c.clone(), s.http("/maps"), k.clone()).await, 1);
-    assert_eq!(count(c.clone(), s.http("/maps"), other.clone()).await, 0);
+    assert_eq!(map_ids(&c, &s, &k).await.len(), 1);
+    assert_eq!(map_ids(&c, &s, &other).await.len(), 0);
     assert_eq!(
         c.get(s.http("/readyz"))
             .send()

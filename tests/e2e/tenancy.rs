@@ -3,7 +3,8 @@
 //! answered with 429 + Retry-After / RESOURCE_EXHAUSTED without touching other tenants.
 
 use crate::harness::{
-    admin, error_message, http, json, key, map, ply, pose, upload_grpc, upload_rest, Server,
+    admin, delete_map, error_message, http, json, key, map, map_ids, ply, pose, register_json,
+    upload_grpc, upload_rest, Server,
 };
 
 /// A small generated map as PLY bytes.
@@ -49,21 +50,9 @@ async fn operators_read_everything_and_write_only_when_granted() {
         assert_eq!(r.status(), 403);
         let msg = error_message(r).await;
         assert!(msg.contains("write"), "{msg}");
-        let r = c
-            .delete(s.http(&format!("/maps/{id}")))
-            .bearer_auth(k)
-            .send()
-            .await
-            .expect("DELETE");
-        assert_eq!(r.status(), 403);
-        let r = c
-            .post(s.http("/register"))
-            .bearer_auth(k)
-            .json(&serde_json::json!({"source_map_id": id, "target_map_id": id}))
-            .send()
-            .await
-            .expect("POST /register");
-        assert_eq!(r.status(), 403);
+        assert_eq!(delete_map(&c, &s, k, &id).await.status(), 403);
+        let body = serde_json::json!({"source_map_id": id, "target_map_id": id});
+        assert_eq!(register_json(&c, &s, k, &body).await.status(), 403);
     }
     let mut g = s.grpc().await;
     let cloud = map(3, pose(3)).select(&(0..300).collect::<Vec<_>>());
@@ -114,23 +103,9 @@ async fn map_quotas_are_per_tenant_and_answer_429() {
     assert!(st.metadata().get("retry-after").is_some());
     // Another tenant is not affected; a deletion frees a place.
     assert_eq!(upload_rest(&c, &s, &b, "", small(7)).await.status(), 201);
-    let r = c
-        .delete(s.http(&format!("/maps/{}", ids[0])))
-        .bearer_auth(&a)
-        .send()
-        .await
-        .expect("DELETE");
-    assert_eq!(r.status(), 200);
+    assert_eq!(delete_map(&c, &s, &a, &ids[0]).await.status(), 200);
     assert_eq!(upload_rest(&c, &s, &a, "", small(8)).await.status(), 201);
-    let maps = json(
-        c.get(s.http("/maps"))
-            .bearer_auth(&a)
-            .send()
-            .await
-            .expect("list"),
-    )
-    .await;
-    assert_eq!(maps["maps"].as_array().map(Vec::len), Some(2), "{maps}");
+    assert_eq!(map_ids(&c, &s, &a).await.len(), 2);
     drop(s);
 
     // Stored bytes: a bound below one small map refuses it and stores nothing.
@@ -142,15 +117,7 @@ async fn map_quotas_are_per_tenant_and_answer_429() {
     assert_eq!(r.status(), 429);
     let msg = error_message(r).await;
     assert!(msg.contains("quota.max_stored_bytes = 1000"), "{msg}");
-    let maps = json(
-        c.get(s.http("/maps"))
-            .bearer_auth(&b)
-            .send()
-            .await
-            .expect("list"),
-    )
-    .await;
-    assert_eq!(maps["maps"].as_array().map(Vec::len), Some(1), "{maps}");
+    assert_eq!(map_ids(&c, &s, &b).await.len(), 1);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -234,6 +234,16 @@ impl AppState {
             max_stored_bytes: self.config.quota.max_stored_bytes,
         }
     }
+
+    /// Tells graph watchers of a change.
+    pub fn emit(&self, tenant_id: &str, kind: ChangeKind, map_id: &str, registration_id: &str) {
+        let _ = self.changes.send(GraphChange {
+            tenant_id: tenant_id.to_string(),
+            kind,
+            map_id: map_id.to_string(),
+            registration_id: registration_id.to_string(),
+        });
+    }
 }
 
 /// 403 unless the key may write (operator keys read every tenant but write only when granted).
@@ -249,16 +259,4 @@ pub fn require_write(p: &Principal) -> Result<(), ApiError> {
             "this key is read-only: it cannot upload, delete or register (no writes)".into()
         }
     }))
-}
-
-impl AppState {
-    /// Tells graph watchers of a change.
-    pub fn emit(&self, tenant_id: &str, kind: ChangeKind, map_id: &str, registration_id: &str) {
-        let _ = self.changes.send(GraphChange {
-            tenant_id: tenant_id.to_string(),
-            kind,
-            map_id: map_id.to_string(),
-            registration_id: registration_id.to_string(),
-        });
-    }
 }

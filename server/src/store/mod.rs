@@ -55,6 +55,36 @@ where
     })
 }
 
+/// Fails, in `tx`, the running jobs that have used their last attempt (only those whose lease
+/// expired before `expired_before`, when given) with `error`, and deletes their inline clouds:
+/// a job that kills its process is not run again and again. Returns their ids.
+async fn fail_spent(
+    tx: &mut sqlx::Transaction<'_, sqlx::Sqlite>,
+    now: i64,
+    expired_before: Option<i64>,
+    error: &str,
+) -> Result<Vec<String>, StoreError> {
+    let spent: Vec<String> = sqlx::query_scalar(
+        "UPDATE jobs SET state = 'failed', lease_until = NULL, updated_at = ?, error = ? \
+         WHERE state = 'running' AND attempts >= max_attempts \
+         AND (? IS NULL OR lease_until < ?) RETURNING id",
+    )
+    .bind(now)
+    .bind(error)
+    .bind(expired_before)
+    .bind(expired_before)
+    .fetch_all(&mut **tx)
+    .await?;
+    for id in &spent {
+        sqlx::query("DELETE FROM job_clouds WHERE job_id = ?")
+            .bind(id)
+            .execute(&mut **tx)
+            .await?;
+        tracing::warn!(job_id = %id, %error, "job failed on its last attempt");
+    }
+    Ok(spent)
+}
+
 /// Milliseconds since the Unix epoch.
 pub fn now_ms() -> i64 {
     std::time::SystemTime::now()
@@ -1187,25 +1217,14 @@ impl Store {
         let now = now_ms();
         let until = now + lease.as_millis() as i64;
         let mut tx = self.pool.begin().await?;
-        let spent: Vec<String> = sqlx::query_scalar(
-            "UPDATE jobs SET state = 'failed', lease_until = NULL, updated_at = ?, \
-             error = 'lease expired on the last attempt (the process running it stopped)' \
-             WHERE state = 'running' AND lease_until < ? AND attempts >= max_attempts \
-             RETURNING id",
+        fail_spent(
+            &mut tx,
+            now,
+            Some(now),
+            "lease expired on the last attempt (the process running it stopped)",
         )
-        .bind(now)
-        .bind(now)
-        .fetch_all(&mut *tx)
         .await?;
-        for id in &spent {
-            sqlx::query("DELETE FROM job_clouds WHERE job_id = ?")
-                .bind(id)
-                .execute(&mut *tx)
-                .await?;
-            tracing::warn!(job_id = %id, "job failed: its lease expired on the last attempt");
-        }
-        tx.commit().await?;
-        Ok(sqlx::query_as::<_, JobRow>(
+        let claimed = sqlx::query_as::<_, JobRow>(
             "UPDATE jobs SET state = 'running', lease_until = ?, attempts = attempts + 1, \
              updated_at = ? \
              WHERE id = (SELECT j.id FROM jobs j WHERE j.state = 'queued' \
@@ -1219,8 +1238,10 @@ impl Store {
         .bind(now)
         .bind(now)
         .bind(now)
-        .fetch_optional(&self.pool)
-        .await?)
+        .fetch_optional(&mut *tx)
+        .await?;
+        tx.commit().await?;
+        Ok(claimed)
     }
 
     /// Extends a running job's lease.
@@ -1387,21 +1408,13 @@ impl Store {
     pub async fn requeue_all_running(&self) -> Result<u64, StoreError> {
         let mut tx = self.pool.begin().await?;
         let now = now_ms();
-        let spent: Vec<String> = sqlx::query_scalar(
-            "UPDATE jobs SET state = 'failed', lease_until = NULL, updated_at = ?, \
-             error = 'the process stopped during its last attempt' \
-             WHERE state = 'running' AND attempts >= max_attempts RETURNING id",
+        fail_spent(
+            &mut tx,
+            now,
+            None,
+            "the process stopped during its last attempt",
         )
-        .bind(now)
-        .fetch_all(&mut *tx)
         .await?;
-        for id in &spent {
-            sqlx::query("DELETE FROM job_clouds WHERE job_id = ?")
-                .bind(id)
-                .execute(&mut *tx)
-                .await?;
-            tracing::warn!(job_id = %id, "job failed: the process stopped during its last attempt");
-        }
         let r = sqlx::query(
             "UPDATE jobs SET state = 'queued', lease_until = NULL, updated_at = ? WHERE state = 'running'",
         )
