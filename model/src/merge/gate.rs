@@ -40,11 +40,11 @@ pub struct GateOptions {
 impl Default for GateOptions {
     fn default() -> Self {
         Self {
-            min_inliers: 10,
-            min_inlier_ratio: 0.01,
+            min_inliers: 3,
+            min_inlier_ratio: 0.0,
             min_overlap: 0.05,
-            min_score: 0.6,
-            min_cycle_score: 0.4,
+            min_score: 0.55,
+            min_cycle_score: 0.35,
             max_scale_ratio: 1000.0,
             overlap_radius_spacings: 3.0,
         }
@@ -443,7 +443,13 @@ mod tests {
 
     #[test]
     fn quality_gate_names_every_failed_check() {
-        let gate = GateOptions::default();
+        let gate = GateOptions {
+            min_inliers: 10,
+            min_inlier_ratio: 0.01,
+            min_score: 0.6,
+            min_cycle_score: 0.4,
+            ..GateOptions::default()
+        };
         assert!(quality_gate(&reg(100, 0.5, 0.8, Sim3::identity()), 0.5, &gate).is_empty());
         let r = quality_gate(&reg(3, 0.001, 0.2, Sim3::from_scale(1e6)), 0.0, &gate);
         assert_eq!(

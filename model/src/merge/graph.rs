@@ -13,8 +13,15 @@
 //! 1. Edges are taken supported first, then by decreasing weight (the gate's confidence; ties:
 //!    older first), so a supported edge enters the spanning tree before an unsupported one
 //!    that contradicts it.
-//! 2. An edge joining two components is a spanning-tree edge: the smaller component is moved
-//!    into the larger one's frame through it.
+//! 2. An edge joining two components is a spanning-tree edge — unless the registrations between
+//!    the two components contradict it: every input edge and every *evidence* registration (one
+//!    the gate rejected, still with a transform) between a member of one and a member of the
+//!    other implies the same relation of the two frames or a different one (cycle thresholds
+//!    below). When the strongest contradicting one weighs more than `max_conflict_ratio` times
+//!    the strongest agreeing one (the edge itself included), the join is refused, status
+//!    "contradicted": the placement is ambiguous (a symmetric object, a repeated structure), and
+//!    a false merge costs more than a late one. Otherwise the smaller component is moved into
+//!    the larger one's frame through it.
 //! 3. An edge inside a component closes a cycle. It is compared with the poses implied by the
 //!    edges already kept; if it disagrees by more than the configured rotation (degrees),
 //!    relative translation (displacement of the source map's centroid, over the source map's RMS
@@ -48,6 +55,10 @@ pub struct GraphOptions {
     pub max_cycle_translation: f64,
     /// ... or whose |log scale| disagreement is larger.
     pub max_cycle_log_scale: f64,
+    /// A join is refused when a registration between the two components that disagrees with
+    /// it weighs more than this times the strongest agreeing one (step 2 of the module docs;
+    /// default 0.8).
+    pub max_conflict_ratio: f64,
     /// Gauss–Seidel sweeps of pose-graph averaging.
     pub averaging_iterations: usize,
 }
@@ -58,6 +69,7 @@ impl Default for GraphOptions {
             max_cycle_rotation_deg: 5.0,
             max_cycle_translation: 0.05,
             max_cycle_log_scale: 0.05,
+            max_conflict_ratio: 0.8,
             averaging_iterations: 100,
         }
     }
@@ -77,6 +89,7 @@ impl GraphOptions {
             ("max_cycle_rotation_deg", self.max_cycle_rotation_deg),
             ("max_cycle_translation", self.max_cycle_translation),
             ("max_cycle_log_scale", self.max_cycle_log_scale),
+            ("max_conflict_ratio", self.max_conflict_ratio),
         ] {
             if !(v.is_finite() && v >= 0.0) {
                 return Err(format!(
@@ -126,6 +139,9 @@ pub enum EdgeStatus {
     Rejected,
     /// Tentative and supported by no consistent triangle; not used.
     Unconfirmed,
+    /// Would join two components, but registrations between them contradict it as strongly
+    /// (step 2 of the module docs); not used.
+    Contradicted,
 }
 
 impl EdgeStatus {
@@ -135,6 +151,7 @@ impl EdgeStatus {
             EdgeStatus::Loop => "loop",
             EdgeStatus::Rejected => "rejected",
             EdgeStatus::Unconfirmed => "unconfirmed",
+            EdgeStatus::Contradicted => "contradicted",
         }
     }
 
@@ -248,8 +265,15 @@ fn mean_sim3(preds: &[(Sim3, f64)], centroid: &Point3<f64>) -> Option<Sim3> {
 }
 
 /// Builds the graph (see the module docs). Edges naming unknown maps or with invalid transforms
-/// or weights are reported as rejected.
-pub fn build(nodes: &[NodeIn], edges: &[EdgeIn], cfg: &GraphOptions) -> MapGraph {
+/// or weights are reported as rejected. `evidence` are registrations the gate rejected (their
+/// `tentative` flag is ignored): they never become edges and are not in the output, but they can
+/// contradict a join (step 2).
+pub fn build(
+    nodes: &[NodeIn],
+    edges: &[EdgeIn],
+    evidence: &[EdgeIn],
+    cfg: &GraphOptions,
+) -> MapGraph {
     let index: BTreeMap<&str, usize> = nodes
         .iter()
         .enumerate()
@@ -262,6 +286,25 @@ pub fn build(nodes: &[NodeIn], edges: &[EdgeIn], cfg: &GraphOptions) -> MapGraph
     let mut pose: Vec<Sim3> = vec![Sim3::identity(); n];
     let mut status = vec![EdgeStatus::Rejected; edges.len()];
     let ends = usable_ends(&index, edges);
+    let evidence_ends = usable_ends(&index, evidence);
+    // Every registration (input edge or evidence) by the maps it touches, for step 2.
+    let mut incident: Vec<Vec<Reg>> = vec![Vec::new(); n];
+    for (e, end) in ends.iter().enumerate() {
+        if let Some((s, t)) = *end {
+            incident[s].push(Reg::Edge(e));
+            incident[t].push(Reg::Edge(e));
+        }
+    }
+    for (e, end) in evidence_ends.iter().enumerate() {
+        if let Some((s, t)) = *end {
+            incident[s].push(Reg::Evidence(e));
+            incident[t].push(Reg::Evidence(e));
+        }
+    }
+    let registration = |r: Reg| match r {
+        Reg::Edge(e) => (&edges[e], ends[e]),
+        Reg::Evidence(e) => (&evidence[e], evidence_ends[e]),
+    };
 
     let support = cycle_support(nodes, &ends, edges, cfg);
     let mut order: Vec<usize> = (0..edges.len()).collect();
@@ -273,9 +316,19 @@ pub fn build(nodes: &[NodeIn], edges: &[EdgeIn], cfg: &GraphOptions) -> MapGraph
     });
     let mut reason =
         vec![String::from("unusable: unknown map, invalid transform or weight"); edges.len()];
+    // Edges found ambiguous by an earlier refused join (the registration that contradicted it):
+    // refused as well when their turn comes, so neither of two contradicting placements wins.
+    let mut vetoed: Vec<Option<String>> = vec![None; edges.len()];
+    let mut done = vec![false; edges.len()];
     for &e in &order {
+        done[e] = true;
         let edge = &edges[e];
         let Some((s, t)) = ends[e] else { continue };
+        if let Some(why) = vetoed[e].take() {
+            status[e] = EdgeStatus::Contradicted;
+            reason[e] = why;
+            continue;
+        }
         if edge.tentative && support[e] == 0 {
             status[e] = EdgeStatus::Unconfirmed;
             reason[e] = "tentative, and no consistent triangle supports it".into();
@@ -283,6 +336,79 @@ pub fn build(nodes: &[NodeIn], edges: &[EdgeIn], cfg: &GraphOptions) -> MapGraph
         }
         let t_from_s = edge.target_from_source;
         if comp[s] != comp[t] {
+            // Step 2: do the registrations between the two components agree with this join?
+            let (cs, ct) = (comp[s], comp[t]);
+            let joined = pose[t] * t_from_s * pose[s].inverse(); // root_t_from_root_s
+            let at_s = |x: &Sim3| *x * pose[s];
+            let (small, other) = if members[cs].len() <= members[ct].len() {
+                (cs, ct)
+            } else {
+                (ct, cs)
+            };
+            let mut agreeing = edge.weight;
+            let mut conflict: Option<(Reg, &EdgeIn, Residual)> = None;
+            for &m in &members[small] {
+                for &r in &incident[m] {
+                    if r == Reg::Edge(e) {
+                        continue;
+                    }
+                    let (other_reg, Some((a, b))) = registration(r) else {
+                        continue;
+                    };
+                    // Each registration is seen once: from its end in the smaller component.
+                    let far = if a == m { b } else { a };
+                    if comp[far] != other {
+                        continue;
+                    }
+                    let b_from_a = pose[b] * other_reg.target_from_source * pose[a].inverse();
+                    let implied = if comp[a] == cs {
+                        b_from_a
+                    } else {
+                        b_from_a.inverse()
+                    };
+                    let d = residual(
+                        &at_s(&implied),
+                        &at_s(&joined),
+                        &nodes[s].centroid,
+                        nodes[s].radius,
+                    );
+                    if cfg.consistent(&d) {
+                        agreeing = agreeing.max(other_reg.weight);
+                    } else if conflict.is_none_or(|(_, c, _)| other_reg.weight > c.weight) {
+                        conflict = Some((r, other_reg, d));
+                    }
+                }
+            }
+            let refused = conflict.filter(|(_, c, _)| c.weight > cfg.max_conflict_ratio * agreeing);
+            if let Some((r, c, d)) = refused {
+                status[e] = EdgeStatus::Contradicted;
+                reason[e] = format!(
+                    "registration {} (weight {:.3}) between the same two components places them \
+                     {:.1}° / {:.3} apart from this one, and the strongest agreeing weight is \
+                     {:.3} (graph.max_conflict_ratio = {})",
+                    c.registration_id,
+                    c.weight,
+                    d.rotation_deg,
+                    d.translation,
+                    agreeing,
+                    cfg.max_conflict_ratio
+                );
+                if let Reg::Edge(other) = r {
+                    if !done[other] && vetoed[other].is_none() {
+                        vetoed[other] = Some(format!(
+                            "contradicts registration {} (weight {:.3}) between the same two \
+                             components by {:.1}° / {:.3}: an ambiguous placement \
+                             (graph.max_conflict_ratio = {})",
+                            edge.registration_id,
+                            edge.weight,
+                            d.rotation_deg,
+                            d.translation,
+                            cfg.max_conflict_ratio
+                        ));
+                    }
+                }
+                continue;
+            }
             // Move the smaller component into the larger one's frame.
             let (moved, keep, root_from_moved_end) =
                 if members[comp[s]].len() <= members[comp[t]].len() {
@@ -419,6 +545,13 @@ pub fn build(nodes: &[NodeIn], edges: &[EdgeIn], cfg: &GraphOptions) -> MapGraph
             })
             .collect(),
     }
+}
+
+/// A registration given to [`build`]: an input edge or an evidence registration, by index.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Reg {
+    Edge(usize),
+    Evidence(usize),
 }
 
 /// The (source, target) node indices of every usable edge: both maps known and distinct, a
@@ -604,7 +737,7 @@ mod tests {
             edge("r1", "b", "a", rel(&w, 0, 1), 10.0),
             edge("r2", "c", "b", rel(&w, 1, 2), 5.0),
         ];
-        let g = build(&nodes, &edges, &GraphOptions::default());
+        let g = build(&nodes, &edges, &[], &GraphOptions::default());
         assert_eq!(g.components.len(), 2);
         assert_eq!(g.components[0].anchor_map_id, "a");
         assert_eq!(g.components[0].map_ids, vec!["a", "b", "c"]);
@@ -648,7 +781,7 @@ mod tests {
                 1.0,
             ),
         ];
-        let g = build(&nodes, &edges, &GraphOptions::default());
+        let g = build(&nodes, &edges, &[], &GraphOptions::default());
         assert_eq!(g.components.len(), 1);
         assert!(g.components[0].averaged);
         let st: Vec<_> = g.edges.iter().map(|e| e.status).collect();
@@ -677,13 +810,15 @@ mod tests {
             edge("x", "a", "gone", Sim3::identity(), 1.0),
             edge("y", "a", "b", Sim3::from_scale(0.0), 1.0),
         ];
-        let g = build(&nodes, &edges, &GraphOptions::default());
+        let g = build(&nodes, &edges, &[], &GraphOptions::default());
         assert_eq!(g.components.len(), 2);
         assert!(g.edges.iter().all(|e| e.status == EdgeStatus::Rejected));
     }
 
-    /// A wrong edge stronger than each right one still loses to a consistent triangle: supported
-    /// edges enter the tree first, and the wrong one is rejected against them.
+    /// A wrong edge stronger than each right one does not win against a consistent triangle:
+    /// supported edges are taken first, a join that a comparable registration contradicts is
+    /// refused — and so, when its turn comes, is the contradicting registration — so the wrong
+    /// edge never places a map; the maps it would misplace stay apart instead.
     #[test]
     fn a_consistent_triangle_outranks_a_stronger_contradicting_edge() {
         let w = truth();
@@ -694,21 +829,35 @@ mod tests {
             Vector3::new(4.0, 0.0, 0.0),
         ) * rel(&w, 0, 1);
         let edges = vec![
-            edge("wrong", "b", "a", wrong, 100.0),
-            edge("ab", "b", "a", rel(&w, 0, 1), 1.0),
-            edge("bc", "c", "b", rel(&w, 1, 2), 1.0),
-            edge("ca", "c", "a", rel(&w, 0, 2), 1.0),
+            edge("wrong", "b", "a", wrong, 0.9),
+            edge("ab", "b", "a", rel(&w, 0, 1), 0.6),
+            edge("bc", "c", "b", rel(&w, 1, 2), 0.6),
+            edge("ca", "c", "a", rel(&w, 0, 2), 0.6),
         ];
-        let g = build(&nodes, &edges, &GraphOptions::default());
+        let g = build(&nodes, &edges, &[], &GraphOptions::default());
         let support: Vec<usize> = g.edges.iter().map(|e| e.support).collect();
         assert_eq!(support, vec![0, 1, 1, 1]);
-        assert_eq!(g.edges[0].status, EdgeStatus::Rejected);
-        assert!(
-            g.edges[0].reason.contains("contradicts"),
-            "{}",
-            g.edges[0].reason
+        let st: Vec<_> = g.edges.iter().map(|e| e.status).collect();
+        assert_eq!(
+            st,
+            vec![
+                EdgeStatus::Contradicted,
+                EdgeStatus::Contradicted,
+                EdgeStatus::Tree,
+                EdgeStatus::Contradicted
+            ]
         );
-        assert!(g.edges[1..].iter().all(|e| e.status.used()));
+        assert!(g.edges[0].reason.contains("ab"), "{}", g.edges[0].reason);
+        assert!(g.edges[1].reason.contains("wrong"), "{}", g.edges[1].reason);
+        // b and c are together at the right relative pose; a stays alone.
+        assert_eq!(g.node("a").unwrap().component_id, "a");
+        let (b, c) = (g.node("b").unwrap(), g.node("c").unwrap());
+        assert_eq!(b.component_id, c.component_id);
+        let c_in_b = b.component_from_map.inverse() * c.component_from_map;
+        assert!(close(&c_in_b, &rel(&w, 1, 2), 1e-9));
+        // Without the contradiction the right edges make one component with loops.
+        let g = build(&nodes, &edges[1..], &[], &GraphOptions::default());
+        assert!(g.edges.iter().all(|e| e.status.used()));
         assert!(close(&g.node("b").unwrap().component_from_map, &w[1], 1e-9));
     }
 
@@ -724,7 +873,7 @@ mod tests {
             // d has only one tentative edge: nothing confirms it.
             tentative(edge("da", "d", "a", Sim3::from_scale(2.0), 0.5)),
         ];
-        let g = build(&nodes, &edges, &GraphOptions::default());
+        let g = build(&nodes, &edges, &[], &GraphOptions::default());
         let st: Vec<_> = g.edges.iter().map(|e| e.status).collect();
         assert_eq!(
             st,
@@ -739,8 +888,62 @@ mod tests {
         assert_eq!(g.node("d").unwrap().component_id, "d");
         assert!(close(&g.node("c").unwrap().component_from_map, &w[2], 1e-9));
         // Without the right edge b–a, the two tentative ones form no triangle.
-        let g = build(&nodes, &edges[1..], &GraphOptions::default());
+        let g = build(&nodes, &edges[1..], &[], &GraphOptions::default());
         assert!(g.edges.iter().all(|e| e.status == EdgeStatus::Unconfirmed));
         assert_eq!(g.components.len(), 4);
+    }
+
+    /// A map whose registrations place it at two different poses against one component (a
+    /// symmetric object) joins it only when one pose clearly outweighs the other; rejected
+    /// registrations count as evidence against a join, never for one.
+    #[test]
+    fn a_join_that_registrations_contradict_is_refused() {
+        let w = truth();
+        let nodes = vec![node("a", 1), node("b", 2), node("c", 3)];
+        let flipped = Sim3::new(
+            1.0,
+            Rotation3::from_euler_angles(0.0, 0.0, std::f64::consts::PI),
+            Vector3::zeros(),
+        );
+        let right_ab = edge("ab", "b", "a", rel(&w, 0, 1), 0.9);
+        // c against the a–b component: 0.6 at its true pose (onto a), 0.58 flipped (onto b).
+        let right_ca = edge("ca", "c", "a", rel(&w, 0, 2), 0.6);
+        let flipped_cb = edge("cb", "c", "b", rel(&w, 1, 2) * flipped, 0.58);
+        let g = build(
+            &nodes,
+            &[right_ab.clone(), right_ca.clone()],
+            &[flipped_cb.clone()],
+            &GraphOptions::default(),
+        );
+        assert_eq!(g.edges.len(), 2, "evidence is not an output edge");
+        assert_eq!(g.edges[0].status, EdgeStatus::Tree);
+        assert_eq!(g.edges[1].status, EdgeStatus::Contradicted);
+        assert!(g.edges[1].reason.contains("cb"), "{}", g.edges[1].reason);
+        assert_eq!(g.components.len(), 2);
+        assert_eq!(g.node("c").unwrap().component_id, "c");
+        // A weak contradiction (below max_conflict_ratio of the agreeing weight) does not veto.
+        let weak_cb = EdgeIn {
+            weight: 0.3,
+            ..flipped_cb.clone()
+        };
+        let g = build(
+            &nodes,
+            &[right_ab.clone(), right_ca.clone()],
+            &[weak_cb],
+            &GraphOptions::default(),
+        );
+        assert_eq!(g.edges[1].status, EdgeStatus::Tree);
+        assert!(close(&g.node("c").unwrap().component_from_map, &w[2], 1e-9));
+        // Evidence that agrees does not make an edge of itself; an agreeing registration raises
+        // the agreeing weight above the contradiction.
+        let agreeing_cb = edge("cb2", "c", "b", rel(&w, 1, 2), 0.75);
+        let g = build(
+            &nodes,
+            &[right_ab, right_ca],
+            &[flipped_cb, agreeing_cb],
+            &GraphOptions::default(),
+        );
+        assert_eq!(g.edges[1].status, EdgeStatus::Tree, "{}", g.edges[1].reason);
+        assert_eq!(g.components.len(), 1);
     }
 }

@@ -1,8 +1,9 @@
 //! Merging a fleet in-process: maps arrive one by one, as uploads to one tenant do, and go
 //! through the server's merge policy — candidates by [`policy::candidates`], registration by
 //! the [`Registrar`] (the new map is the source, the stored map the target), the gate by
-//! [`policy::judge`], and the graph by [`graph::build`] over the accepted edges. No server,
-//! store or queue: what it measures is the merge decisions.
+//! [`policy::judge`], and the graph by [`graph::build`] over the accepted and tentative edges,
+//! with the rejected registrations as evidence. No server, store or queue: what it measures is
+//! the merge decisions.
 
 use std::time::Instant;
 
@@ -123,7 +124,23 @@ pub fn simulate(
             })
         })
         .collect();
-    let graph = graph::build(&nodes, &accepted, &settings.graph);
+    // Registrations the gate rejected, still with a transform: evidence against joins.
+    let evidence: Vec<EdgeIn> = edges
+        .iter()
+        .enumerate()
+        .filter(|(_, e)| !(e.accepted || e.tentative) && e.score > 0.0)
+        .filter_map(|(k, e)| {
+            Some(EdgeIn {
+                registration_id: format!("sim_{k}"),
+                source: e.source.clone(),
+                target: e.target.clone(),
+                target_from_source: e.target_from_source?,
+                weight: policy::edge_weight(e.score),
+                tentative: false,
+            })
+        })
+        .collect();
+    let graph = graph::build(&nodes, &accepted, &evidence, &settings.graph);
     Simulation {
         graph,
         edges,

@@ -885,6 +885,8 @@ fn estimate_pair(
         quick: IcpOptions {
             max_iterations: opts.icp.max_iterations.min(opts.verify.refine_iterations),
             max_source_points: opts.verify.refine_points,
+            // The short ICP compares hypotheses: one stage only.
+            final_correspondence_distance: opts.icp.max_correspondence_distance,
             ..opts.icp.clone()
         },
     };

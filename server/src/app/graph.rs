@@ -1,5 +1,6 @@
-//! The merged-map graph of a tenant, built from its stored maps and accepted registrations by
-//! [`model::merge::graph::build`], and the merged cloud of a component.
+//! The merged-map graph of a tenant, built from its stored maps and accepted registrations (the
+//! rejected ones as evidence against joins) by [`model::merge::graph::build`], and the merged
+//! cloud of a component.
 
 use std::collections::HashMap;
 
@@ -63,21 +64,11 @@ impl AppState {
             })
             .collect();
         let rows = self.store.accepted_edges(tenant_id).await?;
-        let edges: Vec<graph::EdgeIn> = rows
-            .iter()
-            .filter_map(|r| {
-                Some(graph::EdgeIn {
-                    registration_id: r.id.clone(),
-                    source: r.source_map_id.clone()?,
-                    target: r.target_map_id.clone()?,
-                    target_from_source: convert::row_sim3(r),
-                    weight: policy::edge_weight(r.score),
-                    tentative: r.tentative,
-                })
-            })
-            .collect();
+        let evidence_rows = self.store.evidence_edges(tenant_id).await?;
+        let edges = edges_in(&rows);
+        let evidence = edges_in(&evidence_rows);
         let cfg = self.config.graph.clone();
-        let g = tokio::task::spawn_blocking(move || graph::build(&nodes, &edges, &cfg))
+        let g = tokio::task::spawn_blocking(move || graph::build(&nodes, &edges, &evidence, &cfg))
             .await
             .map_err(|e| ApiError::Internal(format!("graph build crashed: {e}")))?;
         Ok((g, rows))
@@ -147,4 +138,20 @@ impl AppState {
         .await
         .map_err(|e| ApiError::Internal(format!("merged PLY writer crashed: {e}")))?
     }
+}
+
+/// Registration rows as graph input (rows without both maps are left out).
+fn edges_in(rows: &[RegistrationRow]) -> Vec<graph::EdgeIn> {
+    rows.iter()
+        .filter_map(|r| {
+            Some(graph::EdgeIn {
+                registration_id: r.id.clone(),
+                source: r.source_map_id.clone()?,
+                target: r.target_map_id.clone()?,
+                target_from_source: convert::row_sim3(r),
+                weight: policy::edge_weight(r.score),
+                tentative: r.tentative,
+            })
+        })
+        .collect()
 }

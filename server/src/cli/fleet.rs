@@ -370,6 +370,7 @@ fn write_edges(
             "inliers": e.inliers, "inlier_ratio": e.inlier_ratio, "fitness": e.fitness,
             "overlap": e.overlap, "violation": e.violation,
             "scale": e.target_from_source.map(|t| t.scale),
+            "target_from_source": e.target_from_source.map(|t| t.matrix_rows()),
             "scores": e.scores.map(|(a, b)| [a, b]),
             "agreement": e.agreement.map(|(r, t)| [r, t]),
             "accepted": e.accepted, "tentative": e.tentative, "score": e.score,

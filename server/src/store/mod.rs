@@ -1050,6 +1050,22 @@ impl Store {
         .await?)
     }
 
+    /// Registrations between two stored maps of the tenant that the gate rejected but that
+    /// found a transform (score > 0): the graph's evidence against joins, oldest first.
+    pub async fn evidence_edges(
+        &self,
+        tenant_id: &str,
+    ) -> Result<Vec<RegistrationRow>, StoreError> {
+        Ok(sqlx::query_as::<_, RegistrationRow>(
+            "SELECT * FROM registrations WHERE tenant_id = ? AND accepted = 0 AND tentative = 0 \
+             AND score > 0 AND source_map_id IS NOT NULL AND target_map_id IS NOT NULL \
+             ORDER BY created_at, id",
+        )
+        .bind(tenant_id)
+        .fetch_all(&self.pool)
+        .await?)
+    }
+
     /// Counts of all registrations and accepted ones (for metrics/tests).
     pub async fn count_registrations(&self, tenant_id: &str) -> Result<i64, StoreError> {
         Ok(

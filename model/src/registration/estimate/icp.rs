@@ -55,6 +55,13 @@ pub struct IcpOptions {
     /// for the iterations and for the final fitness and RMSE (a subset of 2000 estimates the
     /// fitness to within about ±2 %), which bounds ICP's cost on large maps.
     pub max_source_points: usize,
+    /// After the iterations at `max_correspondence_distance`, ICP goes on at half that
+    /// distance, then half again, down to this one (each stage up to `max_iterations`), so
+    /// that points outside the overlap stop pulling a converged estimate (default 0.075: one
+    /// further stage; on the merge-tuning fleets' 74 overlapping pairs the median rotation error
+    /// of right registrations fell from 0.57° to 0.42°, README "Merging"). The fitness is always
+    /// measured at `max_correspondence_distance`.
+    pub final_correspondence_distance: f64,
 }
 
 impl Default for IcpOptions {
@@ -67,6 +74,7 @@ impl Default for IcpOptions {
             tolerance: 1e-5,
             point_to_point_weight: 0.05,
             max_source_points: 2000,
+            final_correspondence_distance: 0.075,
         }
     }
 }
@@ -83,6 +91,13 @@ impl IcpOptions {
         let d = self.max_correspondence_distance;
         if !(d.is_finite() && d > 0.0) {
             return bad("max_correspondence_distance", "must be positive and finite");
+        }
+        let f = self.final_correspondence_distance;
+        if !(f.is_finite() && f > 0.0) {
+            return bad(
+                "final_correspondence_distance",
+                "must be positive and finite",
+            );
         }
         if !(self.trim_fraction > 0.0 && self.trim_fraction <= 1.0) {
             return bad("trim_fraction", "must lie in (0, 1]");
@@ -183,23 +198,35 @@ pub fn icp(
     let mut iterations = 0;
     let mut converged = false;
     if opts.enabled {
-        for _ in 0..opts.max_iterations {
-            let pairs = problem.pairs(&subset, &current);
-            if pairs.len() < MIN_PAIRS {
+        // Distances of the stages: the first, then halved down to the final one.
+        let mut distances = vec![opts.max_correspondence_distance];
+        let floor = opts.final_correspondence_distance;
+        while let Some(&d) = distances.last() {
+            if d <= floor || distances.len() > 16 {
                 break;
             }
-            let Some(step) = problem.step(&subset, &pairs, &current) else {
-                break;
-            };
-            let candidate = step.delta * current;
-            if !candidate.is_valid() {
-                break;
-            }
-            current = candidate;
-            iterations += 1;
-            if step.magnitude <= opts.tolerance {
-                converged = true;
-                break;
+            distances.push((d / 2.0).max(floor));
+        }
+        for max_dist in distances {
+            converged = false;
+            for _ in 0..opts.max_iterations {
+                let pairs = problem.pairs(&subset, &current, max_dist);
+                if pairs.len() < MIN_PAIRS {
+                    break;
+                }
+                let Some(step) = problem.step(&subset, &pairs, &current) else {
+                    break;
+                };
+                let candidate = step.delta * current;
+                if !candidate.is_valid() {
+                    break;
+                }
+                current = candidate;
+                iterations += 1;
+                if step.magnitude <= opts.tolerance {
+                    converged = true;
+                    break;
+                }
             }
         }
     }
@@ -237,8 +264,7 @@ struct Problem<'a> {
 
 impl Problem<'_> {
     /// Nearest-neighbour pairs within the maximum distance, trimmed.
-    fn pairs(&self, source: &[Point3<f64>], current: &Sim3) -> Vec<Pair> {
-        let max_dist = self.opts.max_correspondence_distance;
+    fn pairs(&self, source: &[Point3<f64>], current: &Sim3, max_dist: f64) -> Vec<Pair> {
         let mut pairs: Vec<Pair> = source
             .par_iter()
             .enumerate()
@@ -520,6 +546,62 @@ mod tests {
     #[test]
     fn point_to_plane_sim3_converges_with_scale() {
         check_converges(Mode::Sim3);
+    }
+
+    /// Partial overlap with noise: the source sees x > -0.5, the target x < 0.7. The default
+    /// runs a second stage at half the distance, from where the first converged, and stays as
+    /// accurate as the single stage (on these clean planes neither is biased; on real fleet maps
+    /// the second stage lowered the median rotation error, README "Merging").
+    #[test]
+    fn shrinking_the_distance_runs_further_stages() {
+        let mut rng = ChaCha8Rng::seed_from_u64(23);
+        let (all_t, all_n) = scene(&mut rng, 8000);
+        let (all_s, _) = scene(&mut rng, 8000);
+        let (tgt, normals): (Vec<_>, Vec<_>) = all_t
+            .iter()
+            .zip(&all_n)
+            .filter(|(p, _)| p.x < 0.7)
+            .map(|(p, n)| (*p, *n))
+            .unzip();
+        let gt = Sim3::new(
+            1.0,
+            Rotation3::from_euler_angles(0.3, 0.2, -0.5),
+            Vector3::new(0.5, 0.2, -0.3),
+        );
+        let inv = gt.inverse();
+        let src: Vec<Point3<f64>> = all_s
+            .iter()
+            .filter(|p| p.x > -0.5)
+            .map(|p| inv.apply(&(p + Vector3::from_fn(|_, _| rng.random_range(-0.02..0.02)))))
+            .collect();
+        let index = KdIndex::new(&tgt);
+        let axis = Unit::new_normalize(Vector3::new(0.2, 0.9, -0.3));
+        let init = Sim3::new(
+            1.0,
+            Rotation3::from_axis_angle(&axis, 4f64.to_radians()),
+            Vector3::new(0.04, -0.03, 0.02),
+        ) * gt;
+        let run = |final_distance: f64| {
+            let opts = IcpOptions {
+                final_correspondence_distance: final_distance,
+                ..IcpOptions::default()
+            };
+            let r = icp(&src, &tgt, &normals, &index, init, Mode::Se3, &opts).expect("icp runs");
+            (rotation_error_deg(&r.target_from_source, &gt), r)
+        };
+        let (single, one) = run(0.15);
+        let (staged, two) = run(IcpOptions::default().final_correspondence_distance);
+        assert!(
+            two.iterations > one.iterations,
+            "{} vs {}",
+            two.iterations,
+            one.iterations
+        );
+        assert!(
+            single < 0.5 && staged < 0.5,
+            "staged {staged:.3}° vs single {single:.3}°"
+        );
+        assert!(two.converged && one.converged);
     }
 
     #[test]
