@@ -250,3 +250,55 @@ fn unrelated_sparse_clouds_exit_1() {
     );
     assert!(stderr(&o).contains("no transform"), "{}", stderr(&o));
 }
+
+/// `dataset fleet` cuts two generated places into device maps, and `bench fleet` merges them
+/// in-process through the server's merge policy (shipped gate and graph rules): maps of
+/// different places never share a component, every linked pair is at the right pose, and some
+/// overlapping pairs are linked.
+#[test]
+fn a_generated_fleet_merges_without_false_or_wrong_links() {
+    let tmp = tempfile::tempdir().unwrap();
+    let fleet = tmp.path().join("fleet");
+    let o = colabsfm(&[
+        "dataset",
+        "fleet",
+        "--synth",
+        "2",
+        "--maps-per-place",
+        "3",
+        "--min-images",
+        "12",
+        "--max-images",
+        "20",
+        "--seed",
+        "5",
+        "--out",
+        fleet.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "dataset fleet failed: {}", stderr(&o));
+    let scores = tmp.path().join("scores.json");
+    let o = colabsfm(&[
+        "bench",
+        "fleet",
+        "--fleet",
+        fleet.to_str().unwrap(),
+        "--method",
+        "fpfh",
+        "--seeds",
+        "1",
+        "--json-out",
+        scores.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "bench fleet failed: {}", stderr(&o));
+    let doc: Value = serde_json::from_str(&std::fs::read_to_string(&scores).unwrap()).unwrap();
+    let run = &doc["runs"][0];
+    let s = &run["score"];
+    assert_eq!(s["maps"], 6, "{s}");
+    assert_eq!(s["places"], 2, "{s}");
+    // Every new map is registered onto every stored one: 0 + 1 + ... + 5.
+    assert_eq!(run["registrations"], 15, "{run}");
+    assert_eq!(s["false_merges"], 0, "{s}");
+    assert_eq!(s["wrong_pose_pairs"], 0, "{s}");
+    assert!(s["right_pairs"].as_u64().unwrap() >= 1, "{s}");
+    assert!(s["components"].as_u64().unwrap() < 6, "{s}");
+}

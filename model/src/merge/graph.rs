@@ -912,7 +912,7 @@ mod tests {
         let g = build(
             &nodes,
             &[right_ab.clone(), right_ca.clone()],
-            &[flipped_cb.clone()],
+            std::slice::from_ref(&flipped_cb),
             &GraphOptions::default(),
         );
         assert_eq!(g.edges.len(), 2, "evidence is not an output edge");

@@ -109,37 +109,26 @@ pub fn simulate(
             radius: d.radius,
         })
         .collect();
-    let accepted: Vec<EdgeIn> = edges
+    // Accepted and tentative registrations are the edges; the ones the gate rejected, still
+    // with a transform, are evidence against joins.
+    let (used, rejected): (Vec<_>, Vec<_>) = edges
         .iter()
         .enumerate()
-        .filter(|(_, e)| e.accepted || e.tentative)
         .filter_map(|(k, e)| {
-            Some(EdgeIn {
+            let edge = EdgeIn {
                 registration_id: format!("sim_{k}"),
                 source: e.source.clone(),
                 target: e.target.clone(),
                 target_from_source: e.target_from_source?,
                 weight: policy::edge_weight(e.score),
                 tentative: e.tentative,
-            })
+            };
+            (e.accepted || e.tentative || e.score > 0.0)
+                .then_some((e.accepted || e.tentative, edge))
         })
-        .collect();
-    // Registrations the gate rejected, still with a transform: evidence against joins.
-    let evidence: Vec<EdgeIn> = edges
-        .iter()
-        .enumerate()
-        .filter(|(_, e)| !(e.accepted || e.tentative) && e.score > 0.0)
-        .filter_map(|(k, e)| {
-            Some(EdgeIn {
-                registration_id: format!("sim_{k}"),
-                source: e.source.clone(),
-                target: e.target.clone(),
-                target_from_source: e.target_from_source?,
-                weight: policy::edge_weight(e.score),
-                tentative: false,
-            })
-        })
-        .collect();
+        .partition(|(is_edge, _)| *is_edge);
+    let accepted: Vec<EdgeIn> = used.into_iter().map(|(_, e)| e).collect();
+    let evidence: Vec<EdgeIn> = rejected.into_iter().map(|(_, e)| e).collect();
     let graph = graph::build(&nodes, &accepted, &evidence, &settings.graph);
     Simulation {
         graph,
