@@ -318,10 +318,9 @@ pub fn build(
         vec![String::from("unusable: unknown map, invalid transform or weight"); edges.len()];
     // Edges found ambiguous by an earlier refused join (the registration that contradicted it):
     // refused as well when their turn comes, so neither of two contradicting placements wins.
+    // Read only at an edge's turn, so marking an edge already taken changes nothing.
     let mut vetoed: Vec<Option<String>> = vec![None; edges.len()];
-    let mut done = vec![false; edges.len()];
     for &e in &order {
-        done[e] = true;
         let edge = &edges[e];
         let Some((s, t)) = ends[e] else { continue };
         if let Some(why) = vetoed[e].take() {
@@ -338,13 +337,10 @@ pub fn build(
         if comp[s] != comp[t] {
             // Step 2: do the registrations between the two components agree with this join?
             let (cs, ct) = (comp[s], comp[t]);
+            let s_in_smaller = members[cs].len() <= members[ct].len();
             let joined = pose[t] * t_from_s * pose[s].inverse(); // root_t_from_root_s
             let at_s = |x: &Sim3| *x * pose[s];
-            let (small, other) = if members[cs].len() <= members[ct].len() {
-                (cs, ct)
-            } else {
-                (ct, cs)
-            };
+            let (small, other) = if s_in_smaller { (cs, ct) } else { (ct, cs) };
             let mut agreeing = edge.weight;
             let mut conflict: Option<(Reg, &EdgeIn, Residual)> = None;
             for &m in &members[small] {
@@ -394,7 +390,7 @@ pub fn build(
                     cfg.max_conflict_ratio
                 );
                 if let Reg::Edge(other) = r {
-                    if !done[other] && vetoed[other].is_none() {
+                    if vetoed[other].is_none() {
                         vetoed[other] = Some(format!(
                             "contradicts registration {} (weight {:.3}) between the same two \
                              components by {:.1}° / {:.3}: an ambiguous placement \
@@ -410,14 +406,13 @@ pub fn build(
                 continue;
             }
             // Move the smaller component into the larger one's frame.
-            let (moved, keep, root_from_moved_end) =
-                if members[comp[s]].len() <= members[comp[t]].len() {
-                    // root_t_from_s = P_t * T
-                    (s, t, pose[t] * t_from_s)
-                } else {
-                    // root_s_from_t = P_s * T^-1
-                    (t, s, pose[s] * t_from_s.inverse())
-                };
+            let (moved, keep, root_from_moved_end) = if s_in_smaller {
+                // root_t_from_s = P_t * T
+                (s, t, pose[t] * t_from_s)
+            } else {
+                // root_s_from_t = P_s * T^-1
+                (t, s, pose[s] * t_from_s.inverse())
+            };
             let old = comp[moved];
             let new = comp[keep];
             // new_root_from_m = new_root_from_moved_end * moved_end_from_old_root * P_m

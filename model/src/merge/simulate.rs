@@ -109,26 +109,31 @@ pub fn simulate(
             radius: d.radius,
         })
         .collect();
+    let edge_in = |(k, e): (usize, &SimEdge)| {
+        Some(EdgeIn {
+            registration_id: format!("sim_{k}"),
+            source: e.source.clone(),
+            target: e.target.clone(),
+            target_from_source: e.target_from_source?,
+            weight: policy::edge_weight(e.score),
+            tentative: e.tentative,
+        })
+    };
     // Accepted and tentative registrations are the edges; the ones the gate rejected, still
     // with a transform, are evidence against joins.
-    let (used, rejected): (Vec<_>, Vec<_>) = edges
+    let is_edge = |e: &SimEdge| e.accepted || e.tentative;
+    let accepted: Vec<EdgeIn> = edges
         .iter()
         .enumerate()
-        .filter_map(|(k, e)| {
-            let edge = EdgeIn {
-                registration_id: format!("sim_{k}"),
-                source: e.source.clone(),
-                target: e.target.clone(),
-                target_from_source: e.target_from_source?,
-                weight: policy::edge_weight(e.score),
-                tentative: e.tentative,
-            };
-            (e.accepted || e.tentative || e.score > 0.0)
-                .then_some((e.accepted || e.tentative, edge))
-        })
-        .partition(|(is_edge, _)| *is_edge);
-    let accepted: Vec<EdgeIn> = used.into_iter().map(|(_, e)| e).collect();
-    let evidence: Vec<EdgeIn> = rejected.into_iter().map(|(_, e)| e).collect();
+        .filter(|(_, e)| is_edge(e))
+        .filter_map(edge_in)
+        .collect();
+    let evidence: Vec<EdgeIn> = edges
+        .iter()
+        .enumerate()
+        .filter(|(_, e)| !is_edge(e) && e.score > 0.0)
+        .filter_map(edge_in)
+        .collect();
     let graph = graph::build(&nodes, &accepted, &evidence, &settings.graph);
     Simulation {
         graph,

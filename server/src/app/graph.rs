@@ -63,8 +63,12 @@ impl AppState {
                 }
             })
             .collect();
-        let rows = self.store.accepted_edges(tenant_id).await?;
-        let evidence_rows = self.store.evidence_edges(tenant_id).await?;
+        let (rows, evidence_rows): (Vec<_>, Vec<_>) = self
+            .store
+            .graph_registrations(tenant_id)
+            .await?
+            .into_iter()
+            .partition(|r| r.accepted || r.tentative);
         let edges = edges_in(&rows);
         let evidence = edges_in(&evidence_rows);
         let cfg = self.config.graph.clone();

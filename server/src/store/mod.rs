@@ -1035,31 +1035,17 @@ impl Store {
         .await?)
     }
 
-    /// Accepted and tentative registrations between two stored maps of the tenant (the graph's
-    /// input edges), oldest first.
-    pub async fn accepted_edges(
+    /// The graph's input, oldest first: the tenant's registrations between two stored maps that
+    /// are accepted or tentative (its edges), or that the gate rejected but that found a
+    /// transform (score > 0: its evidence against joins).
+    pub async fn graph_registrations(
         &self,
         tenant_id: &str,
     ) -> Result<Vec<RegistrationRow>, StoreError> {
         Ok(sqlx::query_as::<_, RegistrationRow>(
-            "SELECT * FROM registrations WHERE tenant_id = ? AND (accepted = 1 OR tentative = 1) \
+            "SELECT * FROM registrations WHERE tenant_id = ? \
+             AND (accepted = 1 OR tentative = 1 OR score > 0) \
              AND source_map_id IS NOT NULL AND target_map_id IS NOT NULL ORDER BY created_at, id",
-        )
-        .bind(tenant_id)
-        .fetch_all(&self.pool)
-        .await?)
-    }
-
-    /// Registrations between two stored maps of the tenant that the gate rejected but that
-    /// found a transform (score > 0): the graph's evidence against joins, oldest first.
-    pub async fn evidence_edges(
-        &self,
-        tenant_id: &str,
-    ) -> Result<Vec<RegistrationRow>, StoreError> {
-        Ok(sqlx::query_as::<_, RegistrationRow>(
-            "SELECT * FROM registrations WHERE tenant_id = ? AND accepted = 0 AND tentative = 0 \
-             AND score > 0 AND source_map_id IS NOT NULL AND target_map_id IS NOT NULL \
-             ORDER BY created_at, id",
         )
         .bind(tenant_id)
         .fetch_all(&self.pool)
