@@ -1,13 +1,18 @@
 //! Parity of the Rust network path with PyTorch on two committed fixtures, both written by
 //! `model/train/colabsfm_train/fixture.py`: `tests/fixtures/network/` from a RANDOM-WEIGHT
 //! small-width export (its README: it checks the plumbing, not a model), and
-//! `tests/fixtures/network-bundled/` from the checkpoint of the bundled model
-//! (`model/weights/`, which the server compiles in).
+//! `tests/fixtures/network-bundled/` from the bundled model (`model/weights/`, which the server
+//! compiles in; its torch model rebuilt from those ONNX files by `from_onnx.py`). Both have 32
+//! superpoints per cloud (every index input at its production width) and record the shipped
+//! one-to-one coarse selection (`coarse_per_superpoint` 1) and, for comparison, the plain top-k.
 //!
-//! The index inputs are computed in Rust and compared with the fixture's; the three graphs run
-//! through ONNX Runtime on them and every output must match torch within the fixture's
-//! tolerance. Without the ONNX Runtime library the graph test FAILS (run
-//! `scripts/fetch-onnxruntime.sh`), unless `COLABSFM_SKIP_ORT=1`.
+//! Every expected value is torch's (or numpy's on torch's outputs), never this crate's. The index
+//! inputs are computed in Rust and compared with the fixture's; the three graphs run through ONNX
+//! Runtime on them and every output must match torch within its own tolerance (`tolerances` in
+//! fixture.json: a relative tolerance times the output's scale); the Rust coarse selection (with
+//! and without the limit) and the correspondences (at the manifest's threshold, at a threshold
+//! that keeps some of them, and without) must equal torch's. Without the ONNX Runtime library
+//! the graph tests FAIL (run `scripts/fetch-onnxruntime.sh`), unless `COLABSFM_SKIP_ORT=1`.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -18,7 +23,7 @@ use model::registration::method::{Method, ResolvedMethod};
 use model::registration::network::{
     cloud_indices, fine_matches, library_path, select::gather_patches, select_coarse, CloudInput,
     Encoded, F32Tensor, IndexMatrix, Manifest, NetworkError, NetworkMatcher, NetworkModel,
-    NetworkOptions, MAX_POINTS_PER_CLOUD, MIN_POINTS_PER_CLOUD,
+    NetworkOptions, PointMatch, MAX_POINTS_PER_CLOUD, MIN_POINTS_PER_CLOUD,
 };
 use model::registration::prepare::Normalised;
 use model::{PointCloud, Sim3};
@@ -169,20 +174,80 @@ impl Fixture {
         .expect("cloud input")
     }
 
-    fn tolerance(&self) -> f32 {
-        self.doc["tolerance"].as_f64().expect("tolerance") as f32
+    /// The Rust test's bound on max |ort − torch| of one output (`call.name`), from the
+    /// fixture's `tolerances`: its relative tolerance times the output's largest magnitude
+    /// (`scale`), which is checked against the stored torch output.
+    fn tolerance(&self, output: &str, want: &F32Tensor) -> f32 {
+        let t = &self.doc["tolerances"][output];
+        let (rel, scale, abs) = (
+            t["relative"].as_f64().expect("relative tolerance"),
+            t["scale"].as_f64().expect("scale"),
+            t["absolute"].as_f64().expect("absolute tolerance"),
+        );
+        let max = want.data.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+        assert_eq!(max, scale as f32, "{output}: scale is max |torch|");
+        assert!(
+            rel > 0.0 && rel <= 1e-4,
+            "{output}: relative tolerance {rel}"
+        );
+        assert!(
+            (abs - rel * scale).abs() <= 1e-12 * scale,
+            "{output}: absolute = relative × scale"
+        );
+        abs as f32
+    }
+
+    /// The fixture's correspondences and their scores (`doc` is `fixture.json` or one of its
+    /// blocks: `thresholded`, `unthresholded`, `plain_top_k.unthresholded`).
+    fn result(&self, doc: &serde_json::Value) -> (Vec<i64>, Vec<f32>) {
+        let corr = Self::i64_at(
+            &self
+                .dir
+                .join(doc["correspondences"].as_str().expect("correspondences")),
+        )
+        .1;
+        let scores = match read_npy(
+            &self
+                .dir
+                .join(doc["correspondence_scores"].as_str().expect("scores")),
+        ) {
+            Npy::F32(_, d) => d,
+            other => panic!("scores: {other:?}"),
+        };
+        assert_eq!(corr.len(), 2 * scores.len());
+        (corr, scores)
+    }
+
+    /// torch's coarse selection stored under `doc` (`fixture.json` or `plain_top_k`).
+    fn selection(&self, doc: &serde_json::Value) -> Vec<(usize, usize)> {
+        let sel = |k: &str| {
+            Self::i64_at(
+                &self
+                    .dir
+                    .join(doc["selection"][k].as_str().expect("selection")),
+            )
+            .1
+        };
+        let (s, t) = (sel("coarse_src"), sel("coarse_tgt"));
+        assert_eq!(s.len(), t.len());
+        s.iter()
+            .zip(&t)
+            .map(|(&a, &b)| (a as usize, b as usize))
+            .collect()
     }
 
     fn coarse_matches(&self) -> usize {
         self.doc["coarse_matches"].as_u64().expect("coarse_matches") as usize
     }
 
-    /// The limit per superpoint of the fixture's selection (absent: none, plain top-k).
+    /// The limit per superpoint of the fixture's selection (null: none, plain top-k); the
+    /// fixture must record it.
     fn coarse_per_superpoint(&self) -> Option<usize> {
-        self.doc
+        let v = self
+            .doc
             .get("coarse_per_superpoint")
-            .and_then(|v| v.as_u64())
-            .map(|v| v as usize)
+            .expect("fixture records coarse_per_superpoint");
+        v.as_u64().map(|v| v as usize)
     }
 }
 
@@ -248,6 +313,23 @@ fn indices_equal(fx: Fixture) {
         let call = format!("encoder_{side}");
         let pts = fx.rows3(&call, "points");
         let idx = cloud_indices(&pts, &m.preprocessing.sizes()).expect("indices");
+        // Production widths: the fixture is large enough that no index input is clipped.
+        for (name, got, want) in [
+            ("knn", idx.knn.cols, m.preprocessing.point_neighbours),
+            (
+                "superpoint_knn",
+                idx.superpoint_knn.cols,
+                m.preprocessing.superpoint_neighbours,
+            ),
+            ("patches", idx.patches.cols, m.preprocessing.patch_points),
+            (
+                "upsample",
+                idx.upsample.cols,
+                m.preprocessing.upsample_neighbours,
+            ),
+        ] {
+            assert_eq!(got, want, "{side} {name}: columns");
+        }
         assert_eq!(
             idx.superpoints,
             fx.matrix(&call, "inputs", "superpoints").data,
@@ -299,83 +381,92 @@ fn rust_selection_and_matches_equal_the_bundled_fixture() {
 
 fn selection_equal(fx: Fixture) {
     let m = manifest(&fx);
-    let scores = fx.f32("coarse", "outputs", "coarse_scores");
-    let picked = select_coarse(
-        &scores.data,
-        scores.shape[0],
-        scores.shape[1],
-        fx.coarse_matches(),
+    // The fixture records and exercises the shipped selection rule.
+    assert_eq!(
         fx.coarse_per_superpoint(),
-    )
-    .expect("select");
-    let sel = |k: &str| {
-        Fixture::i64_at(
-            &fx.dir
-                .join(fx.doc["selection"][k].as_str().expect("selection")),
+        m.preprocessing.coarse_per_superpoint,
+        "the fixture's selection follows the manifest's coarse_per_superpoint"
+    );
+    assert_eq!(
+        fx.coarse_per_superpoint(),
+        Some(1),
+        "one-to-one, as shipped"
+    );
+    let scores = fx.f32("coarse", "outputs", "coarse_scores");
+    let pick = |limit| {
+        select_coarse(
+            &scores.data,
+            scores.shape[0],
+            scores.shape[1],
+            fx.coarse_matches(),
+            limit,
         )
-        .1
+        .expect("select")
     };
-    let (si, ti): (Vec<usize>, Vec<usize>) = picked.into_iter().unzip();
+    // Both selections are torch's (numpy's on torch's scores), never Rust's.
+    let want = fx.selection(&fx.doc);
+    assert_eq!(want.len(), fx.coarse_matches());
     assert_eq!(
-        si.iter().map(|&i| i as i64).collect::<Vec<_>>(),
-        sel("coarse_src")
+        pick(fx.coarse_per_superpoint()),
+        want,
+        "selection with the limit"
     );
-    assert_eq!(
-        ti.iter().map(|&i| i as i64).collect::<Vec<_>>(),
-        sel("coarse_tgt")
+    let plain = &fx.doc["plain_top_k"];
+    assert!(plain["coarse_per_superpoint"].is_null());
+    let want_plain = fx.selection(plain);
+    assert_eq!(pick(None), want_plain, "plain top-k selection");
+    assert_ne!(
+        want, want_plain,
+        "the limit changes this fixture's selection"
     );
+    let (si, ti): (Vec<usize>, Vec<usize>) = want.into_iter().unzip();
     let sp = gather_patches(&fx.matrix("encoder_src", "inputs", "patches"), &si).expect("patches");
     let tp = gather_patches(&fx.matrix("encoder_tgt", "inputs", "patches"), &ti).expect("patches");
     assert_eq!(sp, fx.matrix("fine", "inputs", "src_patches"));
     assert_eq!(tp, fx.matrix("fine", "inputs", "tgt_patches"));
     let la = fx.f32("fine", "outputs", "log_assignment");
-    let found =
-        fine_matches(&la.data, &sp, &tp, m.preprocessing.match_probability).expect("matches");
-    let corr = Fixture::i64_at(&fx.dir.join(fx.doc["correspondences"].as_str().expect("c"))).1;
-    let scores = match read_npy(
-        &fx.dir
-            .join(fx.doc["correspondence_scores"].as_str().expect("s")),
-    ) {
-        Npy::F32(_, d) => d,
-        other => panic!("scores: {other:?}"),
+    let extract = |block: &serde_json::Value, threshold: f32, what: &str| -> usize {
+        let stored = block["match_probability"]
+            .as_f64()
+            .expect("match_probability") as f32;
+        assert_eq!(stored, threshold, "{what}: threshold");
+        let found = fine_matches(&la.data, &sp, &tp, threshold).expect("matches");
+        same_matches(&found, &fx.result(block), what);
+        found.len()
     };
-    let got: Vec<i64> = found
-        .iter()
-        .flat_map(|m| [m.source as i64, m.target as i64])
-        .collect();
-    assert_eq!(got, corr, "correspondences");
-    for (m, s) in found.iter().zip(&scores) {
-        assert!(
-            (m.probability - s).abs() <= 1e-6,
-            "score {} vs {s}",
-            m.probability
-        );
-    }
-    // Without the threshold (random weights put every probability below 0.05).
-    let all = &fx.doc["unthresholded"];
-    let t = all["match_probability"].as_f64().expect("threshold") as f32;
-    let found = fine_matches(&la.data, &sp, &tp, t).expect("matches");
-    let corr = Fixture::i64_at(&fx.dir.join(all["correspondences"].as_str().expect("c"))).1;
-    assert!(
-        !corr.is_empty(),
-        "the fixture should have unthresholded matches"
+    // At the manifest's threshold (what `match_pair` returns), at a threshold that keeps some
+    // and drops some, and without threshold.
+    extract(
+        &fx.doc,
+        m.preprocessing.match_probability,
+        "correspondences",
     );
+    let thr = &fx.doc["thresholded"];
+    let t = thr["match_probability"].as_f64().expect("threshold") as f32;
+    let n_thr = extract(thr, t, "thresholded correspondences");
+    let n_all = extract(
+        &fx.doc["unthresholded"],
+        0.0,
+        "unthresholded correspondences",
+    );
+    assert!(
+        0 < n_thr && n_thr < n_all,
+        "the threshold {t} keeps {n_thr} of {n_all}: not exercised"
+    );
+}
+
+/// `found` are the fixture's correspondences (`want`: flat (source, target) pairs and their
+/// probabilities), in order.
+fn same_matches(found: &[PointMatch], want: &(Vec<i64>, Vec<f32>), what: &str) {
     let got: Vec<i64> = found
         .iter()
         .flat_map(|m| [m.source as i64, m.target as i64])
         .collect();
-    assert_eq!(got, corr, "unthresholded correspondences");
-    let scores = match read_npy(
-        &fx.dir
-            .join(all["correspondence_scores"].as_str().expect("s")),
-    ) {
-        Npy::F32(_, d) => d,
-        other => panic!("scores: {other:?}"),
-    };
-    for (m, s) in found.iter().zip(&scores) {
+    assert_eq!(got, want.0, "{what}");
+    for (m, s) in found.iter().zip(&want.1) {
         assert!(
             (m.probability - s).abs() <= 1e-6,
-            "score {} vs {s}",
+            "{what}: score {} vs {s}",
             m.probability
         );
     }
@@ -496,64 +587,54 @@ fn points_per_cloud_option_sets_the_network_input_size() {
     }
 }
 
-/// `coarse_per_superpoint` (the bundled manifest's 1, or a request's override) reaches the
-/// coarse selection: the matcher's correspondences are the ones computed stage by stage with
-/// that limit, a limit of 1 uses each superpoint once, a limit of at least `coarse_matches` is
-/// the plain top-k, and 0 is refused by name.
+/// `coarse_per_superpoint` (the manifests' 1, or a request's override) reaches the coarse
+/// selection of the whole Rust path: through the `Matcher`, the manifest's limit and an
+/// override of 1 give torch's correspondences on torch's one-to-one selection
+/// (`unthresholded`), an override of `coarse_matches` (no limit) gives torch's correspondences
+/// on its plain top-k (`plain_top_k`), and 0 is refused by name. Every expected value is
+/// torch's, stored in the fixture.
 #[test]
 fn coarse_per_superpoint_limits_the_selection() {
+    limits_the_selection(Fixture::load());
+}
+
+#[test]
+fn coarse_per_superpoint_limits_the_bundled_selection() {
+    limits_the_selection(Fixture::bundled());
+}
+
+fn limits_the_selection(fx: Fixture) {
     if !runtime_present() {
         return;
     }
-    let fx = Fixture::bundled();
-    let mut model = NetworkModel::load(&fx.manifest_path(), 1).expect("model loads");
+    let model = NetworkModel::load(&fx.manifest_path(), 1).expect("model loads");
     assert_eq!(
         model.manifest.preprocessing.coarse_per_superpoint,
         Some(1),
-        "the bundled model selects one-to-one"
+        "the model selects one-to-one"
     );
-    let (src, tgt) = (
-        fx.cloud(&model.manifest, "src"),
-        fx.cloud(&model.manifest, "tgt"),
-    );
-    let (es, et) = (
-        model.encode(&src).expect("encodes"),
-        model.encode(&tgt).expect("encodes"),
-    );
-    let coarse = model.coarse(&src, &es, &tgt, &et).expect("coarse runs");
-    let (rows, cols) = (coarse.scores.shape[0], coarse.scores.shape[1]);
-    let k = 16;
-    let pick = |limit| select_coarse(&coarse.scores.data, rows, cols, k, limit).expect("select");
-    let stage_by_stage = |model: &mut NetworkModel, limit| -> Vec<(usize, usize)> {
-        let (si, ti): (Vec<usize>, Vec<usize>) = pick(limit).into_iter().unzip();
-        let sp = gather_patches(&src.indices.patches, &si).expect("patches");
-        let tp = gather_patches(&tgt.indices.patches, &ti).expect("patches");
-        let la = model
-            .fine(
-                &coarse.src_fine_features,
-                &coarse.tgt_fine_features,
-                &sp,
-                &tp,
-            )
-            .expect("fine runs");
-        fine_matches(&la.data, &sp, &tp, 0.0)
-            .expect("matches")
-            .iter()
-            .map(|m| (m.source, m.target))
+    let k = fx.coarse_matches();
+    let pairs = |block: &serde_json::Value| -> Vec<(usize, usize)> {
+        fx.result(block)
+            .0
+            .chunks_exact(2)
+            .map(|c| (c[0] as usize, c[1] as usize))
             .collect()
     };
-    let (one, plain) = (pick(Some(1)), pick(None));
-    let distinct = |v: Vec<usize>| v.iter().collect::<std::collections::HashSet<_>>().len();
-    assert_eq!(distinct(one.iter().map(|p| p.0).collect()), one.len());
-    assert_eq!(distinct(one.iter().map(|p| p.1).collect()), one.len());
+    let one = pairs(&fx.doc["unthresholded"]);
+    let plain = pairs(&fx.doc["plain_top_k"]["unthresholded"]);
+    assert!(!one.is_empty() && !plain.is_empty());
+    assert_ne!(one, plain, "torch's correspondences depend on the limit");
+    // torch's selections: one-to-one, and a plain top-k that reuses a superpoint.
+    let distinct = |v: &[usize]| v.iter().collect::<std::collections::HashSet<_>>().len();
+    let (si, ti): (Vec<usize>, Vec<usize>) = fx.selection(&fx.doc).into_iter().unzip();
+    assert_eq!((distinct(&si), distinct(&ti)), (k, k), "one-to-one");
+    let (pi, pt): (Vec<usize>, Vec<usize>) =
+        fx.selection(&fx.doc["plain_top_k"]).into_iter().unzip();
     assert!(
-        distinct(plain.iter().map(|p| p.0).collect()) < plain.len()
-            || distinct(plain.iter().map(|p| p.1).collect()) < plain.len(),
+        distinct(&pi) < k || distinct(&pt) < k,
         "the fixture's plain top-{k} reuses a superpoint, so the limit changes it"
     );
-    let expected_one = stage_by_stage(&mut model, Some(1));
-    let expected_plain = stage_by_stage(&mut model, None);
-    assert_ne!(expected_one, expected_plain);
     let mut matcher = NetworkMatcher::from_model(model);
     let (s, t) = (normalised(&fx, "src"), normalised(&fx, "tgt"));
     let mut run = |limit: Option<usize>| -> Vec<(usize, usize)> {
@@ -568,9 +649,9 @@ fn coarse_per_superpoint_limits_the_selection() {
         let c = matcher.correspondences(&s, &t).expect("the matcher runs");
         c.iter().map(|c| (c.source, c.target)).collect()
     };
-    assert_eq!(run(None), expected_one, "the manifest's limit applies");
-    assert_eq!(run(Some(1)), expected_one);
-    assert_eq!(run(Some(k)), expected_plain, "a limit of k is no limit");
+    assert_eq!(run(None), one, "the manifest's limit applies");
+    assert_eq!(run(Some(1)), one);
+    assert_eq!(run(Some(k)), plain, "a limit of k is no limit");
     let err = matcher
         .configure(&NetworkOptions {
             coarse_per_superpoint: Some(0),
@@ -586,30 +667,26 @@ fn graphs_match(fx: Fixture) {
         return;
     }
     let mut model = NetworkModel::load(&fx.manifest_path(), 1).expect("model loads");
-    let tol = fx.tolerance();
     let src = fx.cloud(&model.manifest, "src");
     let tgt = fx.cloud(&model.manifest, "tgt");
-    let mut worst: BTreeMap<String, f32> = BTreeMap::new();
+    // Per output: (max |ort − torch|, the fixture's tolerance, the output's scale).
+    let mut worst: BTreeMap<String, (f32, f32, f32)> = BTreeMap::new();
+    let mut compare = |key: String, got: &F32Tensor, want: F32Tensor| {
+        let d = max_diff(&key, got, &want);
+        let tol = fx.tolerance(&key, &want);
+        let scale = want.data.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+        worst.insert(key, (d, tol, scale));
+    };
     let mut encoded: Vec<Encoded> = Vec::new();
     for (side, cloud) in [("src", &src), ("tgt", &tgt)] {
         let call = format!("encoder_{side}");
         let e = model.encode(cloud).expect("encoder runs");
-        worst.insert(
-            format!("{call}.point_features"),
-            max_diff(
-                "pf",
-                &e.point_features,
-                &fx.f32(&call, "outputs", "point_features"),
-            ),
-        );
-        worst.insert(
-            format!("{call}.superpoint_features"),
-            max_diff(
-                "sf",
-                &e.superpoint_features,
-                &fx.f32(&call, "outputs", "superpoint_features"),
-            ),
-        );
+        for (name, t) in [
+            ("point_features", &e.point_features),
+            ("superpoint_features", &e.superpoint_features),
+        ] {
+            compare(format!("{call}.{name}"), t, fx.f32(&call, "outputs", name));
+        }
         encoded.push(e);
     }
     let coarse = model
@@ -620,9 +697,10 @@ fn graphs_match(fx: Fixture) {
         ("src_fine_features", &coarse.src_fine_features),
         ("tgt_fine_features", &coarse.tgt_fine_features),
     ] {
-        worst.insert(
+        compare(
             format!("coarse.{name}"),
-            max_diff(name, t, &fx.f32("coarse", "outputs", name)),
+            t,
+            fx.f32("coarse", "outputs", name),
         );
     }
     // The fine graph on the fixture's selection (a selection flip from a 1e-6 score difference
@@ -635,36 +713,71 @@ fn graphs_match(fx: Fixture) {
             &fx.matrix("fine", "inputs", "tgt_patches"),
         )
         .expect("fine runs");
-    worst.insert(
+    compare(
         "fine.log_assignment".into(),
-        max_diff("la", &la, &fx.f32("fine", "outputs", "log_assignment")),
+        &la,
+        fx.f32("fine", "outputs", "log_assignment"),
     );
-    // The whole Rust path (indices, graphs, selection, extraction) gives the fixture's matches,
-    // also through the `Matcher` interface.
-    model.manifest.preprocessing.coarse_matches = fx.coarse_matches();
-    model.manifest.preprocessing.coarse_per_superpoint = fx.coarse_per_superpoint();
-    let found = model.match_pair(&src, &tgt).expect("pair matches");
-    let corr = Fixture::i64_at(&fx.dir.join(fx.doc["correspondences"].as_str().expect("c"))).1;
-    let got: Vec<i64> = found
-        .iter()
-        .flat_map(|m| [m.source as i64, m.target as i64])
+    eprintln!("max |ort − torch| per output (tolerance, relative to the output's scale): ");
+    for (name, (d, tol, scale)) in &worst {
+        eprintln!(
+            "  {name}: {d:.2e} (tolerance {tol:.2e}; {:.1e} of the scale {scale:.2e})",
+            d / scale
+        );
+    }
+    let listed: Vec<&String> = fx.doc["tolerances"]
+        .as_object()
+        .expect("tolerances")
+        .keys()
         .collect();
-    assert_eq!(got, corr, "match_pair correspondences");
-    // Random weights leave nothing above 0.05: the rest of the path runs unthresholded, where
-    // the fixture has matches.
+    assert_eq!(
+        listed,
+        worst.keys().collect::<Vec<_>>(),
+        "a tolerance for every output"
+    );
+    for (name, (d, tol, _)) in &worst {
+        assert!(
+            d.is_finite() && d <= tol,
+            "{name}: max |ort − torch| = {d:e} > {tol:e}"
+        );
+    }
+    // The whole Rust path (indices, graphs, selection with the manifest's limit, extraction)
+    // gives torch's matches, also through the `Matcher` interface: at the manifest's threshold,
+    // at the fixture's `thresholded` one and without threshold.
+    assert_eq!(
+        model.manifest.preprocessing.coarse_per_superpoint,
+        fx.coarse_per_superpoint(),
+        "the fixture's selection rule is the manifest's"
+    );
+    model.manifest.preprocessing.coarse_matches = fx.coarse_matches();
+    let found = model.match_pair(&src, &tgt).expect("pair matches");
+    same_matches(&found, &fx.result(&fx.doc), "match_pair correspondences");
+    let thr = &fx.doc["thresholded"];
+    model.manifest.preprocessing.match_probability =
+        thr["match_probability"].as_f64().expect("threshold") as f32;
+    let found = model.match_pair(&src, &tgt).expect("pair matches");
+    assert!(
+        !found.is_empty(),
+        "matches above the `thresholded` threshold"
+    );
+    same_matches(
+        &found,
+        &fx.result(thr),
+        "thresholded match_pair correspondences",
+    );
     model.manifest.preprocessing.match_probability = 0.0;
     let all = &fx.doc["unthresholded"];
-    let corr = Fixture::i64_at(&fx.dir.join(all["correspondences"].as_str().expect("c"))).1;
-    assert!(
-        !corr.is_empty(),
-        "the fixture should have unthresholded matches"
-    );
+    let corr = fx.result(all).0;
     let found = model.match_pair(&src, &tgt).expect("pair matches");
-    let got: Vec<i64> = found
-        .iter()
-        .flat_map(|m| [m.source as i64, m.target as i64])
-        .collect();
-    assert_eq!(got, corr, "unthresholded match_pair correspondences");
+    assert!(
+        found.len() > fx.result(thr).1.len(),
+        "the threshold drops some matches"
+    );
+    same_matches(
+        &found,
+        &fx.result(all),
+        "unthresholded match_pair correspondences",
+    );
     let mut matcher = NetworkMatcher::from_model(model);
     let (s, t) = (normalised(&fx, "src"), normalised(&fx, "tgt"));
     let via_trait = matcher.correspondences(&s, &t).expect("the matcher runs");
@@ -697,7 +810,6 @@ fn graphs_match(fx: Fixture) {
     let mut unthresholded = NetworkModel::load(&fx.manifest_path(), 1).expect("model loads");
     unthresholded.manifest.preprocessing.match_probability = 0.0;
     unthresholded.manifest.preprocessing.coarse_matches = fx.coarse_matches();
-    unthresholded.manifest.preprocessing.coarse_per_superpoint = fx.coarse_per_superpoint();
     let mut uncached = NetworkMatcher::from_model(unthresholded).with_cache_capacity(0);
     assert_eq!(
         uncached.correspondences(&s, &t).expect("the matcher runs"),
@@ -757,13 +869,6 @@ fn graphs_match(fx: Fixture) {
         matches!(err, MatchError::Network(NetworkError::Input(_))),
         "{err}"
     );
-    eprintln!("max |ort − torch| per output: {worst:?}");
-    for (name, d) in &worst {
-        assert!(
-            d.is_finite() && *d <= tol,
-            "{name}: max |ort − torch| = {d:e} > {tol:e}"
-        );
-    }
 }
 
 #[test]
@@ -787,8 +892,8 @@ fn manifest_mismatch_is_refused_naming_the_field() {
             "graphs.fine.outputs[0].dtype",
         ),
         (
-            "\"coarse_matches\": 128,",
-            "\"coarse_matches\": 128, \"coarse_per_superpoint\": 0,",
+            "\"coarse_per_superpoint\": 1,",
+            "\"coarse_per_superpoint\": 0,",
             "preprocessing.coarse_per_superpoint",
         ),
     ] {

@@ -5,14 +5,18 @@
 
 from __future__ import annotations
 
+import json
 import math
+import shutil
+import tempfile
 import unittest
+from pathlib import Path
 
 import numpy as np
 import torch
 
-from colabsfm_train import distill, losses, neighbourhoods, prepare, registration
-from colabsfm_train.network import RefineRoITr, angle, log_optimal_transport
+from colabsfm_train import distill, from_onnx, losses, neighbourhoods, prepare, registration
+from colabsfm_train.network import NetworkConfig, RefineRoITr, angle, log_optimal_transport
 
 
 def random_cloud(n: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -189,6 +193,35 @@ class DistillTest(unittest.TestCase):
         at_teacher = distill.soft_cross_entropy(teacher, teacher)
         self.assertLess(float(at_teacher), float(distill.soft_cross_entropy(teacher, other)))
         self.assertGreater(float(at_teacher), 0.0)  # the entropy of the teacher's rows
+
+
+class FromOnnxTest(unittest.TestCase):
+    """``from_onnx`` rebuilds the committed random-weight parity model (``make_tiny_checkpoint``,
+    seed 7) exactly from its ONNX files, and refuses graph files the manifest does not name."""
+
+    MANIFEST = (Path(__file__).resolve().parents[2]
+                / "tests/fixtures/network/parity-tiny-random.json")
+
+    def test_rebuilds_the_tiny_parity_model_exactly(self) -> None:
+        model = from_onnx.rebuild(self.MANIFEST)
+        torch.manual_seed(7)
+        cfg = NetworkConfig(**json.loads(self.MANIFEST.read_text())["config"])
+        want = RefineRoITr(cfg).state_dict()
+        got = model.state_dict()
+        self.assertEqual(set(got), set(want))
+        for k, v in want.items():
+            self.assertTrue(torch.equal(got[k], v), k)
+
+    def test_a_graph_file_of_other_bytes_is_refused(self) -> None:
+        doc = json.loads(self.MANIFEST.read_text())
+        with tempfile.TemporaryDirectory() as tmp:
+            for g in ("encoder", "coarse", "fine"):
+                shutil.copy(self.MANIFEST.parent / doc["graphs"][g]["file"], tmp)
+            doc["graphs"]["fine"]["sha256"] = "00" * 32
+            path = Path(tmp) / self.MANIFEST.name
+            path.write_text(json.dumps(doc))
+            with self.assertRaisesRegex(ValueError, "graphs.fine.sha256"):
+                from_onnx.rebuild(path)
 
 
 if __name__ == "__main__":
