@@ -22,7 +22,7 @@ use tokio::runtime::Handle;
 
 use crate::app::{App, ChangeKind, RegisterJob};
 use crate::metrics::Cache;
-use crate::store::{new_id, now_ms, JobRow, Origin, RegistrationRow};
+use crate::store::{codec, new_id, now_ms, JobRow, Origin, RegistrationRow};
 
 /// How a job attempt ended without a registration.
 #[derive(Debug, thiserror::Error)]
@@ -245,6 +245,8 @@ fn prepare_options(app: &App) -> PrepareOptions {
 }
 
 /// Prepared map from the in-memory cache, the store's copy, or by preparing (and keeping) it.
+/// A freshly prepared map is used as its stored copy decodes ([`codec::decode_prepared`]:
+/// normals at 16-bit precision), so every job sees the same prepared map, cached or not.
 fn prepared_map(
     app: &App,
     rt: &Handle,
@@ -256,15 +258,15 @@ fn prepared_map(
     if let Some(p) = app.prepared.get(id, &key) {
         return Ok(Ok(p));
     }
-    if let Some(p) = stored_prepared(app, rt, tenant, id, &key)? {
-        let p = Arc::new(p);
-        app.prepared.insert(id, &key, p.clone());
-        return Ok(Ok(p));
-    }
     let cloud = rt
         .block_on(app.store.load_cloud(tenant, id))
         .map_err(|e| JobError::Transient(e.to_string()))?
         .ok_or_else(|| JobError::Permanent(format!("map {id} no longer exists")))?;
+    if let Some(p) = stored_prepared(app, rt, tenant, id, &key, &cloud)? {
+        let p = Arc::new(p);
+        app.prepared.insert(id, &key, p.clone());
+        return Ok(Ok(p));
+    }
     let prepared = {
         let _s = tracing::info_span!("prepare", map_id = %id, points = cloud.len()).entered();
         match model::registration::prepare::prepare(&cloud, opts) {
@@ -272,27 +274,36 @@ fn prepared_map(
             Err(e) => return Ok(Err(format!("cannot prepare map {id}: {e}"))),
         }
     };
-    match serde_json::to_vec(&prepared) {
-        Ok(blob) => {
+    let prepared = match codec::encode_prepared(&prepared) {
+        Some(blob) => {
             if let Err(e) = rt.block_on(app.store.store_prepared(id, &key, &blob)) {
                 tracing::warn!(map_id = %id, error = %e, "cannot cache the prepared map");
             }
+            match codec::decode_prepared(&blob, &cloud) {
+                Ok(p) => p,
+                Err(e) => {
+                    tracing::warn!(map_id = %id, error = %e, "prepared cache does not decode");
+                    prepared
+                }
+            }
         }
-        Err(e) => tracing::warn!(map_id = %id, error = %e, "cannot serialise the prepared map"),
-    }
+        None => prepared,
+    };
     let p = Arc::new(prepared);
     app.prepared.insert(id, &key, p.clone());
     Ok(Ok(p))
 }
 
-/// The store's prepared copy of a map when it was prepared with the options `key` (their
-/// JSON); `None` when there is none or it is unreadable (then it is prepared again).
+/// The store's prepared copy of a map (its stored `cloud`) when it was prepared with the
+/// options `key` (their JSON); `None` when there is none or it is unreadable (then it is
+/// prepared again). Reads [`codec::encode_prepared`]'s blobs and the JSON the store kept before.
 fn stored_prepared(
     app: &App,
     rt: &Handle,
     tenant: &str,
     id: &str,
     key: &str,
+    cloud: &model::PointCloud,
 ) -> Result<Option<Prepared>, JobError> {
     let stored = rt
         .block_on(app.store.load_prepared(tenant, id))
@@ -304,7 +315,12 @@ fn stored_prepared(
     if options != key {
         return Ok(None);
     }
-    match serde_json::from_slice::<Prepared>(blob) {
+    let decoded = if codec::is_encoded_prepared(blob) {
+        codec::decode_prepared(blob, cloud).map_err(|e| e.to_string())
+    } else {
+        serde_json::from_slice::<Prepared>(blob).map_err(|e| e.to_string())
+    };
+    match decoded {
         Ok(p) => Ok(Some(p)),
         Err(e) => {
             tracing::warn!(map_id = %id, error = %e, "prepared cache unreadable; preparing again");

@@ -47,6 +47,25 @@ fn points_of(c: &PointCloud) -> Vec<[f64; 3]> {
     c.points().iter().map(|p| [p.x, p.y, p.z]).collect()
 }
 
+/// Whether `got` is the geometry `sent`: the same points in the same order, each coordinate
+/// within the store codec's error bound (f32 offsets: 2⁻²⁴ of the half-extent; 1e-7 of the
+/// extent is used) — far below what a lost, swapped or corrupted map would differ by.
+fn same_geometry(got: &[[f64; 3]], sent: &[[f64; 3]]) -> bool {
+    let extent = (0..3)
+        .map(|a| {
+            let (lo, hi) = sent.iter().fold((f64::MAX, f64::MIN), |(lo, hi), p| {
+                (lo.min(p[a]), hi.max(p[a]))
+            });
+            hi - lo
+        })
+        .fold(0.0, f64::max);
+    got.len() == sent.len()
+        && got
+            .iter()
+            .zip(sent)
+            .all(|(g, s)| (0..3).all(|a| (g[a] - s[a]).abs() <= 1e-7 * extent))
+}
+
 fn client() -> reqwest::Client {
     reqwest::Client::builder()
         .timeout(Duration::from_secs(10))
@@ -208,7 +227,10 @@ async fn verify(s: &Server, keys: &[String], l: &Ledger) -> HashMap<String, usiz
         assert_eq!(r.status(), 200, "acknowledged map {id} lost");
         let bytes = r.bytes().await.expect("body");
         let got = model::sfm::formats::ply::read_ply_bytes(&bytes).expect("PLY");
-        assert!(points_of(&got) == *pts, "map {id}: stored geometry differs");
+        assert!(
+            same_geometry(&points_of(&got), pts),
+            "map {id}: stored geometry differs"
+        );
     }
     for id in &l.deleted {
         // The owner of a deleted map is unknown here: no tenant may see it.

@@ -34,7 +34,9 @@ pub struct BenchCli {
 pub enum BenchCommand {
     /// Merge a fleet (`dataset fleet`) in random upload orders through the server's merge
     /// policy, in-process, and print pair recall, wrong-pose pairs, false merges, components.
-    Fleet(super::fleet::FleetBenchArgs),
+    Fleet(Box<super::fleet::FleetBenchArgs>),
+    /// Bytes per point, encode/decode time and error of the store's geometry codec, per map.
+    Codec(super::codec::CodecBenchArgs),
 }
 
 #[derive(Debug, clap::Args)]
@@ -93,7 +95,8 @@ struct ExternalPair {
 
 pub fn run(cli: BenchCli) -> Result<ExitCode, Failure> {
     match cli.command {
-        Some(BenchCommand::Fleet(args)) => super::fleet::bench(args),
+        Some(BenchCommand::Fleet(args)) => super::fleet::bench(*args),
+        Some(BenchCommand::Codec(args)) => super::codec::bench(args),
         None => run_pairs(cli.pairs),
     }
 }

@@ -4,6 +4,7 @@
 //! (unreadable or invalid map, bad arguments).
 
 mod bench;
+mod codec;
 mod dataset;
 mod fleet;
 mod register;

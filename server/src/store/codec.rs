@@ -1,14 +1,45 @@
-//! Binary encoding of a [`PointCloud`] for the store (lossless, f64).
+//! Binary encoding of a [`PointCloud`] for the store.
 //!
-//! Layout (little-endian): magic `CSFMCLD1` (8 bytes), point count `n` (u64), flags (u8, bit 0 =
-//! normals present), then `n` points, `n` viewpoints and, when flagged, `n` normals, each as three
-//! f64 (x, y, z). Decoding checks the length exactly and re-validates the cloud's invariants.
+//! [`encode`] writes version 2; [`decode`] reads both versions, so blobs written before
+//! version 2 stay readable (the store never rewrites them; a re-upload writes version 2).
+//!
+//! **Version 2** (`CSFMCLD2`, compact, lossy in a bounded way). An uncompressed header —
+//! magic (8 bytes), point count `n` (u32), distinct-viewpoint count `m` (u32), flags (u8:
+//! bit 0 normals present, bit 1 every viewpoint is its own point, i.e. unknown) — then one
+//! zstd frame holding, little-endian:
+//! - `origin`: the centre of the points' bounding box, three f64 (zero when every coordinate is
+//!   an f32 value already, e.g. a float PLY: such points are stored exactly);
+//! - unless flag bit 1: the `m` distinct viewpoints, three f64 each (exact; a map has one per
+//!   camera, not per point), then each point's viewpoint index, 1, 2 or 4 bytes as `m` needs;
+//! - the points as f32 offsets from `origin` (x, y, z);
+//! - with normals: each normal octahedron-encoded as two i16.
+//!
+//! Every array is byte-shuffled (byte 0 of all elements, then byte 1, …) before compression,
+//! which lets zstd find the slowly varying high bytes of neighbouring coordinates. Error
+//! bounds: a point moves by at most `half_extent · 2⁻²⁴` per axis (f32 rounding of an offset
+//! no larger than half the bounding box); a normal by at most ~0.01°; viewpoints are exact.
+//! On SfM maps this stores 11–13 bytes per point, against 48 in version 1
+//! (`colabsfm bench codec`).
+//!
+//! **Version 1** (`CSFMCLD1`, lossless): magic, `n` (u64), flags (u8, bit 0 = normals), then
+//! `n` points, `n` viewpoints and, when flagged, `n` normals, each as three f64.
+//!
+//! Decoding checks every length exactly and re-validates the cloud's invariants.
+
+use std::collections::HashMap;
 
 use model::geometry::cloud::{CloudError, PointCloud};
+use model::registration::prepare::Prepared;
 use nalgebra::{Point3, Vector3};
 
-const MAGIC: &[u8; 8] = b"CSFMCLD1";
-const HEADER: usize = 8 + 8 + 1;
+const MAGIC_V1: &[u8; 8] = b"CSFMCLD1";
+const MAGIC_V2: &[u8; 8] = b"CSFMCLD2";
+const HEADER_V1: usize = 8 + 8 + 1;
+const HEADER_V2: usize = 8 + 4 + 4 + 1;
+const NORMALS: u8 = 1;
+const OWN_VIEWPOINTS: u8 = 2;
+/// zstd level of version 2: 3 (zstd's default) compresses a map in about a millisecond.
+const LEVEL: i32 = 3;
 
 /// Why a stored blob is not a cloud.
 #[derive(Debug, thiserror::Error)]
@@ -17,17 +48,28 @@ pub enum CodecError {
     BadMagic,
     #[error("cloud blob has {got} bytes, expected {expected}")]
     Length { got: usize, expected: usize },
+    #[error("cloud blob does not decompress: {0}")]
+    Compression(String),
+    #[error("cloud blob is inconsistent: {0}")]
+    Inconsistent(String),
     #[error("invalid cloud in blob: {0}")]
     Cloud(#[from] CloudError),
 }
 
-/// Encodes the cloud.
+/// Encodes the cloud as version 2. Clouds of more than `u32::MAX` points or distinct
+/// viewpoints (beyond any configurable limit) fall back to version 1.
 pub fn encode(cloud: &PointCloud) -> Vec<u8> {
+    encode_v2(cloud).unwrap_or_else(|| encode_v1(cloud))
+}
+
+/// Encodes the cloud as version 1 (lossless, 48 or 72 bytes per point): what the store wrote
+/// before version 2, kept for benchmarks and for the tests that old blobs stay readable.
+pub fn encode_v1(cloud: &PointCloud) -> Vec<u8> {
     let n = cloud.len();
     let normals = cloud.normals();
     let per = if normals.is_some() { 9 } else { 6 };
-    let mut out = Vec::with_capacity(HEADER + n * per * 8);
-    out.extend_from_slice(MAGIC);
+    let mut out = Vec::with_capacity(HEADER_V1 + n * per * 8);
+    out.extend_from_slice(MAGIC_V1);
     out.extend_from_slice(&(n as u64).to_le_bytes());
     out.push(u8::from(normals.is_some()));
     for p in cloud.points().iter().chain(cloud.viewpoints()) {
@@ -45,6 +87,166 @@ pub fn encode(cloud: &PointCloud) -> Vec<u8> {
     out
 }
 
+/// Bytes per viewpoint index for `m` distinct viewpoints.
+fn index_width(m: usize) -> usize {
+    match m {
+        0..=256 => 1,
+        257..=65_536 => 2,
+        _ => 4,
+    }
+}
+
+/// Byte `k` of every `width`-byte element, for k = 0..width, concatenated.
+fn shuffled(bytes: &[u8], width: usize) -> Vec<u8> {
+    let n = bytes.len() / width;
+    let mut out = vec![0u8; bytes.len()];
+    for (i, element) in bytes.chunks_exact(width).enumerate() {
+        for (k, b) in element.iter().enumerate() {
+            out[k * n + i] = *b;
+        }
+    }
+    out
+}
+
+/// Inverse of [`shuffled`].
+fn unshuffled(planes: &[u8], width: usize) -> Vec<u8> {
+    let n = planes.len() / width;
+    let mut out = vec![0u8; planes.len()];
+    for k in 0..width {
+        for i in 0..n {
+            out[i * width + k] = planes[k * n + i];
+        }
+    }
+    out
+}
+
+/// Octahedral encoding of a unit vector as two signed 16-bit values.
+fn octahedron(v: &Vector3<f64>) -> [i16; 2] {
+    let l1 = v.x.abs() + v.y.abs() + v.z.abs();
+    let (mut x, mut y) = if l1 > 0.0 {
+        (v.x / l1, v.y / l1)
+    } else {
+        (0.0, 0.0)
+    };
+    if v.z < 0.0 {
+        let (ox, oy) = (x, y);
+        x = (1.0 - oy.abs()) * sign(ox);
+        y = (1.0 - ox.abs()) * sign(oy);
+    }
+    let q = |c: f64| (c.clamp(-1.0, 1.0) * 32767.0).round() as i16;
+    [q(x), q(y)]
+}
+
+fn from_octahedron([qx, qy]: [i16; 2]) -> Vector3<f64> {
+    let (x, y) = (f64::from(qx) / 32767.0, f64::from(qy) / 32767.0);
+    let z = 1.0 - x.abs() - y.abs();
+    let (x, y) = if z < 0.0 {
+        ((1.0 - y.abs()) * sign(x), (1.0 - x.abs()) * sign(y))
+    } else {
+        (x, y)
+    };
+    let v = Vector3::new(x, y, z);
+    let norm = v.norm();
+    if norm > 0.0 {
+        v / norm
+    } else {
+        Vector3::z()
+    }
+}
+
+fn sign(c: f64) -> f64 {
+    if c < 0.0 {
+        -1.0
+    } else {
+        1.0
+    }
+}
+
+fn encode_v2(cloud: &PointCloud) -> Option<Vec<u8>> {
+    let n = cloud.len();
+    let points = cloud.points();
+    let own = cloud.viewpoints().iter().zip(points).all(|(v, p)| v == p);
+    // Distinct viewpoints by bit pattern, in first-seen order.
+    let mut table: Vec<Point3<f64>> = Vec::new();
+    let mut indices: Vec<u32> = Vec::new();
+    if !own {
+        let mut seen: HashMap<[u64; 3], u32> = HashMap::new();
+        indices.reserve(n);
+        for v in cloud.viewpoints() {
+            let key = [v.x.to_bits(), v.y.to_bits(), v.z.to_bits()];
+            let next = u32::try_from(table.len()).ok()?;
+            let k = *seen.entry(key).or_insert_with(|| {
+                table.push(*v);
+                next
+            });
+            indices.push(k);
+        }
+    }
+    let (lo, hi) = points.iter().fold(
+        ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]),
+        |(mut lo, mut hi), p| {
+            for a in 0..3 {
+                lo[a] = lo[a].min(p[a]);
+                hi[a] = hi[a].max(p[a]);
+            }
+            (lo, hi)
+        },
+    );
+    // Coordinates that are all f32 values already (a float PLY) are stored as they are, exactly;
+    // others as f32 offsets from the bounding box's centre.
+    let exact = points
+        .iter()
+        .all(|p| p.iter().all(|&c| f64::from(c as f32) == c));
+    let origin: [f64; 3] = if exact {
+        [0.0; 3]
+    } else {
+        std::array::from_fn(|a| 0.5 * (lo[a] + hi[a]))
+    };
+    let mut payload = Vec::with_capacity(24 + 24 * table.len() + 18 * n);
+    for c in origin {
+        payload.extend_from_slice(&c.to_le_bytes());
+    }
+    for v in &table {
+        for c in v.iter() {
+            payload.extend_from_slice(&c.to_le_bytes());
+        }
+    }
+    if !own {
+        let w = index_width(table.len());
+        let bytes: Vec<u8> = indices
+            .iter()
+            .flat_map(|k| k.to_le_bytes()[..w].to_vec())
+            .collect();
+        payload.extend(shuffled(&bytes, w));
+    }
+    let offsets: Vec<u8> = points
+        .iter()
+        .flat_map(|p| (0..3).flat_map(move |a| ((p[a] - origin[a]) as f32).to_le_bytes()))
+        .collect();
+    payload.extend(shuffled(&offsets, 4));
+    if let Some(normals) = cloud.normals() {
+        let bytes: Vec<u8> = normals
+            .iter()
+            .flat_map(|v| octahedron(v).into_iter().flat_map(i16::to_le_bytes))
+            .collect();
+        payload.extend(shuffled(&bytes, 2));
+    }
+    let body = zstd::bulk::compress(&payload, LEVEL).ok()?;
+    let mut out = Vec::with_capacity(HEADER_V2 + body.len());
+    out.extend_from_slice(MAGIC_V2);
+    out.extend_from_slice(&u32::try_from(n).ok()?.to_le_bytes());
+    out.extend_from_slice(&u32::try_from(table.len()).ok()?.to_le_bytes());
+    out.push(
+        if cloud.normals().is_some() {
+            NORMALS
+        } else {
+            0
+        } | if own { OWN_VIEWPOINTS } else { 0 },
+    );
+    out.extend_from_slice(&body);
+    Some(out)
+}
+
 fn read_f64s(bytes: &[u8]) -> Vec<[f64; 3]> {
     bytes
         .chunks_exact(24)
@@ -59,9 +261,17 @@ fn read_f64s(bytes: &[u8]) -> Vec<[f64; 3]> {
         .collect()
 }
 
-/// Decodes a blob written by [`encode`].
+/// Decodes a blob written by [`encode`] (version 2) or [`encode_v1`].
 pub fn decode(blob: &[u8]) -> Result<PointCloud, CodecError> {
-    if blob.len() < HEADER || &blob[..8] != MAGIC {
+    match blob.get(..8) {
+        Some(m) if m == MAGIC_V2 => decode_v2(blob),
+        Some(m) if m == MAGIC_V1 => decode_v1(blob),
+        _ => Err(CodecError::BadMagic),
+    }
+}
+
+fn decode_v1(blob: &[u8]) -> Result<PointCloud, CodecError> {
+    if blob.len() < HEADER_V1 {
         return Err(CodecError::BadMagic);
     }
     let mut nb = [0u8; 8];
@@ -71,7 +281,7 @@ pub fn decode(blob: &[u8]) -> Result<PointCloud, CodecError> {
     let per: usize = if has_normals { 9 } else { 6 };
     let expected = n
         .checked_mul(per * 8)
-        .and_then(|b| b.checked_add(HEADER))
+        .and_then(|b| b.checked_add(HEADER_V1))
         .ok_or(CodecError::Length {
             got: blob.len(),
             expected: usize::MAX,
@@ -82,7 +292,7 @@ pub fn decode(blob: &[u8]) -> Result<PointCloud, CodecError> {
             expected,
         });
     }
-    let body = &blob[HEADER..];
+    let body = &blob[HEADER_V1..];
     let points = read_f64s(&body[..n * 24])
         .into_iter()
         .map(Point3::from)
@@ -100,24 +310,441 @@ pub fn decode(blob: &[u8]) -> Result<PointCloud, CodecError> {
     Ok(PointCloud::new(points, viewpoints, normals)?)
 }
 
+fn decode_v2(blob: &[u8]) -> Result<PointCloud, CodecError> {
+    if blob.len() < HEADER_V2 {
+        return Err(CodecError::Length {
+            got: blob.len(),
+            expected: HEADER_V2,
+        });
+    }
+    let u32_at = |i: usize| {
+        let mut b = [0u8; 4];
+        b.copy_from_slice(&blob[i..i + 4]);
+        u32::from_le_bytes(b) as usize
+    };
+    let (n, m, flags) = (u32_at(8), u32_at(12), blob[16]);
+    if flags & !(NORMALS | OWN_VIEWPOINTS) != 0 {
+        return Err(CodecError::Inconsistent(format!(
+            "unknown flags {flags:#x}"
+        )));
+    }
+    let (has_normals, own) = (flags & NORMALS != 0, flags & OWN_VIEWPOINTS != 0);
+    if own && m != 0 {
+        return Err(CodecError::Inconsistent(format!(
+            "{m} viewpoints stored for a cloud whose viewpoints are its points"
+        )));
+    }
+    if !own && (m == 0 || m > n) {
+        return Err(CodecError::Inconsistent(format!(
+            "{m} distinct viewpoints for {n} points"
+        )));
+    }
+    let w = if own { 0 } else { index_width(m) };
+    let per_point = 12 + w + if has_normals { 4 } else { 0 };
+    let expected = n
+        .checked_mul(per_point)
+        .and_then(|b| b.checked_add(24 + 24 * m))
+        .ok_or_else(|| CodecError::Inconsistent(format!("{n} points overflow")))?;
+    let body = &blob[HEADER_V2..];
+    // The frame must declare exactly the size the header implies, before anything is allocated.
+    match zstd::zstd_safe::get_frame_content_size(body) {
+        Ok(Some(size)) if size == expected as u64 => {}
+        Ok(Some(size)) => {
+            return Err(CodecError::Length {
+                got: usize::try_from(size).unwrap_or(usize::MAX),
+                expected,
+            })
+        }
+        Ok(None) => {
+            return Err(CodecError::Compression(
+                "frame without a content size".into(),
+            ))
+        }
+        Err(e) => return Err(CodecError::Compression(format!("{e:?}"))),
+    }
+    let payload = zstd::bulk::decompress(body, expected)
+        .map_err(|e| CodecError::Compression(e.to_string()))?;
+    if payload.len() != expected {
+        return Err(CodecError::Length {
+            got: payload.len(),
+            expected,
+        });
+    }
+    let f64_at = |i: usize| {
+        let mut b = [0u8; 8];
+        b.copy_from_slice(&payload[i..i + 8]);
+        f64::from_le_bytes(b)
+    };
+    let origin = [f64_at(0), f64_at(8), f64_at(16)];
+    let mut at = 24;
+    let table: Vec<Point3<f64>> = read_f64s(&payload[at..at + 24 * m])
+        .into_iter()
+        .map(Point3::from)
+        .collect();
+    at += 24 * m;
+    let indices: Vec<usize> = if own {
+        Vec::new()
+    } else {
+        let bytes = unshuffled(&payload[at..at + w * n], w);
+        at += w * n;
+        bytes
+            .chunks_exact(w)
+            .map(|c| {
+                let mut b = [0u8; 4];
+                b[..w].copy_from_slice(c);
+                u32::from_le_bytes(b) as usize
+            })
+            .collect()
+    };
+    let offsets = unshuffled(&payload[at..at + 12 * n], 4);
+    at += 12 * n;
+    let points: Vec<Point3<f64>> = offsets
+        .chunks_exact(12)
+        .map(|c| {
+            let f = |a: usize| {
+                let mut b = [0u8; 4];
+                b.copy_from_slice(&c[a * 4..a * 4 + 4]);
+                origin[a] + f64::from(f32::from_le_bytes(b))
+            };
+            Point3::new(f(0), f(1), f(2))
+        })
+        .collect();
+    let viewpoints = if own {
+        points.clone()
+    } else {
+        indices
+            .iter()
+            .map(|&k| {
+                table
+                    .get(k)
+                    .copied()
+                    .ok_or_else(|| CodecError::Inconsistent(format!("viewpoint index {k} of {m}")))
+            })
+            .collect::<Result<Vec<_>, _>>()?
+    };
+    let normals = has_normals.then(|| {
+        unshuffled(&payload[at..at + 4 * n], 2)
+            .chunks_exact(4)
+            .map(|c| {
+                from_octahedron([
+                    i16::from_le_bytes([c[0], c[1]]),
+                    i16::from_le_bytes([c[2], c[3]]),
+                ])
+            })
+            .collect()
+    });
+    Ok(PointCloud::new(points, viewpoints, normals)?)
+}
+
+/// Magic of an encoded prepared cache ([`encode_prepared`]).
+const MAGIC_PREPARED: &[u8; 8] = b"CSFMPRP1";
+
+/// Encodes a map's prepared form relative to the map's stored cloud: its prepared points and
+/// viewpoints are the stored points at `input_indices`, so only the indices (u32), the normals
+/// (octahedron, two i16), the centroid and the unit are kept — magic `CSFMPRP1`, then one zstd
+/// frame of: centroid (three f64), unit (f64), count `k` (u32), `k` indices, `k` normals, each
+/// array byte-shuffled. About 2–5 bytes per prepared point. `None` when the prepared cloud has
+/// no normals or more than `u32::MAX` points (the caller then keeps no cache).
+pub fn encode_prepared(prepared: &Prepared) -> Option<Vec<u8>> {
+    let normals = prepared.cloud.normals()?;
+    let k = u32::try_from(prepared.input_indices.len()).ok()?;
+    let mut payload = Vec::with_capacity(36 + 8 * normals.len());
+    for c in prepared.centroid.iter() {
+        payload.extend_from_slice(&c.to_le_bytes());
+    }
+    payload.extend_from_slice(&prepared.unit.to_le_bytes());
+    payload.extend_from_slice(&k.to_le_bytes());
+    let mut indices = Vec::with_capacity(4 * k as usize);
+    for &i in &prepared.input_indices {
+        indices.extend_from_slice(&u32::try_from(i).ok()?.to_le_bytes());
+    }
+    payload.extend(shuffled(&indices, 4));
+    let oct: Vec<u8> = normals
+        .iter()
+        .flat_map(|v| octahedron(v).into_iter().flat_map(i16::to_le_bytes))
+        .collect();
+    payload.extend(shuffled(&oct, 2));
+    let body = zstd::bulk::compress(&payload, LEVEL).ok()?;
+    let mut out = Vec::with_capacity(8 + body.len());
+    out.extend_from_slice(MAGIC_PREPARED);
+    out.extend_from_slice(&body);
+    Some(out)
+}
+
+/// Whether `blob` was written by [`encode_prepared`] (rather than an older JSON cache).
+pub fn is_encoded_prepared(blob: &[u8]) -> bool {
+    blob.starts_with(MAGIC_PREPARED)
+}
+
+/// Decodes [`encode_prepared`]'s blob against the map's stored `cloud`; errors when it does not
+/// fit that cloud (an index out of range) or is malformed.
+pub fn decode_prepared(blob: &[u8], cloud: &PointCloud) -> Result<Prepared, CodecError> {
+    let body = blob
+        .strip_prefix(MAGIC_PREPARED.as_slice())
+        .ok_or(CodecError::BadMagic)?;
+    // At most one index and one normal per stored point.
+    let limit = 36 + 8 * cloud.len();
+    let size = match zstd::zstd_safe::get_frame_content_size(body) {
+        Ok(Some(size)) => usize::try_from(size).unwrap_or(usize::MAX),
+        Ok(None) => {
+            return Err(CodecError::Compression(
+                "frame without a content size".into(),
+            ))
+        }
+        Err(e) => return Err(CodecError::Compression(format!("{e:?}"))),
+    };
+    if size > limit || size < 36 || (size - 36) % 8 != 0 {
+        return Err(CodecError::Length {
+            got: size,
+            expected: limit,
+        });
+    }
+    let payload =
+        zstd::bulk::decompress(body, size).map_err(|e| CodecError::Compression(e.to_string()))?;
+    if payload.len() != size {
+        return Err(CodecError::Length {
+            got: payload.len(),
+            expected: size,
+        });
+    }
+    let f64_at = |i: usize| {
+        let mut b = [0u8; 8];
+        b.copy_from_slice(&payload[i..i + 8]);
+        f64::from_le_bytes(b)
+    };
+    let centroid = Point3::new(f64_at(0), f64_at(8), f64_at(16));
+    let unit = f64_at(24);
+    let mut kb = [0u8; 4];
+    kb.copy_from_slice(&payload[32..36]);
+    let k = u32::from_le_bytes(kb) as usize;
+    if 36 + 8 * k != size {
+        return Err(CodecError::Length {
+            got: size,
+            expected: 36 + 8 * k,
+        });
+    }
+    if !(unit.is_finite() && unit > 0.0 && centroid.iter().all(|c| c.is_finite())) {
+        return Err(CodecError::Inconsistent(format!(
+            "unit {unit}, centroid {centroid}"
+        )));
+    }
+    let input_indices: Vec<usize> = unshuffled(&payload[36..36 + 4 * k], 4)
+        .chunks_exact(4)
+        .map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]]) as usize)
+        .collect();
+    if let Some(&bad) = input_indices.iter().find(|&&i| i >= cloud.len()) {
+        return Err(CodecError::Inconsistent(format!(
+            "prepared index {bad} of a map of {} points",
+            cloud.len()
+        )));
+    }
+    let normals: Vec<Vector3<f64>> = unshuffled(&payload[36 + 4 * k..], 2)
+        .chunks_exact(4)
+        .map(|c| {
+            from_octahedron([
+                i16::from_le_bytes([c[0], c[1]]),
+                i16::from_le_bytes([c[2], c[3]]),
+            ])
+        })
+        .collect();
+    let sub = cloud.select(&input_indices).with_normals(normals)?;
+    Ok(Prepared {
+        cloud: sub,
+        input_indices,
+        centroid,
+        unit,
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    /// An SfM-like map: `n` points on a wavy surface far from the origin, each seen from one of
+    /// `cameras` camera centres, optionally with unit normals.
+    fn map(n: usize, cameras: usize, normals: bool, seed: u64) -> PointCloud {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let offset = Vector3::new(4.0e5, -2.0e3, 35.0);
+        let centres: Vec<Point3<f64>> = (0..cameras)
+            .map(|k| Point3::new(k as f64 * 0.3, -4.0, 1.5) + offset)
+            .collect();
+        let points: Vec<Point3<f64>> = (0..n)
+            .map(|_| {
+                let (x, y): (f64, f64) = (rng.random_range(-6.0..6.0), rng.random_range(-3.0..3.0));
+                Point3::new(x, y, 0.4 * (x * 1.3).sin() * y.cos()) + offset
+            })
+            .collect();
+        let viewpoints = (0..n)
+            .map(|_| centres[rng.random_range(0..cameras)])
+            .collect();
+        let normals = normals.then(|| {
+            (0..n)
+                .map(|_| {
+                    Vector3::new(
+                        rng.random_range(-1.0..1.0),
+                        rng.random_range(-1.0..1.0),
+                        rng.random_range(-1.0..1.0),
+                    )
+                    .normalize()
+                })
+                .collect()
+        });
+        PointCloud::new(points, viewpoints, normals).unwrap()
+    }
+
+    /// Largest half-extent of the points' bounding box.
+    fn half_extent(c: &PointCloud) -> f64 {
+        (0..3)
+            .map(|a| {
+                let (lo, hi) = c.points().iter().fold((f64::MAX, f64::MIN), |(lo, hi), p| {
+                    (lo.min(p[a]), hi.max(p[a]))
+                });
+                0.5 * (hi - lo)
+            })
+            .fold(0.0, f64::max)
+    }
+
+    fn assert_close(c: &PointCloud, d: &PointCloud) {
+        assert_eq!(c.len(), d.len());
+        let bound = half_extent(c) * 2f64.powi(-24) * 1.000_001;
+        for (p, q) in c.points().iter().zip(d.points()) {
+            for a in 0..3 {
+                assert!((p[a] - q[a]).abs() <= bound, "{p} vs {q}, bound {bound}");
+            }
+        }
+        assert_eq!(c.viewpoints(), d.viewpoints(), "viewpoints are exact");
+        match (c.normals(), d.normals()) {
+            (None, None) => {}
+            (Some(a), Some(b)) => {
+                for (u, v) in a.iter().zip(b) {
+                    let deg = u.dot(v).clamp(-1.0, 1.0).acos().to_degrees();
+                    assert!(deg < 0.01, "normal off by {deg}°");
+                }
+            }
+            _ => panic!("normals lost or invented"),
+        }
+    }
 
     #[test]
-    fn roundtrip_and_rejects_truncation() {
-        let p = vec![Point3::new(1.0, 2.0, 3.0), Point3::new(-1.5, 0.25, 1e-9)];
-        let v = vec![Point3::new(0.0, 0.0, 0.0), Point3::new(5.0, 5.0, 5.0)];
-        let n = vec![Vector3::x(), Vector3::z()];
-        for normals in [None, Some(n)] {
-            let c = PointCloud::new(p.clone(), v.clone(), normals).unwrap();
+    fn version_2_roundtrips_within_its_error_bounds() {
+        for (n, cameras, normals) in [
+            (1, 1, false),
+            (3000, 20, false),
+            (2000, 300, true),
+            (500, 1, true),
+        ] {
+            let c = map(n, cameras, normals, n as u64);
             let blob = encode(&c);
-            assert_eq!(decode(&blob).unwrap(), c);
-            assert!(matches!(
-                decode(&blob[..blob.len() - 1]),
-                Err(CodecError::Length { .. })
-            ));
+            assert_eq!(&blob[..8], MAGIC_V2);
+            assert_close(&c, &decode(&blob).unwrap());
         }
+    }
+
+    #[test]
+    fn a_prepared_cache_decodes_against_its_map() {
+        use model::registration::prepare::{prepare, PrepareOptions};
+        let c = decode(&encode(&map(3000, 12, false, 8))).unwrap();
+        let opts = PrepareOptions {
+            max_points: 1000,
+            ..PrepareOptions::default()
+        };
+        let p = prepare(&c, &opts).unwrap();
+        let blob = encode_prepared(&p).unwrap();
+        assert!(is_encoded_prepared(&blob));
+        assert!(blob.len() < 6 * p.cloud.len(), "{} bytes", blob.len());
+        let q = decode_prepared(&blob, &c).unwrap();
+        assert_eq!(q.input_indices, p.input_indices);
+        assert_eq!(q.cloud.points(), p.cloud.points());
+        assert_eq!(q.cloud.viewpoints(), p.cloud.viewpoints());
+        assert_eq!((q.centroid, q.unit), (p.centroid, p.unit));
+        for (u, v) in q
+            .cloud
+            .normals()
+            .unwrap()
+            .iter()
+            .zip(p.cloud.normals().unwrap())
+        {
+            assert!(u.dot(v).clamp(-1.0, 1.0).acos().to_degrees() < 0.01);
+        }
+        // Against a smaller map, or truncated, it is an error.
+        let small = c.select(&(0..500).collect::<Vec<_>>());
+        assert!(decode_prepared(&blob, &small).is_err());
+        for len in (0..blob.len()).step_by(5) {
+            assert!(decode_prepared(&blob[..len], &c).is_err());
+        }
+    }
+
+    #[test]
+    fn float_coordinates_are_stored_exactly() {
+        let c = map(700, 6, false, 4);
+        let points = c
+            .points()
+            .iter()
+            .map(|p| p.map(|x| f64::from(x as f32)))
+            .collect();
+        let c = PointCloud::new(points, c.viewpoints().to_vec(), None).unwrap();
+        assert_eq!(decode(&encode(&c)).unwrap(), c);
+    }
+
+    #[test]
+    fn version_1_blobs_stay_readable_exactly() {
+        for normals in [false, true] {
+            let c = map(400, 7, normals, 3);
+            let blob = encode_v1(&c);
+            assert_eq!(&blob[..8], MAGIC_V1);
+            assert_eq!(blob.len(), HEADER_V1 + 400 * if normals { 72 } else { 48 });
+            assert_eq!(decode(&blob).unwrap(), c);
+        }
+    }
+
+    #[test]
+    fn unknown_viewpoints_are_stored_once() {
+        let c = map(800, 5, false, 9);
+        let c = PointCloud::without_viewpoints(c.points().to_vec()).unwrap();
+        let blob = encode(&c);
+        assert_eq!(blob[16], OWN_VIEWPOINTS);
+        let d = decode(&blob).unwrap();
+        assert_eq!(d.points(), d.viewpoints());
+        let bound = half_extent(&c) * 2f64.powi(-24) * 1.000_001;
+        for (p, q) in c.points().iter().zip(d.points()) {
+            assert!((p - q).amax() <= bound);
+        }
+        assert!(blob.len() < 800 * 13, "{} bytes", blob.len());
+    }
+
+    #[test]
+    fn an_sfm_like_map_costs_at_most_16_bytes_per_point() {
+        let c = map(3000, 20, false, 1);
+        let per_point = encode(&c).len() as f64 / 3000.0;
+        assert!(per_point <= 16.0, "{per_point:.1} bytes per point");
+        assert!(encode_v1(&c).len() as f64 / 3000.0 > 48.0);
+    }
+
+    #[test]
+    fn truncated_or_corrupted_blobs_are_errors_not_panics() {
+        let c = map(300, 4, true, 5);
+        for blob in [encode(&c), encode_v1(&c)] {
+            for len in (0..blob.len()).step_by(7) {
+                assert!(
+                    decode(&blob[..len]).is_err(),
+                    "prefix of {len} bytes decoded"
+                );
+            }
+            let mut rng = ChaCha8Rng::seed_from_u64(11);
+            for _ in 0..300 {
+                let mut bad = blob.clone();
+                let i = rng.random_range(8..bad.len());
+                bad[i] ^= 1 << rng.random_range(0..8);
+                // A flipped bit may still decode (e.g. in a coordinate); it must never panic.
+                let _ = decode(&bad);
+            }
+        }
+        // A header that claims more points than the frame holds.
+        let mut bad = encode(&c);
+        bad[8..12].copy_from_slice(&301u32.to_le_bytes());
+        assert!(matches!(decode(&bad), Err(CodecError::Length { .. })));
         assert!(matches!(
             decode(b"nonsense-bytes-here"),
             Err(CodecError::BadMagic)

@@ -1919,6 +1919,46 @@ mod tests {
     }
 
     #[tokio::test]
+    async fn maps_stored_before_the_compact_codec_still_load() {
+        let s = mem().await;
+        let a = s.create_tenant("a").await.unwrap();
+        // Coordinates that f32 cannot hold: version 2 would round them, version 1 keeps them.
+        let p: Vec<_> = (0..50)
+            .map(|i| Point3::new(1.0e5 + i as f64 * 0.1234567891, 0.1, -1.0 / 3.0))
+            .collect();
+        let v = vec![Point3::new(0.3, 0.2, 7.0); 50];
+        let c = PointCloud::new(p, v, None).unwrap();
+        let Inserted::Map(m) = s
+            .insert_map(NewMap {
+                tenant_id: &a.id,
+                name: "old",
+                format: "ply",
+                cloud: &c,
+                descriptor: "[]",
+                idempotency: None,
+                quota: MapQuota::NONE,
+            })
+            .await
+            .unwrap()
+        else {
+            panic!("no key, no replay")
+        };
+        let v2 = s.load_cloud(&a.id, &m.id).await.unwrap().unwrap();
+        assert_ne!(v2, c, "version 2 is lossy for these coordinates");
+        // The row as an older server wrote it.
+        sqlx::query("UPDATE maps SET cloud = ? WHERE id = ?")
+            .bind(codec::encode_v1(&c))
+            .bind(&m.id)
+            .execute(&s.pool)
+            .await
+            .unwrap();
+        assert_eq!(s.load_cloud(&a.id, &m.id).await.unwrap().unwrap(), c);
+        let (problems, checked) = s.check().await.unwrap();
+        assert!(problems.is_empty(), "{problems:?}");
+        assert_eq!(checked.maps, 1);
+    }
+
+    #[tokio::test]
     async fn maps_and_queue() {
         let s = mem().await;
         let a = s.create_tenant("a").await.unwrap();
