@@ -325,6 +325,7 @@ impl MergeConfig {
                 min_fpfh_score: self.screen_min_fpfh_score,
                 max_fpfh_score: self.screen_max_fpfh_score,
             },
+            ..CandidateOptions::default()
         }
     }
 

@@ -25,6 +25,12 @@ pub struct CandidateOptions {
     /// `[0.2, 0.6)` two validation fleets merged at a pair recall of 18 and 26 % instead of 43
     /// and 26 %, the first 3.3× faster (README, "Merging").
     pub screen: HybridScreen,
+    /// Fleet simulation only ([`crate::merge::simulate`]; the server does not run it): a new
+    /// map its pair registrations leave alone is then registered against the merged maps of
+    /// up to this many components of two or more maps ([`crate::merge::component`]). Default
+    /// 0: on tuning fleets t1 and t2 (hybrid, `components = 2`) 34 such registrations found no
+    /// right pose and left pair recall unchanged (README, "Merging").
+    pub components: usize,
 }
 
 impl Default for CandidateOptions {
@@ -33,6 +39,7 @@ impl Default for CandidateOptions {
             all_candidates_up_to: 16,
             top_k: 8,
             screen: HybridScreen::default(),
+            components: 0,
         }
     }
 }

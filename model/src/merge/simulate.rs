@@ -9,11 +9,12 @@ use std::time::Instant;
 
 use crate::geometry::cloud::PointCloud;
 use crate::geometry::transform::Sim3;
+use crate::merge::component;
 use crate::merge::descriptor::GlobalDescriptor;
 use crate::merge::gate::{free_space_violation, GateOptions};
 use crate::merge::graph::{self, EdgeIn, GraphOptions, MapGraph, NodeIn};
 use crate::merge::policy::{self, CandidateOptions};
-use crate::registration::pipeline::{RegisterOptions, Registrar};
+use crate::registration::pipeline::{RegisterOptions, Registrar, Registration};
 use crate::registration::prepare::{prepare, Prepared};
 
 /// The policy's settings (the server's `registration`, `merge` and `graph` sections).
@@ -53,6 +54,9 @@ pub struct SimEdge {
     pub score: f64,
     /// Why it was rejected (the gate's rejections, or why no transform was found).
     pub reason: String,
+    /// 0 for a pair registration; else the number of maps of the component whose merged map
+    /// the source was registered against (`target` is then the anchor member).
+    pub via_component: usize,
 }
 
 /// The outcome of a simulated fleet upload.
@@ -65,7 +69,9 @@ pub struct Simulation {
 }
 
 /// Uploads `maps` (id, cloud) in the given order and merges each as the server would.
-/// A map that cannot be prepared stays alone.
+/// A map that cannot be prepared stays alone. With `candidates.components` > 0, a new map
+/// that its pair registrations leave alone is then registered against the merged maps of up
+/// to that many components ([`register_with_components`]).
 pub fn simulate(
     maps: &[(String, PointCloud)],
     registrar: &mut Registrar,
@@ -78,35 +84,78 @@ pub fn simulate(
         ..settings.clone()
     };
     let settings = &auto;
-    let mut stored: Vec<(usize, GlobalDescriptor, Option<Prepared>)> = Vec::new();
+    let mut stored: Vec<Stored> = Vec::new();
     let mut edges = Vec::new();
     for (i, (id, cloud)) in maps.iter().enumerate() {
         let descriptor = GlobalDescriptor::compute(cloud);
         let prepared = prepare(cloud, &settings.register.prepare).ok();
-        let refs: Vec<&GlobalDescriptor> = stored.iter().map(|(_, d, _)| d).collect();
+        let refs: Vec<&GlobalDescriptor> = stored.iter().map(|s| &s.descriptor).collect();
         let chosen = policy::candidates(&descriptor, &refs, &settings.candidates);
+        let first_edge = edges.len();
         if let Some(source) = &prepared {
             for k in chosen {
-                let (j, _, target) = &stored[k];
-                let Some(target) = target else { continue };
+                let Some(target) = &stored[k].prepared else {
+                    continue;
+                };
                 edges.push(register_one(
                     registrar,
                     settings,
                     (id, source),
-                    (&maps[*j].0, target),
+                    (&maps[stored[k].index].0, target),
                 ));
             }
         }
-        stored.push((i, descriptor, prepared));
+        stored.push(Stored {
+            index: i,
+            descriptor,
+            prepared,
+        });
+        if settings.candidates.components > 0 {
+            let graph = graph_of(maps, &stored, &edges, settings);
+            let found = register_with_components(
+                maps,
+                &stored,
+                i,
+                &edges[first_edge..],
+                &graph,
+                registrar,
+                settings,
+            );
+            edges.extend(found);
+        }
     }
+    let graph = graph_of(maps, &stored, &edges, settings);
+    Simulation {
+        graph,
+        edges,
+        seconds: started.elapsed().as_secs_f64(),
+    }
+}
+
+/// A map the simulation has stored: its index in `maps`, descriptor and prepared cloud.
+struct Stored {
+    index: usize,
+    descriptor: GlobalDescriptor,
+    prepared: Option<Prepared>,
+}
+
+/// The graph [`graph::build`] makes of the stored maps and the registrations so far: accepted
+/// and tentative registrations are its edges, the ones the gate rejected (still with a
+/// transform) evidence against joins.
+fn graph_of(
+    maps: &[(String, PointCloud)],
+    stored: &[Stored],
+    edges: &[SimEdge],
+    settings: &MergeSettings,
+) -> MapGraph {
     let nodes: Vec<NodeIn> = stored
         .iter()
-        .map(|(i, d, _)| NodeIn {
-            map_id: maps[*i].0.clone(),
-            name: maps[*i].0.clone(),
-            seq: *i as i64,
-            centroid: d.centroid(),
-            radius: d.radius,
+        .map(|s| NodeIn {
+            map_id: maps[s.index].0.clone(),
+            name: maps[s.index].0.clone(),
+            seq: s.index as i64,
+            centroid: s.descriptor.centroid(),
+            radius: s.descriptor.radius,
         })
         .collect();
     let edge_in = |(k, e): (usize, &SimEdge)| {
@@ -119,8 +168,6 @@ pub fn simulate(
             tentative: e.tentative,
         })
     };
-    // Accepted and tentative registrations are the edges; the ones the gate rejected, still
-    // with a transform, are evidence against joins.
     let is_edge = |e: &SimEdge| e.accepted || e.tentative;
     let accepted: Vec<EdgeIn> = edges
         .iter()
@@ -134,12 +181,97 @@ pub fn simulate(
         .filter(|(_, e)| !is_edge(e) && e.score > 0.0)
         .filter_map(edge_in)
         .collect();
-    let graph = graph::build(&nodes, &accepted, &evidence, &settings.graph);
-    Simulation {
-        graph,
-        edges,
-        seconds: started.elapsed().as_secs_f64(),
+    graph::build(&nodes, &accepted, &evidence, &settings.graph)
+}
+
+/// When `graph` leaves the stored map `new` alone, registers it against the merged maps
+/// ([`component::merged_cloud`]) of up to `candidates.components` components of two or more
+/// maps, those its pair registrations `tried` scored highest on first (then larger ones
+/// first), each recorded onto its anchor member ([`component::anchor`]) and gated like a pair
+/// registration. Returns the registrations run (none when the map is not alone).
+fn register_with_components(
+    maps: &[(String, PointCloud)],
+    stored: &[Stored],
+    new: usize,
+    tried: &[SimEdge],
+    graph: &MapGraph,
+    registrar: &mut Registrar,
+    settings: &MergeSettings,
+) -> Vec<SimEdge> {
+    let id = &maps[new].0;
+    let Some(Some(source)) = stored.iter().find(|s| s.index == new).map(|s| &s.prepared) else {
+        return Vec::new();
+    };
+    let alone = graph
+        .node(id)
+        .and_then(|n| graph.component(&n.component_id))
+        .is_none_or(|c| c.map_ids.len() < 2);
+    if !alone {
+        return Vec::new();
     }
+    let best_score = |c: &graph::ComponentOut| {
+        tried
+            .iter()
+            .filter(|e| c.map_ids.contains(&e.target))
+            .map(|e| e.score)
+            .fold(0.0, f64::max)
+    };
+    let mut ranked: Vec<(f64, &graph::ComponentOut)> = graph
+        .components
+        .iter()
+        .filter(|c| c.map_ids.len() >= 2)
+        .map(|c| (best_score(c), c))
+        .collect();
+    ranked.sort_by(|a, b| {
+        b.0.total_cmp(&a.0)
+            .then(b.1.map_ids.len().cmp(&a.1.map_ids.len()))
+    });
+    ranked.truncate(settings.candidates.components);
+    let by_id = |m: &str| stored.iter().find(|s| maps[s.index].0 == m);
+    let mut out = Vec::new();
+    for (_, c) in ranked {
+        // Members with a prepared cloud, each with its component_from_map.
+        let members: Vec<(&Stored, Sim3)> = c
+            .map_ids
+            .iter()
+            .filter_map(|m| Some((by_id(m)?, graph.node(m)?.component_from_map)))
+            .filter(|(s, _)| s.prepared.is_some())
+            .collect();
+        let clouds: Vec<(&PointCloud, Sim3)> = members
+            .iter()
+            .map(|(s, t)| (&maps[s.index].1, *t))
+            .collect();
+        let Ok(merged) = component::merged_cloud(&clouds) else {
+            continue;
+        };
+        let Ok(target) = prepare(&merged, &settings.register.prepare) else {
+            continue;
+        };
+        let _span = tracing::info_span!("component_registration", map = %id, maps = members.len())
+            .entered();
+        let Ok(reg) = registrar.register_prepared(source, &target, &settings.register) else {
+            continue;
+        };
+        let prepared: Vec<(&Prepared, Sim3)> = members
+            .iter()
+            .filter_map(|(s, t)| Some((s.prepared.as_ref()?, *t)))
+            .collect();
+        let Some(anchor) = component::anchor(
+            source,
+            &prepared,
+            &reg.target_from_source,
+            &settings.register,
+        ) else {
+            continue;
+        };
+        let (member, component_from_member) = &prepared[anchor.member];
+        let onto = component::onto_anchor(&reg, &anchor, component_from_member, member.cloud.len());
+        let target_id = &maps[members[anchor.member].0.index].0;
+        let mut edge = judged(unregistered(id, target_id), &onto, source, member, settings);
+        edge.via_component = members.len();
+        out.push(edge);
+    }
+    out
 }
 
 /// Registers each listed pair `(source, target)` of `maps` (indices) once, each map prepared
@@ -192,6 +324,7 @@ fn unregistered(source_id: &str, target_id: &str) -> SimEdge {
         tentative: false,
         score: 0.0,
         reason: String::new(),
+        via_component: 0,
     }
 }
 
@@ -203,29 +336,39 @@ fn register_one(
 ) -> SimEdge {
     let mut edge = unregistered(source_id, target_id);
     match registrar.register_prepared(source, target, &settings.register) {
-        Ok(reg) => {
-            let verdict = policy::judge(&reg, source, target, &settings.gate);
-            edge.target_from_source = Some(reg.target_from_source);
-            edge.inliers = reg.inliers;
-            edge.inlier_ratio = reg.inlier_ratio;
-            edge.fitness = reg.fitness;
-            edge.overlap = verdict.overlap;
-            edge.violation = free_space_violation(
-                source,
-                target,
-                &reg.target_from_source,
-                settings.gate.overlap_radius_spacings,
-            );
-            if let [a, b] = &reg.candidates[..] {
-                edge.scores = Some((a.score, b.score));
-            }
-            edge.agreement = verdict.agreement.map(|a| (a.rotation_deg, a.translation));
-            edge.accepted = verdict.accepted();
-            edge.tentative = verdict.tentative;
-            edge.score = reg.score;
-            edge.reason = verdict.reason();
-        }
+        Ok(reg) => edge = judged(edge, &reg, source, target, settings),
         Err(e) => edge.reason = format!("registration failed: {e}"),
     }
+    edge
+}
+
+/// `edge` filled from the registration `reg` of `source` onto `target` and the gate's verdict.
+fn judged(
+    mut edge: SimEdge,
+    reg: &Registration,
+    source: &Prepared,
+    target: &Prepared,
+    settings: &MergeSettings,
+) -> SimEdge {
+    let verdict = policy::judge(reg, source, target, &settings.gate);
+    edge.target_from_source = Some(reg.target_from_source);
+    edge.inliers = reg.inliers;
+    edge.inlier_ratio = reg.inlier_ratio;
+    edge.fitness = reg.fitness;
+    edge.overlap = verdict.overlap;
+    edge.violation = free_space_violation(
+        source,
+        target,
+        &reg.target_from_source,
+        settings.gate.overlap_radius_spacings,
+    );
+    if let [a, b] = &reg.candidates[..] {
+        edge.scores = Some((a.score, b.score));
+    }
+    edge.agreement = verdict.agreement.map(|a| (a.rotation_deg, a.translation));
+    edge.accepted = verdict.accepted();
+    edge.tentative = verdict.tentative;
+    edge.score = reg.score;
+    edge.reason = verdict.reason();
     edge
 }

@@ -28,7 +28,8 @@ use crate::registration::matching::{Correspondence, MatchError, Matcher};
 use crate::registration::method::{MatcherKind, Method, ResolvedMethod, Unavailable};
 use crate::registration::network::{NetworkMatcher, NetworkOptions};
 use crate::registration::prepare::{
-    normalise_pair, pair_units, prepare, Normalised, PrepareError, PrepareOptions, Prepared,
+    normalise_pair, normalised_transform, pair_units, prepare, Normalised, PrepareError,
+    PrepareOptions, Prepared,
 };
 
 /// Wall time of one pipeline stage.
@@ -153,6 +154,24 @@ impl VerifyOptions {
         )
         .score()
     }
+}
+
+/// The two-way overlap score ([`Registration::score`]) of `source` and `target` under a
+/// map-frame `target_from_source`, as a registration with `opts` would record it (the pair
+/// normalised by `opts.mode`, `opts.verify`'s radius and points): a transform found against
+/// another cloud (e.g. a component's merged map) judged on this pair. 0 for an invalid transform.
+pub fn pair_score(
+    source: &Prepared,
+    target: &Prepared,
+    target_from_source: &Sim3,
+    opts: &RegisterOptions,
+) -> f64 {
+    if !target_from_source.is_valid() {
+        return 0.0;
+    }
+    let (ns, nt) = normalise_pair(source, target, opts.mode);
+    let t = normalised_transform(&ns, &nt, target_from_source);
+    opts.verify.score(&ns, &nt, &t, opts.verify.max_points)
 }
 
 /// One matcher's outcome inside a hybrid registration.

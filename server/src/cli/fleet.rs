@@ -267,6 +267,23 @@ pub fn bench(args: FleetBenchArgs) -> Result<ExitCode, Failure> {
                 &s,
                 Some((sim.edges.len(), accepted, sim.seconds)),
             );
+            let via: Vec<_> = sim
+                .edges
+                .iter()
+                .filter(|e| e.via_component > 0)
+                .cloned()
+                .collect();
+            if !via.is_empty() {
+                let v = pair_summary(&truth, &frames, &via);
+                println!(
+                    "  against merged components: {} registrations, {} right ({} accepted), \
+                     {} wrong accepted",
+                    via.len(),
+                    v.right,
+                    v.right_accepted,
+                    v.wrong_accepted
+                );
+            }
             runs.push(json!({
                 "seed": seed,
                 "registrations": sim.edges.len(),
@@ -374,7 +391,7 @@ fn write_edges(
             "scores": e.scores.map(|(a, b)| [a, b]),
             "agreement": e.agreement.map(|(r, t)| [r, t]),
             "accepted": e.accepted, "tentative": e.tentative, "score": e.score,
-            "reason": e.reason,
+            "reason": e.reason, "via_component": e.via_component,
         });
         out.push_str(&line.to_string());
         out.push('\n');
