@@ -1,8 +1,11 @@
-//! `colabsfm admin`: tenants and API keys, straight on the store (no server needed).
+//! `colabsfm admin`: tenants and API keys, checks, backup and restore, straight on the store
+//! (no server needed; `backup` also runs beside a running server).
 //!
 //! Keys are printed once on stdout (their public id on stderr); the store keeps only their
 //! SHA-256. Keys are listed and revoked by id; a key may carry an expiry. Rotating a key is
 //! creating a second one, moving clients to it, and revoking the first.
+
+use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 
@@ -59,12 +62,30 @@ pub enum AdminCommand {
     /// Check the stored data (SQLite integrity and foreign keys, every map's geometry, jobs);
     /// prints each violation and exits non-zero when there is one. Reads all geometry.
     Check,
+    /// Write a consistent copy of the database to a new file while the server keeps running,
+    /// then check the copy as `check` does.
+    Backup {
+        /// The backup file; it must not exist.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Restore a backup as this configuration's database, which must not exist yet (stop the
+    /// server and move the old database, with its `-wal` and `-shm` files, away first). The
+    /// backup is checked before anything is written.
+    Restore {
+        /// A file written by `admin backup`.
+        #[arg(long)]
+        from: PathBuf,
+    },
 }
 
 /// Runs an admin command (async: call it inside a tokio runtime).
 pub async fn run(args: AdminArgs) -> anyhow::Result<()> {
     let config = Config::load(&args.config, std::env::vars(), &[])?;
     let url = config.database_url();
+    if let AdminCommand::Restore { from } = &args.command {
+        return restore(from, &url).await;
+    }
     let store = Store::open(&url)
         .await
         .with_context(|| format!("cannot open the store {url}"))?;
@@ -172,6 +193,101 @@ async fn command(store: &Store, cmd: AdminCommand) -> anyhow::Result<()> {
                 println!("{}\t{}", t.id, t.name);
             }
         }
+        AdminCommand::Backup { out } => {
+            store
+                .backup(&out)
+                .await
+                .with_context(|| format!("cannot back up to {}", out.display()))?;
+            let copy = checked_copy(&out).await?;
+            println!("backup {}: {copy}", out.display());
+        }
+        // `run` restores before opening a store: the target database must not exist.
+        AdminCommand::Restore { .. } => anyhow::bail!("restore runs without an open store"),
     }
+    Ok(())
+}
+
+/// Opens a backup file and checks it as `admin check` does; a summary of what it holds.
+async fn checked_copy(path: &Path) -> anyhow::Result<String> {
+    let url = format!("sqlite://{}", path.display());
+    let copy = Store::open(&url)
+        .await
+        .with_context(|| format!("cannot open the backup {}", path.display()))?;
+    let result = copy.check().await;
+    copy.close().await;
+    let (bad, checked) = result?;
+    for b in &bad {
+        println!("violation: {b}");
+    }
+    anyhow::ensure!(bad.is_empty(), "the backup has {} violations", bad.len());
+    let bytes = std::fs::metadata(path).map_or(0, |m| m.len());
+    Ok(format!(
+        "{} maps, {} registrations, {} jobs, {bytes} bytes, no violations",
+        checked.maps, checked.registrations, checked.jobs
+    ))
+}
+
+/// `admin restore`: checks the backup `from`, then copies it to the database file of `url`
+/// (through a temporary file in the same folder and a rename), which must not exist.
+async fn restore(from: &Path, url: &str) -> anyhow::Result<()> {
+    let target = url
+        .strip_prefix("sqlite://")
+        .or_else(|| url.strip_prefix("sqlite:"))
+        .map(|p| p.split('?').next().unwrap_or(p))
+        .filter(|p| !p.starts_with(':'))
+        .map(PathBuf::from)
+        .with_context(|| format!("{url} is not a database file"))?;
+    anyhow::ensure!(from.is_file(), "{} is not a backup file", from.display());
+    let sidecar = |suffix: &str| PathBuf::from(format!("{}{suffix}", target.display()));
+    for p in [target.clone(), sidecar("-wal"), sidecar("-shm")] {
+        anyhow::ensure!(
+            !p.exists(),
+            "{} exists: stop the server and move the old database away before restoring",
+            p.display()
+        );
+    }
+    // Check a private copy, so that the backup file itself is never written (opening a store
+    // applies pending migrations).
+    let staging = sidecar(".restoring");
+    anyhow::ensure!(
+        !staging.exists(),
+        "{} exists (an interrupted restore?)",
+        staging.display()
+    );
+    if let Some(dir) = target.parent().filter(|d| !d.as_os_str().is_empty()) {
+        let mut builder = std::fs::DirBuilder::new();
+        builder.recursive(true);
+        #[cfg(unix)]
+        std::os::unix::fs::DirBuilderExt::mode(&mut builder, 0o700);
+        builder
+            .create(dir)
+            .with_context(|| format!("cannot create {}", dir.display()))?;
+    }
+    std::fs::copy(from, &staging).with_context(|| format!("cannot copy {}", from.display()))?;
+    #[cfg(unix)]
+    std::fs::set_permissions(
+        &staging,
+        std::os::unix::fs::PermissionsExt::from_mode(0o600),
+    )?;
+    let summary = match checked_copy(&staging).await {
+        Ok(s) => s,
+        Err(e) => {
+            let _ = std::fs::remove_file(&staging);
+            return Err(e.context(format!("{} is not a usable backup", from.display())));
+        }
+    };
+    // The check ran in WAL mode: fold the WAL back in before the file moves.
+    for suffix in ["-wal", "-shm"] {
+        let p = PathBuf::from(format!("{}{suffix}", staging.display()));
+        anyhow::ensure!(!p.exists(), "{} was left behind by the check", p.display());
+    }
+    std::fs::File::open(&staging)?.sync_all()?;
+    std::fs::rename(&staging, &target)
+        .with_context(|| format!("cannot move the restored database to {}", target.display()))?;
+    println!(
+        "restored {} from {}: {summary}",
+        target.display(),
+        from.display()
+    );
     Ok(())
 }

@@ -19,7 +19,7 @@ use rand::SeedableRng;
 use serde_json::Value;
 use tonic::transport::Channel;
 
-const BIN: &str = env!("CARGO_BIN_EXE_colabsfm");
+pub(crate) const BIN: &str = env!("CARGO_BIN_EXE_colabsfm");
 
 /// Settings every test server gets (small, fast maps; see also each test's own).
 const BASE: &[&str] = &[

@@ -7,8 +7,8 @@ use colabsfm_proto::v1 as pb;
 use tonic::transport::Channel;
 
 use crate::harness::{
-    authed, http, json, key, map, metric_value, metrics_text, pose, register_json, upload_grpc,
-    Server,
+    admin, authed, graph, http, json, key, map, map_ids, merge_jobs, metric_value, metrics_text,
+    ply, pose, register_json, upload_grpc, upload_rest, wait_job, Server, BIN,
 };
 
 /// A full queue answers 429 with Retry-After / RESOURCE_EXHAUSTED; WatchGraph streams changes;
@@ -327,4 +327,83 @@ async fn keys_are_listed_revoked_by_id_and_expire() {
         listed.contains("\trevoked") && listed.contains("\texpired"),
         "{listed}"
     );
+}
+
+/// `admin backup` beside a running server writes the state at one instant; `admin restore`
+/// turns it into a new data folder that serves the same keys, maps and graph. Neither
+/// overwrites anything.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn backup_while_serving_and_restore_elsewhere() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let k = key(dir.path(), "acme", false);
+    let s = Server::start(dir.path(), &[]);
+    let c = http();
+    let mut ids = Vec::new();
+    for (i, name) in ["a", "b"].iter().enumerate() {
+        let r = upload_rest(
+            &c,
+            &s,
+            &k,
+            &format!("name={name}"),
+            ply(&map(i as u64, pose(i))),
+        )
+        .await;
+        assert_eq!(r.status(), 201);
+        let up = json(r).await;
+        for job in merge_jobs(&up) {
+            assert_eq!(wait_job(&c, &s, &k, &job).await["state"], "done");
+        }
+        ids.push(up["id"].as_str().expect("id").to_string());
+    }
+    let before = graph(&c, &s, &k).await;
+    assert_eq!(
+        before["components"].as_array().map(Vec::len),
+        Some(1),
+        "{before}"
+    );
+
+    let backups = tempfile::tempdir().expect("tempdir");
+    let file = backups.path().join("colabsfm-backup.db");
+    let file_arg = file.to_str().expect("utf8 path");
+    let (out, _) = admin(dir.path(), &["backup", "--out", file_arg]);
+    assert!(out.contains("2 maps, 1 registrations"), "{out}");
+    assert!(out.contains("no violations"), "{out}");
+    // After the backup: a third map, not in the copy.
+    let r = upload_rest(&c, &s, &k, "name=c", ply(&map(2, pose(2)))).await;
+    assert_eq!(r.status(), 201);
+    // A second backup to the same file is refused and leaves it as it was.
+    let size = std::fs::metadata(&file).expect("backup").len();
+    let again = std::process::Command::new(BIN)
+        .args(["admin", "--data-dir"])
+        .arg(dir.path())
+        .args(["backup", "--out", file_arg])
+        .output()
+        .expect("admin");
+    assert!(!again.status.success());
+    assert!(String::from_utf8_lossy(&again.stderr).contains("never overwrites"));
+    assert_eq!(std::fs::metadata(&file).expect("backup").len(), size);
+    drop(s);
+
+    let restored = tempfile::tempdir().expect("tempdir");
+    let (out, _) = admin(restored.path(), &["restore", "--from", file_arg]);
+    assert!(out.contains("2 maps"), "{out}");
+    // Restoring over an existing database is refused.
+    let over = std::process::Command::new(BIN)
+        .args(["admin", "--data-dir"])
+        .arg(restored.path())
+        .args(["restore", "--from", file_arg])
+        .output()
+        .expect("admin");
+    assert!(!over.status.success());
+    assert!(String::from_utf8_lossy(&over.stderr).contains("move the old database away"));
+
+    let s = Server::start(restored.path(), &[]);
+    let mut got = map_ids(&c, &s, &k).await;
+    got.sort();
+    ids.sort();
+    assert_eq!(
+        got, ids,
+        "the restored store holds the maps of the backup's instant"
+    );
+    assert_eq!(graph(&c, &s, &k).await, before);
 }

@@ -529,6 +529,27 @@ impl Store {
         Ok(Self { pool })
     }
 
+    /// Writes a consistent copy of the whole database to `out` while the store stays in use
+    /// (SQLite's `VACUUM INTO`: one read transaction, so the copy is the state at one instant,
+    /// compacted). `out` is created owner-only (0600) and must not exist yet, or be empty.
+    pub async fn backup(&self, out: &std::path::Path) -> Result<(), StoreError> {
+        if std::fs::metadata(out).is_ok_and(|m| m.len() > 0) {
+            return Err(StoreError::Conflict(format!(
+                "{} exists; a backup never overwrites a file",
+                out.display()
+            )));
+        }
+        create_private(out)?;
+        let path = out.to_str().ok_or_else(|| {
+            StoreError::Conflict(format!("{} is not a UTF-8 path", out.display()))
+        })?;
+        sqlx::query("VACUUM INTO ?")
+            .bind(path)
+            .execute(&self.pool)
+            .await?;
+        Ok(())
+    }
+
     /// Checks that the database answers.
     pub async fn ping(&self) -> Result<(), StoreError> {
         sqlx::query("SELECT 1").execute(&self.pool).await?;
