@@ -129,6 +129,9 @@ pub struct Limits {
     pub header_read_timeout_s: f64,
     /// Seconds a connection with no request in flight stays open.
     pub idle_timeout_s: f64,
+    /// Items of one list page (`ListMaps`, `GET /maps`), and the page size when a request
+    /// names none.
+    pub max_page_size: usize,
 }
 
 impl Limits {
@@ -155,6 +158,7 @@ impl Default for Limits {
             max_connections: 1024,
             header_read_timeout_s: 10.0,
             idle_timeout_s: 60.0,
+            max_page_size: 1000,
         }
     }
 }
@@ -527,6 +531,9 @@ impl Config {
         }
         if self.limits.max_concurrent_uploads == 0 {
             return bad("limits.max_concurrent_uploads must be at least 1".into());
+        }
+        if self.limits.max_page_size == 0 {
+            return bad("limits.max_page_size must be at least 1".into());
         }
         if self.limits.max_connections == 0 {
             return bad("limits.max_connections must be at least 1".into());

@@ -331,3 +331,127 @@ async fn idempotent_uploads_store_one_map() {
     assert_ne!(fresh["id"], first["id"]);
     let _ = other;
 }
+
+/// `ListMaps` and `GET /maps` page through a tenant's maps oldest first: every map once, in
+/// upload order, across pages that a deletion and an upload in between do not disturb; a
+/// page size above `limits.max_page_size` is lowered to it; a bad size or token is refused.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn lists_are_paginated() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let k = key(dir.path(), "acme", false);
+    let other = key(dir.path(), "globex", false);
+    let s = Server::start(dir.path(), &["merge.auto=false", "limits.max_page_size=3"]);
+    let c = http();
+    let mut g = s.grpc().await;
+    let small = |seed: u64| map(seed, pose(0)).select(&(0..200).collect::<Vec<_>>());
+    let mut ids = Vec::new();
+    for i in 0..7 {
+        ids.push(
+            upload_grpc(&mut g, &k, &format!("m{i}"), &small(i), false)
+                .await
+                .expect("upload")
+                .id,
+        );
+    }
+    upload_grpc(&mut g, &other, "theirs", &small(9), false)
+        .await
+        .expect("upload");
+
+    // gRPC, pages of 2: 2 + 2 + 2 + 1.
+    let list = |token: String, size: i32| pb::ListMapsRequest {
+        page_size: size,
+        page_token: token,
+    };
+    let mut seen = Vec::new();
+    let mut sizes = Vec::new();
+    let mut token = String::new();
+    loop {
+        let page = g
+            .list_maps(authed(list(token.clone(), 2), &k))
+            .await
+            .expect("list")
+            .into_inner();
+        sizes.push(page.maps.len());
+        seen.extend(page.maps.into_iter().map(|m| m.id));
+        if page.next_page_token.is_empty() {
+            break;
+        }
+        token = page.next_page_token;
+        if sizes.len() == 1 {
+            // Between pages: the first map (already listed) is deleted, one is uploaded.
+            let r = g
+                .delete_map(authed(pb::DeleteMapRequest { id: ids[0].clone() }, &k))
+                .await
+                .expect("delete");
+            assert!(r.into_inner().deleted);
+            ids.push(
+                upload_grpc(&mut g, &k, "late", &small(8), false)
+                    .await
+                    .expect("upload")
+                    .id,
+            );
+        }
+    }
+    assert_eq!(seen, ids, "every map once, oldest first");
+    assert_eq!(sizes, vec![2, 2, 2, 2]);
+
+    // REST: no size = the maximum (3); a larger one is lowered to it.
+    let get = |q: String| {
+        let c = c.clone();
+        let url = s.http(&format!("/maps{q}"));
+        let k = k.clone();
+        async move { c.get(url).bearer_auth(k).send().await.expect("GET /maps") }
+    };
+    let first = json(get(String::new()).await).await;
+    assert_eq!(first["maps"].as_array().map(Vec::len), Some(3), "{first}");
+    let big = json(get("?page_size=1000".into()).await).await;
+    assert_eq!(big["maps"].as_array().map(Vec::len), Some(3));
+    let token = first["next_page_token"]
+        .as_str()
+        .expect("token")
+        .to_string();
+    let mut rest: Vec<String> = first["maps"]
+        .as_array()
+        .expect("maps")
+        .iter()
+        .map(|m| m["id"].as_str().unwrap_or_default().to_string())
+        .collect();
+    let mut t = token;
+    while !t.is_empty() {
+        let page = json(get(format!("?page_size=3&page_token={t}")).await).await;
+        rest.extend(
+            page["maps"]
+                .as_array()
+                .expect("maps")
+                .iter()
+                .map(|m| m["id"].as_str().unwrap_or_default().to_string()),
+        );
+        t = page["next_page_token"]
+            .as_str()
+            .unwrap_or_default()
+            .to_string();
+    }
+    assert_eq!(rest, ids[1..]);
+
+    // Refusals: 400 / INVALID_ARGUMENT naming the field.
+    for q in [
+        "?page_size=-1",
+        "?page_token=bogus",
+        "?page_token=m1.zz",
+        "?pagesize=2",
+    ] {
+        let r = get(q.into()).await;
+        assert_eq!(r.status(), 400, "{q}");
+    }
+    let st = g
+        .list_maps(authed(list("bogus".into(), 0), &k))
+        .await
+        .expect_err("bad token");
+    assert_eq!(st.code(), tonic::Code::InvalidArgument);
+    assert!(st.message().contains("page_token"), "{}", st.message());
+    let st = g
+        .list_maps(authed(list(String::new(), -3), &k))
+        .await
+        .expect_err("negative size");
+    assert!(st.message().contains("page_size"), "{}", st.message());
+}

@@ -184,7 +184,7 @@ async fn bad_input_is_refused_cleanly() {
         .expect_err("other tenant");
     assert_eq!(st.code(), tonic::Code::NotFound);
     let st = g
-        .list_maps(tonic::Request::new(pb::ListMapsRequest {}))
+        .list_maps(tonic::Request::new(pb::ListMapsRequest::default()))
         .await
         .expect_err("no key");
     assert_eq!(st.code(), tonic::Code::Unauthenticated);

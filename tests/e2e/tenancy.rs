@@ -150,7 +150,7 @@ async fn request_rate_is_limited_per_tenant() {
     let mut g = s.grpc().await;
     let st = g
         .list_maps(crate::harness::authed(
-            colabsfm_proto::v1::ListMapsRequest {},
+            colabsfm_proto::v1::ListMapsRequest::default(),
             &a,
         ))
         .await

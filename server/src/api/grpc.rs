@@ -173,7 +173,9 @@ impl MapService for GrpcService {
         request: Request<pb::ListMapsRequest>,
     ) -> Result<Response<pb::ListMapsResponse>, Status> {
         let p = self.principal(&request).await?;
-        Ok(Response::new(self.app.list_maps(&p).await?))
+        Ok(Response::new(
+            self.app.list_maps(&p, request.get_ref()).await?,
+        ))
     }
 
     async fn delete_map(

@@ -399,12 +399,24 @@ async fn upload(
     Ok((StatusCode::CREATED, Json(map)).into_response())
 }
 
+#[derive(Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+struct ListQuery {
+    page_size: Option<i32>,
+    page_token: Option<String>,
+}
+
 async fn list_maps(
     State(app): State<App>,
     headers: HeaderMap,
+    QueryArgs(q): QueryArgs<ListQuery>,
 ) -> Result<Json<pb::ListMapsResponse>, ApiError> {
     let p = principal(&app, &headers).await?;
-    Ok(Json(app.list_maps(&p).await?))
+    let req = pb::ListMapsRequest {
+        page_size: q.page_size.unwrap_or(0),
+        page_token: q.page_token.unwrap_or_default(),
+    };
+    Ok(Json(app.list_maps(&p, &req).await?))
 }
 
 async fn get_map(

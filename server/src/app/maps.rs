@@ -282,13 +282,47 @@ impl AppState {
         Ok(convert::map_to_pb(&m, Vec::new()))
     }
 
-    pub async fn list_maps(&self, p: &Principal) -> Result<pb::ListMapsResponse, ApiError> {
-        let maps = self.store.list_maps(&p.tenant_id).await?;
+    /// One page of the tenant's maps, oldest first ([`pb::ListMapsRequest`]'s rules). The page
+    /// token names the last map's sequence number, so a listing stays consistent while maps
+    /// are added (they appear on later pages) or deleted (skipped). Sequence numbers are
+    /// `MAX + 1` at insert, so a map stored right after the newest one was deleted reuses its
+    /// number and is missed by a listing already past it.
+    pub async fn list_maps(
+        &self,
+        p: &Principal,
+        req: &pb::ListMapsRequest,
+    ) -> Result<pb::ListMapsResponse, ApiError> {
+        let max = self.config.limits.max_page_size;
+        let size = match req.page_size {
+            n if n < 0 => {
+                return Err(ApiError::InvalidArgument(format!(
+                    "page_size must not be negative, got {n}"
+                )))
+            }
+            0 => max,
+            n => (n as usize).min(max),
+        };
+        let after = match req.page_token.as_str() {
+            "" => None,
+            t => Some(parse_page_token(t)?),
+        };
+        // One more than the page: whether there is a next page.
+        let mut maps = self
+            .store
+            .list_maps_after(&p.tenant_id, after, size + 1)
+            .await?;
+        let more = maps.len() > size;
+        maps.truncate(size);
+        let next_page_token = match (more, maps.last()) {
+            (true, Some(last)) => page_token(last.seq),
+            _ => String::new(),
+        };
         Ok(pb::ListMapsResponse {
             maps: maps
                 .iter()
                 .map(|m| convert::map_to_pb(m, Vec::new()))
                 .collect(),
+            next_page_token,
         })
     }
 
@@ -329,6 +363,24 @@ fn too_large_upload(got: u64, limit: u64) -> ApiError {
 }
 
 /// Error of an upload that exceeded the byte limit while being received.
+/// The page token after the map with sequence number `seq` (opaque to clients).
+fn page_token(seq: i64) -> String {
+    format!("m1.{seq:x}")
+}
+
+fn parse_page_token(token: &str) -> Result<i64, ApiError> {
+    token
+        .strip_prefix("m1.")
+        .and_then(|h| i64::from_str_radix(h, 16).ok())
+        .filter(|s| *s >= 0)
+        .ok_or_else(|| {
+            ApiError::InvalidArgument(format!(
+                "page_token {:?} is not a token this server issued (pass next_page_token back as it is)",
+                token.chars().take(64).collect::<String>()
+            ))
+        })
+}
+
 pub fn upload_too_large(got: u64, limit: u64) -> ApiError {
     too_large_upload(got, limit)
 }

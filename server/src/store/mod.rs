@@ -942,6 +942,26 @@ impl Store {
             .await?)
     }
 
+    /// Up to `limit` of the tenant's maps after sequence number `after` (all when `None`),
+    /// oldest first: one page of a keyset-paginated list.
+    pub async fn list_maps_after(
+        &self,
+        tenant_id: &str,
+        after: Option<i64>,
+        limit: usize,
+    ) -> Result<Vec<MapMeta>, StoreError> {
+        let sql = sqlx::AssertSqlSafe(format!(
+            "SELECT {MAP_META_COLUMNS} FROM maps WHERE tenant_id = ? AND seq > ? ORDER BY seq \
+             LIMIT ?"
+        ));
+        Ok(sqlx::query_as::<_, MapMeta>(sql)
+            .bind(tenant_id)
+            .bind(after.unwrap_or(i64::MIN))
+            .bind(i64::try_from(limit).unwrap_or(i64::MAX))
+            .fetch_all(&self.pool)
+            .await?)
+    }
+
     /// Number of maps the tenant holds.
     pub async fn count_maps(&self, tenant_id: &str) -> Result<i64, StoreError> {
         Ok(
