@@ -59,6 +59,7 @@ pub struct Config {
     pub merge: MergeConfig,
     pub graph: GraphOptions,
     pub quota: QuotaConfig,
+    pub http: HttpConfig,
 }
 
 impl Default for Config {
@@ -74,7 +75,43 @@ impl Default for Config {
             merge: MergeConfig::default(),
             graph: GraphOptions::default(),
             quota: QuotaConfig::default(),
+            http: HttpConfig::default(),
         }
+    }
+}
+
+/// Browser access to the REST API (CORS). gRPC callers are not browsers and are not affected.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, Default)]
+#[serde(default, deny_unknown_fields)]
+pub struct HttpConfig {
+    /// Origins (`scheme://host[:port]`) whose pages may call the REST API from a browser, or
+    /// `["*"]` for any. Default empty: no CORS headers, so browsers refuse cross-origin calls.
+    /// Keys travel in the `authorization` header, never in cookies, so credentials mode is off.
+    pub cors_allowed_origins: Vec<String>,
+}
+
+impl HttpConfig {
+    /// Checks every origin: `*` alone, or `http(s)://host[:port]` without path or whitespace.
+    pub fn validate(&self) -> Result<(), String> {
+        let any = self.cors_allowed_origins.iter().any(|o| o == "*");
+        if any && self.cors_allowed_origins.len() > 1 {
+            return Err("http.cors_allowed_origins: \"*\" must be the only entry".into());
+        }
+        for o in self.cors_allowed_origins.iter().filter(|o| *o != "*") {
+            let rest = o
+                .strip_prefix("https://")
+                .or_else(|| o.strip_prefix("http://"));
+            let ok = rest.is_some_and(|r| {
+                !r.is_empty() && !r.contains('/') && r.chars().all(|c| c.is_ascii_graphic())
+            });
+            if !ok {
+                return Err(format!(
+                    "http.cors_allowed_origins: {o:?} is not an origin (scheme://host[:port], \
+                     no path)"
+                ));
+            }
+        }
+        Ok(())
     }
 }
 
@@ -532,6 +569,7 @@ impl Config {
         if self.limits.max_concurrent_uploads == 0 {
             return bad("limits.max_concurrent_uploads must be at least 1".into());
         }
+        self.http.validate().map_err(ConfigError::Invalid)?;
         if self.limits.max_page_size == 0 {
             return bad("limits.max_page_size must be at least 1".into());
         }
@@ -596,6 +634,28 @@ impl Config {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn cors_origins_are_checked() {
+        let with = |origins: &[&str]| HttpConfig {
+            cors_allowed_origins: origins.iter().map(|o| o.to_string()).collect(),
+        };
+        assert!(with(&[]).validate().is_ok());
+        assert!(with(&["*"]).validate().is_ok());
+        assert!(with(&["https://console.example", "http://localhost:5173"])
+            .validate()
+            .is_ok());
+        for bad in [
+            &["*", "https://a.example"][..],
+            &["console.example"],
+            &["https://a.example/x"],
+            &["https://"],
+            &["https://a b"],
+        ] {
+            let e = with(bad).validate().expect_err("refused");
+            assert!(e.contains("http.cors_allowed_origins"), "{e}");
+        }
+    }
 
     #[test]
     fn precedence_file_env_flags() {
@@ -664,6 +724,7 @@ mod tests {
                 "data_dir",
                 "database_url",
                 "graph",
+                "http",
                 "jobs",
                 "limits",
                 "listen",

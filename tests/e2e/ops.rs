@@ -407,3 +407,75 @@ async fn backup_while_serving_and_restore_elsewhere() {
     );
     assert_eq!(graph(&c, &s, &k).await, before);
 }
+
+/// With `http.cors_allowed_origins`, a browser page of a listed origin may call REST: the
+/// preflight answers with the allowed method and headers, and responses name the origin and
+/// expose `x-request-id`. Other origins, and a server without the setting, get no CORS headers.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn cors_admits_listed_origins_only() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let k = key(dir.path(), "acme", false);
+    let console = "https://console.example";
+    let s = Server::start(
+        dir.path(),
+        &[&format!("http.cors_allowed_origins=[\"{console}\"]")],
+    );
+    let c = http();
+    let allow = |r: &reqwest::Response, h: &str| {
+        r.headers()
+            .get(h)
+            .and_then(|v| v.to_str().ok())
+            .map(str::to_ascii_lowercase)
+    };
+    let preflight = c
+        .request(reqwest::Method::OPTIONS, s.http("/maps"))
+        .header("origin", console)
+        .header("access-control-request-method", "GET")
+        .header("access-control-request-headers", "authorization")
+        .send()
+        .await
+        .expect("preflight");
+    assert!(preflight.status().is_success(), "{}", preflight.status());
+    assert_eq!(
+        allow(&preflight, "access-control-allow-origin").as_deref(),
+        Some(console)
+    );
+    assert!(allow(&preflight, "access-control-allow-headers")
+        .is_some_and(|h| h.contains("authorization")));
+    assert!(allow(&preflight, "access-control-allow-methods").is_some_and(|h| h.contains("get")));
+
+    let r = c
+        .get(s.http("/maps"))
+        .header("origin", console)
+        .bearer_auth(&k)
+        .send()
+        .await
+        .expect("GET");
+    assert_eq!(r.status(), 200);
+    assert_eq!(
+        allow(&r, "access-control-allow-origin").as_deref(),
+        Some(console)
+    );
+    assert!(allow(&r, "access-control-expose-headers").is_some_and(|h| h.contains("x-request-id")));
+
+    let r = c
+        .get(s.http("/maps"))
+        .header("origin", "https://elsewhere.example")
+        .bearer_auth(&k)
+        .send()
+        .await
+        .expect("GET");
+    assert_eq!(allow(&r, "access-control-allow-origin"), None);
+    drop(s);
+
+    let s = Server::start(dir.path(), &[]);
+    let r = c
+        .get(s.http("/maps"))
+        .header("origin", console)
+        .bearer_auth(&k)
+        .send()
+        .await
+        .expect("GET");
+    assert_eq!(r.status(), 200);
+    assert_eq!(allow(&r, "access-control-allow-origin"), None);
+}

@@ -34,8 +34,44 @@ use crate::error::ApiError;
 use crate::ingest::{self, UploadData, UploadFormat};
 use crate::store::Principal;
 
-/// The REST routes (state applied).
+/// The CORS layer of `http.cors_allowed_origins` (validated at load), `None` when it is
+/// empty. Browsers may send the key (`authorization`), `content-type` and `idempotency-key`,
+/// and read `retry-after` and `x-request-id`; a preflight is cached for 10 minutes.
+fn cors(config: &crate::config::HttpConfig) -> Option<tower_http::cors::CorsLayer> {
+    use tower_http::cors::{AllowOrigin, CorsLayer};
+    let origins = &config.cors_allowed_origins;
+    if origins.is_empty() {
+        return None;
+    }
+    let allow = if origins.iter().any(|o| o == "*") {
+        AllowOrigin::any()
+    } else {
+        AllowOrigin::list(origins.iter().filter_map(|o| o.parse().ok()))
+    };
+    Some(
+        CorsLayer::new()
+            .allow_origin(allow)
+            .allow_methods([
+                axum::http::Method::GET,
+                axum::http::Method::POST,
+                axum::http::Method::DELETE,
+            ])
+            .allow_headers([
+                header::AUTHORIZATION,
+                header::CONTENT_TYPE,
+                header::HeaderName::from_static("idempotency-key"),
+            ])
+            .expose_headers([
+                header::RETRY_AFTER,
+                header::HeaderName::from_static("x-request-id"),
+            ])
+            .max_age(std::time::Duration::from_secs(600)),
+    )
+}
+
+/// The REST routes (state applied), with CORS when `http.cors_allowed_origins` names origins.
 pub fn router(app: App) -> Router {
+    let cors = cors(&app.config.http);
     Router::new()
         .route("/maps", post(upload).get(list_maps))
         .route("/maps/{id}", get(get_map).delete(delete_map))
@@ -49,6 +85,7 @@ pub fn router(app: App) -> Router {
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics))
         .layer(DefaultBodyLimit::disable())
+        .layer(tower::util::option_layer(cors))
         .with_state(app)
 }
 
