@@ -128,14 +128,9 @@ impl AppState {
             }
         }
         tokio::task::spawn_blocking(move || {
-            let mut pts = Vec::new();
-            let mut vps = Vec::new();
-            for (c, t) in &parts {
-                let moved = c.transformed(t);
-                pts.extend_from_slice(moved.points());
-                vps.extend_from_slice(moved.viewpoints());
-            }
-            let merged = PointCloud::new(pts, vps, None)
+            let members: Vec<(&PointCloud, model::Sim3)> =
+                parts.iter().map(|(c, t)| (c, *t)).collect();
+            let merged = model::merge::component::merged_cloud(&members)
                 .map_err(|e| ApiError::Internal(format!("merged cloud: {e}")))?;
             ingest::to_ply(&merged)
         })
