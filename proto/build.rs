@@ -15,6 +15,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     tonic_prost_build::configure()
         .file_descriptor_set_path(out.join("colabsfm_v1_descriptor.bin"))
         .type_attribute(".colabsfm.v1", "#[derive(serde::Serialize)]")
+        // Label maps as BTreeMap: sorted, so JSON and comparisons are deterministic.
+        .btree_map(".colabsfm.v1")
         .compile_protos(&["colabsfm/v1/colabsfm.proto"], &["."])?;
     Ok(())
 }

@@ -145,6 +145,8 @@ pub fn map_to_pb(m: &MapMeta, merge_job_ids: Vec<String>) -> pb::Map {
         created_at_ms: m.created_at,
         stored_bytes: m.stored_bytes.max(0) as u64,
         merge_job_ids,
+        // Written by the server as a JSON object; anything else reads as no labels.
+        labels: serde_json::from_str(&m.labels).unwrap_or_default(),
     }
 }
 

@@ -75,6 +75,7 @@ const GRPC_ROUTES: &[&str] = &[
     "/colabsfm.v1.MapService/UploadMap",
     "/colabsfm.v1.MapService/GetMap",
     "/colabsfm.v1.MapService/ListMaps",
+    "/colabsfm.v1.MapService/UpdateMap",
     "/colabsfm.v1.MapService/DeleteMap",
     "/colabsfm.v1.MapService/Register",
     "/colabsfm.v1.MapService/GetRegistration",
@@ -355,7 +356,7 @@ mod tests {
             .filter_map(|l| l.split('(').next())
             .map(|name| format!("/colabsfm.v1.MapService/{}", name.trim()))
             .collect();
-        assert_eq!(rpcs.len(), 9, "{rpcs:?}");
+        assert_eq!(rpcs.len(), 10, "{rpcs:?}");
         for r in &rpcs {
             assert_eq!(grpc_route(r), r.as_str());
         }

@@ -314,6 +314,7 @@ pub(crate) async fn upload_grpc(
             options: Some(pb::UploadOptions {
                 auto_merge: Some(auto),
             }),
+            labels: Default::default(),
         })),
     }];
     for c in bytes.chunks(16 * 1024) {
@@ -554,6 +555,7 @@ pub(crate) fn packed_header(name: &str) -> pb::UploadMapRequest {
             name: name.into(),
             format: pb::MapFormat::Packed as i32,
             options: None,
+            labels: Default::default(),
         })),
     }
 }
@@ -584,6 +586,7 @@ pub(crate) async fn upload_grpc_packed(
                 name: "x".into(),
                 format: pb::MapFormat::Packed as i32,
                 options: None,
+                labels: Default::default(),
             })),
         },
         pb::UploadMapRequest {

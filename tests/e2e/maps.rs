@@ -3,6 +3,7 @@
 
 use colabsfm_proto::v1 as pb;
 use colabsfm_server::convert;
+use serde_json::Value;
 
 use crate::harness::{
     assert_close, authed, cache_lookups, graph, http, json, key, map, merge_jobs, node_pose, ply,
@@ -303,6 +304,7 @@ async fn idempotent_uploads_store_one_map() {
                 name: "g".into(),
                 format: pb::MapFormat::Packed as i32,
                 options: None,
+                labels: Default::default(),
             })),
         }];
         msgs.push(pb::UploadMapRequest {
@@ -361,6 +363,7 @@ async fn lists_are_paginated() {
     let list = |token: String, size: i32| pb::ListMapsRequest {
         page_size: size,
         page_token: token,
+        ..Default::default()
     };
     let mut seen = Vec::new();
     let mut sizes = Vec::new();
@@ -454,4 +457,209 @@ async fn lists_are_paginated() {
         .await
         .expect_err("negative size");
     assert!(st.message().contains("page_size"), "{}", st.message());
+}
+
+/// Labels set at upload (REST query, gRPC header) come back on the map, filter lists, and are
+/// replaced by UpdateMap / `PATCH /maps/{id}`, which also renames (the graph shows the new
+/// name, watchers get `map_updated`). Bad labels and names are refused; other tenants and
+/// read-only keys cannot update.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn maps_carry_labels_and_can_be_renamed() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let k = key(dir.path(), "acme", false);
+    let other = key(dir.path(), "globex", false);
+    let (reader, _) = crate::harness::admin(dir.path(), &["create-key", "acme", "--read-only"]);
+    let reader = reader.trim().to_string();
+    let s = Server::start(dir.path(), &["merge.auto=false"]);
+    let c = http();
+    let mut g = s.grpc().await;
+    let small = |seed: u64| ply(&map(seed, pose(0)).select(&(0..200).collect::<Vec<_>>()));
+
+    let r = upload_rest(&c, &s, &k, "name=hall&labels=site=hq,floor=2", small(1)).await;
+    assert_eq!(r.status(), 201);
+    let hall = json(r).await;
+    assert_eq!(
+        hall["labels"],
+        serde_json::json!({"floor": "2", "site": "hq"})
+    );
+    let hall_id = hall["id"].as_str().expect("id").to_string();
+    let header = pb::UploadMapRequest {
+        msg: Some(pb::upload_map_request::Msg::Header(pb::UploadHeader {
+            name: "lab".into(),
+            format: pb::MapFormat::Ply as i32,
+            options: None,
+            labels: [("site".to_string(), "lab".to_string())].into(),
+        })),
+    };
+    let chunk = pb::UploadMapRequest {
+        msg: Some(pb::upload_map_request::Msg::Chunk(small(2))),
+    };
+    let lab = g
+        .upload_map(authed(tokio_stream::iter(vec![header, chunk]), &k))
+        .await
+        .expect("gRPC upload")
+        .into_inner();
+    assert_eq!(lab.labels.get("site").map(String::as_str), Some("lab"));
+
+    // Filters: by one label, by two, by one nobody has.
+    let ids = |v: Value| -> Vec<String> {
+        v["maps"]
+            .as_array()
+            .expect("maps")
+            .iter()
+            .map(|m| m["id"].as_str().unwrap_or_default().to_string())
+            .collect()
+    };
+    let list = |q: &str| {
+        let url = s.http(&format!("/maps{q}"));
+        let (c, k) = (c.clone(), k.clone());
+        async move { c.get(url).bearer_auth(k).send().await.expect("GET /maps") }
+    };
+    assert_eq!(
+        ids(json(list("?labels=site=hq").await).await),
+        vec![hall_id.clone()]
+    );
+    assert_eq!(
+        ids(json(list("?labels=site=hq,floor=2").await).await),
+        vec![hall_id.clone()]
+    );
+    assert!(ids(json(list("?labels=site=hq,floor=3").await).await).is_empty());
+    let by_grpc = g
+        .list_maps(authed(
+            pb::ListMapsRequest {
+                labels: [("site".to_string(), "lab".to_string())].into(),
+                ..Default::default()
+            },
+            &k,
+        ))
+        .await
+        .expect("list")
+        .into_inner();
+    assert_eq!(
+        by_grpc
+            .maps
+            .iter()
+            .map(|m| m.id.clone())
+            .collect::<Vec<_>>(),
+        vec![lab.id.clone()]
+    );
+
+    // Rename and replace labels over REST; the graph shows the new name.
+    let mut watch = g
+        .watch_graph(authed(pb::WatchGraphRequest {}, &k))
+        .await
+        .expect("watch")
+        .into_inner();
+    assert_eq!(
+        watch
+            .message()
+            .await
+            .expect("stream")
+            .expect("snapshot")
+            .kind,
+        "snapshot"
+    );
+    let patch = |id: &str, key: &str, body: Value| {
+        let url = s.http(&format!("/maps/{id}"));
+        let (c, key) = (c.clone(), key.to_string());
+        async move {
+            c.patch(url)
+                .bearer_auth(key)
+                .json(&body)
+                .send()
+                .await
+                .expect("PATCH")
+        }
+    };
+    let r = patch(
+        &hall_id,
+        &k,
+        serde_json::json!({"name": "main hall", "labels": {"site": "hq2"}}),
+    )
+    .await;
+    assert_eq!(r.status(), 200);
+    let updated = json(r).await;
+    assert_eq!(updated["name"], "main hall");
+    assert_eq!(updated["labels"], serde_json::json!({"site": "hq2"}));
+    let ev = tokio::time::timeout(std::time::Duration::from_secs(10), watch.message())
+        .await
+        .expect("event in time")
+        .expect("ok")
+        .expect("event");
+    assert_eq!(
+        (ev.kind.as_str(), ev.map_id.as_str()),
+        ("map_updated", hall_id.as_str())
+    );
+    let gr = graph(&c, &s, &k).await;
+    let node = gr["nodes"]
+        .as_array()
+        .expect("nodes")
+        .iter()
+        .find(|n| n["map_id"] == hall_id.as_str())
+        .cloned()
+        .expect("node");
+    assert_eq!(node["name"], "main hall");
+    // Only labels over gRPC: the name stays; an empty set clears them.
+    let cleared = g
+        .update_map(authed(
+            pb::UpdateMapRequest {
+                id: hall_id.clone(),
+                name: None,
+                labels: Some(pb::Labels::default()),
+            },
+            &k,
+        ))
+        .await
+        .expect("update")
+        .into_inner();
+    assert_eq!(cleared.name, "main hall");
+    assert!(cleared.labels.is_empty());
+
+    // Refusals.
+    for body in [
+        serde_json::json!({"labels": {"Site": "x"}}),
+        serde_json::json!({"labels": {"site": "a b"}}),
+        serde_json::json!({"name": "bad\u{7}name"}),
+        serde_json::json!({"name": ""}),
+        serde_json::json!({"nmae": "typo"}),
+    ] {
+        let r = patch(&hall_id, &k, body.clone()).await;
+        assert_eq!(r.status(), 400, "{body}");
+    }
+    assert_eq!(
+        upload_rest(&c, &s, &k, "labels=novalue", small(3))
+            .await
+            .status(),
+        400
+    );
+    assert_eq!(
+        patch(&hall_id, &other, serde_json::json!({"name": "x"}))
+            .await
+            .status(),
+        404
+    );
+    assert_eq!(
+        patch(&hall_id, &reader, serde_json::json!({"name": "x"}))
+            .await
+            .status(),
+        403
+    );
+    assert_eq!(
+        patch("map_nope", &k, serde_json::json!({"name": "x"}))
+            .await
+            .status(),
+        404
+    );
+    let st = g
+        .update_map(authed(
+            pb::UpdateMapRequest {
+                id: lab.id.clone(),
+                name: Some("y".into()),
+                labels: None,
+            },
+            &other,
+        ))
+        .await
+        .expect_err("other tenant");
+    assert_eq!(st.code(), tonic::Code::NotFound);
 }

@@ -154,6 +154,7 @@ impl MapService for GrpcService {
             },
             auto_merge: header.options.and_then(|o| o.auto_merge),
             idempotency_key,
+            labels: header.labels,
         };
         Ok(Response::new(self.app.upload(&p, input).await?))
     }
@@ -175,6 +176,16 @@ impl MapService for GrpcService {
         let p = self.principal(&request).await?;
         Ok(Response::new(
             self.app.list_maps(&p, request.get_ref()).await?,
+        ))
+    }
+
+    async fn update_map(
+        &self,
+        request: Request<pb::UpdateMapRequest>,
+    ) -> Result<Response<pb::Map>, Status> {
+        let p = self.principal(&request).await?;
+        Ok(Response::new(
+            self.app.update_map(&p, request.get_ref()).await?,
         ))
     }
 

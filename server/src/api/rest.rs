@@ -29,7 +29,7 @@ use serde::de::DeserializeOwned;
 use serde::Deserialize;
 use tokio_stream::StreamExt;
 
-use crate::app::{upload_too_large, App, RegisterInput, Side, UploadInput};
+use crate::app::{parse_labels, upload_too_large, App, Labels, RegisterInput, Side, UploadInput};
 use crate::error::ApiError;
 use crate::ingest::{self, UploadData, UploadFormat};
 use crate::store::Principal;
@@ -74,7 +74,10 @@ pub fn router(app: App) -> Router {
     let cors = cors(&app.config.http);
     Router::new()
         .route("/maps", post(upload).get(list_maps))
-        .route("/maps/{id}", get(get_map).delete(delete_map))
+        .route(
+            "/maps/{id}",
+            get(get_map).delete(delete_map).patch(update_map),
+        )
         .route("/maps/{id}/points.ply", get(map_ply))
         .route("/register", post(register))
         .route("/registrations/{id}", get(get_registration))
@@ -293,6 +296,8 @@ struct UploadQuery {
     name: Option<String>,
     format: Option<String>,
     auto_merge: Option<String>,
+    /// `k=v,k2=v2`.
+    labels: Option<String>,
 }
 
 /// Turns the files of a form into upload data: a single `file` (or any one file), or COLMAP files.
@@ -404,6 +409,7 @@ async fn upload(
             })
         })
         .transpose()?;
+    let labels = parse_labels(q.labels.as_deref().unwrap_or(""))?;
     let limit = app.config.limits.max_upload_bytes;
     let app2 = app.clone();
     let input = with_timeout(&app, async move {
@@ -414,6 +420,7 @@ async fn upload(
                 data,
                 auto_merge,
                 idempotency_key,
+                labels,
             })
         } else {
             let proto = is_protobuf(req.headers());
@@ -428,6 +435,7 @@ async fn upload(
                 data: UploadData::Bytes { format, data },
                 auto_merge: parse_bool(q.auto_merge.as_deref(), "auto_merge")?,
                 idempotency_key,
+                labels,
             })
         }
     })
@@ -441,6 +449,8 @@ async fn upload(
 struct ListQuery {
     page_size: Option<i32>,
     page_token: Option<String>,
+    /// Only maps carrying all of these labels, `k=v,k2=v2`.
+    labels: Option<String>,
 }
 
 async fn list_maps(
@@ -452,6 +462,9 @@ async fn list_maps(
     let req = pb::ListMapsRequest {
         page_size: q.page_size.unwrap_or(0),
         page_token: q.page_token.unwrap_or_default(),
+        labels: parse_labels(q.labels.as_deref().unwrap_or(""))?
+            .into_iter()
+            .collect(),
     };
     Ok(Json(app.list_maps(&p, &req).await?))
 }
@@ -472,6 +485,49 @@ async fn delete_map(
 ) -> Result<Json<pb::DeleteMapResponse>, ApiError> {
     let p = principal(&app, &headers).await?;
     Ok(Json(app.delete_map(&p, &id).await?))
+}
+
+/// `PATCH /maps/{id}` body: absent fields stay as they are.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct UpdateBody {
+    name: Option<String>,
+    /// Replaces all labels.
+    labels: Option<Labels>,
+}
+
+async fn update_map(
+    State(app): State<App>,
+    PathId(id): PathId,
+    req: Request,
+) -> Result<Json<pb::Map>, ApiError> {
+    let p = principal(&app, req.headers()).await?;
+    let body = with_timeout(
+        &app,
+        read_body(
+            req.into_body(),
+            app.config.limits.max_json_bytes,
+            |got, limit| {
+                ApiError::TooLarge(format!(
+                    "update body of {got} bytes exceeds limits.max_json_bytes = {limit}"
+                ))
+            },
+        ),
+    )
+    .await?;
+    let u: UpdateBody = serde_json::from_slice(&body).map_err(|e| {
+        ApiError::InvalidArgument(format!(
+            "PATCH /maps/{{id}} takes {{\"name\": string, \"labels\": {{key: value}}}}: {e}"
+        ))
+    })?;
+    let req = pb::UpdateMapRequest {
+        id,
+        name: u.name,
+        labels: u.labels.map(|l| pb::Labels {
+            values: l.into_iter().collect(),
+        }),
+    };
+    Ok(Json(app.update_map(&p, &req).await?))
 }
 
 fn ply_response(bytes: Vec<u8>, name: &str) -> Response {

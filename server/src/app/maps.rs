@@ -24,6 +24,91 @@ pub struct UploadInput {
     /// The client's `Idempotency-Key` (header or gRPC metadata): a retry with the same key and
     /// the same bytes returns the map the first upload stored.
     pub idempotency_key: Option<String>,
+    /// The map's labels ([`check_labels`]).
+    pub labels: Labels,
+}
+
+/// A map's labels, sorted by key.
+pub type Labels = std::collections::BTreeMap<String, String>;
+
+/// Most labels on one map.
+pub const MAX_LABELS: usize = 32;
+
+/// Checks labels: at most [`MAX_LABELS`]; keys 1–63 characters of `[a-z0-9_-]` starting with a
+/// letter; values at most 128 printable ASCII characters without spaces, `,` or `=` (so that
+/// `k=v,k2=v2` can carry them in a URL).
+pub fn check_labels(labels: &Labels) -> Result<(), ApiError> {
+    if labels.len() > MAX_LABELS {
+        return Err(ApiError::InvalidArgument(format!(
+            "{} labels, at most {MAX_LABELS}",
+            labels.len()
+        )));
+    }
+    for (k, v) in labels {
+        let key_ok = (1..=63).contains(&k.len())
+            && k.starts_with(|c: char| c.is_ascii_lowercase())
+            && k.chars()
+                .all(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || c == '_' || c == '-');
+        if !key_ok {
+            return Err(ApiError::InvalidArgument(format!(
+                "label key {:?} must be 1–63 characters of [a-z0-9_-] starting with a letter",
+                k.chars().take(64).collect::<String>()
+            )));
+        }
+        let value_ok = v.len() <= 128
+            && v.chars()
+                .all(|c| c.is_ascii_graphic() && c != ',' && c != '=');
+        if !value_ok {
+            return Err(ApiError::InvalidArgument(format!(
+                "label {k}: value must be at most 128 printable ASCII characters without \
+                 spaces, ',' or '='"
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// Labels written as `k=v,k2=v2` (a URL query value); empty: none. Checked.
+pub fn parse_labels(text: &str) -> Result<Labels, ApiError> {
+    let mut labels = Labels::new();
+    for item in text.split(',').filter(|s| !s.is_empty()) {
+        let (k, v) = item.split_once('=').ok_or_else(|| {
+            ApiError::InvalidArgument(format!(
+                "labels: {:?} is not key=value",
+                item.chars().take(64).collect::<String>()
+            ))
+        })?;
+        if labels.insert(k.to_string(), v.to_string()).is_some() {
+            return Err(ApiError::InvalidArgument(format!(
+                "labels: key {k:?} given twice"
+            )));
+        }
+    }
+    check_labels(&labels)?;
+    Ok(labels)
+}
+
+/// Checks a map name: at most 256 characters, no control characters (names end up in logs,
+/// terminals and operator pages). Returns it trimmed.
+fn check_name(name: &str) -> Result<String, ApiError> {
+    let name = name.trim().to_string();
+    if name.chars().count() > 256 {
+        return Err(ApiError::InvalidArgument(
+            "map name longer than 256 characters".into(),
+        ));
+    }
+    if let Some(c) = name.chars().find(|c| c.is_control()) {
+        return Err(ApiError::InvalidArgument(format!(
+            "map name contains the control character {:?}",
+            c
+        )));
+    }
+    Ok(name)
+}
+
+fn labels_json(labels: &Labels) -> Result<String, ApiError> {
+    serde_json::to_string(labels)
+        .map_err(|e| ApiError::Internal(format!("cannot serialise labels: {e}")))
 }
 
 /// Longest idempotency key, characters.
@@ -47,19 +132,9 @@ impl AppState {
     /// Parses, validates and stores an upload, then queues automatic merging.
     pub async fn upload(&self, p: &Principal, input: UploadInput) -> Result<pb::Map, ApiError> {
         require_write(p)?;
-        let name = input.name.trim().to_string();
-        if name.chars().count() > 256 {
-            return Err(ApiError::InvalidArgument(
-                "map name longer than 256 characters".into(),
-            ));
-        }
-        // Names end up in logs, terminals and operator pages: no NUL, escapes or line breaks.
-        if let Some(c) = name.chars().find(|c| c.is_control()) {
-            return Err(ApiError::InvalidArgument(format!(
-                "map name contains the control character {:?}",
-                c
-            )));
-        }
+        let name = check_name(&input.name)?;
+        check_labels(&input.labels)?;
+        let labels = labels_json(&input.labels)?;
         let auto_merge = match (input.auto_merge, self.config.merge.auto) {
             (Some(true), false) => {
                 return Err(ApiError::InvalidArgument(
@@ -129,6 +204,7 @@ impl AppState {
                 format,
                 cloud: &cloud,
                 descriptor: &descriptor_json,
+                labels: &labels,
                 idempotency,
                 quota: self.map_quota(),
             })
@@ -306,10 +382,16 @@ impl AppState {
             "" => None,
             t => Some(parse_page_token(t)?),
         };
+        let filter: Labels = req.labels.clone().into_iter().collect();
+        check_labels(&filter)?;
+        let filter: Vec<(&str, &str)> = filter
+            .iter()
+            .map(|(k, v)| (k.as_str(), v.as_str()))
+            .collect();
         // One more than the page: whether there is a next page.
         let mut maps = self
             .store
-            .list_maps_after(&p.tenant_id, after, size + 1)
+            .list_maps_after(&p.tenant_id, after, &filter, size + 1)
             .await?;
         let more = maps.len() > size;
         maps.truncate(size);
@@ -324,6 +406,43 @@ impl AppState {
                 .collect(),
             next_page_token,
         })
+    }
+
+    /// Renames a map and/or replaces its labels ([`pb::UpdateMapRequest`]); a rename shows in
+    /// the graph, so watchers get a `map_updated` event.
+    pub async fn update_map(
+        &self,
+        p: &Principal,
+        req: &pb::UpdateMapRequest,
+    ) -> Result<pb::Map, ApiError> {
+        require_write(p)?;
+        let name = match &req.name {
+            Some(n) => {
+                let n = check_name(n)?;
+                if n.is_empty() {
+                    return Err(ApiError::InvalidArgument(
+                        "map name must not be empty".into(),
+                    ));
+                }
+                Some(n)
+            }
+            None => None,
+        };
+        let labels = match &req.labels {
+            Some(l) => {
+                let l: Labels = l.values.clone().into_iter().collect();
+                check_labels(&l)?;
+                Some(labels_json(&l)?)
+            }
+            None => None,
+        };
+        let meta = self
+            .store
+            .update_map(&p.tenant_id, &req.id, name.as_deref(), labels.as_deref())
+            .await?
+            .ok_or_else(|| ApiError::not_found("map", &req.id))?;
+        self.emit(&p.tenant_id, ChangeKind::MapUpdated, &meta.id, "");
+        Ok(convert::map_to_pb(&meta, Vec::new()))
     }
 
     pub async fn delete_map(

@@ -10,7 +10,7 @@ mod graph;
 mod maps;
 mod registrations;
 
-pub use maps::{upload_too_large, UploadInput};
+pub use maps::{parse_labels, upload_too_large, Labels, UploadInput};
 pub use registrations::{RegisterInput, RegisterJob, RegisterOutcome, Side};
 
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -32,6 +32,7 @@ use crate::store::{MapQuota, Object, Principal, Role, Store};
 pub enum ChangeKind {
     Snapshot,
     MapAdded,
+    MapUpdated,
     MapDeleted,
     RegistrationAdded,
 }
@@ -42,6 +43,7 @@ impl ChangeKind {
         match self {
             ChangeKind::Snapshot => "snapshot",
             ChangeKind::MapAdded => "map_added",
+            ChangeKind::MapUpdated => "map_updated",
             ChangeKind::MapDeleted => "map_deleted",
             ChangeKind::RegistrationAdded => "registration_added",
         }

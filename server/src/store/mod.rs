@@ -316,6 +316,8 @@ pub struct MapMeta {
     pub has_normals: bool,
     pub created_at: i64,
     pub stored_bytes: i64,
+    /// JSON object of the map's labels.
+    pub labels: String,
 }
 
 /// A map to insert.
@@ -326,6 +328,8 @@ pub struct NewMap<'a> {
     pub cloud: &'a PointCloud,
     /// JSON of the global descriptor.
     pub descriptor: &'a str,
+    /// JSON object of the map's labels (checked by the caller).
+    pub labels: &'a str,
     /// The client's idempotency key and the upload's digest, stored with the map in one
     /// transaction ([`Store::upload_key`]).
     pub idempotency: Option<(&'a str, &'a str)>,
@@ -476,7 +480,7 @@ pub struct Store {
 }
 
 const MAP_META_COLUMNS: &str = "id, tenant_id, seq, name, format, num_points, num_viewpoints, \
-     has_normals, created_at, length(cloud) AS stored_bytes";
+     has_normals, created_at, length(cloud) AS stored_bytes, labels";
 
 /// Creates the database file at `path` when missing, readable by its owner only (0600; SQLite
 /// gives its `-wal` and `-shm` files the same mode), and its missing parent folders owner-only
@@ -815,8 +819,8 @@ impl Store {
         let mut tx = self.pool.begin().await?;
         sqlx::query(
             "INSERT INTO maps (id, tenant_id, seq, name, format, num_points, num_viewpoints, \
-             has_normals, created_at, cloud, descriptor) \
-             VALUES (?, ?, (SELECT COALESCE(MAX(seq), 0) + 1 FROM maps), ?, ?, ?, ?, ?, ?, ?, ?)",
+             has_normals, created_at, cloud, descriptor, labels) \
+             VALUES (?, ?, (SELECT COALESCE(MAX(seq), 0) + 1 FROM maps), ?, ?, ?, ?, ?, ?, ?, ?, ?)",
         )
         .bind(&id)
         .bind(m.tenant_id)
@@ -828,6 +832,7 @@ impl Store {
         .bind(now)
         .bind(&blob)
         .bind(m.descriptor)
+        .bind(m.labels)
         .execute(&mut *tx)
         .await?;
         if let Some((key, digest)) = m.idempotency {
@@ -942,24 +947,59 @@ impl Store {
             .await?)
     }
 
-    /// Up to `limit` of the tenant's maps after sequence number `after` (all when `None`),
-    /// oldest first: one page of a keyset-paginated list.
+    /// Up to `limit` of the tenant's maps after sequence number `after` (all when `None`)
+    /// that carry every label of `labels` (key, value), oldest first: one page of a
+    /// keyset-paginated list.
     pub async fn list_maps_after(
         &self,
         tenant_id: &str,
         after: Option<i64>,
+        labels: &[(&str, &str)],
         limit: usize,
     ) -> Result<Vec<MapMeta>, StoreError> {
+        // One bound condition per label: json_extract(labels, '$."key"') = value.
+        let conditions: String = labels
+            .iter()
+            .map(|_| " AND json_extract(labels, ?) = ?")
+            .collect();
         let sql = sqlx::AssertSqlSafe(format!(
-            "SELECT {MAP_META_COLUMNS} FROM maps WHERE tenant_id = ? AND seq > ? ORDER BY seq \
-             LIMIT ?"
+            "SELECT {MAP_META_COLUMNS} FROM maps WHERE tenant_id = ? AND seq > ?{conditions} \
+             ORDER BY seq LIMIT ?"
         ));
-        Ok(sqlx::query_as::<_, MapMeta>(sql)
+        let mut q = sqlx::query_as::<_, MapMeta>(sql)
             .bind(tenant_id)
-            .bind(after.unwrap_or(i64::MIN))
-            .bind(i64::try_from(limit).unwrap_or(i64::MAX))
+            .bind(after.unwrap_or(i64::MIN));
+        for (key, value) in labels {
+            q = q.bind(format!("$.\"{key}\"")).bind(*value);
+        }
+        Ok(q.bind(i64::try_from(limit).unwrap_or(i64::MAX))
             .fetch_all(&self.pool)
             .await?)
+    }
+
+    /// Renames a map and/or replaces its labels (JSON object); `None` leaves a field as it
+    /// is. Returns the updated map, `None` when the tenant has no such map.
+    pub async fn update_map(
+        &self,
+        tenant_id: &str,
+        id: &str,
+        name: Option<&str>,
+        labels: Option<&str>,
+    ) -> Result<Option<MapMeta>, StoreError> {
+        let r = sqlx::query(
+            "UPDATE maps SET name = COALESCE(?, name), labels = COALESCE(?, labels) \
+             WHERE tenant_id = ? AND id = ?",
+        )
+        .bind(name)
+        .bind(labels)
+        .bind(tenant_id)
+        .bind(id)
+        .execute(&self.pool)
+        .await?;
+        if r.rows_affected() == 0 {
+            return Ok(None);
+        }
+        self.get_map(tenant_id, id).await
     }
 
     /// Number of maps the tenant holds.
@@ -1752,6 +1792,7 @@ mod tests {
                     format: "ply",
                     cloud: c,
                     descriptor: "[]",
+                    labels: "{}",
                     idempotency: None,
                     quota,
                 })
@@ -1833,6 +1874,7 @@ mod tests {
                 format: "ply",
                 cloud: &c,
                 descriptor: "[]",
+                labels: "{}",
                 idempotency: None,
                 quota: MapQuota::NONE,
             })
@@ -1976,6 +2018,7 @@ mod tests {
                 format: "ply",
                 cloud: &c,
                 descriptor: "[]",
+                labels: "{}",
                 idempotency: None,
                 quota: MapQuota::NONE,
             })
@@ -2012,6 +2055,7 @@ mod tests {
                 format: "ply",
                 cloud: &c,
                 descriptor: "[]",
+                labels: "{}",
                 idempotency: None,
                 quota: MapQuota::NONE,
             })
