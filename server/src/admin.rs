@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 
 use crate::config::{Config, ConfigFlags};
-use crate::store::{now_ms, Role, Store};
+use crate::store::{create_private, database_path, now_ms, Role, Store};
 
 /// Arguments of `colabsfm admin`.
 #[derive(Debug, Clone, clap::Args)]
@@ -230,16 +230,14 @@ async fn checked_copy(path: &Path) -> anyhow::Result<String> {
 /// `admin restore`: checks the backup `from`, then copies it to the database file of `url`
 /// (through a temporary file in the same folder and a rename), which must not exist.
 async fn restore(from: &Path, url: &str) -> anyhow::Result<()> {
-    let target = url
-        .strip_prefix("sqlite://")
-        .or_else(|| url.strip_prefix("sqlite:"))
-        .map(|p| p.split('?').next().unwrap_or(p))
-        .filter(|p| !p.starts_with(':'))
-        .map(PathBuf::from)
-        .with_context(|| format!("{url} is not a database file"))?;
+    let target = database_path(url).with_context(|| format!("{url} is not a database file"))?;
     anyhow::ensure!(from.is_file(), "{} is not a backup file", from.display());
-    let sidecar = |suffix: &str| PathBuf::from(format!("{}{suffix}", target.display()));
-    for p in [target.clone(), sidecar("-wal"), sidecar("-shm")] {
+    let sidecar = |p: &Path, suffix: &str| PathBuf::from(format!("{}{suffix}", p.display()));
+    for p in [
+        target.clone(),
+        sidecar(&target, "-wal"),
+        sidecar(&target, "-shm"),
+    ] {
         anyhow::ensure!(
             !p.exists(),
             "{} exists: stop the server and move the old database away before restoring",
@@ -248,21 +246,15 @@ async fn restore(from: &Path, url: &str) -> anyhow::Result<()> {
     }
     // Check a private copy, so that the backup file itself is never written (opening a store
     // applies pending migrations).
-    let staging = sidecar(".restoring");
+    let staging = sidecar(&target, ".restoring");
     anyhow::ensure!(
         !staging.exists(),
         "{} exists (an interrupted restore?)",
         staging.display()
     );
-    if let Some(dir) = target.parent().filter(|d| !d.as_os_str().is_empty()) {
-        let mut builder = std::fs::DirBuilder::new();
-        builder.recursive(true);
-        #[cfg(unix)]
-        std::os::unix::fs::DirBuilderExt::mode(&mut builder, 0o700);
-        builder
-            .create(dir)
-            .with_context(|| format!("cannot create {}", dir.display()))?;
-    }
+    // Owner-only folder and file, as the store creates its own; the copy then takes the
+    // backup's mode, so it is set again.
+    create_private(&staging)?;
     std::fs::copy(from, &staging).with_context(|| format!("cannot copy {}", from.display()))?;
     #[cfg(unix)]
     std::fs::set_permissions(
@@ -276,9 +268,10 @@ async fn restore(from: &Path, url: &str) -> anyhow::Result<()> {
             return Err(e.context(format!("{} is not a usable backup", from.display())));
         }
     };
-    // The check ran in WAL mode: fold the WAL back in before the file moves.
+    // Closing the check's store checkpoints its WAL into the file: nothing may be left beside
+    // it when the file moves.
     for suffix in ["-wal", "-shm"] {
-        let p = PathBuf::from(format!("{}{suffix}", staging.display()));
+        let p = sidecar(&staging, suffix);
         anyhow::ensure!(!p.exists(), "{} was left behind by the check", p.display());
     }
     std::fs::File::open(&staging)?.sync_all()?;

@@ -19,7 +19,7 @@ use rand::SeedableRng;
 use serde_json::Value;
 use tonic::transport::Channel;
 
-pub(crate) const BIN: &str = env!("CARGO_BIN_EXE_colabsfm");
+const BIN: &str = env!("CARGO_BIN_EXE_colabsfm");
 
 /// Settings every test server gets (small, fast maps; see also each test's own).
 const BASE: &[&str] = &[
@@ -181,6 +181,28 @@ pub(crate) fn admin(dir: &Path, args: &[&str]) -> (String, String) {
         String::from_utf8(out.stdout).expect("utf8"),
         String::from_utf8(out.stderr).expect("utf8"),
     )
+}
+
+/// Runs `colabsfm admin --data-dir DIR ARGS...`, which must fail; its stderr.
+pub(crate) fn admin_fails(dir: &Path, args: &[&str]) -> String {
+    let out = Command::new(BIN)
+        .arg("admin")
+        .arg("--data-dir")
+        .arg(dir)
+        .args(args)
+        .output()
+        .expect("run admin");
+    assert!(!out.status.success(), "admin {args:?} succeeded");
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
+/// The next `WatchGraph` event, within 10 s.
+pub(crate) async fn next_event(watch: &mut tonic::Streaming<pb::GraphEvent>) -> pb::GraphEvent {
+    tokio::time::timeout(Duration::from_secs(10), watch.message())
+        .await
+        .expect("event in time")
+        .expect("ok")
+        .expect("event")
 }
 
 pub(crate) fn key(dir: &Path, tenant: &str, operator: bool) -> String {

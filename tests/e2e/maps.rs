@@ -6,8 +6,8 @@ use colabsfm_server::convert;
 use serde_json::Value;
 
 use crate::harness::{
-    assert_close, authed, cache_lookups, graph, http, json, key, map, merge_jobs, node_pose, ply,
-    pose, register_json, sim3_of, upload_grpc, upload_rest, Server,
+    assert_close, authed, cache_lookups, graph, http, json, key, map, merge_jobs, next_event,
+    node_pose, ply, pose, register_json, sim3_of, upload_grpc, upload_rest, Server,
 };
 
 /// gRPC + REST uploads, a synchronous registration checked against the known Sim(3), the graph
@@ -581,11 +581,7 @@ async fn maps_carry_labels_and_can_be_renamed() {
     let updated = json(r).await;
     assert_eq!(updated["name"], "main hall");
     assert_eq!(updated["labels"], serde_json::json!({"site": "hq2"}));
-    let ev = tokio::time::timeout(std::time::Duration::from_secs(10), watch.message())
-        .await
-        .expect("event in time")
-        .expect("ok")
-        .expect("event");
+    let ev = next_event(&mut watch).await;
     assert_eq!(
         (ev.kind.as_str(), ev.map_id.as_str()),
         ("map_updated", hall_id.as_str())

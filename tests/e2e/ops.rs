@@ -1,14 +1,12 @@
 //! Operations: a full queue (429 / RESOURCE_EXHAUSTED), WatchGraph events, operator keys,
 //! health, readiness, Prometheus metrics, gRPC health and server reflection.
 
-use std::time::Duration;
-
 use colabsfm_proto::v1 as pb;
 use tonic::transport::Channel;
 
 use crate::harness::{
-    admin, authed, graph, http, json, key, map, map_ids, merge_jobs, metric_value, metrics_text,
-    ply, pose, register_json, upload_grpc, upload_rest, wait_job, Server, BIN,
+    admin, admin_fails, authed, graph, http, json, key, map, map_ids, merge_jobs, metric_value,
+    metrics_text, next_event, ply, pose, register_json, upload_grpc, upload_rest, wait_job, Server,
 };
 
 /// A full queue answers 429 with Retry-After / RESOURCE_EXHAUSTED; WatchGraph streams changes;
@@ -41,11 +39,7 @@ async fn full_queue_watch_and_ops() {
     let a = upload_grpc(&mut g, &k, "a", &small, false)
         .await
         .expect("upload");
-    let ev = tokio::time::timeout(Duration::from_secs(10), watch.message())
-        .await
-        .expect("event in time")
-        .expect("ok")
-        .expect("event");
+    let ev = next_event(&mut watch).await;
     assert_eq!(
         (ev.kind.as_str(), ev.map_id.as_str()),
         ("map_added", a.id.as_str())
@@ -373,14 +367,8 @@ async fn backup_while_serving_and_restore_elsewhere() {
     assert_eq!(r.status(), 201);
     // A second backup to the same file is refused and leaves it as it was.
     let size = std::fs::metadata(&file).expect("backup").len();
-    let again = std::process::Command::new(BIN)
-        .args(["admin", "--data-dir"])
-        .arg(dir.path())
-        .args(["backup", "--out", file_arg])
-        .output()
-        .expect("admin");
-    assert!(!again.status.success());
-    assert!(String::from_utf8_lossy(&again.stderr).contains("never overwrites"));
+    let again = admin_fails(dir.path(), &["backup", "--out", file_arg]);
+    assert!(again.contains("never overwrites"), "{again}");
     assert_eq!(std::fs::metadata(&file).expect("backup").len(), size);
     drop(s);
 
@@ -388,14 +376,8 @@ async fn backup_while_serving_and_restore_elsewhere() {
     let (out, _) = admin(restored.path(), &["restore", "--from", file_arg]);
     assert!(out.contains("2 maps"), "{out}");
     // Restoring over an existing database is refused.
-    let over = std::process::Command::new(BIN)
-        .args(["admin", "--data-dir"])
-        .arg(restored.path())
-        .args(["restore", "--from", file_arg])
-        .output()
-        .expect("admin");
-    assert!(!over.status.success());
-    assert!(String::from_utf8_lossy(&over.stderr).contains("move the old database away"));
+    let over = admin_fails(restored.path(), &["restore", "--from", file_arg]);
+    assert!(over.contains("move the old database away"), "{over}");
 
     let s = Server::start(restored.path(), &[]);
     let mut got = map_ids(&c, &s, &k).await;

@@ -137,6 +137,19 @@ impl PointCloud {
         self.normals.as_deref()
     }
 
+    /// Number of distinct viewpoints (bitwise equal coordinates count once): the cameras that
+    /// saw the map, or the point count when viewpoints are unknown (each is its point).
+    pub fn distinct_viewpoints(&self) -> usize {
+        let mut distinct: Vec<[u64; 3]> = self
+            .viewpoints
+            .iter()
+            .map(|p| [p.x.to_bits(), p.y.to_bits(), p.z.to_bits()])
+            .collect();
+        distinct.sort_unstable();
+        distinct.dedup();
+        distinct.len()
+    }
+
     /// Replaces the normals (must have one per point and be finite).
     pub fn with_normals(self, normals: Vec<Vector3<f64>>) -> Result<Self, CloudError> {
         Self::new(self.points, self.viewpoints, Some(normals))

@@ -87,6 +87,7 @@ pub fn simulate(
     let mut stored: Vec<Stored> = Vec::new();
     let mut edges = Vec::new();
     for (i, (id, cloud)) in maps.iter().enumerate() {
+        // `stored[k]` is `maps[k]`: maps are stored in upload order.
         let descriptor = GlobalDescriptor::compute(cloud);
         let prepared = prepare(cloud, &settings.register.prepare).ok();
         let refs: Vec<&GlobalDescriptor> = stored.iter().map(|s| &s.descriptor).collect();
@@ -101,12 +102,11 @@ pub fn simulate(
                     registrar,
                     settings,
                     (id, source),
-                    (&maps[stored[k].index].0, target),
+                    (&maps[k].0, target),
                 ));
             }
         }
         stored.push(Stored {
-            index: i,
             descriptor,
             prepared,
         });
@@ -132,9 +132,9 @@ pub fn simulate(
     }
 }
 
-/// A map the simulation has stored: its index in `maps`, descriptor and prepared cloud.
+/// A map the simulation has stored (`stored[k]` is `maps[k]`): its descriptor and prepared
+/// cloud.
 struct Stored {
-    index: usize,
     descriptor: GlobalDescriptor,
     prepared: Option<Prepared>,
 }
@@ -150,10 +150,12 @@ fn graph_of(
 ) -> MapGraph {
     let nodes: Vec<NodeIn> = stored
         .iter()
-        .map(|s| NodeIn {
-            map_id: maps[s.index].0.clone(),
-            name: maps[s.index].0.clone(),
-            seq: s.index as i64,
+        .zip(maps)
+        .enumerate()
+        .map(|(k, (s, (id, _)))| NodeIn {
+            map_id: id.clone(),
+            name: id.clone(),
+            seq: k as i64,
             centroid: s.descriptor.centroid(),
             radius: s.descriptor.radius,
         })
@@ -199,7 +201,7 @@ fn register_with_components(
     settings: &MergeSettings,
 ) -> Vec<SimEdge> {
     let id = &maps[new].0;
-    let Some(Some(source)) = stored.iter().find(|s| s.index == new).map(|s| &s.prepared) else {
+    let Some(Some(source)) = stored.get(new).map(|s| &s.prepared) else {
         return Vec::new();
     };
     let alone = graph
@@ -227,20 +229,24 @@ fn register_with_components(
             .then(b.1.map_ids.len().cmp(&a.1.map_ids.len()))
     });
     ranked.truncate(settings.candidates.components);
-    let by_id = |m: &str| stored.iter().find(|s| maps[s.index].0 == m);
+    let position = |m: &str| maps[..stored.len()].iter().position(|(id, _)| id == m);
     let mut out = Vec::new();
     for (_, c) in ranked {
-        // Members with a prepared cloud, each with its component_from_map.
-        let members: Vec<(&Stored, Sim3)> = c
+        // Members with a prepared cloud: index, prepared cloud, component_from_map.
+        let members: Vec<(usize, &Prepared, Sim3)> = c
             .map_ids
             .iter()
-            .filter_map(|m| Some((by_id(m)?, graph.node(m)?.component_from_map)))
-            .filter(|(s, _)| s.prepared.is_some())
+            .filter_map(|m| {
+                let k = position(m)?;
+                Some((
+                    k,
+                    stored[k].prepared.as_ref()?,
+                    graph.node(m)?.component_from_map,
+                ))
+            })
             .collect();
-        let clouds: Vec<(&PointCloud, Sim3)> = members
-            .iter()
-            .map(|(s, t)| (&maps[s.index].1, *t))
-            .collect();
+        let clouds: Vec<(&PointCloud, Sim3)> =
+            members.iter().map(|(k, _, t)| (&maps[*k].1, *t)).collect();
         let Ok(merged) = component::merged_cloud(&clouds) else {
             continue;
         };
@@ -252,10 +258,7 @@ fn register_with_components(
         let Ok(reg) = registrar.register_prepared(source, &target, &settings.register) else {
             continue;
         };
-        let prepared: Vec<(&Prepared, Sim3)> = members
-            .iter()
-            .filter_map(|(s, t)| Some((s.prepared.as_ref()?, *t)))
-            .collect();
+        let prepared: Vec<(&Prepared, Sim3)> = members.iter().map(|(_, p, t)| (*p, *t)).collect();
         let Some(anchor) = component::anchor(
             source,
             &prepared,
@@ -264,10 +267,16 @@ fn register_with_components(
         ) else {
             continue;
         };
-        let (member, component_from_member) = &prepared[anchor.member];
-        let onto = component::onto_anchor(&reg, &anchor, component_from_member, member.cloud.len());
-        let target_id = &maps[members[anchor.member].0.index].0;
-        let mut edge = judged(unregistered(id, target_id), &onto, source, member, settings);
+        let (k, member, component_from_member) = members[anchor.member];
+        let onto =
+            component::onto_anchor(&reg, &anchor, &component_from_member, member.cloud.len());
+        let mut edge = judged(
+            unregistered(id, &maps[k].0),
+            &onto,
+            source,
+            member,
+            settings,
+        );
         edge.via_component = members.len();
         out.push(edge);
     }

@@ -153,7 +153,7 @@ impl<S: Send + Sync> FromRequestParts<S> for PathId {
 async fn read_body(
     body: Body,
     limit: u64,
-    too_large: fn(u64, u64) -> ApiError,
+    too_large: impl FnOnce(u64, u64) -> ApiError,
 ) -> Result<Vec<u8>, ApiError> {
     let mut stream = body.into_data_stream();
     let mut out = Vec::new();
@@ -176,6 +176,20 @@ async fn read_body(
         out.extend_from_slice(&chunk);
     }
     Ok(out)
+}
+
+/// A JSON request body (`what` names it in the 413), at most `limits.max_json_bytes`, read
+/// under `limits.request_timeout_s`.
+async fn read_json_body(app: &App, body: Body, what: &str) -> Result<Vec<u8>, ApiError> {
+    with_timeout(
+        app,
+        read_body(body, app.config.limits.max_json_bytes, |got, limit| {
+            ApiError::TooLarge(format!(
+                "{what} body of {got} bytes exceeds limits.max_json_bytes = {limit}"
+            ))
+        }),
+    )
+    .await
 }
 
 #[derive(Default)]
@@ -462,9 +476,7 @@ async fn list_maps(
     let req = pb::ListMapsRequest {
         page_size: q.page_size.unwrap_or(0),
         page_token: q.page_token.unwrap_or_default(),
-        labels: parse_labels(q.labels.as_deref().unwrap_or(""))?
-            .into_iter()
-            .collect(),
+        labels: parse_labels(q.labels.as_deref().unwrap_or(""))?,
     };
     Ok(Json(app.list_maps(&p, &req).await?))
 }
@@ -502,19 +514,7 @@ async fn update_map(
     req: Request,
 ) -> Result<Json<pb::Map>, ApiError> {
     let p = principal(&app, req.headers()).await?;
-    let body = with_timeout(
-        &app,
-        read_body(
-            req.into_body(),
-            app.config.limits.max_json_bytes,
-            |got, limit| {
-                ApiError::TooLarge(format!(
-                    "update body of {got} bytes exceeds limits.max_json_bytes = {limit}"
-                ))
-            },
-        ),
-    )
-    .await?;
+    let body = read_json_body(&app, req.into_body(), "update").await?;
     let u: UpdateBody = serde_json::from_slice(&body).map_err(|e| {
         ApiError::InvalidArgument(format!(
             "PATCH /maps/{{id}} takes {{\"name\": string, \"labels\": {{key: value}}}}: {e}"
@@ -523,9 +523,7 @@ async fn update_map(
     let req = pb::UpdateMapRequest {
         id,
         name: u.name,
-        labels: u.labels.map(|l| pb::Labels {
-            values: l.into_iter().collect(),
-        }),
+        labels: u.labels.map(|values| pb::Labels { values }),
     };
     Ok(Json(app.update_map(&p, &req).await?))
 }
@@ -665,19 +663,7 @@ async fn register(
             run_async: query_async.unwrap_or(false),
         }
     } else {
-        let body = with_timeout(
-            &app,
-            read_body(
-                req.into_body(),
-                app.config.limits.max_json_bytes,
-                |got, limit| {
-                    ApiError::TooLarge(format!(
-                        "register body of {got} bytes exceeds limits.max_json_bytes = {limit}"
-                    ))
-                },
-            ),
-        )
-        .await?;
+        let body = read_json_body(&app, req.into_body(), "register").await?;
         register_json(&body, q, query_async)?
     };
     let outcome = app.register(&p, input).await?;

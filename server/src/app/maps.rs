@@ -68,7 +68,8 @@ pub fn check_labels(labels: &Labels) -> Result<(), ApiError> {
     Ok(())
 }
 
-/// Labels written as `k=v,k2=v2` (a URL query value); empty: none. Checked.
+/// Labels written as `k=v,k2=v2` (a URL query value); empty: none. Their shape is checked
+/// where every front end's labels are ([`check_labels`], in the app).
 pub fn parse_labels(text: &str) -> Result<Labels, ApiError> {
     let mut labels = Labels::new();
     for item in text.split(',').filter(|s| !s.is_empty()) {
@@ -84,7 +85,6 @@ pub fn parse_labels(text: &str) -> Result<Labels, ApiError> {
             )));
         }
     }
-    check_labels(&labels)?;
     Ok(labels)
 }
 
@@ -382,9 +382,9 @@ impl AppState {
             "" => None,
             t => Some(parse_page_token(t)?),
         };
-        let filter: Labels = req.labels.clone().into_iter().collect();
-        check_labels(&filter)?;
-        let filter: Vec<(&str, &str)> = filter
+        check_labels(&req.labels)?;
+        let filter: Vec<(&str, &str)> = req
+            .labels
             .iter()
             .map(|(k, v)| (k.as_str(), v.as_str()))
             .collect();
@@ -430,9 +430,8 @@ impl AppState {
         };
         let labels = match &req.labels {
             Some(l) => {
-                let l: Labels = l.values.clone().into_iter().collect();
-                check_labels(&l)?;
-                Some(labels_json(&l)?)
+                check_labels(&l.values)?;
+                Some(labels_json(&l.values)?)
             }
             None => None,
         };

@@ -11,6 +11,7 @@ use std::process::ExitCode;
 use std::time::Instant;
 
 use colabsfm_server::store::codec;
+use model::geometry::stats::median_in_place;
 use model::registration::prepare::{prepare, PrepareOptions};
 use model::PointCloud;
 
@@ -50,8 +51,7 @@ fn median_ms(runs: usize, mut f: impl FnMut()) -> f64 {
             started.elapsed().as_secs_f64() * 1e3
         })
         .collect();
-    t.sort_by(f64::total_cmp);
-    t[t.len() / 2]
+    median_in_place(&mut t).unwrap_or(f64::NAN)
 }
 
 /// Largest per-axis point error of `decoded` against `cloud`, over the largest extent.
@@ -114,16 +114,7 @@ pub fn bench(args: CodecBenchArgs) -> Result<ExitCode, Failure> {
         let dec1 = median_ms(5, || {
             let _ = std::hint::black_box(codec::decode(&v1));
         });
-        let views = {
-            let mut v: Vec<[u64; 3]> = cloud
-                .viewpoints()
-                .iter()
-                .map(|p| [p.x.to_bits(), p.y.to_bits(), p.z.to_bits()])
-                .collect();
-            v.sort_unstable();
-            v.dedup();
-            v.len()
-        };
+        let views = cloud.distinct_viewpoints();
         let n = cloud.len();
         // The prepared cache the server keeps beside the map (default preparation).
         let prepared = prepare(&decoded, &PrepareOptions::default())

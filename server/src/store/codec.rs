@@ -154,6 +154,52 @@ fn from_octahedron([qx, qy]: [i16; 2]) -> Vector3<f64> {
     }
 }
 
+/// Normals as octahedron pairs ([`octahedron`]), byte-shuffled.
+fn encode_normals(normals: &[Vector3<f64>]) -> Vec<u8> {
+    let bytes: Vec<u8> = normals
+        .iter()
+        .flat_map(|v| octahedron(v).into_iter().flat_map(i16::to_le_bytes))
+        .collect();
+    shuffled(&bytes, 2)
+}
+
+/// Inverse of [`encode_normals`] (4 bytes per normal).
+fn decode_normals(planes: &[u8]) -> Vec<Vector3<f64>> {
+    unshuffled(planes, 2)
+        .chunks_exact(4)
+        .map(|c| {
+            from_octahedron([
+                i16::from_le_bytes([c[0], c[1]]),
+                i16::from_le_bytes([c[2], c[3]]),
+            ])
+        })
+        .collect()
+}
+
+/// The decompressed size a zstd frame declares in its header (nothing is decompressed).
+fn frame_size(body: &[u8]) -> Result<usize, CodecError> {
+    match zstd::zstd_safe::get_frame_content_size(body) {
+        Ok(Some(size)) => Ok(usize::try_from(size).unwrap_or(usize::MAX)),
+        Ok(None) => Err(CodecError::Compression(
+            "frame without a content size".into(),
+        )),
+        Err(e) => Err(CodecError::Compression(format!("{e:?}"))),
+    }
+}
+
+/// Decompresses a frame that must hold exactly `size` bytes (at most `size` are allocated).
+fn decompress(body: &[u8], size: usize) -> Result<Vec<u8>, CodecError> {
+    let payload =
+        zstd::bulk::decompress(body, size).map_err(|e| CodecError::Compression(e.to_string()))?;
+    if payload.len() != size {
+        return Err(CodecError::Length {
+            got: payload.len(),
+            expected: size,
+        });
+    }
+    Ok(payload)
+}
+
 fn sign(c: f64) -> f64 {
     if c < 0.0 {
         -1.0
@@ -225,11 +271,7 @@ fn encode_v2(cloud: &PointCloud) -> Option<Vec<u8>> {
         .collect();
     payload.extend(shuffled(&offsets, 4));
     if let Some(normals) = cloud.normals() {
-        let bytes: Vec<u8> = normals
-            .iter()
-            .flat_map(|v| octahedron(v).into_iter().flat_map(i16::to_le_bytes))
-            .collect();
-        payload.extend(shuffled(&bytes, 2));
+        payload.extend(encode_normals(normals));
     }
     let body = zstd::bulk::compress(&payload, LEVEL).ok()?;
     let mut out = Vec::with_capacity(HEADER_V2 + body.len());
@@ -247,17 +289,17 @@ fn encode_v2(cloud: &PointCloud) -> Option<Vec<u8>> {
     Some(out)
 }
 
+/// The little-endian f64 at byte `i` of `bytes`.
+fn f64_at(bytes: &[u8], i: usize) -> f64 {
+    let mut b = [0u8; 8];
+    b.copy_from_slice(&bytes[i..i + 8]);
+    f64::from_le_bytes(b)
+}
+
 fn read_f64s(bytes: &[u8]) -> Vec<[f64; 3]> {
     bytes
         .chunks_exact(24)
-        .map(|c| {
-            let f = |i: usize| {
-                let mut b = [0u8; 8];
-                b.copy_from_slice(&c[i * 8..i * 8 + 8]);
-                f64::from_le_bytes(b)
-            };
-            [f(0), f(1), f(2)]
-        })
+        .map(|c| [f64_at(c, 0), f64_at(c, 8), f64_at(c, 16)])
         .collect()
 }
 
@@ -347,35 +389,19 @@ fn decode_v2(blob: &[u8]) -> Result<PointCloud, CodecError> {
         .ok_or_else(|| CodecError::Inconsistent(format!("{n} points overflow")))?;
     let body = &blob[HEADER_V2..];
     // The frame must declare exactly the size the header implies, before anything is allocated.
-    match zstd::zstd_safe::get_frame_content_size(body) {
-        Ok(Some(size)) if size == expected as u64 => {}
-        Ok(Some(size)) => {
-            return Err(CodecError::Length {
-                got: usize::try_from(size).unwrap_or(usize::MAX),
-                expected,
-            })
-        }
-        Ok(None) => {
-            return Err(CodecError::Compression(
-                "frame without a content size".into(),
-            ))
-        }
-        Err(e) => return Err(CodecError::Compression(format!("{e:?}"))),
-    }
-    let payload = zstd::bulk::decompress(body, expected)
-        .map_err(|e| CodecError::Compression(e.to_string()))?;
-    if payload.len() != expected {
+    let size = frame_size(body)?;
+    if size != expected {
         return Err(CodecError::Length {
-            got: payload.len(),
+            got: size,
             expected,
         });
     }
-    let f64_at = |i: usize| {
-        let mut b = [0u8; 8];
-        b.copy_from_slice(&payload[i..i + 8]);
-        f64::from_le_bytes(b)
-    };
-    let origin = [f64_at(0), f64_at(8), f64_at(16)];
+    let payload = decompress(body, expected)?;
+    let origin = [
+        f64_at(&payload, 0),
+        f64_at(&payload, 8),
+        f64_at(&payload, 16),
+    ];
     let mut at = 24;
     let table: Vec<Point3<f64>> = read_f64s(&payload[at..at + 24 * m])
         .into_iter()
@@ -422,17 +448,7 @@ fn decode_v2(blob: &[u8]) -> Result<PointCloud, CodecError> {
             })
             .collect::<Result<Vec<_>, _>>()?
     };
-    let normals = has_normals.then(|| {
-        unshuffled(&payload[at..at + 4 * n], 2)
-            .chunks_exact(4)
-            .map(|c| {
-                from_octahedron([
-                    i16::from_le_bytes([c[0], c[1]]),
-                    i16::from_le_bytes([c[2], c[3]]),
-                ])
-            })
-            .collect()
-    });
+    let normals = has_normals.then(|| decode_normals(&payload[at..at + 4 * n]));
     Ok(PointCloud::new(points, viewpoints, normals)?)
 }
 
@@ -459,11 +475,7 @@ pub fn encode_prepared(prepared: &Prepared) -> Option<Vec<u8>> {
         indices.extend_from_slice(&u32::try_from(i).ok()?.to_le_bytes());
     }
     payload.extend(shuffled(&indices, 4));
-    let oct: Vec<u8> = normals
-        .iter()
-        .flat_map(|v| octahedron(v).into_iter().flat_map(i16::to_le_bytes))
-        .collect();
-    payload.extend(shuffled(&oct, 2));
+    payload.extend(encode_normals(normals));
     let body = zstd::bulk::compress(&payload, LEVEL).ok()?;
     let mut out = Vec::with_capacity(8 + body.len());
     out.extend_from_slice(MAGIC_PREPARED);
@@ -484,36 +496,20 @@ pub fn decode_prepared(blob: &[u8], cloud: &PointCloud) -> Result<Prepared, Code
         .ok_or(CodecError::BadMagic)?;
     // At most one index and one normal per stored point.
     let limit = 36 + 8 * cloud.len();
-    let size = match zstd::zstd_safe::get_frame_content_size(body) {
-        Ok(Some(size)) => usize::try_from(size).unwrap_or(usize::MAX),
-        Ok(None) => {
-            return Err(CodecError::Compression(
-                "frame without a content size".into(),
-            ))
-        }
-        Err(e) => return Err(CodecError::Compression(format!("{e:?}"))),
-    };
+    let size = frame_size(body)?;
     if size > limit || size < 36 || (size - 36) % 8 != 0 {
         return Err(CodecError::Length {
             got: size,
             expected: limit,
         });
     }
-    let payload =
-        zstd::bulk::decompress(body, size).map_err(|e| CodecError::Compression(e.to_string()))?;
-    if payload.len() != size {
-        return Err(CodecError::Length {
-            got: payload.len(),
-            expected: size,
-        });
-    }
-    let f64_at = |i: usize| {
-        let mut b = [0u8; 8];
-        b.copy_from_slice(&payload[i..i + 8]);
-        f64::from_le_bytes(b)
-    };
-    let centroid = Point3::new(f64_at(0), f64_at(8), f64_at(16));
-    let unit = f64_at(24);
+    let payload = decompress(body, size)?;
+    let centroid = Point3::new(
+        f64_at(&payload, 0),
+        f64_at(&payload, 8),
+        f64_at(&payload, 16),
+    );
+    let unit = f64_at(&payload, 24);
     let mut kb = [0u8; 4];
     kb.copy_from_slice(&payload[32..36]);
     let k = u32::from_le_bytes(kb) as usize;
@@ -538,15 +534,7 @@ pub fn decode_prepared(blob: &[u8], cloud: &PointCloud) -> Result<Prepared, Code
             cloud.len()
         )));
     }
-    let normals: Vec<Vector3<f64>> = unshuffled(&payload[36 + 4 * k..], 2)
-        .chunks_exact(4)
-        .map(|c| {
-            from_octahedron([
-                i16::from_le_bytes([c[0], c[1]]),
-                i16::from_le_bytes([c[2], c[3]]),
-            ])
-        })
-        .collect();
+    let normals = decode_normals(&payload[36 + 4 * k..]);
     let sub = cloud.select(&input_indices).with_normals(normals)?;
     Ok(Prepared {
         cloud: sub,

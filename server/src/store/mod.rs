@@ -486,7 +486,7 @@ const MAP_META_COLUMNS: &str = "id, tenant_id, seq, name, format, num_points, nu
 /// gives its `-wal` and `-shm` files the same mode), and its missing parent folders owner-only
 /// (0700). Existing files and folders keep their modes. The store holds every tenant's maps and
 /// the API key hashes: nobody else on the machine reads them.
-fn create_private(path: &std::path::Path) -> Result<(), StoreError> {
+pub fn create_private(path: &std::path::Path) -> Result<(), StoreError> {
     let data_dir = |dir: &std::path::Path, source| StoreError::DataDir {
         path: dir.display().to_string(),
         source,
@@ -506,18 +506,22 @@ fn create_private(path: &std::path::Path) -> Result<(), StoreError> {
     Ok(())
 }
 
+/// The database file of a `sqlite://path` (or `sqlite:path`) URL; `None` for an in-memory
+/// database or another scheme.
+pub fn database_path(url: &str) -> Option<std::path::PathBuf> {
+    let path = url
+        .strip_prefix("sqlite://")
+        .or_else(|| url.strip_prefix("sqlite:"))?;
+    let path = path.split('?').next().unwrap_or(path);
+    (!path.starts_with(':')).then(|| std::path::PathBuf::from(path))
+}
+
 impl Store {
     /// Opens (creating when missing) the database at `url` (`sqlite://path` or `sqlite::memory:`)
     /// in WAL mode with foreign keys on, and applies pending migrations.
     pub async fn open(url: &str) -> Result<Self, StoreError> {
-        if let Some(path) = url
-            .strip_prefix("sqlite://")
-            .or_else(|| url.strip_prefix("sqlite:"))
-        {
-            let path = path.split('?').next().unwrap_or(path);
-            if !path.starts_with(':') {
-                create_private(std::path::Path::new(path))?;
-            }
+        if let Some(path) = database_path(url) {
+            create_private(&path)?;
         }
         let opts = SqliteConnectOptions::from_str(url)?
             .create_if_missing(true)
@@ -807,14 +811,6 @@ impl Store {
     pub async fn insert_map(&self, m: NewMap<'_>) -> Result<Inserted, StoreError> {
         let id = new_id("map");
         let blob = codec::encode(m.cloud);
-        let mut distinct: Vec<[u64; 3]> = m
-            .cloud
-            .viewpoints()
-            .iter()
-            .map(|p| [p.x.to_bits(), p.y.to_bits(), p.z.to_bits()])
-            .collect();
-        distinct.sort_unstable();
-        distinct.dedup();
         let now = now_ms();
         let mut tx = self.pool.begin().await?;
         sqlx::query(
@@ -827,7 +823,7 @@ impl Store {
         .bind(m.name)
         .bind(m.format)
         .bind(m.cloud.len() as i64)
-        .bind(distinct.len() as i64)
+        .bind(m.cloud.distinct_viewpoints() as i64)
         .bind(m.cloud.normals().is_some())
         .bind(now)
         .bind(&blob)
@@ -1561,6 +1557,27 @@ mod tests {
         PointCloud::without_viewpoints(p).unwrap()
     }
 
+    /// Stores `cloud` as map `name` of `tenant_id`, with no key, labels or quota.
+    async fn stored_map(s: &Store, tenant_id: &str, name: &str, cloud: &PointCloud) -> MapMeta {
+        let Inserted::Map(m) = s
+            .insert_map(NewMap {
+                tenant_id,
+                name,
+                format: "ply",
+                cloud,
+                descriptor: "[]",
+                labels: "{}",
+                idempotency: None,
+                quota: MapQuota::NONE,
+            })
+            .await
+            .unwrap()
+        else {
+            panic!("no key, no quota: always stored")
+        };
+        m
+    }
+
     fn cap(total: usize, per_tenant: usize) -> Capacity {
         Capacity { total, per_tenant }
     }
@@ -1867,22 +1884,7 @@ mod tests {
         let s = mem().await;
         let a = s.create_tenant("a").await.unwrap();
         let c = cloud(20);
-        let Inserted::Map(m) = s
-            .insert_map(NewMap {
-                tenant_id: &a.id,
-                name: "m",
-                format: "ply",
-                cloud: &c,
-                descriptor: "[]",
-                labels: "{}",
-                idempotency: None,
-                quota: MapQuota::NONE,
-            })
-            .await
-            .unwrap()
-        else {
-            panic!("stored")
-        };
+        let m = stored_map(&s, &a.id, "m", &c).await;
         let Enqueued::Job(j) = s
             .enqueue_job(&a.id, JobKind::Register, b"{}", &[(0, &c)], 1, None)
             .await
@@ -2011,22 +2013,7 @@ mod tests {
             .collect();
         let v = vec![Point3::new(0.3, 0.2, 7.0); 50];
         let c = PointCloud::new(p, v, None).unwrap();
-        let Inserted::Map(m) = s
-            .insert_map(NewMap {
-                tenant_id: &a.id,
-                name: "old",
-                format: "ply",
-                cloud: &c,
-                descriptor: "[]",
-                labels: "{}",
-                idempotency: None,
-                quota: MapQuota::NONE,
-            })
-            .await
-            .unwrap()
-        else {
-            panic!("no key, no replay")
-        };
+        let m = stored_map(&s, &a.id, "old", &c).await;
         let v2 = s.load_cloud(&a.id, &m.id).await.unwrap().unwrap();
         assert_ne!(v2, c, "version 2 is lossy for these coordinates");
         // The row as an older server wrote it.
@@ -2048,22 +2035,7 @@ mod tests {
         let a = s.create_tenant("a").await.unwrap();
         let b = s.create_tenant("b").await.unwrap();
         let c = cloud(5);
-        let m = s
-            .insert_map(NewMap {
-                tenant_id: &a.id,
-                name: "m",
-                format: "ply",
-                cloud: &c,
-                descriptor: "[]",
-                labels: "{}",
-                idempotency: None,
-                quota: MapQuota::NONE,
-            })
-            .await
-            .unwrap();
-        let Inserted::Map(m) = m else {
-            panic!("no key, no replay")
-        };
+        let m = stored_map(&s, &a.id, "m", &c).await;
         assert_eq!(m.num_points, 5);
         assert_eq!(s.load_cloud(&a.id, &m.id).await.unwrap().unwrap(), c);
         assert!(s.load_cloud(&b.id, &m.id).await.unwrap().is_none());
