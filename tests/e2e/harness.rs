@@ -162,16 +162,20 @@ impl Drop for Server {
     }
 }
 
-/// `colabsfm admin create-key TENANT --create-tenant [--operator]` → the key.
-/// Runs `colabsfm admin --data-dir DIR ARGS...`; (stdout, stderr) of a successful run.
-pub(crate) fn admin(dir: &Path, args: &[&str]) -> (String, String) {
-    let out = Command::new(BIN)
+/// Runs `colabsfm admin --data-dir DIR ARGS...` to its end.
+fn run_admin(dir: &Path, args: &[&str]) -> std::process::Output {
+    Command::new(BIN)
         .arg("admin")
         .arg("--data-dir")
         .arg(dir)
         .args(args)
         .output()
-        .expect("run admin");
+        .expect("run admin")
+}
+
+/// Runs `colabsfm admin --data-dir DIR ARGS...`; (stdout, stderr) of a successful run.
+pub(crate) fn admin(dir: &Path, args: &[&str]) -> (String, String) {
+    let out = run_admin(dir, args);
     assert!(
         out.status.success(),
         "admin {args:?} failed: {}",
@@ -185,13 +189,7 @@ pub(crate) fn admin(dir: &Path, args: &[&str]) -> (String, String) {
 
 /// Runs `colabsfm admin --data-dir DIR ARGS...`, which must fail; its stderr.
 pub(crate) fn admin_fails(dir: &Path, args: &[&str]) -> String {
-    let out = Command::new(BIN)
-        .arg("admin")
-        .arg("--data-dir")
-        .arg(dir)
-        .args(args)
-        .output()
-        .expect("run admin");
+    let out = run_admin(dir, args);
     assert!(!out.status.success(), "admin {args:?} succeeded");
     String::from_utf8_lossy(&out.stderr).into_owned()
 }
@@ -205,6 +203,7 @@ pub(crate) async fn next_event(watch: &mut tonic::Streaming<pb::GraphEvent>) -> 
         .expect("event")
 }
 
+/// `colabsfm admin create-key TENANT --create-tenant [--operator]` → the key.
 pub(crate) fn key(dir: &Path, tenant: &str, operator: bool) -> String {
     let mut cmd = Command::new(BIN);
     cmd.arg("admin")
