@@ -58,6 +58,24 @@ pub struct FleetScore {
     /// Median rotation error of the overlapping pairs in one component (degrees; infinite
     /// when there is none).
     pub median_rotation_error_deg: f64,
+    /// The pairs counted in `wrong_pose_pairs`.
+    pub wrong_pairs: Vec<WrongPair>,
+}
+
+/// Two maps in one component at a wrong relative pose.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct WrongPair {
+    pub a: String,
+    pub b: String,
+    /// Their truth overlap (0 for maps of different places).
+    pub overlap: f64,
+    /// Error of `b_from_a` (infinite for maps of different places): degrees, and translation
+    /// at `a`'s centroid in `b`'s units.
+    pub rotation_error_deg: f64,
+    pub translation_error: f64,
+    /// The translation error of `a_from_b` at `b`'s centroid in `a`'s units: the same pose
+    /// seen from the other map (the metric is not symmetric).
+    pub translation_error_reverse: f64,
 }
 
 /// Scores `placements` (by map name; a map missing from it counts as alone) against `truth`.
@@ -116,18 +134,35 @@ pub fn score(
                 continue;
             }
             s.linked_pairs += 1;
-            let right = a.place == b.place && {
-                let est = pb.component_from_map.inverse() * pa.component_from_map;
-                let (rot, trans) = relative_pose_error(a, b, &est, frames);
-                if overlapping {
-                    rotation_errors.push(rot);
-                }
-                rot < RR_ROTATION_DEG && trans < RR_TRANSLATION
+            let est = pb.component_from_map.inverse() * pa.component_from_map;
+            let (rot, trans) = if a.place == b.place {
+                relative_pose_error(a, b, &est, frames)
+            } else {
+                (f64::INFINITY, f64::INFINITY)
             };
-            if right {
+            if overlapping {
+                rotation_errors.push(rot);
+            }
+            if rot < RR_ROTATION_DEG && trans < RR_TRANSLATION {
                 s.right_pairs += usize::from(overlapping);
             } else {
                 s.wrong_pose_pairs += 1;
+                s.wrong_pairs.push(WrongPair {
+                    a: a.name.clone(),
+                    b: b.name.clone(),
+                    overlap: if a.place == b.place {
+                        truth.overlap(&a.name, &b.name)
+                    } else {
+                        0.0
+                    },
+                    rotation_error_deg: rot,
+                    translation_error: trans,
+                    translation_error_reverse: if a.place == b.place {
+                        relative_pose_error(b, a, &est.inverse(), frames).1
+                    } else {
+                        f64::INFINITY
+                    },
+                });
             }
         }
     }

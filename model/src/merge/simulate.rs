@@ -132,6 +132,24 @@ pub fn simulate(
     }
 }
 
+/// The graph [`simulate`] ends with for `maps` (in upload order) and the registrations it ran
+/// (`edges`, e.g. recorded by an earlier run): what the graph rules make of the same
+/// registrations, without registering anything again.
+pub fn replay(
+    maps: &[(String, PointCloud)],
+    edges: &[SimEdge],
+    settings: &MergeSettings,
+) -> MapGraph {
+    let stored: Vec<Stored> = maps
+        .iter()
+        .map(|(_, cloud)| Stored {
+            descriptor: GlobalDescriptor::compute(cloud),
+            prepared: None,
+        })
+        .collect();
+    graph_of(maps, &stored, edges, settings)
+}
+
 /// A map the simulation has stored (`stored[k]` is `maps[k]`): its descriptor and prepared
 /// cloud.
 struct Stored {

@@ -9,7 +9,8 @@ use std::process::ExitCode;
 use model::dataset::fleet::{self, FleetMap, FleetOptions, FleetTruth, MapTruth};
 use model::dataset::synth::{self, SynthOptions};
 use model::eval::fleet::{relative_pose_error, score, FleetScore, MapFrame, Placement};
-use model::merge::simulate::{register_pairs, simulate, MergeSettings};
+use model::merge::graph::MapGraph;
+use model::merge::simulate::{register_pairs, replay, simulate, MergeSettings, SimEdge};
 use model::registration::method::Method;
 use model::registration::prepare::robust_scale;
 use model::sfm::formats::colmap;
@@ -130,6 +131,11 @@ pub struct FleetBenchArgs {
     /// below `mode` and `method`), e.g. `{"icp": {"max_correspondence_distance": 0.08}}`.
     #[arg(long)]
     pub register: Option<String>,
+    /// Instead of registering, rebuild the graph of upload order 0 from the registrations an
+    /// earlier run wrote with `--edges-out` (same fleet), and score it: what the graph rules
+    /// make of the same registrations.
+    #[arg(long, conflicts_with_all = ["graph", "pairs"])]
+    pub replay: Option<PathBuf>,
     /// Instead of merging, register every pair of maps overlapping by at least
     /// `--min-overlap` once (the later map of the truth file onto the earlier) and print how
     /// many poses are right and how many of those the gate accepts.
@@ -176,6 +182,24 @@ pub fn bench(args: FleetBenchArgs) -> Result<ExitCode, Failure> {
         let s = score(&truth, &placements, &frames, args.min_overlap);
         print_score("server graph", &s, None);
         runs.push(json!({ "graph": path, "score": s }));
+    } else if let Some(path) = &args.replay {
+        let edges = read_edges(path)?;
+        let mut order = clouds.clone();
+        order.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(0));
+        let started = std::time::Instant::now();
+        let graph = replay(&order, &edges, &MergeSettings::default());
+        let seconds = started.elapsed().as_secs_f64();
+        let s = score(&truth, &placements_of(&graph), &frames, args.min_overlap);
+        let accepted = edges.iter().filter(|e| e.accepted).count();
+        print_score(
+            "replayed order 0",
+            &s,
+            Some((edges.len(), accepted, seconds)),
+        );
+        runs.push(
+            json!({ "replay": path, "registrations": edges.len(), "accepted": accepted,
+            "seconds": seconds, "score": s }),
+        );
     } else {
         let mut registrar = args.network.registrar_for(args.method);
         let resolved = registrar
@@ -243,21 +267,12 @@ pub fn bench(args: FleetBenchArgs) -> Result<ExitCode, Failure> {
             let mut order = clouds.clone();
             order.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(seed));
             let sim = simulate(&order, &mut registrar, &settings);
-            let placements: BTreeMap<String, Placement> = sim
-                .graph
-                .nodes
-                .iter()
-                .map(|n| {
-                    (
-                        n.map_id.clone(),
-                        Placement {
-                            component: n.component_id.clone(),
-                            component_from_map: n.component_from_map,
-                        },
-                    )
-                })
-                .collect();
-            let s = score(&truth, &placements, &frames, args.min_overlap);
+            let s = score(
+                &truth,
+                &placements_of(&sim.graph),
+                &frames,
+                args.min_overlap,
+            );
             let accepted = sim.edges.iter().filter(|e| e.accepted).count();
             if let (0, Some(path)) = (seed, &args.edges_out) {
                 write_edges(path, &truth, &frames, &sim.edges)?;
@@ -427,6 +442,18 @@ fn print_score(label: &str, s: &FleetScore, run: Option<(usize, usize, f64)>) {
         s.places,
         s.median_rotation_error_deg,
     );
+    for w in &s.wrong_pairs {
+        println!(
+            "  wrong pose: {} – {} (overlap {:.2}): {:.2}°, translation {:.3} ({:.3} seen from \
+             the second map)",
+            w.a,
+            w.b,
+            w.overlap,
+            w.rotation_error_deg,
+            w.translation_error,
+            w.translation_error_reverse
+        );
+    }
 }
 
 fn print_mean(runs: &[serde_json::Value]) {
@@ -445,6 +472,85 @@ fn print_mean(runs: &[serde_json::Value]) {
         mean(&|r| r["registrations"].as_f64().unwrap_or(0.0)),
         mean(&|r| r["seconds"].as_f64().unwrap_or(0.0)),
     );
+}
+
+/// Every map's component and pose in `graph`, by map id.
+fn placements_of(graph: &MapGraph) -> BTreeMap<String, Placement> {
+    graph
+        .nodes
+        .iter()
+        .map(|n| {
+            (
+                n.map_id.clone(),
+                Placement {
+                    component: n.component_id.clone(),
+                    component_from_map: n.component_from_map,
+                },
+            )
+        })
+        .collect()
+}
+
+/// Registrations written by [`write_edges`], back as the simulation's edges.
+fn read_edges(path: &std::path::Path) -> Result<Vec<SimEdge>, Failure> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| Failure::input(format!("{}: {e}", path.display())))?;
+    let bad = |line: usize, what: &str| {
+        Failure::input(format!("{}:{}: {what}", path.display(), line + 1))
+    };
+    let mut out = Vec::new();
+    for (line, row) in text
+        .lines()
+        .enumerate()
+        .filter(|(_, r)| !r.trim().is_empty())
+    {
+        let v: serde_json::Value =
+            serde_json::from_str(row).map_err(|e| bad(line, &e.to_string()))?;
+        let text_field = |k: &str| {
+            v[k].as_str()
+                .map(str::to_string)
+                .ok_or_else(|| bad(line, &format!("no string {k:?}")))
+        };
+        let number = |k: &str| v[k].as_f64().unwrap_or(0.0);
+        let flag = |k: &str| v[k].as_bool().unwrap_or(false);
+        let pair = |k: &str| {
+            v[k].as_array()
+                .filter(|a| a.len() == 2)
+                .and_then(|a| Some((a[0].as_f64()?, a[1].as_f64()?)))
+        };
+        let target_from_source = match v["target_from_source"].as_array() {
+            None => None,
+            Some(rows) => {
+                let m: Vec<f64> = rows
+                    .iter()
+                    .flat_map(|r| r.as_array().cloned().unwrap_or_default())
+                    .filter_map(|x| x.as_f64())
+                    .collect();
+                if m.len() != 16 {
+                    return Err(bad(line, "target_from_source is not a 4x4 matrix"));
+                }
+                Some(sim3_from_rows(&m))
+            }
+        };
+        out.push(SimEdge {
+            source: text_field("source")?,
+            target: text_field("target")?,
+            target_from_source,
+            inliers: number("inliers") as usize,
+            inlier_ratio: number("inlier_ratio"),
+            fitness: number("fitness"),
+            overlap: number("overlap"),
+            violation: number("violation"),
+            scores: pair("scores"),
+            agreement: pair("agreement"),
+            accepted: flag("accepted"),
+            tentative: flag("tentative"),
+            score: number("score"),
+            reason: v["reason"].as_str().unwrap_or_default().to_string(),
+            via_component: number("via_component") as usize,
+        });
+    }
+    Ok(out)
 }
 
 /// Placements by node name from a `GET /graph` response (`{"graphs": [{"nodes": [...]}]}`).
