@@ -167,11 +167,36 @@ impl From<ApiError> for tonic::Status {
     }
 }
 
+/// The media type of every REST error body (RFC 9457).
+pub const PROBLEM_JSON: &str = "application/problem+json";
+
+impl ApiError {
+    /// The RFC 9457 problem details of this error: `type` (`urn:colabsfm:problem:<code>`),
+    /// `title` (the HTTP reason phrase), `status`, `detail` (what is wrong, as
+    /// [`ApiError::client_message`]), and the extensions `code` (as [`ApiError::code`]) and
+    /// `request_id` (the `x-request-id` of the answer, when known).
+    pub fn problem(&self) -> serde_json::Value {
+        let status = self.http_status();
+        let mut body = serde_json::json!({
+            "type": format!("urn:colabsfm:problem:{}", self.code()),
+            "title": status.canonical_reason().unwrap_or("Error"),
+            "status": status.as_u16(),
+            "detail": self.client_message(),
+            "code": self.code(),
+        });
+        if let Ok(id) = REQUEST_ID.try_with(Clone::clone) {
+            body["request_id"] = serde_json::Value::String(id);
+        }
+        body
+    }
+}
+
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
         let status = self.http_status();
-        let body = serde_json::json!({ "error": { "code": self.code(), "message": self.client_message() } });
-        let mut resp = (status, axum::Json(body)).into_response();
+        let mut resp = (status, axum::Json(self.problem())).into_response();
+        resp.headers_mut()
+            .insert(header::CONTENT_TYPE, HeaderValue::from_static(PROBLEM_JSON));
         if let Some(retry_after_s) = self.retry_after_s() {
             if let Ok(v) = HeaderValue::from_str(&retry_after_s.to_string()) {
                 resp.headers_mut().insert(header::RETRY_AFTER, v);
@@ -202,5 +227,35 @@ mod tests {
             ApiError::InvalidArgument("bad mode".into()).client_message(),
             "bad mode"
         );
+    }
+
+    #[tokio::test]
+    async fn rest_errors_are_problem_details_with_the_request_id() {
+        let p = REQUEST_ID
+            .scope("req_9".to_string(), async {
+                ApiError::not_found("map", "m_1").problem()
+            })
+            .await;
+        assert_eq!(p["type"], "urn:colabsfm:problem:not_found");
+        assert_eq!(p["title"], "Not Found");
+        assert_eq!(p["status"], 404);
+        assert_eq!(p["detail"], "map \"m_1\" not found");
+        assert_eq!(p["code"], "not_found");
+        assert_eq!(p["request_id"], "req_9");
+        // Outside a request (no id known) the member is absent, not empty.
+        let p = ApiError::Busy {
+            message: "busy".into(),
+            retry_after_s: 2,
+        }
+        .problem();
+        assert_eq!(p["status"], 429);
+        assert!(p.get("request_id").is_none());
+        let resp = ApiError::Busy {
+            message: "busy".into(),
+            retry_after_s: 2,
+        }
+        .into_response();
+        assert_eq!(resp.headers()[header::CONTENT_TYPE], PROBLEM_JSON);
+        assert_eq!(resp.headers()[header::RETRY_AFTER], "2");
     }
 }

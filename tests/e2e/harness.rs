@@ -410,12 +410,9 @@ pub(crate) async fn json(r: reqwest::Response) -> Value {
     r.json().await.expect("json body")
 }
 
-/// The `error.message` of an error response (empty when absent).
+/// The `detail` of an error response's problem details (empty when absent).
 pub(crate) async fn error_message(r: reqwest::Response) -> String {
-    json(r).await["error"]["message"]
-        .as_str()
-        .unwrap_or("")
-        .to_string()
+    json(r).await["detail"].as_str().unwrap_or("").to_string()
 }
 
 pub(crate) async fn graph(c: &reqwest::Client, s: &Server, key: &str) -> Value {

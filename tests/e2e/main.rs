@@ -15,6 +15,7 @@
 mod harness;
 
 mod chaos;
+mod client;
 mod connections;
 mod fleet;
 mod graph;

@@ -461,3 +461,135 @@ async fn cors_admits_listed_origins_only() {
     assert_eq!(r.status(), 200);
     assert_eq!(allow(&r, "access-control-allow-origin"), None);
 }
+
+/// One server-sent event: its `event:` name and its `data:` parsed as JSON.
+async fn next_sse(r: &mut reqwest::Response, buffer: &mut String) -> (String, serde_json::Value) {
+    loop {
+        if let Some(end) = buffer.find("\n\n") {
+            let block: String = buffer.drain(..end + 2).collect();
+            let field = |name: &str| {
+                block
+                    .lines()
+                    .filter_map(|l| l.strip_prefix(name))
+                    .map(|v| v.strip_prefix(' ').unwrap_or(v).to_string())
+                    .collect::<Vec<_>>()
+                    .join("\n")
+            };
+            let (event, data) = (field("event:"), field("data:"));
+            if event.is_empty() && data.is_empty() {
+                continue; // a keep-alive comment
+            }
+            let data = serde_json::from_str(&data).expect("event data is JSON");
+            return (event, data);
+        }
+        let chunk = tokio::time::timeout(std::time::Duration::from_secs(10), r.chunk())
+            .await
+            .expect("an event within 10 s")
+            .expect("stream")
+            .expect("stream still open");
+        buffer.push_str(std::str::from_utf8(&chunk).expect("UTF-8 events"));
+    }
+}
+
+/// `GET /v1/graph/events` streams the key's tenant's graph events as server-sent events (the
+/// events of WatchGraph); the API answers under `/v1` as at its unversioned paths, and every
+/// error is problem details.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn graph_events_stream_as_sse_and_the_api_answers_under_v1() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let k = key(dir.path(), "acme", false);
+    let other = key(dir.path(), "globex", false);
+    let s = Server::start(dir.path(), &["merge.auto=false"]);
+    let c = http();
+    let mut g = s.grpc().await;
+
+    let r = c
+        .get(s.http("/v1/graph/events"))
+        .send()
+        .await
+        .expect("no key");
+    assert_eq!(r.status(), 401);
+    assert_eq!(r.headers()["content-type"], "application/problem+json");
+
+    let mut events = c
+        .get(s.http("/v1/graph/events"))
+        .bearer_auth(&k)
+        .send()
+        .await
+        .expect("events");
+    assert_eq!(events.status(), 200);
+    assert_eq!(events.headers()["content-type"], "text/event-stream");
+    let mut buffer = String::new();
+    let (kind, snapshot) = next_sse(&mut events, &mut buffer).await;
+    assert_eq!(kind, "snapshot");
+    assert_eq!(snapshot["kind"], "snapshot");
+    assert_eq!(snapshot["graph"]["nodes"].as_array().map(Vec::len), Some(0));
+
+    // Another tenant's upload is not this stream's; this tenant's is, over gRPC as over REST.
+    let small = map(1, pose(0)).select(&(0..300).collect::<Vec<_>>());
+    upload_grpc(&mut g, &other, "theirs", &small, false)
+        .await
+        .expect("upload elsewhere");
+    let a = upload_grpc(&mut g, &k, "a", &small, false)
+        .await
+        .expect("upload");
+    let (kind, ev) = next_sse(&mut events, &mut buffer).await;
+    assert_eq!(
+        (kind.as_str(), ev["map_id"].as_str()),
+        ("map_added", Some(a.id.as_str()))
+    );
+    assert_eq!(ev["graph"]["nodes"].as_array().map(Vec::len), Some(1));
+    let r = upload_rest(&c, &s, &k, "name=b&auto_merge=false", ply(&small)).await;
+    assert_eq!(r.status(), 201);
+    let b = json(r).await["id"].as_str().unwrap_or_default().to_string();
+    let (kind, ev) = next_sse(&mut events, &mut buffer).await;
+    assert_eq!(
+        (kind.as_str(), ev["map_id"].as_str()),
+        ("map_added", Some(b.as_str()))
+    );
+
+    // The same API at /v1 and at the unversioned paths.
+    for path in ["/maps", "/v1/maps"] {
+        let r = c
+            .get(s.http(path))
+            .bearer_auth(&k)
+            .send()
+            .await
+            .expect("list");
+        assert_eq!(r.status(), 200, "{path}");
+        assert_eq!(
+            json(r).await["maps"].as_array().map(Vec::len),
+            Some(2),
+            "{path}"
+        );
+    }
+    let r = c
+        .get(s.http(&format!("/v1/maps/{}", a.id)))
+        .bearer_auth(&k)
+        .send()
+        .await
+        .expect("get");
+    assert_eq!(json(r).await["name"], "a");
+    for path in ["/v1/no-such-route", "/v1/healthz", "/nope"] {
+        let r = c
+            .get(s.http(path))
+            .bearer_auth(&k)
+            .send()
+            .await
+            .expect("unknown");
+        assert_eq!(r.status(), 404, "{path}");
+        assert_eq!(
+            r.headers()["content-type"],
+            "application/problem+json",
+            "{path}"
+        );
+        let p = json(r).await;
+        assert_eq!(p["code"], "not_found", "{path}");
+        assert!(
+            p["request_id"]
+                .as_str()
+                .is_some_and(|id| id.starts_with("req_")),
+            "{p}"
+        );
+    }
+}

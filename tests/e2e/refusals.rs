@@ -47,12 +47,15 @@ async fn bad_input_is_refused_cleanly() {
     let r = upload_rest(&c, &s, &k, "name=cut", tar).await;
     assert_eq!(r.status(), 400, "truncated model of {tar_len} bytes");
     let e = json(r).await;
-    assert_eq!(e["error"]["code"], "invalid_argument");
+    assert_eq!(e["code"], "invalid_argument");
+    assert_eq!(e["type"], "urn:colabsfm:problem:invalid_argument");
+    assert_eq!(e["status"], 400);
     assert!(
-        e["error"]["message"]
-            .as_str()
-            .unwrap_or("")
-            .contains("points3D.bin"),
+        e["request_id"].as_str().is_some_and(|id| !id.is_empty()),
+        "{e}"
+    );
+    assert!(
+        e["detail"].as_str().unwrap_or("").contains("points3D.bin"),
         "{e}"
     );
 
@@ -228,7 +231,7 @@ async fn bad_input_is_refused_cleanly() {
         .await
         .expect("bad method");
     assert_eq!(r.status(), 400);
-    assert!(json(r).await["error"]["message"]
+    assert!(json(r).await["detail"]
         .as_str()
         .unwrap_or("")
         .contains("fpfh"));
@@ -328,7 +331,8 @@ async fn unknown_paths_answer_404_or_unimplemented() {
         r.headers().get("grpc-status").and_then(|v| v.to_str().ok()),
         Some("12")
     );
-    // A path id or a query string that is not UTF-8: the JSON 400, not axum's plain text.
+    // A path id or a query string that is not UTF-8: the problem-details 400, not axum's plain
+    // text.
     for path in ["/maps/%FF", "/maps?name=%FF"] {
         let req = if path.contains('?') {
             c.post(s.http(path))
@@ -347,7 +351,7 @@ async fn unknown_paths_answer_404_or_unimplemented() {
             .get("content-type")
             .and_then(|v| v.to_str().ok())
             .map(str::to_string);
-        assert_eq!(ct.as_deref(), Some("application/json"), "{path}");
+        assert_eq!(ct.as_deref(), Some("application/problem+json"), "{path}");
         assert!(!error_message(r).await.is_empty(), "{path}");
     }
     let long = "m".repeat(10_000);

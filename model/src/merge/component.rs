@@ -17,17 +17,24 @@ use crate::registration::prepare::Prepared;
 
 /// The merged map of a component: every member's cloud mapped by its `component_from_map`
 /// into the component frame (points, viewpoints and normals), concatenated in the given
-/// order. Errors only when `members` is empty.
+/// order; normals only when every member has them. Errors only when `members` is empty.
 pub fn merged_cloud(members: &[(&PointCloud, Sim3)]) -> Result<PointCloud, CloudError> {
     let n: usize = members.iter().map(|(c, _)| c.len()).sum();
     let mut points = Vec::with_capacity(n);
     let mut viewpoints = Vec::with_capacity(n);
+    let mut normals = members
+        .iter()
+        .all(|(c, _)| c.normals().is_some())
+        .then(|| Vec::with_capacity(n));
     for (cloud, component_from_map) in members {
         let moved = cloud.transformed(component_from_map);
         points.extend_from_slice(moved.points());
         viewpoints.extend_from_slice(moved.viewpoints());
+        if let (Some(all), Some(these)) = (normals.as_mut(), moved.normals()) {
+            all.extend_from_slice(these);
+        }
     }
-    PointCloud::new(points, viewpoints, None)
+    PointCloud::new(points, viewpoints, normals)
 }
 
 /// The member a component registration is recorded against.

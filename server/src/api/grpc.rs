@@ -8,7 +8,7 @@ use colabsfm_proto::v1::map_service_server::MapService;
 use tokio_stream::{Stream, StreamExt};
 use tonic::{Request, Response, Status, Streaming};
 
-use crate::app::{upload_too_large, App, ChangeKind, RegisterInput, Side, UploadInput};
+use crate::app::{upload_too_large, App, RegisterInput, Side, UploadInput};
 use crate::convert;
 use crate::error::ApiError;
 use crate::ingest::{UploadData, UploadFormat};
@@ -254,53 +254,10 @@ impl MapService for GrpcService {
         request: Request<pb::WatchGraphRequest>,
     ) -> Result<Response<Self::WatchGraphStream>, Status> {
         let p = self.principal(&request).await?;
-        let app = self.app.clone();
-        let mut changes = app.changes.subscribe();
-        let snapshot = app.graph_pb(&p.tenant_id).await?;
-        let (tx, rx) = tokio::sync::mpsc::channel::<Result<pb::GraphEvent, Status>>(16);
-        let first = pb::GraphEvent {
-            kind: ChangeKind::Snapshot.as_str().to_string(),
-            map_id: String::new(),
-            registration_id: String::new(),
-            graph: Some(snapshot),
-        };
-        tokio::spawn(async move {
-            if tx.send(Ok(first)).await.is_err() {
-                return;
-            }
-            loop {
-                let received = tokio::select! {
-                    r = changes.recv() => r,
-                    _ = app.shutdown_started() => break,
-                };
-                let change = match received {
-                    Ok(c) => c,
-                    Err(tokio::sync::broadcast::error::RecvError::Lagged(_)) => continue,
-                    Err(tokio::sync::broadcast::error::RecvError::Closed) => break,
-                };
-                if change.tenant_id != p.tenant_id {
-                    continue;
-                }
-                let graph = match app.graph_pb(&p.tenant_id).await {
-                    Ok(g) => g,
-                    Err(e) => {
-                        let _ = tx.send(Err(e.into())).await;
-                        break;
-                    }
-                };
-                let ev = pb::GraphEvent {
-                    kind: change.kind.as_str().to_string(),
-                    map_id: change.map_id,
-                    registration_id: change.registration_id,
-                    graph: Some(graph),
-                };
-                if tx.send(Ok(ev)).await.is_err() {
-                    break;
-                }
-            }
-        });
-        let stream = tokio_stream::wrappers::ReceiverStream::new(rx).map(|x| x);
-        Ok(Response::new(Box::pin(stream)))
+        let events = crate::app::watch_graph(self.app.clone(), &p).await?;
+        Ok(Response::new(Box::pin(
+            events.map(|e| e.map_err(Status::from)),
+        )))
     }
 
     async fn get_job(

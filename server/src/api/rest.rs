@@ -1,4 +1,6 @@
 //! REST front end (axum). JSON bodies mirror the `colabsfm.v1` messages field for field.
+//! Every API route below is served under `/v1` (`/v1/maps`, …) and at the same path without
+//! the prefix; `/healthz`, `/readyz` and `/metrics` only without it.
 //!
 //! | route | |
 //! |---|---|
@@ -8,6 +10,7 @@
 //! | `POST /register` | JSON `{source_map_id, target_map_id, mode?, method?, async?}` or multipart with `source` and `target` files; query `mode`, `method`, `async` → `RegisterResponse` (202 when not finished) |
 //! | `GET /registrations/{id}`, `GET /jobs/{id}` | `Registration`, `Job` |
 //! | `GET /graph?tenant=` | `GetGraphResponse` |
+//! | `GET /graph/events` | the key's tenant's `GraphEvent`s (as `WatchGraph`) as server-sent events |
 //! | `GET /graph/components/{id}/merged.ply` | every map of the component in its frame |
 //! | `GET /healthz`, `GET /readyz`, `GET /metrics` | liveness, readiness, Prometheus (no key needed) |
 //!
@@ -21,6 +24,7 @@ use axum::extract::{
 };
 use axum::http::request::Parts;
 use axum::http::{header, HeaderMap, StatusCode};
+use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::{Json, Router};
@@ -54,6 +58,7 @@ fn cors(config: &crate::config::HttpConfig) -> Option<tower_http::cors::CorsLaye
             .allow_methods([
                 axum::http::Method::GET,
                 axum::http::Method::POST,
+                axum::http::Method::PATCH,
                 axum::http::Method::DELETE,
             ])
             .allow_headers([
@@ -70,9 +75,11 @@ fn cors(config: &crate::config::HttpConfig) -> Option<tower_http::cors::CorsLaye
 }
 
 /// The REST routes (state applied), with CORS when `http.cors_allowed_origins` names origins.
+/// The API is served under `/v1` and, unchanged, at the unversioned paths it had before the
+/// prefix; the probes and metrics are unversioned only.
 pub fn router(app: App) -> Router {
     let cors = cors(&app.config.http);
-    Router::new()
+    let api: Router<App> = Router::new()
         .route("/maps", post(upload).get(list_maps))
         .route(
             "/maps/{id}",
@@ -83,7 +90,11 @@ pub fn router(app: App) -> Router {
         .route("/registrations/{id}", get(get_registration))
         .route("/jobs/{id}", get(get_job))
         .route("/graph", get(graph))
-        .route("/graph/components/{id}/merged.ply", get(merged_ply))
+        .route("/graph/events", get(graph_events))
+        .route("/graph/components/{id}/merged.ply", get(merged_ply));
+    Router::new()
+        .nest("/v1", api.clone())
+        .merge(api)
         .route("/healthz", get(healthz))
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics))
@@ -119,7 +130,6 @@ fn parse_format(v: Option<&str>) -> Result<Option<UploadFormat>, ApiError> {
     }
 }
 
-/// Reads a whole body, refusing more than `limit` bytes (413 naming the limit).
 /// The query string as `T`; a malformed one is the JSON 400 of every other error (axum's own
 /// rejection is plain text).
 struct QueryArgs<T>(T);
@@ -705,6 +715,32 @@ async fn graph(
 ) -> Result<Json<pb::GetGraphResponse>, ApiError> {
     let p = principal(&app, &headers).await?;
     Ok(Json(app.graphs(&p, q.tenant.as_deref()).await?))
+}
+
+/// `GET /graph/events`: the graph events of the key's tenant (those of `WatchGraph`) as
+/// server-sent events: `event:` is the kind (`snapshot` first), `data:` the `GraphEvent` JSON
+/// with the whole graph. A failure to read the graph ends the stream with an `error` event
+/// whose data is `{"code", "message"}`. A comment every 15 s keeps idle proxies from closing
+/// it; it ends when the server shuts down.
+async fn graph_events(
+    State(app): State<App>,
+    headers: HeaderMap,
+) -> Result<Sse<impl tokio_stream::Stream<Item = Result<Event, std::convert::Infallible>>>, ApiError>
+{
+    let p = principal(&app, &headers).await?;
+    let events = crate::app::watch_graph(app, &p).await?;
+    let stream = events.map(|event| {
+        let sent = match event {
+            Ok(ev) => Event::default().event(ev.kind.clone()).json_data(&ev),
+            Err(e) => Event::default()
+                .event("error")
+                .json_data(serde_json::json!({ "code": e.code(), "message": e.client_message() })),
+        };
+        // Serialising a generated message or a JSON value cannot fail; an event that did
+        // would carry no data rather than end the stream.
+        Ok(sent.unwrap_or_else(|_| Event::default().event("error")))
+    });
+    Ok(Sse::new(stream).keep_alive(KeepAlive::new().interval(Duration::from_secs(15))))
 }
 
 async fn merged_ply(

@@ -10,11 +10,64 @@ use model::merge::descriptor::GlobalDescriptor;
 use model::merge::graph::{self, MapGraph};
 use model::merge::policy;
 
-use super::AppState;
+use tokio::sync::broadcast;
+use tokio_stream::wrappers::ReceiverStream;
+
+use super::{App, AppState, ChangeKind};
 use crate::convert;
 use crate::error::ApiError;
-use crate::ingest;
 use crate::store::{Principal, RegistrationRow, Role};
+
+/// The graph events of a key's tenant, as `WatchGraph` and `GET /graph/events` send them:
+/// first a `snapshot` with the current graph, then one event per change of that tenant's
+/// graph, each carrying the whole graph after it. A watcher that falls behind the change
+/// broadcast skips the changes it missed (the next event's graph is current). The stream ends
+/// when the server starts shutting down, or after an error event when the graph cannot be read.
+pub async fn watch_graph(
+    app: App,
+    p: &Principal,
+) -> Result<ReceiverStream<Result<pb::GraphEvent, ApiError>>, ApiError> {
+    let tenant = p.tenant_id.clone();
+    let mut changes = app.changes.subscribe();
+    let snapshot = app.graph_pb(&tenant).await?;
+    let (tx, rx) = tokio::sync::mpsc::channel::<Result<pb::GraphEvent, ApiError>>(16);
+    let first = pb::GraphEvent {
+        kind: ChangeKind::Snapshot.as_str().to_string(),
+        map_id: String::new(),
+        registration_id: String::new(),
+        graph: Some(snapshot),
+    };
+    tokio::spawn(async move {
+        if tx.send(Ok(first)).await.is_err() {
+            return;
+        }
+        loop {
+            let received = tokio::select! {
+                r = changes.recv() => r,
+                _ = app.shutdown_started() => break,
+            };
+            let change = match received {
+                Ok(c) => c,
+                Err(broadcast::error::RecvError::Lagged(_)) => continue,
+                Err(broadcast::error::RecvError::Closed) => break,
+            };
+            if change.tenant_id != tenant {
+                continue;
+            }
+            let event = app.graph_pb(&tenant).await.map(|graph| pb::GraphEvent {
+                kind: change.kind.as_str().to_string(),
+                map_id: change.map_id,
+                registration_id: change.registration_id,
+                graph: Some(graph),
+            });
+            let failed = event.is_err();
+            if tx.send(event).await.is_err() || failed {
+                break;
+            }
+        }
+    });
+    Ok(ReceiverStream::new(rx))
+}
 
 impl AppState {
     /// Builds a tenant's graph from the store.
@@ -114,7 +167,9 @@ impl AppState {
         Ok(pb::GetGraphResponse { graphs })
     }
 
-    /// All maps of a component in its frame, as one binary PLY.
+    /// All maps of a component in its frame, as one binary PLY: points, normals when every
+    /// member has them, viewpoints, and a `map_index` per point; the header's comments
+    /// `map_index <i> <map id> <name>` say which map each index is (members oldest first).
     pub async fn merged_ply(&self, p: &Principal, component_id: &str) -> Result<Vec<u8>, ApiError> {
         let g = self.tenant_graph(&p.tenant_id).await?;
         let comp = g
@@ -124,15 +179,36 @@ impl AppState {
         for id in &comp.map_ids {
             let Some(node) = g.node(id) else { continue };
             if let Some(c) = self.store.load_cloud(&p.tenant_id, id).await? {
-                parts.push((c, node.component_from_map));
+                parts.push((
+                    c,
+                    node.component_from_map,
+                    node.map_id.clone(),
+                    node.name.clone(),
+                ));
             }
         }
         tokio::task::spawn_blocking(move || {
             let members: Vec<(&PointCloud, model::Sim3)> =
-                parts.iter().map(|(c, t)| (c, *t)).collect();
+                parts.iter().map(|(c, t, _, _)| (c, *t)).collect();
             let merged = model::merge::component::merged_cloud(&members)
                 .map_err(|e| ApiError::Internal(format!("merged cloud: {e}")))?;
-            ingest::to_ply(&merged)
+            let mut index = Vec::with_capacity(merged.len());
+            let mut comments = Vec::with_capacity(parts.len());
+            for (i, (cloud, _, id, name)) in parts.iter().enumerate() {
+                let i = u32::try_from(i)
+                    .map_err(|_| ApiError::Internal("more than 2^32 maps".into()))?;
+                index.extend(std::iter::repeat_n(i, cloud.len()));
+                comments.push(format!("map_index {i} {id} {name}"));
+            }
+            Ok(model::sfm::formats::ply::write_ply_bytes_labelled(
+                &merged,
+                model::sfm::formats::ply::PlyEncoding::BinaryLittleEndian,
+                Some(model::sfm::formats::ply::VertexLabel {
+                    name: "map_index",
+                    values: &index,
+                    comments: &comments,
+                }),
+            ))
         })
         .await
         .map_err(|e| ApiError::Internal(format!("merged PLY writer crashed: {e}")))?

@@ -1,6 +1,7 @@
 //! The service core shared by the REST and gRPC front ends, one file per use case:
 //! [`maps`] (upload, read, delete, automatic merge), [`registrations`] (register requests through
-//! the persistent job queue, jobs) and [`graph`] (the merged-map graph and merged clouds). This
+//! the persistent job queue, jobs) and [`graph`] (the merged-map graph, its event stream and
+//! merged clouds). This
 //! file holds the shared state, authentication and graph-change events.
 //!
 //! Front ends only translate between their wire format and these calls; every check (auth,
@@ -10,6 +11,7 @@ mod graph;
 mod maps;
 mod registrations;
 
+pub use graph::watch_graph;
 pub use maps::{parse_labels, upload_too_large, Labels, UploadInput};
 pub use registrations::{RegisterInput, RegisterJob, RegisterOutcome, Side};
 

@@ -4,6 +4,7 @@
 //! (unreadable or invalid map, bad arguments).
 
 mod bench;
+mod client;
 mod codec;
 mod dataset;
 mod fleet;
@@ -49,6 +50,8 @@ pub enum Command {
     Serve(colabsfm_server::serve::ServeArgs),
     /// Manage tenants and API keys of the server's store.
     Admin(colabsfm_server::admin::AdminArgs),
+    /// Call a running server's REST API: upload, register, graph, export.
+    Client(client::ClientArgs),
 }
 
 /// A failed command: message plus exit code.
@@ -165,6 +168,7 @@ pub fn main(cli: Cli) -> ExitCode {
         Command::Speed(args) => speed::run(args),
         Command::Serve(args) => serve(args),
         Command::Admin(args) => admin(args),
+        Command::Client(args) => client::run(args),
     };
     match result {
         Ok(code) => code,

@@ -49,7 +49,31 @@ pub fn read_ply_bytes(data: &[u8]) -> Result<PointCloud, FormatError> {
 
 /// Encodes a cloud as PLY.
 pub fn write_ply_bytes(cloud: &PointCloud, encoding: PlyEncoding) -> Vec<u8> {
+    write_ply_bytes_labelled(cloud, encoding, None)
+}
+
+/// A per-vertex integer written after the other properties, e.g. which map a point of a
+/// merged component came from.
+#[derive(Debug, Clone, Copy)]
+pub struct VertexLabel<'a> {
+    /// Property name (`uint`).
+    pub name: &'a str,
+    /// One value per vertex.
+    pub values: &'a [u32],
+    /// Header comments that say what the values mean, one line each (no newlines).
+    pub comments: &'a [String],
+}
+
+/// [`write_ply_bytes`] with an extra per-vertex `uint` property; `label.values` must have
+/// one value per point (otherwise the label is left out). Readers that do not know the
+/// property skip it, as this module's reader does.
+pub fn write_ply_bytes_labelled(
+    cloud: &PointCloud,
+    encoding: PlyEncoding,
+    label: Option<VertexLabel<'_>>,
+) -> Vec<u8> {
     let _span = tracing::debug_span!("encode_ply", points = cloud.len()).entered();
+    let label = label.filter(|l| l.values.len() == cloud.len());
     let with_viewpoints = cloud.points() != cloud.viewpoints();
     let normals = cloud.normals();
     let mut header = String::from("ply\n");
@@ -58,6 +82,9 @@ pub fn write_ply_bytes(cloud: &PointCloud, encoding: PlyEncoding) -> Vec<u8> {
         PlyEncoding::BinaryLittleEndian => "format binary_little_endian 1.0\n",
     });
     header.push_str("comment colabsfm point cloud\n");
+    for c in label.iter().flat_map(|l| l.comments) {
+        header.push_str(&format!("comment {}\n", c.replace(['\n', '\r'], " ")));
+    }
     header.push_str(&format!("element vertex {}\n", cloud.len()));
     let mut names = vec!["x", "y", "z"];
     if normals.is_some() {
@@ -68,6 +95,9 @@ pub fn write_ply_bytes(cloud: &PointCloud, encoding: PlyEncoding) -> Vec<u8> {
     }
     for n in &names {
         header.push_str(&format!("property double {n}\n"));
+    }
+    if let Some(l) = &label {
+        header.push_str(&format!("property uint {}\n", l.name));
     }
     header.push_str("end_header\n");
 
@@ -93,6 +123,9 @@ pub fn write_ply_bytes(cloud: &PointCloud, encoding: PlyEncoding) -> Vec<u8> {
                     }
                     push_f64(&mut body, v);
                 }
+                if let Some(l) = &label {
+                    body.push_str(&format!(" {}", l.values[i]));
+                }
                 body.push('\n');
             }
             body.into_bytes()
@@ -103,6 +136,9 @@ pub fn write_ply_bytes(cloud: &PointCloud, encoding: PlyEncoding) -> Vec<u8> {
             for i in 0..cloud.len() {
                 for v in values(i) {
                     out.extend_from_slice(&v.to_le_bytes());
+                }
+                if let Some(l) = &label {
+                    out.extend_from_slice(&l.values[i].to_le_bytes());
                 }
             }
             out
@@ -718,6 +754,40 @@ mod tests {
                 .collect()
         });
         PointCloud::new(points, vps, n).expect("valid")
+    }
+
+    #[test]
+    fn a_vertex_label_is_written_after_the_geometry_and_skipped_on_reading() {
+        let c = cloud(true, true);
+        let values: Vec<u32> = (0..7).map(|i| i / 3 + 40).collect();
+        let comments = vec!["map_index 0 = m_a".to_string(), "bad\nline".to_string()];
+        for enc in [PlyEncoding::Ascii, PlyEncoding::BinaryLittleEndian] {
+            let label = VertexLabel {
+                name: "map_index",
+                values: &values,
+                comments: &comments,
+            };
+            let bytes = write_ply_bytes_labelled(&c, enc, Some(label));
+            let text = String::from_utf8_lossy(&bytes);
+            assert!(text.contains("comment map_index 0 = m_a\ncomment bad line\n"));
+            assert!(text.contains("property double vz\nproperty uint map_index\nend_header"));
+            assert_eq!(read_ply_bytes(&bytes).expect("reads"), c, "{enc:?}");
+            let plain = write_ply_bytes(&c, enc);
+            if enc == PlyEncoding::BinaryLittleEndian {
+                // Each vertex: 9 doubles, then the label.
+                let body = &bytes[bytes.len() - 7 * (9 * 8 + 4)..];
+                assert_eq!(body[9 * 8..9 * 8 + 4], 40u32.to_le_bytes());
+                assert_eq!(body[body.len() - 4..], 42u32.to_le_bytes());
+            } else {
+                assert!(text.trim_end().ends_with(" 42"), "{text}");
+            }
+            // A label of the wrong length is left out.
+            let short = VertexLabel {
+                values: &values[..3],
+                ..label
+            };
+            assert_eq!(write_ply_bytes_labelled(&c, enc, Some(short)), plain);
+        }
     }
 
     #[test]

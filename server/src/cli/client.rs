@@ -1,0 +1,382 @@
+//! `colabsfm client …`: the REST API from the command line, so that uploading a COLMAP folder,
+//! registering two maps, reading the graph or exporting a merged component needs no curl or
+//! tar. Every command talks to `--server` (the `/v1` routes) with the key of `--key` or
+//! `COLABSFM_API_KEY` (an environment variable keeps it out of the process list), prints the
+//! server's JSON answer on stdout, and exits 2 when the server refuses the request (4xx, its
+//! problem `detail` on stderr) and 1 when it cannot be reached or fails (5xx).
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+
+use super::Failure;
+
+#[derive(Debug, clap::Args)]
+pub struct ClientArgs {
+    /// The server's base URL.
+    #[arg(
+        long,
+        env = "COLABSFM_SERVER",
+        default_value = "http://127.0.0.1:50051"
+    )]
+    pub server: String,
+    /// API key (`colabsfm admin create-key`); prefer the environment variable.
+    #[arg(long, env = "COLABSFM_API_KEY", hide_env_values = true)]
+    pub key: String,
+    /// Give up on a request (or on `--wait`) after this many seconds.
+    #[arg(long, default_value_t = 300.0)]
+    pub timeout_s: f64,
+    #[command(subcommand)]
+    pub command: ClientCommand,
+}
+
+#[derive(Debug, clap::Subcommand)]
+pub enum ClientCommand {
+    /// Upload a map: a COLMAP model folder (`cameras`, `images`, `points3D` as .bin or .txt)
+    /// or a .ply file. Prints the stored `Map`.
+    Upload {
+        path: PathBuf,
+        /// Map name [default: the folder's or file's name].
+        #[arg(long)]
+        name: Option<String>,
+        /// Labels, `key=value,key2=value2`.
+        #[arg(long)]
+        labels: Option<String>,
+        /// Do not merge it automatically with the tenant's other maps.
+        #[arg(long)]
+        no_merge: bool,
+        /// Wait until its merge jobs have finished, then print the graph's view of the map.
+        #[arg(long)]
+        wait: bool,
+    },
+    /// Register two stored maps (`target_from_source`); prints the `RegisterResponse`.
+    Register {
+        source_map_id: String,
+        target_map_id: String,
+        /// `se3` or `sim3` [default: the server's].
+        #[arg(long)]
+        mode: Option<String>,
+        /// Registration method [default: the server's].
+        #[arg(long)]
+        method: Option<String>,
+    },
+    /// Print the tenant's merged-map graph (operators: `--tenant`, or every tenant).
+    Graph {
+        #[arg(long)]
+        tenant: Option<String>,
+    },
+    /// Print the tenant's maps.
+    Maps,
+    /// Wait for a job to finish and print it.
+    Wait { job_id: String },
+    /// Write a component of the graph to `--out`: `merged.ply` (every member in the component
+    /// frame) and `transforms.json` (each member's `component_from_map`, a row-major 4×4
+    /// Sim(3), with its name and scale).
+    Export {
+        component_id: String,
+        #[arg(long)]
+        out: PathBuf,
+    },
+}
+
+pub fn run(args: ClientArgs) -> Result<ExitCode, Failure> {
+    if !(args.timeout_s.is_finite() && args.timeout_s > 0.0) {
+        return Err(Failure::input("--timeout-s must be a positive number"));
+    }
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .map_err(|e| Failure::runtime(format!("cannot start the async runtime: {e}")))?;
+    rt.block_on(async {
+        let client = Client::new(&args)?;
+        match &args.command {
+            ClientCommand::Upload {
+                path,
+                name,
+                labels,
+                no_merge,
+                wait,
+            } => {
+                let map = client
+                    .upload(path, name.as_deref(), labels.as_deref(), !no_merge)
+                    .await?;
+                if *wait {
+                    for job in map["merge_job_ids"].as_array().into_iter().flatten() {
+                        client.wait(job.as_str().unwrap_or_default()).await?;
+                    }
+                }
+                print_json(&map);
+            }
+            ClientCommand::Register {
+                source_map_id,
+                target_map_id,
+                mode,
+                method,
+            } => {
+                let mut body = serde_json::json!({
+                    "source_map_id": source_map_id,
+                    "target_map_id": target_map_id,
+                });
+                if let Some(m) = mode {
+                    body["mode"] = m.as_str().into();
+                }
+                if let Some(m) = method {
+                    body["method"] = m.as_str().into();
+                }
+                let req = client.http.post(client.url("/register")).json(&body);
+                print_json(&client.send_json(req).await?);
+            }
+            ClientCommand::Graph { tenant } => print_json(&client.graph(tenant.as_deref()).await?),
+            ClientCommand::Maps => {
+                let req = client.http.get(client.url("/maps"));
+                print_json(&client.send_json(req).await?);
+            }
+            ClientCommand::Wait { job_id } => print_json(&client.wait(job_id).await?),
+            ClientCommand::Export { component_id, out } => {
+                let written = client.export(component_id, out).await?;
+                print_json(&written);
+            }
+        }
+        Ok(ExitCode::SUCCESS)
+    })
+}
+
+fn print_json(v: &Value) {
+    println!(
+        "{}",
+        serde_json::to_string_pretty(v).unwrap_or_else(|_| v.to_string())
+    );
+}
+
+struct Client {
+    http: reqwest::Client,
+    base: String,
+    key: String,
+    timeout: Duration,
+}
+
+impl Client {
+    fn new(args: &ClientArgs) -> Result<Self, Failure> {
+        let base = args.server.trim_end_matches('/').to_string();
+        if !(base.starts_with("http://") || base.starts_with("https://")) {
+            return Err(Failure::input(format!(
+                "--server {base:?} is not an http:// or https:// URL"
+            )));
+        }
+        if base.starts_with("https://") {
+            return Err(Failure::input(
+                "--server: this build speaks plain HTTP only; put a TLS-terminating proxy's \
+                 address here as http://, or use gRPC with TLS",
+            ));
+        }
+        let timeout = Duration::from_secs_f64(args.timeout_s);
+        let http = reqwest::Client::builder()
+            .timeout(timeout)
+            .build()
+            .map_err(|e| Failure::runtime(format!("cannot build the HTTP client: {e}")))?;
+        Ok(Self {
+            http,
+            base,
+            key: args.key.clone(),
+            timeout,
+        })
+    }
+
+    fn url(&self, path: &str) -> String {
+        format!("{}/v1{path}", self.base)
+    }
+
+    /// Sends `req` with the key; the body of a 2xx answer, else the refusal as a failure.
+    async fn send(&self, req: reqwest::RequestBuilder) -> Result<reqwest::Response, Failure> {
+        let r = req
+            .bearer_auth(&self.key)
+            .send()
+            .await
+            .map_err(|e| Failure::runtime(format!("{}: {e}", self.base)))?;
+        let status = r.status();
+        if status.is_success() {
+            return Ok(r);
+        }
+        let text = r.text().await.unwrap_or_default();
+        let detail = serde_json::from_str::<Value>(&text)
+            .ok()
+            .and_then(|p| p["detail"].as_str().map(str::to_string))
+            .unwrap_or(text);
+        let message = format!("server answered {status}: {detail}");
+        Err(if status.is_client_error() {
+            Failure::input(message)
+        } else {
+            Failure::runtime(message)
+        })
+    }
+
+    async fn send_json(&self, req: reqwest::RequestBuilder) -> Result<Value, Failure> {
+        self.send(req)
+            .await?
+            .json()
+            .await
+            .map_err(|e| Failure::runtime(format!("the server's answer is not JSON: {e}")))
+    }
+
+    async fn upload(
+        &self,
+        path: &Path,
+        name: Option<&str>,
+        labels: Option<&str>,
+        merge: bool,
+    ) -> Result<Value, Failure> {
+        let (format, body) = upload_body(path)?;
+        let default_name = path
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let mut query = vec![
+            ("format", format.to_string()),
+            ("name", name.map_or(default_name, str::to_string)),
+            ("auto_merge", merge.to_string()),
+        ];
+        if let Some(l) = labels {
+            query.push(("labels", l.to_string()));
+        }
+        let req = self.http.post(self.url("/maps")).query(&query).body(body);
+        self.send_json(req).await
+    }
+
+    async fn graph(&self, tenant: Option<&str>) -> Result<Value, Failure> {
+        let mut req = self.http.get(self.url("/graph"));
+        if let Some(t) = tenant {
+            req = req.query(&[("tenant", t)]);
+        }
+        self.send_json(req).await
+    }
+
+    /// Polls job `id` until it is done or failed (every 100 ms, at most `--timeout-s`).
+    async fn wait(&self, id: &str) -> Result<Value, Failure> {
+        let deadline = Instant::now() + self.timeout;
+        loop {
+            let job = self
+                .send_json(self.http.get(self.url(&format!("/jobs/{id}"))))
+                .await?;
+            match job["state"].as_str() {
+                Some("done") => return Ok(job),
+                Some("failed") => {
+                    return Err(Failure::runtime(format!(
+                        "job {id} failed: {}",
+                        job["error"].as_str().unwrap_or("no reason given")
+                    )))
+                }
+                _ if Instant::now() >= deadline => {
+                    return Err(Failure::runtime(format!(
+                        "job {id} has not finished after {:.0} s (--timeout-s)",
+                        self.timeout.as_secs_f64()
+                    )))
+                }
+                _ => tokio::time::sleep(Duration::from_millis(100)).await,
+            }
+        }
+    }
+
+    /// `merged.ply` and `transforms.json` of one component into `out` (created if missing;
+    /// existing files of those names are replaced). Returns what was written.
+    async fn export(&self, component: &str, out: &Path) -> Result<Value, Failure> {
+        let graphs = self.graph(None).await?;
+        let nodes: Vec<&Value> = graphs["graphs"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .flat_map(|g| g["nodes"].as_array().into_iter().flatten())
+            .filter(|n| n["component_id"].as_str() == Some(component))
+            .collect();
+        if nodes.is_empty() {
+            return Err(Failure::input(format!(
+                "no component {component:?} in the graph (`colabsfm client graph` lists them)"
+            )));
+        }
+        let ply = self
+            .send(
+                self.http
+                    .get(self.url(&format!("/graph/components/{component}/merged.ply"))),
+            )
+            .await?
+            .bytes()
+            .await
+            .map_err(|e| Failure::runtime(format!("merged.ply: {e}")))?;
+        let maps: Vec<Value> = nodes
+            .iter()
+            .map(|n| {
+                serde_json::json!({
+                    "map_id": n["map_id"],
+                    "name": n["name"],
+                    "component_from_map": n["component_from_map"],
+                })
+            })
+            .collect();
+        let transforms = serde_json::json!({
+            "component_id": component,
+            "frame": "component_from_map maps map coordinates into the component frame \
+                      (the frame of its anchor map)",
+            "maps": maps,
+        });
+        std::fs::create_dir_all(out)
+            .map_err(|e| Failure::runtime(format!("{}: {e}", out.display())))?;
+        let write = |name: &str, data: &[u8]| {
+            let path = out.join(name);
+            std::fs::write(&path, data)
+                .map_err(|e| Failure::runtime(format!("{}: {e}", path.display())))
+                .map(|()| path.display().to_string())
+        };
+        let ply_path = write("merged.ply", &ply)?;
+        let text = serde_json::to_string_pretty(&transforms)
+            .map_err(|e| Failure::runtime(format!("transforms.json: {e}")))?;
+        let transforms_path = write("transforms.json", format!("{text}\n").as_bytes())?;
+        Ok(serde_json::json!({
+            "component_id": component,
+            "maps": nodes.len(),
+            "merged_ply": ply_path,
+            "merged_ply_bytes": ply.len(),
+            "transforms": transforms_path,
+        }))
+    }
+}
+
+/// The upload's `format` and body: a .ply file as it is, a COLMAP folder as a tar of its
+/// three model files (binary when all three .bin exist, else text).
+fn upload_body(path: &Path) -> Result<(&'static str, Vec<u8>), Failure> {
+    let read =
+        |p: &Path| std::fs::read(p).map_err(|e| Failure::input(format!("{}: {e}", p.display())));
+    if path.is_dir() {
+        for ext in ["bin", "txt"] {
+            let names = ["cameras", "images", "points3D"].map(|n| format!("{n}.{ext}"));
+            if names.iter().all(|n| path.join(n).is_file()) {
+                let files: Vec<(String, Vec<u8>)> = names
+                    .iter()
+                    .map(|n| Ok((n.clone(), read(&path.join(n))?)))
+                    .collect::<Result<_, Failure>>()?;
+                let refs: Vec<(&str, &[u8])> = files
+                    .iter()
+                    .map(|(n, d)| (n.as_str(), d.as_slice()))
+                    .collect();
+                let tar = colabsfm_server::ingest::tar_files(&refs).map_err(|e| {
+                    Failure::runtime(format!("cannot pack {}: {e}", path.display()))
+                })?;
+                return Ok(("colmap", tar));
+            }
+        }
+        return Err(Failure::input(format!(
+            "{}: no COLMAP model here (cameras, images and points3D, all .bin or all .txt)",
+            path.display()
+        )));
+    }
+    if path
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("ply"))
+    {
+        return Ok(("ply", read(path)?));
+    }
+    Err(Failure::input(format!(
+        "{}: expected a COLMAP model folder or a .ply file",
+        path.display()
+    )))
+}
