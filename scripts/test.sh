@@ -3,10 +3,13 @@
 # the network parity test loads (from the PyPI wheel, once, into target/onnxruntime/), then runs
 # every test of the workspace, and the training package's Python tests that run without PyTorch
 # (test_network.py runs too where `import torch` works, else it is named as skipped: PyPI's
-# torch wheel for this platform is the CUDA build, several GB). Extra arguments go to `cargo test`.
+# torch wheel for this platform is the CUDA build, several GB). It also installs what the
+# console's browser test needs (scripts/setup-console-test.sh: Debian's chromium, playwright-core
+# from npm). Extra arguments go to `cargo test`.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/fetch-onnxruntime.sh >/dev/null
+bash scripts/setup-console-test.sh
 echo "== python: model/train/tests"
 export PYTHONPATH=model/train
 python3 -m unittest model/train/tests/test_release.py

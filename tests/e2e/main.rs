@@ -17,6 +17,7 @@ mod harness;
 mod chaos;
 mod client;
 mod connections;
+mod console;
 mod fleet;
 mod graph;
 mod jobs;

@@ -1,6 +1,8 @@
-//! Network front ends: gRPC (tonic) and REST (axum), both thin layers over [`crate::app`], and
-//! the deadline on receiving gRPC request bodies ([`deadline`]).
+//! Network front ends: gRPC (tonic) and REST (axum), both thin layers over [`crate::app`], the
+//! deadline on receiving gRPC request bodies ([`deadline`]), and the operator console's static
+//! page ([`console`]).
 
+pub mod console;
 pub mod deadline;
 pub mod grpc;
 pub mod rest;

@@ -12,6 +12,7 @@
 //! | `GET /graph?tenant=` | `GetGraphResponse` |
 //! | `GET /graph/events` | the key's tenant's `GraphEvent`s (as `WatchGraph`) as server-sent events |
 //! | `GET /graph/components/{id}/merged.ply` | every map of the component in its frame |
+//! | `GET /console` | the operator console (static page, [`crate::api::console`]) |
 //! | `GET /healthz`, `GET /readyz`, `GET /metrics` | liveness, readiness, Prometheus (no key needed) |
 //!
 //! Only geometry is kept from uploads: image names, keypoints and descriptors are never stored.
@@ -95,6 +96,7 @@ pub fn router(app: App) -> Router {
     Router::new()
         .nest("/v1", api.clone())
         .merge(api)
+        .merge(crate::api::console::routes())
         .route("/healthz", get(healthz))
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics))

@@ -3,7 +3,9 @@
 //! tar. Every command talks to `--server` (the `/v1` routes) with the key of `--key` or
 //! `COLABSFM_API_KEY` (an environment variable keeps it out of the process list), prints the
 //! server's JSON answer on stdout, and exits 2 when the server refuses the request (4xx, its
-//! problem `detail` on stderr) and 1 when it cannot be reached or fails (5xx).
+//! problem `detail` on stderr) and 1 when it cannot be reached or fails (5xx). A 429 is retried
+//! after its `retry-after` within `--timeout-s`; uploads carry an idempotency key, so a retry
+//! never stores a second copy.
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -188,13 +190,35 @@ impl Client {
         format!("{}/v1{path}", self.base)
     }
 
-    /// Sends `req` with the key; the body of a 2xx answer, else the refusal as a failure.
+    /// Sends `req` with the key; the answer when it is a 2xx, else the refusal as a failure.
+    /// A 429 (a full queue or a quota) is retried after its `retry-after` (1 s when absent)
+    /// until `--timeout-s` has passed.
     async fn send(&self, req: reqwest::RequestBuilder) -> Result<reqwest::Response, Failure> {
-        let r = req
-            .bearer_auth(&self.key)
-            .send()
-            .await
-            .map_err(|e| Failure::runtime(format!("{}: {e}", self.base)))?;
+        let deadline = Instant::now() + self.timeout;
+        let req = req.bearer_auth(&self.key);
+        let r = loop {
+            let attempt = req
+                .try_clone()
+                .ok_or_else(|| Failure::runtime("a streamed request body cannot be retried"))?;
+            let r = attempt
+                .send()
+                .await
+                .map_err(|e| Failure::runtime(format!("{}: {e}", self.base)))?;
+            if r.status() != reqwest::StatusCode::TOO_MANY_REQUESTS {
+                break r;
+            }
+            let wait = r
+                .headers()
+                .get(reqwest::header::RETRY_AFTER)
+                .and_then(|v| v.to_str().ok())
+                .and_then(|v| v.parse::<f64>().ok())
+                .filter(|s| s.is_finite() && *s >= 0.0)
+                .map_or(Duration::from_secs(1), Duration::from_secs_f64);
+            if Instant::now() + wait >= deadline {
+                break r;
+            }
+            tokio::time::sleep(wait).await;
+        };
         let status = r.status();
         if status.is_success() {
             return Ok(r);
@@ -240,7 +264,15 @@ impl Client {
         if let Some(l) = labels {
             query.push(("labels", l.to_string()));
         }
-        let req = self.http.post(self.url("/maps")).query(&query).body(body);
+        // One idempotency key per command: a retried upload (after a 429 or a lost answer)
+        // returns the first one's map instead of storing a copy.
+        let idempotency = format!("client-{:032x}", rand::random::<u128>());
+        let req = self
+            .http
+            .post(self.url("/maps"))
+            .query(&query)
+            .header("idempotency-key", idempotency)
+            .body(body);
         self.send_json(req).await
     }
 
