@@ -5,7 +5,8 @@
 # (test_network.py runs too where `import torch` works, else it is named as skipped: PyPI's
 # torch wheel for this platform is the CUDA build, several GB). It also installs what the
 # console's browser test needs (scripts/setup-console-test.sh: Debian's chromium, playwright-core
-# from npm). Extra arguments go to `cargo test`.
+# from npm), and last runs the Python client's tests (clients/python) against the server binary
+# cargo built. Extra arguments go to `cargo test`.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/fetch-onnxruntime.sh >/dev/null
@@ -18,4 +19,11 @@ if python3 -c "import torch, numpy" 2>/dev/null; then
 else
     echo "skipped: model/train/tests/test_network.py (14 tests; needs PyTorch and numpy)"
 fi
-exec cargo test --workspace "$@"
+cargo test --workspace "$@"
+# The Python client against the debug server binary cargo test just built (grpcio, protobuf and
+# pycolmap from PyPI, pinned in clients/python/requirements-test.txt).
+echo "== python: clients/python"
+python3 -m pip install --quiet --disable-pip-version-check --root-user-action=ignore \
+    -r clients/python/requirements-test.txt
+COLABSFM_BIN="$PWD/target/debug/colabsfm" PYTHONPATH=clients/python \
+    python3 -m unittest discover -s clients/python/tests

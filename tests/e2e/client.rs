@@ -148,6 +148,45 @@ async fn the_client_uploads_merges_registers_and_exports() {
         &pose(1).inverse(),
         "exported b",
     );
+    // Each member's COLMAP model, in the component frame: the merged PLY's points, in order
+    // (members oldest first), with the viewpoints as the images' centres.
+    let a_len = a["num_points"].as_u64().unwrap_or(0) as usize;
+    for (name, range) in [("a", 0..a_len), ("b", a_len..merged.len())] {
+        let dir = out.join("maps").join(name);
+        assert!(dir.join("README.txt").is_file() && dir.join("transform.json").is_file());
+        let model = model::sfm::formats::load_cloud(&dir).expect("the COLMAP model reads");
+        let want = &merged.points()[range.clone()];
+        assert_eq!(model.len(), want.len(), "{name}");
+        let worst = model
+            .points()
+            .iter()
+            .zip(want)
+            .map(|(p, q)| (p - q).norm())
+            .fold(0.0, f64::max);
+        assert!(worst < 1e-9, "{name}: points differ by {worst}");
+        let vp = model
+            .viewpoints()
+            .iter()
+            .zip(&merged.viewpoints()[range])
+            .map(|(p, q)| (p - q).norm())
+            .fold(0.0, f64::max);
+        assert!(vp < 1e-9, "{name}: viewpoints differ by {vp}");
+    }
+    let text_out = files.path().join("export-text");
+    ok_json(
+        &s,
+        &k,
+        &[
+            "export",
+            a_id,
+            "--out",
+            text_out.to_str().unwrap_or_default(),
+            "--text",
+        ],
+    );
+    assert!(text_out.join("maps/b/points3D.txt").is_file());
+    let from_text = model::sfm::formats::load_cloud(&text_out.join("maps/b")).expect("text model");
+    assert_eq!(from_text.len(), merged.len() - a_len);
 
     // Refusals: the server's problem detail on stderr, exit 2; an unreachable server, exit 1.
     let (code, _, err) = client(&s, "not-a-key", &["maps"]);

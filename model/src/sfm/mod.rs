@@ -6,6 +6,7 @@
 //! quaternion `qvec` = (w, x, y, z)); the camera centre in the world frame is `-Rᵀ·t`.
 
 pub mod camera;
+pub mod export;
 pub mod formats;
 
 use std::collections::BTreeMap;

@@ -7,6 +7,7 @@
 //! | `POST /maps` | upload: raw body (`?format=ply|colmap|packed&name=..&auto_merge=bool`, format detected when absent) or multipart (`name`, `format`, `auto_merge` fields; one `file`, or the COLMAP files `cameras.bin`/`images.bin`/`points3D.bin` or `.txt`) → `Map` |
 //! | `GET /maps`, `GET /maps/{id}`, `DELETE /maps/{id}` | `ListMapsResponse`, `Map`, `DeleteMapResponse` |
 //! | `GET /maps/{id}/points.ply` | the stored geometry as binary PLY |
+//! | `GET /maps/{id}/colmap?frame=component\|map&format=bin\|txt` | the stored geometry as a COLMAP model (tar), by default in its component's frame |
 //! | `POST /register` | JSON `{source_map_id, target_map_id, mode?, method?, async?}` or multipart with `source` and `target` files; query `mode`, `method`, `async` → `RegisterResponse` (202 when not finished) |
 //! | `GET /registrations/{id}`, `GET /jobs/{id}` | `Registration`, `Job` |
 //! | `GET /graph?tenant=` | `GetGraphResponse` |
@@ -87,6 +88,7 @@ pub fn router(app: App) -> Router {
             get(get_map).delete(delete_map).patch(update_map),
         )
         .route("/maps/{id}/points.ply", get(map_ply))
+        .route("/maps/{id}/colmap", get(map_colmap))
         .route("/register", post(register))
         .route("/registrations/{id}", get(get_registration))
         .route("/jobs/{id}", get(get_job))
@@ -561,6 +563,55 @@ async fn map_ply(
 ) -> Result<Response, ApiError> {
     let p = principal(&app, &headers).await?;
     Ok(ply_response(app.map_ply(&p, &id).await?, "points.ply"))
+}
+
+#[derive(Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+struct ColmapQuery {
+    frame: Option<String>,
+    format: Option<String>,
+}
+
+/// `GET /maps/{id}/colmap?frame=component|map&format=bin|txt`: the map's geometry as a COLMAP
+/// model in a tar (`AppState::map_colmap`); by default in its component's frame, binary.
+async fn map_colmap(
+    State(app): State<App>,
+    headers: HeaderMap,
+    PathId(id): PathId,
+    QueryArgs(q): QueryArgs<ColmapQuery>,
+) -> Result<Response, ApiError> {
+    use crate::app::{ExportEncoding, ExportFrame};
+    let frame = match q.frame.as_deref() {
+        None | Some("") | Some("component") => ExportFrame::Component,
+        Some("map") => ExportFrame::Map,
+        Some(other) => {
+            return Err(ApiError::InvalidArgument(format!(
+                "frame={other:?}: expected component or map"
+            )))
+        }
+    };
+    let encoding = match q.format.as_deref() {
+        None | Some("") | Some("bin") | Some("binary") => ExportEncoding::Binary,
+        Some("txt") | Some("text") => ExportEncoding::Text,
+        Some(other) => {
+            return Err(ApiError::InvalidArgument(format!(
+                "format={other:?}: expected bin or txt"
+            )))
+        }
+    };
+    let p = principal(&app, &headers).await?;
+    let tar = app.map_colmap(&p, &id, frame, encoding).await?;
+    let mut r = tar.into_response();
+    let h = r.headers_mut();
+    h.insert(
+        header::CONTENT_TYPE,
+        header::HeaderValue::from_static("application/x-tar"),
+    );
+    h.insert(
+        header::CONTENT_DISPOSITION,
+        header::HeaderValue::from_static("attachment; filename=\"colmap.tar\""),
+    );
+    Ok(r)
 }
 
 #[derive(Deserialize, Default)]

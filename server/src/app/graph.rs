@@ -215,6 +215,101 @@ impl AppState {
     }
 }
 
+/// Which frame an exported COLMAP model is in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ExportFrame {
+    /// The map's own frame, as uploaded.
+    Map,
+    /// The frame of the map's component in the merged-map graph (its anchor's frame).
+    Component,
+}
+
+/// How an exported COLMAP model is encoded.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ExportEncoding {
+    Binary,
+    Text,
+}
+
+impl AppState {
+    /// A map's stored geometry as a COLMAP model ([`model::sfm::export::geometry_model`]: what
+    /// cannot be exported because it was never stored is said there and in the archive's
+    /// `README.txt`), moved into `frame`, as a tar of `cameras`, `images`, `points3D`
+    /// (`.bin` or `.txt`), `README.txt` and `transform.json` (the `component_from_map`
+    /// applied, identity in the map frame, with the component's id).
+    pub async fn map_colmap(
+        &self,
+        p: &Principal,
+        id: &str,
+        frame: ExportFrame,
+        encoding: ExportEncoding,
+    ) -> Result<Vec<u8>, ApiError> {
+        let tenant = self.read_scope(p, crate::store::Object::Map, id).await?;
+        let cloud = self
+            .store
+            .load_cloud(&tenant, id)
+            .await?
+            .ok_or_else(|| ApiError::not_found("map", id))?;
+        let (component, moved_by) = match frame {
+            ExportFrame::Map => (id.to_string(), model::Sim3::identity()),
+            ExportFrame::Component => {
+                let g = self.tenant_graph(&tenant).await?;
+                let node = g.node(id).ok_or_else(|| ApiError::not_found("map", id))?;
+                (node.component_id.clone(), node.component_from_map)
+            }
+        };
+        tokio::task::spawn_blocking(move || {
+            let rec = model::sfm::export::geometry_model(&cloud.transformed(&moved_by));
+            let internal = |e: model::sfm::formats::FormatError| {
+                ApiError::Internal(format!("COLMAP export: {e}"))
+            };
+            let (ext, files) = match encoding {
+                ExportEncoding::Binary => {
+                    let b = model::sfm::formats::colmap::to_binary_bytes(&rec).map_err(internal)?;
+                    ("bin", [b.cameras, b.images, b.points3d])
+                }
+                ExportEncoding::Text => {
+                    let t = model::sfm::formats::colmap::to_text(&rec).map_err(internal)?;
+                    ("txt", [t.cameras, t.images, t.points3d].map(String::into_bytes))
+                }
+            };
+            let transform = serde_json::json!({
+                "frame": match frame { ExportFrame::Map => "map", ExportFrame::Component => "component" },
+                "component_id": component,
+                "component_from_map": moved_by.matrix_rows(),
+                "scale": moved_by.scale,
+            });
+            let names = ["cameras", "images", "points3D"].map(|n| format!("{n}.{ext}"));
+            let transform = format!("{transform:#}\n");
+            let mut entries: Vec<(&str, &[u8])> = names
+                .iter()
+                .zip(&files)
+                .map(|(n, d)| (n.as_str(), d.as_slice()))
+                .collect();
+            entries.push(("README.txt", EXPORT_README.as_bytes()));
+            entries.push(("transform.json", transform.as_bytes()));
+            crate::ingest::tar_files(&entries)
+                .map_err(|e| ApiError::Internal(format!("COLMAP export archive: {e}")))
+        })
+        .await
+        .map_err(|e| ApiError::Internal(format!("COLMAP export crashed: {e}")))?
+    }
+}
+
+/// What an exported model holds and what it cannot (see `model::sfm::export`).
+const EXPORT_README: &str = "colabsfm geometry-only COLMAP model\n\
+\n\
+colabsfm stores only geometry: 3D points, the centre of the camera that saw each point, and\n\
+normals. This model holds exactly that, moved into the frame named in transform.json.\n\
+\n\
+Not in it, because it was never stored:\n\
+- intrinsics: one placeholder camera (SIMPLE_PINHOLE 1000x1000, f = 500 px) for every image;\n\
+- camera orientations: each image's centre is the stored one, its rotation an estimate that\n\
+  looks at the centroid of the points it observed;\n\
+- observations: each point keeps one track element (the camera that saw it, at its\n\
+  projection through the placeholder camera); image names (images are viewpoint_<n>),\n\
+  keypoints, descriptors, colours (points are grey) and reprojection errors are gone.\n";
+
 /// Registration rows as graph input (rows without both maps are left out).
 fn edges_in(rows: &[RegistrationRow]) -> Vec<graph::EdgeIn> {
     rows.iter()

@@ -480,7 +480,6 @@ fn too_large_upload(got: u64, limit: u64) -> ApiError {
     ))
 }
 
-/// Error of an upload that exceeded the byte limit while being received.
 /// The page token after the map with sequence number `seq` (opaque to clients).
 fn page_token(seq: i64) -> String {
     format!("m1.{seq:x}")

@@ -11,7 +11,7 @@ mod graph;
 mod maps;
 mod registrations;
 
-pub use graph::watch_graph;
+pub use graph::{watch_graph, ExportEncoding, ExportFrame};
 pub use maps::{parse_labels, upload_too_large, Labels, UploadInput};
 pub use registrations::{RegisterInput, RegisterJob, RegisterOutcome, Side};
 

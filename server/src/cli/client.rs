@@ -74,12 +74,16 @@ pub enum ClientCommand {
     /// Wait for a job to finish and print it.
     Wait { job_id: String },
     /// Write a component of the graph to `--out`: `merged.ply` (every member in the component
-    /// frame) and `transforms.json` (each member's `component_from_map`, a row-major 4×4
-    /// Sim(3), with its name and scale).
+    /// frame, a `map_index` per point), `transforms.json` (each member's `component_from_map`,
+    /// a row-major 4×4 Sim(3)) and `maps/<name>/`, each member's COLMAP model in the
+    /// component frame (geometry only: see its `README.txt`).
     Export {
         component_id: String,
         #[arg(long)]
         out: PathBuf,
+        /// COLMAP text files instead of binary.
+        #[arg(long)]
+        text: bool,
     },
 }
 
@@ -136,8 +140,12 @@ pub fn run(args: ClientArgs) -> Result<ExitCode, Failure> {
                 print_json(&client.send_json(req).await?);
             }
             ClientCommand::Wait { job_id } => print_json(&client.wait(job_id).await?),
-            ClientCommand::Export { component_id, out } => {
-                let written = client.export(component_id, out).await?;
+            ClientCommand::Export {
+                component_id,
+                out,
+                text,
+            } => {
+                let written = client.export(component_id, out, *text).await?;
                 print_json(&written);
             }
         }
@@ -312,7 +320,7 @@ impl Client {
 
     /// `merged.ply` and `transforms.json` of one component into `out` (created if missing;
     /// existing files of those names are replaced). Returns what was written.
-    async fn export(&self, component: &str, out: &Path) -> Result<Value, Failure> {
+    async fn export(&self, component: &str, out: &Path, text: bool) -> Result<Value, Failure> {
         let graphs = self.graph(None).await?;
         let nodes: Vec<&Value> = graphs["graphs"]
             .as_array()
@@ -360,17 +368,75 @@ impl Client {
                 .map(|()| path.display().to_string())
         };
         let ply_path = write("merged.ply", &ply)?;
-        let text = serde_json::to_string_pretty(&transforms)
+        let json = serde_json::to_string_pretty(&transforms)
             .map_err(|e| Failure::runtime(format!("transforms.json: {e}")))?;
-        let transforms_path = write("transforms.json", format!("{text}\n").as_bytes())?;
+        let transforms_path = write("transforms.json", format!("{json}\n").as_bytes())?;
+        let mut models = Vec::new();
+        for n in &nodes {
+            let (id, name) = (
+                n["map_id"].as_str().unwrap_or_default(),
+                n["name"].as_str().unwrap_or_default(),
+            );
+            let tar = self
+                .send(
+                    self.http
+                        .get(self.url(&format!("/maps/{id}/colmap")))
+                        .query(&[
+                            ("frame", "component"),
+                            ("format", if text { "txt" } else { "bin" }),
+                        ]),
+                )
+                .await?
+                .bytes()
+                .await
+                .map_err(|e| Failure::runtime(format!("COLMAP model of {id}: {e}")))?;
+            let dir = out.join("maps").join(safe_name(name, id));
+            unpack(&tar, &dir)?;
+            models.push(dir.display().to_string());
+        }
         Ok(serde_json::json!({
             "component_id": component,
             "maps": nodes.len(),
             "merged_ply": ply_path,
             "merged_ply_bytes": ply.len(),
             "transforms": transforms_path,
+            "colmap_models": models,
         }))
     }
+}
+
+/// A folder name for a map: its name when that is a plain file name, else its id.
+fn safe_name(name: &str, id: &str) -> String {
+    let plain = !name.is_empty()
+        && name != "."
+        && name != ".."
+        && name
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'));
+    if plain { name } else { id }.to_string()
+}
+
+/// Unpacks the server's export archive (plain files only, no paths) into `dir`.
+fn unpack(tar_bytes: &[u8], dir: &Path) -> Result<(), Failure> {
+    std::fs::create_dir_all(dir)
+        .map_err(|e| Failure::runtime(format!("{}: {e}", dir.display())))?;
+    let bad = |e: std::io::Error| Failure::runtime(format!("the server's COLMAP archive: {e}"));
+    let mut archive = tar::Archive::new(tar_bytes);
+    for entry in archive.entries().map_err(bad)? {
+        let mut entry = entry.map_err(bad)?;
+        let path = entry.path().map_err(bad)?.into_owned();
+        let Some(name) = path.file_name().filter(|_| path.components().count() == 1) else {
+            return Err(Failure::runtime(format!(
+                "the server's COLMAP archive names {path:?}, not a plain file"
+            )));
+        };
+        let mut data = Vec::new();
+        std::io::Read::read_to_end(&mut entry, &mut data).map_err(bad)?;
+        let target = dir.join(name);
+        std::fs::write(&target, data)
+            .map_err(|e| Failure::runtime(format!("{}: {e}", target.display())))?;
+    }
+    Ok(())
 }
 
 /// The upload's `format` and body: a .ply file as it is, a COLMAP folder as a tar of its
