@@ -265,6 +265,10 @@ pub async fn run(args: ServeArgs) -> anyhow::Result<()> {
         .add_service(health_service)
         .add_service(reflection)
         .into_axum_router()
+        // gRPC-Web (`application/grpc-web*`, over HTTP/1.1 too) is translated to gRPC here, so
+        // browsers need no proxy; plain gRPC passes through unchanged.
+        .layer(tonic_web::GrpcWebLayer::new())
+        .layer(tower::util::option_layer(rest::grpc_web_cors(&config.http)))
         .layer(axum::middleware::from_fn_with_state(
             app.clone(),
             crate::api::deadline::grpc_body_deadline,

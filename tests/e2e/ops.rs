@@ -593,3 +593,113 @@ async fn graph_events_stream_as_sse_and_the_api_answers_under_v1() {
         );
     }
 }
+
+/// A gRPC-Web frame: flag byte, big-endian length, payload.
+fn grpc_web_frame(flag: u8, payload: &[u8]) -> Vec<u8> {
+    let mut out = vec![flag];
+    out.extend_from_slice(&(payload.len() as u32).to_be_bytes());
+    out.extend_from_slice(payload);
+    out
+}
+
+/// Browsers call the gRPC service as gRPC-Web over HTTP/1.1: a unary call comes back as a data
+/// frame and a trailer frame with the status; errors keep their codes; a listed origin's
+/// preflight on a gRPC path is answered with the gRPC-Web headers.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn grpc_web_answers_browsers_over_http1() {
+    use prost::Message;
+    let dir = tempfile::tempdir().expect("tempdir");
+    let k = key(dir.path(), "acme", false);
+    let console = "https://console.example";
+    let s = Server::start(
+        dir.path(),
+        &[
+            "merge.auto=false",
+            &format!("http.cors_allowed_origins=[\"{console}\"]"),
+        ],
+    );
+    let mut g = s.grpc().await;
+    let small = map(1, pose(0)).select(&(0..300).collect::<Vec<_>>());
+    let a = upload_grpc(&mut g, &k, "a", &small, false)
+        .await
+        .expect("upload");
+
+    // reqwest speaks HTTP/1.1 to an http:// address unless told otherwise, as browsers do
+    // without TLS.
+    let c = http();
+    let call = |path: &str, msg: Vec<u8>, key: &str| {
+        c.post(s.http(path))
+            .header("content-type", "application/grpc-web+proto")
+            .header("x-grpc-web", "1")
+            .header("origin", console)
+            .bearer_auth(key)
+            .body(grpc_web_frame(0, &msg))
+            .send()
+    };
+    let r = call(
+        "/colabsfm.v1.MapService/GetMap",
+        pb::GetMapRequest { id: a.id.clone() }.encode_to_vec(),
+        &k,
+    )
+    .await
+    .expect("grpc-web call");
+    assert_eq!(r.status(), 200);
+    assert_eq!(r.version(), reqwest::Version::HTTP_11);
+    assert_eq!(r.headers()["content-type"], "application/grpc-web+proto");
+    assert_eq!(r.headers()["access-control-allow-origin"], console);
+    let body = r.bytes().await.expect("body");
+    assert_eq!(body[0], 0, "a data frame first");
+    let len = u32::from_be_bytes([body[1], body[2], body[3], body[4]]) as usize;
+    let got = pb::Map::decode(&body[5..5 + len]).expect("a Map");
+    assert_eq!((got.id.as_str(), got.name.as_str()), (a.id.as_str(), "a"));
+    let trailer = &body[5 + len..];
+    assert_eq!(trailer[0], 0x80, "then the trailer frame");
+    let trailers = String::from_utf8_lossy(&trailer[5..]).to_ascii_lowercase();
+    assert!(trailers.contains("grpc-status:0"), "{trailers}");
+
+    // An unknown key: the status travels as gRPC-Web (UNAUTHENTICATED = 16).
+    let r = call(
+        "/colabsfm.v1.MapService/GetMap",
+        pb::GetMapRequest { id: a.id.clone() }.encode_to_vec(),
+        "csfm_nope",
+    )
+    .await
+    .expect("grpc-web call");
+    let status = r
+        .headers()
+        .get("grpc-status")
+        .and_then(|v| v.to_str().ok())
+        .map(str::to_string);
+    let body = r.bytes().await.expect("body");
+    let in_body = String::from_utf8_lossy(&body).contains("grpc-status:16");
+    assert!(
+        status.as_deref() == Some("16") || in_body,
+        "{status:?} {body:?}"
+    );
+
+    let preflight = c
+        .request(
+            reqwest::Method::OPTIONS,
+            s.http("/colabsfm.v1.MapService/GetGraph"),
+        )
+        .header("origin", console)
+        .header("access-control-request-method", "POST")
+        .header(
+            "access-control-request-headers",
+            "authorization,content-type,x-grpc-web,x-user-agent",
+        )
+        .send()
+        .await
+        .expect("preflight");
+    assert!(preflight.status().is_success(), "{}", preflight.status());
+    let allowed = preflight
+        .headers()
+        .get("access-control-allow-headers")
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or_default()
+        .to_ascii_lowercase();
+    assert!(
+        allowed.contains("x-grpc-web") && allowed.contains("authorization"),
+        "{allowed}"
+    );
+}

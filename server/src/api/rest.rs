@@ -44,6 +44,19 @@ use crate::store::Principal;
 /// empty. Browsers may send the key (`authorization`), `content-type` and `idempotency-key`,
 /// and read `retry-after` and `x-request-id`; a preflight is cached for 10 minutes.
 fn cors(config: &crate::config::HttpConfig) -> Option<tower_http::cors::CorsLayer> {
+    cors_for(config, false)
+}
+
+/// [`cors`] for the gRPC routes, whose browser clients speak gRPC-Web: they may also send
+/// `x-grpc-web`, `x-user-agent` and `grpc-timeout`, and read `grpc-status` and `grpc-message`.
+pub fn grpc_web_cors(config: &crate::config::HttpConfig) -> Option<tower_http::cors::CorsLayer> {
+    cors_for(config, true)
+}
+
+fn cors_for(
+    config: &crate::config::HttpConfig,
+    grpc_web: bool,
+) -> Option<tower_http::cors::CorsLayer> {
     use tower_http::cors::{AllowOrigin, CorsLayer};
     let origins = &config.cors_allowed_origins;
     if origins.is_empty() {
@@ -63,15 +76,35 @@ fn cors(config: &crate::config::HttpConfig) -> Option<tower_http::cors::CorsLaye
                 axum::http::Method::PATCH,
                 axum::http::Method::DELETE,
             ])
-            .allow_headers([
-                header::AUTHORIZATION,
-                header::CONTENT_TYPE,
-                header::HeaderName::from_static("idempotency-key"),
-            ])
-            .expose_headers([
-                header::RETRY_AFTER,
-                header::HeaderName::from_static("x-request-id"),
-            ])
+            .allow_headers(
+                [
+                    header::AUTHORIZATION,
+                    header::CONTENT_TYPE,
+                    header::HeaderName::from_static("idempotency-key"),
+                ]
+                .into_iter()
+                .chain(
+                    ["x-grpc-web", "x-user-agent", "grpc-timeout"]
+                        .into_iter()
+                        .filter(|_| grpc_web)
+                        .map(header::HeaderName::from_static),
+                )
+                .collect::<Vec<_>>(),
+            )
+            .expose_headers(
+                [
+                    header::RETRY_AFTER,
+                    header::HeaderName::from_static("x-request-id"),
+                ]
+                .into_iter()
+                .chain(
+                    ["grpc-status", "grpc-message"]
+                        .into_iter()
+                        .filter(|_| grpc_web)
+                        .map(header::HeaderName::from_static),
+                )
+                .collect::<Vec<_>>(),
+            )
             .max_age(std::time::Duration::from_secs(600)),
     )
 }
