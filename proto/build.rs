@@ -14,7 +14,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let out = PathBuf::from(std::env::var("OUT_DIR")?);
     tonic_prost_build::configure()
         .file_descriptor_set_path(out.join("colabsfm_v1_descriptor.bin"))
-        .type_attribute(".colabsfm.v1", "#[derive(serde::Serialize)]")
+        .type_attribute(
+            ".colabsfm.v1",
+            "#[derive(serde::Serialize, schemars::JsonSchema)]",
+        )
         // Label maps as BTreeMap: sorted, so JSON and comparisons are deterministic.
         .btree_map(".colabsfm.v1")
         .compile_protos(&["colabsfm/v1/colabsfm.proto"], &["."])?;

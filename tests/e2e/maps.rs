@@ -618,10 +618,21 @@ async fn maps_carry_labels_and_can_be_renamed() {
         serde_json::json!({"name": "bad\u{7}name"}),
         serde_json::json!({"name": ""}),
         serde_json::json!({"nmae": "typo"}),
+        // serde would read an array as the struct's fields in order: not an object, refused.
+        serde_json::json!(["renamed", null]),
+        serde_json::json!(null),
     ] {
         let r = patch(&hall_id, &k, body.clone()).await;
         assert_eq!(r.status(), 400, "{body}");
     }
+    let r = c
+        .post(s.http("/v1/register"))
+        .bearer_auth(&k)
+        .json(&serde_json::json!([hall_id, hall_id]))
+        .send()
+        .await
+        .expect("register");
+    assert_eq!(r.status(), 400, "an array is not a register body");
     assert_eq!(
         upload_rest(&c, &s, &k, "labels=novalue", small(3))
             .await

@@ -703,3 +703,63 @@ async fn grpc_web_answers_browsers_over_http1() {
         "{allowed}"
     );
 }
+
+/// `/openapi.json` (no key) names every REST route, and every operation it names is served:
+/// no method or path of the document gets the 404 of an unknown route or a 405.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_openapi_document_lists_every_route() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let k = key(dir.path(), "acme", false);
+    let s = Server::start(dir.path(), &["merge.auto=false"]);
+    let c = http();
+    let r = c.get(s.http("/openapi.json")).send().await.expect("spec");
+    assert_eq!(r.status(), 200);
+    let doc = json(r).await;
+    assert_eq!(doc["openapi"], "3.1.0");
+    let paths = doc["paths"].as_object().expect("paths");
+    for want in [
+        "/v1/maps",
+        "/v1/maps/{id}",
+        "/v1/maps/{id}/points.ply",
+        "/v1/maps/{id}/colmap",
+        "/v1/register",
+        "/v1/registrations/{id}",
+        "/v1/jobs/{id}",
+        "/v1/graph",
+        "/v1/graph/events",
+        "/v1/graph/components/{id}/merged.ply",
+        "/maps",
+        "/healthz",
+        "/readyz",
+        "/metrics",
+    ] {
+        assert!(paths.contains_key(want), "{want} missing from the document");
+    }
+    let mut calls = 0;
+    for (path, ops) in paths {
+        for method in ops.as_object().expect("operations").keys() {
+            let url = s.http(&path.replace("{id}", "m_none"));
+            let m = reqwest::Method::from_bytes(method.to_ascii_uppercase().as_bytes())
+                .expect("method");
+            let mut req = c.request(m, url).bearer_auth(&k);
+            if method == "patch" || path.ends_with("/register") {
+                req = req.json(&serde_json::json!({}));
+            }
+            let r = req.send().await.expect("call");
+            let status = r.status().as_u16();
+            if path.ends_with("/events") {
+                assert_eq!(status, 200, "{method} {path}");
+                calls += 1;
+                continue; // an endless stream: not read
+            }
+            let body = r.text().await.unwrap_or_default();
+            assert_ne!(status, 405, "{method} {path}: {body}");
+            assert!(
+                !(status == 404 && body.contains("route")),
+                "{method} {path} is not served: {body}"
+            );
+            calls += 1;
+        }
+    }
+    assert_eq!(calls, 29, "every operation of the document was called");
+}

@@ -13,6 +13,7 @@
 //! | `GET /graph?tenant=` | `GetGraphResponse` |
 //! | `GET /graph/events` | the key's tenant's `GraphEvent`s (as `WatchGraph`) as server-sent events |
 //! | `GET /graph/components/{id}/merged.ply` | every map of the component in its frame |
+//! | `GET /openapi.json` | the REST contract, OpenAPI 3.1 ([`crate::api::openapi`]; no key) |
 //! | `GET /console` | the operator console (static page, [`crate::api::console`]) |
 //! | `GET /healthz`, `GET /readyz`, `GET /metrics` | liveness, readiness, Prometheus (no key needed) |
 //!
@@ -132,6 +133,7 @@ pub fn router(app: App) -> Router {
         .nest("/v1", api.clone())
         .merge(api)
         .merge(crate::api::console::routes())
+        .route("/openapi.json", get(openapi))
         .route("/healthz", get(healthz))
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics))
@@ -562,7 +564,7 @@ async fn update_map(
 ) -> Result<Json<pb::Map>, ApiError> {
     let p = principal(&app, req.headers()).await?;
     let body = read_json_body(&app, req.into_body(), "update").await?;
-    let u: UpdateBody = serde_json::from_slice(&body).map_err(|e| {
+    let u: UpdateBody = json_object(&body).map_err(|e| {
         ApiError::InvalidArgument(format!(
             "PATCH /maps/{{id}} takes {{\"name\": string, \"labels\": {{key: value}}}}: {e}"
         ))
@@ -668,14 +670,24 @@ struct RegisterJson {
     run_async: Option<bool>,
 }
 
+/// A JSON body that must be an object. serde would also fill a struct from an array of its
+/// fields in order (`["name", {…}]`), which no client means: that is refused.
+fn json_object<T: DeserializeOwned>(body: &[u8]) -> Result<T, String> {
+    let value: serde_json::Value = serde_json::from_slice(body).map_err(|e| e.to_string())?;
+    if !value.is_object() {
+        return Err("expected a JSON object".into());
+    }
+    serde_json::from_value(value).map_err(|e| e.to_string())
+}
+
 /// A register JSON body, with the query's `mode`, `method` and `async` as defaults.
 fn register_json(
     body: &[u8],
     q: RegisterQuery,
     query_async: Option<bool>,
 ) -> Result<RegisterInput, ApiError> {
-    let j: RegisterJson = serde_json::from_slice(body)
-        .map_err(|e| ApiError::InvalidArgument(format!("register body: {e}")))?;
+    let j: RegisterJson =
+        json_object(body).map_err(|e| ApiError::InvalidArgument(format!("register body: {e}")))?;
     Ok(RegisterInput {
         source: Side::Map(j.source_map_id),
         target: Side::Map(j.target_map_id),
@@ -836,6 +848,13 @@ async fn merged_ply(
 ) -> Result<Response, ApiError> {
     let p = principal(&app, &headers).await?;
     Ok(ply_response(app.merged_ply(&p, &id).await?, "merged.ply"))
+}
+
+/// `GET /openapi.json` (no key): the REST contract ([`crate::api::openapi`]), built once.
+async fn openapi() -> Response {
+    static DOC: std::sync::OnceLock<String> = std::sync::OnceLock::new();
+    let text = DOC.get_or_init(|| crate::api::openapi::document().to_string());
+    ([(header::CONTENT_TYPE, "application/json")], text.as_str()).into_response()
 }
 
 async fn healthz() -> &'static str {
