@@ -354,6 +354,9 @@ pub struct MergeConfig {
     pub max_scale_ratio: f64,
     /// Neighbour radius of the overlap estimate, in median point spacings of the target.
     pub overlap_radius_spacings: f64,
+    /// Two maps that both carry geo hints are merge candidates only when their positions are
+    /// at most this far apart (metres) plus both accuracies.
+    pub geo_radius_m: f64,
 }
 
 impl MergeConfig {
@@ -402,6 +405,7 @@ impl Default for MergeConfig {
             min_cycle_score: gate.min_cycle_score,
             max_scale_ratio: gate.max_scale_ratio,
             overlap_radius_spacings: gate.overlap_radius_spacings,
+            geo_radius_m: 500.0,
         }
     }
 }
@@ -602,6 +606,12 @@ impl Config {
             if !v.is_finite() {
                 return bad(format!("{key} must be a finite number, got {v}"));
             }
+        }
+        if !(self.merge.geo_radius_m.is_finite() && self.merge.geo_radius_m >= 0.0) {
+            return bad(format!(
+                "merge.geo_radius_m must be a non-negative number of metres, got {}",
+                self.merge.geo_radius_m
+            ));
         }
         self.graph.validate().map_err(ConfigError::Invalid)?;
         Ok(())

@@ -147,6 +147,46 @@ pub fn map_to_pb(m: &MapMeta, merge_job_ids: Vec<String>) -> pb::Map {
         merge_job_ids,
         // Written by the server as a JSON object; anything else reads as no labels.
         labels: serde_json::from_str(&m.labels).unwrap_or_default(),
+        geo: geo_hint(m).map(|h| pb::GeoHint {
+            latitude_deg: h.position.latitude_deg,
+            longitude_deg: h.position.longitude_deg,
+            height_m: h.position.height_m,
+            accuracy_m: h.accuracy_m,
+        }),
+    }
+}
+
+/// A stored map's geo hint (written by the server as JSON; anything else reads as none).
+pub fn geo_hint(m: &MapMeta) -> Option<model::merge::georef::GeoHint> {
+    m.geo.as_deref().and_then(|g| serde_json::from_str(g).ok())
+}
+
+/// A GeoPose message.
+pub fn geopose_to_pb(g: &model::merge::georef::GeoPose) -> pb::GeoPose {
+    let q = g.orientation.as_ref();
+    pb::GeoPose {
+        latitude_deg: g.position.latitude_deg,
+        longitude_deg: g.position.longitude_deg,
+        height_m: g.position.height_m,
+        quaternion: Some(pb::Quaternion {
+            w: q.w,
+            x: q.i,
+            y: q.j,
+            z: q.k,
+        }),
+        scale: g.scale,
+    }
+}
+
+/// A Georeference message.
+pub fn georeference_to_pb(g: &model::merge::georef::Georeference) -> pb::Georeference {
+    pb::Georeference {
+        origin_latitude_deg: g.origin.latitude_deg,
+        origin_longitude_deg: g.origin.longitude_deg,
+        origin_height_m: g.origin.height_m,
+        enu_from_component: Some(sim3_to_pb(&g.enu_from_component)),
+        rms_m: g.rms_m,
+        hints: g.hints as u32,
     }
 }
 
@@ -230,6 +270,7 @@ pub fn graph_to_pb(tenant_id: &str, g: &MapGraph) -> pb::Graph {
                 name: n.name.clone(),
                 component_id: n.component_id.clone(),
                 component_from_map: Some(sim3_to_pb(&n.component_from_map)),
+                geopose: None,
             })
             .collect(),
         edges: g
@@ -257,6 +298,7 @@ pub fn graph_to_pb(tenant_id: &str, g: &MapGraph) -> pb::Graph {
                 anchor_map_id: c.anchor_map_id.clone(),
                 map_ids: c.map_ids.clone(),
                 averaged: c.averaged,
+                georeference: None,
             })
             .collect(),
     }

@@ -336,6 +336,7 @@ pub(crate) async fn upload_grpc(
                 auto_merge: Some(auto),
             }),
             labels: Default::default(),
+            geo: None,
         })),
     }];
     for c in bytes.chunks(16 * 1024) {
@@ -574,6 +575,7 @@ pub(crate) fn packed_header(name: &str) -> pb::UploadMapRequest {
             format: pb::MapFormat::Packed as i32,
             options: None,
             labels: Default::default(),
+            geo: None,
         })),
     }
 }
@@ -605,6 +607,7 @@ pub(crate) async fn upload_grpc_packed(
                 format: pb::MapFormat::Packed as i32,
                 options: None,
                 labels: Default::default(),
+                geo: None,
             })),
         },
         pb::UploadMapRequest {

@@ -305,6 +305,7 @@ async fn idempotent_uploads_store_one_map() {
                 format: pb::MapFormat::Packed as i32,
                 options: None,
                 labels: Default::default(),
+                geo: None,
             })),
         }];
         msgs.push(pb::UploadMapRequest {
@@ -489,6 +490,7 @@ async fn maps_carry_labels_and_can_be_renamed() {
             format: pb::MapFormat::Ply as i32,
             options: None,
             labels: [("site".to_string(), "lab".to_string())].into(),
+            geo: None,
         })),
     };
     let chunk = pb::UploadMapRequest {

@@ -320,7 +320,12 @@ async fn unknown_paths_answer_404_or_unimplemented() {
         let msg = error_message(r).await;
         assert!(msg.contains("not found"), "{path}: {msg}");
     }
-    let r = c
+    // gRPC clients speak HTTP/2: an unknown method is UNIMPLEMENTED.
+    let h2 = reqwest::Client::builder()
+        .http2_prior_knowledge()
+        .build()
+        .expect("h2 client");
+    let r = h2
         .post(s.http("/colabsfm.v1.MapService/Nope"))
         .header("content-type", "application/grpc")
         .body(Vec::new())
@@ -331,6 +336,15 @@ async fn unknown_paths_answer_404_or_unimplemented() {
         r.headers().get("grpc-status").and_then(|v| v.to_str().ok()),
         Some("12")
     );
+    // Over HTTP/1.1 only gRPC-Web is gRPC (tonic-web): plain gRPC there is a 400.
+    let r = c
+        .post(s.http("/colabsfm.v1.MapService/GetGraph"))
+        .header("content-type", "application/grpc")
+        .body(Vec::new())
+        .send()
+        .await
+        .expect("POST");
+    assert_eq!(r.status(), 400);
     // A path id or a query string that is not UTF-8: the problem-details 400, not axum's plain
     // text.
     for path in ["/maps/%FF", "/maps?name=%FF"] {

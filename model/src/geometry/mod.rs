@@ -2,6 +2,7 @@
 //! estimation and robust statistics. Depends on nothing else in the crate.
 
 pub mod cloud;
+pub mod geo;
 pub mod normals;
 pub mod spatial;
 pub mod stats;

@@ -10,6 +10,7 @@
 pub mod component;
 pub mod descriptor;
 pub mod gate;
+pub mod georef;
 pub mod graph;
 pub mod policy;
 pub mod simulate;

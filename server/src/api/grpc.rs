@@ -155,6 +155,7 @@ impl MapService for GrpcService {
             auto_merge: header.options.and_then(|o| o.auto_merge),
             idempotency_key,
             labels: header.labels,
+            geo: header.geo,
         };
         Ok(Response::new(self.app.upload(&p, input).await?))
     }

@@ -68,6 +68,12 @@ const OPS: &[Op] = &[
                 "Register against the tenant's maps.",
             ),
             ("labels", "query", LABELS, "Labels, k=v,k2=v2."),
+            (
+                "geo",
+                "query",
+                r#"{"type": "string", "pattern": "^$|^-?[0-9]+(\\.[0-9]+)?,-?[0-9]+(\\.[0-9]+)?,-?[0-9]+(\\.[0-9]+)?,[0-9]+(\\.[0-9]+)?$"}"#,
+                "Geo hint latitude,longitude,height_m,accuracy_m (WGS84; latitude within ±90, longitude within ±180, accuracy in (0, 100000]).",
+            ),
         ],
         body: Some(UPLOAD_BODY),
         ok: &[(201, JSON, Some("Map"))],
@@ -88,7 +94,7 @@ const OPS: &[Op] = &[
             (
                 "page_token",
                 "query",
-                r#"{"type": "string", "pattern": "^(m1\.[0-9a-f]{1,16})?$"}"#,
+                r#"{"type": "string", "pattern": "^(m1\\.[0-9a-f]{1,16})?$"}"#,
                 "The previous page's next_page_token (anything else: 400).",
             ),
             (

@@ -4,7 +4,7 @@
 //!
 //! | route | |
 //! |---|---|
-//! | `POST /maps` | upload: raw body (`?format=ply|colmap|packed&name=..&auto_merge=bool`, format detected when absent) or multipart (`name`, `format`, `auto_merge` fields; one `file`, or the COLMAP files `cameras.bin`/`images.bin`/`points3D.bin` or `.txt`) → `Map` |
+//! | `POST /maps` | upload: raw body (`?format=ply|colmap|packed&name=..&auto_merge=bool&labels=k=v&geo=lat,lon,h,acc`, format detected when absent) or multipart (`name`, `format`, `auto_merge` fields; one `file`, or the COLMAP files `cameras.bin`/`images.bin`/`points3D.bin` or `.txt`) → `Map` |
 //! | `GET /maps`, `GET /maps/{id}`, `DELETE /maps/{id}` | `ListMapsResponse`, `Map`, `DeleteMapResponse` |
 //! | `GET /maps/{id}/points.ply` | the stored geometry as binary PLY |
 //! | `GET /maps/{id}/colmap?frame=component\|map&format=bin\|txt` | the stored geometry as a COLMAP model (tar), by default in its component's frame |
@@ -36,7 +36,9 @@ use serde::de::DeserializeOwned;
 use serde::Deserialize;
 use tokio_stream::StreamExt;
 
-use crate::app::{parse_labels, upload_too_large, App, Labels, RegisterInput, Side, UploadInput};
+use crate::app::{
+    parse_geo, parse_labels, upload_too_large, App, Labels, RegisterInput, Side, UploadInput,
+};
 use crate::error::ApiError;
 use crate::ingest::{self, UploadData, UploadFormat};
 use crate::store::Principal;
@@ -361,6 +363,8 @@ struct UploadQuery {
     auto_merge: Option<String>,
     /// `k=v,k2=v2`.
     labels: Option<String>,
+    /// `latitude,longitude,height_m,accuracy_m`.
+    geo: Option<String>,
 }
 
 /// Turns the files of a form into upload data: a single `file` (or any one file), or COLMAP files.
@@ -473,6 +477,7 @@ async fn upload(
         })
         .transpose()?;
     let labels = parse_labels(q.labels.as_deref().unwrap_or(""))?;
+    let geo = parse_geo(q.geo.as_deref().unwrap_or(""))?;
     let limit = app.config.limits.max_upload_bytes;
     let app2 = app.clone();
     let input = with_timeout(&app, async move {
@@ -484,6 +489,7 @@ async fn upload(
                 auto_merge,
                 idempotency_key,
                 labels,
+                geo,
             })
         } else {
             let proto = is_protobuf(req.headers());
@@ -499,6 +505,7 @@ async fn upload(
                 auto_merge: parse_bool(q.auto_merge.as_deref(), "auto_merge")?,
                 idempotency_key,
                 labels,
+                geo,
             })
         }
     })

@@ -77,8 +77,9 @@ impl AppState {
 
     /// A tenant's graph message, edges with their registration quality.
     pub async fn graph_pb(&self, tenant_id: &str) -> Result<pb::Graph, ApiError> {
-        let (g, rows) = self.build_graph(tenant_id).await?;
+        let (g, rows, metas) = self.build_graph(tenant_id).await?;
         let mut msg = convert::graph_to_pb(tenant_id, &g);
+        georeference(&mut msg, &g, &metas);
         let quality: HashMap<&str, pb::Quality> = rows
             .iter()
             .map(|r| (r.id.as_str(), convert::quality_to_pb(r)))
@@ -92,7 +93,7 @@ impl AppState {
     async fn build_graph(
         &self,
         tenant_id: &str,
-    ) -> Result<(MapGraph, Vec<RegistrationRow>), ApiError> {
+    ) -> Result<(MapGraph, Vec<RegistrationRow>, Vec<crate::store::MapMeta>), ApiError> {
         let maps = self.store.map_descriptors(tenant_id).await?;
         let metas = self.store.list_maps(tenant_id).await?;
         let desc: HashMap<String, GlobalDescriptor> = maps
@@ -128,7 +129,7 @@ impl AppState {
         let g = tokio::task::spawn_blocking(move || graph::build(&nodes, &edges, &evidence, &cfg))
             .await
             .map_err(|e| ApiError::Internal(format!("graph build crashed: {e}")))?;
-        Ok((g, rows))
+        Ok((g, rows, metas))
     }
 
     /// The caller's graph, or (operators) another tenant's / every tenant's.
@@ -212,6 +213,34 @@ impl AppState {
         })
         .await
         .map_err(|e| ApiError::Internal(format!("merged PLY writer crashed: {e}")))?
+    }
+}
+
+/// Georeferences every component of `msg` that has at least
+/// [`model::merge::georef::MIN_HINTS`] members with geo hints
+/// ([`model::merge::georef::georeference`]), and gives each of its maps a GeoPose.
+fn georeference(msg: &mut pb::Graph, g: &MapGraph, metas: &[crate::store::MapMeta]) {
+    let hints: HashMap<&str, model::merge::georef::GeoHint> = metas
+        .iter()
+        .filter_map(|m| Some((m.id.as_str(), convert::geo_hint(m)?)))
+        .collect();
+    for c in &mut msg.components {
+        let members: Vec<(model::Sim3, model::merge::georef::GeoHint)> = c
+            .map_ids
+            .iter()
+            .filter_map(|id| Some((g.node(id)?.component_from_map, *hints.get(id.as_str())?)))
+            .collect();
+        let Some(geo) = model::merge::georef::georeference(&members) else {
+            continue;
+        };
+        c.georeference = Some(convert::georeference_to_pb(&geo));
+        for n in msg.nodes.iter_mut().filter(|n| n.component_id == c.id) {
+            if let Some(node) = g.node(&n.map_id) {
+                n.geopose = Some(convert::geopose_to_pb(
+                    &geo.geopose(&node.component_from_map),
+                ));
+            }
+        }
     }
 }
 

@@ -6,6 +6,7 @@ use std::sync::atomic::Ordering;
 use colabsfm_proto::v1 as pb;
 use model::merge::descriptor::GlobalDescriptor;
 use model::merge::policy;
+use model::PointCloud;
 
 use super::{require_write, AppState, ChangeKind, RegisterJob};
 use crate::convert;
@@ -26,6 +27,83 @@ pub struct UploadInput {
     pub idempotency_key: Option<String>,
     /// The map's labels ([`check_labels`]).
     pub labels: Labels,
+    /// Where the device was ([`check_geo`]), if it said.
+    pub geo: Option<pb::GeoHint>,
+}
+
+/// Checks a geo hint: WGS84 latitude within ±90°, longitude within ±180°, a finite height and a
+/// positive finite accuracy of at most 100 km.
+pub fn check_geo(g: &pb::GeoHint) -> Result<model::geometry::geo::GeoPoint, ApiError> {
+    let p = model::geometry::geo::GeoPoint {
+        latitude_deg: g.latitude_deg,
+        longitude_deg: g.longitude_deg,
+        height_m: g.height_m,
+    };
+    if !p.is_valid() {
+        return Err(ApiError::InvalidArgument(format!(
+            "geo: latitude {} must be within ±90°, longitude {} within ±180°, height {} finite",
+            g.latitude_deg, g.longitude_deg, g.height_m
+        )));
+    }
+    if !(g.accuracy_m.is_finite() && g.accuracy_m > 0.0 && g.accuracy_m <= 100_000.0) {
+        return Err(ApiError::InvalidArgument(format!(
+            "geo: accuracy {} m must be positive and at most 100000",
+            g.accuracy_m
+        )));
+    }
+    Ok(p)
+}
+
+/// `lat,lon,height,accuracy` (a URL query value) as a geo hint; empty: none.
+pub fn parse_geo(text: &str) -> Result<Option<pb::GeoHint>, ApiError> {
+    if text.is_empty() {
+        return Ok(None);
+    }
+    let v: Vec<f64> = text
+        .split(',')
+        .map(|x| x.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .map_err(|_| {
+            ApiError::InvalidArgument(format!(
+                "geo={:?}: expected latitude,longitude,height_m,accuracy_m",
+                text.chars().take(64).collect::<String>()
+            ))
+        })?;
+    let [latitude_deg, longitude_deg, height_m, accuracy_m] = v[..] else {
+        return Err(ApiError::InvalidArgument(format!(
+            "geo: {} numbers, expected latitude,longitude,height_m,accuracy_m",
+            v.len()
+        )));
+    };
+    Ok(Some(pb::GeoHint {
+        latitude_deg,
+        longitude_deg,
+        height_m,
+        accuracy_m,
+    }))
+}
+
+/// The centroid of a map's camera centres (its points' centroid when no camera is known):
+/// where its geo hint is.
+fn geo_anchor(cloud: &PointCloud) -> [f64; 3] {
+    let known: Vec<&nalgebra::Point3<f64>> = cloud
+        .points()
+        .iter()
+        .zip(cloud.viewpoints())
+        .filter(|(p, v)| p != v)
+        .map(|(_, v)| v)
+        .collect();
+    let from = if known.is_empty() {
+        cloud.points().iter().collect()
+    } else {
+        known
+    };
+    let n = from.len().max(1) as f64;
+    let c = from
+        .iter()
+        .fold(nalgebra::Vector3::zeros(), |a, p| a + p.coords)
+        / n;
+    [c.x, c.y, c.z]
 }
 
 /// A map's labels, sorted by key.
@@ -135,6 +213,7 @@ impl AppState {
         let name = check_name(&input.name)?;
         check_labels(&input.labels)?;
         let labels = labels_json(&input.labels)?;
+        let geo_point = input.geo.as_ref().map(check_geo).transpose()?;
         let auto_merge = match (input.auto_merge, self.config.merge.auto) {
             (Some(true), false) => {
                 return Err(ApiError::InvalidArgument(
@@ -196,6 +275,17 @@ impl AppState {
         };
         let descriptor_json = serde_json::to_string(&descriptor)
             .map_err(|e| ApiError::Internal(format!("cannot serialise a descriptor: {e}")))?;
+        let geo_json = match (geo_point, &input.geo) {
+            (Some(position), Some(g)) => Some(
+                serde_json::to_string(&model::merge::georef::GeoHint {
+                    position,
+                    accuracy_m: g.accuracy_m,
+                    anchor: geo_anchor(&cloud),
+                })
+                .map_err(|e| ApiError::Internal(format!("cannot serialise a geo hint: {e}")))?,
+            ),
+            _ => None,
+        };
         let meta = self
             .store
             .insert_map(NewMap {
@@ -205,6 +295,7 @@ impl AppState {
                 cloud: &cloud,
                 descriptor: &descriptor_json,
                 labels: &labels,
+                geo: geo_json.as_deref(),
                 idempotency,
                 quota: self.map_quota(),
             })
@@ -306,11 +397,29 @@ impl AppState {
         descriptor: &GlobalDescriptor,
     ) -> Result<Vec<String>, ApiError> {
         let all = self.store.map_descriptors(&p.tenant_id).await?;
+        // Maps whose geo hints are too far from this one's cannot show its place.
+        let far: std::collections::HashSet<String> = match convert::geo_hint(meta) {
+            None => Default::default(),
+            Some(here) => self
+                .store
+                .list_maps(&p.tenant_id)
+                .await?
+                .iter()
+                .filter(|m| {
+                    convert::geo_hint(m)
+                        .is_some_and(|h| !here.may_overlap(&h, self.config.merge.geo_radius_m))
+                })
+                .map(|m| m.id.clone())
+                .collect(),
+        };
         let others: Vec<(String, GlobalDescriptor)> = all
             .into_iter()
-            .filter(|(id, _)| id != &meta.id)
+            .filter(|(id, _)| id != &meta.id && !far.contains(id))
             .filter_map(|(id, d)| serde_json::from_str(&d).ok().map(|d| (id, d)))
             .collect();
+        if !far.is_empty() {
+            tracing::info!(map_id = %meta.id, excluded = far.len(), "geo hint narrowed the merge candidates");
+        }
         let refs: Vec<&GlobalDescriptor> = others.iter().map(|(_, d)| d).collect();
         let chosen = policy::candidates(descriptor, &refs, &self.config.merge.candidates());
         let mode = self.config.registration.mode;

@@ -12,7 +12,7 @@ mod maps;
 mod registrations;
 
 pub use graph::{watch_graph, ExportEncoding, ExportFrame};
-pub use maps::{parse_labels, upload_too_large, Labels, UploadInput};
+pub use maps::{parse_geo, parse_labels, upload_too_large, Labels, UploadInput};
 pub use registrations::{RegisterInput, RegisterJob, RegisterOutcome, Side};
 
 use std::sync::atomic::{AtomicBool, Ordering};

@@ -318,6 +318,8 @@ pub struct MapMeta {
     pub stored_bytes: i64,
     /// JSON object of the map's labels.
     pub labels: String,
+    /// JSON of its geo hint (`model::merge::georef::GeoHint`), if any.
+    pub geo: Option<String>,
 }
 
 /// A map to insert.
@@ -330,6 +332,8 @@ pub struct NewMap<'a> {
     pub descriptor: &'a str,
     /// JSON object of the map's labels (checked by the caller).
     pub labels: &'a str,
+    /// JSON of its geo hint (checked by the caller).
+    pub geo: Option<&'a str>,
     /// The client's idempotency key and the upload's digest, stored with the map in one
     /// transaction ([`Store::upload_key`]).
     pub idempotency: Option<(&'a str, &'a str)>,
@@ -480,7 +484,7 @@ pub struct Store {
 }
 
 const MAP_META_COLUMNS: &str = "id, tenant_id, seq, name, format, num_points, num_viewpoints, \
-     has_normals, created_at, length(cloud) AS stored_bytes, labels";
+     has_normals, created_at, length(cloud) AS stored_bytes, labels, geo";
 
 /// Creates the database file at `path` when missing, readable by its owner only (0600; SQLite
 /// gives its `-wal` and `-shm` files the same mode), and its missing parent folders owner-only
@@ -815,8 +819,8 @@ impl Store {
         let mut tx = self.pool.begin().await?;
         sqlx::query(
             "INSERT INTO maps (id, tenant_id, seq, name, format, num_points, num_viewpoints, \
-             has_normals, created_at, cloud, descriptor, labels) \
-             VALUES (?, ?, (SELECT COALESCE(MAX(seq), 0) + 1 FROM maps), ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+             has_normals, created_at, cloud, descriptor, labels, geo) \
+             VALUES (?, ?, (SELECT COALESCE(MAX(seq), 0) + 1 FROM maps), ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
         )
         .bind(&id)
         .bind(m.tenant_id)
@@ -829,6 +833,7 @@ impl Store {
         .bind(&blob)
         .bind(m.descriptor)
         .bind(m.labels)
+        .bind(m.geo)
         .execute(&mut *tx)
         .await?;
         if let Some((key, digest)) = m.idempotency {
@@ -1567,6 +1572,7 @@ mod tests {
                 cloud,
                 descriptor: "[]",
                 labels: "{}",
+                geo: None,
                 idempotency: None,
                 quota: MapQuota::NONE,
             })
@@ -1810,6 +1816,7 @@ mod tests {
                     cloud: c,
                     descriptor: "[]",
                     labels: "{}",
+                    geo: None,
                     idempotency: None,
                     quota,
                 })

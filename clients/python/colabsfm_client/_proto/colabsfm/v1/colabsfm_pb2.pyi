@@ -37,7 +37,7 @@ class UploadOptions(_message.Message):
     def __init__(self, auto_merge: _Optional[bool] = ...) -> None: ...
 
 class UploadHeader(_message.Message):
-    __slots__ = ("name", "format", "options", "labels")
+    __slots__ = ("name", "format", "options", "labels", "geo")
     class LabelsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -49,11 +49,25 @@ class UploadHeader(_message.Message):
     FORMAT_FIELD_NUMBER: _ClassVar[int]
     OPTIONS_FIELD_NUMBER: _ClassVar[int]
     LABELS_FIELD_NUMBER: _ClassVar[int]
+    GEO_FIELD_NUMBER: _ClassVar[int]
     name: str
     format: MapFormat
     options: UploadOptions
     labels: _containers.ScalarMap[str, str]
-    def __init__(self, name: _Optional[str] = ..., format: _Optional[_Union[MapFormat, str]] = ..., options: _Optional[_Union[UploadOptions, _Mapping]] = ..., labels: _Optional[_Mapping[str, str]] = ...) -> None: ...
+    geo: GeoHint
+    def __init__(self, name: _Optional[str] = ..., format: _Optional[_Union[MapFormat, str]] = ..., options: _Optional[_Union[UploadOptions, _Mapping]] = ..., labels: _Optional[_Mapping[str, str]] = ..., geo: _Optional[_Union[GeoHint, _Mapping]] = ...) -> None: ...
+
+class GeoHint(_message.Message):
+    __slots__ = ("latitude_deg", "longitude_deg", "height_m", "accuracy_m")
+    LATITUDE_DEG_FIELD_NUMBER: _ClassVar[int]
+    LONGITUDE_DEG_FIELD_NUMBER: _ClassVar[int]
+    HEIGHT_M_FIELD_NUMBER: _ClassVar[int]
+    ACCURACY_M_FIELD_NUMBER: _ClassVar[int]
+    latitude_deg: float
+    longitude_deg: float
+    height_m: float
+    accuracy_m: float
+    def __init__(self, latitude_deg: _Optional[float] = ..., longitude_deg: _Optional[float] = ..., height_m: _Optional[float] = ..., accuracy_m: _Optional[float] = ...) -> None: ...
 
 class UploadMapRequest(_message.Message):
     __slots__ = ("header", "chunk")
@@ -64,7 +78,7 @@ class UploadMapRequest(_message.Message):
     def __init__(self, header: _Optional[_Union[UploadHeader, _Mapping]] = ..., chunk: _Optional[bytes] = ...) -> None: ...
 
 class Map(_message.Message):
-    __slots__ = ("id", "name", "format", "num_points", "num_viewpoints", "has_normals", "created_at_ms", "stored_bytes", "merge_job_ids", "labels")
+    __slots__ = ("id", "name", "format", "num_points", "num_viewpoints", "has_normals", "created_at_ms", "stored_bytes", "merge_job_ids", "labels", "geo")
     class LabelsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -82,6 +96,7 @@ class Map(_message.Message):
     STORED_BYTES_FIELD_NUMBER: _ClassVar[int]
     MERGE_JOB_IDS_FIELD_NUMBER: _ClassVar[int]
     LABELS_FIELD_NUMBER: _ClassVar[int]
+    GEO_FIELD_NUMBER: _ClassVar[int]
     id: str
     name: str
     format: str
@@ -92,7 +107,8 @@ class Map(_message.Message):
     stored_bytes: int
     merge_job_ids: _containers.RepeatedScalarFieldContainer[str]
     labels: _containers.ScalarMap[str, str]
-    def __init__(self, id: _Optional[str] = ..., name: _Optional[str] = ..., format: _Optional[str] = ..., num_points: _Optional[int] = ..., num_viewpoints: _Optional[int] = ..., has_normals: _Optional[bool] = ..., created_at_ms: _Optional[int] = ..., stored_bytes: _Optional[int] = ..., merge_job_ids: _Optional[_Iterable[str]] = ..., labels: _Optional[_Mapping[str, str]] = ...) -> None: ...
+    geo: GeoHint
+    def __init__(self, id: _Optional[str] = ..., name: _Optional[str] = ..., format: _Optional[str] = ..., num_points: _Optional[int] = ..., num_viewpoints: _Optional[int] = ..., has_normals: _Optional[bool] = ..., created_at_ms: _Optional[int] = ..., stored_bytes: _Optional[int] = ..., merge_job_ids: _Optional[_Iterable[str]] = ..., labels: _Optional[_Mapping[str, str]] = ..., geo: _Optional[_Union[GeoHint, _Mapping]] = ...) -> None: ...
 
 class Labels(_message.Message):
     __slots__ = ("values",)
@@ -330,16 +346,48 @@ class GetJobRequest(_message.Message):
     def __init__(self, id: _Optional[str] = ...) -> None: ...
 
 class GraphNode(_message.Message):
-    __slots__ = ("map_id", "name", "component_id", "component_from_map")
+    __slots__ = ("map_id", "name", "component_id", "component_from_map", "geopose")
     MAP_ID_FIELD_NUMBER: _ClassVar[int]
     NAME_FIELD_NUMBER: _ClassVar[int]
     COMPONENT_ID_FIELD_NUMBER: _ClassVar[int]
     COMPONENT_FROM_MAP_FIELD_NUMBER: _ClassVar[int]
+    GEOPOSE_FIELD_NUMBER: _ClassVar[int]
     map_id: str
     name: str
     component_id: str
     component_from_map: Sim3
-    def __init__(self, map_id: _Optional[str] = ..., name: _Optional[str] = ..., component_id: _Optional[str] = ..., component_from_map: _Optional[_Union[Sim3, _Mapping]] = ...) -> None: ...
+    geopose: GeoPose
+    def __init__(self, map_id: _Optional[str] = ..., name: _Optional[str] = ..., component_id: _Optional[str] = ..., component_from_map: _Optional[_Union[Sim3, _Mapping]] = ..., geopose: _Optional[_Union[GeoPose, _Mapping]] = ...) -> None: ...
+
+class GeoPose(_message.Message):
+    __slots__ = ("latitude_deg", "longitude_deg", "height_m", "quaternion", "scale")
+    LATITUDE_DEG_FIELD_NUMBER: _ClassVar[int]
+    LONGITUDE_DEG_FIELD_NUMBER: _ClassVar[int]
+    HEIGHT_M_FIELD_NUMBER: _ClassVar[int]
+    QUATERNION_FIELD_NUMBER: _ClassVar[int]
+    SCALE_FIELD_NUMBER: _ClassVar[int]
+    latitude_deg: float
+    longitude_deg: float
+    height_m: float
+    quaternion: Quaternion
+    scale: float
+    def __init__(self, latitude_deg: _Optional[float] = ..., longitude_deg: _Optional[float] = ..., height_m: _Optional[float] = ..., quaternion: _Optional[_Union[Quaternion, _Mapping]] = ..., scale: _Optional[float] = ...) -> None: ...
+
+class Georeference(_message.Message):
+    __slots__ = ("origin_latitude_deg", "origin_longitude_deg", "origin_height_m", "enu_from_component", "rms_m", "hints")
+    ORIGIN_LATITUDE_DEG_FIELD_NUMBER: _ClassVar[int]
+    ORIGIN_LONGITUDE_DEG_FIELD_NUMBER: _ClassVar[int]
+    ORIGIN_HEIGHT_M_FIELD_NUMBER: _ClassVar[int]
+    ENU_FROM_COMPONENT_FIELD_NUMBER: _ClassVar[int]
+    RMS_M_FIELD_NUMBER: _ClassVar[int]
+    HINTS_FIELD_NUMBER: _ClassVar[int]
+    origin_latitude_deg: float
+    origin_longitude_deg: float
+    origin_height_m: float
+    enu_from_component: Sim3
+    rms_m: float
+    hints: int
+    def __init__(self, origin_latitude_deg: _Optional[float] = ..., origin_longitude_deg: _Optional[float] = ..., origin_height_m: _Optional[float] = ..., enu_from_component: _Optional[_Union[Sim3, _Mapping]] = ..., rms_m: _Optional[float] = ..., hints: _Optional[int] = ...) -> None: ...
 
 class GraphEdge(_message.Message):
     __slots__ = ("registration_id", "source_map_id", "target_map_id", "target_from_source", "quality", "status", "residual_rotation_deg", "residual_translation", "residual_log_scale", "support", "reason")
@@ -368,16 +416,18 @@ class GraphEdge(_message.Message):
     def __init__(self, registration_id: _Optional[str] = ..., source_map_id: _Optional[str] = ..., target_map_id: _Optional[str] = ..., target_from_source: _Optional[_Union[Sim3, _Mapping]] = ..., quality: _Optional[_Union[Quality, _Mapping]] = ..., status: _Optional[str] = ..., residual_rotation_deg: _Optional[float] = ..., residual_translation: _Optional[float] = ..., residual_log_scale: _Optional[float] = ..., support: _Optional[int] = ..., reason: _Optional[str] = ...) -> None: ...
 
 class Component(_message.Message):
-    __slots__ = ("id", "anchor_map_id", "map_ids", "averaged")
+    __slots__ = ("id", "anchor_map_id", "map_ids", "averaged", "georeference")
     ID_FIELD_NUMBER: _ClassVar[int]
     ANCHOR_MAP_ID_FIELD_NUMBER: _ClassVar[int]
     MAP_IDS_FIELD_NUMBER: _ClassVar[int]
     AVERAGED_FIELD_NUMBER: _ClassVar[int]
+    GEOREFERENCE_FIELD_NUMBER: _ClassVar[int]
     id: str
     anchor_map_id: str
     map_ids: _containers.RepeatedScalarFieldContainer[str]
     averaged: bool
-    def __init__(self, id: _Optional[str] = ..., anchor_map_id: _Optional[str] = ..., map_ids: _Optional[_Iterable[str]] = ..., averaged: _Optional[bool] = ...) -> None: ...
+    georeference: Georeference
+    def __init__(self, id: _Optional[str] = ..., anchor_map_id: _Optional[str] = ..., map_ids: _Optional[_Iterable[str]] = ..., averaged: _Optional[bool] = ..., georeference: _Optional[_Union[Georeference, _Mapping]] = ...) -> None: ...
 
 class Graph(_message.Message):
     __slots__ = ("tenant_id", "nodes", "edges", "components")
