@@ -6,8 +6,8 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 if ! command -v chromium >/dev/null 2>&1; then
     if [ "$(id -u)" = 0 ]; then
-        apt-get install -y --no-install-recommends chromium >/dev/null 2>&1 ||
-            { apt-get update >/dev/null && apt-get install -y --no-install-recommends chromium >/dev/null; }
+        apt-get install -y chromium >/dev/null 2>&1 ||
+            { apt-get update >/dev/null && apt-get install -y chromium >/dev/null; }
     else
         echo "setup-console-test: chromium is missing; install Debian's package (apt-get install chromium)" >&2
         exit 1

@@ -15,6 +15,9 @@ const PALETTE = [
   [1.00, 0.85, 0.25], [0.35, 0.90, 0.90], [1.00, 0.40, 0.40], [0.65, 0.55, 1.00],
 ];
 
+// Most points drawn while the view is being dragged (the whole cloud is drawn on release).
+const DRAG_POINTS = 200000;
+
 const state = {
   key: null, graphs: [], maps: [], events: null, refreshing: false, again: false,
   viewer: null, inspected: null, last: "",
@@ -493,17 +496,18 @@ class Viewer {
     this.prog = prog;
     this.loc = { p: gl.getAttribLocation(prog, "p"), c: gl.getAttribLocation(prog, "c"),
       m: gl.getUniformLocation(prog, "m"), s: gl.getUniformLocation(prog, "s") };
-    this.buffers = { p: gl.createBuffer(), c: gl.createBuffer(), lp: gl.createBuffer(), lc: gl.createBuffer() };
+    this.buffers = { p: gl.createBuffer(), c: gl.createBuffer(), lp: gl.createBuffer(), lc: gl.createBuffer(),
+      sp: gl.createBuffer(), sc: gl.createBuffer() };
     this.yaw = 0.7; this.pitch = 0.5; this.distance = 3;
     let drag = null;
     canvas.addEventListener("mousedown", (e) => { drag = [e.clientX, e.clientY]; });
-    window.addEventListener("mouseup", () => { drag = null; });
+    window.addEventListener("mouseup", () => { if (drag) { drag = null; this.draw(); } });
     window.addEventListener("mousemove", (e) => {
       if (!drag) return;
       this.yaw += (e.clientX - drag[0]) * 0.01;
       this.pitch = Math.max(-1.5, Math.min(1.5, this.pitch + (e.clientY - drag[1]) * 0.01));
       drag = [e.clientX, e.clientY];
-      this.draw();
+      this.draw(true);
     });
     canvas.addEventListener("wheel", (e) => {
       e.preventDefault();
@@ -518,6 +522,16 @@ class Viewer {
     upload(this.buffers.p, points); upload(this.buffers.c, colours);
     upload(this.buffers.lp, lines); upload(this.buffers.lc, lineColours);
     this.count = points.length / 3; this.lineCount = lines.length / 3;
+    // While dragging, every k-th point only (at most DRAG_POINTS), the whole cloud again on release.
+    const k = Math.max(1, Math.ceil(this.count / DRAG_POINTS));
+    const m = Math.ceil(this.count / k);
+    const sp = new Float32Array(3 * m), sc = new Float32Array(3 * m);
+    for (let i = 0, j = 0; i < this.count; i += k, j++) {
+      sp.set(points.subarray(3 * i, 3 * i + 3), 3 * j);
+      sc.set(colours.subarray(3 * i, 3 * i + 3), 3 * j);
+    }
+    upload(this.buffers.sp, sp); upload(this.buffers.sc, sc);
+    this.dragCount = m;
     this.draw();
   }
 
@@ -534,7 +548,8 @@ class Viewer {
     return new Float32Array(out);
   }
 
-  draw() {
+  /** Draws the scene; `moving`: the decimated cloud (orbiting). */
+  draw(moving = false) {
     const gl = this.gl;
     gl.viewport(0, 0, this.canvas.width, this.canvas.height);
     gl.clearColor(0, 0, 0, 1);
@@ -548,9 +563,9 @@ class Viewer {
       gl.bindBuffer(gl.ARRAY_BUFFER, c); gl.enableVertexAttribArray(this.loc.c);
       gl.vertexAttribPointer(this.loc.c, 3, gl.FLOAT, false, 0, 0);
     };
-    bind(this.buffers.p, this.buffers.c);
+    if (moving) bind(this.buffers.sp, this.buffers.sc); else bind(this.buffers.p, this.buffers.c);
     gl.uniform1f(this.loc.s, 2.5);
-    gl.drawArrays(gl.POINTS, 0, this.count || 0);
+    gl.drawArrays(gl.POINTS, 0, (moving ? this.dragCount : this.count) || 0);
     if (this.lineCount) {
       bind(this.buffers.lp, this.buffers.lc);
       gl.drawArrays(gl.LINES, 0, this.lineCount);
