@@ -292,14 +292,21 @@ impl AppState {
             let internal = |e: model::sfm::formats::FormatError| {
                 ApiError::Internal(format!("COLMAP export: {e}"))
             };
-            let (ext, files) = match encoding {
+            use model::sfm::formats::colmap;
+            let (names, files) = match encoding {
                 ExportEncoding::Binary => {
-                    let b = model::sfm::formats::colmap::to_binary_bytes(&rec).map_err(internal)?;
-                    ("bin", [b.cameras, b.images, b.points3d])
+                    let b = colmap::to_binary_bytes(&rec).map_err(internal)?;
+                    (
+                        [colmap::CAMERAS_BIN, colmap::IMAGES_BIN, colmap::POINTS3D_BIN],
+                        [b.cameras, b.images, b.points3d],
+                    )
                 }
                 ExportEncoding::Text => {
-                    let t = model::sfm::formats::colmap::to_text(&rec).map_err(internal)?;
-                    ("txt", [t.cameras, t.images, t.points3d].map(String::into_bytes))
+                    let t = colmap::to_text(&rec).map_err(internal)?;
+                    (
+                        [colmap::CAMERAS_TXT, colmap::IMAGES_TXT, colmap::POINTS3D_TXT],
+                        [t.cameras, t.images, t.points3d].map(String::into_bytes),
+                    )
                 }
             };
             let transform = serde_json::json!({
@@ -308,12 +315,11 @@ impl AppState {
                 "component_from_map": moved_by.matrix_rows(),
                 "scale": moved_by.scale,
             });
-            let names = ["cameras", "images", "points3D"].map(|n| format!("{n}.{ext}"));
             let transform = format!("{transform:#}\n");
             let mut entries: Vec<(&str, &[u8])> = names
                 .iter()
                 .zip(&files)
-                .map(|(n, d)| (n.as_str(), d.as_slice()))
+                .map(|(n, d)| (*n, d.as_slice()))
                 .collect();
             entries.push(("README.txt", EXPORT_README.as_bytes()));
             entries.push(("transform.json", transform.as_bytes()));

@@ -445,27 +445,33 @@ fn upload_body(path: &Path) -> Result<(&'static str, Vec<u8>), Failure> {
     let read =
         |p: &Path| std::fs::read(p).map_err(|e| Failure::input(format!("{}: {e}", p.display())));
     if path.is_dir() {
-        for ext in ["bin", "txt"] {
-            let names = ["cameras", "images", "points3D"].map(|n| format!("{n}.{ext}"));
-            if names.iter().all(|n| path.join(n).is_file()) {
-                let files: Vec<(String, Vec<u8>)> = names
-                    .iter()
-                    .map(|n| Ok((n.clone(), read(&path.join(n))?)))
-                    .collect::<Result<_, Failure>>()?;
-                let refs: Vec<(&str, &[u8])> = files
-                    .iter()
-                    .map(|(n, d)| (n.as_str(), d.as_slice()))
-                    .collect();
-                let tar = colabsfm_server::ingest::tar_files(&refs).map_err(|e| {
-                    Failure::runtime(format!("cannot pack {}: {e}", path.display()))
-                })?;
-                return Ok(("colmap", tar));
+        use model::sfm::formats::colmap::{self, ModelEncoding};
+        let names = match colmap::detect_model(path) {
+            Ok(ModelEncoding::Binary) => [
+                colmap::CAMERAS_BIN,
+                colmap::IMAGES_BIN,
+                colmap::POINTS3D_BIN,
+            ],
+            Ok(ModelEncoding::Text) => [
+                colmap::CAMERAS_TXT,
+                colmap::IMAGES_TXT,
+                colmap::POINTS3D_TXT,
+            ],
+            Err(e) => {
+                return Err(Failure::input(format!(
+                    "{}: no COLMAP model here ({e})",
+                    path.display()
+                )))
             }
-        }
-        return Err(Failure::input(format!(
-            "{}: no COLMAP model here (cameras, images and points3D, all .bin or all .txt)",
-            path.display()
-        )));
+        };
+        let files: Vec<(&str, Vec<u8>)> = names
+            .iter()
+            .map(|n| Ok((*n, read(&path.join(n))?)))
+            .collect::<Result<_, Failure>>()?;
+        let refs: Vec<(&str, &[u8])> = files.iter().map(|(n, d)| (*n, d.as_slice())).collect();
+        let tar = colabsfm_server::ingest::tar_files(&refs)
+            .map_err(|e| Failure::runtime(format!("cannot pack {}: {e}", path.display())))?;
+        return Ok(("colmap", tar));
     }
     if path
         .extension()
