@@ -1,7 +1,7 @@
-// The colabsfm operator console: the tenant's merged-map graph (live), its maps, a registration
-// inspector and a WebGL view of merged maps. It calls the server's own `/v1` REST API with the
-// key typed at sign-in, sent only in the `authorization` header; nothing is fetched from
-// anywhere else.
+// The colabsfm operator console: the tenant's merged-map graph (live), its maps, the job
+// queue, a registration inspector and a WebGL view of merged maps. It calls the server's own
+// `/v1` REST API with the key typed at sign-in, sent only in the `authorization` header;
+// nothing is fetched from anywhere else.
 
 const $ = (selector) => document.querySelector(selector);
 const KEY_SLOT = "colabsfm.key";
@@ -21,6 +21,7 @@ const DRAG_POINTS = 200000;
 const state = {
   key: null, graphs: [], maps: [], events: null, refreshing: false, again: false,
   viewer: null, inspected: null, last: "",
+  jobs: { filter: null, rows: [], token: "" }, jobsTimer: null,
 };
 
 // ------------------------------------------------------------------------------------ API
@@ -308,23 +309,31 @@ function concat(a, b) { const out = new Float64Array(a.length + b.length); out.s
 
 function renderMaps() {
   const comp = {};
-  for (const g of state.graphs) for (const n of g.nodes || []) comp[n.map_id] = n.component_id;
+  const edges = {};
+  for (const g of state.graphs) {
+    for (const n of g.nodes || []) comp[n.map_id] = n.component_id;
+    for (const e of g.edges || []) {
+      for (const id of [e.source_map_id, e.target_map_id]) edges[id] = (edges[id] || 0) + 1;
+    }
+  }
   const body = $("#maps-table tbody");
   body.replaceChildren();
   for (const m of state.maps) {
     const tr = el("tr", { "data-map": m.id });
     const labels = Object.entries(m.labels || {}).map(([k, v]) => `${k}=${v}`).join(", ");
     const cells = [m.name, m.id, m.num_points, m.num_viewpoints, m.stored_bytes, labels,
-      new Date(Number(m.created_at_ms)).toLocaleString(), comp[m.id] || ""];
+      new Date(Number(m.created_at_ms)).toLocaleString(), comp[m.id] || "", edges[m.id] || 0];
     cells.forEach((c, i) => {
       const td = el("td");
       if (i === 1 || i === 7) td.append(el("code", {}, String(c))); else td.textContent = String(c);
       tr.append(td);
     });
+    const jobs = el("button", { class: "jobs" }, "Jobs");
+    jobs.addEventListener("click", () => { $("#jobs-map").value = m.id; setView("jobs"); });
     const del = el("button", { class: "delete" }, "Delete");
     del.addEventListener("click", () => deleteMap(m));
     const td = el("td");
-    td.append(del);
+    td.append(jobs, " ", del);
     tr.append(td);
     body.append(tr);
   }
@@ -339,6 +348,79 @@ async function deleteMap(m) {
   } catch (e) {
     setStatus(`error: ${e.message}`);
   }
+}
+
+// ---------------------------------------------------------------------------------- jobs
+
+const JOBS_PAGE = 50;
+
+/** Reads the job queue under the page's filters, newest first: as many jobs as are shown
+ * (at least a page), or with `older` one more page after them; then redraws the table. */
+async function refreshJobs(older = false) {
+  const filter = new URLSearchParams();
+  if ($("#jobs-state").value) filter.set("state", $("#jobs-state").value);
+  if ($("#jobs-map").value.trim()) filter.set("map_id", $("#jobs-map").value.trim());
+  const key = filter.toString();
+  if (key !== state.jobs.filter) state.jobs = { filter: key, rows: [], token: "" };
+  const q = new URLSearchParams(filter);
+  if (older && state.jobs.token) {
+    q.set("page_size", JOBS_PAGE);
+    q.set("page_token", state.jobs.token);
+  } else {
+    q.set("page_size", Math.max(JOBS_PAGE, state.jobs.rows.length));
+  }
+  try {
+    const page = await apiJson(`/jobs?${q}`);
+    if (key !== state.jobs.filter) return; // the filters changed meanwhile
+    state.jobs.rows = older ? [...state.jobs.rows, ...(page.jobs || [])] : page.jobs || [];
+    state.jobs.token = page.next_page_token || "";
+    renderJobs();
+  } catch (e) {
+    $("#jobs-info").textContent = `error: ${e.message}`;
+  }
+}
+
+function renderJobs() {
+  const names = Object.fromEntries(state.maps.map((m) => [m.id, m.name]));
+  const edges = {};
+  for (const g of state.graphs) {
+    const n = Object.fromEntries((g.nodes || []).map((x) => [x.map_id, x.name]));
+    for (const e of g.edges || []) edges[e.registration_id] = [e, n];
+  }
+  const body = $("#jobs-table tbody");
+  body.replaceChildren();
+  for (const j of state.jobs.rows) {
+    const tr = el("tr", { "data-job": j.id, "data-state": j.state });
+    const cells = [
+      el("code", {}, j.id), j.tenant_id, j.state,
+      j.source_map_id ? names[j.source_map_id] || j.source_map_id : "(inline cloud)",
+      j.target_map_id ? names[j.target_map_id] || j.target_map_id : "(inline cloud)",
+      `${j.attempts} of ${j.max_attempts}`,
+      new Date(Number(j.created_at_ms)).toLocaleString(),
+      new Date(Number(j.updated_at_ms)).toLocaleTimeString(),
+      j.registration_id || "", j.error || "",
+    ];
+    cells.forEach((c, i) => {
+      const td = el("td", i === 2 ? { class: `state-${j.state}` } : {});
+      if (i === 8 && c && edges[c]) {
+        const b = el("button", { class: "inspect" }, c);
+        b.addEventListener("click", () => { setView("graph"); inspect(...edges[c]); });
+        td.append(b);
+      } else if (c instanceof Node) {
+        td.append(c);
+      } else {
+        td.textContent = String(c);
+      }
+      tr.append(td);
+    });
+    body.append(tr);
+  }
+  $("#jobs-more").hidden = !state.jobs.token;
+  const counts = {};
+  for (const j of state.jobs.rows) counts[j.state] = (counts[j.state] || 0) + 1;
+  const summary = Object.entries(counts).map(([k, v]) => `${v} ${k}`).join(", ");
+  $("#jobs-info").textContent = `${state.jobs.rows.length} job(s) shown${summary ? `: ${summary}` : ""}` +
+    ` · updated ${new Date().toLocaleTimeString()}`;
 }
 
 // ------------------------------------------------------------------------------ 3D view
@@ -579,6 +661,11 @@ class Viewer {
 function setView(name) {
   for (const b of document.querySelectorAll("nav button")) b.classList.toggle("active", b.dataset.view === name);
   for (const v of document.querySelectorAll(".view")) v.hidden = v.id !== `view-${name}`;
+  clearInterval(state.jobsTimer);
+  if (name === "jobs") {
+    refreshJobs();
+    state.jobsTimer = setInterval(() => refreshJobs(), 2000);
+  }
 }
 
 window.addEventListener("DOMContentLoaded", () => {
@@ -595,6 +682,9 @@ window.addEventListener("DOMContentLoaded", () => {
   $("#sign-out").addEventListener("click", signOut);
   for (const b of document.querySelectorAll("nav button")) b.addEventListener("click", () => setView(b.dataset.view));
   $("#component-show").addEventListener("click", showComponent);
+  $("#jobs-state").addEventListener("change", () => refreshJobs());
+  $("#jobs-map").addEventListener("change", () => refreshJobs());
+  $("#jobs-more").addEventListener("click", () => refreshJobs(true));
   $("#inspector-close").addEventListener("click", () => { $("#inspector").hidden = true; });
   $("#inspector-overlay").addEventListener("click", overlayInspected);
   const saved = sessionStorage.getItem(KEY_SLOT);

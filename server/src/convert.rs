@@ -255,6 +255,10 @@ pub fn job_to_pb(j: &JobRow) -> pb::Job {
         created_at_ms: j.created_at,
         updated_at_ms: j.updated_at,
         kind: j.kind.as_str().to_string(),
+        source_map_id: j.source_map_id.clone().unwrap_or_default(),
+        target_map_id: j.target_map_id.clone().unwrap_or_default(),
+        tenant_id: j.tenant_id.clone(),
+        max_attempts: j.max_attempts.clamp(0, i64::from(u32::MAX)) as u32,
     }
 }
 

@@ -82,6 +82,7 @@ const GRPC_ROUTES: &[&str] = &[
     "/colabsfm.v1.MapService/GetGraph",
     "/colabsfm.v1.MapService/WatchGraph",
     "/colabsfm.v1.MapService/GetJob",
+    "/colabsfm.v1.MapService/ListJobs",
     "/grpc.health.v1.Health/Check",
     "/grpc.health.v1.Health/Watch",
     "/grpc.reflection.v1.ServerReflection/ServerReflectionInfo",
@@ -360,7 +361,7 @@ mod tests {
             .filter_map(|l| l.split('(').next())
             .map(|name| format!("/colabsfm.v1.MapService/{}", name.trim()))
             .collect();
-        assert_eq!(rpcs.len(), 10, "{rpcs:?}");
+        assert_eq!(rpcs.len(), 11, "{rpcs:?}");
         for r in &rpcs {
             assert_eq!(grpc_route(r), r.as_str());
         }

@@ -3,11 +3,14 @@
 // runs this script with what it expects. Exit 0 when every check passes; the failure otherwise.
 //
 //   node console.test.mjs --url http://127.0.0.1:PORT --key KEY --nodes N --edges E
-//        --component ID --live-ply FILE --out DIR
+//        --jobs J --component ID --live-ply FILE --out DIR
 //
-// Checks: a wrong key is refused; sign-in shows the graph with N maps and E edges; the 3D view
+// Checks: a wrong key is refused; sign-in shows the graph with N maps and E edges; the job page
+// lists the J jobs, all done, and filters them by state; the 3D view
 // of component ID renders a non-blank canvas; a map uploaded meanwhile (through the API, by
-// this script) appears without a reload; an edge opens the inspector. Screenshots go to DIR.
+// this script) appears without a reload; an edge opens the inspector; Swagger UI at /docs
+// shows every operation of /openapi.json. No request leaves the server, none carries the key,
+// no page error or console error (a CSP violation is one). Screenshots go to DIR.
 
 import { chromium } from "playwright-core";
 import { readFileSync, mkdirSync } from "node:fs";
@@ -15,7 +18,7 @@ import { readFileSync, mkdirSync } from "node:fs";
 const args = Object.fromEntries(
   process.argv.slice(2).reduce((acc, a, i, all) => (a.startsWith("--") ? [...acc, [a.slice(2), all[i + 1]]] : acc), []),
 );
-for (const need of ["url", "key", "nodes", "edges", "component", "live-ply", "out"]) {
+for (const need of ["url", "key", "nodes", "edges", "jobs", "component", "live-ply", "out"]) {
   if (!args[need]) throw new Error(`missing --${need}`);
 }
 mkdirSync(args.out, { recursive: true });
@@ -57,6 +60,20 @@ try {
   await page.screenshot({ path: `${args.out}/inspector.png` });
   await page.click("#inspector-close");
 
+  // The job queue: every job, done; the state filter narrows it.
+  const rows = "#jobs-table tbody tr";
+  const rowCount = (n) => page.waitForFunction(([sel, k]) => document.querySelectorAll(sel).length === k, [rows, n], { timeout });
+  await page.click('nav button[data-view="jobs"]');
+  await rowCount(Number(args.jobs));
+  const states = await page.$$eval(rows, (rs) => rs.map((r) => r.dataset.state));
+  if (states.some((st) => st !== "done")) throw new Error(`job states ${states.join(", ")}, expected all done`);
+  await page.screenshot({ path: `${args.out}/jobs.png` });
+  await page.selectOption("#jobs-state", "failed");
+  await rowCount(0);
+  await page.selectOption("#jobs-state", "done");
+  await rowCount(Number(args.jobs));
+  await page.selectOption("#jobs-state", "");
+
   // The 3D view of the component: a canvas with drawn (non-black) pixels.
   await page.click('nav button[data-view="view3d"]');
   await page.selectOption("#component-select", args.component);
@@ -97,10 +114,17 @@ try {
   await page.click(`#maps-table tr[data-map="${live}"] button.delete`);
   await page.waitForSelector(`#maps-table tr[data-map="${live}"]`, { state: "detached", timeout });
 
+  // Swagger UI at /docs renders every operation of the served contract.
+  const spec = await (await fetch(`${args.url}/openapi.json`)).json();
+  const ops = Object.values(spec.paths).reduce((n, p) => n + Object.keys(p).length, 0);
+  await page.goto(`${args.url}/docs`);
+  await page.waitForFunction((n) => document.querySelectorAll(".opblock").length === n, ops, { timeout });
+  await page.screenshot({ path: `${args.out}/docs.png` });
+
   const leaked = requests.filter((u) => u.includes(args.key) || !u.startsWith(args.url));
   if (leaked.length) throw new Error(`requests that carry the key or leave the server: ${leaked.join(", ")}`);
   if (problems.length) throw new Error(problems.join("\n"));
-  console.log(JSON.stringify({ ok: true, edges: lines, lit_pixels: drawn.lit, points: drawn.points, requests: requests.length }));
+  console.log(JSON.stringify({ ok: true, operations: ops, edges: lines, lit_pixels: drawn.lit, points: drawn.points, requests: requests.length }));
 } finally {
   await browser.close();
 }

@@ -91,6 +91,12 @@ async fn the_client_uploads_merges_registers_and_exports() {
     );
     let maps = ok_json(&s, &k, &["maps"]);
     assert_eq!(maps["maps"].as_array().map(Vec::len), Some(3), "{maps}");
+    // b's merge job (onto a), done after --wait; none is queued.
+    let jobs = ok_json(&s, &k, &["jobs", "--map", b_id, "--state", "done"]);
+    assert_eq!(jobs["jobs"].as_array().map(Vec::len), Some(1), "{jobs}");
+    assert_eq!(jobs["jobs"][0]["target_map_id"], a_id, "{jobs}");
+    let queued = ok_json(&s, &k, &["jobs", "--state", "queued"]);
+    assert_eq!(queued["jobs"].as_array().map(Vec::len), Some(0), "{queued}");
 
     // After --wait, b is merged with a: one component holding both, b at pose(1)⁻¹.
     let g = ok_json(&s, &k, &["graph"]);

@@ -30,8 +30,9 @@ async fn the_console_shows_the_graph_a_component_in_3d_and_live_uploads() {
     // Two maps of one scene (merged: one edge) and one on its own.
     let a = json(upload_rest(&c, &s, &k, "name=a", ply(&map(1, pose(0)))).await).await;
     let b = json(upload_rest(&c, &s, &k, "name=b", ply(&map(2, pose(1)))).await).await;
-    for job in merge_jobs(&b) {
-        assert_eq!(wait_job(&c, &s, &k, &job).await["state"], "done");
+    let jobs = merge_jobs(&b);
+    for job in &jobs {
+        assert_eq!(wait_job(&c, &s, &k, job).await["state"], "done");
     }
     let lone = model::dataset::synth::generate(&model::dataset::synth::SynthOptions::small(), 9)
         .to_cloud()
@@ -53,6 +54,7 @@ async fn the_console_shows_the_graph_a_component_in_3d_and_live_uploads() {
         .args(["--url", s.http("").trim_end_matches('/')])
         .args(["--key", &k])
         .args(["--nodes", &nodes.to_string(), "--edges", &edges.to_string()])
+        .args(["--jobs", &jobs.len().to_string()])
         .args(["--component", &component])
         .arg("--live-ply")
         .arg(&live)
@@ -68,7 +70,14 @@ async fn the_console_shows_the_graph_a_component_in_3d_and_live_uploads() {
         String::from_utf8_lossy(&run.stderr)
     );
     assert!(stdout.contains(r#""ok":true"#), "{stdout}");
-    for shot in ["graph.png", "inspector.png", "view3d.png", "maps.png"] {
+    for shot in [
+        "graph.png",
+        "inspector.png",
+        "jobs.png",
+        "view3d.png",
+        "maps.png",
+        "docs.png",
+    ] {
         assert!(out.join(shot).is_file(), "{shot}");
     }
 }

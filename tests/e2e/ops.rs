@@ -724,6 +724,7 @@ async fn the_openapi_document_lists_every_route() {
         "/v1/maps/{id}/colmap",
         "/v1/register",
         "/v1/registrations/{id}",
+        "/v1/jobs",
         "/v1/jobs/{id}",
         "/v1/graph",
         "/v1/graph/events",
@@ -761,5 +762,55 @@ async fn the_openapi_document_lists_every_route() {
             calls += 1;
         }
     }
-    assert_eq!(calls, 29, "every operation of the document was called");
+    assert_eq!(calls, 31, "every operation of the document was called");
+}
+
+/// `GET /docs` (no key) is Swagger UI on `/openapi.json`, every file from this server under a
+/// policy that allows no other origin; Swagger UI's versioned files are cacheable for good.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_docs_page_serves_swagger_ui_from_the_binary() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let s = Server::start(dir.path(), &["merge.auto=false"]);
+    let c = http();
+    let r = c.get(s.http("/docs")).send().await.expect("docs");
+    assert_eq!(r.status(), 200);
+    let csp = r.headers()["content-security-policy"]
+        .to_str()
+        .expect("csp")
+        .to_string();
+    assert!(
+        csp.contains("connect-src 'self'") && csp.contains("script-src 'self'"),
+        "{csp}"
+    );
+    let html = r.text().await.expect("html");
+    let scripts: Vec<&str> = html
+        .split("<script src=\"")
+        .skip(1)
+        .filter_map(|rest| rest.split('"').next())
+        .collect();
+    assert_eq!(scripts.len(), 2, "{html}");
+    for src in scripts {
+        assert!(src.starts_with("/docs/"), "{src}");
+        let r = c.get(s.http(src)).send().await.expect("script");
+        assert_eq!(r.status(), 200, "{src}");
+        assert!(r.headers()["content-type"]
+            .to_str()
+            .expect("type")
+            .starts_with("text/javascript"));
+        if src.contains("/swagger-ui/") {
+            assert!(r.headers()["cache-control"]
+                .to_str()
+                .expect("cache")
+                .contains("immutable"));
+            assert!(r.bytes().await.expect("bundle").len() > 100_000);
+        } else {
+            assert!(r.text().await.expect("init").contains("/openapi.json"));
+        }
+    }
+    let missing = c
+        .get(s.http("/docs/swagger-ui/0.0.0/swagger-ui-bundle.js"))
+        .send()
+        .await
+        .expect("missing");
+    assert_eq!(missing.status(), 404);
 }

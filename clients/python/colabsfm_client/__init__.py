@@ -166,6 +166,18 @@ class Client:
                 raise ColabsfmError("DEADLINE_EXCEEDED", f"job {job_id} is still {job.state}")
             time.sleep(0.05)
 
+    def jobs(self, state: str = "", map_id: str = "") -> list[pb.Job]:
+        """The key's tenant's jobs, newest first (all pages), optionally only those in
+        ``state`` ("queued", "running", "done", "failed") or registering ``map_id``."""
+        out, token = [], ""
+        while True:
+            page = self._call(self._stub.ListJobs, pb.ListJobsRequest(
+                state=state, map_id=map_id, page_token=token))
+            out.extend(page.jobs)
+            token = page.next_page_token
+            if not token:
+                return out
+
     def wait_merges(self, m: pb.Map) -> list[pb.Job]:
         """Waits for the merge jobs an upload started."""
         return [self.wait_job(j) for j in m.merge_job_ids]

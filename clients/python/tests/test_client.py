@@ -146,6 +146,10 @@ class ClientTest(unittest.TestCase):
             jobs = c.wait_merges(b)
             self.assertTrue(jobs and all(j.state == "done" for j in jobs), jobs)
             self.assertEqual([m.name for m in c.maps()], ["a", "b"])
+            listed = c.jobs(map_id=b.id)
+            self.assertEqual(sorted(j.id for j in listed), sorted(b.merge_job_ids))
+            self.assertTrue(all(j.source_map_id == b.id for j in listed), listed)
+            self.assertEqual(c.jobs(state="queued"), [])
 
             g = c.graph()
             self.assertEqual(len(g.components), 1, g)

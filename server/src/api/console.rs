@@ -39,12 +39,24 @@ pub fn routes<S: Clone + Send + Sync + 'static>() -> Router<S> {
 }
 
 fn asset(body: &'static str, content_type: &'static str) -> Response {
+    // The pages change with the binary only; revalidate so an upgrade is seen at once.
+    static_asset(body.as_bytes(), content_type, CSP, "no-cache")
+}
+
+/// A static file compiled into the binary, with its content type, content security policy
+/// and cache policy, never sniffed and sending no referrer.
+pub(crate) fn static_asset(
+    body: &'static [u8],
+    content_type: &'static str,
+    csp: &'static str,
+    cache_control: &'static str,
+) -> Response {
     let mut r = body.into_response();
     let h = r.headers_mut();
     h.insert(header::CONTENT_TYPE, HeaderValue::from_static(content_type));
     h.insert(
         header::CONTENT_SECURITY_POLICY,
-        HeaderValue::from_static(CSP),
+        HeaderValue::from_static(csp),
     );
     h.insert(
         header::X_CONTENT_TYPE_OPTIONS,
@@ -54,8 +66,10 @@ fn asset(body: &'static str, content_type: &'static str) -> Response {
         header::REFERRER_POLICY,
         HeaderValue::from_static("no-referrer"),
     );
-    // The pages change with the binary only; revalidate so an upgrade is seen at once.
-    h.insert(header::CACHE_CONTROL, HeaderValue::from_static("no-cache"));
+    h.insert(
+        header::CACHE_CONTROL,
+        HeaderValue::from_static(cache_control),
+    );
     r
 }
 

@@ -270,4 +270,14 @@ impl MapService for GrpcService {
             self.app.get_job(&p, &request.get_ref().id).await?,
         ))
     }
+
+    async fn list_jobs(
+        &self,
+        request: Request<pb::ListJobsRequest>,
+    ) -> Result<Response<pb::ListJobsResponse>, Status> {
+        let p = self.principal(&request).await?;
+        Ok(Response::new(
+            self.app.list_jobs(&p, request.get_ref()).await?,
+        ))
+    }
 }

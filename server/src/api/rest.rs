@@ -10,11 +10,13 @@
 //! | `GET /maps/{id}/colmap?frame=component\|map&format=bin\|txt` | the stored geometry as a COLMAP model (tar), by default in its component's frame |
 //! | `POST /register` | JSON `{source_map_id, target_map_id, mode?, method?, async?}` or multipart with `source` and `target` files; query `mode`, `method`, `async` → `RegisterResponse` (202 when not finished) |
 //! | `GET /registrations/{id}`, `GET /jobs/{id}` | `Registration`, `Job` |
+//! | `GET /jobs?state=&map_id=&tenant=&page_size=&page_token=` | `ListJobsResponse`: the job queue, newest first |
 //! | `GET /graph?tenant=` | `GetGraphResponse` |
 //! | `GET /graph/events` | the key's tenant's `GraphEvent`s (as `WatchGraph`) as server-sent events |
 //! | `GET /graph/components/{id}/merged.ply` | every map of the component in its frame |
 //! | `GET /openapi.json` | the REST contract, OpenAPI 3.1 ([`crate::api::openapi`]; no key) |
 //! | `GET /console` | the operator console (static page, [`crate::api::console`]) |
+//! | `GET /docs` | Swagger UI on `/openapi.json` ([`crate::api::docs`]) |
 //! | `GET /healthz`, `GET /readyz`, `GET /metrics` | liveness, readiness, Prometheus (no key needed) |
 //!
 //! Only geometry is kept from uploads: image names, keypoints and descriptors are never stored.
@@ -127,6 +129,7 @@ pub fn router(app: App) -> Router {
         .route("/maps/{id}/colmap", get(map_colmap))
         .route("/register", post(register))
         .route("/registrations/{id}", get(get_registration))
+        .route("/jobs", get(list_jobs))
         .route("/jobs/{id}", get(get_job))
         .route("/graph", get(graph))
         .route("/graph/events", get(graph_events))
@@ -135,6 +138,7 @@ pub fn router(app: App) -> Router {
         .nest("/v1", api.clone())
         .merge(api)
         .merge(crate::api::console::routes())
+        .merge(crate::api::docs::routes())
         .route("/openapi.json", get(openapi))
         .route("/healthz", get(healthz))
         .route("/readyz", get(readyz))
@@ -797,6 +801,32 @@ async fn get_registration(
 ) -> Result<Json<pb::Registration>, ApiError> {
     let p = principal(&app, &headers).await?;
     Ok(Json(app.get_registration(&p, &id).await?))
+}
+
+#[derive(Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+struct JobsQuery {
+    page_size: Option<i32>,
+    page_token: Option<String>,
+    state: Option<String>,
+    map_id: Option<String>,
+    tenant: Option<String>,
+}
+
+async fn list_jobs(
+    State(app): State<App>,
+    headers: HeaderMap,
+    QueryArgs(q): QueryArgs<JobsQuery>,
+) -> Result<Json<pb::ListJobsResponse>, ApiError> {
+    let p = principal(&app, &headers).await?;
+    let req = pb::ListJobsRequest {
+        page_size: q.page_size.unwrap_or(0),
+        page_token: q.page_token.unwrap_or_default(),
+        state: q.state.unwrap_or_default(),
+        map_id: q.map_id.unwrap_or_default(),
+        tenant_id: q.tenant.unwrap_or_default(),
+    };
+    Ok(Json(app.list_jobs(&p, &req).await?))
 }
 
 async fn get_job(

@@ -13,10 +13,10 @@ use model::merge::policy;
 use tokio::sync::broadcast;
 use tokio_stream::wrappers::ReceiverStream;
 
-use super::{App, AppState, ChangeKind};
+use super::{App, AppState, ChangeKind, TenantScope};
 use crate::convert;
 use crate::error::ApiError;
-use crate::store::{Principal, RegistrationRow, Role};
+use crate::store::{Principal, RegistrationRow};
 
 /// The graph events of a key's tenant, as `WatchGraph` and `GET /graph/events` send them:
 /// first a `snapshot` with the current graph, then one event per change of that tenant's
@@ -138,29 +138,17 @@ impl AppState {
         p: &Principal,
         tenant: Option<&str>,
     ) -> Result<pb::GetGraphResponse, ApiError> {
-        let tenants: Vec<String> = match (tenant.filter(|t| !t.is_empty()), p.role) {
-            (None, Role::User) => vec![p.tenant_id.clone()],
-            (Some(t), Role::User) if t == p.tenant_id || t == p.tenant_name => {
-                vec![p.tenant_id.clone()]
-            }
-            (Some(_), Role::User) => {
-                return Err(ApiError::PermissionDenied(
-                    "only operator keys read other tenants' graphs".into(),
-                ))
-            }
-            (None, Role::Operator) => self
-                .store
-                .list_tenants()
-                .await?
-                .into_iter()
-                .map(|t| t.id)
-                .collect(),
-            (Some(t), Role::Operator) => {
-                let all = self.store.list_tenants().await?;
-                let found = all.into_iter().find(|x| x.id == t || x.name == t);
-                vec![found.ok_or_else(|| ApiError::not_found("tenant", t))?.id]
-            }
-        };
+        let tenants: Vec<String> =
+            match self.tenant_scope(p, tenant.unwrap_or(""), "graphs").await? {
+                TenantScope::One(t) => vec![t],
+                TenantScope::All => self
+                    .store
+                    .list_tenants()
+                    .await?
+                    .into_iter()
+                    .map(|t| t.id)
+                    .collect(),
+            };
         let mut graphs = Vec::new();
         for t in tenants {
             graphs.push(self.graph_pb(&t).await?);

@@ -477,16 +477,7 @@ impl AppState {
         p: &Principal,
         req: &pb::ListMapsRequest,
     ) -> Result<pb::ListMapsResponse, ApiError> {
-        let max = self.config.limits.max_page_size;
-        let size = match req.page_size {
-            n if n < 0 => {
-                return Err(ApiError::InvalidArgument(format!(
-                    "page_size must not be negative, got {n}"
-                )))
-            }
-            0 => max,
-            n => (n as usize).min(max),
-        };
+        let size = page_size(req.page_size, self.config.limits.max_page_size)?;
         let after = match req.page_token.as_str() {
             "" => None,
             t => Some(parse_page_token(t)?),
@@ -587,6 +578,17 @@ fn too_large_upload(got: u64, limit: u64) -> ApiError {
     ApiError::TooLarge(format!(
         "upload of {got} bytes exceeds limits.max_upload_bytes = {limit}"
     ))
+}
+
+/// The entries per page a list request asks for: `requested` (0: `max`), at most `max`.
+pub(super) fn page_size(requested: i32, max: usize) -> Result<usize, ApiError> {
+    match requested {
+        n if n < 0 => Err(ApiError::InvalidArgument(format!(
+            "page_size must not be negative, got {n}"
+        ))),
+        0 => Ok(max),
+        n => Ok((n as usize).min(max)),
+    }
 }
 
 /// The page token after the map with sequence number `seq` (opaque to clients).

@@ -28,6 +28,14 @@ use crate::prepared::PreparedMaps;
 use crate::rate::RateLimiter;
 use crate::store::{MapQuota, Object, Principal, Role, Store};
 
+/// The tenants a read covers ([`App::tenant_scope`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum TenantScope {
+    One(String),
+    /// Every tenant (operator keys only).
+    All,
+}
+
 /// What a graph event reports: a change of a tenant's graph, or (first event of a watch) the
 /// graph as it is.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -212,6 +220,34 @@ impl AppState {
             });
         }
         Ok(p)
+    }
+
+    /// The tenants a list or graph read covers: `tenant` (id or name; empty: the caller's
+    /// own, or for operator keys every tenant). Other tenants are for operator keys only;
+    /// `what` names the read in the refusal.
+    pub async fn tenant_scope(
+        &self,
+        p: &Principal,
+        tenant: &str,
+        what: &str,
+    ) -> Result<TenantScope, ApiError> {
+        Ok(match (tenant, p.role) {
+            ("", Role::User) => TenantScope::One(p.tenant_id.clone()),
+            (t, Role::User) if t == p.tenant_id || t == p.tenant_name => {
+                TenantScope::One(p.tenant_id.clone())
+            }
+            (_, Role::User) => {
+                return Err(ApiError::PermissionDenied(format!(
+                    "only operator keys read other tenants' {what}"
+                )))
+            }
+            ("", Role::Operator) => TenantScope::All,
+            (t, Role::Operator) => {
+                let all = self.store.list_tenants().await?;
+                let found = all.into_iter().find(|x| x.id == t || x.name == t);
+                TenantScope::One(found.ok_or_else(|| ApiError::not_found("tenant", t))?.id)
+            }
+        })
     }
 
     /// The tenant whose object `id` the caller reads: its own, or for operator keys the

@@ -11,11 +11,13 @@ use model::Mode;
 use serde::{Deserialize, Serialize};
 use tokio::sync::broadcast;
 
-use super::{require_write, AppState};
+use super::maps::page_size;
+use super::{require_write, AppState, TenantScope};
 use crate::convert;
 use crate::error::ApiError;
 use crate::store::{
-    Enqueued, JobKind, JobRow, Object, Origin, Principal, QueueBound, RegistrationRow,
+    Enqueued, JobFilter, JobKind, JobRow, JobState, Object, Origin, Principal, QueueBound,
+    RegistrationRow,
 };
 
 /// The request stored with a registration job (inline clouds live in `job_clouds`: slot 0 is the
@@ -266,4 +268,77 @@ impl AppState {
             .ok_or_else(|| ApiError::not_found("job", id))?;
         Ok(convert::job_to_pb(&j))
     }
+
+    /// One page of the job queue, newest first ([`pb::ListJobsRequest`]'s rules). The page
+    /// token names the last job listed (creation time and id), so jobs queued while a client
+    /// pages through appear on no page of that listing, and none is listed twice.
+    pub async fn list_jobs(
+        &self,
+        p: &Principal,
+        req: &pb::ListJobsRequest,
+    ) -> Result<pb::ListJobsResponse, ApiError> {
+        let size = page_size(req.page_size, self.config.limits.max_page_size)?;
+        let state = match req.state.as_str() {
+            "" => None,
+            s => Some(JobState::parse(s).ok_or_else(|| {
+                ApiError::InvalidArgument(format!(
+                    "state {:?} is not a job state (one of {})",
+                    s.chars().take(64).collect::<String>(),
+                    JobState::ALL.map(JobState::as_str).join(", ")
+                ))
+            })?),
+        };
+        let after = match req.page_token.as_str() {
+            "" => None,
+            t => Some(parse_job_page_token(t)?),
+        };
+        let scope = self.tenant_scope(p, &req.tenant_id, "jobs").await?;
+        let filter = JobFilter {
+            tenant_id: match &scope {
+                TenantScope::One(t) => Some(t.as_str()),
+                TenantScope::All => None,
+            },
+            state,
+            map_id: Some(req.map_id.as_str()).filter(|m| !m.is_empty()),
+        };
+        // One more than the page: whether there is a next page.
+        let mut jobs = self
+            .store
+            .list_jobs(
+                &filter,
+                after.as_ref().map(|(t, id)| (*t, id.as_str())),
+                size + 1,
+            )
+            .await?;
+        let more = jobs.len() > size;
+        jobs.truncate(size);
+        let next_page_token = match (more, jobs.last()) {
+            (true, Some(last)) => format!("j1.{:x}.{}", last.created_at.max(0), last.id),
+            _ => String::new(),
+        };
+        Ok(pb::ListJobsResponse {
+            jobs: jobs.iter().map(convert::job_to_pb).collect(),
+            next_page_token,
+        })
+    }
+}
+
+/// `(created_at, id)` of the last job of the page a token was issued after.
+fn parse_job_page_token(token: &str) -> Result<(i64, String), ApiError> {
+    token
+        .strip_prefix("j1.")
+        .and_then(|rest| rest.split_once('.'))
+        .and_then(|(t, id)| {
+            let t = i64::from_str_radix(t, 16).ok().filter(|t| *t >= 0)?;
+            let id_ok = !id.is_empty()
+                && id.len() <= 64
+                && id.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'_');
+            id_ok.then(|| (t, id.to_string()))
+        })
+        .ok_or_else(|| {
+            ApiError::InvalidArgument(format!(
+                "page_token {:?} is not a token this server issued (pass next_page_token back as it is)",
+                token.chars().take(64).collect::<String>()
+            ))
+        })
 }

@@ -71,6 +71,24 @@ pub enum ClientCommand {
     },
     /// Print the tenant's maps.
     Maps,
+    /// Print the job queue, newest first: one page (`ListJobsResponse`; pass its
+    /// `next_page_token` as `--page-token` for the next).
+    Jobs {
+        /// Only jobs in this state: queued, running, done or failed.
+        #[arg(long)]
+        state: Option<String>,
+        /// Only jobs registering this map.
+        #[arg(long)]
+        map: Option<String>,
+        /// Operators: a tenant id or name [default: every tenant].
+        #[arg(long)]
+        tenant: Option<String>,
+        /// Jobs per page [default: the server's maximum].
+        #[arg(long)]
+        page_size: Option<u32>,
+        #[arg(long)]
+        page_token: Option<String>,
+    },
     /// Wait for a job to finish and print it.
     Wait { job_id: String },
     /// Write a component of the graph to `--out`: `merged.ply` (every member in the component
@@ -137,6 +155,30 @@ pub fn run(args: ClientArgs) -> Result<ExitCode, Failure> {
             ClientCommand::Graph { tenant } => print_json(&client.graph(tenant.as_deref()).await?),
             ClientCommand::Maps => {
                 let req = client.http.get(client.url("/maps"));
+                print_json(&client.send_json(req).await?);
+            }
+            ClientCommand::Jobs {
+                state,
+                map,
+                tenant,
+                page_size,
+                page_token,
+            } => {
+                let mut query: Vec<(&str, String)> = Vec::new();
+                for (name, value) in [
+                    ("state", state),
+                    ("map_id", map),
+                    ("tenant", tenant),
+                    ("page_token", page_token),
+                ] {
+                    if let Some(v) = value {
+                        query.push((name, v.clone()));
+                    }
+                }
+                if let Some(n) = page_size {
+                    query.push(("page_size", n.to_string()));
+                }
+                let req = client.http.get(client.url("/jobs")).query(&query);
                 print_json(&client.send_json(req).await?);
             }
             ClientCommand::Wait { job_id } => print_json(&client.wait(job_id).await?),

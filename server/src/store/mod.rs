@@ -194,6 +194,19 @@ impl JobState {
         }
     }
 
+    /// Every state, in life order.
+    pub const ALL: [JobState; 4] = [
+        JobState::Queued,
+        JobState::Running,
+        JobState::Done,
+        JobState::Failed,
+    ];
+
+    /// The state named `s` (as [`JobState::as_str`] writes it).
+    pub fn parse(s: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|state| state.as_str() == s)
+    }
+
     /// Done or failed: the job will not change again.
     pub fn is_finished(self) -> bool {
         matches!(self, JobState::Done | JobState::Failed)
@@ -426,6 +439,20 @@ pub struct JobRow {
     pub registration_id: Option<String>,
     pub created_at: i64,
     pub updated_at: i64,
+    /// The stored maps a registration job registers (`None`: an inline cloud); generated from
+    /// `request` by the database.
+    pub source_map_id: Option<String>,
+    pub target_map_id: Option<String>,
+}
+
+/// Which jobs [`Store::list_jobs`] returns.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct JobFilter<'a> {
+    /// Only this tenant's jobs; `None`: every tenant's (operators).
+    pub tenant_id: Option<&'a str>,
+    pub state: Option<JobState>,
+    /// Only jobs registering this map, as source or target.
+    pub map_id: Option<&'a str>,
 }
 
 /// How many jobs may wait: in all, and per tenant (so that one tenant cannot fill the queue
@@ -1528,6 +1555,48 @@ impl Store {
         )
     }
 
+    /// Up to `limit` jobs matching `filter`, newest first (by creation time, then id), after
+    /// the job `after` = (created_at, id) of that order: one page of a keyset-paginated list.
+    pub async fn list_jobs(
+        &self,
+        filter: &JobFilter<'_>,
+        after: Option<(i64, &str)>,
+        limit: usize,
+    ) -> Result<Vec<JobRow>, StoreError> {
+        let mut conditions = String::from("1 = 1");
+        if filter.tenant_id.is_some() {
+            conditions.push_str(" AND tenant_id = ?");
+        }
+        if filter.state.is_some() {
+            conditions.push_str(" AND state = ?");
+        }
+        if filter.map_id.is_some() {
+            conditions.push_str(" AND (source_map_id = ? OR target_map_id = ?)");
+        }
+        if after.is_some() {
+            conditions.push_str(" AND (created_at, id) < (?, ?)");
+        }
+        let sql = sqlx::AssertSqlSafe(format!(
+            "SELECT * FROM jobs WHERE {conditions} ORDER BY created_at DESC, id DESC LIMIT ?"
+        ));
+        let mut q = sqlx::query_as::<_, JobRow>(sql);
+        if let Some(t) = filter.tenant_id {
+            q = q.bind(t);
+        }
+        if let Some(s) = filter.state {
+            q = q.bind(s);
+        }
+        if let Some(m) = filter.map_id {
+            q = q.bind(m).bind(m);
+        }
+        if let Some((created_at, id)) = after {
+            q = q.bind(created_at).bind(id);
+        }
+        Ok(q.bind(i64::try_from(limit).unwrap_or(i64::MAX))
+            .fetch_all(&self.pool)
+            .await?)
+    }
+
     /// `(queued, running)` job counts.
     pub async fn job_counts(&self) -> Result<(i64, i64), StoreError> {
         let row = sqlx::query(
@@ -1653,6 +1722,71 @@ mod tests {
         // Both have one running: the oldest again.
         let third = s.claim_job(lease).await.unwrap().unwrap();
         assert_eq!(third.tenant_id, a.id);
+    }
+
+    /// Jobs list newest first, a page at a time, filtered by tenant, state and map (read from
+    /// the stored request), and a page token skips exactly the jobs already listed.
+    #[tokio::test]
+    async fn jobs_list_by_tenant_state_and_map() {
+        let s = mem().await;
+        let a = s.create_tenant("a").await.unwrap();
+        let b = s.create_tenant("b").await.unwrap();
+        let req = |src: &str, dst: &str| {
+            format!(r#"{{"source_map_id":"{src}","target_map_id":"{dst}"}}"#).into_bytes()
+        };
+        let batch = vec![req("m1", "m2"), req("m3", "m1"), req("m3", "m2")];
+        s.enqueue_jobs(&a.id, JobKind::Register, &batch, 2, None)
+            .await
+            .unwrap();
+        s.enqueue_job(&b.id, JobKind::Register, b"{}", &[], 2, None)
+            .await
+            .unwrap();
+        let claimed = s.claim_job(Duration::from_secs(30)).await.unwrap().unwrap();
+        let of_a = JobFilter {
+            tenant_id: Some(&a.id),
+            ..JobFilter::default()
+        };
+        let all = s.list_jobs(&of_a, None, 10).await.unwrap();
+        assert_eq!(all.len(), 3);
+        assert!(all
+            .windows(2)
+            .all(|w| (w[0].created_at, &w[0].id) > (w[1].created_at, &w[1].id)));
+        let with_m1 = JobFilter {
+            map_id: Some("m1"),
+            ..of_a
+        };
+        let mut ids: Vec<_> = s
+            .list_jobs(&with_m1, None, 10)
+            .await
+            .unwrap()
+            .into_iter()
+            .map(|j| (j.source_map_id.unwrap(), j.target_map_id.unwrap()))
+            .collect();
+        ids.sort();
+        assert_eq!(
+            ids,
+            [("m1".into(), "m2".into()), ("m3".into(), "m1".into())]
+        );
+        let running = JobFilter {
+            state: Some(JobState::Running),
+            ..JobFilter::default()
+        };
+        let r = s.list_jobs(&running, None, 10).await.unwrap();
+        assert_eq!(r.len(), 1);
+        assert_eq!(r[0].id, claimed.id);
+        // Every tenant's, two pages of two.
+        let everyone = JobFilter::default();
+        let p1 = s.list_jobs(&everyone, None, 2).await.unwrap();
+        let last = p1.last().unwrap();
+        let p2 = s
+            .list_jobs(&everyone, Some((last.created_at, &last.id)), 2)
+            .await
+            .unwrap();
+        assert_eq!(p2.len(), 2);
+        let mut seen: Vec<_> = p1.iter().chain(&p2).map(|j| j.id.clone()).collect();
+        seen.sort();
+        seen.dedup();
+        assert_eq!(seen.len(), 4);
     }
 
     /// A new store's folder and database files are its owner's only.

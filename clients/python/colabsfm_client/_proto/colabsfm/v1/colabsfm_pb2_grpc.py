@@ -84,6 +84,11 @@ class MapServiceStub:
                 request_serializer=colabsfm_dot_v1_dot_colabsfm__pb2.GetJobRequest.SerializeToString,
                 response_deserializer=colabsfm_dot_v1_dot_colabsfm__pb2.Job.FromString,
                 _registered_method=True)
+        self.ListJobs = channel.unary_unary(
+                '/colabsfm.v1.MapService/ListJobs',
+                request_serializer=colabsfm_dot_v1_dot_colabsfm__pb2.ListJobsRequest.SerializeToString,
+                response_deserializer=colabsfm_dot_v1_dot_colabsfm__pb2.ListJobsResponse.FromString,
+                _registered_method=True)
 
 
 class MapServiceServicer:
@@ -159,6 +164,13 @@ class MapServiceServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def ListJobs(self, request, context):
+        """The job queue, newest first, a page at a time.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_MapServiceServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -211,6 +223,11 @@ def add_MapServiceServicer_to_server(servicer, server):
                     servicer.GetJob,
                     request_deserializer=colabsfm_dot_v1_dot_colabsfm__pb2.GetJobRequest.FromString,
                     response_serializer=colabsfm_dot_v1_dot_colabsfm__pb2.Job.SerializeToString,
+            ),
+            'ListJobs': grpc.unary_unary_rpc_method_handler(
+                    servicer.ListJobs,
+                    request_deserializer=colabsfm_dot_v1_dot_colabsfm__pb2.ListJobsRequest.FromString,
+                    response_serializer=colabsfm_dot_v1_dot_colabsfm__pb2.ListJobsResponse.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -483,6 +500,33 @@ class MapService:
             '/colabsfm.v1.MapService/GetJob',
             colabsfm_dot_v1_dot_colabsfm__pb2.GetJobRequest.SerializeToString,
             colabsfm_dot_v1_dot_colabsfm__pb2.Job.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def ListJobs(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/colabsfm.v1.MapService/ListJobs',
+            colabsfm_dot_v1_dot_colabsfm__pb2.ListJobsRequest.SerializeToString,
+            colabsfm_dot_v1_dot_colabsfm__pb2.ListJobsResponse.FromString,
             options,
             channel_credentials,
             insecure,
