@@ -37,6 +37,9 @@ pub enum BenchCommand {
     Fleet(Box<super::fleet::FleetBenchArgs>),
     /// Bytes per point, encode/decode time and error of the store's geometry codec, per map.
     Codec(super::codec::CodecBenchArgs),
+    /// Where the network's correspondences fail, against each pair's ground truth: partner
+    /// distances, coarse superpoint precision against chance, fine inlier ratio at several τ.
+    Diagnose(Box<super::diagnose::DiagnoseArgs>),
 }
 
 #[derive(Debug, clap::Args)]
@@ -97,6 +100,7 @@ pub fn run(cli: BenchCli) -> Result<ExitCode, Failure> {
     match cli.command {
         Some(BenchCommand::Fleet(args)) => super::fleet::bench(*args),
         Some(BenchCommand::Codec(args)) => super::codec::bench(args),
+        Some(BenchCommand::Diagnose(args)) => super::diagnose::run(*args),
         None => run_pairs(cli.pairs),
     }
 }

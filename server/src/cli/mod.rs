@@ -7,6 +7,7 @@ mod bench;
 mod client;
 mod codec;
 mod dataset;
+mod diagnose;
 mod fleet;
 mod register;
 mod speed;
@@ -104,6 +105,15 @@ impl NetworkArgs {
     /// A registrar with this model (classical, with a warning, when it cannot be loaded).
     pub fn registrar(&self) -> Registrar {
         self.registrar_with_cache(model::registration::network::DEFAULT_ENCODER_CACHE)
+    }
+
+    /// The network matcher alone (an error when the model is "none" or cannot be loaded).
+    pub fn matcher(&self) -> Result<model::registration::network::NetworkMatcher, String> {
+        match network::load_matcher(&self.settings(0)) {
+            Ok(Some(m)) => Ok(m),
+            Ok(None) => Err("no network model is configured (--model none)".into()),
+            Err(e) => Err(e.to_string()),
+        }
     }
 
     /// [`NetworkArgs::registrar`] with `encoder_cache` cached encodings (0: none).

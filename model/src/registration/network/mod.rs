@@ -496,6 +496,59 @@ impl NetworkMatcher {
     }
 }
 
+/// What the network did on one pair, for diagnosis ([`NetworkMatcher::inspect`]): both
+/// clouds' inputs (network points index the normalised clouds through `keep`), the selected
+/// coarse superpoint pairs and the fine matches. Indices are network point / superpoint
+/// indices.
+pub struct Inspection {
+    pub source: Arc<EncodedCloud>,
+    pub target: Arc<EncodedCloud>,
+    /// (source superpoint, target superpoint) pairs the selection kept, best first.
+    pub coarse: Vec<(usize, usize)>,
+    pub fine: Vec<PointMatch>,
+}
+
+impl NetworkMatcher {
+    /// Runs the network on a pair like [`Matcher::correspondences`] and returns its
+    /// intermediate results instead of correspondences (for `colabsfm bench diagnose`).
+    pub fn inspect(
+        &mut self,
+        source: &Normalised,
+        target: &Normalised,
+    ) -> Result<Inspection, NetworkError> {
+        let src = self.encode_cloud(source)?;
+        let tgt = self.encode_cloud(target)?;
+        let selection = self.selection();
+        let coarse = self
+            .model
+            .coarse(&src.input, &src.encoded, &tgt.input, &tgt.encoded)?;
+        let (rows, cols) = match coarse.scores.shape[..] {
+            [r, c] => (r, c),
+            _ => return Err(NetworkError::Output("coarse_scores is not 2-D".into())),
+        };
+        let picked = select_coarse(
+            &coarse.scores.data,
+            rows,
+            cols,
+            selection.coarse_matches,
+            selection.per_superpoint,
+        )?;
+        let fine = self.model.match_encoded(
+            &src.input,
+            &src.encoded,
+            &tgt.input,
+            &tgt.encoded,
+            selection,
+        )?;
+        Ok(Inspection {
+            source: src,
+            target: tgt,
+            coarse: picked,
+            fine,
+        })
+    }
+}
+
 impl Matcher for NetworkMatcher {
     fn kind(&self) -> MatcherKind {
         MatcherKind::Network
