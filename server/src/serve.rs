@@ -344,7 +344,23 @@ pub async fn run(args: ServeArgs) -> anyhow::Result<()> {
     }
     store.close().await;
     tracing::info!("stopped");
+    if !finished {
+        exit_under_workers();
+    }
     Ok(())
+}
+
+/// Ends the process at once, without running static destructors, because worker threads are
+/// still inside a registration or still creating their ONNX Runtime sessions. A normal exit
+/// would tear ONNX Runtime down under them: a SIGTERM that came while a worker loaded its
+/// network ended in SIGSEGV in 2 of 8 tries. Everything durable is done by now (running jobs
+/// re-queued, the store closed), and logs go straight to stderr, so nothing is lost.
+fn exit_under_workers() -> ! {
+    use std::io::Write;
+    let _ = std::io::stdout().flush();
+    let _ = std::io::stderr().flush();
+    // SAFETY: `_exit` ends the process immediately; no Rust state is used after it.
+    unsafe { libc::_exit(0) }
 }
 
 #[cfg(test)]

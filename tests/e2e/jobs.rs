@@ -125,6 +125,21 @@ fn sigterm_completes_with_a_stalled_client() {
     drop(stalled);
 }
 
+/// A SIGTERM that arrives while workers are still creating their network sessions exits 0:
+/// the process must not tear ONNX Runtime down under them (it crashed in about one start in
+/// four). Several starts, since the window is a race.
+#[test]
+fn sigterm_while_workers_load_the_network_exits_cleanly() {
+    for attempt in 0..6 {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let mut s = Server::start(dir.path(), &["jobs.workers=2", "jobs.shutdown_grace_s=0"]);
+        assert!(
+            s.terminate(),
+            "start {attempt}: SIGTERM during start-up exits 0"
+        );
+    }
+}
+
 /// `GET /v1/jobs` and `ListJobs` list the queue newest first, filtered by state and map, a
 /// page at a time without repeats; a tenant sees only its own jobs, an operator every
 /// tenant's; a bad filter or token is a 400 / INVALID_ARGUMENT naming it.
