@@ -20,6 +20,7 @@
 use nalgebra::Point3;
 use serde::Serialize;
 
+use crate::eval::metrics::{fraction, median};
 use crate::geometry::spatial::KdIndex;
 use crate::geometry::transform::Sim3;
 use crate::registration::network::{EncodedCloud, Inspection, PointMatch};
@@ -200,18 +201,6 @@ pub fn diagnose(
         fine_ir_wrong_coarse: rate(&split(false), 0.1),
         fine_from_correct_coarse: fraction(from_correct.iter().filter(|x| **x).count(), d.len()),
     }
-}
-
-fn fraction(n: usize, of: usize) -> f64 {
-    if of == 0 {
-        0.0
-    } else {
-        n as f64 / of as f64
-    }
-}
-
-fn median(values: impl Iterator<Item = f64>) -> f64 {
-    crate::eval::metrics::median(values)
 }
 
 #[cfg(test)]

@@ -166,8 +166,8 @@ pub fn score(
             }
         }
     }
-    s.pair_recall = ratio(s.right_pairs, s.overlapping_pairs);
-    s.wrong_pose_rate = ratio(s.wrong_pose_pairs, s.linked_pairs);
+    s.pair_recall = metrics::fraction(s.right_pairs, s.overlapping_pairs);
+    s.wrong_pose_rate = metrics::fraction(s.wrong_pose_pairs, s.linked_pairs);
     s.median_rotation_error_deg = if rotation_errors.is_empty() {
         f64::INFINITY
     } else {
@@ -192,14 +192,6 @@ pub fn relative_pose_error(
         metrics::rotation_error_deg(b_from_a, &gt),
         metrics::translation_error(b_from_a, &gt, &centroid, unit),
     )
-}
-
-fn ratio(a: usize, b: usize) -> f64 {
-    if b == 0 {
-        0.0
-    } else {
-        a as f64 / b as f64
-    }
 }
 
 /// Per place, the connected components of the graph whose edges are the pairs overlapping by

@@ -313,6 +313,15 @@ pub fn median(values: impl Iterator<Item = f64>) -> f64 {
     }
 }
 
+/// `n / of`, or 0 when `of` is 0 (a rate over nothing).
+pub fn fraction(n: usize, of: usize) -> f64 {
+    if of == 0 {
+        0.0
+    } else {
+        n as f64 / of as f64
+    }
+}
+
 /// Serde helper: non-finite `f64` as `null`, `null` read back as `+∞` (failure value).
 mod non_finite_as_null {
     use serde::{Deserialize, Deserializer, Serializer};

@@ -41,40 +41,37 @@ const CSP: &str = "default-src 'none'; script-src 'self'; style-src 'self' 'unsa
                    frame-ancestors 'none'; base-uri 'none'; form-action 'none'";
 const VERSIONED: &str = "public, max-age=31536000, immutable";
 
+/// Swagger UI's files: name under the versioned path, bytes, content type.
+const SWAGGER_FILES: &[(&str, &[u8], &str)] = &[
+    (
+        "swagger-ui-bundle.js",
+        BUNDLE_JS,
+        "text/javascript; charset=utf-8",
+    ),
+    ("swagger-ui.css", CSS, "text/css; charset=utf-8"),
+    ("favicon-32x32.png", FAVICON, "image/png"),
+    ("LICENSE", LICENSE, "text/plain; charset=utf-8"),
+    ("NOTICE", NOTICE, "text/plain; charset=utf-8"),
+];
+
 /// The docs routes (no state).
 pub fn routes<S: Clone + Send + Sync + 'static>() -> Router<S> {
     let index = || async { page(INDEX_HTML.as_bytes(), "text/html; charset=utf-8") };
-    let file = |body: &'static [u8], content_type: &'static str| {
-        move || async move { static_asset(body, content_type, CSP, VERSIONED) }
-    };
-    let base = format!("/docs/swagger-ui/{SWAGGER_UI_VERSION}");
-    Router::new()
+    let router = Router::new()
         .route("/docs", get(index))
         .route("/docs/", get(index))
         .route(
             "/docs/init.js",
             get(|| async { page(INIT_JS.as_bytes(), "text/javascript; charset=utf-8") }),
-        )
-        .route(
-            &format!("{base}/swagger-ui-bundle.js"),
-            get(file(BUNDLE_JS, "text/javascript; charset=utf-8")),
-        )
-        .route(
-            &format!("{base}/swagger-ui.css"),
-            get(file(CSS, "text/css; charset=utf-8")),
-        )
-        .route(
-            &format!("{base}/favicon-32x32.png"),
-            get(file(FAVICON, "image/png")),
-        )
-        .route(
-            &format!("{base}/LICENSE"),
-            get(file(LICENSE, "text/plain; charset=utf-8")),
-        )
-        .route(
-            &format!("{base}/NOTICE"),
-            get(file(NOTICE, "text/plain; charset=utf-8")),
-        )
+        );
+    SWAGGER_FILES
+        .iter()
+        .fold(router, |router, &(name, body, content_type)| {
+            router.route(
+                &format!("/docs/swagger-ui/{SWAGGER_UI_VERSION}/{name}"),
+                get(move || async move { static_asset(body, content_type, CSP, VERSIONED) }),
+            )
+        })
 }
 
 fn page(body: &'static [u8], content_type: &'static str) -> Response {

@@ -8,7 +8,7 @@ use model::merge::descriptor::GlobalDescriptor;
 use model::merge::policy;
 use model::PointCloud;
 
-use super::{require_write, AppState, ChangeKind, RegisterJob};
+use super::{paging, require_write, AppState, ChangeKind, RegisterJob};
 use crate::convert;
 use crate::error::ApiError;
 use crate::ingest::{self, UploadData};
@@ -477,10 +477,10 @@ impl AppState {
         p: &Principal,
         req: &pb::ListMapsRequest,
     ) -> Result<pb::ListMapsResponse, ApiError> {
-        let size = page_size(req.page_size, self.config.limits.max_page_size)?;
+        let size = paging::page_size(req.page_size, self.config.limits.max_page_size)?;
         let after = match req.page_token.as_str() {
             "" => None,
-            t => Some(parse_page_token(t)?),
+            t => Some(paging::parse_map_token(t)?),
         };
         check_labels(&req.labels)?;
         let filter: Vec<(&str, &str)> = req
@@ -493,12 +493,7 @@ impl AppState {
             .store
             .list_maps_after(&p.tenant_id, after, &filter, size + 1)
             .await?;
-        let more = maps.len() > size;
-        maps.truncate(size);
-        let next_page_token = match (more, maps.last()) {
-            (true, Some(last)) => page_token(last.seq),
-            _ => String::new(),
-        };
+        let next_page_token = paging::cut_page(&mut maps, size, |last| paging::map_token(last.seq));
         Ok(pb::ListMapsResponse {
             maps: maps
                 .iter()
@@ -578,35 +573,6 @@ fn too_large_upload(got: u64, limit: u64) -> ApiError {
     ApiError::TooLarge(format!(
         "upload of {got} bytes exceeds limits.max_upload_bytes = {limit}"
     ))
-}
-
-/// The entries per page a list request asks for: `requested` (0: `max`), at most `max`.
-pub(super) fn page_size(requested: i32, max: usize) -> Result<usize, ApiError> {
-    match requested {
-        n if n < 0 => Err(ApiError::InvalidArgument(format!(
-            "page_size must not be negative, got {n}"
-        ))),
-        0 => Ok(max),
-        n => Ok((n as usize).min(max)),
-    }
-}
-
-/// The page token after the map with sequence number `seq` (opaque to clients).
-fn page_token(seq: i64) -> String {
-    format!("m1.{seq:x}")
-}
-
-fn parse_page_token(token: &str) -> Result<i64, ApiError> {
-    token
-        .strip_prefix("m1.")
-        .and_then(|h| i64::from_str_radix(h, 16).ok())
-        .filter(|s| *s >= 0)
-        .ok_or_else(|| {
-            ApiError::InvalidArgument(format!(
-                "page_token {:?} is not a token this server issued (pass next_page_token back as it is)",
-                token.chars().take(64).collect::<String>()
-            ))
-        })
 }
 
 pub fn upload_too_large(got: u64, limit: u64) -> ApiError {

@@ -1,7 +1,7 @@
 //! The service core shared by the REST and gRPC front ends, one file per use case:
 //! [`maps`] (upload, read, delete, automatic merge), [`registrations`] (register requests through
 //! the persistent job queue, jobs) and [`graph`] (the merged-map graph, its event stream and
-//! merged clouds). This
+//! merged clouds), with [`paging`] shared by the list calls. This
 //! file holds the shared state, authentication and graph-change events.
 //!
 //! Front ends only translate between their wire format and these calls; every check (auth,
@@ -9,6 +9,7 @@
 
 mod graph;
 mod maps;
+mod paging;
 mod registrations;
 
 pub use graph::{watch_graph, ExportEncoding, ExportFrame};

@@ -11,8 +11,7 @@ use model::Mode;
 use serde::{Deserialize, Serialize};
 use tokio::sync::broadcast;
 
-use super::maps::page_size;
-use super::{require_write, AppState, TenantScope};
+use super::{paging, require_write, AppState, TenantScope};
 use crate::convert;
 use crate::error::ApiError;
 use crate::store::{
@@ -277,7 +276,7 @@ impl AppState {
         p: &Principal,
         req: &pb::ListJobsRequest,
     ) -> Result<pb::ListJobsResponse, ApiError> {
-        let size = page_size(req.page_size, self.config.limits.max_page_size)?;
+        let size = paging::page_size(req.page_size, self.config.limits.max_page_size)?;
         let state = match req.state.as_str() {
             "" => None,
             s => Some(JobState::parse(s).ok_or_else(|| {
@@ -290,7 +289,7 @@ impl AppState {
         };
         let after = match req.page_token.as_str() {
             "" => None,
-            t => Some(parse_job_page_token(t)?),
+            t => Some(paging::parse_job_token(t)?),
         };
         let scope = self.tenant_scope(p, &req.tenant_id, "jobs").await?;
         let filter = JobFilter {
@@ -310,35 +309,12 @@ impl AppState {
                 size + 1,
             )
             .await?;
-        let more = jobs.len() > size;
-        jobs.truncate(size);
-        let next_page_token = match (more, jobs.last()) {
-            (true, Some(last)) => format!("j1.{:x}.{}", last.created_at.max(0), last.id),
-            _ => String::new(),
-        };
+        let next_page_token = paging::cut_page(&mut jobs, size, |last| {
+            paging::job_token(last.created_at, &last.id)
+        });
         Ok(pb::ListJobsResponse {
             jobs: jobs.iter().map(convert::job_to_pb).collect(),
             next_page_token,
         })
     }
-}
-
-/// `(created_at, id)` of the last job of the page a token was issued after.
-fn parse_job_page_token(token: &str) -> Result<(i64, String), ApiError> {
-    token
-        .strip_prefix("j1.")
-        .and_then(|rest| rest.split_once('.'))
-        .and_then(|(t, id)| {
-            let t = i64::from_str_radix(t, 16).ok().filter(|t| *t >= 0)?;
-            let id_ok = !id.is_empty()
-                && id.len() <= 64
-                && id.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'_');
-            id_ok.then(|| (t, id.to_string()))
-        })
-        .ok_or_else(|| {
-            ApiError::InvalidArgument(format!(
-                "page_token {:?} is not a token this server issued (pass next_page_token back as it is)",
-                token.chars().take(64).collect::<String>()
-            ))
-        })
 }

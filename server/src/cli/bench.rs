@@ -110,14 +110,7 @@ fn run_pairs(args: BenchArgs) -> Result<ExitCode, Failure> {
         .pairs
         .clone()
         .ok_or_else(|| Failure::input("--pairs DIR is required"))?;
-    let pairs =
-        dataset::read_pairs(&dir).map_err(|e| Failure::input(format!("{}: {e}", dir.display())))?;
-    if pairs.is_empty() {
-        return Err(Failure::input(format!(
-            "{}: no pairs listed",
-            dir.display()
-        )));
-    }
+    let pairs = read_pair_list(&dir)?;
     let loaded = pairs
         .into_iter()
         .map(|pair| {
@@ -169,6 +162,19 @@ fn run_pairs(args: BenchArgs) -> Result<ExitCode, Failure> {
         }
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// The pairs a pair folder lists; none is an input error.
+pub(super) fn read_pair_list(dir: &std::path::Path) -> Result<Vec<PairOnDisk>, Failure> {
+    let pairs =
+        dataset::read_pairs(dir).map_err(|e| Failure::input(format!("{}: {e}", dir.display())))?;
+    if pairs.is_empty() {
+        return Err(Failure::input(format!(
+            "{}: no pairs listed",
+            dir.display()
+        )));
+    }
+    Ok(pairs)
 }
 
 /// Runs the method over every pair `args.runs` times; returns its label (the resolved method,

@@ -8,7 +8,6 @@ use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use model::dataset;
 use model::eval::diagnose::{diagnose, PairDiagnosis, TAUS};
 use model::eval::metrics;
 use model::registration::method::Method;
@@ -51,14 +50,7 @@ struct Row {
 }
 
 pub fn run(args: DiagnoseArgs) -> Result<ExitCode, Failure> {
-    let pairs = dataset::read_pairs(&args.pairs)
-        .map_err(|e| Failure::input(format!("{}: {e}", args.pairs.display())))?;
-    if pairs.is_empty() {
-        return Err(Failure::input(format!(
-            "{}: no pairs listed",
-            args.pairs.display()
-        )));
-    }
+    let pairs = super::bench::read_pair_list(&args.pairs)?;
     let mut fpfh = args.network.registrar_for(Method::Fpfh);
     let mut matcher = args
         .network

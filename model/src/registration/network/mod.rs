@@ -100,6 +100,9 @@ pub struct Coarse {
     pub tgt_fine_features: F32Tensor,
 }
 
+/// A selected coarse match: (source superpoint, target superpoint).
+pub type CoarsePair = (usize, usize);
+
 /// A loaded model: manifest plus its own sessions.
 pub struct NetworkModel {
     pub manifest: Manifest,
@@ -238,6 +241,20 @@ impl NetworkModel {
         tgt_enc: &Encoded,
         selection: Selection,
     ) -> Result<Vec<PointMatch>, NetworkError> {
+        self.match_selected(src, src_enc, tgt, tgt_enc, selection)
+            .map(|(_, matches)| matches)
+    }
+
+    /// [`NetworkModel::match_encoded`], also returning the selected coarse pairs (source
+    /// superpoint, target superpoint), best first; a fine match's `patch` indexes them.
+    pub fn match_selected(
+        &mut self,
+        src: &CloudInput,
+        src_enc: &Encoded,
+        tgt: &CloudInput,
+        tgt_enc: &Encoded,
+        selection: Selection,
+    ) -> Result<(Vec<CoarsePair>, Vec<PointMatch>), NetworkError> {
         let t0 = Instant::now();
         let coarse = self.coarse(src, src_enc, tgt, tgt_enc)?;
         let coarse_ms = t0.elapsed().as_secs_f64() * 1e3;
@@ -252,7 +269,7 @@ impl NetworkModel {
             selection.coarse_matches,
             selection.per_superpoint,
         )?;
-        let (si, ti): (Vec<usize>, Vec<usize>) = picked.into_iter().unzip();
+        let (si, ti): (Vec<usize>, Vec<usize>) = picked.iter().copied().unzip();
         let sp = select::gather_patches(&src.indices.patches, &si)?;
         let tp = select::gather_patches(&tgt.indices.patches, &ti)?;
         let t1 = Instant::now();
@@ -268,7 +285,7 @@ impl NetworkModel {
             fine_ms = t1.elapsed().as_secs_f64() * 1e3,
             "network coarse-to-fine"
         );
-        matches
+        Ok((picked, matches?))
     }
 }
 
@@ -504,7 +521,7 @@ pub struct Inspection {
     pub source: Arc<EncodedCloud>,
     pub target: Arc<EncodedCloud>,
     /// (source superpoint, target superpoint) pairs the selection kept, best first.
-    pub coarse: Vec<(usize, usize)>,
+    pub coarse: Vec<CoarsePair>,
     pub fine: Vec<PointMatch>,
 }
 
@@ -519,21 +536,7 @@ impl NetworkMatcher {
         let src = self.encode_cloud(source)?;
         let tgt = self.encode_cloud(target)?;
         let selection = self.selection();
-        let coarse = self
-            .model
-            .coarse(&src.input, &src.encoded, &tgt.input, &tgt.encoded)?;
-        let (rows, cols) = match coarse.scores.shape[..] {
-            [r, c] => (r, c),
-            _ => return Err(NetworkError::Output("coarse_scores is not 2-D".into())),
-        };
-        let picked = select_coarse(
-            &coarse.scores.data,
-            rows,
-            cols,
-            selection.coarse_matches,
-            selection.per_superpoint,
-        )?;
-        let fine = self.model.match_encoded(
+        let (coarse, fine) = self.model.match_selected(
             &src.input,
             &src.encoded,
             &tgt.input,
@@ -543,7 +546,7 @@ impl NetworkMatcher {
         Ok(Inspection {
             source: src,
             target: tgt,
-            coarse: picked,
+            coarse,
             fine,
         })
     }
