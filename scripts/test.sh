@@ -5,7 +5,8 @@
 # (test_network.py runs too where `import torch` works, else it is named as skipped: PyPI's
 # torch wheel for this platform is the CUDA build, several GB). It also installs what the
 # console's browser test needs (scripts/setup-console-test.sh: Debian's chromium, playwright-core
-# from npm), and last runs the Python client's tests (clients/python) against the server binary
+# from npm), runs the store's tests and the end-to-end suite a second time on PostgreSQL, and
+# last runs the Python client's tests (clients/python) against the server binary
 # cargo built. Extra arguments go to `cargo test`.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -20,6 +21,13 @@ else
     echo "skipped: model/train/tests/test_network.py (14 tests; needs PyTorch and numpy)"
 fi
 cargo test --workspace "$@"
+# The store's tests and the whole end-to-end suite again, on PostgreSQL (the server at
+# 127.0.0.1:5432, else a throwaway cluster: scripts/postgres-for-tests.sh), each test in a
+# database of its own.
+echo "== PostgreSQL: the store's tests and the end-to-end suite"
+pg=$(bash scripts/postgres-for-tests.sh)
+COLABSFM_TEST_POSTGRES="$pg" cargo test -p colabsfm --lib store:: "$@"
+COLABSFM_TEST_POSTGRES="$pg" cargo test -p colabsfm --test e2e "$@"
 # The Python client against the debug server binary cargo test just built (grpcio, protobuf and
 # pycolmap from PyPI, pinned in clients/python/requirements-test.txt).
 echo "== python: clients/python"

@@ -88,7 +88,7 @@ pub async fn run(args: AdminArgs) -> anyhow::Result<()> {
     }
     let store = Store::open(&url)
         .await
-        .with_context(|| format!("cannot open the store {url}"))?;
+        .with_context(|| format!("cannot open the store {}", crate::store::redacted(&url)))?;
     let result = command(&store, args.command).await;
     store.close().await;
     result

@@ -50,7 +50,8 @@ pub struct Config {
     pub listen: String,
     /// Directory for the SQLite database when `database_url` is empty.
     pub data_dir: PathBuf,
-    /// sqlx URL; empty: `sqlite://<data_dir>/colabsfm.db`.
+    /// sqlx URL: `sqlite://PATH`, or `postgres://user@host:port/database` (the database must
+    /// exist; several servers may share it). Empty: `sqlite://<data_dir>/colabsfm.db`.
     pub database_url: String,
     pub limits: Limits,
     pub jobs: JobsConfig,
@@ -544,6 +545,14 @@ impl Config {
     /// Checks values that serde cannot.
     pub fn validate(&self) -> Result<(), ConfigError> {
         let bad = |m: String| Err(ConfigError::Invalid(m));
+        if !self.database_url.is_empty()
+            && crate::store::Backend::of_url(&self.database_url).is_none()
+        {
+            return bad(format!(
+                "database_url must start with sqlite: or postgres://, got {:?}",
+                crate::store::redacted(&self.database_url)
+            ));
+        }
         // Durations become `std::time::Duration`s: finite, at most a year, positive (the
         // shutdown grace may be 0: re-queue running jobs at once).
         for (key, seconds, zero_ok) in [

@@ -167,7 +167,7 @@ fn run_job(app: &App, rt: &Handle, registrar: &mut Registrar, job: JobRow, lease
     }
     let seconds = started.elapsed().as_secs_f64();
     match outcome {
-        Ok(Ok(row)) => match rt.block_on(app.store.complete_job(&job.id, &row)) {
+        Ok(Ok(row)) => match rt.block_on(app.store.complete_job(&job.id, job.attempts, &row)) {
             Ok(true) => {
                 app.metrics.registration_seconds.observe(seconds);
                 let counter = if row.accepted {
@@ -227,7 +227,7 @@ fn run_job(app: &App, rt: &Handle, registrar: &mut Registrar, job: JobRow, lease
     if let Ok(mut r) = app.running.lock() {
         r.retain(|x| x != &job.id);
     }
-    let _ = app.job_finished.send(job.id.clone());
+    app.job_finished(&job.id);
 }
 
 /// Either a prepared map or the reason registration cannot use it.

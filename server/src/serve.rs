@@ -218,7 +218,7 @@ pub async fn run(args: ServeArgs) -> anyhow::Result<()> {
     let url = config.database_url();
     let store = Store::open(&url)
         .await
-        .with_context(|| format!("cannot open the store {url}"))?;
+        .with_context(|| format!("cannot open the store {}", crate::store::redacted(&url)))?;
     let requeued = store.requeue_all_running().await?;
     if requeued > 0 {
         tracing::info!(
@@ -241,6 +241,9 @@ pub async fn run(args: ServeArgs) -> anyhow::Result<()> {
         }
     }
     let app = AppState::new(config.clone(), store.clone(), network);
+    crate::app::peers::start(&app)
+        .await
+        .context("cannot listen for the other replicas' changes")?;
 
     let grpc_max = usize::try_from(
         config
@@ -298,7 +301,7 @@ pub async fn run(args: ServeArgs) -> anyhow::Result<()> {
         tokio::runtime::Handle::current(),
         first_registrar,
     )?;
-    tracing::info!(%addr, workers = app.workers, database = %url, "colabsfm serving gRPC and REST");
+    tracing::info!(%addr, workers = app.workers, database = %crate::store::redacted(&url), "colabsfm serving gRPC and REST");
     let signal = shutdown_signal();
     // Machine-readable line for scripts and tests.
     println!("colabsfm listening on {addr}");

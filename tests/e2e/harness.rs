@@ -29,6 +29,55 @@ const BASE: &[&str] = &[
     "jobs.shutdown_grace_s=10",
 ];
 
+/// The PostgreSQL server the suite runs on ([`colabsfm_server::store::TEST_POSTGRES_ENV`]), or
+/// `None`: SQLite files in each test's data folder.
+pub(crate) fn postgres() -> Option<String> {
+    std::env::var(colabsfm_server::store::TEST_POSTGRES_ENV).ok()
+}
+
+/// The database flags of the store kept for the data folder `dir`: `--data-dir DIR`, plus, on
+/// PostgreSQL, `--database-url` of a database created for that folder on first use (its URL
+/// is kept in `DIR/postgres-url`, so a restarted server or an admin command finds the same
+/// data).
+pub(crate) fn store_flags(dir: &Path) -> Vec<std::ffi::OsString> {
+    let mut flags = vec!["--data-dir".into(), dir.as_os_str().to_owned()];
+    if let Some(server) = postgres() {
+        let file = dir.join("postgres-url");
+        let url = match std::fs::read_to_string(&file) {
+            Ok(url) => url,
+            Err(_) => {
+                // A runtime of its own: callers may be inside a tokio runtime or not.
+                let url = std::thread::spawn(move || {
+                    tokio::runtime::Builder::new_current_thread()
+                        .enable_all()
+                        .build()
+                        .expect("runtime")
+                        .block_on(colabsfm_server::store::create_test_database(&server))
+                        .expect("create a PostgreSQL test database")
+                })
+                .join()
+                .expect("create database");
+                std::fs::create_dir_all(dir).expect("data dir");
+                std::fs::write(&file, &url).expect("write postgres-url");
+                url
+            }
+        };
+        flags.push("--database-url".into());
+        flags.push(url.into());
+    }
+    flags
+}
+
+/// Skips the calling test (returns true) when the suite runs on PostgreSQL: for tests of
+/// SQLite's own file (backup by `VACUUM INTO`, file modes, damaged files).
+pub(crate) fn sqlite_only(test: &str) -> bool {
+    if postgres().is_some() {
+        eprintln!("{test}: skipped on PostgreSQL (it tests the SQLite file)");
+        return true;
+    }
+    false
+}
+
 pub(crate) struct Server {
     child: Option<Child>,
     pub(crate) addr: String,
@@ -62,8 +111,7 @@ impl Server {
 
     fn spawn(mut cmd: Command, dir: &Path, sets: &[&str], stderr: Stdio) -> Server {
         cmd.arg("serve")
-            .arg("--data-dir")
-            .arg(dir)
+            .args(store_flags(dir))
             .arg("--listen")
             .arg("127.0.0.1:0");
         for s in BASE.iter().chain(sets) {
@@ -166,8 +214,7 @@ impl Drop for Server {
 fn run_admin(dir: &Path, args: &[&str]) -> std::process::Output {
     Command::new(BIN)
         .arg("admin")
-        .arg("--data-dir")
-        .arg(dir)
+        .args(store_flags(dir))
         .args(args)
         .output()
         .expect("run admin")
@@ -207,8 +254,7 @@ pub(crate) async fn next_event(watch: &mut tonic::Streaming<pb::GraphEvent>) -> 
 pub(crate) fn key(dir: &Path, tenant: &str, operator: bool) -> String {
     let mut cmd = Command::new(BIN);
     cmd.arg("admin")
-        .arg("--data-dir")
-        .arg(dir)
+        .args(store_flags(dir))
         .arg("create-key")
         .arg(tenant)
         .arg("--create-tenant");

@@ -25,4 +25,5 @@ mod maps;
 mod ops;
 mod refusals;
 mod register;
+mod replicas;
 mod tenancy;

@@ -6,7 +6,8 @@ use tonic::transport::Channel;
 
 use crate::harness::{
     admin, admin_fails, authed, graph, http, json, key, map, map_ids, merge_jobs, metric_value,
-    metrics_text, next_event, ply, pose, register_json, upload_grpc, upload_rest, wait_job, Server,
+    metrics_text, next_event, ply, pose, register_json, sqlite_only, upload_grpc, upload_rest,
+    wait_job, Server,
 };
 
 /// A full queue answers 429 with Retry-After / RESOURCE_EXHAUSTED; WatchGraph streams changes;
@@ -328,6 +329,9 @@ async fn keys_are_listed_revoked_by_id_and_expire() {
 /// overwrites anything.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn backup_while_serving_and_restore_elsewhere() {
+    if sqlite_only("backup_while_serving_and_restore_elsewhere") {
+        return;
+    }
     let dir = tempfile::tempdir().expect("tempdir");
     let k = key(dir.path(), "acme", false);
     let s = Server::start(dir.path(), &[]);

@@ -1,7 +1,8 @@
 //! The service core shared by the REST and gRPC front ends, one file per use case:
 //! [`maps`] (upload, read, delete, automatic merge), [`registrations`] (register requests through
 //! the persistent job queue, jobs) and [`graph`] (the merged-map graph, its event stream and
-//! merged clouds), with [`paging`] shared by the list calls. This
+//! merged clouds), with [`paging`] shared by the list calls and [`peers`] carrying events between
+//! replicas that share a PostgreSQL database. This
 //! file holds the shared state, authentication and graph-change events.
 //!
 //! Front ends only translate between their wire format and these calls; every check (auth,
@@ -10,6 +11,7 @@
 mod graph;
 mod maps;
 mod paging;
+pub mod peers;
 mod registrations;
 
 pub use graph::{watch_graph, ExportEncoding, ExportFrame};
@@ -27,7 +29,7 @@ use crate::error::ApiError;
 use crate::metrics::Metrics;
 use crate::prepared::PreparedMaps;
 use crate::rate::RateLimiter;
-use crate::store::{MapQuota, Object, Principal, Role, Store};
+use crate::store::{Backend, MapQuota, Object, Principal, Role, Store};
 
 /// The tenants a read covers ([`App::tenant_scope`]).
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -58,6 +60,19 @@ impl ChangeKind {
             ChangeKind::MapDeleted => "map_deleted",
             ChangeKind::RegistrationAdded => "registration_added",
         }
+    }
+
+    /// The kind named `s` (as [`ChangeKind::as_str`] writes it).
+    pub fn parse(s: &str) -> Option<Self> {
+        [
+            ChangeKind::Snapshot,
+            ChangeKind::MapAdded,
+            ChangeKind::MapUpdated,
+            ChangeKind::MapDeleted,
+            ChangeKind::RegistrationAdded,
+        ]
+        .into_iter()
+        .find(|k| k.as_str() == s)
     }
 }
 
@@ -97,6 +112,8 @@ pub struct AppState {
     pub upload_slots: Arc<tokio::sync::Semaphore>,
     /// Per-tenant request rate (`quota.requests_per_s`, `quota.burst`).
     pub rate: RateLimiter,
+    /// The other replicas sharing the store (PostgreSQL), told of this one's changes.
+    pub peers: peers::Peers,
 }
 
 pub type App = Arc<AppState>;
@@ -134,6 +151,7 @@ impl NetworkStatus {
 
 impl AppState {
     pub fn new(config: Config, store: Store, network: NetworkStatus) -> App {
+        let peers = peers::Peers::new(store.backend() == Backend::Postgres);
         let workers = config.workers();
         let prepared = PreparedMaps::new(config.registration.prepared_cache);
         Arc::new(Self {
@@ -152,6 +170,7 @@ impl AppState {
                 config.limits.max_concurrent_uploads.max(1),
             )),
             rate: RateLimiter::new(config.quota.requests_per_s, config.quota.burst),
+            peers,
             config,
         })
     }
@@ -276,14 +295,22 @@ impl AppState {
         }
     }
 
-    /// Tells graph watchers of a change.
+    /// Tells graph watchers of a change, here and on the other replicas.
     pub fn emit(&self, tenant_id: &str, kind: ChangeKind, map_id: &str, registration_id: &str) {
-        let _ = self.changes.send(GraphChange {
+        let change = GraphChange {
             tenant_id: tenant_id.to_string(),
             kind,
             map_id: map_id.to_string(),
             registration_id: registration_id.to_string(),
-        });
+        };
+        self.peers.graph_changed(&change);
+        let _ = self.changes.send(change);
+    }
+
+    /// Tells waiters that a job finished, here and on the other replicas.
+    pub fn job_finished(&self, job_id: &str) {
+        self.peers.job_finished(job_id);
+        let _ = self.job_finished.send(job_id.to_string());
     }
 }
 

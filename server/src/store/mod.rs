@@ -1,4 +1,8 @@
-//! The persistent store: SQLite through sqlx (WAL journal), schema in `migrations/`.
+//! The persistent store through sqlx: SQLite (the embedded default, WAL journal, schema in
+//! `migrations/`) or PostgreSQL (schema in `migrations/postgres/`, numbered like SQLite's), chosen
+//! by the database URL. One API for both: each query is written once with `$N` parameters
+//! (SQLite reads them by number too) and compiled once per engine by [`on_pool!`]; where the
+//! SQL dialects differ, [`Store::backend`] picks the statement.
 //!
 //! Tables: tenants, API keys (SHA-256 hashes only), maps (geometry blob + prepared cache +
 //! global descriptor), registrations, jobs (+ inline clouds of jobs). Every multi-row write runs
@@ -16,8 +20,56 @@ use model::geometry::cloud::PointCloud;
 use model::registration::method::RecordedMethod;
 use model::Mode;
 use sha2::{Digest, Sha256};
+use sqlx::postgres::{PgConnectOptions, PgPool, PgPoolOptions};
 use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
 use sqlx::{Row, SqlitePool};
+
+/// The database engine behind a [`Store`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Backend {
+    /// One SQLite file (or memory): the embedded default; one process uses it.
+    Sqlite,
+    /// A PostgreSQL server: several `colabsfm serve` processes may share it.
+    Postgres,
+}
+
+impl Backend {
+    /// The engine a sqlx URL names (`sqlite:` or `postgres:` / `postgresql:`).
+    pub fn of_url(url: &str) -> Option<Self> {
+        if url.starts_with("sqlite:") {
+            Some(Backend::Sqlite)
+        } else if url.starts_with("postgres://") || url.starts_with("postgresql://") {
+            Some(Backend::Postgres)
+        } else {
+            None
+        }
+    }
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Backend::Sqlite => "sqlite",
+            Backend::Postgres => "postgres",
+        }
+    }
+}
+
+/// The connection pool of one engine.
+#[derive(Clone)]
+enum Pool {
+    Sqlite(SqlitePool),
+    Postgres(PgPool),
+}
+
+/// Evaluates `$body` with `$pool` bound to the store's connection pool. The body is compiled
+/// once per engine, so every query in it is typed for SQLite and for PostgreSQL.
+macro_rules! on_pool {
+    ($store:expr, |$pool:ident| $body:expr) => {
+        match &$store.pool {
+            Pool::Sqlite($pool) => $body,
+            Pool::Postgres($pool) => $body,
+        }
+    };
+}
 
 /// Store failures.
 #[derive(Debug, thiserror::Error)]
@@ -30,6 +82,10 @@ pub enum StoreError {
     Corrupt(String),
     #[error("{0}")]
     Conflict(String),
+    #[error("unsupported database URL {0:?}: use sqlite://PATH, sqlite::memory: or postgres://…")]
+    Url(String),
+    #[error("{0} is not supported by the {1} backend")]
+    Unsupported(&'static str, &'static str),
     #[error("cannot create {path}: {source}")]
     DataDir {
         path: String,
@@ -37,52 +93,57 @@ pub enum StoreError {
     },
 }
 
-/// Maps and stored geometry bytes of a tenant.
-async fn usage_in<'e, E>(db: E, tenant_id: &str) -> Result<Usage, StoreError>
-where
-    E: sqlx::Executor<'e, Database = sqlx::Sqlite>,
-{
-    // length() of a BLOB is read from the record header; the geometry is not loaded.
-    let (maps, bytes): (i64, i64) = sqlx::query_as(
-        "SELECT COUNT(*), COALESCE(SUM(LENGTH(cloud)), 0) FROM maps WHERE tenant_id = ?",
-    )
-    .bind(tenant_id)
-    .fetch_one(db)
-    .await?;
-    Ok(Usage {
-        maps: u64::try_from(maps).unwrap_or(0),
-        stored_bytes: u64::try_from(bytes).unwrap_or(0),
-    })
+/// Maps and stored geometry bytes of a tenant, read through `$db` (a pool or a transaction of
+/// either engine).
+macro_rules! usage_in {
+    ($db:expr, $tenant_id:expr) => {
+        async {
+            // length() of a blob is read from the record header (SQLite) or the value's header
+            // (PostgreSQL); the geometry is not loaded.
+            let (maps, bytes): (i64, i64) = sqlx::query_as(
+                "SELECT COUNT(*), CAST(COALESCE(SUM(LENGTH(cloud)), 0) AS BIGINT) FROM maps \
+                 WHERE tenant_id = $1",
+            )
+            .bind($tenant_id)
+            .fetch_one($db)
+            .await?;
+            Ok::<_, StoreError>(Usage {
+                maps: u64::try_from(maps).unwrap_or(0),
+                stored_bytes: u64::try_from(bytes).unwrap_or(0),
+            })
+        }
+    };
 }
 
-/// Fails, in `tx`, the running jobs that have used their last attempt (only those whose lease
-/// expired before `expired_before`, when given) with `error`, and deletes their inline clouds:
-/// a job that kills its process is not run again and again. Returns their ids.
-async fn fail_spent(
-    tx: &mut sqlx::Transaction<'_, sqlx::Sqlite>,
-    now: i64,
-    expired_before: Option<i64>,
-    error: &str,
-) -> Result<Vec<String>, StoreError> {
-    let spent: Vec<String> = sqlx::query_scalar(
-        "UPDATE jobs SET state = 'failed', lease_until = NULL, updated_at = ?, error = ? \
-         WHERE state = 'running' AND attempts >= max_attempts \
-         AND (? IS NULL OR lease_until < ?) RETURNING id",
-    )
-    .bind(now)
-    .bind(error)
-    .bind(expired_before)
-    .bind(expired_before)
-    .fetch_all(&mut **tx)
-    .await?;
-    for id in &spent {
-        sqlx::query("DELETE FROM job_clouds WHERE job_id = ?")
-            .bind(id)
-            .execute(&mut **tx)
+/// Fails, in the transaction `$tx`, the running jobs that have used their last attempt (only
+/// those whose lease expired before `$expired_before`, when `Some`) with `$error`, and deletes
+/// their inline clouds: a job that kills its process is not run again and again. Evaluates to
+/// their ids.
+macro_rules! fail_spent {
+    ($tx:expr, $now:expr, $expired_before:expr, $error:expr $(,)?) => {
+        async {
+            let expired_before: Option<i64> = $expired_before;
+            let error: &str = $error;
+            let spent: Vec<String> = sqlx::query_scalar(
+                "UPDATE jobs SET state = 'failed', lease_until = NULL, updated_at = $1, \
+                 error = $2 WHERE state = 'running' AND attempts >= max_attempts \
+                 AND ($3 IS NULL OR lease_until < $3) RETURNING id",
+            )
+            .bind($now)
+            .bind(error)
+            .bind(expired_before)
+            .fetch_all(&mut *$tx)
             .await?;
-        tracing::warn!(job_id = %id, %error, "job failed on its last attempt");
-    }
-    Ok(spent)
+            for id in &spent {
+                sqlx::query("DELETE FROM job_clouds WHERE job_id = $1")
+                    .bind(id)
+                    .execute(&mut *$tx)
+                    .await?;
+                tracing::warn!(job_id = %id, %error, "job failed on its last attempt");
+            }
+            Ok::<_, StoreError>(spent)
+        }
+    };
 }
 
 /// Milliseconds since the Unix epoch.
@@ -154,9 +215,8 @@ impl Role {
 }
 
 /// Why a registration was run.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, sqlx::Type)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
-#[sqlx(rename_all = "lowercase")]
 pub enum Origin {
     /// A client asked for it (`Register`, `POST /register`).
     Request,
@@ -173,10 +233,35 @@ impl Origin {
     }
 }
 
+/// The stored (text) form of the enums kept in columns: what `as_str` writes, read back.
+macro_rules! stored_text {
+    ($t:ty, $($variant:expr),+) => {
+        impl TryFrom<String> for $t {
+            type Error = StoreError;
+            fn try_from(s: String) -> Result<Self, StoreError> {
+                [$($variant),+]
+                    .into_iter()
+                    .find(|v: &$t| v.as_str() == s)
+                    .ok_or_else(|| {
+                        StoreError::Corrupt(format!("unknown {} {s:?}", stringify!($t)))
+                    })
+            }
+        }
+    };
+}
+stored_text!(Origin, Origin::Request, Origin::Auto);
+stored_text!(
+    JobState,
+    JobState::Queued,
+    JobState::Running,
+    JobState::Done,
+    JobState::Failed
+);
+stored_text!(JobKind, JobKind::Register);
+
 /// Where a job is in its life: `Queued → Running → Done | Failed` (a failed attempt with
 /// attempts left, or an expired lease, goes back to `Queued`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, sqlx::Type)]
-#[sqlx(rename_all = "lowercase")]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum JobState {
     Queued,
     Running,
@@ -214,8 +299,7 @@ impl JobState {
 }
 
 /// What a job does.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, sqlx::Type)]
-#[sqlx(rename_all = "lowercase")]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum JobKind {
     /// Registers two maps or inline clouds (request: [`crate::app::RegisterJob`]).
     Register,
@@ -387,6 +471,7 @@ pub struct RegistrationRow {
     pub tenant_id: String,
     pub source_map_id: Option<String>,
     pub target_map_id: Option<String>,
+    #[sqlx(try_from = "String")]
     pub origin: Origin,
     #[sqlx(try_from = "String")]
     pub mode: Mode,
@@ -429,7 +514,9 @@ pub struct RegistrationRow {
 pub struct JobRow {
     pub id: String,
     pub tenant_id: String,
+    #[sqlx(try_from = "String")]
     pub kind: JobKind,
+    #[sqlx(try_from = "String")]
     pub state: JobState,
     pub request: Vec<u8>,
     pub attempts: i64,
@@ -507,11 +594,11 @@ pub struct StoredPrepared {
 /// Handle on the database (cheap to clone).
 #[derive(Clone)]
 pub struct Store {
-    pool: SqlitePool,
+    pool: Pool,
 }
 
 const MAP_META_COLUMNS: &str = "id, tenant_id, seq, name, format, num_points, num_viewpoints, \
-     has_normals, created_at, length(cloud) AS stored_bytes, labels, geo";
+     has_normals, created_at, CAST(length(cloud) AS BIGINT) AS stored_bytes, labels, geo";
 
 /// Creates the database file at `path` when missing, readable by its owner only (0600; SQLite
 /// gives its `-wal` and `-shm` files the same mode), and its missing parent folders owner-only
@@ -537,6 +624,40 @@ pub fn create_private(path: &std::path::Path) -> Result<(), StoreError> {
     Ok(())
 }
 
+/// `url` with its password, if any, replaced by `***` (for logs and error messages).
+pub fn redacted(url: &str) -> String {
+    let Some((scheme, rest)) = url.split_once("://") else {
+        return url.to_string();
+    };
+    let (authority, path) = rest.split_at(rest.find('/').unwrap_or(rest.len()));
+    match authority.rsplit_once('@') {
+        Some((user_info, host)) if user_info.contains(':') => {
+            let user = user_info.split(':').next().unwrap_or("");
+            format!("{scheme}://{user}:***@{host}{path}")
+        }
+        _ => url.to_string(),
+    }
+}
+
+/// The environment variable naming a PostgreSQL server for tests
+/// (`postgres://postgres@127.0.0.1:5432`): when set, the store's tests and the end-to-end
+/// suite also run on PostgreSQL, each test in a database of its own.
+pub const TEST_POSTGRES_ENV: &str = "COLABSFM_TEST_POSTGRES";
+
+/// Creates a new, empty database `colabsfm_test_<random>` on the PostgreSQL server of
+/// `server_url` (a URL without a database) and returns its URL. For tests: the databases are
+/// left for inspection; `scripts/test.sh` drops them all before a run.
+pub async fn create_test_database(server_url: &str) -> Result<String, StoreError> {
+    use sqlx::migrate::MigrateDatabase;
+    let url = format!(
+        "{}/colabsfm_test_{:016x}",
+        server_url.trim_end_matches('/'),
+        rand::random::<u64>()
+    );
+    sqlx::Postgres::create_database(&url).await?;
+    Ok(url)
+}
+
 /// The database file of a `sqlite://path` (or `sqlite:path`) URL; `None` for an in-memory
 /// database or another scheme.
 pub fn database_path(url: &str) -> Option<std::path::PathBuf> {
@@ -548,9 +669,18 @@ pub fn database_path(url: &str) -> Option<std::path::PathBuf> {
 }
 
 impl Store {
-    /// Opens (creating when missing) the database at `url` (`sqlite://path` or `sqlite::memory:`)
-    /// in WAL mode with foreign keys on, and applies pending migrations.
+    /// Opens the database at `url` and applies pending migrations: `sqlite://path` (created
+    /// when missing, owner-only) or `sqlite::memory:` in WAL mode with foreign keys on, or a
+    /// PostgreSQL server (`postgres://user@host:port/db`), whose database must exist.
     pub async fn open(url: &str) -> Result<Self, StoreError> {
+        match Backend::of_url(url) {
+            Some(Backend::Sqlite) => Self::open_sqlite(url).await,
+            Some(Backend::Postgres) => Self::open_postgres(url).await,
+            None => Err(StoreError::Url(url.to_string())),
+        }
+    }
+
+    async fn open_sqlite(url: &str) -> Result<Self, StoreError> {
         if let Some(path) = database_path(url) {
             create_private(&path)?;
         }
@@ -565,13 +695,72 @@ impl Store {
             .connect_with(opts)
             .await?;
         sqlx::migrate!("../migrations").run(&pool).await?;
-        Ok(Self { pool })
+        Ok(Self {
+            pool: Pool::Sqlite(pool),
+        })
+    }
+
+    /// Several processes may open one PostgreSQL database at once: sqlx's migrator holds an
+    /// advisory lock while it applies migrations, so they are applied once.
+    async fn open_postgres(url: &str) -> Result<Self, StoreError> {
+        let opts = PgConnectOptions::from_str(url)?.application_name("colabsfm");
+        let pool = PgPoolOptions::new()
+            .max_connections(8)
+            .acquire_timeout(Duration::from_secs(10))
+            .connect_with(opts)
+            .await?;
+        sqlx::migrate!("../migrations/postgres").run(&pool).await?;
+        Ok(Self {
+            pool: Pool::Postgres(pool),
+        })
+    }
+
+    /// The SQLite pool (tests that look at or damage the file directly).
+    #[cfg(test)]
+    fn sqlite_pool(&self) -> &SqlitePool {
+        match &self.pool {
+            Pool::Sqlite(pool) => pool,
+            Pool::Postgres(_) => panic!("a SQLite store was expected"),
+        }
+    }
+
+    /// The engine this store runs on.
+    pub fn backend(&self) -> Backend {
+        match self.pool {
+            Pool::Sqlite(_) => Backend::Sqlite,
+            Pool::Postgres(_) => Backend::Postgres,
+        }
+    }
+
+    /// On PostgreSQL, the statement that takes a transaction-scoped advisory lock on the key
+    /// bound as `$1` (text): concurrent transactions taking the same key run one after another.
+    /// SQLite needs none: one transaction writes at a time.
+    fn tenant_lock(&self) -> Option<&'static str> {
+        match self.backend() {
+            Backend::Sqlite => None,
+            Backend::Postgres => Some("SELECT pg_advisory_xact_lock(hashtextextended($1, 0))"),
+        }
+    }
+
+    /// `sqlite` or `postgres` SQL for the statement that differs between the two dialects.
+    fn dialect(&self, sqlite: &'static str, postgres: &'static str) -> &'static str {
+        match self.backend() {
+            Backend::Sqlite => sqlite,
+            Backend::Postgres => postgres,
+        }
     }
 
     /// Writes a consistent copy of the whole database to `out` while the store stays in use
     /// (SQLite's `VACUUM INTO`: one read transaction, so the copy is the state at one instant,
     /// compacted). `out` is created owner-only (0600) and must not exist yet, or be empty.
+    /// PostgreSQL databases are backed up with `pg_dump` (deploy/README.md).
     pub async fn backup(&self, out: &std::path::Path) -> Result<(), StoreError> {
+        let Pool::Sqlite(pool) = &self.pool else {
+            return Err(StoreError::Unsupported(
+                "admin backup (use pg_dump)",
+                Backend::Postgres.as_str(),
+            ));
+        };
         if std::fs::metadata(out).is_ok_and(|m| m.len() > 0) {
             return Err(StoreError::Conflict(format!(
                 "{} exists; a backup never overwrites a file",
@@ -582,81 +771,112 @@ impl Store {
         let path = out.to_str().ok_or_else(|| {
             StoreError::Conflict(format!("{} is not a UTF-8 path", out.display()))
         })?;
-        sqlx::query("VACUUM INTO ?")
+        sqlx::query("VACUUM INTO $1")
             .bind(path)
-            .execute(&self.pool)
+            .execute(pool)
             .await?;
         Ok(())
+    }
+
+    /// Publishes `payload` to the other processes listening on `channel` (PostgreSQL
+    /// `NOTIFY`; nothing on SQLite, where no other process shares the store).
+    pub async fn announce(&self, channel: &str, payload: &str) -> Result<(), StoreError> {
+        if let Pool::Postgres(pool) = &self.pool {
+            sqlx::query("SELECT pg_notify($1, $2)")
+                .bind(channel)
+                .bind(payload)
+                .execute(pool)
+                .await?;
+        }
+        Ok(())
+    }
+
+    /// A connection listening on `channel` (PostgreSQL `LISTEN`); `None` on SQLite.
+    pub async fn listener(
+        &self,
+        channel: &str,
+    ) -> Result<Option<sqlx::postgres::PgListener>, StoreError> {
+        let Pool::Postgres(pool) = &self.pool else {
+            return Ok(None);
+        };
+        let mut listener = sqlx::postgres::PgListener::connect_with(pool).await?;
+        listener.listen(channel).await?;
+        Ok(Some(listener))
     }
 
     /// Checks that the database answers.
     pub async fn ping(&self) -> Result<(), StoreError> {
-        sqlx::query("SELECT 1").execute(&self.pool).await?;
+        on_pool!(self, |pool| sqlx::query("SELECT 1")
+            .execute(pool)
+            .await
+            .map(|_| ()))?;
         Ok(())
     }
 
-    /// Checks the stored data's invariants (`colabsfm admin check`, the crash campaign): SQLite's
-    /// integrity and foreign-key checks, every map's geometry decodes to its recorded point
-    /// count, no geometry kept for finished jobs, no running job without a lease, no job past
-    /// its attempts. Reads every map's geometry once, row by row. Returns the violations
-    /// (empty: clean) and what was checked.
+    /// Checks the stored data's invariants (`colabsfm admin check`, the crash campaign): on
+    /// SQLite its integrity and foreign-key checks (PostgreSQL enforces foreign keys on every
+    /// write), and on both: every map's geometry decodes to its recorded point count, no
+    /// geometry kept for finished jobs, no running job without a lease, no job past its
+    /// attempts. Reads every map's geometry once, row by row. Returns the violations (empty:
+    /// clean) and what was checked.
     pub async fn check(&self) -> Result<(Vec<String>, Checked), StoreError> {
-        use tokio_stream::StreamExt;
         let mut bad = Vec::new();
-        let integrity: Vec<String> = sqlx::query_scalar("PRAGMA integrity_check")
-            .fetch_all(&self.pool)
-            .await?;
-        if integrity != ["ok"] {
-            bad.extend(
-                integrity
-                    .into_iter()
-                    .map(|m| format!("integrity_check: {m}")),
-            );
-        }
-        let fk = sqlx::query("PRAGMA foreign_key_check")
-            .fetch_all(&self.pool)
-            .await?;
-        for r in fk {
-            let table: String = r.try_get(0)?;
-            let parent: String = r.try_get(2)?;
-            bad.push(format!(
-                "foreign_key_check: a row of {table} points at a missing {parent}"
-            ));
-        }
-        let mut checked = Checked::default();
-        let mut maps = sqlx::query("SELECT id, num_points, cloud FROM maps").fetch(&self.pool);
-        while let Some(r) = maps.next().await {
-            let r = r?;
-            let id: String = r.try_get(0)?;
-            let n: i64 = r.try_get(1)?;
-            let blob: Vec<u8> = r.try_get(2)?;
-            checked.maps += 1;
-            match codec::decode(&blob) {
-                Ok(c) if c.len() as i64 == n => {}
-                Ok(c) => bad.push(format!("map {id}: {} points stored, {n} recorded", c.len())),
-                Err(e) => bad.push(format!("map {id}: geometry does not decode: {e}")),
+        if let Pool::Sqlite(pool) = &self.pool {
+            let integrity: Vec<String> = sqlx::query_scalar("PRAGMA integrity_check")
+                .fetch_all(pool)
+                .await?;
+            if integrity != ["ok"] {
+                bad.extend(
+                    integrity
+                        .into_iter()
+                        .map(|m| format!("integrity_check: {m}")),
+                );
+            }
+            let fk = sqlx::query("PRAGMA foreign_key_check")
+                .fetch_all(pool)
+                .await?;
+            for r in fk {
+                let table: String = r.try_get(0)?;
+                let parent: String = r.try_get(2)?;
+                bad.push(format!(
+                    "foreign_key_check: a row of {table} points at a missing {parent}"
+                ));
             }
         }
-        drop(maps);
-        let orphans: Vec<String> = sqlx::query_scalar(
+        let mut checked = Checked::default();
+        on_pool!(self, |pool| {
+            use tokio_stream::StreamExt;
+            let mut maps = sqlx::query("SELECT id, num_points, cloud FROM maps").fetch(pool);
+            while let Some(r) = maps.next().await {
+                let r = r?;
+                let id: String = r.try_get(0)?;
+                let n: i64 = r.try_get(1)?;
+                let blob: Vec<u8> = r.try_get(2)?;
+                checked.maps += 1;
+                match codec::decode(&blob) {
+                    Ok(c) if c.len() as i64 == n => {}
+                    Ok(c) => bad.push(format!("map {id}: {} points stored, {n} recorded", c.len())),
+                    Err(e) => bad.push(format!("map {id}: geometry does not decode: {e}")),
+                }
+            }
+        });
+        let orphans: Vec<String> = on_pool!(self, |pool| sqlx::query_scalar(
             "SELECT DISTINCT c.job_id FROM job_clouds c JOIN jobs j ON j.id = c.job_id \
              WHERE j.state IN ('done', 'failed')",
         )
-        .fetch_all(&self.pool)
-        .await?;
+        .fetch_all(pool)
+        .await?);
         bad.extend(
             orphans
                 .into_iter()
                 .map(|j| format!("job {j}: finished, geometry kept")),
         );
-        let jobs = sqlx::query("SELECT id, state, attempts, max_attempts, lease_until FROM jobs")
-            .fetch_all(&self.pool)
-            .await?;
-        for r in jobs {
-            let id: String = r.try_get(0)?;
-            let state: String = r.try_get(1)?;
-            let (attempts, max): (i64, i64) = (r.try_get(2)?, r.try_get(3)?);
-            let lease: Option<i64> = r.try_get(4)?;
+        let jobs: Vec<(String, String, i64, i64, Option<i64>)> = on_pool!(self, |pool| {
+            sqlx::query_as("SELECT id, state, attempts, max_attempts, lease_until FROM jobs")
+                .fetch_all(pool)
+                .await?
+        });
+        for (id, state, attempts, max, lease) in jobs {
             checked.jobs += 1;
             if state == "running" && lease.is_none() {
                 bad.push(format!("job {id}: running without a lease"));
@@ -665,57 +885,65 @@ impl Store {
                 bad.push(format!("job {id}: {attempts} attempts of at most {max}"));
             }
         }
-        checked.registrations = sqlx::query_scalar::<_, i64>("SELECT COUNT(*) FROM registrations")
-            .fetch_one(&self.pool)
-            .await?
-            .try_into()
-            .unwrap_or(0);
+        checked.registrations = on_pool!(self, |pool| {
+            sqlx::query_scalar::<_, i64>("SELECT COUNT(*) FROM registrations")
+                .fetch_one(pool)
+                .await?
+        })
+        .try_into()
+        .unwrap_or(0);
         Ok((bad, checked))
     }
 
     /// Closes the pool (waits for connections to be returned).
     pub async fn close(&self) {
-        self.pool.close().await;
+        on_pool!(self, |pool| pool.close().await);
     }
 
     // ---- tenants and keys ----
 
     pub async fn create_tenant(&self, name: &str) -> Result<Tenant, StoreError> {
-        let t = Tenant {
-            id: new_id("tn"),
-            name: name.to_string(),
-            created_at: now_ms(),
-        };
-        let res = sqlx::query("INSERT INTO tenants (id, name, created_at) VALUES (?, ?, ?)")
-            .bind(&t.id)
-            .bind(&t.name)
-            .bind(t.created_at)
-            .execute(&self.pool)
-            .await;
-        match res {
-            Ok(_) => Ok(t),
-            Err(sqlx::Error::Database(e)) if e.is_unique_violation() => Err(StoreError::Conflict(
-                format!("tenant {name:?} already exists"),
-            )),
-            Err(e) => Err(e.into()),
-        }
+        on_pool!(self, |pool| {
+            let t = Tenant {
+                id: new_id("tn"),
+                name: name.to_string(),
+                created_at: now_ms(),
+            };
+            let res = sqlx::query("INSERT INTO tenants (id, name, created_at) VALUES ($1, $2, $3)")
+                .bind(&t.id)
+                .bind(&t.name)
+                .bind(t.created_at)
+                .execute(pool)
+                .await;
+            match res {
+                Ok(_) => Ok(t),
+                Err(sqlx::Error::Database(e)) if e.is_unique_violation() => Err(
+                    StoreError::Conflict(format!("tenant {name:?} already exists")),
+                ),
+                Err(e) => Err(e.into()),
+            }
+        })
     }
 
     pub async fn tenant_by_name(&self, name: &str) -> Result<Option<Tenant>, StoreError> {
-        Ok(
-            sqlx::query_as::<_, Tenant>("SELECT id, name, created_at FROM tenants WHERE name = ?")
-                .bind(name)
-                .fetch_optional(&self.pool)
-                .await?,
-        )
+        on_pool!(self, |pool| {
+            Ok(sqlx::query_as::<_, Tenant>(
+                "SELECT id, name, created_at FROM tenants WHERE name = $1",
+            )
+            .bind(name)
+            .fetch_optional(pool)
+            .await?)
+        })
     }
 
     pub async fn list_tenants(&self) -> Result<Vec<Tenant>, StoreError> {
-        Ok(
-            sqlx::query_as::<_, Tenant>("SELECT id, name, created_at FROM tenants ORDER BY name")
-                .fetch_all(&self.pool)
-                .await?,
-        )
+        on_pool!(self, |pool| {
+            Ok(sqlx::query_as::<_, Tenant>(
+                "SELECT id, name, created_at FROM tenants ORDER BY name",
+            )
+            .fetch_all(pool)
+            .await?)
+        })
     }
 
     /// Creates an API key for the tenant and returns it (the store keeps only its hash) with
@@ -728,18 +956,19 @@ impl Store {
         label: &str,
         expires_at: Option<i64>,
     ) -> Result<NewKey, StoreError> {
-        let secret: [u8; 24] = rand::random();
-        let key = format!(
-            "csfm_{}",
-            secret
-                .iter()
-                .map(|b| format!("{b:02x}"))
-                .collect::<String>()
-        );
-        let id = new_id("key");
-        sqlx::query(
+        on_pool!(self, |pool| {
+            let secret: [u8; 24] = rand::random();
+            let key = format!(
+                "csfm_{}",
+                secret
+                    .iter()
+                    .map(|b| format!("{b:02x}"))
+                    .collect::<String>()
+            );
+            let id = new_id("key");
+            sqlx::query(
             "INSERT INTO api_keys (key_hash, tenant_id, role, label, created_at, id, expires_at, \
-             can_write) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+             can_write) VALUES ($1, $2, $3, $4, $5, $6, $7, $8)",
         )
         .bind(hash_key(&key))
         .bind(tenant_id)
@@ -749,162 +978,190 @@ impl Store {
         .bind(&id)
         .bind(expires_at)
         .bind(can_write)
-        .execute(&self.pool)
+        .execute(pool)
         .await?;
-        Ok(NewKey { id, key })
+            Ok(NewKey { id, key })
+        })
     }
 
     /// Revokes a key by its id or its plaintext value; true when a key was revoked.
     pub async fn revoke_key(&self, id_or_key: &str) -> Result<bool, StoreError> {
-        let r = sqlx::query(
-            "UPDATE api_keys SET revoked = 1 WHERE (id = ? OR key_hash = ?) AND revoked = 0",
+        on_pool!(self, |pool| {
+            let r = sqlx::query(
+            "UPDATE api_keys SET revoked = TRUE WHERE (id = $1 OR key_hash = $2) AND NOT revoked",
         )
         .bind(id_or_key)
         .bind(hash_key(id_or_key))
-        .execute(&self.pool)
+        .execute(pool)
         .await?;
-        Ok(r.rows_affected() > 0)
+            Ok(r.rows_affected() > 0)
+        })
     }
 
     /// Every key (never its secret), by tenant name then creation; one tenant's when given.
     pub async fn list_keys(&self, tenant_id: Option<&str>) -> Result<Vec<KeyInfo>, StoreError> {
-        let rows = sqlx::query(
-            "SELECT k.id, t.name, k.role, k.label, k.created_at, k.expires_at, k.revoked, k.can_write \
-             FROM api_keys k JOIN tenants t ON t.id = k.tenant_id \
-             WHERE ? IS NULL OR k.tenant_id = ? ORDER BY t.name, k.created_at, k.rowid",
-        )
-        .bind(tenant_id)
-        .bind(tenant_id)
-        .fetch_all(&self.pool)
-        .await?;
-        rows.into_iter()
-            .map(|r| {
-                let role: String = r.try_get(2)?;
-                Ok(KeyInfo {
-                    id: r.try_get(0)?,
-                    tenant: r.try_get(1)?,
-                    role: Role::parse(&role).ok_or_else(|| {
-                        StoreError::Corrupt(format!("API key with unknown role {role:?}"))
-                    })?,
-                    label: r.try_get(3)?,
-                    created_at: r.try_get(4)?,
-                    expires_at: r.try_get(5)?,
-                    revoked: r.try_get(6)?,
-                    can_write: r.try_get(7)?,
+        // Keys created in one millisecond are listed in insertion order.
+        let sql = self.dialect(
+            "SELECT k.id, t.name, k.role, k.label, k.created_at, k.expires_at, k.revoked, \
+             k.can_write FROM api_keys k JOIN tenants t ON t.id = k.tenant_id \
+             WHERE $1 IS NULL OR k.tenant_id = $2 ORDER BY t.name, k.created_at, k.rowid",
+            "SELECT k.id, t.name, k.role, k.label, k.created_at, k.expires_at, k.revoked, \
+             k.can_write FROM api_keys k JOIN tenants t ON t.id = k.tenant_id \
+             WHERE $1::TEXT IS NULL OR k.tenant_id = $2 ORDER BY t.name, k.created_at, k.ord",
+        );
+        on_pool!(self, |pool| {
+            let rows = sqlx::query(sql)
+                .bind(tenant_id)
+                .bind(tenant_id)
+                .fetch_all(pool)
+                .await?;
+            rows.into_iter()
+                .map(|r| {
+                    let role: String = r.try_get(2)?;
+                    Ok(KeyInfo {
+                        id: r.try_get(0)?,
+                        tenant: r.try_get(1)?,
+                        role: Role::parse(&role).ok_or_else(|| {
+                            StoreError::Corrupt(format!("API key with unknown role {role:?}"))
+                        })?,
+                        label: r.try_get(3)?,
+                        created_at: r.try_get(4)?,
+                        expires_at: r.try_get(5)?,
+                        revoked: r.try_get(6)?,
+                        can_write: r.try_get(7)?,
+                    })
                 })
-            })
-            .collect()
+                .collect()
+        })
     }
 
     /// The principal of a key; None for unknown, revoked or expired keys.
     pub async fn authenticate(&self, key: &str) -> Result<Option<Principal>, StoreError> {
-        let row = sqlx::query(
+        on_pool!(self, |pool| {
+            let row = sqlx::query(
             "SELECT k.tenant_id, t.name, k.role, k.can_write FROM api_keys k \
              JOIN tenants t ON t.id = k.tenant_id \
-             WHERE k.key_hash = ? AND k.revoked = 0 AND (k.expires_at IS NULL OR k.expires_at > ?)",
+             WHERE k.key_hash = $1 AND NOT k.revoked AND (k.expires_at IS NULL OR k.expires_at > $2)",
         )
         .bind(hash_key(key))
         .bind(now_ms())
-        .fetch_optional(&self.pool)
+        .fetch_optional(pool)
         .await?;
-        let Some(row) = row else { return Ok(None) };
-        let role: String = row.try_get(2)?;
-        Ok(Some(Principal {
-            tenant_id: row.try_get(0)?,
-            tenant_name: row.try_get(1)?,
-            role: Role::parse(&role).ok_or_else(|| {
-                StoreError::Corrupt(format!("API key with unknown role {role:?}"))
-            })?,
-            can_write: row.try_get(3)?,
-        }))
+            let Some(row) = row else { return Ok(None) };
+            let role: String = row.try_get(2)?;
+            Ok(Some(Principal {
+                tenant_id: row.try_get(0)?,
+                tenant_name: row.try_get(1)?,
+                role: Role::parse(&role).ok_or_else(|| {
+                    StoreError::Corrupt(format!("API key with unknown role {role:?}"))
+                })?,
+                can_write: row.try_get(3)?,
+            }))
+        })
     }
 
     /// The tenant owning the object with this id, if any (operators' reads across tenants).
     pub async fn owner_of(&self, object: Object, id: &str) -> Result<Option<String>, StoreError> {
-        let sql = sqlx::AssertSqlSafe(format!(
-            "SELECT tenant_id FROM {} WHERE id = ?",
-            object.table()
-        ));
-        Ok(sqlx::query_scalar(sql)
-            .bind(id)
-            .fetch_optional(&self.pool)
-            .await?)
+        on_pool!(self, |pool| {
+            let sql = sqlx::AssertSqlSafe(format!(
+                "SELECT tenant_id FROM {} WHERE id = $1",
+                object.table()
+            ));
+            Ok(sqlx::query_scalar(sql)
+                .bind(id)
+                .fetch_optional(pool)
+                .await?)
+        })
     }
 
     /// What the tenant stores now.
     pub async fn usage(&self, tenant_id: &str) -> Result<Usage, StoreError> {
-        usage_in(&self.pool, tenant_id).await
+        on_pool!(self, |pool| { usage_in!(pool, tenant_id).await })
     }
 
     // ---- maps ----
 
     /// Stores a map (and its idempotency key, when it has one, in the same transaction).
     pub async fn insert_map(&self, m: NewMap<'_>) -> Result<Inserted, StoreError> {
-        let id = new_id("map");
-        let blob = codec::encode(m.cloud);
-        let now = now_ms();
-        let mut tx = self.pool.begin().await?;
-        sqlx::query(
+        // SQLite numbers maps under its write lock; PostgreSQL draws from a sequence.
+        let insert = self.dialect(
             "INSERT INTO maps (id, tenant_id, seq, name, format, num_points, num_viewpoints, \
-             has_normals, created_at, cloud, descriptor, labels, geo) \
-             VALUES (?, ?, (SELECT COALESCE(MAX(seq), 0) + 1 FROM maps), ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-        )
-        .bind(&id)
-        .bind(m.tenant_id)
-        .bind(m.name)
-        .bind(m.format)
-        .bind(m.cloud.len() as i64)
-        .bind(m.cloud.distinct_viewpoints() as i64)
-        .bind(m.cloud.normals().is_some())
-        .bind(now)
-        .bind(&blob)
-        .bind(m.descriptor)
-        .bind(m.labels)
-        .bind(m.geo)
-        .execute(&mut *tx)
-        .await?;
-        if let Some((key, digest)) = m.idempotency {
-            let r = sqlx::query(
-                "INSERT INTO upload_keys (tenant_id, key, map_id, body_sha256, created_at) \
-                 VALUES (?, ?, ?, ?, ?)",
-            )
-            .bind(m.tenant_id)
-            .bind(key)
-            .bind(&id)
-            .bind(digest)
-            .bind(now)
-            .execute(&mut *tx)
-            .await;
-            match r {
-                Ok(_) => {}
-                Err(sqlx::Error::Database(e)) if e.is_unique_violation() => {
-                    tx.rollback().await?;
-                    return match self.upload_key(m.tenant_id, key).await? {
-                        Some(k) => Ok(Inserted::KeyTaken(k)),
-                        None => Err(StoreError::Conflict(format!(
-                            "idempotency key {key:?} is being used by another upload"
-                        ))),
-                    };
-                }
-                Err(e) => return Err(e.into()),
+             has_normals, created_at, cloud, descriptor, labels, geo) VALUES ($1, $2, \
+             (SELECT COALESCE(MAX(seq), 0) + 1 FROM maps), $3, $4, $5, $6, $7, $8, $9, $10, $11, $12)",
+            "INSERT INTO maps (id, tenant_id, seq, name, format, num_points, num_viewpoints, \
+             has_normals, created_at, cloud, descriptor, labels, geo) VALUES ($1, $2, \
+             nextval('map_seq'), $3, $4, $5, $6, $7, $8, $9, $10, $11, $12)",
+        );
+        on_pool!(self, |pool| {
+            let id = new_id("map");
+            let blob = codec::encode(m.cloud);
+            let now = now_ms();
+            let mut tx = pool.begin().await?;
+            if let Some(lock) = self.tenant_lock() {
+                sqlx::query(lock)
+                    .bind(format!("maps:{}", m.tenant_id))
+                    .execute(&mut *tx)
+                    .await?;
             }
-        }
-        // Counted after the insert, in its transaction: the write lock is held, so concurrent
-        // uploads of the tenant cannot both fit under the bound.
-        let after = usage_in(&mut *tx, m.tenant_id).await?;
-        let before = Usage {
-            maps: after.maps.saturating_sub(1),
-            stored_bytes: after.stored_bytes.saturating_sub(blob.len() as u64),
-        };
-        if let Some(bound) = before.exceeded_by(blob.len() as u64, &m.quota) {
-            tx.rollback().await?;
-            return Ok(Inserted::OverQuota(bound));
-        }
-        tx.commit().await?;
-        self.get_map(m.tenant_id, &id)
-            .await?
-            .map(Inserted::Map)
-            .ok_or_else(|| StoreError::Corrupt(format!("map {id} vanished after insert")))
+            sqlx::query(insert)
+                .bind(&id)
+                .bind(m.tenant_id)
+                .bind(m.name)
+                .bind(m.format)
+                .bind(m.cloud.len() as i64)
+                .bind(m.cloud.distinct_viewpoints() as i64)
+                .bind(m.cloud.normals().is_some())
+                .bind(now)
+                .bind(&blob)
+                .bind(m.descriptor)
+                .bind(m.labels)
+                .bind(m.geo)
+                .execute(&mut *tx)
+                .await?;
+            if let Some((key, digest)) = m.idempotency {
+                let r = sqlx::query(
+                    "INSERT INTO upload_keys (tenant_id, key, map_id, body_sha256, created_at) \
+                 VALUES ($1, $2, $3, $4, $5)",
+                )
+                .bind(m.tenant_id)
+                .bind(key)
+                .bind(&id)
+                .bind(digest)
+                .bind(now)
+                .execute(&mut *tx)
+                .await;
+                match r {
+                    Ok(_) => {}
+                    Err(sqlx::Error::Database(e)) if e.is_unique_violation() => {
+                        tx.rollback().await?;
+                        return match self.upload_key(m.tenant_id, key).await? {
+                            Some(k) => Ok(Inserted::KeyTaken(k)),
+                            None => Err(StoreError::Conflict(format!(
+                                "idempotency key {key:?} is being used by another upload"
+                            ))),
+                        };
+                    }
+                    Err(e) => return Err(e.into()),
+                }
+            }
+            // Counted after the insert, in its transaction: SQLite's write lock (or, on
+            // PostgreSQL, the tenant's advisory lock) is held, so concurrent uploads of the tenant
+            // cannot both fit under the bound.
+            let after = usage_in!(&mut *tx, m.tenant_id).await?;
+            let before = Usage {
+                maps: after.maps.saturating_sub(1),
+                stored_bytes: after.stored_bytes.saturating_sub(blob.len() as u64),
+            };
+            if let Some(bound) = before.exceeded_by(blob.len() as u64, &m.quota) {
+                tx.rollback().await?;
+                return Ok(Inserted::OverQuota(bound));
+            }
+            tx.commit().await?;
+            self.get_map(m.tenant_id, &id)
+                .await?
+                .map(Inserted::Map)
+                .ok_or_else(|| StoreError::Corrupt(format!("map {id} vanished after insert")))
+        })
     }
 
     /// The map an idempotency key of the tenant stored, if any.
@@ -913,25 +1170,27 @@ impl Store {
         tenant_id: &str,
         key: &str,
     ) -> Result<Option<UploadKey>, StoreError> {
-        let row = sqlx::query(
-            "SELECT map_id, body_sha256, merge_job_ids FROM upload_keys \
-             WHERE tenant_id = ? AND key = ?",
-        )
-        .bind(tenant_id)
-        .bind(key)
-        .fetch_optional(&self.pool)
-        .await?;
-        row.map(|r| {
-            let jobs: String = r.try_get(2)?;
-            Ok(UploadKey {
-                map_id: r.try_get(0)?,
-                body_sha256: r.try_get(1)?,
-                merge_job_ids: serde_json::from_str(&jobs).map_err(|e| {
-                    StoreError::Corrupt(format!("upload key {key:?}: merge_job_ids: {e}"))
-                })?,
+        on_pool!(self, |pool| {
+            let row = sqlx::query(
+                "SELECT map_id, body_sha256, merge_job_ids FROM upload_keys \
+             WHERE tenant_id = $1 AND key = $2",
+            )
+            .bind(tenant_id)
+            .bind(key)
+            .fetch_optional(pool)
+            .await?;
+            row.map(|r| {
+                let jobs: String = r.try_get(2)?;
+                Ok(UploadKey {
+                    map_id: r.try_get(0)?,
+                    body_sha256: r.try_get(1)?,
+                    merge_job_ids: serde_json::from_str(&jobs).map_err(|e| {
+                        StoreError::Corrupt(format!("upload key {key:?}: merge_job_ids: {e}"))
+                    })?,
+                })
             })
+            .transpose()
         })
-        .transpose()
     }
 
     /// Records the automatic-merge jobs of the upload an idempotency key stored, for its
@@ -942,37 +1201,45 @@ impl Store {
         key: &str,
         jobs: &[String],
     ) -> Result<(), StoreError> {
-        let json = serde_json::to_string(jobs)
-            .map_err(|e| StoreError::Corrupt(format!("cannot serialise job ids: {e}")))?;
-        sqlx::query("UPDATE upload_keys SET merge_job_ids = ? WHERE tenant_id = ? AND key = ?")
+        on_pool!(self, |pool| {
+            let json = serde_json::to_string(jobs)
+                .map_err(|e| StoreError::Corrupt(format!("cannot serialise job ids: {e}")))?;
+            sqlx::query(
+                "UPDATE upload_keys SET merge_job_ids = $1 WHERE tenant_id = $2 AND key = $3",
+            )
             .bind(json)
             .bind(tenant_id)
             .bind(key)
-            .execute(&self.pool)
+            .execute(pool)
             .await?;
-        Ok(())
+            Ok(())
+        })
     }
 
     pub async fn get_map(&self, tenant_id: &str, id: &str) -> Result<Option<MapMeta>, StoreError> {
-        let sql = sqlx::AssertSqlSafe(format!(
-            "SELECT {MAP_META_COLUMNS} FROM maps WHERE tenant_id = ? AND id = ?"
-        ));
-        Ok(sqlx::query_as::<_, MapMeta>(sql)
-            .bind(tenant_id)
-            .bind(id)
-            .fetch_optional(&self.pool)
-            .await?)
+        on_pool!(self, |pool| {
+            let sql = sqlx::AssertSqlSafe(format!(
+                "SELECT {MAP_META_COLUMNS} FROM maps WHERE tenant_id = $1 AND id = $2"
+            ));
+            Ok(sqlx::query_as::<_, MapMeta>(sql)
+                .bind(tenant_id)
+                .bind(id)
+                .fetch_optional(pool)
+                .await?)
+        })
     }
 
     /// The tenant's maps, oldest first.
     pub async fn list_maps(&self, tenant_id: &str) -> Result<Vec<MapMeta>, StoreError> {
-        let sql = sqlx::AssertSqlSafe(format!(
-            "SELECT {MAP_META_COLUMNS} FROM maps WHERE tenant_id = ? ORDER BY seq"
-        ));
-        Ok(sqlx::query_as::<_, MapMeta>(sql)
-            .bind(tenant_id)
-            .fetch_all(&self.pool)
-            .await?)
+        on_pool!(self, |pool| {
+            let sql = sqlx::AssertSqlSafe(format!(
+                "SELECT {MAP_META_COLUMNS} FROM maps WHERE tenant_id = $1 ORDER BY seq"
+            ));
+            Ok(sqlx::query_as::<_, MapMeta>(sql)
+                .bind(tenant_id)
+                .fetch_all(pool)
+                .await?)
+        })
     }
 
     /// Up to `limit` of the tenant's maps after sequence number `after` (all when `None`)
@@ -985,24 +1252,38 @@ impl Store {
         labels: &[(&str, &str)],
         limit: usize,
     ) -> Result<Vec<MapMeta>, StoreError> {
-        // One bound condition per label: json_extract(labels, '$."key"') = value.
-        let conditions: String = labels
-            .iter()
-            .map(|_| " AND json_extract(labels, ?) = ?")
+        // One bound condition per label: the label's value (a JSON string) equals `value`.
+        // SQLite takes the key as a JSON path, PostgreSQL as an object key.
+        let backend = self.backend();
+        let conditions: String = (0..labels.len())
+            .map(|k| {
+                let (key, value) = (3 + 2 * k, 4 + 2 * k);
+                match backend {
+                    Backend::Sqlite => format!(" AND json_extract(labels, ${key}) = ${value}"),
+                    Backend::Postgres => format!(" AND (labels::jsonb ->> ${key}) = ${value}"),
+                }
+            })
             .collect();
-        let sql = sqlx::AssertSqlSafe(format!(
-            "SELECT {MAP_META_COLUMNS} FROM maps WHERE tenant_id = ? AND seq > ?{conditions} \
-             ORDER BY seq LIMIT ?"
-        ));
-        let mut q = sqlx::query_as::<_, MapMeta>(sql)
-            .bind(tenant_id)
-            .bind(after.unwrap_or(i64::MIN));
-        for (key, value) in labels {
-            q = q.bind(format!("$.\"{key}\"")).bind(*value);
-        }
-        Ok(q.bind(i64::try_from(limit).unwrap_or(i64::MAX))
-            .fetch_all(&self.pool)
-            .await?)
+        let limit_param = 3 + 2 * labels.len();
+        let sql = format!(
+            "SELECT {MAP_META_COLUMNS} FROM maps WHERE tenant_id = $1 AND seq > $2{conditions} \
+             ORDER BY seq LIMIT ${limit_param}"
+        );
+        on_pool!(self, |pool| {
+            let mut q = sqlx::query_as::<_, MapMeta>(sqlx::AssertSqlSafe(sql))
+                .bind(tenant_id)
+                .bind(after.unwrap_or(i64::MIN));
+            for (key, value) in labels {
+                let key = match backend {
+                    Backend::Sqlite => format!("$.\"{key}\""),
+                    Backend::Postgres => key.to_string(),
+                };
+                q = q.bind(key).bind(*value);
+            }
+            Ok(q.bind(i64::try_from(limit).unwrap_or(i64::MAX))
+                .fetch_all(pool)
+                .await?)
+        })
     }
 
     /// Renames a map and/or replaces its labels (JSON object); `None` leaves a field as it
@@ -1014,30 +1295,34 @@ impl Store {
         name: Option<&str>,
         labels: Option<&str>,
     ) -> Result<Option<MapMeta>, StoreError> {
-        let r = sqlx::query(
-            "UPDATE maps SET name = COALESCE(?, name), labels = COALESCE(?, labels) \
-             WHERE tenant_id = ? AND id = ?",
-        )
-        .bind(name)
-        .bind(labels)
-        .bind(tenant_id)
-        .bind(id)
-        .execute(&self.pool)
-        .await?;
-        if r.rows_affected() == 0 {
-            return Ok(None);
-        }
-        self.get_map(tenant_id, id).await
+        on_pool!(self, |pool| {
+            let r = sqlx::query(
+                "UPDATE maps SET name = COALESCE($1, name), labels = COALESCE($2, labels) \
+             WHERE tenant_id = $3 AND id = $4",
+            )
+            .bind(name)
+            .bind(labels)
+            .bind(tenant_id)
+            .bind(id)
+            .execute(pool)
+            .await?;
+            if r.rows_affected() == 0 {
+                return Ok(None);
+            }
+            self.get_map(tenant_id, id).await
+        })
     }
 
     /// Number of maps the tenant holds.
     pub async fn count_maps(&self, tenant_id: &str) -> Result<i64, StoreError> {
-        Ok(
-            sqlx::query_scalar("SELECT COUNT(*) FROM maps WHERE tenant_id = ?")
-                .bind(tenant_id)
-                .fetch_one(&self.pool)
-                .await?,
-        )
+        on_pool!(self, |pool| {
+            Ok(
+                sqlx::query_scalar("SELECT COUNT(*) FROM maps WHERE tenant_id = $1")
+                    .bind(tenant_id)
+                    .fetch_one(pool)
+                    .await?,
+            )
+        })
     }
 
     /// The map's geometry.
@@ -1046,14 +1331,18 @@ impl Store {
         tenant_id: &str,
         id: &str,
     ) -> Result<Option<PointCloud>, StoreError> {
-        let blob: Option<Vec<u8>> =
-            sqlx::query_scalar("SELECT cloud FROM maps WHERE tenant_id = ? AND id = ?")
-                .bind(tenant_id)
-                .bind(id)
-                .fetch_optional(&self.pool)
-                .await?;
-        blob.map(|b| codec::decode(&b).map_err(|e| StoreError::Corrupt(format!("map {id}: {e}"))))
+        on_pool!(self, |pool| {
+            let blob: Option<Vec<u8>> =
+                sqlx::query_scalar("SELECT cloud FROM maps WHERE tenant_id = $1 AND id = $2")
+                    .bind(tenant_id)
+                    .bind(id)
+                    .fetch_optional(pool)
+                    .await?;
+            blob.map(|b| {
+                codec::decode(&b).map_err(|e| StoreError::Corrupt(format!("map {id}: {e}")))
+            })
             .transpose()
+        })
     }
 
     /// The map's prepared cache, None when the map does not exist.
@@ -1062,20 +1351,22 @@ impl Store {
         tenant_id: &str,
         id: &str,
     ) -> Result<Option<StoredPrepared>, StoreError> {
-        let row = sqlx::query(
-            "SELECT prepared_options, prepared FROM maps WHERE tenant_id = ? AND id = ?",
-        )
-        .bind(tenant_id)
-        .bind(id)
-        .fetch_optional(&self.pool)
-        .await?;
-        row.map(|r| {
-            Ok(StoredPrepared {
-                options: r.try_get(0)?,
-                blob: r.try_get(1)?,
+        on_pool!(self, |pool| {
+            let row = sqlx::query(
+                "SELECT prepared_options, prepared FROM maps WHERE tenant_id = $1 AND id = $2",
+            )
+            .bind(tenant_id)
+            .bind(id)
+            .fetch_optional(pool)
+            .await?;
+            row.map(|r| {
+                Ok(StoredPrepared {
+                    options: r.try_get(0)?,
+                    blob: r.try_get(1)?,
+                })
             })
+            .transpose()
         })
-        .transpose()
     }
 
     /// Stores the prepared cache of a map (no-op when the map was deleted meanwhile).
@@ -1085,13 +1376,15 @@ impl Store {
         options: &str,
         blob: &[u8],
     ) -> Result<(), StoreError> {
-        sqlx::query("UPDATE maps SET prepared_options = ?, prepared = ? WHERE id = ?")
-            .bind(options)
-            .bind(blob)
-            .bind(id)
-            .execute(&self.pool)
-            .await?;
-        Ok(())
+        on_pool!(self, |pool| {
+            sqlx::query("UPDATE maps SET prepared_options = $1, prepared = $2 WHERE id = $3")
+                .bind(options)
+                .bind(blob)
+                .bind(id)
+                .execute(pool)
+                .await?;
+            Ok(())
+        })
     }
 
     /// `(map id, descriptor JSON)` of the tenant's maps, oldest first.
@@ -1099,33 +1392,38 @@ impl Store {
         &self,
         tenant_id: &str,
     ) -> Result<Vec<(String, String)>, StoreError> {
-        let rows = sqlx::query("SELECT id, descriptor FROM maps WHERE tenant_id = ? ORDER BY seq")
-            .bind(tenant_id)
-            .fetch_all(&self.pool)
-            .await?;
-        rows.into_iter()
-            .map(|r| Ok((r.try_get(0)?, r.try_get(1)?)))
-            .collect()
+        on_pool!(self, |pool| {
+            let rows =
+                sqlx::query("SELECT id, descriptor FROM maps WHERE tenant_id = $1 ORDER BY seq")
+                    .bind(tenant_id)
+                    .fetch_all(pool)
+                    .await?;
+            rows.into_iter()
+                .map(|r| Ok((r.try_get(0)?, r.try_get(1)?)))
+                .collect()
+        })
     }
 
     /// Deletes a map and (by cascade) its registrations; true when it existed.
     pub async fn delete_map(&self, tenant_id: &str, id: &str) -> Result<bool, StoreError> {
-        let mut tx = self.pool.begin().await?;
-        sqlx::query(
-            "DELETE FROM registrations WHERE tenant_id = ? AND (source_map_id = ? OR target_map_id = ?)",
+        on_pool!(self, |pool| {
+            let mut tx = pool.begin().await?;
+            sqlx::query(
+            "DELETE FROM registrations WHERE tenant_id = $1 AND (source_map_id = $2 OR target_map_id = $3)",
         )
         .bind(tenant_id)
         .bind(id)
         .bind(id)
         .execute(&mut *tx)
         .await?;
-        let r = sqlx::query("DELETE FROM maps WHERE tenant_id = ? AND id = ?")
-            .bind(tenant_id)
-            .bind(id)
-            .execute(&mut *tx)
-            .await?;
-        tx.commit().await?;
-        Ok(r.rows_affected() > 0)
+            let r = sqlx::query("DELETE FROM maps WHERE tenant_id = $1 AND id = $2")
+                .bind(tenant_id)
+                .bind(id)
+                .execute(&mut *tx)
+                .await?;
+            tx.commit().await?;
+            Ok(r.rows_affected() > 0)
+        })
     }
 
     // ---- registrations ----
@@ -1135,13 +1433,15 @@ impl Store {
         tenant_id: &str,
         id: &str,
     ) -> Result<Option<RegistrationRow>, StoreError> {
-        Ok(sqlx::query_as::<_, RegistrationRow>(
-            "SELECT * FROM registrations WHERE tenant_id = ? AND id = ?",
-        )
-        .bind(tenant_id)
-        .bind(id)
-        .fetch_optional(&self.pool)
-        .await?)
+        on_pool!(self, |pool| {
+            Ok(sqlx::query_as::<_, RegistrationRow>(
+                "SELECT * FROM registrations WHERE tenant_id = $1 AND id = $2",
+            )
+            .bind(tenant_id)
+            .bind(id)
+            .fetch_optional(pool)
+            .await?)
+        })
     }
 
     /// The graph's input, oldest first: the tenant's registrations between two stored maps that
@@ -1151,24 +1451,28 @@ impl Store {
         &self,
         tenant_id: &str,
     ) -> Result<Vec<RegistrationRow>, StoreError> {
-        Ok(sqlx::query_as::<_, RegistrationRow>(
-            "SELECT * FROM registrations WHERE tenant_id = ? \
-             AND (accepted = 1 OR tentative = 1 OR score > 0) \
+        on_pool!(self, |pool| {
+            Ok(sqlx::query_as::<_, RegistrationRow>(
+                "SELECT * FROM registrations WHERE tenant_id = $1 \
+             AND (accepted OR tentative OR score > 0) \
              AND source_map_id IS NOT NULL AND target_map_id IS NOT NULL ORDER BY created_at, id",
-        )
-        .bind(tenant_id)
-        .fetch_all(&self.pool)
-        .await?)
+            )
+            .bind(tenant_id)
+            .fetch_all(pool)
+            .await?)
+        })
     }
 
     /// Counts of all registrations and accepted ones (for metrics/tests).
     pub async fn count_registrations(&self, tenant_id: &str) -> Result<i64, StoreError> {
-        Ok(
-            sqlx::query_scalar("SELECT COUNT(*) FROM registrations WHERE tenant_id = ?")
-                .bind(tenant_id)
-                .fetch_one(&self.pool)
-                .await?,
-        )
+        on_pool!(self, |pool| {
+            Ok(
+                sqlx::query_scalar("SELECT COUNT(*) FROM registrations WHERE tenant_id = $1")
+                    .bind(tenant_id)
+                    .fetch_one(pool)
+                    .await?,
+            )
+        })
     }
 
     // ---- jobs ----
@@ -1227,94 +1531,120 @@ impl Store {
         max_attempts: u32,
         capacity: Option<Capacity>,
     ) -> Result<Enqueued<Vec<JobRow>>, StoreError> {
-        if batch.is_empty() {
-            return Ok(Enqueued::Job(Vec::new()));
-        }
-        let n = batch.len() as i64;
-        let (total, per_tenant) = capacity.map_or((i64::MAX, i64::MAX), |c| {
-            (
-                i64::try_from(c.total).unwrap_or(i64::MAX),
-                i64::try_from(c.per_tenant).unwrap_or(i64::MAX),
-            )
-        });
-        let now = now_ms();
-        let ids: Vec<String> = batch.iter().map(|_| new_id("job")).collect();
-        let mut tx = self.pool.begin().await?;
-        for (k, ((request, clouds), id)) in batch.iter().zip(&ids).enumerate() {
-            let r = if k == 0 {
-                sqlx::query(
-                    "INSERT INTO jobs (id, tenant_id, kind, state, request, attempts, \
-                     max_attempts, created_at, updated_at) \
-                     SELECT ?, ?, ?, 'queued', ?, 0, ?, ?, ? \
-                     WHERE (SELECT COUNT(*) FROM jobs WHERE state = 'queued') + ? <= ? \
-                     AND (SELECT COUNT(*) FROM jobs WHERE state = 'queued' AND tenant_id = ?) \
-                     + ? <= ?",
+        on_pool!(self, |pool| {
+            if batch.is_empty() {
+                return Ok(Enqueued::Job(Vec::new()));
+            }
+            let n = batch.len() as i64;
+            let (total, per_tenant) = capacity.map_or((i64::MAX, i64::MAX), |c| {
+                (
+                    i64::try_from(c.total).unwrap_or(i64::MAX),
+                    i64::try_from(c.per_tenant).unwrap_or(i64::MAX),
                 )
-                .bind(id)
-                .bind(tenant_id)
-                .bind(kind)
-                .bind(*request)
-                .bind(i64::from(max_attempts))
-                .bind(now)
-                .bind(now)
-                .bind(n)
-                .bind(total)
-                .bind(tenant_id)
-                .bind(n)
-                .bind(per_tenant)
-                .execute(&mut *tx)
-                .await?
-            } else {
-                sqlx::query(
+            });
+            let now = now_ms();
+            let ids: Vec<String> = batch.iter().map(|_| new_id("job")).collect();
+            // The first insert checks the bounds for the whole batch. SQLite generates the map
+            // columns from the request; PostgreSQL stores them with the insert (the migration says
+            // why), and takes the queue's advisory lock first, as its statements do not lock the
+            // table they count.
+            let (first, rest) = match self.backend() {
+                Backend::Sqlite => (
                     "INSERT INTO jobs (id, tenant_id, kind, state, request, attempts, \
-                     max_attempts, created_at, updated_at) \
-                     VALUES (?, ?, ?, 'queued', ?, 0, ?, ?, ?)",
-                )
-                .bind(id)
-                .bind(tenant_id)
-                .bind(kind)
-                .bind(*request)
-                .bind(i64::from(max_attempts))
-                .bind(now)
-                .bind(now)
-                .execute(&mut *tx)
-                .await?
+                 max_attempts, created_at, updated_at) \
+                 SELECT $1, $2, $3, 'queued', $4, 0, $5, $6, $7 \
+                 WHERE (SELECT COUNT(*) FROM jobs WHERE state = 'queued') + $8 <= $9 \
+                 AND (SELECT COUNT(*) FROM jobs WHERE state = 'queued' AND tenant_id = $10) \
+                 + $11 <= $12",
+                    "INSERT INTO jobs (id, tenant_id, kind, state, request, attempts, \
+                 max_attempts, created_at, updated_at) \
+                 VALUES ($1, $2, $3, 'queued', $4, 0, $5, $6, $7)",
+                ),
+                Backend::Postgres => (
+                    "INSERT INTO jobs (id, tenant_id, kind, state, request, attempts, \
+                 max_attempts, created_at, updated_at, source_map_id, target_map_id) \
+                 SELECT $1, $2, $3, 'queued', $4, 0, $5, $6, $7, \
+                 convert_from($4, 'UTF8')::jsonb ->> 'source_map_id', \
+                 convert_from($4, 'UTF8')::jsonb ->> 'target_map_id' \
+                 WHERE (SELECT COUNT(*) FROM jobs WHERE state = 'queued') + $8 <= $9 \
+                 AND (SELECT COUNT(*) FROM jobs WHERE state = 'queued' AND tenant_id = $10) \
+                 + $11 <= $12",
+                    "INSERT INTO jobs (id, tenant_id, kind, state, request, attempts, \
+                 max_attempts, created_at, updated_at, source_map_id, target_map_id) \
+                 VALUES ($1, $2, $3, 'queued', $4, 0, $5, $6, $7, \
+                 convert_from($4, 'UTF8')::jsonb ->> 'source_map_id', \
+                 convert_from($4, 'UTF8')::jsonb ->> 'target_map_id')",
+                ),
             };
-            if r.rows_affected() == 0 {
-                // Which bound: the tenant's when it alone is over.
-                let tenant_queued: i64 = sqlx::query_scalar(
-                    "SELECT COUNT(*) FROM jobs WHERE state = 'queued' AND tenant_id = ?",
-                )
-                .bind(tenant_id)
-                .fetch_one(&mut *tx)
-                .await?;
-                tx.rollback().await?;
-                let (capacity, bound) = match capacity {
-                    Some(c) if tenant_queued + n > per_tenant => (c.per_tenant, QueueBound::Tenant),
-                    Some(c) => (c.total, QueueBound::Total),
-                    None => (0, QueueBound::Total),
+            let mut tx = pool.begin().await?;
+            if let Some(lock) = self.tenant_lock() {
+                sqlx::query(lock).bind("queue").execute(&mut *tx).await?;
+            }
+            for (k, ((request, clouds), id)) in batch.iter().zip(&ids).enumerate() {
+                let r = if k == 0 {
+                    sqlx::query(first)
+                        .bind(id)
+                        .bind(tenant_id)
+                        .bind(kind.as_str())
+                        .bind(*request)
+                        .bind(i64::from(max_attempts))
+                        .bind(now)
+                        .bind(now)
+                        .bind(n)
+                        .bind(total)
+                        .bind(tenant_id)
+                        .bind(n)
+                        .bind(per_tenant)
+                        .execute(&mut *tx)
+                        .await?
+                } else {
+                    sqlx::query(rest)
+                        .bind(id)
+                        .bind(tenant_id)
+                        .bind(kind.as_str())
+                        .bind(*request)
+                        .bind(i64::from(max_attempts))
+                        .bind(now)
+                        .bind(now)
+                        .execute(&mut *tx)
+                        .await?
                 };
-                return Ok(Enqueued::Full { capacity, bound });
-            }
-            for (slot, cloud) in clouds.iter() {
-                sqlx::query("INSERT INTO job_clouds (job_id, slot, cloud) VALUES (?, ?, ?)")
-                    .bind(id)
-                    .bind(slot)
-                    .bind(codec::encode(cloud))
-                    .execute(&mut *tx)
+                if r.rows_affected() == 0 {
+                    // Which bound: the tenant's when it alone is over.
+                    let tenant_queued: i64 = sqlx::query_scalar(
+                        "SELECT COUNT(*) FROM jobs WHERE state = 'queued' AND tenant_id = $1",
+                    )
+                    .bind(tenant_id)
+                    .fetch_one(&mut *tx)
                     .await?;
+                    tx.rollback().await?;
+                    let (capacity, bound) = match capacity {
+                        Some(c) if tenant_queued + n > per_tenant => {
+                            (c.per_tenant, QueueBound::Tenant)
+                        }
+                        Some(c) => (c.total, QueueBound::Total),
+                        None => (0, QueueBound::Total),
+                    };
+                    return Ok(Enqueued::Full { capacity, bound });
+                }
+                for (slot, cloud) in clouds.iter() {
+                    sqlx::query("INSERT INTO job_clouds (job_id, slot, cloud) VALUES ($1, $2, $3)")
+                        .bind(id)
+                        .bind(slot)
+                        .bind(codec::encode(cloud))
+                        .execute(&mut *tx)
+                        .await?;
+                }
             }
-        }
-        tx.commit().await?;
-        let mut jobs = Vec::with_capacity(ids.len());
-        for id in &ids {
-            jobs.push(
-                self.get_job_any(id).await?.ok_or_else(|| {
+            tx.commit().await?;
+            let mut jobs = Vec::with_capacity(ids.len());
+            for id in &ids {
+                jobs.push(self.get_job_any(id).await?.ok_or_else(|| {
                     StoreError::Corrupt(format!("job {id} vanished after insert"))
-                })?,
-            );
-        }
-        Ok(Enqueued::Job(jobs))
+                })?);
+            }
+            Ok(Enqueued::Job(jobs))
+        })
     }
 
     /// Claims a queued job (or a running one whose lease expired): marks it running with a
@@ -1324,120 +1654,147 @@ impl Store {
     ///
     /// A running job whose lease expired after its last attempt (its process died each time:
     /// a job that crashes the server is not retried forever) becomes failed instead.
+    ///
+    /// On PostgreSQL several processes claim from one queue: the candidate row is locked with
+    /// `FOR UPDATE SKIP LOCKED`, so two claims never take one job and neither waits for the
+    /// other's row.
     pub async fn claim_job(&self, lease: Duration) -> Result<Option<JobRow>, StoreError> {
-        let now = now_ms();
-        let until = now + lease.as_millis() as i64;
-        let mut tx = self.pool.begin().await?;
-        fail_spent(
-            &mut tx,
-            now,
-            Some(now),
-            "lease expired on the last attempt (the process running it stopped)",
-        )
-        .await?;
-        let claimed = sqlx::query_as::<_, JobRow>(
-            "UPDATE jobs SET state = 'running', lease_until = ?, attempts = attempts + 1, \
-             updated_at = ? \
+        let claim = self.dialect(
+            "UPDATE jobs SET state = 'running', lease_until = $1, attempts = attempts + 1, \
+             updated_at = $2 \
              WHERE id = (SELECT j.id FROM jobs j WHERE j.state = 'queued' \
-                         OR (j.state = 'running' AND j.lease_until < ?) \
+                         OR (j.state = 'running' AND j.lease_until < $3) \
                          ORDER BY (SELECT COUNT(*) FROM jobs r WHERE r.tenant_id = j.tenant_id \
-                                   AND r.state = 'running' AND r.lease_until >= ?), \
+                                   AND r.state = 'running' AND r.lease_until >= $4), \
                                   j.created_at, j.id LIMIT 1) \
              RETURNING *",
-        )
-        .bind(until)
-        .bind(now)
-        .bind(now)
-        .bind(now)
-        .fetch_optional(&mut *tx)
-        .await?;
-        tx.commit().await?;
-        Ok(claimed)
+            "UPDATE jobs SET state = 'running', lease_until = $1, attempts = attempts + 1, \
+             updated_at = $2 \
+             WHERE id = (SELECT j.id FROM jobs j WHERE j.state = 'queued' \
+                         OR (j.state = 'running' AND j.lease_until < $3) \
+                         ORDER BY (SELECT COUNT(*) FROM jobs r WHERE r.tenant_id = j.tenant_id \
+                                   AND r.state = 'running' AND r.lease_until >= $4), \
+                                  j.created_at, j.id LIMIT 1 FOR UPDATE SKIP LOCKED) \
+             RETURNING *",
+        );
+        on_pool!(self, |pool| {
+            let now = now_ms();
+            let until = now + lease.as_millis() as i64;
+            let mut tx = pool.begin().await?;
+            fail_spent!(
+                tx,
+                now,
+                Some(now),
+                "lease expired on the last attempt (the process running it stopped)",
+            )
+            .await?;
+            let claimed = sqlx::query_as::<_, JobRow>(claim)
+                .bind(until)
+                .bind(now)
+                .bind(now)
+                .bind(now)
+                .fetch_optional(&mut *tx)
+                .await?;
+            tx.commit().await?;
+            Ok(claimed)
+        })
     }
 
     /// Extends a running job's lease.
     pub async fn extend_lease(&self, id: &str, lease: Duration) -> Result<(), StoreError> {
-        let now = now_ms();
-        sqlx::query(
-            "UPDATE jobs SET lease_until = ?, updated_at = ? WHERE id = ? AND state = 'running'",
+        on_pool!(self, |pool| {
+            let now = now_ms();
+            sqlx::query(
+            "UPDATE jobs SET lease_until = $1, updated_at = $2 WHERE id = $3 AND state = 'running'",
         )
         .bind(now + lease.as_millis() as i64)
         .bind(now)
         .bind(id)
-        .execute(&self.pool)
+        .execute(pool)
         .await?;
-        Ok(())
+            Ok(())
+        })
     }
 
     /// The inline clouds of a job, by slot.
     pub async fn job_clouds(&self, job_id: &str) -> Result<Vec<(i64, PointCloud)>, StoreError> {
-        let rows = sqlx::query("SELECT slot, cloud FROM job_clouds WHERE job_id = ? ORDER BY slot")
-            .bind(job_id)
-            .fetch_all(&self.pool)
-            .await?;
-        rows.into_iter()
-            .map(|r| {
-                let slot: i64 = r.try_get(0)?;
-                let blob: Vec<u8> = r.try_get(1)?;
-                let cloud = codec::decode(&blob)
-                    .map_err(|e| StoreError::Corrupt(format!("job {job_id} cloud {slot}: {e}")))?;
-                Ok((slot, cloud))
-            })
-            .collect()
+        on_pool!(self, |pool| {
+            let rows =
+                sqlx::query("SELECT slot, cloud FROM job_clouds WHERE job_id = $1 ORDER BY slot")
+                    .bind(job_id)
+                    .fetch_all(pool)
+                    .await?;
+            rows.into_iter()
+                .map(|r| {
+                    let slot: i64 = r.try_get(0)?;
+                    let blob: Vec<u8> = r.try_get(1)?;
+                    let cloud = codec::decode(&blob).map_err(|e| {
+                        StoreError::Corrupt(format!("job {job_id} cloud {slot}: {e}"))
+                    })?;
+                    Ok((slot, cloud))
+                })
+                .collect()
+        })
     }
 
-    /// Stores the registration and marks the job done, in one transaction. A job that is no
-    /// longer running (re-queued at shutdown, or reclaimed) is not touched and nothing is stored;
-    /// returns false then. Registrations naming a map deleted meanwhile are stored without it.
+    /// Stores the registration and marks the job done, in one transaction, if the job is still
+    /// running the claim that counted `attempt`. A job that is no longer running (re-queued at
+    /// shutdown) or was claimed again after its lease expired (by this or another replica) is not
+    /// touched and nothing is stored; returns false then, so a slow worker can never add a second
+    /// registration for one job. Registrations naming a map deleted meanwhile are stored without
+    /// it.
     pub async fn complete_job(
         &self,
         job_id: &str,
+        attempt: i64,
         reg: &RegistrationRow,
     ) -> Result<bool, StoreError> {
-        let mut tx = self.pool.begin().await?;
-        let r = sqlx::query(
-            "UPDATE jobs SET state = 'done', registration_id = ?, lease_until = NULL, error = '', \
-             updated_at = ? WHERE id = ? AND state = 'running'",
+        on_pool!(self, |pool| {
+            let mut tx = pool.begin().await?;
+            let r = sqlx::query(
+            "UPDATE jobs SET state = 'done', registration_id = $1, lease_until = NULL, error = '', \
+             updated_at = $2 WHERE id = $3 AND state = 'running' AND attempts = $4",
         )
         .bind(&reg.id)
         .bind(now_ms())
         .bind(job_id)
+        .bind(attempt)
         .execute(&mut *tx)
         .await?;
-        if r.rows_affected() == 0 {
-            tx.rollback().await?;
-            return Ok(false);
-        }
-        let mut source = reg.source_map_id.clone();
-        let mut target = reg.target_map_id.clone();
-        for side in [&mut source, &mut target] {
-            if let Some(id) = side.as_ref() {
-                let n: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM maps WHERE id = ?")
-                    .bind(id)
-                    .fetch_one(&mut *tx)
-                    .await?;
-                if n == 0 {
-                    *side = None;
+            if r.rows_affected() == 0 {
+                tx.rollback().await?;
+                return Ok(false);
+            }
+            let mut source = reg.source_map_id.clone();
+            let mut target = reg.target_map_id.clone();
+            for side in [&mut source, &mut target] {
+                if let Some(id) = side.as_ref() {
+                    let n: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM maps WHERE id = $1")
+                        .bind(id)
+                        .fetch_one(&mut *tx)
+                        .await?;
+                    if n == 0 {
+                        *side = None;
+                    }
                 }
             }
-        }
-        // A registration whose map vanished cannot be a graph edge.
-        let both_kept = source.is_some() == reg.source_map_id.is_some()
-            && target.is_some() == reg.target_map_id.is_some();
-        let accepted = reg.accepted && both_kept;
-        let tentative = reg.tentative && both_kept;
-        sqlx::query(
+            // A registration whose map vanished cannot be a graph edge.
+            let both_kept = source.is_some() == reg.source_map_id.is_some()
+                && target.is_some() == reg.target_map_id.is_some();
+            let accepted = reg.accepted && both_kept;
+            let tentative = reg.tentative && both_kept;
+            sqlx::query(
             "INSERT INTO registrations (id, tenant_id, source_map_id, target_map_id, origin, mode, \
              method, model_version, scale, qw, qx, qy, qz, tx, ty, tz, correspondences, inliers, \
              inlier_ratio, overlap, accepted, reason, source_points, target_points, timings, \
-             candidates, created_at, score, tentative) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, \
-             ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+             candidates, created_at, score, tentative) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, \
+             $12, $13, $14, $15, $16, $17, $18, $19, $20, $21, $22, $23, $24, $25, $26, $27, $28, $29)",
         )
         .bind(&reg.id)
         .bind(&reg.tenant_id)
         .bind(&source)
         .bind(&target)
-        .bind(reg.origin)
+        .bind(reg.origin.as_str())
         .bind(reg.mode.as_str())
         .bind(reg.method.encode())
         .bind(&reg.model_version)
@@ -1464,95 +1821,110 @@ impl Store {
         .bind(tentative)
         .execute(&mut *tx)
         .await?;
-        sqlx::query("DELETE FROM job_clouds WHERE job_id = ?")
-            .bind(job_id)
-            .execute(&mut *tx)
-            .await?;
-        tx.commit().await?;
-        Ok(true)
+            sqlx::query("DELETE FROM job_clouds WHERE job_id = $1")
+                .bind(job_id)
+                .execute(&mut *tx)
+                .await?;
+            tx.commit().await?;
+            Ok(true)
+        })
     }
 
     /// Records a failed attempt: back to queued while attempts remain and `retry`, else failed.
     pub async fn fail_job(&self, job_id: &str, error: &str, retry: bool) -> Result<(), StoreError> {
-        let mut tx = self.pool.begin().await?;
-        sqlx::query(
-            "UPDATE jobs SET state = CASE WHEN ? AND attempts < max_attempts THEN 'queued' \
-             ELSE 'failed' END, error = ?, lease_until = NULL, updated_at = ? \
-             WHERE id = ? AND state = 'running'",
-        )
-        .bind(retry)
-        .bind(error)
-        .bind(now_ms())
-        .bind(job_id)
-        .execute(&mut *tx)
-        .await?;
-        // A job that will not run again keeps no geometry.
-        sqlx::query(
-            "DELETE FROM job_clouds WHERE job_id = ? \
-             AND (SELECT state FROM jobs WHERE id = ?) = 'failed'",
-        )
-        .bind(job_id)
-        .bind(job_id)
-        .execute(&mut *tx)
-        .await?;
-        tx.commit().await?;
-        Ok(())
+        on_pool!(self, |pool| {
+            let mut tx = pool.begin().await?;
+            sqlx::query(
+                "UPDATE jobs SET state = CASE WHEN $1 AND attempts < max_attempts THEN 'queued' \
+             ELSE 'failed' END, error = $2, lease_until = NULL, updated_at = $3 \
+             WHERE id = $4 AND state = 'running'",
+            )
+            .bind(retry)
+            .bind(error)
+            .bind(now_ms())
+            .bind(job_id)
+            .execute(&mut *tx)
+            .await?;
+            // A job that will not run again keeps no geometry.
+            sqlx::query(
+                "DELETE FROM job_clouds WHERE job_id = $1 \
+             AND (SELECT state FROM jobs WHERE id = $2) = 'failed'",
+            )
+            .bind(job_id)
+            .bind(job_id)
+            .execute(&mut *tx)
+            .await?;
+            tx.commit().await?;
+            Ok(())
+        })
     }
 
     /// Puts a running job back in the queue without counting the attempt (shutdown).
     pub async fn requeue_job(&self, job_id: &str) -> Result<(), StoreError> {
-        sqlx::query(
-            "UPDATE jobs SET state = 'queued', lease_until = NULL, attempts = MAX(attempts - 1, 0), \
-             updated_at = ? WHERE id = ? AND state = 'running'",
-        )
-        .bind(now_ms())
-        .bind(job_id)
-        .execute(&self.pool)
-        .await?;
-        Ok(())
+        on_pool!(self, |pool| {
+            sqlx::query(self.dialect(
+                "UPDATE jobs SET state = 'queued', lease_until = NULL, \
+                 attempts = MAX(attempts - 1, 0), updated_at = $1 \
+                 WHERE id = $2 AND state = 'running'",
+                "UPDATE jobs SET state = 'queued', lease_until = NULL, \
+                 attempts = GREATEST(attempts - 1, 0), updated_at = $1 \
+                 WHERE id = $2 AND state = 'running'",
+            ))
+            .bind(now_ms())
+            .bind(job_id)
+            .execute(pool)
+            .await?;
+            Ok(())
+        })
     }
 
     /// Re-queues every running job (at start-up of the only process using this SQLite file,
     /// nothing can still be running them) that has attempts left; one whose last attempt was
     /// interrupted fails, so a job that kills the process is not run at every start. Returns
     /// how many were re-queued.
+    ///
+    /// On PostgreSQL other processes may be running those jobs, so nothing is re-queued here:
+    /// a job whose process died is claimed again when its lease expires ([`Store::claim_job`]).
     pub async fn requeue_all_running(&self) -> Result<u64, StoreError> {
-        let mut tx = self.pool.begin().await?;
-        let now = now_ms();
-        fail_spent(
-            &mut tx,
-            now,
-            None,
-            "the process stopped during its last attempt",
-        )
-        .await?;
-        let r = sqlx::query(
-            "UPDATE jobs SET state = 'queued', lease_until = NULL, updated_at = ? WHERE state = 'running'",
+        if self.backend() == Backend::Postgres {
+            return Ok(0);
+        }
+        on_pool!(self, |pool| {
+            let mut tx = pool.begin().await?;
+            let now = now_ms();
+            fail_spent!(tx, now, None, "the process stopped during its last attempt",).await?;
+            let r = sqlx::query(
+            "UPDATE jobs SET state = 'queued', lease_until = NULL, updated_at = $1 WHERE state = 'running'",
         )
         .bind(now)
         .execute(&mut *tx)
         .await?;
-        tx.commit().await?;
-        Ok(r.rows_affected())
+            tx.commit().await?;
+            Ok(r.rows_affected())
+        })
     }
 
     pub async fn get_job(&self, tenant_id: &str, id: &str) -> Result<Option<JobRow>, StoreError> {
-        Ok(
-            sqlx::query_as::<_, JobRow>("SELECT * FROM jobs WHERE tenant_id = ? AND id = ?")
-                .bind(tenant_id)
-                .bind(id)
-                .fetch_optional(&self.pool)
-                .await?,
-        )
+        on_pool!(self, |pool| {
+            Ok(
+                sqlx::query_as::<_, JobRow>("SELECT * FROM jobs WHERE tenant_id = $1 AND id = $2")
+                    .bind(tenant_id)
+                    .bind(id)
+                    .fetch_optional(pool)
+                    .await?,
+            )
+        })
     }
 
     async fn get_job_any(&self, id: &str) -> Result<Option<JobRow>, StoreError> {
-        Ok(
-            sqlx::query_as::<_, JobRow>("SELECT * FROM jobs WHERE id = ?")
-                .bind(id)
-                .fetch_optional(&self.pool)
-                .await?,
-        )
+        on_pool!(self, |pool| {
+            Ok(
+                sqlx::query_as::<_, JobRow>("SELECT * FROM jobs WHERE id = $1")
+                    .bind(id)
+                    .fetch_optional(pool)
+                    .await?,
+            )
+        })
     }
 
     /// Up to `limit` jobs matching `filter`, newest first (by creation time, then id), after
@@ -1563,57 +1935,77 @@ impl Store {
         after: Option<(i64, &str)>,
         limit: usize,
     ) -> Result<Vec<JobRow>, StoreError> {
+        // Parameters are numbered in the order they are bound below.
         let mut conditions = String::from("1 = 1");
+        let mut n = 0;
+        let mut param = || {
+            n += 1;
+            format!("${n}")
+        };
         if filter.tenant_id.is_some() {
-            conditions.push_str(" AND tenant_id = ?");
+            conditions.push_str(&format!(" AND tenant_id = {}", param()));
         }
         if filter.state.is_some() {
-            conditions.push_str(" AND state = ?");
+            conditions.push_str(&format!(" AND state = {}", param()));
         }
         if filter.map_id.is_some() {
-            conditions.push_str(" AND (source_map_id = ? OR target_map_id = ?)");
+            let (a, b) = (param(), param());
+            conditions.push_str(&format!(
+                " AND (source_map_id = {a} OR target_map_id = {b})"
+            ));
         }
         if after.is_some() {
-            conditions.push_str(" AND (created_at, id) < (?, ?)");
+            let (a, b) = (param(), param());
+            conditions.push_str(&format!(" AND (created_at, id) < ({a}, {b})"));
         }
-        let sql = sqlx::AssertSqlSafe(format!(
-            "SELECT * FROM jobs WHERE {conditions} ORDER BY created_at DESC, id DESC LIMIT ?"
-        ));
-        let mut q = sqlx::query_as::<_, JobRow>(sql);
-        if let Some(t) = filter.tenant_id {
-            q = q.bind(t);
-        }
-        if let Some(s) = filter.state {
-            q = q.bind(s);
-        }
-        if let Some(m) = filter.map_id {
-            q = q.bind(m).bind(m);
-        }
-        if let Some((created_at, id)) = after {
-            q = q.bind(created_at).bind(id);
-        }
-        Ok(q.bind(i64::try_from(limit).unwrap_or(i64::MAX))
-            .fetch_all(&self.pool)
-            .await?)
+        let limit_param = param();
+        let sql = format!(
+            "SELECT * FROM jobs WHERE {conditions} ORDER BY created_at DESC, id DESC \
+             LIMIT {limit_param}"
+        );
+        on_pool!(self, |pool| {
+            let mut q = sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(sql.clone()));
+            if let Some(t) = filter.tenant_id {
+                q = q.bind(t);
+            }
+            if let Some(s) = filter.state {
+                q = q.bind(s.as_str());
+            }
+            if let Some(m) = filter.map_id {
+                q = q.bind(m).bind(m);
+            }
+            if let Some((created_at, id)) = after {
+                q = q.bind(created_at).bind(id);
+            }
+            Ok(q.bind(i64::try_from(limit).unwrap_or(i64::MAX))
+                .fetch_all(pool)
+                .await?)
+        })
     }
 
     /// `(queued, running)` job counts.
     pub async fn job_counts(&self) -> Result<(i64, i64), StoreError> {
-        let row = sqlx::query(
-            "SELECT COALESCE(SUM(state = 'queued'), 0), COALESCE(SUM(state = 'running'), 0) FROM jobs",
-        )
-        .fetch_one(&self.pool)
-        .await?;
-        Ok((row.try_get(0)?, row.try_get(1)?))
+        on_pool!(self, |pool| {
+            let row = sqlx::query(
+                "SELECT COUNT(*) FILTER (WHERE state = 'queued'), \
+             COUNT(*) FILTER (WHERE state = 'running') FROM jobs",
+            )
+            .fetch_one(pool)
+            .await?;
+            Ok((row.try_get(0)?, row.try_get(1)?))
+        })
     }
 
     /// Total maps and registrations in the store (for /metrics).
     pub async fn totals(&self) -> Result<(i64, i64), StoreError> {
-        let row =
-            sqlx::query("SELECT (SELECT COUNT(*) FROM maps), (SELECT COUNT(*) FROM registrations)")
-                .fetch_one(&self.pool)
-                .await?;
-        Ok((row.try_get(0)?, row.try_get(1)?))
+        on_pool!(self, |pool| {
+            let row = sqlx::query(
+                "SELECT (SELECT COUNT(*) FROM maps), (SELECT COUNT(*) FROM registrations)",
+            )
+            .fetch_one(pool)
+            .await?;
+            Ok((row.try_get(0)?, row.try_get(1)?))
+        })
     }
 }
 
@@ -1624,6 +2016,17 @@ mod tests {
 
     async fn mem() -> Store {
         Store::open("sqlite::memory:").await.unwrap()
+    }
+
+    /// The stores a backend-neutral test runs on: SQLite in memory, and a fresh PostgreSQL
+    /// database when [`TEST_POSTGRES_ENV`] names a server.
+    async fn stores() -> Vec<Store> {
+        let mut all = vec![mem().await];
+        if let Ok(server) = std::env::var(TEST_POSTGRES_ENV) {
+            let url = create_test_database(&server).await.unwrap();
+            all.push(Store::open(&url).await.unwrap());
+        }
+        all
     }
 
     fn cloud(n: usize) -> PointCloud {
@@ -1659,134 +2062,137 @@ mod tests {
 
     #[tokio::test]
     async fn one_tenant_cannot_fill_the_queue_and_batches_fit_whole_or_not_at_all() {
-        let s = mem().await;
-        let a = s.create_tenant("a").await.unwrap();
-        let b = s.create_tenant("b").await.unwrap();
-        let c = Some(cap(5, 3));
-        let three = vec![b"{}".to_vec(); 3];
-        assert!(matches!(
-            s.enqueue_jobs(&a.id, JobKind::Register, &three, 2, c).await.unwrap(),
-            Enqueued::Job(jobs) if jobs.len() == 3
-        ));
-        // A's fourth job is over its own bound; B still has room.
-        let e = s
-            .enqueue_job(&a.id, JobKind::Register, b"{}", &[], 2, c)
-            .await
-            .unwrap();
-        assert!(matches!(
-            e,
-            Enqueued::Full {
-                capacity: 3,
-                bound: QueueBound::Tenant
-            }
-        ));
-        // Three more of B's would pass B's bound of 3 but not the total of 5: none is queued.
-        let e = s
-            .enqueue_jobs(&b.id, JobKind::Register, &three, 2, c)
-            .await
-            .unwrap();
-        assert!(matches!(
-            e,
-            Enqueued::Full {
-                capacity: 5,
-                bound: QueueBound::Total
-            }
-        ));
-        assert_eq!(s.job_counts().await.unwrap(), (3, 0));
-        let two = vec![b"{}".to_vec(); 2];
-        assert!(matches!(
-            s.enqueue_jobs(&b.id, JobKind::Register, &two, 2, c).await.unwrap(),
-            Enqueued::Job(jobs) if jobs.len() == 2
-        ));
-        assert_eq!(s.job_counts().await.unwrap(), (5, 0));
+        for s in stores().await {
+            let a = s.create_tenant("a").await.unwrap();
+            let b = s.create_tenant("b").await.unwrap();
+            let c = Some(cap(5, 3));
+            let three = vec![b"{}".to_vec(); 3];
+            assert!(matches!(
+                s.enqueue_jobs(&a.id, JobKind::Register, &three, 2, c).await.unwrap(),
+                Enqueued::Job(jobs) if jobs.len() == 3
+            ));
+            // A's fourth job is over its own bound; B still has room.
+            let e = s
+                .enqueue_job(&a.id, JobKind::Register, b"{}", &[], 2, c)
+                .await
+                .unwrap();
+            assert!(matches!(
+                e,
+                Enqueued::Full {
+                    capacity: 3,
+                    bound: QueueBound::Tenant
+                }
+            ));
+            // Three more of B's would pass B's bound of 3 but not the total of 5: none is queued.
+            let e = s
+                .enqueue_jobs(&b.id, JobKind::Register, &three, 2, c)
+                .await
+                .unwrap();
+            assert!(matches!(
+                e,
+                Enqueued::Full {
+                    capacity: 5,
+                    bound: QueueBound::Total
+                }
+            ));
+            assert_eq!(s.job_counts().await.unwrap(), (3, 0));
+            let two = vec![b"{}".to_vec(); 2];
+            assert!(matches!(
+                s.enqueue_jobs(&b.id, JobKind::Register, &two, 2, c).await.unwrap(),
+                Enqueued::Job(jobs) if jobs.len() == 2
+            ));
+            assert_eq!(s.job_counts().await.unwrap(), (5, 0));
+        }
     }
 
     #[tokio::test]
     async fn claims_go_to_the_tenant_with_the_fewest_running_jobs() {
-        let s = mem().await;
-        let a = s.create_tenant("a").await.unwrap();
-        let b = s.create_tenant("b").await.unwrap();
-        let lease = Duration::from_secs(30);
-        let flood = vec![b"{}".to_vec(); 4];
-        s.enqueue_jobs(&a.id, JobKind::Register, &flood, 2, None)
-            .await
-            .unwrap();
-        let first = s.claim_job(lease).await.unwrap().unwrap();
-        assert_eq!(first.tenant_id, a.id);
-        // B's job, queued after all of A's, goes before A's remaining ones.
-        s.enqueue_job(&b.id, JobKind::Register, b"{}", &[], 2, None)
-            .await
-            .unwrap();
-        let second = s.claim_job(lease).await.unwrap().unwrap();
-        assert_eq!(second.tenant_id, b.id);
-        // Both have one running: the oldest again.
-        let third = s.claim_job(lease).await.unwrap().unwrap();
-        assert_eq!(third.tenant_id, a.id);
+        for s in stores().await {
+            let a = s.create_tenant("a").await.unwrap();
+            let b = s.create_tenant("b").await.unwrap();
+            let lease = Duration::from_secs(30);
+            let flood = vec![b"{}".to_vec(); 4];
+            s.enqueue_jobs(&a.id, JobKind::Register, &flood, 2, None)
+                .await
+                .unwrap();
+            let first = s.claim_job(lease).await.unwrap().unwrap();
+            assert_eq!(first.tenant_id, a.id);
+            // B's job, queued after all of A's, goes before A's remaining ones.
+            s.enqueue_job(&b.id, JobKind::Register, b"{}", &[], 2, None)
+                .await
+                .unwrap();
+            let second = s.claim_job(lease).await.unwrap().unwrap();
+            assert_eq!(second.tenant_id, b.id);
+            // Both have one running: the oldest again.
+            let third = s.claim_job(lease).await.unwrap().unwrap();
+            assert_eq!(third.tenant_id, a.id);
+        }
     }
 
     /// Jobs list newest first, a page at a time, filtered by tenant, state and map (read from
     /// the stored request), and a page token skips exactly the jobs already listed.
     #[tokio::test]
     async fn jobs_list_by_tenant_state_and_map() {
-        let s = mem().await;
-        let a = s.create_tenant("a").await.unwrap();
-        let b = s.create_tenant("b").await.unwrap();
-        let req = |src: &str, dst: &str| {
-            format!(r#"{{"source_map_id":"{src}","target_map_id":"{dst}"}}"#).into_bytes()
-        };
-        let batch = vec![req("m1", "m2"), req("m3", "m1"), req("m3", "m2")];
-        s.enqueue_jobs(&a.id, JobKind::Register, &batch, 2, None)
-            .await
-            .unwrap();
-        s.enqueue_job(&b.id, JobKind::Register, b"{}", &[], 2, None)
-            .await
-            .unwrap();
-        let claimed = s.claim_job(Duration::from_secs(30)).await.unwrap().unwrap();
-        let of_a = JobFilter {
-            tenant_id: Some(&a.id),
-            ..JobFilter::default()
-        };
-        let all = s.list_jobs(&of_a, None, 10).await.unwrap();
-        assert_eq!(all.len(), 3);
-        assert!(all
-            .windows(2)
-            .all(|w| (w[0].created_at, &w[0].id) > (w[1].created_at, &w[1].id)));
-        let with_m1 = JobFilter {
-            map_id: Some("m1"),
-            ..of_a
-        };
-        let mut ids: Vec<_> = s
-            .list_jobs(&with_m1, None, 10)
-            .await
-            .unwrap()
-            .into_iter()
-            .map(|j| (j.source_map_id.unwrap(), j.target_map_id.unwrap()))
-            .collect();
-        ids.sort();
-        assert_eq!(
-            ids,
-            [("m1".into(), "m2".into()), ("m3".into(), "m1".into())]
-        );
-        let running = JobFilter {
-            state: Some(JobState::Running),
-            ..JobFilter::default()
-        };
-        let r = s.list_jobs(&running, None, 10).await.unwrap();
-        assert_eq!(r.len(), 1);
-        assert_eq!(r[0].id, claimed.id);
-        // Every tenant's, two pages of two.
-        let everyone = JobFilter::default();
-        let p1 = s.list_jobs(&everyone, None, 2).await.unwrap();
-        let last = p1.last().unwrap();
-        let p2 = s
-            .list_jobs(&everyone, Some((last.created_at, &last.id)), 2)
-            .await
-            .unwrap();
-        assert_eq!(p2.len(), 2);
-        let mut seen: Vec<_> = p1.iter().chain(&p2).map(|j| j.id.clone()).collect();
-        seen.sort();
-        seen.dedup();
-        assert_eq!(seen.len(), 4);
+        for s in stores().await {
+            let a = s.create_tenant("a").await.unwrap();
+            let b = s.create_tenant("b").await.unwrap();
+            let req = |src: &str, dst: &str| {
+                format!(r#"{{"source_map_id":"{src}","target_map_id":"{dst}"}}"#).into_bytes()
+            };
+            let batch = vec![req("m1", "m2"), req("m3", "m1"), req("m3", "m2")];
+            s.enqueue_jobs(&a.id, JobKind::Register, &batch, 2, None)
+                .await
+                .unwrap();
+            s.enqueue_job(&b.id, JobKind::Register, b"{}", &[], 2, None)
+                .await
+                .unwrap();
+            let claimed = s.claim_job(Duration::from_secs(30)).await.unwrap().unwrap();
+            let of_a = JobFilter {
+                tenant_id: Some(&a.id),
+                ..JobFilter::default()
+            };
+            let all = s.list_jobs(&of_a, None, 10).await.unwrap();
+            assert_eq!(all.len(), 3);
+            assert!(all
+                .windows(2)
+                .all(|w| (w[0].created_at, &w[0].id) > (w[1].created_at, &w[1].id)));
+            let with_m1 = JobFilter {
+                map_id: Some("m1"),
+                ..of_a
+            };
+            let mut ids: Vec<_> = s
+                .list_jobs(&with_m1, None, 10)
+                .await
+                .unwrap()
+                .into_iter()
+                .map(|j| (j.source_map_id.unwrap(), j.target_map_id.unwrap()))
+                .collect();
+            ids.sort();
+            assert_eq!(
+                ids,
+                [("m1".into(), "m2".into()), ("m3".into(), "m1".into())]
+            );
+            let running = JobFilter {
+                state: Some(JobState::Running),
+                ..JobFilter::default()
+            };
+            let r = s.list_jobs(&running, None, 10).await.unwrap();
+            assert_eq!(r.len(), 1);
+            assert_eq!(r[0].id, claimed.id);
+            // Every tenant's, two pages of two.
+            let everyone = JobFilter::default();
+            let p1 = s.list_jobs(&everyone, None, 2).await.unwrap();
+            let last = p1.last().unwrap();
+            let p2 = s
+                .list_jobs(&everyone, Some((last.created_at, &last.id)), 2)
+                .await
+                .unwrap();
+            assert_eq!(p2.len(), 2);
+            let mut seen: Vec<_> = p1.iter().chain(&p2).map(|j| j.id.clone()).collect();
+            seen.sort();
+            seen.dedup();
+            assert_eq!(seen.len(), 4);
+        }
     }
 
     /// A new store's folder and database files are its owner's only.
@@ -1881,7 +2287,7 @@ mod tests {
         );
         assert!(s.authenticate("csfm_wrong").await.unwrap().is_none());
         let stored: String = sqlx::query_scalar("SELECT key_hash FROM api_keys")
-            .fetch_one(&s.pool)
+            .fetch_one(s.sqlite_pool())
             .await
             .unwrap();
         assert_ne!(stored, key);
@@ -1935,87 +2341,88 @@ mod tests {
     /// other tenants are not affected, and a deletion frees its share.
     #[tokio::test]
     async fn map_quota_is_enforced_per_tenant() {
-        let s = mem().await;
-        let a = s.create_tenant("a").await.unwrap();
-        let b = s.create_tenant("b").await.unwrap();
-        let c = cloud(50);
-        let bytes = codec::encode(&c).len() as u64;
-        let insert = |tenant: String, quota: MapQuota| {
-            let (s, c) = (&s, &c);
-            async move {
-                s.insert_map(NewMap {
-                    tenant_id: &tenant,
-                    name: "m",
-                    format: "ply",
-                    cloud: c,
-                    descriptor: "[]",
-                    labels: "{}",
-                    geo: None,
-                    idempotency: None,
-                    quota,
-                })
-                .await
-                .unwrap()
-            }
-        };
-        let two = MapQuota {
-            max_maps: 2,
-            max_stored_bytes: u64::MAX,
-        };
-        let mut first = None;
-        for _ in 0..2 {
-            let Inserted::Map(m) = insert(a.id.clone(), two).await else {
-                panic!("under the quota")
+        for s in stores().await {
+            let a = s.create_tenant("a").await.unwrap();
+            let b = s.create_tenant("b").await.unwrap();
+            let c = cloud(50);
+            let bytes = codec::encode(&c).len() as u64;
+            let insert = |tenant: String, quota: MapQuota| {
+                let (s, c) = (&s, &c);
+                async move {
+                    s.insert_map(NewMap {
+                        tenant_id: &tenant,
+                        name: "m",
+                        format: "ply",
+                        cloud: c,
+                        descriptor: "[]",
+                        labels: "{}",
+                        geo: None,
+                        idempotency: None,
+                        quota,
+                    })
+                    .await
+                    .unwrap()
+                }
             };
-            first.get_or_insert(m.id);
-        }
-        assert!(matches!(
-            insert(a.id.clone(), two).await,
-            Inserted::OverQuota(QuotaBound::Maps { limit: 2 })
-        ));
-        assert_eq!(
-            s.count_maps(&a.id).await.unwrap(),
-            2,
-            "refused map not stored"
-        );
-        assert!(matches!(insert(b.id.clone(), two).await, Inserted::Map(_)));
-        let used = s.usage(&a.id).await.unwrap();
-        assert_eq!(
-            used,
-            Usage {
-                maps: 2,
-                stored_bytes: 2 * bytes
+            let two = MapQuota {
+                max_maps: 2,
+                max_stored_bytes: u64::MAX,
+            };
+            let mut first = None;
+            for _ in 0..2 {
+                let Inserted::Map(m) = insert(a.id.clone(), two).await else {
+                    panic!("under the quota")
+                };
+                first.get_or_insert(m.id);
             }
-        );
-        let tight = MapQuota {
-            max_maps: 10,
-            max_stored_bytes: 3 * bytes - 1,
-        };
-        assert_eq!(
-            match insert(a.id.clone(), tight).await {
-                Inserted::OverQuota(b) => b,
-                other => panic!("{other:?}"),
-            },
-            QuotaBound::StoredBytes {
-                limit: 3 * bytes - 1,
-                used: 2 * bytes,
-                needed: bytes
-            }
-        );
-        assert!(s
-            .delete_map(&a.id, first.as_deref().unwrap())
-            .await
-            .unwrap());
-        assert!(matches!(
-            insert(a.id.clone(), tight).await,
-            Inserted::Map(_)
-        ));
-        assert_eq!(
-            s.owner_of(Object::Map, first.as_deref().unwrap())
+            assert!(matches!(
+                insert(a.id.clone(), two).await,
+                Inserted::OverQuota(QuotaBound::Maps { limit: 2 })
+            ));
+            assert_eq!(
+                s.count_maps(&a.id).await.unwrap(),
+                2,
+                "refused map not stored"
+            );
+            assert!(matches!(insert(b.id.clone(), two).await, Inserted::Map(_)));
+            let used = s.usage(&a.id).await.unwrap();
+            assert_eq!(
+                used,
+                Usage {
+                    maps: 2,
+                    stored_bytes: 2 * bytes
+                }
+            );
+            let tight = MapQuota {
+                max_maps: 10,
+                max_stored_bytes: 3 * bytes - 1,
+            };
+            assert_eq!(
+                match insert(a.id.clone(), tight).await {
+                    Inserted::OverQuota(b) => b,
+                    other => panic!("{other:?}"),
+                },
+                QuotaBound::StoredBytes {
+                    limit: 3 * bytes - 1,
+                    used: 2 * bytes,
+                    needed: bytes
+                }
+            );
+            assert!(s
+                .delete_map(&a.id, first.as_deref().unwrap())
                 .await
-                .unwrap(),
-            None
-        );
+                .unwrap());
+            assert!(matches!(
+                insert(a.id.clone(), tight).await,
+                Inserted::Map(_)
+            ));
+            assert_eq!(
+                s.owner_of(Object::Map, first.as_deref().unwrap())
+                    .await
+                    .unwrap(),
+                None
+            );
+        }
     }
 
     /// `check` is clean on a consistent store and names a corrupt map and geometry kept for a
@@ -2045,12 +2452,12 @@ mod tests {
         );
         sqlx::query("INSERT INTO job_clouds (job_id, slot, cloud) VALUES (?, 0, x'00')")
             .bind(&j.id)
-            .execute(&s.pool)
+            .execute(s.sqlite_pool())
             .await
             .unwrap();
         sqlx::query("UPDATE maps SET cloud = x'0102' WHERE id = ?")
             .bind(&m.id)
-            .execute(&s.pool)
+            .execute(s.sqlite_pool())
             .await
             .unwrap();
         let (bad, _) = s.check().await.unwrap();
@@ -2091,7 +2498,7 @@ mod tests {
         assert!(bad.is_empty(), "{bad:?}");
         assert_eq!(checked.jobs, 2);
         let states: Vec<String> = sqlx::query_scalar("SELECT state FROM jobs")
-            .fetch_all(&s.pool)
+            .fetch_all(s.sqlite_pool())
             .await
             .unwrap();
         assert_eq!(states, ["failed", "failed"]);
@@ -2099,49 +2506,50 @@ mod tests {
 
     #[tokio::test]
     async fn keys_have_ids_expire_and_rotate() {
-        let s = mem().await;
-        let a = s.create_tenant("a").await.unwrap();
-        let b = s.create_tenant("b").await.unwrap();
-        let old = s
-            .create_key(&a.id, Role::User, true, "old", None)
-            .await
-            .unwrap();
-        // Rotation: a second key is valid alongside the first until the first is revoked.
-        let new = s
-            .create_key(&a.id, Role::User, true, "new", None)
-            .await
-            .unwrap();
-        let expired = s
-            .create_key(&b.id, Role::User, true, "gone", Some(now_ms() - 1))
-            .await
-            .unwrap();
-        let later = s
-            .create_key(&b.id, Role::User, true, "later", Some(now_ms() + 3_600_000))
-            .await
-            .unwrap();
-        assert!(s.authenticate(&old.key).await.unwrap().is_some());
-        assert!(s.authenticate(&new.key).await.unwrap().is_some());
-        assert!(s.authenticate(&expired.key).await.unwrap().is_none());
-        assert!(s.authenticate(&later.key).await.unwrap().is_some());
-        // Revoked by id; the listing shows ids, never secrets.
-        assert!(s.revoke_key(&old.id).await.unwrap());
-        assert!(s.authenticate(&old.key).await.unwrap().is_none());
-        assert!(s.authenticate(&new.key).await.unwrap().is_some());
-        let all = s.list_keys(None).await.unwrap();
-        let ids: Vec<&str> = all.iter().map(|k| k.id.as_str()).collect();
-        assert_eq!(
-            ids,
-            [
-                old.id.as_str(),
-                new.id.as_str(),
-                expired.id.as_str(),
-                later.id.as_str()
-            ]
-        );
-        assert!(all[0].revoked && !all[1].revoked);
-        assert_eq!(all[2].tenant, "b");
-        assert!(all.iter().all(|k| !k.id.contains(&old.key[5..])));
-        assert_eq!(s.list_keys(Some(&b.id)).await.unwrap().len(), 2);
+        for s in stores().await {
+            let a = s.create_tenant("a").await.unwrap();
+            let b = s.create_tenant("b").await.unwrap();
+            let old = s
+                .create_key(&a.id, Role::User, true, "old", None)
+                .await
+                .unwrap();
+            // Rotation: a second key is valid alongside the first until the first is revoked.
+            let new = s
+                .create_key(&a.id, Role::User, true, "new", None)
+                .await
+                .unwrap();
+            let expired = s
+                .create_key(&b.id, Role::User, true, "gone", Some(now_ms() - 1))
+                .await
+                .unwrap();
+            let later = s
+                .create_key(&b.id, Role::User, true, "later", Some(now_ms() + 3_600_000))
+                .await
+                .unwrap();
+            assert!(s.authenticate(&old.key).await.unwrap().is_some());
+            assert!(s.authenticate(&new.key).await.unwrap().is_some());
+            assert!(s.authenticate(&expired.key).await.unwrap().is_none());
+            assert!(s.authenticate(&later.key).await.unwrap().is_some());
+            // Revoked by id; the listing shows ids, never secrets.
+            assert!(s.revoke_key(&old.id).await.unwrap());
+            assert!(s.authenticate(&old.key).await.unwrap().is_none());
+            assert!(s.authenticate(&new.key).await.unwrap().is_some());
+            let all = s.list_keys(None).await.unwrap();
+            let ids: Vec<&str> = all.iter().map(|k| k.id.as_str()).collect();
+            assert_eq!(
+                ids,
+                [
+                    old.id.as_str(),
+                    new.id.as_str(),
+                    expired.id.as_str(),
+                    later.id.as_str()
+                ]
+            );
+            assert!(all[0].revoked && !all[1].revoked);
+            assert_eq!(all[2].tenant, "b");
+            assert!(all.iter().all(|k| !k.id.contains(&old.key[5..])));
+            assert_eq!(s.list_keys(Some(&b.id)).await.unwrap().len(), 2);
+        }
     }
 
     #[tokio::test]
@@ -2161,7 +2569,7 @@ mod tests {
         sqlx::query("UPDATE maps SET cloud = ? WHERE id = ?")
             .bind(codec::encode_v1(&c))
             .bind(&m.id)
-            .execute(&s.pool)
+            .execute(s.sqlite_pool())
             .await
             .unwrap();
         assert_eq!(s.load_cloud(&a.id, &m.id).await.unwrap().unwrap(), c);
@@ -2172,51 +2580,52 @@ mod tests {
 
     #[tokio::test]
     async fn maps_and_queue() {
-        let s = mem().await;
-        let a = s.create_tenant("a").await.unwrap();
-        let b = s.create_tenant("b").await.unwrap();
-        let c = cloud(5);
-        let m = stored_map(&s, &a.id, "m", &c).await;
-        assert_eq!(m.num_points, 5);
-        assert_eq!(s.load_cloud(&a.id, &m.id).await.unwrap().unwrap(), c);
-        assert!(s.load_cloud(&b.id, &m.id).await.unwrap().is_none());
-        assert!(!s.delete_map(&b.id, &m.id).await.unwrap());
+        for s in stores().await {
+            let a = s.create_tenant("a").await.unwrap();
+            let b = s.create_tenant("b").await.unwrap();
+            let c = cloud(5);
+            let m = stored_map(&s, &a.id, "m", &c).await;
+            assert_eq!(m.num_points, 5);
+            assert_eq!(s.load_cloud(&a.id, &m.id).await.unwrap().unwrap(), c);
+            assert!(s.load_cloud(&b.id, &m.id).await.unwrap().is_none());
+            assert!(!s.delete_map(&b.id, &m.id).await.unwrap());
 
-        for _ in 0..2 {
+            for _ in 0..2 {
+                let e = s
+                    .enqueue_job(
+                        &a.id,
+                        JobKind::Register,
+                        b"{}",
+                        &[(0, &c)],
+                        2,
+                        Some(cap(2, 2)),
+                    )
+                    .await
+                    .unwrap();
+                assert!(matches!(e, Enqueued::Job(_)));
+            }
             let e = s
-                .enqueue_job(
-                    &a.id,
-                    JobKind::Register,
-                    b"{}",
-                    &[(0, &c)],
-                    2,
-                    Some(cap(2, 2)),
-                )
+                .enqueue_job(&a.id, JobKind::Register, b"{}", &[], 2, Some(cap(2, 9)))
                 .await
                 .unwrap();
-            assert!(matches!(e, Enqueued::Job(_)));
+            assert!(matches!(
+                e,
+                Enqueued::Full {
+                    capacity: 2,
+                    bound: QueueBound::Total
+                }
+            ));
+            let j = s.claim_job(Duration::from_secs(30)).await.unwrap().unwrap();
+            assert_eq!((j.state, j.attempts), (JobState::Running, 1));
+            assert_eq!(s.job_clouds(&j.id).await.unwrap().len(), 1);
+            s.fail_job(&j.id, "boom", true).await.unwrap();
+            assert_eq!(
+                s.get_job(&a.id, &j.id).await.unwrap().unwrap().state,
+                JobState::Queued
+            );
+            assert_eq!(s.job_counts().await.unwrap(), (2, 0));
+            assert!(s.delete_map(&a.id, &m.id).await.unwrap());
+            assert_eq!(s.count_maps(&a.id).await.unwrap(), 0);
         }
-        let e = s
-            .enqueue_job(&a.id, JobKind::Register, b"{}", &[], 2, Some(cap(2, 9)))
-            .await
-            .unwrap();
-        assert!(matches!(
-            e,
-            Enqueued::Full {
-                capacity: 2,
-                bound: QueueBound::Total
-            }
-        ));
-        let j = s.claim_job(Duration::from_secs(30)).await.unwrap().unwrap();
-        assert_eq!((j.state, j.attempts), (JobState::Running, 1));
-        assert_eq!(s.job_clouds(&j.id).await.unwrap().len(), 1);
-        s.fail_job(&j.id, "boom", true).await.unwrap();
-        assert_eq!(
-            s.get_job(&a.id, &j.id).await.unwrap().unwrap().state,
-            JobState::Queued
-        );
-        assert_eq!(s.job_counts().await.unwrap(), (2, 0));
-        assert!(s.delete_map(&a.id, &m.id).await.unwrap());
-        assert_eq!(s.count_maps(&a.id).await.unwrap(), 0);
     }
 }
