@@ -11,7 +11,8 @@ RUN apt-get update && apt-get install -y --no-install-recommends python3-pip \
  && cargo build --release -p colabsfm --locked
 
 FROM debian:bookworm-slim
-RUN useradd --system --home /var/lib/colabsfm colabsfm \
+RUN groupadd --system --gid 10001 colabsfm \
+ && useradd --system --uid 10001 --gid 10001 --home /var/lib/colabsfm colabsfm \
  && mkdir -p /var/lib/colabsfm && chown colabsfm /var/lib/colabsfm
 COPY --from=build /src/target/release/colabsfm /usr/local/bin/colabsfm
 COPY --from=build /src/target/onnxruntime/libonnxruntime.so.1.31.1 /usr/local/lib/libonnxruntime.so.1.31.1

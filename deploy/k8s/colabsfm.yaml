@@ -1,5 +1,5 @@
 # colabsfm on Kubernetes: one replica with SQLite on a persistent volume.
-# (Several replicas need PostgreSQL and an object store; see ARCHITECTURE.md.)
+# (Several replicas share one PostgreSQL database instead: colabsfm-replicas.yaml.)
 # Create a key once the pod runs:
 #   kubectl exec deploy/colabsfm -- colabsfm admin create-key TENANT --create-tenant
 apiVersion: v1

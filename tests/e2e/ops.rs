@@ -6,8 +6,8 @@ use tonic::transport::Channel;
 
 use crate::harness::{
     admin, admin_fails, authed, graph, http, json, key, map, map_ids, merge_jobs, metric_value,
-    metrics_text, next_event, ply, pose, register_json, sqlite_only, upload_grpc, upload_rest,
-    wait_job, Server,
+    metrics_text, next_event, ply, pose, postgres, register_json, sqlite_only, upload_grpc,
+    upload_rest, wait_job, Server,
 };
 
 /// A full queue answers 429 with Retry-After / RESOURCE_EXHAUSTED; WatchGraph streams changes;
@@ -336,29 +336,7 @@ async fn backup_while_serving_and_restore_elsewhere() {
     let k = key(dir.path(), "acme", false);
     let s = Server::start(dir.path(), &[]);
     let c = http();
-    let mut ids = Vec::new();
-    for (i, name) in ["a", "b"].iter().enumerate() {
-        let r = upload_rest(
-            &c,
-            &s,
-            &k,
-            &format!("name={name}"),
-            ply(&map(i as u64, pose(i))),
-        )
-        .await;
-        assert_eq!(r.status(), 201);
-        let up = json(r).await;
-        for job in merge_jobs(&up) {
-            assert_eq!(wait_job(&c, &s, &k, &job).await["state"], "done");
-        }
-        ids.push(up["id"].as_str().expect("id").to_string());
-    }
-    let before = graph(&c, &s, &k).await;
-    assert_eq!(
-        before["components"].as_array().map(Vec::len),
-        Some(1),
-        "{before}"
-    );
+    let (mut ids, before) = two_merged_maps(&c, &s, &k).await;
 
     let backups = tempfile::tempdir().expect("tempdir");
     let file = backups.path().join("colabsfm-backup.db");
@@ -390,6 +368,108 @@ async fn backup_while_serving_and_restore_elsewhere() {
     assert_eq!(
         got, ids,
         "the restored store holds the maps of the backup's instant"
+    );
+    assert_eq!(graph(&c, &s, &k).await, before);
+}
+
+/// Uploads two overlapping maps to `s` and waits for their merge: their ids and the graph.
+async fn two_merged_maps(
+    c: &reqwest::Client,
+    s: &Server,
+    k: &str,
+) -> (Vec<String>, serde_json::Value) {
+    let mut ids = Vec::new();
+    for (i, name) in ["a", "b"].iter().enumerate() {
+        let r = upload_rest(
+            c,
+            s,
+            k,
+            &format!("name={name}"),
+            ply(&map(i as u64, pose(i))),
+        )
+        .await;
+        assert_eq!(r.status(), 201);
+        let up = json(r).await;
+        for job in merge_jobs(&up) {
+            assert_eq!(wait_job(c, s, k, &job).await["state"], "done");
+        }
+        ids.push(up["id"].as_str().expect("id").to_string());
+    }
+    let before = graph(c, s, k).await;
+    assert_eq!(
+        before["components"].as_array().map(Vec::len),
+        Some(1),
+        "{before}"
+    );
+    (ids, before)
+}
+
+/// The PostgreSQL backup recipe (`deploy/postgres/backup.sh`, `restore.sh`: pg_dump's online
+/// snapshot, pg_restore into a new database) round-trips a serving store: the restored
+/// database passes `admin check` and serves the maps and graph of the backup's instant. The
+/// scripts refuse an existing backup file and a database that has tables.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn postgres_backup_while_serving_and_restore_into_a_new_database() {
+    let Some(server) = postgres() else {
+        eprintln!("postgres_backup: skipped (needs PostgreSQL: COLABSFM_TEST_POSTGRES)");
+        return;
+    };
+    let dir = tempfile::tempdir().expect("tempdir");
+    let k = key(dir.path(), "acme", false);
+    let s = Server::start(dir.path(), &[]);
+    let c = http();
+    let (mut ids, before) = two_merged_maps(&c, &s, &k).await;
+    let url = std::fs::read_to_string(dir.path().join("postgres-url")).expect("database url");
+
+    let script = |name: &str| format!("{}/../deploy/postgres/{name}", env!("CARGO_MANIFEST_DIR"));
+    let run = |args: &[&str]| {
+        std::process::Command::new("bash")
+            .args(args)
+            .output()
+            .expect("run a backup script")
+    };
+    let backups = tempfile::tempdir().expect("tempdir");
+    let file = backups.path().join("colabsfm.dump");
+    let file_arg = file.to_str().expect("utf8 path");
+    let out = run(&[&script("backup.sh"), &url, file_arg]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    // After the backup: a third map, not in the copy.
+    let r = upload_rest(&c, &s, &k, "name=c", ply(&map(2, pose(2)))).await;
+    assert_eq!(r.status(), 201);
+    let again = run(&[&script("backup.sh"), &url, file_arg]);
+    assert!(!again.status.success());
+    assert!(String::from_utf8_lossy(&again.stderr).contains("never overwrites"));
+    drop(s);
+
+    let restored = tempfile::tempdir().expect("tempdir");
+    let new_url = colabsfm_server::store::create_test_database(&server)
+        .await
+        .expect("a new database");
+    std::fs::write(restored.path().join("postgres-url"), &new_url).expect("write url");
+    let out = run(&[&script("restore.sh"), file_arg, &new_url]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let over = run(&[&script("restore.sh"), file_arg, &new_url]);
+    assert!(!over.status.success());
+    assert!(String::from_utf8_lossy(&over.stderr).contains("new, empty database"));
+    let (out, _) = admin(restored.path(), &["check"]);
+    assert!(out.contains("2 maps, 1 registrations"), "{out}");
+    assert!(out.contains(": 0 violations"), "{out}");
+
+    let s = Server::start(restored.path(), &[]);
+    let mut got = map_ids(&c, &s, &k).await;
+    got.sort();
+    ids.sort();
+    assert_eq!(
+        got, ids,
+        "the restored database holds the maps of the backup's instant"
     );
     assert_eq!(graph(&c, &s, &k).await, before);
 }

@@ -10,7 +10,7 @@ use colabsfm_proto::v1 as pb;
 
 use crate::harness::{
     authed, graph, http, json, key, map, map_ids, merge_jobs, next_event, ply, pose, postgres,
-    upload_rest, wait_job, Server,
+    register_json, upload_rest, wait_job, Server,
 };
 
 /// Settings of every replica: one upload's merge job runs long enough to be interrupted.
@@ -124,4 +124,23 @@ async fn replicas_share_the_queue_and_the_graph_and_survive_a_killed_worker() {
     );
     assert_eq!(graph(&c, &c_srv, &k).await, g);
     assert_eq!(graph(&c, &d, &k).await, g);
+
+    // A synchronous registration asked of B, which has no workers: D runs it, and B's waiting
+    // request wakes on D's notification well before its wait would time out.
+    let started = Instant::now();
+    let r = register_json(
+        &c,
+        &b,
+        &k,
+        &serde_json::json!({"source_map_id": m1_id, "target_map_id": m0_id}),
+    )
+    .await;
+    assert_eq!(r.status(), 200);
+    let body = json(r).await;
+    assert_eq!(body["job"]["state"], "done", "{body}");
+    assert!(
+        started.elapsed() < Duration::from_secs(60),
+        "B answered only after {:?}",
+        started.elapsed()
+    );
 }
