@@ -2,8 +2,9 @@
 # Every replica takes uploads and API calls; the workers of all replicas claim from one job
 # queue (FOR UPDATE SKIP LOCKED, leases), a job of a replica that dies is run by another once
 # its lease (jobs.lease_s) expires, and replicas tell each other of graph changes over
-# LISTEN/NOTIFY, so any replica's WatchGraph stream sees every change. Map geometry is stored in
-# the database rows (about 15 bytes per point).
+# LISTEN/NOTIFY, so any replica's WatchGraph stream sees every change. Map geometry goes to an
+# object folder on a ReadWriteMany volume that every replica mounts (storage.objects; NFS,
+# CephFS, EFS, …); drop the [storage] lines and the volume to keep it in PostgreSQL instead.
 #
 # PostgreSQL is external: create the DSN secret first (the database must exist; the schema is
 # migrated when the first replica starts):
@@ -11,7 +12,8 @@
 #     --from-literal=url='postgres://colabsfm:PASSWORD@postgres.example:5432/colabsfm'
 # Create a key once a pod runs:
 #   kubectl exec deploy/colabsfm -- colabsfm admin create-key TENANT --create-tenant
-# Backups: deploy/postgres/backup.sh (pg_dump) from any machine that reaches the database.
+# Backups: deploy/postgres/backup.sh (pg_dump) from any machine that reaches the database, then
+# a copy of the object volume.
 apiVersion: v1
 kind: ConfigMap
 metadata:
@@ -24,6 +26,18 @@ data:
     workers = 2
     queue_capacity = 256
     lease_s = 30
+    [storage]
+    objects = "file:///var/lib/colabsfm-objects"
+---
+apiVersion: v1
+kind: PersistentVolumeClaim
+metadata:
+  name: colabsfm-objects
+spec:
+  accessModes: ["ReadWriteMany"]
+  resources:
+    requests:
+      storage: 50Gi
 ---
 apiVersion: apps/v1
 kind: Deployment
@@ -86,7 +100,10 @@ spec:
             - { name: scratch, mountPath: /var/lib/colabsfm }   # nothing durable is kept here
             - { name: config, mountPath: /etc/colabsfm }
             - { name: tmp, mountPath: /tmp }
+            - { name: objects, mountPath: /var/lib/colabsfm-objects }
       volumes:
+        - name: objects
+          persistentVolumeClaim: { claimName: colabsfm-objects }
         - name: scratch
           emptyDir: {}
         - name: tmp

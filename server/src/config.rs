@@ -61,6 +61,7 @@ pub struct Config {
     pub graph: GraphOptions,
     pub quota: QuotaConfig,
     pub http: HttpConfig,
+    pub storage: StorageConfig,
 }
 
 impl Default for Config {
@@ -77,6 +78,30 @@ impl Default for Config {
             graph: GraphOptions::default(),
             quota: QuotaConfig::default(),
             http: HttpConfig::default(),
+            storage: StorageConfig::default(),
+        }
+    }
+}
+
+/// Where map geometry is kept (`store/objects.rs`).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct StorageConfig {
+    /// Object store for map geometry: `file:///ABSOLUTE/PATH` (every replica must see the same
+    /// folder), or empty to keep it in the database rows (the default: one file to back up).
+    /// Maps stored either way stay readable when this changes, as long as the store a map's
+    /// row names stays configured.
+    pub objects: String,
+    /// Seconds an object must be older than, and named by no row, before the sweeper deletes
+    /// it (an upload that failed between its object and its row). Above any upload's time.
+    pub orphan_grace_s: f64,
+}
+
+impl Default for StorageConfig {
+    fn default() -> Self {
+        Self {
+            objects: String::new(),
+            orphan_grace_s: 3600.0,
         }
     }
 }
@@ -553,9 +578,19 @@ impl Config {
                 crate::store::redacted(&self.database_url)
             ));
         }
+        if !self.storage.objects.is_empty() {
+            let path = self.storage.objects.strip_prefix("file://");
+            if !path.is_some_and(|p| std::path::Path::new(p).is_absolute()) {
+                return bad(format!(
+                    "storage.objects must be file:///ABSOLUTE/PATH or empty, got {:?}",
+                    self.storage.objects
+                ));
+            }
+        }
         // Durations become `std::time::Duration`s: finite, at most a year, positive (the
         // shutdown grace may be 0: re-queue running jobs at once).
         for (key, seconds, zero_ok) in [
+            ("storage.orphan_grace_s", self.storage.orphan_grace_s, false),
             ("jobs.sync_timeout_s", self.jobs.sync_timeout_s, false),
             ("jobs.lease_s", self.jobs.lease_s, false),
             ("jobs.shutdown_grace_s", self.jobs.shutdown_grace_s, true),
@@ -750,7 +785,8 @@ mod tests {
                 "merge",
                 "network",
                 "quota",
-                "registration"
+                "registration",
+                "storage"
             ]
         );
     }

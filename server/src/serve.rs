@@ -207,6 +207,31 @@ fn shutdown_signal() -> impl std::future::Future<Output = ()> {
     }
 }
 
+/// With an object store: deletes orphan objects (`Store::sweep_objects`) at start-up and then
+/// every tenth of `storage.orphan_grace_s` (at most hourly), until shutdown. Every replica
+/// sweeps; deleting an object twice is harmless.
+fn spawn_sweeper(app: &crate::app::App) {
+    if app.store.objects().is_none() {
+        return;
+    }
+    let app = app.clone();
+    let grace = Duration::from_secs_f64(app.config.storage.orphan_grace_s);
+    let every = (grace / 10).clamp(Duration::from_secs(1), Duration::from_secs(3600));
+    tokio::spawn(async move {
+        loop {
+            match app.store.sweep_objects(grace).await {
+                Ok(0) => {}
+                Ok(n) => tracing::info!(objects = n, "swept orphan objects"),
+                Err(e) => tracing::warn!(error = %e, "cannot sweep orphan objects"),
+            }
+            tokio::select! {
+                _ = tokio::time::sleep(every) => {}
+                _ = app.shutdown_started() => break,
+            }
+        }
+    });
+}
+
 /// Runs the server until SIGINT/SIGTERM.
 pub async fn run(args: ServeArgs) -> anyhow::Result<()> {
     init_tracing();
@@ -218,7 +243,8 @@ pub async fn run(args: ServeArgs) -> anyhow::Result<()> {
     let url = config.database_url();
     let store = Store::open(&url)
         .await
-        .with_context(|| format!("cannot open the store {}", crate::store::redacted(&url)))?;
+        .with_context(|| format!("cannot open the store {}", crate::store::redacted(&url)))?
+        .with_objects(crate::admin::objects(&config)?);
     let requeued = store.requeue_all_running().await?;
     if requeued > 0 {
         tracing::info!(
@@ -244,6 +270,7 @@ pub async fn run(args: ServeArgs) -> anyhow::Result<()> {
     crate::app::peers::start(&app)
         .await
         .context("cannot listen for the other replicas' changes")?;
+    spawn_sweeper(&app);
 
     let grpc_max = usize::try_from(
         config

@@ -38,7 +38,8 @@ pub(crate) fn postgres() -> Option<String> {
 /// The database flags of the store kept for the data folder `dir`: `--data-dir DIR`, plus, on
 /// PostgreSQL, `--database-url` of a database created for that folder on first use (its URL
 /// is kept in `DIR/postgres-url`, so a restarted server or an admin command finds the same
-/// data).
+/// data) and map geometry in an object store folder `DIR/objects`. So the suite runs once
+/// with geometry in SQLite rows and once on PostgreSQL with it in an object store.
 pub(crate) fn store_flags(dir: &Path) -> Vec<std::ffi::OsString> {
     let mut flags = vec!["--data-dir".into(), dir.as_os_str().to_owned()];
     if let Some(server) = postgres() {
@@ -64,6 +65,8 @@ pub(crate) fn store_flags(dir: &Path) -> Vec<std::ffi::OsString> {
         };
         flags.push("--database-url".into());
         flags.push(url.into());
+        flags.push("--set".into());
+        flags.push(format!("storage.objects=file://{}", dir.join("objects").display()).into());
     }
     flags
 }

@@ -405,7 +405,8 @@ async fn two_merged_maps(
 }
 
 /// The PostgreSQL backup recipe (`deploy/postgres/backup.sh`, `restore.sh`: pg_dump's online
-/// snapshot, pg_restore into a new database) round-trips a serving store: the restored
+/// snapshot, then a copy of the object folder, pg_restore into a new database) round-trips a
+/// serving store: the restored
 /// database passes `admin check` and serves the maps and graph of the backup's instant. The
 /// scripts refuse an existing backup file and a database that has tables.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -437,6 +438,15 @@ async fn postgres_backup_while_serving_and_restore_into_a_new_database() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
+    // Then the map geometry's object folder (harness::store_flags), as the recipe says.
+    let restored = tempfile::tempdir().expect("tempdir");
+    let copied = std::process::Command::new("cp")
+        .arg("-a")
+        .arg(dir.path().join("objects"))
+        .arg(restored.path().join("objects"))
+        .status()
+        .expect("cp");
+    assert!(copied.success());
     // After the backup: a third map, not in the copy.
     let r = upload_rest(&c, &s, &k, "name=c", ply(&map(2, pose(2)))).await;
     assert_eq!(r.status(), 201);
@@ -445,7 +455,6 @@ async fn postgres_backup_while_serving_and_restore_into_a_new_database() {
     assert!(String::from_utf8_lossy(&again.stderr).contains("never overwrites"));
     drop(s);
 
-    let restored = tempfile::tempdir().expect("tempdir");
     let new_url = colabsfm_server::store::create_test_database(&server)
         .await
         .expect("a new database");

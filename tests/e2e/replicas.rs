@@ -116,6 +116,17 @@ async fn replicas_share_the_queue_and_the_graph_and_survive_a_killed_worker() {
         want.sort();
         assert_eq!(ids, want);
     }
+    // The geometry is in the replicas' shared object folder (harness::store_flags), one
+    // object per map.
+    let objects: usize = std::fs::read_dir(dir.path().join("objects/maps"))
+        .expect("object folder")
+        .map(|tenant| {
+            std::fs::read_dir(tenant.expect("entry").path())
+                .expect("tenant")
+                .count()
+        })
+        .sum();
+    assert_eq!(objects, 2);
     let g = graph(&c, &b, &k).await;
     assert_eq!(
         g["edges"].as_array().map(Vec::len),

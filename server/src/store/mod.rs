@@ -12,6 +12,9 @@
 //! another tenant's object behaves exactly like an id that does not exist.
 
 pub mod codec;
+pub mod objects;
+
+pub use objects::Objects;
 
 use std::str::FromStr;
 use std::time::Duration;
@@ -86,6 +89,13 @@ pub enum StoreError {
     Url(String),
     #[error("{0} is not supported by the {1} backend")]
     Unsupported(&'static str, &'static str),
+    #[error(
+        "unsupported object store URL {0:?}: use file:///ABSOLUTE/PATH, or nothing to keep \
+         map geometry in the database"
+    )]
+    ObjectsUrl(String),
+    #[error("object store: {0}")]
+    Objects(String),
     #[error("cannot create {path}: {source}")]
     DataDir {
         path: String,
@@ -98,10 +108,9 @@ pub enum StoreError {
 macro_rules! usage_in {
     ($db:expr, $tenant_id:expr) => {
         async {
-            // length() of a blob is read from the record header (SQLite) or the value's header
-            // (PostgreSQL); the geometry is not loaded.
+            // `cloud_bytes` is the encoded geometry's size, wherever it is kept.
             let (maps, bytes): (i64, i64) = sqlx::query_as(
-                "SELECT COUNT(*), CAST(COALESCE(SUM(LENGTH(cloud)), 0) AS BIGINT) FROM maps \
+                "SELECT COUNT(*), CAST(COALESCE(SUM(cloud_bytes), 0) AS BIGINT) FROM maps \
                  WHERE tenant_id = $1",
             )
             .bind($tenant_id)
@@ -595,10 +604,12 @@ pub struct StoredPrepared {
 #[derive(Clone)]
 pub struct Store {
     pool: Pool,
+    /// Where map geometry goes; `None`: in the `maps.cloud` column.
+    objects: Option<Objects>,
 }
 
 const MAP_META_COLUMNS: &str = "id, tenant_id, seq, name, format, num_points, num_viewpoints, \
-     has_normals, created_at, CAST(length(cloud) AS BIGINT) AS stored_bytes, labels, geo";
+     has_normals, created_at, cloud_bytes AS stored_bytes, labels, geo";
 
 /// Creates the database file at `path` when missing, readable by its owner only (0600; SQLite
 /// gives its `-wal` and `-shm` files the same mode), and its missing parent folders owner-only
@@ -697,6 +708,7 @@ impl Store {
         sqlx::migrate!("../migrations").run(&pool).await?;
         Ok(Self {
             pool: Pool::Sqlite(pool),
+            objects: None,
         })
     }
 
@@ -712,7 +724,73 @@ impl Store {
         sqlx::migrate!("../migrations/postgres").run(&pool).await?;
         Ok(Self {
             pool: Pool::Postgres(pool),
+            objects: None,
         })
+    }
+
+    /// The store with new maps' geometry kept in `objects` (`storage.objects`); without one,
+    /// in the database rows. Maps stored either way stay readable either way: each row says
+    /// where its geometry is.
+    pub fn with_objects(mut self, objects: Option<Objects>) -> Self {
+        self.objects = objects;
+        self
+    }
+
+    /// The object store map geometry is written to, if any.
+    pub fn objects(&self) -> Option<&Objects> {
+        self.objects.as_ref()
+    }
+
+    /// The object store, for a row that names an object.
+    fn objects_for(&self, map_id: &str) -> Result<&Objects, StoreError> {
+        self.objects.as_ref().ok_or_else(|| {
+            StoreError::Corrupt(format!(
+                "map {map_id}'s geometry is in an object store, and none is configured \
+                 (storage.objects)"
+            ))
+        })
+    }
+
+    /// Reads a map's encoded geometry from its row's `cloud` or `cloud_object`.
+    async fn map_blob(
+        &self,
+        map_id: &str,
+        cloud: Vec<u8>,
+        object: Option<String>,
+    ) -> Result<Vec<u8>, StoreError> {
+        match object {
+            None => Ok(cloud),
+            Some(key) => self.objects_for(map_id)?.get(&key).await,
+        }
+    }
+
+    /// Deletes the objects under `maps/` that no row names and that were written more than
+    /// `grace` ago (uploads that failed between writing their object and their row; `grace`
+    /// must exceed the longest upload). Returns how many were deleted; nothing without an
+    /// object store.
+    pub async fn sweep_objects(&self, grace: Duration) -> Result<u64, StoreError> {
+        let Some(objects) = &self.objects else {
+            return Ok(0);
+        };
+        let before = now_ms() - grace.as_millis() as i64;
+        let mut deleted = 0;
+        for listed in objects.list("maps").await? {
+            if listed.modified_ms >= before {
+                continue;
+            }
+            let named: i64 = on_pool!(self, |pool| sqlx::query_scalar(
+                "SELECT COUNT(*) FROM maps WHERE cloud_object = $1"
+            )
+            .bind(&listed.key)
+            .fetch_one(pool)
+            .await?);
+            if named == 0 {
+                objects.delete(&listed.key).await?;
+                tracing::info!(object = %listed.key, "deleted an orphan object");
+                deleted += 1;
+            }
+        }
+        Ok(deleted)
     }
 
     /// The SQLite pool (tests that look at or damage the file directly).
@@ -753,7 +831,8 @@ impl Store {
     /// Writes a consistent copy of the whole database to `out` while the store stays in use
     /// (SQLite's `VACUUM INTO`: one read transaction, so the copy is the state at one instant,
     /// compacted). `out` is created owner-only (0600) and must not exist yet, or be empty.
-    /// PostgreSQL databases are backed up with `pg_dump` (deploy/README.md).
+    /// PostgreSQL databases are backed up with `pg_dump` (`deploy/postgres/backup.sh`). With
+    /// map geometry in an object store the database alone is not the whole state: refused.
     pub async fn backup(&self, out: &std::path::Path) -> Result<(), StoreError> {
         let Pool::Sqlite(pool) = &self.pool else {
             return Err(StoreError::Unsupported(
@@ -761,6 +840,13 @@ impl Store {
                 Backend::Postgres.as_str(),
             ));
         };
+        if self.objects.is_some() {
+            return Err(StoreError::Unsupported(
+                "admin backup with map geometry in an object store (copy the database with \
+                 the server stopped, and the object folder)",
+                Backend::Sqlite.as_str(),
+            ));
+        }
         if std::fs::metadata(out).is_ok_and(|m| m.len() > 0) {
             return Err(StoreError::Conflict(format!(
                 "{} exists; a backup never overwrites a file",
@@ -810,6 +896,9 @@ impl Store {
             .execute(pool)
             .await
             .map(|_| ()))?;
+        if let Some(objects) = &self.objects {
+            objects.ping().await?;
+        }
         Ok(())
     }
 
@@ -846,13 +935,23 @@ impl Store {
         let mut checked = Checked::default();
         on_pool!(self, |pool| {
             use tokio_stream::StreamExt;
-            let mut maps = sqlx::query("SELECT id, num_points, cloud FROM maps").fetch(pool);
+            let mut maps =
+                sqlx::query("SELECT id, num_points, cloud, cloud_object FROM maps").fetch(pool);
             while let Some(r) = maps.next().await {
                 let r = r?;
                 let id: String = r.try_get(0)?;
                 let n: i64 = r.try_get(1)?;
-                let blob: Vec<u8> = r.try_get(2)?;
+                let cloud: Vec<u8> = r.try_get(2)?;
+                let object: Option<String> = r.try_get(3)?;
                 checked.maps += 1;
+                let blob = match self.map_blob(&id, cloud, object).await {
+                    Ok(b) => b,
+                    Err(e @ (StoreError::Corrupt(_) | StoreError::Objects(_))) => {
+                        bad.push(format!("map {id}: {e}"));
+                        continue;
+                    }
+                    Err(e) => return Err(e),
+                };
                 match codec::decode(&blob) {
                     Ok(c) if c.len() as i64 == n => {}
                     Ok(c) => bad.push(format!("map {id}: {} points stored, {n} recorded", c.len())),
@@ -1081,20 +1180,48 @@ impl Store {
 
     // ---- maps ----
 
-    /// Stores a map (and its idempotency key, when it has one, in the same transaction).
+    /// Stores a map (and its idempotency key, when it has one, in the same transaction). With
+    /// an object store the geometry is written there first, and deleted again when the row is
+    /// not stored (over quota, a taken idempotency key, an error).
     pub async fn insert_map(&self, m: NewMap<'_>) -> Result<Inserted, StoreError> {
+        let id = new_id("map");
+        let blob = codec::encode(m.cloud);
+        let Some(objects) = &self.objects else {
+            return self.insert_map_row(&m, &id, &blob, None).await;
+        };
+        let key = objects::map_key(m.tenant_id, &id);
+        objects.put(&key, blob.clone()).await?;
+        let inserted = self.insert_map_row(&m, &id, &blob, Some(&key)).await;
+        if !matches!(inserted, Ok(Inserted::Map(_))) {
+            if let Err(e) = objects.delete(&key).await {
+                tracing::warn!(object = %key, error = %e, "cannot delete the object of a map not stored; the sweeper will");
+            }
+        }
+        inserted
+    }
+
+    /// The row of [`Store::insert_map`]: `blob` is the encoded geometry, kept in the row
+    /// unless it is the object `object`.
+    async fn insert_map_row(
+        &self,
+        m: &NewMap<'_>,
+        id: &str,
+        blob: &[u8],
+        object: Option<&str>,
+    ) -> Result<Inserted, StoreError> {
         // SQLite numbers maps under its write lock; PostgreSQL draws from a sequence.
         let insert = self.dialect(
             "INSERT INTO maps (id, tenant_id, seq, name, format, num_points, num_viewpoints, \
-             has_normals, created_at, cloud, descriptor, labels, geo) VALUES ($1, $2, \
-             (SELECT COALESCE(MAX(seq), 0) + 1 FROM maps), $3, $4, $5, $6, $7, $8, $9, $10, $11, $12)",
+             has_normals, created_at, cloud, descriptor, labels, geo, cloud_object, cloud_bytes) \
+             VALUES ($1, $2, (SELECT COALESCE(MAX(seq), 0) + 1 FROM maps), $3, $4, $5, $6, $7, \
+             $8, $9, $10, $11, $12, $13, $14)",
             "INSERT INTO maps (id, tenant_id, seq, name, format, num_points, num_viewpoints, \
-             has_normals, created_at, cloud, descriptor, labels, geo) VALUES ($1, $2, \
-             nextval('map_seq'), $3, $4, $5, $6, $7, $8, $9, $10, $11, $12)",
+             has_normals, created_at, cloud, descriptor, labels, geo, cloud_object, cloud_bytes) \
+             VALUES ($1, $2, nextval('map_seq'), $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, \
+             $13, $14)",
         );
+        let in_row: &[u8] = if object.is_some() { &[] } else { blob };
         on_pool!(self, |pool| {
-            let id = new_id("map");
-            let blob = codec::encode(m.cloud);
             let now = now_ms();
             let mut tx = pool.begin().await?;
             if let Some(lock) = self.tenant_lock() {
@@ -1104,7 +1231,7 @@ impl Store {
                     .await?;
             }
             sqlx::query(insert)
-                .bind(&id)
+                .bind(id)
                 .bind(m.tenant_id)
                 .bind(m.name)
                 .bind(m.format)
@@ -1112,10 +1239,12 @@ impl Store {
                 .bind(m.cloud.distinct_viewpoints() as i64)
                 .bind(m.cloud.normals().is_some())
                 .bind(now)
-                .bind(&blob)
+                .bind(in_row)
                 .bind(m.descriptor)
                 .bind(m.labels)
                 .bind(m.geo)
+                .bind(object)
+                .bind(blob.len() as i64)
                 .execute(&mut *tx)
                 .await?;
             if let Some((key, digest)) = m.idempotency {
@@ -1125,7 +1254,7 @@ impl Store {
                 )
                 .bind(m.tenant_id)
                 .bind(key)
-                .bind(&id)
+                .bind(id)
                 .bind(digest)
                 .bind(now)
                 .execute(&mut *tx)
@@ -1157,7 +1286,7 @@ impl Store {
                 return Ok(Inserted::OverQuota(bound));
             }
             tx.commit().await?;
-            self.get_map(m.tenant_id, &id)
+            self.get_map(m.tenant_id, id)
                 .await?
                 .map(Inserted::Map)
                 .ok_or_else(|| StoreError::Corrupt(format!("map {id} vanished after insert")))
@@ -1332,16 +1461,20 @@ impl Store {
         id: &str,
     ) -> Result<Option<PointCloud>, StoreError> {
         on_pool!(self, |pool| {
-            let blob: Option<Vec<u8>> =
-                sqlx::query_scalar("SELECT cloud FROM maps WHERE tenant_id = $1 AND id = $2")
-                    .bind(tenant_id)
-                    .bind(id)
-                    .fetch_optional(pool)
-                    .await?;
-            blob.map(|b| {
-                codec::decode(&b).map_err(|e| StoreError::Corrupt(format!("map {id}: {e}")))
-            })
-            .transpose()
+            let row: Option<(Vec<u8>, Option<String>)> = sqlx::query_as(
+                "SELECT cloud, cloud_object FROM maps WHERE tenant_id = $1 AND id = $2",
+            )
+            .bind(tenant_id)
+            .bind(id)
+            .fetch_optional(pool)
+            .await?;
+            let Some((cloud, object)) = row else {
+                return Ok(None);
+            };
+            let blob = self.map_blob(id, cloud, object).await?;
+            codec::decode(&blob)
+                .map(Some)
+                .map_err(|e| StoreError::Corrupt(format!("map {id}: {e}")))
         })
     }
 
@@ -1416,13 +1549,22 @@ impl Store {
         .bind(id)
         .execute(&mut *tx)
         .await?;
-            let r = sqlx::query("DELETE FROM maps WHERE tenant_id = $1 AND id = $2")
-                .bind(tenant_id)
-                .bind(id)
-                .execute(&mut *tx)
-                .await?;
+            let deleted: Option<Option<String>> = sqlx::query_scalar(
+                "DELETE FROM maps WHERE tenant_id = $1 AND id = $2 RETURNING cloud_object",
+            )
+            .bind(tenant_id)
+            .bind(id)
+            .fetch_optional(&mut *tx)
+            .await?;
             tx.commit().await?;
-            Ok(r.rows_affected() > 0)
+            // After the row: a failure here leaves an orphan object for the sweeper, never a
+            // row without its geometry.
+            if let Some(Some(key)) = &deleted {
+                if let Err(e) = self.objects_for(id)?.delete(key).await {
+                    tracing::warn!(object = %key, error = %e, "cannot delete a map's object; the sweeper will");
+                }
+            }
+            Ok(deleted.is_some())
         })
     }
 
@@ -2018,13 +2160,25 @@ mod tests {
         Store::open("sqlite::memory:").await.unwrap()
     }
 
-    /// The stores a backend-neutral test runs on: SQLite in memory, and a fresh PostgreSQL
-    /// database when [`TEST_POSTGRES_ENV`] names a server.
+    /// A new object store in a folder of its own (left in the temporary directory).
+    fn objects() -> Objects {
+        let dir = tempfile::tempdir().unwrap().keep();
+        Objects::open(&format!("file://{}", dir.join("objects").display())).unwrap()
+    }
+
+    /// The stores a backend-neutral test runs on: SQLite in memory with geometry in the rows
+    /// and with it in an object store, and a fresh PostgreSQL database (geometry in an object
+    /// store) when [`TEST_POSTGRES_ENV`] names a server.
     async fn stores() -> Vec<Store> {
-        let mut all = vec![mem().await];
+        let mut all = vec![mem().await, mem().await.with_objects(Some(objects()))];
         if let Ok(server) = std::env::var(TEST_POSTGRES_ENV) {
             let url = create_test_database(&server).await.unwrap();
-            all.push(Store::open(&url).await.unwrap());
+            all.push(
+                Store::open(&url)
+                    .await
+                    .unwrap()
+                    .with_objects(Some(objects())),
+            );
         }
         all
     }
@@ -2626,6 +2780,94 @@ mod tests {
             assert_eq!(s.job_counts().await.unwrap(), (2, 0));
             assert!(s.delete_map(&a.id, &m.id).await.unwrap());
             assert_eq!(s.count_maps(&a.id).await.unwrap(), 0);
+        }
+    }
+
+    /// With an object store the geometry is written before its row and deleted after it; a
+    /// map refused over quota leaves no object; rows stored before keep their geometry in the
+    /// row and stay readable; a missing object is a violation `check` names; the sweeper
+    /// deletes objects no row names once they are older than the grace, and only those.
+    #[tokio::test]
+    async fn geometry_in_an_object_store_never_dangles() {
+        for base in stores().await {
+            let in_rows = base.clone().with_objects(None);
+            let t = base.create_tenant("acme").await.unwrap();
+            let old = stored_map(&in_rows, &t.id, "old", &cloud(40)).await;
+            let s = base.clone().with_objects(Some(objects()));
+            let o = s.objects().unwrap().clone();
+            let m = stored_map(&s, &t.id, "new", &cloud(50)).await;
+            let key = objects::map_key(&t.id, &m.id);
+            assert!(!o.get(&key).await.unwrap().is_empty());
+            assert_eq!(s.load_cloud(&t.id, &m.id).await.unwrap().unwrap().len(), 50);
+            assert_eq!(
+                s.load_cloud(&t.id, &old.id).await.unwrap().unwrap().len(),
+                40
+            );
+            let usage = s.usage(&t.id).await.unwrap();
+            assert_eq!(
+                usage.stored_bytes,
+                (old.stored_bytes + m.stored_bytes) as u64
+            );
+            assert!(m.stored_bytes > 0);
+
+            // Over quota: refused, and its object is gone again.
+            let quota = MapQuota {
+                max_maps: 2,
+                max_stored_bytes: u64::MAX,
+            };
+            let refused = s
+                .insert_map(NewMap {
+                    tenant_id: &t.id,
+                    name: "third",
+                    format: "ply",
+                    cloud: &cloud(10),
+                    descriptor: "[]",
+                    labels: "{}",
+                    geo: None,
+                    idempotency: None,
+                    quota,
+                })
+                .await
+                .unwrap();
+            assert!(matches!(refused, Inserted::OverQuota(_)));
+            assert_eq!(o.list("maps").await.unwrap().len(), 1);
+
+            // An orphan (an upload that died between object and row) is swept after the grace.
+            let orphan = objects::map_key(&t.id, "map_orphan");
+            o.put(&orphan, vec![0]).await.unwrap();
+            assert_eq!(s.sweep_objects(Duration::from_secs(3600)).await.unwrap(), 0);
+            tokio::time::sleep(Duration::from_millis(20)).await;
+            assert_eq!(s.sweep_objects(Duration::from_millis(1)).await.unwrap(), 1);
+            assert_eq!(
+                o.list("maps").await.unwrap().len(),
+                1,
+                "the map's own object stays"
+            );
+            assert!(s.check().await.unwrap().0.is_empty());
+
+            // A missing object is named by check, and loading it is an error, not a panic.
+            o.delete(&key).await.unwrap();
+            let (bad, _) = s.check().await.unwrap();
+            assert!(
+                bad.iter()
+                    .any(|b| b.contains(&m.id) && b.contains("missing")),
+                "{bad:?}"
+            );
+            assert!(matches!(
+                s.load_cloud(&t.id, &m.id).await,
+                Err(StoreError::Corrupt(_))
+            ));
+            // Without the object store configured, the row still says where its geometry is.
+            assert!(matches!(
+                in_rows.load_cloud(&t.id, &m.id).await,
+                Err(StoreError::Corrupt(_))
+            ));
+            o.put(&key, codec::encode(&cloud(50))).await.unwrap();
+
+            // Deleting the map deletes its object after the row.
+            assert!(s.delete_map(&t.id, &m.id).await.unwrap());
+            assert!(o.list("maps").await.unwrap().is_empty());
+            assert!(s.delete_map(&t.id, &old.id).await.unwrap());
         }
     }
 }

@@ -1,0 +1,185 @@
+//! Map geometry outside the database rows: an object store (the `object_store` crate) that
+//! holds each map's encoded cloud (`codec.rs` layout) under `maps/<tenant id>/<map id>`.
+//!
+//! Chosen by `storage.objects`: empty keeps the geometry in `maps.cloud` (the embedded default,
+//! one file to back up); `file:///ABSOLUTE/PATH` keeps it in that folder (created owner-only),
+//! which every replica must see at the same path (one node, or a shared volume). Object stores
+//! of other kinds (S3, GCS, Azure) are the same crate's other backends and are not built in.
+//!
+//! Invariants kept by [`super::Store`]: an object is written before the row that names it
+//! (`maps.cloud_object`) and removed after that row is deleted, so no row names a missing
+//! object. An upload that fails between the two leaves an orphan object, which
+//! [`super::Store::sweep_objects`] removes once it is older than any upload can take.
+
+use std::sync::Arc;
+
+use object_store::local::LocalFileSystem;
+use object_store::path::Path;
+use object_store::{ObjectStore, ObjectStoreExt, PutPayload};
+use tokio_stream::StreamExt;
+
+use super::StoreError;
+
+/// Where a map's geometry lives in the object store.
+pub fn map_key(tenant_id: &str, map_id: &str) -> String {
+    format!("maps/{tenant_id}/{map_id}")
+}
+
+/// An object store opened from `storage.objects`.
+#[derive(Debug, Clone)]
+pub struct Objects {
+    inner: Arc<dyn ObjectStore>,
+    url: String,
+}
+
+/// One stored object: its key and when it was last written (ms since the Unix epoch).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Listed {
+    pub key: String,
+    pub modified_ms: i64,
+}
+
+impl Objects {
+    /// Opens `url` (`file:///ABSOLUTE/PATH`), creating the folder owner-only when missing.
+    pub fn open(url: &str) -> Result<Self, StoreError> {
+        let Some(path) = url.strip_prefix("file://") else {
+            return Err(StoreError::ObjectsUrl(url.to_string()));
+        };
+        let dir = std::path::Path::new(path);
+        if !dir.is_absolute() {
+            return Err(StoreError::ObjectsUrl(url.to_string()));
+        }
+        if !dir.exists() {
+            std::fs::create_dir_all(dir).map_err(|source| StoreError::DataDir {
+                path: dir.display().to_string(),
+                source,
+            })?;
+            #[cfg(unix)]
+            {
+                use std::os::unix::fs::PermissionsExt;
+                std::fs::set_permissions(dir, std::fs::Permissions::from_mode(0o700)).map_err(
+                    |source| StoreError::DataDir {
+                        path: dir.display().to_string(),
+                        source,
+                    },
+                )?;
+            }
+        }
+        let fs = LocalFileSystem::new_with_prefix(dir)
+            .map_err(|e| StoreError::Objects(format!("open {url}: {e}")))?
+            .with_automatic_cleanup(true);
+        Ok(Self {
+            inner: Arc::new(fs),
+            url: url.to_string(),
+        })
+    }
+
+    /// The URL it was opened from.
+    pub fn url(&self) -> &str {
+        &self.url
+    }
+
+    fn path(key: &str) -> Result<Path, StoreError> {
+        Path::parse(key).map_err(|e| StoreError::Objects(format!("object key {key:?}: {e}")))
+    }
+
+    /// Writes (or replaces) the object `key`.
+    pub async fn put(&self, key: &str, bytes: Vec<u8>) -> Result<(), StoreError> {
+        self.inner
+            .put(&Self::path(key)?, PutPayload::from(bytes))
+            .await
+            .map_err(|e| StoreError::Objects(format!("write {key}: {e}")))?;
+        Ok(())
+    }
+
+    /// Reads the object `key`; a missing one is `Corrupt` (a row names it).
+    pub async fn get(&self, key: &str) -> Result<Vec<u8>, StoreError> {
+        let got = match self.inner.get(&Self::path(key)?).await {
+            Ok(got) => got,
+            Err(object_store::Error::NotFound { .. }) => {
+                return Err(StoreError::Corrupt(format!("object {key} is missing")))
+            }
+            Err(e) => return Err(StoreError::Objects(format!("read {key}: {e}"))),
+        };
+        let bytes = got
+            .bytes()
+            .await
+            .map_err(|e| StoreError::Objects(format!("read {key}: {e}")))?;
+        Ok(bytes.to_vec())
+    }
+
+    /// Deletes the object `key`; deleting a missing one succeeds.
+    pub async fn delete(&self, key: &str) -> Result<(), StoreError> {
+        match self.inner.delete(&Self::path(key)?).await {
+            Ok(()) | Err(object_store::Error::NotFound { .. }) => Ok(()),
+            Err(e) => Err(StoreError::Objects(format!("delete {key}: {e}"))),
+        }
+    }
+
+    /// Every object under `prefix`.
+    pub async fn list(&self, prefix: &str) -> Result<Vec<Listed>, StoreError> {
+        let prefix = Self::path(prefix)?;
+        let mut stream = self.inner.list(Some(&prefix));
+        let mut out = Vec::new();
+        while let Some(meta) = stream.next().await {
+            let meta = meta.map_err(|e| StoreError::Objects(format!("list {prefix}: {e}")))?;
+            out.push(Listed {
+                key: meta.location.to_string(),
+                modified_ms: meta.last_modified.timestamp_millis(),
+            });
+        }
+        Ok(out)
+    }
+
+    /// Whether the store answers (readiness): lists the map prefix.
+    pub async fn ping(&self) -> Result<(), StoreError> {
+        let prefix = Self::path("maps")?;
+        let mut stream = self.inner.list(Some(&prefix));
+        match stream.next().await {
+            None | Some(Ok(_)) => Ok(()),
+            Some(Err(e)) => Err(StoreError::Objects(format!("list maps: {e}"))),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[tokio::test]
+    async fn objects_round_trip_list_and_delete() {
+        let dir = tempfile::tempdir().unwrap();
+        let url = format!("file://{}", dir.path().join("objects").display());
+        let o = Objects::open(&url).unwrap();
+        #[cfg(unix)]
+        {
+            use std::os::unix::fs::PermissionsExt;
+            let mode = std::fs::metadata(dir.path().join("objects"))
+                .unwrap()
+                .permissions();
+            assert_eq!(mode.mode() & 0o777, 0o700);
+        }
+        o.ping().await.unwrap();
+        o.put(&map_key("t1", "m1"), vec![1, 2, 3]).await.unwrap();
+        assert_eq!(o.get(&map_key("t1", "m1")).await.unwrap(), vec![1, 2, 3]);
+        let listed = o.list("maps").await.unwrap();
+        assert_eq!(listed.len(), 1);
+        assert_eq!(listed[0].key, "maps/t1/m1");
+        assert!(listed[0].modified_ms > 0);
+        o.delete(&map_key("t1", "m1")).await.unwrap();
+        o.delete(&map_key("t1", "m1")).await.unwrap();
+        assert!(matches!(
+            o.get(&map_key("t1", "m1")).await,
+            Err(StoreError::Corrupt(_))
+        ));
+        assert!(o.list("maps").await.unwrap().is_empty());
+        assert!(matches!(
+            Objects::open("s3://bucket/x"),
+            Err(StoreError::ObjectsUrl(_))
+        ));
+        assert!(matches!(
+            Objects::open("file://relative/x"),
+            Err(StoreError::ObjectsUrl(_))
+        ));
+    }
+}
