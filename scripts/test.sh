@@ -5,7 +5,8 @@
 # (test_network.py runs too where `import torch` works, else it is named as skipped: PyPI's
 # torch wheel for this platform is the CUDA build, several GB). It also installs what the
 # console's browser test needs (scripts/setup-console-test.sh: Debian's chromium, playwright-core
-# from npm), runs the store's tests and the end-to-end suite a second time on PostgreSQL, and
+# from npm), runs the store's tests and the end-to-end suite a second time on PostgreSQL, the
+# store's tests a third time with map geometry in an S3 bucket (s3s-fs), and
 # last runs the Python client's tests (clients/python) against the server binary
 # cargo built. Extra arguments go to `cargo test`.
 set -euo pipefail
@@ -28,6 +29,11 @@ echo "== PostgreSQL: the store's tests and the end-to-end suite"
 pg=$(bash scripts/postgres-for-tests.sh)
 COLABSFM_TEST_POSTGRES="$pg" cargo test -p colabsfm --lib store:: "$@"
 COLABSFM_TEST_POSTGRES="$pg" cargo test -p colabsfm --test e2e "$@"
+# The store's tests once more with map geometry in a real S3-protocol server (s3s-fs from
+# crates.io, started by scripts/s3-for-tests.sh).
+echo "== S3: the store's tests with map geometry in a bucket"
+eval "$(bash scripts/s3-for-tests.sh)"
+cargo test -p colabsfm --lib store:: "$@"
 # The Python client against the debug server binary cargo test just built (grpcio, protobuf and
 # pycolmap from PyPI, pinned in clients/python/requirements-test.txt).
 echo "== python: clients/python"

@@ -4,7 +4,8 @@
 # its lease (jobs.lease_s) expires, and replicas tell each other of graph changes over
 # LISTEN/NOTIFY, so any replica's WatchGraph stream sees every change. Map geometry goes to an
 # object folder on a ReadWriteMany volume that every replica mounts (storage.objects; NFS,
-# CephFS, EFS, …); drop the [storage] lines and the volume to keep it in PostgreSQL instead.
+# CephFS, EFS, …); or set objects = "s3://BUCKET" with AWS_* variables from a Secret and drop
+# the volume; or drop the [storage] lines and the volume to keep it in PostgreSQL.
 #
 # PostgreSQL is external: create the DSN secret first (the database must exist; the schema is
 # migrated when the first replica starts):

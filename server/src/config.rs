@@ -88,7 +88,9 @@ impl Default for Config {
 #[serde(default, deny_unknown_fields)]
 pub struct StorageConfig {
     /// Object store for map geometry: `file:///ABSOLUTE/PATH` (every replica must see the same
-    /// folder), or empty to keep it in the database rows (the default: one file to back up).
+    /// folder), `s3://BUCKET[/PREFIX]` (an S3-compatible store; endpoint and credentials from
+    /// the `AWS_*` environment variables), or empty to keep it in the database rows (the
+    /// default: one file to back up).
     /// Maps stored either way stay readable when this changes, as long as the store a map's
     /// row names stays configured.
     pub objects: String,
@@ -578,14 +580,18 @@ impl Config {
                 crate::store::redacted(&self.database_url)
             ));
         }
-        if !self.storage.objects.is_empty() {
-            let path = self.storage.objects.strip_prefix("file://");
-            if !path.is_some_and(|p| std::path::Path::new(p).is_absolute()) {
-                return bad(format!(
-                    "storage.objects must be file:///ABSOLUTE/PATH or empty, got {:?}",
-                    self.storage.objects
-                ));
-            }
+        let objects = &self.storage.objects;
+        let file_ok = objects
+            .strip_prefix("file://")
+            .is_some_and(|p| std::path::Path::new(p).is_absolute());
+        let s3_ok = objects
+            .strip_prefix("s3://")
+            .is_some_and(|b| !b.is_empty() && !b.starts_with('/'));
+        if !(objects.is_empty() || file_ok || s3_ok) {
+            return bad(format!(
+                "storage.objects must be file:///ABSOLUTE/PATH, s3://BUCKET[/PREFIX] or empty, \
+                 got {objects:?}"
+            ));
         }
         // Durations become `std::time::Duration`s: finite, at most a year, positive (the
         // shutdown grace may be 0: re-queue running jobs at once).

@@ -90,8 +90,8 @@ pub enum StoreError {
     #[error("{0} is not supported by the {1} backend")]
     Unsupported(&'static str, &'static str),
     #[error(
-        "unsupported object store URL {0:?}: use file:///ABSOLUTE/PATH, or nothing to keep \
-         map geometry in the database"
+        "unsupported object store URL {0:?}: use file:///ABSOLUTE/PATH, s3://BUCKET[/PREFIX], or nothing to \
+         keep map geometry in the database"
     )]
     ObjectsUrl(String),
     #[error("object store: {0}")]
@@ -2167,10 +2167,15 @@ mod tests {
     }
 
     /// The stores a backend-neutral test runs on: SQLite in memory with geometry in the rows
-    /// and with it in an object store, and a fresh PostgreSQL database (geometry in an object
-    /// store) when [`TEST_POSTGRES_ENV`] names a server.
+    /// and with it in an object folder, a fresh PostgreSQL database (geometry in an object
+    /// folder) when [`TEST_POSTGRES_ENV`] names a server, and SQLite with geometry in an S3
+    /// bucket when [`objects::TEST_S3_ENV`] names one.
     async fn stores() -> Vec<Store> {
         let mut all = vec![mem().await, mem().await.with_objects(Some(objects()))];
+        if let Ok(bucket) = std::env::var(objects::TEST_S3_ENV) {
+            let url = format!("{bucket}/store-{:016x}", rand::random::<u64>());
+            all.push(mem().await.with_objects(Some(Objects::open(&url).unwrap())));
+        }
         if let Ok(server) = std::env::var(TEST_POSTGRES_ENV) {
             let url = create_test_database(&server).await.unwrap();
             all.push(
@@ -2793,7 +2798,10 @@ mod tests {
             let in_rows = base.clone().with_objects(None);
             let t = base.create_tenant("acme").await.unwrap();
             let old = stored_map(&in_rows, &t.id, "old", &cloud(40)).await;
-            let s = base.clone().with_objects(Some(objects()));
+            let s = match base.objects() {
+                Some(_) => base.clone(),
+                None => base.clone().with_objects(Some(objects())),
+            };
             let o = s.objects().unwrap().clone();
             let m = stored_map(&s, &t.id, "new", &cloud(50)).await;
             let key = objects::map_key(&t.id, &m.id);

@@ -3,8 +3,11 @@
 //!
 //! Chosen by `storage.objects`: empty keeps the geometry in `maps.cloud` (the embedded default,
 //! one file to back up); `file:///ABSOLUTE/PATH` keeps it in that folder (created owner-only),
-//! which every replica must see at the same path (one node, or a shared volume). Object stores
-//! of other kinds (S3, GCS, Azure) are the same crate's other backends and are not built in.
+//! which every replica must see at the same path (one node, or a shared volume);
+//! `s3://BUCKET[/PREFIX]` keeps it in an S3-compatible bucket, with the endpoint, region and
+//! credentials from the standard `AWS_*` environment variables (`AWS_ENDPOINT`,
+//! `AWS_ACCESS_KEY_ID`, `AWS_SECRET_ACCESS_KEY`, `AWS_DEFAULT_REGION`, `AWS_ALLOW_HTTP=true`
+//! for a plain-HTTP endpoint), so secrets never sit in the configuration file.
 //!
 //! Invariants kept by [`super::Store`]: an object is written before the row that names it
 //! (`maps.cloud_object`) and removed after that row is deleted, so no row names a missing
@@ -13,12 +16,17 @@
 
 use std::sync::Arc;
 
+use object_store::aws::AmazonS3Builder;
 use object_store::local::LocalFileSystem;
 use object_store::path::Path;
+use object_store::prefix::PrefixStore;
 use object_store::{ObjectStore, ObjectStoreExt, PutPayload};
 use tokio_stream::StreamExt;
 
 use super::StoreError;
+
+/// The variable that names an S3 bucket URL (`s3://BUCKET`) for the tests that need one.
+pub const TEST_S3_ENV: &str = "COLABSFM_TEST_S3";
 
 /// Where a map's geometry lives in the object store.
 pub fn map_key(tenant_id: &str, map_id: &str) -> String {
@@ -40,8 +48,13 @@ pub struct Listed {
 }
 
 impl Objects {
-    /// Opens `url` (`file:///ABSOLUTE/PATH`), creating the folder owner-only when missing.
+    /// Opens `url`: `file:///ABSOLUTE/PATH` (the folder created owner-only when missing) or
+    /// `s3://BUCKET[/PREFIX]` (connection settings from `AWS_*` variables; nothing is
+    /// contacted until the first request: readiness and the first upload tell).
     pub fn open(url: &str) -> Result<Self, StoreError> {
+        if let Some(rest) = url.strip_prefix("s3://") {
+            return Self::open_s3(url, rest);
+        }
         let Some(path) = url.strip_prefix("file://") else {
             return Err(StoreError::ObjectsUrl(url.to_string()));
         };
@@ -70,6 +83,27 @@ impl Objects {
             .with_automatic_cleanup(true);
         Ok(Self {
             inner: Arc::new(fs),
+            url: url.to_string(),
+        })
+    }
+
+    fn open_s3(url: &str, rest: &str) -> Result<Self, StoreError> {
+        let (bucket, prefix) = rest.split_once('/').unwrap_or((rest, ""));
+        if bucket.is_empty() {
+            return Err(StoreError::ObjectsUrl(url.to_string()));
+        }
+        let s3 = AmazonS3Builder::from_env()
+            .with_bucket_name(bucket)
+            .build()
+            .map_err(|e| StoreError::Objects(format!("open {url}: {e}")))?;
+        let prefix = prefix.trim_matches('/');
+        let inner: Arc<dyn ObjectStore> = if prefix.is_empty() {
+            Arc::new(s3)
+        } else {
+            Arc::new(PrefixStore::new(s3, Self::path(prefix)?))
+        };
+        Ok(Self {
+            inner,
             url: url.to_string(),
         })
     }
@@ -174,12 +208,40 @@ mod tests {
         ));
         assert!(o.list("maps").await.unwrap().is_empty());
         assert!(matches!(
-            Objects::open("s3://bucket/x"),
+            Objects::open("s3:///x"),
+            Err(StoreError::ObjectsUrl(_))
+        ));
+        assert!(matches!(
+            Objects::open("gs://bucket/x"),
             Err(StoreError::ObjectsUrl(_))
         ));
         assert!(matches!(
             Objects::open("file://relative/x"),
             Err(StoreError::ObjectsUrl(_))
         ));
+    }
+
+    /// Against a real S3-protocol server when [`TEST_S3_ENV`] names a bucket URL (the
+    /// `AWS_*` variables name the server; scripts/test.sh starts one).
+    #[tokio::test]
+    async fn s3_round_trip_list_and_delete() {
+        let Ok(url) = std::env::var(TEST_S3_ENV) else {
+            eprintln!("s3_round_trip_list_and_delete: skipped (needs {TEST_S3_ENV})");
+            return;
+        };
+        let o = Objects::open(&format!("{url}/unit-{:016x}", rand::random::<u64>())).unwrap();
+        o.ping().await.unwrap();
+        o.put(&map_key("t1", "m1"), vec![4, 5, 6]).await.unwrap();
+        assert_eq!(o.get(&map_key("t1", "m1")).await.unwrap(), vec![4, 5, 6]);
+        let listed = o.list("maps").await.unwrap();
+        assert_eq!(listed.len(), 1);
+        assert_eq!(listed[0].key, "maps/t1/m1");
+        o.delete(&map_key("t1", "m1")).await.unwrap();
+        o.delete(&map_key("t1", "m1")).await.unwrap();
+        assert!(matches!(
+            o.get(&map_key("t1", "m1")).await,
+            Err(StoreError::Corrupt(_))
+        ));
+        assert!(o.list("maps").await.unwrap().is_empty());
     }
 }
