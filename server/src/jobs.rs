@@ -142,13 +142,13 @@ fn run_job(app: &App, rt: &Handle, registrar: &mut Registrar, job: JobRow, lease
     let (stop_tx, mut stop_rx) = tokio::sync::oneshot::channel::<()>();
     {
         let store = app.store.clone();
-        let id = job.id.clone();
+        let (id, attempt) = (job.id.clone(), job.attempts);
         rt.spawn(async move {
             loop {
                 tokio::select! {
                     _ = &mut stop_rx => break,
                     _ = tokio::time::sleep(lease / 3) => {
-                        if let Err(e) = store.extend_lease(&id, lease).await {
+                        if let Err(e) = store.extend_lease(&id, attempt, lease).await {
                             tracing::warn!(job_id = %id, error = %e, "cannot renew lease");
                         }
                     }
@@ -198,6 +198,7 @@ fn run_job(app: &App, rt: &Handle, registrar: &mut Registrar, job: JobRow, lease
                 tracing::error!(error = %e, "cannot store the result");
                 let _ = rt.block_on(app.store.fail_job(
                     &job.id,
+                    job.attempts,
                     &format!("cannot store result: {e}"),
                     true,
                 ));
@@ -207,7 +208,10 @@ fn run_job(app: &App, rt: &Handle, registrar: &mut Registrar, job: JobRow, lease
             app.metrics.jobs_failed.fetch_add(1, Ordering::Relaxed);
             let retry = matches!(e, JobError::Transient(_));
             tracing::warn!(error = %e, retry, "job attempt failed");
-            let _ = rt.block_on(app.store.fail_job(&job.id, &e.to_string(), retry));
+            let _ = rt.block_on(
+                app.store
+                    .fail_job(&job.id, job.attempts, &e.to_string(), retry),
+            );
         }
         Err(panic) => {
             app.metrics.jobs_failed.fetch_add(1, Ordering::Relaxed);
@@ -219,6 +223,7 @@ fn run_job(app: &App, rt: &Handle, registrar: &mut Registrar, job: JobRow, lease
             tracing::error!(panic = %msg, "registration panicked");
             let _ = rt.block_on(app.store.fail_job(
                 &job.id,
+                job.attempts,
                 &format!("internal error: {msg}"),
                 true,
             ));

@@ -1842,16 +1842,23 @@ impl Store {
         })
     }
 
-    /// Extends a running job's lease.
-    pub async fn extend_lease(&self, id: &str, lease: Duration) -> Result<(), StoreError> {
+    /// Extends a running job's lease, while the claim that counted `attempt` holds it.
+    pub async fn extend_lease(
+        &self,
+        id: &str,
+        attempt: i64,
+        lease: Duration,
+    ) -> Result<(), StoreError> {
         on_pool!(self, |pool| {
             let now = now_ms();
             sqlx::query(
-            "UPDATE jobs SET lease_until = $1, updated_at = $2 WHERE id = $3 AND state = 'running'",
+            "UPDATE jobs SET lease_until = $1, updated_at = $2 WHERE id = $3 AND state = 'running' \
+             AND attempts = $4",
         )
         .bind(now + lease.as_millis() as i64)
         .bind(now)
         .bind(id)
+        .bind(attempt)
         .execute(pool)
         .await?;
             Ok(())
@@ -1973,18 +1980,27 @@ impl Store {
     }
 
     /// Records a failed attempt: back to queued while attempts remain and `retry`, else failed.
-    pub async fn fail_job(&self, job_id: &str, error: &str, retry: bool) -> Result<(), StoreError> {
+    /// Like [`Store::complete_job`], only the claim that counted `attempt` may: a worker whose
+    /// lease was taken over does not touch the job another worker now runs.
+    pub async fn fail_job(
+        &self,
+        job_id: &str,
+        attempt: i64,
+        error: &str,
+        retry: bool,
+    ) -> Result<(), StoreError> {
         on_pool!(self, |pool| {
             let mut tx = pool.begin().await?;
             sqlx::query(
                 "UPDATE jobs SET state = CASE WHEN $1 AND attempts < max_attempts THEN 'queued' \
              ELSE 'failed' END, error = $2, lease_until = NULL, updated_at = $3 \
-             WHERE id = $4 AND state = 'running'",
+             WHERE id = $4 AND state = 'running' AND attempts = $5",
             )
             .bind(retry)
             .bind(error)
             .bind(now_ms())
             .bind(job_id)
+            .bind(attempt)
             .execute(&mut *tx)
             .await?;
             // A job that will not run again keeps no geometry.
@@ -2604,7 +2620,9 @@ mod tests {
         assert_eq!((checked.maps, checked.jobs), (1, 1));
         let claimed = s.claim_job(Duration::from_secs(30)).await.unwrap().unwrap();
         assert_eq!(claimed.id, j.id);
-        s.fail_job(&j.id, "boom", true).await.unwrap();
+        s.fail_job(&j.id, claimed.attempts, "boom", true)
+            .await
+            .unwrap();
         assert!(
             s.job_clouds(&j.id).await.unwrap().is_empty(),
             "failed: no geometry kept"
@@ -2777,7 +2795,7 @@ mod tests {
             let j = s.claim_job(Duration::from_secs(30)).await.unwrap().unwrap();
             assert_eq!((j.state, j.attempts), (JobState::Running, 1));
             assert_eq!(s.job_clouds(&j.id).await.unwrap().len(), 1);
-            s.fail_job(&j.id, "boom", true).await.unwrap();
+            s.fail_job(&j.id, j.attempts, "boom", true).await.unwrap();
             assert_eq!(
                 s.get_job(&a.id, &j.id).await.unwrap().unwrap().state,
                 JobState::Queued
@@ -2876,6 +2894,85 @@ mod tests {
             assert!(s.delete_map(&t.id, &m.id).await.unwrap());
             assert!(o.list("maps").await.unwrap().is_empty());
             assert!(s.delete_map(&t.id, &old.id).await.unwrap());
+        }
+    }
+
+    /// Only the claim that is current finishes a job: after a lease expires and the job is
+    /// claimed again, the first worker's lease renewal, failure and result change nothing, and
+    /// the second worker's result is the one registration stored.
+    #[tokio::test]
+    async fn only_the_current_claim_finishes_a_job() {
+        for s in stores().await {
+            let t = s.create_tenant("acme").await.unwrap();
+            s.enqueue_job(&t.id, JobKind::Register, b"{}", &[], 3, None)
+                .await
+                .unwrap();
+            let first = s
+                .claim_job(Duration::from_millis(1))
+                .await
+                .unwrap()
+                .unwrap();
+            tokio::time::sleep(Duration::from_millis(5)).await;
+            let second = s.claim_job(Duration::from_secs(60)).await.unwrap().unwrap();
+            assert_eq!((first.id.as_str(), first.attempts), (second.id.as_str(), 1));
+            assert_eq!(second.attempts, 2);
+            let row = |id: &str| RegistrationRow {
+                id: id.into(),
+                tenant_id: t.id.clone(),
+                source_map_id: None,
+                target_map_id: None,
+                origin: Origin::Request,
+                mode: Mode::Sim3,
+                method: RecordedMethod::new(model::registration::method::Method::Fpfh),
+                model_version: String::new(),
+                scale: 1.0,
+                qw: 1.0,
+                qx: 0.0,
+                qy: 0.0,
+                qz: 0.0,
+                tx: 0.0,
+                ty: 0.0,
+                tz: 0.0,
+                correspondences: 0,
+                inliers: 0,
+                inlier_ratio: 0.0,
+                overlap: 0.0,
+                accepted: false,
+                reason: String::new(),
+                score: 0.0,
+                tentative: false,
+                source_points: 0,
+                target_points: 0,
+                timings: "[]".into(),
+                candidates: "[]".into(),
+                created_at: now_ms(),
+            };
+            let stale = s.get_job(&t.id, &first.id).await.unwrap().unwrap();
+            s.extend_lease(&first.id, first.attempts, Duration::from_secs(3600))
+                .await
+                .unwrap();
+            s.fail_job(&first.id, first.attempts, "stale", true)
+                .await
+                .unwrap();
+            assert!(!s
+                .complete_job(&first.id, first.attempts, &row("reg_stale"))
+                .await
+                .unwrap());
+            let now = s.get_job(&t.id, &first.id).await.unwrap().unwrap();
+            assert_eq!(now.state, JobState::Running);
+            assert_eq!(
+                now.lease_until, stale.lease_until,
+                "the stale renewal is ignored"
+            );
+            assert!(now.error.is_empty(), "{}", now.error);
+            assert!(s
+                .complete_job(&second.id, second.attempts, &row("reg_current"))
+                .await
+                .unwrap());
+            let done = s.get_job(&t.id, &first.id).await.unwrap().unwrap();
+            assert_eq!(done.state, JobState::Done);
+            assert_eq!(done.registration_id.as_deref(), Some("reg_current"));
+            assert_eq!(s.count_registrations(&t.id).await.unwrap(), 1);
         }
     }
 }
