@@ -79,16 +79,6 @@ pub enum AdminCommand {
     },
 }
 
-/// The object store `storage.objects` names, if any.
-pub fn objects(config: &Config) -> anyhow::Result<Option<crate::store::Objects>> {
-    match config.storage.objects.as_str() {
-        "" => Ok(None),
-        url => crate::store::Objects::open(url)
-            .map(Some)
-            .with_context(|| format!("cannot open the object store {url}")),
-    }
-}
-
 /// Runs an admin command (async: call it inside a tokio runtime).
 pub async fn run(args: AdminArgs) -> anyhow::Result<()> {
     let config = Config::load(&args.config, std::env::vars(), &[])?;
@@ -96,10 +86,9 @@ pub async fn run(args: AdminArgs) -> anyhow::Result<()> {
     if let AdminCommand::Restore { from } = &args.command {
         return restore(from, &url).await;
     }
-    let store = Store::open(&url)
+    let store = Store::open_configured(&url, &config.storage.objects)
         .await
-        .with_context(|| format!("cannot open the store {}", crate::store::redacted(&url)))?
-        .with_objects(objects(&config)?);
+        .with_context(|| format!("cannot open the store {}", crate::store::redacted(&url)))?;
     let result = command(&store, args.command).await;
     store.close().await;
     result

@@ -580,18 +580,10 @@ impl Config {
                 crate::store::redacted(&self.database_url)
             ));
         }
-        let objects = &self.storage.objects;
-        let file_ok = objects
-            .strip_prefix("file://")
-            .is_some_and(|p| std::path::Path::new(p).is_absolute());
-        let s3_ok = objects
-            .strip_prefix("s3://")
-            .is_some_and(|b| !b.is_empty() && !b.starts_with('/'));
-        if !(objects.is_empty() || file_ok || s3_ok) {
-            return bad(format!(
-                "storage.objects must be file:///ABSOLUTE/PATH, s3://BUCKET[/PREFIX] or empty, \
-                 got {objects:?}"
-            ));
+        if !self.storage.objects.is_empty() {
+            if let Err(e) = crate::store::objects::ObjectsUrl::parse(&self.storage.objects) {
+                return bad(format!("storage.objects: {e}"));
+            }
         }
         // Durations become `std::time::Duration`s: finite, at most a year, positive (the
         // shutdown grace may be 0: re-queue running jobs at once).

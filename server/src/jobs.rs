@@ -22,7 +22,7 @@ use tokio::runtime::Handle;
 
 use crate::app::{App, ChangeKind, RegisterJob};
 use crate::metrics::Cache;
-use crate::store::{codec, new_id, now_ms, JobRow, Origin, RegistrationRow};
+use crate::store::{codec, JobRow, Origin, RegistrationRow};
 
 /// How a job attempt ended without a registration.
 #[derive(Debug, thiserror::Error)]
@@ -377,35 +377,15 @@ fn new_row(app: &App, registrar: &Registrar, job: &JobRow, req: &RegisterJob) ->
         _ => version.clone(),
     };
     RegistrationRow {
-        id: new_id("reg"),
-        tenant_id: job.tenant_id.clone(),
         source_map_id: req.source_map_id.clone(),
         target_map_id: req.target_map_id.clone(),
-        origin: req.origin,
-        mode: req.mode,
-        method: RecordedMethod::new(resolved.map_or(req.method, |m| m.method())),
-        model_version,
-        scale: 1.0,
-        qw: 1.0,
-        qx: 0.0,
-        qy: 0.0,
-        qz: 0.0,
-        tx: 0.0,
-        ty: 0.0,
-        tz: 0.0,
-        correspondences: 0,
-        inliers: 0,
-        inlier_ratio: 0.0,
-        overlap: 0.0,
-        accepted: false,
-        reason: String::new(),
-        score: 0.0,
-        tentative: false,
-        source_points: 0,
-        target_points: 0,
-        timings: "[]".into(),
-        candidates: "[]".into(),
-        created_at: now_ms(),
+        ..RegistrationRow::unregistered(
+            &job.tenant_id,
+            req.origin,
+            req.mode,
+            RecordedMethod::new(resolved.map_or(req.method, |m| m.method())),
+            model_version,
+        )
     }
 }
 

@@ -241,10 +241,9 @@ pub async fn run(args: ServeArgs) -> anyhow::Result<()> {
         return Ok(());
     }
     let url = config.database_url();
-    let store = Store::open(&url)
+    let store = Store::open_configured(&url, &config.storage.objects)
         .await
-        .with_context(|| format!("cannot open the store {}", crate::store::redacted(&url)))?
-        .with_objects(crate::admin::objects(&config)?);
+        .with_context(|| format!("cannot open the store {}", crate::store::redacted(&url)))?;
     let requeued = store.requeue_all_running().await?;
     if requeued > 0 {
         tracing::info!(

@@ -476,6 +476,18 @@ pub(crate) async fn graph(c: &reqwest::Client, s: &Server, key: &str) -> Value {
     json(r).await["graphs"][0].clone()
 }
 
+/// Job `id`'s JSON (`GET /jobs/{id}`).
+pub(crate) async fn job(c: &reqwest::Client, s: &Server, key: &str, id: &str) -> Value {
+    json(
+        c.get(s.http(&format!("/jobs/{id}")))
+            .bearer_auth(key)
+            .send()
+            .await
+            .expect("job"),
+    )
+    .await
+}
+
 /// Polls job `id` until `stop(state)` holds; returns the job's JSON.
 pub(crate) async fn poll_job(
     c: &reqwest::Client,
@@ -487,14 +499,7 @@ pub(crate) async fn poll_job(
 ) -> Value {
     let deadline = Instant::now() + Duration::from_secs(180);
     loop {
-        let j = json(
-            c.get(s.http(&format!("/jobs/{id}")))
-                .bearer_auth(key)
-                .send()
-                .await
-                .expect("job"),
-        )
-        .await;
+        let j = job(c, s, key, id).await;
         if stop(j["state"].as_str().unwrap_or_default()) {
             return j;
         }

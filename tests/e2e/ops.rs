@@ -336,7 +336,7 @@ async fn backup_while_serving_and_restore_elsewhere() {
     let k = key(dir.path(), "acme", false);
     let s = Server::start(dir.path(), &[]);
     let c = http();
-    let (mut ids, before) = two_merged_maps(&c, &s, &k).await;
+    let (ids, before) = two_merged_maps(&c, &s, &k).await;
 
     let backups = tempfile::tempdir().expect("tempdir");
     let file = backups.path().join("colabsfm-backup.db");
@@ -361,15 +361,7 @@ async fn backup_while_serving_and_restore_elsewhere() {
     let over = admin_fails(restored.path(), &["restore", "--from", file_arg]);
     assert!(over.contains("move the old database away"), "{over}");
 
-    let s = Server::start(restored.path(), &[]);
-    let mut got = map_ids(&c, &s, &k).await;
-    got.sort();
-    ids.sort();
-    assert_eq!(
-        got, ids,
-        "the restored store holds the maps of the backup's instant"
-    );
-    assert_eq!(graph(&c, &s, &k).await, before);
+    serves_the_backup(&c, restored.path(), &k, ids, &before).await;
 }
 
 /// Uploads two overlapping maps to `s` and waits for their merge: their ids and the graph.
@@ -404,6 +396,26 @@ async fn two_merged_maps(
     (ids, before)
 }
 
+/// A server on the restored store `dir` holds exactly the maps `ids` and the graph `before`
+/// of the backup's instant.
+async fn serves_the_backup(
+    c: &reqwest::Client,
+    dir: &std::path::Path,
+    k: &str,
+    mut ids: Vec<String>,
+    before: &serde_json::Value,
+) {
+    let s = Server::start(dir, &[]);
+    let mut got = map_ids(c, &s, k).await;
+    got.sort();
+    ids.sort();
+    assert_eq!(
+        got, ids,
+        "the restored store holds the maps of the backup's instant"
+    );
+    assert_eq!(&graph(c, &s, k).await, before);
+}
+
 /// The PostgreSQL backup recipe (`deploy/postgres/backup.sh`, `restore.sh`: pg_dump's online
 /// snapshot, then a copy of the object folder, pg_restore into a new database) round-trips a
 /// serving store: the restored
@@ -419,7 +431,7 @@ async fn postgres_backup_while_serving_and_restore_into_a_new_database() {
     let k = key(dir.path(), "acme", false);
     let s = Server::start(dir.path(), &[]);
     let c = http();
-    let (mut ids, before) = two_merged_maps(&c, &s, &k).await;
+    let (ids, before) = two_merged_maps(&c, &s, &k).await;
     let url = std::fs::read_to_string(dir.path().join("postgres-url")).expect("database url");
 
     let script = |name: &str| format!("{}/../deploy/postgres/{name}", env!("CARGO_MANIFEST_DIR"));
@@ -472,15 +484,7 @@ async fn postgres_backup_while_serving_and_restore_into_a_new_database() {
     assert!(out.contains("2 maps, 1 registrations"), "{out}");
     assert!(out.contains(": 0 violations"), "{out}");
 
-    let s = Server::start(restored.path(), &[]);
-    let mut got = map_ids(&c, &s, &k).await;
-    got.sort();
-    ids.sort();
-    assert_eq!(
-        got, ids,
-        "the restored database holds the maps of the backup's instant"
-    );
-    assert_eq!(graph(&c, &s, &k).await, before);
+    serves_the_backup(&c, restored.path(), &k, ids, &before).await;
 }
 
 /// With `http.cors_allowed_origins`, a browser page of a listed origin may call REST: the

@@ -9,8 +9,8 @@ use std::time::{Duration, Instant};
 use colabsfm_proto::v1 as pb;
 
 use crate::harness::{
-    authed, graph, http, json, key, map, map_ids, merge_jobs, next_event, ply, pose, postgres,
-    register_json, upload_rest, wait_job, Server,
+    authed, graph, http, json, key, map, map_ids, merge_jobs, next_event, ply, poll_job, pose,
+    postgres, register_json, upload_rest, wait_job, Server,
 };
 
 /// Settings of every replica: one upload's merge job runs long enough to be interrupted.
@@ -63,34 +63,14 @@ async fn replicas_share_the_queue_and_the_graph_and_survive_a_killed_worker() {
     let jobs = merge_jobs(&m1);
     assert_eq!(jobs.len(), 1, "{m1}");
     let job = &jobs[0];
-    let deadline = Instant::now() + Duration::from_secs(60);
-    loop {
-        let j = json(
-            c.get(b.http(&format!("/jobs/{job}")))
-                .bearer_auth(&k)
-                .send()
-                .await
-                .expect("job"),
-        )
-        .await;
-        match j["state"].as_str() {
-            Some("running") => break,
-            Some("queued") => {}
-            _ => panic!("the job finished before A could be killed: {j}"),
-        }
-        assert!(Instant::now() < deadline, "A never claimed the job: {j}");
-        tokio::time::sleep(Duration::from_millis(10)).await;
-    }
+    let j = poll_job(&c, &b, &k, job, "claimed", |st| st != "queued").await;
+    assert_eq!(
+        j["state"], "running",
+        "the job finished before A could be killed: {j}"
+    );
     // SIGKILL while it registers: A never finishes, and its lease runs out.
     a.kill9();
-    let j = json(
-        c.get(c_srv.http(&format!("/jobs/{job}")))
-            .bearer_auth(&k)
-            .send()
-            .await
-            .expect("job"),
-    )
-    .await;
+    let j = crate::harness::job(&c, &c_srv, &k, job).await;
     assert_eq!(
         j["state"], "running",
         "the job finished before A was killed: {j}"

@@ -518,6 +518,50 @@ pub struct RegistrationRow {
     pub created_at: i64,
 }
 
+impl RegistrationRow {
+    /// A new row (id `reg_…`, created now) of a registration that found nothing yet: no maps,
+    /// identity transform, no correspondences, not accepted. Callers fill in the rest.
+    pub fn unregistered(
+        tenant_id: &str,
+        origin: Origin,
+        mode: Mode,
+        method: RecordedMethod,
+        model_version: String,
+    ) -> Self {
+        Self {
+            id: new_id("reg"),
+            tenant_id: tenant_id.to_string(),
+            source_map_id: None,
+            target_map_id: None,
+            origin,
+            mode,
+            method,
+            model_version,
+            scale: 1.0,
+            qw: 1.0,
+            qx: 0.0,
+            qy: 0.0,
+            qz: 0.0,
+            tx: 0.0,
+            ty: 0.0,
+            tz: 0.0,
+            correspondences: 0,
+            inliers: 0,
+            inlier_ratio: 0.0,
+            overlap: 0.0,
+            accepted: false,
+            reason: String::new(),
+            score: 0.0,
+            tentative: false,
+            source_points: 0,
+            target_points: 0,
+            timings: "[]".into(),
+            candidates: "[]".into(),
+            created_at: now_ms(),
+        }
+    }
+}
+
 /// One job row.
 #[derive(Debug, Clone, PartialEq, sqlx::FromRow)]
 pub struct JobRow {
@@ -611,22 +655,30 @@ pub struct Store {
 const MAP_META_COLUMNS: &str = "id, tenant_id, seq, name, format, num_points, num_viewpoints, \
      has_normals, created_at, cloud_bytes AS stored_bytes, labels, geo";
 
+/// Creates the folder `dir` and its missing parents owner-only (0700) when missing.
+pub fn create_private_dir(dir: &std::path::Path) -> Result<(), StoreError> {
+    let mut builder = std::fs::DirBuilder::new();
+    builder.recursive(true);
+    #[cfg(unix)]
+    std::os::unix::fs::DirBuilderExt::mode(&mut builder, 0o700);
+    builder.create(dir).map_err(|source| StoreError::DataDir {
+        path: dir.display().to_string(),
+        source,
+    })
+}
+
 /// Creates the database file at `path` when missing, readable by its owner only (0600; SQLite
 /// gives its `-wal` and `-shm` files the same mode), and its missing parent folders owner-only
 /// (0700). Existing files and folders keep their modes. The store holds every tenant's maps and
 /// the API key hashes: nobody else on the machine reads them.
 pub fn create_private(path: &std::path::Path) -> Result<(), StoreError> {
+    if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+        create_private_dir(parent)?;
+    }
     let data_dir = |dir: &std::path::Path, source| StoreError::DataDir {
         path: dir.display().to_string(),
         source,
     };
-    if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
-        let mut builder = std::fs::DirBuilder::new();
-        builder.recursive(true);
-        #[cfg(unix)]
-        std::os::unix::fs::DirBuilderExt::mode(&mut builder, 0o700);
-        builder.create(parent).map_err(|e| data_dir(parent, e))?;
-    }
     let mut options = std::fs::OpenOptions::new();
     options.write(true).create(true).truncate(false);
     #[cfg(unix)]
@@ -728,6 +780,16 @@ impl Store {
         })
     }
 
+    /// [`Store::open`], with new maps' geometry in the object store `objects` names
+    /// (`storage.objects`; empty: in the rows).
+    pub async fn open_configured(url: &str, objects: &str) -> Result<Self, StoreError> {
+        let objects = match objects {
+            "" => None,
+            objects_url => Some(Objects::open(objects_url)?),
+        };
+        Ok(Self::open(url).await?.with_objects(objects))
+    }
+
     /// The store with new maps' geometry kept in `objects` (`storage.objects`); without one,
     /// in the database rows. Maps stored either way stay readable either way: each row says
     /// where its geometry is.
@@ -813,7 +875,7 @@ impl Store {
     /// On PostgreSQL, the statement that takes a transaction-scoped advisory lock on the key
     /// bound as `$1` (text): concurrent transactions taking the same key run one after another.
     /// SQLite needs none: one transaction writes at a time.
-    fn tenant_lock(&self) -> Option<&'static str> {
+    fn advisory_lock(&self) -> Option<&'static str> {
         match self.backend() {
             Backend::Sqlite => None,
             Backend::Postgres => Some("SELECT pg_advisory_xact_lock(hashtextextended($1, 0))"),
@@ -1002,12 +1064,12 @@ impl Store {
     // ---- tenants and keys ----
 
     pub async fn create_tenant(&self, name: &str) -> Result<Tenant, StoreError> {
+        let t = Tenant {
+            id: new_id("tn"),
+            name: name.to_string(),
+            created_at: now_ms(),
+        };
         on_pool!(self, |pool| {
-            let t = Tenant {
-                id: new_id("tn"),
-                name: name.to_string(),
-                created_at: now_ms(),
-            };
             let res = sqlx::query("INSERT INTO tenants (id, name, created_at) VALUES ($1, $2, $3)")
                 .bind(&t.id)
                 .bind(&t.name)
@@ -1055,16 +1117,16 @@ impl Store {
         label: &str,
         expires_at: Option<i64>,
     ) -> Result<NewKey, StoreError> {
+        let secret: [u8; 24] = rand::random();
+        let key = format!(
+            "csfm_{}",
+            secret
+                .iter()
+                .map(|b| format!("{b:02x}"))
+                .collect::<String>()
+        );
+        let id = new_id("key");
         on_pool!(self, |pool| {
-            let secret: [u8; 24] = rand::random();
-            let key = format!(
-                "csfm_{}",
-                secret
-                    .iter()
-                    .map(|b| format!("{b:02x}"))
-                    .collect::<String>()
-            );
-            let id = new_id("key");
             sqlx::query(
             "INSERT INTO api_keys (key_hash, tenant_id, role, label, created_at, id, expires_at, \
              can_write) VALUES ($1, $2, $3, $4, $5, $6, $7, $8)",
@@ -1103,17 +1165,13 @@ impl Store {
         let sql = self.dialect(
             "SELECT k.id, t.name, k.role, k.label, k.created_at, k.expires_at, k.revoked, \
              k.can_write FROM api_keys k JOIN tenants t ON t.id = k.tenant_id \
-             WHERE $1 IS NULL OR k.tenant_id = $2 ORDER BY t.name, k.created_at, k.rowid",
+             WHERE $1 IS NULL OR k.tenant_id = $1 ORDER BY t.name, k.created_at, k.rowid",
             "SELECT k.id, t.name, k.role, k.label, k.created_at, k.expires_at, k.revoked, \
              k.can_write FROM api_keys k JOIN tenants t ON t.id = k.tenant_id \
-             WHERE $1::TEXT IS NULL OR k.tenant_id = $2 ORDER BY t.name, k.created_at, k.ord",
+             WHERE $1::TEXT IS NULL OR k.tenant_id = $1 ORDER BY t.name, k.created_at, k.ord",
         );
         on_pool!(self, |pool| {
-            let rows = sqlx::query(sql)
-                .bind(tenant_id)
-                .bind(tenant_id)
-                .fetch_all(pool)
-                .await?;
+            let rows = sqlx::query(sql).bind(tenant_id).fetch_all(pool).await?;
             rows.into_iter()
                 .map(|r| {
                     let role: String = r.try_get(2)?;
@@ -1224,7 +1282,7 @@ impl Store {
         on_pool!(self, |pool| {
             let now = now_ms();
             let mut tx = pool.begin().await?;
-            if let Some(lock) = self.tenant_lock() {
+            if let Some(lock) = self.advisory_lock() {
                 sqlx::query(lock)
                     .bind(format!("maps:{}", m.tenant_id))
                     .execute(&mut *tx)
@@ -1330,9 +1388,9 @@ impl Store {
         key: &str,
         jobs: &[String],
     ) -> Result<(), StoreError> {
+        let json = serde_json::to_string(jobs)
+            .map_err(|e| StoreError::Corrupt(format!("cannot serialise job ids: {e}")))?;
         on_pool!(self, |pool| {
-            let json = serde_json::to_string(jobs)
-                .map_err(|e| StoreError::Corrupt(format!("cannot serialise job ids: {e}")))?;
             sqlx::query(
                 "UPDATE upload_keys SET merge_job_ids = $1 WHERE tenant_id = $2 AND key = $3",
             )
@@ -1542,10 +1600,9 @@ impl Store {
         on_pool!(self, |pool| {
             let mut tx = pool.begin().await?;
             sqlx::query(
-            "DELETE FROM registrations WHERE tenant_id = $1 AND (source_map_id = $2 OR target_map_id = $3)",
+            "DELETE FROM registrations WHERE tenant_id = $1 AND (source_map_id = $2 OR target_map_id = $2)",
         )
         .bind(tenant_id)
-        .bind(id)
         .bind(id)
         .execute(&mut *tx)
         .await?;
@@ -1673,83 +1730,75 @@ impl Store {
         max_attempts: u32,
         capacity: Option<Capacity>,
     ) -> Result<Enqueued<Vec<JobRow>>, StoreError> {
-        on_pool!(self, |pool| {
-            if batch.is_empty() {
-                return Ok(Enqueued::Job(Vec::new()));
-            }
-            let n = batch.len() as i64;
-            let (total, per_tenant) = capacity.map_or((i64::MAX, i64::MAX), |c| {
-                (
-                    i64::try_from(c.total).unwrap_or(i64::MAX),
-                    i64::try_from(c.per_tenant).unwrap_or(i64::MAX),
-                )
-            });
-            let now = now_ms();
-            let ids: Vec<String> = batch.iter().map(|_| new_id("job")).collect();
-            // The first insert checks the bounds for the whole batch. SQLite generates the map
-            // columns from the request; PostgreSQL stores them with the insert (the migration says
-            // why), and takes the queue's advisory lock first, as its statements do not lock the
-            // table they count.
-            let (first, rest) = match self.backend() {
-                Backend::Sqlite => (
-                    "INSERT INTO jobs (id, tenant_id, kind, state, request, attempts, \
-                 max_attempts, created_at, updated_at) \
-                 SELECT $1, $2, $3, 'queued', $4, 0, $5, $6, $7 \
-                 WHERE (SELECT COUNT(*) FROM jobs WHERE state = 'queued') + $8 <= $9 \
-                 AND (SELECT COUNT(*) FROM jobs WHERE state = 'queued' AND tenant_id = $10) \
-                 + $11 <= $12",
-                    "INSERT INTO jobs (id, tenant_id, kind, state, request, attempts, \
-                 max_attempts, created_at, updated_at) \
-                 VALUES ($1, $2, $3, 'queued', $4, 0, $5, $6, $7)",
-                ),
-                Backend::Postgres => (
-                    "INSERT INTO jobs (id, tenant_id, kind, state, request, attempts, \
-                 max_attempts, created_at, updated_at, source_map_id, target_map_id) \
-                 SELECT $1, $2, $3, 'queued', $4, 0, $5, $6, $7, \
+        if batch.is_empty() {
+            return Ok(Enqueued::Job(Vec::new()));
+        }
+        let n = batch.len() as i64;
+        let (total, per_tenant) = capacity.map_or((i64::MAX, i64::MAX), |c| {
+            (
+                i64::try_from(c.total).unwrap_or(i64::MAX),
+                i64::try_from(c.per_tenant).unwrap_or(i64::MAX),
+            )
+        });
+        let now = now_ms();
+        let ids: Vec<String> = batch.iter().map(|_| new_id("job")).collect();
+        // The first insert checks the bounds for the whole batch. SQLite generates the map
+        // columns from the request; PostgreSQL stores them with the insert (the migration says
+        // why), and takes the queue's advisory lock first, as its statements do not lock the
+        // table they count.
+        // Parameters: $1 id, $2 tenant, $3 kind, $4 request, $5 max attempts, $6 now, and in
+        // the first insert $7 the batch size, $8 the total bound, $9 the tenant's bound.
+        let (first, rest) = match self.backend() {
+            Backend::Sqlite => (
+                "INSERT INTO jobs (id, tenant_id, kind, state, request, attempts, max_attempts, \
+                 created_at, updated_at) \
+                 SELECT $1, $2, $3, 'queued', $4, 0, $5, $6, $6 \
+                 WHERE (SELECT COUNT(*) FROM jobs WHERE state = 'queued') + $7 <= $8 \
+                 AND (SELECT COUNT(*) FROM jobs WHERE state = 'queued' AND tenant_id = $2) \
+                 + $7 <= $9",
+                "INSERT INTO jobs (id, tenant_id, kind, state, request, attempts, max_attempts, \
+                 created_at, updated_at) VALUES ($1, $2, $3, 'queued', $4, 0, $5, $6, $6)",
+            ),
+            Backend::Postgres => (
+                "INSERT INTO jobs (id, tenant_id, kind, state, request, attempts, max_attempts, \
+                 created_at, updated_at, source_map_id, target_map_id) \
+                 SELECT $1, $2, $3, 'queued', $4, 0, $5, $6, $6, \
                  convert_from($4, 'UTF8')::jsonb ->> 'source_map_id', \
                  convert_from($4, 'UTF8')::jsonb ->> 'target_map_id' \
-                 WHERE (SELECT COUNT(*) FROM jobs WHERE state = 'queued') + $8 <= $9 \
-                 AND (SELECT COUNT(*) FROM jobs WHERE state = 'queued' AND tenant_id = $10) \
-                 + $11 <= $12",
-                    "INSERT INTO jobs (id, tenant_id, kind, state, request, attempts, \
-                 max_attempts, created_at, updated_at, source_map_id, target_map_id) \
-                 VALUES ($1, $2, $3, 'queued', $4, 0, $5, $6, $7, \
+                 WHERE (SELECT COUNT(*) FROM jobs WHERE state = 'queued') + $7 <= $8 \
+                 AND (SELECT COUNT(*) FROM jobs WHERE state = 'queued' AND tenant_id = $2) \
+                 + $7 <= $9",
+                "INSERT INTO jobs (id, tenant_id, kind, state, request, attempts, max_attempts, \
+                 created_at, updated_at, source_map_id, target_map_id) \
+                 VALUES ($1, $2, $3, 'queued', $4, 0, $5, $6, $6, \
                  convert_from($4, 'UTF8')::jsonb ->> 'source_map_id', \
                  convert_from($4, 'UTF8')::jsonb ->> 'target_map_id')",
-                ),
-            };
+            ),
+        };
+        on_pool!(self, |pool| {
             let mut tx = pool.begin().await?;
-            if let Some(lock) = self.tenant_lock() {
+            if let Some(lock) = self.advisory_lock() {
                 sqlx::query(lock).bind("queue").execute(&mut *tx).await?;
             }
             for (k, ((request, clouds), id)) in batch.iter().zip(&ids).enumerate() {
-                let r = if k == 0 {
-                    sqlx::query(first)
+                let insert = |sql| {
+                    sqlx::query(sql)
                         .bind(id)
                         .bind(tenant_id)
                         .bind(kind.as_str())
                         .bind(*request)
                         .bind(i64::from(max_attempts))
                         .bind(now)
-                        .bind(now)
+                };
+                let r = if k == 0 {
+                    insert(first)
                         .bind(n)
                         .bind(total)
-                        .bind(tenant_id)
-                        .bind(n)
                         .bind(per_tenant)
                         .execute(&mut *tx)
                         .await?
                 } else {
-                    sqlx::query(rest)
-                        .bind(id)
-                        .bind(tenant_id)
-                        .bind(kind.as_str())
-                        .bind(*request)
-                        .bind(i64::from(max_attempts))
-                        .bind(now)
-                        .bind(now)
-                        .execute(&mut *tx)
-                        .await?
+                    insert(rest).execute(&mut *tx).await?
                 };
                 if r.rows_affected() == 0 {
                     // Which bound: the tenant's when it alone is over.
@@ -1801,27 +1850,27 @@ impl Store {
     /// `FOR UPDATE SKIP LOCKED`, so two claims never take one job and neither waits for the
     /// other's row.
     pub async fn claim_job(&self, lease: Duration) -> Result<Option<JobRow>, StoreError> {
-        let claim = self.dialect(
-            "UPDATE jobs SET state = 'running', lease_until = $1, attempts = attempts + 1, \
-             updated_at = $2 \
-             WHERE id = (SELECT j.id FROM jobs j WHERE j.state = 'queued' \
-                         OR (j.state = 'running' AND j.lease_until < $3) \
-                         ORDER BY (SELECT COUNT(*) FROM jobs r WHERE r.tenant_id = j.tenant_id \
-                                   AND r.state = 'running' AND r.lease_until >= $4), \
-                                  j.created_at, j.id LIMIT 1) \
-             RETURNING *",
-            "UPDATE jobs SET state = 'running', lease_until = $1, attempts = attempts + 1, \
-             updated_at = $2 \
-             WHERE id = (SELECT j.id FROM jobs j WHERE j.state = 'queued' \
-                         OR (j.state = 'running' AND j.lease_until < $3) \
-                         ORDER BY (SELECT COUNT(*) FROM jobs r WHERE r.tenant_id = j.tenant_id \
-                                   AND r.state = 'running' AND r.lease_until >= $4), \
-                                  j.created_at, j.id LIMIT 1 FOR UPDATE SKIP LOCKED) \
-             RETURNING *",
-        );
+        // `$2` is now: the update time and the lease bound for expiry and for counting.
+        macro_rules! claim_sql {
+            ($lock:literal) => {
+                concat!(
+                    "UPDATE jobs SET state = 'running', lease_until = $1, \
+                     attempts = attempts + 1, updated_at = $2 \
+                     WHERE id = (SELECT j.id FROM jobs j WHERE j.state = 'queued' \
+                                 OR (j.state = 'running' AND j.lease_until < $2) \
+                                 ORDER BY (SELECT COUNT(*) FROM jobs r \
+                                           WHERE r.tenant_id = j.tenant_id \
+                                           AND r.state = 'running' AND r.lease_until >= $2), \
+                                          j.created_at, j.id LIMIT 1",
+                    $lock,
+                    ") RETURNING *"
+                )
+            };
+        }
+        let claim = self.dialect(claim_sql!(""), claim_sql!(" FOR UPDATE SKIP LOCKED"));
+        let now = now_ms();
+        let until = now + lease.as_millis() as i64;
         on_pool!(self, |pool| {
-            let now = now_ms();
-            let until = now + lease.as_millis() as i64;
             let mut tx = pool.begin().await?;
             fail_spent!(
                 tx,
@@ -1832,8 +1881,6 @@ impl Store {
             .await?;
             let claimed = sqlx::query_as::<_, JobRow>(claim)
                 .bind(until)
-                .bind(now)
-                .bind(now)
                 .bind(now)
                 .fetch_optional(&mut *tx)
                 .await?;
@@ -2006,9 +2053,8 @@ impl Store {
             // A job that will not run again keeps no geometry.
             sqlx::query(
                 "DELETE FROM job_clouds WHERE job_id = $1 \
-             AND (SELECT state FROM jobs WHERE id = $2) = 'failed'",
+             AND (SELECT state FROM jobs WHERE id = $1) = 'failed'",
             )
-            .bind(job_id)
             .bind(job_id)
             .execute(&mut *tx)
             .await?;
@@ -2107,9 +2153,9 @@ impl Store {
             conditions.push_str(&format!(" AND state = {}", param()));
         }
         if filter.map_id.is_some() {
-            let (a, b) = (param(), param());
+            let m = param();
             conditions.push_str(&format!(
-                " AND (source_map_id = {a} OR target_map_id = {b})"
+                " AND (source_map_id = {m} OR target_map_id = {m})"
             ));
         }
         if after.is_some() {
@@ -2122,7 +2168,7 @@ impl Store {
              LIMIT {limit_param}"
         );
         on_pool!(self, |pool| {
-            let mut q = sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(sql.clone()));
+            let mut q = sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(sql));
             if let Some(t) = filter.tenant_id {
                 q = q.bind(t);
             }
@@ -2130,7 +2176,7 @@ impl Store {
                 q = q.bind(s.as_str());
             }
             if let Some(m) = filter.map_id {
-                q = q.bind(m).bind(m);
+                q = q.bind(m);
             }
             if let Some((created_at, id)) = after {
                 q = q.bind(created_at).bind(id);
@@ -2918,34 +2964,13 @@ mod tests {
             assert_eq!(second.attempts, 2);
             let row = |id: &str| RegistrationRow {
                 id: id.into(),
-                tenant_id: t.id.clone(),
-                source_map_id: None,
-                target_map_id: None,
-                origin: Origin::Request,
-                mode: Mode::Sim3,
-                method: RecordedMethod::new(model::registration::method::Method::Fpfh),
-                model_version: String::new(),
-                scale: 1.0,
-                qw: 1.0,
-                qx: 0.0,
-                qy: 0.0,
-                qz: 0.0,
-                tx: 0.0,
-                ty: 0.0,
-                tz: 0.0,
-                correspondences: 0,
-                inliers: 0,
-                inlier_ratio: 0.0,
-                overlap: 0.0,
-                accepted: false,
-                reason: String::new(),
-                score: 0.0,
-                tentative: false,
-                source_points: 0,
-                target_points: 0,
-                timings: "[]".into(),
-                candidates: "[]".into(),
-                created_at: now_ms(),
+                ..RegistrationRow::unregistered(
+                    &t.id,
+                    Origin::Request,
+                    Mode::Sim3,
+                    RecordedMethod::new(model::registration::method::Method::Fpfh),
+                    String::new(),
+                )
             };
             let stale = s.get_job(&t.id, &first.id).await.unwrap().unwrap();
             s.extend_lease(&first.id, first.attempts, Duration::from_secs(3600))

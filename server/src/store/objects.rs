@@ -33,11 +33,39 @@ pub fn map_key(tenant_id: &str, map_id: &str) -> String {
     format!("maps/{tenant_id}/{map_id}")
 }
 
+/// A `storage.objects` URL, parsed (no side effects: the configuration checks it at load).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum ObjectsUrl {
+    /// `file:///ABSOLUTE/PATH`: a local (or shared) folder.
+    File(std::path::PathBuf),
+    /// `s3://BUCKET[/PREFIX]`: keys under `PREFIX` (may be empty) in an S3-compatible bucket.
+    S3 { bucket: String, prefix: String },
+}
+
+impl ObjectsUrl {
+    pub fn parse(url: &str) -> Result<Self, StoreError> {
+        let bad = || StoreError::ObjectsUrl(url.to_string());
+        if let Some(rest) = url.strip_prefix("s3://") {
+            let (bucket, prefix) = rest.split_once('/').unwrap_or((rest, ""));
+            if bucket.is_empty() {
+                return Err(bad());
+            }
+            return Ok(Self::S3 {
+                bucket: bucket.to_string(),
+                prefix: prefix.trim_matches('/').to_string(),
+            });
+        }
+        match url.strip_prefix("file://").map(std::path::Path::new) {
+            Some(dir) if dir.is_absolute() => Ok(Self::File(dir.to_path_buf())),
+            _ => Err(bad()),
+        }
+    }
+}
+
 /// An object store opened from `storage.objects`.
 #[derive(Debug, Clone)]
 pub struct Objects {
     inner: Arc<dyn ObjectStore>,
-    url: String,
 }
 
 /// One stored object: its key and when it was last written (ms since the Unix epoch).
@@ -48,69 +76,33 @@ pub struct Listed {
 }
 
 impl Objects {
-    /// Opens `url`: `file:///ABSOLUTE/PATH` (the folder created owner-only when missing) or
-    /// `s3://BUCKET[/PREFIX]` (connection settings from `AWS_*` variables; nothing is
-    /// contacted until the first request: readiness and the first upload tell).
+    /// Opens `url` ([`ObjectsUrl`]): a folder is created owner-only when missing; S3 takes its
+    /// connection settings from `AWS_*` variables, and nothing is contacted until the first
+    /// request (readiness and the first upload tell).
     pub fn open(url: &str) -> Result<Self, StoreError> {
-        if let Some(rest) = url.strip_prefix("s3://") {
-            return Self::open_s3(url, rest);
-        }
-        let Some(path) = url.strip_prefix("file://") else {
-            return Err(StoreError::ObjectsUrl(url.to_string()));
-        };
-        let dir = std::path::Path::new(path);
-        if !dir.is_absolute() {
-            return Err(StoreError::ObjectsUrl(url.to_string()));
-        }
-        if !dir.exists() {
-            std::fs::create_dir_all(dir).map_err(|source| StoreError::DataDir {
-                path: dir.display().to_string(),
-                source,
-            })?;
-            #[cfg(unix)]
-            {
-                use std::os::unix::fs::PermissionsExt;
-                std::fs::set_permissions(dir, std::fs::Permissions::from_mode(0o700)).map_err(
-                    |source| StoreError::DataDir {
-                        path: dir.display().to_string(),
-                        source,
-                    },
-                )?;
+        let opened = |e: object_store::Error| StoreError::Objects(format!("open {url}: {e}"));
+        let inner: Arc<dyn ObjectStore> = match ObjectsUrl::parse(url)? {
+            ObjectsUrl::File(dir) => {
+                super::create_private_dir(&dir)?;
+                Arc::new(
+                    LocalFileSystem::new_with_prefix(&dir)
+                        .map_err(opened)?
+                        .with_automatic_cleanup(true),
+                )
             }
-        }
-        let fs = LocalFileSystem::new_with_prefix(dir)
-            .map_err(|e| StoreError::Objects(format!("open {url}: {e}")))?
-            .with_automatic_cleanup(true);
-        Ok(Self {
-            inner: Arc::new(fs),
-            url: url.to_string(),
-        })
-    }
-
-    fn open_s3(url: &str, rest: &str) -> Result<Self, StoreError> {
-        let (bucket, prefix) = rest.split_once('/').unwrap_or((rest, ""));
-        if bucket.is_empty() {
-            return Err(StoreError::ObjectsUrl(url.to_string()));
-        }
-        let s3 = AmazonS3Builder::from_env()
-            .with_bucket_name(bucket)
-            .build()
-            .map_err(|e| StoreError::Objects(format!("open {url}: {e}")))?;
-        let prefix = prefix.trim_matches('/');
-        let inner: Arc<dyn ObjectStore> = if prefix.is_empty() {
-            Arc::new(s3)
-        } else {
-            Arc::new(PrefixStore::new(s3, Self::path(prefix)?))
+            ObjectsUrl::S3 { bucket, prefix } => {
+                let s3 = AmazonS3Builder::from_env()
+                    .with_bucket_name(bucket)
+                    .build()
+                    .map_err(opened)?;
+                if prefix.is_empty() {
+                    Arc::new(s3)
+                } else {
+                    Arc::new(PrefixStore::new(s3, Self::path(&prefix)?))
+                }
+            }
         };
-        Ok(Self {
-            inner,
-            url: url.to_string(),
-        })
-    }
-
-    /// The URL it was opened from.
-    pub fn url(&self) -> &str {
-        &self.url
+        Ok(Self { inner })
     }
 
     fn path(key: &str) -> Result<Path, StoreError> {
@@ -180,19 +172,8 @@ impl Objects {
 mod tests {
     use super::*;
 
-    #[tokio::test]
-    async fn objects_round_trip_list_and_delete() {
-        let dir = tempfile::tempdir().unwrap();
-        let url = format!("file://{}", dir.path().join("objects").display());
-        let o = Objects::open(&url).unwrap();
-        #[cfg(unix)]
-        {
-            use std::os::unix::fs::PermissionsExt;
-            let mode = std::fs::metadata(dir.path().join("objects"))
-                .unwrap()
-                .permissions();
-            assert_eq!(mode.mode() & 0o777, 0o700);
-        }
+    /// Write, read, list, delete (twice), and a missing object reads as `Corrupt`.
+    async fn round_trip(o: &Objects) {
         o.ping().await.unwrap();
         o.put(&map_key("t1", "m1"), vec![1, 2, 3]).await.unwrap();
         assert_eq!(o.get(&map_key("t1", "m1")).await.unwrap(), vec![1, 2, 3]);
@@ -207,6 +188,22 @@ mod tests {
             Err(StoreError::Corrupt(_))
         ));
         assert!(o.list("maps").await.unwrap().is_empty());
+    }
+
+    #[tokio::test]
+    async fn objects_round_trip_list_and_delete() {
+        let dir = tempfile::tempdir().unwrap();
+        let url = format!("file://{}", dir.path().join("objects").display());
+        let o = Objects::open(&url).unwrap();
+        #[cfg(unix)]
+        {
+            use std::os::unix::fs::PermissionsExt;
+            let mode = std::fs::metadata(dir.path().join("objects"))
+                .unwrap()
+                .permissions();
+            assert_eq!(mode.mode() & 0o777, 0o700);
+        }
+        round_trip(&o).await;
         assert!(matches!(
             Objects::open("s3:///x"),
             Err(StoreError::ObjectsUrl(_))
@@ -230,18 +227,6 @@ mod tests {
             return;
         };
         let o = Objects::open(&format!("{url}/unit-{:016x}", rand::random::<u64>())).unwrap();
-        o.ping().await.unwrap();
-        o.put(&map_key("t1", "m1"), vec![4, 5, 6]).await.unwrap();
-        assert_eq!(o.get(&map_key("t1", "m1")).await.unwrap(), vec![4, 5, 6]);
-        let listed = o.list("maps").await.unwrap();
-        assert_eq!(listed.len(), 1);
-        assert_eq!(listed[0].key, "maps/t1/m1");
-        o.delete(&map_key("t1", "m1")).await.unwrap();
-        o.delete(&map_key("t1", "m1")).await.unwrap();
-        assert!(matches!(
-            o.get(&map_key("t1", "m1")).await,
-            Err(StoreError::Corrupt(_))
-        ));
-        assert!(o.list("maps").await.unwrap().is_empty());
+        round_trip(&o).await;
     }
 }
