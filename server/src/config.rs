@@ -373,11 +373,17 @@ pub struct MergeConfig {
     pub min_inlier_ratio: f64,
     /// Quality gate: minimum estimated overlap (fraction of source points).
     pub min_overlap: f64,
-    /// Quality gate: minimum two-way overlap score of the transform (its confidence).
+    /// Quality gate: minimum two-way overlap score of the transform.
     pub min_score: f64,
-    /// Quality gate: failing only `min_score` with at least this score, a registration is
-    /// tentative (a graph edge when a consistent triangle supports it).
+    /// Quality gate: failing only `min_score` and `min_confidence`, with at least this score
+    /// and `min_cycle_confidence`, a registration is tentative (a graph edge when a consistent
+    /// triangle supports it).
     pub min_cycle_score: f64,
+    /// Quality gate: minimum merge confidence (probability that the pose is right, from the
+    /// registration's evidence; `model::merge::confidence`).
+    pub min_confidence: f64,
+    /// Quality gate: the confidence floor of a tentative registration.
+    pub min_cycle_confidence: f64,
     /// Accepted scale range [1/max_scale_ratio, max_scale_ratio].
     pub max_scale_ratio: f64,
     /// Neighbour radius of the overlap estimate, in median point spacings of the target.
@@ -409,6 +415,8 @@ impl MergeConfig {
             min_overlap: self.min_overlap,
             min_score: self.min_score,
             min_cycle_score: self.min_cycle_score,
+            min_confidence: self.min_confidence,
+            min_cycle_confidence: self.min_cycle_confidence,
             max_scale_ratio: self.max_scale_ratio,
             overlap_radius_spacings: self.overlap_radius_spacings,
         }
@@ -431,6 +439,8 @@ impl Default for MergeConfig {
             min_overlap: gate.min_overlap,
             min_score: gate.min_score,
             min_cycle_score: gate.min_cycle_score,
+            min_confidence: gate.min_confidence,
+            min_cycle_confidence: gate.min_cycle_confidence,
             max_scale_ratio: gate.max_scale_ratio,
             overlap_radius_spacings: gate.overlap_radius_spacings,
             geo_radius_m: 500.0,

@@ -200,6 +200,16 @@ pub fn quality_to_pb(r: &RegistrationRow) -> pb::Quality {
         reason: r.reason.clone(),
         score: r.score,
         tentative: r.tentative,
+        confidence: r.confidence,
+        evidence: serde_json::from_str::<model::merge::evidence::Evidence>(&r.evidence)
+            .ok()
+            .map(|e| pb::Evidence {
+                tight_score: e.tight_score,
+                normal_agreement: e.normal_agreement,
+                residual: e.residual,
+                free_space_violation: e.violation,
+                fitness: e.fitness,
+            }),
     }
 }
 

@@ -484,5 +484,11 @@ fn fill(row: &mut RegistrationRow, reg: &Registration, verdict: &Verdict) {
     };
     row.accepted = verdict.accepted();
     row.tentative = verdict.tentative;
+    row.confidence = if verdict.confidence.is_finite() {
+        verdict.confidence
+    } else {
+        0.0
+    };
+    row.evidence = serde_json::to_string(&verdict.evidence).unwrap_or_else(|_| "{}".into());
     row.reason = verdict.reason();
 }

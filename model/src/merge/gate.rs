@@ -11,6 +11,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::geometry::spatial::KdIndex;
 use crate::geometry::transform::{angle_between, Sim3};
+use crate::merge::evidence::Evidence;
 use crate::registration::pipeline::Registration;
 use crate::registration::prepare::Prepared;
 
@@ -24,13 +25,19 @@ pub struct GateOptions {
     pub min_inlier_ratio: f64,
     /// Minimum estimated overlap ([`estimate_overlap`], fraction of prepared source points).
     pub min_overlap: f64,
-    /// Minimum two-way overlap score of the transform ([`Registration::score`]): the gate's
-    /// confidence, chosen for precision on fleet registrations (README, "Merging").
+    /// Minimum two-way overlap score of the transform ([`Registration::score`]): a floor under
+    /// the confidence, which already weighs the score (README, "Merging").
     pub min_score: f64,
-    /// A registration that fails only `min_score`, with a score of at least this, is tentative:
-    /// the graph uses it only when a consistent triangle of registrations supports it
+    /// A registration that fails only `min_score` and `min_confidence`, with a score of at
+    /// least this and a confidence of at least `min_cycle_confidence`, is tentative: the graph
+    /// uses it only when a consistent triangle of registrations supports it
     /// ([`crate::merge::graph`]). Equal to `min_score`: no tentative edges.
     pub min_cycle_score: f64,
+    /// Minimum merge confidence ([`crate::merge::confidence`]: the probability that the pose is
+    /// right, from the registration's evidence), chosen for precision (README, "Merging").
+    pub min_confidence: f64,
+    /// The confidence floor of a tentative registration (at most `min_confidence`).
+    pub min_cycle_confidence: f64,
     /// Accepted scales are `[1 / max_scale_ratio, max_scale_ratio]` (≥ 1).
     pub max_scale_ratio: f64,
     /// Neighbour radius of the overlap estimate, in median point spacings of the target.
@@ -43,8 +50,10 @@ impl Default for GateOptions {
             min_inliers: 3,
             min_inlier_ratio: 0.0,
             min_overlap: 0.05,
-            min_score: 0.55,
-            min_cycle_score: 0.35,
+            min_score: 0.3,
+            min_cycle_score: 0.2,
+            min_confidence: 0.95,
+            min_cycle_confidence: 0.05,
             max_scale_ratio: 1000.0,
             overlap_radius_spacings: 3.0,
         }
@@ -53,8 +62,23 @@ impl Default for GateOptions {
 
 impl GateOptions {
     /// Ratios and the overlap radius non-negative numbers, the scale ratio at least 1,
-    /// `min_cycle_score` at most `min_score`.
+    /// `min_cycle_score` at most `min_score`, confidences in `[0, 1]` with
+    /// `min_cycle_confidence` at most `min_confidence`.
     pub fn validate(&self) -> Result<(), String> {
+        if !(0.0..=1.0).contains(&self.min_confidence)
+            || !(0.0..=1.0).contains(&self.min_cycle_confidence)
+        {
+            return Err(format!(
+                "merge.min_confidence ({}) and merge.min_cycle_confidence ({}) must lie in [0, 1]",
+                self.min_confidence, self.min_cycle_confidence
+            ));
+        }
+        if self.min_cycle_confidence > self.min_confidence {
+            return Err(format!(
+                "merge.min_cycle_confidence ({}) must not exceed merge.min_confidence ({})",
+                self.min_cycle_confidence, self.min_confidence
+            ));
+        }
         if self.min_cycle_score > self.min_score {
             return Err(format!(
                 "merge.min_cycle_score ({}) must not exceed merge.min_score ({})",
@@ -110,6 +134,10 @@ pub enum Rejection {
         score: f64,
         min: f64,
     },
+    LowConfidence {
+        confidence: f64,
+        min: f64,
+    },
 }
 
 impl fmt::Display for Rejection {
@@ -142,6 +170,12 @@ impl fmt::Display for Rejection {
                 write!(
                     f,
                     "two-way overlap score {score:.3} < merge.min_score = {min}"
+                )
+            }
+            Self::LowConfidence { confidence, min } => {
+                write!(
+                    f,
+                    "confidence {confidence:.3} < merge.min_confidence = {min}"
                 )
             }
         }
@@ -177,11 +211,18 @@ pub fn matcher_agreement(
     (agreement.rotation_deg.is_finite() && agreement.translation.is_finite()).then_some(agreement)
 }
 
-/// Every failed check, in a fixed order (empty: accepted). `overlap` is
-/// [`estimate_overlap`]'s value for this registration.
-pub fn quality_gate(reg: &Registration, overlap: f64, gate: &GateOptions) -> Vec<Rejection> {
+/// Every failed check of a registration's transform `t`, in a fixed order (empty: accepted).
+/// `evidence` is its [`Evidence`], `confidence` the merge confidence of that evidence and
+/// `overlap` [`estimate_overlap`]'s value.
+pub fn quality_gate(
+    t: &Sim3,
+    evidence: &Evidence,
+    confidence: f64,
+    overlap: f64,
+    gate: &GateOptions,
+) -> Vec<Rejection> {
     let mut r = Vec::new();
-    let t = &reg.target_from_source;
+    let reg = evidence;
     if !t.is_valid() {
         r.push(Rejection::NotFinite);
     } else if t.scale > gate.max_scale_ratio || t.scale < 1.0 / gate.max_scale_ratio {
@@ -214,7 +255,24 @@ pub fn quality_gate(reg: &Registration, overlap: f64, gate: &GateOptions) -> Vec
             min: gate.min_score,
         });
     }
+    if confidence.is_nan() || confidence < gate.min_confidence {
+        r.push(Rejection::LowConfidence {
+            confidence,
+            min: gate.min_confidence,
+        });
+    }
     r
+}
+
+/// Whether a registration the gate rejected with `rejections` is tentative: it failed nothing
+/// but the score and the confidence, and neither below its cycle floor.
+pub fn is_tentative(rejections: &[Rejection], gate: &GateOptions) -> bool {
+    !rejections.is_empty()
+        && rejections.iter().all(|r| match r {
+            Rejection::LowScore { score, .. } => *score >= gate.min_cycle_score,
+            Rejection::LowConfidence { confidence, .. } => *confidence >= gate.min_cycle_confidence,
+            _ => false,
+        })
 }
 
 /// Median nearest-neighbour distance of the target's points (a strided subset of about 500),
@@ -441,6 +499,25 @@ mod tests {
         assert_eq!(free_space_violation(&a, &b, &bad, 1.5), 1.0);
     }
 
+    fn gated(
+        reg: &Registration,
+        confidence: f64,
+        overlap: f64,
+        gate: &GateOptions,
+    ) -> Vec<Rejection> {
+        let e = Evidence {
+            score: reg.score,
+            tight_score: 0.0,
+            normal_agreement: 0.0,
+            residual: 1.0,
+            violation: 0.0,
+            inliers: reg.inliers,
+            inlier_ratio: reg.inlier_ratio,
+            fitness: reg.fitness,
+        };
+        quality_gate(&reg.target_from_source, &e, confidence, overlap, gate)
+    }
+
     #[test]
     fn quality_gate_names_every_failed_check() {
         let gate = GateOptions {
@@ -448,10 +525,12 @@ mod tests {
             min_inlier_ratio: 0.01,
             min_score: 0.6,
             min_cycle_score: 0.4,
+            min_confidence: 0.9,
+            min_cycle_confidence: 0.5,
             ..GateOptions::default()
         };
-        assert!(quality_gate(&reg(100, 0.5, 0.8, Sim3::identity()), 0.5, &gate).is_empty());
-        let r = quality_gate(&reg(3, 0.001, 0.2, Sim3::from_scale(1e6)), 0.0, &gate);
+        assert!(gated(&reg(100, 0.5, 0.8, Sim3::identity()), 0.95, 0.5, &gate).is_empty());
+        let r = gated(&reg(3, 0.001, 0.2, Sim3::from_scale(1e6)), 0.1, 0.0, &gate);
         assert_eq!(
             r,
             vec![
@@ -475,6 +554,10 @@ mod tests {
                     score: 0.2,
                     min: 0.6
                 },
+                Rejection::LowConfidence {
+                    confidence: 0.1,
+                    min: 0.9
+                },
             ]
         );
         assert_eq!(
@@ -485,14 +568,50 @@ mod tests {
                 "inlier ratio 0.001 < merge.min_inlier_ratio = 0.01",
                 "estimated overlap 0.000 < merge.min_overlap = 0.05",
                 "two-way overlap score 0.200 < merge.min_score = 0.6",
+                "confidence 0.100 < merge.min_confidence = 0.9",
             ]
         );
-        let nan = quality_gate(
+        assert!(!is_tentative(&r, &gate));
+        let nan = gated(
             &reg(100, f64::NAN, f64::NAN, Sim3::identity()),
+            f64::NAN,
             f64::NAN,
             &gate,
         );
-        assert_eq!(nan.len(), 3, "{nan:?}");
+        assert_eq!(nan.len(), 4, "{nan:?}");
+    }
+
+    #[test]
+    fn only_a_low_score_or_confidence_above_the_cycle_floors_is_tentative() {
+        let gate = GateOptions {
+            min_score: 0.6,
+            min_cycle_score: 0.4,
+            min_confidence: 0.9,
+            min_cycle_confidence: 0.5,
+            ..GateOptions::default()
+        };
+        let t = |score, confidence| {
+            let r = gated(
+                &reg(100, 0.5, score, Sim3::identity()),
+                confidence,
+                0.5,
+                &gate,
+            );
+            is_tentative(&r, &gate)
+        };
+        assert!(!t(0.8, 0.95), "accepted is not tentative");
+        assert!(t(0.5, 0.95) && t(0.8, 0.6) && t(0.5, 0.6));
+        assert!(!t(0.3, 0.95) && !t(0.8, 0.4));
+        let few = gated(
+            &reg(1, 0.5, 0.8, Sim3::identity()),
+            0.6,
+            0.5,
+            &GateOptions {
+                min_inliers: 10,
+                ..gate.clone()
+            },
+        );
+        assert!(!is_tentative(&few, &gate), "{few:?}");
     }
 
     fn hybrid(inliers: usize, score: f64, a: Sim3, b: Sim3) -> Registration {

@@ -8,7 +8,9 @@
 //! runs, and [`simulate`] runs that policy in-process over a fleet of maps.
 
 pub mod component;
+pub mod confidence;
 pub mod descriptor;
+pub mod evidence;
 pub mod gate;
 pub mod georef;
 pub mod graph;

@@ -5,9 +5,13 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::geometry::transform::Sim3;
+use crate::merge::confidence;
 use crate::merge::descriptor::GlobalDescriptor;
+use crate::merge::evidence::Evidence;
 use crate::merge::gate::{
-    estimate_overlap, matcher_agreement, quality_gate, Agreement, GateOptions, Rejection,
+    estimate_overlap, is_tentative, matcher_agreement, quality_gate, Agreement, GateOptions,
+    Rejection,
 };
 use crate::registration::pipeline::{HybridScreen, RegisterOptions, Registration};
 use crate::registration::prepare::Prepared;
@@ -80,10 +84,14 @@ pub fn candidates(
 pub struct Verdict {
     /// [`estimate_overlap`] under the registration's transform.
     pub overlap: f64,
+    /// What the transform does to the two maps' surfaces ([`Evidence::measure`]).
+    pub evidence: Evidence,
+    /// The merge confidence of that evidence ([`crate::merge::confidence::confidence`]).
+    pub confidence: f64,
     /// Every failed gate check; empty: accepted.
     pub rejections: Vec<Rejection>,
-    /// Failed only on `merge.min_score`, with a score of at least `merge.min_cycle_score`: a
-    /// graph edge only when a consistent triangle supports it.
+    /// Failed only `merge.min_score` and `merge.min_confidence`, neither below its cycle floor
+    /// ([`is_tentative`]): a graph edge only when a consistent triangle supports it.
     pub tentative: bool,
     /// Hybrid with both matchers' estimates: how far apart they are ([`matcher_agreement`]).
     /// Recorded as evidence only: on fleets it did not separate right from wrong poses (both
@@ -120,21 +128,37 @@ pub fn judge(
         gate.overlap_radius_spacings,
     );
     let agreement = matcher_agreement(reg, source, target);
-    let rejections = quality_gate(reg, overlap, gate);
-    let tentative = matches!(&rejections[..], [Rejection::LowScore { score, .. }] if *score >= gate.min_cycle_score);
+    let evidence = Evidence::measure(reg, source, target);
+    verdict(&reg.target_from_source, evidence, overlap, agreement, gate)
+}
+
+/// The gate's verdict on a transform with this evidence and estimated overlap: what [`judge`]
+/// returns, and what a recorded registration is judged by again under other settings.
+pub fn verdict(
+    target_from_source: &Sim3,
+    evidence: Evidence,
+    overlap: f64,
+    agreement: Option<Agreement>,
+    gate: &GateOptions,
+) -> Verdict {
+    let confidence = confidence::confidence(&evidence);
+    let rejections = quality_gate(target_from_source, &evidence, confidence, overlap, gate);
+    let tentative = is_tentative(&rejections, gate);
     Verdict {
         overlap,
+        evidence,
+        confidence,
         rejections,
         tentative,
         agreement,
     }
 }
 
-/// The weight of a graph edge: its registration's two-way overlap score
-/// ([`Registration::score`], the gate's confidence; at least 1e-9, so every edge counts).
-pub fn edge_weight(score: f64) -> f64 {
-    if score.is_finite() {
-        score.max(1e-9)
+/// The weight of a graph edge: its registration's merge confidence
+/// ([`crate::merge::confidence`]; at least 1e-9, so every edge counts).
+pub fn edge_weight(confidence: f64) -> f64 {
+    if confidence.is_finite() {
+        confidence.max(1e-9)
     } else {
         1e-9
     }

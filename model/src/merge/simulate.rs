@@ -11,7 +11,8 @@ use crate::geometry::cloud::PointCloud;
 use crate::geometry::transform::Sim3;
 use crate::merge::component;
 use crate::merge::descriptor::GlobalDescriptor;
-use crate::merge::gate::{free_space_violation, GateOptions};
+use crate::merge::evidence::Evidence;
+use crate::merge::gate::GateOptions;
 use crate::merge::graph::{self, EdgeIn, GraphOptions, MapGraph, NodeIn};
 use crate::merge::policy::{self, CandidateOptions};
 use crate::registration::pipeline::{RegisterOptions, Registrar, Registration};
@@ -42,16 +43,22 @@ pub struct SimEdge {
     pub overlap: f64,
     /// [`crate::merge::gate::free_space_violation`] under the transform.
     pub violation: f64,
+    /// [`crate::merge::evidence::Evidence`]'s `tight_score`, `normal_agreement`, `residual`.
+    pub tight_score: f64,
+    pub normal_agreement: f64,
+    pub residual: f64,
     /// Hybrid only: the two matchers' overlap scores (fpfh, network; 0 when one found none).
     pub scores: Option<(f64, f64)>,
     /// Hybrid only, when both matchers found a transform: how far apart their estimates are
     /// (rotation degrees, displacement of the source centroid in target units).
     pub agreement: Option<(f64, f64)>,
     pub accepted: bool,
-    /// Failed only the confidence, above `merge.min_cycle_score` ([`policy::Verdict::tentative`]).
+    /// Failed only the score and confidence, above their cycle floors ([`policy::Verdict::tentative`]).
     pub tentative: bool,
     /// [`crate::registration::pipeline::Registration::score`].
     pub score: f64,
+    /// The merge confidence ([`policy::Verdict::confidence`]); the edge's graph weight.
+    pub confidence: f64,
     /// Why it was rejected (the gate's rejections, or why no transform was found).
     pub reason: String,
     /// 0 for a pair registration; else the number of maps of the component whose merged map
@@ -184,7 +191,7 @@ fn graph_of(
             source: e.source.clone(),
             target: e.target.clone(),
             target_from_source: e.target_from_source?,
-            weight: policy::edge_weight(e.score),
+            weight: policy::edge_weight(e.confidence),
             tentative: e.tentative,
         })
     };
@@ -345,11 +352,15 @@ fn unregistered(source_id: &str, target_id: &str) -> SimEdge {
         fitness: 0.0,
         overlap: 0.0,
         violation: 1.0,
+        tight_score: 0.0,
+        normal_agreement: 0.0,
+        residual: 1.0,
         scores: None,
         agreement: None,
         accepted: false,
         tentative: false,
         score: 0.0,
+        confidence: 0.0,
         reason: String::new(),
         via_component: 0,
     }
@@ -383,12 +394,10 @@ fn judged(
     edge.inlier_ratio = reg.inlier_ratio;
     edge.fitness = reg.fitness;
     edge.overlap = verdict.overlap;
-    edge.violation = free_space_violation(
-        source,
-        target,
-        &reg.target_from_source,
-        settings.gate.overlap_radius_spacings,
-    );
+    edge.violation = verdict.evidence.violation;
+    edge.tight_score = verdict.evidence.tight_score;
+    edge.normal_agreement = verdict.evidence.normal_agreement;
+    edge.residual = verdict.evidence.residual;
     if let [a, b] = &reg.candidates[..] {
         edge.scores = Some((a.score, b.score));
     }
@@ -396,6 +405,50 @@ fn judged(
     edge.accepted = verdict.accepted();
     edge.tentative = verdict.tentative;
     edge.score = reg.score;
+    edge.confidence = verdict.confidence;
     edge.reason = verdict.reason();
     edge
+}
+
+impl SimEdge {
+    /// The evidence this registration recorded ([`Evidence`]).
+    pub fn evidence(&self) -> Evidence {
+        Evidence {
+            score: self.score,
+            tight_score: self.tight_score,
+            normal_agreement: self.normal_agreement,
+            residual: self.residual,
+            violation: self.violation,
+            inliers: self.inliers,
+            inlier_ratio: self.inlier_ratio,
+            fitness: self.fitness,
+        }
+    }
+}
+
+/// Judges recorded registrations again with `gate` and the bundled confidence model (from
+/// their recorded evidence, without registering anything), so that gate settings or a new
+/// confidence model can be compared on the same registrations ([`replay`]).
+pub fn rejudge(edges: &[SimEdge], gate: &GateOptions) -> Vec<SimEdge> {
+    edges
+        .iter()
+        .map(|e| {
+            let mut e = e.clone();
+            if let Some(t) = e.target_from_source {
+                let agreement =
+                    e.agreement.map(
+                        |(rotation_deg, translation)| crate::merge::gate::Agreement {
+                            rotation_deg,
+                            translation,
+                        },
+                    );
+                let v = policy::verdict(&t, e.evidence(), e.overlap, agreement, gate);
+                e.accepted = v.accepted();
+                e.tentative = v.tentative;
+                e.confidence = v.confidence;
+                e.reason = v.reason();
+            }
+            e
+        })
+        .collect()
 }

@@ -69,8 +69,9 @@ pub struct Registration {
     pub fitness: f64,
     /// Two-way overlap score of the final transform ([`VerifyOptions`]: the smaller of the two
     /// directions' fractions of points within `verify.radius` of the other cloud, normalised
-    /// target units). The merge gate's confidence (`merge.min_score`): on fleet registrations
-    /// it separates right from wrong poses better than inliers, inlier ratio or fitness.
+    /// target units; `merge.min_score`). On fleet registrations it separates right from wrong
+    /// poses better than inliers, inlier ratio or fitness; the merge confidence
+    /// ([`crate::merge::confidence`]) weighs it with the rest of the evidence.
     pub score: f64,
     /// Prepared (subsampled) point counts.
     pub source_points: usize,

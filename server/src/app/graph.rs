@@ -342,7 +342,12 @@ fn edges_in(rows: &[RegistrationRow]) -> Vec<graph::EdgeIn> {
                 source: r.source_map_id.clone()?,
                 target: r.target_map_id.clone()?,
                 target_from_source: convert::row_sim3(r),
-                weight: policy::edge_weight(r.score),
+                // Rows stored before the confidence was recorded weigh by their score.
+                weight: policy::edge_weight(if r.confidence > 0.0 {
+                    r.confidence
+                } else {
+                    r.score
+                }),
                 tentative: r.tentative,
             })
         })

@@ -133,7 +133,8 @@ pub struct FleetBenchArgs {
     pub register: Option<String>,
     /// Instead of registering, rebuild the graph of upload order 0 from the registrations an
     /// earlier run wrote with `--edges-out` (same fleet), and score it: what the graph rules
-    /// make of the same registrations.
+    /// make of the same registrations. Each registration is first judged again from its
+    /// recorded evidence, with `--gate` over the default gate and the bundled confidence model.
     #[arg(long, conflicts_with_all = ["graph", "pairs"])]
     pub replay: Option<PathBuf>,
     /// Instead of merging, register every pair of maps overlapping by at least
@@ -183,7 +184,10 @@ pub fn bench(args: FleetBenchArgs) -> Result<ExitCode, Failure> {
         print_score("server graph", &s, None);
         runs.push(json!({ "graph": path, "score": s }));
     } else if let Some(path) = &args.replay {
-        let edges = read_edges(path)?;
+        let gate: model::merge::gate::GateOptions = options("gate", args.gate.as_deref())?;
+        gate.validate()
+            .map_err(|e| Failure::input(format!("--gate: {e}")))?;
+        let edges = model::merge::simulate::rejudge(&read_edges(path)?, &gate);
         let mut order = clouds.clone();
         order.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(0));
         let started = std::time::Instant::now();
@@ -401,11 +405,14 @@ fn write_edges(
             "rotation_error_deg": if rot.is_finite() { json!(rot) } else { json!(null) },
             "inliers": e.inliers, "inlier_ratio": e.inlier_ratio, "fitness": e.fitness,
             "overlap": e.overlap, "violation": e.violation,
+            "tight_score": e.tight_score, "normal_agreement": e.normal_agreement,
+            "residual": e.residual,
             "scale": e.target_from_source.map(|t| t.scale),
             "target_from_source": e.target_from_source.map(|t| t.matrix_rows()),
             "scores": e.scores.map(|(a, b)| [a, b]),
             "agreement": e.agreement.map(|(r, t)| [r, t]),
             "accepted": e.accepted, "tentative": e.tentative, "score": e.score,
+            "confidence": e.confidence,
             "reason": e.reason, "via_component": e.via_component,
         });
         out.push_str(&line.to_string());
@@ -541,11 +548,15 @@ fn read_edges(path: &std::path::Path) -> Result<Vec<SimEdge>, Failure> {
             fitness: number("fitness"),
             overlap: number("overlap"),
             violation: number("violation"),
+            tight_score: number("tight_score"),
+            normal_agreement: number("normal_agreement"),
+            residual: number("residual"),
             scores: pair("scores"),
             agreement: pair("agreement"),
             accepted: flag("accepted"),
             tentative: flag("tentative"),
             score: number("score"),
+            confidence: number("confidence"),
             reason: v["reason"].as_str().unwrap_or_default().to_string(),
             via_component: number("via_component") as usize,
         });

@@ -505,9 +505,14 @@ pub struct RegistrationRow {
     /// Two-way overlap score of the transform (the gate's confidence; 0 for rows stored before
     /// it was recorded).
     pub score: f64,
-    /// Failed only `merge.min_score`, above `merge.min_cycle_score`: a graph edge only when a
-    /// consistent triangle supports it.
+    /// Failed only `merge.min_score` and `merge.min_confidence`, neither below its cycle floor:
+    /// a graph edge only when a consistent triangle supports it.
     pub tentative: bool,
+    /// Merge confidence (`model::merge::confidence`; the graph's edge weight; 0 for rows stored
+    /// before it was recorded, which the graph weighs by `score`).
+    pub confidence: f64,
+    /// JSON of `model::merge::evidence::Evidence` (`{}` when none was measured).
+    pub evidence: String,
     pub source_points: i64,
     pub target_points: i64,
     /// JSON array of `{stage, ms}`.
@@ -553,6 +558,8 @@ impl RegistrationRow {
             reason: String::new(),
             score: 0.0,
             tentative: false,
+            confidence: 0.0,
+            evidence: "{}".into(),
             source_points: 0,
             target_points: 0,
             timings: "[]".into(),
@@ -1983,8 +1990,9 @@ impl Store {
             "INSERT INTO registrations (id, tenant_id, source_map_id, target_map_id, origin, mode, \
              method, model_version, scale, qw, qx, qy, qz, tx, ty, tz, correspondences, inliers, \
              inlier_ratio, overlap, accepted, reason, source_points, target_points, timings, \
-             candidates, created_at, score, tentative) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, \
-             $12, $13, $14, $15, $16, $17, $18, $19, $20, $21, $22, $23, $24, $25, $26, $27, $28, $29)",
+             candidates, created_at, score, tentative, confidence, evidence) VALUES ($1, $2, $3, $4, \
+             $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16, $17, $18, $19, $20, $21, $22, \
+             $23, $24, $25, $26, $27, $28, $29, $30, $31)",
         )
         .bind(&reg.id)
         .bind(&reg.tenant_id)
@@ -2015,6 +2023,8 @@ impl Store {
         .bind(reg.created_at)
         .bind(reg.score)
         .bind(tentative)
+        .bind(reg.confidence)
+        .bind(&reg.evidence)
         .execute(&mut *tx)
         .await?;
             sqlx::query("DELETE FROM job_clouds WHERE job_id = $1")

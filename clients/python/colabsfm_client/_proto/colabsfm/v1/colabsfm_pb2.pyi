@@ -211,7 +211,7 @@ class Sim3(_message.Message):
     def __init__(self, scale: _Optional[float] = ..., rotation: _Optional[_Union[Quaternion, _Mapping]] = ..., translation: _Optional[_Union[Vec3, _Mapping]] = ..., matrix: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class Quality(_message.Message):
-    __slots__ = ("correspondences", "inliers", "inlier_ratio", "estimated_overlap", "accepted", "reason", "score", "tentative")
+    __slots__ = ("correspondences", "inliers", "inlier_ratio", "estimated_overlap", "accepted", "reason", "score", "tentative", "confidence", "evidence")
     CORRESPONDENCES_FIELD_NUMBER: _ClassVar[int]
     INLIERS_FIELD_NUMBER: _ClassVar[int]
     INLIER_RATIO_FIELD_NUMBER: _ClassVar[int]
@@ -220,6 +220,8 @@ class Quality(_message.Message):
     REASON_FIELD_NUMBER: _ClassVar[int]
     SCORE_FIELD_NUMBER: _ClassVar[int]
     TENTATIVE_FIELD_NUMBER: _ClassVar[int]
+    CONFIDENCE_FIELD_NUMBER: _ClassVar[int]
+    EVIDENCE_FIELD_NUMBER: _ClassVar[int]
     correspondences: int
     inliers: int
     inlier_ratio: float
@@ -228,7 +230,23 @@ class Quality(_message.Message):
     reason: str
     score: float
     tentative: bool
-    def __init__(self, correspondences: _Optional[int] = ..., inliers: _Optional[int] = ..., inlier_ratio: _Optional[float] = ..., estimated_overlap: _Optional[float] = ..., accepted: _Optional[bool] = ..., reason: _Optional[str] = ..., score: _Optional[float] = ..., tentative: _Optional[bool] = ...) -> None: ...
+    confidence: float
+    evidence: Evidence
+    def __init__(self, correspondences: _Optional[int] = ..., inliers: _Optional[int] = ..., inlier_ratio: _Optional[float] = ..., estimated_overlap: _Optional[float] = ..., accepted: _Optional[bool] = ..., reason: _Optional[str] = ..., score: _Optional[float] = ..., tentative: _Optional[bool] = ..., confidence: _Optional[float] = ..., evidence: _Optional[_Union[Evidence, _Mapping]] = ...) -> None: ...
+
+class Evidence(_message.Message):
+    __slots__ = ("tight_score", "normal_agreement", "residual", "free_space_violation", "fitness")
+    TIGHT_SCORE_FIELD_NUMBER: _ClassVar[int]
+    NORMAL_AGREEMENT_FIELD_NUMBER: _ClassVar[int]
+    RESIDUAL_FIELD_NUMBER: _ClassVar[int]
+    FREE_SPACE_VIOLATION_FIELD_NUMBER: _ClassVar[int]
+    FITNESS_FIELD_NUMBER: _ClassVar[int]
+    tight_score: float
+    normal_agreement: float
+    residual: float
+    free_space_violation: float
+    fitness: float
+    def __init__(self, tight_score: _Optional[float] = ..., normal_agreement: _Optional[float] = ..., residual: _Optional[float] = ..., free_space_violation: _Optional[float] = ..., fitness: _Optional[float] = ...) -> None: ...
 
 class Timing(_message.Message):
     __slots__ = ("stage", "ms")

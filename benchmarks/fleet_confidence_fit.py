@@ -1,0 +1,182 @@
+#!/usr/bin/env python3
+"""Fits the merge confidence: a logistic model over one registration's evidence that predicts
+whether its relative pose is right (within 5° / 0.05 of the truth).
+
+Reads the JSON lines of `colabsfm bench fleet --edges-out FILE` (one file per fleet), scores
+every registration with a model fitted on the *other* fleets (leave one fleet out), prints the
+precision and recall of those held-out predictions next to the two-way overlap score alone,
+draws both precision-recall curves, and writes the model fitted on all fleets as the artefact
+`model::merge::confidence` reads.
+
+    python3 benchmarks/fleet_confidence_fit.py /tmp/t?.jsonl --png benchmarks/fleet-confidence-pr.png \
+        --out model/weights/merge-confidence.json
+
+Needs numpy and scikit-learn (and matplotlib for --png); the project's tests do not.
+"""
+
+import argparse
+import datetime
+import json
+import math
+import sys
+
+import numpy as np
+from sklearn.linear_model import LogisticRegression
+
+# The Rust `Feature` names, in the artefact's order.
+FEATURES = [
+    "score",
+    "tight_score",
+    "normal_agreement",
+    "residual",
+    "visibility",
+    "log_inliers",
+    "inlier_ratio",
+    "fitness",
+]
+
+
+def feature_row(r):
+    return [
+        r["score"],
+        r["tight_score"],
+        r["normal_agreement"],
+        r["residual"],
+        1.0 - r["violation"],
+        math.log1p(r["inliers"]),
+        r["inlier_ratio"],
+        r["fitness"],
+    ]
+
+
+def load(paths):
+    fleets = []
+    for p in paths:
+        with open(p) as f:
+            rows = [json.loads(line) for line in f if line.strip()]
+        rows = [r for r in rows if r["found"] and r.get("via_component", 0) == 0]
+        fleets.append((p, rows))
+    return fleets
+
+
+def fit(x, y, c):
+    mean = x.mean(axis=0)
+    scale = x.std(axis=0)
+    scale[scale < 1e-9] = 1.0
+    model = LogisticRegression(C=c, max_iter=5000)
+    model.fit((x - mean) / scale, y)
+    return mean, scale, model.coef_[0], float(model.intercept_[0])
+
+
+def predict(params, x):
+    mean, scale, w, b = params
+    z = ((x - mean) / scale) @ w + b
+    return 1.0 / (1.0 + np.exp(-z))
+
+
+def curve(values, right):
+    """(threshold, precision, recall) at every distinct threshold, descending."""
+    order = np.argsort(-values, kind="stable")
+    pos = int(right.sum())
+    out, tp, fp = [], 0, 0
+    for k, i in enumerate(order):
+        tp += int(right[i])
+        fp += int(not right[i])
+        if k + 1 < len(order) and values[order[k + 1]] == values[i]:
+            continue
+        out.append((float(values[i]), tp / (tp + fp), tp / pos if pos else 0.0))
+    return out
+
+
+def at_precision(c, p):
+    """Highest recall with precision >= p, and the lowest threshold that reaches it."""
+    ok = [(rc, t) for t, pr, rc in c if pr >= p]
+    if not ok:
+        return 0.0, None
+    best = max(rc for rc, _ in ok)
+    return best, min(t for rc, t in ok if rc == best)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("edges", nargs="+")
+    ap.add_argument("--c", type=float, default=1.0, help="inverse L2 strength")
+    ap.add_argument("--png")
+    ap.add_argument("--out")
+    ap.add_argument("--name", default="merge-confidence-v1")
+    args = ap.parse_args()
+    fleets = load(args.edges)
+    xs = [np.array([feature_row(r) for r in rows], dtype=float) for _, rows in fleets]
+    ys = [np.array([bool(r["right"]) for r in rows]) for _, rows in fleets]
+    held_out = []
+    for k in range(len(fleets)):
+        x = np.concatenate([xs[j] for j in range(len(fleets)) if j != k])
+        y = np.concatenate([ys[j] for j in range(len(fleets)) if j != k])
+        held_out.append(predict(fit(x, y, args.c), xs[k]))
+    p_cv = np.concatenate(held_out)
+    y_all = np.concatenate(ys)
+    x_all = np.concatenate(xs)
+    score = x_all[:, 0]
+    n, pos = len(y_all), int(y_all.sum())
+    print(f"{len(fleets)} fleets, {n} registrations with a transform, {pos} right")
+    curves = {"confidence (held-out fleet)": curve(p_cv, y_all), "score": curve(score, y_all)}
+    for name, c in curves.items():
+        for p in (1.0, 0.95, 0.9):
+            rc, t = at_precision(c, p)
+            print(f"{name:>28}: precision >= {p:.2f}: recall {rc:.3f} (threshold {t})")
+    # Per held-out fleet: how many wrong registrations each threshold lets through.
+    for (path, _), p, y in zip(fleets, held_out, ys):
+        for t in (0.5, 0.7, 0.9):
+            sel = p >= t
+            print(f"  {path}: confidence >= {t}: {int((sel & y).sum())} right, "
+                  f"{int((sel & ~y).sum())} wrong of {int(y.sum())} right")
+    params = fit(x_all, y_all, args.c)
+    for f, w in zip(FEATURES, params[2]):
+        print(f"  weight {f:>16}: {w:+.3f}")
+    if args.out:
+        rc1, t1 = at_precision(curves["confidence (held-out fleet)"], 1.0)
+        doc = {
+            "name": args.name,
+            "kind": "logistic",
+            "features": FEATURES,
+            "mean": [round(float(v), 6) for v in params[0]],
+            "scale": [round(float(v), 6) for v in params[1]],
+            "weights": [round(float(v), 6) for v in params[2]],
+            "bias": round(params[3], 6),
+            "record": {
+                "date": datetime.date.today().isoformat(),
+                "trained_on": [p for p, _ in fleets],
+                "registrations": n,
+                "right": pos,
+                "l2_c": args.c,
+                "held_out_recall_at_precision_1": round(rc1, 4),
+                "held_out_threshold_at_precision_1": t1,
+                "command": "python3 benchmarks/fleet_confidence_fit.py " + " ".join(args.edges),
+            },
+        }
+        with open(args.out, "w") as f:
+            json.dump(doc, f, indent=2)
+            f.write("\n")
+        print(f"wrote {args.out}")
+    if args.png:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(6, 4.5))
+        for name, c in curves.items():
+            ax.plot([rc for _, _, rc in c], [pr for _, pr, _ in c], label=name)
+        ax.set_xlabel("recall (right registrations accepted)")
+        ax.set_ylabel("precision")
+        ax.set_ylim(0, 1.02)
+        ax.set_title(f"merge registrations of {len(fleets)} fleets: {pos} right of {n}")
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(args.png, dpi=110)
+        print(f"wrote {args.png}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
