@@ -100,10 +100,13 @@ def at_precision(c, p):
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("edges", nargs="+")
-    ap.add_argument("--c", type=float, default=1.0, help="inverse L2 strength")
+    ap.add_argument("--c", type=float, default=0.1, help="inverse L2 strength")
     ap.add_argument("--png")
     ap.add_argument("--out")
+    ap.add_argument("--min-confidence", type=float, default=0.95,
+                    help="operating point marked on the held-out curve (merge.min_confidence)")
     ap.add_argument("--name", default="merge-confidence-v1")
+    ap.add_argument("--fleets", default="", help="how the fleets were made, for the record")
     args = ap.parse_args()
     fleets = load(args.edges)
     xs = [np.array([feature_row(r) for r in rows], dtype=float) for _, rows in fleets]
@@ -146,6 +149,7 @@ def main():
             "record": {
                 "date": datetime.date.today().isoformat(),
                 "trained_on": [p for p, _ in fleets],
+                "fleets": args.fleets,
                 "registrations": n,
                 "right": pos,
                 "l2_c": args.c,
@@ -167,6 +171,13 @@ def main():
         fig, ax = plt.subplots(figsize=(6, 4.5))
         for name, c in curves.items():
             ax.plot([rc for _, _, rc in c], [pr for _, pr, _ in c], label=name)
+        sel = p_cv >= args.min_confidence
+        tp = int((sel & y_all).sum())
+        op = (tp / int(sel.sum()) if sel.any() else 1.0, tp / pos if pos else 0.0)
+        ax.plot([op[1]], [op[0]], "ko")
+        ax.annotate(f"merge.min_confidence = {args.min_confidence}: {tp} right, "
+                    f"{int(sel.sum()) - tp} wrong", (op[1], op[0]),
+                    textcoords="offset points", xytext=(6, -14), fontsize=8)
         ax.set_xlabel("recall (right registrations accepted)")
         ax.set_ylabel("precision")
         ax.set_ylim(0, 1.02)

@@ -222,7 +222,6 @@ pub fn quality_gate(
     gate: &GateOptions,
 ) -> Vec<Rejection> {
     let mut r = Vec::new();
-    let reg = evidence;
     if !t.is_valid() {
         r.push(Rejection::NotFinite);
     } else if t.scale > gate.max_scale_ratio || t.scale < 1.0 / gate.max_scale_ratio {
@@ -231,15 +230,15 @@ pub fn quality_gate(
             max_scale_ratio: gate.max_scale_ratio,
         });
     }
-    if (reg.inliers as u64) < gate.min_inliers {
+    if (evidence.inliers as u64) < gate.min_inliers {
         r.push(Rejection::TooFewInliers {
-            inliers: reg.inliers,
+            inliers: evidence.inliers,
             min: gate.min_inliers,
         });
     }
-    if reg.inlier_ratio.is_nan() || reg.inlier_ratio < gate.min_inlier_ratio {
+    if evidence.inlier_ratio.is_nan() || evidence.inlier_ratio < gate.min_inlier_ratio {
         r.push(Rejection::LowInlierRatio {
-            ratio: reg.inlier_ratio,
+            ratio: evidence.inlier_ratio,
             min: gate.min_inlier_ratio,
         });
     }
@@ -249,9 +248,9 @@ pub fn quality_gate(
             min: gate.min_overlap,
         });
     }
-    if reg.score.is_nan() || reg.score < gate.min_score {
+    if evidence.score.is_nan() || evidence.score < gate.min_score {
         r.push(Rejection::LowScore {
-            score: reg.score,
+            score: evidence.score,
             min: gate.min_score,
         });
     }
