@@ -367,6 +367,9 @@ pub struct MergeConfig {
     pub screen_min_fpfh_score: f64,
     /// ... and below this ([`model::registration::pipeline::HybridScreen`]).
     pub screen_max_fpfh_score: f64,
+    /// Register each candidate pair both ways and keep the better-scoring estimate
+    /// (`model::merge::policy::register_pair`): twice the work per upload.
+    pub both_directions: bool,
     /// Quality gate: minimum inliers.
     pub min_inliers: u64,
     /// Quality gate: minimum inlier ratio.
@@ -403,6 +406,7 @@ impl MergeConfig {
                 min_fpfh_score: self.screen_min_fpfh_score,
                 max_fpfh_score: self.screen_max_fpfh_score,
             },
+            both_directions: self.both_directions,
             ..CandidateOptions::default()
         }
     }
@@ -434,6 +438,7 @@ impl Default for MergeConfig {
             top_k: candidates.top_k,
             screen_min_fpfh_score: candidates.screen.min_fpfh_score,
             screen_max_fpfh_score: candidates.screen.max_fpfh_score,
+            both_directions: candidates.both_directions,
             min_inliers: gate.min_inliers,
             min_inlier_ratio: gate.min_inlier_ratio,
             min_overlap: gate.min_overlap,

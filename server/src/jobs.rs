@@ -424,7 +424,10 @@ fn execute(
     let result = {
         let _s =
             tracing::info_span!("register", method = %opts.method, mode = %opts.mode).entered();
-        registrar.register_prepared(&src, &tgt, &opts)
+        // Automatic registrations follow the merge policy (both directions by default); one
+        // asked for explicitly runs once, source onto target.
+        let both = req.origin == Origin::Auto && app.config.merge.both_directions;
+        policy::register_pair(registrar, &src, &tgt, &opts, both)
     };
     match result {
         Ok(reg) => {

@@ -158,6 +158,7 @@ mod tests {
             inlier_ratio: 0.5,
             fitness: 0.9,
             score: 0.9,
+            reversed: false,
             source_points: 0,
             target_points: 0,
             timings: Vec::new(),

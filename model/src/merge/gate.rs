@@ -438,6 +438,7 @@ mod tests {
             inlier_ratio: ratio,
             fitness: 0.0,
             score,
+            reversed: false,
             source_points: 100,
             target_points: 100,
             timings: Vec::new(),

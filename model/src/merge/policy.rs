@@ -13,7 +13,9 @@ use crate::merge::gate::{
     estimate_overlap, is_tentative, matcher_agreement, quality_gate, Agreement, GateOptions,
     Rejection,
 };
-use crate::registration::pipeline::{HybridScreen, RegisterOptions, Registration};
+use crate::registration::pipeline::{
+    pair_score, HybridScreen, RegisterError, RegisterOptions, Registrar, Registration, StageTiming,
+};
 use crate::registration::prepare::Prepared;
 
 /// How many stored maps a new map is registered against.
@@ -35,6 +37,13 @@ pub struct CandidateOptions {
     /// 0: on tuning fleets t1 and t2 (hybrid, `components = 2`) 34 such registrations found no
     /// right pose and left pair recall unchanged (README, "Merging").
     pub components: usize,
+    /// Register each candidate pair both ways (new map onto the stored one, and the stored one
+    /// onto the new map, inverted) and keep the estimate with the higher two-way score on the
+    /// pair ([`register_pair`]). Twice the registration work; on the overlapping pairs of
+    /// report fleets r8 and r9 one direction alone found 11 and 15 right poses, either
+    /// direction 17 and 16, and where only one was right it scored higher in all 15 such pairs
+    /// (README, "Merging").
+    pub both_directions: bool,
 }
 
 impl Default for CandidateOptions {
@@ -44,6 +53,7 @@ impl Default for CandidateOptions {
             top_k: 8,
             screen: HybridScreen::default(),
             components: 0,
+            both_directions: true,
         }
     }
 }
@@ -54,6 +64,80 @@ pub fn auto_register_options(base: &RegisterOptions, opts: &CandidateOptions) ->
     RegisterOptions {
         hybrid_screen: opts.screen.clone(),
         ..base.clone()
+    }
+}
+
+/// Registers `source` onto `target` (both prepared, in their maps' frames) with `opts` and,
+/// with `both_directions`, also `target` onto `source`; the reverse estimate is inverted and
+/// scored on this pair ([`pair_score`], the forward registration's score). Returns the estimate
+/// with the higher score (the forward one on ties), with both runs' timings (the reverse one's
+/// stages prefixed `reverse `); an error only when every direction failed (the forward one's).
+pub fn register_pair(
+    registrar: &mut Registrar,
+    source: &Prepared,
+    target: &Prepared,
+    opts: &RegisterOptions,
+    both_directions: bool,
+) -> Result<Registration, RegisterError> {
+    let forward = {
+        let _s = tracing::info_span!("forward").entered();
+        registrar.register_prepared(source, target, opts)
+    };
+    if !both_directions {
+        return forward;
+    }
+    let reverse = {
+        let _s = tracing::info_span!("reverse").entered();
+        registrar
+            .register_prepared(target, source, opts)
+            .map(|r| inverted(r, source, target, opts))
+    };
+    match (forward, reverse) {
+        (Ok(f), Ok(r)) => {
+            let timings: Vec<StageTiming> = f.timings.iter().chain(&r.timings).cloned().collect();
+            let mut kept = if r.score > f.score { r } else { f };
+            kept.timings = timings;
+            Ok(kept)
+        }
+        (Ok(f), Err(_)) => Ok(f),
+        (Err(_), Ok(r)) => Ok(r),
+        (Err(e), Err(_)) => Err(e),
+    }
+}
+
+/// A registration of the target onto the source, as one of the source onto the target: its
+/// transforms (and its matchers') inverted, its score judged on the forward pair, point counts
+/// swapped, timings' stages prefixed `reverse `.
+fn inverted(
+    r: Registration,
+    source: &Prepared,
+    target: &Prepared,
+    opts: &RegisterOptions,
+) -> Registration {
+    let target_from_source = r.target_from_source.inverse();
+    Registration {
+        target_from_source,
+        score: pair_score(source, target, &target_from_source, opts),
+        candidates: r
+            .candidates
+            .into_iter()
+            .map(|mut c| {
+                c.target_from_source = c.target_from_source.map(|t| t.inverse());
+                c
+            })
+            .collect(),
+        reversed: true,
+        source_points: r.target_points,
+        target_points: r.source_points,
+        timings: r
+            .timings
+            .into_iter()
+            .map(|t| StageTiming {
+                stage: format!("reverse {}", t.stage),
+                ms: t.ms,
+            })
+            .collect(),
+        ..r
     }
 }
 
@@ -199,6 +283,63 @@ mod tests {
         let got = candidates(&new, &refs, &few);
         assert_eq!(got.len(), 2);
         assert!(got.contains(&0) && got.contains(&2), "{got:?}");
+    }
+
+    #[test]
+    fn both_directions_keep_the_better_estimate_and_every_timing() {
+        use crate::geometry::transform::{angle_between, Mode};
+        use crate::registration::prepare::prepare;
+        use crate::registration::Method;
+        let scene =
+            crate::dataset::synth::generate(&crate::dataset::synth::SynthOptions::small(), 3)
+                .to_cloud()
+                .unwrap();
+        let n = scene.len();
+        let a = scene.select(&(0..n * 3 / 4).collect::<Vec<_>>());
+        let moved = Sim3::new(
+            1.7,
+            nalgebra::Rotation3::from_euler_angles(0.3, -0.2, 1.1),
+            nalgebra::Vector3::new(2.0, -1.0, 0.5),
+        );
+        let b = scene
+            .select(&(n / 4..n).collect::<Vec<_>>())
+            .transformed(&moved);
+        let opts = RegisterOptions {
+            mode: Mode::Sim3,
+            method: Method::Fpfh,
+            ..RegisterOptions::default()
+        };
+        let (pa, pb) = (
+            prepare(&a, &opts.prepare).unwrap(),
+            prepare(&b, &opts.prepare).unwrap(),
+        );
+        let mut registrar = Registrar::classical();
+        let one = register_pair(&mut registrar, &pb, &pa, &opts, false).unwrap();
+        let both = register_pair(&mut registrar, &pb, &pa, &opts, true).unwrap();
+        assert!(!one.reversed);
+        assert!(
+            both.score >= one.score - 1e-12,
+            "{} < {}",
+            both.score,
+            one.score
+        );
+        assert!(both.timings.iter().any(|t| t.stage.starts_with("reverse ")));
+        assert!(both
+            .timings
+            .iter()
+            .any(|t| !t.stage.starts_with("reverse ")));
+        // a = moved⁻¹ · b: the kept estimate, whichever direction, is a_from_b.
+        let truth = moved.inverse();
+        let rot = angle_between(&both.target_from_source.rotation, &truth.rotation).to_degrees();
+        assert!(rot < 2.0, "rotation error {rot}°");
+        assert!((both.target_from_source.scale / truth.scale - 1.0).abs() < 0.05);
+        // The score of the kept estimate is the pair's, as the forward registration would have it.
+        let rescored = pair_score(&pb, &pa, &both.target_from_source, &opts);
+        assert!(
+            (rescored - both.score).abs() < 1e-9,
+            "{rescored} vs {}",
+            both.score
+        );
     }
 
     #[test]

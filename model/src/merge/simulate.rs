@@ -373,7 +373,13 @@ fn register_one(
     (target_id, target): (&str, &Prepared),
 ) -> SimEdge {
     let mut edge = unregistered(source_id, target_id);
-    match registrar.register_prepared(source, target, &settings.register) {
+    match policy::register_pair(
+        registrar,
+        source,
+        target,
+        &settings.register,
+        settings.candidates.both_directions,
+    ) {
         Ok(reg) => edge = judged(edge, &reg, source, target, settings),
         Err(e) => edge.reason = format!("registration failed: {e}"),
     }

@@ -73,6 +73,11 @@ pub struct Registration {
     /// poses better than inliers, inlier ratio or fitness; the merge confidence
     /// ([`crate::merge::confidence`]) weighs it with the rest of the evidence.
     pub score: f64,
+    /// The estimate came from registering the target onto the source, inverted (the merge
+    /// policy's `both_directions`, [`crate::merge::policy::register_pair`]); its inliers,
+    /// correspondences and fitness are that registration's, its score is judged on this pair.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub reversed: bool,
     /// Prepared (subsampled) point counts.
     pub source_points: usize,
     pub target_points: usize,
@@ -985,6 +990,7 @@ fn finish(
         },
         fitness,
         score: opts.verify.score(&ns, &nt, &t, opts.verify.max_points),
+        reversed: false,
         source_points: ns.cloud.len(),
         target_points: nt.cloud.len(),
         timings: clock.into_timings(),

@@ -142,6 +142,9 @@ pub struct FleetBenchArgs {
     /// many poses are right and how many of those the gate accepts.
     #[arg(long)]
     pub pairs: bool,
+    /// With `--pairs`: register the earlier map of each pair onto the later instead.
+    #[arg(long, requires = "pairs")]
+    pub reverse: bool,
 }
 
 /// `json` (if any) parsed as `T` over its defaults; unknown keys and bad values are refused.
@@ -242,7 +245,13 @@ pub fn bench(args: FleetBenchArgs) -> Result<ExitCode, Failure> {
                 .iter()
                 .filter(|p| p.overlap >= args.min_overlap)
                 .filter_map(|p| Some((*index.get(p.a.as_str())?, *index.get(p.b.as_str())?)))
-                .map(|(a, b)| (a.max(b), a.min(b)))
+                .map(|(a, b)| {
+                    if args.reverse {
+                        (a.min(b), a.max(b))
+                    } else {
+                        (a.max(b), a.min(b))
+                    }
+                })
                 .collect();
             pairs.sort_unstable();
             let started = std::time::Instant::now();
