@@ -45,10 +45,12 @@ def scores(r):
     }
 
 
-def curve(rows, name):
-    """(threshold, precision, recall) for every distinct threshold, descending."""
-    pos = sum(r["right"] for r in rows)
-    pts = sorted(((scores(r)[name], r["right"]) for r in rows), reverse=True)
+def curve_of(points):
+    """(threshold, precision, recall) at every distinct threshold, descending, of
+    (value, right) pairs."""
+    points = list(points)
+    pos = sum(bool(right) for _, right in points)
+    pts = sorted(((float(v), bool(right)) for v, right in points), reverse=True)
     out, tp, fp = [], 0, 0
     for i, (s, right) in enumerate(pts):
         tp += right
@@ -57,6 +59,35 @@ def curve(rows, name):
             continue
         out.append((s, tp / (tp + fp), tp / pos if pos else 0.0))
     return out
+
+
+def curve(rows, name):
+    """(threshold, precision, recall) of the score `name` over registrations."""
+    return curve_of([(scores(r)[name], r["right"]) for r in rows])
+
+
+def plot_pr(curves, point, label, title, png):
+    """Draws the precision-recall `curves` (name -> curve), marks `point` (precision, recall)
+    with `label`, and writes `png`. Needs matplotlib."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    for name, c in curves.items():
+        ax.plot([rc for _, _, rc in c], [pr for _, pr, _ in c], label=name)
+    ax.plot([point[1]], [point[0]], "ko")
+    ax.annotate(label, (point[1], point[0]), textcoords="offset points", xytext=(6, -14),
+                fontsize=8)
+    ax.set_xlabel("recall (right registrations accepted)")
+    ax.set_ylabel("precision")
+    ax.set_ylim(0, 1.02)
+    ax.set_title(title)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(png, dpi=110)
+    print(f"wrote {png}")
 
 
 def main():
@@ -84,23 +115,8 @@ def main():
     print(f"operating point score >= {args.min_score}: precision {op[0]:.3f}, recall {op[1]:.3f} "
           f"({tp} right, {len(sel) - tp} wrong)")
     if args.png:
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-        fig, ax = plt.subplots(figsize=(6, 4.5))
-        for name, c in curves.items():
-            ax.plot([rc for _, _, rc in c], [pr for _, pr, _ in c], label=name)
-        ax.plot([op[1]], [op[0]], "ko")
-        ax.annotate(f"merge.min_score = {args.min_score}", (op[1], op[0]),
-                    textcoords="offset points", xytext=(6, -14), fontsize=8)
-        ax.set_xlabel("recall (right registrations accepted)")
-        ax.set_ylabel("precision")
-        ax.set_ylim(0, 1.02)
-        ax.set_title(f"merge registrations: {pos} right of {len(rows)}")
-        ax.legend(fontsize=8)
-        fig.tight_layout()
-        fig.savefig(args.png, dpi=110)
-        print(f"wrote {args.png}")
+        plot_pr(curves, op, f"merge.min_score = {args.min_score}",
+                f"merge registrations: {pos} right of {len(rows)}", args.png)
     return 0
 
 

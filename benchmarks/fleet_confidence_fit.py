@@ -23,6 +23,8 @@ import sys
 import numpy as np
 from sklearn.linear_model import LogisticRegression
 
+from fleet_confidence import curve_of, plot_pr  # beside this script
+
 # The Rust `Feature` names, in the artefact's order.
 FEATURES = [
     "score",
@@ -76,16 +78,7 @@ def predict(params, x):
 
 def curve(values, right):
     """(threshold, precision, recall) at every distinct threshold, descending."""
-    order = np.argsort(-values, kind="stable")
-    pos = int(right.sum())
-    out, tp, fp = [], 0, 0
-    for k, i in enumerate(order):
-        tp += int(right[i])
-        fp += int(not right[i])
-        if k + 1 < len(order) and values[order[k + 1]] == values[i]:
-            continue
-        out.append((float(values[i]), tp / (tp + fp), tp / pos if pos else 0.0))
-    return out
+    return curve_of(zip(values, right))
 
 
 def at_precision(c, p):
@@ -163,29 +156,13 @@ def main():
             f.write("\n")
         print(f"wrote {args.out}")
     if args.png:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        fig, ax = plt.subplots(figsize=(6, 4.5))
-        for name, c in curves.items():
-            ax.plot([rc for _, _, rc in c], [pr for _, pr, _ in c], label=name)
         sel = p_cv >= args.min_confidence
         tp = int((sel & y_all).sum())
         op = (tp / int(sel.sum()) if sel.any() else 1.0, tp / pos if pos else 0.0)
-        ax.plot([op[1]], [op[0]], "ko")
-        ax.annotate(f"merge.min_confidence = {args.min_confidence}: {tp} right, "
-                    f"{int(sel.sum()) - tp} wrong", (op[1], op[0]),
-                    textcoords="offset points", xytext=(6, -14), fontsize=8)
-        ax.set_xlabel("recall (right registrations accepted)")
-        ax.set_ylabel("precision")
-        ax.set_ylim(0, 1.02)
-        ax.set_title(f"merge registrations of {len(fleets)} fleets: {pos} right of {n}")
-        ax.legend(fontsize=8)
-        fig.tight_layout()
-        fig.savefig(args.png, dpi=110)
-        print(f"wrote {args.png}")
+        plot_pr(curves, op,
+                f"merge.min_confidence = {args.min_confidence}: {tp} right, "
+                f"{int(sel.sum()) - tp} wrong",
+                f"merge registrations of {len(fleets)} fleets: {pos} right of {n}", args.png)
     return 0
 
 

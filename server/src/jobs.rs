@@ -487,11 +487,8 @@ fn fill(row: &mut RegistrationRow, reg: &Registration, verdict: &Verdict) {
     };
     row.accepted = verdict.accepted();
     row.tentative = verdict.tentative;
-    row.confidence = if verdict.confidence.is_finite() {
-        verdict.confidence
-    } else {
-        0.0
-    };
+    // In [0, 1] (`model::merge::confidence::ConfidenceModel::probability`).
+    row.confidence = verdict.confidence;
     row.evidence = serde_json::to_string(&verdict.evidence).unwrap_or_else(|_| "{}".into());
     row.reason = verdict.reason();
 }

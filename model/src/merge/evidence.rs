@@ -13,7 +13,7 @@ use crate::geometry::transform::Sim3;
 use crate::merge::gate::free_space_violation;
 use crate::registration::estimate::verify::mutual_overlap;
 use crate::registration::pipeline::Registration;
-use crate::registration::prepare::{normalise_pair, normalised_transform, Prepared};
+use crate::registration::prepare::{normalise_pair, normalised_transform, Normalised, Prepared};
 
 /// Radius of [`Evidence::tight_score`], normalised target units: half the score's 0.1.
 pub const TIGHT_RADIUS: f64 = 0.05;
@@ -52,19 +52,30 @@ pub struct Evidence {
 }
 
 impl Evidence {
+    /// The evidence of no transform: no overlap, every ray violated.
+    pub fn none() -> Self {
+        Evidence {
+            score: 0.0,
+            tight_score: 0.0,
+            normal_agreement: 0.0,
+            residual: 1.0,
+            violation: 1.0,
+            inliers: 0,
+            inlier_ratio: 0.0,
+            fitness: 0.0,
+        }
+    }
+
     /// The evidence of `reg`, a registration of `source` onto `target` (prepared, in their
     /// maps' frames). An invalid transform gives zero overlap figures and violation 1.
     pub fn measure(reg: &Registration, source: &Prepared, target: &Prepared) -> Self {
         let finite = |x: f64| if x.is_finite() { x } else { 0.0 };
         let mut e = Evidence {
             score: finite(reg.score),
-            tight_score: 0.0,
-            normal_agreement: 0.0,
-            residual: 1.0,
-            violation: 1.0,
             inliers: reg.inliers,
             inlier_ratio: finite(reg.inlier_ratio),
             fitness: finite(reg.fitness),
+            ..Evidence::none()
         };
         if !reg.target_from_source.is_valid() {
             return e;
@@ -93,11 +104,7 @@ impl Evidence {
 
 /// Normal agreement and median partner distance (fraction of [`PARTNER_RADIUS`]) of the
 /// normalised source under `t` against the normalised target; (0, 1) without partners.
-fn surface_agreement(
-    source: &crate::registration::prepare::Normalised,
-    target: &crate::registration::prepare::Normalised,
-    t: &Sim3,
-) -> (f64, f64) {
+fn surface_agreement(source: &Normalised, target: &Normalised, t: &Sim3) -> (f64, f64) {
     let (Some(sn), Some(tn)) = (source.cloud.normals(), target.cloud.normals()) else {
         return (0.0, 1.0);
     };

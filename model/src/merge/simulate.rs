@@ -36,17 +36,11 @@ pub struct SimEdge {
     pub target: String,
     /// `None` when no transform was found.
     pub target_from_source: Option<Sim3>,
-    pub inliers: usize,
-    pub inlier_ratio: f64,
-    /// [`crate::registration::pipeline::Registration::fitness`].
-    pub fitness: f64,
+    /// What the transform does to the two maps ([`Evidence::measure`]; [`Evidence::none`]
+    /// without a transform).
+    pub evidence: Evidence,
+    /// [`crate::merge::gate::estimate_overlap`] under the transform.
     pub overlap: f64,
-    /// [`crate::merge::gate::free_space_violation`] under the transform.
-    pub violation: f64,
-    /// [`crate::merge::evidence::Evidence`]'s `tight_score`, `normal_agreement`, `residual`.
-    pub tight_score: f64,
-    pub normal_agreement: f64,
-    pub residual: f64,
     /// Hybrid only: the two matchers' overlap scores (fpfh, network; 0 when one found none).
     pub scores: Option<(f64, f64)>,
     /// Hybrid only, when both matchers found a transform: how far apart their estimates are
@@ -55,8 +49,6 @@ pub struct SimEdge {
     pub accepted: bool,
     /// Failed only the score and confidence, above their cycle floors ([`policy::Verdict::tentative`]).
     pub tentative: bool,
-    /// [`crate::registration::pipeline::Registration::score`].
-    pub score: f64,
     /// The merge confidence ([`policy::Verdict::confidence`]); the edge's graph weight.
     pub confidence: f64,
     /// Why it was rejected (the gate's rejections, or why no transform was found).
@@ -205,7 +197,7 @@ fn graph_of(
     let evidence: Vec<EdgeIn> = edges
         .iter()
         .enumerate()
-        .filter(|(_, e)| !is_edge(e) && e.score > 0.0)
+        .filter(|(_, e)| !is_edge(e) && e.evidence.score > 0.0)
         .filter_map(edge_in)
         .collect();
     graph::build(&nodes, &accepted, &evidence, &settings.graph)
@@ -240,7 +232,7 @@ fn register_with_components(
         tried
             .iter()
             .filter(|e| c.map_ids.contains(&e.target))
-            .map(|e| e.score)
+            .map(|e| e.evidence.score)
             .fold(0.0, f64::max)
     };
     let mut ranked: Vec<(f64, &graph::ComponentOut)> = graph
@@ -347,19 +339,12 @@ fn unregistered(source_id: &str, target_id: &str) -> SimEdge {
         source: source_id.to_string(),
         target: target_id.to_string(),
         target_from_source: None,
-        inliers: 0,
-        inlier_ratio: 0.0,
-        fitness: 0.0,
+        evidence: Evidence::none(),
         overlap: 0.0,
-        violation: 1.0,
-        tight_score: 0.0,
-        normal_agreement: 0.0,
-        residual: 1.0,
         scores: None,
         agreement: None,
         accepted: false,
         tentative: false,
-        score: 0.0,
         confidence: 0.0,
         reason: String::new(),
         via_component: 0,
@@ -396,40 +381,17 @@ fn judged(
 ) -> SimEdge {
     let verdict = policy::judge(reg, source, target, &settings.gate);
     edge.target_from_source = Some(reg.target_from_source);
-    edge.inliers = reg.inliers;
-    edge.inlier_ratio = reg.inlier_ratio;
-    edge.fitness = reg.fitness;
+    edge.evidence = verdict.evidence;
     edge.overlap = verdict.overlap;
-    edge.violation = verdict.evidence.violation;
-    edge.tight_score = verdict.evidence.tight_score;
-    edge.normal_agreement = verdict.evidence.normal_agreement;
-    edge.residual = verdict.evidence.residual;
     if let [a, b] = &reg.candidates[..] {
         edge.scores = Some((a.score, b.score));
     }
     edge.agreement = verdict.agreement.map(|a| (a.rotation_deg, a.translation));
     edge.accepted = verdict.accepted();
     edge.tentative = verdict.tentative;
-    edge.score = reg.score;
     edge.confidence = verdict.confidence;
     edge.reason = verdict.reason();
     edge
-}
-
-impl SimEdge {
-    /// The evidence this registration recorded ([`Evidence`]).
-    pub fn evidence(&self) -> Evidence {
-        Evidence {
-            score: self.score,
-            tight_score: self.tight_score,
-            normal_agreement: self.normal_agreement,
-            residual: self.residual,
-            violation: self.violation,
-            inliers: self.inliers,
-            inlier_ratio: self.inlier_ratio,
-            fitness: self.fitness,
-        }
-    }
 }
 
 /// Judges recorded registrations again with `gate` and the bundled confidence model (from
@@ -448,7 +410,7 @@ pub fn rejudge(edges: &[SimEdge], gate: &GateOptions) -> Vec<SimEdge> {
                             translation,
                         },
                     );
-                let v = policy::verdict(&t, e.evidence(), e.overlap, agreement, gate);
+                let v = policy::verdict(&t, e.evidence, e.overlap, agreement, gate);
                 e.accepted = v.accepted();
                 e.tentative = v.tentative;
                 e.confidence = v.confidence;
