@@ -22,7 +22,7 @@ as written, with a fixed subsampling seed.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -89,6 +89,21 @@ class PairSample:
     def gt_apply(self, source_points: np.ndarray) -> np.ndarray:
         """Source points (normalised source frame) in the normalised target frame."""
         return self.gt_scale * source_points @ self.gt_rotation.T + self.gt_translation
+
+    def gt_apply_tensor(self, source_points: torch.Tensor) -> torch.Tensor:
+        """:meth:`gt_apply` of a float32 tensor, on its device."""
+        rot = torch.as_tensor(self.gt_rotation, dtype=torch.float32, device=source_points.device)
+        trans = torch.as_tensor(self.gt_translation, dtype=torch.float32,
+                                device=source_points.device)
+        return self.gt_scale * source_points @ rot.T + trans
+
+    def to(self, device: torch.device | str) -> "PairSample":
+        """A copy with every tensor on ``device`` (the numpy fields stay on the host)."""
+        def moved(obj):
+            return replace(obj, **{f.name: getattr(obj, f.name).to(device) for f in fields(obj)
+                                   if isinstance(getattr(obj, f.name), torch.Tensor)})
+        return replace(moved(self), source=replace(moved(self.source), nb=moved(self.source.nb)),
+                       target=replace(moved(self.target), nb=moved(self.target.nb)))
 
 
 def read_index(root: Path) -> list[PairRecord]:

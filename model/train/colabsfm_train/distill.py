@@ -111,7 +111,7 @@ def main(argv: list[str] | None = None) -> None:
     args.run.mkdir(parents=True, exist_ok=True)
     ckpt_path = args.run / "checkpoint.pt"
 
-    base = torch.load(args.teacher, weights_only=False)
+    base = torch.load(args.teacher, weights_only=False, map_location="cpu")
     teacher = RefineRoITr(NetworkConfig(**base["config"]))
     teacher.load_state_dict(base["model"])
     teacher.eval()
@@ -127,7 +127,7 @@ def main(argv: list[str] | None = None) -> None:
     val_pairs = data.validation_pairs(val_records[: args.val_pairs], points)
     step, wall = 0, 0.0
     if args.resume:
-        ck = torch.load(ckpt_path, weights_only=False)
+        ck = torch.load(ckpt_path, weights_only=False, map_location="cpu")
         student.load_state_dict(ck["model"])
         optimiser.load_state_dict(ck["optimiser"])
         sampler.rng.bit_generator.state = ck["sampler_rng"]

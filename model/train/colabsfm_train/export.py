@@ -43,7 +43,7 @@ OPSET = 17
 
 def load_model(checkpoint: Path) -> tuple[RefineRoITr, dict]:
     """The model of a training checkpoint (eval mode) and the checkpoint dict."""
-    ckpt = torch.load(checkpoint, weights_only=False)
+    ckpt = torch.load(checkpoint, weights_only=False, map_location="cpu")
     model = RefineRoITr(NetworkConfig(**ckpt["config"]))
     model.load_state_dict(ckpt["model"])
     return model.eval(), ckpt

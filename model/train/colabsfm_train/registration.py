@@ -121,12 +121,25 @@ def encoded_inputs(model: RefineRoITr, sample: PairSample
 def infer(model: RefineRoITr, sample: PairSample, k: int = COARSE_MATCHES
           ) -> tuple[np.ndarray, np.ndarray]:
     """Correspondences (C, 2) (source, target point indices) and scores (C,) of a pair."""
+    corr, score, _ = _infer(model, sample, k)
+    return corr, score
+
+
+def _infer(model: RefineRoITr, sample: PairSample, k: int
+           ) -> tuple[np.ndarray, np.ndarray, float]:
+    """:func:`infer` and the coarse precision: the fraction of the selected patch pairs that
+    overlap under the ground truth (some source point's nearest target point within the overlap
+    radius lies in the target patch; nan without selected pairs)."""
     src, tgt = encoded_inputs(model, sample)
     scores, _, _, fine_s, fine_t = model.coarse(src, tgt)
     cs, ct = select_coarse(scores.numpy(), k, COARSE_PER_SUPERPOINT)
     sp, tp = src["patches"][cs], tgt["patches"][ct]
+    nearest = sample.source_nearest[sp]  # (K, P): target point or -1
+    hit = (nearest[:, :, None] == tp[:, None, :]).any(2).any(1)
+    precision = float(hit.float().mean()) if len(cs) else float("nan")
     log_assignment = model.fine(fine_s, fine_t, sp, tp)
-    return fine_matches(log_assignment.numpy(), sp.numpy(), tp.numpy())
+    corr, score = fine_matches(log_assignment.numpy(), sp.numpy(), tp.numpy())
+    return corr, score, precision
 
 
 def umeyama(src: np.ndarray, tgt: np.ndarray, w: np.ndarray, with_scale: bool
@@ -205,6 +218,7 @@ class PairResult:
     rotation_error_deg: float
     translation_error: float
     scale_error: float
+    coarse_precision: float = float("nan")
 
     @property
     def recalled(self) -> bool:
@@ -215,7 +229,7 @@ class PairResult:
 def evaluate_pair(model: RefineRoITr, sample: PairSample, rng: np.random.Generator
                   ) -> PairResult:
     """Registers a validation pair and scores it against the ground truth."""
-    corr, score = infer(model, sample)
+    corr, score, precision = _infer(model, sample, COARSE_MATCHES)
     sp = sample.source.points.numpy().astype(np.float64)
     tp = sample.target.points.numpy().astype(np.float64)
     ir = 0.0
@@ -227,12 +241,12 @@ def evaluate_pair(model: RefineRoITr, sample: PairSample, rng: np.random.Generat
     if est is None:
         inf = float("inf")
         return PairResult(sample.record.name, sample.record.mode, corr.shape[0], ir, inf, inf,
-                          inf)
+                          inf, precision)
     return PairResult(
         name=sample.record.name, mode=sample.record.mode, correspondences=corr.shape[0],
         inlier_ratio=ir, rotation_error_deg=rotation_error_deg(est.rotation, sample.gt_rotation),
         translation_error=float(np.linalg.norm(est.translation - sample.gt_translation)),
-        scale_error=abs(est.scale / sample.gt_scale - 1.0))
+        scale_error=abs(est.scale / sample.gt_scale - 1.0), coarse_precision=precision)
 
 
 def summarise(results: list[PairResult]) -> dict[str, float]:
@@ -248,5 +262,7 @@ def summarise(results: list[PairResult]) -> dict[str, float]:
         "rr_se3": rate([r for r in results if r.mode == "se3"]),
         "rr_sim3": rate([r for r in results if r.mode == "sim3"]),
         "correspondences": float(np.mean([r.correspondences for r in results]))
+        if results else float("nan"),
+        "coarse_precision": float(np.nanmean([r.coarse_precision for r in results]))
         if results else float("nan"),
     }

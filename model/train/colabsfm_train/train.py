@@ -35,14 +35,22 @@ from .network import NetworkConfig, RefineRoITr, parameter_count
 TRAIN_FIELDS = ["step", "pairs_seen", "wall_s", "loss", "loss_s", "loss_p", "lr", "data_s",
                 "step_s"]
 VAL_FIELDS = ["step", "pairs_seen", "wall_s", "loss", "loss_s", "loss_p", "ir", "fmr", "rr",
-              "rr_se3", "rr_sim3", "correspondences"]
+              "rr_se3", "rr_sim3", "correspondences", "coarse_precision"]
+
+
+#: Ground-truth patch pairs per step for the fine loss (default of ``--fine-pairs``).
+FINE_PAIRS = 64
+#: ``L_p`` label rules (``losses`` module docs); the first is the default.
+FINE_LABELS = ("radius", "pairs")
 
 
 def fine_nll(model: RefineRoITr, sample: data.PairSample, src: dict[str, torch.Tensor],
              tgt: dict[str, torch.Tensor], fine_s: torch.Tensor, fine_t: torch.Tensor,
-             overlap: torch.Tensor, fine_pairs: int, rng: np.random.Generator) -> torch.Tensor:
+             overlap: torch.Tensor, fine_pairs: int, rng: np.random.Generator,
+             labels: str = "radius") -> torch.Tensor:
     """``L_p``: the Sinkhorn NLL of ``model``'s fine stage on up to ``fine_pairs`` ground-truth
-    patch pairs (``overlap`` > 0.1), drawn uniformly; 0 when the pair has none."""
+    patch pairs (``overlap`` > 0.1), drawn uniformly, with the ``labels`` rule; 0 when the pair
+    has none."""
     candidates = torch.nonzero(overlap > losses.POSITIVE_OVERLAP)
     if candidates.shape[0] == 0:
         return fine_s.sum() * 0.0
@@ -51,7 +59,12 @@ def fine_nll(model: RefineRoITr, sample: data.PairSample, src: dict[str, torch.T
         candidates = candidates[torch.from_numpy(np.sort(pick))]
     sp = src["patches"][candidates[:, 0]]
     tp = tgt["patches"][candidates[:, 1]]
-    partner = torch.full((src["points"].shape[0],), -1, dtype=torch.int64)
+    if labels == "radius":
+        gt_src = sample.gt_apply_tensor(src["points"])
+        positives, rows_free, cols_free = losses.radius_labels(gt_src[sp], tgt["points"][tp])
+        return losses.radius_nll(model.fine(fine_s, fine_t, sp, tp), positives, rows_free,
+                                 cols_free)
+    partner = torch.full((src["points"].shape[0],), -1, dtype=torch.int64, device=sp.device)
     partner[sample.correspondences[:, 0]] = sample.correspondences[:, 1]
     log_assignment = model.fine(fine_s, fine_t, sp, tp)
     return losses.matching_nll(log_assignment, losses.patch_matches(sp, tp, partner))
@@ -65,29 +78,33 @@ def patch_overlaps(src: dict[str, torch.Tensor], tgt: dict[str, torch.Tensor],
 
 
 def pair_losses(model: RefineRoITr, sample: data.PairSample, fine_pairs: int,
-                rng: np.random.Generator) -> dict[str, torch.Tensor]:
+                rng: np.random.Generator, labels: str = "radius") -> dict[str, torch.Tensor]:
     """``L_s``, ``L_p`` and their sum for one pair. The fine stage is trained on up to
     ``fine_pairs`` ground-truth patch pairs (overlap > 0.1), drawn uniformly."""
     src, tgt = registration.encoded_inputs(model, sample)
     _, fs, ft, fine_s, fine_t = model.coarse(src, tgt)
     overlap = patch_overlaps(src, tgt, sample)
     loss_s = losses.circle_loss(fs, ft, overlap)
-    loss_p = fine_nll(model, sample, src, tgt, fine_s, fine_t, overlap, fine_pairs, rng)
+    loss_p = fine_nll(model, sample, src, tgt, fine_s, fine_t, overlap, fine_pairs, rng, labels)
     return {"loss": loss_s + loss_p, "loss_s": loss_s, "loss_p": loss_p}
 
 
-def validate(model: RefineRoITr, pairs: list[data.PairSample], fine_pairs: int
-             ) -> dict[str, float]:
-    """Validation losses (same recipe as training, fixed draws) and IR / FMR / RR."""
+def validate(model: RefineRoITr, pairs: list[data.PairSample], fine_pairs: int,
+             labels: str = "radius") -> dict[str, float]:
+    """Validation losses (same recipe as training, fixed draws) and IR / FMR / RR, on the CPU
+    (the model is moved there and back)."""
+    device = next(model.parameters()).device
+    model.cpu()
     model.eval()
     rng = np.random.default_rng(0)
     sums = {"loss": 0.0, "loss_s": 0.0, "loss_p": 0.0}
     results = []
     with torch.no_grad():
         for sample in pairs:
-            for k, v in pair_losses(model, sample, fine_pairs, rng).items():
+            for k, v in pair_losses(model, sample, fine_pairs, rng, labels).items():
                 sums[k] += float(v) / len(pairs)
             results.append(registration.evaluate_pair(model, sample, rng))
+    model.to(device)
     model.train()
     return {**sums, **registration.summarise(results)}
 
@@ -111,18 +128,30 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="scenes held out for validation")
     p.add_argument("--steps", type=int, default=20000, help="total steps (pairs) to train to")
     p.add_argument("--points", type=int, default=4096, help="points per cloud after subsampling")
-    p.add_argument("--fine-pairs", type=int, default=64,
+    p.add_argument("--fine-pairs", type=int, default=FINE_PAIRS,
                    help="ground-truth patch pairs per step for the fine loss")
     p.add_argument("--lr", type=float, default=1e-4)
     p.add_argument("--decay-every", type=int, default=1000)
     p.add_argument("--decay", type=float, default=0.95)
     p.add_argument("--clip", type=float, default=1.0, help="gradient norm clip")
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--device", default="cpu",
+                   help="torch device of the training steps, e.g. cuda (validation runs on the CPU)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--log-every", type=int, default=10)
     p.add_argument("--val-every", type=int, default=500)
     p.add_argument("--checkpoint-every", type=int, default=200)
+    p.add_argument("--checkpoint-seconds", type=float,
+                   help="also write the checkpoint whenever this many seconds passed since the last")
     p.add_argument("--resume", action="store_true", help="continue RUN/checkpoint.pt")
+    p.add_argument("--init", type=Path,
+                   help="start from this checkpoint's weights and NetworkConfig (e.g. one written "
+                   "by from_onnx), with a fresh optimiser and step 0")
+    p.add_argument("--fine-labels", choices=FINE_LABELS, default=FINE_LABELS[0],
+                   help="label rule of the fine loss L_p (losses module docs)")
+    p.add_argument("--time-limit", type=float,
+                   help="stop after this many seconds of training (checkpoint and validation "
+                   "written), e.g. to fit a lent machine's time")
     return p.parse_args(argv)
 
 
@@ -138,16 +167,24 @@ def main(argv: list[str] | None = None) -> None:
     sampler = data.PairSampler(train_records, args.points, args.seed)
     val_pairs = data.validation_pairs(val_records, args.points)
 
-    cfg = NetworkConfig()
+    init = torch.load(args.init, weights_only=False, map_location="cpu") if args.init else None
+    cfg = NetworkConfig(**init["config"]) if init else NetworkConfig()
     model = RefineRoITr(cfg)
+    if init:
+        model.load_state_dict(init["model"])
+    model.to(args.device)
     optimiser = torch.optim.Adam(model.parameters(), lr=args.lr)
     step, pairs_seen, wall = 0, 0, 0.0
     last_val: dict[str, float] = {}
+    if args.resume and init:
+        raise SystemExit("--resume and --init exclude each other")
     if args.resume:
-        ckpt = torch.load(ckpt_path, weights_only=False)
-        if ckpt["config"] != cfg.as_dict():
-            raise SystemExit(f"{ckpt_path} was trained with another NetworkConfig")
+        ckpt = torch.load(ckpt_path, weights_only=False, map_location="cpu")
+        cfg = NetworkConfig(**ckpt["config"])
+        model = RefineRoITr(cfg)
         model.load_state_dict(ckpt["model"])
+        model.to(args.device)
+        optimiser = torch.optim.Adam(model.parameters(), lr=args.lr)
         optimiser.load_state_dict(ckpt["optimiser"])
         sampler.rng.bit_generator.state = ckpt["sampler_rng"]
         torch.set_rng_state(ckpt["torch_rng"])
@@ -167,20 +204,40 @@ def main(argv: list[str] | None = None) -> None:
             "training_pairs": sorted(r.name for r in train_records),
             "training_scenes": sorted({r.scene for r in train_records}),
             "validation_pairs": sorted(r.name for r in val_records),
+            "fine_labels": args.fine_labels,
+            **({"init": str(args.init)} if args.init else {}),
         }, ckpt_path.with_suffix(".tmp"))
         ckpt_path.with_suffix(".tmp").replace(ckpt_path)
 
     model.train()
     acc = {"loss": 0.0, "loss_s": 0.0, "loss_p": 0.0, "data_s": 0.0, "step_s": 0.0}
     acc_n = 0
+    if init and val_pairs:
+        # The starting point's figures, so the fine-tuning's effect is read off one CSV.
+        last_val = validate(model, val_pairs, args.fine_pairs, args.fine_labels)
+        append_csv(args.run / "val.csv", VAL_FIELDS,
+                   {**last_val, "step": 0, "pairs_seen": 0, "wall_s": 0.0})
+        print("validation of the initial weights " + json.dumps(
+            {k: round(v, 4) for k, v in last_val.items()}), flush=True)
+    started = last_save = time.perf_counter()
     while step < args.steps:
+        if args.time_limit is not None and time.perf_counter() - started > args.time_limit:
+            print(f"time limit reached at step {step}", flush=True)
+            if val_pairs:
+                last_val = validate(model, val_pairs, args.fine_pairs, args.fine_labels)
+                append_csv(args.run / "val.csv", VAL_FIELDS,
+                           {**last_val, "step": step, "pairs_seen": pairs_seen,
+                            "wall_s": round(wall, 2)})
+            save()
+            shutil.copyfile(ckpt_path, args.run / f"checkpoint-{step}.pt")
+            break
         lr = args.lr * args.decay ** (step / args.decay_every)
         for g in optimiser.param_groups:
             g["lr"] = lr
         t0 = time.perf_counter()
-        sample = sampler.sample()
+        sample = sampler.sample().to(args.device)
         t1 = time.perf_counter()
-        out = pair_losses(model, sample, args.fine_pairs, sampler.rng)
+        out = pair_losses(model, sample, args.fine_pairs, sampler.rng, args.fine_labels)
         if math.isfinite(float(out["loss"].detach())):
             optimiser.zero_grad(set_to_none=True)
             out["loss"].backward()
@@ -207,7 +264,7 @@ def main(argv: list[str] | None = None) -> None:
             acc = dict.fromkeys(acc, 0.0)
             acc_n = 0
         if val_pairs and (step % args.val_every == 0 or step == args.steps):
-            last_val = validate(model, val_pairs, args.fine_pairs)
+            last_val = validate(model, val_pairs, args.fine_pairs, args.fine_labels)
             append_csv(args.run / "val.csv", VAL_FIELDS,
                        {**last_val, "step": step, "pairs_seen": pairs_seen,
                         "wall_s": round(wall, 2)})
@@ -216,8 +273,12 @@ def main(argv: list[str] | None = None) -> None:
             # Keep every validated checkpoint, so the best one can be exported afterwards.
             save()
             shutil.copyfile(ckpt_path, args.run / f"checkpoint-{step}.pt")
-        elif step % args.checkpoint_every == 0 or step == args.steps:
+            last_save = time.perf_counter()
+        elif (step % args.checkpoint_every == 0 or step == args.steps
+              or (args.checkpoint_seconds is not None
+                  and time.perf_counter() - last_save > args.checkpoint_seconds)):
             save()
+            last_save = time.perf_counter()
 
 
 if __name__ == "__main__":

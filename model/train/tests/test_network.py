@@ -15,7 +15,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from colabsfm_train import distill, from_onnx, losses, neighbourhoods, prepare, registration
+from colabsfm_train import (data, distill, from_onnx, losses, neighbourhoods, pack, prepare,
+                            registration)
 from colabsfm_train.network import NetworkConfig, RefineRoITr, angle, log_optimal_transport
 
 
@@ -104,6 +105,31 @@ class LossTest(unittest.TestCase):
                                   ft / ft.norm(dim=1, keepdim=True), overlap)
         loss.backward()
         self.assertTrue(torch.isfinite(loss) and torch.isfinite(fs.grad).all())
+
+    def test_radius_labels(self) -> None:
+        src = torch.tensor([[[0.0, 0, 0], [1.0, 0, 0], [3.0, 0, 0]]])
+        tgt = torch.tensor([[[0.05, 0, 0], [0.08, 0, 0], [1.15, 0, 0]]])
+        pos, rows_free, cols_free = losses.radius_labels(src, tgt)
+        # Row 0 has two positives; row 1 is 0.15 from its nearest (unlabelled); row 2 is free.
+        self.assertEqual(pos[0].tolist(), [[True, True, False], [False, False, False],
+                                           [False, False, False]])
+        self.assertEqual(rows_free[0].tolist(), [False, False, True])
+        self.assertEqual(cols_free[0].tolist(), [False, False, False])
+
+    def test_radius_nll_is_smallest_when_mass_sits_on_positives(self) -> None:
+        src = torch.rand(2, 16, 3, generator=torch.Generator().manual_seed(3))
+        tgt = src + 0.01
+        pos, rows_free, cols_free = losses.radius_labels(src, tgt)
+        eye = torch.eye(16).expand(2, 16, 16)
+        good = log_optimal_transport(eye * 20.0, torch.tensor(0.0), 50)
+        bad = log_optimal_transport(eye.flip(2) * 20.0, torch.tensor(0.0), 50)
+        self.assertLess(float(losses.radius_nll(good, pos, rows_free, cols_free)),
+                        float(losses.radius_nll(bad, pos, rows_free, cols_free)))
+        scores = torch.zeros(2, 16, 16, requires_grad=True)
+        loss = losses.radius_nll(log_optimal_transport(scores, torch.tensor(1.0), 10), pos,
+                                 torch.ones(2, 16, dtype=torch.bool), cols_free)
+        loss.backward()
+        self.assertTrue(torch.isfinite(loss) and torch.isfinite(scores.grad).all())
 
     def test_patch_overlap_of_identical_clouds(self) -> None:
         p, _ = random_cloud(300, 4)
@@ -226,3 +252,15 @@ class FromOnnxTest(unittest.TestCase):
 
 if __name__ == "__main__":
     unittest.main()
+
+
+class PackTest(unittest.TestCase):
+    def test_round_robin_takes_every_scene_in_turn(self) -> None:
+        def rec(scene: str, i: int) -> data.PairRecord:
+            return data.PairRecord(path=Path(f"/x/set1/{scene}_{i}"), name=f"{scene}_{i}",
+                                   scene=scene, kind="trajectory", mode="se3", overlap=0.5,
+                                   scale=1.0, rotation=np.eye(3), translation=np.zeros(3))
+        records = [rec("b", 0), rec("b", 1), rec("b", 2), rec("a", 0)]
+        self.assertEqual([r.name for r in pack.round_robin(records)],
+                         ["a_0", "b_0", "b_1", "b_2"])
+        self.assertEqual(pack.packed_name(records[0]), "set1.b_0")
