@@ -27,10 +27,17 @@
 //!    relative translation (displacement of the source map's centroid, over the source map's RMS
 //!    radius in the component frame) or |log scale|, it is rejected (kept in the output with
 //!    status "rejected"), else it is a loop edge.
-//! 4. Components with loop edges are refined by Sim(3) pose-graph averaging: Gauss–Seidel
+//! 4. Components with loop edges are refined by robust Sim(3) pose-graph averaging: Gauss–Seidel
 //!    sweeps, each pose replaced by the weighted mean of the poses its edges predict (scales
 //!    averaged in log space, rotations by the sign-aligned weighted quaternion mean, positions of
-//!    the map centroid averaged), the anchor fixed at identity.
+//!    the map centroid averaged), the anchor fixed at identity. The mean is iteratively
+//!    reweighted with a Cauchy loss: a prediction that disagrees with the current pose by `r`
+//!    (the largest of its rotation, translation and log-scale disagreements, each over its cycle
+//!    threshold) weighs `w / (1 + (r / graph.robust_scale)²)`, so one edge that fits badly pulls
+//!    little. Then edge switching: a loop edge that disagrees with the averaged poses beyond the
+//!    cycle thresholds is switched off (status "rejected", its reason says so) and the
+//!    component is averaged again from its spanning-tree poses without it (at most
+//!    [`SWITCHING_ROUNDS`] rounds).
 //!
 //! Transform convention: an edge's `target_from_source` maps source-map coordinates into
 //! target-map coordinates; a pose `P_m = component_from_m`, so an exact edge satisfies
@@ -61,7 +68,16 @@ pub struct GraphOptions {
     pub max_conflict_ratio: f64,
     /// Gauss–Seidel sweeps of pose-graph averaging.
     pub averaging_iterations: usize,
+    /// Cauchy scale of the robust averaging, in units of the cycle thresholds (step 4 of the
+    /// module docs); 0 averages without reweighting.
+    pub robust_scale: f64,
 }
+
+/// Rounds of edge switching after pose-graph averaging (step 4 of the module docs).
+pub const SWITCHING_ROUNDS: usize = 3;
+
+/// How the reason of a switched-off loop edge begins (its status is [`EdgeStatus::Rejected`]).
+pub const SWITCHED_OFF: &str = "switched off";
 
 impl Default for GraphOptions {
     fn default() -> Self {
@@ -71,6 +87,7 @@ impl Default for GraphOptions {
             max_cycle_log_scale: 0.05,
             max_conflict_ratio: 0.8,
             averaging_iterations: 100,
+            robust_scale: 1.0,
         }
     }
 }
@@ -83,6 +100,37 @@ impl GraphOptions {
             && r.log_scale <= self.max_cycle_log_scale
     }
 
+    /// The largest of a disagreement's parts, each over its cycle threshold (1 at the edge of
+    /// [`consistent`](Self::consistent); a zero threshold counts any disagreement as infinite).
+    pub fn normalised(&self, r: &Residual) -> f64 {
+        let part = |v: f64, limit: f64| {
+            if limit > 0.0 {
+                v / limit
+            } else if v > 0.0 {
+                f64::INFINITY
+            } else {
+                0.0
+            }
+        };
+        part(r.rotation_deg, self.max_cycle_rotation_deg)
+            .max(part(r.translation, self.max_cycle_translation))
+            .max(part(r.log_scale, self.max_cycle_log_scale))
+    }
+
+    /// The Cauchy factor of a disagreement (step 4 of the module docs), in [0, 1]; 1 when
+    /// `robust_scale` is 0.
+    fn robust_factor(&self, r: &Residual) -> f64 {
+        if self.robust_scale <= 0.0 {
+            return 1.0;
+        }
+        let x = self.normalised(r) / self.robust_scale;
+        if x.is_finite() {
+            1.0 / (1.0 + x * x)
+        } else {
+            0.0
+        }
+    }
+
     /// Every threshold a non-negative number.
     pub fn validate(&self) -> Result<(), String> {
         for (name, v) in [
@@ -90,6 +138,7 @@ impl GraphOptions {
             ("max_cycle_translation", self.max_cycle_translation),
             ("max_cycle_log_scale", self.max_cycle_log_scale),
             ("max_conflict_ratio", self.max_conflict_ratio),
+            ("robust_scale", self.robust_scale),
         ] {
             if !(v.is_finite() && v >= 0.0) {
                 return Err(format!(
@@ -471,16 +520,45 @@ pub fn build(
             status[e] == EdgeStatus::Loop && ends[e].is_some_and(|(s, _)| comp[s] == label)
         });
         if has_loop {
-            average(
-                &mut pose,
-                &m,
-                anchor,
-                edges,
-                &ends,
-                &status,
-                nodes,
-                cfg.averaging_iterations,
-            );
+            let tree_pose = pose.clone();
+            for _ in 0..SWITCHING_ROUNDS {
+                average(&mut pose, &m, anchor, edges, &ends, &status, nodes, cfg);
+                // Edge switching: loop edges of this component the averaged poses contradict.
+                let mut switched = false;
+                for e in 0..edges.len() {
+                    let Some((s, t)) = ends[e] else { continue };
+                    if status[e] != EdgeStatus::Loop || comp[s] != label {
+                        continue;
+                    }
+                    let r = residual(
+                        &(pose[t] * edges[e].target_from_source),
+                        &pose[s],
+                        &nodes[s].centroid,
+                        nodes[s].radius,
+                    );
+                    if !cfg.consistent(&r) {
+                        status[e] = EdgeStatus::Rejected;
+                        reason[e] = format!(
+                            "{SWITCHED_OFF}: closed a consistent cycle, but after pose-graph \
+                             averaging it disagrees with the poses by {:.2}°, translation {:.3}, \
+                             log scale {:.3} (graph.max_cycle_*: {}°, {}, {})",
+                            r.rotation_deg,
+                            r.translation,
+                            r.log_scale,
+                            cfg.max_cycle_rotation_deg,
+                            cfg.max_cycle_translation,
+                            cfg.max_cycle_log_scale
+                        );
+                        switched = true;
+                    }
+                }
+                if !switched {
+                    break;
+                }
+                for &i in &m {
+                    pose[i] = tree_pose[i];
+                }
+            }
         }
         components.push((anchor, m, has_loop));
     }
@@ -625,7 +703,7 @@ fn average(
     ends: &[Option<(usize, usize)>],
     status: &[EdgeStatus],
     nodes: &[NodeIn],
-    iterations: usize,
+    cfg: &GraphOptions,
 ) {
     let _span = tracing::debug_span!("pose_graph_averaging", maps = members.len()).entered();
     let kept: Vec<(usize, usize, Sim3, f64)> = (0..edges.len())
@@ -633,7 +711,7 @@ fn average(
         .filter_map(|e| ends[e].map(|(s, t)| (s, t, edges[e].target_from_source, edges[e].weight)))
         .filter(|(s, _, _, _)| members.contains(s))
         .collect();
-    for _ in 0..iterations {
+    for _ in 0..cfg.averaging_iterations {
         let mut change: f64 = 0.0;
         for &i in members {
             if i == anchor {
@@ -642,13 +720,15 @@ fn average(
             let preds: Vec<(Sim3, f64)> = kept
                 .iter()
                 .filter_map(|&(s, t, t_from_s, w)| {
-                    if s == i {
-                        Some((pose[t] * t_from_s, w))
+                    let predicted = if s == i {
+                        pose[t] * t_from_s
                     } else if t == i {
-                        Some((pose[s] * t_from_s.inverse(), w))
+                        pose[s] * t_from_s.inverse()
                     } else {
-                        None
-                    }
+                        return None;
+                    };
+                    let r = residual(&predicted, &pose[i], &nodes[i].centroid, nodes[i].radius);
+                    Some((predicted, w * cfg.robust_factor(&r)))
                 })
                 .collect();
             if let Some(new) = mean_sim3(&preds, &nodes[i].centroid) {
@@ -721,6 +801,86 @@ mod tests {
 
     fn rel(w: &[Sim3; 3], t: usize, s: usize) -> Sim3 {
         w[t].inverse() * w[s]
+    }
+
+    /// `x` turned by `deg` degrees about the z axis through the maps' common centroid.
+    fn turned(x: Sim3, deg: f64) -> Sim3 {
+        let c = node("x", 0).centroid.coords;
+        let r = Rotation3::from_euler_angles(0.0, 0.0, deg.to_radians());
+        x * Sim3::new(1.0, r, c - r * c)
+    }
+
+    fn rotation_error_deg(g: &MapGraph, id: &str) -> f64 {
+        // The truth of these tests: every map is in the world frame already.
+        g.node(id)
+            .unwrap()
+            .component_from_map
+            .rotation
+            .angle()
+            .to_degrees()
+    }
+
+    #[test]
+    fn robust_averaging_discounts_a_poorly_fitting_loop() {
+        let nodes = vec![node("a", 1), node("b", 2), node("c", 3)];
+        let exact = Sim3::identity();
+        let mut edges = vec![
+            edge("ab", "b", "a", exact, 1.0),
+            edge("ac", "c", "a", exact, 1.0),
+        ];
+        for i in 0..3 {
+            edges.push(edge(&format!("bc{i}"), "c", "b", exact, 1.0));
+        }
+        edges.push(edge("off", "c", "b", turned(exact, 4.5), 1.0));
+        let plain = GraphOptions {
+            robust_scale: 0.0,
+            ..GraphOptions::default()
+        };
+        let g_plain = build(&nodes, &edges, &[], &plain);
+        let g_robust = build(&nodes, &edges, &[], &GraphOptions::default());
+        for g in [&g_plain, &g_robust] {
+            assert!(g.edges.iter().all(|e| e.status.used()), "{:?}", g.edges);
+        }
+        let (e_plain, e_robust) = (
+            rotation_error_deg(&g_plain, "c"),
+            rotation_error_deg(&g_robust, "c"),
+        );
+        assert!(e_plain > 0.3, "{e_plain}");
+        assert!(
+            e_robust < 0.8 * e_plain,
+            "robust {e_robust}, plain {e_plain}"
+        );
+    }
+
+    #[test]
+    fn a_loop_edge_the_averaged_poses_contradict_is_switched_off() {
+        let nodes = vec![node("a", 1), node("b", 2), node("c", 3)];
+        let exact = Sim3::identity();
+        let mut edges = vec![
+            edge("ab", "b", "a", exact, 1.0),
+            edge("ac", "c", "a", exact, 0.9),
+        ];
+        // Every loop edge is within 5° of the spanning tree, the last on the other side.
+        for i in 0..4 {
+            edges.push(edge(
+                &format!("minus{i}"),
+                "c",
+                "b",
+                turned(exact, -4.0),
+                0.8,
+            ));
+        }
+        edges.push(edge("plus", "c", "b", turned(exact, 4.8), 0.7));
+        let g = build(&nodes, &edges, &[], &GraphOptions::default());
+        let st: Vec<_> = g.edges.iter().map(|e| e.status).collect();
+        let mut want = vec![EdgeStatus::Tree, EdgeStatus::Tree];
+        want.extend([EdgeStatus::Loop; 4]);
+        want.push(EdgeStatus::Rejected);
+        assert_eq!(st, want, "{:?}", g.edges);
+        let plus = &g.edges[6];
+        assert!(plus.reason.starts_with(SWITCHED_OFF), "{}", plus.reason);
+        assert!(plus.residual.rotation_deg > 5.0);
+        assert!(g.edges[2..6].iter().all(|e| e.residual.rotation_deg <= 5.0));
     }
 
     #[test]

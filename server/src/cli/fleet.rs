@@ -9,7 +9,7 @@ use std::process::ExitCode;
 use model::dataset::fleet::{self, FleetMap, FleetOptions, FleetTruth, MapTruth};
 use model::dataset::synth::{self, SynthOptions};
 use model::eval::fleet::{relative_pose_error, score, FleetScore, MapFrame, Placement};
-use model::merge::graph::MapGraph;
+use model::merge::graph::{self, GraphOptions, MapGraph};
 use model::merge::simulate::{register_pairs, replay, simulate, MergeSettings, SimEdge};
 use model::registration::method::Method;
 use model::registration::prepare::robust_scale;
@@ -131,6 +131,10 @@ pub struct FleetBenchArgs {
     /// below `mode` and `method`), e.g. `{"icp": {"max_correspondence_distance": 0.08}}`.
     #[arg(long)]
     pub register: Option<String>,
+    /// Graph options over the defaults, as JSON (the server's `graph.*` keys), e.g.
+    /// `{"robust_scale": 0}`; used when merging in-process and with `--replay`.
+    #[arg(long)]
+    pub graph_options: Option<String>,
     /// Instead of registering, rebuild the graph of upload order 0 from the registrations an
     /// earlier run wrote with `--edges-out` (same fleet), and score it: what the graph rules
     /// make of the same registrations. Each registration is first judged again from its
@@ -180,6 +184,10 @@ pub fn bench(args: FleetBenchArgs) -> Result<ExitCode, Failure> {
             ))
         })
         .collect();
+    let graph_options: GraphOptions = options("graph-options", args.graph_options.as_deref())?;
+    graph_options
+        .validate()
+        .map_err(|e| Failure::input(format!("--graph-options: {e}")))?;
     let mut runs = Vec::new();
     if let Some(path) = &args.graph {
         let placements = read_graph(path)?;
@@ -194,7 +202,11 @@ pub fn bench(args: FleetBenchArgs) -> Result<ExitCode, Failure> {
         let mut order = clouds.clone();
         order.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(0));
         let started = std::time::Instant::now();
-        let graph = replay(&order, &edges, &MergeSettings::default());
+        let settings = MergeSettings {
+            graph: graph_options,
+            ..MergeSettings::default()
+        };
+        let graph = replay(&order, &edges, &settings);
         let seconds = started.elapsed().as_secs_f64();
         let s = score(&truth, &placements_of(&graph), &frames, args.min_overlap);
         let accepted = edges.iter().filter(|e| e.accepted).count();
@@ -203,9 +215,18 @@ pub fn bench(args: FleetBenchArgs) -> Result<ExitCode, Failure> {
             &s,
             Some((edges.len(), accepted, seconds)),
         );
+        let statuses = edge_statuses(&graph);
+        println!(
+            "  graph edges: {}",
+            statuses
+                .iter()
+                .map(|(k, n)| format!("{k} {n}"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
         runs.push(
             json!({ "replay": path, "registrations": edges.len(), "accepted": accepted,
-            "seconds": seconds, "score": s }),
+            "seconds": seconds, "edges": statuses, "score": s }),
         );
     } else {
         let mut registrar = args.network.registrar_for(args.method);
@@ -216,7 +237,7 @@ pub fn bench(args: FleetBenchArgs) -> Result<ExitCode, Failure> {
             register: options("register", args.register.as_deref())?,
             candidates: options("candidates", args.candidates.as_deref())?,
             gate: options("gate", args.gate.as_deref())?,
-            ..MergeSettings::default()
+            graph: graph_options,
         };
         settings
             .gate
@@ -491,6 +512,21 @@ fn print_mean(runs: &[serde_json::Value]) {
 }
 
 /// Every map's component and pose in `graph`, by map id.
+/// How many of the graph's edges have each status (switched-off loop edges counted apart from
+/// the other rejected ones).
+fn edge_statuses(built: &MapGraph) -> BTreeMap<&'static str, usize> {
+    let mut counts = BTreeMap::new();
+    for e in &built.edges {
+        let key = if e.reason.starts_with(graph::SWITCHED_OFF) {
+            graph::SWITCHED_OFF
+        } else {
+            e.status.as_str()
+        };
+        *counts.entry(key).or_insert(0) += 1;
+    }
+    counts
+}
+
 fn placements_of(graph: &MapGraph) -> BTreeMap<String, Placement> {
     graph
         .nodes
