@@ -19,7 +19,7 @@ python3 -m unittest model/train/tests/test_release.py
 if python3 -c "import torch, numpy" 2>/dev/null; then
     python3 -m unittest model/train/tests/test_network.py
 else
-    echo "skipped: model/train/tests/test_network.py (14 tests; needs PyTorch and numpy)"
+    echo "skipped: model/train/tests/test_network.py (17 tests; needs PyTorch and numpy)"
 fi
 cargo test --workspace "$@"
 # The store's tests and the whole end-to-end suite again, on PostgreSQL (the server at
