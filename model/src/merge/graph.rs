@@ -283,6 +283,16 @@ fn residual(a: &Sim3, b: &Sim3, centroid: &Point3<f64>, radius: f64) -> Residual
     }
 }
 
+/// Disagreement of the edge `target_from_source` between nodes `s` and `t` with their poses.
+fn edge_residual(pose: &[Sim3], nodes: &[NodeIn], s: usize, t: usize, t_from_s: &Sim3) -> Residual {
+    residual(
+        &(pose[t] * *t_from_s),
+        &pose[s],
+        &nodes[s].centroid,
+        nodes[s].radius,
+    )
+}
+
 /// Weighted mean of similarity transforms, evaluated at `centroid`: log-mean scale, sign-aligned
 /// quaternion mean, mean image of the centroid.
 fn mean_sim3(preds: &[(Sim3, f64)], centroid: &Point3<f64>) -> Option<Sim3> {
@@ -478,8 +488,7 @@ pub fn build(
                 support[e]
             );
         } else {
-            let predicted = pose[t] * t_from_s;
-            let r = residual(&predicted, &pose[s], &nodes[s].centroid, nodes[s].radius);
+            let r = edge_residual(&pose, nodes, s, t, &t_from_s);
             if cfg.consistent(&r) {
                 status[e] = EdgeStatus::Loop;
                 reason[e] = format!(
@@ -530,12 +539,7 @@ pub fn build(
                     if status[e] != EdgeStatus::Loop || comp[s] != label {
                         continue;
                     }
-                    let r = residual(
-                        &(pose[t] * edges[e].target_from_source),
-                        &pose[s],
-                        &nodes[s].centroid,
-                        nodes[s].radius,
-                    );
+                    let r = edge_residual(&pose, nodes, s, t, &edges[e].target_from_source);
                     if !cfg.consistent(&r) {
                         status[e] = EdgeStatus::Rejected;
                         reason[e] = format!(
@@ -578,14 +582,7 @@ pub fn build(
         .enumerate()
         .map(|(e, edge)| {
             let residual = ends[e]
-                .map(|(s, t)| {
-                    residual(
-                        &(pose[t] * edge.target_from_source),
-                        &pose[s],
-                        &nodes[s].centroid,
-                        nodes[s].radius,
-                    )
-                })
+                .map(|(s, t)| edge_residual(&pose, nodes, s, t, &edge.target_from_source))
                 .unwrap_or_default();
             EdgeOut {
                 edge: edge.clone(),
@@ -820,14 +817,22 @@ mod tests {
             .to_degrees()
     }
 
+    /// Maps a, b, c already in one frame, with exact edges b→a (weight 1) and c→a.
+    fn exact_triangle(ac_weight: f64) -> (Vec<NodeIn>, Vec<EdgeIn>) {
+        let exact = Sim3::identity();
+        (
+            vec![node("a", 1), node("b", 2), node("c", 3)],
+            vec![
+                edge("ab", "b", "a", exact, 1.0),
+                edge("ac", "c", "a", exact, ac_weight),
+            ],
+        )
+    }
+
     #[test]
     fn robust_averaging_discounts_a_poorly_fitting_loop() {
-        let nodes = vec![node("a", 1), node("b", 2), node("c", 3)];
+        let (nodes, mut edges) = exact_triangle(1.0);
         let exact = Sim3::identity();
-        let mut edges = vec![
-            edge("ab", "b", "a", exact, 1.0),
-            edge("ac", "c", "a", exact, 1.0),
-        ];
         for i in 0..3 {
             edges.push(edge(&format!("bc{i}"), "c", "b", exact, 1.0));
         }
@@ -854,12 +859,8 @@ mod tests {
 
     #[test]
     fn a_loop_edge_the_averaged_poses_contradict_is_switched_off() {
-        let nodes = vec![node("a", 1), node("b", 2), node("c", 3)];
+        let (nodes, mut edges) = exact_triangle(0.9);
         let exact = Sim3::identity();
-        let mut edges = vec![
-            edge("ab", "b", "a", exact, 1.0),
-            edge("ac", "c", "a", exact, 0.9),
-        ];
         // Every loop edge is within 5° of the spanning tree, the last on the other side.
         for i in 0..4 {
             edges.push(edge(

@@ -209,6 +209,20 @@ def main(argv: list[str] | None = None) -> None:
         }, ckpt_path.with_suffix(".tmp"))
         ckpt_path.with_suffix(".tmp").replace(ckpt_path)
 
+    def validate_and_keep() -> None:
+        """Validates (when there are validation pairs), then writes the checkpoint and keeps a
+        copy per step, so the best one can be exported afterwards."""
+        nonlocal last_val
+        if val_pairs:
+            last_val = validate(model, val_pairs, args.fine_pairs, args.fine_labels)
+            append_csv(args.run / "val.csv", VAL_FIELDS,
+                       {**last_val, "step": step, "pairs_seen": pairs_seen,
+                        "wall_s": round(wall, 2)})
+            print("validation " + json.dumps({k: round(v, 4) for k, v in last_val.items()}),
+                  flush=True)
+        save()
+        shutil.copyfile(ckpt_path, args.run / f"checkpoint-{step}.pt")
+
     model.train()
     acc = {"loss": 0.0, "loss_s": 0.0, "loss_p": 0.0, "data_s": 0.0, "step_s": 0.0}
     acc_n = 0
@@ -223,13 +237,7 @@ def main(argv: list[str] | None = None) -> None:
     while step < args.steps:
         if args.time_limit is not None and time.perf_counter() - started > args.time_limit:
             print(f"time limit reached at step {step}", flush=True)
-            if val_pairs:
-                last_val = validate(model, val_pairs, args.fine_pairs, args.fine_labels)
-                append_csv(args.run / "val.csv", VAL_FIELDS,
-                           {**last_val, "step": step, "pairs_seen": pairs_seen,
-                            "wall_s": round(wall, 2)})
-            save()
-            shutil.copyfile(ckpt_path, args.run / f"checkpoint-{step}.pt")
+            validate_and_keep()
             break
         lr = args.lr * args.decay ** (step / args.decay_every)
         for g in optimiser.param_groups:
@@ -264,15 +272,7 @@ def main(argv: list[str] | None = None) -> None:
             acc = dict.fromkeys(acc, 0.0)
             acc_n = 0
         if val_pairs and (step % args.val_every == 0 or step == args.steps):
-            last_val = validate(model, val_pairs, args.fine_pairs, args.fine_labels)
-            append_csv(args.run / "val.csv", VAL_FIELDS,
-                       {**last_val, "step": step, "pairs_seen": pairs_seen,
-                        "wall_s": round(wall, 2)})
-            print("validation " + json.dumps({k: round(v, 4) for k, v in last_val.items()}),
-                  flush=True)
-            # Keep every validated checkpoint, so the best one can be exported afterwards.
-            save()
-            shutil.copyfile(ckpt_path, args.run / f"checkpoint-{step}.pt")
+            validate_and_keep()
             last_save = time.perf_counter()
         elif (step % args.checkpoint_every == 0 or step == args.steps
               or (args.checkpoint_seconds is not None
