@@ -78,7 +78,7 @@ def plot_pr(curves, point, label, title, png):
     for name, c in curves.items():
         ax.plot([rc for _, _, rc in c], [pr for _, pr, _ in c], label=name)
     ax.plot([point[1]], [point[0]], "ko")
-    ax.annotate(label, (point[1], point[0]), textcoords="offset points", xytext=(6, -14),
+    ax.annotate(label, (point[1], point[0]), textcoords="offset points", xytext=(-6, -14), ha="right",
                 fontsize=8)
     ax.set_xlabel("recall (right registrations accepted)")
     ax.set_ylabel("precision")

@@ -8,6 +8,11 @@ precision and recall of those held-out predictions next to the two-way overlap s
 draws both precision-recall curves, and writes the model fitted on all fleets as the artefact
 `model::merge::confidence` reads.
 
+The direction rule: where the registration's two directions agree within `--direction-rule`
+(in units of the right-pose tolerance, 5 degrees and 0.05; 0: no rule), its confidence is
+raised to the rule's precision on the fitting fleets, `(right + 1) / (agreeing + 2)`. The bound
+is fixed, not fitted: 1 means both estimates lie within the tolerance of each other.
+
     python3 benchmarks/fleet_confidence_fit.py /tmp/t?.jsonl --png benchmarks/fleet-confidence-pr.png \
         --out model/weights/merge-confidence.json
 
@@ -49,6 +54,20 @@ def feature_row(r):
         r["inlier_ratio"],
         r["fitness"],
     ]
+
+
+def disagreement(r):
+    """The two directions' disagreement (`Agreement::disagreement`), inf when one direction."""
+    d = r.get("directions")
+    if d is None:
+        return math.inf
+    return max(d[0] / 5.0, d[1] / 0.05)
+
+
+def rule_confidence(d, y, bound):
+    """The direction rule's smoothed precision on (disagreements d, right y)."""
+    agree = d <= bound
+    return (int((agree & y).sum()) + 1) / (int(agree.sum()) + 2)
 
 
 def load(paths):
@@ -100,22 +119,43 @@ def main():
                     help="operating point marked on the held-out curve (merge.min_confidence)")
     ap.add_argument("--name", default="merge-confidence-v1")
     ap.add_argument("--fleets", default="", help="how the fleets were made, for the record")
+    ap.add_argument("--direction-rule", type=float, default=1.0,
+                    help="agreement bound of the direction rule (0: no rule)")
+    ap.add_argument("--test", nargs="*", default=[],
+                    help="fleets of unseen scenes, scored by the model fitted on all EDGES "
+                         "(their curve joins the PNG; nothing is fitted on them)")
     args = ap.parse_args()
     fleets = load(args.edges)
     xs = [np.array([feature_row(r) for r in rows], dtype=float) for _, rows in fleets]
     ys = [np.array([bool(r["right"]) for r in rows]) for _, rows in fleets]
-    held_out = []
+    ds = [np.array([disagreement(r) for r in rows], dtype=float) for _, rows in fleets]
+    bound = args.direction_rule
+    held_out, logistic_cv = [], []
     for k in range(len(fleets)):
         x = np.concatenate([xs[j] for j in range(len(fleets)) if j != k])
         y = np.concatenate([ys[j] for j in range(len(fleets)) if j != k])
-        held_out.append(predict(fit(x, y, args.c), xs[k]))
+        d = np.concatenate([ds[j] for j in range(len(fleets)) if j != k])
+        p = predict(fit(x, y, args.c), xs[k])
+        logistic_cv.append(p)
+        if bound > 0:
+            p = np.where(ds[k] <= bound, np.maximum(p, rule_confidence(d, y, bound)), p)
+        held_out.append(p)
     p_cv = np.concatenate(held_out)
     y_all = np.concatenate(ys)
     x_all = np.concatenate(xs)
+    d_all = np.concatenate(ds)
     score = x_all[:, 0]
     n, pos = len(y_all), int(y_all.sum())
     print(f"{len(fleets)} fleets, {n} registrations with a transform, {pos} right")
+    if bound > 0:
+        agree = d_all <= bound
+        print(f"direction rule (disagreement <= {bound}): {int(agree.sum())} agree, "
+              f"{int((agree & y_all).sum())} right, {int((agree & ~y_all).sum())} wrong; "
+              f"smallest disagreement of a wrong registration "
+              f"{d_all[~y_all].min() if (~y_all).any() else math.inf:.3f}")
     curves = {"confidence (held-out fleet)": curve(p_cv, y_all), "score": curve(score, y_all)}
+    if bound > 0:
+        curves["logistic alone (held-out fleet)"] = curve(np.concatenate(logistic_cv), y_all)
     for name, c in curves.items():
         for p in (1.0, 0.95, 0.9):
             rc, t = at_precision(c, p)
@@ -127,6 +167,32 @@ def main():
             print(f"  {path}: confidence >= {t}: {int((sel & y).sum())} right, "
                   f"{int((sel & ~y).sum())} wrong of {int(y.sum())} right")
     params = fit(x_all, y_all, args.c)
+    rule = rule_confidence(d_all, y_all, bound) if bound > 0 else None
+    test_record = {}
+    if args.test:
+        test = load(args.test)
+        xt = np.array([feature_row(r) for _, rows in test for r in rows], dtype=float)
+        yt = np.array([bool(r["right"]) for _, rows in test for r in rows])
+        dt = np.array([disagreement(r) for _, rows in test for r in rows], dtype=float)
+        pt = predict(params, xt)
+        if rule is not None:
+            pt = np.where(dt <= bound, np.maximum(pt, rule), pt)
+        curves["confidence (unseen test fleets)"] = curve(pt, yt)
+        sel = pt >= args.min_confidence
+        print(f"test fleets ({len(test)}): {len(yt)} registrations, {int(yt.sum())} right; "
+              f"confidence >= {args.min_confidence}: {int((sel & yt).sum())} right, "
+              f"{int((sel & ~yt).sum())} wrong")
+        for p in (1.0, 0.95):
+            rc, t = at_precision(curves["confidence (unseen test fleets)"], p)
+            print(f"  test: precision >= {p:.2f}: recall {rc:.3f} (threshold {t})")
+        test_record = {
+            "test_fleets": args.test,
+            "test_registrations": len(yt),
+            "test_right": int(yt.sum()),
+            "test_at_min_confidence": {"min_confidence": args.min_confidence,
+                                       "right": int((sel & yt).sum()),
+                                       "wrong": int((sel & ~yt).sum())},
+        }
     for f, w in zip(FEATURES, params[2]):
         print(f"  weight {f:>16}: {w:+.3f}")
     if args.out:
@@ -139,6 +205,10 @@ def main():
             "scale": [round(float(v), 6) for v in params[1]],
             "weights": [round(float(v), 6) for v in params[2]],
             "bias": round(params[3], 6),
+            **({"agreeing_directions": {
+                "max_disagreement": bound,
+                "confidence": round(rule, 6),
+            }} if bound > 0 else {}),
             "record": {
                 "date": datetime.date.today().isoformat(),
                 "trained_on": [p for p, _ in fleets],
@@ -148,7 +218,10 @@ def main():
                 "l2_c": args.c,
                 "held_out_recall_at_precision_1": round(rc1, 4),
                 "held_out_threshold_at_precision_1": t1,
-                "command": "python3 benchmarks/fleet_confidence_fit.py " + " ".join(args.edges),
+                **test_record,
+                "command": "python3 benchmarks/fleet_confidence_fit.py " + " ".join(args.edges)
+                + (f" --direction-rule {bound}" if bound != 1.0 else "")
+                + (" --test " + " ".join(args.test) if args.test else ""),
             },
         }
         with open(args.out, "w") as f:

@@ -209,6 +209,7 @@ pub fn quality_to_pb(r: &RegistrationRow) -> pb::Quality {
                 residual: e.residual,
                 free_space_violation: e.violation,
                 fitness: e.fitness,
+                direction_disagreement: e.direction_disagreement,
             }),
     }
 }

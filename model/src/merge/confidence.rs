@@ -32,6 +32,8 @@ pub enum ConfidenceError {
     NotFinite(&'static str),
     #[error("confidence model has a scale that is not positive")]
     Scale,
+    #[error("confidence model's agreeing_directions needs max_disagreement >= 0 and confidence in [0, 1]")]
+    DirectionRule,
 }
 
 /// One input of the model, computed from [`Evidence`].
@@ -79,8 +81,22 @@ pub enum ModelKind {
     Logistic,
 }
 
+/// Where both directions of a registration land on one pose, a measured lower bound of the
+/// probability that it is right: two registrations with the roles of the maps swapped are
+/// separate runs of matcher, RANSAC and ICP, and wrong poses rarely coincide.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DirectionRule {
+    /// Agreement within this [`Evidence::direction_disagreement`] (1: 5° and 0.05 target units).
+    pub max_disagreement: f64,
+    /// The probability given to such a registration, at least: the fitting fleets' precision
+    /// of the rule, smoothed as `(right + 1) / (agreeing + 2)`.
+    pub confidence: f64,
+}
+
 /// A fitted confidence model. Invariants (checked by [`ConfidenceModel::from_json`]): `mean`,
-/// `scale` and `weights` have one entry per feature, every number is finite, every scale > 0.
+/// `scale` and `weights` have one entry per feature, every number is finite, every scale > 0;
+/// a direction rule has a finite, non-negative bound and a confidence in `[0, 1]`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ConfidenceModel {
@@ -91,6 +107,10 @@ pub struct ConfidenceModel {
     pub scale: Vec<f64>,
     pub weights: Vec<f64>,
     pub bias: f64,
+    /// The confidence of registrations whose two directions agree is at least the rule's
+    /// (absent: the logistic model alone).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub agreeing_directions: Option<DirectionRule>,
     /// Provenance and held-out figures, as the fitting script wrote them.
     pub record: serde_json::Value,
 }
@@ -122,6 +142,14 @@ impl ConfidenceModel {
         if !m.scale.iter().all(|s| *s > 0.0) {
             return Err(ConfidenceError::Scale);
         }
+        if let Some(rule) = m.agreeing_directions {
+            if !(rule.max_disagreement.is_finite()
+                && rule.max_disagreement >= 0.0
+                && (0.0..=1.0).contains(&rule.confidence))
+            {
+                return Err(ConfidenceError::DirectionRule);
+            }
+        }
         Ok(m)
     }
 
@@ -133,9 +161,19 @@ impl ConfidenceModel {
             .as_ref()
     }
 
-    /// The probability, in `[0, 1]`, that the registration with evidence `e` is right. Non-finite
-    /// evidence gives 0.
+    /// The probability, in `[0, 1]`, that the registration with evidence `e` is right: the
+    /// logistic model's, raised to the direction rule's where the two directions agree.
+    /// Non-finite evidence gives the logistic model 0.
     pub fn probability(&self, e: &Evidence) -> f64 {
+        let p = self.logistic(e);
+        match (self.agreeing_directions, e.direction_disagreement) {
+            (Some(rule), Some(d)) if d <= rule.max_disagreement => p.max(rule.confidence),
+            _ => p,
+        }
+    }
+
+    /// The logistic model's probability alone.
+    pub fn logistic(&self, e: &Evidence) -> f64 {
         let z = self.bias
             + self
                 .features
@@ -174,6 +212,7 @@ mod tests {
             inliers,
             inlier_ratio: inliers as f64 / 400.0,
             fitness: score,
+            direction_disagreement: None,
         }
     }
 
@@ -184,6 +223,11 @@ mod tests {
         assert!(m.record["trained_on"]
             .as_array()
             .is_some_and(|a| !a.is_empty()));
+        // The direction rule only accepts when its confidence reaches the gate's.
+        let rule = m.agreeing_directions.expect("bundled direction rule");
+        let gate = crate::merge::gate::GateOptions::default();
+        assert!(rule.confidence >= gate.min_confidence, "{rule:?}");
+        assert!(rule.max_disagreement <= 1.0, "{rule:?}");
     }
 
     #[test]
@@ -195,6 +239,36 @@ mod tests {
         assert!(tighter > poor, "tighter {tighter}, poor {poor}");
         let nan = confidence(&evidence(f64::NAN, 0.6, 0.25, 60));
         assert!((0.0..=1.0).contains(&nan));
+    }
+
+    #[test]
+    fn agreeing_directions_raise_the_confidence_to_the_rule() {
+        let mut m = ConfidenceModel::from_json(BUNDLED).unwrap();
+        m.agreeing_directions = Some(DirectionRule {
+            max_disagreement: 0.5,
+            confidence: 0.97,
+        });
+        let poor = evidence(0.4, 0.15, 0.6, 5);
+        let alone = m.logistic(&poor);
+        assert!(alone < 0.5, "{alone}");
+        let with = |d: Option<f64>| {
+            m.probability(&Evidence {
+                direction_disagreement: d,
+                ..poor
+            })
+        };
+        assert_eq!(with(None), alone);
+        assert_eq!(with(Some(0.7)), alone);
+        assert_eq!(with(Some(0.2)), 0.97);
+        // A rule never lowers the logistic model's confidence.
+        let good = evidence(0.8, 0.6, 0.25, 60);
+        let good_alone = m.logistic(&good);
+        assert!(good_alone > 0.97, "{good_alone}");
+        let good_agreeing = m.probability(&Evidence {
+            direction_disagreement: Some(0.1),
+            ..good
+        });
+        assert_eq!(good_agreeing, good_alone);
     }
 
     #[test]
@@ -220,6 +294,17 @@ mod tests {
         assert!(matches!(
             ConfidenceModel::from_json(&v.to_string()),
             Err(ConfidenceError::Scale)
+        ));
+        let mut v: serde_json::Value = serde_json::from_str(ok).unwrap();
+        v["agreeing_directions"] = serde_json::json!({"max_disagreement": 0.5, "confidence": 1.5});
+        assert!(matches!(
+            ConfidenceModel::from_json(&v.to_string()),
+            Err(ConfidenceError::DirectionRule)
+        ));
+        v["agreeing_directions"] = serde_json::json!({"max_disagreement": 0.5, "precision": 0.9});
+        assert!(matches!(
+            ConfidenceModel::from_json(&v.to_string()),
+            Err(ConfidenceError::Parse(_))
         ));
     }
 }

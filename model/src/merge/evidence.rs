@@ -10,7 +10,7 @@ use nalgebra::Point3;
 use serde::{Deserialize, Serialize};
 
 use crate::geometry::transform::Sim3;
-use crate::merge::gate::free_space_violation;
+use crate::merge::gate::{direction_agreement, free_space_violation};
 use crate::registration::estimate::verify::mutual_overlap;
 use crate::registration::pipeline::Registration;
 use crate::registration::prepare::{normalise_pair, normalised_transform, Normalised, Prepared};
@@ -49,6 +49,11 @@ pub struct Evidence {
     pub inlier_ratio: f64,
     /// [`Registration::fitness`].
     pub fitness: f64,
+    /// Both directions registered ([`Registration::other_direction`]): how far apart their
+    /// two estimates are, [`crate::merge::gate::Agreement::disagreement`] (1 at the edge of the right-pose
+    /// tolerance, 5° and 0.05 target units). `None` when only one direction found a transform.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub direction_disagreement: Option<f64>,
 }
 
 impl Evidence {
@@ -63,6 +68,7 @@ impl Evidence {
             inliers: 0,
             inlier_ratio: 0.0,
             fitness: 0.0,
+            direction_disagreement: None,
         }
     }
 
@@ -98,6 +104,8 @@ impl Evidence {
         e.residual = residual;
         e.violation =
             free_space_violation(source, target, &reg.target_from_source, VIOLATION_SPACINGS);
+        e.direction_disagreement =
+            direction_agreement(reg, source, target).map(|a| a.disagreement());
         e
     }
 }
@@ -166,6 +174,7 @@ mod tests {
             fitness: 0.9,
             score: 0.9,
             reversed: false,
+            other_direction: None,
             source_points: 0,
             target_points: 0,
             timings: Vec::new(),

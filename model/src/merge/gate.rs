@@ -9,6 +9,7 @@ use std::fmt;
 use nalgebra::Point3;
 use serde::{Deserialize, Serialize};
 
+use crate::eval::metrics::{RR_ROTATION_DEG, RR_TRANSLATION};
 use crate::geometry::spatial::KdIndex;
 use crate::geometry::transform::{angle_between, Sim3};
 use crate::merge::evidence::Evidence;
@@ -182,13 +183,22 @@ impl fmt::Display for Rejection {
     }
 }
 
-/// How far apart the two matchers' own estimates of a hybrid registration are.
+/// How far apart two estimates of one registration are: the two matchers' of a hybrid one
+/// ([`matcher_agreement`]), or the two directions' ([`direction_agreement`]).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Agreement {
     /// Rotation between the two estimates, degrees.
     pub rotation_deg: f64,
     /// Displacement of the source centroid between them, target normalised units.
     pub translation: f64,
+}
+
+impl Agreement {
+    /// The larger of the rotation over 5° and the displacement over 0.05 units: 1 at the edge
+    /// of the tolerance within which a pose counts as right ([`crate::eval::metrics`]).
+    pub fn disagreement(&self) -> f64 {
+        (self.rotation_deg / RR_ROTATION_DEG).max(self.translation / RR_TRANSLATION)
+    }
 }
 
 /// The agreement of a hybrid registration's two matchers ([`Registration::candidates`]), or
@@ -203,6 +213,27 @@ pub fn matcher_agreement(
         return None;
     };
     let (x, y) = (a.target_from_source?, b.target_from_source?);
+    agreement_between(&x, &y, source, target)
+}
+
+/// How far apart a two-direction registration's estimates are ([`Registration::other_direction`]:
+/// the kept one and the other direction's, both `target_from_source`), in the units of
+/// [`matcher_agreement`]; `None` when only one direction found a transform.
+pub fn direction_agreement(
+    reg: &Registration,
+    source: &Prepared,
+    target: &Prepared,
+) -> Option<Agreement> {
+    let other = reg.other_direction?;
+    agreement_between(&reg.target_from_source, &other, source, target)
+}
+
+fn agreement_between(
+    x: &Sim3,
+    y: &Sim3,
+    source: &Prepared,
+    target: &Prepared,
+) -> Option<Agreement> {
     let c = &source.centroid;
     let agreement = Agreement {
         rotation_deg: angle_between(&x.rotation, &y.rotation).to_degrees(),
@@ -439,6 +470,7 @@ mod tests {
             fitness: 0.0,
             score,
             reversed: false,
+            other_direction: None,
             source_points: 100,
             target_points: 100,
             timings: Vec::new(),
@@ -514,6 +546,7 @@ mod tests {
             inliers: reg.inliers,
             inlier_ratio: reg.inlier_ratio,
             fitness: reg.fitness,
+            direction_disagreement: None,
         };
         quality_gate(&reg.target_from_source, &e, confidence, overlap, gate)
     }
@@ -652,5 +685,27 @@ mod tests {
             matcher_agreement(&reg(20, 0.1, 0.5, turn(0.0)), &a, &b),
             None
         );
+    }
+
+    #[test]
+    fn the_agreement_of_two_directions_is_measured_between_their_estimates() {
+        let (a, b) = (wall(0.0), wall(0.0));
+        let shift = |dx: f64| {
+            Sim3::new(
+                1.0,
+                nalgebra::Rotation3::identity(),
+                Vector3::new(dx, 0.0, 0.0),
+            )
+        };
+        let one = reg(20, 0.1, 0.5, shift(0.0));
+        assert_eq!(direction_agreement(&one, &a, &b), None);
+        let both = Registration {
+            other_direction: Some(shift(0.3)),
+            ..one
+        };
+        let agreement = direction_agreement(&both, &a, &b).unwrap();
+        assert!(agreement.rotation_deg < 1e-9, "{agreement:?}");
+        // The target's unit is 1: the displacement is the shift.
+        assert!((agreement.translation - 0.3).abs() < 1e-9, "{agreement:?}");
     }
 }

@@ -6,12 +6,12 @@
 use serde::{Deserialize, Serialize};
 
 use crate::geometry::transform::Sim3;
-use crate::merge::confidence;
+use crate::merge::confidence::{self, ConfidenceModel};
 use crate::merge::descriptor::GlobalDescriptor;
 use crate::merge::evidence::Evidence;
 use crate::merge::gate::{
-    estimate_overlap, is_tentative, matcher_agreement, quality_gate, Agreement, GateOptions,
-    Rejection,
+    direction_agreement, estimate_overlap, is_tentative, matcher_agreement, quality_gate,
+    Agreement, GateOptions, Rejection,
 };
 use crate::registration::pipeline::{
     pair_score, HybridScreen, RegisterError, RegisterOptions, Registrar, Registration, StageTiming,
@@ -71,7 +71,9 @@ pub fn auto_register_options(base: &RegisterOptions, opts: &CandidateOptions) ->
 /// with `both_directions`, also `target` onto `source`; the reverse estimate is inverted and
 /// scored on this pair ([`pair_score`], the forward registration's score). Returns the estimate
 /// with the higher score (the forward one on ties), with both runs' timings (the reverse one's
-/// stages prefixed `reverse `); an error only when every direction failed (the forward one's).
+/// stages prefixed `reverse `) and the other direction's estimate
+/// ([`Registration::other_direction`]); an error only when every direction failed (the
+/// forward one's).
 pub fn register_pair(
     registrar: &mut Registrar,
     source: &Prepared,
@@ -95,8 +97,9 @@ pub fn register_pair(
     match (forward, reverse) {
         (Ok(f), Ok(r)) => {
             let timings: Vec<StageTiming> = f.timings.iter().chain(&r.timings).cloned().collect();
-            let mut kept = if r.score > f.score { r } else { f };
+            let (mut kept, other) = if r.score > f.score { (r, f) } else { (f, r) };
             kept.timings = timings;
+            kept.other_direction = Some(other.target_from_source);
             Ok(kept)
         }
         (Ok(f), Err(_)) => Ok(f),
@@ -181,6 +184,9 @@ pub struct Verdict {
     /// Recorded as evidence only: on fleets it did not separate right from wrong poses (both
     /// matchers' estimates end in the same ICP, so they are not independent; README, "Merging").
     pub agreement: Option<Agreement>,
+    /// Both directions found a transform: how far apart the two estimates are
+    /// ([`direction_agreement`]).
+    pub directions: Option<Agreement>,
 }
 
 impl Verdict {
@@ -212,8 +218,11 @@ pub fn judge(
         gate.overlap_radius_spacings,
     );
     let agreement = matcher_agreement(reg, source, target);
+    let directions = direction_agreement(reg, source, target);
     let evidence = Evidence::measure(reg, source, target);
-    verdict(&reg.target_from_source, evidence, overlap, agreement, gate)
+    let mut v = verdict(&reg.target_from_source, evidence, overlap, agreement, gate);
+    v.directions = directions;
+    v
 }
 
 /// The gate's verdict on a transform with this evidence and estimated overlap: what [`judge`]
@@ -226,6 +235,45 @@ pub fn verdict(
     gate: &GateOptions,
 ) -> Verdict {
     let confidence = confidence::confidence(&evidence);
+    verdict_at(
+        target_from_source,
+        evidence,
+        overlap,
+        agreement,
+        confidence,
+        gate,
+    )
+}
+
+/// [`verdict`] with the confidence of another model than the bundled one (replays that
+/// compare confidence artefacts).
+pub fn verdict_with(
+    model: &ConfidenceModel,
+    target_from_source: &Sim3,
+    evidence: Evidence,
+    overlap: f64,
+    agreement: Option<Agreement>,
+    gate: &GateOptions,
+) -> Verdict {
+    let confidence = model.probability(&evidence);
+    verdict_at(
+        target_from_source,
+        evidence,
+        overlap,
+        agreement,
+        confidence,
+        gate,
+    )
+}
+
+fn verdict_at(
+    target_from_source: &Sim3,
+    evidence: Evidence,
+    overlap: f64,
+    agreement: Option<Agreement>,
+    confidence: f64,
+    gate: &GateOptions,
+) -> Verdict {
     let rejections = quality_gate(target_from_source, &evidence, confidence, overlap, gate);
     let tentative = is_tentative(&rejections, gate);
     Verdict {
@@ -235,6 +283,7 @@ pub fn verdict(
         rejections,
         tentative,
         agreement,
+        directions: None,
     }
 }
 
@@ -317,6 +366,10 @@ mod tests {
         let one = register_pair(&mut registrar, &pb, &pa, &opts, false).unwrap();
         let both = register_pair(&mut registrar, &pb, &pa, &opts, true).unwrap();
         assert!(!one.reversed);
+        assert_eq!(one.other_direction, None);
+        // Both directions of this easy pair land on one pose.
+        let agreement = crate::merge::gate::direction_agreement(&both, &pb, &pa).unwrap();
+        assert!(agreement.rotation_deg < 2.0, "{agreement:?}");
         assert!(
             both.score >= one.score - 1e-12,
             "{} < {}",

@@ -10,6 +10,7 @@ use std::time::Instant;
 use crate::geometry::cloud::PointCloud;
 use crate::geometry::transform::Sim3;
 use crate::merge::component;
+use crate::merge::confidence::ConfidenceModel;
 use crate::merge::descriptor::GlobalDescriptor;
 use crate::merge::evidence::Evidence;
 use crate::merge::gate::GateOptions;
@@ -46,6 +47,10 @@ pub struct SimEdge {
     /// Hybrid only, when both matchers found a transform: how far apart their estimates are
     /// (rotation degrees, displacement of the source centroid in target units).
     pub agreement: Option<(f64, f64)>,
+    /// Both directions, when both found a transform: how far apart their estimates are
+    /// ([`crate::merge::gate::direction_agreement`]; rotation degrees, displacement of the
+    /// source centroid in target units).
+    pub directions: Option<(f64, f64)>,
     pub accepted: bool,
     /// Failed only the score and confidence, above their cycle floors ([`policy::Verdict::tentative`]).
     pub tentative: bool,
@@ -343,6 +348,7 @@ fn unregistered(source_id: &str, target_id: &str) -> SimEdge {
         overlap: 0.0,
         scores: None,
         agreement: None,
+        directions: None,
         accepted: false,
         tentative: false,
         confidence: 0.0,
@@ -387,6 +393,7 @@ fn judged(
         edge.scores = Some((a.score, b.score));
     }
     edge.agreement = verdict.agreement.map(|a| (a.rotation_deg, a.translation));
+    edge.directions = verdict.directions.map(|a| (a.rotation_deg, a.translation));
     edge.accepted = verdict.accepted();
     edge.tentative = verdict.tentative;
     edge.confidence = verdict.confidence;
@@ -394,10 +401,10 @@ fn judged(
     edge
 }
 
-/// Judges recorded registrations again with `gate` and the bundled confidence model (from
-/// their recorded evidence, without registering anything), so that gate settings or a new
+/// Judges recorded registrations again with `gate` and the confidence `model` (from their
+/// recorded evidence, without registering anything), so that gate settings or a new
 /// confidence model can be compared on the same registrations ([`replay`]).
-pub fn rejudge(edges: &[SimEdge], gate: &GateOptions) -> Vec<SimEdge> {
+pub fn rejudge(edges: &[SimEdge], gate: &GateOptions, model: &ConfidenceModel) -> Vec<SimEdge> {
     edges
         .iter()
         .map(|e| {
@@ -410,7 +417,7 @@ pub fn rejudge(edges: &[SimEdge], gate: &GateOptions) -> Vec<SimEdge> {
                             translation,
                         },
                     );
-                let v = policy::verdict(&t, e.evidence, e.overlap, agreement, gate);
+                let v = policy::verdict_with(model, &t, e.evidence, e.overlap, agreement, gate);
                 e.accepted = v.accepted();
                 e.tentative = v.tentative;
                 e.confidence = v.confidence;

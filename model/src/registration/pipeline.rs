@@ -78,6 +78,13 @@ pub struct Registration {
     /// correspondences and fitness are that registration's, its score is judged on this pair.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub reversed: bool,
+    /// With both directions: the estimate of the direction that was not kept, as a
+    /// `target_from_source` of this pair (`None` when one direction ran or only one found a
+    /// transform). Two registrations with the roles swapped are separate runs of matcher,
+    /// RANSAC and ICP, so where both land on one pose that is evidence
+    /// ([`crate::merge::gate::direction_agreement`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub other_direction: Option<Sim3>,
     /// Prepared (subsampled) point counts.
     pub source_points: usize,
     pub target_points: usize,
@@ -991,6 +998,7 @@ fn finish(
         fitness,
         score: opts.verify.score(&ns, &nt, &t, opts.verify.max_points),
         reversed: false,
+        other_direction: None,
         source_points: ns.cloud.len(),
         target_points: nt.cloud.len(),
         timings: clock.into_timings(),

@@ -9,6 +9,7 @@ use std::process::ExitCode;
 use model::dataset::fleet::{self, FleetMap, FleetOptions, FleetTruth, MapTruth};
 use model::dataset::synth::{self, SynthOptions};
 use model::eval::fleet::{relative_pose_error, score, FleetScore, MapFrame, Placement};
+use model::merge::confidence::ConfidenceModel;
 use model::merge::graph::{self, GraphOptions, MapGraph};
 use model::merge::simulate::{register_pairs, replay, simulate, MergeSettings, SimEdge};
 use model::registration::method::Method;
@@ -138,9 +139,14 @@ pub struct FleetBenchArgs {
     /// Instead of registering, rebuild the graph of upload order 0 from the registrations an
     /// earlier run wrote with `--edges-out` (same fleet), and score it: what the graph rules
     /// make of the same registrations. Each registration is first judged again from its
-    /// recorded evidence, with `--gate` over the default gate and the bundled confidence model.
+    /// recorded evidence, with `--gate` over the default gate and the bundled confidence model
+    /// (or `--confidence`).
     #[arg(long, conflicts_with_all = ["graph", "pairs"])]
     pub replay: Option<PathBuf>,
+    /// With `--replay`: judge with this confidence artefact (the JSON that
+    /// `benchmarks/fleet_confidence_fit.py --out` writes) instead of the bundled one.
+    #[arg(long, requires = "replay")]
+    pub confidence: Option<PathBuf>,
     /// Instead of merging, register every pair of maps overlapping by at least
     /// `--min-overlap` once (the later map of the truth file onto the earlier) and print how
     /// many poses are right and how many of those the gate accepts.
@@ -198,7 +204,18 @@ pub fn bench(args: FleetBenchArgs) -> Result<ExitCode, Failure> {
         let gate: model::merge::gate::GateOptions = options("gate", args.gate.as_deref())?;
         gate.validate()
             .map_err(|e| Failure::input(format!("--gate: {e}")))?;
-        let edges = model::merge::simulate::rejudge(&read_edges(path)?, &gate);
+        let confidence = match &args.confidence {
+            Some(file) => {
+                let text = std::fs::read_to_string(file)
+                    .map_err(|e| Failure::input(format!("--confidence {}: {e}", file.display())))?;
+                ConfidenceModel::from_json(&text)
+                    .map_err(|e| Failure::input(format!("--confidence {}: {e}", file.display())))?
+            }
+            None => ConfidenceModel::bundled()
+                .map_err(|e| Failure::runtime(format!("bundled confidence model: {e}")))?
+                .clone(),
+        };
+        let edges = model::merge::simulate::rejudge(&read_edges(path)?, &gate, &confidence);
         let mut order = clouds.clone();
         order.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(0));
         let started = std::time::Instant::now();
@@ -441,6 +458,7 @@ fn write_edges(
             "target_from_source": e.target_from_source.map(|t| t.matrix_rows()),
             "scores": e.scores.map(|(a, b)| [a, b]),
             "agreement": e.agreement.map(|(r, t)| [r, t]),
+            "directions": e.directions.map(|(r, t)| [r, t]),
             "accepted": e.accepted, "tentative": e.tentative, "score": e.evidence.score,
             "confidence": e.confidence,
             "reason": e.reason, "via_component": e.via_component,
@@ -597,10 +615,18 @@ fn read_edges(path: &std::path::Path) -> Result<Vec<SimEdge>, Failure> {
                 inliers: number("inliers") as usize,
                 inlier_ratio: number("inlier_ratio"),
                 fitness: number("fitness"),
+                direction_disagreement: pair("directions").map(|(rotation_deg, translation)| {
+                    model::merge::gate::Agreement {
+                        rotation_deg,
+                        translation,
+                    }
+                    .disagreement()
+                }),
             },
             overlap: number("overlap"),
             scores: pair("scores"),
             agreement: pair("agreement"),
+            directions: pair("directions"),
             accepted: flag("accepted"),
             tentative: flag("tentative"),
             confidence: number("confidence"),

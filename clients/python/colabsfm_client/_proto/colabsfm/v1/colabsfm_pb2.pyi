@@ -235,18 +235,20 @@ class Quality(_message.Message):
     def __init__(self, correspondences: _Optional[int] = ..., inliers: _Optional[int] = ..., inlier_ratio: _Optional[float] = ..., estimated_overlap: _Optional[float] = ..., accepted: _Optional[bool] = ..., reason: _Optional[str] = ..., score: _Optional[float] = ..., tentative: _Optional[bool] = ..., confidence: _Optional[float] = ..., evidence: _Optional[_Union[Evidence, _Mapping]] = ...) -> None: ...
 
 class Evidence(_message.Message):
-    __slots__ = ("tight_score", "normal_agreement", "residual", "free_space_violation", "fitness")
+    __slots__ = ("tight_score", "normal_agreement", "residual", "free_space_violation", "fitness", "direction_disagreement")
     TIGHT_SCORE_FIELD_NUMBER: _ClassVar[int]
     NORMAL_AGREEMENT_FIELD_NUMBER: _ClassVar[int]
     RESIDUAL_FIELD_NUMBER: _ClassVar[int]
     FREE_SPACE_VIOLATION_FIELD_NUMBER: _ClassVar[int]
     FITNESS_FIELD_NUMBER: _ClassVar[int]
+    DIRECTION_DISAGREEMENT_FIELD_NUMBER: _ClassVar[int]
     tight_score: float
     normal_agreement: float
     residual: float
     free_space_violation: float
     fitness: float
-    def __init__(self, tight_score: _Optional[float] = ..., normal_agreement: _Optional[float] = ..., residual: _Optional[float] = ..., free_space_violation: _Optional[float] = ..., fitness: _Optional[float] = ...) -> None: ...
+    direction_disagreement: float
+    def __init__(self, tight_score: _Optional[float] = ..., normal_agreement: _Optional[float] = ..., residual: _Optional[float] = ..., free_space_violation: _Optional[float] = ..., fitness: _Optional[float] = ..., direction_disagreement: _Optional[float] = ...) -> None: ...
 
 class Timing(_message.Message):
     __slots__ = ("stage", "ms")
