@@ -103,9 +103,14 @@ pub struct FleetBenchArgs {
     pub method: Method,
     #[command(flatten)]
     pub network: NetworkArgs,
-    /// Upload orders: seeds 0..SEEDS shuffle the maps; the mean is reported.
+    /// Upload orders: seeds FIRST_SEED..FIRST_SEED + SEEDS shuffle the maps; the mean is
+    /// reported.
     #[arg(long, default_value_t = 3)]
     pub seeds: u64,
+    /// The first upload order's seed, so later orders can run without order 0 (`--edges-out`
+    /// and `--replay` work on order 0 only, and need 0 here).
+    #[arg(long, default_value_t = 0, conflicts_with_all = ["edges_out", "replay", "graph", "pairs"])]
+    pub first_seed: u64,
     /// Pairs overlapping by at least this much count for pair recall.
     #[arg(long, default_value_t = 0.3)]
     pub min_overlap: f64,
@@ -314,7 +319,8 @@ pub fn bench(args: FleetBenchArgs) -> Result<ExitCode, Failure> {
                 "right_accepted": s.right_accepted, "wrong_accepted": s.wrong_accepted,
                 "near_misses": s.near_misses, "seconds": seconds }));
         }
-        for seed in 0..if args.pairs { 0 } else { args.seeds.max(1) } {
+        let orders = if args.pairs { 0 } else { args.seeds.max(1) };
+        for seed in args.first_seed..args.first_seed.saturating_add(orders) {
             let mut order = clouds.clone();
             order.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(seed));
             let sim = simulate(&order, &mut registrar, &settings);

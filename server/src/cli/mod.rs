@@ -229,3 +229,32 @@ pub fn progress(len: u64, what: &str) -> indicatif::ProgressBar {
     bar.set_message(what.to_string());
     bar
 }
+
+#[cfg(test)]
+mod tests {
+    use clap::{CommandFactory, Parser};
+
+    use super::*;
+
+    /// clap checks the declared arguments (ids named in `conflicts_with`, `requires`, …) only
+    /// when the command is built; this builds every subcommand.
+    #[test]
+    fn the_command_line_is_well_formed() {
+        Cli::command().debug_assert();
+    }
+
+    #[test]
+    fn later_upload_orders_cannot_write_order_zero_files() {
+        let parse = |args: &[&str]| {
+            Cli::try_parse_from(
+                ["colabsfm", "bench", "fleet", "--fleet", "/tmp/f"]
+                    .iter()
+                    .chain(args),
+            )
+        };
+        assert!(parse(&["--first-seed", "1", "--seeds", "2"]).is_ok());
+        assert!(parse(&["--edges-out", "/tmp/e.jsonl"]).is_ok());
+        let refused = parse(&["--first-seed", "1", "--edges-out", "/tmp/e.jsonl"]).unwrap_err();
+        assert_eq!(refused.kind(), clap::error::ErrorKind::ArgumentConflict);
+    }
+}
