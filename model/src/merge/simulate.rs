@@ -51,6 +51,9 @@ pub struct SimEdge {
     /// ([`crate::merge::gate::direction_agreement`]; rotation degrees, displacement of the
     /// source centroid in target units).
     pub directions: Option<(f64, f64)>,
+    /// Both directions: the other direction's `target_from_source`
+    /// ([`Registration::other_direction`]; not an edge of the graph).
+    pub other_direction: Option<Sim3>,
     pub accepted: bool,
     /// Failed only the score and confidence, above their cycle floors ([`policy::Verdict::tentative`]).
     pub tentative: bool,
@@ -293,7 +296,7 @@ fn register_with_components(
         let onto =
             component::onto_anchor(&reg, &anchor, &component_from_member, member.cloud.len());
         let mut edge = judged(
-            unregistered(id, &maps[k].0),
+            SimEdge::unregistered(id, &maps[k].0),
             &onto,
             source,
             member,
@@ -331,7 +334,7 @@ pub fn register_pairs(
                 (&maps[b].0, target),
             ),
             _ => {
-                let mut edge = unregistered(&maps[a].0, &maps[b].0);
+                let mut edge = SimEdge::unregistered(&maps[a].0, &maps[b].0);
                 edge.reason = "cannot prepare a map of the pair".to_string();
                 edge
             }
@@ -339,21 +342,25 @@ pub fn register_pairs(
         .collect()
 }
 
-fn unregistered(source_id: &str, target_id: &str) -> SimEdge {
-    SimEdge {
-        source: source_id.to_string(),
-        target: target_id.to_string(),
-        target_from_source: None,
-        evidence: Evidence::none(),
-        overlap: 0.0,
-        scores: None,
-        agreement: None,
-        directions: None,
-        accepted: false,
-        tentative: false,
-        confidence: 0.0,
-        reason: String::new(),
-        via_component: 0,
+impl SimEdge {
+    /// A registration of `source_id` onto `target_id` that found no transform (yet).
+    pub fn unregistered(source_id: &str, target_id: &str) -> Self {
+        Self {
+            source: source_id.to_string(),
+            target: target_id.to_string(),
+            target_from_source: None,
+            evidence: Evidence::none(),
+            overlap: 0.0,
+            scores: None,
+            agreement: None,
+            directions: None,
+            other_direction: None,
+            accepted: false,
+            tentative: false,
+            confidence: 0.0,
+            reason: String::new(),
+            via_component: 0,
+        }
     }
 }
 
@@ -363,7 +370,7 @@ fn register_one(
     (source_id, source): (&str, &Prepared),
     (target_id, target): (&str, &Prepared),
 ) -> SimEdge {
-    let mut edge = unregistered(source_id, target_id);
+    let mut edge = SimEdge::unregistered(source_id, target_id);
     match policy::register_pair(
         registrar,
         source,
@@ -394,6 +401,7 @@ fn judged(
     }
     edge.agreement = verdict.agreement.map(|a| (a.rotation_deg, a.translation));
     edge.directions = verdict.directions.map(|a| (a.rotation_deg, a.translation));
+    edge.other_direction = reg.other_direction;
     edge.accepted = verdict.accepted();
     edge.tentative = verdict.tentative;
     edge.confidence = verdict.confidence;

@@ -445,12 +445,16 @@ fn write_edges(
             continue;
         };
         let same_place = source.place == target.place;
-        let (rot, trans) = match e.target_from_source {
+        let pose_error = |est: Option<Sim3>| match est {
             Some(est) if same_place => relative_pose_error(source, target, &est, frames),
             _ => (f64::INFINITY, f64::INFINITY),
         };
-        let right = rot < model::eval::metrics::RR_ROTATION_DEG
-            && trans < model::eval::metrics::RR_TRANSLATION;
+        let is_right = |(rot, trans): (f64, f64)| {
+            rot < model::eval::metrics::RR_ROTATION_DEG
+                && trans < model::eval::metrics::RR_TRANSLATION
+        };
+        let (rot, trans) = pose_error(e.target_from_source);
+        let right = is_right((rot, trans));
         let line = json!({
             "source": e.source, "target": e.target, "same_place": same_place,
             "truth_overlap": truth.overlap(&e.source, &e.target),
@@ -465,6 +469,8 @@ fn write_edges(
             "scores": e.scores.map(|(a, b)| [a, b]),
             "agreement": e.agreement.map(|(r, t)| [r, t]),
             "directions": e.directions.map(|(r, t)| [r, t]),
+            "other_direction": e.other_direction.map(|t| t.matrix_rows()),
+            "other_right": e.other_direction.map(|t| is_right(pose_error(Some(t)))),
             "accepted": e.accepted, "tentative": e.tentative, "score": e.evidence.score,
             "confidence": e.confidence,
             "reason": e.reason, "via_component": e.via_component,
@@ -594,8 +600,8 @@ fn read_edges(path: &std::path::Path) -> Result<Vec<SimEdge>, Failure> {
                 .filter(|a| a.len() == 2)
                 .and_then(|a| Some((a[0].as_f64()?, a[1].as_f64()?)))
         };
-        let target_from_source = match v["target_from_source"].as_array() {
-            None => None,
+        let matrix = |k: &str| match v[k].as_array() {
+            None => Ok(None),
             Some(rows) => {
                 let m: Vec<f64> = rows
                     .iter()
@@ -603,11 +609,13 @@ fn read_edges(path: &std::path::Path) -> Result<Vec<SimEdge>, Failure> {
                     .filter_map(|x| x.as_f64())
                     .collect();
                 if m.len() != 16 {
-                    return Err(bad(line, "target_from_source is not a 4x4 matrix"));
+                    return Err(bad(line, &format!("{k} is not a 4x4 matrix")));
                 }
-                Some(sim3_from_rows(&m))
+                Ok(Some(sim3_from_rows(&m)))
             }
         };
+        let target_from_source = matrix("target_from_source")?;
+        let other_direction = matrix("other_direction")?;
         out.push(SimEdge {
             source: text_field("source")?,
             target: text_field("target")?,
@@ -633,6 +641,7 @@ fn read_edges(path: &std::path::Path) -> Result<Vec<SimEdge>, Failure> {
             scores: pair("scores"),
             agreement: pair("agreement"),
             directions: pair("directions"),
+            other_direction,
             accepted: flag("accepted"),
             tentative: flag("tentative"),
             confidence: number("confidence"),
@@ -686,4 +695,70 @@ fn sim3_from_rows(m: &[f64]) -> Sim3 {
     let scale = sr.determinant().cbrt();
     let rotation = model::geometry::transform::nearest_rotation(&(sr / scale));
     Sim3::new(scale, rotation, Vector3::new(m[3], m[7], m[11]))
+}
+
+#[cfg(test)]
+mod tests {
+    use nalgebra::{Rotation3, Vector3};
+
+    use super::*;
+
+    fn map(name: &str, world_from_map: Sim3) -> MapTruth {
+        MapTruth {
+            name: name.into(),
+            place: "room".into(),
+            world_from_map,
+            images: Vec::new(),
+            points: 100,
+        }
+    }
+
+    /// `--edges-out` writes what `--replay` reads back, the other direction included, and
+    /// judges both estimates against the truth.
+    #[test]
+    fn recorded_registrations_read_back_with_both_directions() {
+        let world_from_b = Sim3::new(
+            2.0,
+            Rotation3::from_euler_angles(0.1, 0.2, 0.3),
+            Vector3::new(1.0, 2.0, 3.0),
+        );
+        let truth = FleetTruth {
+            maps: vec![map("a", Sim3::identity()), map("b", world_from_b)],
+            pairs: Vec::new(),
+        };
+        let b_from_a = world_from_b.inverse();
+        let wrong = Sim3::new(
+            1.0,
+            Rotation3::from_euler_angles(0.0, 0.0, 1.0),
+            Vector3::zeros(),
+        );
+        let mut edge = SimEdge {
+            target_from_source: Some(b_from_a),
+            other_direction: Some(wrong),
+            directions: Some((57.3, 2.0)),
+            accepted: true,
+            confidence: 0.97,
+            ..SimEdge::unregistered("a", "b")
+        };
+        edge.evidence.inliers = 12;
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("edges.jsonl");
+        write_edges(&path, &truth, &BTreeMap::new(), &[edge.clone()]).unwrap();
+        let line: serde_json::Value =
+            serde_json::from_str(std::fs::read_to_string(&path).unwrap().trim()).unwrap();
+        assert_eq!(line["right"], true);
+        assert_eq!(line["other_right"], false);
+        let back = read_edges(&path).unwrap();
+        assert_eq!(back.len(), 1);
+        let close = |x: Option<Sim3>, y: Sim3| {
+            let x = x.unwrap();
+            (x.matrix() - y.matrix()).abs().max() < 1e-9
+        };
+        assert!(close(back[0].target_from_source, b_from_a));
+        assert!(close(back[0].other_direction, wrong));
+        assert_eq!(back[0].directions, edge.directions);
+        assert_eq!(back[0].evidence.inliers, 12);
+        assert!(back[0].evidence.direction_disagreement.unwrap() > 10.0);
+        assert!(back[0].accepted);
+    }
 }
