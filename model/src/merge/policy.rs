@@ -6,12 +6,12 @@
 use serde::{Deserialize, Serialize};
 
 use crate::geometry::transform::Sim3;
-use crate::merge::confidence::{self, ConfidenceModel};
+use crate::merge::confidence;
 use crate::merge::descriptor::GlobalDescriptor;
 use crate::merge::evidence::Evidence;
 use crate::merge::gate::{
-    direction_agreement, estimate_overlap, is_tentative, matcher_agreement, quality_gate,
-    Agreement, GateOptions, Rejection,
+    estimate_overlap, is_tentative, matcher_agreement, quality_gate, Agreement, GateOptions,
+    Rejection,
 };
 use crate::registration::pipeline::{
     pair_score, HybridScreen, RegisterError, RegisterOptions, Registrar, Registration, StageTiming,
@@ -184,9 +184,6 @@ pub struct Verdict {
     /// Recorded as evidence only: on fleets it did not separate right from wrong poses (both
     /// matchers' estimates end in the same ICP, so they are not independent; README, "Merging").
     pub agreement: Option<Agreement>,
-    /// Both directions found a transform: how far apart the two estimates are
-    /// ([`direction_agreement`]).
-    pub directions: Option<Agreement>,
 }
 
 impl Verdict {
@@ -218,60 +215,27 @@ pub fn judge(
         gate.overlap_radius_spacings,
     );
     let agreement = matcher_agreement(reg, source, target);
-    let directions = direction_agreement(reg, source, target);
     let evidence = Evidence::measure(reg, source, target);
-    let mut v = verdict(&reg.target_from_source, evidence, overlap, agreement, gate);
-    v.directions = directions;
-    v
+    let confidence = confidence::confidence(&evidence);
+    verdict(
+        &reg.target_from_source,
+        evidence,
+        confidence,
+        overlap,
+        agreement,
+        gate,
+    )
 }
 
-/// The gate's verdict on a transform with this evidence and estimated overlap: what [`judge`]
-/// returns, and what a recorded registration is judged by again under other settings.
+/// The gate's verdict on a transform with this evidence, its merge `confidence` (the bundled
+/// model's in [`judge`]; a replay may pass another model's) and estimated overlap: what
+/// [`judge`] returns, and what a recorded registration is judged by again under other settings.
 pub fn verdict(
     target_from_source: &Sim3,
     evidence: Evidence,
-    overlap: f64,
-    agreement: Option<Agreement>,
-    gate: &GateOptions,
-) -> Verdict {
-    let confidence = confidence::confidence(&evidence);
-    verdict_at(
-        target_from_source,
-        evidence,
-        overlap,
-        agreement,
-        confidence,
-        gate,
-    )
-}
-
-/// [`verdict`] with the confidence of another model than the bundled one (replays that
-/// compare confidence artefacts).
-pub fn verdict_with(
-    model: &ConfidenceModel,
-    target_from_source: &Sim3,
-    evidence: Evidence,
-    overlap: f64,
-    agreement: Option<Agreement>,
-    gate: &GateOptions,
-) -> Verdict {
-    let confidence = model.probability(&evidence);
-    verdict_at(
-        target_from_source,
-        evidence,
-        overlap,
-        agreement,
-        confidence,
-        gate,
-    )
-}
-
-fn verdict_at(
-    target_from_source: &Sim3,
-    evidence: Evidence,
-    overlap: f64,
-    agreement: Option<Agreement>,
     confidence: f64,
+    overlap: f64,
+    agreement: Option<Agreement>,
     gate: &GateOptions,
 ) -> Verdict {
     let rejections = quality_gate(target_from_source, &evidence, confidence, overlap, gate);
@@ -283,7 +247,6 @@ fn verdict_at(
         rejections,
         tentative,
         agreement,
-        directions: None,
     }
 }
 

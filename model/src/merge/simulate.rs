@@ -400,7 +400,8 @@ fn judged(
         edge.scores = Some((a.score, b.score));
     }
     edge.agreement = verdict.agreement.map(|a| (a.rotation_deg, a.translation));
-    edge.directions = verdict.directions.map(|a| (a.rotation_deg, a.translation));
+    edge.directions = crate::merge::gate::direction_agreement(reg, source, target)
+        .map(|a| (a.rotation_deg, a.translation));
     edge.other_direction = reg.other_direction;
     edge.accepted = verdict.accepted();
     edge.tentative = verdict.tentative;
@@ -425,7 +426,8 @@ pub fn rejudge(edges: &[SimEdge], gate: &GateOptions, model: &ConfidenceModel) -
                             translation,
                         },
                     );
-                let v = policy::verdict_with(model, &t, e.evidence, e.overlap, agreement, gate);
+                let confidence = model.probability(&e.evidence);
+                let v = policy::verdict(&t, e.evidence, confidence, e.overlap, agreement, gate);
                 e.accepted = v.accepted();
                 e.tentative = v.tentative;
                 e.confidence = v.confidence;

@@ -210,12 +210,10 @@ pub fn bench(args: FleetBenchArgs) -> Result<ExitCode, Failure> {
         gate.validate()
             .map_err(|e| Failure::input(format!("--gate: {e}")))?;
         let confidence = match &args.confidence {
-            Some(file) => {
-                let text = std::fs::read_to_string(file)
-                    .map_err(|e| Failure::input(format!("--confidence {}: {e}", file.display())))?;
-                ConfidenceModel::from_json(&text)
-                    .map_err(|e| Failure::input(format!("--confidence {}: {e}", file.display())))?
-            }
+            Some(file) => std::fs::read_to_string(file)
+                .map_err(|e| e.to_string())
+                .and_then(|text| ConfidenceModel::from_json(&text).map_err(|e| e.to_string()))
+                .map_err(|e| Failure::input(format!("--confidence {}: {e}", file.display())))?,
             None => ConfidenceModel::bundled()
                 .map_err(|e| Failure::runtime(format!("bundled confidence model: {e}")))?
                 .clone(),
