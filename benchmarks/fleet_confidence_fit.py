@@ -70,6 +70,11 @@ def rule_confidence(d, y, bound):
     return (int((agree & y).sum()) + 1) / (int(agree.sum()) + 2)
 
 
+def with_rule(p, d, bound, confidence):
+    """Confidences p raised to the rule's `confidence` where the disagreement d is within bound."""
+    return np.where(d <= bound, np.maximum(p, confidence), p)
+
+
 def load(paths):
     fleets = []
     for p in paths:
@@ -138,7 +143,7 @@ def main():
         p = predict(fit(x, y, args.c), xs[k])
         logistic_cv.append(p)
         if bound > 0:
-            p = np.where(ds[k] <= bound, np.maximum(p, rule_confidence(d, y, bound)), p)
+            p = with_rule(p, ds[k], bound, rule_confidence(d, y, bound))
         held_out.append(p)
     p_cv = np.concatenate(held_out)
     y_all = np.concatenate(ys)
@@ -176,7 +181,7 @@ def main():
         dt = np.array([disagreement(r) for _, rows in test for r in rows], dtype=float)
         pt = predict(params, xt)
         if rule is not None:
-            pt = np.where(dt <= bound, np.maximum(pt, rule), pt)
+            pt = with_rule(pt, dt, bound, rule)
         curves["confidence (unseen test fleets)"] = curve(pt, yt)
         sel = pt >= args.min_confidence
         print(f"test fleets ({len(test)}): {len(yt)} registrations, {int(yt.sum())} right; "
