@@ -466,3 +466,30 @@ async fn concurrent_uploads_are_bounded() {
     let r = upload_rest(&c, &s, &k, "name=b", body).await;
     assert_eq!(r.status(), 201);
 }
+
+/// A refusal answered before the body is read (bad query string, bad key, bad `geo`) still
+/// reaches a client that writes its whole body first. The body is far larger than the
+/// loopback socket buffers, so without the server reading the rest the client would get a
+/// broken pipe every time, not the 4xx.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn early_refusals_reach_a_client_still_sending() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let k = key(dir.path(), "acme", false);
+    let s = Server::start(
+        dir.path(),
+        &["limits.max_upload_bytes=100000000", "merge.auto=false"],
+    );
+    let c = http();
+    let body = vec![b'x'; 64 << 20];
+    for (query, key, status, says) in [
+        ("name=a&geo=47,181,0,2", k.as_str(), 400, "longitude"),
+        ("name=a&labels=site", k.as_str(), 400, "key=value"),
+        ("name=a", "not-a-key", 401, ""),
+    ] {
+        let r = upload_rest(&c, &s, key, query, body.clone()).await;
+        assert_eq!(r.status(), status, "{query}");
+        let msg = error_message(r).await;
+        assert!(msg.contains(says), "{query}: {msg}");
+    }
+    assert!(map_ids(&c, &s, &k).await.is_empty());
+}

@@ -144,6 +144,10 @@ pub fn router(app: App) -> Router {
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics))
         .layer(DefaultBodyLimit::disable())
+        .layer(axum::middleware::from_fn_with_state(
+            app.clone(),
+            crate::api::drain::drain_after_error,
+        ))
         .layer(tower::util::option_layer(cors))
         .with_state(app)
 }
@@ -216,16 +220,7 @@ async fn read_body(
         let chunk = chunk
             .map_err(|e| ApiError::InvalidArgument(format!("cannot read the request body: {e}")))?;
         if (out.len() + chunk.len()) as u64 > limit {
-            // Read and drop the rest (at most another `limit` bytes, within the request's
-            // timeout) so a client that sends its whole body before reading the response gets
-            // the 413 instead of a broken pipe.
-            let mut drained = 0u64;
-            while drained < limit {
-                match stream.next().await {
-                    Some(Ok(c)) => drained += c.len() as u64,
-                    _ => break,
-                }
-            }
+            // The rest of the body is read after the error by `drain::drain_after_error`.
             return Err(too_large((out.len() + chunk.len()) as u64, limit));
         }
         out.extend_from_slice(&chunk);
@@ -281,12 +276,7 @@ async fn read_form(mut mp: Multipart, limit: u64) -> Result<Form, ApiError> {
         {
             total += chunk.len() as u64;
             if total > limit {
-                // Read and drop the rest (up to another `limit` bytes), as `read_body` does,
-                // so the client reads the 413 instead of a broken pipe.
-                let budget = limit.saturating_mul(2);
-                let read = skip_field(&mut field, total, budget).await;
-                drop(field);
-                drain_form(&mut mp, read, budget).await;
+                // The rest of the body is read after the error by `drain::drain_after_error`.
                 return Err(upload_too_large(total, limit));
             }
             data.extend_from_slice(&chunk);
@@ -301,33 +291,6 @@ async fn read_form(mut mp: Multipart, limit: u64) -> Result<Form, ApiError> {
         }
     }
     Ok(form)
-}
-
-/// Reads and drops the fields left in `mp` until `read` bytes reach `budget` or the body ends
-/// (the caller has read the over-limit field to its end, or to the budget).
-async fn drain_form(mp: &mut Multipart, mut read: u64, budget: u64) {
-    while read < budget {
-        let Ok(Some(mut field)) = mp.next_field().await else {
-            return;
-        };
-        read = skip_field(&mut field, read, budget).await;
-    }
-}
-
-/// Reads and drops `field`'s chunks until `read` bytes reach `budget` or the field ends;
-/// returns the new count.
-async fn skip_field(
-    field: &mut axum::extract::multipart::Field<'_>,
-    mut read: u64,
-    budget: u64,
-) -> u64 {
-    while read < budget {
-        match field.chunk().await {
-            Ok(Some(c)) => read += c.len() as u64,
-            _ => break,
-        }
-    }
-    read
 }
 
 fn is_multipart(headers: &HeaderMap) -> bool {
