@@ -272,8 +272,9 @@ impl MapGraph {
 }
 
 /// Disagreement between two estimates `a`, `b` of the same `frame_from_map` for a map with the
-/// given centroid and radius.
-fn residual(a: &Sim3, b: &Sim3, centroid: &Point3<f64>, radius: f64) -> Residual {
+/// given centroid and radius: rotation (degrees), centroid displacement over `b`'s scale times
+/// `radius`, and |log scale ratio|.
+pub fn residual(a: &Sim3, b: &Sim3, centroid: &Point3<f64>, radius: f64) -> Residual {
     let d = (a.apply(centroid) - b.apply(centroid)).norm();
     let size = (b.scale * radius).max(f64::MIN_POSITIVE);
     Residual {

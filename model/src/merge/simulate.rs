@@ -13,10 +13,11 @@ use crate::merge::component;
 use crate::merge::confidence::ConfidenceModel;
 use crate::merge::descriptor::GlobalDescriptor;
 use crate::merge::evidence::Evidence;
+use crate::merge::gate::estimate_overlap;
 use crate::merge::gate::GateOptions;
 use crate::merge::graph::{self, EdgeIn, GraphOptions, MapGraph, NodeIn};
 use crate::merge::policy::{self, CandidateOptions};
-use crate::registration::pipeline::{RegisterOptions, Registrar, Registration};
+use crate::registration::pipeline::{refine_prepared, RegisterOptions, Registrar, Registration};
 use crate::registration::prepare::{prepare, Prepared};
 
 /// The policy's settings (the server's `registration`, `merge` and `graph` sections).
@@ -64,6 +65,8 @@ pub struct SimEdge {
     /// 0 for a pair registration; else the number of maps of the component whose merged map
     /// the source was registered against (`target` is then the anchor member).
     pub via_component: usize,
+    /// A loop closure (`close_loops`): ICP from the graph's poses, not a registration.
+    pub closure: bool,
 }
 
 /// The outcome of a simulated fleet upload.
@@ -130,6 +133,11 @@ pub fn simulate(
             );
             edges.extend(found);
         }
+        if settings.candidates.closures > 0 {
+            let graph = graph_of(maps, &stored, &edges, settings);
+            let closed = close_loops(maps, &stored, i, &edges, &graph, settings);
+            edges.extend(closed);
+        }
     }
     let graph = graph_of(maps, &stored, &edges, settings);
     Simulation {
@@ -141,20 +149,42 @@ pub fn simulate(
 
 /// The graph [`simulate`] ends with for `maps` (in upload order) and the registrations it ran
 /// (`edges`, e.g. recorded by an earlier run): what the graph rules make of the same
-/// registrations, without registering anything again.
+/// registrations, without registering anything again, and the edges it was built from. With
+/// `candidates.closures` > 0 the loop closures are run again after each upload (recorded
+/// closures are dropped); they need only ICP, not the registrations.
 pub fn replay(
     maps: &[(String, PointCloud)],
     edges: &[SimEdge],
     settings: &MergeSettings,
-) -> MapGraph {
+) -> (MapGraph, Vec<SimEdge>) {
+    let closing = settings.candidates.closures > 0;
     let stored: Vec<Stored> = maps
         .iter()
         .map(|(_, cloud)| Stored {
             descriptor: GlobalDescriptor::compute(cloud),
-            prepared: None,
+            prepared: closing
+                .then(|| prepare(cloud, &settings.register.prepare).ok())
+                .flatten(),
         })
         .collect();
-    graph_of(maps, &stored, edges, settings)
+    if !closing {
+        return (graph_of(maps, &stored, edges, settings), edges.to_vec());
+    }
+    // Loop closures again after each upload (recorded ones are dropped): a registration's
+    // source is the map whose upload ran it.
+    let mut so_far: Vec<SimEdge> = Vec::new();
+    for (i, (id, _)) in maps.iter().enumerate() {
+        so_far.extend(
+            edges
+                .iter()
+                .filter(|e| !e.closure && &e.source == id)
+                .cloned(),
+        );
+        let graph = graph_of(maps, &stored, &so_far, settings);
+        let closed = close_loops(maps, &stored, i, &so_far, &graph, settings);
+        so_far.extend(closed);
+    }
+    (graph_of(maps, &stored, &so_far, settings), so_far)
 }
 
 /// A map the simulation has stored (`stored[k]` is `maps[k]`): its descriptor and prepared
@@ -308,6 +338,123 @@ fn register_with_components(
     out
 }
 
+/// Loop closures in the component of `maps[new]` (after its upload): every pair of members
+/// that no edge of the graph (an accepted or tentative registration in `tried`, or an earlier
+/// closure) joins directly is a candidate, the later map the source.
+/// Each candidate's `target_from_source` is first the one the component poses imply,
+/// `P_target⁻¹ · P_source`; the `candidates.closures` candidates with the largest estimated
+/// overlap under it (at least `gate.min_overlap`) are refined by ICP
+/// ([`refine_prepared`]). A refined pose is a loop edge when its overlap still reaches
+/// `gate.min_overlap` and it stays within the graph's cycle thresholds of the implied one;
+/// its weight is that of the weakest accepted registration (`gate.min_confidence`), so a
+/// closure tightens a chain of right registrations without outweighing any of them. Chains of
+/// right registrations compose small errors; a direct edge between the chain's ends lets
+/// pose-graph averaging spread them.
+fn close_loops(
+    maps: &[(String, PointCloud)],
+    stored: &[Stored],
+    new: usize,
+    tried: &[SimEdge],
+    graph: &MapGraph,
+    settings: &MergeSettings,
+) -> Vec<SimEdge> {
+    let Some(component) = maps
+        .get(new)
+        .and_then(|(id, _)| graph.node(id))
+        .and_then(|n| graph.component(&n.component_id))
+    else {
+        return Vec::new();
+    };
+    if component.map_ids.len() < 3 {
+        return Vec::new();
+    }
+    let _span = tracing::info_span!("close_loops", maps = component.map_ids.len()).entered();
+    // Pairs an edge of the graph (or an earlier closure) joins; a rejected registration
+    // leaves its pair open.
+    let joined: std::collections::HashSet<(&str, &str)> = tried
+        .iter()
+        .filter(|e| e.accepted || e.tentative || e.closure)
+        .flat_map(|e| {
+            [
+                (e.source.as_str(), e.target.as_str()),
+                (e.target.as_str(), e.source.as_str()),
+            ]
+        })
+        .collect();
+    // Members in upload order: (index, prepared cloud, component_from_map).
+    let mut members: Vec<(usize, &Prepared, Sim3)> = component
+        .map_ids
+        .iter()
+        .filter_map(|m| {
+            let k = maps[..stored.len()].iter().position(|(id, _)| id == m)?;
+            Some((
+                k,
+                stored[k].prepared.as_ref()?,
+                graph.node(m)?.component_from_map,
+            ))
+        })
+        .collect();
+    members.sort_by_key(|(k, _, _)| *k);
+    let gate = &settings.gate;
+    let mut candidates: Vec<(f64, usize, usize, Sim3)> = Vec::new();
+    for (a, &(ks, source, ps)) in members.iter().enumerate() {
+        for &(kt, target, pt) in &members[..a] {
+            if joined.contains(&(maps[ks].0.as_str(), maps[kt].0.as_str())) {
+                continue;
+            }
+            let implied = pt.inverse() * ps;
+            let overlap = estimate_overlap(source, target, &implied, gate.overlap_radius_spacings);
+            tracing::debug!(source = %maps[ks].0, target = %maps[kt].0, overlap, "closure candidate");
+            if overlap >= gate.min_overlap {
+                candidates.push((overlap, ks, kt, implied));
+            }
+        }
+    }
+    candidates.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)).then(a.2.cmp(&b.2)));
+    candidates.truncate(settings.candidates.closures);
+    candidates
+        .into_iter()
+        .filter_map(|(_, ks, kt, implied)| {
+            let (source, target) = (stored[ks].prepared.as_ref()?, stored[kt].prepared.as_ref()?);
+            let mut edge = SimEdge::unregistered(&maps[ks].0, &maps[kt].0);
+            edge.closure = true;
+            let Some((refined, fitness)) =
+                refine_prepared(source, target, &implied, &settings.register)
+            else {
+                edge.reason = "loop closure: ICP failed".to_string();
+                return Some(edge);
+            };
+            let overlap =
+                estimate_overlap(source, target, &refined, gate.overlap_radius_spacings);
+            let d = &stored[ks].descriptor;
+            let moved = graph::residual(&refined, &implied, &d.centroid(), d.radius);
+            edge.target_from_source = Some(refined);
+            edge.evidence.fitness = fitness;
+            edge.overlap = overlap;
+            edge.confidence = gate.min_confidence;
+            if overlap < gate.min_overlap {
+                edge.reason = format!(
+                    "loop closure: overlap {overlap:.2} after ICP is below merge.min_overlap"
+                );
+            } else if !settings.graph.consistent(&moved) {
+                edge.reason = format!(
+                    "loop closure: ICP moved the implied pose beyond the cycle thresholds \
+                     ({:.1}°, {:.3})",
+                    moved.rotation_deg, moved.translation
+                );
+            } else {
+                edge.accepted = true;
+                edge.reason = format!(
+                    "loop closure: ICP from the component poses moved {:.2}°, {:.3}; overlap {overlap:.2}",
+                    moved.rotation_deg, moved.translation
+                );
+            }
+            tracing::debug!(source = %edge.source, target = %edge.target, reason = %edge.reason, "closure");
+            Some(edge)
+        })
+        .collect()
+}
+
 /// Registers each listed pair `(source, target)` of `maps` (indices) once, each map prepared
 /// once, and gates it as [`simulate`] does; no graph. What it measures is the registrations
 /// themselves at known pairs, e.g. every overlapping pair of a fleet. A map that cannot be
@@ -360,6 +507,7 @@ impl SimEdge {
             confidence: 0.0,
             reason: String::new(),
             via_component: 0,
+            closure: false,
         }
     }
 }
@@ -418,6 +566,10 @@ pub fn rejudge(edges: &[SimEdge], gate: &GateOptions, model: &ConfidenceModel) -
         .iter()
         .map(|e| {
             let mut e = e.clone();
+            if e.closure {
+                // Not a registration: its acceptance is ICP's, not the gate's.
+                return e;
+            }
             if let Some(t) = e.target_from_source {
                 let agreement =
                     e.agreement.map(
@@ -436,4 +588,161 @@ pub fn rejudge(edges: &[SimEdge], gate: &GateOptions, model: &ConfidenceModel) -
             e
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::transform::angle_between;
+    use nalgebra::{Point3, Rotation3, Vector3};
+
+    /// A wavy strip of points seen from above; `x0..x1` is the part kept (world frame).
+    fn part(x0: f64, x1: f64) -> PointCloud {
+        let mut pts = Vec::new();
+        let mut vps = Vec::new();
+        for i in 0..90 {
+            for j in 0..30 {
+                let x = -3.0 + 6.0 * i as f64 / 90.0;
+                if x < x0 || x >= x1 {
+                    continue;
+                }
+                let y = -1.0 + 2.0 * j as f64 / 30.0;
+                let z = 0.3 * (2.0 * x).sin() * (3.0 * y).cos();
+                pts.push(Point3::new(x, y, z));
+                vps.push(Point3::new(x, y, 4.0));
+            }
+        }
+        PointCloud::new(pts, vps, None).expect("cloud")
+    }
+
+    /// Maps (id, cloud), what the simulation stored of them, registrations, `world_from_map`.
+    type Chain = (
+        Vec<(String, PointCloud)>,
+        Vec<Stored>,
+        Vec<SimEdge>,
+        Vec<Sim3>,
+    );
+
+    /// Three overlapping maps a, b, c, each in its own frame, with right registrations b→a and
+    /// c→b except that c→b is off by `error` (applied in b's frame); c→a is not registered.
+    fn chain(error: Sim3) -> Chain {
+        let world_from: Vec<Sim3> = vec![
+            Sim3::identity(),
+            Sim3::new(
+                2.0,
+                Rotation3::new(Vector3::new(0.0, 0.0, 0.8)),
+                Vector3::new(1.0, -2.0, 0.5),
+            ),
+            Sim3::new(
+                0.5,
+                Rotation3::new(Vector3::new(0.3, 0.0, -0.6)),
+                Vector3::new(-1.0, 0.0, 2.0),
+            ),
+        ];
+        let maps: Vec<(String, PointCloud)> = [(-3.0, 1.0), (-2.0, 2.0), (-1.0, 3.0)]
+            .iter()
+            .zip(["a", "b", "c"])
+            .zip(&world_from)
+            .map(|(((x0, x1), id), w)| (id.to_string(), part(*x0, *x1).transformed(&w.inverse())))
+            .collect();
+        let settings = MergeSettings::default();
+        let stored: Vec<Stored> = maps
+            .iter()
+            .map(|(_, c)| Stored {
+                descriptor: GlobalDescriptor::compute(c),
+                prepared: prepare(c, &settings.register.prepare).ok(),
+            })
+            .collect();
+        let edge = |s: usize, t: usize, off: Sim3| {
+            let mut e = SimEdge::unregistered(&maps[s].0, &maps[t].0);
+            e.target_from_source = Some(off * world_from[t].inverse() * world_from[s]);
+            e.accepted = true;
+            e.confidence = 0.99;
+            e
+        };
+        let edges = vec![edge(1, 0, Sim3::identity()), edge(2, 1, error)];
+        (maps, stored, edges, world_from)
+    }
+
+    /// How far `a_from_c` is from the truth: rotation degrees, displacement of c's centroid
+    /// over a's extent (about 2 units).
+    fn error_of(a_from_c: &Sim3, world_from: &[Sim3], c: &PointCloud) -> (f64, f64) {
+        let truth = world_from[0].inverse() * world_from[2];
+        let centroid = Point3::from(
+            c.points().iter().map(|p| p.coords).sum::<Vector3<f64>>() / c.len() as f64,
+        );
+        (
+            angle_between(&a_from_c.rotation, &truth.rotation).to_degrees(),
+            (a_from_c.apply(&centroid) - truth.apply(&centroid)).norm(),
+        )
+    }
+
+    /// [`chain`] with c→b off by `z_rad` about b's z axis (b's origin is some 2 units from
+    /// c), settings with closures on, and the graph of its two registrations.
+    fn closing(z_rad: f64) -> (Chain, MergeSettings, MapGraph) {
+        let off = Sim3::new(
+            1.0,
+            Rotation3::new(Vector3::new(0.0, 0.0, z_rad)),
+            Vector3::zeros(),
+        );
+        let chain = chain(off);
+        let settings = MergeSettings {
+            candidates: CandidateOptions {
+                closures: 4,
+                ..CandidateOptions::default()
+            },
+            ..MergeSettings::default()
+        };
+        let graph = graph_of(&chain.0, &chain.1, &chain.2, &settings);
+        (chain, settings, graph)
+    }
+
+    #[test]
+    fn a_closure_tightens_a_chain_of_slightly_wrong_registrations() {
+        // 1.5°: within the cycle thresholds, still wrong.
+        let ((maps, stored, edges, world_from), settings, graph) = closing(0.026);
+        let implied = {
+            let pose = |m: &str| graph.node(m).expect("node").component_from_map;
+            pose("a").inverse() * pose("c")
+        };
+        let closed = close_loops(&maps, &stored, 2, &edges, &graph, &settings);
+        assert_eq!(closed.len(), 1, "{closed:?}");
+        let e = &closed[0];
+        assert_eq!((e.source.as_str(), e.target.as_str()), ("c", "a"));
+        assert!(e.closure && e.accepted, "{}", e.reason);
+        let before = error_of(&implied, &world_from, &maps[2].1);
+        let after = error_of(
+            &e.target_from_source.expect("pose"),
+            &world_from,
+            &maps[2].1,
+        );
+        assert!(before.0 > 1.0, "{before:?}");
+        assert!(
+            after.0 < 0.5 && after.1 < before.1 / 2.0,
+            "{before:?} → {after:?}"
+        );
+        // A pair that an edge joins is not closed again.
+        let mut all = edges.clone();
+        all.extend(closed);
+        let graph = graph_of(&maps, &stored, &all, &settings);
+        assert!(close_loops(&maps, &stored, 2, &all, &graph, &settings).is_empty());
+        // With closures off nothing runs (the policy's default).
+        assert!(
+            close_loops(&maps, &stored, 2, &edges, &graph, &MergeSettings::default()).is_empty()
+        );
+    }
+
+    #[test]
+    fn a_closure_that_icp_moves_beyond_the_cycle_thresholds_is_rejected() {
+        // 8°: ICP finds the truth, too far from the chain's pose to trust.
+        let ((maps, stored, edges, _), settings, graph) = closing(0.14);
+        let closed = close_loops(&maps, &stored, 2, &edges, &graph, &settings);
+        assert_eq!(closed.len(), 1, "{closed:?}");
+        assert!(!closed[0].accepted, "{}", closed[0].reason);
+        assert!(
+            closed[0].reason.contains("beyond the cycle thresholds"),
+            "{}",
+            closed[0].reason
+        );
+    }
 }

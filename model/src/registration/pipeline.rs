@@ -860,6 +860,31 @@ impl PairRun<'_> {
     }
 }
 
+/// ICP of `source` onto `target` from a map-frame `target_from_source` estimate `init` (e.g.
+/// the pose a merged-map graph implies), in the pair's normalised frames with `opts.icp` and
+/// `opts.mode`. Returns the refined map-frame `target_from_source` and its fitness (the
+/// fraction of source points with a target point within the final correspondence distance),
+/// or `None` when ICP fails or the result is not a valid Sim(3).
+pub fn refine_prepared(
+    source: &Prepared,
+    target: &Prepared,
+    init: &Sim3,
+    opts: &RegisterOptions,
+) -> Option<(Sim3, f64)> {
+    let (ns, nt) = normalise_pair(source, target, opts.mode);
+    let init_n = nt.normalised_from_map * *init * ns.normalised_from_map.inverse();
+    let icp_opts = IcpOptions {
+        enabled: true,
+        ..opts.icp.clone()
+    };
+    let (t, fitness) = refine_pair(&ns, &nt, opts.mode, init_n, &icp_opts);
+    if fitness <= 0.0 {
+        return None;
+    }
+    let refined = nt.normalised_from_map.inverse() * t * ns.normalised_from_map;
+    refined.is_valid().then_some((refined, fitness))
+}
+
 /// ICP of the normalised source onto the normalised target from `init` (with ICP off it only
 /// measures the fitness); on failure the initial estimate is kept with fitness 0.
 fn refine_pair(

@@ -126,7 +126,9 @@ pub struct FleetBenchArgs {
     #[arg(long)]
     pub edges_out: Option<PathBuf>,
     /// Candidate choice over the defaults, as JSON (the server's `merge.all_candidates_up_to`,
-    /// `merge.top_k`), e.g. `{"all_candidates_up_to": 8}`.
+    /// `merge.top_k`, and the simulation's `components` and `closures`), e.g.
+    /// `{"all_candidates_up_to": 8}`. With `--replay` only `closures` matters: the loop
+    /// closures are run again from the recorded registrations.
     #[arg(long)]
     pub candidates: Option<String>,
     /// Quality gate over the defaults, as JSON (the server's `merge.*` gate keys), e.g.
@@ -224,17 +226,20 @@ pub fn bench(args: FleetBenchArgs) -> Result<ExitCode, Failure> {
         let started = std::time::Instant::now();
         let settings = MergeSettings {
             graph: graph_options,
+            candidates: options("candidates", args.candidates.as_deref())?,
             ..MergeSettings::default()
         };
-        let graph = replay(&order, &edges, &settings);
+        let (graph, edges) = replay(&order, &edges, &settings);
         let seconds = started.elapsed().as_secs_f64();
         let s = score(&truth, &placements_of(&graph), &frames, args.min_overlap);
-        let accepted = edges.iter().filter(|e| e.accepted).count();
+        let accepted = edges.iter().filter(|e| e.accepted && !e.closure).count();
+        let registrations = edges.iter().filter(|e| !e.closure).count();
         print_score(
             "replayed order 0",
             &s,
-            Some((edges.len(), accepted, seconds)),
+            Some((registrations, accepted, seconds)),
         );
+        print_closures(&truth, &frames, &edges);
         let statuses = edge_statuses(&graph);
         println!(
             "  graph edges: {}",
@@ -328,15 +333,21 @@ pub fn bench(args: FleetBenchArgs) -> Result<ExitCode, Failure> {
                 &frames,
                 args.min_overlap,
             );
-            let accepted = sim.edges.iter().filter(|e| e.accepted).count();
+            let accepted = sim
+                .edges
+                .iter()
+                .filter(|e| e.accepted && !e.closure)
+                .count();
+            let registrations = sim.edges.iter().filter(|e| !e.closure).count();
             if let (0, Some(path)) = (seed, &args.edges_out) {
                 write_edges(path, &truth, &frames, &sim.edges)?;
             }
             print_score(
                 &format!("order {seed}"),
                 &s,
-                Some((sim.edges.len(), accepted, sim.seconds)),
+                Some((registrations, accepted, sim.seconds)),
             );
+            print_closures(&truth, &frames, &sim.edges);
             let via: Vec<_> = sim
                 .edges
                 .iter()
@@ -356,7 +367,8 @@ pub fn bench(args: FleetBenchArgs) -> Result<ExitCode, Failure> {
             }
             runs.push(json!({
                 "seed": seed,
-                "registrations": sim.edges.len(),
+                "registrations": registrations,
+                "closures": sim.edges.len() - registrations,
                 "accepted": accepted,
                 "seconds": sim.seconds,
                 "score": s,
@@ -380,6 +392,26 @@ struct PairSummary {
     wrong_accepted: usize,
     near_misses: usize,
     median_right_rot: f64,
+}
+
+/// One line on the loop closures among `edges` (none: no line): tried, right, accepted.
+fn print_closures(
+    truth: &FleetTruth,
+    frames: &BTreeMap<String, MapFrame>,
+    edges: &[model::merge::simulate::SimEdge],
+) {
+    let closures: Vec<_> = edges.iter().filter(|e| e.closure).cloned().collect();
+    if !closures.is_empty() {
+        let c = pair_summary(truth, frames, &closures);
+        println!(
+            "  loop closures: {} tried, {} accepted, {} right ({} accepted), {} wrong accepted",
+            closures.len(),
+            closures.iter().filter(|e| e.accepted).count(),
+            c.right,
+            c.right_accepted,
+            c.wrong_accepted
+        );
+    }
 }
 
 fn pair_summary(
@@ -471,7 +503,7 @@ fn write_edges(
             "other_right": e.other_direction.map(|t| is_right(pose_error(Some(t)))),
             "accepted": e.accepted, "tentative": e.tentative, "score": e.evidence.score,
             "confidence": e.confidence,
-            "reason": e.reason, "via_component": e.via_component,
+            "reason": e.reason, "via_component": e.via_component, "closure": e.closure,
         });
         out.push_str(&line.to_string());
         out.push('\n');
@@ -645,6 +677,7 @@ fn read_edges(path: &std::path::Path) -> Result<Vec<SimEdge>, Failure> {
             confidence: number("confidence"),
             reason: v["reason"].as_str().unwrap_or_default().to_string(),
             via_component: number("via_component") as usize,
+            closure: flag("closure"),
         });
     }
     Ok(out)
