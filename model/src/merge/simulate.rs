@@ -241,6 +241,28 @@ fn graph_of(
     graph::build(&nodes, &accepted, &evidence, &settings.graph)
 }
 
+/// The members of `component` with a prepared cloud: index in `maps`, prepared cloud,
+/// `component_from_map`.
+fn members_of<'a>(
+    maps: &[(String, PointCloud)],
+    stored: &'a [Stored],
+    graph: &MapGraph,
+    component: &graph::ComponentOut,
+) -> Vec<(usize, &'a Prepared, Sim3)> {
+    component
+        .map_ids
+        .iter()
+        .filter_map(|m| {
+            let k = maps[..stored.len()].iter().position(|(id, _)| id == m)?;
+            Some((
+                k,
+                stored[k].prepared.as_ref()?,
+                graph.node(m)?.component_from_map,
+            ))
+        })
+        .collect()
+}
+
 /// When `graph` leaves the stored map `new` alone, registers it against the merged maps
 /// ([`component::merged_cloud`]) of up to `candidates.components` components of two or more
 /// maps, those its pair registrations `tried` scored highest on first (then larger ones
@@ -284,22 +306,9 @@ fn register_with_components(
             .then(b.1.map_ids.len().cmp(&a.1.map_ids.len()))
     });
     ranked.truncate(settings.candidates.components);
-    let position = |m: &str| maps[..stored.len()].iter().position(|(id, _)| id == m);
     let mut out = Vec::new();
     for (_, c) in ranked {
-        // Members with a prepared cloud: index, prepared cloud, component_from_map.
-        let members: Vec<(usize, &Prepared, Sim3)> = c
-            .map_ids
-            .iter()
-            .filter_map(|m| {
-                let k = position(m)?;
-                Some((
-                    k,
-                    stored[k].prepared.as_ref()?,
-                    graph.node(m)?.component_from_map,
-                ))
-            })
-            .collect();
+        let members = members_of(maps, stored, graph, c);
         let clouds: Vec<(&PointCloud, Sim3)> =
             members.iter().map(|(k, _, t)| (&maps[*k].1, *t)).collect();
         let Ok(merged) = component::merged_cloud(&clouds) else {
@@ -381,19 +390,8 @@ fn close_loops(
             ]
         })
         .collect();
-    // Members in upload order: (index, prepared cloud, component_from_map).
-    let mut members: Vec<(usize, &Prepared, Sim3)> = component
-        .map_ids
-        .iter()
-        .filter_map(|m| {
-            let k = maps[..stored.len()].iter().position(|(id, _)| id == m)?;
-            Some((
-                k,
-                stored[k].prepared.as_ref()?,
-                graph.node(m)?.component_from_map,
-            ))
-        })
-        .collect();
+    let mut members = members_of(maps, stored, graph, component);
+    // In upload order.
     members.sort_by_key(|(k, _, _)| *k);
     let gate = &settings.gate;
     let mut candidates: Vec<(f64, usize, usize, Sim3)> = Vec::new();
