@@ -370,6 +370,10 @@ pub struct MergeConfig {
     /// Register each candidate pair both ways and keep the better-scoring estimate
     /// (`model::merge::policy::register_pair`): twice the work per upload.
     pub both_directions: bool,
+    /// After an upload's last registration job, up to this many loop closures in its
+    /// component: pairs of maps no registration joins, refined by ICP from the pose the
+    /// graph implies (`model::merge::closure`; 0: off).
+    pub closures: usize,
     /// Quality gate: minimum inliers.
     pub min_inliers: u64,
     /// Quality gate: minimum inlier ratio.
@@ -407,6 +411,7 @@ impl MergeConfig {
                 max_fpfh_score: self.screen_max_fpfh_score,
             },
             both_directions: self.both_directions,
+            closures: self.closures,
             ..CandidateOptions::default()
         }
     }
@@ -439,6 +444,7 @@ impl Default for MergeConfig {
             screen_min_fpfh_score: candidates.screen.min_fpfh_score,
             screen_max_fpfh_score: candidates.screen.max_fpfh_score,
             both_directions: candidates.both_directions,
+            closures: candidates.closures,
             min_inliers: gate.min_inliers,
             min_inlier_ratio: gate.min_inlier_ratio,
             min_overlap: gate.min_overlap,

@@ -26,7 +26,7 @@ use crate::store::{codec, JobRow, Origin, RegistrationRow};
 
 /// How a job attempt ended without a registration.
 #[derive(Debug, thiserror::Error)]
-enum JobError {
+pub(crate) enum JobError {
     /// Retrying cannot help (bad request, map deleted).
     #[error("{0}")]
     Permanent(String),
@@ -191,6 +191,7 @@ fn run_job(app: &App, rt: &Handle, registrar: &mut Registrar, job: JobRow, lease
                         source,
                         &row.id,
                     );
+                    crate::closure::after_registration(app, rt, &row.tenant_id, source);
                 }
             }
             Ok(false) => tracing::warn!("job was no longer running; result dropped"),
@@ -236,9 +237,9 @@ fn run_job(app: &App, rt: &Handle, registrar: &mut Registrar, job: JobRow, lease
 }
 
 /// Either a prepared map or the reason registration cannot use it.
-type Side = Result<Arc<Prepared>, String>;
+pub(crate) type Side = Result<Arc<Prepared>, String>;
 
-fn prepare_options(app: &App) -> PrepareOptions {
+pub(crate) fn prepare_options(app: &App) -> PrepareOptions {
     let r = &app.config.registration;
     #[allow(clippy::needless_update)]
     PrepareOptions {
@@ -252,7 +253,7 @@ fn prepare_options(app: &App) -> PrepareOptions {
 /// Prepared map from the in-memory cache, the store's copy, or by preparing (and keeping) it.
 /// A freshly prepared map is used as its stored copy decodes ([`codec::decode_prepared`]:
 /// normals at 16-bit precision), so every job sees the same prepared map, cached or not.
-fn prepared_map(
+pub(crate) fn prepared_map(
     app: &App,
     rt: &Handle,
     tenant: &str,
@@ -439,12 +440,11 @@ fn execute(
     Ok(row)
 }
 
-/// Records a registration and the policy's verdict in `row`.
-fn fill(row: &mut RegistrationRow, reg: &Registration, verdict: &Verdict) {
-    let overlap = verdict.overlap;
-    // SQLite stores NaN as NULL: a non-finite transform is recorded as identity (and rejected).
-    let t = if reg.target_from_source.is_valid() {
-        reg.target_from_source
+/// Records `target_from_source` in `row`. SQLite stores NaN as NULL: a non-finite transform is
+/// recorded as identity (and its row must not be accepted).
+pub(crate) fn set_transform(row: &mut RegistrationRow, target_from_source: &Sim3) {
+    let t = if target_from_source.is_valid() {
+        *target_from_source
     } else {
         Sim3::identity()
     };
@@ -457,6 +457,12 @@ fn fill(row: &mut RegistrationRow, reg: &Registration, verdict: &Verdict) {
     row.tx = t.translation.x;
     row.ty = t.translation.y;
     row.tz = t.translation.z;
+}
+
+/// Records a registration and the policy's verdict in `row`.
+fn fill(row: &mut RegistrationRow, reg: &Registration, verdict: &Verdict) {
+    let overlap = verdict.overlap;
+    set_transform(row, &reg.target_from_source);
     row.correspondences = reg.correspondences as i64;
     row.inliers = reg.inliers as i64;
     row.inlier_ratio = if reg.inlier_ratio.is_finite() {

@@ -3,12 +3,14 @@
 //!
 //! Layers: [`api`] (wire formats) → [`app`] (auth, scoping, limits, validation; one file per
 //! use case) → [`store`] (SQLite) and [`jobs`] (workers running
-//! [`model::registration::pipeline`], gated by [`model::merge::gate`]); the merged-map graph is
-//! built by [`model::merge::graph`] from the accepted registrations.
+//! [`model::registration::pipeline`], gated by [`model::merge::gate`], then [`closure`]'s
+//! loop closures); the merged-map graph is built by [`model::merge::graph`] from the accepted
+//! registrations.
 
 pub mod admin;
 pub mod api;
 pub mod app;
+pub mod closure;
 pub mod config;
 pub mod convert;
 pub mod error;

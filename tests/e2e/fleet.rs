@@ -1,7 +1,8 @@
 //! A small fleet through the server's merge policy, with the shipped gate: maps of two places
 //! uploaded in a random order end up as exactly two components, each map at the right Sim(3);
 //! a registration between maps of different places, asked for explicitly, is refused with its
-//! reason and changes nothing.
+//! reason and changes nothing. A chain of registrations is closed by a loop closure, which a
+//! deletion of the chain's middle map does not turn into a join.
 
 use model::eval::metrics::{
     rotation_error_deg, translation_error, RR_ROTATION_DEG, RR_TRANSLATION,
@@ -15,8 +16,8 @@ use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, Normal};
 
 use crate::harness::{
-    graph, http, json, key, merge_jobs, node_pose, ply, register_json, upload_rest, wait_job,
-    Server,
+    delete_map, graph, http, json, key, merge_jobs, node_pose, ply, register_json, sim3_of,
+    upload_rest, wait_job, Server,
 };
 
 /// Map `k` of a place: a random 70 % of the place's scene with Gaussian noise of 0.2 % of the
@@ -146,4 +147,133 @@ async fn two_places_uploaded_in_random_order_make_two_right_components() {
     );
     let g = graph(&c, &s, &k).await;
     assert_eq!(g["components"].as_array().map(Vec::len), Some(2), "{g}");
+}
+
+/// Three maps of one place, each registered onto one stored map only
+/// (`merge.all_candidates_up_to` 1, `merge.top_k` 1), leave one pair that no registration
+/// joins. After the last upload's job the server closes it: a registration of origin
+/// "closure", accepted with its reason, a "loop" edge of the graph, at the right relative
+/// pose. Deleting the map both registrations name leaves the closure's two maps apart: a
+/// closure only closes cycles.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_loop_closure_closes_a_chain_and_joins_nothing_after_a_deletion() {
+    let opts = model::dataset::synth::SynthOptions::small();
+    let scene = model::dataset::synth::generate(&opts, 11)
+        .to_cloud()
+        .expect("synthetic scene has points");
+    let maps: Vec<(PointCloud, Sim3)> = (0..3).map(|k| noisy_map(&scene, 40 + k)).collect();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let k = key(dir.path(), "closures", false);
+    let s = Server::start(
+        dir.path(),
+        &[
+            "jobs.workers=1",
+            "merge.all_candidates_up_to=1",
+            "merge.top_k=1",
+        ],
+    );
+    let c = http();
+    let mut ids = Vec::new();
+    let mut registrations = Vec::new();
+    for (i, (cloud, _)) in maps.iter().enumerate() {
+        let m =
+            json(upload_rest(&c, &s, &k, &format!("format=ply&name=m{i}"), ply(cloud)).await).await;
+        ids.push(m["id"].as_str().expect("map id").to_string());
+        for j in merge_jobs(&m) {
+            let done = wait_job(&c, &s, &k, &j).await;
+            assert_eq!(done["state"], "done", "{done}");
+            registrations.push(done["registration_id"].as_str().expect("id").to_string());
+        }
+    }
+    assert_eq!(registrations.len(), 2, "one candidate per upload");
+    let registration = |id: String| {
+        let c = c.clone();
+        let url = s.http(&format!("/registrations/{id}"));
+        let k = k.clone();
+        async move {
+            let r = c
+                .get(url)
+                .bearer_auth(k)
+                .send()
+                .await
+                .expect("GET /registrations");
+            assert_eq!(r.status(), 200);
+            json(r).await
+        }
+    };
+    let mut joined = Vec::new();
+    for id in &registrations {
+        let r = registration(id.clone()).await;
+        assert_eq!(r["quality"]["accepted"], true, "{r}");
+        joined.push((r["source_map_id"].clone(), r["target_map_id"].clone()));
+    }
+    // The closure is stored after the last job is done: wait for it (ICP only).
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
+    let (g, edge, closure) = loop {
+        let g = graph(&c, &s, &k).await;
+        let mut found = None;
+        for e in g["edges"].as_array().expect("edges") {
+            let id = e["registration_id"].as_str().expect("id").to_string();
+            if !registrations.contains(&id) {
+                found = Some((e.clone(), registration(id).await));
+            }
+        }
+        if let Some((e, r)) = found {
+            break (g, e, r);
+        }
+        assert!(std::time::Instant::now() < deadline, "no loop closure: {g}");
+        tokio::time::sleep(std::time::Duration::from_millis(200)).await;
+    };
+    assert_eq!(closure["origin"], "closure", "{closure}");
+    assert_eq!(closure["quality"]["accepted"], true, "{closure}");
+    assert!(
+        closure["quality"]["reason"]
+            .as_str()
+            .is_some_and(|r| r.starts_with("loop closure: ICP from the component poses moved")),
+        "{closure}"
+    );
+    assert_eq!(edge["status"], "loop", "{edge}");
+    assert_eq!(g["components"].as_array().map(Vec::len), Some(1), "{g}");
+    let pair = (
+        closure["source_map_id"].clone(),
+        closure["target_map_id"].clone(),
+    );
+    assert!(
+        !joined
+            .iter()
+            .any(|j| *j == pair || (j.1.clone(), j.0.clone()) == pair),
+        "the closure joins a pair no registration joined: {closure}"
+    );
+    let index = |v: &serde_json::Value| ids.iter().position(|id| v == id).expect("map");
+    let (a, b) = (index(&pair.0), index(&pair.1));
+    let est = sim3_of(&closure["target_from_source"]);
+    let truth = maps[b].1 * maps[a].1.inverse();
+    let ra = robust_scale(maps[a].0.points()).expect("a");
+    let rb = robust_scale(maps[b].0.points()).expect("b");
+    let rot = rotation_error_deg(&est, &truth);
+    let trans = translation_error(&est, &truth, &ra.centroid, rb.unit);
+    assert!(
+        rot < RR_ROTATION_DEG && trans < RR_TRANSLATION,
+        "closure: rotation error {rot:.2}°, translation error {trans:.4}"
+    );
+
+    // The middle map: the one both registrations name.
+    let middle = ids
+        .iter()
+        .position(|id| joined.iter().all(|j| j.0 == *id || j.1 == *id))
+        .expect("a chain has a middle map");
+    assert!(middle != a && middle != b);
+    let deleted = delete_map(&c, &s, &k, &ids[middle]).await;
+    assert!(deleted.status().is_success(), "{}", deleted.status());
+    let g = graph(&c, &s, &k).await;
+    assert_eq!(g["components"].as_array().map(Vec::len), Some(2), "{g}");
+    let edges = g["edges"].as_array().expect("edges");
+    assert_eq!(edges.len(), 1, "{g}");
+    assert_eq!(edges[0]["status"], "rejected", "{g}");
+    assert!(
+        edges[0]["reason"]
+            .as_str()
+            .is_some_and(|r| r.contains("different components")),
+        "{g}"
+    );
 }

@@ -9,7 +9,8 @@
 //!    it within the cycle thresholds below — a consistent triangle. Two wrong registrations
 //!    rarely compose into a third one, so support is evidence independent of any one edge.
 //!    A *tentative* edge (the gate found its confidence too low to stand alone) with no support
-//!    is left out, status "unconfirmed".
+//!    is left out, status "unconfirmed". Loop closures ([`EdgeKind::Closure`]) neither give
+//!    nor get support, and are taken last, as cycle-closing edges only (step 3).
 //! 1. Edges are taken supported first, then by decreasing weight (the gate's confidence; ties:
 //!    older first), so a supported edge enters the spanning tree before an unsupported one
 //!    that contradicts it.
@@ -172,8 +173,23 @@ pub struct EdgeIn {
     pub target_from_source: Sim3,
     /// Quality weight (> 0).
     pub weight: f64,
-    /// Used only when a consistent triangle supports it (step 0 of the module docs).
-    pub tentative: bool,
+    pub kind: EdgeKind,
+}
+
+/// Where an input edge comes from, and what it may do.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum EdgeKind {
+    /// An accepted registration: may join components and close cycles.
+    Registration,
+    /// A tentative registration: used only when a consistent triangle supports it (step 0 of
+    /// the module docs).
+    Tentative,
+    /// A loop closure (`crate::merge::closure`): ICP from the poses the graph implied when it
+    /// was made. Its evidence is the chain it closes, so it never counts as support for that
+    /// chain's edges, never contradicts a join, and never joins two components; it is taken
+    /// after every registration and is a loop edge when it agrees with its component's poses
+    /// (step 3).
+    Closure,
 }
 
 /// What the graph made of an edge.
@@ -326,7 +342,7 @@ fn mean_sim3(preds: &[(Sim3, f64)], centroid: &Point3<f64>) -> Option<Sim3> {
 
 /// Builds the graph (see the module docs). Edges naming unknown maps or with invalid transforms
 /// or weights are reported as rejected. `evidence` are registrations the gate rejected (their
-/// `tentative` flag is ignored): they never become edges and are not in the output, but they can
+/// `kind` is ignored): they never become edges and are not in the output, but they can
 /// contradict a join (step 2).
 pub fn build(
     nodes: &[NodeIn],
@@ -347,9 +363,15 @@ pub fn build(
     let mut status = vec![EdgeStatus::Rejected; edges.len()];
     let ends = usable_ends(&index, edges);
     let evidence_ends = usable_ends(&index, evidence);
+    // Registrations only: loop closures are neither cycle support nor evidence against joins.
+    let registration_ends: Vec<Option<(usize, usize)>> = ends
+        .iter()
+        .zip(edges)
+        .map(|(end, edge)| end.filter(|_| edge.kind != EdgeKind::Closure))
+        .collect();
     // Every registration (input edge or evidence) by the maps it touches, for step 2.
     let mut incident: Vec<Vec<Reg>> = vec![Vec::new(); n];
-    for (e, end) in ends.iter().enumerate() {
+    for (e, end) in registration_ends.iter().enumerate() {
         if let Some((s, t)) = *end {
             incident[s].push(Reg::Edge(e));
             incident[t].push(Reg::Edge(e));
@@ -366,11 +388,13 @@ pub fn build(
         Reg::Evidence(e) => (&evidence[e], evidence_ends[e]),
     };
 
-    let support = cycle_support(nodes, &ends, edges, cfg);
+    let support = cycle_support(nodes, &registration_ends, edges, cfg);
     let mut order: Vec<usize> = (0..edges.len()).collect();
+    let closure = |e: usize| edges[e].kind == EdgeKind::Closure;
     order.sort_by(|&a, &b| {
-        (support[b] > 0)
-            .cmp(&(support[a] > 0))
+        closure(a)
+            .cmp(&closure(b))
+            .then((support[b] > 0).cmp(&(support[a] > 0)))
             .then(edges[b].weight.total_cmp(&edges[a].weight))
             .then(a.cmp(&b))
     });
@@ -388,9 +412,16 @@ pub fn build(
             reason[e] = why;
             continue;
         }
-        if edge.tentative && support[e] == 0 {
+        if edge.kind == EdgeKind::Tentative && support[e] == 0 {
             status[e] = EdgeStatus::Unconfirmed;
             reason[e] = "tentative, and no consistent triangle supports it".into();
+            continue;
+        }
+        if edge.kind == EdgeKind::Closure && comp[s] != comp[t] {
+            status[e] = EdgeStatus::Rejected;
+            reason[e] = "a loop closure only tightens a component, and its maps are in \
+                         different components"
+                .into();
             continue;
         }
         let t_from_s = edge.target_from_source;
@@ -492,10 +523,14 @@ pub fn build(
             let r = edge_residual(&pose, nodes, s, t, &t_from_s);
             if cfg.consistent(&r) {
                 status[e] = EdgeStatus::Loop;
-                reason[e] = format!(
-                    "closes a consistent cycle ({} consistent triangle(s))",
-                    support[e]
-                );
+                reason[e] = if edge.kind == EdgeKind::Closure {
+                    "a loop closure that agrees with its component's poses".to_string()
+                } else {
+                    format!(
+                        "closes a consistent cycle ({} consistent triangle(s))",
+                        support[e]
+                    )
+                };
             } else {
                 status[e] = EdgeStatus::Rejected;
                 reason[e] = format!(
@@ -765,13 +800,20 @@ mod tests {
             target: t.into(),
             target_from_source: x,
             weight: w,
-            tentative: false,
+            kind: EdgeKind::Registration,
         }
     }
 
     fn tentative(e: EdgeIn) -> EdgeIn {
         EdgeIn {
-            tentative: true,
+            kind: EdgeKind::Tentative,
+            ..e
+        }
+    }
+
+    fn closure(e: EdgeIn) -> EdgeIn {
+        EdgeIn {
+            kind: EdgeKind::Closure,
             ..e
         }
     }
@@ -1048,6 +1090,68 @@ mod tests {
         let g = build(&nodes, &edges[1..], &[], &GraphOptions::default());
         assert!(g.edges.iter().all(|e| e.status == EdgeStatus::Unconfirmed));
         assert_eq!(g.components.len(), 4);
+    }
+
+    /// A loop closure tightens a component and nothing else: it joins no components (here
+    /// b's only registration is gone, as after a deletion), lends no triangle support to the
+    /// chain it closes, and is rejected when it disagrees with the poses.
+    #[test]
+    fn loop_closures_only_close_cycles() {
+        let w = truth();
+        let nodes = vec![node("a", 1), node("b", 2), node("c", 3)];
+        let ab = edge("ab", "b", "a", rel(&w, 0, 1), 5.0);
+        let tb = tentative(edge("cb", "c", "b", rel(&w, 1, 2), 0.5));
+        let ca = closure(edge("ca", "c", "a", rel(&w, 0, 2), 0.9));
+        let g = build(
+            &nodes,
+            &[ab.clone(), tb.clone(), ca.clone()],
+            &[],
+            &GraphOptions::default(),
+        );
+        let st: Vec<_> = g.edges.iter().map(|e| e.status).collect();
+        // The closure would make a consistent triangle of the tentative c–b; it does not count.
+        assert_eq!(
+            st,
+            vec![
+                EdgeStatus::Tree,
+                EdgeStatus::Unconfirmed,
+                EdgeStatus::Rejected
+            ]
+        );
+        assert!(
+            g.edges[2].reason.contains("different components"),
+            "{}",
+            g.edges[2].reason
+        );
+        assert_eq!(g.components.len(), 2);
+        // With c–b accepted, the closure is a loop edge, taken after it whatever its weight.
+        let cb = EdgeIn {
+            kind: EdgeKind::Registration,
+            ..tb
+        };
+        let g = build(
+            &nodes,
+            &[ca.clone(), ab.clone(), cb.clone()],
+            &[],
+            &GraphOptions::default(),
+        );
+        let st: Vec<_> = g.edges.iter().map(|e| e.status).collect();
+        assert_eq!(
+            st,
+            vec![EdgeStatus::Loop, EdgeStatus::Tree, EdgeStatus::Tree]
+        );
+        assert_eq!(g.edges[1].support, 0, "a closure is no triangle support");
+        assert!(close(&g.node("c").unwrap().component_from_map, &w[2], 1e-9));
+        // A closure 20° off the chain is rejected.
+        let off = Sim3::new(
+            1.0,
+            Rotation3::from_euler_angles(0.35, 0.0, 0.0),
+            Vector3::zeros(),
+        );
+        let bad = closure(edge("ca", "c", "a", off * rel(&w, 0, 2), 0.9));
+        let g = build(&nodes, &[ab, cb, bad], &[], &GraphOptions::default());
+        assert_eq!(g.edges[2].status, EdgeStatus::Rejected);
+        assert!(close(&g.node("c").unwrap().component_from_map, &w[2], 1e-9));
     }
 
     /// A map whose registrations place it at two different poses against one component (a

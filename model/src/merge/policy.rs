@@ -44,12 +44,13 @@ pub struct CandidateOptions {
     /// direction 17 and 16, and where only one was right it scored higher in all 15 such pairs
     /// (README, "Merging").
     pub both_directions: bool,
-    /// Fleet simulation only ([`crate::merge::simulate`]; the server does not run it): after
-    /// each upload, up to this many pairs of maps of the new map's component that no
-    /// edge of the graph joins directly are refined by ICP from the pose the graph implies and,
-    /// where ICP keeps them consistent, added as loop edges. Default 0 (off). Replayed over
+    /// After each upload (the server: after the upload's last registration job), up to this
+    /// many pairs of maps of the new map's component that no edge of the graph joins directly
+    /// are refined by ICP from the pose the graph implies and, where ICP keeps them
+    /// consistent, added as loop edges ([`crate::merge::closure`]); 0: off. Replayed over
     /// report fleets r8–r10 (order 0), 8 closures raise pair recall from 35 to 38 of 93 pairs
-    /// and lower the wrong-pose pairs from 7 to 4, all in r9 (README, "Merging").
+    /// and lower the wrong-pose pairs from 7 to 4, all in r9; 2 and 32 give the same (README,
+    /// "Merging").
     pub closures: usize,
 }
 
@@ -61,7 +62,7 @@ impl Default for CandidateOptions {
             screen: HybridScreen::default(),
             components: 0,
             both_directions: true,
-            closures: 0,
+            closures: 8,
         }
     }
 }

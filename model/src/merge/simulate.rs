@@ -9,15 +9,15 @@ use std::time::Instant;
 
 use crate::geometry::cloud::PointCloud;
 use crate::geometry::transform::Sim3;
+use crate::merge::closure;
 use crate::merge::component;
 use crate::merge::confidence::ConfidenceModel;
 use crate::merge::descriptor::GlobalDescriptor;
 use crate::merge::evidence::Evidence;
-use crate::merge::gate::estimate_overlap;
 use crate::merge::gate::GateOptions;
-use crate::merge::graph::{self, EdgeIn, GraphOptions, MapGraph, NodeIn};
+use crate::merge::graph::{self, EdgeIn, EdgeKind, GraphOptions, MapGraph, NodeIn};
 use crate::merge::policy::{self, CandidateOptions};
-use crate::registration::pipeline::{refine_prepared, RegisterOptions, Registrar, Registration};
+use crate::registration::pipeline::{RegisterOptions, Registrar, Registration};
 use crate::registration::prepare::{prepare, Prepared};
 
 /// The policy's settings (the server's `registration`, `merge` and `graph` sections).
@@ -149,9 +149,9 @@ pub fn simulate(
 
 /// The graph [`simulate`] ends with for `maps` (in upload order) and the registrations it ran
 /// (`edges`, e.g. recorded by an earlier run): what the graph rules make of the same
-/// registrations, without registering anything again, and the edges it was built from. With
-/// `candidates.closures` > 0 the loop closures are run again after each upload (recorded
-/// closures are dropped); they need only ICP, not the registrations.
+/// registrations, without registering anything again, and the edges it was built from.
+/// Recorded loop closures are dropped; with `candidates.closures` > 0 they are run again after
+/// each upload (they need only ICP, not the registrations).
 pub fn replay(
     maps: &[(String, PointCloud)],
     edges: &[SimEdge],
@@ -168,7 +168,11 @@ pub fn replay(
         })
         .collect();
     if !closing {
-        return (graph_of(maps, &stored, edges, settings), edges.to_vec());
+        let registrations: Vec<SimEdge> = edges.iter().filter(|e| !e.closure).cloned().collect();
+        return (
+            graph_of(maps, &stored, &registrations, settings),
+            registrations,
+        );
     }
     // Loop closures again after each upload (recorded ones are dropped): a registration's
     // source is the map whose upload ran it.
@@ -222,7 +226,13 @@ fn graph_of(
             target: e.target.clone(),
             target_from_source: e.target_from_source?,
             weight: policy::edge_weight(e.confidence),
-            tentative: e.tentative,
+            kind: if e.closure {
+                EdgeKind::Closure
+            } else if e.tentative {
+                EdgeKind::Tentative
+            } else {
+                EdgeKind::Registration
+            },
         })
     };
     let is_edge = |e: &SimEdge| e.accepted || e.tentative;
@@ -347,18 +357,11 @@ fn register_with_components(
     out
 }
 
-/// Loop closures in the component of `maps[new]` (after its upload): every pair of members
-/// that no edge of the graph (an accepted or tentative registration in `tried`, or an earlier
-/// closure) joins directly is a candidate, the later map the source.
-/// Each candidate's `target_from_source` is first the one the component poses imply,
-/// `P_target⁻¹ · P_source`; the `candidates.closures` candidates with the largest estimated
-/// overlap under it (at least `gate.min_overlap`) are refined by ICP
-/// ([`refine_prepared`]). A refined pose is a loop edge when its overlap still reaches
-/// `gate.min_overlap` and it stays within the graph's cycle thresholds of the implied one;
-/// its weight is that of the weakest accepted registration (`gate.min_confidence`), so a
-/// closure tightens a chain of right registrations without outweighing any of them. Chains of
-/// right registrations compose small errors; a direct edge between the chain's ends lets
-/// pose-graph averaging spread them.
+/// Loop closures in the component of `maps[new]` (after its upload), by
+/// [`closure::close_loops`]: a pair of members is joined when an accepted or tentative
+/// registration in `tried`, or an earlier closure, links it directly (a rejected registration
+/// leaves its pair open). Each closure tried is recorded, `closure` set, with the weight of
+/// the weakest accepted registration (`gate.min_confidence`) when it is kept.
 fn close_loops(
     maps: &[(String, PointCloud)],
     stored: &[Stored],
@@ -374,83 +377,47 @@ fn close_loops(
     else {
         return Vec::new();
     };
-    if component.map_ids.len() < 3 {
-        return Vec::new();
-    }
-    let _span = tracing::info_span!("close_loops", maps = component.map_ids.len()).entered();
-    // Pairs an edge of the graph (or an earlier closure) joins; a rejected registration
-    // leaves its pair open.
     let joined: std::collections::HashSet<(&str, &str)> = tried
         .iter()
         .filter(|e| e.accepted || e.tentative || e.closure)
-        .flat_map(|e| {
-            [
-                (e.source.as_str(), e.target.as_str()),
-                (e.target.as_str(), e.source.as_str()),
-            ]
+        .map(|e| (e.source.as_str(), e.target.as_str()))
+        .collect();
+    let members: Vec<closure::Member<'_>> = members_of(maps, stored, graph, component)
+        .into_iter()
+        .map(|(k, prepared, component_from_map)| closure::Member {
+            map_id: &maps[k].0,
+            seq: k as i64,
+            prepared,
+            component_from_map,
+            centroid: stored[k].descriptor.centroid(),
+            radius: stored[k].descriptor.radius,
         })
         .collect();
-    let mut members = members_of(maps, stored, graph, component);
-    // In upload order.
-    members.sort_by_key(|(k, _, _)| *k);
-    let gate = &settings.gate;
-    let mut candidates: Vec<(f64, usize, usize, Sim3)> = Vec::new();
-    for (a, &(ks, source, ps)) in members.iter().enumerate() {
-        for &(kt, target, pt) in &members[..a] {
-            if joined.contains(&(maps[ks].0.as_str(), maps[kt].0.as_str())) {
-                continue;
-            }
-            let implied = pt.inverse() * ps;
-            let overlap = estimate_overlap(source, target, &implied, gate.overlap_radius_spacings);
-            tracing::debug!(source = %maps[ks].0, target = %maps[kt].0, overlap, "closure candidate");
-            if overlap >= gate.min_overlap {
-                candidates.push((overlap, ks, kt, implied));
-            }
-        }
-    }
-    candidates.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)).then(a.2.cmp(&b.2)));
-    candidates.truncate(settings.candidates.closures);
-    candidates
-        .into_iter()
-        .filter_map(|(_, ks, kt, implied)| {
-            let (source, target) = (stored[ks].prepared.as_ref()?, stored[kt].prepared.as_ref()?);
-            let mut edge = SimEdge::unregistered(&maps[ks].0, &maps[kt].0);
-            edge.closure = true;
-            let Some((refined, fitness)) =
-                refine_prepared(source, target, &implied, &settings.register)
-            else {
-                edge.reason = "loop closure: ICP failed".to_string();
-                return Some(edge);
-            };
-            let overlap =
-                estimate_overlap(source, target, &refined, gate.overlap_radius_spacings);
-            let d = &stored[ks].descriptor;
-            let moved = graph::residual(&refined, &implied, &d.centroid(), d.radius);
-            edge.target_from_source = Some(refined);
-            edge.evidence.fitness = fitness;
-            edge.overlap = overlap;
-            edge.confidence = gate.min_confidence;
-            if overlap < gate.min_overlap {
-                edge.reason = format!(
-                    "loop closure: overlap {overlap:.2} after ICP is below merge.min_overlap"
-                );
-            } else if !settings.graph.consistent(&moved) {
-                edge.reason = format!(
-                    "loop closure: ICP moved the implied pose beyond the cycle thresholds \
-                     ({:.1}°, {:.3})",
-                    moved.rotation_deg, moved.translation
-                );
-            } else {
-                edge.accepted = true;
-                edge.reason = format!(
-                    "loop closure: ICP from the component poses moved {:.2}°, {:.3}; overlap {overlap:.2}",
-                    moved.rotation_deg, moved.translation
-                );
-            }
-            tracing::debug!(source = %edge.source, target = %edge.target, reason = %edge.reason, "closure");
-            Some(edge)
-        })
-        .collect()
+    closure::close_loops(
+        &members,
+        &|s, t| joined.contains(&(s, t)),
+        settings.candidates.closures,
+        &settings.register,
+        &settings.gate,
+        &settings.graph,
+    )
+    .into_iter()
+    .map(|c| {
+        let mut edge = SimEdge::unregistered(&c.source, &c.target);
+        edge.closure = true;
+        edge.target_from_source = c.target_from_source;
+        edge.evidence.fitness = c.fitness;
+        edge.overlap = c.overlap;
+        edge.accepted = c.accepted;
+        edge.confidence = if c.accepted {
+            settings.gate.min_confidence
+        } else {
+            0.0
+        };
+        edge.reason = c.reason;
+        edge
+    })
+    .collect()
 }
 
 /// Registers each listed pair `(source, target)` of `maps` (indices) once, each map prepared
@@ -724,10 +691,21 @@ mod tests {
         all.extend(closed);
         let graph = graph_of(&maps, &stored, &all, &settings);
         assert!(close_loops(&maps, &stored, 2, &all, &graph, &settings).is_empty());
-        // With closures off nothing runs (the policy's default).
-        assert!(
-            close_loops(&maps, &stored, 2, &edges, &graph, &MergeSettings::default()).is_empty()
-        );
+        // The graph takes the closure as a loop edge, and averaging moves c toward the truth.
+        let kept = graph.edges.last().expect("closure edge");
+        assert_eq!(kept.status, graph::EdgeStatus::Loop, "{}", kept.reason);
+        let pose = |m: &str| graph.node(m).expect("node").component_from_map;
+        let averaged = error_of(&(pose("a").inverse() * pose("c")), &world_from, &maps[2].1);
+        assert!(averaged.0 < 0.75 * before.0, "{before:?} → {averaged:?}");
+        // With closures off nothing runs.
+        let off = MergeSettings {
+            candidates: CandidateOptions {
+                closures: 0,
+                ..CandidateOptions::default()
+            },
+            ..MergeSettings::default()
+        };
+        assert!(close_loops(&maps, &stored, 2, &edges, &graph, &off).is_empty());
     }
 
     #[test]

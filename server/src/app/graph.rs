@@ -16,7 +16,7 @@ use tokio_stream::wrappers::ReceiverStream;
 use super::{App, AppState, ChangeKind, TenantScope};
 use crate::convert;
 use crate::error::ApiError;
-use crate::store::{Principal, RegistrationRow};
+use crate::store::{Origin, Principal, RegistrationRow};
 
 /// The graph events of a key's tenant, as `WatchGraph` and `GET /graph/events` send them:
 /// first a `snapshot` with the current graph, then one event per change of that tenant's
@@ -348,7 +348,13 @@ fn edges_in(rows: &[RegistrationRow]) -> Vec<graph::EdgeIn> {
                 } else {
                     r.score
                 }),
-                tentative: r.tentative,
+                kind: if r.origin == Origin::Closure {
+                    graph::EdgeKind::Closure
+                } else if r.tentative {
+                    graph::EdgeKind::Tentative
+                } else {
+                    graph::EdgeKind::Registration
+                },
             })
         })
         .collect()

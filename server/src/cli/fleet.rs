@@ -126,9 +126,9 @@ pub struct FleetBenchArgs {
     #[arg(long)]
     pub edges_out: Option<PathBuf>,
     /// Candidate choice over the defaults, as JSON (the server's `merge.all_candidates_up_to`,
-    /// `merge.top_k`, and the simulation's `components` and `closures`), e.g.
+    /// `merge.top_k`, `merge.closures`, and the simulation's `components`), e.g.
     /// `{"all_candidates_up_to": 8}`. With `--replay` only `closures` matters: the loop
-    /// closures are run again from the recorded registrations.
+    /// closures are run again from the recorded registrations (`{"closures": 0}`: none).
     #[arg(long)]
     pub candidates: Option<String>,
     /// Quality gate over the defaults, as JSON (the server's `merge.*` gate keys), e.g.
@@ -224,11 +224,14 @@ pub fn bench(args: FleetBenchArgs) -> Result<ExitCode, Failure> {
         let mut order = clouds.clone();
         order.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(0));
         let started = std::time::Instant::now();
-        let settings = MergeSettings {
+        // The loop closures run with the gate and the mode of an in-process run.
+        let mut settings = MergeSettings {
             graph: graph_options,
             candidates: options("candidates", args.candidates.as_deref())?,
+            gate: gate.clone(),
             ..MergeSettings::default()
         };
+        settings.register.mode = Mode::Sim3;
         let (graph, edges) = replay(&order, &edges, &settings);
         let seconds = started.elapsed().as_secs_f64();
         let s = score(&truth, &placements_of(&graph), &frames, args.min_overlap);

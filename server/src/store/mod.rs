@@ -74,6 +74,58 @@ macro_rules! on_pool {
     };
 }
 
+/// The statement that stores a [`RegistrationRow`]; [`bind_registration!`] binds its values.
+macro_rules! registration_insert {
+    () => {
+        "INSERT INTO registrations (id, tenant_id, source_map_id, target_map_id, origin, mode, \
+         method, model_version, scale, qw, qx, qy, qz, tx, ty, tz, correspondences, inliers, \
+         inlier_ratio, overlap, accepted, reason, source_points, target_points, timings, \
+         candidates, created_at, score, tentative, confidence, evidence) VALUES ($1, $2, $3, $4, \
+         $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16, $17, $18, $19, $20, $21, $22, \
+         $23, $24, $25, $26, $27, $28, $29, $30, $31)"
+    };
+}
+
+/// Binds the values of [`registration_insert!`]: the row `reg`, with the map ids and flags
+/// that are stored (a vanished map is stored as NULL, and its row cannot be an edge).
+macro_rules! bind_registration {
+    ($query:expr, $reg:expr, $source:expr, $target:expr, $accepted:expr, $tentative:expr) => {{
+        let reg: &RegistrationRow = $reg;
+        $query
+            .bind(&reg.id)
+            .bind(&reg.tenant_id)
+            .bind($source)
+            .bind($target)
+            .bind(reg.origin.as_str())
+            .bind(reg.mode.as_str())
+            .bind(reg.method.encode())
+            .bind(&reg.model_version)
+            .bind(reg.scale)
+            .bind(reg.qw)
+            .bind(reg.qx)
+            .bind(reg.qy)
+            .bind(reg.qz)
+            .bind(reg.tx)
+            .bind(reg.ty)
+            .bind(reg.tz)
+            .bind(reg.correspondences)
+            .bind(reg.inliers)
+            .bind(reg.inlier_ratio)
+            .bind(reg.overlap)
+            .bind($accepted)
+            .bind(&reg.reason)
+            .bind(reg.source_points)
+            .bind(reg.target_points)
+            .bind(&reg.timings)
+            .bind(&reg.candidates)
+            .bind(reg.created_at)
+            .bind(reg.score)
+            .bind($tentative)
+            .bind(reg.confidence)
+            .bind(&reg.evidence)
+    }};
+}
+
 /// Store failures.
 #[derive(Debug, thiserror::Error)]
 pub enum StoreError {
@@ -231,6 +283,10 @@ pub enum Origin {
     Request,
     /// Automatic merging of an upload.
     Auto,
+    /// A loop closure after an upload's registrations (`model::merge::closure`): ICP between
+    /// two maps of one component from the pose the component implies; a graph edge that only
+    /// closes cycles.
+    Closure,
 }
 
 impl Origin {
@@ -238,6 +294,7 @@ impl Origin {
         match self {
             Origin::Request => "request",
             Origin::Auto => "auto",
+            Origin::Closure => "closure",
         }
     }
 }
@@ -258,7 +315,7 @@ macro_rules! stored_text {
         }
     };
 }
-stored_text!(Origin, Origin::Request, Origin::Auto);
+stored_text!(Origin, Origin::Request, Origin::Auto, Origin::Closure);
 stored_text!(
     JobState,
     JobState::Queued,
@@ -1986,53 +2043,96 @@ impl Store {
                 && target.is_some() == reg.target_map_id.is_some();
             let accepted = reg.accepted && both_kept;
             let tentative = reg.tentative && both_kept;
-            sqlx::query(
-            "INSERT INTO registrations (id, tenant_id, source_map_id, target_map_id, origin, mode, \
-             method, model_version, scale, qw, qx, qy, qz, tx, ty, tz, correspondences, inliers, \
-             inlier_ratio, overlap, accepted, reason, source_points, target_points, timings, \
-             candidates, created_at, score, tentative, confidence, evidence) VALUES ($1, $2, $3, $4, \
-             $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16, $17, $18, $19, $20, $21, $22, \
-             $23, $24, $25, $26, $27, $28, $29, $30, $31)",
-        )
-        .bind(&reg.id)
-        .bind(&reg.tenant_id)
-        .bind(&source)
-        .bind(&target)
-        .bind(reg.origin.as_str())
-        .bind(reg.mode.as_str())
-        .bind(reg.method.encode())
-        .bind(&reg.model_version)
-        .bind(reg.scale)
-        .bind(reg.qw)
-        .bind(reg.qx)
-        .bind(reg.qy)
-        .bind(reg.qz)
-        .bind(reg.tx)
-        .bind(reg.ty)
-        .bind(reg.tz)
-        .bind(reg.correspondences)
-        .bind(reg.inliers)
-        .bind(reg.inlier_ratio)
-        .bind(reg.overlap)
-        .bind(accepted)
-        .bind(&reg.reason)
-        .bind(reg.source_points)
-        .bind(reg.target_points)
-        .bind(&reg.timings)
-        .bind(&reg.candidates)
-        .bind(reg.created_at)
-        .bind(reg.score)
-        .bind(tentative)
-        .bind(reg.confidence)
-        .bind(&reg.evidence)
-        .execute(&mut *tx)
-        .await?;
+            bind_registration!(
+                sqlx::query(registration_insert!()),
+                reg,
+                &source,
+                &target,
+                accepted,
+                tentative
+            )
+            .execute(&mut *tx)
+            .await?;
             sqlx::query("DELETE FROM job_clouds WHERE job_id = $1")
                 .bind(job_id)
                 .execute(&mut *tx)
                 .await?;
             tx.commit().await?;
             Ok(true)
+        })
+    }
+
+    /// Stores a loop closure ([`Origin::Closure`]) unless it does not name both maps, one of
+    /// them no longer exists, or a row with its id is stored already: a closure's id is derived from
+    /// the upload and the pair (`crate::closure`), so two workers that close the same loop
+    /// store it once. Returns whether it was stored.
+    pub async fn insert_closure(&self, reg: &RegistrationRow) -> Result<bool, StoreError> {
+        let (Some(source), Some(target)) = (&reg.source_map_id, &reg.target_map_id) else {
+            return Ok(false);
+        };
+        on_pool!(self, |pool| {
+            let mut tx = pool.begin().await?;
+            let n: i64 = sqlx::query_scalar(
+                "SELECT COUNT(*) FROM maps WHERE tenant_id = $1 AND (id = $2 OR id = $3)",
+            )
+            .bind(&reg.tenant_id)
+            .bind(source)
+            .bind(target)
+            .fetch_one(&mut *tx)
+            .await?;
+            if n < 2 {
+                tx.rollback().await?;
+                return Ok(false);
+            }
+            let r = bind_registration!(
+                sqlx::query(concat!(
+                    registration_insert!(),
+                    " ON CONFLICT (id) DO NOTHING"
+                )),
+                reg,
+                source,
+                target,
+                reg.accepted,
+                reg.tentative
+            )
+            .execute(&mut *tx)
+            .await?;
+            tx.commit().await?;
+            Ok(r.rows_affected() == 1)
+        })
+    }
+
+    /// The (source, target) maps of every loop closure a tenant has tried, kept or not.
+    pub async fn closure_pairs(
+        &self,
+        tenant_id: &str,
+    ) -> Result<Vec<(String, String)>, StoreError> {
+        on_pool!(self, |pool| {
+            Ok(sqlx::query_as::<_, (String, String)>(
+                "SELECT source_map_id, target_map_id FROM registrations WHERE tenant_id = $1 \
+                 AND origin = 'closure' AND source_map_id IS NOT NULL AND target_map_id IS NOT NULL",
+            )
+            .bind(tenant_id)
+            .fetch_all(pool)
+            .await?)
+        })
+    }
+
+    /// Queued or running jobs that register the stored map `map_id` as their source.
+    pub async fn pending_jobs_of_source(
+        &self,
+        tenant_id: &str,
+        map_id: &str,
+    ) -> Result<i64, StoreError> {
+        on_pool!(self, |pool| {
+            Ok(sqlx::query_scalar(
+                "SELECT COUNT(*) FROM jobs WHERE tenant_id = $1 AND source_map_id = $2 \
+                 AND state IN ('queued', 'running')",
+            )
+            .bind(tenant_id)
+            .bind(map_id)
+            .fetch_one(pool)
+            .await?)
         })
     }
 
@@ -3008,6 +3108,82 @@ mod tests {
             assert_eq!(done.state, JobState::Done);
             assert_eq!(done.registration_id.as_deref(), Some("reg_current"));
             assert_eq!(s.count_registrations(&t.id).await.unwrap(), 1);
+        }
+    }
+
+    /// A loop closure is stored once by its id, only while both its maps exist, and is listed
+    /// by `closure_pairs` whether kept or not; `pending_jobs_of_source` counts the queued and
+    /// running jobs of a source map.
+    #[tokio::test]
+    async fn closures_are_stored_once_and_only_between_existing_maps() {
+        for s in stores().await {
+            let t = s.create_tenant("acme").await.unwrap();
+            let a = stored_map(&s, &t.id, "a", &cloud(10)).await;
+            let b = stored_map(&s, &t.id, "b", &cloud(10)).await;
+            let closure = |id: &str, source: &str, target: &str, accepted: bool| RegistrationRow {
+                id: id.into(),
+                source_map_id: Some(source.into()),
+                target_map_id: Some(target.into()),
+                accepted,
+                reason: "loop closure: test".into(),
+                ..RegistrationRow::unregistered(
+                    &t.id,
+                    Origin::Closure,
+                    Mode::Sim3,
+                    RecordedMethod::new(model::registration::method::Method::Auto),
+                    String::new(),
+                )
+            };
+            assert!(s
+                .insert_closure(&closure("clo_1", &b.id, &a.id, true))
+                .await
+                .unwrap());
+            assert!(!s
+                .insert_closure(&closure("clo_1", &b.id, &a.id, true))
+                .await
+                .unwrap());
+            assert!(!s
+                .insert_closure(&closure("clo_2", &b.id, "map_gone", false))
+                .await
+                .unwrap());
+            assert!(s
+                .insert_closure(&closure("clo_3", &a.id, &b.id, false))
+                .await
+                .unwrap());
+            let mut pairs = s.closure_pairs(&t.id).await.unwrap();
+            pairs.sort();
+            let mut want = vec![(b.id.clone(), a.id.clone()), (a.id.clone(), b.id.clone())];
+            want.sort();
+            assert_eq!(pairs, want);
+            let stored = s.get_registration(&t.id, "clo_1").await.unwrap().unwrap();
+            assert_eq!(stored.origin, Origin::Closure);
+            assert!(stored.accepted);
+            assert_eq!(s.count_registrations(&t.id).await.unwrap(), 2);
+
+            assert_eq!(s.pending_jobs_of_source(&t.id, &b.id).await.unwrap(), 0);
+            let request = format!(
+                r#"{{"source_map_id": "{}", "target_map_id": "{}"}}"#,
+                b.id, a.id
+            );
+            s.enqueue_job(&t.id, JobKind::Register, request.as_bytes(), &[], 3, None)
+                .await
+                .unwrap();
+            assert_eq!(s.pending_jobs_of_source(&t.id, &b.id).await.unwrap(), 1);
+            assert_eq!(s.pending_jobs_of_source(&t.id, &a.id).await.unwrap(), 0);
+            let job = s.claim_job(Duration::from_secs(60)).await.unwrap().unwrap();
+            assert_eq!(
+                s.pending_jobs_of_source(&t.id, &b.id).await.unwrap(),
+                1,
+                "running"
+            );
+            s.fail_job(&job.id, job.attempts, "no", false)
+                .await
+                .unwrap();
+            assert_eq!(
+                s.pending_jobs_of_source(&t.id, &b.id).await.unwrap(),
+                0,
+                "failed"
+            );
         }
     }
 }

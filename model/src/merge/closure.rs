@@ -1,0 +1,173 @@
+//! Loop closures: a direct edge between two maps of one component that no registration joins,
+//! found by ICP from the pose the component implies.
+//!
+//! A chain of right registrations composes their small errors: two edges about 1° off each
+//! can place the chain's ends outside the right-pose tolerance of each other. Where the
+//! chain's ends overlap, ICP from the implied pose `P_target⁻¹ · P_source` (`P_m =
+//! component_from_m`) measures the remaining error directly, and the refined pose, as a loop
+//! edge of the graph ([`crate::merge::graph::EdgeKind::Closure`]), lets pose-graph averaging
+//! spread it over the chain.
+//!
+//! A closure's trust comes from the chain: it is kept only when ICP moved the implied pose
+//! within the graph's cycle thresholds and the two maps still overlap by `merge.min_overlap`.
+//! Its weight is that of the weakest accepted registration (`merge.min_confidence`), and the
+//! graph never lets it join components, count as triangle support, or contradict a join, so
+//! it can tighten a component but not change which maps are in it.
+
+use nalgebra::Point3;
+
+use crate::geometry::transform::Mode;
+use crate::geometry::transform::Sim3;
+use crate::merge::gate::{estimate_overlap, GateOptions};
+use crate::merge::graph::{self, GraphOptions};
+use crate::registration::pipeline::{refine_prepared, RegisterOptions};
+use crate::registration::prepare::Prepared;
+
+/// How every closure's reason begins.
+pub const LOOP_CLOSURE: &str = "loop closure";
+
+/// A member of the component being closed.
+#[derive(Debug, Clone, Copy)]
+pub struct Member<'a> {
+    pub map_id: &'a str,
+    /// Upload order (the store's sequence number): of two maps, the later one is the source.
+    pub seq: i64,
+    pub prepared: &'a Prepared,
+    /// The member's pose in the component frame.
+    pub component_from_map: Sim3,
+    /// The map's centroid (map frame) and RMS radius (map units), as the graph's nodes hold
+    /// them ([`crate::merge::descriptor::GlobalDescriptor`]): where and at what size the
+    /// move of ICP is measured.
+    pub centroid: Point3<f64>,
+    pub radius: f64,
+}
+
+/// One loop closure tried.
+#[derive(Debug, Clone)]
+pub struct Closure {
+    /// The later map (source) and the earlier one (target).
+    pub source: String,
+    pub target: String,
+    /// The refined pose; `None` when ICP failed.
+    pub target_from_source: Option<Sim3>,
+    /// ICP fitness of the refined pose (0 without one).
+    pub fitness: f64,
+    /// [`estimate_overlap`] under the refined pose (0 without one).
+    pub overlap: f64,
+    /// Kept as a loop edge.
+    pub accepted: bool,
+    /// Why it was kept or not, beginning with [`LOOP_CLOSURE`].
+    pub reason: String,
+}
+
+/// Tries up to `max` loop closures among `members` (one component): every pair that
+/// `joined` (called with both orders of a pair) does not report is a candidate. The
+/// candidates with the largest estimated overlap under the implied pose, at least
+/// `gate.min_overlap`, are refined by rigid ICP with `register`'s ICP options
+/// ([`refine_prepared`] in SE(3) mode, whatever `register.mode`: the implied scale is kept) and
+/// judged as the module docs say. Deterministic: ties go to the older maps.
+///
+/// Rigid because the chain's scale is the better estimate: replayed over nine fleets' recorded
+/// registrations (README, "Merging"), Sim(3) ICP let more wrong closures through.
+pub fn close_loops(
+    members: &[Member<'_>],
+    joined: &dyn Fn(&str, &str) -> bool,
+    max: usize,
+    register: &RegisterOptions,
+    gate: &GateOptions,
+    graph_options: &GraphOptions,
+) -> Vec<Closure> {
+    if max == 0 || members.len() < 3 {
+        return Vec::new();
+    }
+    let _span = tracing::info_span!("close_loops", maps = members.len()).entered();
+    let mut ordered: Vec<&Member<'_>> = members.iter().collect();
+    ordered.sort_by_key(|m| m.seq);
+    let mut candidates: Vec<(f64, usize, usize, Sim3)> = Vec::new();
+    for (a, source) in ordered.iter().enumerate() {
+        for (b, target) in ordered[..a].iter().enumerate() {
+            if joined(source.map_id, target.map_id) || joined(target.map_id, source.map_id) {
+                continue;
+            }
+            let implied = target.component_from_map.inverse() * source.component_from_map;
+            let overlap = estimate_overlap(
+                source.prepared,
+                target.prepared,
+                &implied,
+                gate.overlap_radius_spacings,
+            );
+            tracing::debug!(source = %source.map_id, target = %target.map_id, overlap, "closure candidate");
+            if overlap >= gate.min_overlap {
+                candidates.push((overlap, a, b, implied));
+            }
+        }
+    }
+    candidates.sort_by(|x, y| y.0.total_cmp(&x.0).then(x.1.cmp(&y.1)).then(x.2.cmp(&y.2)));
+    candidates.truncate(max);
+    candidates
+        .into_iter()
+        .map(|(_, a, b, implied)| {
+            let (source, target) = (ordered[a], ordered[b]);
+            let closure = judge(source, target, &implied, register, gate, graph_options);
+            tracing::debug!(source = %closure.source, target = %closure.target, reason = %closure.reason, "closure");
+            closure
+        })
+        .collect()
+}
+
+/// ICP of `source` onto `target` from `implied`, and the verdict.
+fn judge(
+    source: &Member<'_>,
+    target: &Member<'_>,
+    implied: &Sim3,
+    register: &RegisterOptions,
+    gate: &GateOptions,
+    graph_options: &GraphOptions,
+) -> Closure {
+    let mut closure = Closure {
+        source: source.map_id.to_string(),
+        target: target.map_id.to_string(),
+        target_from_source: None,
+        fitness: 0.0,
+        overlap: 0.0,
+        accepted: false,
+        reason: String::new(),
+    };
+    // Rigid: the chain's scale is kept (see `close_loops`).
+    let register = RegisterOptions {
+        mode: Mode::Se3,
+        ..register.clone()
+    };
+    let Some((refined, fitness)) =
+        refine_prepared(source.prepared, target.prepared, implied, &register)
+    else {
+        closure.reason = format!("{LOOP_CLOSURE}: ICP failed");
+        return closure;
+    };
+    let overlap = estimate_overlap(
+        source.prepared,
+        target.prepared,
+        &refined,
+        gate.overlap_radius_spacings,
+    );
+    let moved = graph::residual(&refined, implied, &source.centroid, source.radius);
+    closure.target_from_source = Some(refined);
+    closure.fitness = fitness;
+    closure.overlap = overlap;
+    if overlap < gate.min_overlap {
+        closure.reason =
+            format!("{LOOP_CLOSURE}: overlap {overlap:.2} after ICP is below merge.min_overlap");
+    } else if !graph_options.consistent(&moved) {
+        closure.reason = format!(
+            "{LOOP_CLOSURE}: ICP moved the implied pose beyond the cycle thresholds ({:.1}°, {:.3})",
+            moved.rotation_deg, moved.translation
+        );
+    } else {
+        closure.accepted = true;
+        closure.reason = format!(
+            "{LOOP_CLOSURE}: ICP from the component poses moved {:.2}°, {:.3}; overlap {overlap:.2}",
+            moved.rotation_deg, moved.translation
+        );
+    }
+    closure
+}

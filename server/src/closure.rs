@@ -1,0 +1,214 @@
+//! The loop-closure pass of automatic merging ([`model::merge::closure`]).
+//!
+//! When a worker has stored a registration and no other job that registers the same source
+//! map is queued or running (the upload's last registration is done), it closes up to
+//! `merge.closures` loops in that map's component: pairs of members that no registration
+//! joins directly, refined by ICP from the pose the graph implies. Every closure tried is
+//! stored as a registration of origin `closure`, with its reason; a kept one is accepted, with
+//! the weight of the weakest accepted registration (`merge.min_confidence`), and the graph
+//! uses it only to close cycles ([`model::merge::graph::EdgeKind::Closure`]), so it never
+//! changes which maps are in a component — also after a deletion takes away the chain it
+//! closed. A rejected closure has score 0: it is no evidence against joins, and its pair is not
+//! tried again.
+//!
+//! A closure's id is derived from the tenant, the upload and the pair, so two workers that
+//! finish an upload's last jobs at once store each closure once. A failed pass is logged and
+//! changes nothing: the graph keeps its registrations.
+
+use std::collections::{HashMap, HashSet};
+
+use model::merge::closure::{self, Closure, Member};
+use model::merge::descriptor::GlobalDescriptor;
+use model::merge::evidence::Evidence;
+use model::merge::policy;
+use model::registration::method::RecordedMethod;
+use model::registration::pipeline::RegisterOptions;
+use sha2::{Digest, Sha256};
+use tokio::runtime::Handle;
+
+use crate::app::{App, ChangeKind};
+use crate::error::ApiError;
+use crate::jobs;
+use crate::store::{Origin, RegistrationRow};
+
+/// Runs the pass for the stored map `map_id` after one of its registration jobs was stored;
+/// does nothing while other jobs of that map are pending, or with `merge.closures` 0.
+pub fn after_registration(app: &App, rt: &Handle, tenant_id: &str, map_id: &str) {
+    if app.config.merge.closures == 0 {
+        return;
+    }
+    let _span = tracing::info_span!("loop_closures", map_id = %map_id).entered();
+    match close(app, rt, tenant_id, map_id) {
+        Ok(0) => {}
+        Ok(stored) => tracing::info!(stored, "loop closures stored"),
+        Err(e) => {
+            tracing::warn!(error = %e, "loop closures not run; the graph keeps its registrations")
+        }
+    }
+}
+
+/// The pass; returns how many closures it stored.
+fn close(app: &App, rt: &Handle, tenant_id: &str, map_id: &str) -> Result<usize, ApiError> {
+    if rt.block_on(app.store.pending_jobs_of_source(tenant_id, map_id))? > 0 {
+        return Ok(0);
+    }
+    let graph = rt.block_on(app.tenant_graph(tenant_id))?;
+    let Some(component) = graph
+        .node(map_id)
+        .and_then(|n| graph.component(&n.component_id))
+    else {
+        return Ok(0);
+    };
+    if component.map_ids.len() < 3 {
+        return Ok(0);
+    }
+    // Joined: every graph edge (an accepted or tentative registration, a kept closure) and
+    // every closure tried before.
+    let mut joined: HashSet<(String, String)> = graph
+        .edges
+        .iter()
+        .map(|e| (e.edge.source.clone(), e.edge.target.clone()))
+        .collect();
+    joined.extend(rt.block_on(app.store.closure_pairs(tenant_id))?);
+    let seq: HashMap<String, i64> = rt
+        .block_on(app.store.list_maps(tenant_id))?
+        .into_iter()
+        .map(|m| (m.id, m.seq))
+        .collect();
+    let descriptors: HashMap<String, GlobalDescriptor> = rt
+        .block_on(app.store.map_descriptors(tenant_id))?
+        .into_iter()
+        .filter_map(|(id, d)| serde_json::from_str(&d).ok().map(|d| (id, d)))
+        .collect();
+    let prepare = jobs::prepare_options(app);
+    let mut prepared = Vec::new();
+    for id in &component.map_ids {
+        let (Some(&seq), Some(d), Some(node)) = (seq.get(id), descriptors.get(id), graph.node(id))
+        else {
+            continue;
+        };
+        match jobs::prepared_map(app, rt, tenant_id, id, &prepare) {
+            Ok(Ok(p)) => prepared.push((id, seq, p, node.component_from_map, d)),
+            Ok(Err(why)) => tracing::debug!(map_id = %id, why, "not a closure member"),
+            Err(e) => return Err(ApiError::Internal(e.to_string())),
+        }
+    }
+    let members: Vec<Member<'_>> = prepared
+        .iter()
+        .map(|(id, seq, p, pose, d)| Member {
+            map_id: id.as_str(),
+            seq: *seq,
+            prepared: p,
+            component_from_map: *pose,
+            centroid: d.centroid(),
+            radius: d.radius,
+        })
+        .collect();
+    #[allow(clippy::needless_update)]
+    let register = policy::auto_register_options(
+        &RegisterOptions {
+            mode: app.config.registration.mode,
+            method: app.config.registration.method,
+            prepare,
+            ..Default::default()
+        },
+        &app.config.merge.candidates(),
+    );
+    let tried = closure::close_loops(
+        &members,
+        &|s, t| joined.contains(&(s.to_string(), t.to_string())),
+        app.config.merge.closures,
+        &register,
+        &app.config.merge.gate(),
+        &app.config.graph,
+    );
+    let mut stored = 0;
+    for c in &tried {
+        let row = closure_row(app, tenant_id, map_id, c, &members);
+        if rt.block_on(app.store.insert_closure(&row))? {
+            stored += 1;
+            tracing::debug!(registration_id = %row.id, reason = %row.reason, "loop closure stored");
+            if row.accepted {
+                app.emit(tenant_id, ChangeKind::RegistrationAdded, &c.source, &row.id);
+            }
+        }
+    }
+    Ok(stored)
+}
+
+/// The registration row of a closure tried after the upload of `upload`.
+fn closure_row(
+    app: &App,
+    tenant_id: &str,
+    upload: &str,
+    c: &Closure,
+    members: &[Member<'_>],
+) -> RegistrationRow {
+    let points = |id: &str| {
+        members
+            .iter()
+            .find(|m| m.map_id == id)
+            .map_or(0, |m| m.prepared.cloud.len() as i64)
+    };
+    let mut row = RegistrationRow {
+        id: closure_id(tenant_id, upload, &c.source, &c.target),
+        source_map_id: Some(c.source.clone()),
+        target_map_id: Some(c.target.clone()),
+        source_points: points(&c.source),
+        target_points: points(&c.target),
+        ..RegistrationRow::unregistered(
+            tenant_id,
+            Origin::Closure,
+            app.config.registration.mode,
+            RecordedMethod::new(app.config.registration.method),
+            app.config.registration.model_version.clone(),
+        )
+    };
+    if let Some(t) = &c.target_from_source {
+        jobs::set_transform(&mut row, t);
+    }
+    row.overlap = if c.overlap.is_finite() {
+        c.overlap
+    } else {
+        0.0
+    };
+    row.accepted = c.accepted && c.target_from_source.is_some_and(|t| t.is_valid());
+    row.confidence = if row.accepted {
+        app.config.merge.min_confidence
+    } else {
+        0.0
+    };
+    let evidence = Evidence {
+        fitness: if c.fitness.is_finite() {
+            c.fitness
+        } else {
+            0.0
+        },
+        ..Evidence::none()
+    };
+    row.evidence = serde_json::to_string(&evidence).unwrap_or_else(|_| "{}".into());
+    row.reason = c.reason.clone();
+    row
+}
+
+/// `clo_` and 16 hex digits of SHA-256 over the tenant, the upload and the pair.
+fn closure_id(tenant_id: &str, upload: &str, source: &str, target: &str) -> String {
+    let digest = Sha256::digest(format!("{tenant_id}\0{upload}\0{source}\0{target}").as_bytes());
+    let hex: String = digest.iter().take(8).map(|b| format!("{b:02x}")).collect();
+    format!("clo_{hex}")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn closure_ids_are_stable_and_distinct() {
+        let a = closure_id("t", "m3", "m3", "m1");
+        assert_eq!(a, closure_id("t", "m3", "m3", "m1"));
+        assert!(a.starts_with("clo_") && a.len() == 20, "{a}");
+        assert_ne!(a, closure_id("t", "m3", "m1", "m3"));
+        assert_ne!(a, closure_id("u", "m3", "m3", "m1"));
+        assert_ne!(a, closure_id("t", "m4", "m3", "m1"));
+    }
+}
