@@ -48,9 +48,9 @@ pub struct CandidateOptions {
     /// many pairs of maps of the new map's component that no edge of the graph joins directly
     /// are refined by ICP from the pose the graph implies and, where ICP keeps them
     /// consistent, added as loop edges ([`crate::merge::closure`]); 0: off. Replayed over
-    /// report fleets r8–r10 (order 0), 8 closures raise pair recall from 35 to 38 of 93 pairs
-    /// and lower the wrong-pose pairs from 7 to 4, all in r9; 2 and 32 give the same (README,
-    /// "Merging").
+    /// order 0, 8 closures raise pair recall from 91 to 92 of 131 pairs on the tuning fleets
+    /// and from 35 to 38 of 93 on report fleets r8–r10, and lower the wrong-pose pairs from 4
+    /// to 2 and from 7 to 4; 2 and 32 give the same (README, "Merging").
     pub closures: usize,
 }
 
