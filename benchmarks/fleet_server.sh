@@ -6,7 +6,8 @@
 #
 #   benchmarks/fleet_server.sh FLEET_DIR [ORDER_SEED]
 #
-# Prints the upload-to-last-job wall time. Environment: PORT (default 50671), WORKERS (default
+# Prints the upload-to-last-job wall time, and when the graph stopped changing (loop closures
+# follow the last job). Environment: PORT (default 50671), WORKERS (default
 # the server's), SET (extra `--set k=v` flags for serve, space-separated).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -65,6 +66,15 @@ while true; do
     sleep 0.2
 done
 end=$(date +%s.%N)
+# Loop closures are stored just after the last job is done: score the graph once two reads
+# half a second apart agree.
 curl -sf -H "authorization: Bearer $KEY" "$URL/graph" > "$WORK/graph.json"
-python3 -c "print(f'{len(\"${NAMES[*]}\".split())} uploads, last job done after {$end - $start:.1f} s')"
+while true; do
+    sleep 0.5
+    curl -sf -H "authorization: Bearer $KEY" "$URL/graph" > "$WORK/graph2.json"
+    cmp -s "$WORK/graph.json" "$WORK/graph2.json" && break
+    mv "$WORK/graph2.json" "$WORK/graph.json"
+done
+settled=$(date +%s.%N)
+python3 -c "print(f'{len(\"${NAMES[*]}\".split())} uploads, last job done after {$end - $start:.1f} s, graph settled after {$settled - $start:.1f} s')"
 "$BIN" bench fleet --fleet "$FLEET" --graph "$WORK/graph.json"

@@ -2,8 +2,9 @@
 //!
 //! When a worker has stored a registration and no other job that registers the same source
 //! map is queued or running (the upload's last registration is done), it closes up to
-//! `merge.closures` loops in that map's component: pairs of members that no registration
-//! joins directly, refined by ICP from the pose the graph implies. Every closure tried is
+//! `merge.closures` loops in that map's component: pairs of its members nearest to the map
+//! ([`closure::nearest_members`], at most 16, so the work per upload is bounded) that no
+//! registration joins directly, refined by ICP from the pose the graph implies. Every closure tried is
 //! stored as a registration of origin `closure`, with its reason; a kept one is accepted, with
 //! the weight of the weakest accepted registration (`merge.min_confidence`), and the graph
 //! uses it only to close cycles ([`model::merge::graph::EdgeKind::Closure`]), so it never
@@ -81,8 +82,9 @@ fn close(app: &App, rt: &Handle, tenant_id: &str, map_id: &str) -> Result<usize,
         .filter_map(|(id, d)| serde_json::from_str(&d).ok().map(|d| (id, d)))
         .collect();
     let prepare = jobs::prepare_options(app);
+    let near = closure::nearest_members(&graph, map_id);
     let mut prepared = Vec::new();
-    for id in &component.map_ids {
+    for id in component.map_ids.iter().filter(|id| near.contains(id)) {
         let (Some(&seq), Some(d), Some(node)) = (seq.get(id), descriptors.get(id), graph.node(id))
         else {
             continue;

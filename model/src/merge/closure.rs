@@ -19,12 +19,57 @@ use nalgebra::Point3;
 use crate::geometry::transform::Mode;
 use crate::geometry::transform::Sim3;
 use crate::merge::gate::{estimate_overlap, GateOptions};
-use crate::merge::graph::{self, GraphOptions};
+use crate::merge::graph::{self, GraphOptions, MapGraph};
 use crate::registration::pipeline::{refine_prepared, RegisterOptions};
 use crate::registration::prepare::Prepared;
 
 /// How every closure's reason begins.
 pub const LOOP_CLOSURE: &str = "loop closure";
+
+/// The most members of a component one pass looks at ([`nearest_members`]): at most
+/// 16 · 15 / 2 = 120 overlap estimates per upload, however large the component.
+pub const MAX_MEMBERS: usize = 16;
+
+/// The map `map_id` and the members of its component nearest to it through the graph's used
+/// edges (tree and loop; fewest hops first, then input order), at most [`MAX_MEMBERS`] of
+/// them: the maps whose pairs a pass after `map_id`'s upload considers. Empty when the map is
+/// not in the graph.
+pub fn nearest_members(graph: &MapGraph, map_id: &str) -> Vec<String> {
+    let Some(start) = graph.nodes.iter().position(|n| n.map_id == map_id) else {
+        return Vec::new();
+    };
+    let index = |id: &str| graph.nodes.iter().position(|n| n.map_id == id);
+    let mut neighbours: Vec<Vec<usize>> = vec![Vec::new(); graph.nodes.len()];
+    for e in graph.edges.iter().filter(|e| e.status.used()) {
+        if let (Some(s), Some(t)) = (index(&e.edge.source), index(&e.edge.target)) {
+            neighbours[s].push(t);
+            neighbours[t].push(s);
+        }
+    }
+    let mut seen = vec![false; graph.nodes.len()];
+    seen[start] = true;
+    let mut order = vec![start];
+    let mut frontier = vec![start];
+    while !frontier.is_empty() && order.len() < MAX_MEMBERS {
+        let mut next: Vec<usize> = frontier
+            .iter()
+            .flat_map(|&i| neighbours[i].iter().copied())
+            .filter(|&j| !seen[j])
+            .collect();
+        next.sort_unstable();
+        next.dedup();
+        for &j in &next {
+            seen[j] = true;
+        }
+        order.extend(&next);
+        frontier = next;
+    }
+    order.truncate(MAX_MEMBERS);
+    order
+        .into_iter()
+        .map(|i| graph.nodes[i].map_id.clone())
+        .collect()
+}
 
 /// A member of the component being closed.
 #[derive(Debug, Clone, Copy)]
@@ -170,4 +215,47 @@ fn judge(
         );
     }
     closure
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::merge::graph::{build, EdgeIn, EdgeKind, NodeIn};
+
+    /// A chain of `n` maps, m0 – m1 – … , each registered onto the one before.
+    fn chain(n: usize) -> MapGraph {
+        let nodes: Vec<NodeIn> = (0..n)
+            .map(|i| NodeIn {
+                map_id: format!("m{i}"),
+                name: format!("m{i}"),
+                seq: i as i64,
+                centroid: Point3::origin(),
+                radius: 1.0,
+            })
+            .collect();
+        let edges: Vec<EdgeIn> = (1..n)
+            .map(|i| EdgeIn {
+                registration_id: format!("r{i}"),
+                source: format!("m{i}"),
+                target: format!("m{}", i - 1),
+                target_from_source: Sim3::identity(),
+                weight: 1.0,
+                kind: EdgeKind::Registration,
+            })
+            .collect();
+        build(&nodes, &edges, &[], &GraphOptions::default())
+    }
+
+    #[test]
+    fn a_pass_looks_at_the_nearest_members_only() {
+        let g = chain(40);
+        let near = nearest_members(&g, "m20");
+        assert_eq!(near.len(), MAX_MEMBERS);
+        assert_eq!(near[..3], ["m20", "m19", "m21"]);
+        // Hops 1..7 on both sides (14 maps) and one map at 8 hops, the older first.
+        assert!(near.contains(&"m13".to_string()) && near.contains(&"m27".to_string()));
+        assert_eq!(near.last().map(String::as_str), Some("m12"));
+        assert_eq!(nearest_members(&chain(3), "m2"), ["m2", "m1", "m0"]);
+        assert!(nearest_members(&g, "nowhere").is_empty());
+    }
 }

@@ -357,8 +357,8 @@ fn register_with_components(
     out
 }
 
-/// Loop closures in the component of `maps[new]` (after its upload), by
-/// [`closure::close_loops`]: a pair of members is joined when an accepted or tentative
+/// Loop closures in the component of `maps[new]` (after its upload), among its
+/// [`closure::nearest_members`], by [`closure::close_loops`]: a pair of members is joined when an accepted or tentative
 /// registration in `tried`, or an earlier closure, links it directly (a rejected registration
 /// leaves its pair open). Each closure tried is recorded, `closure` set, with the weight of
 /// the weakest accepted registration (`gate.min_confidence`) when it is kept.
@@ -382,8 +382,10 @@ fn close_loops(
         .filter(|e| e.accepted || e.tentative || e.closure)
         .map(|e| (e.source.as_str(), e.target.as_str()))
         .collect();
+    let near = closure::nearest_members(graph, &maps[new].0);
     let members: Vec<closure::Member<'_>> = members_of(maps, stored, graph, component)
         .into_iter()
+        .filter(|(k, _, _)| near.contains(&maps[*k].0))
         .map(|(k, prepared, component_from_map)| closure::Member {
             map_id: &maps[k].0,
             seq: k as i64,
