@@ -6,7 +6,8 @@
 //! heartbeat renews while it runs; a job whose process died is claimed again once its lease
 //! expires (and at start-up, [`crate::store::Store::requeue_all_running`] re-queues the jobs of a
 //! previous run of the same SQLite file at once). A panic inside the pipeline is caught and
-//! counts as a failed attempt.
+//! counts as a failed attempt. After storing a registration between two stored maps, the
+//! worker runs the loop-closure pass of its source map ([`crate::closure`]).
 
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::atomic::Ordering;
