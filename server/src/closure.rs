@@ -19,7 +19,6 @@
 use std::collections::{HashMap, HashSet};
 
 use model::merge::closure::{self, Closure, Member};
-use model::merge::descriptor::GlobalDescriptor;
 use model::merge::evidence::Evidence;
 use model::merge::policy;
 use model::registration::method::RecordedMethod;
@@ -27,7 +26,7 @@ use model::registration::pipeline::RegisterOptions;
 use sha2::{Digest, Sha256};
 use tokio::runtime::Handle;
 
-use crate::app::{App, ChangeKind};
+use crate::app::{App, ChangeKind, TenantGraph};
 use crate::error::ApiError;
 use crate::jobs;
 use crate::store::{Origin, RegistrationRow};
@@ -53,7 +52,12 @@ fn close(app: &App, rt: &Handle, tenant_id: &str, map_id: &str) -> Result<usize,
     if rt.block_on(app.store.pending_jobs_of_source(tenant_id, map_id))? > 0 {
         return Ok(0);
     }
-    let graph = rt.block_on(app.tenant_graph(tenant_id))?;
+    let TenantGraph {
+        graph,
+        metas,
+        descriptors,
+        ..
+    } = rt.block_on(app.build_graph(tenant_id))?;
     let Some(component) = graph
         .node(map_id)
         .and_then(|n| graph.component(&n.component_id))
@@ -71,21 +75,13 @@ fn close(app: &App, rt: &Handle, tenant_id: &str, map_id: &str) -> Result<usize,
         .map(|e| (e.edge.source.clone(), e.edge.target.clone()))
         .collect();
     joined.extend(rt.block_on(app.store.closure_pairs(tenant_id))?);
-    let seq: HashMap<String, i64> = rt
-        .block_on(app.store.list_maps(tenant_id))?
-        .into_iter()
-        .map(|m| (m.id, m.seq))
-        .collect();
-    let descriptors: HashMap<String, GlobalDescriptor> = rt
-        .block_on(app.store.map_descriptors(tenant_id))?
-        .into_iter()
-        .filter_map(|(id, d)| serde_json::from_str(&d).ok().map(|d| (id, d)))
-        .collect();
+    let seq: HashMap<&str, i64> = metas.iter().map(|m| (m.id.as_str(), m.seq)).collect();
     let prepare = jobs::prepare_options(app);
     let near = closure::nearest_members(&graph, map_id);
     let mut prepared = Vec::new();
     for id in component.map_ids.iter().filter(|id| near.contains(id)) {
-        let (Some(&seq), Some(d), Some(node)) = (seq.get(id), descriptors.get(id), graph.node(id))
+        let (Some(&seq), Some(d), Some(node)) =
+            (seq.get(id.as_str()), descriptors.get(id), graph.node(id))
         else {
             continue;
         };

@@ -14,6 +14,8 @@
 //! graph never lets it join components, count as triangle support, or contradict a join, so
 //! it can tighten a component but not change which maps are in it.
 
+use std::collections::HashMap;
+
 use nalgebra::Point3;
 
 use crate::geometry::transform::Mode;
@@ -35,13 +37,21 @@ pub const MAX_MEMBERS: usize = 16;
 /// them: the maps whose pairs a pass after `map_id`'s upload considers. Empty when the map is
 /// not in the graph.
 pub fn nearest_members(graph: &MapGraph, map_id: &str) -> Vec<String> {
-    let Some(start) = graph.nodes.iter().position(|n| n.map_id == map_id) else {
+    let index: HashMap<&str, usize> = graph
+        .nodes
+        .iter()
+        .enumerate()
+        .map(|(i, n)| (n.map_id.as_str(), i))
+        .collect();
+    let Some(&start) = index.get(map_id) else {
         return Vec::new();
     };
-    let index = |id: &str| graph.nodes.iter().position(|n| n.map_id == id);
     let mut neighbours: Vec<Vec<usize>> = vec![Vec::new(); graph.nodes.len()];
     for e in graph.edges.iter().filter(|e| e.status.used()) {
-        if let (Some(s), Some(t)) = (index(&e.edge.source), index(&e.edge.target)) {
+        if let (Some(&s), Some(&t)) = (
+            index.get(e.edge.source.as_str()),
+            index.get(e.edge.target.as_str()),
+        ) {
             neighbours[s].push(t);
             neighbours[t].push(s);
         }

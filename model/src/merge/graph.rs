@@ -192,6 +192,17 @@ pub enum EdgeKind {
     Closure,
 }
 
+impl EdgeKind {
+    /// The kind of a stored registration: a loop closure, else tentative or accepted.
+    pub fn of(closure: bool, tentative: bool) -> Self {
+        match (closure, tentative) {
+            (true, _) => EdgeKind::Closure,
+            (false, true) => EdgeKind::Tentative,
+            (false, false) => EdgeKind::Registration,
+        }
+    }
+}
+
 /// What the graph made of an edge.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum EdgeStatus {

@@ -226,13 +226,7 @@ fn graph_of(
             target: e.target.clone(),
             target_from_source: e.target_from_source?,
             weight: policy::edge_weight(e.confidence),
-            kind: if e.closure {
-                EdgeKind::Closure
-            } else if e.tentative {
-                EdgeKind::Tentative
-            } else {
-                EdgeKind::Registration
-            },
+            kind: EdgeKind::of(e.closure, e.tentative),
         })
     };
     let is_edge = |e: &SimEdge| e.accepted || e.tentative;

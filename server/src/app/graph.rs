@@ -69,15 +69,31 @@ pub async fn watch_graph(
     Ok(ReceiverStream::new(rx))
 }
 
+/// A tenant's graph with the store's rows it was built from.
+pub(crate) struct TenantGraph {
+    pub graph: MapGraph,
+    /// The accepted and tentative registrations (the graph's input edges).
+    pub rows: Vec<RegistrationRow>,
+    /// Every map of the tenant.
+    pub metas: Vec<crate::store::MapMeta>,
+    /// The maps' global descriptors (centroid and RMS radius of each node), by map id.
+    pub descriptors: HashMap<String, GlobalDescriptor>,
+}
+
 impl AppState {
     /// Builds a tenant's graph from the store.
     pub async fn tenant_graph(&self, tenant_id: &str) -> Result<MapGraph, ApiError> {
-        Ok(self.build_graph(tenant_id).await?.0)
+        Ok(self.build_graph(tenant_id).await?.graph)
     }
 
     /// A tenant's graph message, edges with their registration quality.
     pub async fn graph_pb(&self, tenant_id: &str) -> Result<pb::Graph, ApiError> {
-        let (g, rows, metas) = self.build_graph(tenant_id).await?;
+        let TenantGraph {
+            graph: g,
+            rows,
+            metas,
+            ..
+        } = self.build_graph(tenant_id).await?;
         let mut msg = convert::graph_to_pb(tenant_id, &g);
         georeference(&mut msg, &g, &metas);
         let quality: HashMap<&str, pb::Quality> = rows
@@ -90,10 +106,8 @@ impl AppState {
         Ok(msg)
     }
 
-    async fn build_graph(
-        &self,
-        tenant_id: &str,
-    ) -> Result<(MapGraph, Vec<RegistrationRow>, Vec<crate::store::MapMeta>), ApiError> {
+    /// The tenant's graph and what it was built from.
+    pub(crate) async fn build_graph(&self, tenant_id: &str) -> Result<TenantGraph, ApiError> {
         let maps = self.store.map_descriptors(tenant_id).await?;
         let metas = self.store.list_maps(tenant_id).await?;
         let desc: HashMap<String, GlobalDescriptor> = maps
@@ -129,7 +143,12 @@ impl AppState {
         let g = tokio::task::spawn_blocking(move || graph::build(&nodes, &edges, &evidence, &cfg))
             .await
             .map_err(|e| ApiError::Internal(format!("graph build crashed: {e}")))?;
-        Ok((g, rows, metas))
+        Ok(TenantGraph {
+            graph: g,
+            rows,
+            metas,
+            descriptors: desc,
+        })
     }
 
     /// The caller's graph, or (operators) another tenant's / every tenant's.
@@ -348,13 +367,7 @@ fn edges_in(rows: &[RegistrationRow]) -> Vec<graph::EdgeIn> {
                 } else {
                     r.score
                 }),
-                kind: if r.origin == Origin::Closure {
-                    graph::EdgeKind::Closure
-                } else if r.tentative {
-                    graph::EdgeKind::Tentative
-                } else {
-                    graph::EdgeKind::Registration
-                },
+                kind: graph::EdgeKind::of(r.origin == Origin::Closure, r.tentative),
             })
         })
         .collect()

@@ -14,6 +14,7 @@ mod paging;
 pub mod peers;
 mod registrations;
 
+pub(crate) use graph::TenantGraph;
 pub use graph::{watch_graph, ExportEncoding, ExportFrame};
 pub use maps::{parse_geo, parse_labels, upload_too_large, Labels, UploadInput};
 pub use registrations::{RegisterInput, RegisterJob, RegisterOutcome, Side};

@@ -224,19 +224,17 @@ pub fn bench(args: FleetBenchArgs) -> Result<ExitCode, Failure> {
         let mut order = clouds.clone();
         order.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(0));
         let started = std::time::Instant::now();
-        // The loop closures run with the gate and the mode of an in-process run.
-        let mut settings = MergeSettings {
+        // The loop closures run with the gate the registrations were judged with.
+        let settings = MergeSettings {
             graph: graph_options,
             candidates: options("candidates", args.candidates.as_deref())?,
             gate: gate.clone(),
             ..MergeSettings::default()
         };
-        settings.register.mode = Mode::Sim3;
         let (graph, edges) = replay(&order, &edges, &settings);
         let seconds = started.elapsed().as_secs_f64();
         let s = score(&truth, &placements_of(&graph), &frames, args.min_overlap);
-        let accepted = edges.iter().filter(|e| e.accepted && !e.closure).count();
-        let registrations = edges.iter().filter(|e| !e.closure).count();
+        let (registrations, accepted) = registration_counts(&edges);
         print_score(
             "replayed order 0",
             &s,
@@ -336,12 +334,7 @@ pub fn bench(args: FleetBenchArgs) -> Result<ExitCode, Failure> {
                 &frames,
                 args.min_overlap,
             );
-            let accepted = sim
-                .edges
-                .iter()
-                .filter(|e| e.accepted && !e.closure)
-                .count();
-            let registrations = sim.edges.iter().filter(|e| !e.closure).count();
+            let (registrations, accepted) = registration_counts(&sim.edges);
             if let (0, Some(path)) = (seed, &args.edges_out) {
                 write_edges(path, &truth, &frames, &sim.edges)?;
             }
@@ -395,6 +388,16 @@ struct PairSummary {
     wrong_accepted: usize,
     near_misses: usize,
     median_right_rot: f64,
+}
+
+/// The registrations among `edges` (loop closures are not registrations), and how many of
+/// them were accepted.
+fn registration_counts(edges: &[SimEdge]) -> (usize, usize) {
+    let registrations = edges.iter().filter(|e| !e.closure);
+    (
+        registrations.clone().count(),
+        registrations.filter(|e| e.accepted).count(),
+    )
 }
 
 /// One line on the loop closures among `edges` (none: no line): tried, right, accepted.
