@@ -6,8 +6,10 @@
 #
 #   benchmarks/fleet_server.sh FLEET_DIR [ORDER_SEED]
 #
-# Prints the upload-to-last-job wall time, and when the graph stopped changing (loop closures
-# follow the last job). Environment: PORT (default 50671), WORKERS (default
+# Prints the upload-to-last-job wall time, when the graph stopped changing (loop closures
+# follow the last job), and where the registration time went: the stage timings every stored
+# registration keeps, summed by matcher, direction and stage, and the share spent on pairs of
+# maps of different places (read from the server's SQLite file). Environment: PORT (default 50671), WORKERS (default
 # the server's), SET (extra `--set k=v` flags for serve, space-separated).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -78,3 +80,38 @@ done
 settled=$(date +%s.%N)
 python3 -c "print(f'{len(\"${NAMES[*]}\".split())} uploads, last job done after {$end - $start:.1f} s, graph settled after {$settled - $start:.1f} s')"
 "$BIN" bench fleet --fleet "$FLEET" --graph "$WORK/graph.json"
+kill "$PID" 2>/dev/null || true
+wait "$PID" 2>/dev/null || true
+python3 - "$WORK/colabsfm.db" "$FLEET/truth.json" <<'PY'
+import collections, json, sqlite3, sys
+db = sqlite3.connect(sys.argv[1])
+place = {m["name"]: m["place"] for m in json.load(open(sys.argv[2]))["maps"]}
+names = dict(db.execute("SELECT id, name FROM maps"))
+by = collections.defaultdict(collections.Counter)
+jobs = collections.Counter()
+for src, tgt, timings, origin in db.execute(
+        "SELECT source_map_id, target_map_id, timings, origin FROM registrations"):
+    if origin == "closure":
+        continue
+    same = place.get(names.get(src)) == place.get(names.get(tgt))
+    jobs["same place" if same else "different places"] += 1
+    for t in json.loads(timings or "[]"):
+        # Top-level stages only ("network/match@0.7", not its "…/coarse_fine" part).
+        stage = t["stage"]
+        direction = "reverse" if stage.startswith("reverse ") else "forward"
+        stage = stage.removeprefix("reverse ")
+        if stage.count("/") != 1:
+            continue
+        matcher, step = stage.split("/")
+        s = t["ms"] / 1e3
+        by["matcher"][matcher] += s
+        by["direction"][direction] += s
+        by["stage"][step.split("@")[0]] += s
+        by["pair"]["same place" if same else "different places"] += s
+total = sum(by["matcher"].values())
+print(f"registration time: {total:.1f} s over {sum(jobs.values())} jobs (summed over workers)")
+for what, c in by.items():
+    parts = ", ".join(f"{k} {v / total:.0%}" for k, v in c.most_common())
+    print(f"  by {what}: {parts}")
+print("  jobs: " + ", ".join(f"{k} {v}" for k, v in jobs.most_common()))
+PY

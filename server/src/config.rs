@@ -374,7 +374,7 @@ pub struct MergeConfig {
     /// component: pairs of maps no registration joins, refined by ICP from the pose the
     /// graph implies (`model::merge::closure`; 0: off).
     pub closures: usize,
-    /// Quality gate: minimum inliers.
+    /// Quality gate: minimum correspondences agreeing with the pose (default 1).
     pub min_inliers: u64,
     /// Quality gate: minimum inlier ratio.
     pub min_inlier_ratio: f64,

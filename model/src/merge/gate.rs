@@ -20,7 +20,12 @@ use crate::registration::prepare::Prepared;
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct GateOptions {
-    /// Minimum RANSAC inliers of the final transform.
+    /// Minimum correspondences that agree with the final transform (RANSAC's inlier
+    /// threshold). Default 1: verification and ICP choose the pose by the whole clouds'
+    /// overlap, so a right pose can keep few inliers. On the six tuning fleets 3 registrations
+    /// whose two directions agree (confidence 0.985) were right with 1–2 inliers and were
+    /// refused at 3, the old default; replayed at 1, pair recall went from 92 to 94 of 131
+    /// pairs with no wrong-pose pair more (README, "Merging").
     pub min_inliers: u64,
     /// Minimum `inliers / correspondences`.
     pub min_inlier_ratio: f64,
@@ -48,7 +53,7 @@ pub struct GateOptions {
 impl Default for GateOptions {
     fn default() -> Self {
         Self {
-            min_inliers: 3,
+            min_inliers: 1,
             min_inlier_ratio: 0.0,
             min_overlap: 0.05,
             min_score: 0.3,
