@@ -620,6 +620,17 @@ mod tests {
     }
 
     #[test]
+    fn by_default_one_agreeing_correspondence_is_enough_and_none_is_not() {
+        let gate = GateOptions::default();
+        // A confident, well-overlapping pose that verification and ICP chose although only
+        // one correspondence agrees with it (as right poses of the tuning fleets did).
+        let one = gated(&reg(1, 0.01, 0.6, Sim3::identity()), 0.985, 0.5, &gate);
+        assert!(one.is_empty(), "{one:?}");
+        let none = gated(&reg(0, 0.0, 0.6, Sim3::identity()), 0.985, 0.5, &gate);
+        assert_eq!(none, vec![Rejection::TooFewInliers { inliers: 0, min: 1 }]);
+    }
+
+    #[test]
     fn only_a_low_score_or_confidence_above_the_cycle_floors_is_tentative() {
         let gate = GateOptions {
             min_score: 0.6,
