@@ -81,7 +81,7 @@ pub struct Simulation {
 /// Uploads `maps` (id, cloud) in the given order and merges each as the server would.
 /// A map that cannot be prepared stays alone. With `candidates.components` > 0, a new map
 /// that its pair registrations leave alone is then registered against the merged maps of up
-/// to that many components ([`register_with_components`]).
+/// to that many components (`register_with_components`, below).
 pub fn simulate(
     maps: &[(String, PointCloud)],
     registrar: &mut Registrar,

@@ -1,9 +1,9 @@
 //! Transform estimation from correspondences and geometry.
 //!
-//! * [`umeyama`]: closed-form weighted least-squares SE(3)/Sim(3) alignment of paired points.
-//! * [`ransac`]: robust `target_from_source` from scored putative correspondences
+//! * [`mod@umeyama`]: closed-form weighted least-squares SE(3)/Sim(3) alignment of paired points.
+//! * [`mod@ransac`]: robust `target_from_source` from scored putative correspondences
 //!   (score-weighted 3-point sampling, pre-checks, adaptive stopping, LO-RANSAC).
-//! * [`icp`]: optional point-to-plane refinement (with scale in Sim(3)) against the target cloud.
+//! * [`mod@icp`]: optional point-to-plane refinement (with scale in Sim(3)) against the target cloud.
 //! * [`verify`]: the two-way overlap of the clouds under an estimate (compares RANSAC's
 //!   hypotheses, and the estimates of different matchers).
 //!

@@ -74,7 +74,7 @@ pub struct CloudIndices {
     pub knn: IndexMatrix,
     /// (m,): point indices of the superpoints, in farthest-point pick order.
     pub superpoints: Vec<i64>,
-    /// (m, Ks), Ks = min(16, m − 1), [[0]] for m = 1: nearest other superpoints.
+    /// (m, Ks), Ks = min(16, m − 1), `[[0]]` for m = 1: nearest other superpoints.
     pub superpoint_knn: IndexMatrix,
     /// (m, P), P = min(64, n): the superpoint's own point first, then its nearest points.
     pub patches: IndexMatrix,
