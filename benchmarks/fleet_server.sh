@@ -9,8 +9,9 @@
 # Prints the upload-to-last-job wall time, when the graph stopped changing (loop closures
 # follow the last job), and where the registration time went: the stage timings every stored
 # registration keeps, summed by matcher, direction and stage, and the share spent on pairs of
-# maps of different places (read from the server's SQLite file). Environment: PORT (default 50671), WORKERS (default
-# the server's), SET (extra `--set k=v` flags for serve, space-separated).
+# maps of different places (read from the server's SQLite file). Environment: PORT (default
+# 50671), WORKERS (default the server's), SET (extra `--set k=v` flags for serve,
+# space-separated).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 FLEET=${1:?usage: benchmarks/fleet_server.sh FLEET_DIR [ORDER_SEED]}
@@ -80,6 +81,7 @@ done
 settled=$(date +%s.%N)
 python3 -c "print(f'{len(\"${NAMES[*]}\".split())} uploads, last job done after {$end - $start:.1f} s, graph settled after {$settled - $start:.1f} s')"
 "$BIN" bench fleet --fleet "$FLEET" --graph "$WORK/graph.json"
+# Stop the server before reading its SQLite file, so that nothing writes while it is read.
 kill "$PID" 2>/dev/null || true
 wait "$PID" 2>/dev/null || true
 python3 - "$WORK/colabsfm.db" "$FLEET/truth.json" <<'PY'
@@ -94,7 +96,8 @@ for src, tgt, timings, origin in db.execute(
     if origin == "closure":
         continue
     same = place.get(names.get(src)) == place.get(names.get(tgt))
-    jobs["same place" if same else "different places"] += 1
+    pair = "same place" if same else "different places"
+    jobs[pair] += 1
     for t in json.loads(timings or "[]"):
         # Top-level stages only ("network/match@0.7", not its "…/coarse_fine" part).
         stage = t["stage"]
@@ -107,7 +110,7 @@ for src, tgt, timings, origin in db.execute(
         by["matcher"][matcher] += s
         by["direction"][direction] += s
         by["stage"][step.split("@")[0]] += s
-        by["pair"]["same place" if same else "different places"] += s
+        by["pair"][pair] += s
 total = sum(by["matcher"].values())
 print(f"registration time: {total:.1f} s over {sum(jobs.values())} jobs (summed over workers)")
 for what, c in by.items():
