@@ -9,25 +9,38 @@
 //!    it within the cycle thresholds below — a consistent triangle. Two wrong registrations
 //!    rarely compose into a third one, so support is evidence independent of any one edge.
 //!    A *tentative* edge (the gate found its confidence too low to stand alone) with no support
-//!    is left out, status "unconfirmed". Loop closures ([`EdgeKind::Closure`]) neither give
-//!    nor get support, and are taken last, as cycle-closing edges only (step 3).
+//!    is left out, status "unconfirmed". A tentative edge may *join two components* only with
+//!    independent support: a triangle whose two other edges are both accepted registrations,
+//!    or at least two triangles (through different third maps, so they share no weak edge).
+//!    One triangle with a tentative side is not enough: two wrong registrations of one map
+//!    onto a near-planar or repetitive scene are easily consistent with each other (a bridge
+//!    seen from the air and an indoor lab, joined by one such triangle). A tentative edge
+//!    with only such support may still close a cycle inside a component (step 3). Loop
+//!    closures ([`EdgeKind::Closure`]) neither give nor get support, and are taken last, as
+//!    cycle-closing edges only (step 3).
 //! 1. Edges are taken supported first, then by decreasing weight (the gate's confidence; ties:
 //!    older first), so a supported edge enters the spanning tree before an unsupported one
-//!    that contradicts it.
+//!    that contradicts it; tentative edges without independent support come after every
+//!    other registration, so that they close the cycles the others make.
 //! 2. An edge joining two components is a spanning-tree edge — unless the registrations between
 //!    the two components contradict it: every input edge and every *evidence* registration (one
 //!    the gate rejected, still with a transform) between a member of one and a member of the
-//!    other implies the same relation of the two frames or a different one (cycle thresholds
-//!    below). When the strongest contradicting one weighs more than `max_conflict_ratio` times
+//!    other implies the same relation of the two frames or a different one (different: beyond
+//!    `conflict_tolerance` times the cycle thresholds below, since two right placements may
+//!    each be off by the thresholds). When the strongest contradicting one weighs more than
+//!    `max_conflict_ratio` times
 //!    the strongest agreeing one (the edge itself included), the join is refused, status
 //!    "contradicted": the placement is ambiguous (a symmetric object, a repeated structure), and
 //!    a false merge costs more than a late one. Otherwise the smaller component is moved into
 //!    the larger one's frame through it.
 //! 3. An edge inside a component closes a cycle. It is compared with the poses implied by the
-//!    edges already kept; if it disagrees by more than the configured rotation (degrees),
-//!    relative translation (displacement of the source map's centroid, over the source map's RMS
-//!    radius in the component frame) or |log scale|, it is rejected (kept in the output with
-//!    status "rejected"), else it is a loop edge.
+//!    edges already kept; if it disagrees by more than `conflict_tolerance` times the
+//!    configured rotation (degrees), relative translation (displacement of the source map's
+//!    centroid, over the source map's RMS radius in the component frame) or |log scale|, it is
+//!    rejected (kept in the output with status "rejected"), else it is a loop edge: two right
+//!    registrations of one map, each within the thresholds of the truth, are averaged (step 4)
+//!    rather than one of them thrown away. After averaging each loop edge must fit within the
+//!    thresholds themselves (edge switching, step 4).
 //! 4. Components with loop edges are refined by robust Sim(3) pose-graph averaging: Gauss–Seidel
 //!    sweeps, each pose replaced by the weighted mean of the poses its edges predict (scales
 //!    averaged in log space, rotations by the sign-aligned weighted quaternion mean, positions of
@@ -67,6 +80,10 @@ pub struct GraphOptions {
     /// it weighs more than this times the strongest agreeing one (step 2 of the module docs;
     /// default 0.8).
     pub max_conflict_ratio: f64,
+    /// A registration between two components disagrees with a join only beyond this many
+    /// times the cycle thresholds (step 2; default 2): two right placements may each be off by
+    /// up to the thresholds, so they may differ by twice them and still support each other.
+    pub conflict_tolerance: f64,
     /// Gauss–Seidel sweeps of pose-graph averaging.
     pub averaging_iterations: usize,
     /// Cauchy scale of the robust averaging, in units of the cycle thresholds (step 4 of the
@@ -87,6 +104,7 @@ impl Default for GraphOptions {
             max_cycle_translation: 0.05,
             max_cycle_log_scale: 0.05,
             max_conflict_ratio: 0.8,
+            conflict_tolerance: 2.0,
             averaging_iterations: 100,
             robust_scale: 1.0,
         }
@@ -99,6 +117,12 @@ impl GraphOptions {
         r.rotation_deg <= self.max_cycle_rotation_deg
             && r.translation <= self.max_cycle_translation
             && r.log_scale <= self.max_cycle_log_scale
+    }
+
+    /// Whether two placements of one map agree for a join (step 2 of the module docs): within
+    /// `conflict_tolerance` times the cycle thresholds.
+    pub fn agree(&self, r: &Residual) -> bool {
+        self.normalised(r) <= self.conflict_tolerance
     }
 
     /// The largest of a disagreement's parts, each over its cycle threshold (1 at the edge of
@@ -139,6 +163,7 @@ impl GraphOptions {
             ("max_cycle_translation", self.max_cycle_translation),
             ("max_cycle_log_scale", self.max_cycle_log_scale),
             ("max_conflict_ratio", self.max_conflict_ratio),
+            ("conflict_tolerance", self.conflict_tolerance),
             ("robust_scale", self.robust_scale),
         ] {
             if !(v.is_finite() && v >= 0.0) {
@@ -399,12 +424,19 @@ pub fn build(
         Reg::Evidence(e) => (&evidence[e], evidence_ends[e]),
     };
 
-    let support = cycle_support(nodes, &registration_ends, edges, cfg);
+    let triangles = cycle_support(nodes, &registration_ends, edges, cfg);
+    let support: Vec<usize> = triangles.iter().map(|t| t.triangles).collect();
+    // A tentative edge that cannot join components (step 0): after every other registration.
+    let weak = |e: usize| edges[e].kind == EdgeKind::Tentative && !triangles[e].independent();
     let mut order: Vec<usize> = (0..edges.len()).collect();
-    let closure = |e: usize| edges[e].kind == EdgeKind::Closure;
+    let rank = |e: usize| match edges[e].kind {
+        EdgeKind::Closure => 2,
+        _ if weak(e) => 1,
+        _ => 0,
+    };
     order.sort_by(|&a, &b| {
-        closure(a)
-            .cmp(&closure(b))
+        rank(a)
+            .cmp(&rank(b))
             .then((support[b] > 0).cmp(&(support[a] > 0)))
             .then(edges[b].weight.total_cmp(&edges[a].weight))
             .then(a.cmp(&b))
@@ -426,6 +458,16 @@ pub fn build(
         if edge.kind == EdgeKind::Tentative && support[e] == 0 {
             status[e] = EdgeStatus::Unconfirmed;
             reason[e] = "tentative, and no consistent triangle supports it".into();
+            continue;
+        }
+        if weak(e) && comp[s] != comp[t] {
+            status[e] = EdgeStatus::Unconfirmed;
+            reason[e] = format!(
+                "tentative, and one consistent triangle with a tentative side ({} in all) is \
+                 not independent evidence enough to join two components (that needs a \
+                 triangle of two accepted registrations, or two triangles)",
+                support[e]
+            );
             continue;
         }
         if edge.kind == EdgeKind::Closure && comp[s] != comp[t] {
@@ -470,7 +512,7 @@ pub fn build(
                         &nodes[s].centroid,
                         nodes[s].radius,
                     );
-                    if cfg.consistent(&d) {
+                    if cfg.agree(&d) {
                         agreeing = agreeing.max(other_reg.weight);
                     } else if conflict.is_none_or(|(_, c, _)| other_reg.weight > c.weight) {
                         conflict = Some((r, other_reg, d));
@@ -532,7 +574,7 @@ pub fn build(
             );
         } else {
             let r = edge_residual(&pose, nodes, s, t, &t_from_s);
-            if cfg.consistent(&r) {
+            if cfg.agree(&r) {
                 status[e] = EdgeStatus::Loop;
                 reason[e] = if edge.kind == EdgeKind::Closure {
                     "a loop closure that agrees with its component's poses".to_string()
@@ -546,13 +588,14 @@ pub fn build(
                 status[e] = EdgeStatus::Rejected;
                 reason[e] = format!(
                     "contradicts its component's poses by {:.2}°, translation {:.3}, log scale \
-                     {:.3} (graph.max_cycle_*: {}°, {}, {})",
+                     {:.3} (graph.max_cycle_*: {}°, {}, {}, times graph.conflict_tolerance = {})",
                     r.rotation_deg,
                     r.translation,
                     r.log_scale,
                     cfg.max_cycle_rotation_deg,
                     cfg.max_cycle_translation,
-                    cfg.max_cycle_log_scale
+                    cfg.max_cycle_log_scale,
+                    cfg.conflict_tolerance
                 );
             }
         }
@@ -685,15 +728,32 @@ fn usable_ends(index: &BTreeMap<&str, usize>, edges: &[EdgeIn]) -> Vec<Option<(u
         .collect()
 }
 
-/// For every edge, the number of third maps through which two other edges form a consistent
-/// triangle with it (step 0 of the module docs). Unusable edges (`ends[e]` `None`) have
-/// support 0.
+/// The consistent triangles through one edge (step 0 of the module docs).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+struct Support {
+    /// Third maps through which two other edges form a consistent triangle with it.
+    triangles: usize,
+    /// ... of which those with two accepted registrations ([`EdgeKind::Registration`]) as
+    /// the other sides.
+    accepted: usize,
+}
+
+impl Support {
+    /// Evidence enough for a tentative edge to join two components: a triangle of two accepted
+    /// registrations, or two triangles (different third maps: they share no edge).
+    fn independent(&self) -> bool {
+        self.accepted > 0 || self.triangles >= 2
+    }
+}
+
+/// For every edge, its consistent triangles ([`Support`]; step 0 of the module docs).
+/// Unusable edges (`ends[e]` `None`) have none.
 fn cycle_support(
     nodes: &[NodeIn],
     ends: &[Option<(usize, usize)>],
     edges: &[EdgeIn],
     cfg: &GraphOptions,
-) -> Vec<usize> {
+) -> Vec<Support> {
     // b_from_a for every usable edge, both directions, by ordered pair.
     let mut between: BTreeMap<(usize, usize), Vec<(usize, Sim3)>> = BTreeMap::new();
     for (e, edge) in edges.iter().enumerate() {
@@ -709,30 +769,36 @@ fn cycle_support(
     for &(a, b) in between.keys() {
         neighbours.entry(a).or_default().push(b);
     }
+    let accepted = |e: usize| edges[e].kind == EdgeKind::Registration;
     ends.iter()
         .enumerate()
         .map(|(e, ends)| {
-            let Some((s, t)) = *ends else { return 0 };
+            let Some((s, t)) = *ends else {
+                return Support::default();
+            };
             let direct = edges[e].target_from_source;
             let thirds = neighbours.get(&s).map_or(&[][..], Vec::as_slice);
-            thirds
-                .iter()
-                .filter(|&&c| c != t)
-                .filter(|&&c| {
-                    let (Some(c_from_s), Some(t_from_c)) =
-                        (between.get(&(s, c)), between.get(&(c, t)))
-                    else {
-                        return false;
-                    };
-                    c_from_s.iter().filter(|(x, _)| *x != e).any(|(_, a)| {
-                        t_from_c.iter().filter(|(x, _)| *x != e).any(|(_, b)| {
-                            let r =
-                                residual(&(*b * *a), &direct, &nodes[s].centroid, nodes[s].radius);
-                            cfg.consistent(&r)
-                        })
-                    })
-                })
-                .count()
+            let mut support = Support::default();
+            for &c in thirds.iter().filter(|&&c| c != t) {
+                let (Some(c_from_s), Some(t_from_c)) = (between.get(&(s, c)), between.get(&(c, t)))
+                else {
+                    continue;
+                };
+                // Whether some consistent pair closes the triangle, and whether one of
+                // accepted registrations does.
+                let mut found = (false, false);
+                for (x, a) in c_from_s.iter().filter(|(x, _)| *x != e) {
+                    for (y, b) in t_from_c.iter().filter(|(y, _)| *y != e) {
+                        let r = residual(&(*b * *a), &direct, &nodes[s].centroid, nodes[s].radius);
+                        if cfg.consistent(&r) {
+                            found = (true, found.1 || (accepted(*x) && accepted(*y)));
+                        }
+                    }
+                }
+                support.triangles += usize::from(found.0);
+                support.accepted += usize::from(found.1);
+            }
+            support
         })
         .collect()
 }
@@ -1071,19 +1137,32 @@ mod tests {
         assert!(close(&g.node("b").unwrap().component_from_map, &w[1], 1e-9));
     }
 
-    /// A tentative edge is used only when a consistent triangle supports it.
+    /// A tentative edge is used only when a consistent triangle supports it, and joins two
+    /// components only with independent support: two triangles (or one of accepted edges).
     #[test]
-    fn tentative_edges_need_a_consistent_triangle() {
+    fn tentative_edges_need_independent_triangles_to_join() {
         let w = truth();
-        let nodes = vec![node("a", 1), node("b", 2), node("c", 3), node("d", 4)];
+        // e is a second map in a's frame (pose w[0]), so a, b, e are one place.
+        let nodes = vec![
+            node("a", 1),
+            node("b", 2),
+            node("c", 3),
+            node("d", 4),
+            node("e", 5),
+        ];
         let edges = vec![
             edge("ab", "b", "a", rel(&w, 0, 1), 5.0),
+            edge("eb", "e", "b", rel(&w, 1, 0), 4.0),
+            edge("ea", "e", "a", Sim3::identity(), 3.0),
             tentative(edge("bc", "c", "b", rel(&w, 1, 2), 0.5)),
             tentative(edge("ca", "c", "a", rel(&w, 0, 2), 0.5)),
+            tentative(edge("ce", "c", "e", rel(&w, 0, 2), 0.5)),
             // d has only one tentative edge: nothing confirms it.
             tentative(edge("da", "d", "a", Sim3::from_scale(2.0), 0.5)),
         ];
         let g = build(&nodes, &edges, &[], &GraphOptions::default());
+        let support: Vec<usize> = g.edges.iter().map(|e| e.support).collect();
+        assert_eq!(&support[3..6], &[2, 2, 2], "{:?}", g.edges);
         let st: Vec<_> = g.edges.iter().map(|e| e.status).collect();
         assert_eq!(
             st,
@@ -1091,16 +1170,111 @@ mod tests {
                 EdgeStatus::Tree,
                 EdgeStatus::Tree,
                 EdgeStatus::Loop,
+                EdgeStatus::Tree,
+                EdgeStatus::Loop,
+                EdgeStatus::Loop,
                 EdgeStatus::Unconfirmed
             ]
         );
         assert_eq!(g.components.len(), 2);
         assert_eq!(g.node("d").unwrap().component_id, "d");
         assert!(close(&g.node("c").unwrap().component_from_map, &w[2], 1e-9));
+        // Without e, c's two tentative edges form one triangle with a tentative side each:
+        // not evidence enough to join (the false merge of two places that looks like this).
+        let one_triangle = [edges[0].clone(), edges[3].clone(), edges[4].clone()];
+        let g = build(&nodes, &one_triangle, &[], &GraphOptions::default());
+        let st: Vec<_> = g.edges.iter().map(|e| e.status).collect();
+        assert_eq!(
+            st,
+            vec![
+                EdgeStatus::Tree,
+                EdgeStatus::Unconfirmed,
+                EdgeStatus::Unconfirmed
+            ]
+        );
+        assert!(
+            g.edges[1].reason.contains("not independent"),
+            "{}",
+            g.edges[1].reason
+        );
+        assert_eq!(g.node("c").unwrap().component_id, "c");
+        // ... but when c is in the component already, one triangle lets it close a cycle.
+        let mut with_ac = one_triangle.to_vec();
+        with_ac.push(edge("ca2", "c", "a", rel(&w, 0, 2), 3.0));
+        let g = build(&nodes, &with_ac, &[], &GraphOptions::default());
+        let st: Vec<_> = g.edges.iter().map(|e| e.status).collect();
+        assert_eq!(
+            st,
+            vec![
+                EdgeStatus::Tree,
+                EdgeStatus::Loop,
+                EdgeStatus::Loop,
+                EdgeStatus::Tree
+            ]
+        );
         // Without the right edge b–a, the two tentative ones form no triangle.
-        let g = build(&nodes, &edges[1..], &[], &GraphOptions::default());
+        let g = build(&nodes, &edges[3..], &[], &GraphOptions::default());
         assert!(g.edges.iter().all(|e| e.status == EdgeStatus::Unconfirmed));
-        assert_eq!(g.components.len(), 4);
+        assert_eq!(g.components.len(), 5);
+    }
+
+    /// Two registrations of one map onto one component, each 3° off the truth on either side
+    /// (6° apart: beyond the 5° cycle threshold, within twice it), support each other: the map
+    /// joins, both are used, and the averaged pose lies between them. 20° apart they are an
+    /// ambiguous placement and the map stays alone.
+    #[test]
+    fn placements_within_twice_the_thresholds_agree_and_are_averaged() {
+        let w = truth();
+        let nodes = vec![node("a", 1), node("b", 2), node("c", 3)];
+        let ab = edge("ab", "b", "a", rel(&w, 0, 1), 0.9);
+        let pair = |deg: f64| {
+            [
+                ab.clone(),
+                edge("ca", "c", "a", turned(rel(&w, 0, 2), deg), 0.6),
+                edge(
+                    "cb",
+                    "c",
+                    "b",
+                    rel(&w, 1, 0) * turned(rel(&w, 0, 2), -deg),
+                    0.58,
+                ),
+            ]
+        };
+        let g = build(&nodes, &pair(3.0), &[], &GraphOptions::default());
+        let st: Vec<_> = g.edges.iter().map(|e| e.status).collect();
+        assert_eq!(
+            st,
+            vec![EdgeStatus::Tree, EdgeStatus::Tree, EdgeStatus::Loop],
+            "{:?}",
+            g.edges
+        );
+        assert!(g.components[0].averaged);
+        let c = g.node("c").unwrap().component_from_map;
+        let err = (c.rotation.inverse() * w[2].rotation).angle().to_degrees();
+        assert!(err < 1.0, "averaged between the two: {err}°");
+        // Evidence (a rejected registration) 6° away agrees too.
+        let [ab2, ca, cb] = pair(3.0);
+        let g = build(&nodes, &[ab2, ca], &[cb], &GraphOptions::default());
+        assert_eq!(g.edges[1].status, EdgeStatus::Tree, "{}", g.edges[1].reason);
+        // 20° apart: an ambiguous placement.
+        let g = build(&nodes, &pair(10.0), &[], &GraphOptions::default());
+        let st: Vec<_> = g.edges.iter().map(|e| e.status).collect();
+        assert_eq!(
+            st,
+            vec![
+                EdgeStatus::Tree,
+                EdgeStatus::Contradicted,
+                EdgeStatus::Contradicted
+            ]
+        );
+        assert_eq!(g.node("c").unwrap().component_id, "c");
+        // With the old tolerance (1) the 6° pair is ambiguous as well.
+        let strict = GraphOptions {
+            conflict_tolerance: 1.0,
+            ..GraphOptions::default()
+        };
+        let g = build(&nodes, &pair(3.0), &[], &strict);
+        assert_eq!(g.edges[1].status, EdgeStatus::Contradicted);
     }
 
     /// A loop closure tightens a component and nothing else: it joins no components (here
