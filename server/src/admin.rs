@@ -180,11 +180,12 @@ async fn command(store: &Store, cmd: AdminCommand) -> anyhow::Result<()> {
                 println!("violation: {b}");
             }
             println!(
-                "checked {} maps, {} registrations, {} jobs: {} violations",
+                "checked {} maps, {} registrations, {} jobs: {} violations ({} damaged maps)",
                 checked.maps,
                 checked.registrations,
                 checked.jobs,
-                bad.len()
+                bad.len(),
+                checked.damaged_maps
             );
             anyhow::ensure!(bad.is_empty(), "the store has {} violations", bad.len());
         }
@@ -216,13 +217,25 @@ async fn checked_copy(path: &Path) -> anyhow::Result<String> {
     let result = copy.check().await;
     copy.close().await;
     let (bad, checked) = result?;
+    // A damaged map row (one map's geometry) is named and carried: it does not make the copy
+    // unusable for every other map. A violation of the store's own is fatal.
+    let damaged_only = checked.only_damaged_maps(&bad);
     for b in &bad {
-        println!("violation: {b}");
+        let kind = if damaged_only { "damaged" } else { "violation" };
+        println!("{kind}: {b}");
     }
-    anyhow::ensure!(bad.is_empty(), "the backup has {} violations", bad.len());
+    anyhow::ensure!(damaged_only, "the backup has {} violations", bad.len());
     let bytes = std::fs::metadata(path).map_or(0, |m| m.len());
+    let verdict = if bad.is_empty() {
+        "no violations".to_string()
+    } else {
+        format!(
+            "{} damaged maps (named above; every other map is sound)",
+            checked.damaged_maps
+        )
+    };
     Ok(format!(
-        "{} maps, {} registrations, {} jobs, {bytes} bytes, no violations",
+        "{} maps, {} registrations, {} jobs, {bytes} bytes, {verdict}",
         checked.maps, checked.registrations, checked.jobs
     ))
 }

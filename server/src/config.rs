@@ -145,7 +145,8 @@ impl HttpConfig {
 
 /// What one tenant may hold and ask for. Past a bound its requests get 429 /
 /// RESOURCE_EXHAUSTED with Retry-After, naming the key; other tenants are not affected. (Queued
-/// jobs per tenant are bounded by `jobs.tenant_queue_capacity`.)
+/// registration requests per tenant are bounded by `jobs.tenant_queue_capacity`; automatic
+/// merge jobs by `max_maps` times `merge.all_candidates_up_to` / `merge.top_k`.)
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
 pub struct QuotaConfig {
@@ -234,10 +235,12 @@ impl Default for Limits {
 pub struct JobsConfig {
     /// Worker threads; absent: the number of CPU cores. 0 runs no job (queue only).
     pub workers: Option<usize>,
-    /// Queued jobs beyond which new registration requests get 429 / RESOURCE_EXHAUSTED.
+    /// Queued registration requests beyond which new ones get 429 / RESOURCE_EXHAUSTED.
+    /// Automatic merge jobs (`JobKind::Merge`) neither count nor are refused: an upload is
+    /// never turned away because other maps are still merging.
     pub queue_capacity: usize,
-    /// Queued jobs of one tenant beyond which its registration requests and uploads with
-    /// automatic merging get 429 (above `queue_capacity` it is `queue_capacity`).
+    /// Queued registration requests of one tenant beyond which its new ones get 429 (above
+    /// `queue_capacity` it is `queue_capacity`).
     pub tenant_queue_capacity: usize,
     /// Seconds a synchronous register request waits for its job.
     pub sync_timeout_s: f64,

@@ -113,6 +113,8 @@ pub enum IngestError {
     Invalid(String),
     #[error("map has {got} points, more than limits.max_points = {limit}")]
     TooManyPoints { got: u64, limit: u64 },
+    #[error("invalid upload: {0}")]
+    Unrepresentable(#[from] crate::store::codec::Unrepresentable),
 }
 
 impl From<IngestError> for ApiError {
@@ -241,6 +243,7 @@ pub fn parse(
             limit: max_points,
         });
     }
+    crate::store::codec::representable(&cloud)?;
     Ok((cloud, format))
 }
 

@@ -214,7 +214,7 @@ impl Drop for Server {
 }
 
 /// Runs `colabsfm admin --data-dir DIR ARGS...` to its end.
-fn run_admin(dir: &Path, args: &[&str]) -> std::process::Output {
+pub(crate) fn run_admin(dir: &Path, args: &[&str]) -> std::process::Output {
     Command::new(BIN)
         .arg("admin")
         .args(store_flags(dir))

@@ -6,8 +6,8 @@ use tonic::transport::Channel;
 
 use crate::harness::{
     admin, admin_fails, authed, graph, http, json, key, map, map_ids, merge_jobs, metric_value,
-    metrics_text, next_event, ply, pose, postgres, register_json, sqlite_only, upload_grpc,
-    upload_rest, wait_job, Server,
+    metrics_text, next_event, ply, pose, postgres, register_json, run_admin, sqlite_only,
+    upload_grpc, upload_rest, wait_job, Server,
 };
 
 /// A full queue answers 429 with Retry-After / RESOURCE_EXHAUSTED; WatchGraph streams changes;
@@ -169,11 +169,13 @@ fn logs_off_a_terminal_have_no_colour_codes() {
     assert!(!log.contains('\u{1b}'), "colour codes in the log:\n{log:?}");
 }
 
-/// Automatic merge jobs count against the queue: an upload whose jobs do not fit is refused
-/// with 429 and not stored; one tenant's share of the queue leaves room for the others; a
-/// server with automatic merging off refuses `auto_merge=true`.
+/// Automatic merge jobs are the server's backlog: with a queue of 4 (3 per tenant) and no
+/// worker draining it, eight uploads that fan out 0 + 1 + … + 7 = 28 merge jobs are all
+/// accepted, none answered 429, every job queued as kind `merge`. Requested registrations keep
+/// the queue's bounds to themselves: the tenant's share (3), then the whole queue (4), then 429
+/// naming the bound — untouched by the 28 merges.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn merge_jobs_and_tenants_share_the_queue_bounds() {
+async fn uploads_are_never_refused_for_merge_backlog() {
     let dir = tempfile::tempdir().expect("tempdir");
     let k = key(dir.path(), "acme", false);
     let other = key(dir.path(), "globex", false);
@@ -188,45 +190,57 @@ async fn merge_jobs_and_tenants_share_the_queue_bounds() {
     let c = http();
     let mut g = s.grpc().await;
     let small = |seed: u64| map(seed, pose(seed as usize)).select(&(0..300).collect::<Vec<_>>());
-    // 0 + 1 + 2 merge jobs: three uploads fill the tenant's share of 3 ...
-    for (i, name) in ["a", "b", "c"].iter().enumerate() {
-        let m = upload_grpc(&mut g, &k, name, &small(i as u64 + 1), true)
-            .await
-            .expect("upload");
-        assert_eq!(m.merge_job_ids.len(), i, "{name}");
+    let mut first = None;
+    for i in 0..8u64 {
+        let name = format!("m{i}");
+        let m = if i % 2 == 0 {
+            upload_grpc(&mut g, &k, &name, &small(i + 1), true)
+                .await
+                .expect("upload over gRPC")
+        } else {
+            let r = upload_rest(&c, &s, &k, &format!("name={name}"), ply(&small(i + 1))).await;
+            assert_eq!(r.status(), 201, "{name}");
+            let m = json(r).await;
+            pb::Map {
+                id: m["id"].as_str().expect("id").to_string(),
+                merge_job_ids: merge_jobs(&m),
+                ..Default::default()
+            }
+        };
+        assert_eq!(m.merge_job_ids.len(), i as usize, "{name}");
+        first.get_or_insert(m.id);
     }
-    // ... so a fourth, which needs 3 more, is refused and not stored.
-    let st = upload_grpc(&mut g, &k, "d", &small(4), true)
-        .await
-        .expect_err("over the tenant's share");
-    assert_eq!(st.code(), tonic::Code::ResourceExhausted);
-    assert!(
-        st.message().contains("jobs.tenant_queue_capacity"),
-        "{}",
-        st.message()
-    );
-    let maps = json(
-        c.get(s.http("/maps"))
+    let jobs = json(
+        c.get(s.http("/jobs?state=queued&page_size=100"))
             .bearer_auth(&k)
             .send()
             .await
             .expect("list"),
     )
     .await;
-    assert_eq!(maps["maps"].as_array().map(Vec::len), Some(3), "{maps}");
-    // Without merging it is stored.
-    upload_grpc(&mut g, &k, "d", &small(4), false)
-        .await
-        .expect("upload without merging");
+    let queued = jobs["jobs"].as_array().expect("jobs");
+    assert_eq!(queued.len(), 28, "{jobs}");
+    assert!(queued.iter().all(|j| j["kind"] == "merge"), "{jobs}");
 
-    // Another tenant still has room in the queue (one job of the 4).
-    let x = upload_grpc(&mut g, &other, "x", &small(5), false)
+    // Requested registrations: the tenant's share of 3 ...
+    let a = first.expect("a map");
+    let body = serde_json::json!({"source_map_id": a, "target_map_id": a, "async": true});
+    for _ in 0..3 {
+        assert_eq!(register_json(&c, &s, &k, &body).await.status(), 202);
+    }
+    let r = register_json(&c, &s, &k, &body).await;
+    assert_eq!(r.status(), 429);
+    assert!(r
+        .text()
+        .await
+        .expect("body")
+        .contains("jobs.tenant_queue_capacity"));
+    // ... and another tenant has the last place of the 4.
+    let x = upload_grpc(&mut g, &other, "x", &small(9), false)
         .await
         .expect("upload");
     let body = serde_json::json!({"source_map_id": x.id, "target_map_id": x.id, "async": true});
-    let r = register_json(&c, &s, &other, &body).await;
-    assert_eq!(r.status(), 202);
-    // Now the whole queue is full.
+    assert_eq!(register_json(&c, &s, &other, &body).await.status(), 202);
     let r = register_json(&c, &s, &other, &body).await;
     assert_eq!(r.status(), 429);
     let text = r.text().await.expect("body");
@@ -362,6 +376,74 @@ async fn backup_while_serving_and_restore_elsewhere() {
     assert!(over.contains("move the old database away"), "{over}");
 
     serves_the_backup(&c, restored.path(), &k, ids, &before).await;
+}
+
+/// A map row whose geometry no longer decodes (written before uploads were checked, or damaged
+/// on disk) is named by `admin check` (exit 1) and carried by `admin backup` and `admin
+/// restore`, which succeed for everyone else: the restored store serves the other maps.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_damaged_map_row_does_not_poison_backup_and_restore() {
+    if sqlite_only("a_damaged_map_row_does_not_poison_backup_and_restore") {
+        return;
+    }
+    let dir = tempfile::tempdir().expect("tempdir");
+    let k = key(dir.path(), "acme", false);
+    let s = Server::start(dir.path(), &[]);
+    let c = http();
+    let (ids, _) = two_merged_maps(&c, &s, &k).await;
+    let r = upload_rest(
+        &c,
+        &s,
+        &k,
+        "name=bad&auto_merge=false",
+        ply(&map(2, pose(2))),
+    )
+    .await;
+    assert_eq!(r.status(), 201);
+    let bad = json(r).await["id"].as_str().expect("id").to_string();
+    let url = format!("sqlite://{}", dir.path().join("colabsfm.db").display());
+    let pool = sqlx::SqlitePool::connect(&url)
+        .await
+        .expect("open the store");
+    sqlx::query("UPDATE maps SET cloud = x'0102' WHERE id = ?")
+        .bind(&bad)
+        .execute(&pool)
+        .await
+        .expect("damage one row");
+    pool.close().await;
+    drop(s);
+
+    let out = run_admin(dir.path(), &["check"]);
+    assert!(!out.status.success());
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        text.contains(&bad) && text.contains("1 damaged maps"),
+        "{text}"
+    );
+
+    let backups = tempfile::tempdir().expect("tempdir");
+    let file = backups.path().join("colabsfm-backup.db");
+    let file_arg = file.to_str().expect("utf8 path");
+    let (out, _) = admin(dir.path(), &["backup", "--out", file_arg]);
+    assert!(out.contains(&format!("damaged: map {bad}")), "{out}");
+    assert!(
+        out.contains("3 maps") && out.contains("1 damaged maps"),
+        "{out}"
+    );
+    let restored = tempfile::tempdir().expect("tempdir");
+    let (out, _) = admin(restored.path(), &["restore", "--from", file_arg]);
+    assert!(out.contains(&format!("damaged: map {bad}")), "{out}");
+    assert!(out.contains("restored"), "{out}");
+    let s = Server::start(restored.path(), &[]);
+    for id in &ids {
+        let r = c
+            .get(s.http(&format!("/maps/{id}/points.ply")))
+            .bearer_auth(&k)
+            .send()
+            .await
+            .expect("answered");
+        assert_eq!(r.status(), 200, "map {id} of the restored store");
+    }
 }
 
 /// Uploads two overlapping maps to `s` and waits for their merge: their ids and the graph.

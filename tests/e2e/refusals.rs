@@ -76,6 +76,27 @@ async fn bad_input_is_refused_cleanly() {
         .expect_err("empty refused");
     assert_eq!(st.code(), tonic::Code::InvalidArgument, "{st:?}");
 
+    // Double coordinates the store cannot keep within its precision: a vertex beyond ±1e30
+    // (1e39, 1e300, ±1.7e308: finite doubles, infinite as the store's 32-bit offsets) and a
+    // cloud so small that its points would collapse into one (3 000 points × 1e-300).
+    for far in [1e39, 1e300, 1.7e308, -1.7e308] {
+        let mut points: Vec<[f64; 3]> = small.points().iter().map(|p| [p.x, p.y, p.z]).collect();
+        points[7] = [far, 0.5, 0.5];
+        let r = upload_rest(&c, &s, &k, "name=far", double_ply(&points)).await;
+        assert_eq!(r.status(), 400, "{far}");
+        let m = error_message(r).await;
+        assert!(m.contains("vertex 7 "), "{far}: {m}");
+    }
+    let tiny: Vec<[f64; 3]> = (0..3000)
+        .map(|i| {
+            let t = i as f64;
+            [1e-300 * t.sin(), 1e-300 * t.cos(), 1e-300 * (0.1 * t).sin()]
+        })
+        .collect();
+    let r = upload_rest(&c, &s, &k, "name=tiny", double_ply(&tiny)).await;
+    assert_eq!(r.status(), 400);
+    assert!(error_message(r).await.contains("collapse"));
+
     // Oversized upload: 413 / RESOURCE_EXHAUSTED naming the limit.
     let big_cloud = {
         let s = scene();
@@ -492,4 +513,20 @@ async fn early_refusals_reach_a_client_still_sending() {
         assert!(msg.contains(says), "{query}: {msg}");
     }
     assert!(map_ids(&c, &s, &k).await.is_empty());
+}
+
+/// A binary little-endian PLY of `points` with `property double` coordinates.
+fn double_ply(points: &[[f64; 3]]) -> Vec<u8> {
+    let mut out = format!(
+        "ply\nformat binary_little_endian 1.0\nelement vertex {}\nproperty double x\n\
+         property double y\nproperty double z\nend_header\n",
+        points.len()
+    )
+    .into_bytes();
+    for p in points {
+        for c in p {
+            out.extend_from_slice(&c.to_le_bytes());
+        }
+    }
+    out
 }

@@ -388,8 +388,9 @@ impl AppState {
 
     /// Queues registrations of a new map against candidate maps of its tenant: all of them
     /// while there are at most `merge.all_candidates_up_to`, else the `merge.top_k` nearest by
-    /// global descriptor. All of them or none: when they do not fit under the queue's bounds
-    /// (`jobs.queue_capacity`, `jobs.tenant_queue_capacity`) the answer is 429.
+    /// global descriptor. They are the server's backlog ([`JobKind::Merge`]): never refused for
+    /// a full queue, so an upload that storage and the per-upload limits allow is accepted
+    /// however many other maps are still merging.
     async fn queue_auto_merge(
         &self,
         p: &Principal,
@@ -440,15 +441,19 @@ impl AppState {
             .store
             .enqueue_jobs(
                 &p.tenant_id,
-                JobKind::Register,
+                JobKind::Merge,
                 &requests,
                 self.config.jobs.max_attempts,
-                Some(self.config.jobs.capacity()),
+                None,
             )
             .await?
         {
             Enqueued::Job(jobs) => jobs.into_iter().map(|j| j.id).collect(),
-            Enqueued::Full { capacity, bound } => return Err(self.queue_full(capacity, bound)),
+            Enqueued::Full { .. } => {
+                return Err(ApiError::Internal(
+                    "an unbounded enqueue was refused as full".into(),
+                ))
+            }
         };
         if !ids.is_empty() {
             self.queue_notify.notify_waiters();

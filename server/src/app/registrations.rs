@@ -153,6 +153,12 @@ impl AppState {
                             self.config.limits.max_points
                         )));
                     }
+                    crate::store::codec::representable(&c).map_err(|e| {
+                        ApiError::InvalidArgument(format!(
+                            "{} cloud: {e}",
+                            if slot == 0 { "source" } else { "target" }
+                        ))
+                    })?;
                     clouds.push((slot as i64, c));
                 }
             }

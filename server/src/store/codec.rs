@@ -56,6 +56,85 @@ pub enum CodecError {
     Cloud(#[from] CloudError),
 }
 
+/// A point that version 2 cannot hold within its stated error bound.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error(
+    "vertex {index} ({x:e}, {y:e}, {z:e}) cannot be stored within the store's precision: \
+     coordinates must stay within ±{MAX_COORDINATE:e} and a cloud's extent must not be so small \
+     that its points collapse (32-bit offsets from the bounding box's centre, error at most \
+     2^-23 of the largest half-extent)"
+)]
+pub struct Unrepresentable {
+    /// Index of the first offending point (the order of the upload's vertices / 3D points).
+    pub index: usize,
+    pub x: f64,
+    pub y: f64,
+    pub z: f64,
+}
+
+/// The largest coordinate magnitude a stored cloud may have (map units): 1e30, far beyond any
+/// map (the Earth's ECEF radius is ~6.4e6 m) and well inside f32's range, so an offset from the
+/// bounding box's centre never overflows.
+pub const MAX_COORDINATE: f64 = 1e30;
+
+/// The midpoint of `lo` and `hi`, without overflowing for values near `f64::MAX`.
+fn centre(lo: f64, hi: f64) -> f64 {
+    0.5 * lo + 0.5 * hi
+}
+
+/// Checks that [`encode`] keeps every point of `cloud` within version 2's stated error bound
+/// (module docs), so that what is stored reads back as the same cloud: the first point that it
+/// would not keep is the error. Refused: a coordinate beyond ±[`MAX_COORDINATE`] (its offset
+/// would overflow f32, or lose all precision), and a cloud whose offsets underflow f32 (an
+/// extent of ~1e-38 or less: the points would read back as one). O(n), no allocation.
+pub fn representable(cloud: &PointCloud) -> Result<(), Unrepresentable> {
+    let points = cloud.points();
+    let bad = |i: usize| {
+        let p = points[i];
+        Unrepresentable {
+            index: i,
+            x: p.x,
+            y: p.y,
+            z: p.z,
+        }
+    };
+    if let Some(i) = points
+        .iter()
+        .position(|p| p.iter().any(|c| c.abs() > MAX_COORDINATE))
+    {
+        return Err(bad(i));
+    }
+    if points
+        .iter()
+        .all(|p| p.iter().all(|&c| f64::from(c as f32) == c))
+    {
+        return Ok(()); // stored exactly
+    }
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    for p in points {
+        for a in 0..3 {
+            lo[a] = lo[a].min(p[a]);
+            hi[a] = hi[a].max(p[a]);
+        }
+    }
+    let origin: [f64; 3] = std::array::from_fn(|a| centre(lo[a], hi[a]));
+    let half = (0..3)
+        .map(|a| 0.5 * hi[a] - 0.5 * lo[a])
+        .fold(0.0_f64, f64::max);
+    let tolerance = half * f64::powi(2.0, -23);
+    match points.iter().position(|p| {
+        (0..3).any(|a| {
+            let offset = p[a] - origin[a];
+            let stored = f64::from(offset as f32);
+            !(stored.is_finite() && (stored - offset).abs() <= tolerance)
+        })
+    }) {
+        Some(i) => Err(bad(i)),
+        None => Ok(()),
+    }
+}
+
 /// Encodes the cloud as version 2. Clouds of more than `u32::MAX` points or distinct
 /// viewpoints (beyond any configurable limit) fall back to version 1.
 pub fn encode(cloud: &PointCloud) -> Vec<u8> {
@@ -246,7 +325,7 @@ fn encode_v2(cloud: &PointCloud) -> Option<Vec<u8>> {
     let origin: [f64; 3] = if exact {
         [0.0; 3]
     } else {
-        std::array::from_fn(|a| 0.5 * (lo[a] + hi[a]))
+        std::array::from_fn(|a| centre(lo[a], hi[a]))
     };
     let mut payload = Vec::with_capacity(24 + 24 * table.len() + 18 * n);
     for c in origin {
@@ -613,6 +692,50 @@ mod tests {
             }
             _ => panic!("normals lost or invented"),
         }
+    }
+
+    /// `map(3000, 20, ..)` scaled about the origin by `factor`, plus a far vertex if given.
+    fn scaled(factor: f64, far: Option<f64>) -> PointCloud {
+        let c = map(3000, 20, false, 9);
+        let mut points: Vec<Point3<f64>> = c.points().iter().map(|p| p * factor).collect();
+        let mut viewpoints: Vec<Point3<f64>> = c.viewpoints().iter().map(|p| p * factor).collect();
+        if let Some(x) = far {
+            points[1234] = Point3::new(x, 0.5, 0.5);
+            viewpoints[1234] = Point3::new(0.0, 0.0, 0.0);
+        }
+        PointCloud::new(points, viewpoints, None).unwrap()
+    }
+
+    /// A coordinate beyond ±1e30 (the f64 values 1e39, 1e300, ±1.7e308 of a double PLY) and a
+    /// cloud whose extent underflows f32 offsets (1e-50, 1e-300 of a map) are refused, naming
+    /// the first vertex the encoder would not keep; ordinary maps at any realistic scale pass,
+    /// and what passes reads back within the bound.
+    #[test]
+    fn only_clouds_the_encoder_keeps_are_representable() {
+        for x in [1e39, 1e300, 1.7e308, -1.7e308] {
+            let err = representable(&scaled(1.0, Some(x))).unwrap_err();
+            assert_eq!(err.index, 1234, "{x}");
+            assert!(err.to_string().starts_with("vertex 1234 "), "{err}");
+        }
+        for factor in [1e-50, 1e-300] {
+            let c = scaled(factor, None);
+            let err = representable(&c).unwrap_err();
+            assert!(err.to_string().contains("collapse"), "{err}");
+            // What the check refuses is exactly what would collapse.
+            let back = decode(&encode(&c)).unwrap();
+            let distinct: std::collections::HashSet<[u64; 3]> = back
+                .points()
+                .iter()
+                .map(|p| [p.x.to_bits(), p.y.to_bits(), p.z.to_bits()])
+                .collect();
+            assert!(distinct.len() < 10, "{factor}: {} distinct", distinct.len());
+        }
+        for factor in [1e-20, 1e-6, 1.0, 1e6, 1e20] {
+            let c = scaled(factor, None);
+            representable(&c).unwrap_or_else(|e| panic!("{factor}: {e}"));
+            assert_close(&c, &decode(&encode(&c)).unwrap());
+        }
+        representable(&scaled(1.0, Some(9.9e29))).unwrap();
     }
 
     #[test]

@@ -323,7 +323,7 @@ stored_text!(
     JobState::Done,
     JobState::Failed
 );
-stored_text!(JobKind, JobKind::Register);
+stored_text!(JobKind, JobKind::Register, JobKind::Merge);
 
 /// Where a job is in its life: `Queued → Running → Done | Failed` (a failed attempt with
 /// attempts left, or an expired lease, goes back to `Queued`).
@@ -367,14 +367,23 @@ impl JobState {
 /// What a job does.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum JobKind {
-    /// Registers two maps or inline clouds (request: [`crate::app::RegisterJob`]).
+    /// A requested registration of two maps or inline clouds (request:
+    /// [`crate::app::RegisterJob`]). Queued within the queue's bounds (`jobs.queue_capacity`,
+    /// `jobs.tenant_queue_capacity`), else refused with 429.
     Register,
+    /// An automatic merge registration of a new map against one candidate (the same request,
+    /// origin `auto`): the server's own backlog. Never refused and not counted against the
+    /// queue's bounds, so an upload is never turned away because other maps are still merging;
+    /// it is bounded by the map quota instead (at most `merge.all_candidates_up_to` or
+    /// `merge.top_k` jobs per stored map).
+    Merge,
 }
 
 impl JobKind {
     pub fn as_str(self) -> &'static str {
         match self {
             JobKind::Register => "register",
+            JobKind::Merge => "merge",
         }
     }
 }
@@ -518,6 +527,18 @@ pub struct Checked {
     pub maps: u64,
     pub registrations: u64,
     pub jobs: u64,
+    /// Violations that are one map's own geometry (it does not decode, its object is missing,
+    /// or its point count differs): the row is damaged, every other row is unaffected. The
+    /// rest of the violations are the store's own (integrity, foreign keys, job invariants).
+    pub damaged_maps: u64,
+}
+
+impl Checked {
+    /// Whether every violation of `bad` is a damaged map row: the copy is usable for every
+    /// other map (`admin backup` and `admin restore` carry on, naming the damaged rows).
+    pub fn only_damaged_maps(&self, bad: &[String]) -> bool {
+        bad.len() as u64 == self.damaged_maps
+    }
 }
 
 /// Outcome of [`Store::insert_map`].
@@ -1074,14 +1095,19 @@ impl Store {
                     Ok(b) => b,
                     Err(e @ (StoreError::Corrupt(_) | StoreError::Objects(_))) => {
                         bad.push(format!("map {id}: {e}"));
+                        checked.damaged_maps += 1;
                         continue;
                     }
                     Err(e) => return Err(e),
                 };
-                match codec::decode(&blob) {
-                    Ok(c) if c.len() as i64 == n => {}
-                    Ok(c) => bad.push(format!("map {id}: {} points stored, {n} recorded", c.len())),
-                    Err(e) => bad.push(format!("map {id}: geometry does not decode: {e}")),
+                let damage = match codec::decode(&blob) {
+                    Ok(c) if c.len() as i64 == n => None,
+                    Ok(c) => Some(format!("map {id}: {} points stored, {n} recorded", c.len())),
+                    Err(e) => Some(format!("map {id}: geometry does not decode: {e}")),
+                };
+                if let Some(d) = damage {
+                    bad.push(d);
+                    checked.damaged_maps += 1;
                 }
             }
         });
@@ -1811,15 +1837,18 @@ impl Store {
         // why), and takes the queue's advisory lock first, as its statements do not lock the
         // table they count.
         // Parameters: $1 id, $2 tenant, $3 kind, $4 request, $5 max attempts, $6 now, and in
-        // the first insert $7 the batch size, $8 the total bound, $9 the tenant's bound.
+        // the first insert $7 the batch size, $8 the total bound, $9 the tenant's bound. The
+        // bounds count queued jobs of the batch's kind: automatic merges (`JobKind::Merge`,
+        // enqueued without bounds) never crowd out requested registrations.
         let (first, rest) = match self.backend() {
             Backend::Sqlite => (
                 "INSERT INTO jobs (id, tenant_id, kind, state, request, attempts, max_attempts, \
                  created_at, updated_at) \
                  SELECT $1, $2, $3, 'queued', $4, 0, $5, $6, $6 \
-                 WHERE (SELECT COUNT(*) FROM jobs WHERE state = 'queued') + $7 <= $8 \
-                 AND (SELECT COUNT(*) FROM jobs WHERE state = 'queued' AND tenant_id = $2) \
-                 + $7 <= $9",
+                 WHERE (SELECT COUNT(*) FROM jobs WHERE state = 'queued' AND kind = $3) \
+                 + $7 <= $8 \
+                 AND (SELECT COUNT(*) FROM jobs WHERE state = 'queued' AND kind = $3 \
+                      AND tenant_id = $2) + $7 <= $9",
                 "INSERT INTO jobs (id, tenant_id, kind, state, request, attempts, max_attempts, \
                  created_at, updated_at) VALUES ($1, $2, $3, 'queued', $4, 0, $5, $6, $6)",
             ),
@@ -1829,9 +1858,10 @@ impl Store {
                  SELECT $1, $2, $3, 'queued', $4, 0, $5, $6, $6, \
                  convert_from($4, 'UTF8')::jsonb ->> 'source_map_id', \
                  convert_from($4, 'UTF8')::jsonb ->> 'target_map_id' \
-                 WHERE (SELECT COUNT(*) FROM jobs WHERE state = 'queued') + $7 <= $8 \
-                 AND (SELECT COUNT(*) FROM jobs WHERE state = 'queued' AND tenant_id = $2) \
-                 + $7 <= $9",
+                 WHERE (SELECT COUNT(*) FROM jobs WHERE state = 'queued' AND kind = $3) \
+                 + $7 <= $8 \
+                 AND (SELECT COUNT(*) FROM jobs WHERE state = 'queued' AND kind = $3 \
+                      AND tenant_id = $2) + $7 <= $9",
                 "INSERT INTO jobs (id, tenant_id, kind, state, request, attempts, max_attempts, \
                  created_at, updated_at, source_map_id, target_map_id) \
                  VALUES ($1, $2, $3, 'queued', $4, 0, $5, $6, $6, \
@@ -1904,8 +1934,10 @@ impl Store {
 
     /// Claims a queued job (or a running one whose lease expired): marks it running with a
     /// lease until `now + lease` and counts the attempt. Fair between tenants: the job of the
-    /// tenant with the fewest jobs running now, then the oldest, so one tenant's flood does not
-    /// starve another's request.
+    /// tenant with the fewest jobs running now; among those, of the tenant served longest ago
+    /// (the smallest latest `claim_seq`: round-robin over tenants with queued work, also when
+    /// a single worker leaves none running between claims); then the oldest job. One tenant's
+    /// backlog of N jobs delays another tenant's job by at most one job per worker.
     ///
     /// A running job whose lease expired after its last attempt (its process died each time:
     /// a job that crashes the server is not retried forever) becomes failed instead.
@@ -1919,12 +1951,15 @@ impl Store {
             ($lock:literal) => {
                 concat!(
                     "UPDATE jobs SET state = 'running', lease_until = $1, \
-                     attempts = attempts + 1, updated_at = $2 \
+                     attempts = attempts + 1, updated_at = $2, \
+                     claim_seq = (SELECT COALESCE(MAX(claim_seq), 0) + 1 FROM jobs) \
                      WHERE id = (SELECT j.id FROM jobs j WHERE j.state = 'queued' \
                                  OR (j.state = 'running' AND j.lease_until < $2) \
                                  ORDER BY (SELECT COUNT(*) FROM jobs r \
                                            WHERE r.tenant_id = j.tenant_id \
                                            AND r.state = 'running' AND r.lease_until >= $2), \
+                                          COALESCE((SELECT MAX(r.claim_seq) FROM jobs r \
+                                                    WHERE r.tenant_id = j.tenant_id), 0), \
                                           j.created_at, j.id LIMIT 1",
                     $lock,
                     ") RETURNING *"
@@ -2454,9 +2489,40 @@ mod tests {
                 .unwrap();
             let second = s.claim_job(lease).await.unwrap().unwrap();
             assert_eq!(second.tenant_id, b.id);
-            // Both have one running: the oldest again.
+            // Both have one running: the tenant served longest ago, A.
             let third = s.claim_job(lease).await.unwrap().unwrap();
             assert_eq!(third.tenant_id, a.id);
+        }
+    }
+
+    /// With one worker, nothing runs between claims: tenants with queued work are still served
+    /// in turn (round-robin by their latest claim), not first-in-first-out.
+    #[tokio::test]
+    async fn one_worker_serves_tenants_in_turn() {
+        for s in stores().await {
+            let a = s.create_tenant("a").await.unwrap();
+            let b = s.create_tenant("b").await.unwrap();
+            let lease = Duration::from_secs(30);
+            let flood = vec![b"{}".to_vec(); 5];
+            s.enqueue_jobs(&a.id, JobKind::Merge, &flood, 2, None)
+                .await
+                .unwrap();
+            let mut order = Vec::new();
+            for k in 0..7 {
+                if k == 1 {
+                    let two = vec![b"{}".to_vec(); 2];
+                    s.enqueue_jobs(&b.id, JobKind::Register, &two, 2, None)
+                        .await
+                        .unwrap();
+                }
+                let j = s.claim_job(lease).await.unwrap().unwrap();
+                order.push(if j.tenant_id == a.id { 'a' } else { 'b' });
+                s.fail_job(&j.id, j.attempts, "finished", false)
+                    .await
+                    .unwrap();
+            }
+            assert_eq!(order.iter().collect::<String>(), "ababaaa");
+            assert!(s.claim_job(lease).await.unwrap().is_none());
         }
     }
 
@@ -2793,8 +2859,13 @@ mod tests {
             .execute(s.sqlite_pool())
             .await
             .unwrap();
-        let (bad, _) = s.check().await.unwrap();
+        let (bad, checked) = s.check().await.unwrap();
         assert_eq!(bad.len(), 2, "{bad:?}");
+        assert_eq!(
+            checked.damaged_maps, 1,
+            "the map's row, not the job's geometry"
+        );
+        assert!(!checked.only_damaged_maps(&bad));
         assert!(
             bad[0].contains(&m.id) && bad[0].contains("does not decode"),
             "{bad:?}"
