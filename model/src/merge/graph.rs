@@ -84,6 +84,11 @@ pub struct GraphOptions {
     /// times the cycle thresholds (step 2; default 2): two right placements may each be off by
     /// up to the thresholds, so they may differ by twice them and still support each other.
     pub conflict_tolerance: f64,
+    /// A tentative edge joins two components only with at least this many consistent
+    /// triangles, or one whose other two edges are accepted registrations (step 0; default
+    /// 2: one triangle with a tentative side is not independent evidence). 1 lets any
+    /// supported tentative edge join; 0 is refused by `validate`.
+    pub tentative_join_triangles: usize,
     /// Gauss–Seidel sweeps of pose-graph averaging.
     pub averaging_iterations: usize,
     /// Cauchy scale of the robust averaging, in units of the cycle thresholds (step 4 of the
@@ -105,6 +110,7 @@ impl Default for GraphOptions {
             max_cycle_log_scale: 0.05,
             max_conflict_ratio: 0.8,
             conflict_tolerance: 2.0,
+            tentative_join_triangles: 2,
             averaging_iterations: 100,
             robust_scale: 1.0,
         }
@@ -171,6 +177,9 @@ impl GraphOptions {
                     "graph.{name} must be a non-negative number, got {v}"
                 ));
             }
+        }
+        if self.tentative_join_triangles == 0 {
+            return Err("graph.tentative_join_triangles must be at least 1".into());
         }
         Ok(())
     }
@@ -427,7 +436,10 @@ pub fn build(
     let triangles = cycle_support(nodes, &registration_ends, edges, cfg);
     let support: Vec<usize> = triangles.iter().map(|t| t.triangles).collect();
     // A tentative edge that cannot join components (step 0): after every other registration.
-    let weak = |e: usize| edges[e].kind == EdgeKind::Tentative && !triangles[e].independent();
+    let weak = |e: usize| {
+        edges[e].kind == EdgeKind::Tentative
+            && !triangles[e].independent(cfg.tentative_join_triangles)
+    };
     let mut order: Vec<usize> = (0..edges.len()).collect();
     let rank = |e: usize| match edges[e].kind {
         EdgeKind::Closure => 2,
@@ -463,10 +475,10 @@ pub fn build(
         if weak(e) && comp[s] != comp[t] {
             status[e] = EdgeStatus::Unconfirmed;
             reason[e] = format!(
-                "tentative, and one consistent triangle with a tentative side ({} in all) is \
-                 not independent evidence enough to join two components (that needs a \
-                 triangle of two accepted registrations, or two triangles)",
-                support[e]
+                "tentative, and its {} consistent triangle(s) with a tentative side are not \
+                 independent evidence enough to join two components (that needs a triangle of \
+                 two accepted registrations, or graph.tentative_join_triangles = {})",
+                support[e], cfg.tentative_join_triangles
             );
             continue;
         }
@@ -740,9 +752,9 @@ struct Support {
 
 impl Support {
     /// Evidence enough for a tentative edge to join two components: a triangle of two accepted
-    /// registrations, or two triangles (different third maps: they share no edge).
-    fn independent(&self) -> bool {
-        self.accepted > 0 || self.triangles >= 2
+    /// registrations, or `min_triangles` triangles (different third maps: they share no edge).
+    fn independent(&self, min_triangles: usize) -> bool {
+        self.accepted > 0 || self.triangles >= min_triangles
     }
 }
 
@@ -1275,6 +1287,30 @@ mod tests {
         };
         let g = build(&nodes, &pair(3.0), &[], &strict);
         assert_eq!(g.edges[1].status, EdgeStatus::Contradicted);
+    }
+
+    /// `tentative_join_triangles` 1 restores joins by any one triangle; 0 is invalid.
+    #[test]
+    fn tentative_join_triangles_is_the_bar_for_weak_joins() {
+        let w = truth();
+        let nodes = vec![node("a", 1), node("b", 2), node("c", 3)];
+        let edges = [
+            edge("ab", "b", "a", rel(&w, 0, 1), 5.0),
+            tentative(edge("bc", "c", "b", rel(&w, 1, 2), 0.5)),
+            tentative(edge("ca", "c", "a", rel(&w, 0, 2), 0.5)),
+        ];
+        let one = GraphOptions {
+            tentative_join_triangles: 1,
+            ..GraphOptions::default()
+        };
+        let g = build(&nodes, &edges, &[], &one);
+        assert_eq!(g.components.len(), 1);
+        assert!(GraphOptions {
+            tentative_join_triangles: 0,
+            ..GraphOptions::default()
+        }
+        .validate()
+        .is_err());
     }
 
     /// A loop closure tightens a component and nothing else: it joins no components (here

@@ -8,6 +8,7 @@
 pub mod cache;
 pub mod estimate;
 pub mod fpfh;
+pub mod gravity;
 pub mod matching;
 pub mod method;
 pub mod network;

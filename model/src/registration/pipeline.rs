@@ -21,9 +21,10 @@ use serde::{Deserialize, Serialize};
 use crate::geometry::cloud::PointCloud;
 use crate::geometry::transform::{Mode, Sim3};
 use crate::registration::estimate::{
-    icp, mutual_overlap, ransac, EstimateError, IcpOptions, RansacOptions,
+    icp, mutual_overlap, ransac, Dof, EstimateError, IcpOptions, RansacOptions,
 };
 use crate::registration::fpfh::{FpfhMatcher, FpfhOptions};
+use crate::registration::gravity::PairPrior;
 use crate::registration::matching::{Correspondence, MatchError, Matcher};
 use crate::registration::method::{MatcherKind, Method, ResolvedMethod, Unavailable};
 use crate::registration::network::{NetworkMatcher, NetworkOptions};
@@ -501,6 +502,60 @@ impl Registrar {
         target: &Prepared,
         opts: &RegisterOptions,
     ) -> Result<Detailed, RegisterError> {
+        self.register_prepared_with(source, target, opts, None)
+    }
+
+    /// [`Registrar::register_prepared_detailed`] with what the devices know of the two maps'
+    /// frames: with a [`PairPrior`] both clouds are levelled (up = `+z`), only a yaw, a
+    /// translation and a scale (near 1 for two metric maps, with no scale search) are
+    /// estimated between them ([`Dof::Yaw`]), and the result is carried back to the maps' own
+    /// frames. The returned normalised clouds and estimate are those of the levelled frames.
+    /// `None`: the full estimate of `opts.mode`.
+    pub fn register_prepared_with(
+        &mut self,
+        source: &Prepared,
+        target: &Prepared,
+        opts: &RegisterOptions,
+        prior: Option<&PairPrior>,
+    ) -> Result<Detailed, RegisterError> {
+        let Some(prior) = prior else {
+            return self.dispatch(source, target, opts, Dof::Full(opts.mode));
+        };
+        let _span = tracing::info_span!("gravity_aligned", metric = prior.metric).entered();
+        let clock = Clock::new();
+        let (ls, lt) = clock.time("level", || {
+            (
+                source.levelled(&prior.source_level),
+                target.levelled(&prior.target_level),
+            )
+        });
+        let mut levelled_opts = opts.clone();
+        levelled_opts.mode = prior.mode(opts.mode);
+        let dof = prior.dof(opts.mode, &opts.ransac);
+        let mut d = self.dispatch(&ls, &lt, &levelled_opts, dof)?;
+        let r = &mut d.registration;
+        r.target_from_source = prior.unlevel(&r.target_from_source);
+        for c in &mut r.candidates {
+            c.target_from_source = c.target_from_source.map(|t| prior.unlevel(&t));
+        }
+        if let Some(o) = r.other_direction.as_mut() {
+            *o = prior.unlevel(o);
+        }
+        r.mode = opts.mode;
+        let mut timings = clock.into_timings();
+        timings.append(&mut r.timings);
+        r.timings = timings;
+        Ok(d)
+    }
+
+    /// Runs the resolved method's matcher(s) with the degrees of freedom `dof`.
+    fn dispatch(
+        &mut self,
+        source: &Prepared,
+        target: &Prepared,
+        opts: &RegisterOptions,
+        dof: Dof,
+    ) -> Result<Detailed, RegisterError> {
         let method = self.resolve(opts.method)?;
         opts.validate()?;
         let mut o = opts.fpfh.clone();
@@ -513,13 +568,13 @@ impl Registrar {
                     .map_err(|e| RegisterError::InvalidOptions(e.to_string()))?;
                 let name = n.manifest().name.clone();
                 if method == ResolvedMethod::Network {
-                    return estimate_pair(n, name, source, target, opts);
+                    return estimate_pair(n, name, source, target, opts, dof);
                 }
                 let _span = tracing::info_span!("hybrid_registration").entered();
-                let classical = estimate_pair(fpfh, String::new(), source, target, opts);
+                let classical = estimate_pair(fpfh, String::new(), source, target, opts, dof);
                 let fpfh_score = classical.as_ref().map_or(0.0, |d| d.registration.score);
                 let learned = if opts.hybrid_screen.runs_network(fpfh_score) {
-                    estimate_pair(n, name.clone(), source, target, opts)
+                    estimate_pair(n, name.clone(), source, target, opts, dof)
                 } else {
                     Err(RegisterError::NoTransform(format!(
                         "not run: fpfh's score {fpfh_score:.3} is outside the screen [{}, {})",
@@ -528,7 +583,7 @@ impl Registrar {
                 };
                 hybrid(classical, learned, name)
             }
-            _ => estimate_pair(fpfh, String::new(), source, target, opts),
+            _ => estimate_pair(fpfh, String::new(), source, target, opts, dof),
         }
     }
 }
@@ -693,6 +748,8 @@ fn highest(scored: impl IntoIterator<Item = (f64, usize, Sim3)>) -> Option<(f64,
 /// act on the first attempt's normalised frames) and the stage clock.
 struct PairRun<'a> {
     opts: &'a RegisterOptions,
+    /// What the estimators may change ([`Dof::Full`] of `opts.mode`, or a yaw).
+    dof: Dof,
     ns: Normalised,
     nt: Normalised,
     clock: Clock,
@@ -704,7 +761,7 @@ impl PairRun<'_> {
     /// ICP from `init` (with ICP off it only measures the fitness); on failure the initial
     /// estimate is kept with fitness 0.
     fn refine_with(&self, init: Sim3, icp_opts: &IcpOptions) -> (Sim3, f64) {
-        refine_pair(&self.ns, &self.nt, self.opts.mode, init, icp_opts)
+        refine_pair(&self.ns, &self.nt, self.dof, init, icp_opts)
     }
 
     /// The full ICP of the chosen estimate.
@@ -719,7 +776,7 @@ impl PairRun<'_> {
     /// `<stage>/refine` are timed.
     fn verify(&self, stage: &str, candidates: &[(usize, Sim3)]) -> Option<(f64, usize, Sim3)> {
         let v = &self.opts.verify;
-        let (ns, nt, mode, quick) = (&self.ns, &self.nt, self.opts.mode, &self.quick);
+        let (ns, nt, dof, quick) = (&self.ns, &self.nt, self.dof, &self.quick);
         // In parallel over hypotheses: each score looks at only `screen_points` points.
         let screened = self.clock.time(&format!("{stage}/screen"), || {
             let mut screened: Vec<(f64, usize, Sim3)> = candidates
@@ -734,7 +791,7 @@ impl PairRun<'_> {
             screened[..screened.len().min(v.refine)]
                 .par_iter()
                 .map(|&(_, k, init)| {
-                    let (refined, _) = refine_pair(ns, nt, mode, init, quick);
+                    let (refined, _) = refine_pair(ns, nt, dof, init, quick);
                     (v.score(ns, nt, &refined, v.max_points), k, refined)
                 })
                 .collect()
@@ -774,7 +831,7 @@ impl PairRun<'_> {
         }
         let tp = self.nt.cloud.points();
         let found = self.clock.time(&format!("ransac{tag}"), || {
-            ransac(src.cloud.points(), tp, &corrs, opts.mode, &opts.ransac)
+            ransac(src.cloud.points(), tp, &corrs, self.dof, &opts.ransac)
         });
         let found = match found {
             Ok(f) if f.inliers.len() >= opts.min_inliers => f,
@@ -877,7 +934,7 @@ pub fn refine_prepared(
         enabled: true,
         ..opts.icp.clone()
     };
-    let (t, fitness) = refine_pair(&ns, &nt, opts.mode, init_n, &icp_opts);
+    let (t, fitness) = refine_pair(&ns, &nt, opts.mode.into(), init_n, &icp_opts);
     if fitness <= 0.0 {
         return None;
     }
@@ -890,7 +947,7 @@ pub fn refine_prepared(
 fn refine_pair(
     ns: &Normalised,
     nt: &Normalised,
-    mode: Mode,
+    dof: Dof,
     init: Sim3,
     icp_opts: &IcpOptions,
 ) -> (Sim3, f64) {
@@ -901,7 +958,7 @@ fn refine_pair(
         normals,
         &nt.index,
         init,
-        mode,
+        dof,
         icp_opts,
     ) {
         Ok(r) => (r.target_from_source, r.fitness),
@@ -924,6 +981,7 @@ fn estimate_pair(
     source: &Prepared,
     target: &Prepared,
     opts: &RegisterOptions,
+    dof: Dof,
 ) -> Result<Detailed, RegisterError> {
     let kind = matcher.kind();
     let _span = tracing::info_span!("register", mode = %opts.mode, method = %kind).entered();
@@ -936,6 +994,7 @@ fn estimate_pair(
     };
     let run = PairRun {
         opts,
+        dof,
         ns,
         nt,
         clock,
@@ -1186,14 +1245,28 @@ mod tests {
             }
             Err(_) => (180.0, 1.0),
         };
-        let (rot, scale) = off(&estimate_pair(&mut matcher, String::new(), &ps, &pt, &opts));
+        let (rot, scale) = off(&estimate_pair(
+            &mut matcher,
+            String::new(),
+            &ps,
+            &pt,
+            &opts,
+            opts.mode.into(),
+        ));
         assert!(
             rot > 10.0 || scale > 0.1,
             "without the search: {rot}°, scale off by {scale}"
         );
         // A retry at the factor that brings the clouds to one scale registers them.
         opts.scale_search = vec![0.5, 1.0 / relative];
-        let found = estimate_pair(&mut matcher, String::new(), &ps, &pt, &opts);
+        let found = estimate_pair(
+            &mut matcher,
+            String::new(),
+            &ps,
+            &pt,
+            &opts,
+            opts.mode.into(),
+        );
         let (rot, scale) = off(&found);
         assert!(
             rot < 1.0 && scale < 0.01,
@@ -1211,21 +1284,102 @@ mod tests {
         // A first match that is accepted skips the retries (threshold 0 accepts anything); a
         // threshold the wrong first estimate does not reach lets them run.
         opts.scale_search_accept = 0.0;
-        let _ = estimate_pair(&mut matcher, String::new(), &ps, &pt, &opts);
+        let _ = estimate_pair(
+            &mut matcher,
+            String::new(),
+            &ps,
+            &pt,
+            &opts,
+            opts.mode.into(),
+        );
         assert_eq!(matcher.calls, 4 + 1);
         opts.scale_search_accept = 0.9;
-        let (rot, scale) = off(&estimate_pair(&mut matcher, String::new(), &ps, &pt, &opts));
+        let (rot, scale) = off(&estimate_pair(
+            &mut matcher,
+            String::new(),
+            &ps,
+            &pt,
+            &opts,
+            opts.mode.into(),
+        ));
         assert_eq!(matcher.calls, 5 + 3);
         assert!(rot < 1.0 && scale < 0.01, "{rot}°, scale off by {scale}");
         // SE(3) ignores the search (one match); a bad factor is refused.
         opts.mode = Mode::Se3;
-        let _ = estimate_pair(&mut matcher, String::new(), &ps, &pt, &opts);
+        let _ = estimate_pair(
+            &mut matcher,
+            String::new(),
+            &ps,
+            &pt,
+            &opts,
+            opts.mode.into(),
+        );
         assert_eq!(matcher.calls, 8 + 1);
         opts.scale_search = vec![0.0];
         assert!(matches!(
             Registrar::classical().register_prepared(&ps, &pt, &opts),
             Err(RegisterError::InvalidOptions(m)) if m.contains("scale_search")
         ));
+    }
+
+    /// Two maps of one scene, each in its own gravity-aligned metric frame (up +y in the
+    /// source, a tilted up in the target; hints 0.7° off, scales 1 % apart): registered with
+    /// the hints, the pose is right and tilts the hinted ups onto each other; with the
+    /// source's hint wrong by 60° the yaw-only estimate cannot find the pose.
+    #[test]
+    fn gravity_hints_register_a_yaw_between_levelled_maps() {
+        use crate::registration::gravity::{DeviceFrame, PairPrior};
+        let scene = structured_scene(3000, 2);
+        let other = structured_scene(3000, 3);
+        // world: z up. source_from_world turns z to +y; target_from_world is arbitrary.
+        let source_from_world = Sim3::new(
+            1.0,
+            Rotation3::from_euler_angles(-std::f64::consts::FRAC_PI_2, 0.0, 0.9),
+            Vector3::new(1.0, 2.0, 3.0),
+        );
+        let target_from_world = Sim3::new(
+            1.01,
+            Rotation3::from_euler_angles(0.3, -0.2, 2.5),
+            Vector3::new(-4.0, 0.5, 1.0),
+        );
+        let truth = target_from_world * source_from_world.inverse();
+        let off = Rotation3::from_euler_angles(0.7f64.to_radians(), 0.0, 0.0);
+        let up = |f: &Sim3| (off * (f.rotation * Vector3::z())).into();
+        let opts = PrepareOptions::default();
+        let ps = prepare(&scene.transformed(&source_from_world), &opts).unwrap();
+        let pt = prepare(&other.transformed(&target_from_world), &opts).unwrap();
+        let hint_s = DeviceFrame::new(up(&source_from_world), true, 1.0, 0.02).unwrap();
+        let hint_t = DeviceFrame::new(up(&target_from_world), true, 1.0, 0.02).unwrap();
+        let prior = PairPrior::between(&hint_s, &hint_t);
+        let mut registrar = Registrar::classical();
+        let ropts = RegisterOptions {
+            mode: Mode::Sim3,
+            method: Method::Fpfh,
+            ..RegisterOptions::default()
+        };
+        let d = registrar
+            .register_prepared_with(&ps, &pt, &ropts, Some(&prior))
+            .expect("registers");
+        let r = &d.registration;
+        let err = rotation_error_deg(&r.target_from_source, &truth);
+        assert!(err < 3.0, "{err}°");
+        assert!((r.target_from_source.scale / 1.01 - 1.0).abs() < 0.04);
+        assert!(prior.tilt_deg(&r.target_from_source) < 1e-6);
+        assert_eq!(r.mode, Mode::Sim3);
+        assert_eq!(r.timings[0].stage, "level");
+        assert!(
+            !r.timings.iter().any(|t| t.stage.starts_with("match@")),
+            "no scale search"
+        );
+        // A wrong hint: the source's up 60° off. No yaw between the levelled frames is right.
+        let wrong = Rotation3::from_euler_angles(60f64.to_radians(), 0.0, 0.0);
+        let bad_s = DeviceFrame::new((wrong * hint_s.up).into(), true, 1.0, 0.02).unwrap();
+        let bad = PairPrior::between(&bad_s, &hint_t);
+        let found = registrar.register_prepared_with(&ps, &pt, &ropts, Some(&bad));
+        if let Ok(d) = found {
+            let err = rotation_error_deg(&d.registration.target_from_source, &truth);
+            assert!(err > 20.0, "{err}°");
+        }
     }
 
     #[test]
@@ -1237,7 +1391,8 @@ mod tests {
         let run = |matcher: &mut DecoyMatcher, hypotheses: usize| {
             let mut opts = RegisterOptions::default();
             opts.ransac.hypotheses = hypotheses;
-            let d = estimate_pair(matcher, String::new(), &ps, &pt, &opts).expect("estimate");
+            let d = estimate_pair(matcher, String::new(), &ps, &pt, &opts, opts.mode.into())
+                .expect("estimate");
             rotation_error_deg(&d.registration.target_from_source, &map_t_from_s)
         };
         // One hypothesis: the correspondences' favourite, the decoy.

@@ -111,6 +111,18 @@ pub struct Normalised {
 }
 
 impl Prepared {
+    /// The same prepared map rotated by `level_from_map` (points, viewpoints, normals and the
+    /// centroid; the unit and indices unchanged), e.g. levelled so that its up is `+z`.
+    pub fn levelled(&self, level_from_map: &nalgebra::Rotation3<f64>) -> Prepared {
+        let r = Sim3::new(1.0, *level_from_map, nalgebra::Vector3::zeros());
+        Prepared {
+            cloud: self.cloud.transformed(&r),
+            input_indices: self.input_indices.clone(),
+            centroid: r.apply(&self.centroid),
+            unit: self.unit,
+        }
+    }
+
     /// Normalises with this map's centroid and the given unit (map units per normalised unit):
     /// `x_normalised = (x_map − centroid) / unit`, applied to points and viewpoints; normals are
     /// unchanged (the rotation is the identity).

@@ -27,6 +27,7 @@ use nalgebra::{Point3, SMatrix, SVector, Vector3};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use super::dof::{Dof, ScaleRange};
 use super::EstimateError;
 use crate::geometry::spatial::KdIndex;
 use crate::geometry::transform::{Mode, Sim3};
@@ -142,18 +143,20 @@ type Vec7 = SVector<f64, 7>;
 /// `target_normals` holds one unit normal per target point, or is empty (point-to-point only);
 /// target points with a non-finite or zero normal contribute no point-to-plane term.
 /// `target_index` must be built over `target`. In [`Mode::Se3`] the scale of `init` is kept
-/// unchanged (normally 1). Errors: invalid options, empty clouds, mismatched normals or index,
-/// or an invalid `init`.
+/// unchanged (normally 1). With [`Dof::Yaw`] each step turns about `+z` only (a yaw `init`
+/// stays a yaw) and the scale stays within the range. Errors: invalid options, empty clouds,
+/// mismatched normals or index, or an invalid `init`.
 pub fn icp(
     source: &[Point3<f64>],
     target: &[Point3<f64>],
     target_normals: &[Vector3<f64>],
     target_index: &KdIndex,
     init: Sim3,
-    mode: Mode,
+    dof: impl Into<Dof>,
     opts: &IcpOptions,
 ) -> Result<IcpResult, EstimateError> {
     opts.validate()?;
+    let dof = dof.into();
     if source.is_empty() {
         return Err(EstimateError::EmptyCloud { which: "source" });
     }
@@ -176,7 +179,7 @@ pub fn icp(
         return Err(EstimateError::InvalidInit);
     }
     let _span =
-        tracing::debug_span!("icp", source = source.len(), target = target.len(), mode = %mode)
+        tracing::debug_span!("icp", source = source.len(), target = target.len(), dof = ?dof)
             .entered();
 
     let subset: Vec<Point3<f64>> =
@@ -190,7 +193,7 @@ pub fn icp(
         target,
         normals: target_normals,
         index: target_index,
-        mode,
+        dof,
         opts,
     };
 
@@ -258,7 +261,7 @@ struct Problem<'a> {
     target: &'a [Point3<f64>],
     normals: &'a [Vector3<f64>],
     index: &'a KdIndex,
-    mode: Mode,
+    dof: Dof,
     opts: &'a IcpOptions,
 }
 
@@ -341,8 +344,8 @@ impl Problem<'_> {
                 (h + ph, g + pg)
             });
 
-        let (omega, delta, sigma) = match self.mode {
-            Mode::Se3 => {
+        let (omega, delta, sigma) = match self.dof {
+            Dof::Full(Mode::Se3) => {
                 let h6 = h.fixed_view::<6, 6>(0, 0).into_owned();
                 let g6 = g.fixed_rows::<6>(0).into_owned();
                 let x = solve_spd(h6, g6)?;
@@ -352,7 +355,7 @@ impl Problem<'_> {
                     0.0,
                 )
             }
-            Mode::Sim3 => {
+            Dof::Full(Mode::Sim3) => {
                 let x = solve_spd(h, g)?;
                 (
                     x.fixed_rows::<3>(0).into_owned(),
@@ -360,6 +363,7 @@ impl Problem<'_> {
                     x[6],
                 )
             }
+            Dof::Yaw { scale, .. } => yaw_step(&h, &g, current.scale, scale)?,
         };
         if !(omega.iter().chain(delta.iter()).all(|v| v.is_finite()) && sigma.is_finite()) {
             return None;
@@ -398,6 +402,32 @@ impl Problem<'_> {
         };
         (fitness, rmse)
     }
+}
+
+/// The Gauss–Newton step restricted to a yaw ([`Dof::Yaw`]): parameters ωz, δ (and σ unless
+/// the scale is fixed) of the 7-parameter system; σ is clamped so that the new scale stays in
+/// `range` (`scale` is the current one).
+fn yaw_step(
+    h: &Mat7,
+    g: &Vec7,
+    scale: f64,
+    range: ScaleRange,
+) -> Option<(Vector3<f64>, Vector3<f64>, f64)> {
+    let (omega_z, delta, sigma) = if range.fixed() {
+        let idx = [2, 3, 4, 5];
+        let h4 = SMatrix::<f64, 4, 4>::from_fn(|r, c| h[(idx[r], idx[c])]);
+        let g4 = SVector::<f64, 4>::from_fn(|r, _| g[idx[r]]);
+        let x = solve_spd(h4, g4)?;
+        (x[0], Vector3::new(x[1], x[2], x[3]), 0.0)
+    } else {
+        let idx = [2, 3, 4, 5, 6];
+        let h5 = SMatrix::<f64, 5, 5>::from_fn(|r, c| h[(idx[r], idx[c])]);
+        let g5 = SVector::<f64, 5>::from_fn(|r, _| g[idx[r]]);
+        let x = solve_spd(h5, g5)?;
+        (x[0], Vector3::new(x[1], x[2], x[3]), x[4])
+    };
+    let sigma = sigma.clamp((range.min / scale).ln(), (range.max / scale).ln());
+    Some((Vector3::new(0.0, 0.0, omega_z), delta, sigma))
 }
 
 /// Solves `H x = −g` for a symmetric positive semi-definite `H`, with a tiny relative ridge so a

@@ -1,5 +1,7 @@
 //! Transform estimation from correspondences and geometry.
 //!
+//! * [`dof`]: the degrees of freedom of an estimate (full SE(3)/Sim(3), or a yaw about `+z`
+//!   between two levelled clouds) and their closed-form fits.
 //! * [`mod@umeyama`]: closed-form weighted least-squares SE(3)/Sim(3) alignment of paired points.
 //! * [`mod@ransac`]: robust `target_from_source` from scored putative correspondences
 //!   (score-weighted 3-point sampling, pre-checks, adaptive stopping, LO-RANSAC).
@@ -11,11 +13,13 @@
 //! in target normalised units, and every transform maps the normalised source frame into the
 //! normalised target frame.
 
+pub mod dof;
 pub mod icp;
 pub mod ransac;
 pub mod umeyama;
 pub mod verify;
 
+pub use dof::{Dof, ScaleRange};
 pub use icp::{icp, IcpOptions, IcpResult};
 pub use ransac::{ransac, RansacOptions, RansacResult};
 pub use umeyama::umeyama;

@@ -3,7 +3,7 @@
 //! Hypotheses come from 3-correspondence minimal samples drawn with probability proportional to
 //! the matcher's scores, are screened by cheap geometric pre-checks (non-collinear triangles,
 //! edge lengths consistent exactly for SE(3) or up to one common scale for Sim(3), plausible
-//! scale), solved with [`umeyama`] and scored with an MSAC (truncated quadratic) score over all
+//! scale), solved with [`umeyama`](super::umeyama::umeyama) and scored with an MSAC (truncated quadratic) score over all
 //! correspondences. Each new best hypothesis is polished by local optimisation (LO-RANSAC:
 //! iteratively re-weighted Umeyama on its inliers with a shrinking threshold). Sampling stops
 //! adaptively once the standard confidence bound is met.
@@ -18,6 +18,10 @@
 //! residual of a correspondence is `|T(source) − target|`, measured in the target's normalised
 //! units, so the inlier threshold means the same thing in SE(3) and Sim(3) mode.
 //!
+//! With [`Dof::Yaw`] (two levelled, gravity-aligned clouds) a minimal sample is two
+//! correspondences, pre-checked by the elevation of their edge, and every hypothesis is a
+//! rotation about `+z` ([`super::dof`]).
+//!
 //! Determinism: all random draws come from one seeded ChaCha stream consumed in a fixed order and
 //! hypotheses are accepted in draw order, so the result does not depend on the number of rayon
 //! threads (hypotheses are only *scored* in parallel, in batches).
@@ -28,7 +32,7 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::umeyama::umeyama;
+use super::dof::{elevation_deg, Dof};
 use super::EstimateError;
 use crate::geometry::cloud::{centroid, moments};
 use crate::geometry::transform::{Mode, Sim3};
@@ -186,12 +190,18 @@ pub fn ransac(
     source: &[Point3<f64>],
     target: &[Point3<f64>],
     corrs: &[Correspondence],
-    mode: Mode,
+    dof: impl Into<Dof>,
     opts: &RansacOptions,
 ) -> Result<RansacResult, EstimateError> {
     opts.validate()?;
-    let _span = tracing::debug_span!("ransac", corrs = corrs.len(), mode = %mode).entered();
-    let problem = Problem::new(source, target, corrs, mode, opts)?;
+    let dof = dof.into();
+    dof.validate()
+        .map_err(|reason| EstimateError::InvalidOptions {
+            name: "dof",
+            reason,
+        })?;
+    let _span = tracing::debug_span!("ransac", corrs = corrs.len(), dof = ?dof).entered();
+    let problem = Problem::new(source, target, corrs, dof, opts)?;
     let th2 = opts.inlier_threshold * opts.inlier_threshold;
     let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
 
@@ -237,14 +247,15 @@ pub fn ransac(
         // Draws and the cheap geometric pre-checks run in draw order on this thread (most
         // samples fail them at the network's inlier ratios); only the survivors are solved and
         // scored, in parallel when there are enough of them to pay for the fork.
+        let k = dof.sample_size();
         let survivors: Vec<(usize, [usize; 3])> = (0..size)
             .filter_map(|j| {
                 let sample = problem.draw(&mut rng)?;
-                problem.plausible(&sample).then_some((j, sample))
+                problem.plausible(&sample[..k]).then_some((j, sample))
             })
             .collect();
         let evaluate = |&(j, sample): &(usize, [usize; 3])| {
-            let model = problem.solve(&sample)?;
+            let model = problem.solve(&sample[..k])?;
             Some((j, model, problem.score(&model, th2)))
         };
         let solved: Vec<(usize, Sim3, Score)> =
@@ -382,7 +393,7 @@ struct Problem<'a> {
     group: Vec<Option<u32>>,
     /// Cumulative weights (`None` = uniform sampling).
     cdf: Option<Vec<f64>>,
-    mode: Mode,
+    dof: Dof,
     opts: &'a RansacOptions,
 }
 
@@ -391,7 +402,7 @@ impl<'a> Problem<'a> {
         source: &[Point3<f64>],
         target: &[Point3<f64>],
         corrs: &[Correspondence],
-        mode: Mode,
+        dof: Dof,
         opts: &'a RansacOptions,
     ) -> Result<Self, EstimateError> {
         let finite = |p: &Point3<f64>| p.iter().all(|v| v.is_finite());
@@ -404,7 +415,7 @@ impl<'a> Problem<'a> {
             weight: Vec::with_capacity(corrs.len()),
             group: Vec::with_capacity(corrs.len()),
             cdf: None,
-            mode,
+            dof,
             opts,
         };
         for (k, c) in corrs.iter().enumerate() {
@@ -462,9 +473,11 @@ impl<'a> Problem<'a> {
         }
     }
 
-    /// Three distinct correspondences with distinct source and target points.
+    /// A minimal sample ([`Dof::sample_size`] correspondences, the first of the three slots)
+    /// of distinct correspondences with distinct source and target points.
     fn draw(&self, rng: &mut ChaCha8Rng) -> Option<[usize; 3]> {
         let mut out = [0usize; 3];
+        let size = self.dof.sample_size();
         let mut k = 0;
         for _ in 0..DRAW_ATTEMPTS {
             let i = self.draw_one(rng);
@@ -474,7 +487,7 @@ impl<'a> Problem<'a> {
             if !clash {
                 out[k] = i;
                 k += 1;
-                if k == 3 {
+                if k == size {
                     return Some(out);
                 }
             }
@@ -483,9 +496,12 @@ impl<'a> Problem<'a> {
     }
 
     fn scale_ok(&self, m: &Sim3) -> bool {
-        match self.mode {
-            Mode::Se3 => true,
-            Mode::Sim3 => m.scale >= self.opts.min_scale && m.scale <= self.opts.max_scale,
+        match self.dof {
+            Dof::Full(Mode::Se3) => true,
+            Dof::Full(Mode::Sim3) => {
+                m.scale >= self.opts.min_scale && m.scale <= self.opts.max_scale
+            }
+            Dof::Yaw { scale, .. } => scale.contains(m.scale),
         }
     }
 
@@ -504,11 +520,12 @@ impl<'a> Problem<'a> {
         let fit = |m: &Vec<usize>| -> Option<(Sim3, Score)> {
             let s: Vec<Point3<f64>> = m.iter().map(|&i| self.src[i]).collect();
             let t: Vec<Point3<f64>> = m.iter().map(|&i| self.tgt[i]).collect();
-            if !self.spread_ok(&s) || !self.spread_ok(&t) {
+            let full = matches!(self.dof, Dof::Full(_));
+            if full && (!self.spread_ok(&s) || !self.spread_ok(&t)) {
                 return None;
             }
             let w: Vec<f64> = m.iter().map(|&i| self.weight[i].max(1e-6)).collect();
-            let model = umeyama(&s, &t, Some(&w), self.mode)?;
+            let model = self.dof.fit(&s, &t, Some(&w))?;
             if !self.scale_ok(&model) {
                 return None;
             }
@@ -539,18 +556,23 @@ impl<'a> Problem<'a> {
     }
 
     /// The transform of a minimal sample that passed [`Problem::plausible`], if it is valid.
-    fn solve(&self, sample: &[usize; 3]) -> Option<Sim3> {
-        let s = sample.map(|i| self.src[i]);
-        let t = sample.map(|i| self.tgt[i]);
-        let model = umeyama(&s, &t, None, self.mode)?;
+    fn solve(&self, sample: &[usize]) -> Option<Sim3> {
+        let s: Vec<Point3<f64>> = sample.iter().map(|&i| self.src[i]).collect();
+        let t: Vec<Point3<f64>> = sample.iter().map(|&i| self.tgt[i]).collect();
+        let model = self.dof.fit(&s, &t, None)?;
         self.scale_ok(&model).then_some(model)
     }
 
     /// The geometric pre-checks of a minimal sample: edges long enough, triangles not flat,
-    /// edge lengths consistent (exactly in SE(3), up to one plausible scale in Sim(3)).
-    fn plausible(&self, sample: &[usize; 3]) -> bool {
-        let s = sample.map(|i| self.src[i]);
-        let t = sample.map(|i| self.tgt[i]);
+    /// edge lengths consistent (exactly in SE(3), up to one plausible scale in Sim(3)); for a
+    /// yaw ([`Problem::plausible_yaw`]) one edge, with its elevation kept.
+    fn plausible(&self, sample: &[usize]) -> bool {
+        let Dof::Full(mode) = self.dof else {
+            return self.plausible_yaw(sample);
+        };
+        let [a, b, c] = [sample[0], sample[1], sample[2]];
+        let s = [a, b, c].map(|i| self.src[i]);
+        let t = [a, b, c].map(|i| self.tgt[i]);
         let edges = |p: &[Point3<f64>; 3]| {
             [
                 (p[1] - p[0]).norm(),
@@ -572,7 +594,7 @@ impl<'a> Problem<'a> {
             return false;
         }
         let sim = self.opts.edge_similarity;
-        match self.mode {
+        match mode {
             Mode::Se3 => (0..3).all(|k| es[k].min(et[k]) >= sim * es[k].max(et[k])),
             Mode::Sim3 => {
                 let r = [et[0] / es[0], et[1] / es[1], et[2] / es[2]];
@@ -580,6 +602,36 @@ impl<'a> Problem<'a> {
                 !(lo < sim * hi || hi < self.opts.min_scale * sim || lo > self.opts.max_scale / sim)
             }
         }
+    }
+
+    /// The pre-check of a 2-correspondence yaw sample: the edge's horizontal extent long
+    /// enough to fix the yaw (in both clouds), its length ratio within the scale range (up to
+    /// `edge_similarity`), and its elevation the same in both up to the levelling's error
+    /// (`max_tilt_deg`) plus the inlier threshold at each end: an edge that climbs in one
+    /// map and not in the other is a tilt, which two levelled maps cannot have.
+    fn plausible_yaw(&self, sample: &[usize]) -> bool {
+        let Dof::Yaw {
+            scale,
+            max_tilt_deg,
+        } = self.dof
+        else {
+            return false;
+        };
+        let ds = self.src[sample[1]] - self.src[sample[0]];
+        let dt = self.tgt[sample[1]] - self.tgt[sample[0]];
+        let th = self.opts.inlier_threshold;
+        let (hs, ht) = (ds.x.hypot(ds.y), dt.x.hypot(dt.y));
+        let (ls, lt) = (ds.norm(), dt.norm());
+        if ht < th || hs <= 0.0 || lt < th {
+            return false;
+        }
+        let sim = self.opts.edge_similarity;
+        let r = lt / ls;
+        if r < scale.min * sim || r > scale.max / sim {
+            return false;
+        }
+        let slack = max_tilt_deg + (2.0 * th / lt).atan().to_degrees();
+        (elevation_deg(&ds) - elevation_deg(&dt)).abs() <= slack
     }
 
     fn residual2(a: &Matrix3<f64>, t: &Vector3<f64>, s: &Point3<f64>, q: &Point3<f64>) -> f64 {
@@ -626,7 +678,7 @@ impl<'a> Problem<'a> {
             return usize::MAX;
         }
         let w = (inlier_mass / total).clamp(0.0, 1.0);
-        let p_good = w * w * w;
+        let p_good = w.powi(self.dof.sample_size() as i32);
         if p_good >= 1.0 - f64::EPSILON {
             return 0;
         }
@@ -672,10 +724,10 @@ impl<'a> Problem<'a> {
                     0.0
                 };
             }
-            if used < 3 {
+            if used < self.dof.sample_size() {
                 break;
             }
-            let Some(model) = umeyama(&self.src, &self.tgt, Some(&weights), self.mode) else {
+            let Some(model) = self.dof.fit(&self.src, &self.tgt, Some(&weights)) else {
                 break;
             };
             if !self.scale_ok(&model) {
@@ -693,6 +745,7 @@ impl<'a> Problem<'a> {
 
 #[cfg(test)]
 mod tests {
+    use super::super::dof::{self, ScaleRange};
     use super::*;
     use crate::eval::metrics::rotation_error_deg;
     use nalgebra::Rotation3;
@@ -876,6 +929,62 @@ mod tests {
                 ..
             })
         ));
+    }
+
+    /// `case` with its truth replaced by `tilt_deg` about x, then a yaw, scale and shift.
+    fn yaw_case(seed: u64, tilt_deg: f64) -> Case {
+        let mut case = make_case(seed, 1000, 0.1, Mode::Se3, 0.003);
+        let gt = Sim3::new(
+            1.02,
+            Rotation3::from_axis_angle(&Vector3::z_axis(), 2.2)
+                * Rotation3::from_axis_angle(&Vector3::x_axis(), tilt_deg.to_radians()),
+            Vector3::new(0.4, -1.0, 0.3),
+        );
+        case.tgt = case.src.iter().map(|p| gt.apply(p)).collect();
+        case.gt = gt;
+        case
+    }
+
+    /// Between levelled clouds a yaw hypothesis from two correspondences recovers the truth
+    /// with 90 % outliers, in fewer samples than the 3-point full Sim(3); a truth that tilts
+    /// by 30° — impossible between two maps levelled to 2° — yields no tilted hypothesis and
+    /// not half of its consensus, while the full estimate finds it.
+    #[test]
+    fn yaw_ransac_needs_two_points_and_refuses_a_tilt() {
+        let yaw = Dof::Yaw {
+            scale: ScaleRange { min: 0.5, max: 2.0 },
+            max_tilt_deg: 2.0,
+        };
+        let opts = RansacOptions {
+            min_iterations: 0,
+            ..RansacOptions::default()
+        };
+        let case = yaw_case(5, 0.0);
+        let res = ransac(&case.src, &case.tgt, &case.corrs, yaw, &opts).expect("model");
+        let rot = rotation_error_deg(&res.target_from_source, &case.gt);
+        assert!(rot < 0.5, "{rot}°");
+        assert!((res.target_from_source.scale - 1.02).abs() < 0.005);
+        assert!(dof::tilt_deg(&res.target_from_source.rotation) < 1e-9);
+        let full = ransac(&case.src, &case.tgt, &case.corrs, Mode::Sim3, &opts).expect("model");
+        assert!(
+            res.iterations < full.iterations,
+            "yaw {} vs full {} samples",
+            res.iterations,
+            full.iterations
+        );
+        let tilted = yaw_case(5, 30.0);
+        let full = ransac(&tilted.src, &tilted.tgt, &tilted.corrs, Mode::Sim3, &opts)
+            .expect("the full estimate finds the tilted truth");
+        assert!(full.inliers.len() >= 90, "{}", full.inliers.len());
+        let yawed = ransac(&tilted.src, &tilted.tgt, &tilted.corrs, yaw, &opts);
+        if let Ok(r) = yawed {
+            assert!(
+                2 * r.inliers.len() < full.inliers.len(),
+                "a yaw explains {} of the tilted correspondences",
+                r.inliers.len()
+            );
+            assert!(dof::tilt_deg(&r.target_from_source.rotation) < 1e-9);
+        }
     }
 
     #[test]
