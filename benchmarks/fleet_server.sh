@@ -11,7 +11,7 @@
 # registration keeps, summed by matcher, direction and stage, and the share spent on pairs of
 # maps of different places (read from the server's SQLite file). Environment: PORT (default
 # 50671), WORKERS (default the server's), SET (extra `--set k=v` flags for serve,
-# space-separated).
+# space-separated), NO_HINTS (set: upload an XR fleet's maps without their device frames).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 FLEET=${1:?usage: benchmarks/fleet_server.sh FLEET_DIR [ORDER_SEED]}
@@ -41,6 +41,19 @@ names = sys.stdin.read().split()
 random.Random($SEED).shuffle(names)
 print('\n'.join(names))")
 
+# XR fleets (`dataset fleet --xr`): each map's device frame from truth.json as upload query
+# arguments (up=x,y,z&metric=true), unless NO_HINTS=1.
+declare -A HINT
+if [ -z "${NO_HINTS:-}" ]; then
+    while IFS=$'\t' read -r name hint; do HINT[$name]=$hint; done < <(python3 -c "
+import json, sys
+for m in json.load(open('$FLEET/truth.json'))['maps']:
+    f = m.get('device_frame')
+    if f:
+        up = ','.join(repr(c) for c in f['up'])
+        print(m['name'] + '\t&up=' + up + '&metric=' + ('true' if f['metric'] else 'false'))")
+fi
+
 start=$(date +%s.%N)
 retries=0
 for name in "${NAMES[@]}"; do
@@ -49,7 +62,7 @@ for name in "${NAMES[@]}"; do
     while true; do
         code=$(curl -s -o /dev/null -D "$WORK/headers" -w '%{http_code}' \
             -H "authorization: Bearer $KEY" --data-binary "@$WORK/$name.tar" \
-            "$URL/maps?name=$name&format=colmap")
+            "$URL/maps?name=$name&format=colmap${HINT[$name]:-}")
         [ "$code" = 201 ] && break
         if [ "$code" != 429 ]; then
             echo "upload of $name answered $code" >&2

@@ -307,6 +307,13 @@ function concat(a, b) { const out = new Float64Array(a.length + b.length); out.s
 
 // ---------------------------------------------------------------------------------- maps
 
+// A map's device frame in a cell: "up x, y, z" (2 decimals), "metric" when it is; "" for none.
+function deviceFrame(f) {
+  if (!f || !f.up) return "";
+  const up = [f.up.x, f.up.y, f.up.z].map((v) => Number(v || 0).toFixed(2)).join(", ");
+  return `up ${up}${f.metric ? " · metric" : ""}`;
+}
+
 function renderMaps() {
   const comp = {};
   const edges = {};
@@ -322,10 +329,12 @@ function renderMaps() {
     const tr = el("tr", { "data-map": m.id });
     const labels = Object.entries(m.labels || {}).map(([k, v]) => `${k}=${v}`).join(", ");
     const cells = [m.name, m.id, m.num_points, m.num_viewpoints, m.stored_bytes, labels,
-      new Date(Number(m.created_at_ms)).toLocaleString(), comp[m.id] || "", edges[m.id] || 0];
+      deviceFrame(m.device_frame), new Date(Number(m.created_at_ms)).toLocaleString(),
+      comp[m.id] || "", edges[m.id] || 0];
     cells.forEach((c, i) => {
       const td = el("td");
-      if (i === 1 || i === 7) td.append(el("code", {}, String(c))); else td.textContent = String(c);
+      if (i === 1 || i === 8) td.append(el("code", {}, String(c))); else td.textContent = String(c);
+      if (i === 6) td.className = "device-frame";
       tr.append(td);
     });
     const jobs = el("button", { class: "jobs" }, "Jobs");

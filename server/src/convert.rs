@@ -153,6 +153,28 @@ pub fn map_to_pb(m: &MapMeta, merge_job_ids: Vec<String>) -> pb::Map {
             height_m: h.position.height_m,
             accuracy_m: h.accuracy_m,
         }),
+        device_frame: device_frame(m).map(|f| device_frame_to_pb(&f)),
+    }
+}
+
+/// A stored map's device frame (written by the server as JSON; anything else reads as none).
+pub fn device_frame(m: &MapMeta) -> Option<model::registration::gravity::DeviceFrame> {
+    m.device_frame
+        .as_deref()
+        .and_then(|g| serde_json::from_str(g).ok())
+}
+
+/// A device frame on the wire (`up` normalised, accuracies filled in).
+pub fn device_frame_to_pb(f: &model::registration::gravity::DeviceFrame) -> pb::DeviceFrame {
+    pb::DeviceFrame {
+        up: Some(pb::Vec3 {
+            x: f.up.x,
+            y: f.up.y,
+            z: f.up.z,
+        }),
+        metric: f.metric,
+        up_accuracy_deg: f.up_accuracy_deg,
+        scale_accuracy: f.scale_accuracy,
     }
 }
 

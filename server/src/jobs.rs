@@ -15,6 +15,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use model::merge::policy::{self, Verdict};
+use model::registration::gravity::{DeviceFrame, PairPrior};
 use model::registration::method::{MatcherKind, Method, RecordedMethod};
 use model::registration::pipeline::{RegisterOptions, Registrar, Registration};
 use model::registration::prepare::{PrepareOptions, Prepared};
@@ -22,6 +23,7 @@ use model::Sim3;
 use tokio::runtime::Handle;
 
 use crate::app::{App, ChangeKind, RegisterJob};
+use crate::convert;
 use crate::metrics::Cache;
 use crate::store::{codec, JobRow, Origin, RegistrationRow};
 
@@ -368,6 +370,27 @@ fn prepare_sides(
     Ok([side(0, &req.source_map_id)?, side(1, &req.target_map_id)?])
 }
 
+/// What the two sides' device frames leave to estimate ([`PairPrior`]): a stored map's frame as
+/// it is when the job runs, an inline cloud's as the request gave it; `None` unless both have
+/// one (the full estimate of the requested mode).
+fn pair_prior(
+    app: &App,
+    rt: &Handle,
+    job: &JobRow,
+    req: &RegisterJob,
+) -> Result<Option<PairPrior>, JobError> {
+    let frame = |id: &Option<String>, inline: &Option<DeviceFrame>| match id {
+        None => Ok(*inline),
+        Some(id) => rt
+            .block_on(app.store.get_map(&job.tenant_id, id))
+            .map(|m| m.as_ref().and_then(convert::device_frame))
+            .map_err(|e| JobError::Transient(e.to_string())),
+    };
+    let source = frame(&req.source_map_id, &req.source_frame)?;
+    let target = frame(&req.target_map_id, &req.target_frame)?;
+    Ok(PairPrior::of(source.as_ref(), target.as_ref()))
+}
+
 /// The row recorded before registration runs: identity transform, not accepted. The method is
 /// the one that will run (the request's when it cannot be resolved) and the model version
 /// names the network model when the network will run.
@@ -429,7 +452,8 @@ fn execute(
         // Automatic registrations follow the merge policy (both directions by default); one
         // asked for explicitly runs once, source onto target.
         let both = req.origin == Origin::Auto && app.config.merge.both_directions;
-        policy::register_pair(registrar, &src, &tgt, &opts, both)
+        let prior = pair_prior(app, rt, job, &req)?;
+        policy::register_pair(registrar, &src, &tgt, &opts, both, prior.as_ref())
     };
     match result {
         Ok(reg) => {

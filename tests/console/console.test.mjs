@@ -96,12 +96,14 @@ try {
   // A map uploaded through the API appears in the maps view without a reload.
   await page.click('nav button[data-view="maps"]');
   const body = readFileSync(args["live-ply"]);
-  const r = await fetch(`${args.url}/v1/maps?name=live&auto_merge=false`, {
+  const r = await fetch(`${args.url}/v1/maps?name=live&auto_merge=false&up=0,2,0&metric=true`, {
     method: "POST", body, headers: { authorization: `Bearer ${args.key}` },
   });
   if (r.status !== 201) throw new Error(`the live upload answered ${r.status}: ${await r.text()}`);
   const live = (await r.json()).id;
   await page.waitForSelector(`#maps-table tr[data-map="${live}"]`, { timeout });
+  const frame = await page.textContent(`#maps-table tr[data-map="${live}"] td.device-frame`);
+  if (frame !== "up 0.00, 1.00, 0.00 · metric") throw new Error(`the map list shows its device frame as ${JSON.stringify(frame)}`);
   await page.waitForSelector(`#graph-summary[data-nodes="${Number(args.nodes) + 1}"]`, { state: "attached", timeout });
   await page.screenshot({ path: `${args.out}/maps.png` });
 

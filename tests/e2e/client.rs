@@ -82,6 +82,9 @@ async fn the_client_uploads_merges_registers_and_exports() {
             "upload",
             model_dir.to_str().unwrap_or_default(),
             "--no-merge",
+            "--up",
+            "0,0,-2",
+            "--metric",
         ],
     );
     assert_eq!(
@@ -89,6 +92,8 @@ async fn the_client_uploads_merges_registers_and_exports() {
         (Some("sparse0"), Some("colmap")),
         "{c}"
     );
+    assert_eq!(c["device_frame"]["up"]["z"], -1.0, "{c}");
+    assert_eq!(c["device_frame"]["metric"], true, "{c}");
     let maps = ok_json(&s, &k, &["maps"]);
     assert_eq!(maps["maps"].as_array().map(Vec::len), Some(3), "{maps}");
     // b's merge job (onto a), done after --wait; none is queued.

@@ -386,6 +386,7 @@ pub(crate) async fn upload_grpc(
             }),
             labels: Default::default(),
             geo: None,
+            device_frame: None,
         })),
     }];
     for c in bytes.chunks(16 * 1024) {
@@ -630,6 +631,7 @@ pub(crate) fn packed_header(name: &str) -> pb::UploadMapRequest {
             options: None,
             labels: Default::default(),
             geo: None,
+            device_frame: None,
         })),
     }
 }
@@ -662,6 +664,7 @@ pub(crate) async fn upload_grpc_packed(
                 options: None,
                 labels: Default::default(),
                 geo: None,
+                device_frame: None,
             })),
         },
         pb::UploadMapRequest {

@@ -18,6 +18,7 @@ mod chaos;
 mod client;
 mod connections;
 mod console;
+mod device_frames;
 mod fleet;
 mod graph;
 mod jobs;

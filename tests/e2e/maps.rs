@@ -306,6 +306,7 @@ async fn idempotent_uploads_store_one_map() {
                 options: None,
                 labels: Default::default(),
                 geo: None,
+                device_frame: None,
             })),
         }];
         msgs.push(pb::UploadMapRequest {
@@ -491,6 +492,7 @@ async fn maps_carry_labels_and_can_be_renamed() {
             options: None,
             labels: [("site".to_string(), "lab".to_string())].into(),
             geo: None,
+            device_frame: None,
         })),
     };
     let chunk = pb::UploadMapRequest {
@@ -604,6 +606,7 @@ async fn maps_carry_labels_and_can_be_renamed() {
                 id: hall_id.clone(),
                 name: None,
                 labels: Some(pb::Labels::default()),
+                ..Default::default()
             },
             &k,
         ))
@@ -665,6 +668,7 @@ async fn maps_carry_labels_and_can_be_renamed() {
                 id: lab.id.clone(),
                 name: Some("y".into()),
                 labels: None,
+                ..Default::default()
             },
             &other,
         ))

@@ -108,15 +108,27 @@ class Client:
                 raise ColabsfmError(e.code().name, e.details() or "") from None
 
     def upload(self, path: str | Path, name: Optional[str] = None,
-               labels: Optional[Mapping[str, str]] = None, auto_merge: bool = True) -> pb.Map:
+               labels: Optional[Mapping[str, str]] = None, auto_merge: bool = True,
+               up: Optional[tuple[float, float, float]] = None, metric: bool = False,
+               up_accuracy_deg: float = 0.0, scale_accuracy: float = 0.0) -> pb.Map:
         """Uploads a COLMAP model folder (``cameras``, ``images``, ``points3D``, all ``.bin`` or
-        all ``.txt``) or a ``.ply`` file. A retry (after a full queue) carries the same
-        idempotency key, so it never stores a second copy."""
+        all ``.txt``) or a ``.ply`` file. ``up`` (the up direction in the map's frame, e.g.
+        ``(0, 1, 0)`` for an XR runtime's world frame) and ``metric`` (its units are metres)
+        are the device frame; the accuracies default to the server's (2°, 5 %) when 0. A retry
+        (after a full queue) carries the same idempotency key, so it never stores a second
+        copy."""
         path = Path(path)
         data, fmt = _upload_bytes(path)
+        if up is None and (metric or up_accuracy_deg or scale_accuracy):
+            raise ValueError("metric and the accuracies describe a device frame: give up too")
+        frame = None if up is None else pb.DeviceFrame(
+            up=pb.Vec3(x=float(up[0]), y=float(up[1]), z=float(up[2])), metric=metric,
+            up_accuracy_deg=up_accuracy_deg, scale_accuracy=scale_accuracy,
+        )
         header = pb.UploadHeader(
             name=name or path.stem, format=fmt,
             options=pb.UploadOptions(auto_merge=auto_merge), labels=dict(labels or {}),
+            device_frame=frame,
         )
 
         def messages() -> Iterator[pb.UploadMapRequest]:

@@ -141,8 +141,10 @@ class ClientTest(unittest.TestCase):
             a = c.upload(self.scene, name="a", labels={"site": "lab"})
             self.assertEqual((a.format, a.num_points, dict(a.labels)),
                              ("colmap", len(ids), {"site": "lab"}))
-            b = c.upload(work / "b.ply", name="b")
+            b = c.upload(work / "b.ply", name="b", up=(0.0, 2.0, 0.0), metric=True)
             self.assertEqual((b.format, b.num_points), ("ply", int(keep.sum())))
+            self.assertEqual((b.device_frame.up.y, b.device_frame.metric), (1.0, True))
+            self.assertFalse(a.HasField("device_frame"))
             jobs = c.wait_merges(b)
             self.assertTrue(jobs and all(j.state == "done" for j in jobs), jobs)
             self.assertEqual([m.name for m in c.maps()], ["a", "b"])

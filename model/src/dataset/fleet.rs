@@ -19,7 +19,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use nalgebra::Point3;
+use nalgebra::{Point3, Rotation3, Vector3};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -31,6 +31,7 @@ use super::triangulate::TriangulationOptions;
 use super::{fnv1a, mix, pairs, sanitize, trajectory, DatasetError};
 use crate::eval::metrics;
 use crate::geometry::transform::{Mode, Sim3};
+use crate::registration::gravity::{level_from_map, DeviceFrame};
 use crate::sfm::formats::colmap;
 use crate::sfm::{ImageId, Reconstruction};
 
@@ -56,6 +57,32 @@ pub struct FleetOptions {
     pub overlap_tau: f64,
     pub triangulation: TriangulationOptions,
     pub seed: u64,
+    /// XR device frames instead of arbitrary Sim(3) ones ([`XrFrames`]); `None`: arbitrary.
+    pub xr: Option<XrFrames>,
+}
+
+/// How XR devices frame their maps: gravity-aligned (`+y` up, as ARKit, ARCore, Quest and
+/// HoloLens world frames), metric up to a drift, at a random yaw and position. Each map's
+/// truth carries the hint such a device gives ([`MapTruth::device_frame`]): `+y` off by
+/// `tilt_deg` about a random horizontal axis, metric.
+///
+/// A place's up is estimated from its cameras (the mean of their image-down axes points down,
+/// as in hand-held and head-worn captures); its units are taken as metres.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct XrFrames {
+    /// Angle between a map's hinted up and its true up (degrees; default 0.7).
+    pub tilt_deg: f64,
+    /// Standard deviation of a map's log scale against the place's units (default 0.01).
+    pub scale_drift: f64,
+}
+
+impl Default for XrFrames {
+    fn default() -> Self {
+        Self {
+            tilt_deg: 0.7,
+            scale_drift: 0.01,
+        }
+    }
 }
 
 impl Default for FleetOptions {
@@ -70,6 +97,7 @@ impl Default for FleetOptions {
             overlap_tau: metrics::OVERLAP_TAU,
             triangulation: TriangulationOptions::default(),
             seed: 0,
+            xr: None,
         }
     }
 }
@@ -122,6 +150,10 @@ pub struct MapTruth {
     /// Scene image ids of the session, in walking order.
     pub images: Vec<ImageId>,
     pub points: usize,
+    /// The device frame an XR device would report for this map (fleets cut with
+    /// [`FleetOptions::xr`]); `None` for maps in arbitrary frames.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub device_frame: Option<DeviceFrame>,
 }
 
 /// The two-way overlap of two maps of one place ([`metrics::overlap`] in the place's frame).
@@ -188,19 +220,29 @@ pub fn make_fleet(
         })
         .collect::<Result<_, DatasetError>>()?;
     let safe = sanitize(place);
+    let up = scene_up(&poses);
     let mut out = Vec::new();
     for (images, rec, centroid, unit) in built.into_iter().flatten() {
         if out.len() >= opts.maps_per_place {
             break;
         }
-        let map_from_world = pairs::random_frame(
-            Mode::Sim3,
-            &centroid,
-            unit,
-            opts.scale_range,
-            opts.translation_range,
-            &mut rng,
-        );
+        let (map_from_world, device_frame) = match &opts.xr {
+            None => (
+                pairs::random_frame(
+                    Mode::Sim3,
+                    &centroid,
+                    unit,
+                    opts.scale_range,
+                    opts.translation_range,
+                    &mut rng,
+                ),
+                None,
+            ),
+            Some(xr) => {
+                let (frame, hint) = xr_frame(xr, &up, &centroid, unit, opts, &mut rng);
+                (frame, Some(hint))
+            }
+        };
         let points = rec.points.len();
         out.push(FleetMap {
             truth: MapTruth {
@@ -209,11 +251,76 @@ pub fn make_fleet(
                 world_from_map: map_from_world.inverse(),
                 images,
                 points,
+                device_frame,
             },
             reconstruction: transform_reconstruction(&rec, &map_from_world),
         });
     }
     Ok(out)
+}
+
+/// A place's up (world frame, unit): opposite to the mean of its cameras' image-down (`+y`)
+/// axes; `+z` when they cancel out.
+fn scene_up(poses: &[trajectory::ImagePose]) -> Vector3<f64> {
+    let down: Vector3<f64> = poses
+        .iter()
+        .map(|p| p.rotation.inverse() * Vector3::y())
+        .sum();
+    if down.norm() > 1e-9 {
+        -down.normalize()
+    } else {
+        Vector3::z()
+    }
+}
+
+/// An XR device's `map_from_world` (`+y` up, a random yaw, a scale within the drift, a random
+/// offset of up to `translation_range` units of the session) and the hint it reports.
+fn xr_frame(
+    xr: &XrFrames,
+    up: &Vector3<f64>,
+    centroid: &Point3<f64>,
+    unit: f64,
+    opts: &FleetOptions,
+    rng: &mut ChaCha8Rng,
+) -> (Sim3, DeviceFrame) {
+    use rand::Rng;
+    let two_pi = 2.0 * std::f64::consts::PI;
+    let y_from_z = Rotation3::from_axis_angle(&Vector3::x_axis(), -std::f64::consts::FRAC_PI_2);
+    let yaw = Rotation3::from_axis_angle(&Vector3::z_axis(), rng.random_range(0.0..two_pi));
+    let rotation = y_from_z * yaw * level_from_map(up);
+    let drift: f64 = match rand_distr::Normal::new(0.0, xr.scale_drift) {
+        Ok(normal) if xr.scale_drift > 0.0 => rand_distr::Distribution::sample(&normal, rng),
+        _ => 0.0,
+    };
+    let scale = drift.exp();
+    let tr = opts.translation_range.abs();
+    let v = Vector3::from_fn(|_, _| {
+        if tr > 0.0 {
+            rng.random_range(-tr..=tr)
+        } else {
+            0.0
+        }
+    });
+    let translation = scale * (v * unit - rotation * centroid.coords);
+    let axis = rng.random_range(0.0..two_pi);
+    let tilt = Rotation3::from_axis_angle(
+        &nalgebra::Unit::new_normalize(Vector3::new(axis.cos(), 0.0, axis.sin())),
+        xr.tilt_deg.to_radians(),
+    );
+    let hinted = tilt * Vector3::y();
+    let hint = DeviceFrame::new([hinted.x, hinted.y, hinted.z], true, 0.0, 0.0)
+        .unwrap_or_else(|_| unreachable_frame());
+    (Sim3::new(scale, rotation, translation), hint)
+}
+
+/// The `+y` frame (never needed: a rotated unit vector is a valid up).
+fn unreachable_frame() -> DeviceFrame {
+    DeviceFrame {
+        up: Vector3::y(),
+        metric: true,
+        up_accuracy_deg: crate::registration::gravity::DEFAULT_UP_ACCURACY_DEG,
+        scale_accuracy: crate::registration::gravity::DEFAULT_SCALE_ACCURACY,
+    }
 }
 
 /// The truth of a fleet: every map's entry and the overlap of every pair of one place.

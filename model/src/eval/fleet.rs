@@ -239,6 +239,7 @@ mod tests {
             world_from_map: w,
             images: Vec::new(),
             points: 100,
+            device_frame: None,
         }
     }
 

@@ -85,10 +85,13 @@ pub struct GraphOptions {
     /// up to the thresholds, so they may differ by twice them and still support each other.
     pub conflict_tolerance: f64,
     /// A tentative edge joins two components only with at least this many consistent
-    /// triangles, or one whose other two edges are accepted registrations (step 0; default
-    /// 2: one triangle with a tentative side is not independent evidence). 1 lets any
-    /// supported tentative edge join; 0 is refused by `validate`.
+    /// triangles (step 0; default 2), or with one triangle that has at least
+    /// `tentative_join_accepted_sides` accepted registrations among its other two edges.
+    /// 1 (with 0 sides) lets any supported tentative edge join; 0 is refused by `validate`.
     pub tentative_join_triangles: usize,
+    /// See `tentative_join_triangles`: 0, 1 or 2 (default 2: one triangle is enough only when
+    /// both of its other edges are accepted registrations).
+    pub tentative_join_accepted_sides: usize,
     /// Gauss–Seidel sweeps of pose-graph averaging.
     pub averaging_iterations: usize,
     /// Cauchy scale of the robust averaging, in units of the cycle thresholds (step 4 of the
@@ -111,6 +114,7 @@ impl Default for GraphOptions {
             max_conflict_ratio: 0.8,
             conflict_tolerance: 2.0,
             tentative_join_triangles: 2,
+            tentative_join_accepted_sides: 2,
             averaging_iterations: 100,
             robust_scale: 1.0,
         }
@@ -180,6 +184,9 @@ impl GraphOptions {
         }
         if self.tentative_join_triangles == 0 {
             return Err("graph.tentative_join_triangles must be at least 1".into());
+        }
+        if self.tentative_join_accepted_sides > 2 {
+            return Err("graph.tentative_join_accepted_sides must be 0, 1 or 2".into());
         }
         Ok(())
     }
@@ -436,10 +443,7 @@ pub fn build(
     let triangles = cycle_support(nodes, &registration_ends, edges, cfg);
     let support: Vec<usize> = triangles.iter().map(|t| t.triangles).collect();
     // A tentative edge that cannot join components (step 0): after every other registration.
-    let weak = |e: usize| {
-        edges[e].kind == EdgeKind::Tentative
-            && !triangles[e].independent(cfg.tentative_join_triangles)
-    };
+    let weak = |e: usize| edges[e].kind == EdgeKind::Tentative && !triangles[e].independent(cfg);
     let mut order: Vec<usize> = (0..edges.len()).collect();
     let rank = |e: usize| match edges[e].kind {
         EdgeKind::Closure => 2,
@@ -475,10 +479,10 @@ pub fn build(
         if weak(e) && comp[s] != comp[t] {
             status[e] = EdgeStatus::Unconfirmed;
             reason[e] = format!(
-                "tentative, and its {} consistent triangle(s) with a tentative side are not \
-                 independent evidence enough to join two components (that needs a triangle of \
-                 two accepted registrations, or graph.tentative_join_triangles = {})",
-                support[e], cfg.tentative_join_triangles
+                "tentative, and its {} consistent triangle(s) are not independent evidence \
+                 enough to join two components (graph.tentative_join_triangles = {}, or one \
+                 with graph.tentative_join_accepted_sides = {} accepted other edges)",
+                support[e], cfg.tentative_join_triangles, cfg.tentative_join_accepted_sides
             );
             continue;
         }
@@ -745,16 +749,18 @@ fn usable_ends(index: &BTreeMap<&str, usize>, edges: &[EdgeIn]) -> Vec<Option<(u
 struct Support {
     /// Third maps through which two other edges form a consistent triangle with it.
     triangles: usize,
-    /// ... of which those with two accepted registrations ([`EdgeKind::Registration`]) as
-    /// the other sides.
-    accepted: usize,
+    /// The most accepted registrations ([`EdgeKind::Registration`]) among the other two
+    /// edges of one of those triangles (0–2).
+    accepted_sides: usize,
 }
 
 impl Support {
-    /// Evidence enough for a tentative edge to join two components: a triangle of two accepted
-    /// registrations, or `min_triangles` triangles (different third maps: they share no edge).
-    fn independent(&self, min_triangles: usize) -> bool {
-        self.accepted > 0 || self.triangles >= min_triangles
+    /// Evidence enough for a tentative edge to join two components (step 0 of the module
+    /// docs): `tentative_join_triangles` triangles (different third maps: they share no
+    /// edge), or one with `tentative_join_accepted_sides` accepted other edges.
+    fn independent(&self, cfg: &GraphOptions) -> bool {
+        self.triangles >= cfg.tentative_join_triangles
+            || (self.triangles > 0 && self.accepted_sides >= cfg.tentative_join_accepted_sides)
     }
 }
 
@@ -796,19 +802,22 @@ fn cycle_support(
                 else {
                     continue;
                 };
-                // Whether some consistent pair closes the triangle, and whether one of
-                // accepted registrations does.
-                let mut found = (false, false);
+                // Whether some consistent pair closes the triangle, and the most accepted
+                // registrations among such a pair.
+                let mut found: Option<usize> = None;
                 for (x, a) in c_from_s.iter().filter(|(x, _)| *x != e) {
                     for (y, b) in t_from_c.iter().filter(|(y, _)| *y != e) {
                         let r = residual(&(*b * *a), &direct, &nodes[s].centroid, nodes[s].radius);
                         if cfg.consistent(&r) {
-                            found = (true, found.1 || (accepted(*x) && accepted(*y)));
+                            let sides = usize::from(accepted(*x)) + usize::from(accepted(*y));
+                            found = Some(found.map_or(sides, |f| f.max(sides)));
                         }
                     }
                 }
-                support.triangles += usize::from(found.0);
-                support.accepted += usize::from(found.1);
+                if let Some(sides) = found {
+                    support.triangles += 1;
+                    support.accepted_sides = support.accepted_sides.max(sides);
+                }
             }
             support
         })
@@ -1305,6 +1314,18 @@ mod tests {
         };
         let g = build(&nodes, &edges, &[], &one);
         assert_eq!(g.components.len(), 1);
+        // One accepted side (a–b) is enough at tentative_join_accepted_sides = 1, not at 2.
+        let one_side = GraphOptions {
+            tentative_join_accepted_sides: 1,
+            ..GraphOptions::default()
+        };
+        assert_eq!(build(&nodes, &edges, &[], &one_side).components.len(), 1);
+        assert_eq!(
+            build(&nodes, &edges, &[], &GraphOptions::default())
+                .components
+                .len(),
+            2
+        );
         assert!(GraphOptions {
             tentative_join_triangles: 0,
             ..GraphOptions::default()

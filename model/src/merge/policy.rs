@@ -13,6 +13,7 @@ use crate::merge::gate::{
     estimate_overlap, is_tentative, matcher_agreement, quality_gate, Agreement, GateOptions,
     Rejection,
 };
+use crate::registration::gravity::PairPrior;
 use crate::registration::pipeline::{
     pair_score, HybridScreen, RegisterError, RegisterOptions, Registrar, Registration, StageTiming,
 };
@@ -82,26 +83,31 @@ pub fn auto_register_options(base: &RegisterOptions, opts: &CandidateOptions) ->
 /// with the higher score (the forward one on ties), with both runs' timings (the reverse one's
 /// stages prefixed `reverse `) and the other direction's estimate
 /// ([`Registration::other_direction`]); an error only when every direction failed (the
-/// forward one's).
+/// forward one's). With a `prior` (both maps' device frames) both directions are
+/// gravity-aligned ([`Registrar::register_prepared_with`]).
 pub fn register_pair(
     registrar: &mut Registrar,
     source: &Prepared,
     target: &Prepared,
     opts: &RegisterOptions,
     both_directions: bool,
+    prior: Option<&PairPrior>,
 ) -> Result<Registration, RegisterError> {
     let forward = {
         let _s = tracing::info_span!("forward").entered();
-        registrar.register_prepared(source, target, opts)
+        registrar
+            .register_prepared_with(source, target, opts, prior)
+            .map(|d| d.registration)
     };
     if !both_directions {
         return forward;
     }
     let reverse = {
         let _s = tracing::info_span!("reverse").entered();
+        let swapped = prior.map(PairPrior::swapped);
         registrar
-            .register_prepared(target, source, opts)
-            .map(|r| inverted(r, source, target, opts))
+            .register_prepared_with(target, source, opts, swapped.as_ref())
+            .map(|d| inverted(d.registration, source, target, opts))
     };
     match (forward, reverse) {
         (Ok(f), Ok(r)) => {
@@ -335,8 +341,8 @@ mod tests {
             prepare(&b, &opts.prepare).unwrap(),
         );
         let mut registrar = Registrar::classical();
-        let one = register_pair(&mut registrar, &pb, &pa, &opts, false).unwrap();
-        let both = register_pair(&mut registrar, &pb, &pa, &opts, true).unwrap();
+        let one = register_pair(&mut registrar, &pb, &pa, &opts, false, None).unwrap();
+        let both = register_pair(&mut registrar, &pb, &pa, &opts, true, None).unwrap();
         assert!(!one.reversed);
         assert_eq!(one.other_direction, None);
         // Both directions of this easy pair land on one pose.

@@ -5,6 +5,7 @@
 //! with the rejected registrations as evidence. No server, store or queue: what it measures is
 //! the merge decisions.
 
+use std::collections::BTreeMap;
 use std::time::Instant;
 
 use crate::geometry::cloud::PointCloud;
@@ -17,6 +18,7 @@ use crate::merge::evidence::Evidence;
 use crate::merge::gate::GateOptions;
 use crate::merge::graph::{self, EdgeIn, EdgeKind, GraphOptions, MapGraph, NodeIn};
 use crate::merge::policy::{self, CandidateOptions};
+use crate::registration::gravity::{DeviceFrame, PairPrior};
 use crate::registration::pipeline::{RegisterOptions, Registrar, Registration};
 use crate::registration::prepare::{prepare, Prepared};
 
@@ -28,6 +30,9 @@ pub struct MergeSettings {
     pub candidates: CandidateOptions,
     pub gate: GateOptions,
     pub graph: GraphOptions,
+    /// The device frames of the maps that have one, by map id: a pair whose maps both have
+    /// one is registered gravity-aligned, as the server does.
+    pub frames: BTreeMap<String, DeviceFrame>,
 }
 
 /// One registration the simulation ran.
@@ -480,12 +485,17 @@ fn register_one(
     (target_id, target): (&str, &Prepared),
 ) -> SimEdge {
     let mut edge = SimEdge::unregistered(source_id, target_id);
+    let prior = PairPrior::of(
+        settings.frames.get(source_id),
+        settings.frames.get(target_id),
+    );
     match policy::register_pair(
         registrar,
         source,
         target,
         &settings.register,
         settings.candidates.both_directions,
+        prior.as_ref(),
     ) {
         Ok(reg) => edge = judged(edge, &reg, source, target, settings),
         Err(e) => edge.reason = format!("registration failed: {e}"),

@@ -156,6 +156,15 @@ impl PairPrior {
         Some(Self::between(source?, target?))
     }
 
+    /// The prior of the pair with source and target swapped.
+    pub fn swapped(&self) -> Self {
+        Self {
+            source_level: self.target_level,
+            target_level: self.source_level,
+            ..*self
+        }
+    }
+
     /// The mode the levelled pair is normalised and estimated in: SE(3)'s common unit for a
     /// metric pair (its scale is 1 up to the accuracy), else the requested `mode`.
     pub fn mode(&self, requested: Mode) -> Mode {

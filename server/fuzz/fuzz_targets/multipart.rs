@@ -26,7 +26,7 @@ fuzz_target!(|input: &[u8]| {
         format!("multipart/form-data; boundary=\"{boundary}\"")
     };
     let decoded = RUNTIME.block_on(decode::multipart_upload(&content_type, body.to_vec(), 1 << 20));
-    if let Ok((_, _, data)) = decoded {
+    if let Ok((_, data)) = decoded {
         let _ = ingest::parse(&data, 100_000);
     }
 });

@@ -156,6 +156,7 @@ impl MapService for GrpcService {
             idempotency_key,
             labels: header.labels,
             geo: header.geo,
+            device_frame: header.device_frame,
         };
         Ok(Response::new(self.app.upload(&p, input).await?))
     }
@@ -222,6 +223,7 @@ impl MapService for GrpcService {
             mode: Some(r.mode),
             method: Some(r.method),
             run_async: r.r#async,
+            frames: [r.source_frame, r.target_frame],
         };
         Ok(Response::new(self.app.register(&p, input).await?.to_pb()))
     }
@@ -255,7 +257,7 @@ impl MapService for GrpcService {
         request: Request<pb::WatchGraphRequest>,
     ) -> Result<Response<Self::WatchGraphStream>, Status> {
         let p = self.principal(&request).await?;
-        let events = crate::app::watch_graph(self.app.clone(), &p).await?;
+        let events = crate::app::watch_graph(self.app.clone(), &p, None).await?;
         Ok(Response::new(Box::pin(
             events.map(|e| e.map_err(Status::from)),
         )))

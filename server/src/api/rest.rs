@@ -39,7 +39,8 @@ use serde::Deserialize;
 use tokio_stream::StreamExt;
 
 use crate::app::{
-    parse_geo, parse_labels, upload_too_large, App, Labels, RegisterInput, Side, UploadInput,
+    parse_device_frame, parse_geo, parse_labels, upload_too_large, App, Labels, RegisterInput,
+    Side, UploadInput,
 };
 use crate::error::ApiError;
 use crate::ingest::{self, UploadData, UploadFormat};
@@ -194,6 +195,26 @@ impl<T: DeserializeOwned, S: Send + Sync> FromRequestParts<S> for QueryArgs<T> {
     }
 }
 
+/// A route that takes no query parameters: any is refused, named (a misspelt parameter must
+/// not be ignored silently).
+struct NoQuery;
+
+impl<S: Send + Sync> FromRequestParts<S> for NoQuery {
+    type Rejection = ApiError;
+
+    async fn from_request_parts(parts: &mut Parts, _state: &S) -> Result<Self, ApiError> {
+        let Some(q) = parts.uri.query().filter(|q| !q.is_empty()) else {
+            return Ok(NoQuery);
+        };
+        let first = q.split('&').next().unwrap_or(q);
+        let name = first.split('=').next().unwrap_or(first);
+        Err(ApiError::InvalidArgument(format!(
+            "query string: unknown parameter {:?}: this route takes none",
+            name.chars().take(64).collect::<String>()
+        )))
+    }
+}
+
 /// The id in the path; one that is not valid UTF-8 is the JSON 400 of every other error.
 struct PathId(String);
 
@@ -324,6 +345,7 @@ async fn with_timeout<T>(
 }
 
 #[derive(Deserialize, Default)]
+#[serde(deny_unknown_fields)]
 struct UploadQuery {
     name: Option<String>,
     format: Option<String>,
@@ -332,6 +354,28 @@ struct UploadQuery {
     labels: Option<String>,
     /// `latitude,longitude,height_m,accuracy_m`.
     geo: Option<String>,
+    /// The device frame: `x,y,z` of the up direction in the map's frame.
+    up: Option<String>,
+    /// `true`: the map's units are metres.
+    metric: Option<String>,
+    up_accuracy_deg: Option<String>,
+    scale_accuracy: Option<String>,
+}
+
+impl UploadQuery {
+    /// The device frame of the query, with form fields (multipart) taking precedence.
+    fn device_frame(
+        &self,
+        field: impl Fn(&str) -> Option<String>,
+    ) -> Result<Option<pb::DeviceFrame>, ApiError> {
+        let pick = |name: &str, q: &Option<String>| field(name).or_else(|| q.clone());
+        parse_device_frame(
+            pick("up", &self.up).as_deref(),
+            pick("metric", &self.metric).as_deref(),
+            pick("up_accuracy_deg", &self.up_accuracy_deg).as_deref(),
+            pick("scale_accuracy", &self.scale_accuracy).as_deref(),
+        )
+    }
 }
 
 /// Turns the files of a form into upload data: a single `file` (or any one file), or COLMAP files.
@@ -376,12 +420,20 @@ fn form_upload(
     }
 }
 
-/// A multipart upload's name, `auto_merge` and data (form fields over query arguments).
+/// What a multipart upload carries besides its data: name, `auto_merge`, device frame.
+pub struct FormMeta {
+    pub name: String,
+    pub auto_merge: Option<bool>,
+    pub device_frame: Option<pb::DeviceFrame>,
+}
+
+/// A multipart upload's name, `auto_merge`, device frame and data (form fields over query
+/// arguments).
 async fn multipart_upload(
     req: Request,
     limit: u64,
     q: &UploadQuery,
-) -> Result<(String, Option<bool>, UploadData), ApiError> {
+) -> Result<(FormMeta, UploadData), ApiError> {
     let mp = Multipart::from_request(req, &())
         .await
         .map_err(|e| ApiError::InvalidArgument(format!("bad multipart request: {e}")))?;
@@ -396,8 +448,16 @@ async fn multipart_upload(
         form.field("auto_merge").or(q.auto_merge.as_deref()),
         "auto_merge",
     )?;
+    let device_frame = q.device_frame(|k| form.field(k).map(str::to_string))?;
     let data = form_upload(form.files, format)?;
-    Ok((name, auto_merge, data))
+    Ok((
+        FormMeta {
+            name,
+            auto_merge,
+            device_frame,
+        },
+        data,
+    ))
 }
 
 /// The decoders of REST bodies without a server, for fuzzing (`server/fuzz`) and tests: what
@@ -406,12 +466,12 @@ pub mod decode {
     use super::*;
 
     /// A multipart `POST /maps` body under `content_type` (with its boundary), `limit` bytes at
-    /// most: its name, `auto_merge` and upload data.
+    /// most: its name, `auto_merge`, device frame and upload data.
     pub async fn multipart_upload(
         content_type: &str,
         body: Vec<u8>,
         limit: u64,
-    ) -> Result<(String, Option<bool>, UploadData), ApiError> {
+    ) -> Result<(FormMeta, UploadData), ApiError> {
         let req = Request::builder()
             .method("POST")
             .uri("/maps")
@@ -449,14 +509,15 @@ async fn upload(
     let app2 = app.clone();
     let input = with_timeout(&app, async move {
         if is_multipart(req.headers()) {
-            let (name, auto_merge, data) = multipart_upload(req, limit, &q).await?;
+            let (meta, data) = multipart_upload(req, limit, &q).await?;
             Ok(UploadInput {
-                name,
+                name: meta.name,
                 data,
-                auto_merge,
+                auto_merge: meta.auto_merge,
                 idempotency_key,
                 labels,
                 geo,
+                device_frame: meta.device_frame,
             })
         } else {
             let proto = is_protobuf(req.headers());
@@ -473,6 +534,7 @@ async fn upload(
                 idempotency_key,
                 labels,
                 geo,
+                device_frame: q.device_frame(|_| None)?,
             })
         }
     })
@@ -508,6 +570,7 @@ async fn get_map(
     State(app): State<App>,
     headers: HeaderMap,
     PathId(id): PathId,
+    _: NoQuery,
 ) -> Result<Json<pb::Map>, ApiError> {
     let p = principal(&app, &headers).await?;
     Ok(Json(app.get_map(&p, &id).await?))
@@ -517,6 +580,7 @@ async fn delete_map(
     State(app): State<App>,
     headers: HeaderMap,
     PathId(id): PathId,
+    _: NoQuery,
 ) -> Result<Json<pb::DeleteMapResponse>, ApiError> {
     let p = principal(&app, &headers).await?;
     Ok(Json(app.delete_map(&p, &id).await?))
@@ -529,24 +593,72 @@ struct UpdateBody {
     name: Option<String>,
     /// Replaces all labels.
     labels: Option<Labels>,
+    /// Sets the device frame (`{"up": [x, y, z], "metric": bool, "up_accuracy_deg": n,
+    /// "scale_accuracy": n}`); `null` removes it; absent: unchanged.
+    #[serde(default, deserialize_with = "present")]
+    device_frame: Option<Option<FrameBody>>,
+}
+
+/// A device frame in a JSON body.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct FrameBody {
+    up: [f64; 3],
+    #[serde(default)]
+    metric: bool,
+    #[serde(default)]
+    up_accuracy_deg: f64,
+    #[serde(default)]
+    scale_accuracy: f64,
+}
+
+impl FrameBody {
+    fn to_pb(&self) -> pb::DeviceFrame {
+        pb::DeviceFrame {
+            up: Some(pb::Vec3 {
+                x: self.up[0],
+                y: self.up[1],
+                z: self.up[2],
+            }),
+            metric: self.metric,
+            up_accuracy_deg: self.up_accuracy_deg,
+            scale_accuracy: self.scale_accuracy,
+        }
+    }
+}
+
+/// A field that is present (`null` included) deserialises as `Some(...)`.
+fn present<'de, D, T>(d: D) -> Result<Option<Option<T>>, D::Error>
+where
+    D: serde::Deserializer<'de>,
+    T: Deserialize<'de>,
+{
+    Option::<T>::deserialize(d).map(Some)
 }
 
 async fn update_map(
     State(app): State<App>,
     PathId(id): PathId,
+    _: NoQuery,
     req: Request,
 ) -> Result<Json<pb::Map>, ApiError> {
     let p = principal(&app, req.headers()).await?;
     let body = read_json_body(&app, req.into_body(), "update").await?;
     let u: UpdateBody = json_object(&body).map_err(|e| {
         ApiError::InvalidArgument(format!(
-            "PATCH /maps/{{id}} takes {{\"name\": string, \"labels\": {{key: value}}}}: {e}"
+            "PATCH /maps/{{id}} takes {{\"name\": string, \"labels\": {{key: value}}, \
+             \"device_frame\": {{\"up\": [x, y, z], \"metric\": bool}} or null}}: {e}"
         ))
     })?;
     let req = pb::UpdateMapRequest {
         id,
         name: u.name,
         labels: u.labels.map(|values| pb::Labels { values }),
+        device_frame: u
+            .device_frame
+            .as_ref()
+            .and_then(|f| f.as_ref().map(FrameBody::to_pb)),
+        clear_device_frame: matches!(u.device_frame, Some(None)),
     };
     Ok(Json(app.update_map(&p, &req).await?))
 }
@@ -569,6 +681,7 @@ async fn map_ply(
     State(app): State<App>,
     headers: HeaderMap,
     PathId(id): PathId,
+    _: NoQuery,
 ) -> Result<Response, ApiError> {
     let p = principal(&app, &headers).await?;
     Ok(ply_response(app.map_ply(&p, &id).await?, "points.ply"))
@@ -624,6 +737,7 @@ async fn map_colmap(
 }
 
 #[derive(Deserialize, Default)]
+#[serde(deny_unknown_fields)]
 struct RegisterQuery {
     mode: Option<String>,
     method: Option<String>,
@@ -668,7 +782,21 @@ fn register_json(
         mode: j.mode.or(q.mode),
         method: j.method.or(q.method),
         run_async: j.run_async.or(query_async).unwrap_or(false),
+        frames: [None, None],
     })
+}
+
+/// The device frame of one inline cloud of a multipart register: fields `<side>_up`,
+/// `<side>_metric`, `<side>_up_accuracy_deg`, `<side>_scale_accuracy`.
+fn side_frame(form: &Form, side: &str) -> Result<Option<pb::DeviceFrame>, ApiError> {
+    let field = |k: &str| form.field(&format!("{side}_{k}"));
+    parse_device_frame(
+        field("up"),
+        field("metric"),
+        field("up_accuracy_deg"),
+        field("scale_accuracy"),
+    )
+    .map_err(|e| ApiError::InvalidArgument(format!("{side}: {e}")))
 }
 
 fn side_from_file(data: Vec<u8>, max_points: u64) -> Result<Side, ApiError> {
@@ -705,6 +833,7 @@ async fn register(
             .await
             .map_err(|e| ApiError::InvalidArgument(format!("bad multipart request: {e}")))?;
         let form = with_timeout(&app, read_form(mp, limit)).await?;
+        let frames = [side_frame(&form, "source")?, side_frame(&form, "target")?];
         let mut source = None;
         let mut target = None;
         for (name, _, data) in form.files {
@@ -743,6 +872,7 @@ async fn register(
                 .map(|(_, v)| v.clone())
                 .or(q.method),
             run_async: query_async.unwrap_or(false),
+            frames,
         }
     } else {
         let body = read_json_body(&app, req.into_body(), "register").await?;
@@ -761,6 +891,7 @@ async fn get_registration(
     State(app): State<App>,
     headers: HeaderMap,
     PathId(id): PathId,
+    _: NoQuery,
 ) -> Result<Json<pb::Registration>, ApiError> {
     let p = principal(&app, &headers).await?;
     Ok(Json(app.get_registration(&p, &id).await?))
@@ -796,12 +927,14 @@ async fn get_job(
     State(app): State<App>,
     headers: HeaderMap,
     PathId(id): PathId,
+    _: NoQuery,
 ) -> Result<Json<pb::Job>, ApiError> {
     let p = principal(&app, &headers).await?;
     Ok(Json(app.get_job(&p, &id).await?))
 }
 
 #[derive(Deserialize, Default)]
+#[serde(deny_unknown_fields)]
 struct GraphQuery {
     tenant: Option<String>,
 }
@@ -823,10 +956,11 @@ async fn graph(
 async fn graph_events(
     State(app): State<App>,
     headers: HeaderMap,
+    QueryArgs(q): QueryArgs<GraphQuery>,
 ) -> Result<Sse<impl tokio_stream::Stream<Item = Result<Event, std::convert::Infallible>>>, ApiError>
 {
     let p = principal(&app, &headers).await?;
-    let events = crate::app::watch_graph(app, &p).await?;
+    let events = crate::app::watch_graph(app, &p, q.tenant.as_deref()).await?;
     let stream = events.map(|event| {
         let sent = match event {
             Ok(ev) => Event::default().event(ev.kind.clone()).json_data(&ev),
@@ -845,9 +979,13 @@ async fn merged_ply(
     State(app): State<App>,
     headers: HeaderMap,
     PathId(id): PathId,
+    QueryArgs(q): QueryArgs<GraphQuery>,
 ) -> Result<Response, ApiError> {
     let p = principal(&app, &headers).await?;
-    Ok(ply_response(app.merged_ply(&p, &id).await?, "merged.ply"))
+    Ok(ply_response(
+        app.merged_ply(&p, &id, q.tenant.as_deref()).await?,
+        "merged.ply",
+    ))
 }
 
 /// `GET /openapi.json` (no key): the REST contract ([`crate::api::openapi`]), built once.

@@ -26,8 +26,17 @@ use crate::store::{Origin, Principal, RegistrationRow};
 pub async fn watch_graph(
     app: App,
     p: &Principal,
+    tenant: Option<&str>,
 ) -> Result<ReceiverStream<Result<pb::GraphEvent, ApiError>>, ApiError> {
-    let tenant = p.tenant_id.clone();
+    // The caller's own tenant by default; `tenant` as for `GET /graph` (an operator key may
+    // name any tenant, a user key only its own: 403), but one tenant per stream.
+    let tenant = match tenant.filter(|t| !t.is_empty()) {
+        None => p.tenant_id.clone(),
+        Some(t) => match app.tenant_scope(p, t, "graph events").await? {
+            crate::app::TenantScope::One(t) => t,
+            crate::app::TenantScope::All => p.tenant_id.clone(),
+        },
+    };
     let mut changes = app.changes.subscribe();
     let snapshot = app.graph_pb(&tenant).await?;
     let (tx, rx) = tokio::sync::mpsc::channel::<Result<pb::GraphEvent, ApiError>>(16);
@@ -178,15 +187,40 @@ impl AppState {
     /// All maps of a component in its frame, as one binary PLY: points, normals when every
     /// member has them, viewpoints, and a `map_index` per point; the header's comments
     /// `map_index <i> <map id> <name>` say which map each index is (members oldest first).
-    pub async fn merged_ply(&self, p: &Principal, component_id: &str) -> Result<Vec<u8>, ApiError> {
-        let g = self.tenant_graph(&p.tenant_id).await?;
+    pub async fn merged_ply(
+        &self,
+        p: &Principal,
+        component_id: &str,
+        tenant: Option<&str>,
+    ) -> Result<Vec<u8>, ApiError> {
+        // A component's id is its anchor's map id: an operator key reads any tenant's (named
+        // by `tenant`, or found by that map), a user key its own (403 naming another tenant).
+        let tenant = match tenant.filter(|t| !t.is_empty()) {
+            Some(t) => match self.tenant_scope(p, t, "merged maps").await? {
+                crate::app::TenantScope::One(t) => t,
+                crate::app::TenantScope::All => p.tenant_id.clone(),
+            },
+            None => {
+                self.read_scope(p, crate::store::Object::Map, component_id)
+                    .await?
+            }
+        };
+        let g = self.tenant_graph(&tenant).await?;
         let comp = g
             .component(component_id)
             .ok_or_else(|| ApiError::not_found("component", component_id))?;
+        // The component's frame is its anchor's: gravity-aligned when the anchor's map is.
+        let up = self
+            .store
+            .get_map(&tenant, &comp.anchor_map_id)
+            .await?
+            .as_ref()
+            .and_then(convert::device_frame)
+            .map(|f| f.up);
         let mut parts = Vec::new();
         for id in &comp.map_ids {
             let Some(node) = g.node(id) else { continue };
-            if let Some(c) = self.store.load_cloud(&p.tenant_id, id).await? {
+            if let Some(c) = self.store.load_cloud(&tenant, id).await? {
                 parts.push((
                     c,
                     node.component_from_map,
@@ -207,6 +241,9 @@ impl AppState {
                     .map_err(|_| ApiError::Internal("more than 2^32 maps".into()))?;
                 index.extend(std::iter::repeat_n(i, cloud.len()));
                 comments.push(format!("map_index {i} {id} {name}"));
+            }
+            if let Some(u) = up {
+                comments.push(format!("up {} {} {}", u.x, u.y, u.z));
             }
             Ok(model::sfm::formats::ply::write_ply_bytes_labelled(
                 &merged,

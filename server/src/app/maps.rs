@@ -6,6 +6,7 @@ use std::sync::atomic::Ordering;
 use colabsfm_proto::v1 as pb;
 use model::merge::descriptor::GlobalDescriptor;
 use model::merge::policy;
+use model::registration::gravity::DeviceFrame;
 use model::PointCloud;
 
 use super::{paging, require_write, AppState, ChangeKind, RegisterJob};
@@ -29,6 +30,96 @@ pub struct UploadInput {
     pub labels: Labels,
     /// Where the device was ([`check_geo`]), if it said.
     pub geo: Option<pb::GeoHint>,
+    /// What the device knows of the map's frame ([`check_device_frame`]), if it said.
+    pub device_frame: Option<pb::DeviceFrame>,
+}
+
+/// Checks a device frame, naming the field that is wrong: `up` present, three finite numbers
+/// not all zero (normalised here); accuracies 0 (the defaults) or within their bounds.
+pub fn check_device_frame(f: &pb::DeviceFrame) -> Result<DeviceFrame, ApiError> {
+    let up = f.up.as_ref().ok_or_else(|| {
+        ApiError::InvalidArgument(
+            "device_frame.up is missing: the up direction is what a device frame says".into(),
+        )
+    })?;
+    DeviceFrame::new(
+        [up.x, up.y, up.z],
+        f.metric,
+        f.up_accuracy_deg,
+        f.scale_accuracy,
+    )
+    .map_err(|e| ApiError::InvalidArgument(format!("device_frame: {e}")))
+}
+
+/// The device frame of URL values (query or form fields): `up=x,y,z` (three numbers),
+/// `metric=true|false`, `up_accuracy_deg`, `scale_accuracy` (numbers); none of them: none.
+/// `metric` and the accuracies need `up`.
+pub fn parse_device_frame(
+    up: Option<&str>,
+    metric: Option<&str>,
+    up_accuracy_deg: Option<&str>,
+    scale_accuracy: Option<&str>,
+) -> Result<Option<pb::DeviceFrame>, ApiError> {
+    let metric = parse_flag(metric, "metric")?;
+    let number = |v: Option<&str>, name: &str| -> Result<f64, ApiError> {
+        v.map_or(Ok(0.0), |t| {
+            t.trim().parse::<f64>().map_err(|_| {
+                ApiError::InvalidArgument(format!(
+                    "{name}={:?}: expected a number",
+                    t.chars().take(64).collect::<String>()
+                ))
+            })
+        })
+    };
+    let up_accuracy_deg = number(up_accuracy_deg, "up_accuracy_deg")?;
+    let scale_accuracy = number(scale_accuracy, "scale_accuracy")?;
+    let Some(text) = up.filter(|t| !t.is_empty()) else {
+        if metric.is_some() || up_accuracy_deg != 0.0 || scale_accuracy != 0.0 {
+            return Err(ApiError::InvalidArgument(
+                "metric, up_accuracy_deg and scale_accuracy describe a device frame: give its \
+                 up direction too (up=x,y,z)"
+                    .into(),
+            ));
+        }
+        return Ok(None);
+    };
+    let v: Vec<f64> = text
+        .split(',')
+        .map(|x| x.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .map_err(|_| {
+            ApiError::InvalidArgument(format!(
+                "up={:?}: expected three numbers x,y,z",
+                text.chars().take(64).collect::<String>()
+            ))
+        })?;
+    let [x, y, z] = v[..] else {
+        return Err(ApiError::InvalidArgument(format!(
+            "up: {} numbers, expected three (x,y,z)",
+            v.len()
+        )));
+    };
+    let frame = pb::DeviceFrame {
+        up: Some(pb::Vec3 { x, y, z }),
+        metric: metric.unwrap_or(false),
+        up_accuracy_deg,
+        scale_accuracy,
+    };
+    check_device_frame(&frame)?;
+    Ok(Some(frame))
+}
+
+/// `true` / `false` (also 1 / 0) as a URL value; absent: `None`; anything else names `name`.
+fn parse_flag(v: Option<&str>, name: &str) -> Result<Option<bool>, ApiError> {
+    match v {
+        None => Ok(None),
+        Some("true" | "1") => Ok(Some(true)),
+        Some("false" | "0") => Ok(Some(false)),
+        Some(other) => Err(ApiError::InvalidArgument(format!(
+            "{name}={:?}: expected true or false",
+            other.chars().take(64).collect::<String>()
+        ))),
+    }
 }
 
 /// Checks a geo hint: WGS84 latitude within ±90°, longitude within ±180°, a finite height and a
@@ -214,6 +305,14 @@ impl AppState {
         check_labels(&input.labels)?;
         let labels = labels_json(&input.labels)?;
         let geo_point = input.geo.as_ref().map(check_geo).transpose()?;
+        let device_frame = input
+            .device_frame
+            .as_ref()
+            .map(check_device_frame)
+            .transpose()?
+            .map(|f| serde_json::to_string(&f))
+            .transpose()
+            .map_err(|e| ApiError::Internal(format!("cannot serialise a device frame: {e}")))?;
         let auto_merge = match (input.auto_merge, self.config.merge.auto) {
             (Some(true), false) => {
                 return Err(ApiError::InvalidArgument(
@@ -296,6 +395,7 @@ impl AppState {
                 descriptor: &descriptor_json,
                 labels: &labels,
                 geo: geo_json.as_deref(),
+                device_frame: device_frame.as_deref(),
                 idempotency,
                 quota: self.map_quota(),
             })
@@ -433,6 +533,8 @@ impl AppState {
                     mode,
                     method: self.config.registration.method,
                     origin: Origin::Auto,
+                    source_frame: None,
+                    target_frame: None,
                 })
                 .map_err(|e| ApiError::Internal(format!("cannot serialise a merge job: {e}")))
             })
@@ -508,8 +610,9 @@ impl AppState {
         })
     }
 
-    /// Renames a map and/or replaces its labels ([`pb::UpdateMapRequest`]); a rename shows in
-    /// the graph, so watchers get a `map_updated` event.
+    /// Renames a map, replaces its labels and/or sets or clears its device frame
+    /// ([`pb::UpdateMapRequest`]); a rename shows in the graph, so watchers get a
+    /// `map_updated` event. A new device frame applies to registrations made after it.
     pub async fn update_map(
         &self,
         p: &Principal,
@@ -535,9 +638,29 @@ impl AppState {
             }
             None => None,
         };
+        let device_frame = match (&req.device_frame, req.clear_device_frame) {
+            (Some(_), true) => {
+                return Err(ApiError::InvalidArgument(
+                    "device_frame and clear_device_frame together: give one".into(),
+                ))
+            }
+            (Some(f), false) => Some(Some(
+                serde_json::to_string(&check_device_frame(f)?).map_err(|e| {
+                    ApiError::Internal(format!("cannot serialise a device frame: {e}"))
+                })?,
+            )),
+            (None, true) => Some(None),
+            (None, false) => None,
+        };
         let meta = self
             .store
-            .update_map(&p.tenant_id, &req.id, name.as_deref(), labels.as_deref())
+            .update_map(
+                &p.tenant_id,
+                &req.id,
+                name.as_deref(),
+                labels.as_deref(),
+                device_frame.as_ref().map(Option::as_deref),
+            )
             .await?
             .ok_or_else(|| ApiError::not_found("map", &req.id))?;
         self.emit(&p.tenant_id, ChangeKind::MapUpdated, &meta.id, "");

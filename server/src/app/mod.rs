@@ -16,7 +16,10 @@ mod registrations;
 
 pub(crate) use graph::TenantGraph;
 pub use graph::{watch_graph, ExportEncoding, ExportFrame};
-pub use maps::{parse_geo, parse_labels, upload_too_large, Labels, UploadInput};
+pub use maps::{
+    check_device_frame, parse_device_frame, parse_geo, parse_labels, upload_too_large, Labels,
+    UploadInput,
+};
 pub use registrations::{RegisterInput, RegisterJob, RegisterOutcome, Side};
 
 use std::sync::atomic::{AtomicBool, Ordering};

@@ -6,6 +6,7 @@ use std::time::Duration;
 
 use colabsfm_proto::v1 as pb;
 use model::geometry::cloud::PointCloud;
+use model::registration::gravity::DeviceFrame;
 use model::registration::method::{Method, UnknownName};
 use model::Mode;
 use serde::{Deserialize, Serialize};
@@ -29,6 +30,11 @@ pub struct RegisterJob {
     /// As requested (`auto` is resolved by the worker's registrar).
     pub method: Method,
     pub origin: Origin,
+    /// Device frames of inline clouds (a stored map's own frame is read when the job runs).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub source_frame: Option<DeviceFrame>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub target_frame: Option<DeviceFrame>,
 }
 
 /// One side of a registration request.
@@ -47,6 +53,9 @@ pub struct RegisterInput {
     pub mode: Option<String>,
     pub method: Option<String>,
     pub run_async: bool,
+    /// Device frames of inline clouds (source, target); refused beside a map id, whose own
+    /// stored frame is used.
+    pub frames: [Option<pb::DeviceFrame>; 2],
 }
 
 /// What a register request got: its job, and the registration once the job is done.
@@ -70,6 +79,25 @@ impl RegisterOutcome {
     }
 }
 
+/// The checked device frames of a request's inline clouds; one given beside a map id is
+/// refused (the map's stored frame is the one used: `PATCH` the map to change it).
+fn check_side_frames(input: &RegisterInput) -> Result<[Option<DeviceFrame>; 2], ApiError> {
+    let check = |frame: &Option<pb::DeviceFrame>, side: &Side, which: &str| match (frame, side) {
+        (None, _) => Ok(None),
+        (Some(_), Side::Map(_)) => Err(ApiError::InvalidArgument(format!(
+            "{which}_frame given for a stored map: its own device frame is used (update the \
+             map to change it)"
+        ))),
+        (Some(f), Side::Cloud(_)) => super::maps::check_device_frame(f)
+            .map(Some)
+            .map_err(|e| ApiError::InvalidArgument(format!("{which}_{e}"))),
+    };
+    Ok([
+        check(&input.frames[0], &input.source, "source")?,
+        check(&input.frames[1], &input.target, "target")?,
+    ])
+}
+
 impl AppState {
     /// Queues a registration; waits for it unless `run_async` (or until the sync timeout).
     pub async fn register(
@@ -81,6 +109,7 @@ impl AppState {
         if self.is_shutting_down() {
             return Err(ApiError::Unavailable("server is shutting down".into()));
         }
+        let [source_frame, target_frame] = check_side_frames(&input)?;
         let (mode, method) = self.request_method(input.mode, input.method)?;
         let (ids, clouds) = self.sides(p, [input.source, input.target]).await?;
         let [source_map_id, target_map_id] = ids;
@@ -90,6 +119,8 @@ impl AppState {
             mode,
             method,
             origin: Origin::Request,
+            source_frame,
+            target_frame,
         };
         // Subscribe before queueing so the completion cannot be missed.
         let finished = self.job_finished.subscribe();

@@ -52,6 +52,13 @@ pub enum ClientCommand {
         /// Wait until its merge jobs have finished, then print the graph's view of the map.
         #[arg(long)]
         wait: bool,
+        /// The device frame's up direction in the map's frame, `x,y,z` (e.g. `0,1,0` for an
+        /// XR runtime's world frame).
+        #[arg(long, allow_hyphen_values = true)]
+        up: Option<String>,
+        /// The map's units are metres (needs `--up`).
+        #[arg(long, requires = "up")]
+        metric: bool,
     },
     /// Register two stored maps (`target_from_source`); prints the `RegisterResponse`.
     Register {
@@ -122,9 +129,12 @@ pub fn run(args: ClientArgs) -> Result<ExitCode, Failure> {
                 labels,
                 no_merge,
                 wait,
+                up,
+                metric,
             } => {
+                let frame = up.as_deref().map(|u| (u, *metric));
                 let map = client
-                    .upload(path, name.as_deref(), labels.as_deref(), !no_merge)
+                    .upload(path, name.as_deref(), labels.as_deref(), !no_merge, frame)
                     .await?;
                 if *wait {
                     for job in map["merge_job_ids"].as_array().into_iter().flatten() {
@@ -300,6 +310,7 @@ impl Client {
         name: Option<&str>,
         labels: Option<&str>,
         merge: bool,
+        frame: Option<(&str, bool)>,
     ) -> Result<Value, Failure> {
         let (format, body) = upload_body(path)?;
         let default_name = path
@@ -313,6 +324,10 @@ impl Client {
         ];
         if let Some(l) = labels {
             query.push(("labels", l.to_string()));
+        }
+        if let Some((up, metric)) = frame {
+            query.push(("up", up.to_string()));
+            query.push(("metric", metric.to_string()));
         }
         // One idempotency key per command: a retried upload (after a 429 or a lost answer)
         // returns the first one's map instead of storing a copy.

@@ -49,6 +49,16 @@ pub struct FleetDatasetArgs {
     /// Write COLMAP text models instead of binary.
     #[arg(long)]
     pub text: bool,
+    /// XR device frames: each map gravity-aligned (+y up) and metric up to `--scale-drift`,
+    /// at a random yaw and position, its hint (up `--tilt-deg` off, metric) in truth.json.
+    #[arg(long)]
+    pub xr: bool,
+    /// With `--xr`: angle between each map's hinted and true up (degrees).
+    #[arg(long, default_value_t = 0.7, requires = "xr")]
+    pub tilt_deg: f64,
+    /// With `--xr`: standard deviation of each map's log scale.
+    #[arg(long, default_value_t = 0.01, requires = "xr")]
+    pub scale_drift: f64,
 }
 
 pub fn dataset(args: FleetDatasetArgs) -> Result<ExitCode, Failure> {
@@ -57,6 +67,10 @@ pub fn dataset(args: FleetDatasetArgs) -> Result<ExitCode, Failure> {
         min_images: args.min_images,
         max_images: args.max_images,
         seed: args.seed,
+        xr: args.xr.then_some(fleet::XrFrames {
+            tilt_deg: args.tilt_deg,
+            scale_drift: args.scale_drift,
+        }),
         ..FleetOptions::default()
     };
     opts.validate().map_err(|e| Failure::input(e.to_string()))?;
@@ -162,6 +176,9 @@ pub struct FleetBenchArgs {
     /// With `--pairs`: register the earlier map of each pair onto the later instead.
     #[arg(long, requires = "pairs")]
     pub reverse: bool,
+    /// Ignore the maps' device frames (an `--xr` fleet registered as if it had no hints).
+    #[arg(long)]
+    pub no_hints: bool,
 }
 
 /// `json` (if any) parsed as `T` over its defaults; unknown keys and bad values are refused.
@@ -264,6 +281,15 @@ pub fn bench(args: FleetBenchArgs) -> Result<ExitCode, Failure> {
             candidates: options("candidates", args.candidates.as_deref())?,
             gate: options("gate", args.gate.as_deref())?,
             graph: graph_options,
+            frames: if args.no_hints {
+                BTreeMap::new()
+            } else {
+                truth
+                    .maps
+                    .iter()
+                    .filter_map(|m| Some((m.name.clone(), m.device_frame?)))
+                    .collect()
+            },
         };
         settings
             .gate
@@ -276,10 +302,11 @@ pub fn bench(args: FleetBenchArgs) -> Result<ExitCode, Failure> {
             .validate()
             .map_err(|e| Failure::input(format!("--register: {e}")))?;
         println!(
-            "fleet {}: {} map(s), {} place(s), method {resolved}",
+            "fleet {}: {} map(s), {} place(s), method {resolved}, {} with device frames",
             args.fleet.display(),
             truth.maps.len(),
-            places(&truth)
+            places(&truth),
+            settings.frames.len()
         );
         if args.pairs {
             let index: BTreeMap<&str, usize> = clouds
@@ -747,6 +774,7 @@ mod tests {
             world_from_map,
             images: Vec::new(),
             points: 100,
+            device_frame: None,
         }
     }
 

@@ -492,6 +492,8 @@ pub struct MapMeta {
     pub labels: String,
     /// JSON of its geo hint (`model::merge::georef::GeoHint`), if any.
     pub geo: Option<String>,
+    /// JSON of its device frame (`model::registration::gravity::DeviceFrame`), if any.
+    pub device_frame: Option<String>,
 }
 
 /// A map to insert.
@@ -506,6 +508,8 @@ pub struct NewMap<'a> {
     pub labels: &'a str,
     /// JSON of its geo hint (checked by the caller).
     pub geo: Option<&'a str>,
+    /// JSON of its device frame (checked by the caller).
+    pub device_frame: Option<&'a str>,
     /// The client's idempotency key and the upload's digest, stored with the map in one
     /// transaction ([`Store::upload_key`]).
     pub idempotency: Option<(&'a str, &'a str)>,
@@ -738,7 +742,7 @@ pub struct Store {
 }
 
 const MAP_META_COLUMNS: &str = "id, tenant_id, seq, name, format, num_points, num_viewpoints, \
-     has_normals, created_at, cloud_bytes AS stored_bytes, labels, geo";
+     has_normals, created_at, cloud_bytes AS stored_bytes, labels, geo, device_frame";
 
 /// Creates the folder `dir` and its missing parents owner-only (0700) when missing.
 pub fn create_private_dir(dir: &std::path::Path) -> Result<(), StoreError> {
@@ -1360,13 +1364,15 @@ impl Store {
         // SQLite numbers maps under its write lock; PostgreSQL draws from a sequence.
         let insert = self.dialect(
             "INSERT INTO maps (id, tenant_id, seq, name, format, num_points, num_viewpoints, \
-             has_normals, created_at, cloud, descriptor, labels, geo, cloud_object, cloud_bytes) \
+             has_normals, created_at, cloud, descriptor, labels, geo, cloud_object, cloud_bytes, \
+             device_frame) \
              VALUES ($1, $2, (SELECT COALESCE(MAX(seq), 0) + 1 FROM maps), $3, $4, $5, $6, $7, \
-             $8, $9, $10, $11, $12, $13, $14)",
+             $8, $9, $10, $11, $12, $13, $14, $15)",
             "INSERT INTO maps (id, tenant_id, seq, name, format, num_points, num_viewpoints, \
-             has_normals, created_at, cloud, descriptor, labels, geo, cloud_object, cloud_bytes) \
+             has_normals, created_at, cloud, descriptor, labels, geo, cloud_object, cloud_bytes, \
+             device_frame) \
              VALUES ($1, $2, nextval('map_seq'), $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, \
-             $13, $14)",
+             $13, $14, $15)",
         );
         let in_row: &[u8] = if object.is_some() { &[] } else { blob };
         on_pool!(self, |pool| {
@@ -1393,6 +1399,7 @@ impl Store {
                 .bind(m.geo)
                 .bind(object)
                 .bind(blob.len() as i64)
+                .bind(m.device_frame)
                 .execute(&mut *tx)
                 .await?;
             if let Some((key, digest)) = m.idempotency {
@@ -1571,16 +1578,20 @@ impl Store {
         id: &str,
         name: Option<&str>,
         labels: Option<&str>,
+        device_frame: Option<Option<&str>>,
     ) -> Result<Option<MapMeta>, StoreError> {
         on_pool!(self, |pool| {
             let r = sqlx::query(
-                "UPDATE maps SET name = COALESCE($1, name), labels = COALESCE($2, labels) \
+                "UPDATE maps SET name = COALESCE($1, name), labels = COALESCE($2, labels), \
+                 device_frame = CASE WHEN $5 THEN $6 ELSE device_frame END \
              WHERE tenant_id = $3 AND id = $4",
             )
             .bind(name)
             .bind(labels)
             .bind(tenant_id)
             .bind(id)
+            .bind(device_frame.is_some())
+            .bind(device_frame.flatten())
             .execute(pool)
             .await?;
             if r.rows_affected() == 0 {
@@ -2411,6 +2422,7 @@ mod tests {
                 descriptor: "[]",
                 labels: "{}",
                 geo: None,
+                device_frame: None,
                 idempotency: None,
                 quota: MapQuota::NONE,
             })
@@ -2754,6 +2766,7 @@ mod tests {
                         descriptor: "[]",
                         labels: "{}",
                         geo: None,
+                        device_frame: None,
                         idempotency: None,
                         quota,
                     })
@@ -3077,6 +3090,7 @@ mod tests {
                     descriptor: "[]",
                     labels: "{}",
                     geo: None,
+                    device_frame: None,
                     idempotency: None,
                     quota,
                 })

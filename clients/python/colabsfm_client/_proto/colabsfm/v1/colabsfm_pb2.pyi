@@ -37,7 +37,7 @@ class UploadOptions(_message.Message):
     def __init__(self, auto_merge: _Optional[bool] = ...) -> None: ...
 
 class UploadHeader(_message.Message):
-    __slots__ = ("name", "format", "options", "labels", "geo")
+    __slots__ = ("name", "format", "options", "labels", "geo", "device_frame")
     class LabelsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -50,12 +50,26 @@ class UploadHeader(_message.Message):
     OPTIONS_FIELD_NUMBER: _ClassVar[int]
     LABELS_FIELD_NUMBER: _ClassVar[int]
     GEO_FIELD_NUMBER: _ClassVar[int]
+    DEVICE_FRAME_FIELD_NUMBER: _ClassVar[int]
     name: str
     format: MapFormat
     options: UploadOptions
     labels: _containers.ScalarMap[str, str]
     geo: GeoHint
-    def __init__(self, name: _Optional[str] = ..., format: _Optional[_Union[MapFormat, str]] = ..., options: _Optional[_Union[UploadOptions, _Mapping]] = ..., labels: _Optional[_Mapping[str, str]] = ..., geo: _Optional[_Union[GeoHint, _Mapping]] = ...) -> None: ...
+    device_frame: DeviceFrame
+    def __init__(self, name: _Optional[str] = ..., format: _Optional[_Union[MapFormat, str]] = ..., options: _Optional[_Union[UploadOptions, _Mapping]] = ..., labels: _Optional[_Mapping[str, str]] = ..., geo: _Optional[_Union[GeoHint, _Mapping]] = ..., device_frame: _Optional[_Union[DeviceFrame, _Mapping]] = ...) -> None: ...
+
+class DeviceFrame(_message.Message):
+    __slots__ = ("up", "metric", "up_accuracy_deg", "scale_accuracy")
+    UP_FIELD_NUMBER: _ClassVar[int]
+    METRIC_FIELD_NUMBER: _ClassVar[int]
+    UP_ACCURACY_DEG_FIELD_NUMBER: _ClassVar[int]
+    SCALE_ACCURACY_FIELD_NUMBER: _ClassVar[int]
+    up: Vec3
+    metric: bool
+    up_accuracy_deg: float
+    scale_accuracy: float
+    def __init__(self, up: _Optional[_Union[Vec3, _Mapping]] = ..., metric: _Optional[bool] = ..., up_accuracy_deg: _Optional[float] = ..., scale_accuracy: _Optional[float] = ...) -> None: ...
 
 class GeoHint(_message.Message):
     __slots__ = ("latitude_deg", "longitude_deg", "height_m", "accuracy_m")
@@ -78,7 +92,7 @@ class UploadMapRequest(_message.Message):
     def __init__(self, header: _Optional[_Union[UploadHeader, _Mapping]] = ..., chunk: _Optional[bytes] = ...) -> None: ...
 
 class Map(_message.Message):
-    __slots__ = ("id", "name", "format", "num_points", "num_viewpoints", "has_normals", "created_at_ms", "stored_bytes", "merge_job_ids", "labels", "geo")
+    __slots__ = ("id", "name", "format", "num_points", "num_viewpoints", "has_normals", "created_at_ms", "stored_bytes", "merge_job_ids", "labels", "geo", "device_frame")
     class LabelsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -97,6 +111,7 @@ class Map(_message.Message):
     MERGE_JOB_IDS_FIELD_NUMBER: _ClassVar[int]
     LABELS_FIELD_NUMBER: _ClassVar[int]
     GEO_FIELD_NUMBER: _ClassVar[int]
+    DEVICE_FRAME_FIELD_NUMBER: _ClassVar[int]
     id: str
     name: str
     format: str
@@ -108,7 +123,8 @@ class Map(_message.Message):
     merge_job_ids: _containers.RepeatedScalarFieldContainer[str]
     labels: _containers.ScalarMap[str, str]
     geo: GeoHint
-    def __init__(self, id: _Optional[str] = ..., name: _Optional[str] = ..., format: _Optional[str] = ..., num_points: _Optional[int] = ..., num_viewpoints: _Optional[int] = ..., has_normals: _Optional[bool] = ..., created_at_ms: _Optional[int] = ..., stored_bytes: _Optional[int] = ..., merge_job_ids: _Optional[_Iterable[str]] = ..., labels: _Optional[_Mapping[str, str]] = ..., geo: _Optional[_Union[GeoHint, _Mapping]] = ...) -> None: ...
+    device_frame: DeviceFrame
+    def __init__(self, id: _Optional[str] = ..., name: _Optional[str] = ..., format: _Optional[str] = ..., num_points: _Optional[int] = ..., num_viewpoints: _Optional[int] = ..., has_normals: _Optional[bool] = ..., created_at_ms: _Optional[int] = ..., stored_bytes: _Optional[int] = ..., merge_job_ids: _Optional[_Iterable[str]] = ..., labels: _Optional[_Mapping[str, str]] = ..., geo: _Optional[_Union[GeoHint, _Mapping]] = ..., device_frame: _Optional[_Union[DeviceFrame, _Mapping]] = ...) -> None: ...
 
 class Labels(_message.Message):
     __slots__ = ("values",)
@@ -124,14 +140,18 @@ class Labels(_message.Message):
     def __init__(self, values: _Optional[_Mapping[str, str]] = ...) -> None: ...
 
 class UpdateMapRequest(_message.Message):
-    __slots__ = ("id", "name", "labels")
+    __slots__ = ("id", "name", "labels", "device_frame", "clear_device_frame")
     ID_FIELD_NUMBER: _ClassVar[int]
     NAME_FIELD_NUMBER: _ClassVar[int]
     LABELS_FIELD_NUMBER: _ClassVar[int]
+    DEVICE_FRAME_FIELD_NUMBER: _ClassVar[int]
+    CLEAR_DEVICE_FRAME_FIELD_NUMBER: _ClassVar[int]
     id: str
     name: str
     labels: Labels
-    def __init__(self, id: _Optional[str] = ..., name: _Optional[str] = ..., labels: _Optional[_Union[Labels, _Mapping]] = ...) -> None: ...
+    device_frame: DeviceFrame
+    clear_device_frame: bool
+    def __init__(self, id: _Optional[str] = ..., name: _Optional[str] = ..., labels: _Optional[_Union[Labels, _Mapping]] = ..., device_frame: _Optional[_Union[DeviceFrame, _Mapping]] = ..., clear_device_frame: _Optional[bool] = ...) -> None: ...
 
 class GetMapRequest(_message.Message):
     __slots__ = ("id",)
@@ -309,7 +329,7 @@ class Registration(_message.Message):
     def __init__(self, id: _Optional[str] = ..., source_map_id: _Optional[str] = ..., target_map_id: _Optional[str] = ..., mode: _Optional[str] = ..., method: _Optional[str] = ..., model_version: _Optional[str] = ..., target_from_source: _Optional[_Union[Sim3, _Mapping]] = ..., quality: _Optional[_Union[Quality, _Mapping]] = ..., timings: _Optional[_Iterable[_Union[Timing, _Mapping]]] = ..., source_points: _Optional[int] = ..., target_points: _Optional[int] = ..., created_at_ms: _Optional[int] = ..., origin: _Optional[str] = ..., candidates: _Optional[_Iterable[_Union[Candidate, _Mapping]]] = ..., matcher: _Optional[str] = ...) -> None: ...
 
 class RegisterRequest(_message.Message):
-    __slots__ = ("source_map_id", "source_cloud", "target_map_id", "target_cloud", "mode", "method")
+    __slots__ = ("source_map_id", "source_cloud", "target_map_id", "target_cloud", "mode", "method", "source_frame", "target_frame")
     SOURCE_MAP_ID_FIELD_NUMBER: _ClassVar[int]
     SOURCE_CLOUD_FIELD_NUMBER: _ClassVar[int]
     TARGET_MAP_ID_FIELD_NUMBER: _ClassVar[int]
@@ -317,13 +337,17 @@ class RegisterRequest(_message.Message):
     MODE_FIELD_NUMBER: _ClassVar[int]
     METHOD_FIELD_NUMBER: _ClassVar[int]
     ASYNC_FIELD_NUMBER: _ClassVar[int]
+    SOURCE_FRAME_FIELD_NUMBER: _ClassVar[int]
+    TARGET_FRAME_FIELD_NUMBER: _ClassVar[int]
     source_map_id: str
     source_cloud: PackedCloud
     target_map_id: str
     target_cloud: PackedCloud
     mode: str
     method: str
-    def __init__(self, source_map_id: _Optional[str] = ..., source_cloud: _Optional[_Union[PackedCloud, _Mapping]] = ..., target_map_id: _Optional[str] = ..., target_cloud: _Optional[_Union[PackedCloud, _Mapping]] = ..., mode: _Optional[str] = ..., method: _Optional[str] = ..., **kwargs) -> None: ...
+    source_frame: DeviceFrame
+    target_frame: DeviceFrame
+    def __init__(self, source_map_id: _Optional[str] = ..., source_cloud: _Optional[_Union[PackedCloud, _Mapping]] = ..., target_map_id: _Optional[str] = ..., target_cloud: _Optional[_Union[PackedCloud, _Mapping]] = ..., mode: _Optional[str] = ..., method: _Optional[str] = ..., source_frame: _Optional[_Union[DeviceFrame, _Mapping]] = ..., target_frame: _Optional[_Union[DeviceFrame, _Mapping]] = ..., **kwargs) -> None: ...
 
 class RegisterResponse(_message.Message):
     __slots__ = ("job", "registration")
