@@ -277,3 +277,80 @@ async fn a_loop_closure_closes_a_chain_and_joins_nothing_after_a_deletion() {
         "{g}"
     );
 }
+
+/// A fleet built to fool registration — a street of identical buildings and a nearly planar
+/// ground, three maps each, uploaded in a random order with the shipped defaults — ends with
+/// one component per place (none holds maps of both), every pair of one component at the
+/// right relative pose.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_fleet_of_repeated_and_planar_places_has_no_false_merge() {
+    use model::dataset::synth::{Fooling, SynthOptions};
+    let places: Vec<PointCloud> = [(Fooling::Repeated, 21u64), (Fooling::Planar, 22)]
+        .iter()
+        .map(|&(kind, seed)| {
+            let opts = SynthOptions {
+                surface_samples: 5_000,
+                num_images: 40,
+                ..SynthOptions::fooling(kind, seed)
+            };
+            model::dataset::synth::generate(&opts, seed)
+                .to_cloud()
+                .expect("synthetic scene has points")
+        })
+        .collect();
+    let mut maps: Vec<(String, usize, PointCloud, Sim3)> = Vec::new();
+    for (p, scene) in places.iter().enumerate() {
+        for k in 0..3 {
+            let (cloud, map_from_world) = noisy_map(scene, 500 + 100 * p as u64 + k);
+            maps.push((format!("fool{p}_map{k}"), p, cloud, map_from_world));
+        }
+    }
+    maps.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(9));
+    let dir = tempfile::tempdir().expect("tempdir");
+    let k = key(dir.path(), "fleet", false);
+    let s = Server::start(dir.path(), &["jobs.workers=2"]);
+    let c = http();
+    let mut ids = Vec::new();
+    let mut jobs = Vec::new();
+    for (name, _, cloud, _) in &maps {
+        let r = upload_rest(&c, &s, &k, &format!("format=ply&name={name}"), ply(cloud)).await;
+        assert_eq!(r.status(), 201);
+        let m = json(r).await;
+        ids.push(m["id"].as_str().expect("map id").to_string());
+        jobs.extend(merge_jobs(&m));
+    }
+    for j in &jobs {
+        assert_eq!(wait_job(&c, &s, &k, j).await["state"], "done");
+    }
+    let g = graph(&c, &s, &k).await;
+    let component = |id: &str| -> String {
+        g["nodes"]
+            .as_array()
+            .and_then(|ns| ns.iter().find(|n| n["map_id"] == id))
+            .and_then(|n| n["component_id"].as_str())
+            .expect("node component")
+            .to_string()
+    };
+    // Every map placed where it belongs: one component per place.
+    assert_eq!(g["components"].as_array().map(Vec::len), Some(2), "{g}");
+    for (i, a) in maps.iter().enumerate() {
+        for (j, b) in maps.iter().enumerate().skip(i + 1) {
+            if component(&ids[i]) != component(&ids[j]) {
+                continue;
+            }
+            assert_eq!(a.1, b.1, "false merge: {} with {} (graph: {g})", a.0, b.0);
+            let est = node_pose(&g, &ids[j]).inverse() * node_pose(&g, &ids[i]);
+            let truth = b.3 * a.3.inverse();
+            let ra = robust_scale(a.2.points()).expect("a");
+            let rb = robust_scale(b.2.points()).expect("b");
+            let rot = rotation_error_deg(&est, &truth);
+            let trans = translation_error(&est, &truth, &ra.centroid, rb.unit);
+            assert!(
+                rot < RR_ROTATION_DEG && trans < RR_TRANSLATION,
+                "{} -> {}: rotation error {rot:.2}°, translation error {trans:.4}",
+                a.0,
+                b.0
+            );
+        }
+    }
+}

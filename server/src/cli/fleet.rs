@@ -26,11 +26,15 @@ use super::{load_map, Failure, NetworkArgs};
 #[derive(Debug, clap::Args)]
 pub struct FleetDatasetArgs {
     /// COLMAP model folders, one per place.
-    #[arg(long, num_args = 1.., required_unless_present = "synth")]
+    #[arg(long, num_args = 1.., required_unless_present_any = ["synth", "fooling"])]
     pub scenes: Vec<PathBuf>,
     /// Generate this many synthetic places instead (varied shapes, `dataset synth --vary`).
     #[arg(long)]
     pub synth: Option<usize>,
+    /// Also generate this many places made to fool registration, alternately a street of
+    /// identical buildings (repeated structure) and a nearly planar ground.
+    #[arg(long)]
+    pub fooling: Option<usize>,
     /// Output folder (truth.json, maps/<name>/).
     #[arg(long)]
     pub out: PathBuf,
@@ -85,6 +89,18 @@ pub fn dataset(args: FleetDatasetArgs) -> Result<ExitCode, Failure> {
         places.push((
             format!("synth_{i:03}"),
             synth::generate(&SynthOptions::varied(seed), seed),
+        ));
+    }
+    for i in 0..args.fooling.unwrap_or(0) {
+        let seed = args.seed.wrapping_add(1000 + i as u64);
+        let (kind, label) = if i % 2 == 0 {
+            (synth::Fooling::Repeated, "repeated")
+        } else {
+            (synth::Fooling::Planar, "planar")
+        };
+        places.push((
+            format!("fooling_{label}_{i:02}"),
+            synth::generate(&SynthOptions::fooling(kind, seed), seed),
         ));
     }
     let mut maps: Vec<FleetMap> = Vec::new();

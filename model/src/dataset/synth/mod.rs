@@ -117,6 +117,9 @@ pub struct SynthOptions {
     pub unmatched_keypoints_per_image: usize,
     /// Thresholds used when triangulating the noisy observations.
     pub triangulation: TriangulationOptions,
+    /// [`Layout::Street`]: every building of one size, at one spacing (a repeated structure,
+    /// where a map matches many places along the street).
+    pub repeated: bool,
 }
 
 impl Default for SynthOptions {
@@ -144,6 +147,7 @@ impl Default for SynthOptions {
             max_incidence_deg: 80.0,
             unmatched_keypoints_per_image: 40,
             triangulation: TriangulationOptions::default(),
+            repeated: false,
         }
     }
 }
@@ -165,7 +169,46 @@ impl SynthOptions {
     }
 }
 
+/// Scenes made to fool geometric registration: where different places look alike.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Fooling {
+    /// A street of identical buildings at one spacing (repeated structure).
+    Repeated,
+    /// Ground only, with a few low solids: nearly planar.
+    Planar,
+}
+
 impl SynthOptions {
+    /// A scene of the `kind` that fools registration, its sizes drawn from `seed`.
+    pub fn fooling(kind: Fooling, seed: u64) -> Self {
+        let mut rng = ChaCha8Rng::seed_from_u64(mix(seed, 0x00f0_0115));
+        let base = Self {
+            num_images: rng.random_range(60..=100),
+            surface_samples: 15_000,
+            look_jitter_deg: rng.random_range(3.0..10.0),
+            ..Self::default()
+        };
+        match kind {
+            Fooling::Repeated => Self {
+                layout: Layout::Street,
+                num_buildings: 10,
+                num_cylinders: 0,
+                num_spheres: 0,
+                scene_extent: rng.random_range(25.0..35.0),
+                repeated: true,
+                ..base
+            },
+            Fooling::Planar => Self {
+                layout: Layout::Loop,
+                num_buildings: 0,
+                num_cylinders: rng.random_range(0..=1),
+                num_spheres: 1,
+                scene_extent: rng.random_range(10.0..20.0),
+                ..base
+            },
+        }
+    }
+
     /// Default-sized options with the scene's shape drawn from `seed` (for training data with
     /// more variety than one preset): layout (loop or street), number of images (40–150) and
     /// solids, extent (8–35 m), focal length (500–1200 px), camera height (1–3 m), look jitter,
@@ -521,18 +564,30 @@ fn street_layout(opts: &SynthOptions, rng: &mut ChaCha8Rng) -> (World, Vec<Pose>
     let mut discs: Vec<(f64, f64, f64)> = Vec::new();
     let per_side = [opts.num_buildings.div_ceil(2), opts.num_buildings / 2];
     for (side, count) in [1.0, -1.0].into_iter().zip(per_side) {
-        let mut x = -l + rng.random_range(0.0..4.0);
+        let mut x = -l
+            + if opts.repeated {
+                0.0
+            } else {
+                rng.random_range(0.0..4.0)
+            };
         for _ in 0..count {
-            let len = rng.random_range(6.0..14.0_f64).min(2.0 * l);
-            let depth = rng.random_range(6.0..12.0);
+            let (len, depth, height, gap) = if opts.repeated {
+                (8.0_f64.min(2.0 * l), 8.0, 12.0, 3.0)
+            } else {
+                (
+                    rng.random_range(6.0..14.0_f64).min(2.0 * l),
+                    rng.random_range(6.0..12.0),
+                    rng.random_range(6.0..20.0),
+                    rng.random_range(1.0..4.0),
+                )
+            };
             if x + len > l + 6.0 {
                 break;
             }
-            let height = rng.random_range(6.0..20.0);
             let (cx, cy) = (x + len / 2.0, side * (w + depth / 2.0));
             world.add_building([cx, cy], [len / 2.0, depth / 2.0], height, 0.0, rng);
             discs.push((cx, cy, (len * len + depth * depth).sqrt() / 2.0));
-            x += len + rng.random_range(1.0..4.0);
+            x += len + gap;
         }
     }
     place_objects(opts, &mut world, &mut Vec::new(), rng, |rng| {
