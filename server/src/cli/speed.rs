@@ -18,6 +18,7 @@ use std::time::Instant;
 
 use model::dataset::synth::{self, SynthOptions};
 use model::eval::metrics;
+use model::registration::gravity::{self, DeviceFrame, PairPrior};
 use model::registration::method::Method;
 use model::registration::pipeline::{RegisterError, RegisterOptions, Registrar, Registration};
 use model::registration::prepare::prepare;
@@ -91,6 +92,22 @@ fn maps(points: usize, mode: Mode, seed: u64) -> Result<(PointCloud, PointCloud,
     );
     let tgt = tgt_scene.transformed(&target_from_scene);
     Ok((src, tgt, target_from_scene))
+}
+
+/// The XR version of the pair: the same target cut in a metric frame (scale 1) and both maps'
+/// device frames (the generated scene stands on z = 0: up is +z in the source's frame, metric,
+/// default accuracies), with `target_from_source`.
+fn xr_pair(target: &PointCloud, gt: &Sim3) -> (PointCloud, PairPrior, Sim3) {
+    let metric = Sim3::new(1.0, gt.rotation, gt.translation);
+    let tgt = target.transformed(&(metric * gt.inverse()));
+    let frame = |up: Vector3<f64>| DeviceFrame {
+        up: up.normalize(),
+        metric: true,
+        up_accuracy_deg: gravity::DEFAULT_UP_ACCURACY_DEG,
+        scale_accuracy: gravity::DEFAULT_SCALE_ACCURACY,
+    };
+    let prior = PairPrior::between(&frame(Vector3::z()), &frame(gt.rotation * Vector3::z()));
+    (tgt, prior, metric)
 }
 
 struct Measured {
@@ -198,7 +215,11 @@ pub fn run(args: SpeedArgs) -> Result<ExitCode, Failure> {
         (Ok(a), Ok(b)) => (a, b),
         (Err(e), _) | (_, Err(e)) => return Err(Failure::runtime(format!("prepare: {e}"))),
     };
+    let (tgt_xr, prior, gt_xr) = xr_pair(&tgt, &gt);
+    let pt_xr = prepare(&tgt_xr, &opts.prepare)
+        .map_err(|e| Failure::runtime(format!("prepare: {e}")))?;
     let mut classical_warm = Registrar::classical();
+    let mut classical_xr = Registrar::classical();
     // "network warm" and "hybrid warm" share one registrar (and its caches), as the
     // registrations of one server worker do.
     let warm_registrar = RefCell::new(args.network.registrar());
@@ -233,13 +254,34 @@ pub fn run(args: SpeedArgs) -> Result<ExitCode, Failure> {
                         .register_prepared(&ps, &pt, &hybrid_opts)
                 }),
             ),
+            (
+                "fpfh warm, XR hints".into(),
+                Box::new(|| {
+                    classical_xr
+                        .register_prepared_with(&ps, &pt_xr, &classical_opts, Some(&prior))
+                        .map(|d| d.registration)
+                }),
+            ),
+            (
+                format!("hybrid warm, XR hints ({name})"),
+                Box::new(|| {
+                    warm_registrar
+                        .borrow_mut()
+                        .register_prepared_with(&ps, &pt_xr, &hybrid_opts, Some(&prior))
+                        .map(|d| d.registration)
+                }),
+            ),
         ],
     );
+    // The XR rows' truth is the metric pair's.
+    let truth = |i: usize| if i >= 5 { gt_xr } else { gt };
 
     let base = results[0].median();
     let rows: Vec<serde_json::Value> = results
         .iter()
-        .map(|m| {
+        .enumerate()
+        .map(|(i, m)| {
+            let gt = truth(i);
             let stages: BTreeMap<&String, f64> = m
                 .stages
                 .iter()
@@ -303,6 +345,13 @@ pub fn run(args: SpeedArgs) -> Result<ExitCode, Failure> {
     println!(
         "(warm: both maps prepared once beforehand in {prepare_ms:.1} ms, and encoder outputs and \
          FPFH descriptors cached by the registrar, as the server's workers keep them)"
+    );
+    println!(
+        "XR hints (both maps gravity-aligned and metric: a yaw, a translation, a scale within \
+         ±10 %) against the full {} estimate, same matcher: fpfh ×{:.2}, hybrid ×{:.2}",
+        args.mode.as_str(),
+        results[5].median() / results[2].median(),
+        results[6].median() / results[4].median()
     );
     Ok(ExitCode::SUCCESS)
 }
