@@ -6,8 +6,10 @@
 //! - Environment: `COLABSFM_<KEY>` for top-level keys and `COLABSFM_<SECTION>__<KEY>` for keys of
 //!   a section (double underscore), e.g. `COLABSFM_LISTEN=0.0.0.0:8080`,
 //!   `COLABSFM_JOBS__WORKERS=4`, `COLABSFM_LIMITS__MAX_UPLOAD_BYTES=1000000`. Values are read as
-//!   TOML literals when they parse as one (numbers, booleans), else as strings. Variables whose
-//!   first part is not a configuration key (`COLABSFM_LOG`, `COLABSFM_CONFIG`) are ignored.
+//!   TOML literals when they parse as one (numbers, booleans), else as strings. Any other
+//!   `COLABSFM_*` variable is refused as a misspelt key (`COLABSFM_LIMIT__MAX_POINTS`), except
+//!   the tools' own ([`TOOL_VARIABLES`], [`TOOL_PREFIXES`]: `COLABSFM_LOG`, `COLABSFM_CONFIG`,
+//!   `COLABSFM_TEST_*`, …).
 //! - Flags: `--listen`, `--data-dir`, `--database-url`, `--workers`, and `--set key=value`
 //!   (dotted key, repeatable) for any other key.
 
@@ -398,6 +400,9 @@ pub struct MergeConfig {
     pub max_scale_ratio: f64,
     /// Neighbour radius of the overlap estimate, in median point spacings of the target.
     pub overlap_radius_spacings: f64,
+    /// Quality gate: refused when a distinct pose overlaps at least this well relative to the
+    /// result (symmetric or repeated geometry; `model::merge::gate`). 1: off.
+    pub max_ambiguity: f64,
     /// Two maps that both carry geo hints are merge candidates only when their positions are
     /// at most this far apart (metres) plus both accuracies.
     pub geo_radius_m: f64,
@@ -431,6 +436,7 @@ impl MergeConfig {
             min_cycle_confidence: self.min_cycle_confidence,
             max_scale_ratio: self.max_scale_ratio,
             overlap_radius_spacings: self.overlap_radius_spacings,
+            max_ambiguity: self.max_ambiguity,
         }
     }
 }
@@ -457,6 +463,7 @@ impl Default for MergeConfig {
             min_cycle_confidence: gate.min_cycle_confidence,
             max_scale_ratio: gate.max_scale_ratio,
             overlap_radius_spacings: gate.overlap_radius_spacings,
+            max_ambiguity: gate.max_ambiguity,
             geo_radius_m: 500.0,
         }
     }
@@ -521,6 +528,26 @@ fn set_path(
     Ok(())
 }
 
+/// The most worker or ONNX Runtime threads a configuration may ask for: 4 × the CPU cores
+/// (`std::thread::available_parallelism`, 1 when unknown).
+pub fn max_threads() -> usize {
+    4 * std::thread::available_parallelism().map_or(1, |n| n.get())
+}
+
+/// `COLABSFM_*` variables that are not configuration keys: the server's own (`CONFIG`, `LOG`),
+/// the CLI client's (`API_KEY`, `SERVER`), and those of the tests and benchmarks (`BIN`,
+/// `SKIP_ORT`, `SFM_DATA`, and every `TEST_`, `BENCH_`, `CHAOS_`, `SOAK_`, `E2E_` one).
+pub const TOOL_VARIABLES: [&str; 7] = [
+    "CONFIG", "LOG", "API_KEY", "SERVER", "BIN", "SKIP_ORT", "SFM_DATA",
+];
+/// Prefixes of the tests' and benchmarks' `COLABSFM_*` variables.
+pub const TOOL_PREFIXES: [&str; 5] = ["TEST_", "BENCH_", "CHAOS_", "SOAK_", "E2E_"];
+
+/// Whether `COLABSFM_<name>` is one of [`TOOL_VARIABLES`] or starts with a [`TOOL_PREFIXES`].
+fn is_tool_variable(name: &str) -> bool {
+    TOOL_VARIABLES.contains(&name) || TOOL_PREFIXES.iter().any(|p| name.starts_with(p))
+}
+
 impl Config {
     /// Loads defaults ← file ← environment (`vars`) ← flags. `vars` is usually
     /// `std::env::vars()`; `extra` are `key=value` overrides from specific flags.
@@ -545,9 +572,17 @@ impl Config {
                 continue;
             };
             let path: Vec<String> = key.split("__").map(|s| s.to_ascii_lowercase()).collect();
-            // Other COLABSFM_* variables (COLABSFM_CONFIG, COLABSFM_LOG, ...) are not keys.
             if !top_level.contains(&path[0]) {
-                continue;
+                // The tools' own variables (COLABSFM_CONFIG, COLABSFM_LOG, …) are not keys;
+                // any other is a misspelt key and refused, as `--set` refuses one.
+                if is_tool_variable(key) {
+                    continue;
+                }
+                return Err(ConfigError::Invalid(format!(
+                    "environment variable {k}: {:?} is no configuration key (keys are \
+                     COLABSFM_<KEY> or COLABSFM_<SECTION>__<KEY>, e.g. COLABSFM_LIMITS__MAX_POINTS)",
+                    path.join(".")
+                )));
             }
             set_path(&mut table, &path, parse_value(v))?;
         }
@@ -638,6 +673,35 @@ impl Config {
         }
         if self.limits.max_concurrent_uploads == 0 {
             return bad("limits.max_concurrent_uploads must be at least 1".into());
+        }
+        // A server that refuses all work, or that would spawn thousands of threads, does not
+        // start.
+        for (key, v) in [
+            ("limits.max_upload_bytes", self.limits.max_upload_bytes),
+            ("limits.max_points", self.limits.max_points),
+            ("jobs.queue_capacity", self.jobs.queue_capacity as u64),
+            (
+                "jobs.tenant_queue_capacity",
+                self.jobs.tenant_queue_capacity as u64,
+            ),
+        ] {
+            if v == 0 {
+                return bad(format!(
+                    "{key} = 0 would refuse every request of its kind: it must be at least 1"
+                ));
+            }
+        }
+        let most = max_threads();
+        for (key, v) in [
+            ("jobs.workers", self.jobs.workers.unwrap_or(0)),
+            ("network.threads", self.network.threads),
+        ] {
+            if v > most {
+                return bad(format!(
+                    "{key} = {v}: at most {most} (4 × the {} CPU cores)",
+                    most / 4
+                ));
+            }
         }
         self.http.validate().map_err(ConfigError::Invalid)?;
         if self.limits.max_page_size == 0 {
@@ -766,6 +830,40 @@ mod tests {
     fn rejects_unknown_and_invalid() {
         let env = vec![("COLABSFM_JOBS__NOPE".to_string(), "1".to_string())];
         assert!(Config::load(&ConfigFlags::default(), env, &[]).is_err());
+        // A misspelt section or key is refused, naming the variable; the tools' own pass.
+        for var in [
+            "COLABSFM_LIMIT__MAX_POINTS",
+            "COLABSFM_NOSUCH__KEY",
+            "COLABSFM_WORKERS",
+        ] {
+            let env = vec![(var.to_string(), "1".to_string())];
+            let e = Config::load(&ConfigFlags::default(), env, &[]).unwrap_err();
+            assert!(e.to_string().contains(var), "{e}");
+        }
+        // Bounds: nothing that refuses all work, no thread count beyond 4 × the cores.
+        for var in [
+            "COLABSFM_LIMITS__MAX_UPLOAD_BYTES",
+            "COLABSFM_JOBS__QUEUE_CAPACITY",
+            "COLABSFM_LIMITS__MAX_POINTS",
+        ] {
+            let env = vec![(var.to_string(), "0".to_string())];
+            let e = Config::load(&ConfigFlags::default(), env, &[]).unwrap_err();
+            assert!(e.to_string().contains("at least 1"), "{e}");
+        }
+        for var in ["COLABSFM_JOBS__WORKERS", "COLABSFM_NETWORK__THREADS"] {
+            let env = vec![(var.to_string(), "100000".to_string())];
+            let e = Config::load(&ConfigFlags::default(), env, &[]).unwrap_err();
+            assert!(e.to_string().contains("4 × the"), "{e}");
+            let env = vec![(var.to_string(), max_threads().to_string())];
+            assert!(Config::load(&ConfigFlags::default(), env, &[]).is_ok());
+        }
+        for var in ["COLABSFM_LOG", "COLABSFM_TEST_POSTGRES", "COLABSFM_API_KEY"] {
+            let env = vec![(var.to_string(), "x".to_string())];
+            assert!(
+                Config::load(&ConfigFlags::default(), env, &[]).is_ok(),
+                "{var}"
+            );
+        }
         let env = vec![(
             "COLABSFM_REGISTRATION__MODE".to_string(),
             "affine".to_string(),

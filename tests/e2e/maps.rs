@@ -6,8 +6,8 @@ use colabsfm_server::convert;
 use serde_json::Value;
 
 use crate::harness::{
-    assert_close, authed, cache_lookups, graph, http, json, key, map, merge_jobs, next_event,
-    node_pose, ply, pose, register_json, sim3_of, upload_grpc, upload_rest, Server,
+    assert_close, authed, cache_lookups, error_message, graph, http, json, key, map, merge_jobs,
+    next_event, node_pose, ply, pose, register_json, sim3_of, upload_grpc, upload_rest, Server,
 };
 
 /// gRPC + REST uploads, a synchronous registration checked against the known Sim(3), the graph
@@ -252,7 +252,8 @@ async fn upload_register_and_graph() {
 }
 
 /// A retried upload with the same `Idempotency-Key` returns the first upload's map and merge
-/// jobs instead of storing a copy; the key with other bytes is a 409; a deleted map frees it.
+/// jobs instead of storing a copy; the key with other bytes, or with the same bytes and another
+/// name or labels, is a 409; a deleted map frees it.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn idempotent_uploads_store_one_map() {
     let dir = tempfile::tempdir().expect("tempdir");
@@ -290,6 +291,33 @@ async fn idempotent_uploads_store_one_map() {
         .await
         .expect("POST");
     assert_eq!(clash.status(), 409);
+    // The same key and bytes with another name or other labels: 409, nothing changed.
+    for query in ["format=ply&name=b", "format=ply&name=a&labels=site=x"] {
+        let changed = c
+            .post(s.http(&format!("/maps?{query}")))
+            .bearer_auth(&k)
+            .header("Idempotency-Key", "upload-7f3a")
+            .body(body.clone())
+            .send()
+            .await
+            .expect("POST");
+        assert_eq!(changed.status(), 409, "{query}");
+        assert!(error_message(changed)
+            .await
+            .contains("another name or other labels"));
+    }
+    let kept = json(
+        c.get(s.http(&format!(
+            "/maps/{}",
+            first["id"].as_str().unwrap_or_default()
+        )))
+        .bearer_auth(&k)
+        .send()
+        .await
+        .expect("get"),
+    )
+    .await;
+    assert_eq!(kept["name"], "a", "{kept}");
     let bad = post(body.clone(), "has space").await.expect("POST");
     assert_eq!(bad.status(), 400);
 

@@ -213,6 +213,7 @@ mod tests {
             inlier_ratio: inliers as f64 / 400.0,
             fitness: score,
             direction_disagreement: None,
+            ambiguity: 0.0,
         }
     }
 

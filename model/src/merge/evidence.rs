@@ -54,6 +54,11 @@ pub struct Evidence {
     /// tolerance, 5° and 0.05 target units). `None` when only one direction found a transform.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub direction_disagreement: Option<f64>,
+    /// [`Registration::ambiguity`]: how well a distinct pose explains the pair, over the
+    /// result (0 none; near 1 symmetric or repeated geometry). 0 for evidence recorded before
+    /// it was measured.
+    #[serde(default)]
+    pub ambiguity: f64,
 }
 
 impl Evidence {
@@ -69,6 +74,7 @@ impl Evidence {
             inlier_ratio: 0.0,
             fitness: 0.0,
             direction_disagreement: None,
+            ambiguity: 0.0,
         }
     }
 
@@ -81,6 +87,7 @@ impl Evidence {
             inliers: reg.inliers,
             inlier_ratio: finite(reg.inlier_ratio),
             fitness: finite(reg.fitness),
+            ambiguity: finite(reg.ambiguity),
             ..Evidence::none()
         };
         if !reg.target_from_source.is_valid() {
@@ -173,6 +180,7 @@ mod tests {
             inlier_ratio: 0.5,
             fitness: 0.9,
             score: 0.9,
+            ambiguity: 0.0,
             reversed: false,
             other_direction: None,
             source_points: 0,

@@ -48,6 +48,11 @@ pub struct GateOptions {
     pub max_scale_ratio: f64,
     /// Neighbour radius of the overlap estimate, in median point spacings of the target.
     pub overlap_radius_spacings: f64,
+    /// Refused when another, distinct pose overlaps at least this well relative to the result
+    /// ([`Evidence::ambiguity`]): symmetric and repeated geometry (a street of identical
+    /// buildings, a flat ground) leave the pose undetermined, and such registrations are the
+    /// false merges of places that look alike. 1: off.
+    pub max_ambiguity: f64,
 }
 
 impl Default for GateOptions {
@@ -62,6 +67,7 @@ impl Default for GateOptions {
             min_cycle_confidence: 0.05,
             max_scale_ratio: 1000.0,
             overlap_radius_spacings: 3.0,
+            max_ambiguity: 1.0,
         }
     }
 }
@@ -71,6 +77,12 @@ impl GateOptions {
     /// `min_cycle_score` at most `min_score`, confidences in `[0, 1]` with
     /// `min_cycle_confidence` at most `min_confidence`.
     pub fn validate(&self) -> Result<(), String> {
+        if !(self.max_ambiguity > 0.0 && self.max_ambiguity <= 1.0) {
+            return Err(format!(
+                "merge.max_ambiguity must lie in (0, 1] (1: off), got {}",
+                self.max_ambiguity
+            ));
+        }
         if !(0.0..=1.0).contains(&self.min_confidence)
             || !(0.0..=1.0).contains(&self.min_cycle_confidence)
         {
@@ -144,6 +156,10 @@ pub enum Rejection {
         confidence: f64,
         min: f64,
     },
+    Ambiguous {
+        ambiguity: f64,
+        max: f64,
+    },
 }
 
 impl fmt::Display for Rejection {
@@ -182,6 +198,13 @@ impl fmt::Display for Rejection {
                 write!(
                     f,
                     "confidence {confidence:.3} < merge.min_confidence = {min}"
+                )
+            }
+            Self::Ambiguous { ambiguity, max } => {
+                write!(
+                    f,
+                    "a distinct pose overlaps {ambiguity:.3} as well (symmetric or repeated \
+                     geometry) >= merge.max_ambiguity = {max}"
                 )
             }
         }
@@ -294,6 +317,12 @@ pub fn quality_gate(
         r.push(Rejection::LowConfidence {
             confidence,
             min: gate.min_confidence,
+        });
+    }
+    if gate.max_ambiguity < 1.0 && evidence.ambiguity >= gate.max_ambiguity {
+        r.push(Rejection::Ambiguous {
+            ambiguity: evidence.ambiguity,
+            max: gate.max_ambiguity,
         });
     }
     r
@@ -474,6 +503,7 @@ mod tests {
             inlier_ratio: ratio,
             fitness: 0.0,
             score,
+            ambiguity: 0.0,
             reversed: false,
             other_direction: None,
             source_points: 100,
@@ -552,8 +582,31 @@ mod tests {
             inlier_ratio: reg.inlier_ratio,
             fitness: reg.fitness,
             direction_disagreement: None,
+            ambiguity: reg.ambiguity,
         };
         quality_gate(&reg.target_from_source, &e, confidence, overlap, gate)
+    }
+
+    /// A registration that a distinct pose explains nearly as well is refused at
+    /// `max_ambiguity`, naming the key; at the default (1: off) it is not.
+    #[test]
+    fn an_ambiguous_registration_is_refused_when_the_gate_asks() {
+        let mut r = reg(50, 0.5, 0.8, Sim3::identity());
+        r.ambiguity = 0.95;
+        assert!(gated(&r, 0.99, 0.5, &GateOptions::default()).is_empty());
+        let strict = GateOptions {
+            max_ambiguity: 0.9,
+            ..GateOptions::default()
+        };
+        let refused = gated(&r, 0.99, 0.5, &strict);
+        assert!(
+            matches!(refused[..], [Rejection::Ambiguous { .. }]),
+            "{refused:?}"
+        );
+        assert!(refused[0].to_string().contains("merge.max_ambiguity"));
+        assert!(!is_tentative(&refused, &strict));
+        r.ambiguity = 0.5;
+        assert!(gated(&r, 0.99, 0.5, &strict).is_empty());
     }
 
     #[test]

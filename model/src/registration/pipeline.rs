@@ -33,6 +33,12 @@ use crate::registration::prepare::{
     PrepareOptions, Prepared,
 };
 
+/// A verified hypothesis this far (degrees) from the result is a distinct pose
+/// ([`Registration::ambiguity`]).
+pub const AMBIGUITY_ROTATION_DEG: f64 = 10.0;
+/// ... or this far (normalised target units) at the source centroid.
+pub const AMBIGUITY_TRANSLATION: f64 = 0.2;
+
 /// Wall time of one pipeline stage.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct StageTiming {
@@ -74,6 +80,13 @@ pub struct Registration {
     /// poses better than inliers, inlier ratio or fitness; the merge confidence
     /// ([`crate::merge::confidence`]) weighs it with the rest of the evidence.
     pub score: f64,
+    /// How well another pose explains the pair: the best two-way score (after the short ICP
+    /// of verification) of a verified hypothesis at a pose distinct from the result (more than
+    /// [`AMBIGUITY_ROTATION_DEG`] or [`AMBIGUITY_TRANSLATION`] normalised units away at the
+    /// source centroid), over the best score of all of them. 0: no distinct pose came close;
+    /// near 1: symmetric or repeated geometry, where the pose is not determined by the clouds.
+    #[serde(default)]
+    pub ambiguity: f64,
     /// The estimate came from registering the target onto the source, inverted (the merge
     /// policy's `both_directions`, [`crate::merge::policy::register_pair`]); its inliers,
     /// correspondences and fitness are that registration's, its score is judged on this pair.
@@ -534,6 +547,7 @@ impl Registrar {
         let dof = prior.dof(opts.mode, &opts.ransac);
         let mut d = self.dispatch(&ls, &lt, &levelled_opts, dof)?;
         let r = &mut d.registration;
+        clock.time("untilt", || untilt(r, &ls, &lt, &levelled_opts, prior));
         r.target_from_source = prior.unlevel(&r.target_from_source);
         for c in &mut r.candidates {
             c.target_from_source = c.target_from_source.map(|t| prior.unlevel(&t));
@@ -585,6 +599,32 @@ impl Registrar {
             }
             _ => estimate_pair(fpfh, String::new(), source, target, opts, dof),
         }
+    }
+}
+
+/// The last step of a gravity-aligned registration (`r` between the levelled clouds `ls`,
+/// `lt`): a full ICP of the pair (`opts.mode`) from the yaw estimate, kept when it tilts the
+/// maps against each other by no more than the hints allow (`prior.max_tilt_deg`) and keeps
+/// a metric pair's scale within its accuracy. The hints themselves are off by up to their
+/// accuracy; a yaw alone would keep that error. Score and fitness are those of the result.
+fn untilt(
+    r: &mut Registration,
+    ls: &Prepared,
+    lt: &Prepared,
+    opts: &RegisterOptions,
+    prior: &PairPrior,
+) {
+    let Some((refined, fitness)) = refine_prepared(ls, lt, &r.target_from_source, opts) else {
+        return;
+    };
+    let tilt = crate::registration::estimate::dof::tilt_deg(&refined.rotation);
+    let scale_ok = !prior.metric
+        || crate::registration::estimate::ScaleRange::metric(prior.scale_accuracy)
+            .contains(refined.scale);
+    if tilt <= prior.max_tilt_deg && scale_ok {
+        r.target_from_source = refined;
+        r.fitness = fitness;
+        r.score = pair_score(ls, lt, &refined, opts);
     }
 }
 
@@ -755,6 +795,8 @@ struct PairRun<'a> {
     clock: Clock,
     /// The short ICP of verification's refined hypotheses.
     quick: IcpOptions,
+    /// Every hypothesis verification refined, with its score ([`Registration::ambiguity`]).
+    verified: RefCell<Vec<(f64, Sim3)>>,
 }
 
 impl PairRun<'_> {
@@ -796,6 +838,9 @@ impl PairRun<'_> {
                 })
                 .collect()
         });
+        self.verified
+            .borrow_mut()
+            .extend(refined.iter().map(|&(score, _, t)| (score, t)));
         highest(refined)
     }
 
@@ -1005,6 +1050,7 @@ fn estimate_pair(
             final_correspondence_distance: opts.icp.max_correspondence_distance,
             ..opts.icp.clone()
         },
+        verified: RefCell::new(Vec::new()),
     };
     let mut attempts: Vec<Attempt> = Vec::new();
     let mut failure = None;
@@ -1037,6 +1083,28 @@ fn estimate_pair(
     finish(run, kind, model, corrs, t, fitness)
 }
 
+/// [`Registration::ambiguity`] of the result `t` among the `verified` hypotheses (normalised
+/// frames of `ns`).
+fn ambiguity(verified: &[(f64, Sim3)], t: &Sim3, ns: &Normalised) -> f64 {
+    let best = verified.iter().map(|(s, _)| *s).fold(0.0_f64, f64::max);
+    if best <= 0.0 {
+        return 0.0;
+    }
+    let centre = crate::geometry::cloud::centroid(ns.cloud.points())
+        .unwrap_or_else(nalgebra::Point3::origin);
+    let distinct = |h: &Sim3| {
+        crate::geometry::transform::angle_between(&h.rotation, &t.rotation).to_degrees()
+            > AMBIGUITY_ROTATION_DEG
+            || (h.apply(&centre) - t.apply(&centre)).norm() > AMBIGUITY_TRANSLATION
+    };
+    let other = verified
+        .iter()
+        .filter(|(_, h)| distinct(h))
+        .map(|(s, _)| *s)
+        .fold(0.0_f64, f64::max);
+    (other / best).clamp(0.0, 1.0)
+}
+
 /// The registration in the maps' own frames from the estimate `t` between the normalised
 /// frames, with its inliers among `corrs` and the stage timings.
 fn finish(
@@ -1052,8 +1120,10 @@ fn finish(
         ns,
         nt,
         clock,
+        verified,
         ..
     } = run;
+    let ambiguity = ambiguity(&verified.into_inner(), &t, &ns);
     let (sp, tp) = (ns.cloud.points(), nt.cloud.points());
     let th2 = opts.ransac.inlier_threshold.powi(2);
     let inliers = corrs
@@ -1081,6 +1151,7 @@ fn finish(
         },
         fitness,
         score: opts.verify.score(&ns, &nt, &t, opts.verify.max_points),
+        ambiguity,
         reversed: false,
         other_direction: None,
         source_points: ns.cloud.len(),
@@ -1324,8 +1395,8 @@ mod tests {
 
     /// Two maps of one scene, each in its own gravity-aligned metric frame (up +y in the
     /// source, a tilted up in the target; hints 0.7° off, scales 1 % apart): registered with
-    /// the hints, the pose is right and tilts the hinted ups onto each other; with the
-    /// source's hint wrong by 60° the yaw-only estimate cannot find the pose.
+    /// the hints, the pose is right and tilts the hinted ups by no more than their accuracies;
+    /// with the source's hint wrong by 60° the yaw-only estimate cannot find the pose.
     #[test]
     fn gravity_hints_register_a_yaw_between_levelled_maps() {
         use crate::registration::gravity::{DeviceFrame, PairPrior};
@@ -1364,7 +1435,9 @@ mod tests {
         let err = rotation_error_deg(&r.target_from_source, &truth);
         assert!(err < 3.0, "{err}°");
         assert!((r.target_from_source.scale / 1.01 - 1.0).abs() < 0.04);
-        assert!(prior.tilt_deg(&r.target_from_source) < 1e-6);
+        // The final full ICP may tilt within the hints' accuracies, no further.
+        assert!(prior.tilt_deg(&r.target_from_source) <= prior.max_tilt_deg);
+        assert!(r.timings.iter().any(|t| t.stage == "untilt"));
         assert_eq!(r.mode, Mode::Sim3);
         assert_eq!(r.timings[0].stage, "level");
         assert!(

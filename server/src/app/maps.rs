@@ -357,7 +357,7 @@ impl AppState {
         let idempotency = key.as_deref().zip(digest.as_deref());
         if let Some((k, d)) = idempotency {
             if let Some(found) = self.store.upload_key(&p.tenant_id, k).await? {
-                return self.replay(p, k, d, found).await;
+                return self.replay(p, k, d, found, (&name, &labels)).await;
             }
         }
         let (cloud, format, descriptor) = match parsed {
@@ -405,7 +405,7 @@ impl AppState {
             Inserted::OverQuota(bound) => return Err(self.over_quota(p, bound)),
             Inserted::KeyTaken(found) => {
                 let (k, d) = idempotency.unwrap_or_default();
-                return self.replay(p, k, d, found).await;
+                return self.replay(p, k, d, found, (&name, &labels)).await;
             }
         };
         self.metrics.uploads.fetch_add(1, Ordering::Relaxed);
@@ -463,13 +463,16 @@ impl AppState {
     }
 
     /// The answer to a retried upload: the map its idempotency key stored, with that upload's
-    /// merge jobs; 409 when the key was used for other bytes.
+    /// merge jobs; 409 when the key was used for other bytes, or for the same bytes with
+    /// another name (a non-empty one) or other labels: a retry repeats its request exactly,
+    /// and a change is made with `PATCH` / `UpdateMap`, never lost silently.
     async fn replay(
         &self,
         p: &Principal,
         key: &str,
         digest: &str,
         found: UploadKey,
+        (name, labels): (&str, &str),
     ) -> Result<pb::Map, ApiError> {
         if found.body_sha256 != digest {
             return Err(ApiError::Conflict(format!(
@@ -482,6 +485,14 @@ impl AppState {
             .get_map(&p.tenant_id, &found.map_id)
             .await?
             .ok_or_else(|| ApiError::not_found("map", &found.map_id))?;
+        if (!name.is_empty() && meta.name != name) || meta.labels != labels {
+            return Err(ApiError::Conflict(format!(
+                "Idempotency-Key {key:?} was used for the same bytes with another name or other \
+                 labels (map {}, name {:?}, labels {}): retry with the same request, or change \
+                 the map with PATCH /maps/{{id}}",
+                meta.id, meta.name, meta.labels
+            )));
+        }
         tracing::info!(map_id = %meta.id, "idempotent upload replayed");
         Ok(convert::map_to_pb(&meta, found.merge_job_ids))
     }

@@ -541,6 +541,7 @@ fn write_edges(
             "rotation_error_deg": if rot.is_finite() { json!(rot) } else { json!(null) },
             "inliers": e.evidence.inliers, "inlier_ratio": e.evidence.inlier_ratio,
             "fitness": e.evidence.fitness, "overlap": e.overlap, "violation": e.evidence.violation,
+            "ambiguity": e.evidence.ambiguity,
             "tight_score": e.evidence.tight_score,
             "normal_agreement": e.evidence.normal_agreement, "residual": e.evidence.residual,
             "scale": e.target_from_source.map(|t| t.scale),
@@ -715,6 +716,7 @@ fn read_edges(path: &std::path::Path) -> Result<Vec<SimEdge>, Failure> {
                     }
                     .disagreement()
                 }),
+                ambiguity: number("ambiguity"),
             },
             overlap: number("overlap"),
             scores: pair("scores"),

@@ -216,8 +216,8 @@ pub fn run(args: SpeedArgs) -> Result<ExitCode, Failure> {
         (Err(e), _) | (_, Err(e)) => return Err(Failure::runtime(format!("prepare: {e}"))),
     };
     let (tgt_xr, prior, gt_xr) = xr_pair(&tgt, &gt);
-    let pt_xr = prepare(&tgt_xr, &opts.prepare)
-        .map_err(|e| Failure::runtime(format!("prepare: {e}")))?;
+    let pt_xr =
+        prepare(&tgt_xr, &opts.prepare).map_err(|e| Failure::runtime(format!("prepare: {e}")))?;
     let mut classical_warm = Registrar::classical();
     let mut classical_xr = Registrar::classical();
     // "network warm" and "hybrid warm" share one registrar (and its caches), as the

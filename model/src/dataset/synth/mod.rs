@@ -118,7 +118,8 @@ pub struct SynthOptions {
     /// Thresholds used when triangulating the noisy observations.
     pub triangulation: TriangulationOptions,
     /// [`Layout::Street`]: every building of one size, at one spacing (a repeated structure,
-    /// where a map matches many places along the street).
+    /// where a map matches many places along the street); the size and spacing are drawn once
+    /// per street.
     pub repeated: bool,
 }
 
@@ -563,6 +564,17 @@ fn street_layout(opts: &SynthOptions, rng: &mut ChaCha8Rng) -> (World, Vec<Pose>
     let mut world = World::default();
     let mut discs: Vec<(f64, f64, f64)> = Vec::new();
     let per_side = [opts.num_buildings.div_ceil(2), opts.num_buildings / 2];
+    // A repeated street: one building size and spacing for the whole street, drawn once (two
+    // repeated streets differ, the buildings of one do not).
+    // (Drawn only for a repeated street, so other streets keep their random streams.)
+    let repeated = opts.repeated.then(|| {
+        (
+            rng.random_range(6.0..12.0_f64).min(2.0 * l),
+            rng.random_range(6.0..10.0),
+            rng.random_range(8.0..20.0),
+            rng.random_range(1.5..4.0),
+        )
+    });
     for (side, count) in [1.0, -1.0].into_iter().zip(per_side) {
         let mut x = -l
             + if opts.repeated {
@@ -571,8 +583,8 @@ fn street_layout(opts: &SynthOptions, rng: &mut ChaCha8Rng) -> (World, Vec<Pose>
                 rng.random_range(0.0..4.0)
             };
         for _ in 0..count {
-            let (len, depth, height, gap) = if opts.repeated {
-                (8.0_f64.min(2.0 * l), 8.0, 12.0, 3.0)
+            let (len, depth, height, gap) = if let Some(same) = repeated {
+                same
             } else {
                 (
                     rng.random_range(6.0..14.0_f64).min(2.0 * l),
