@@ -478,6 +478,43 @@ async fn concurrent_uploads_are_bounded() {
         .await
         .expect_err("no slot");
     assert_eq!(st.code(), tonic::Code::ResourceExhausted);
+    // Inline registration clouds are uploads too: a multipart register and a gRPC Register
+    // with a cloud need the slot (two stored map ids do not).
+    let small = map(3, pose(0)).select(&(0..300).collect::<Vec<_>>());
+    let form = reqwest::multipart::Form::new()
+        .part(
+            "source",
+            reqwest::multipart::Part::bytes(ply(&small)).file_name("s.ply"),
+        )
+        .part(
+            "target",
+            reqwest::multipart::Part::bytes(ply(&small)).file_name("t.ply"),
+        );
+    let r = c
+        .post(s.http("/register?async=true"))
+        .bearer_auth(&k)
+        .multipart(form)
+        .send()
+        .await
+        .expect("answered");
+    assert_eq!(r.status(), 429);
+    assert!(error_message(r)
+        .await
+        .contains("limits.max_concurrent_uploads"));
+    let packed = convert::packed_from_cloud(&small);
+    let st = g
+        .register(authed(
+            pb::RegisterRequest {
+                source: Some(pb::register_request::Source::SourceCloud(packed.clone())),
+                target: Some(pb::register_request::Target::TargetCloud(packed)),
+                r#async: true,
+                ..Default::default()
+            },
+            &k,
+        ))
+        .await
+        .expect_err("no slot");
+    assert_eq!(st.code(), tonic::Code::ResourceExhausted);
 
     // The stalled upload finishes: the slot is free again.
     stalled.write_all(&body[body.len() / 2..]).expect("write");

@@ -207,6 +207,14 @@ impl MapService for GrpcService {
     ) -> Result<Response<pb::RegisterResponse>, Status> {
         let p = self.principal(&request).await?;
         let r = request.into_inner();
+        // Inline clouds are uploads: they take an upload slot while they are parsed and queued.
+        let inline = matches!(r.source, Some(pb::register_request::Source::SourceCloud(_)))
+            || matches!(r.target, Some(pb::register_request::Target::TargetCloud(_)));
+        let _slot = if inline {
+            Some(self.app.upload_slot()?)
+        } else {
+            None
+        };
         let (sid, scloud) = match r.source {
             Some(pb::register_request::Source::SourceMapId(id)) => (Some(id), None),
             Some(pb::register_request::Source::SourceCloud(c)) => (None, Some(c)),

@@ -829,6 +829,8 @@ async fn register(
     let max_points = app.config.limits.max_points;
     let query_async = parse_bool(q.run_async.as_deref(), "async")?;
     let input = if is_multipart(req.headers()) {
+        // Inline clouds are uploads: they take an upload slot while they are read and parsed.
+        let _slot = app.upload_slot()?;
         let mp = Multipart::from_request(req, &())
             .await
             .map_err(|e| ApiError::InvalidArgument(format!("bad multipart request: {e}")))?;
