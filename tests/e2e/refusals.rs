@@ -567,3 +567,42 @@ fn double_ply(points: &[[f64; 3]]) -> Vec<u8> {
     }
     out
 }
+
+/// An upload whose body is too slow gets its 408 at `limits.request_timeout_s` and the
+/// connection is closed: the rest of the body is not waited for again (that took twice the
+/// timeout).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_slow_upload_gets_its_408_once_and_is_closed() {
+    use std::io::{Read, Write};
+    let dir = tempfile::tempdir().expect("tempdir");
+    let k = key(dir.path(), "acme", false);
+    let s = Server::start(
+        dir.path(),
+        &["limits.request_timeout_s=2", "merge.auto=false"],
+    );
+    let mut slow = std::net::TcpStream::connect(&s.addr).expect("connect");
+    slow.set_read_timeout(Some(std::time::Duration::from_secs(10)))
+        .expect("timeout");
+    let started = std::time::Instant::now();
+    slow.write_all(
+        format!(
+            "POST /maps?format=ply HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {k}\r\n\
+             Content-Length: 100000\r\n\r\nply\n"
+        )
+        .as_bytes(),
+    )
+    .expect("write");
+    let mut answer = Vec::new();
+    let _ = slow.read_to_end(&mut answer);
+    let waited = started.elapsed().as_secs_f64();
+    let text = String::from_utf8_lossy(&answer);
+    assert!(text.starts_with("HTTP/1.1 408"), "{text}");
+    assert!(
+        text.to_ascii_lowercase().contains("connection: close"),
+        "{text}"
+    );
+    assert!(
+        waited < 3.5,
+        "answered after {waited:.1} s with limits.request_timeout_s = 2"
+    );
+}

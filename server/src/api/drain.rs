@@ -7,7 +7,8 @@
 //! is wrong. This middleware keeps a handle on the request body; when the response is an error,
 //! it reads and drops what the handler left, at most `limits.max_upload_bytes` more bytes and
 //! for at most `limits.request_timeout_s`, and only then answers. Nothing read here is kept,
-//! so the bound costs time, not memory. A successful response is not held back.
+//! so the bound costs time, not memory. A successful response is not held back, nor is a 408
+//! (the body was too slow already): it is answered at once and the connection closed.
 
 use std::pin::Pin;
 use std::sync::{Arc, Mutex, MutexGuard};
@@ -61,9 +62,18 @@ impl hyper::body::Body for Tap {
 pub async fn drain_after_error(State(app): State<App>, req: Request, next: Next) -> Response {
     let (parts, body) = req.into_parts();
     let shared: Shared = Arc::new(Mutex::new(body));
-    let response = next
+    let mut response = next
         .run(Request::from_parts(parts, Body::new(Tap(shared.clone()))))
         .await;
+    if response.status() == axum::http::StatusCode::REQUEST_TIMEOUT {
+        // The body took too long already: answer now and close, rather than read on for
+        // another `limits.request_timeout_s`.
+        response.headers_mut().insert(
+            axum::http::header::CONNECTION,
+            axum::http::HeaderValue::from_static("close"),
+        );
+        return response;
+    }
     if response.status().is_client_error() || response.status().is_server_error() {
         let rest = std::mem::replace(&mut *lock(&shared), Body::empty());
         let limits = &app.config.limits;
