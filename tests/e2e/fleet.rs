@@ -50,68 +50,61 @@ fn noisy_map(scene: &PointCloud, seed: u64) -> (PointCloud, Sim3) {
     (noisy.transformed(&map_from_world), map_from_world)
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn two_places_uploaded_in_random_order_make_two_right_components() {
-    let places: Vec<PointCloud> = [11u64, 12]
-        .iter()
-        .map(|&seed| {
-            let opts = model::dataset::synth::SynthOptions::small();
-            model::dataset::synth::generate(&opts, seed)
-                .to_cloud()
-                .expect("synthetic scene has points")
-        })
-        .collect();
-    // (name, place, cloud, map_from_world), three maps per place, uploaded shuffled.
-    let mut maps: Vec<(String, usize, PointCloud, Sim3)> = Vec::new();
-    for (p, scene) in places.iter().enumerate() {
-        for k in 0..3 {
-            let (cloud, map_from_world) = noisy_map(scene, 100 * p as u64 + k);
-            maps.push((format!("place{p}_map{k}"), p, cloud, map_from_world));
-        }
-    }
-    maps.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(5));
+/// A fleet's map: name, place index, cloud, `map_from_world`.
+type FleetMap = (String, usize, PointCloud, Sim3);
 
-    let dir = tempfile::tempdir().expect("tempdir");
-    let k = key(dir.path(), "fleet", false);
-    let s = Server::start(dir.path(), &["jobs.workers=2"]);
-    let c = http();
+/// Uploads every map over REST (automatic merging on) in the given order and waits for every
+/// merge job to be done: the maps' ids and the jobs.
+async fn upload_fleet(
+    c: &reqwest::Client,
+    s: &Server,
+    k: &str,
+    maps: &[FleetMap],
+) -> (Vec<String>, Vec<String>) {
     let mut ids = Vec::new();
     let mut jobs = Vec::new();
-    for (name, _, cloud, _) in &maps {
-        let m = json(upload_rest(&c, &s, &k, &format!("format=ply&name={name}"), ply(cloud)).await)
-            .await;
+    for (name, _, cloud, _) in maps {
+        let r = upload_rest(c, s, k, &format!("format=ply&name={name}"), ply(cloud)).await;
+        assert_eq!(r.status(), 201);
+        let m = json(r).await;
         ids.push(m["id"].as_str().expect("map id").to_string());
         jobs.extend(merge_jobs(&m));
     }
-    assert_eq!(jobs.len(), 15, "0 + 1 + ... + 5 automatic registrations");
     for j in &jobs {
-        let done = wait_job(&c, &s, &k, j).await;
+        let done = wait_job(c, s, k, j).await;
         assert_eq!(done["state"], "done", "{done}");
     }
+    (ids, jobs)
+}
 
-    let g = graph(&c, &s, &k).await;
+/// Every two maps that `g` puts in one component are of one place (no false merge) and at the
+/// right relative pose, by the RR tolerances (rotation in degrees; translation at a's centroid
+/// in b's σ/√2 units); with `exactly`, every two maps of one place are also in one component.
+fn assert_components_are_places(
+    g: &serde_json::Value,
+    maps: &[FleetMap],
+    ids: &[String],
+    exactly: bool,
+) {
     let component = |id: &str| -> String {
         g["nodes"]
             .as_array()
-            .expect("nodes")
-            .iter()
-            .find(|n| n["map_id"] == id)
+            .and_then(|ns| ns.iter().find(|n| n["map_id"] == id))
             .and_then(|n| n["component_id"].as_str())
             .expect("node component")
             .to_string()
     };
-    let components = g["components"].as_array().expect("components");
-    assert_eq!(components.len(), 2, "graph: {g}");
     for (i, a) in maps.iter().enumerate() {
         for (j, b) in maps.iter().enumerate().skip(i + 1) {
             let same = component(&ids[i]) == component(&ids[j]);
-            assert_eq!(same, a.1 == b.1, "{} and {} (graph: {g})", a.0, b.0);
+            if exactly {
+                assert_eq!(same, a.1 == b.1, "{} and {} (graph: {g})", a.0, b.0);
+            }
             if !same {
                 continue;
             }
-            // b_from_a from the component poses against the truth, with the RR tolerances
-            // (rotation in degrees; translation at a's centroid in b's σ/√2 units).
-            let est = node_pose(&g, &ids[j]).inverse() * node_pose(&g, &ids[i]);
+            assert_eq!(a.1, b.1, "false merge: {} with {} (graph: {g})", a.0, b.0);
+            let est = node_pose(g, &ids[j]).inverse() * node_pose(g, &ids[i]);
             let truth = b.3 * a.3.inverse();
             let ra = robust_scale(a.2.points()).expect("a");
             let rb = robust_scale(b.2.points()).expect("b");
@@ -125,6 +118,39 @@ async fn two_places_uploaded_in_random_order_make_two_right_components() {
             );
         }
     }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn two_places_uploaded_in_random_order_make_two_right_components() {
+    let places: Vec<PointCloud> = [11u64, 12]
+        .iter()
+        .map(|&seed| {
+            let opts = model::dataset::synth::SynthOptions::small();
+            model::dataset::synth::generate(&opts, seed)
+                .to_cloud()
+                .expect("synthetic scene has points")
+        })
+        .collect();
+    // (name, place, cloud, map_from_world), three maps per place, uploaded shuffled.
+    let mut maps: Vec<FleetMap> = Vec::new();
+    for (p, scene) in places.iter().enumerate() {
+        for k in 0..3 {
+            let (cloud, map_from_world) = noisy_map(scene, 100 * p as u64 + k);
+            maps.push((format!("place{p}_map{k}"), p, cloud, map_from_world));
+        }
+    }
+    maps.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(5));
+
+    let dir = tempfile::tempdir().expect("tempdir");
+    let k = key(dir.path(), "fleet", false);
+    let s = Server::start(dir.path(), &["jobs.workers=2"]);
+    let c = http();
+    let (ids, jobs) = upload_fleet(&c, &s, &k, &maps).await;
+    assert_eq!(jobs.len(), 15, "0 + 1 + ... + 5 automatic registrations");
+    let g = graph(&c, &s, &k).await;
+    let components = g["components"].as_array().expect("components");
+    assert_eq!(components.len(), 2, "graph: {g}");
+    assert_components_are_places(&g, &maps, &ids, true);
 
     // A registration across places, asked for explicitly: refused by the gate with a reason
     // that names the failed checks, and the graph keeps its two components.
@@ -298,7 +324,7 @@ async fn a_fleet_of_repeated_and_planar_places_has_no_false_merge() {
                 .expect("synthetic scene has points")
         })
         .collect();
-    let mut maps: Vec<(String, usize, PointCloud, Sim3)> = Vec::new();
+    let mut maps: Vec<FleetMap> = Vec::new();
     for (p, scene) in places.iter().enumerate() {
         for k in 0..3 {
             let (cloud, map_from_world) = noisy_map(scene, 500 + 100 * p as u64 + k);
@@ -310,47 +336,9 @@ async fn a_fleet_of_repeated_and_planar_places_has_no_false_merge() {
     let k = key(dir.path(), "fleet", false);
     let s = Server::start(dir.path(), &["jobs.workers=2"]);
     let c = http();
-    let mut ids = Vec::new();
-    let mut jobs = Vec::new();
-    for (name, _, cloud, _) in &maps {
-        let r = upload_rest(&c, &s, &k, &format!("format=ply&name={name}"), ply(cloud)).await;
-        assert_eq!(r.status(), 201);
-        let m = json(r).await;
-        ids.push(m["id"].as_str().expect("map id").to_string());
-        jobs.extend(merge_jobs(&m));
-    }
-    for j in &jobs {
-        assert_eq!(wait_job(&c, &s, &k, j).await["state"], "done");
-    }
+    let (ids, _) = upload_fleet(&c, &s, &k, &maps).await;
     let g = graph(&c, &s, &k).await;
-    let component = |id: &str| -> String {
-        g["nodes"]
-            .as_array()
-            .and_then(|ns| ns.iter().find(|n| n["map_id"] == id))
-            .and_then(|n| n["component_id"].as_str())
-            .expect("node component")
-            .to_string()
-    };
     // Every map placed where it belongs: one component per place.
     assert_eq!(g["components"].as_array().map(Vec::len), Some(2), "{g}");
-    for (i, a) in maps.iter().enumerate() {
-        for (j, b) in maps.iter().enumerate().skip(i + 1) {
-            if component(&ids[i]) != component(&ids[j]) {
-                continue;
-            }
-            assert_eq!(a.1, b.1, "false merge: {} with {} (graph: {g})", a.0, b.0);
-            let est = node_pose(&g, &ids[j]).inverse() * node_pose(&g, &ids[i]);
-            let truth = b.3 * a.3.inverse();
-            let ra = robust_scale(a.2.points()).expect("a");
-            let rb = robust_scale(b.2.points()).expect("b");
-            let rot = rotation_error_deg(&est, &truth);
-            let trans = translation_error(&est, &truth, &ra.centroid, rb.unit);
-            assert!(
-                rot < RR_ROTATION_DEG && trans < RR_TRANSLATION,
-                "{} -> {}: rotation error {rot:.2}°, translation error {trans:.4}",
-                a.0,
-                b.0
-            );
-        }
-    }
+    assert_components_are_places(&g, &maps, &ids, true);
 }

@@ -83,16 +83,7 @@ pub fn parse_device_frame(
         }
         return Ok(None);
     };
-    let v: Vec<f64> = text
-        .split(',')
-        .map(|x| x.trim().parse::<f64>())
-        .collect::<Result<_, _>>()
-        .map_err(|_| {
-            ApiError::InvalidArgument(format!(
-                "up={:?}: expected three numbers x,y,z",
-                text.chars().take(64).collect::<String>()
-            ))
-        })?;
+    let v = comma_numbers("up", text, "three numbers x,y,z")?;
     let [x, y, z] = v[..] else {
         return Err(ApiError::InvalidArgument(format!(
             "up: {} numbers, expected three (x,y,z)",
@@ -145,21 +136,26 @@ pub fn check_geo(g: &pb::GeoHint) -> Result<model::geometry::geo::GeoPoint, ApiE
     Ok(p)
 }
 
+/// The comma-separated numbers of the URL value `name=text`; a 400 naming `name` and what was
+/// `expected` when one is not a number.
+fn comma_numbers(name: &str, text: &str, expected: &str) -> Result<Vec<f64>, ApiError> {
+    text.split(',')
+        .map(|x| x.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .map_err(|_| {
+            ApiError::InvalidArgument(format!(
+                "{name}={:?}: expected {expected}",
+                text.chars().take(64).collect::<String>()
+            ))
+        })
+}
+
 /// `lat,lon,height,accuracy` (a URL query value) as a geo hint; empty: none.
 pub fn parse_geo(text: &str) -> Result<Option<pb::GeoHint>, ApiError> {
     if text.is_empty() {
         return Ok(None);
     }
-    let v: Vec<f64> = text
-        .split(',')
-        .map(|x| x.trim().parse::<f64>())
-        .collect::<Result<_, _>>()
-        .map_err(|_| {
-            ApiError::InvalidArgument(format!(
-                "geo={:?}: expected latitude,longitude,height_m,accuracy_m",
-                text.chars().take(64).collect::<String>()
-            ))
-        })?;
+    let v = comma_numbers("geo", text, "latitude,longitude,height_m,accuracy_m")?;
     let [latitude_deg, longitude_deg, height_m, accuracy_m] = v[..] else {
         return Err(ApiError::InvalidArgument(format!(
             "geo: {} numbers, expected latitude,longitude,height_m,accuracy_m",
