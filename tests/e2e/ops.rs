@@ -993,3 +993,80 @@ async fn the_docs_page_serves_swagger_ui_from_the_binary() {
         .expect("missing");
     assert_eq!(missing.status(), 404);
 }
+
+/// A tenant's graph-event streams are bounded (`limits.max_watchers_per_tenant`): past two, a
+/// third gets 429 / RESOURCE_EXHAUSTED naming the key, while another tenant may still watch;
+/// both of the tenant's streams get the upload's event (one graph build serves them), and a
+/// closed stream frees its place.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn graph_watchers_are_bounded_per_tenant_and_share_events() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let k = key(dir.path(), "acme", false);
+    let other = key(dir.path(), "globex", false);
+    let s = Server::start(
+        dir.path(),
+        &["limits.max_watchers_per_tenant=2", "merge.auto=false"],
+    );
+    let mut g = s.grpc().await;
+    let mut watches = Vec::new();
+    for _ in 0..2 {
+        let mut w = g
+            .watch_graph(authed(pb::WatchGraphRequest {}, &k))
+            .await
+            .expect("watch")
+            .into_inner();
+        assert_eq!(next_event(&mut w).await.kind, "snapshot");
+        watches.push(w);
+    }
+    let st = g
+        .watch_graph(authed(pb::WatchGraphRequest {}, &k))
+        .await
+        .expect_err("a third stream");
+    assert_eq!(st.code(), tonic::Code::ResourceExhausted);
+    assert!(
+        st.message().contains("limits.max_watchers_per_tenant"),
+        "{}",
+        st.message()
+    );
+    let c = http();
+    let r = c
+        .get(s.http("/graph/events"))
+        .bearer_auth(&k)
+        .send()
+        .await
+        .expect("answered");
+    assert_eq!(r.status(), 429);
+    let mut theirs = g
+        .watch_graph(authed(pb::WatchGraphRequest {}, &other))
+        .await
+        .expect("another tenant watches")
+        .into_inner();
+    assert_eq!(next_event(&mut theirs).await.kind, "snapshot");
+
+    let small = map(1, pose(0)).select(&(0..300).collect::<Vec<_>>());
+    let m = upload_grpc(&mut g, &k, "a", &small, false)
+        .await
+        .expect("upload");
+    for w in &mut watches {
+        let ev = next_event(w).await;
+        assert_eq!(
+            (ev.kind.as_str(), ev.map_id.as_str()),
+            ("map_added", m.id.as_str())
+        );
+        assert_eq!(ev.graph.map(|g| g.nodes.len()), Some(1));
+    }
+    // Closing one frees its place (the server notices the closed stream).
+    drop(watches.pop());
+    let mut again = None;
+    for _ in 0..50 {
+        match g.watch_graph(authed(pb::WatchGraphRequest {}, &k)).await {
+            Ok(w) => {
+                again = Some(w.into_inner());
+                break;
+            }
+            Err(_) => tokio::time::sleep(std::time::Duration::from_millis(100)).await,
+        }
+    }
+    let mut again = again.expect("a place freed");
+    assert_eq!(next_event(&mut again).await.kind, "snapshot");
+}

@@ -18,11 +18,20 @@ use crate::convert;
 use crate::error::ApiError;
 use crate::store::{Origin, Principal, RegistrationRow};
 
+/// The channel a tenant's graph publisher sends its events on (`AppState::publishers`).
+/// An event is shared by every stream; a failure travels as its message.
+pub type Publisher = broadcast::Sender<std::sync::Arc<Result<pb::GraphEvent, String>>>;
+
 /// The graph events of a key's tenant, as `WatchGraph` and `GET /graph/events` send them:
-/// first a `snapshot` with the current graph, then one event per change of that tenant's
-/// graph, each carrying the whole graph after it. A watcher that falls behind the change
-/// broadcast skips the changes it missed (the next event's graph is current). The stream ends
-/// when the server starts shutting down, or after an error event when the graph cannot be read.
+/// first a `snapshot` with the current graph, then one event per change (or burst of changes)
+/// of that tenant's graph, each carrying the whole graph after it.
+///
+/// All of a tenant's streams share one publisher task: it builds the graph once per change,
+/// however many streams watch (a burst of changes queued meanwhile is coalesced into one event,
+/// of the last change's kind), and ends with the tenant's last stream. A stream that falls
+/// behind skips the events it missed (the next one's graph is current). At most
+/// `limits.max_watchers_per_tenant` streams per tenant: the next is 429. A stream ends when the
+/// server starts shutting down, or after an error event when the graph cannot be read.
 pub async fn watch_graph(
     app: App,
     p: &Principal,
@@ -37,7 +46,7 @@ pub async fn watch_graph(
             crate::app::TenantScope::All => p.tenant_id.clone(),
         },
     };
-    let mut changes = app.changes.subscribe();
+    let mut events = subscribe(&app, &tenant)?;
     let snapshot = app.graph_pb(&tenant).await?;
     let (tx, rx) = tokio::sync::mpsc::channel::<Result<pb::GraphEvent, ApiError>>(16);
     let first = pb::GraphEvent {
@@ -52,23 +61,19 @@ pub async fn watch_graph(
         }
         loop {
             let received = tokio::select! {
-                r = changes.recv() => r,
+                r = events.recv() => r,
                 _ = app.shutdown_started() => break,
+                _ = tx.closed() => break,
             };
-            let change = match received {
-                Ok(c) => c,
+            let event = match received {
+                Ok(e) => e,
                 Err(broadcast::error::RecvError::Lagged(_)) => continue,
                 Err(broadcast::error::RecvError::Closed) => break,
             };
-            if change.tenant_id != tenant {
-                continue;
-            }
-            let event = app.graph_pb(&tenant).await.map(|graph| pb::GraphEvent {
-                kind: change.kind.as_str().to_string(),
-                map_id: change.map_id,
-                registration_id: change.registration_id,
-                graph: Some(graph),
-            });
+            let event = match &*event {
+                Ok(e) => Ok(e.clone()),
+                Err(m) => Err(ApiError::Internal(m.clone())),
+            };
             let failed = event.is_err();
             if tx.send(event).await.is_err() || failed {
                 break;
@@ -76,6 +81,86 @@ pub async fn watch_graph(
         }
     });
     Ok(ReceiverStream::new(rx))
+}
+
+/// A new stream's receiver of `tenant`'s publisher, starting the publisher when the tenant has
+/// none running; 429 past `limits.max_watchers_per_tenant`.
+fn subscribe(
+    app: &App,
+    tenant: &str,
+) -> Result<broadcast::Receiver<std::sync::Arc<Result<pb::GraphEvent, String>>>, ApiError> {
+    let limit = app.config.limits.max_watchers_per_tenant;
+    let mut publishers = app
+        .publishers
+        .lock()
+        .map_err(|_| ApiError::Internal("the graph publishers' lock is poisoned".into()))?;
+    if let Some(tx) = publishers.get(tenant).filter(|tx| tx.receiver_count() > 0) {
+        if tx.receiver_count() >= limit {
+            return Err(ApiError::Busy {
+                message: format!(
+                    "the tenant has {limit} graph-event streams open \
+                     (limits.max_watchers_per_tenant = {limit})"
+                ),
+                retry_after_s: app.config.jobs.retry_after_s,
+            });
+        }
+        return Ok(tx.subscribe());
+    }
+    let (tx, rx) = broadcast::channel(16);
+    publishers.insert(tenant.to_string(), tx.clone());
+    // Subscribed here, before the new stream's snapshot is read: no change falls between.
+    let changes = app.changes.subscribe();
+    tokio::spawn(publish(app.clone(), tenant.to_string(), tx, changes));
+    Ok(rx)
+}
+
+/// A tenant's publisher: one graph build per change (or coalesced burst), sent to every stream;
+/// ends when the tenant has no stream left, at shutdown, or after an error event.
+async fn publish(
+    app: App,
+    tenant: String,
+    tx: Publisher,
+    mut changes: broadcast::Receiver<super::GraphChange>,
+) {
+    loop {
+        let received = tokio::select! {
+            r = changes.recv() => r,
+            _ = app.shutdown_started() => break,
+        };
+        let mut change = match received {
+            Ok(c) if c.tenant_id == tenant => c,
+            Ok(_) | Err(broadcast::error::RecvError::Lagged(_)) => continue,
+            Err(broadcast::error::RecvError::Closed) => break,
+        };
+        // Coalesce what is queued already: one build for the burst, the last change's kind.
+        while let Ok(c) = changes.try_recv() {
+            if c.tenant_id == tenant {
+                change = c;
+            }
+        }
+        if tx.receiver_count() == 0 {
+            break;
+        }
+        let event = app
+            .graph_pb(&tenant)
+            .await
+            .map(|graph| pb::GraphEvent {
+                kind: change.kind.as_str().to_string(),
+                map_id: change.map_id,
+                registration_id: change.registration_id,
+                graph: Some(graph),
+            })
+            .map_err(|e| e.to_string());
+        let failed = event.is_err();
+        if tx.send(std::sync::Arc::new(event)).is_err() || failed {
+            break;
+        }
+    }
+    if let Ok(mut publishers) = app.publishers.lock() {
+        if publishers.get(&tenant).is_some_and(|t| t.same_channel(&tx)) {
+            publishers.remove(&tenant);
+        }
+    }
 }
 
 /// A tenant's graph with the store's rows it was built from.

@@ -118,6 +118,9 @@ pub struct AppState {
     pub rate: RateLimiter,
     /// The other replicas sharing the store (PostgreSQL), told of this one's changes.
     pub peers: peers::Peers,
+    /// Per tenant with watchers: the channel its graph publisher sends each event on, once
+    /// for all of the tenant's streams ([`graph::watch_graph`]).
+    pub publishers: Mutex<std::collections::HashMap<String, graph::Publisher>>,
 }
 
 pub type App = Arc<AppState>;
@@ -175,6 +178,7 @@ impl AppState {
             )),
             rate: RateLimiter::new(config.quota.requests_per_s, config.quota.burst),
             peers,
+            publishers: Mutex::new(Default::default()),
             config,
         })
     }
