@@ -191,6 +191,9 @@ pub struct Limits {
     /// Uploads received, parsed and stored at once; beyond it an upload gets 429. Each holds
     /// its body and parsed cloud in memory (about 270 MB for 2 M points).
     pub max_concurrent_uploads: usize,
+    /// ... of them held by one tenant at once (above `max_concurrent_uploads` it is that):
+    /// a tenant's stalled uploads cannot take every slot from the others.
+    pub max_concurrent_uploads_per_tenant: usize,
     /// Open graph-event streams (`WatchGraph`, `GET /graph/events`) of one tenant; beyond it
     /// a new one gets 429. A tenant's streams share one graph build per change.
     pub max_watchers_per_tenant: usize,
@@ -226,6 +229,7 @@ impl Default for Limits {
             request_timeout_s: 300.0,
             max_json_bytes: 64 * 1024,
             max_concurrent_uploads: 8,
+            max_concurrent_uploads_per_tenant: 4,
             max_watchers_per_tenant: 32,
             max_connections: 1024,
             header_read_timeout_s: 10.0,
@@ -677,6 +681,9 @@ impl Config {
         }
         if self.limits.max_concurrent_uploads == 0 {
             return bad("limits.max_concurrent_uploads must be at least 1".into());
+        }
+        if self.limits.max_concurrent_uploads_per_tenant == 0 {
+            return bad("limits.max_concurrent_uploads_per_tenant must be at least 1".into());
         }
         if self.limits.max_watchers_per_tenant == 0 {
             return bad("limits.max_watchers_per_tenant must be at least 1".into());

@@ -606,3 +606,50 @@ async fn a_slow_upload_gets_its_408_once_and_is_closed() {
         "answered after {waited:.1} s with limits.request_timeout_s = 2"
     );
 }
+
+/// Upload slots are shared fairly: a tenant holds at most
+/// `limits.max_concurrent_uploads_per_tenant` of them, so two of its uploads stalled mid-body
+/// refuse its third (429 naming the key) while another tenant still uploads.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn one_tenant_cannot_take_every_upload_slot() {
+    use std::io::Write;
+    let dir = tempfile::tempdir().expect("tempdir");
+    let a = key(dir.path(), "acme", false);
+    let b = key(dir.path(), "globex", false);
+    let s = Server::start(
+        dir.path(),
+        &[
+            "limits.max_concurrent_uploads=3",
+            "limits.max_concurrent_uploads_per_tenant=2",
+            "merge.auto=false",
+        ],
+    );
+    let body = ply(&map(1, pose(0)));
+    let mut stalled = Vec::new();
+    for _ in 0..2 {
+        let mut t = std::net::TcpStream::connect(&s.addr).expect("connect");
+        t.write_all(
+            format!(
+                "POST /maps?format=ply HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {a}\r\n\
+                 Content-Length: {}\r\n\r\n",
+                body.len()
+            )
+            .as_bytes(),
+        )
+        .expect("write");
+        t.write_all(&body[..100]).expect("write");
+        stalled.push(t);
+    }
+    tokio::time::sleep(std::time::Duration::from_millis(300)).await;
+    let c = http();
+    let r = upload_rest(&c, &s, &a, "name=third", body.clone()).await;
+    assert_eq!(r.status(), 429);
+    let msg = error_message(r).await;
+    assert!(
+        msg.contains("limits.max_concurrent_uploads_per_tenant = 2"),
+        "{msg}"
+    );
+    let r = upload_rest(&c, &s, &b, "name=theirs", body).await;
+    assert_eq!(r.status(), 201, "another tenant still uploads");
+    drop(stalled);
+}

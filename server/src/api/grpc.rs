@@ -78,7 +78,7 @@ impl MapService for GrpcService {
         request: Request<Streaming<pb::UploadMapRequest>>,
     ) -> Result<Response<pb::Map>, Status> {
         let p = self.principal(&request).await?;
-        let _slot = self.app.upload_slot()?;
+        let _slot = self.app.upload_slot(&p.tenant_id)?;
         let idempotency_key = request
             .metadata()
             .get("idempotency-key")
@@ -211,7 +211,7 @@ impl MapService for GrpcService {
         let inline = matches!(r.source, Some(pb::register_request::Source::SourceCloud(_)))
             || matches!(r.target, Some(pb::register_request::Target::TargetCloud(_)));
         let _slot = if inline {
-            Some(self.app.upload_slot()?)
+            Some(self.app.upload_slot(&p.tenant_id)?)
         } else {
             None
         };

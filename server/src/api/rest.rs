@@ -493,7 +493,7 @@ async fn upload(
     req: Request,
 ) -> Result<Response, ApiError> {
     let p = principal(&app, req.headers()).await?;
-    let _slot = app.upload_slot()?;
+    let _slot = app.upload_slot(&p.tenant_id)?;
     let idempotency_key = req
         .headers()
         .get("idempotency-key")
@@ -830,7 +830,7 @@ async fn register(
     let query_async = parse_bool(q.run_async.as_deref(), "async")?;
     let input = if is_multipart(req.headers()) {
         // Inline clouds are uploads: they take an upload slot while they are read and parsed.
-        let _slot = app.upload_slot()?;
+        let _slot = app.upload_slot(&p.tenant_id)?;
         let mp = Multipart::from_request(req, &())
             .await
             .map_err(|e| ApiError::InvalidArgument(format!("bad multipart request: {e}")))?;

@@ -114,6 +114,8 @@ pub struct AppState {
     /// Uploads being received, parsed or stored (`limits.max_concurrent_uploads` permits): the
     /// bound on the memory uploads hold.
     pub upload_slots: Arc<tokio::sync::Semaphore>,
+    /// Upload slots held per tenant (`limits.max_concurrent_uploads_per_tenant` each).
+    pub tenant_uploads: Arc<Mutex<std::collections::HashMap<String, usize>>>,
     /// Per-tenant request rate (`quota.requests_per_s`, `quota.burst`).
     pub rate: RateLimiter,
     /// The other replicas sharing the store (PostgreSQL), told of this one's changes.
@@ -124,6 +126,32 @@ pub struct AppState {
 }
 
 pub type App = Arc<AppState>;
+
+/// An upload slot ([`AppState::upload_slot`]): one of the server's, and one of its tenant's
+/// share, both given back when dropped.
+pub struct UploadSlot {
+    _permit: tokio::sync::OwnedSemaphorePermit,
+    _share: TenantUpload,
+}
+
+/// One of a tenant's upload slots; dropping it gives it back.
+struct TenantUpload {
+    held: Arc<Mutex<std::collections::HashMap<String, usize>>>,
+    tenant_id: String,
+}
+
+impl Drop for TenantUpload {
+    fn drop(&mut self) {
+        if let Ok(mut held) = self.held.lock() {
+            if let Some(n) = held.get_mut(&self.tenant_id) {
+                *n = n.saturating_sub(1);
+                if *n == 0 {
+                    held.remove(&self.tenant_id);
+                }
+            }
+        }
+    }
+}
 
 /// The learned matcher's availability, read at start-up from the first worker's registrar
 /// (the other workers load their own when it is available).
@@ -176,6 +204,7 @@ impl AppState {
             upload_slots: Arc::new(tokio::sync::Semaphore::new(
                 config.limits.max_concurrent_uploads.max(1),
             )),
+            tenant_uploads: Arc::new(Mutex::new(Default::default())),
             rate: RateLimiter::new(config.quota.requests_per_s, config.quota.burst),
             peers,
             publishers: Mutex::new(Default::default()),
@@ -186,16 +215,48 @@ impl AppState {
     /// A slot for one upload, held until it is stored or refused; 429 when
     /// `limits.max_concurrent_uploads` uploads are in progress (taken before the body is read,
     /// so a waiting client's bytes stay in its socket, not in memory).
-    pub fn upload_slot(&self) -> Result<tokio::sync::OwnedSemaphorePermit, ApiError> {
-        self.upload_slots.clone().try_acquire_owned().map_err(|_| {
+    /// One of the upload slots, for `tenant_id`: 429 when all are taken
+    /// (`limits.max_concurrent_uploads`) or the tenant holds its share
+    /// (`limits.max_concurrent_uploads_per_tenant`). Held until the slot is dropped.
+    pub fn upload_slot(&self, tenant_id: &str) -> Result<UploadSlot, ApiError> {
+        let limits = &self.config.limits;
+        let busy = |message: String| {
             self.metrics.upload_rejected.fetch_add(1, Ordering::Relaxed);
             ApiError::Busy {
-                message: format!(
-                    "too many uploads in progress (limits.max_concurrent_uploads = {})",
-                    self.config.limits.max_concurrent_uploads
-                ),
+                message,
                 retry_after_s: self.config.jobs.retry_after_s,
             }
+        };
+        let permit = self.upload_slots.clone().try_acquire_owned().map_err(|_| {
+            busy(format!(
+                "too many uploads in progress (limits.max_concurrent_uploads = {})",
+                limits.max_concurrent_uploads
+            ))
+        })?;
+        let share = limits
+            .max_concurrent_uploads_per_tenant
+            .min(limits.max_concurrent_uploads);
+        {
+            let mut held = self
+                .tenant_uploads
+                .lock()
+                .map_err(|_| ApiError::Internal("the upload slots' lock is poisoned".into()))?;
+            let n = held.entry(tenant_id.to_string()).or_insert(0);
+            if *n >= share {
+                return Err(busy(format!(
+                    "this tenant has {share} uploads in progress \
+                     (limits.max_concurrent_uploads_per_tenant = {share})"
+                )));
+            }
+            *n += 1;
+        }
+        let share_guard = TenantUpload {
+            held: self.tenant_uploads.clone(),
+            tenant_id: tenant_id.to_string(),
+        };
+        Ok(UploadSlot {
+            _permit: permit,
+            _share: share_guard,
         })
     }
 
