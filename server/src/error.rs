@@ -176,19 +176,32 @@ impl ApiError {
     /// [`ApiError::client_message`]), and the extensions `code` (as [`ApiError::code`]) and
     /// `request_id` (the `x-request-id` of the answer, when known).
     pub fn problem(&self) -> serde_json::Value {
-        let status = self.http_status();
-        let mut body = serde_json::json!({
-            "type": format!("urn:colabsfm:problem:{}", self.code()),
-            "title": status.canonical_reason().unwrap_or("Error"),
-            "status": status.as_u16(),
-            "detail": self.client_message(),
-            "code": self.code(),
-        });
-        if let Ok(id) = REQUEST_ID.try_with(Clone::clone) {
-            body["request_id"] = serde_json::Value::String(id);
-        }
-        body
+        problem_body(self.http_status(), self.code(), &self.client_message())
     }
+}
+
+/// The RFC 9457 problem details of an error answered with `status`, stable `code` and `detail`
+/// (with the request id when there is one): the one shape of every REST error.
+pub fn problem_body(status: StatusCode, code: &str, detail: &str) -> serde_json::Value {
+    let mut body = serde_json::json!({
+        "type": format!("urn:colabsfm:problem:{code}"),
+        "title": status.canonical_reason().unwrap_or("Error"),
+        "status": status.as_u16(),
+        "detail": detail,
+        "code": code,
+    });
+    if let Ok(id) = REQUEST_ID.try_with(Clone::clone) {
+        body["request_id"] = serde_json::Value::String(id);
+    }
+    body
+}
+
+/// A problem-details response (see [`problem_body`]).
+pub fn problem_response(status: StatusCode, code: &str, detail: &str) -> Response {
+    let mut resp = (status, axum::Json(problem_body(status, code, detail))).into_response();
+    resp.headers_mut()
+        .insert(header::CONTENT_TYPE, HeaderValue::from_static(PROBLEM_JSON));
+    resp
 }
 
 impl IntoResponse for ApiError {

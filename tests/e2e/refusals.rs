@@ -653,3 +653,42 @@ async fn one_tenant_cannot_take_every_upload_slot() {
     assert_eq!(r.status(), 201, "another tenant still uploads");
     drop(stalled);
 }
+
+/// A method a path does not take is 405 in the problem-details shape, naming the method and
+/// the path (it used to be an empty body).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_wrong_method_is_a_problem_405() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let k = key(dir.path(), "acme", false);
+    let s = Server::start(dir.path(), &["merge.auto=false"]);
+    let c = http();
+    for (method, path) in [
+        (reqwest::Method::DELETE, "/v1/maps"),
+        (reqwest::Method::PUT, "/maps/m1"),
+        (reqwest::Method::GET, "/register"),
+    ] {
+        let r = c
+            .request(method.clone(), s.http(path))
+            .bearer_auth(&k)
+            .send()
+            .await
+            .expect("answered");
+        assert_eq!(r.status(), 405, "{method} {path}");
+        let ct = r
+            .headers()
+            .get("content-type")
+            .and_then(|v| v.to_str().ok())
+            .unwrap_or("")
+            .to_string();
+        assert_eq!(ct, "application/problem+json", "{method} {path}");
+        let e = json(r).await;
+        assert_eq!(e["status"], 405, "{e}");
+        assert_eq!(e["code"], "method_not_allowed", "{e}");
+        assert!(
+            e["detail"]
+                .as_str()
+                .is_some_and(|d| d.contains(method.as_str())),
+            "{e}"
+        );
+    }
+}

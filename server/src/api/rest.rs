@@ -144,6 +144,7 @@ pub fn router(app: App) -> Router {
         .route("/healthz", get(healthz))
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics))
+        .method_not_allowed_fallback(method_not_allowed)
         .layer(DefaultBodyLimit::disable())
         .layer(axum::middleware::from_fn_with_state(
             app.clone(),
@@ -151,6 +152,18 @@ pub fn router(app: App) -> Router {
         ))
         .layer(tower::util::option_layer(cors))
         .with_state(app)
+}
+
+/// A method the path does not take: 405 in the problem-details shape of every error.
+async fn method_not_allowed(method: axum::http::Method, uri: axum::http::Uri) -> Response {
+    crate::error::problem_response(
+        StatusCode::METHOD_NOT_ALLOWED,
+        "method_not_allowed",
+        &format!(
+            "{method} is not a method of {} (see GET /openapi.json)",
+            uri.path().chars().take(128).collect::<String>()
+        ),
+    )
 }
 
 async fn principal(app: &App, headers: &HeaderMap) -> Result<Principal, ApiError> {
