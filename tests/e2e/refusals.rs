@@ -75,6 +75,29 @@ async fn bad_input_is_refused_cleanly() {
         .await
         .expect_err("empty refused");
     assert_eq!(st.code(), tonic::Code::InvalidArgument, "{st:?}");
+    // A format number the contract does not have is refused, not detected.
+    let msgs = vec![
+        pb::UploadMapRequest {
+            msg: Some(pb::upload_map_request::Msg::Header(pb::UploadHeader {
+                name: "odd".into(),
+                format: 99,
+                ..Default::default()
+            })),
+        },
+        pb::UploadMapRequest {
+            msg: Some(pb::upload_map_request::Msg::Chunk(ply(&small))),
+        },
+    ];
+    let st = g
+        .upload_map(authed(tokio_stream::iter(msgs), &k))
+        .await
+        .expect_err("format 99");
+    assert_eq!(st.code(), tonic::Code::InvalidArgument);
+    assert!(
+        st.message().contains("UploadHeader.format = 99"),
+        "{}",
+        st.message()
+    );
 
     // Double coordinates the store cannot keep within its precision: a vertex beyond ±1e30
     // (1e39, 1e300, ±1.7e308: finite doubles, infinite as the store's 32-bit offsets) and a

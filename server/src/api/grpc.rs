@@ -146,6 +146,13 @@ impl MapService for GrpcService {
                         limits.request_timeout_s
                     )))
                 })??;
+        if pb::MapFormat::try_from(header.format).is_err() {
+            return Err(Status::from(ApiError::InvalidArgument(format!(
+                "UploadHeader.format = {} is not a MapFormat (0: detect from the bytes, 1 PLY, \
+                 2 COLMAP tar, 3 packed)",
+                header.format
+            ))));
+        }
         let input = UploadInput {
             name: header.name,
             data: UploadData::Bytes {

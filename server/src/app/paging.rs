@@ -37,6 +37,8 @@ pub fn parse_map_token(token: &str) -> Result<i64, ApiError> {
         .strip_prefix("m1.")
         .and_then(|h| i64::from_str_radix(h, 16).ok())
         .filter(|s| *s >= 0)
+        // Only the exact form this server writes (lowercase hex, no sign or leading zeros).
+        .filter(|s| map_token(*s) == token)
         .ok_or_else(|| not_issued(token))
 }
 
@@ -57,6 +59,7 @@ pub fn parse_job_token(token: &str) -> Result<(i64, String), ApiError> {
                 && id.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'_');
             id_ok.then(|| (t, id.to_string()))
         })
+        .filter(|(t, id)| job_token(*t, id) == token)
         .ok_or_else(|| not_issued(token))
 }
 
@@ -78,6 +81,12 @@ mod tests {
             parse_job_token(&job_token(1_700, "job_00ff")).ok(),
             Some((1_700, "job_00ff".to_string()))
         );
+        // Also tokens that parse but were never issued: uppercase or padded hex, a sign.
+        for bad in ["m1.2A", "m1.02a", "m1.+2a", "j1.6A4.job_1", "j1.06a4.job_1"] {
+            assert!(parse_map_token(bad).is_err(), "{bad}");
+            assert!(parse_job_token(bad).is_err(), "{bad}");
+        }
+        assert_eq!(parse_map_token("m1.2a").ok(), Some(42));
         for bad in ["", "m1.", "m1.-1", "j1.10", "j1.10.", "j1.10.a;b", "x1.5"] {
             assert!(parse_map_token(bad).is_err(), "{bad}");
             assert!(parse_job_token(bad).is_err(), "{bad}");
