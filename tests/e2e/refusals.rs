@@ -120,6 +120,32 @@ async fn bad_input_is_refused_cleanly() {
     assert_eq!(r.status(), 400);
     assert!(error_message(r).await.contains("collapse"));
 
+    // A name that is not UTF-8 (percent-encoded bytes), and a long multipart name: 400, not
+    // stored lossily or taken as the map's data.
+    let r = upload_rest(&c, &s, &k, "name=%FF%FE", ply(&small)).await;
+    assert_eq!(r.status(), 400);
+    assert!(error_message(r).await.contains("UTF-8"));
+    for form in [
+        reqwest::multipart::Form::new().text("name", "n".repeat(10_000)),
+        reqwest::multipart::Form::new()
+            .text("name", "n".repeat(10_000))
+            .part(
+                "file",
+                reqwest::multipart::Part::bytes(ply(&small)).file_name("m.ply"),
+            ),
+    ] {
+        let r = c
+            .post(s.http("/maps"))
+            .bearer_auth(&k)
+            .multipart(form)
+            .send()
+            .await
+            .expect("answered");
+        assert_eq!(r.status(), 400);
+        let m = error_message(r).await;
+        assert!(m.contains("no file") || m.contains("256"), "{m}");
+    }
+
     // Oversized upload: 413 / RESOURCE_EXHAUSTED naming the limit.
     let big_cloud = {
         let s = scene();

@@ -291,6 +291,27 @@ impl Form {
     }
 }
 
+/// The form fields the routes read as text, at any length.
+const TEXT_FIELDS: [&str; 17] = [
+    "name",
+    "format",
+    "auto_merge",
+    "up",
+    "metric",
+    "up_accuracy_deg",
+    "scale_accuracy",
+    "mode",
+    "method",
+    "source_up",
+    "source_metric",
+    "source_up_accuracy_deg",
+    "source_scale_accuracy",
+    "target_up",
+    "target_metric",
+    "target_up_accuracy_deg",
+    "target_scale_accuracy",
+];
+
 /// Reads a multipart form, counting every byte against `limit`.
 async fn read_form(mut mp: Multipart, limit: u64) -> Result<Form, ApiError> {
     let mut form = Form::default();
@@ -315,7 +336,11 @@ async fn read_form(mut mp: Multipart, limit: u64) -> Result<Form, ApiError> {
             }
             data.extend_from_slice(&chunk);
         }
-        if file_name.is_some() || data.len() > 4096 {
+        // A part without a file name is a text field when it is small or one of the fields
+        // the routes read (a long `name` is then refused by its check, never taken as data).
+        let text_field =
+            file_name.is_none() && (data.len() <= 4096 || TEXT_FIELDS.contains(&name.as_str()));
+        if !text_field {
             form.files.push((name, file_name, data));
         } else {
             let text = String::from_utf8(data).map_err(|_| {

@@ -262,6 +262,13 @@ fn check_name(name: &str) -> Result<String, ApiError> {
             "map name longer than 256 characters".into(),
         ));
     }
+    if name.contains('\u{FFFD}') {
+        return Err(ApiError::InvalidArgument(
+            "map name is not valid UTF-8 (it holds a replacement character, e.g. from \
+             percent-encoded bytes such as %FF)"
+                .into(),
+        ));
+    }
     if let Some(c) = name.chars().find(|c| c.is_control()) {
         return Err(ApiError::InvalidArgument(format!(
             "map name contains the control character {:?}",
