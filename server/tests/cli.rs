@@ -161,6 +161,69 @@ fn register_recovers_se3_and_sim3_on_generated_pairs() {
     );
 }
 
+/// `register --up-source --up-target [--metric]`: with ups that agree with the truth (the
+/// source's +z and its image under the true rotation) the gravity-aligned registration finds
+/// the pose and tilts the ups onto each other; a zero up exits 2 naming the flag.
+#[test]
+fn register_with_device_frames_is_gravity_aligned() {
+    let tmp = tempfile::tempdir().unwrap();
+    let pairs = synth_pairs(tmp.path());
+    let index: Vec<String> =
+        serde_json::from_str(&std::fs::read_to_string(pairs.join("index.json")).unwrap()).unwrap();
+    let mut tried = 0;
+    for name in &index {
+        let dir = pairs.join(name);
+        let gt_json: Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("gt.json")).unwrap()).unwrap();
+        if gt_json["mode"] != "se3" {
+            continue;
+        }
+        let gt = sim3_from_json(&gt_json);
+        let up_t = gt.rotation * nalgebra::Vector3::z();
+        let (src, tgt) = (dir.join("source"), dir.join("target"));
+        let up_target = format!("{},{},{}", up_t.x, up_t.y, up_t.z);
+        let o = colabsfm(&[
+            "register",
+            src.to_str().unwrap(),
+            tgt.to_str().unwrap(),
+            "--mode",
+            "se3",
+            "--up-source",
+            "0,0,1",
+            "--up-target",
+            &up_target,
+            "--metric",
+            "--json",
+        ]);
+        assert!(o.status.success(), "register {name}: {}", stderr(&o));
+        let v: Value = serde_json::from_slice(&o.stdout).expect("one JSON object");
+        let est = sim3_from_json(&v);
+        let rot = model::eval::metrics::rotation_error_deg(&est, &gt);
+        assert!(rot < 1.0, "{name}: rotation error {rot}°");
+        let stages: Vec<&str> = v["runtime_ms"]
+            .as_object()
+            .map(|m| m.keys().map(String::as_str).collect())
+            .unwrap_or_default();
+        assert!(stages.contains(&"level"), "gravity-aligned: {stages:?}");
+        tried += 1;
+        if tried == 2 {
+            break;
+        }
+    }
+    assert!(tried > 0, "no SE(3) pair generated");
+    let o = colabsfm(&[
+        "register",
+        "a",
+        "b",
+        "--up-source",
+        "0,0,0",
+        "--up-target",
+        "0,0,1",
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("--up-source"), "{}", stderr(&o));
+}
+
 #[test]
 fn bad_input_exits_2_with_a_message() {
     let tmp = tempfile::tempdir().unwrap();

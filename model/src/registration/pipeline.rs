@@ -474,6 +474,18 @@ impl Registrar {
         target: &PointCloud,
         opts: &RegisterOptions,
     ) -> Result<Detailed, RegisterError> {
+        self.register_detailed_with(source, target, opts, None)
+    }
+
+    /// [`Registrar::register_detailed`] with what the devices know of the maps' frames
+    /// ([`Registrar::register_prepared_with`]).
+    pub fn register_detailed_with(
+        &mut self,
+        source: &PointCloud,
+        target: &PointCloud,
+        opts: &RegisterOptions,
+        prior: Option<&PairPrior>,
+    ) -> Result<Detailed, RegisterError> {
         self.resolve(opts.method)?;
         let clock = Clock::new();
         let (ps, pt) = clock.time("prepare", || {
@@ -490,7 +502,7 @@ impl Registrar {
             which: "target",
             source: e,
         })?;
-        let mut d = self.register_prepared_detailed(&ps, &pt, opts)?;
+        let mut d = self.register_prepared_with(&ps, &pt, opts, prior)?;
         let mut timings = clock.into_timings();
         timings.append(&mut d.registration.timings);
         d.registration.timings = timings;

@@ -3,6 +3,7 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+use model::registration::gravity::{DeviceFrame, PairPrior};
 use model::registration::method::Method;
 use model::registration::pipeline::{RegisterOptions, Registration};
 use model::Mode;
@@ -40,9 +41,43 @@ pub struct RegisterArgs {
     /// '{"ransac": {"inlier_threshold": 0.08}, "fpfh": {"feature_radius": 0.4}}'.
     #[arg(long)]
     pub options: Option<String>,
+    /// The source map's up direction (device frame), `x,y,z`; with `--up-target` the
+    /// registration is gravity-aligned: a yaw, a translation and a scale.
+    #[arg(long, allow_hyphen_values = true, requires = "up_target")]
+    pub up_source: Option<String>,
+    /// The target map's up direction, `x,y,z`.
+    #[arg(long, allow_hyphen_values = true, requires = "up_source")]
+    pub up_target: Option<String>,
+    /// Both maps are metric (the scale stays within 5 % of 1 each; needs the ups).
+    #[arg(long, requires = "up_source")]
+    pub metric: bool,
+}
+
+/// `x,y,z` of `--flag` as a device frame.
+fn frame(flag: &str, text: &str, metric: bool) -> Result<DeviceFrame, Failure> {
+    let v: Vec<f64> = text
+        .split(',')
+        .map(|x| x.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .map_err(|_| Failure::input(format!("--{flag} {text:?}: expected x,y,z")))?;
+    let [x, y, z] = v[..] else {
+        return Err(Failure::input(format!(
+            "--{flag}: {} numbers, expected three (x,y,z)",
+            v.len()
+        )));
+    };
+    DeviceFrame::new([x, y, z], metric, 0.0, 0.0)
+        .map_err(|e| Failure::input(format!("--{flag}: {e}")))
 }
 
 pub fn run(args: RegisterArgs) -> Result<ExitCode, Failure> {
+    let prior = match (&args.up_source, &args.up_target) {
+        (Some(s), Some(t)) => Some(PairPrior::between(
+            &frame("up-source", s, args.metric)?,
+            &frame("up-target", t, args.metric)?,
+        )),
+        _ => None,
+    };
     let source = load_map(&args.source)?;
     let target = load_map(&args.target)?;
     let mut opts = parse_options(args.options.as_deref())?;
@@ -54,7 +89,8 @@ pub fn run(args: RegisterArgs) -> Result<ExitCode, Failure> {
     opts.icp.enabled = !args.no_icp;
     let mut registrar = args.network.registrar_for(args.method);
     let reg = registrar
-        .register(&source, &target, &opts)
+        .register_detailed_with(&source, &target, &opts, prior.as_ref())
+        .map(|d| d.registration)
         .map_err(Failure::from_register)?;
     if args.json {
         println!("{}", registration_json(&reg));
