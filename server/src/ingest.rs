@@ -157,6 +157,11 @@ fn colmap_from_files(files: &[(String, Vec<u8>)]) -> Result<PointCloud, IngestEr
         find(colmap::POINTS3D_TXT)?,
     );
     let rec = match (bin, txt) {
+        ((Some(_), Some(_), Some(_)), (Some(_), Some(_), Some(_))) => {
+            return Err(IngestError::Invalid(
+                "two complete COLMAP models in the upload (binary and text): send one".into(),
+            ))
+        }
         ((Some(c), Some(i), Some(p)), _) => colmap::read_binary_bytes(c, i, p)?,
         (_, (Some(c), Some(i), Some(p))) => colmap::read_text_bytes(c, i, p)?,
         _ => {
@@ -166,6 +171,17 @@ fn colmap_from_files(files: &[(String, Vec<u8>)]) -> Result<PointCloud, IngestEr
             )));
         }
     };
+    // Every image's camera must be in the model (a reader takes each file on its own).
+    if let Some(im) = rec
+        .images
+        .values()
+        .find(|im| !rec.cameras.contains_key(&im.camera_id))
+    {
+        return Err(IngestError::Invalid(format!(
+            "COLMAP model: image {} ({:?}) names camera {}, which the cameras file lacks",
+            im.id, im.name, im.camera_id
+        )));
+    }
     rec.to_cloud().map_err(|source| {
         IngestError::Format(FormatError::Cloud {
             file: "COLMAP model".into(),
@@ -272,6 +288,37 @@ pub fn tar_files(files: &[(&str, &[u8])]) -> std::io::Result<Vec<u8>> {
 mod tests {
     use super::*;
     use nalgebra::Point3;
+
+    /// A COLMAP upload whose images name a camera the cameras file lacks, and one that holds
+    /// both a binary and a text model, are refused, naming the problem.
+    #[test]
+    fn inconsistent_or_double_colmap_uploads_are_refused() {
+        let rec = model::dataset::synth::generate(&model::dataset::synth::SynthOptions::small(), 3);
+        let bin = colmap::to_binary_bytes(&rec).unwrap();
+        let txt = colmap::to_text(&rec).unwrap();
+        let ok = vec![
+            (colmap::CAMERAS_BIN.to_string(), bin.cameras.clone()),
+            (colmap::IMAGES_BIN.to_string(), bin.images.clone()),
+            (colmap::POINTS3D_BIN.to_string(), bin.points3d.clone()),
+        ];
+        assert!(colmap_from_files(&ok).is_ok());
+        let mut both = ok.clone();
+        both.push((colmap::CAMERAS_TXT.to_string(), txt.cameras.into_bytes()));
+        both.push((colmap::IMAGES_TXT.to_string(), txt.images.into_bytes()));
+        both.push((colmap::POINTS3D_TXT.to_string(), txt.points3d.into_bytes()));
+        let e = colmap_from_files(&both).unwrap_err().to_string();
+        assert!(e.contains("two complete COLMAP models"), "{e}");
+        let mut no_camera = rec.clone();
+        no_camera.cameras.clear();
+        let cams = colmap::to_binary_bytes(&no_camera).unwrap().cameras;
+        let broken = vec![
+            (colmap::CAMERAS_BIN.to_string(), cams),
+            (colmap::IMAGES_BIN.to_string(), bin.images),
+            (colmap::POINTS3D_BIN.to_string(), bin.points3d),
+        ];
+        let e = colmap_from_files(&broken).unwrap_err().to_string();
+        assert!(e.contains("which the cameras file lacks"), "{e}");
+    }
 
     #[test]
     fn packed_and_detection() {
