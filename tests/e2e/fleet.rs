@@ -53,6 +53,25 @@ fn noisy_map(scene: &PointCloud, seed: u64) -> (PointCloud, Sim3) {
 /// A fleet's map: name, place index, cloud, `map_from_world`.
 type FleetMap = (String, usize, PointCloud, Sim3);
 
+/// Three noisy maps of each place (`<prefix><place>_map<k>`, map seeds from `seed`), in an
+/// order shuffled by `order_seed`.
+fn three_maps_each(
+    places: &[PointCloud],
+    seed: u64,
+    prefix: &str,
+    order_seed: u64,
+) -> Vec<FleetMap> {
+    let mut maps: Vec<FleetMap> = Vec::new();
+    for (p, scene) in places.iter().enumerate() {
+        for k in 0..3 {
+            let (cloud, map_from_world) = noisy_map(scene, seed + 100 * p as u64 + k);
+            maps.push((format!("{prefix}{p}_map{k}"), p, cloud, map_from_world));
+        }
+    }
+    maps.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(order_seed));
+    maps
+}
+
 /// Uploads every map over REST (automatic merging on) in the given order and waits for every
 /// merge job to be done: the maps' ids and the jobs.
 async fn upload_fleet(
@@ -132,14 +151,7 @@ async fn two_places_uploaded_in_random_order_make_two_right_components() {
         })
         .collect();
     // (name, place, cloud, map_from_world), three maps per place, uploaded shuffled.
-    let mut maps: Vec<FleetMap> = Vec::new();
-    for (p, scene) in places.iter().enumerate() {
-        for k in 0..3 {
-            let (cloud, map_from_world) = noisy_map(scene, 100 * p as u64 + k);
-            maps.push((format!("place{p}_map{k}"), p, cloud, map_from_world));
-        }
-    }
-    maps.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(5));
+    let maps = three_maps_each(&places, 0, "place", 5);
 
     let dir = tempfile::tempdir().expect("tempdir");
     let k = key(dir.path(), "fleet", false);
@@ -324,14 +336,7 @@ async fn a_fleet_of_repeated_and_planar_places_has_no_false_merge() {
                 .expect("synthetic scene has points")
         })
         .collect();
-    let mut maps: Vec<FleetMap> = Vec::new();
-    for (p, scene) in places.iter().enumerate() {
-        for k in 0..3 {
-            let (cloud, map_from_world) = noisy_map(scene, 500 + 100 * p as u64 + k);
-            maps.push((format!("fool{p}_map{k}"), p, cloud, map_from_world));
-        }
-    }
-    maps.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(9));
+    let maps = three_maps_each(&places, 500, "fool", 9);
     let dir = tempfile::tempdir().expect("tempdir");
     let k = key(dir.path(), "fleet", false);
     let s = Server::start(dir.path(), &["jobs.workers=2"]);

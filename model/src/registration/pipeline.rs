@@ -503,9 +503,7 @@ impl Registrar {
             source: e,
         })?;
         let mut d = self.register_prepared_with(&ps, &pt, opts, prior)?;
-        let mut timings = clock.into_timings();
-        timings.append(&mut d.registration.timings);
-        d.registration.timings = timings;
+        prepend_timings(clock, &mut d.registration);
         Ok(d)
     }
 
@@ -558,8 +556,8 @@ impl Registrar {
         levelled_opts.mode = prior.mode(opts.mode);
         let dof = prior.dof(opts.mode, &opts.ransac);
         let mut d = self.dispatch(&ls, &lt, &levelled_opts, dof)?;
+        clock.time("untilt", || untilt(&mut d, &levelled_opts, prior));
         let r = &mut d.registration;
-        clock.time("untilt", || untilt(r, &ls, &lt, &levelled_opts, prior));
         r.target_from_source = prior.unlevel(&r.target_from_source);
         for c in &mut r.candidates {
             c.target_from_source = c.target_from_source.map(|t| prior.unlevel(&t));
@@ -568,9 +566,7 @@ impl Registrar {
             *o = prior.unlevel(o);
         }
         r.mode = opts.mode;
-        let mut timings = clock.into_timings();
-        timings.append(&mut r.timings);
-        r.timings = timings;
+        prepend_timings(clock, r);
         Ok(d)
     }
 
@@ -614,19 +610,24 @@ impl Registrar {
     }
 }
 
-/// The last step of a gravity-aligned registration (`r` between the levelled clouds `ls`,
-/// `lt`): a full ICP of the pair (`opts.mode`) from the yaw estimate, kept when it tilts the
-/// maps against each other by no more than the hints allow (`prior.max_tilt_deg`) and keeps
-/// a metric pair's scale within its accuracy. The hints themselves are off by up to their
-/// accuracy; a yaw alone would keep that error. Score and fitness are those of the result.
-fn untilt(
-    r: &mut Registration,
-    ls: &Prepared,
-    lt: &Prepared,
-    opts: &RegisterOptions,
-    prior: &PairPrior,
-) {
-    let Some((refined, fitness)) = refine_prepared(ls, lt, &r.target_from_source, opts) else {
+/// `clock`'s stages before the ones `r` already has.
+fn prepend_timings(clock: Clock, r: &mut Registration) {
+    let mut timings = clock.into_timings();
+    timings.append(&mut r.timings);
+    r.timings = timings;
+}
+
+/// The last step of a gravity-aligned registration `d` (between levelled clouds, in `d`'s
+/// normalised frames): a full ICP of the pair (`opts.mode`) from the yaw estimate, kept when it
+/// tilts the maps against each other by no more than the hints allow (`prior.max_tilt_deg`)
+/// and keeps a metric pair's scale within its accuracy. The hints themselves are off by up to
+/// their accuracy; a yaw alone would keep that error. Score and fitness are those of the
+/// result.
+fn untilt(d: &mut Detailed, opts: &RegisterOptions, prior: &PairPrior) {
+    let r = &mut d.registration;
+    let Some((refined, fitness)) =
+        refine_normalised(&d.source, &d.target, &r.target_from_source, opts)
+    else {
         return;
     };
     let tilt = crate::registration::estimate::dof::tilt_deg(&refined.rotation);
@@ -634,9 +635,12 @@ fn untilt(
         || crate::registration::estimate::ScaleRange::metric(prior.scale_accuracy)
             .contains(refined.scale);
     if tilt <= prior.max_tilt_deg && scale_ok {
+        let t = normalised_transform(&d.source, &d.target, &refined);
         r.target_from_source = refined;
         r.fitness = fitness;
-        r.score = pair_score(ls, lt, &refined, opts);
+        r.score = opts
+            .verify
+            .score(&d.source, &d.target, &t, opts.verify.max_points);
     }
 }
 
@@ -986,12 +990,22 @@ pub fn refine_prepared(
     opts: &RegisterOptions,
 ) -> Option<(Sim3, f64)> {
     let (ns, nt) = normalise_pair(source, target, opts.mode);
-    let init_n = nt.normalised_from_map * *init * ns.normalised_from_map.inverse();
+    refine_normalised(&ns, &nt, init, opts)
+}
+
+/// [`refine_prepared`] on a pair already normalised (by `opts.mode`).
+fn refine_normalised(
+    ns: &Normalised,
+    nt: &Normalised,
+    init: &Sim3,
+    opts: &RegisterOptions,
+) -> Option<(Sim3, f64)> {
+    let init_n = normalised_transform(ns, nt, init);
     let icp_opts = IcpOptions {
         enabled: true,
         ..opts.icp.clone()
     };
-    let (t, fitness) = refine_pair(&ns, &nt, opts.mode.into(), init_n, &icp_opts);
+    let (t, fitness) = refine_pair(ns, nt, opts.mode.into(), init_n, &icp_opts);
     if fitness <= 0.0 {
         return None;
     }

@@ -39,8 +39,8 @@ use serde::Deserialize;
 use tokio_stream::StreamExt;
 
 use crate::app::{
-    parse_device_frame, parse_geo, parse_labels, upload_too_large, App, Labels, RegisterInput,
-    Side, UploadInput,
+    parse_bool, parse_device_frame, parse_geo, parse_labels, upload_too_large, App, Labels,
+    RegisterInput, Side, UploadInput,
 };
 use crate::error::ApiError;
 use crate::ingest::{self, UploadData, UploadFormat};
@@ -171,17 +171,6 @@ async fn principal(app: &App, headers: &HeaderMap) -> Result<Principal, ApiError
         .get(header::AUTHORIZATION)
         .and_then(|v| v.to_str().ok());
     app.authenticate(h).await
-}
-
-fn parse_bool(v: Option<&str>, what: &str) -> Result<Option<bool>, ApiError> {
-    match v {
-        None | Some("") => Ok(None),
-        Some("1" | "true" | "yes" | "on") => Ok(Some(true)),
-        Some("0" | "false" | "no" | "off") => Ok(Some(false)),
-        Some(other) => Err(ApiError::InvalidArgument(format!(
-            "{what}={other:?} is not a boolean"
-        ))),
-    }
 }
 
 fn parse_format(v: Option<&str>) -> Result<Option<UploadFormat>, ApiError> {

@@ -60,7 +60,7 @@ pub fn parse_device_frame(
     up_accuracy_deg: Option<&str>,
     scale_accuracy: Option<&str>,
 ) -> Result<Option<pb::DeviceFrame>, ApiError> {
-    let metric = parse_flag(metric, "metric")?;
+    let metric = parse_bool(metric, "metric")?;
     let number = |v: Option<&str>, name: &str| -> Result<f64, ApiError> {
         v.map_or(Ok(0.0), |t| {
             t.trim().parse::<f64>().map_err(|_| {
@@ -100,15 +100,15 @@ pub fn parse_device_frame(
     Ok(Some(frame))
 }
 
-/// `true` / `false` (also 1 / 0) as a URL value; absent: `None`; anything else names `name`.
-fn parse_flag(v: Option<&str>, name: &str) -> Result<Option<bool>, ApiError> {
+/// A boolean URL value (`1`, `true`, `yes`, `on` / `0`, `false`, `no`, `off`); absent or empty:
+/// `None`; anything else is a 400 naming `what`.
+pub fn parse_bool(v: Option<&str>, what: &str) -> Result<Option<bool>, ApiError> {
     match v {
-        None => Ok(None),
-        Some("true" | "1") => Ok(Some(true)),
-        Some("false" | "0") => Ok(Some(false)),
+        None | Some("") => Ok(None),
+        Some("1" | "true" | "yes" | "on") => Ok(Some(true)),
+        Some("0" | "false" | "no" | "off") => Ok(Some(false)),
         Some(other) => Err(ApiError::InvalidArgument(format!(
-            "{name}={:?}: expected true or false",
-            other.chars().take(64).collect::<String>()
+            "{what}={other:?} is not a boolean"
         ))),
     }
 }

@@ -17,8 +17,8 @@ mod registrations;
 pub(crate) use graph::TenantGraph;
 pub use graph::{watch_graph, ExportEncoding, ExportFrame};
 pub use maps::{
-    check_device_frame, parse_device_frame, parse_geo, parse_labels, upload_too_large, Labels,
-    UploadInput,
+    check_device_frame, parse_bool, parse_device_frame, parse_geo, parse_labels, upload_too_large,
+    Labels, UploadInput,
 };
 pub use registrations::{RegisterInput, RegisterJob, RegisterOutcome, Side};
 

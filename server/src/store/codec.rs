@@ -77,6 +77,27 @@ pub struct Unrepresentable {
 /// bounding box's centre never overflows.
 pub const MAX_COORDINATE: f64 = 1e30;
 
+/// Whether every coordinate is an f32 value already (stored exactly, with origin 0).
+fn all_f32(points: &[Point3<f64>]) -> bool {
+    points
+        .iter()
+        .all(|p| p.iter().all(|&c| f64::from(c as f32) == c))
+}
+
+/// The per-axis minimum and maximum of `points` (±infinity for none).
+fn bounding_box(points: &[Point3<f64>]) -> ([f64; 3], [f64; 3]) {
+    points.iter().fold(
+        ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]),
+        |(mut lo, mut hi), p| {
+            for a in 0..3 {
+                lo[a] = lo[a].min(p[a]);
+                hi[a] = hi[a].max(p[a]);
+            }
+            (lo, hi)
+        },
+    )
+}
+
 /// The midpoint of `lo` and `hi`, without overflowing for values near `f64::MAX`.
 fn centre(lo: f64, hi: f64) -> f64 {
     0.5 * lo + 0.5 * hi
@@ -104,20 +125,10 @@ pub fn representable(cloud: &PointCloud) -> Result<(), Unrepresentable> {
     {
         return Err(bad(i));
     }
-    if points
-        .iter()
-        .all(|p| p.iter().all(|&c| f64::from(c as f32) == c))
-    {
+    if all_f32(points) {
         return Ok(()); // stored exactly
     }
-    let mut lo = [f64::INFINITY; 3];
-    let mut hi = [f64::NEG_INFINITY; 3];
-    for p in points {
-        for a in 0..3 {
-            lo[a] = lo[a].min(p[a]);
-            hi[a] = hi[a].max(p[a]);
-        }
-    }
+    let (lo, hi) = bounding_box(points);
     let origin: [f64; 3] = std::array::from_fn(|a| centre(lo[a], hi[a]));
     let half = (0..3)
         .map(|a| 0.5 * hi[a] - 0.5 * lo[a])
@@ -307,24 +318,12 @@ fn encode_v2(cloud: &PointCloud) -> Option<Vec<u8>> {
             indices.push(k);
         }
     }
-    let (lo, hi) = points.iter().fold(
-        ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]),
-        |(mut lo, mut hi), p| {
-            for a in 0..3 {
-                lo[a] = lo[a].min(p[a]);
-                hi[a] = hi[a].max(p[a]);
-            }
-            (lo, hi)
-        },
-    );
     // Coordinates that are all f32 values already (a float PLY) are stored as they are, exactly;
     // others as f32 offsets from the bounding box's centre.
-    let exact = points
-        .iter()
-        .all(|p| p.iter().all(|&c| f64::from(c as f32) == c));
-    let origin: [f64; 3] = if exact {
+    let origin: [f64; 3] = if all_f32(points) {
         [0.0; 3]
     } else {
+        let (lo, hi) = bounding_box(points);
         std::array::from_fn(|a| centre(lo[a], hi[a]))
     };
     let mut payload = Vec::with_capacity(24 + 24 * table.len() + 18 * n);
