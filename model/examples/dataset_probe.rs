@@ -3,7 +3,7 @@
 //! `cargo run -p colabsfm-model --example dataset_probe -- [SCENE_DIR ...] [--out DIR]`
 //!
 //! Generates the default synthetic scene, then runs `dataset::make_pairs` on it and on every
-//! COLMAP model directory given (default: the subdirectories of /work/shared/data/sfm when
+//! COLMAP model directory given (default: the subdirectories of `../shared/data/sfm` beside the repository when
 //! present), printing sizes, pairs per kind, overlap statistics and timings. With `--out`, the
 //! pairs are written there (index.json appended scene by scene).
 

@@ -151,7 +151,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="label rule of the fine loss L_p (losses module docs)")
     p.add_argument("--time-limit", type=float,
                    help="stop after this many seconds of training (checkpoint and validation "
-                   "written), e.g. to fit a lent machine's time")
+                   "written), e.g. to fit a bounded run")
     return p.parse_args(argv)
 
 
