@@ -6,8 +6,11 @@
 //! - [`registration`]: preparation, matchers (FPFH, the learned network), robust estimation and
 //!   the pipeline that registers one map onto another;
 //! - [`merge`]: candidate retrieval, the quality gate and the merged-map graph;
-//! - [`dataset`] (partial reconstructions with ground truth, synthetic scenes) and [`eval`]
-//!   (metrics and benchmark tables), which use all of the above.
+//! - [`dataset`]: partial reconstructions with ground truth, synthetic scenes and fleets;
+//! - [`eval`]: metrics and benchmark tables, scored against the datasets' truth.
+//!
+//! What counts as a right pose ([`geometry::pose_error`]) lives in the lowest layer, so that
+//! the gate, the datasets and the metrics judge by one definition.
 //!
 //! The server and CLI are in the `colabsfm` crate.
 

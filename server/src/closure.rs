@@ -182,6 +182,8 @@ fn closure_row(
         } else {
             0.0
         },
+        // An ICP loop closure measures no stability: none recorded, not "unstable".
+        stability: None,
         ..Evidence::none()
     };
     row.evidence = serde_json::to_string(&evidence).unwrap_or_else(|_| "{}".into());

@@ -206,6 +206,16 @@ pub struct Limits {
     /// Items of one list page (`ListMaps`, `GET /maps`), and the page size when a request
     /// names none.
     pub max_page_size: usize,
+    /// Seconds between returns of freed heap memory to the operating system, when an upload
+    /// or a job freed some since ([`crate::memory`]); 0: never (the resident set then stays
+    /// at its peak after load).
+    pub memory_trim_s: f64,
+    /// Bytes of a request target (path and query); beyond it 414.
+    pub max_uri_bytes: usize,
+    /// Header fields of one request; beyond it 431.
+    pub max_headers: usize,
+    /// Bytes of one request's header names and values together; beyond it 431.
+    pub max_header_bytes: usize,
 }
 
 impl Limits {
@@ -216,6 +226,9 @@ impl Limits {
             header_read_timeout: Duration::from_secs_f64(self.header_read_timeout_s),
             idle_timeout: Duration::from_secs_f64(self.idle_timeout_s),
             http2_keep_alive: Duration::from_secs(20),
+            max_uri_bytes: self.max_uri_bytes,
+            max_headers: self.max_headers,
+            max_header_bytes: self.max_header_bytes,
         }
     }
 }
@@ -235,6 +248,10 @@ impl Default for Limits {
             header_read_timeout_s: 10.0,
             idle_timeout_s: 60.0,
             max_page_size: 1000,
+            memory_trim_s: 10.0,
+            max_uri_bytes: 8 * 1024,
+            max_headers: 100,
+            max_header_bytes: 64 * 1024,
         }
     }
 }
@@ -411,6 +428,9 @@ pub struct MergeConfig {
     /// Quality gate: refused when a distinct pose overlaps at least this well relative to the
     /// result (symmetric or repeated geometry; `model::merge::gate`). 1: off.
     pub max_ambiguity: f64,
+    /// Quality gate: refused when the overlapping surfaces pin the pose down less than this
+    /// (a flat ground on a flat ground; `model::merge::evidence::stability`). 0: off.
+    pub min_stability: f64,
     /// Two maps that both carry geo hints are merge candidates only when their positions are
     /// at most this far apart (metres) plus both accuracies.
     pub geo_radius_m: f64,
@@ -445,6 +465,7 @@ impl MergeConfig {
             max_scale_ratio: self.max_scale_ratio,
             overlap_radius_spacings: self.overlap_radius_spacings,
             max_ambiguity: self.max_ambiguity,
+            min_stability: self.min_stability,
         }
     }
 }
@@ -472,6 +493,7 @@ impl Default for MergeConfig {
             max_scale_ratio: gate.max_scale_ratio,
             overlap_radius_spacings: gate.overlap_radius_spacings,
             max_ambiguity: gate.max_ambiguity,
+            min_stability: gate.min_stability,
             geo_radius_m: 500.0,
         }
     }
@@ -670,6 +692,7 @@ impl Config {
                 false,
             ),
             ("limits.idle_timeout_s", self.limits.idle_timeout_s, false),
+            ("limits.memory_trim_s", self.limits.memory_trim_s, true),
         ] {
             let low_ok = seconds > 0.0 || (zero_ok && seconds == 0.0);
             if !(seconds.is_finite() && low_ok && seconds <= MAX_SECONDS) {
@@ -715,6 +738,26 @@ impl Config {
                     "{key} = {v}: at most {most} (4 × the {} CPU cores)",
                     most / 4
                 ));
+            }
+        }
+        // A request head must fit a route and an API key, and hyper's buffers stay bounded.
+        for (key, v, low, high) in [
+            (
+                "limits.max_uri_bytes",
+                self.limits.max_uri_bytes,
+                256,
+                1 << 20,
+            ),
+            ("limits.max_headers", self.limits.max_headers, 8, 10_000),
+            (
+                "limits.max_header_bytes",
+                self.limits.max_header_bytes,
+                1024,
+                1 << 20,
+            ),
+        ] {
+            if !(low..=high).contains(&v) {
+                return bad(format!("{key} must lie in [{low}, {high}], got {v}"));
             }
         }
         self.http.validate().map_err(ConfigError::Invalid)?;

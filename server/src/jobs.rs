@@ -116,7 +116,10 @@ fn worker_loop(app: &App, rt: &Handle, index: usize, mut registrar: Registrar) {
             }
         });
         match claimed {
-            Ok(Some(job)) => run_job(app, rt, &mut registrar, job, lease),
+            Ok(Some(job)) => {
+                run_job(app, rt, &mut registrar, job, lease);
+                crate::memory::note_freed();
+            }
             Ok(None) => {}
             Err(e) => {
                 tracing::error!(error = %e, "cannot claim a job");

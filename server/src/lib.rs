@@ -17,6 +17,7 @@ pub mod error;
 pub mod ingest;
 pub mod jobs;
 pub mod listener;
+pub mod memory;
 pub mod metrics;
 pub mod network;
 pub mod prepared;

@@ -27,6 +27,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use axum::body::Body;
+use axum::response::Response;
 use axum::Router;
 use http_body_util::BodyExt;
 use hyper::body::Incoming;
@@ -45,6 +46,11 @@ pub struct ConnectionLimits {
     /// HTTP/2 keep-alive ping interval: a dead peer of a long stream is noticed within about
     /// twice this.
     pub http2_keep_alive: Duration,
+    /// The request head's bounds ([`refuse_head`]): bytes of the request target (path and
+    /// query), header fields, and bytes of all header names and values together.
+    pub max_uri_bytes: usize,
+    pub max_headers: usize,
+    pub max_header_bytes: usize,
 }
 
 /// After a connection was asked to close, how long it may take before it is dropped when no
@@ -144,13 +150,25 @@ pub async fn serve(
     let open = Arc::new(AtomicUsize::new(0));
     let (closed_tx, mut closed_rx) = watch::channel(());
     let mut builder = auto::Builder::new(TokioExecutor::new());
+    // hyper's own bounds sit above the configured ones, so that [`refuse_head`] answers in
+    // the problem shape of every error instead of hyper's empty 431.
     builder
         .http1()
         .timer(TokioTimer::new())
-        .header_read_timeout(limits.header_read_timeout);
+        .header_read_timeout(limits.header_read_timeout)
+        .max_headers(limits.max_headers.saturating_mul(2).max(100))
+        .max_buf_size(
+            (limits.max_header_bytes + limits.max_uri_bytes)
+                .saturating_mul(2)
+                .max(64 * 1024),
+        );
     builder
         .http2()
         .timer(TokioTimer::new())
+        .max_header_list_size(
+            u32::try_from((limits.max_header_bytes + limits.max_uri_bytes).saturating_mul(2))
+                .unwrap_or(u32::MAX),
+        )
         .keep_alive_interval(limits.http2_keep_alive)
         .keep_alive_timeout(limits.http2_keep_alive);
     let mut draining = builder.clone();
@@ -245,6 +263,67 @@ async fn sleep_until(deadline: Option<tokio::time::Instant>) {
     }
 }
 
+/// A request whose head is past the configured bounds, answered here in the problem shape
+/// (`crate::error::problem_response`) before any route runs: 414 for the request target, 431
+/// for the header fields.
+fn refuse_head<B>(req: &hyper::Request<B>, limits: &ConnectionLimits) -> Option<Response> {
+    use axum::http::StatusCode;
+    let target = req.uri().path_and_query().map_or(0, |p| p.as_str().len());
+    if target > limits.max_uri_bytes {
+        return Some(crate::error::problem_response(
+            StatusCode::URI_TOO_LONG,
+            "uri_too_long",
+            &format!(
+                "request target of {target} bytes exceeds limits.max_uri_bytes = {}",
+                limits.max_uri_bytes
+            ),
+        ));
+    }
+    let headers = req.headers();
+    let header_bytes: usize = headers
+        .iter()
+        .map(|(name, value)| name.as_str().len() + value.len())
+        .sum();
+    if headers.len() > limits.max_headers || header_bytes > limits.max_header_bytes {
+        return Some(crate::error::problem_response(
+            StatusCode::REQUEST_HEADER_FIELDS_TOO_LARGE,
+            "headers_too_large",
+            &format!(
+                "{} header fields of {header_bytes} bytes exceed limits.max_headers = {} or \
+                 limits.max_header_bytes = {}",
+                headers.len(),
+                limits.max_headers,
+                limits.max_header_bytes
+            ),
+        ));
+    }
+    None
+}
+
+/// Plain gRPC (`application/grpc`, not gRPC-Web) over HTTP/1.1: 400 in the problem shape
+/// saying that gRPC needs HTTP/2 (tonic-web's own answer is an empty 400). Called by the
+/// request middleware, so such requests are counted like any other.
+pub fn grpc_over_http1<B>(req: &hyper::Request<B>) -> Option<Response> {
+    let grpc = req
+        .headers()
+        .get(axum::http::header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| {
+            v.starts_with("application/grpc") && !v.starts_with("application/grpc-web")
+        });
+    (grpc && req.version() < axum::http::Version::HTTP_2).then(|| {
+        crate::error::problem_response(
+            axum::http::StatusCode::BAD_REQUEST,
+            "grpc_needs_http2",
+            &format!(
+                "gRPC needs HTTP/2 (this request is {:?}); over HTTP/1.1 use gRPC-Web \
+                 (application/grpc-web) or the REST routes",
+                req.version()
+            ),
+        )
+    })
+}
+
 /// One connection: hyper's, with the idle watchdog and the drain signal.
 async fn serve_one(
     builder: auto::Builder<TokioExecutor>,
@@ -258,8 +337,12 @@ async fn serve_one(
     let service = hyper::service::service_fn(move |req: hyper::Request<Incoming>| {
         let guard = InFlight::enter(&counted);
         let router = router.clone();
+        let refused = refuse_head(&req, &limits);
         async move {
-            let response = router.oneshot(req.map(Body::new)).await?;
+            let response = match refused {
+                Some(refusal) => refusal,
+                None => router.oneshot(req.map(Body::new)).await?,
+            };
             // The guard lives as long as the response body: a stream is in flight until its
             // last frame is sent or the client goes away.
             Ok::<_, std::convert::Infallible>(response.map(|body| {

@@ -142,7 +142,9 @@ async fn track(
     next: Next,
 ) -> Response {
     let started = Instant::now();
-    let grpc = is_grpc(req.headers());
+    // Plain gRPC over HTTP/1.1 is refused here, and counted as the HTTP 400 it is.
+    let refusal = listener::grpc_over_http1(&req);
+    let grpc = is_grpc(req.headers()) && refusal.is_none();
     // gRPC: a served method's path; REST: the route pattern. Anything else is "unmatched", so
     // clients cannot add labels (or quotes) to the metrics.
     let route = match req.extensions().get::<MatchedPath>() {
@@ -152,9 +154,14 @@ async fn track(
     };
     let request_id = format!("req_{:012x}", rand::random::<u64>() & 0xffff_ffff_ffff);
     let span = tracing::info_span!("request", request_id = %request_id, method = %req.method(), route = %route);
-    let mut resp = crate::error::REQUEST_ID
-        .scope(request_id.clone(), next.run(req).instrument(span.clone()))
-        .await;
+    let mut resp = match refusal {
+        Some(refusal) => refusal,
+        None => {
+            crate::error::REQUEST_ID
+                .scope(request_id.clone(), next.run(req).instrument(span.clone()))
+                .await
+        }
+    };
     if grpc {
         undecodable_request_is_invalid(resp.headers_mut());
     }
@@ -270,6 +277,10 @@ pub async fn run(args: ServeArgs) -> anyhow::Result<()> {
         .await
         .context("cannot listen for the other replicas' changes")?;
     spawn_sweeper(&app);
+    crate::memory::spawn_trimmer(
+        &app,
+        Duration::from_secs_f64(app.config.limits.memory_trim_s),
+    );
 
     let grpc_max = usize::try_from(
         config
@@ -299,6 +310,10 @@ pub async fn run(args: ServeArgs) -> anyhow::Result<()> {
         // browsers need no proxy; plain gRPC passes through unchanged.
         .layer(tonic_web::GrpcWebLayer::new())
         .layer(tower::util::option_layer(rest::grpc_web_cors(&config.http)))
+        .layer(axum::middleware::from_fn_with_state(
+            app.clone(),
+            rest::refuse_grpc_web_preflight,
+        ))
         .layer(axum::middleware::from_fn_with_state(
             app.clone(),
             crate::api::deadline::grpc_body_deadline,

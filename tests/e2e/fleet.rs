@@ -317,9 +317,10 @@ async fn a_loop_closure_closes_a_chain_and_joins_nothing_after_a_deletion() {
 }
 
 /// A fleet built to fool registration — a street of identical buildings and a nearly planar
-/// ground, three maps each, uploaded in a random order with the shipped defaults — ends with
-/// one component per place (none holds maps of both), every pair of one component at the
-/// right relative pose.
+/// ground, three maps each, uploaded in a random order with the shipped defaults — joins no
+/// two places, and every pair of one component is at the right relative pose. The street's
+/// maps make one component; the flat ground's stay apart: a flat ground fits anywhere on
+/// another, so the stability gate (`merge.min_stability`) refuses every registration of them.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_fleet_of_repeated_and_planar_places_has_no_false_merge() {
     use model::dataset::synth::{Fooling, SynthOptions};
@@ -343,7 +344,26 @@ async fn a_fleet_of_repeated_and_planar_places_has_no_false_merge() {
     let c = http();
     let (ids, _) = upload_fleet(&c, &s, &k, &maps).await;
     let g = graph(&c, &s, &k).await;
-    // Every map placed where it belongs: one component per place.
-    assert_eq!(g["components"].as_array().map(Vec::len), Some(2), "{g}");
-    assert_components_are_places(&g, &maps, &ids, true);
+    assert_components_are_places(&g, &maps, &ids, false);
+    let members = |place: usize| -> Vec<usize> {
+        maps.iter()
+            .zip(&ids)
+            .filter(|(m, _)| m.1 == place)
+            .map(|(_, id)| {
+                g["components"]
+                    .as_array()
+                    .and_then(|cs| {
+                        cs.iter().find(|c| {
+                            c["map_ids"]
+                                .as_array()
+                                .is_some_and(|ms| ms.iter().any(|m| m == id.as_str()))
+                        })
+                    })
+                    .and_then(|c| c["map_ids"].as_array())
+                    .map_or(0, Vec::len)
+            })
+            .collect()
+    };
+    assert_eq!(members(0), [3, 3, 3], "the street is one component: {g}");
+    assert_eq!(members(1), [1, 1, 1], "flat grounds stay apart: {g}");
 }

@@ -627,6 +627,63 @@ async fn cors_admits_listed_origins_only() {
         .await
         .expect("GET");
     assert_eq!(allow(&r, "access-control-allow-origin"), None);
+
+    // A preflight the layer would not allow is 403 in the problem shape, naming what was
+    // refused: another origin, a method, a header (REST and gRPC-Web alike).
+    for (path, origin, method, headers, named) in [
+        (
+            "/maps",
+            "https://elsewhere.example",
+            "GET",
+            "authorization",
+            "elsewhere",
+        ),
+        ("/maps", console, "PUT", "authorization", "PUT"),
+        (
+            "/maps",
+            console,
+            "GET",
+            "authorization, x-secret",
+            "x-secret",
+        ),
+        (
+            "/colabsfm.v1.MapService/ListMaps",
+            console,
+            "POST",
+            "x-secret",
+            "x-secret",
+        ),
+    ] {
+        let r = c
+            .request(reqwest::Method::OPTIONS, s.http(path))
+            .header("origin", origin)
+            .header("access-control-request-method", method)
+            .header("access-control-request-headers", headers)
+            .send()
+            .await
+            .expect("preflight");
+        assert_eq!(r.status(), 403, "{path} {origin} {method} {headers}");
+        assert_eq!(allow(&r, "access-control-allow-origin"), None);
+        let e: serde_json::Value = r.json().await.expect("problem body");
+        assert_eq!(e["code"], "cors_refused", "{e}");
+        assert!(
+            e["detail"].as_str().is_some_and(|d| d.contains(named)),
+            "{e}"
+        );
+    }
+    // A gRPC-Web preflight of the allowed headers passes.
+    let r = c
+        .request(
+            reqwest::Method::OPTIONS,
+            s.http("/colabsfm.v1.MapService/ListMaps"),
+        )
+        .header("origin", console)
+        .header("access-control-request-method", "POST")
+        .header("access-control-request-headers", "x-grpc-web, content-type")
+        .send()
+        .await
+        .expect("preflight");
+    assert!(r.status().is_success(), "{}", r.status());
     drop(s);
 
     let s = Server::start(dir.path(), &[]);

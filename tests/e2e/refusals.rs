@@ -154,9 +154,13 @@ async fn bad_input_is_refused_cleanly() {
     };
     let big = ply(&big_cloud);
     assert!(big.len() > 2_000_000);
+    let big_len = big.len();
     let r = upload_rest(&c, &s, &k, "name=big", big).await;
     assert_eq!(r.status(), 413);
-    assert!(error_message(r).await.contains("limits.max_upload_bytes"));
+    // The true size of a body with a Content-Length, not the bytes read before the limit.
+    let m = error_message(r).await;
+    assert!(m.contains("limits.max_upload_bytes"), "{m}");
+    assert!(m.contains(&format!("upload of {big_len} bytes")), "{m}");
     // As a multipart upload of 1–2× the limit: the server reads the whole body (it reads on
     // past the limit, up to another limit's worth), so the client, which writes its whole
     // body before reading, gets the 413 rather than a broken pipe. (Loopback socket buffers
@@ -332,6 +336,11 @@ async fn hostile_grpc_paths_do_not_reach_the_metrics_labels() {
             .count()
     };
     let before = series(&metrics_text(&c, &s).await);
+    // gRPC is HTTP/2 (plain gRPC over HTTP/1.1 is refused before any route).
+    let h2 = reqwest::Client::builder()
+        .http2_prior_knowledge()
+        .build()
+        .expect("client");
     for i in 0..200 {
         let path = if i == 0 {
             "/q\"x".to_string()
@@ -339,7 +348,7 @@ async fn hostile_grpc_paths_do_not_reach_the_metrics_labels() {
             format!("/unknown{i}/Method")
         };
         // reqwest refuses a literal quote in a URL path; the server sees %22 either way.
-        let _ = c
+        let _ = h2
             .post(s.http(&path))
             .header("content-type", "application/grpc")
             .body(Vec::new())
@@ -406,7 +415,8 @@ async fn unknown_paths_answer_404_or_unimplemented() {
         r.headers().get("grpc-status").and_then(|v| v.to_str().ok()),
         Some("12")
     );
-    // Over HTTP/1.1 only gRPC-Web is gRPC (tonic-web): plain gRPC there is a 400.
+    // Over HTTP/1.1 only gRPC-Web is gRPC (tonic-web): plain gRPC there is a 400 problem
+    // saying so (it was an empty body).
     let r = c
         .post(s.http("/colabsfm.v1.MapService/GetGraph"))
         .header("content-type", "application/grpc")
@@ -415,6 +425,12 @@ async fn unknown_paths_answer_404_or_unimplemented() {
         .await
         .expect("POST");
     assert_eq!(r.status(), 400);
+    let e = json(r).await;
+    assert_eq!(e["code"], "grpc_needs_http2", "{e}");
+    assert!(
+        e["detail"].as_str().is_some_and(|d| d.contains("HTTP/2")),
+        "{e}"
+    );
     // A path id or a query string that is not UTF-8: the problem-details 400, not axum's plain
     // text.
     for path in ["/maps/%FF", "/maps?name=%FF"] {
@@ -438,7 +454,8 @@ async fn unknown_paths_answer_404_or_unimplemented() {
         assert_eq!(ct.as_deref(), Some("application/problem+json"), "{path}");
         assert!(!error_message(r).await.is_empty(), "{path}");
     }
-    let long = "m".repeat(10_000);
+    // Long, but within limits.max_uri_bytes (8 KiB; beyond it the answer is 414).
+    let long = "m".repeat(6_000);
     let r = c
         .get(s.http(&format!("/maps/{long}")))
         .bearer_auth(&k)
@@ -453,7 +470,7 @@ async fn unknown_paths_answer_404_or_unimplemented() {
         msg.len(),
         &msg[..200.min(msg.len())]
     );
-    assert!(msg.contains("10000 bytes"), "{msg}");
+    assert!(msg.contains("6000 bytes"), "{msg}");
 }
 
 /// A gRPC message that does not decode (a string field that is not UTF-8) is the client's error:
@@ -740,4 +757,80 @@ async fn a_wrong_method_is_a_problem_405() {
             "{e}"
         );
     }
+}
+
+/// A request head past its bounds is answered in the problem shape with true numbers
+/// (hyper's own answers were empty 414 / 431 bodies), before any route; so is plain gRPC over
+/// HTTP/1.1.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn oversized_heads_and_grpc_over_http1_are_problems() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let k = key(dir.path(), "acme", false);
+    let s = Server::start(
+        dir.path(),
+        &[
+            "merge.auto=false",
+            "limits.max_uri_bytes=1000",
+            "limits.max_headers=20",
+        ],
+    );
+    let c = http();
+    let problem = |r: reqwest::Response, status: u16| async move {
+        assert_eq!(r.status(), status);
+        let ct = r
+            .headers()
+            .get("content-type")
+            .and_then(|v| v.to_str().ok())
+            .unwrap_or("")
+            .to_string();
+        assert_eq!(ct, "application/problem+json");
+        json(r).await
+    };
+    let long = format!("/v1/maps?name={}", "a".repeat(1200));
+    let r = c
+        .get(s.http(&long))
+        .bearer_auth(&k)
+        .send()
+        .await
+        .expect("answered");
+    let e = problem(r, 414).await;
+    assert_eq!(e["code"], "uri_too_long", "{e}");
+    let d = e["detail"].as_str().unwrap_or("");
+    let target = format!("{} bytes", long.len());
+    assert!(
+        d.contains("limits.max_uri_bytes = 1000") && d.contains(&target),
+        "{e}"
+    );
+
+    let mut many = c.get(s.http("/v1/maps")).bearer_auth(&k);
+    for i in 0..30 {
+        many = many.header(format!("x-extra-{i}"), "1");
+    }
+    let e = problem(many.send().await.expect("answered"), 431).await;
+    assert_eq!(e["code"], "headers_too_large", "{e}");
+    assert!(
+        e["detail"]
+            .as_str()
+            .unwrap_or("")
+            .contains("limits.max_headers = 20"),
+        "{e}"
+    );
+    // A head that fits still reaches the routes.
+    let r = c
+        .get(s.http("/v1/maps"))
+        .bearer_auth(&k)
+        .send()
+        .await
+        .expect("answered");
+    assert_eq!(r.status(), 200);
+
+    let r = http()
+        .post(s.http("/colabsfm.v1.MapService/ListMaps"))
+        .header("content-type", "application/grpc")
+        .body(vec![0u8, 0, 0, 0, 0])
+        .send()
+        .await
+        .expect("answered");
+    let e = problem(r, 400).await;
+    assert_eq!(e["code"], "grpc_needs_http2", "{e}");
 }

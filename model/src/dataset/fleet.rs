@@ -29,7 +29,7 @@ use serde::{Deserialize, Serialize};
 use super::partial::{retriangulate_subset, transform_reconstruction};
 use super::triangulate::TriangulationOptions;
 use super::{fnv1a, mix, pairs, sanitize, trajectory, DatasetError};
-use crate::eval::metrics;
+use crate::geometry::pose_error as metrics;
 use crate::geometry::transform::{Mode, Sim3};
 use crate::registration::gravity::{level_from_map, DeviceFrame};
 use crate::sfm::formats::colmap;

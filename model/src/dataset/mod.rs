@@ -142,7 +142,7 @@ impl Default for DatasetOptions {
         Self {
             pairs_per_scene: 20,
             min_overlap: 0.3,
-            overlap_tau: crate::eval::metrics::OVERLAP_TAU,
+            overlap_tau: crate::geometry::pose_error::OVERLAP_TAU,
             mode: ModeChoice::Both,
             n_low: 75,
             n_high: 300,

@@ -6,7 +6,7 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
-use crate::eval::metrics;
+use crate::geometry::pose_error as metrics;
 use crate::geometry::transform::{Mode, Sim3};
 use crate::sfm::ImageId;
 

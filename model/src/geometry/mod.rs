@@ -4,6 +4,7 @@
 pub mod cloud;
 pub mod geo;
 pub mod normals;
+pub mod pose_error;
 pub mod spatial;
 pub mod stats;
 pub mod transform;

@@ -214,6 +214,7 @@ mod tests {
             fitness: score,
             direction_disagreement: None,
             ambiguity: 0.0,
+            stability: None,
         }
     }
 

@@ -59,6 +59,14 @@ pub struct Evidence {
     /// it was measured.
     #[serde(default)]
     pub ambiguity: f64,
+    /// Geometric stability of the overlap under the transform ([`stability`]): how well the
+    /// partnered surfaces pin down all six rigid degrees of freedom, in `[0, 1]` (0: a plane or
+    /// a cylinder, which leave a slide or a turn free; about 0.1–0.3 for a corner of a room).
+    /// Places that are flat where the two maps overlap can be laid onto each other anywhere,
+    /// so such a registration says nothing about where the maps are. `None` for evidence
+    /// recorded before it was measured.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stability: Option<f64>,
 }
 
 impl Evidence {
@@ -75,6 +83,7 @@ impl Evidence {
             fitness: 0.0,
             direction_disagreement: None,
             ambiguity: 0.0,
+            stability: Some(0.0),
         }
     }
 
@@ -106,9 +115,10 @@ impl Evidence {
             MAX_POINTS,
         )
         .score();
-        let (agreement, residual) = surface_agreement(&ns, &nt, &t);
-        e.normal_agreement = agreement;
-        e.residual = residual;
+        let surfaces = surface_agreement(&ns, &nt, &t);
+        e.normal_agreement = surfaces.normal_agreement;
+        e.residual = surfaces.residual;
+        e.stability = Some(surfaces.stability);
         e.violation =
             free_space_violation(source, target, &reg.target_from_source, VIOLATION_SPACINGS);
         e.direction_disagreement =
@@ -117,16 +127,32 @@ impl Evidence {
     }
 }
 
-/// Normal agreement and median partner distance (fraction of [`PARTNER_RADIUS`]) of the
-/// normalised source under `t` against the normalised target; (0, 1) without partners.
-fn surface_agreement(source: &Normalised, target: &Normalised, t: &Sim3) -> (f64, f64) {
+/// What the partnered points of a moved source say about the two surfaces.
+struct SurfaceAgreement {
+    /// Fraction of partners whose normals agree ([`Evidence::normal_agreement`]).
+    normal_agreement: f64,
+    /// Median partner distance, fraction of [`PARTNER_RADIUS`] ([`Evidence::residual`]).
+    residual: f64,
+    /// [`stability`] of the partnered target surface ([`Evidence::stability`]).
+    stability: f64,
+}
+
+/// Normal agreement, median partner distance and stability of the normalised source under `t`
+/// against the normalised target; (0, 1, 0) without partners.
+fn surface_agreement(source: &Normalised, target: &Normalised, t: &Sim3) -> SurfaceAgreement {
+    let none = SurfaceAgreement {
+        normal_agreement: 0.0,
+        residual: 1.0,
+        stability: 0.0,
+    };
     let (Some(sn), Some(tn)) = (source.cloud.normals(), target.cloud.normals()) else {
-        return (0.0, 1.0);
+        return none;
     };
     let points = source.cloud.points();
     let step = (points.len() / MAX_POINTS).max(1);
     let cos_limit = NORMAL_AGREEMENT_DEG.to_radians().cos();
     let mut distances = Vec::new();
+    let mut partners = Vec::new();
     let mut agreeing = 0usize;
     for (p, n) in points.iter().zip(sn).step_by(step) {
         let q: Point3<f64> = t.apply(p);
@@ -134,14 +160,61 @@ fn surface_agreement(source: &Normalised, target: &Normalised, t: &Sim3) -> (f64
             distances.push(nb.dist2.sqrt() / PARTNER_RADIUS);
             let moved = t.rotation * n;
             agreeing += usize::from(moved.dot(&tn[nb.index]) >= cos_limit);
+            partners.push((target.cloud.points()[nb.index], tn[nb.index]));
         }
     }
     if distances.is_empty() {
-        return (0.0, 1.0);
+        return none;
     }
     let partnered = distances.len();
     let (_, median, _) = distances.select_nth_unstable_by(partnered / 2, f64::total_cmp);
-    (agreeing as f64 / partnered as f64, *median)
+    SurfaceAgreement {
+        normal_agreement: agreeing as f64 / partnered as f64,
+        residual: *median,
+        stability: stability(&partners),
+    }
+}
+
+/// Geometric stability of point-to-plane alignment on `surface` (points with unit normals):
+/// the smallest eigenvalue of the 6 × 6 constraint matrix `Σ [(p − c) / r × n; n] [..]ᵀ / N`
+/// over its largest (`c` the centroid, `r` the RMS distance to it, so the figure is free of
+/// scale and frame). A slide or turn that moves every point along its own surface changes no
+/// point-to-plane distance; its eigenvalue is 0. In `[0, 1]`; 0 with fewer than six points.
+pub fn stability(surface: &[(Point3<f64>, nalgebra::Vector3<f64>)]) -> f64 {
+    if surface.len() < 6 {
+        return 0.0;
+    }
+    let n = surface.len() as f64;
+    let centroid = surface
+        .iter()
+        .map(|(p, _)| p.coords)
+        .sum::<nalgebra::Vector3<f64>>()
+        / n;
+    let rms = (surface
+        .iter()
+        .map(|(p, _)| (p.coords - centroid).norm_squared())
+        .sum::<f64>()
+        / n)
+        .sqrt();
+    if !(rms > 0.0 && rms.is_finite()) {
+        return 0.0;
+    }
+    let mut c = nalgebra::Matrix6::<f64>::zeros();
+    for (p, normal) in surface {
+        let arm = (p.coords - centroid) / rms;
+        let turn = arm.cross(normal);
+        let row = nalgebra::Vector6::new(turn.x, turn.y, turn.z, normal.x, normal.y, normal.z);
+        c += row * row.transpose();
+    }
+    let eigen = nalgebra::SymmetricEigen::new(c / n).eigenvalues;
+    let (lo, hi) = eigen.iter().fold((f64::INFINITY, 0.0f64), |(lo, hi), &v| {
+        (lo.min(v), hi.max(v))
+    });
+    if hi > 0.0 && lo.is_finite() {
+        (lo.max(0.0) / hi).min(1.0)
+    } else {
+        0.0
+    }
 }
 
 #[cfg(test)]
@@ -207,6 +280,44 @@ mod tests {
             wrong.normal_agreement < 0.5,
             "flipped floor agrees: {wrong:?}"
         );
+    }
+
+    /// A flat ground leaves two slides and a turn free; a corner of a room pins all six.
+    #[test]
+    fn a_plane_is_unstable_and_a_room_corner_is_not() {
+        let up = Vector3::z();
+        let plane: Vec<_> = (0..400)
+            .map(|i| (Point3::new((i % 20) as f64, (i / 20) as f64, 0.0), up))
+            .collect();
+        assert!(stability(&plane) < 1e-9, "{}", stability(&plane));
+        let a = room();
+        let corner: Vec<_> = a
+            .cloud
+            .points()
+            .iter()
+            .copied()
+            .zip(a.cloud.normals().unwrap().iter().copied())
+            .collect();
+        let s = stability(&corner);
+        assert!(s > 0.02, "room corner stability {s}");
+        // The same in any frame and at any scale.
+        let t = Sim3::new(
+            7.0,
+            Rotation3::from_euler_angles(0.3, -1.1, 2.0),
+            Vector3::new(5.0, -3.0, 9.0),
+        );
+        let moved: Vec<_> = corner
+            .iter()
+            .map(|(p, n)| (t.apply(p), t.rotation * n))
+            .collect();
+        assert!((stability(&moved) - s).abs() < 1e-9);
+        // A ground with one low block is barely pinned, far less than the corner.
+        let mut ground = plane.clone();
+        ground.extend((0..4).map(|i| (Point3::new(9.0 + i as f64 * 0.2, 9.0, 0.1), Vector3::x())));
+        assert!(stability(&ground) < s / 10.0, "{}", stability(&ground));
+        assert_eq!(stability(&plane[..5]), 0.0);
+        let e = Evidence::measure(&registration(Sim3::identity()), &a, &a);
+        assert!(e.stability.is_some_and(|v| v > 0.02), "{e:?}");
     }
 
     #[test]

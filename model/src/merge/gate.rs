@@ -9,7 +9,7 @@ use std::fmt;
 use nalgebra::Point3;
 use serde::{Deserialize, Serialize};
 
-use crate::eval::metrics::{RR_ROTATION_DEG, RR_TRANSLATION};
+use crate::geometry::pose_error::{RR_ROTATION_DEG, RR_TRANSLATION};
 use crate::geometry::spatial::KdIndex;
 use crate::geometry::transform::{angle_between, Sim3};
 use crate::merge::evidence::Evidence;
@@ -53,6 +53,13 @@ pub struct GateOptions {
     /// buildings, a flat ground) leave the pose undetermined, and such registrations are the
     /// false merges of places that look alike. 1: off.
     pub max_ambiguity: f64,
+    /// Refused when the overlapping surfaces pin the pose down less than this
+    /// ([`Evidence::stability`]): a flat ground laid on another flat ground fits anywhere on
+    /// it, so such a registration says nothing about where the maps are. 0: off. Default
+    /// 0.001: replayed over the six tuning fleets it refuses no right registration and no
+    /// pair is lost; on the four fooling fleets the wrong-pose linked pairs go from 54 to
+    /// 20 and the false merges from 12 to 7 (README, "Merging").
+    pub min_stability: f64,
 }
 
 impl Default for GateOptions {
@@ -68,6 +75,7 @@ impl Default for GateOptions {
             max_scale_ratio: 1000.0,
             overlap_radius_spacings: 3.0,
             max_ambiguity: 1.0,
+            min_stability: 0.001,
         }
     }
 }
@@ -114,6 +122,7 @@ impl GateOptions {
             ("merge.min_overlap", self.min_overlap),
             ("merge.min_score", self.min_score),
             ("merge.min_cycle_score", self.min_cycle_score),
+            ("merge.min_stability", self.min_stability),
             (
                 "merge.overlap_radius_spacings",
                 self.overlap_radius_spacings,
@@ -159,6 +168,10 @@ pub enum Rejection {
     Ambiguous {
         ambiguity: f64,
         max: f64,
+    },
+    Unstable {
+        stability: f64,
+        min: f64,
     },
 }
 
@@ -207,6 +220,13 @@ impl fmt::Display for Rejection {
                      geometry) >= merge.max_ambiguity = {max}"
                 )
             }
+            Self::Unstable { stability, min } => {
+                write!(
+                    f,
+                    "overlap stability {stability:.4} < merge.min_stability = {min} (the \
+                     overlapping surfaces leave the pose free to slide or turn)"
+                )
+            }
         }
     }
 }
@@ -223,7 +243,7 @@ pub struct Agreement {
 
 impl Agreement {
     /// The larger of the rotation over 5° and the displacement over 0.05 units: 1 at the edge
-    /// of the tolerance within which a pose counts as right ([`crate::eval::metrics`]).
+    /// of the tolerance within which a pose counts as right ([`crate::geometry::pose_error`]).
     pub fn disagreement(&self) -> f64 {
         (self.rotation_deg / RR_ROTATION_DEG).max(self.translation / RR_TRANSLATION)
     }
@@ -324,6 +344,14 @@ pub fn quality_gate(
             ambiguity: evidence.ambiguity,
             max: gate.max_ambiguity,
         });
+    }
+    if let Some(stability) = evidence.stability {
+        if gate.min_stability > 0.0 && (stability.is_nan() || stability < gate.min_stability) {
+            r.push(Rejection::Unstable {
+                stability,
+                min: gate.min_stability,
+            });
+        }
     }
     r
 }
@@ -583,8 +611,47 @@ mod tests {
             fitness: reg.fitness,
             direction_disagreement: None,
             ambiguity: reg.ambiguity,
+            stability: None,
         };
         quality_gate(&reg.target_from_source, &e, confidence, overlap, gate)
+    }
+
+    /// A registration whose overlap leaves the pose free is refused at `min_stability`,
+    /// naming the key; off (0) or without a measured stability it is not.
+    #[test]
+    fn an_unstable_registration_is_refused_when_the_gate_asks() {
+        let e = Evidence {
+            stability: Some(0.001),
+            ..Evidence::none()
+        };
+        let t = Sim3::identity();
+        let gate = GateOptions {
+            min_score: 0.0,
+            min_cycle_score: 0.0,
+            min_confidence: 0.0,
+            min_cycle_confidence: 0.0,
+            min_overlap: 0.0,
+            min_inliers: 0,
+            ..GateOptions::default()
+        };
+        assert!(quality_gate(&t, &e, 1.0, 1.0, &gate).is_empty());
+        let asking = GateOptions {
+            min_stability: 0.01,
+            ..gate.clone()
+        };
+        let refused = quality_gate(&t, &e, 1.0, 1.0, &asking);
+        assert_eq!(refused.len(), 1, "{refused:?}");
+        assert!(refused[0].to_string().contains("merge.min_stability"));
+        let unmeasured = Evidence {
+            stability: None,
+            ..e
+        };
+        assert!(quality_gate(&t, &unmeasured, 1.0, 1.0, &asking).is_empty());
+        let pinned = Evidence {
+            stability: Some(0.05),
+            ..e
+        };
+        assert!(quality_gate(&t, &pinned, 1.0, 1.0, &asking).is_empty());
     }
 
     /// A registration that a distinct pose explains nearly as well is refused at

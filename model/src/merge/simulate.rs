@@ -408,6 +408,8 @@ fn close_loops(
         edge.closure = true;
         edge.target_from_source = c.target_from_source;
         edge.evidence.fitness = c.fitness;
+        // An ICP loop closure measures no stability: none recorded, not "unstable".
+        edge.evidence.stability = None;
         edge.overlap = c.overlap;
         edge.accepted = c.accepted;
         edge.confidence = if c.accepted {

@@ -688,15 +688,16 @@ fn hybrid(
             }));
         }
     }
-    let keep_network = match (&classical, &learned) {
-        (Ok(_), Ok(_)) => candidates[1].score >= candidates[0].score,
-        (Err(_), Ok(_)) => true,
-        (Ok(_), Err(_)) => false,
-        (Err(c), Err(l)) => {
-            return Err(RegisterError::NoTransform(format!(
-                "neither matcher found a transform (fpfh: {c}; network: {l})"
-            )))
-        }
+    let Some(keep_network) = keeps_network(&candidates[0], &candidates[1]) else {
+        let why = |r: &Result<Detailed, RegisterError>| match r {
+            Err(e) => e.to_string(),
+            Ok(_) => String::new(),
+        };
+        return Err(RegisterError::NoTransform(format!(
+            "neither matcher found a transform (fpfh: {}; network: {})",
+            why(&classical),
+            why(&learned)
+        )));
     };
     candidates[usize::from(keep_network)].kept = true;
     let mut kept = if keep_network { learned } else { classical }?;
@@ -710,6 +711,21 @@ fn hybrid(
     kept.registration.candidates = candidates;
     kept.registration.timings = timings;
     Ok(kept)
+}
+
+/// The hybrid's choice between fpfh's and the network's candidate: `Some(true)` keeps the
+/// network's, `Some(false)` fpfh's, `None` when neither found a transform. The higher two-way
+/// score wins, the network's on a tie; a candidate without a transform never wins.
+fn keeps_network(fpfh: &Candidate, network: &Candidate) -> Option<bool> {
+    match (
+        fpfh.target_from_source.is_some(),
+        network.target_from_source.is_some(),
+    ) {
+        (true, true) => Some(network.score >= fpfh.score),
+        (false, true) => Some(true),
+        (true, false) => Some(false),
+        (false, false) => None,
+    }
 }
 
 /// A registration together with the intermediate data that evaluation needs.
@@ -1196,12 +1212,12 @@ fn finish(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::eval::metrics::rotation_error_deg;
+    use crate::geometry::pose_error::rotation_error_deg;
     use crate::registration::fpfh::tests::{moved_pair, structured_scene};
     use crate::registration::prepare::{
         normalise_pair, normalised_transform, prepare, PrepareOptions,
     };
-    use nalgebra::{Rotation3, Vector3};
+    use nalgebra::{Point3, Rotation3, Vector3};
 
     /// Test input for the estimation stages: correspondences made from the ground truth, one in
     /// eight true, the others consistent with a decoy (the truth after turning the source 86°
@@ -1572,5 +1588,85 @@ mod tests {
             .expect("registers");
         assert_eq!(cold.target_from_source, first.target_from_source);
         assert_eq!(uncached.fpfh_cache_stats(), (0, 6));
+    }
+
+    /// The hybrid keeps the candidate of the higher two-way score, whichever matcher made it;
+    /// the network's on a tie; one that found no transform never.
+    #[test]
+    fn the_hybrid_keeps_the_better_overlapping_candidate() {
+        let candidate = |method, score: f64, found: bool| Candidate {
+            method,
+            score,
+            fitness: score,
+            inliers: 10,
+            target_from_source: found.then(Sim3::identity),
+            error: (!found).then(|| "no transform".to_string()),
+            kept: false,
+        };
+        let fpfh = |score, found| candidate(MatcherKind::Fpfh, score, found);
+        let net = |score, found| candidate(MatcherKind::Network, score, found);
+        assert_eq!(
+            keeps_network(&fpfh(0.9, true), &net(0.2, true)),
+            Some(false)
+        );
+        assert_eq!(keeps_network(&fpfh(0.2, true), &net(0.9, true)), Some(true));
+        assert_eq!(keeps_network(&fpfh(0.5, true), &net(0.5, true)), Some(true));
+        assert_eq!(
+            keeps_network(&fpfh(0.0, false), &net(0.1, true)),
+            Some(true)
+        );
+        assert_eq!(
+            keeps_network(&fpfh(0.1, true), &net(0.0, false)),
+            Some(false)
+        );
+        assert_eq!(keeps_network(&fpfh(0.0, false), &net(0.0, false)), None);
+    }
+
+    /// Two different crops of one scene, 2.5× apart: each cloud's own normalisation sees a
+    /// different extent, so the normalised pair is not at scale 1 and only an estimated scale
+    /// gets the pair right (Umeyama's in RANSAC, refined by ICP; either alone recovers it, so
+    /// forcing one to 1 fails `scale_search_retries_the_matcher_at_another_relative_scale`
+    /// and the Umeyama tests, not this one).
+    #[test]
+    fn the_sim3_scale_comes_from_the_correspondences_not_the_extents() {
+        let scene = structured_scene(4000, 6);
+        let crop = |keep: &dyn Fn(&Point3<f64>) -> bool| {
+            let idx: Vec<usize> = (0..scene.len())
+                .filter(|&i| keep(&scene.points()[i]))
+                .collect();
+            scene.select(&idx)
+        };
+        let source = crop(&|p| p.x < 0.0);
+        let target_from_source = Sim3::new(
+            2.5,
+            Rotation3::from_euler_angles(0.4, -0.3, 2.2),
+            Vector3::new(3.0, -7.0, 2.0),
+        );
+        let target = crop(&|p| p.y > -2.5).transformed(&target_from_source);
+        let prep = PrepareOptions::default();
+        let (ps, pt) = (
+            prepare(&source, &prep).unwrap(),
+            prepare(&target, &prep).unwrap(),
+        );
+        let (ns, nt) = normalise_pair(&ps, &pt, Mode::Sim3);
+        let relative = normalised_transform(&ns, &nt, &target_from_source).scale;
+        assert!(
+            (relative - 1.0).abs() > 0.1,
+            "the crops' extents carry the scale ({relative}): not a test of the estimate"
+        );
+        let opts = RegisterOptions {
+            mode: Mode::Sim3,
+            method: Method::Fpfh,
+            ..RegisterOptions::default()
+        };
+        let r = register_prepared(&ps, &pt, &opts).expect("registers");
+        let t = &r.target_from_source;
+        assert!(
+            (t.scale / 2.5 - 1.0).abs() < 0.02,
+            "scale {} (normalised pair at {relative})",
+            t.scale
+        );
+        let err = rotation_error_deg(t, &target_from_source);
+        assert!(err < 2.0, "{err}°");
     }
 }

@@ -8,7 +8,7 @@ use colabsfm_proto::v1::map_service_server::MapService;
 use tokio_stream::{Stream, StreamExt};
 use tonic::{Request, Response, Status, Streaming};
 
-use crate::app::{upload_too_large, App, RegisterInput, Side, UploadInput};
+use crate::app::{upload_too_large, App, BodySize, RegisterInput, Side, UploadInput};
 use crate::convert;
 use crate::error::ApiError;
 use crate::ingest::{UploadData, UploadFormat};
@@ -122,7 +122,11 @@ impl MapService for GrpcService {
                     Some(pb::upload_map_request::Msg::Chunk(c)) => {
                         let total = (data.len() + c.len()) as u64;
                         if total > limits.max_upload_bytes {
-                            return Err(upload_too_large(total, limits.max_upload_bytes).into());
+                            return Err(upload_too_large(
+                                BodySize::AtLeast(total),
+                                limits.max_upload_bytes,
+                            )
+                            .into());
                         }
                         data.extend_from_slice(&c);
                     }

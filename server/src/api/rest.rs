@@ -39,8 +39,8 @@ use serde::Deserialize;
 use tokio_stream::StreamExt;
 
 use crate::app::{
-    parse_bool, parse_device_frame, parse_geo, parse_labels, upload_too_large, App, Labels,
-    RegisterInput, Side, UploadInput,
+    parse_bool, parse_device_frame, parse_geo, parse_labels, upload_too_large, App, BodySize,
+    Labels, RegisterInput, Side, UploadInput,
 };
 use crate::error::ApiError;
 use crate::ingest::{self, UploadData, UploadFormat};
@@ -76,27 +76,8 @@ fn cors_for(
     Some(
         CorsLayer::new()
             .allow_origin(allow)
-            .allow_methods([
-                axum::http::Method::GET,
-                axum::http::Method::POST,
-                axum::http::Method::PATCH,
-                axum::http::Method::DELETE,
-            ])
-            .allow_headers(
-                [
-                    header::AUTHORIZATION,
-                    header::CONTENT_TYPE,
-                    header::HeaderName::from_static("idempotency-key"),
-                ]
-                .into_iter()
-                .chain(
-                    ["x-grpc-web", "x-user-agent", "grpc-timeout"]
-                        .into_iter()
-                        .filter(|_| grpc_web)
-                        .map(header::HeaderName::from_static),
-                )
-                .collect::<Vec<_>>(),
-            )
+            .allow_methods(ALLOWED_METHODS)
+            .allow_headers(allowed_headers(grpc_web))
             .expose_headers(
                 [
                     header::RETRY_AFTER,
@@ -113,6 +94,115 @@ fn cors_for(
             )
             .max_age(std::time::Duration::from_secs(600)),
     )
+}
+
+/// The methods a browser may use across origins.
+const ALLOWED_METHODS: [axum::http::Method; 4] = [
+    axum::http::Method::GET,
+    axum::http::Method::POST,
+    axum::http::Method::PATCH,
+    axum::http::Method::DELETE,
+];
+
+/// The request headers a browser may send across origins ([`cors`], [`grpc_web_cors`]).
+fn allowed_headers(grpc_web: bool) -> Vec<header::HeaderName> {
+    [
+        header::AUTHORIZATION,
+        header::CONTENT_TYPE,
+        header::HeaderName::from_static("idempotency-key"),
+    ]
+    .into_iter()
+    .chain(
+        ["x-grpc-web", "x-user-agent", "grpc-timeout"]
+            .into_iter()
+            .filter(|_| grpc_web)
+            .map(header::HeaderName::from_static),
+    )
+    .collect()
+}
+
+/// With `http.cors_allowed_origins` set, a CORS preflight that the layer would not allow (an
+/// origin not listed, a method or a header not allowed) is 403 in the problem shape naming
+/// what was refused, instead of an empty answer without the allow headers.
+pub fn preflight_refusal(
+    config: &crate::config::HttpConfig,
+    grpc_web: bool,
+    req: &axum::http::Request<Body>,
+) -> Option<Response> {
+    let origins = &config.cors_allowed_origins;
+    let h = req.headers();
+    if origins.is_empty() || req.method() != axum::http::Method::OPTIONS {
+        return None;
+    }
+    let origin = h.get(header::ORIGIN)?.to_str().unwrap_or("");
+    let asked = h.get(header::ACCESS_CONTROL_REQUEST_METHOD)?;
+    let refuse = |what: String| {
+        Some(crate::error::problem_response(
+            StatusCode::FORBIDDEN,
+            "cors_refused",
+            &format!("CORS preflight refused: {what}"),
+        ))
+    };
+    if !origins.iter().any(|o| o == "*" || o == origin) {
+        return refuse(format!(
+            "origin {origin:?} is not in http.cors_allowed_origins"
+        ));
+    }
+    let method = asked.to_str().unwrap_or("");
+    if !ALLOWED_METHODS.iter().any(|m| m.as_str() == method) {
+        return refuse(format!(
+            "method {method:?} is not allowed (GET, POST, PATCH, DELETE)"
+        ));
+    }
+    let allowed = allowed_headers(grpc_web);
+    let requested = h
+        .get(header::ACCESS_CONTROL_REQUEST_HEADERS)
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("");
+    for name in requested
+        .split(',')
+        .map(str::trim)
+        .filter(|n| !n.is_empty())
+    {
+        if !allowed
+            .iter()
+            .any(|a| a.as_str().eq_ignore_ascii_case(name))
+        {
+            return refuse(format!(
+                "header {name:?} is not allowed ({})",
+                allowed
+                    .iter()
+                    .map(|a| a.as_str())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ));
+        }
+    }
+    None
+}
+
+/// [`preflight_refusal`] as middleware of the REST routes.
+async fn refuse_preflight(
+    axum::extract::State(app): axum::extract::State<App>,
+    req: axum::http::Request<Body>,
+    next: axum::middleware::Next,
+) -> Response {
+    match preflight_refusal(&app.config.http, false, &req) {
+        Some(refusal) => refusal,
+        None => next.run(req).await,
+    }
+}
+
+/// [`preflight_refusal`] as middleware of the gRPC-Web routes.
+pub async fn refuse_grpc_web_preflight(
+    axum::extract::State(app): axum::extract::State<App>,
+    req: axum::http::Request<Body>,
+    next: axum::middleware::Next,
+) -> Response {
+    match preflight_refusal(&app.config.http, true, &req) {
+        Some(refusal) => refusal,
+        None => next.run(req).await,
+    }
 }
 
 /// The REST routes (state applied), with CORS when `http.cors_allowed_origins` names origins.
@@ -151,6 +241,10 @@ pub fn router(app: App) -> Router {
             crate::api::drain::drain_after_error,
         ))
         .layer(tower::util::option_layer(cors))
+        .layer(axum::middleware::from_fn_with_state(
+            app.clone(),
+            refuse_preflight,
+        ))
         .with_state(app)
 }
 
@@ -235,16 +329,22 @@ impl<S: Send + Sync> FromRequestParts<S> for PathId {
 async fn read_body(
     body: Body,
     limit: u64,
-    too_large: impl FnOnce(u64, u64) -> ApiError,
+    too_large: impl FnOnce(BodySize, u64) -> ApiError,
 ) -> Result<Vec<u8>, ApiError> {
+    // The 413 names a declared length as the body's size. The body is still read up to the
+    // limit (and the rest drained after the answer), so a client writing it all first reads
+    // the 413 instead of a broken pipe.
+    let declared = axum::body::HttpBody::size_hint(&body).exact();
     let mut stream = body.into_data_stream();
     let mut out = Vec::new();
     while let Some(chunk) = stream.next().await {
         let chunk = chunk
             .map_err(|e| ApiError::InvalidArgument(format!("cannot read the request body: {e}")))?;
-        if (out.len() + chunk.len()) as u64 > limit {
+        let got = (out.len() + chunk.len()) as u64;
+        if got > limit {
             // The rest of the body is read after the error by `drain::drain_after_error`.
-            return Err(too_large((out.len() + chunk.len()) as u64, limit));
+            let size = declared.map_or(BodySize::AtLeast(got), BodySize::Declared);
+            return Err(too_large(size, limit));
         }
         out.extend_from_slice(&chunk);
     }
@@ -256,9 +356,9 @@ async fn read_body(
 async fn read_json_body(app: &App, body: Body, what: &str) -> Result<Vec<u8>, ApiError> {
     with_timeout(
         app,
-        read_body(body, app.config.limits.max_json_bytes, |got, limit| {
+        read_body(body, app.config.limits.max_json_bytes, |size, limit| {
             ApiError::TooLarge(format!(
-                "{what} body of {got} bytes exceeds limits.max_json_bytes = {limit}"
+                "{what} body of {size} exceeds limits.max_json_bytes = {limit}"
             ))
         }),
     )
@@ -321,7 +421,7 @@ async fn read_form(mut mp: Multipart, limit: u64) -> Result<Form, ApiError> {
             total += chunk.len() as u64;
             if total > limit {
                 // The rest of the body is read after the error by `drain::drain_after_error`.
-                return Err(upload_too_large(total, limit));
+                return Err(upload_too_large(BodySize::AtLeast(total), limit));
             }
             data.extend_from_slice(&chunk);
         }

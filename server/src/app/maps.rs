@@ -329,7 +329,10 @@ impl AppState {
         let bytes = input.data.len() as u64;
         if bytes > self.config.limits.max_upload_bytes {
             self.metrics.upload_rejected.fetch_add(1, Ordering::Relaxed);
-            return Err(too_large_upload(bytes, self.config.limits.max_upload_bytes));
+            return Err(upload_too_large(
+                BodySize::Declared(bytes),
+                self.config.limits.max_upload_bytes,
+            ));
         }
         let key = input.idempotency_key;
         if let Some(k) = &key {
@@ -711,12 +714,26 @@ impl AppState {
     }
 }
 
-fn too_large_upload(got: u64, limit: u64) -> ApiError {
-    ApiError::TooLarge(format!(
-        "upload of {got} bytes exceeds limits.max_upload_bytes = {limit}"
-    ))
+/// How big a refused body is: its declared length (`Content-Length`, or the whole upload
+/// in hand), or how much had arrived when it passed the limit (a body without a length).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BodySize {
+    Declared(u64),
+    AtLeast(u64),
 }
 
-pub fn upload_too_large(got: u64, limit: u64) -> ApiError {
-    too_large_upload(got, limit)
+impl std::fmt::Display for BodySize {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Declared(n) => write!(f, "{n} bytes"),
+            Self::AtLeast(n) => write!(f, "at least {n} bytes"),
+        }
+    }
+}
+
+/// The 413 of an upload of `size` over `limits.max_upload_bytes` = `limit`.
+pub fn upload_too_large(size: BodySize, limit: u64) -> ApiError {
+    ApiError::TooLarge(format!(
+        "upload of {size} exceeds limits.max_upload_bytes = {limit}"
+    ))
 }

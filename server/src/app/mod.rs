@@ -18,7 +18,7 @@ pub(crate) use graph::TenantGraph;
 pub use graph::{watch_graph, ExportEncoding, ExportFrame};
 pub use maps::{
     check_device_frame, parse_bool, parse_device_frame, parse_geo, parse_labels, upload_too_large,
-    Labels, UploadInput,
+    BodySize, Labels, UploadInput,
 };
 pub use registrations::{RegisterInput, RegisterJob, RegisterOutcome, Side};
 
@@ -142,6 +142,8 @@ struct TenantUpload {
 
 impl Drop for TenantUpload {
     fn drop(&mut self) {
+        // The upload's body and cloud go with it (or just went).
+        crate::memory::note_freed();
         if let Ok(mut held) = self.held.lock() {
             if let Some(n) = held.get_mut(&self.tenant_id) {
                 *n = n.saturating_sub(1);

@@ -541,7 +541,7 @@ fn write_edges(
             "rotation_error_deg": if rot.is_finite() { json!(rot) } else { json!(null) },
             "inliers": e.evidence.inliers, "inlier_ratio": e.evidence.inlier_ratio,
             "fitness": e.evidence.fitness, "overlap": e.overlap, "violation": e.evidence.violation,
-            "ambiguity": e.evidence.ambiguity,
+            "ambiguity": e.evidence.ambiguity, "stability": e.evidence.stability,
             "tight_score": e.evidence.tight_score,
             "normal_agreement": e.evidence.normal_agreement, "residual": e.evidence.residual,
             "scale": e.target_from_source.map(|t| t.scale),
@@ -717,6 +717,7 @@ fn read_edges(path: &std::path::Path) -> Result<Vec<SimEdge>, Failure> {
                     .disagreement()
                 }),
                 ambiguity: number("ambiguity"),
+                stability: v["stability"].as_f64(),
             },
             overlap: number("overlap"),
             scores: pair("scores"),

@@ -447,7 +447,7 @@ fn solve_spd<const D: usize>(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::eval::metrics::rotation_error_deg;
+    use crate::geometry::pose_error::rotation_error_deg;
     use nalgebra::{Rotation3, Unit};
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;

@@ -747,7 +747,7 @@ impl<'a> Problem<'a> {
 mod tests {
     use super::super::dof::{self, ScaleRange};
     use super::*;
-    use crate::eval::metrics::rotation_error_deg;
+    use crate::geometry::pose_error::rotation_error_deg;
     use nalgebra::Rotation3;
     use rand_distr::{Distribution, Normal};
 

@@ -5,7 +5,8 @@
 //! camera that saw the point) are optional, all three or none. Without viewpoints each
 //! point's viewpoint is the point itself, i.e. unknown (see [`PointCloud::without_viewpoints`]).
 //! Other vertex properties, including lists, are skipped by their declared types; elements
-//! before `vertex` are skipped the same way and elements after it (faces, edges) are ignored.
+//! before `vertex` and after it (faces, edges) are skipped the same way, so a file cut short
+//! inside its faces is refused as truncated, whatever its vertex count.
 //! Normals are taken as written (not renormalised). `binary_big_endian` is refused as
 //! unsupported. Coordinates, normals and viewpoints must be finite.
 //!
@@ -550,22 +551,26 @@ fn read_binary_body(
             c.take(bytes, name)?;
             Ok(())
         };
-    for element in &header.elements[..vertex_index] {
-        if element.properties.is_empty() {
-            continue;
-        }
-        check_fits(&c, element)?;
-        for _ in 0..element.count {
-            for p in &element.properties {
-                match p.kind {
-                    Kind::Scalar(s) => {
-                        c.take(s.size(), &p.name)?;
+    let skip_elements = |c: &mut Cursor<'_>, elements: &[Element]| -> Result<(), FormatError> {
+        for element in elements {
+            if element.properties.is_empty() {
+                continue;
+            }
+            check_fits(c, element)?;
+            for _ in 0..element.count {
+                for p in &element.properties {
+                    match p.kind {
+                        Kind::Scalar(s) => {
+                            c.take(s.size(), &p.name)?;
+                        }
+                        Kind::List { count, item } => skip_list(c, count, item, &p.name)?,
                     }
-                    Kind::List { count, item } => skip_list(&mut c, count, item, &p.name)?,
                 }
             }
         }
-    }
+        Ok(())
+    };
+    skip_elements(&mut c, &header.elements[..vertex_index])?;
     let vertex = &header.elements[vertex_index];
     let n = check_fits(&c, vertex)?;
     let mut out = Vertices::with_capacity(n, layout);
@@ -588,6 +593,9 @@ fn read_binary_body(
         }
         out.push(layout, &values);
     }
+    // Faces and edges after the vertices are not used, but a file cut short inside them is
+    // damaged all the same: they are read through, not trusted by their count.
+    skip_elements(&mut c, &header.elements[vertex_index + 1..])?;
     Ok(out)
 }
 
@@ -645,6 +653,27 @@ impl<'a> Tokens<'a> {
         Ok((v, line))
     }
 
+    /// Reads through every row of `elements` (each value at least one token, so a count
+    /// beyond the data ends at its last line as "truncated").
+    fn skip_elements(&mut self, elements: &[Element]) -> Result<(), FormatError> {
+        for element in elements {
+            if element.properties.is_empty() {
+                continue;
+            }
+            for _ in 0..element.count {
+                for p in &element.properties {
+                    match p.kind {
+                        Kind::Scalar(_) => {
+                            self.next(&p.name)?;
+                        }
+                        Kind::List { .. } => self.skip_list(&p.name)?,
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+
     fn skip_list(&mut self, name: &str) -> Result<(), FormatError> {
         let (t, line) = self.next(name)?;
         let n = t.parse::<u64>().map_err(|_| FormatError::Text {
@@ -673,21 +702,7 @@ fn read_ascii_body(
         line: header.lines,
         file,
     };
-    for element in &header.elements[..vertex_index] {
-        if element.properties.is_empty() {
-            continue;
-        }
-        for _ in 0..element.count {
-            for p in &element.properties {
-                match p.kind {
-                    Kind::Scalar(_) => {
-                        tokens.next(&p.name)?;
-                    }
-                    Kind::List { .. } => tokens.skip_list(&p.name)?,
-                }
-            }
-        }
-    }
+    tokens.skip_elements(&header.elements[..vertex_index])?;
     let vertex = &header.elements[vertex_index];
     // Every value takes at least one character and a separator.
     let fits = (body.len() + 1) / (2 * vertex.properties.len().max(1));
@@ -726,6 +741,8 @@ fn read_ascii_body(
         }
         out.push(layout, &values);
     }
+    // As in binary files: the elements after the vertices must be there in full.
+    tokens.skip_elements(&header.elements[vertex_index + 1..])?;
     Ok(out)
 }
 
@@ -838,6 +855,46 @@ mod tests {
         data.extend(3.5f32.to_le_bytes());
         let c = read_ply_bytes(&data).expect("reads");
         assert_eq!(c.points(), [Point3::new(1.5, 2.5, 3.5)]);
+    }
+
+    /// A face element declared after the vertices and cut short is a damaged file, in both
+    /// encodings, though the faces themselves are not used.
+    #[test]
+    fn a_file_truncated_inside_its_faces_is_refused() {
+        let head = |format: &str, faces: u64| {
+            format!(
+                "ply\nformat {format} 1.0\nelement vertex 3\nproperty float x\nproperty float y\n\
+                 property float z\nelement face {faces}\nproperty list uchar int vertex_indices\n\
+                 end_header\n"
+            )
+        };
+        let vertices = "0 0 0\n1 0 0\n0 1 0\n";
+        let whole = format!("{}{vertices}3 0 1 2\n", head("ascii", 1));
+        assert_eq!(read_ply_bytes(whole.as_bytes()).expect("whole").len(), 3);
+        let cut = format!("{}{vertices}3 0 1 2\n3 0", head("ascii", 1_000_000_000));
+        let err = read_ply_bytes(cut.as_bytes()).expect_err("truncated ascii faces");
+        assert!(err.to_string().contains("truncated"), "{err}");
+
+        let binary = |faces: u64, rows: usize| {
+            let mut data = head("binary_little_endian", faces).into_bytes();
+            for v in [[0f32, 0., 0.], [1., 0., 0.], [0., 1., 0.]] {
+                v.iter().for_each(|x| data.extend(x.to_le_bytes()));
+            }
+            for _ in 0..rows {
+                data.extend_from_slice(&[3]);
+                [0i32, 1, 2]
+                    .iter()
+                    .for_each(|i| data.extend(i.to_le_bytes()));
+            }
+            data
+        };
+        assert_eq!(read_ply_bytes(&binary(2, 2)).expect("whole").len(), 3);
+        let err = read_ply_bytes(&binary(1_000_000_000, 2)).expect_err("huge face count");
+        assert!(err.to_string().contains("face"), "{err}");
+        let mut short = binary(2, 2);
+        short.truncate(short.len() - 3);
+        let err = read_ply_bytes(&short).expect_err("cut inside a face");
+        assert!(err.to_string().contains("vertex_indices"), "{err}");
     }
 
     #[test]
