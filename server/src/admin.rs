@@ -10,7 +10,8 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 
 use crate::config::{Config, ConfigFlags};
-use crate::store::{create_private, database_path, now_ms, Role, Store};
+use crate::domain::Role;
+use crate::store::{create_private, database_path, now_ms, Store};
 
 /// Arguments of `colabsfm admin`.
 #[derive(Debug, Clone, clap::Args)]

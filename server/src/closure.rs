@@ -27,9 +27,10 @@ use sha2::{Digest, Sha256};
 use tokio::runtime::Handle;
 
 use crate::app::{App, ChangeKind, TenantGraph};
+use crate::domain::Origin;
 use crate::error::ApiError;
 use crate::jobs;
-use crate::store::{Origin, RegistrationRow};
+use crate::store::RegistrationRow;
 
 /// Runs the pass for the stored map `map_id` after one of its registration jobs was stored;
 /// does nothing while other jobs of that map are pending, or with `merge.closures` 0.

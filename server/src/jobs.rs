@@ -24,8 +24,9 @@ use tokio::runtime::Handle;
 
 use crate::app::{App, ChangeKind, RegisterJob};
 use crate::convert;
+use crate::domain::Origin;
 use crate::metrics::Cache;
-use crate::store::{codec, JobRow, Origin, RegistrationRow};
+use crate::store::{codec, JobRow, RegistrationRow};
 
 /// How a job attempt ended without a registration.
 #[derive(Debug, thiserror::Error)]

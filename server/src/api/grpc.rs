@@ -10,9 +10,9 @@ use tonic::{Request, Response, Status, Streaming};
 
 use crate::app::{upload_too_large, App, BodySize, RegisterInput, Side, UploadInput};
 use crate::convert;
+use crate::domain::Principal;
 use crate::error::ApiError;
 use crate::ingest::{UploadData, UploadFormat};
-use crate::store::Principal;
 
 /// The MapService implementation.
 #[derive(Clone)]

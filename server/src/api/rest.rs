@@ -42,9 +42,9 @@ use crate::app::{
     parse_bool, parse_device_frame, parse_geo, parse_labels, upload_too_large, App, BodySize,
     Labels, RegisterInput, Side, UploadInput,
 };
+use crate::domain::Principal;
 use crate::error::ApiError;
 use crate::ingest::{self, UploadData, UploadFormat};
-use crate::store::Principal;
 
 /// The CORS layer of `http.cors_allowed_origins` (validated at load), `None` when it is
 /// empty. Browsers may send the key (`authorization`), `content-type` and `idempotency-key`,

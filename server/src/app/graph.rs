@@ -15,8 +15,9 @@ use tokio_stream::wrappers::ReceiverStream;
 
 use super::{App, AppState, ChangeKind, TenantScope};
 use crate::convert;
+use crate::domain::{Origin, Principal};
 use crate::error::ApiError;
-use crate::store::{Origin, Principal, RegistrationRow};
+use crate::store::RegistrationRow;
 
 /// The channel a tenant's graph publisher sends its events on (`AppState::publishers`).
 /// An event is shared by every stream; a failure travels as its message.
@@ -286,7 +287,7 @@ impl AppState {
                 crate::app::TenantScope::All => p.tenant_id.clone(),
             },
             None => {
-                self.read_scope(p, crate::store::Object::Map, component_id)
+                self.read_scope(p, crate::domain::Object::Map, component_id)
                     .await?
             }
         };
@@ -402,7 +403,7 @@ impl AppState {
         frame: ExportFrame,
         encoding: ExportEncoding,
     ) -> Result<Vec<u8>, ApiError> {
-        let tenant = self.read_scope(p, crate::store::Object::Map, id).await?;
+        let tenant = self.read_scope(p, crate::domain::Object::Map, id).await?;
         let cloud = self
             .store
             .load_cloud(&tenant, id)

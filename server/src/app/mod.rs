@@ -29,11 +29,12 @@ use model::registration::method::{Method, ResolvedMethod, Unavailable};
 use tokio::sync::{broadcast, Notify};
 
 use crate::config::Config;
+use crate::domain::{Object, Principal, Role};
 use crate::error::ApiError;
 use crate::metrics::Metrics;
 use crate::prepared::PreparedMaps;
 use crate::rate::RateLimiter;
-use crate::store::{Backend, MapQuota, Object, Principal, Role, Store};
+use crate::store::{Backend, MapQuota, Store};
 
 /// The tenants a read covers ([`App::tenant_scope`]).
 #[derive(Debug, Clone, PartialEq, Eq)]
