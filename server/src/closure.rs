@@ -29,7 +29,6 @@ use tokio::runtime::Handle;
 use crate::app::{App, ChangeKind, TenantGraph};
 use crate::domain::Origin;
 use crate::error::ApiError;
-use crate::jobs;
 use crate::store::RegistrationRow;
 
 /// Runs the pass for the stored map `map_id` after one of its registration jobs was stored;
@@ -77,7 +76,7 @@ fn close(app: &App, rt: &Handle, tenant_id: &str, map_id: &str) -> Result<usize,
         .collect();
     joined.extend(rt.block_on(app.store.closure_pairs(tenant_id))?);
     let seq: HashMap<&str, i64> = metas.iter().map(|m| (m.id.as_str(), m.seq)).collect();
-    let prepare = jobs::prepare_options(app);
+    let prepare = crate::prepared::prepare_options(app);
     let near = closure::nearest_members(&graph, map_id);
     let mut prepared = Vec::new();
     for id in component.map_ids.iter().filter(|id| near.contains(id)) {
@@ -86,7 +85,7 @@ fn close(app: &App, rt: &Handle, tenant_id: &str, map_id: &str) -> Result<usize,
         else {
             continue;
         };
-        match jobs::prepared_map(app, rt, tenant_id, id, &prepare) {
+        match crate::prepared::prepared_map(app, rt, tenant_id, id, &prepare) {
             Ok(Ok(p)) => prepared.push((id, seq, p, node.component_from_map, d)),
             Ok(Err(why)) => tracing::debug!(map_id = %id, why, "not a closure member"),
             Err(e) => return Err(ApiError::Internal(e.to_string())),
@@ -164,7 +163,7 @@ fn closure_row(
         )
     };
     if let Some(t) = &c.target_from_source {
-        jobs::set_transform(&mut row, t);
+        row.set_transform(t);
     }
     row.overlap = if c.overlap.is_finite() {
         c.overlap

@@ -18,15 +18,15 @@ use model::merge::policy::{self, Verdict};
 use model::registration::gravity::{DeviceFrame, PairPrior};
 use model::registration::method::{MatcherKind, Method, RecordedMethod};
 use model::registration::pipeline::{RegisterOptions, Registrar, Registration};
-use model::registration::prepare::{PrepareOptions, Prepared};
-use model::Sim3;
+use model::registration::prepare::PrepareOptions;
 use tokio::runtime::Handle;
 
 use crate::app::{App, ChangeKind, RegisterJob};
 use crate::convert;
 use crate::domain::Origin;
 use crate::metrics::Cache;
-use crate::store::{codec, JobRow, RegistrationRow};
+use crate::prepared::{prepare_options, prepared_map, PrepareError, Side};
+use crate::store::{JobRow, RegistrationRow};
 
 /// How a job attempt ended without a registration.
 #[derive(Debug, thiserror::Error)]
@@ -37,6 +37,15 @@ pub(crate) enum JobError {
     /// Retry while attempts remain (storage hiccup).
     #[error("{0}")]
     Transient(String),
+}
+
+impl From<PrepareError> for JobError {
+    fn from(e: PrepareError) -> Self {
+        match e {
+            PrepareError::Permanent(m) => JobError::Permanent(m),
+            PrepareError::Transient(m) => JobError::Transient(m),
+        }
+    }
 }
 
 /// A running worker pool.
@@ -243,106 +252,7 @@ fn run_job(app: &App, rt: &Handle, registrar: &mut Registrar, job: JobRow, lease
     app.job_finished(&job.id);
 }
 
-/// Either a prepared map or the reason registration cannot use it.
-pub(crate) type Side = Result<Arc<Prepared>, String>;
-
-pub(crate) fn prepare_options(app: &App) -> PrepareOptions {
-    let r = &app.config.registration;
-    #[allow(clippy::needless_update)]
-    PrepareOptions {
-        max_points: r.prepare_max_points,
-        normal_neighbours: r.normal_neighbours,
-        seed: r.seed,
-        ..Default::default()
-    }
-}
-
-/// Prepared map from the in-memory cache, the store's copy, or by preparing (and keeping) it.
-/// A freshly prepared map is used as its stored copy decodes ([`codec::decode_prepared`]:
-/// normals at 16-bit precision), so every job sees the same prepared map, cached or not.
-pub(crate) fn prepared_map(
-    app: &App,
-    rt: &Handle,
-    tenant: &str,
-    id: &str,
-    opts: &PrepareOptions,
-) -> Result<Side, JobError> {
-    let key = serde_json::to_string(opts).map_err(|e| JobError::Permanent(e.to_string()))?;
-    if let Some(p) = app.prepared.get(id, &key) {
-        return Ok(Ok(p));
-    }
-    let cloud = rt
-        .block_on(app.store.load_cloud(tenant, id))
-        .map_err(|e| JobError::Transient(e.to_string()))?
-        .ok_or_else(|| JobError::Permanent(format!("map {id} no longer exists")))?;
-    if let Some(p) = stored_prepared(app, rt, tenant, id, &key, &cloud)? {
-        let p = Arc::new(p);
-        app.prepared.insert(id, &key, p.clone());
-        return Ok(Ok(p));
-    }
-    let prepared = {
-        let _s = tracing::info_span!("prepare", map_id = %id, points = cloud.len()).entered();
-        match model::registration::prepare::prepare(&cloud, opts) {
-            Ok(p) => p,
-            Err(e) => return Ok(Err(format!("cannot prepare map {id}: {e}"))),
-        }
-    };
-    let prepared = match codec::encode_prepared(&prepared) {
-        Some(blob) => {
-            if let Err(e) = rt.block_on(app.store.store_prepared(id, &key, &blob)) {
-                tracing::warn!(map_id = %id, error = %e, "cannot cache the prepared map");
-            }
-            match codec::decode_prepared(&blob, &cloud) {
-                Ok(p) => p,
-                Err(e) => {
-                    tracing::warn!(map_id = %id, error = %e, "prepared cache does not decode");
-                    prepared
-                }
-            }
-        }
-        None => prepared,
-    };
-    let p = Arc::new(prepared);
-    app.prepared.insert(id, &key, p.clone());
-    Ok(Ok(p))
-}
-
-/// The store's prepared copy of a map (its stored `cloud`) when it was prepared with the
-/// options `key` (their JSON); `None` when there is none or it is unreadable (then it is
-/// prepared again). Reads [`codec::encode_prepared`]'s blobs and the JSON the store kept before.
-fn stored_prepared(
-    app: &App,
-    rt: &Handle,
-    tenant: &str,
-    id: &str,
-    key: &str,
-    cloud: &model::PointCloud,
-) -> Result<Option<Prepared>, JobError> {
-    let stored = rt
-        .block_on(app.store.load_prepared(tenant, id))
-        .map_err(|e| JobError::Transient(e.to_string()))?
-        .ok_or_else(|| JobError::Permanent(format!("map {id} no longer exists")))?;
-    let (Some(options), Some(blob)) = (&stored.options, &stored.blob) else {
-        return Ok(None);
-    };
-    if options != key {
-        return Ok(None);
-    }
-    let decoded = if codec::is_encoded_prepared(blob) {
-        codec::decode_prepared(blob, cloud).map_err(|e| e.to_string())
-    } else {
-        serde_json::from_slice::<Prepared>(blob).map_err(|e| e.to_string())
-    };
-    match decoded {
-        Ok(p) => Ok(Some(p)),
-        Err(e) => {
-            tracing::warn!(map_id = %id, error = %e, "prepared cache unreadable; preparing again");
-            Ok(None)
-        }
-    }
-}
-
-/// Both sides of a job prepared: stored maps through [`prepared_map`], inline clouds (slot 0
+/// Both sides of a job prepared: stored maps through [`crate::prepared::prepared_map`], inline clouds (slot 0
 /// the source, 1 the target) prepared here.
 fn prepare_sides(
     app: &App,
@@ -356,7 +266,7 @@ fn prepare_sides(
         .map_err(|e| JobError::Transient(e.to_string()))?;
     let side = |slot: i64, map_id: &Option<String>| -> Result<Side, JobError> {
         if let Some(id) = map_id {
-            return prepared_map(app, rt, &job.tenant_id, id, opts);
+            return Ok(prepared_map(app, rt, &job.tenant_id, id, opts)?);
         }
         let cloud = inline
             .iter()
@@ -469,29 +379,10 @@ fn execute(
     Ok(row)
 }
 
-/// Records `target_from_source` in `row`. SQLite stores NaN as NULL: a non-finite transform is
-/// recorded as identity (and its row must not be accepted).
-pub(crate) fn set_transform(row: &mut RegistrationRow, target_from_source: &Sim3) {
-    let t = if target_from_source.is_valid() {
-        *target_from_source
-    } else {
-        Sim3::identity()
-    };
-    let q = t.quaternion();
-    row.scale = t.scale;
-    row.qw = q.w;
-    row.qx = q.i;
-    row.qy = q.j;
-    row.qz = q.k;
-    row.tx = t.translation.x;
-    row.ty = t.translation.y;
-    row.tz = t.translation.z;
-}
-
 /// Records a registration and the policy's verdict in `row`.
 fn fill(row: &mut RegistrationRow, reg: &Registration, verdict: &Verdict) {
     let overlap = verdict.overlap;
-    set_transform(row, &reg.target_from_source);
+    row.set_transform(&reg.target_from_source);
     row.correspondences = reg.correspondences as i64;
     row.inliers = reg.inliers as i64;
     row.inlier_ratio = if reg.inlier_ratio.is_finite() {

@@ -10,7 +10,22 @@
 use std::sync::{Arc, Mutex};
 
 use model::registration::cache::{ContentCache, Key};
-use model::registration::prepare::Prepared;
+use model::registration::prepare::{PrepareOptions, Prepared};
+use tokio::runtime::Handle;
+
+use crate::app::App;
+use crate::store::codec;
+
+/// Why a stored map could not be loaded to prepare it.
+#[derive(Debug, thiserror::Error)]
+pub(crate) enum PrepareError {
+    /// Retrying cannot help (the map was deleted, bad options).
+    #[error("{0}")]
+    Permanent(String),
+    /// Retrying may (a storage hiccup).
+    #[error("{0}")]
+    Transient(String),
+}
 
 struct Entry {
     map_id: String,
@@ -53,6 +68,105 @@ impl PreparedMaps {
     pub fn forget(&self, map_id: &str) {
         if let Ok(mut cache) = self.0.lock() {
             cache.retain(|e| e.map_id != map_id);
+        }
+    }
+}
+
+/// Either a prepared map or the reason registration cannot use it.
+pub(crate) type Side = Result<Arc<Prepared>, String>;
+
+pub(crate) fn prepare_options(app: &App) -> PrepareOptions {
+    let r = &app.config.registration;
+    #[allow(clippy::needless_update)]
+    PrepareOptions {
+        max_points: r.prepare_max_points,
+        normal_neighbours: r.normal_neighbours,
+        seed: r.seed,
+        ..Default::default()
+    }
+}
+
+/// Prepared map from the in-memory cache, the store's copy, or by preparing (and keeping) it.
+/// A freshly prepared map is used as its stored copy decodes ([`codec::decode_prepared`]:
+/// normals at 16-bit precision), so every job sees the same prepared map, cached or not.
+pub(crate) fn prepared_map(
+    app: &App,
+    rt: &Handle,
+    tenant: &str,
+    id: &str,
+    opts: &PrepareOptions,
+) -> Result<Side, PrepareError> {
+    let key = serde_json::to_string(opts).map_err(|e| PrepareError::Permanent(e.to_string()))?;
+    if let Some(p) = app.prepared.get(id, &key) {
+        return Ok(Ok(p));
+    }
+    let cloud = rt
+        .block_on(app.store.load_cloud(tenant, id))
+        .map_err(|e| PrepareError::Transient(e.to_string()))?
+        .ok_or_else(|| PrepareError::Permanent(format!("map {id} no longer exists")))?;
+    if let Some(p) = stored_prepared(app, rt, tenant, id, &key, &cloud)? {
+        let p = Arc::new(p);
+        app.prepared.insert(id, &key, p.clone());
+        return Ok(Ok(p));
+    }
+    let prepared = {
+        let _s = tracing::info_span!("prepare", map_id = %id, points = cloud.len()).entered();
+        match model::registration::prepare::prepare(&cloud, opts) {
+            Ok(p) => p,
+            Err(e) => return Ok(Err(format!("cannot prepare map {id}: {e}"))),
+        }
+    };
+    let prepared = match codec::encode_prepared(&prepared) {
+        Some(blob) => {
+            if let Err(e) = rt.block_on(app.store.store_prepared(id, &key, &blob)) {
+                tracing::warn!(map_id = %id, error = %e, "cannot cache the prepared map");
+            }
+            match codec::decode_prepared(&blob, &cloud) {
+                Ok(p) => p,
+                Err(e) => {
+                    tracing::warn!(map_id = %id, error = %e, "prepared cache does not decode");
+                    prepared
+                }
+            }
+        }
+        None => prepared,
+    };
+    let p = Arc::new(prepared);
+    app.prepared.insert(id, &key, p.clone());
+    Ok(Ok(p))
+}
+
+/// The store's prepared copy of a map (its stored `cloud`) when it was prepared with the
+/// options `key` (their JSON); `None` when there is none or it is unreadable (then it is
+/// prepared again). Reads [`codec::encode_prepared`]'s blobs and the JSON the store kept before.
+fn stored_prepared(
+    app: &App,
+    rt: &Handle,
+    tenant: &str,
+    id: &str,
+    key: &str,
+    cloud: &model::PointCloud,
+) -> Result<Option<Prepared>, PrepareError> {
+    let stored = rt
+        .block_on(app.store.load_prepared(tenant, id))
+        .map_err(|e| PrepareError::Transient(e.to_string()))?
+        .ok_or_else(|| PrepareError::Permanent(format!("map {id} no longer exists")))?;
+    let (Some(options), Some(blob)) = (&stored.options, &stored.blob) else {
+        return Ok(None);
+    };
+    if options != key {
+        return Ok(None);
+    }
+    let decoded = if codec::is_encoded_prepared(blob) {
+        codec::decode_prepared(blob, cloud).map_err(|e| e.to_string())
+    } else {
+        serde_json::from_slice::<Prepared>(blob).map_err(|e| e.to_string())
+    };
+    match decoded {
+        Ok(p) => Ok(Some(p)),
+        Err(e) => {
+            tracing::warn!(map_id = %id, error = %e, "prepared cache unreadable; preparing again");
+            Ok(None)
         }
     }
 }

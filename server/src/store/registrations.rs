@@ -53,6 +53,25 @@ pub struct RegistrationRow {
 }
 
 impl RegistrationRow {
+    /// Records `target_from_source` in this row. SQLite stores NaN as NULL: a non-finite transform is
+    /// recorded as identity (and its row must not be accepted).
+    pub fn set_transform(&mut self, target_from_source: &model::Sim3) {
+        let t = if target_from_source.is_valid() {
+            *target_from_source
+        } else {
+            model::Sim3::identity()
+        };
+        let q = t.quaternion();
+        self.scale = t.scale;
+        self.qw = q.w;
+        self.qx = q.i;
+        self.qy = q.j;
+        self.qz = q.k;
+        self.tx = t.translation.x;
+        self.ty = t.translation.y;
+        self.tz = t.translation.z;
+    }
+
     /// A new row (id `reg_…`, created now) of a registration that found nothing yet: no maps,
     /// identity transform, no correspondences, not accepted. Callers fill in the rest.
     pub fn unregistered(
