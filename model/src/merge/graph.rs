@@ -53,6 +53,10 @@
 //!    component is averaged again from its spanning-tree poses without it (at most
 //!    [`SWITCHING_ROUNDS`] rounds).
 //!
+//! Each step is its own function, [`build`] only runs them in turn: `cycle_support` (0),
+//! `join_order` (1), `skipped` and `join_conflict` then `Components::join` (2),
+//! `cycle_verdict` (3), `anchor_and_average` (4) and `output`.
+//!
 //! Transform convention: an edge's `target_from_source` maps source-map coordinates into
 //! target-map coordinates; a pose `P_m = component_from_m`, so an exact edge satisfies
 //! `P_target · target_from_source = P_source`.
@@ -407,49 +411,182 @@ pub fn build(
         .enumerate()
         .map(|(i, n)| (n.map_id.as_str(), i))
         .collect();
-    let n = nodes.len();
-    // comp[i]: component label; pose[i]: label-root_from_i.
-    let mut comp: Vec<usize> = (0..n).collect();
-    let mut members: Vec<Vec<usize>> = (0..n).map(|i| vec![i]).collect();
-    let mut pose: Vec<Sim3> = vec![Sim3::identity(); n];
-    let mut status = vec![EdgeStatus::Rejected; edges.len()];
-    let ends = usable_ends(&index, edges);
-    let evidence_ends = usable_ends(&index, evidence);
-    // Registrations only: loop closures are neither cycle support nor evidence against joins.
-    let registration_ends: Vec<Option<(usize, usize)>> = ends
-        .iter()
-        .zip(edges)
-        .map(|(end, edge)| end.filter(|_| edge.kind != EdgeKind::Closure))
-        .collect();
-    // Every registration (input edge or evidence) by the maps it touches, for step 2.
-    let mut incident: Vec<Vec<Reg>> = vec![Vec::new(); n];
-    for (e, end) in registration_ends.iter().enumerate() {
-        if let Some((s, t)) = *end {
-            incident[s].push(Reg::Edge(e));
-            incident[t].push(Reg::Edge(e));
-        }
-    }
-    for (e, end) in evidence_ends.iter().enumerate() {
-        if let Some((s, t)) = *end {
-            incident[s].push(Reg::Evidence(e));
-            incident[t].push(Reg::Evidence(e));
-        }
-    }
-    let registration = |r: Reg| match r {
-        Reg::Edge(e) => (&edges[e], ends[e]),
-        Reg::Evidence(e) => (&evidence[e], evidence_ends[e]),
-    };
-
-    let triangles = cycle_support(nodes, &registration_ends, edges, cfg);
+    let regs = Registrations::new(&index, nodes.len(), edges, evidence);
+    let triangles = cycle_support(nodes, &regs.registration_ends, edges, cfg);
     let support: Vec<usize> = triangles.iter().map(|t| t.triangles).collect();
     // A tentative edge that cannot join components (step 0): after every other registration.
-    let weak = |e: usize| edges[e].kind == EdgeKind::Tentative && !triangles[e].independent(cfg);
-    let mut order: Vec<usize> = (0..edges.len()).collect();
+    let weak: Vec<bool> = (0..edges.len())
+        .map(|e| edges[e].kind == EdgeKind::Tentative && !triangles[e].independent(cfg))
+        .collect();
+    let mut comps = Components::new(nodes.len());
+    let mut decided = Decisions::new(edges.len());
+    // Edges found ambiguous by an earlier refused join (the registration that contradicted it):
+    // refused as well when their turn comes, so neither of two contradicting placements wins.
+    // Read only at an edge's turn, so marking an edge already taken changes nothing.
+    let mut vetoed: Vec<Option<String>> = vec![None; edges.len()];
+    for e in join_order(edges, &support, &weak) {
+        let Some((s, t)) = regs.ends[e] else { continue };
+        if let Some(why) = vetoed[e].take() {
+            decided.set(e, EdgeStatus::Contradicted, why);
+        } else if let Some((status, why)) =
+            skipped(&edges[e], support[e], weak[e], &comps, s, t, cfg)
+        {
+            decided.set(e, status, why);
+        } else if !comps.same(s, t) {
+            match join_conflict(&comps, &regs, nodes, e, s, t, cfg) {
+                Some(conflict) => {
+                    decided.set(e, EdgeStatus::Contradicted, conflict.reason(&edges[e], cfg));
+                    if let Reg::Edge(other) = conflict.reg {
+                        if vetoed[other].is_none() {
+                            vetoed[other] = Some(conflict.veto(&edges[e], cfg));
+                        }
+                    }
+                }
+                None => {
+                    comps.join(s, t, &edges[e].target_from_source);
+                    let why = format!(
+                        "joined two components ({} consistent triangle(s))",
+                        support[e]
+                    );
+                    decided.set(e, EdgeStatus::Tree, why);
+                }
+            }
+        } else {
+            let (status, why) = cycle_verdict(&comps.pose, nodes, &edges[e], support[e], s, t, cfg);
+            decided.set(e, status, why);
+        }
+    }
+    let components = anchor_and_average(&mut comps, nodes, edges, &regs.ends, &mut decided, cfg);
+    output(
+        nodes,
+        edges,
+        &regs.ends,
+        &comps.pose,
+        &components,
+        decided,
+        &support,
+    )
+}
+
+/// Membership and poses while the graph is built: `comp[i]` is map `i`'s component label,
+/// `members[label]` its maps, `pose[i]` = `label_root_from_i` (the anchor is chosen after).
+struct Components {
+    comp: Vec<usize>,
+    members: Vec<Vec<usize>>,
+    pose: Vec<Sim3>,
+}
+
+impl Components {
+    /// Every map its own component, at identity.
+    fn new(n: usize) -> Self {
+        Self {
+            comp: (0..n).collect(),
+            members: (0..n).map(|i| vec![i]).collect(),
+            pose: vec![Sim3::identity(); n],
+        }
+    }
+
+    fn same(&self, a: usize, b: usize) -> bool {
+        self.comp[a] == self.comp[b]
+    }
+
+    /// Whether map `s`'s component is the smaller of the two (ties: yes): it is the one moved.
+    fn source_moves(&self, s: usize, t: usize) -> bool {
+        self.members[self.comp[s]].len() <= self.members[self.comp[t]].len()
+    }
+
+    /// Joins the components of `s` and `t` through `t_from_s`: the smaller is moved into the
+    /// larger's frame (step 2 of the module docs).
+    fn join(&mut self, s: usize, t: usize, t_from_s: &Sim3) {
+        let (moved, keep, root_from_moved_end) = if self.source_moves(s, t) {
+            // root_t_from_s = P_t * T
+            (s, t, self.pose[t] * *t_from_s)
+        } else {
+            // root_s_from_t = P_s * T^-1
+            (t, s, self.pose[s] * t_from_s.inverse())
+        };
+        let (old, new) = (self.comp[moved], self.comp[keep]);
+        // new_root_from_m = new_root_from_moved_end * moved_end_from_old_root * P_m
+        let fix = root_from_moved_end * self.pose[moved].inverse();
+        let moving = std::mem::take(&mut self.members[old]);
+        for &m in &moving {
+            self.pose[m] = fix * self.pose[m];
+            self.comp[m] = new;
+        }
+        self.members[new].extend(moving);
+    }
+}
+
+/// Every registration [`build`] looks at, by the maps it touches.
+struct Registrations<'a> {
+    edges: &'a [EdgeIn],
+    evidence: &'a [EdgeIn],
+    ends: Vec<Option<(usize, usize)>>,
+    evidence_ends: Vec<Option<(usize, usize)>>,
+    /// Registrations only: loop closures are neither cycle support nor evidence against joins.
+    registration_ends: Vec<Option<(usize, usize)>>,
+    /// Every registration (input edge or evidence) by the maps it touches, for step 2.
+    incident: Vec<Vec<Reg>>,
+}
+
+impl<'a> Registrations<'a> {
+    fn new(
+        index: &BTreeMap<&str, usize>,
+        n: usize,
+        edges: &'a [EdgeIn],
+        evidence: &'a [EdgeIn],
+    ) -> Self {
+        let ends = usable_ends(index, edges);
+        let evidence_ends = usable_ends(index, evidence);
+        let registration_ends: Vec<Option<(usize, usize)>> = ends
+            .iter()
+            .zip(edges)
+            .map(|(end, edge)| end.filter(|_| edge.kind != EdgeKind::Closure))
+            .collect();
+        let mut incident: Vec<Vec<Reg>> = vec![Vec::new(); n];
+        let all = registration_ends
+            .iter()
+            .enumerate()
+            .map(|(e, end)| (Reg::Edge(e), *end))
+            .chain(
+                evidence_ends
+                    .iter()
+                    .enumerate()
+                    .map(|(e, end)| (Reg::Evidence(e), *end)),
+            );
+        for (r, end) in all {
+            if let Some((s, t)) = end {
+                incident[s].push(r);
+                incident[t].push(r);
+            }
+        }
+        Self {
+            edges,
+            evidence,
+            ends,
+            evidence_ends,
+            registration_ends,
+            incident,
+        }
+    }
+
+    fn get(&self, r: Reg) -> (&'a EdgeIn, Option<(usize, usize)>) {
+        match r {
+            Reg::Edge(e) => (&self.edges[e], self.ends[e]),
+            Reg::Evidence(e) => (&self.evidence[e], self.evidence_ends[e]),
+        }
+    }
+}
+
+/// Step 1 of the module docs: registrations before weak tentative edges before loop closures;
+/// within each, supported first, then by decreasing weight, then older first.
+fn join_order(edges: &[EdgeIn], support: &[usize], weak: &[bool]) -> Vec<usize> {
     let rank = |e: usize| match edges[e].kind {
         EdgeKind::Closure => 2,
-        _ if weak(e) => 1,
+        _ if weak[e] => 1,
         _ => 0,
     };
+    let mut order: Vec<usize> = (0..edges.len()).collect();
     order.sort_by(|&a, &b| {
         rank(a)
             .cmp(&rank(b))
@@ -457,246 +594,344 @@ pub fn build(
             .then(edges[b].weight.total_cmp(&edges[a].weight))
             .then(a.cmp(&b))
     });
-    let mut reason =
-        vec![String::from("unusable: unknown map, invalid transform or weight"); edges.len()];
-    // Edges found ambiguous by an earlier refused join (the registration that contradicted it):
-    // refused as well when their turn comes, so neither of two contradicting placements wins.
-    // Read only at an edge's turn, so marking an edge already taken changes nothing.
-    let mut vetoed: Vec<Option<String>> = vec![None; edges.len()];
-    for &e in &order {
-        let edge = &edges[e];
-        let Some((s, t)) = ends[e] else { continue };
-        if let Some(why) = vetoed[e].take() {
-            status[e] = EdgeStatus::Contradicted;
-            reason[e] = why;
-            continue;
-        }
-        if edge.kind == EdgeKind::Tentative && support[e] == 0 {
-            status[e] = EdgeStatus::Unconfirmed;
-            reason[e] = "tentative, and no consistent triangle supports it".into();
-            continue;
-        }
-        if weak(e) && comp[s] != comp[t] {
-            status[e] = EdgeStatus::Unconfirmed;
-            reason[e] = format!(
-                "tentative, and its {} consistent triangle(s) are not independent evidence \
-                 enough to join two components (graph.tentative_join_triangles = {}, or one \
-                 with graph.tentative_join_accepted_sides = {} accepted other edges)",
-                support[e], cfg.tentative_join_triangles, cfg.tentative_join_accepted_sides
-            );
-            continue;
-        }
-        if edge.kind == EdgeKind::Closure && comp[s] != comp[t] {
-            status[e] = EdgeStatus::Rejected;
-            reason[e] = "a loop closure only tightens a component, and its maps are in \
-                         different components"
-                .into();
-            continue;
-        }
-        let t_from_s = edge.target_from_source;
-        if comp[s] != comp[t] {
-            // Step 2: do the registrations between the two components agree with this join?
-            let (cs, ct) = (comp[s], comp[t]);
-            let s_in_smaller = members[cs].len() <= members[ct].len();
-            let joined = pose[t] * t_from_s * pose[s].inverse(); // root_t_from_root_s
-            let at_s = |x: &Sim3| *x * pose[s];
-            let (small, other) = if s_in_smaller { (cs, ct) } else { (ct, cs) };
-            let mut agreeing = edge.weight;
-            let mut conflict: Option<(Reg, &EdgeIn, Residual)> = None;
-            for &m in &members[small] {
-                for &r in &incident[m] {
-                    if r == Reg::Edge(e) {
-                        continue;
-                    }
-                    let (other_reg, Some((a, b))) = registration(r) else {
-                        continue;
-                    };
-                    // Each registration is seen once: from its end in the smaller component.
-                    let far = if a == m { b } else { a };
-                    if comp[far] != other {
-                        continue;
-                    }
-                    let b_from_a = pose[b] * other_reg.target_from_source * pose[a].inverse();
-                    let implied = if comp[a] == cs {
-                        b_from_a
-                    } else {
-                        b_from_a.inverse()
-                    };
-                    let d = residual(
-                        &at_s(&implied),
-                        &at_s(&joined),
-                        &nodes[s].centroid,
-                        nodes[s].radius,
-                    );
-                    if cfg.agree(&d) {
-                        agreeing = agreeing.max(other_reg.weight);
-                    } else if conflict.is_none_or(|(_, c, _)| other_reg.weight > c.weight) {
-                        conflict = Some((r, other_reg, d));
-                    }
-                }
-            }
-            let refused = conflict.filter(|(_, c, _)| c.weight > cfg.max_conflict_ratio * agreeing);
-            if let Some((r, c, d)) = refused {
-                status[e] = EdgeStatus::Contradicted;
-                reason[e] = format!(
-                    "registration {} (weight {:.3}) between the same two components places them \
-                     {:.1}° / {:.3} apart from this one, and the strongest agreeing weight is \
-                     {:.3} (graph.max_conflict_ratio = {})",
-                    c.registration_id,
-                    c.weight,
-                    d.rotation_deg,
-                    d.translation,
-                    agreeing,
-                    cfg.max_conflict_ratio
-                );
-                if let Reg::Edge(other) = r {
-                    if vetoed[other].is_none() {
-                        vetoed[other] = Some(format!(
-                            "contradicts registration {} (weight {:.3}) between the same two \
-                             components by {:.1}° / {:.3}: an ambiguous placement \
-                             (graph.max_conflict_ratio = {})",
-                            edge.registration_id,
-                            edge.weight,
-                            d.rotation_deg,
-                            d.translation,
-                            cfg.max_conflict_ratio
-                        ));
-                    }
-                }
+    order
+}
+
+/// An edge that is not even considered at its turn, with its status and reason: a tentative
+/// edge without support, a weak one that would join two components, a loop closure between
+/// components.
+fn skipped(
+    edge: &EdgeIn,
+    support: usize,
+    weak: bool,
+    comps: &Components,
+    s: usize,
+    t: usize,
+    cfg: &GraphOptions,
+) -> Option<(EdgeStatus, String)> {
+    if edge.kind == EdgeKind::Tentative && support == 0 {
+        return Some((
+            EdgeStatus::Unconfirmed,
+            "tentative, and no consistent triangle supports it".into(),
+        ));
+    }
+    if weak && !comps.same(s, t) {
+        return Some((
+            EdgeStatus::Unconfirmed,
+            format!(
+                "tentative, and its {support} consistent triangle(s) are not independent \
+                 evidence enough to join two components (graph.tentative_join_triangles = {}, \
+                 or one with graph.tentative_join_accepted_sides = {} accepted other edges)",
+                cfg.tentative_join_triangles, cfg.tentative_join_accepted_sides
+            ),
+        ));
+    }
+    if edge.kind == EdgeKind::Closure && !comps.same(s, t) {
+        return Some((
+            EdgeStatus::Rejected,
+            "a loop closure only tightens a component, and its maps are in different \
+             components"
+                .into(),
+        ));
+    }
+    None
+}
+
+/// The strongest registration that contradicts a join (step 2 of the module docs).
+struct Conflict<'a> {
+    reg: Reg,
+    edge: &'a EdgeIn,
+    residual: Residual,
+    /// The strongest agreeing weight, the joining edge's own included.
+    agreeing: f64,
+}
+
+impl Conflict<'_> {
+    /// The refused join's reason.
+    fn reason(&self, _joining: &EdgeIn, cfg: &GraphOptions) -> String {
+        format!(
+            "registration {} (weight {:.3}) between the same two components places them \
+             {:.1}° / {:.3} apart from this one, and the strongest agreeing weight is \
+             {:.3} (graph.max_conflict_ratio = {})",
+            self.edge.registration_id,
+            self.edge.weight,
+            self.residual.rotation_deg,
+            self.residual.translation,
+            self.agreeing,
+            cfg.max_conflict_ratio
+        )
+    }
+
+    /// The veto of the contradicting edge, refused in turn when its turn comes.
+    fn veto(&self, joining: &EdgeIn, cfg: &GraphOptions) -> String {
+        format!(
+            "contradicts registration {} (weight {:.3}) between the same two components by \
+             {:.1}° / {:.3}: an ambiguous placement (graph.max_conflict_ratio = {})",
+            joining.registration_id,
+            joining.weight,
+            self.residual.rotation_deg,
+            self.residual.translation,
+            cfg.max_conflict_ratio
+        )
+    }
+}
+
+/// Step 2 of the module docs: whether the registrations between the components of `s` and
+/// `t` contradict joining them through edge `e`; the refusing conflict, or `None` to join.
+fn join_conflict<'a>(
+    comps: &Components,
+    regs: &Registrations<'a>,
+    nodes: &[NodeIn],
+    e: usize,
+    s: usize,
+    t: usize,
+    cfg: &GraphOptions,
+) -> Option<Conflict<'a>> {
+    let edge = &regs.edges[e];
+    let (cs, ct) = (comps.comp[s], comps.comp[t]);
+    let pose = &comps.pose;
+    let joined = pose[t] * edge.target_from_source * pose[s].inverse(); // root_t_from_root_s
+    let at_s = |x: &Sim3| *x * pose[s];
+    let (small, other) = if comps.source_moves(s, t) {
+        (cs, ct)
+    } else {
+        (ct, cs)
+    };
+    let mut agreeing = edge.weight;
+    let mut conflict: Option<(Reg, &'a EdgeIn, Residual)> = None;
+    for &m in &comps.members[small] {
+        for &r in &regs.incident[m] {
+            if r == Reg::Edge(e) {
                 continue;
             }
-            // Move the smaller component into the larger one's frame.
-            let (moved, keep, root_from_moved_end) = if s_in_smaller {
-                // root_t_from_s = P_t * T
-                (s, t, pose[t] * t_from_s)
-            } else {
-                // root_s_from_t = P_s * T^-1
-                (t, s, pose[s] * t_from_s.inverse())
+            let (other_reg, Some((a, b))) = regs.get(r) else {
+                continue;
             };
-            let old = comp[moved];
-            let new = comp[keep];
-            // new_root_from_m = new_root_from_moved_end * moved_end_from_old_root * P_m
-            let fix = root_from_moved_end * pose[moved].inverse();
-            let moving = std::mem::take(&mut members[old]);
-            for &m in &moving {
-                pose[m] = fix * pose[m];
-                comp[m] = new;
+            // Each registration is seen once: from its end in the smaller component.
+            let far = if a == m { b } else { a };
+            if comps.comp[far] != other {
+                continue;
             }
-            members[new].extend(moving);
-            status[e] = EdgeStatus::Tree;
-            reason[e] = format!(
-                "joined two components ({} consistent triangle(s))",
-                support[e]
-            );
-        } else {
-            let r = edge_residual(&pose, nodes, s, t, &t_from_s);
-            if cfg.agree(&r) {
-                status[e] = EdgeStatus::Loop;
-                reason[e] = if edge.kind == EdgeKind::Closure {
-                    "a loop closure that agrees with its component's poses".to_string()
-                } else {
-                    format!(
-                        "closes a consistent cycle ({} consistent triangle(s))",
-                        support[e]
-                    )
-                };
+            let b_from_a = pose[b] * other_reg.target_from_source * pose[a].inverse();
+            let implied = if comps.comp[a] == cs {
+                b_from_a
             } else {
-                status[e] = EdgeStatus::Rejected;
-                reason[e] = format!(
-                    "contradicts its component's poses by {:.2}°, translation {:.3}, log scale \
-                     {:.3} (graph.max_cycle_*: {}°, {}, {}, times graph.conflict_tolerance = {})",
-                    r.rotation_deg,
-                    r.translation,
-                    r.log_scale,
-                    cfg.max_cycle_rotation_deg,
-                    cfg.max_cycle_translation,
-                    cfg.max_cycle_log_scale,
-                    cfg.conflict_tolerance
-                );
+                b_from_a.inverse()
+            };
+            let d = residual(
+                &at_s(&implied),
+                &at_s(&joined),
+                &nodes[s].centroid,
+                nodes[s].radius,
+            );
+            if cfg.agree(&d) {
+                agreeing = agreeing.max(other_reg.weight);
+            } else if conflict.is_none_or(|(_, c, _)| other_reg.weight > c.weight) {
+                conflict = Some((r, other_reg, d));
             }
         }
     }
+    conflict
+        .filter(|(_, c, _)| c.weight > cfg.max_conflict_ratio * agreeing)
+        .map(|(reg, edge, residual)| Conflict {
+            reg,
+            edge,
+            residual,
+            agreeing,
+        })
+}
 
-    // Components, anchored at their oldest member.
+/// Step 3 of the module docs: an edge inside a component is a loop edge when it agrees with
+/// the component's poses, else rejected.
+fn cycle_verdict(
+    pose: &[Sim3],
+    nodes: &[NodeIn],
+    edge: &EdgeIn,
+    support: usize,
+    s: usize,
+    t: usize,
+    cfg: &GraphOptions,
+) -> (EdgeStatus, String) {
+    let r = edge_residual(pose, nodes, s, t, &edge.target_from_source);
+    if cfg.agree(&r) {
+        let why = if edge.kind == EdgeKind::Closure {
+            "a loop closure that agrees with its component's poses".to_string()
+        } else {
+            format!("closes a consistent cycle ({support} consistent triangle(s))")
+        };
+        return (EdgeStatus::Loop, why);
+    }
+    let why = format!(
+        "contradicts its component's poses by {:.2}°, translation {:.3}, log scale {:.3} \
+         (graph.max_cycle_*: {}°, {}, {}, times graph.conflict_tolerance = {})",
+        r.rotation_deg,
+        r.translation,
+        r.log_scale,
+        cfg.max_cycle_rotation_deg,
+        cfg.max_cycle_translation,
+        cfg.max_cycle_log_scale,
+        cfg.conflict_tolerance
+    );
+    (EdgeStatus::Rejected, why)
+}
+
+/// Every edge's status and reason (rejected as unusable until decided).
+struct Decisions {
+    status: Vec<EdgeStatus>,
+    reason: Vec<String>,
+}
+
+impl Decisions {
+    fn new(edges: usize) -> Self {
+        Self {
+            status: vec![EdgeStatus::Rejected; edges],
+            reason: vec![String::from("unusable: unknown map, invalid transform or weight"); edges],
+        }
+    }
+
+    fn set(&mut self, e: usize, status: EdgeStatus, reason: String) {
+        self.status[e] = status;
+        self.reason[e] = reason;
+    }
+}
+
+/// One output component: its anchor, its maps (oldest first) and whether it was averaged.
+type Component = (usize, Vec<usize>, bool);
+
+/// Step 4 of the module docs: each component anchored at its oldest map, and averaged (with
+/// edge switching) when it has loop edges. Components come out oldest anchor first.
+fn anchor_and_average(
+    comps: &mut Components,
+    nodes: &[NodeIn],
+    edges: &[EdgeIn],
+    ends: &[Option<(usize, usize)>],
+    decided: &mut Decisions,
+    cfg: &GraphOptions,
+) -> Vec<Component> {
     let mut components = Vec::new();
-    for (label, group) in members.iter().enumerate() {
-        let mut m = group.clone();
+    for label in 0..comps.members.len() {
+        let mut m = comps.members[label].clone();
         if m.is_empty() {
             continue;
         }
         m.sort_by_key(|&i| (nodes[i].seq, i));
         let anchor = m[0];
-        let anchor_inv = pose[anchor].inverse();
+        let anchor_inv = comps.pose[anchor].inverse();
         for &i in &m {
-            pose[i] = anchor_inv * pose[i];
+            comps.pose[i] = anchor_inv * comps.pose[i];
         }
-        pose[anchor] = Sim3::identity();
-        let has_loop = (0..edges.len()).any(|e| {
-            status[e] == EdgeStatus::Loop && ends[e].is_some_and(|(s, _)| comp[s] == label)
-        });
+        comps.pose[anchor] = Sim3::identity();
+        let in_label = |e: usize| ends[e].is_some_and(|(s, _)| comps.comp[s] == label);
+        let has_loop =
+            (0..edges.len()).any(|e| decided.status[e] == EdgeStatus::Loop && in_label(e));
         if has_loop {
-            let tree_pose = pose.clone();
-            for _ in 0..SWITCHING_ROUNDS {
-                average(&mut pose, &m, anchor, edges, &ends, &status, nodes, cfg);
-                // Edge switching: loop edges of this component the averaged poses contradict.
-                let mut switched = false;
-                for e in 0..edges.len() {
-                    let Some((s, t)) = ends[e] else { continue };
-                    if status[e] != EdgeStatus::Loop || comp[s] != label {
-                        continue;
-                    }
-                    let r = edge_residual(&pose, nodes, s, t, &edges[e].target_from_source);
-                    if !cfg.consistent(&r) {
-                        status[e] = EdgeStatus::Rejected;
-                        reason[e] = format!(
-                            "{SWITCHED_OFF}: closed a consistent cycle, but after pose-graph \
-                             averaging it disagrees with the poses by {:.2}°, translation {:.3}, \
-                             log scale {:.3} (graph.max_cycle_*: {}°, {}, {})",
-                            r.rotation_deg,
-                            r.translation,
-                            r.log_scale,
-                            cfg.max_cycle_rotation_deg,
-                            cfg.max_cycle_translation,
-                            cfg.max_cycle_log_scale
-                        );
-                        switched = true;
-                    }
-                }
-                if !switched {
-                    break;
-                }
-                for &i in &m {
-                    pose[i] = tree_pose[i];
-                }
-            }
+            let loops: Vec<usize> = (0..edges.len()).filter(|&e| in_label(e)).collect();
+            average_with_switching(
+                &mut comps.pose,
+                &m,
+                anchor,
+                &loops,
+                nodes,
+                edges,
+                ends,
+                decided,
+                cfg,
+            );
         }
         components.push((anchor, m, has_loop));
     }
     components.sort_by_key(|(a, _, _)| (nodes[*a].seq, *a));
+    components
+}
 
-    let comp_id: Vec<String> = {
-        let mut ids = vec![String::new(); n];
-        for (anchor, m, _) in &components {
-            for &i in m {
-                ids[i] = nodes[*anchor].map_id.clone();
+/// Averages one component's poses, then switches off the loop edges (among `candidates`)
+/// that the averaged poses contradict and averages again from the spanning-tree poses, at
+/// most [`SWITCHING_ROUNDS`] times.
+#[allow(clippy::too_many_arguments)]
+fn average_with_switching(
+    pose: &mut [Sim3],
+    members: &[usize],
+    anchor: usize,
+    candidates: &[usize],
+    nodes: &[NodeIn],
+    edges: &[EdgeIn],
+    ends: &[Option<(usize, usize)>],
+    decided: &mut Decisions,
+    cfg: &GraphOptions,
+) {
+    let tree_pose = pose.to_vec();
+    for _ in 0..SWITCHING_ROUNDS {
+        average(
+            pose,
+            members,
+            anchor,
+            edges,
+            ends,
+            &decided.status,
+            nodes,
+            cfg,
+        );
+        let mut switched = false;
+        for &e in candidates {
+            let Some((s, t)) = ends[e] else { continue };
+            if decided.status[e] != EdgeStatus::Loop {
+                continue;
+            }
+            let r = edge_residual(pose, nodes, s, t, &edges[e].target_from_source);
+            if !cfg.consistent(&r) {
+                let why = format!(
+                    "{SWITCHED_OFF}: closed a consistent cycle, but after pose-graph averaging \
+                     it disagrees with the poses by {:.2}°, translation {:.3}, log scale {:.3} \
+                     (graph.max_cycle_*: {}°, {}, {})",
+                    r.rotation_deg,
+                    r.translation,
+                    r.log_scale,
+                    cfg.max_cycle_rotation_deg,
+                    cfg.max_cycle_translation,
+                    cfg.max_cycle_log_scale
+                );
+                decided.set(e, EdgeStatus::Rejected, why);
+                switched = true;
             }
         }
-        ids
-    };
+        if !switched {
+            break;
+        }
+        for &i in members {
+            pose[i] = tree_pose[i];
+        }
+    }
+}
+
+/// The graph [`build`] returns, from the final poses, components and decisions.
+fn output(
+    nodes: &[NodeIn],
+    edges: &[EdgeIn],
+    ends: &[Option<(usize, usize)>],
+    pose: &[Sim3],
+    components: &[Component],
+    decided: Decisions,
+    support: &[usize],
+) -> MapGraph {
+    let mut comp_id = vec![String::new(); nodes.len()];
+    for (anchor, m, _) in components {
+        for &i in m {
+            comp_id[i] = nodes[*anchor].map_id.clone();
+        }
+    }
+    let Decisions { status, reason } = decided;
     let edges_out = edges
         .iter()
+        .zip(status.into_iter().zip(reason))
         .enumerate()
-        .map(|(e, edge)| {
-            let residual = ends[e]
-                .map(|(s, t)| edge_residual(&pose, nodes, s, t, &edge.target_from_source))
-                .unwrap_or_default();
-            EdgeOut {
-                edge: edge.clone(),
-                status: status[e],
-                residual,
-                support: support[e],
-                reason: reason[e].clone(),
-            }
+        .map(|(e, (edge, (status, reason)))| EdgeOut {
+            residual: ends[e]
+                .map(|(s, t)| edge_residual(pose, nodes, s, t, &edge.target_from_source))
+                .unwrap_or_default(),
+            edge: edge.clone(),
+            status,
+            support: support[e],
+            reason,
         })
         .collect();
     MapGraph {
@@ -712,12 +947,12 @@ pub fn build(
             .collect(),
         edges: edges_out,
         components: components
-            .into_iter()
+            .iter()
             .map(|(anchor, m, averaged)| ComponentOut {
-                id: nodes[anchor].map_id.clone(),
-                anchor_map_id: nodes[anchor].map_id.clone(),
+                id: nodes[*anchor].map_id.clone(),
+                anchor_map_id: nodes[*anchor].map_id.clone(),
                 map_ids: m.iter().map(|&i| nodes[i].map_id.clone()).collect(),
-                averaged,
+                averaged: *averaged,
             })
             .collect(),
     }
@@ -880,6 +1115,59 @@ fn average(
 mod tests {
     use super::*;
     use nalgebra::Rotation3;
+
+    /// Joining moves the smaller component into the larger one's frame, and every pose stays
+    /// consistent with the joining edges: `P_t · t_from_s = P_s`.
+    #[test]
+    fn components_join_the_smaller_into_the_larger_frame() {
+        let turn = |z: f64, x: f64| {
+            Sim3::new(
+                1.5,
+                Rotation3::from_euler_angles(0.0, 0.0, z),
+                Vector3::new(x, 1.0, 0.0),
+            )
+        };
+        let mut c = Components::new(4);
+        assert!(!c.same(0, 1));
+        let t1_from_0 = turn(0.3, 2.0);
+        c.join(0, 1, &t1_from_0);
+        assert!(c.same(0, 1) && !c.same(1, 2));
+        let t2_from_3 = turn(-0.7, -1.0);
+        c.join(3, 2, &t2_from_3);
+        // Two of two: the source side (0, 1) is the one moved (ties move the source).
+        let t3_from_1 = turn(1.1, 0.5);
+        assert!(c.source_moves(1, 3));
+        c.join(1, 3, &t3_from_1);
+        assert!((0..4).all(|i| c.same(0, i)));
+        assert_eq!(c.members.iter().filter(|m| !m.is_empty()).count(), 1);
+        for (s, t, t_from_s) in [(0, 1, t1_from_0), (3, 2, t2_from_3), (1, 3, t3_from_1)] {
+            let r = residual(&(c.pose[t] * t_from_s), &c.pose[s], &Point3::origin(), 1.0);
+            assert!(
+                r.rotation_deg < 1e-9 && r.translation < 1e-9,
+                "{s}->{t}: {r:?}"
+            );
+        }
+    }
+
+    /// Weak tentative edges come after the registrations, loop closures last; within a rank
+    /// supported edges first, then heavier, then older.
+    #[test]
+    fn the_join_order_ranks_kind_support_weight_then_age() {
+        let edge = |kind, weight| EdgeIn {
+            kind,
+            ..edge("r", "a", "b", Sim3::identity(), weight)
+        };
+        let edges = [
+            edge(EdgeKind::Closure, 0.99),
+            edge(EdgeKind::Registration, 0.5),
+            edge(EdgeKind::Tentative, 0.9),
+            edge(EdgeKind::Registration, 0.9),
+            edge(EdgeKind::Registration, 0.2),
+        ];
+        let support = [0, 0, 1, 0, 1];
+        let weak = [false, false, true, false, false];
+        assert_eq!(join_order(&edges, &support, &weak), vec![4, 3, 1, 2, 0]);
+    }
 
     fn node(id: &str, seq: i64) -> NodeIn {
         NodeIn {
