@@ -2,8 +2,8 @@
 # The final test set: pairs cut from scenes that nothing else here uses (no training, no tuning,
 # no release decision), once per cut seed, every method on the same pairs. Prints, per method
 # and mode, the mean and the range over the cut seeds of RR, IR and FMR: a method is "above"
-# another only where the gap exceeds that range. Reported, never tuned on (README, "Evaluation
-# protocol"). Needs ../shared/data/sfm.
+# another only where the gap exceeds that range. Reported, never tuned on (docs/figures.md,
+# "Evaluation protocol"). Needs ../shared/data/sfm.
 #
 #   benchmarks/final_test.sh            # SEEDS, PAIRS_PER_SCENE, METHODS, OUT from the environment
 set -euo pipefail

@@ -9,7 +9,8 @@
 # each (defaults 6 and 1 000 000; four at a time over REST, automatic merging on, so the
 # workers register them against each other), waits until no job is queued or running, then
 # waits 25 s and prints VmRSS at start, the peak (VmHWM) and after the wait.
-# Environment: PORT (default 50672).
+# Environment: PORT (default 50672), SET (extra `--set k=v` flags for both runs,
+# space-separated, e.g. the caches off to see what they hold).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 MAPS=${1:-6}
@@ -45,7 +46,9 @@ run() {
     local data="$WORK/data-$label"
     local key
     key=$("$BIN" admin --data-dir "$data" create-key rss --create-tenant)
-    "$BIN" serve --data-dir "$data" --listen "127.0.0.1:$PORT" "$@" > "$WORK/serve-$label.log" 2>&1 &
+    local extra=()
+    for kv in ${SET:-}; do extra+=(--set "$kv"); done
+    "$BIN" serve --data-dir "$data" --listen "127.0.0.1:$PORT" "$@" "${extra[@]}" > "$WORK/serve-$label.log" 2>&1 &
     PID=$!
     for _ in $(seq 100); do
         grep -q "listening on" "$WORK/serve-$label.log" && break

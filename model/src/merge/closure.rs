@@ -123,7 +123,7 @@ pub struct Closure {
 /// judged as the module docs say. Deterministic: ties go to the older maps.
 ///
 /// Rigid because the chain's scale is the better estimate: replayed over nine fleets' recorded
-/// registrations (README, "Merging"), Sim(3) ICP let more wrong closures through.
+/// registrations (docs/merging.md), Sim(3) ICP let more wrong closures through.
 pub fn close_loops(
     members: &[Member<'_>],
     joined: &dyn Fn(&str, &str) -> bool,

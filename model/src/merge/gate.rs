@@ -25,14 +25,14 @@ pub struct GateOptions {
     /// overlap, so a right pose can keep few inliers. On the six tuning fleets 3 registrations
     /// whose two directions agree (confidence 0.985) were right with 1–2 inliers and were
     /// refused at 3, the old default; replayed at 1, pair recall went from 92 to 94 of 131
-    /// pairs with no wrong-pose pair more (README, "Merging").
+    /// pairs with no wrong-pose pair more (docs/merging.md).
     pub min_inliers: u64,
     /// Minimum `inliers / correspondences`.
     pub min_inlier_ratio: f64,
     /// Minimum estimated overlap ([`estimate_overlap`], fraction of prepared source points).
     pub min_overlap: f64,
     /// Minimum two-way overlap score of the transform ([`Registration::score`]): a floor under
-    /// the confidence, which already weighs the score (README, "Merging").
+    /// the confidence, which already weighs the score (docs/merging.md).
     pub min_score: f64,
     /// A registration that fails only `min_score` and `min_confidence`, with a score of at
     /// least this and a confidence of at least `min_cycle_confidence`, is tentative: the graph
@@ -40,7 +40,7 @@ pub struct GateOptions {
     /// ([`crate::merge::graph`]). Equal to `min_score`: no tentative edges.
     pub min_cycle_score: f64,
     /// Minimum merge confidence ([`crate::merge::confidence`]: the probability that the pose is
-    /// right, from the registration's evidence), chosen for precision (README, "Merging").
+    /// right, from the registration's evidence), chosen for precision (docs/merging.md).
     pub min_confidence: f64,
     /// The confidence floor of a tentative registration (at most `min_confidence`).
     pub min_cycle_confidence: f64,
@@ -58,7 +58,7 @@ pub struct GateOptions {
     /// it, so such a registration says nothing about where the maps are. 0: off. Default
     /// 0.001: replayed over the six tuning fleets it refuses no right registration and no
     /// pair is lost; on the four fooling fleets the wrong-pose linked pairs go from 54 to
-    /// 20 and the false merges from 12 to 7 (README, "Merging").
+    /// 20 and the false merges from 12 to 7 (docs/merging.md).
     pub min_stability: f64,
 }
 

@@ -30,20 +30,20 @@ pub struct CandidateOptions {
     /// With method `hybrid`, the network runs on a candidate only when fpfh's score lies in
     /// `[min_fpfh_score, max_fpfh_score)` (default: always). A trade of recall for speed: with
     /// `[0.2, 0.6)` two validation fleets merged at a pair recall of 18 and 26 % instead of 43
-    /// and 26 %, the first 3.3× faster (README, "Merging").
+    /// and 26 %, the first 3.3× faster (docs/merging.md).
     pub screen: HybridScreen,
     /// Fleet simulation only ([`crate::merge::simulate`]; the server does not run it): a new
     /// map its pair registrations leave alone is then registered against the merged maps of
     /// up to this many components of two or more maps ([`crate::merge::component`]). Default
     /// 0: on tuning fleets t1 and t2 (hybrid, `components = 2`) 34 such registrations found no
-    /// right pose and left pair recall unchanged (README, "Merging").
+    /// right pose and left pair recall unchanged (docs/merging.md).
     pub components: usize,
     /// Register each candidate pair both ways (new map onto the stored one, and the stored one
     /// onto the new map, inverted) and keep the estimate with the higher two-way score on the
     /// pair ([`register_pair`]). Twice the registration work; on the overlapping pairs of
     /// report fleets r8 and r9 one direction alone found 11 and 15 right poses, either
     /// direction 17 and 16, and where only one was right it scored higher in all 15 such pairs
-    /// (README, "Merging").
+    /// (docs/merging.md).
     pub both_directions: bool,
     /// After each upload (the server: after the upload's last registration job), up to this
     /// many pairs of maps of the new map's component that no edge of the graph joins directly
@@ -51,7 +51,7 @@ pub struct CandidateOptions {
     /// consistent, added as loop edges ([`crate::merge::closure`]); 0: off. Replayed over
     /// order 0, 8 closures raise pair recall from 91 to 92 of 131 pairs on the tuning fleets
     /// and from 35 to 38 of 93 on report fleets r8–r10, and lower the wrong-pose pairs from 4
-    /// to 2 and from 7 to 4; 2 and 32 give the same (README, "Merging").
+    /// to 2 and from 7 to 4; 2 and 32 give the same (docs/merging.md).
     pub closures: usize,
 }
 
@@ -197,7 +197,7 @@ pub struct Verdict {
     pub tentative: bool,
     /// Hybrid with both matchers' estimates: how far apart they are ([`matcher_agreement`]).
     /// Recorded as evidence only: on fleets it did not separate right from wrong poses (both
-    /// matchers' estimates end in the same ICP, so they are not independent; README, "Merging").
+    /// matchers' estimates end in the same ICP, so they are not independent; docs/merging.md).
     pub agreement: Option<Agreement>,
 }
 

@@ -60,7 +60,7 @@ pub struct IcpOptions {
     /// distance, then half again, down to this one (each stage up to `max_iterations`), so
     /// that points outside the overlap stop pulling a converged estimate (default 0.075: one
     /// further stage; on the merge-tuning fleets' 74 overlapping pairs the median rotation error
-    /// of right registrations fell from 0.57° to 0.42°, README "Merging"). The fitness is always
+    /// of right registrations fell from 0.57° to 0.42°, docs/merging.md). The fitness is always
     /// measured at `max_correspondence_distance`.
     pub final_correspondence_distance: f64,
 }
@@ -581,7 +581,7 @@ mod tests {
     /// Partial overlap with noise: the source sees x > -0.5, the target x < 0.7. The default
     /// runs a second stage at half the distance, from where the first converged, and stays as
     /// accurate as the single stage (on these clean planes neither is biased; on real fleet maps
-    /// the second stage lowered the median rotation error, README "Merging").
+    /// the second stage lowered the median rotation error, docs/merging.md).
     #[test]
     fn shrinking_the_distance_runs_further_stages() {
         let mut rng = ChaCha8Rng::seed_from_u64(23);
