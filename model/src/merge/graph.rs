@@ -1169,6 +1169,88 @@ mod tests {
         assert_eq!(join_order(&edges, &support, &weak), vec![4, 3, 1, 2, 0]);
     }
 
+    /// A generated fleet with both traps of the module docs: place B's one map is registered
+    /// onto place A by two wrong but mutually consistent tentative edges (a fooling triangle
+    /// with one accepted side) and a third, inconsistent one; place D's map onto place C by two
+    /// accepted edges that contradict each other. Every place stays its own component, and
+    /// the maps of one place keep their true relative poses.
+    #[test]
+    fn a_fooling_triangle_and_a_contradicted_join_keep_four_places_apart() {
+        let names = ["a1", "a2", "a3", "b1", "c1", "c2", "d1"];
+        let place = [0, 0, 0, 1, 2, 2, 3];
+        let world: Vec<Sim3> = (0..names.len())
+            .map(|i| {
+                let f = i as f64;
+                Sim3::new(
+                    1.0 + 0.1 * f,
+                    Rotation3::from_euler_angles(0.3 * f, -0.2 * f, 0.7 * f),
+                    Vector3::new(f, -f, 2.0),
+                )
+            })
+            .collect();
+        let truth = |s: usize, t: usize| world[t].inverse() * world[s];
+        // As if map t stood at `wrong · world[t]`: consistent among themselves, all wrong.
+        let fooled = |wrong: Sim3, s: usize, t: usize| (wrong * world[t]).inverse() * world[s];
+        let w1 = Sim3::new(
+            1.3,
+            Rotation3::from_euler_angles(1.0, 0.5, -2.0),
+            Vector3::new(4.0, 1.0, -3.0),
+        );
+        let w2 = Sim3::new(
+            0.8,
+            Rotation3::from_euler_angles(-0.4, 1.2, 0.9),
+            Vector3::new(-2.0, 5.0, 1.0),
+        );
+        let nodes: Vec<NodeIn> = names
+            .iter()
+            .enumerate()
+            .map(|(i, n)| node(n, i as i64))
+            .collect();
+        let edges = vec![
+            edge("a12", "a1", "a2", truth(0, 1), 0.99),
+            edge("a23", "a2", "a3", truth(1, 2), 0.99),
+            edge("a13", "a1", "a3", truth(0, 2), 0.99),
+            tentative(edge("a1b", "a1", "b1", fooled(w1, 0, 3), 0.5)),
+            tentative(edge("a2b", "a2", "b1", fooled(w1, 1, 3), 0.5)),
+            tentative(edge("a3b", "a3", "b1", fooled(w2, 2, 3), 0.5)),
+            edge("c12", "c1", "c2", truth(4, 5), 0.99),
+            edge("c1d", "c1", "d1", fooled(w1, 4, 6), 0.97),
+            edge("c2d", "c2", "d1", fooled(w2, 5, 6), 0.97),
+        ];
+        let g = build(&nodes, &edges, &[], &GraphOptions::default());
+        let component = |m: &str| g.node(m).map(|n| n.component_id.clone());
+        for (i, a) in names.iter().enumerate() {
+            for (j, b) in names.iter().enumerate() {
+                assert_eq!(
+                    component(a) == component(b),
+                    place[i] == place[j],
+                    "{a} and {b}: {:#?}",
+                    g.edges
+                );
+            }
+        }
+        for (s, t) in [(0, 1), (1, 2), (0, 2), (4, 5)] {
+            let (ps, pt) = (
+                g.node(names[s]).unwrap().component_from_map,
+                g.node(names[t]).unwrap().component_from_map,
+            );
+            let r = residual(&(pt * truth(s, t)), &ps, &Point3::origin(), 1.0);
+            assert!(
+                r.rotation_deg < 1e-6 && r.translation < 1e-6,
+                "{s}->{t}: {r:?}"
+            );
+        }
+        let status = |id: &str| {
+            g.edges
+                .iter()
+                .find(|e| e.edge.registration_id == id)
+                .map(|e| e.status)
+        };
+        assert_eq!(status("a1b"), Some(EdgeStatus::Unconfirmed));
+        assert_eq!(status("c1d"), Some(EdgeStatus::Contradicted));
+        assert_eq!(status("c2d"), Some(EdgeStatus::Contradicted));
+    }
+
     fn node(id: &str, seq: i64) -> NodeIn {
         NodeIn {
             map_id: id.into(),

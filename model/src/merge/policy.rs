@@ -373,6 +373,49 @@ mod tests {
         );
     }
 
+    /// The verdict carries the gate's rejections: a registration below the confidence floor
+    /// is refused (tentative above the cycle floors), one whose overlap leaves the pose free
+    /// is refused outright, a confident and stable one is accepted.
+    #[test]
+    fn the_verdict_keeps_the_gates_rejections() {
+        let gate = GateOptions::default();
+        let good = Evidence {
+            score: 0.8,
+            tight_score: 0.7,
+            normal_agreement: 0.95,
+            residual: 0.2,
+            violation: 0.0,
+            inliers: 50,
+            inlier_ratio: 0.3,
+            fitness: 0.8,
+            direction_disagreement: Some(0.1),
+            ambiguity: 0.2,
+            stability: Some(0.05),
+        };
+        let t = Sim3::identity();
+        let accepted = verdict(&t, good, 0.99, 0.6, None, &gate);
+        assert!(
+            accepted.rejections.is_empty() && !accepted.tentative,
+            "{accepted:?}"
+        );
+        let doubtful = verdict(&t, good, 0.5, 0.6, None, &gate);
+        assert_eq!(doubtful.rejections.len(), 1, "{doubtful:?}");
+        assert!(doubtful.tentative);
+        let flat = Evidence {
+            stability: Some(1e-6),
+            ..good
+        };
+        let refused = verdict(&t, flat, 0.99, 0.6, None, &gate);
+        assert!(
+            refused
+                .rejections
+                .iter()
+                .any(|r| r.to_string().contains("merge.min_stability")),
+            "{refused:?}"
+        );
+        assert!(!refused.tentative);
+    }
+
     #[test]
     fn edge_weights_are_positive() {
         assert_eq!(edge_weight(0.5), 0.5);
