@@ -22,6 +22,15 @@ else
     echo "skipped: model/train/tests/test_network.py (17 tests; needs PyTorch and numpy)"
 fi
 cargo test --workspace "$@"
+# The real-data tests, on the COLMAP models beside the checkout (../shared/data/sfm, or
+# $COLABSFM_SFM_DATA) when they are there; without them, skipped and said so.
+sfm=${COLABSFM_SFM_DATA:-../shared/data/sfm}
+if [ -d "$sfm" ]; then
+    echo "== real data: $sfm"
+    COLABSFM_SFM_DATA=$(cd "$sfm" && pwd) cargo test --workspace --test formats_real_data "$@" -- --ignored
+else
+    echo "skipped: model/tests/formats_real_data.rs (no $sfm; set COLABSFM_SFM_DATA)"
+fi
 # The store's tests and the whole end-to-end suite again, on PostgreSQL (the server at
 # 127.0.0.1:5432, else a throwaway cluster: scripts/postgres-for-tests.sh), each test in a
 # database of its own.

@@ -1,9 +1,9 @@
 //! The real COLMAP models under `../shared/data/sfm` beside the checkout, or `$COLABSFM_SFM_DATA`:
 //! counts against each model's stats.json, then text and binary round trips.
 //!
-//! Needs that data, which CI does not have, so the test is ignored by default (counted as
-//! ignored, never as passed). Run it with
-//! `cargo test -p colabsfm-model --test formats_real_data -- --ignored --nocapture`.
+//! Needs that data, so the test is ignored by default (counted as ignored, never as passed);
+//! `scripts/test.sh` (and so CI) runs it when the folder is there and says it skipped it when
+//! not. By hand: `cargo test --workspace --test formats_real_data -- --ignored --nocapture`.
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -13,6 +13,38 @@ use model::sfm::formats::{colmap, load_cloud};
 /// `../shared/data/sfm` relative to the repository root.
 const DATA: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared/data/sfm");
 
+/// The record ids of a COLMAP `images.bin` or `points3D.bin` in file order (`None` when the
+/// layout does not parse): the reader keeps records by id, so only a file written in ascending
+/// id order can be reproduced byte for byte.
+fn ids_in_file_order(data: &[u8], images: bool) -> Option<Vec<u64>> {
+    let mut at = 0usize;
+    let mut take = |n: usize| -> Option<&[u8]> {
+        let out = data.get(at..at + n)?;
+        at += n;
+        Some(out)
+    };
+    let u64_at = |b: &[u8]| u64::from_le_bytes(b.try_into().unwrap_or([0; 8]));
+    let count = u64_at(take(8)?);
+    let mut ids = Vec::new();
+    for _ in 0..count {
+        if images {
+            let id = u32::from_le_bytes(take(4)?.try_into().ok()?) as u64;
+            take(7 * 8 + 4)?;
+            while take(1)?[0] != 0 {}
+            let points = u64_at(take(8)?) as usize;
+            take(points.checked_mul(24)?)?;
+            ids.push(id);
+        } else {
+            let id = u64_at(take(8)?);
+            take(3 * 8 + 3 + 8)?;
+            let track = u64_at(take(8)?) as usize;
+            take(track.checked_mul(8)?)?;
+            ids.push(id);
+        }
+    }
+    Some(ids)
+}
+
 fn stat_usize(stats: &serde_json::Value, key: &str) -> usize {
     stats[key]
         .as_u64()
@@ -20,7 +52,7 @@ fn stat_usize(stats: &serde_json::Value, key: &str) -> usize {
 }
 
 #[test]
-#[ignore = "needs ../shared/data/sfm or $COLABSFM_SFM_DATA; run: cargo test -p colabsfm-model --test formats_real_data -- --ignored"]
+#[ignore = "needs ../shared/data/sfm or $COLABSFM_SFM_DATA; scripts/test.sh runs it when present"]
 fn real_models_read_and_round_trip() {
     let root = std::env::var("COLABSFM_SFM_DATA").unwrap_or_else(|_| DATA.to_string());
     let root = Path::new(&root);
@@ -102,10 +134,29 @@ fn real_models_read_and_round_trip() {
         // A binary model's files are reproduced byte for byte (a text model has none).
         let binary = dir.join(colmap::CAMERAS_BIN).is_file();
         let read = |f: &str| std::fs::read(dir.join(f)).expect("read");
-        let same_bytes = binary
-            && bin.cameras == read(colmap::CAMERAS_BIN)
-            && bin.images == read(colmap::IMAGES_BIN)
-            && bin.points3d == read(colmap::POINTS3D_BIN);
+        // The first file that differs, with its sizes and the first differing offset.
+        let differs = binary
+            .then(|| {
+                [
+                    (colmap::CAMERAS_BIN, &bin.cameras),
+                    (colmap::IMAGES_BIN, &bin.images),
+                    (colmap::POINTS3D_BIN, &bin.points3d),
+                ]
+                .into_iter()
+                .find_map(|(file, ours)| {
+                    let theirs = read(file);
+                    (*ours != theirs).then(|| {
+                        let at = ours.iter().zip(&theirs).position(|(a, b)| a != b);
+                        format!(
+                            "{file}: ours {} bytes, theirs {}, first difference at {at:?}",
+                            ours.len(),
+                            theirs.len()
+                        )
+                    })
+                })
+            })
+            .flatten();
+        let same_bytes = binary && differs.is_none();
         let from_bin =
             colmap::read_binary_bytes(&bin.cameras, &bin.images, &bin.points3d).expect("re-read");
         assert!(from_bin == rec, "{name}: binary round trip differs");
@@ -130,10 +181,20 @@ fn real_models_read_and_round_trip() {
             rec.images.len(),
             rec.points.len()
         );
-        if binary {
+        let ascending = |file: &str, images: bool| {
+            ids_in_file_order(&read(file), images)
+                .is_some_and(|ids| ids.windows(2).all(|w| w[0] < w[1]))
+        };
+        let in_id_order =
+            binary && ascending(colmap::IMAGES_BIN, true) && ascending(colmap::POINTS3D_BIN, false);
+        if binary && !in_id_order {
+            println!("{name}: records not in id order in the original files: bytes not compared");
+        }
+        if in_id_order {
             assert!(
                 same_bytes,
-                "{name}: our binary encoding differs from the original files"
+                "{name}: our binary encoding differs from the original files ({})",
+                differs.unwrap_or_default()
             );
         }
         checked += 1;

@@ -5,8 +5,9 @@
 //! "same" point differs between two maps), each moved into its own random SE(3) or Sim(3)
 //! frame. Each method must register most pairs within the registration-recall tolerances
 //! (rotation < 5°, translation < 0.05 in the target's normalised units at the source centroid,
-//! [`model::eval::metrics::PairMetrics::registration_recalled`]), and the learned matcher's
-//! correspondences must be right far more often than chance.
+//! [`model::eval::metrics::PairMetrics::registration_recalled`]), and each matcher's own
+//! correspondences, before RANSAC and ICP, must have an inlier ratio and a feature-matching
+//! recall that a broken matcher cannot reach.
 //!
 //! The bundled network is loaded from `model/weights/`; a missing ONNX Runtime library fails
 //! these tests (`scripts/test.sh` fetches it).
@@ -125,6 +126,28 @@ fn mean_ir(o: &Outcome) -> f64 {
     o.metrics.iter().map(|m| m.inlier_ratio).sum::<f64>() / o.metrics.len() as f64
 }
 
+/// Feature-matching recall: the fraction of pairs whose inlier ratio exceeds
+/// [`metrics::FMR_THRESHOLD`] (5 %).
+fn fmr(o: &Outcome) -> f64 {
+    let matched = o
+        .metrics
+        .iter()
+        .filter(|m| m.inlier_ratio > metrics::FMR_THRESHOLD)
+        .count();
+    matched as f64 / o.metrics.len() as f64
+}
+
+/// The matcher's own correspondences, before RANSAC and ICP (which recover a pose from a few
+/// right ones): their mean inlier ratio and FMR against ground truth must clear floors set
+/// well below what the matcher reaches here and well above what a broken one does.
+fn assert_correspondences(o: &Outcome, name: &str, min_ir: f64, min_fmr: f64) {
+    let (ir, fmr) = (mean_ir(o), fmr(o));
+    assert!(
+        ir >= min_ir && fmr >= min_fmr,
+        "{name}: mean inlier ratio {ir:.3} (floor {min_ir}), FMR {fmr:.3} (floor {min_fmr})"
+    );
+}
+
 #[test]
 fn the_pair_set_has_both_modes() {
     let p = pairs();
@@ -140,6 +163,8 @@ fn fpfh_registers_noisy_partial_maps() {
     let n = o.metrics.len();
     assert!(recalled(&o) * 4 >= n * 3, "fpfh: {} of {n}", recalled(&o));
     assert!(o.matchers.iter().all(|m| *m == MatcherKind::Fpfh));
+    // Here: mean IR 0.33, FMR 0.75; correspondences with permuted targets: IR ≈ 0.
+    assert_correspondences(&o, "fpfh", 0.15, 0.6);
 }
 
 #[test]
@@ -152,9 +177,9 @@ fn network_registers_noisy_partial_maps() {
         recalled(&o)
     );
     assert!(o.matchers.iter().all(|m| *m == MatcherKind::Network));
-    // Shuffled or otherwise wrong correspondences have an inlier ratio near 0.
-    let ir = mean_ir(&o);
-    assert!(ir > 0.05, "network mean inlier ratio {ir:.3}");
+    // Here: mean IR 0.12, FMR 0.88. Permuted target indices give IR ≈ 0, zeroed coarse
+    // scores 0.032: both far below the floors, though RANSAC and ICP still register them.
+    assert_correspondences(&o, "network", 0.08, 0.6);
 }
 
 #[test]
