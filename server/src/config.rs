@@ -359,6 +359,11 @@ pub struct NetworkConfig {
     pub threads: usize,
     /// Encoded clouds cached per worker (a map registered again skips its encoder).
     pub encoder_cache: usize,
+    /// ONNX Runtime's CPU memory arena: on, the memory of the largest inference stays with the
+    /// process for the next one (faster); off, it goes back to the system when freed (the
+    /// resident set falls after load, the network's matching takes about 1.4× as long;
+    /// `colabsfm speed`, `benchmarks/idle_rss.sh`).
+    pub memory_arena: bool,
 }
 
 impl Default for NetworkConfig {
@@ -367,6 +372,7 @@ impl Default for NetworkConfig {
             model: "bundled".into(),
             threads: 1,
             encoder_cache: model::registration::network::DEFAULT_ENCODER_CACHE,
+            memory_arena: true,
         }
     }
 }
@@ -378,6 +384,7 @@ impl NetworkConfig {
             source: crate::network::ModelSource::parse(&self.model),
             threads: self.threads.max(1),
             encoder_cache: self.encoder_cache,
+            memory_arena: self.memory_arena,
         }
     }
 }

@@ -62,6 +62,8 @@ pub struct NetworkSettings {
     pub threads: usize,
     /// Encoded clouds kept per matcher.
     pub encoder_cache: usize,
+    /// ONNX Runtime's CPU memory arena (`network.memory_arena`).
+    pub memory_arena: bool,
 }
 
 /// Loads the network matcher (`Ok(None)` for [`ModelSource::None`]).
@@ -71,6 +73,7 @@ pub fn load_matcher(s: &NetworkSettings) -> Result<Option<NetworkMatcher>, Netwo
         ModelSource::Bundled => bundled_manifest()?,
         ModelSource::File(p) => Manifest::load(p)?,
     };
+    model::registration::network::runtime::set_memory_arena(s.memory_arena);
     let model = NetworkModel::from_manifest(manifest, s.threads)?;
     Ok(Some(
         NetworkMatcher::from_model(model).with_cache_capacity(s.encoder_cache),
@@ -153,6 +156,7 @@ mod tests {
             source: ModelSource::File("/nonexistent/m.json".into()),
             threads: 1,
             encoder_cache: 4,
+            memory_arena: true,
         });
         assert_eq!(r.available(), vec![ResolvedMethod::Fpfh]);
         assert_eq!(r.resolve(Method::Auto).unwrap(), ResolvedMethod::Fpfh);
@@ -166,6 +170,7 @@ mod tests {
             source: ModelSource::Bundled,
             threads: 1,
             encoder_cache: 4,
+            memory_arena: true,
         };
         let r = registrar_for(&settings, Method::Fpfh);
         assert!(r.network().is_none());

@@ -140,6 +140,7 @@ impl NetworkArgs {
             source: network::ModelSource::parse(&self.model),
             threads: threads.max(1),
             encoder_cache,
+            memory_arena: true,
         }
     }
 }

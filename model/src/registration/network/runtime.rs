@@ -116,6 +116,21 @@ pub fn environment(threads: usize) -> Result<&'static Environment, NetworkError>
     }
 }
 
+/// Whether sessions opened from now on use ONNX Runtime's CPU memory arena
+/// ([`set_memory_arena`]; default on).
+static MEMORY_ARENA: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
+
+/// Sets whether the sessions opened after this call keep ONNX Runtime's CPU memory arena: with
+/// it, the memory of the largest inference stays reserved by the process for the next one;
+/// without it, buffers come from the system allocator and go back when freed.
+pub fn set_memory_arena(enabled: bool) {
+    MEMORY_ARENA.store(enabled, std::sync::atomic::Ordering::Relaxed);
+}
+
+fn memory_arena() -> bool {
+    MEMORY_ARENA.load(std::sync::atomic::Ordering::Relaxed)
+}
+
 fn ort_err(what: &str) -> impl Fn(ort::Error) -> NetworkError + '_ {
     move |e| NetworkError::Runtime(format!("{what}: {e}"))
 }
@@ -132,7 +147,13 @@ fn open(
     let env = environment(threads)?;
     let bytes = manifest.read_graph(graph)?;
     // The session runs on the environment's global thread pool (see [`environment`]).
-    let mut builder = Session::builder(env).map_err(ort_err(graph))?;
+    let builder = Session::builder(env).map_err(ort_err(graph))?;
+    let cpu = ort::ep::CPU::default()
+        .with_arena_allocator(memory_arena())
+        .build();
+    let mut builder = builder
+        .with_execution_providers([cpu])
+        .map_err(|e| NetworkError::Runtime(format!("{graph}: {e}")))?;
     let session = builder.commit_from_memory(&bytes).map_err(ort_err(graph))?;
     for (kind, want, have) in [
         ("input", inputs, session.inputs()),
