@@ -320,6 +320,42 @@ mod tests {
         assert!(e.stability.is_some_and(|v| v > 0.02), "{e:?}");
     }
 
+    /// The registration's own figures are carried into its evidence as they are.
+    #[test]
+    fn the_registrations_figures_are_kept() {
+        let a = room();
+        let mut reg = registration(Sim3::identity());
+        reg.score = 0.61;
+        reg.inliers = 37;
+        reg.inlier_ratio = 0.23;
+        reg.fitness = 0.77;
+        reg.ambiguity = 0.42;
+        let e = Evidence::measure(&reg, &a, &a);
+        assert_eq!(
+            (e.score, e.inliers, e.inlier_ratio, e.fitness, e.ambiguity),
+            (0.61, 37, 0.23, 0.77, 0.42)
+        );
+    }
+
+    /// The room corner's stability, pinned: the smallest over the largest eigenvalue, as the
+    /// doc comment defines it (a change of the formula shows here first).
+    #[test]
+    fn the_room_corners_stability_is_pinned() {
+        let a = room();
+        let corner: Vec<_> = a
+            .cloud
+            .points()
+            .iter()
+            .copied()
+            .zip(a.cloud.normals().unwrap().iter().copied())
+            .collect();
+        let s = stability(&corner);
+        assert!((s - PINNED_ROOM_STABILITY).abs() < 1e-6, "{s}");
+    }
+
+    /// Measured on this configuration when the figure was introduced.
+    const PINNED_ROOM_STABILITY: f64 = 0.183_420_495;
+
     #[test]
     fn an_invalid_transform_has_no_overlap() {
         let a = room();
