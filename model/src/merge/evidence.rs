@@ -267,7 +267,7 @@ mod tests {
         let a = room();
         let right = Evidence::measure(&registration(Sim3::identity()), &a, &a);
         assert!(right.tight_score > 0.95, "{right:?}");
-        assert!(right.normal_agreement > 0.95, "{right:?}");
+        assert_eq!(right.normal_agreement, 1.0, "{right:?}");
         assert!(right.residual < 0.05, "{right:?}");
         // Mirrored through the floor: the floor coincides but is seen from below.
         let flip = Sim3::new(

@@ -676,6 +676,180 @@ mod tests {
         assert!(gated(&r, 0.99, 0.5, &strict).is_empty());
     }
 
+    /// Every floor is inclusive: a figure exactly at its floor passes, and a scale exactly at
+    /// either end of the range too (values at the boundary are where `<` and `<=` differ).
+    #[test]
+    fn a_figure_at_its_floor_passes() {
+        let gate = GateOptions {
+            min_inliers: 10,
+            min_inlier_ratio: 0.25,
+            min_score: 0.5,
+            min_cycle_score: 0.4,
+            min_confidence: 0.9,
+            min_overlap: 0.3,
+            max_scale_ratio: 4.0,
+            ..GateOptions::default()
+        };
+        let at = reg(10, 0.25, 0.5, Sim3::identity());
+        assert!(gated(&at, 0.9, 0.3, &gate).is_empty());
+        for scale in [4.0, 0.25, 0.5, 2.0] {
+            let r = reg(10, 0.25, 0.5, Sim3::from_scale(scale));
+            assert!(gated(&r, 0.9, 0.3, &gate).is_empty(), "scale {scale}");
+        }
+        for scale in [4.01, 0.249] {
+            let r = reg(10, 0.25, 0.5, Sim3::from_scale(scale));
+            assert_eq!(gated(&r, 0.9, 0.3, &gate).len(), 1, "scale {scale}");
+        }
+        let stable_at = Evidence {
+            stability: Some(0.001),
+            score: 0.5,
+            inliers: 10,
+            inlier_ratio: 0.25,
+            ..Evidence::none()
+        };
+        let with_floor = GateOptions {
+            min_stability: 0.001,
+            ..gate.clone()
+        };
+        let t = Sim3::identity();
+        assert!(quality_gate(&t, &stable_at, 0.9, 0.3, &with_floor).is_empty());
+    }
+
+    /// Options out of range are refused, each naming its key; the defaults and the edges of
+    /// every range are accepted.
+    #[test]
+    fn gate_options_out_of_range_are_refused_by_key() {
+        assert_eq!(GateOptions::default().validate(), Ok(()));
+        let edges = GateOptions {
+            max_ambiguity: 1.0,
+            min_confidence: 1.0,
+            min_cycle_confidence: 1.0,
+            min_score: 0.5,
+            min_cycle_score: 0.5,
+            max_scale_ratio: 1.0,
+            min_inlier_ratio: 0.0,
+            min_overlap: 0.0,
+            min_stability: 0.0,
+            overlap_radius_spacings: 0.0,
+            ..GateOptions::default()
+        };
+        assert_eq!(edges.validate(), Ok(()));
+        let d = GateOptions::default;
+        for (bad, key) in [
+            (
+                GateOptions {
+                    max_ambiguity: 0.0,
+                    ..d()
+                },
+                "merge.max_ambiguity",
+            ),
+            (
+                GateOptions {
+                    max_ambiguity: 1.5,
+                    ..d()
+                },
+                "merge.max_ambiguity",
+            ),
+            (
+                GateOptions {
+                    max_ambiguity: f64::NAN,
+                    ..d()
+                },
+                "merge.max_ambiguity",
+            ),
+            (
+                GateOptions {
+                    min_confidence: 1.1,
+                    ..d()
+                },
+                "merge.min_confidence",
+            ),
+            (
+                GateOptions {
+                    min_confidence: -0.1,
+                    min_cycle_confidence: -0.2,
+                    ..d()
+                },
+                "merge.min_confidence",
+            ),
+            (
+                GateOptions {
+                    min_cycle_confidence: -0.1,
+                    ..d()
+                },
+                "merge.min_cycle_confidence",
+            ),
+            (
+                GateOptions {
+                    min_cycle_confidence: 0.99,
+                    min_confidence: 0.9,
+                    ..d()
+                },
+                "must not exceed merge.min_confidence",
+            ),
+            (
+                GateOptions {
+                    min_cycle_score: 0.5,
+                    min_score: 0.3,
+                    ..d()
+                },
+                "must not exceed merge.min_score",
+            ),
+            (
+                GateOptions {
+                    max_scale_ratio: 0.9,
+                    ..d()
+                },
+                "merge.max_scale_ratio",
+            ),
+            (
+                GateOptions {
+                    max_scale_ratio: f64::NAN,
+                    ..d()
+                },
+                "merge.max_scale_ratio",
+            ),
+            (
+                GateOptions {
+                    min_inlier_ratio: -0.1,
+                    ..d()
+                },
+                "merge.min_inlier_ratio",
+            ),
+            (
+                GateOptions {
+                    min_overlap: f64::INFINITY,
+                    ..d()
+                },
+                "merge.min_overlap",
+            ),
+            (
+                GateOptions {
+                    min_score: f64::NAN,
+                    ..d()
+                },
+                "merge.min_score",
+            ),
+            (
+                GateOptions {
+                    min_stability: -1.0,
+                    ..d()
+                },
+                "merge.min_stability",
+            ),
+            (
+                GateOptions {
+                    overlap_radius_spacings: -3.0,
+                    ..d()
+                },
+                "merge.overlap_radius_spacings",
+            ),
+        ] {
+            let e = bad.validate().expect_err(key);
+            assert!(e.contains(key), "{key}: {e}");
+        }
+    }
+
     #[test]
     fn quality_gate_names_every_failed_check() {
         let gate = GateOptions {
