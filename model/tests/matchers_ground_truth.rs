@@ -62,7 +62,8 @@ fn registrar(method: Method) -> Registrar {
 /// Outcome of one method over every pair.
 struct Outcome {
     metrics: Vec<PairMetrics>,
-    matchers: Vec<MatcherKind>,
+    /// The matcher whose estimate was kept, per pair (`None`: no transform).
+    matchers: Vec<Option<MatcherKind>>,
 }
 
 fn run(method: Method) -> Outcome {
@@ -91,7 +92,7 @@ fn run(method: Method) -> Outcome {
                     metrics::IR_TAU,
                 );
                 let (centroid, unit) = error_frame(&d.source, &d.target);
-                out.matchers.push(d.registration.method);
+                out.matchers.push(Some(d.registration.method));
                 PairMetrics::new(
                     Some(&d.registration.target_from_source),
                     gt,
@@ -103,6 +104,7 @@ fn run(method: Method) -> Outcome {
             }
             Err(e) => {
                 eprintln!("{}: {method} found no transform: {e}", pair.name);
+                out.matchers.push(None);
                 PairMetrics::failed(0.0, 0)
             }
         };
@@ -162,7 +164,7 @@ fn fpfh_registers_noisy_partial_maps() {
     let o = run(Method::Fpfh);
     let n = o.metrics.len();
     assert!(recalled(&o) * 4 >= n * 3, "fpfh: {} of {n}", recalled(&o));
-    assert!(o.matchers.iter().all(|m| *m == MatcherKind::Fpfh));
+    assert!(o.matchers.iter().flatten().all(|m| *m == MatcherKind::Fpfh));
     // Here: mean IR 0.33, FMR 0.75; correspondences with permuted targets: IR ≈ 0.
     assert_correspondences(&o, "fpfh", 0.15, 0.6);
 }
@@ -176,7 +178,11 @@ fn network_registers_noisy_partial_maps() {
         "network: {} of {n}",
         recalled(&o)
     );
-    assert!(o.matchers.iter().all(|m| *m == MatcherKind::Network));
+    assert!(o
+        .matchers
+        .iter()
+        .flatten()
+        .all(|m| *m == MatcherKind::Network));
     // Here: mean IR 0.12, FMR 0.88. Permuted target indices give IR ≈ 0, zeroed coarse
     // scores 0.032: both far below the floors, though RANSAC and ICP still register them.
     assert_correspondences(&o, "network", 0.08, 0.6);
@@ -187,4 +193,35 @@ fn hybrid_registers_noisy_partial_maps() {
     let o = run(Method::Hybrid);
     let n = o.metrics.len();
     assert!(recalled(&o) * 4 >= n * 3, "hybrid: {} of {n}", recalled(&o));
+}
+
+/// Where fpfh alone and the network alone disagree on a pair (one within the recall
+/// tolerances, the other not), the hybrid keeps the right one's estimate: its choice by the
+/// clouds' overlap is what makes it better than either matcher. Here fpfh turns both
+/// `traj_000` pairs by 180° and the network registers them.
+#[test]
+fn the_hybrid_keeps_the_matcher_that_is_right_where_they_differ() {
+    let (fpfh, network, hybrid) = (run(Method::Fpfh), run(Method::Network), run(Method::Hybrid));
+    let mut differing = 0;
+    for (i, pair) in pairs().iter().enumerate() {
+        let (f, n) = (
+            fpfh.metrics[i].registration_recalled(),
+            network.metrics[i].registration_recalled(),
+        );
+        if f == n {
+            continue;
+        }
+        differing += 1;
+        let right = if n {
+            MatcherKind::Network
+        } else {
+            MatcherKind::Fpfh
+        };
+        assert_eq!(hybrid.matchers[i], Some(right), "{}", pair.name);
+        assert!(hybrid.metrics[i].registration_recalled(), "{}", pair.name);
+    }
+    assert!(
+        differing >= 2,
+        "only {differing} pairs tell the matchers apart"
+    );
 }

@@ -241,6 +241,16 @@ mod tests {
         prepare(&cloud, &PrepareOptions::default()).unwrap()
     }
 
+    /// The prepared room's points with their normals, as [`stability`] takes them.
+    fn surface(p: &Prepared) -> Vec<(Point3<f64>, Vector3<f64>)> {
+        p.cloud
+            .points()
+            .iter()
+            .copied()
+            .zip(p.cloud.normals().unwrap().iter().copied())
+            .collect()
+    }
+
     fn registration(t: Sim3) -> Registration {
         Registration {
             target_from_source: t,
@@ -291,13 +301,7 @@ mod tests {
             .collect();
         assert!(stability(&plane) < 1e-9, "{}", stability(&plane));
         let a = room();
-        let corner: Vec<_> = a
-            .cloud
-            .points()
-            .iter()
-            .copied()
-            .zip(a.cloud.normals().unwrap().iter().copied())
-            .collect();
+        let corner = surface(&a);
         let s = stability(&corner);
         assert!(s > 0.02, "room corner stability {s}");
         // The same in any frame and at any scale.
@@ -342,13 +346,7 @@ mod tests {
     #[test]
     fn the_room_corners_stability_is_pinned() {
         let a = room();
-        let corner: Vec<_> = a
-            .cloud
-            .points()
-            .iter()
-            .copied()
-            .zip(a.cloud.normals().unwrap().iter().copied())
-            .collect();
+        let corner = surface(&a);
         let s = stability(&corner);
         assert!((s - PINNED_ROOM_STABILITY).abs() < 1e-6, "{s}");
     }
