@@ -324,6 +324,32 @@ mod tests {
         assert!(e.stability.is_some_and(|v| v > 0.02), "{e:?}");
     }
 
+    /// Two parallel planes 0.05 normalised units apart, seen from the same side: every
+    /// partner is 0.05 away (a residual of half the partner radius), every normal agrees, and a
+    /// plane pins no pose (stability 0).
+    #[test]
+    fn the_residual_is_the_partner_distance_over_the_radius() {
+        let normalised = |z: f64| {
+            let pts: Vec<Point3<f64>> = (0..400)
+                .map(|i| Point3::new((i % 20) as f64 * 0.02, (i / 20) as f64 * 0.02, z))
+                .collect();
+            let vps = vec![Point3::new(0.2, 0.2, 1.0); pts.len()];
+            let normals = vec![Vector3::z(); pts.len()];
+            let cloud = PointCloud::new(pts, vps, Some(normals)).unwrap();
+            let index = crate::geometry::spatial::KdIndex::new(cloud.points());
+            Normalised {
+                cloud,
+                normalised_from_map: Sim3::identity(),
+                index,
+            }
+        };
+        let (source, target) = (normalised(0.05), normalised(0.0));
+        let a = surface_agreement(&source, &target, &Sim3::identity());
+        assert!((a.residual - 0.5).abs() < 1e-9, "residual {}", a.residual);
+        assert_eq!(a.normal_agreement, 1.0);
+        assert!(a.stability < 1e-9, "stability {}", a.stability);
+    }
+
     /// The registration's own figures are carried into its evidence as they are.
     #[test]
     fn the_registrations_figures_are_kept() {
