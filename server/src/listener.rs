@@ -300,30 +300,6 @@ fn refuse_head<B>(req: &hyper::Request<B>, limits: &ConnectionLimits) -> Option<
     None
 }
 
-/// Plain gRPC (`application/grpc`, not gRPC-Web) over HTTP/1.1: 400 in the problem shape
-/// saying that gRPC needs HTTP/2 (tonic-web's own answer is an empty 400). Called by the
-/// request middleware, so such requests are counted like any other.
-pub fn grpc_over_http1<B>(req: &hyper::Request<B>) -> Option<Response> {
-    let grpc = req
-        .headers()
-        .get(axum::http::header::CONTENT_TYPE)
-        .and_then(|v| v.to_str().ok())
-        .is_some_and(|v| {
-            v.starts_with("application/grpc") && !v.starts_with("application/grpc-web")
-        });
-    (grpc && req.version() < axum::http::Version::HTTP_2).then(|| {
-        crate::error::problem_response(
-            axum::http::StatusCode::BAD_REQUEST,
-            "grpc_needs_http2",
-            &format!(
-                "gRPC needs HTTP/2 (this request is {:?}); over HTTP/1.1 use gRPC-Web \
-                 (application/grpc-web) or the REST routes",
-                req.version()
-            ),
-        )
-    })
-}
-
 /// One connection: hyper's, with the idle watchdog and the drain signal.
 async fn serve_one(
     builder: auto::Builder<TokioExecutor>,

@@ -105,6 +105,29 @@ fn is_grpc(headers: &axum::http::HeaderMap) -> bool {
         .is_some_and(|v| v.starts_with("application/grpc"))
 }
 
+/// Plain gRPC (`application/grpc`, not gRPC-Web) over HTTP/1.1: 400 in the problem shape
+/// saying that gRPC needs HTTP/2 (tonic-web's own answer is an empty 400). Answered by
+/// [`track`], so such requests are counted like any other.
+fn grpc_over_http1(req: &Request) -> Option<Response> {
+    let web = req
+        .headers()
+        .get(axum::http::header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| v.starts_with("application/grpc-web"));
+    let plain = is_grpc(req.headers()) && !web;
+    (plain && req.version() < axum::http::Version::HTTP_2).then(|| {
+        crate::error::problem_response(
+            axum::http::StatusCode::BAD_REQUEST,
+            "grpc_needs_http2",
+            &format!(
+                "gRPC needs HTTP/2 (this request is {:?}); over HTTP/1.1 use gRPC-Web \
+                 (application/grpc-web) or the REST routes",
+                req.version()
+            ),
+        )
+    })
+}
+
 /// A path no route serves: gRPC callers get UNIMPLEMENTED (`grpc-status: 12`, as tonic answers
 /// an unknown method), everyone else the JSON 404 of every other error.
 async fn no_route(req: Request) -> Response {
@@ -143,7 +166,7 @@ async fn track(
 ) -> Response {
     let started = Instant::now();
     // Plain gRPC over HTTP/1.1 is refused here, and counted as the HTTP 400 it is.
-    let refusal = listener::grpc_over_http1(&req);
+    let refusal = grpc_over_http1(&req);
     let grpc = is_grpc(req.headers()) && refusal.is_none();
     // gRPC: a served method's path; REST: the route pattern. Anything else is "unmatched", so
     // clients cannot add labels (or quotes) to the metrics.
@@ -311,8 +334,8 @@ pub async fn run(args: ServeArgs) -> anyhow::Result<()> {
         .layer(tonic_web::GrpcWebLayer::new())
         .layer(tower::util::option_layer(rest::grpc_web_cors(&config.http)))
         .layer(axum::middleware::from_fn_with_state(
-            app.clone(),
-            rest::refuse_grpc_web_preflight,
+            (app.clone(), true),
+            rest::refuse_preflight,
         ))
         .layer(axum::middleware::from_fn_with_state(
             app.clone(),

@@ -435,7 +435,7 @@ pub fn build(
         } else if !comps.same(s, t) {
             match join_conflict(&comps, &regs, nodes, e, s, t, cfg) {
                 Some(conflict) => {
-                    decided.set(e, EdgeStatus::Contradicted, conflict.reason(&edges[e], cfg));
+                    decided.set(e, EdgeStatus::Contradicted, conflict.reason(cfg));
                     if let Reg::Edge(other) = conflict.reg {
                         if vetoed[other].is_none() {
                             vetoed[other] = Some(conflict.veto(&edges[e], cfg));
@@ -648,7 +648,7 @@ struct Conflict<'a> {
 
 impl Conflict<'_> {
     /// The refused join's reason.
-    fn reason(&self, _joining: &EdgeIn, cfg: &GraphOptions) -> String {
+    fn reason(&self, cfg: &GraphOptions) -> String {
         format!(
             "registration {} (weight {:.3}) between the same two components places them \
              {:.1}° / {:.3} apart from this one, and the strongest agreeing weight is \
@@ -825,12 +825,12 @@ fn anchor_and_average(
         let has_loop =
             (0..edges.len()).any(|e| decided.status[e] == EdgeStatus::Loop && in_label(e));
         if has_loop {
-            let loops: Vec<usize> = (0..edges.len()).filter(|&e| in_label(e)).collect();
+            let in_component: Vec<usize> = (0..edges.len()).filter(|&e| in_label(e)).collect();
             average_with_switching(
                 &mut comps.pose,
                 &m,
                 anchor,
-                &loops,
+                &in_component,
                 nodes,
                 edges,
                 ends,

@@ -124,7 +124,7 @@ fn allowed_headers(grpc_web: bool) -> Vec<header::HeaderName> {
 /// With `http.cors_allowed_origins` set, a CORS preflight that the layer would not allow (an
 /// origin not listed, a method or a header not allowed) is 403 in the problem shape naming
 /// what was refused, instead of an empty answer without the allow headers.
-pub fn preflight_refusal(
+fn preflight_refusal(
     config: &crate::config::HttpConfig,
     grpc_web: bool,
     req: &axum::http::Request<Body>,
@@ -181,25 +181,13 @@ pub fn preflight_refusal(
     None
 }
 
-/// [`preflight_refusal`] as middleware of the REST routes.
-async fn refuse_preflight(
-    axum::extract::State(app): axum::extract::State<App>,
+/// [`preflight_refusal`] as middleware; the state's flag says whether the routes are gRPC-Web.
+pub async fn refuse_preflight(
+    axum::extract::State((app, grpc_web)): axum::extract::State<(App, bool)>,
     req: axum::http::Request<Body>,
     next: axum::middleware::Next,
 ) -> Response {
-    match preflight_refusal(&app.config.http, false, &req) {
-        Some(refusal) => refusal,
-        None => next.run(req).await,
-    }
-}
-
-/// [`preflight_refusal`] as middleware of the gRPC-Web routes.
-pub async fn refuse_grpc_web_preflight(
-    axum::extract::State(app): axum::extract::State<App>,
-    req: axum::http::Request<Body>,
-    next: axum::middleware::Next,
-) -> Response {
-    match preflight_refusal(&app.config.http, true, &req) {
+    match preflight_refusal(&app.config.http, grpc_web, &req) {
         Some(refusal) => refusal,
         None => next.run(req).await,
     }
@@ -242,7 +230,7 @@ pub fn router(app: App) -> Router {
         ))
         .layer(tower::util::option_layer(cors))
         .layer(axum::middleware::from_fn_with_state(
-            app.clone(),
+            (app.clone(), false),
             refuse_preflight,
         ))
         .with_state(app)
