@@ -399,6 +399,9 @@ pub struct MergeConfig {
     pub all_candidates_up_to: usize,
     /// K: candidates by descriptor distance when there are many maps.
     pub top_k: usize,
+    /// Map descriptors kept parsed in memory over all tenants (`crate::descriptors`; about
+    /// 4 KB each; 0: parse from the store on every read).
+    pub descriptor_cache: usize,
     /// Method hybrid: an automatic registration runs the network only when fpfh's score is at
     /// least this ...
     pub screen_min_fpfh_score: f64,
@@ -486,6 +489,7 @@ impl Default for MergeConfig {
             auto: true,
             all_candidates_up_to: candidates.all_candidates_up_to,
             top_k: candidates.top_k,
+            descriptor_cache: 20_000,
             screen_min_fpfh_score: candidates.screen.min_fpfh_score,
             screen_max_fpfh_score: candidates.screen.max_fpfh_score,
             both_directions: candidates.both_directions,

@@ -13,6 +13,7 @@ pub mod app;
 pub mod closure;
 pub mod config;
 pub mod convert;
+pub mod descriptors;
 pub mod domain;
 pub mod error;
 pub mod ingest;

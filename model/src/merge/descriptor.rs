@@ -7,7 +7,10 @@
 //! - `d2`: distances between random point pairs over their median (Osada et al.'s D2);
 //! - `radial`: distances to the coordinate-wise median centroid over their median.
 //!
-//! Distance: `L1(local) + 0.25·(L1(d2) + L1(radial))`. Its recall is checked by the test
+//! Distance: `L1(local) + 0.25·(L1(d2) + L1(radial))`. The descriptor also carries the map's
+//! bag of local geometric words ([`crate::merge::retrieval`]), which is what tells places apart
+//! once a tenant holds hundreds of maps; candidates are ranked by
+//! [`crate::merge::retrieval::fused_distance`] of the two. Its recall is checked by the test
 //! `candidates_of_moved_crops_include_their_partner` (16 maps = 8 synthetic scenes × 2 crops of
 //! 70 % along x with 40 % overlap, each crop moved by a Sim(3)) and printed per part by the
 //! ignored `measure_recall`. Below `merge.all_candidates_up_to` maps every map is a candidate,
@@ -15,6 +18,7 @@
 //! units), which the graph uses for its residuals.
 
 use crate::geometry::cloud::PointCloud;
+use crate::merge::retrieval::{PlaceWords, Vocabulary};
 use nalgebra::Point3;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
@@ -78,6 +82,14 @@ pub struct GlobalDescriptor {
     /// eigenvalues of each sampled point's k-neighbourhood covariance.
     #[serde(default)]
     pub local: Vec<f64>,
+    /// The map's bag of words under the vocabulary named by `vocabulary` (empty for maps
+    /// described before words existed, or when the map could not be prepared).
+    #[serde(default, skip_serializing_if = "PlaceWords::is_empty")]
+    pub words: PlaceWords,
+    /// [`Vocabulary::fingerprint`] of the vocabulary `words` were counted with; words of
+    /// another vocabulary are not compared.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vocabulary: Option<String>,
 }
 
 fn median(v: &mut [f64]) -> f64 {
@@ -109,8 +121,17 @@ fn histogram(values: &[f64], scale: f64, bins: usize) -> Vec<f64> {
 }
 
 impl GlobalDescriptor {
-    /// Computes the descriptor (deterministic: fixed seed).
+    /// Computes the descriptor with the bundled vocabulary's words (deterministic).
     pub fn compute(cloud: &PointCloud) -> Self {
+        Self::compute_with(cloud, Vocabulary::bundled())
+    }
+
+    /// Computes the descriptor with `vocabulary`'s words (deterministic: fixed seeds).
+    pub fn compute_with(cloud: &PointCloud, vocabulary: &Vocabulary) -> Self {
+        let words = match vocabulary.is_empty() {
+            true => PlaceWords::default(),
+            false => vocabulary.describe(cloud).unwrap_or_default(),
+        };
         let pts = cloud.points();
         let n = pts.len().max(1) as f64;
         let mean = pts
@@ -154,7 +175,14 @@ impl GlobalDescriptor {
             d2: histogram(&d2, d_med, D2_BINS),
             radial: histogram(&radial, r_med, RADIAL_BINS),
             local: local_shape(pts),
+            vocabulary: (!words.is_empty()).then(|| vocabulary.fingerprint().to_string()),
+            words,
         }
+    }
+
+    /// The words, when they were counted with `vocabulary`.
+    pub fn words_under(&self, vocabulary: &Vocabulary) -> Option<&PlaceWords> {
+        (self.vocabulary.as_deref() == Some(vocabulary.fingerprint())).then_some(&self.words)
     }
 
     /// L1 distance between descriptors (0 = identical shape distributions, at most 4).
@@ -300,6 +328,35 @@ mod recall {
         assert_eq!(n, 16);
         assert!(r4 >= RECALL_AT_4, "recall@4 {r4:.3} over {n} maps");
     }
+
+    /// The ranking candidate choice uses ([`crate::merge::policy::candidates`]): the global
+    /// distance fused with the bundled vocabulary's word similarity.
+    fn fused(a: &GlobalDescriptor, b: &GlobalDescriptor) -> f64 {
+        let v = Vocabulary::bundled();
+        let s = match (a.words_under(v), b.words_under(v)) {
+            (Some(x), Some(y)) => v.similarity(x, y),
+            _ => 0.0,
+        };
+        crate::merge::retrieval::fused_distance(a.distance(b), s)
+    }
+
+    /// The words find partners the global descriptor alone misses: over 100 maps (two crops of
+    /// fifty generated scenes, each crop moved by a Sim(3)), recall@8 (`merge.top_k`) of the
+    /// fused ranking against the global distance alone.
+    #[test]
+    fn words_find_partners_the_global_descriptor_misses() {
+        let (global, n) = recall_over(25, 8, |a, b| a.distance(b));
+        let (fused, _) = recall_over(25, 8, fused);
+        assert_eq!(n, 100);
+        assert!(
+            fused >= FUSED_RECALL_AT_8 && fused >= global + 0.1,
+            "fused recall@8 {fused:.3}, global {global:.3}"
+        );
+    }
+
+    /// The fused recall@8 on [`words_find_partners_the_global_descriptor_misses`]'s maps
+    /// (measured 0.55; the global distance alone 0.32).
+    const FUSED_RECALL_AT_8: f64 = 0.5;
 
     /// The recall@4 the descriptor reaches on [`recall_at`]'s maps (12 of 16 crops measured;
     /// lower means candidate retrieval regressed).

@@ -17,4 +17,5 @@ pub mod gate;
 pub mod georef;
 pub mod graph;
 pub mod policy;
+pub mod retrieval;
 pub mod simulate;

@@ -13,6 +13,7 @@ use crate::merge::gate::{
     estimate_overlap, is_tentative, matcher_agreement, quality_gate, Agreement, GateOptions,
     Rejection,
 };
+use crate::merge::retrieval::{self, Vocabulary};
 use crate::registration::gravity::PairPrior;
 use crate::registration::pipeline::{
     pair_score, HybridScreen, RegisterError, RegisterOptions, Registrar, Registration, StageTiming,
@@ -161,8 +162,10 @@ fn inverted(
 
 /// The stored maps to register a new map (descriptor `new`) against: all of `stored` while
 /// there are at most `all_candidates_up_to`, else the `top_k` nearest by
-/// [`GlobalDescriptor::distance`] (ties: earlier first). Returns indices into `stored`, in
-/// `stored`'s order when all are taken, nearest first otherwise.
+/// [`retrieval::fused_distance`] of the global descriptors' distance and the bundled
+/// vocabulary's word similarity (0 where either map has no words under it; ties: earlier
+/// first). Returns indices into `stored`, in `stored`'s order when all are taken, nearest
+/// first otherwise. `O(N · W)` for `N` stored maps of about `W` distinct words each.
 pub fn candidates(
     new: &GlobalDescriptor,
     stored: &[&GlobalDescriptor],
@@ -171,10 +174,18 @@ pub fn candidates(
     if stored.len() <= opts.all_candidates_up_to {
         return (0..stored.len()).collect();
     }
+    let vocabulary = Vocabulary::bundled();
+    let mine = new.words_under(vocabulary).map(|w| vocabulary.weights(w));
     let mut by_distance: Vec<(f64, usize)> = stored
         .iter()
         .enumerate()
-        .map(|(i, d)| (new.distance(d), i))
+        .map(|(i, d)| {
+            let similarity = match (&mine, d.words_under(vocabulary)) {
+                (Some(a), Some(b)) => retrieval::dot(a, &vocabulary.weights(b)),
+                _ => 0.0,
+            };
+            (retrieval::fused_distance(new.distance(d), similarity), i)
+        })
         .collect();
     by_distance.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
     by_distance.truncate(opts.top_k);

@@ -172,7 +172,7 @@ pub(crate) struct TenantGraph {
     /// Every map of the tenant.
     pub metas: Vec<crate::store::MapMeta>,
     /// The maps' global descriptors (centroid and RMS radius of each node), by map id.
-    pub descriptors: HashMap<String, GlobalDescriptor>,
+    pub descriptors: HashMap<String, std::sync::Arc<GlobalDescriptor>>,
 }
 
 impl AppState {
@@ -203,12 +203,9 @@ impl AppState {
 
     /// The tenant's graph and what it was built from.
     pub(crate) async fn build_graph(&self, tenant_id: &str) -> Result<TenantGraph, ApiError> {
-        let maps = self.store.map_descriptors(tenant_id).await?;
+        let maps = self.descriptors.of_tenant(&self.store, tenant_id).await?;
         let metas = self.store.list_maps(tenant_id).await?;
-        let desc: HashMap<String, GlobalDescriptor> = maps
-            .into_iter()
-            .filter_map(|(id, d)| serde_json::from_str(&d).ok().map(|d| (id, d)))
-            .collect();
+        let desc: HashMap<String, std::sync::Arc<GlobalDescriptor>> = maps.into_iter().collect();
         let nodes: Vec<graph::NodeIn> = metas
             .iter()
             .map(|m| {

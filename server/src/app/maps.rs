@@ -505,7 +505,7 @@ impl AppState {
 
     /// Queues registrations of a new map against candidate maps of its tenant: all of them
     /// while there are at most `merge.all_candidates_up_to`, else the `merge.top_k` nearest by
-    /// global descriptor. They are the server's backlog ([`JobKind::Merge`]): never refused for
+    /// descriptor and words ([`policy::candidates`]; descriptors from [`crate::descriptors`]). They are the server's backlog ([`JobKind::Merge`]): never refused for
     /// a full queue, so an upload that storage and the per-upload limits allow is accepted
     /// however many other maps are still merging.
     async fn queue_auto_merge(
@@ -514,7 +514,10 @@ impl AppState {
         meta: &MapMeta,
         descriptor: &GlobalDescriptor,
     ) -> Result<Vec<String>, ApiError> {
-        let all = self.store.map_descriptors(&p.tenant_id).await?;
+        let all = self
+            .descriptors
+            .of_tenant(&self.store, &p.tenant_id)
+            .await?;
         // Maps whose geo hints are too far from this one's cannot show its place.
         let far: std::collections::HashSet<String> = match convert::geo_hint(meta) {
             None => Default::default(),
@@ -530,15 +533,14 @@ impl AppState {
                 .map(|m| m.id.clone())
                 .collect(),
         };
-        let others: Vec<(String, GlobalDescriptor)> = all
+        let others: Vec<(String, std::sync::Arc<GlobalDescriptor>)> = all
             .into_iter()
             .filter(|(id, _)| id != &meta.id && !far.contains(id))
-            .filter_map(|(id, d)| serde_json::from_str(&d).ok().map(|d| (id, d)))
             .collect();
         if !far.is_empty() {
             tracing::info!(map_id = %meta.id, excluded = far.len(), "geo hint narrowed the merge candidates");
         }
-        let refs: Vec<&GlobalDescriptor> = others.iter().map(|(_, d)| d).collect();
+        let refs: Vec<&GlobalDescriptor> = others.iter().map(|(_, d)| d.as_ref()).collect();
         let chosen = policy::candidates(descriptor, &refs, &self.config.merge.candidates());
         let mode = self.config.registration.mode;
         let requests = chosen

@@ -105,6 +105,8 @@ pub struct AppState {
     pub shutting_down: AtomicBool,
     /// Prepared maps the workers keep in memory (`registration.prepared_cache` of them).
     pub prepared: PreparedMaps,
+    /// The tenants' map descriptors, parsed once (`merge.descriptor_cache` of them).
+    pub descriptors: crate::descriptors::Descriptors,
     /// Jobs the workers of this process are running now.
     pub running: Mutex<Vec<String>>,
     pub workers: usize,
@@ -200,6 +202,7 @@ impl AppState {
             queue_notify: Notify::new(),
             shutting_down: AtomicBool::new(false),
             prepared,
+            descriptors: crate::descriptors::Descriptors::new(config.merge.descriptor_cache),
             running: Mutex::new(Vec::new()),
             workers,
             network,

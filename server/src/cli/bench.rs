@@ -40,6 +40,9 @@ pub enum BenchCommand {
     /// Where the network's correspondences fail, against each pair's ground truth: partner
     /// distances, coarse superpoint precision against chance, fine inlier ratio at several τ.
     Diagnose(Box<super::diagnose::DiagnoseArgs>),
+    /// Candidate retrieval at scale: recall@1/8/16 of a query fleet's partners among N stored
+    /// maps (distractors of other places), today's global descriptor beside the word index.
+    Retrieval(Box<super::retrieval::RetrievalBenchArgs>),
 }
 
 #[derive(Debug, clap::Args)]
@@ -101,6 +104,7 @@ pub fn run(cli: BenchCli) -> Result<ExitCode, Failure> {
         Some(BenchCommand::Fleet(args)) => super::fleet::bench(*args),
         Some(BenchCommand::Codec(args)) => super::codec::bench(args),
         Some(BenchCommand::Diagnose(args)) => super::diagnose::run(*args),
+        Some(BenchCommand::Retrieval(args)) => super::retrieval::bench(*args),
         None => run_pairs(cli.pairs),
     }
 }

@@ -18,6 +18,9 @@ pub enum DatasetCommand {
     /// Cut places into short device-session maps, each in its own Sim(3) frame, with a truth
     /// file (each map's place and world_from_map, and which pairs overlap).
     Fleet(super::fleet::FleetDatasetArgs),
+    /// Train the place-retrieval vocabulary (k-means words of local FPFH features, with their
+    /// idf) on device cuts of some scenes.
+    Vocabulary(super::retrieval::VocabularyArgs),
 }
 
 #[derive(Debug, clap::Args)]
@@ -101,6 +104,7 @@ impl PairArgs {
 pub fn run(cmd: DatasetCommand) -> Result<ExitCode, Failure> {
     match cmd {
         DatasetCommand::Fleet(args) => super::fleet::dataset(args),
+        DatasetCommand::Vocabulary(args) => super::retrieval::vocabulary(args),
         DatasetCommand::Make(args) => {
             let opts = args.pairs.options()?;
             let scenes = args

@@ -10,6 +10,7 @@ mod dataset;
 mod diagnose;
 mod fleet;
 mod register;
+mod retrieval;
 mod speed;
 
 use std::path::Path;

@@ -439,6 +439,35 @@ impl Store {
         })
     }
 
+    /// The ids of the tenant's maps, oldest first.
+    pub async fn map_ids(&self, tenant_id: &str) -> Result<Vec<String>, StoreError> {
+        on_pool!(self, |pool| {
+            Ok(
+                sqlx::query_scalar("SELECT id FROM maps WHERE tenant_id = $1 ORDER BY seq")
+                    .bind(tenant_id)
+                    .fetch_all(pool)
+                    .await?,
+            )
+        })
+    }
+
+    /// One map's descriptor JSON, if the map exists.
+    pub async fn map_descriptor(
+        &self,
+        tenant_id: &str,
+        id: &str,
+    ) -> Result<Option<String>, StoreError> {
+        on_pool!(self, |pool| {
+            Ok(
+                sqlx::query_scalar("SELECT descriptor FROM maps WHERE tenant_id = $1 AND id = $2")
+                    .bind(tenant_id)
+                    .bind(id)
+                    .fetch_optional(pool)
+                    .await?,
+            )
+        })
+    }
+
     /// Deletes a map and (by cascade) its registrations; true when it existed.
     pub async fn delete_map(&self, tenant_id: &str, id: &str) -> Result<bool, StoreError> {
         on_pool!(self, |pool| {
