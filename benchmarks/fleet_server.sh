@@ -11,7 +11,11 @@
 # registration keeps, summed by matcher, direction and stage, and the share spent on pairs of
 # maps of different places (read from the server's SQLite file). Environment: PORT (default
 # 50671), WORKERS (default the server's), SET (extra `--set k=v` flags for serve,
-# space-separated), NO_HINTS (set: upload an XR fleet's maps without their device frames).
+# space-separated), NO_HINTS (set: upload an XR fleet's maps without their device frames),
+# DISTRACTORS (fleet folders of other places, space-separated: their maps are uploaded first
+# with automatic merging off, as a tenant that already holds them, and any component joining
+# them with a fleet map is counted as a false merge) and DISTRACTOR_COUNT (how many of their
+# maps, drawn by ORDER_SEED; default all).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 FLEET=${1:?usage: benchmarks/fleet_server.sh FLEET_DIR [ORDER_SEED]}
@@ -54,6 +58,27 @@ for m in json.load(open('$FLEET/truth.json'))['maps']:
         print(m['name'] + '\t&up=' + up + '&metric=' + ('true' if f['metric'] else 'false'))")
 fi
 
+# Maps of other places the tenant already holds: uploaded first, without merging.
+if [ -n "${DISTRACTORS:-}" ]; then
+    mapfile -t OTHERS < <(k=0; for d in $DISTRACTORS; do
+        for n in $(ls "$d/maps"); do echo "$d/maps/$n d${k}_$n"; done; k=$((k + 1)); done |
+        python3 -c "
+import random, sys
+lines = sys.stdin.read().splitlines()
+random.Random($SEED).shuffle(lines)
+count = int('${DISTRACTOR_COUNT:-0}') or len(lines)
+print('\n'.join(lines[:count]))")
+    t0=$(date +%s.%N)
+    for line in "${OTHERS[@]}"; do
+        read -r dir name <<< "$line"
+        tar -C "$dir" -cf "$WORK/other.tar" .
+        code=$(curl -s -o /dev/null -w '%{http_code}' -H "authorization: Bearer $KEY" \
+            --data-binary "@$WORK/other.tar" "$URL/maps?name=$name&format=colmap&auto_merge=false")
+        [ "$code" = 201 ] || { echo "upload of $name answered $code" >&2; exit 1; }
+    done
+    python3 -c "print(f'stored ${#OTHERS[@]} maps of other places first, in {$(date +%s.%N) - $t0:.1f} s')"
+fi
+
 start=$(date +%s.%N)
 retries=0
 for name in "${NAMES[@]}"; do
@@ -94,6 +119,17 @@ done
 settled=$(date +%s.%N)
 python3 -c "print(f'{len(\"${NAMES[*]}\".split())} uploads, last job done after {$end - $start:.1f} s, graph settled after {$settled - $start:.1f} s')"
 "$BIN" bench fleet --fleet "$FLEET" --graph "$WORK/graph.json"
+if [ -n "${DISTRACTORS:-}" ]; then
+    python3 - "$WORK/graph.json" "$FLEET/truth.json" <<'PY'
+import collections, json, sys
+fleet = {m["name"] for m in json.load(open(sys.argv[2]))["maps"]}
+kinds = collections.defaultdict(set)
+for g in json.load(open(sys.argv[1]))["graphs"]:
+    for n in g["nodes"]:
+        kinds[n["component_id"]].add("fleet" if n["name"] in fleet else "other")
+print(f"components joining fleet maps with maps of other places: {sum(k == {'fleet', 'other'} for k in kinds.values())}")
+PY
+fi
 # Stop the server before reading its SQLite file, so that nothing writes while it is read.
 kill "$PID" 2>/dev/null || true
 wait "$PID" 2>/dev/null || true

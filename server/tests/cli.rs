@@ -365,3 +365,74 @@ fn a_generated_fleet_merges_without_false_or_wrong_links() {
     assert!(s["right_pairs"].as_u64().unwrap() >= 1, "{s}");
     assert!(s["components"].as_u64().unwrap() < 6, "{s}");
 }
+
+/// `bench fleet --distractors`: a tenant that already holds maps of other places. They are
+/// stored first without merging; every fleet map is then registered against them too, and
+/// none of them may join a fleet map's component.
+#[test]
+fn a_fleet_merges_into_a_tenant_holding_other_places() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cut = |seed: &str, out: &Path| {
+        let o = colabsfm(&[
+            "dataset",
+            "fleet",
+            "--synth",
+            "2",
+            "--maps-per-place",
+            "3",
+            "--min-images",
+            "12",
+            "--max-images",
+            "20",
+            "--seed",
+            seed,
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "dataset fleet failed: {}", stderr(&o));
+    };
+    let (fleet, others) = (tmp.path().join("fleet"), tmp.path().join("others"));
+    cut("5", &fleet);
+    cut("9", &others);
+    let scores = tmp.path().join("scores.json");
+    let o = colabsfm(&[
+        "bench",
+        "fleet",
+        "--fleet",
+        fleet.to_str().unwrap(),
+        "--method",
+        "fpfh",
+        "--seeds",
+        "1",
+        "--distractors",
+        others.to_str().unwrap(),
+        "--distractor-count",
+        "4",
+        "--json-out",
+        scores.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "bench fleet failed: {}", stderr(&o));
+    let doc: Value = serde_json::from_str(&std::fs::read_to_string(&scores).unwrap()).unwrap();
+    let run = &doc["runs"][0];
+    assert_eq!(run["stored_first"], 4, "{run}");
+    // Each of the six fleet maps against the four held first and the fleet maps before it.
+    assert_eq!(run["registrations"], 4 + 5 + 6 + 7 + 8 + 9, "{run}");
+    assert_eq!(run["joined_with_distractors"], 0, "{run}");
+    let s = &run["score"];
+    assert_eq!(s["maps"], 6, "{s}");
+    assert_eq!(s["false_merges"], 0, "{s}");
+    assert_eq!(s["wrong_pose_pairs"], 0, "{s}");
+    assert!(s["right_pairs"].as_u64().unwrap() >= 1, "{s}");
+    let o = colabsfm(&[
+        "bench",
+        "fleet",
+        "--fleet",
+        fleet.to_str().unwrap(),
+        "--distractors",
+        others.to_str().unwrap(),
+        "--distractor-count",
+        "1000",
+    ]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("--distractor-count"), "{}", stderr(&o));
+}

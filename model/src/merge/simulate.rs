@@ -8,6 +8,8 @@
 use std::collections::BTreeMap;
 use std::time::Instant;
 
+use rayon::prelude::*;
+
 use crate::geometry::cloud::PointCloud;
 use crate::geometry::transform::Sim3;
 use crate::merge::closure;
@@ -92,8 +94,21 @@ pub fn simulate(
     registrar: &mut Registrar,
     settings: &MergeSettings,
 ) -> Simulation {
+    simulate_after(0, maps, registrar, settings)
+}
+
+/// [`simulate`] in a tenant that already holds maps: the first `stored_first` of `maps` are
+/// stored without merging (uploads with `auto_merge` off, e.g. maps of other places), then
+/// the rest are uploaded and merged one by one against all of them. `seconds` counts from the
+/// first merged upload.
+pub fn simulate_after(
+    stored_first: usize,
+    maps: &[(String, PointCloud)],
+    registrar: &mut Registrar,
+    settings: &MergeSettings,
+) -> Simulation {
     let started = Instant::now();
-    let _span = tracing::info_span!("simulate_fleet", maps = maps.len()).entered();
+    let _span = tracing::info_span!("simulate_fleet", maps = maps.len(), stored_first).entered();
     let auto = MergeSettings {
         register: policy::auto_register_options(&settings.register, &settings.candidates),
         ..settings.clone()
@@ -101,7 +116,21 @@ pub fn simulate(
     let settings = &auto;
     let mut stored: Vec<Stored> = Vec::new();
     let mut edges = Vec::new();
-    for (i, (id, cloud)) in maps.iter().enumerate() {
+    let first: Vec<Stored> = maps[..stored_first.min(maps.len())]
+        .par_iter()
+        .map(|(_, cloud)| Stored {
+            descriptor: GlobalDescriptor::compute(cloud),
+            prepared: prepare(cloud, &settings.register.prepare).ok(),
+        })
+        .collect();
+    stored.extend(first);
+    // The maps held first were stored before the fleet's first upload: the clock starts now.
+    let started = if stored_first > 0 {
+        Instant::now()
+    } else {
+        started
+    };
+    for (i, (id, cloud)) in maps.iter().enumerate().skip(stored.len()) {
         // `stored[k]` is `maps[k]`: maps are stored in upload order.
         let descriptor = GlobalDescriptor::compute(cloud);
         let prepared = prepare(cloud, &settings.register.prepare).ok();

@@ -11,7 +11,9 @@ use model::dataset::synth::{self, SynthOptions};
 use model::eval::fleet::{relative_pose_error, score, FleetScore, MapFrame, Placement};
 use model::merge::confidence::ConfidenceModel;
 use model::merge::graph::{self, GraphOptions, MapGraph};
-use model::merge::simulate::{register_pairs, replay, simulate, MergeSettings, SimEdge};
+use model::merge::simulate::{
+    register_pairs, replay, simulate, simulate_after, MergeSettings, SimEdge,
+};
 use model::registration::method::Method;
 use model::registration::prepare::robust_scale;
 use model::sfm::formats::colmap;
@@ -195,6 +197,57 @@ pub struct FleetBenchArgs {
     /// Ignore the maps' device frames (an `--xr` fleet registered as if it had no hints).
     #[arg(long)]
     pub no_hints: bool,
+    /// Fleet folders (`dataset fleet` of other places) whose maps the tenant already holds:
+    /// stored first, without merging, then the fleet is uploaded and merged against them too.
+    /// Every component that joins a fleet map with one of these is a false merge.
+    #[arg(long, num_args = 1.., conflicts_with_all = ["replay", "graph", "pairs"])]
+    pub distractors: Vec<PathBuf>,
+    /// With `--distractors`: this many of their maps, drawn at random (default: all).
+    #[arg(long, requires = "distractors")]
+    pub distractor_count: Option<usize>,
+}
+
+/// The maps of the `--distractors` fleets, named `d<k>/<name>`, `count` of them drawn at
+/// random (all when `None`).
+fn distractor_maps(
+    dirs: &[PathBuf],
+    count: Option<usize>,
+) -> Result<Vec<(String, PointCloud)>, Failure> {
+    let mut out = Vec::new();
+    for (k, dir) in dirs.iter().enumerate() {
+        let (truth, paths) = fleet::read_fleet(dir)
+            .map_err(|e| Failure::input(format!("{}: {e}", dir.display())))?;
+        for (m, path) in truth.maps.iter().zip(&paths) {
+            out.push((format!("d{k}/{}", m.name), load_map(path)?));
+        }
+    }
+    out.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(0xd157));
+    if let Some(n) = count {
+        if n > out.len() {
+            return Err(Failure::input(format!(
+                "--distractor-count {n}: the distractor fleets hold {} maps",
+                out.len()
+            )));
+        }
+        out.truncate(n);
+    }
+    Ok(out)
+}
+
+/// Components of `graph` holding both a fleet map (a name of `truth`) and a distractor.
+fn joined_with_distractors(graph: &MapGraph, truth: &FleetTruth) -> usize {
+    let fleet: std::collections::BTreeSet<&str> =
+        truth.maps.iter().map(|m| m.name.as_str()).collect();
+    let mut kinds: BTreeMap<&str, (bool, bool)> = BTreeMap::new();
+    for n in &graph.nodes {
+        let e = kinds.entry(n.component_id.as_str()).or_default();
+        if fleet.contains(n.map_id.as_str()) {
+            e.0 = true;
+        } else {
+            e.1 = true;
+        }
+    }
+    kinds.values().filter(|(f, d)| *f && *d).count()
 }
 
 /// `json` (if any) parsed as `T` over its defaults; unknown keys and bad values are refused.
@@ -367,10 +420,32 @@ pub fn bench(args: FleetBenchArgs) -> Result<ExitCode, Failure> {
                 "near_misses": s.near_misses, "seconds": seconds }));
         }
         let orders = if args.pairs { 0 } else { args.seeds.max(1) };
+        let distractors = distractor_maps(&args.distractors, args.distractor_count)?;
+        if !distractors.is_empty() {
+            println!(
+                "the tenant already holds {} map(s) of other places",
+                distractors.len()
+            );
+        }
         for seed in args.first_seed..args.first_seed.saturating_add(orders) {
             let mut order = clouds.clone();
             order.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(seed));
-            let sim = simulate(&order, &mut registrar, &settings);
+            let (sim, joined) = if distractors.is_empty() {
+                (simulate(&order, &mut registrar, &settings), None)
+            } else {
+                let all: Vec<_> = distractors.iter().cloned().chain(order).collect();
+                let sim = simulate_after(distractors.len(), &all, &mut registrar, &settings);
+                // Distractor names are `d<k>/<name>`; fleet map names hold no `/`.
+                let other = sim.edges.iter().filter(|e| e.target.contains('/'));
+                let accepted = other.clone().filter(|e| e.accepted).count();
+                let joined = joined_with_distractors(&sim.graph, &truth);
+                println!(
+                    "  registrations onto maps of other places: {} ({accepted} accepted); \
+                     components joining fleet maps with them: {joined}",
+                    other.count(),
+                );
+                (sim, Some(joined))
+            };
             let s = score(
                 &truth,
                 &placements_of(&sim.graph),
@@ -406,6 +481,8 @@ pub fn bench(args: FleetBenchArgs) -> Result<ExitCode, Failure> {
             }
             runs.push(json!({
                 "seed": seed,
+                "stored_first": distractors.len(),
+                "joined_with_distractors": joined,
                 "registrations": registrations,
                 "closures": sim.edges.len() - registrations,
                 "accepted": accepted,
