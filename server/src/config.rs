@@ -186,6 +186,13 @@ pub struct Limits {
     pub max_chunks: u64,
     /// Seconds an upload may take (also the JSON body of `POST /register`).
     pub request_timeout_s: f64,
+    /// A REST request body must arrive at this many bytes per second on average, counted
+    /// from the request's start once `min_body_grace_s` have passed; slower is 408 and the
+    /// connection closed, so a stalled upload gives its slot back long before
+    /// `request_timeout_s` (0: no minimum).
+    pub min_body_bytes_per_s: f64,
+    /// Seconds before `min_body_bytes_per_s` applies.
+    pub min_body_grace_s: f64,
     /// Bytes of the JSON body of `POST /register` (two map ids and options).
     pub max_json_bytes: u64,
     /// Uploads received, parsed and stored at once; beyond it an upload gets 429. Each holds
@@ -240,6 +247,8 @@ impl Default for Limits {
             max_points: 5_000_000,
             max_chunks: 100_000,
             request_timeout_s: 300.0,
+            min_body_bytes_per_s: 1024.0,
+            min_body_grace_s: 10.0,
             max_json_bytes: 64 * 1024,
             max_concurrent_uploads: 8,
             max_concurrent_uploads_per_tenant: 4,
@@ -703,6 +712,11 @@ impl Config {
                 false,
             ),
             ("limits.idle_timeout_s", self.limits.idle_timeout_s, false),
+            (
+                "limits.min_body_grace_s",
+                self.limits.min_body_grace_s,
+                true,
+            ),
             ("limits.memory_trim_s", self.limits.memory_trim_s, true),
         ] {
             let low_ok = seconds > 0.0 || (zero_ok && seconds == 0.0);
@@ -712,6 +726,12 @@ impl Config {
                     "{key} must be a number of seconds in {low}, {MAX_SECONDS}], got {seconds}"
                 ));
             }
+        }
+        let rate = self.limits.min_body_bytes_per_s;
+        if !(rate.is_finite() && rate >= 0.0) {
+            return bad(format!(
+                "limits.min_body_bytes_per_s must be a non-negative number, got {rate}"
+            ));
         }
         if self.limits.max_concurrent_uploads == 0 {
             return bad("limits.max_concurrent_uploads must be at least 1".into());

@@ -673,6 +673,63 @@ async fn a_slow_upload_gets_its_408_once_and_is_closed() {
     );
 }
 
+/// A body that stalls is cut at `limits.min_body_bytes_per_s` once `limits.min_body_grace_s`
+/// have passed, long before `limits.request_timeout_s`: a raw upload and a multipart one each
+/// get a 408 naming the key and a closed connection, and the only upload slot is free again.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stalled_body_is_cut_at_the_minimum_rate() {
+    use std::io::{Read, Write};
+    let dir = tempfile::tempdir().expect("tempdir");
+    let k = key(dir.path(), "acme", false);
+    let s = Server::start(
+        dir.path(),
+        &[
+            "limits.request_timeout_s=120",
+            "limits.min_body_bytes_per_s=1000",
+            "limits.min_body_grace_s=1",
+            "limits.max_concurrent_uploads=1",
+            "merge.auto=false",
+        ],
+    );
+    let heads = [
+        "POST /maps?format=ply HTTP/1.1\r\nHost: x\r\nContent-Length: 100000\r\n".to_string(),
+        "POST /maps HTTP/1.1\r\nHost: x\r\nContent-Length: 100000\r\n\
+         Content-Type: multipart/form-data; boundary=XX\r\n"
+            .to_string(),
+    ];
+    let starts = [
+        "ply\n",
+        "--XX\r\nContent-Disposition: form-data; name=\"file\"; filename=\"m.ply\"\r\n\r\nply\n",
+    ];
+    for (head, start) in heads.iter().zip(starts) {
+        let mut slow = std::net::TcpStream::connect(&s.addr).expect("connect");
+        slow.set_read_timeout(Some(std::time::Duration::from_secs(20)))
+            .expect("timeout");
+        let started = std::time::Instant::now();
+        slow.write_all(format!("{head}Authorization: Bearer {k}\r\n\r\n{start}").as_bytes())
+            .expect("write");
+        let mut answer = Vec::new();
+        let _ = slow.read_to_end(&mut answer);
+        let waited = started.elapsed().as_secs_f64();
+        let text = String::from_utf8_lossy(&answer);
+        assert!(text.starts_with("HTTP/1.1 408"), "{text}");
+        assert!(
+            text.contains("limits.min_body_bytes_per_s = 1000"),
+            "{text}"
+        );
+        assert!(
+            text.to_ascii_lowercase().contains("connection: close"),
+            "{text}"
+        );
+        assert!(
+            (0.9..5.0).contains(&waited),
+            "answered after {waited:.1} s with a 1 s grace"
+        );
+    }
+    let r = upload_rest(&http(), &s, &k, "name=b", ply(&map(1, pose(0)))).await;
+    assert_eq!(r.status(), 201);
+}
+
 /// Upload slots are shared fairly: a tenant holds at most
 /// `limits.max_concurrent_uploads_per_tenant` of them, so two of its uploads stalled mid-body
 /// refuse its third (429 naming the key) while another tenant still uploads.

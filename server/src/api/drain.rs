@@ -9,6 +9,12 @@
 //! for at most `limits.request_timeout_s`, and only then answers. Nothing read here is kept,
 //! so the bound costs time, not memory. A successful response is not held back, nor is a 408
 //! (the body was too slow already): it is answered at once and the connection closed.
+//!
+//! The handler's side of the body also enforces `limits.min_body_bytes_per_s`: after
+//! `limits.min_body_grace_s`, a body whose bytes so far are fewer than the rate times the
+//! time since the request began fails with [`SlowBody`] (a 408 through [`body_error`]), so a
+//! client that stalls mid-upload frees its upload slot within seconds, not after
+//! `limits.request_timeout_s`.
 
 use std::pin::Pin;
 use std::sync::{Arc, Mutex, MutexGuard};
@@ -34,8 +40,49 @@ fn lock(shared: &Shared) -> MutexGuard<'_, Body> {
         .unwrap_or_else(|poisoned| poisoned.into_inner())
 }
 
-/// The body the handler reads: every frame comes from the shared body.
-struct Tap(Shared);
+/// A body that arrived slower than `limits.min_body_bytes_per_s`.
+#[derive(Debug, thiserror::Error)]
+#[error(
+    "request body arrived at {bytes} bytes in {seconds:.1} s, slower than \
+     limits.min_body_bytes_per_s = {min_rate}"
+)]
+pub struct SlowBody {
+    pub bytes: u64,
+    pub seconds: f64,
+    pub min_rate: f64,
+}
+
+/// The minimum body rate of [`Tap`]: the deadline by which more bytes must arrive.
+struct Rate {
+    start: tokio::time::Instant,
+    bytes: u64,
+    /// Bytes per second; 0: none.
+    min_rate: f64,
+    grace: Duration,
+    deadline: Pin<Box<tokio::time::Sleep>>,
+}
+
+impl Rate {
+    fn new(min_rate: f64, grace: Duration) -> Self {
+        let start = tokio::time::Instant::now();
+        Self {
+            start,
+            bytes: 0,
+            min_rate,
+            grace,
+            deadline: Box::pin(tokio::time::sleep_until(start + grace)),
+        }
+    }
+
+    /// When the bytes so far stop being enough: `start + max(grace, bytes / rate)`.
+    fn due(&self) -> tokio::time::Instant {
+        let earned = Duration::from_secs_f64(self.bytes as f64 / self.min_rate);
+        self.start + self.grace.max(earned)
+    }
+}
+
+/// The body the handler reads: every frame comes from the shared body, at the minimum rate.
+struct Tap(Shared, Rate);
 
 impl hyper::body::Body for Tap {
     type Data = Bytes;
@@ -45,7 +92,29 @@ impl hyper::body::Body for Tap {
         self: Pin<&mut Self>,
         cx: &mut Context<'_>,
     ) -> Poll<Option<Result<Frame<Bytes>, Self::Error>>> {
-        Pin::new(&mut *lock(&self.0)).poll_frame(cx)
+        let this = self.get_mut();
+        let polled = Pin::new(&mut *lock(&this.0)).poll_frame(cx);
+        let rate = &mut this.1;
+        if rate.min_rate <= 0.0 {
+            return polled;
+        }
+        match polled {
+            Poll::Ready(Some(Ok(frame))) => {
+                rate.bytes += frame.data_ref().map_or(0, |d| d.len() as u64);
+                let due = rate.due();
+                rate.deadline.as_mut().reset(due);
+                Poll::Ready(Some(Ok(frame)))
+            }
+            Poll::Pending => match std::future::Future::poll(rate.deadline.as_mut(), cx) {
+                Poll::Ready(()) => Poll::Ready(Some(Err(axum::Error::new(SlowBody {
+                    bytes: rate.bytes,
+                    seconds: rate.start.elapsed().as_secs_f64(),
+                    min_rate: rate.min_rate,
+                })))),
+                Poll::Pending => Poll::Pending,
+            },
+            other => other,
+        }
     }
 
     fn is_end_stream(&self) -> bool {
@@ -62,8 +131,16 @@ impl hyper::body::Body for Tap {
 pub async fn drain_after_error(State(app): State<App>, req: Request, next: Next) -> Response {
     let (parts, body) = req.into_parts();
     let shared: Shared = Arc::new(Mutex::new(body));
+    let limits = &app.config.limits;
+    let rate = Rate::new(
+        limits.min_body_bytes_per_s,
+        Duration::from_secs_f64(limits.min_body_grace_s),
+    );
     let mut response = next
-        .run(Request::from_parts(parts, Body::new(Tap(shared.clone()))))
+        .run(Request::from_parts(
+            parts,
+            Body::new(Tap(shared.clone(), rate)),
+        ))
         .await;
     if response.status() == axum::http::StatusCode::REQUEST_TIMEOUT {
         // The body took too long already: answer now and close, rather than read on for
@@ -86,6 +163,19 @@ pub async fn drain_after_error(State(app): State<App>, req: Request, next: Next)
         }
     }
     response
+}
+
+/// The error a handler answers when reading its body failed: 408 when the body was slower
+/// than the minimum rate ([`SlowBody`] anywhere in the error's sources), else 400 `what`.
+pub fn body_error(e: &(dyn std::error::Error + 'static), what: &str) -> crate::error::ApiError {
+    let mut cause: Option<&(dyn std::error::Error + 'static)> = Some(e);
+    while let Some(c) = cause {
+        if let Some(slow) = c.downcast_ref::<SlowBody>() {
+            return crate::error::ApiError::Timeout(slow.to_string());
+        }
+        cause = c.source();
+    }
+    crate::error::ApiError::InvalidArgument(format!("{what}: {e}"))
 }
 
 /// Reads and drops `body` until it ends, fails, or `budget` bytes are read; returns the count.
@@ -122,7 +212,7 @@ mod tests {
     #[tokio::test]
     async fn the_handler_and_the_middleware_read_one_body() {
         let shared: Shared = Arc::new(Mutex::new(chunks(3, 10)));
-        let mut tap = Body::new(Tap(shared.clone()));
+        let mut tap = Body::new(Tap(shared.clone(), Rate::new(0.0, Duration::ZERO)));
         let first = tap.frame().await.expect("a frame").expect("data");
         assert_eq!(first.data_ref().map(|d| d.len()), Some(10));
         drop(tap);

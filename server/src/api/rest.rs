@@ -326,8 +326,8 @@ async fn read_body(
     let mut stream = body.into_data_stream();
     let mut out = Vec::new();
     while let Some(chunk) = stream.next().await {
-        let chunk = chunk
-            .map_err(|e| ApiError::InvalidArgument(format!("cannot read the request body: {e}")))?;
+        let chunk =
+            chunk.map_err(|e| crate::api::drain::body_error(&e, "cannot read the request body"))?;
         let got = (out.len() + chunk.len()) as u64;
         if got > limit {
             // The rest of the body is read after the error by `drain::drain_after_error`.
@@ -396,7 +396,7 @@ async fn read_form(mut mp: Multipart, limit: u64) -> Result<Form, ApiError> {
     while let Some(mut field) = mp
         .next_field()
         .await
-        .map_err(|e| ApiError::InvalidArgument(format!("bad multipart body: {e}")))?
+        .map_err(|e| crate::api::drain::body_error(&e, "bad multipart body"))?
     {
         let name = field.name().unwrap_or_default().to_string();
         let file_name = field.file_name().map(str::to_string);
@@ -404,7 +404,7 @@ async fn read_form(mut mp: Multipart, limit: u64) -> Result<Form, ApiError> {
         while let Some(chunk) = field
             .chunk()
             .await
-            .map_err(|e| ApiError::InvalidArgument(format!("bad multipart body: {e}")))?
+            .map_err(|e| crate::api::drain::body_error(&e, "bad multipart body"))?
         {
             total += chunk.len() as u64;
             if total > limit {
