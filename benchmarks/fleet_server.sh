@@ -15,7 +15,8 @@
 # DISTRACTORS (fleet folders of other places, space-separated: their maps are uploaded first
 # with automatic merging off, as a tenant that already holds them, and any component joining
 # them with a fleet map is counted as a false merge) and DISTRACTOR_COUNT (how many of their
-# maps, drawn by ORDER_SEED; default all).
+# maps, drawn by ORDER_SEED; default all; beyond what they hold, the same maps again under
+# other names).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 FLEET=${1:?usage: benchmarks/fleet_server.sh FLEET_DIR [ORDER_SEED]}
@@ -67,7 +68,10 @@ import random, sys
 lines = sys.stdin.read().splitlines()
 random.Random($SEED).shuffle(lines)
 count = int('${DISTRACTOR_COUNT:-0}') or len(lines)
-print('\n'.join(lines[:count]))")
+# More than the folders hold: the same maps again under new names (repeat r: suffix _r<r>).
+out = [lines[i % len(lines)] + ('' if i < len(lines) else f'_r{i // len(lines)}')
+       for i in range(count)]
+print('\n'.join(out))")
     t0=$(date +%s.%N)
     for line in "${OTHERS[@]}"; do
         read -r dir name <<< "$line"

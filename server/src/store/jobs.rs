@@ -154,31 +154,31 @@ impl Store {
         // enqueued without bounds) never crowd out requested registrations.
         let (first, rest) = match self.backend() {
             Backend::Sqlite => (
-                "INSERT INTO jobs (id, tenant_id, kind, state, request, attempts, max_attempts, \
+                concat!("INSERT INTO jobs (id, tenant_id, kind, state, request, attempts, max_attempts, \
                  created_at, updated_at) \
-                 SELECT $1, $2, $3, 'queued', $4, 0, $5, $6, $6 \
-                 WHERE (SELECT COUNT(*) FROM jobs WHERE state = 'queued' AND kind = $3) \
+                 SELECT $1, $2, $3, ", sql_state!(queued), ", $4, 0, $5, $6, $6 \
+                 WHERE (SELECT COUNT(*) FROM jobs WHERE state = ", sql_state!(queued), " AND kind = $3) \
                  + $7 <= $8 \
-                 AND (SELECT COUNT(*) FROM jobs WHERE state = 'queued' AND kind = $3 \
-                      AND tenant_id = $2) + $7 <= $9",
-                "INSERT INTO jobs (id, tenant_id, kind, state, request, attempts, max_attempts, \
-                 created_at, updated_at) VALUES ($1, $2, $3, 'queued', $4, 0, $5, $6, $6)",
+                 AND (SELECT COUNT(*) FROM jobs WHERE state = ", sql_state!(queued), " AND kind = $3 \
+                      AND tenant_id = $2) + $7 <= $9"),
+                concat!("INSERT INTO jobs (id, tenant_id, kind, state, request, attempts, max_attempts, \
+                 created_at, updated_at) VALUES ($1, $2, $3, ", sql_state!(queued), ", $4, 0, $5, $6, $6)"),
             ),
             Backend::Postgres => (
-                "INSERT INTO jobs (id, tenant_id, kind, state, request, attempts, max_attempts, \
+                concat!("INSERT INTO jobs (id, tenant_id, kind, state, request, attempts, max_attempts, \
                  created_at, updated_at, source_map_id, target_map_id) \
-                 SELECT $1, $2, $3, 'queued', $4, 0, $5, $6, $6, \
+                 SELECT $1, $2, $3, ", sql_state!(queued), ", $4, 0, $5, $6, $6, \
                  convert_from($4, 'UTF8')::jsonb ->> 'source_map_id', \
                  convert_from($4, 'UTF8')::jsonb ->> 'target_map_id' \
-                 WHERE (SELECT COUNT(*) FROM jobs WHERE state = 'queued' AND kind = $3) \
+                 WHERE (SELECT COUNT(*) FROM jobs WHERE state = ", sql_state!(queued), " AND kind = $3) \
                  + $7 <= $8 \
-                 AND (SELECT COUNT(*) FROM jobs WHERE state = 'queued' AND kind = $3 \
-                      AND tenant_id = $2) + $7 <= $9",
-                "INSERT INTO jobs (id, tenant_id, kind, state, request, attempts, max_attempts, \
+                 AND (SELECT COUNT(*) FROM jobs WHERE state = ", sql_state!(queued), " AND kind = $3 \
+                      AND tenant_id = $2) + $7 <= $9"),
+                concat!("INSERT INTO jobs (id, tenant_id, kind, state, request, attempts, max_attempts, \
                  created_at, updated_at, source_map_id, target_map_id) \
-                 VALUES ($1, $2, $3, 'queued', $4, 0, $5, $6, $6, \
+                 VALUES ($1, $2, $3, ", sql_state!(queued), ", $4, 0, $5, $6, $6, \
                  convert_from($4, 'UTF8')::jsonb ->> 'source_map_id', \
-                 convert_from($4, 'UTF8')::jsonb ->> 'target_map_id')",
+                 convert_from($4, 'UTF8')::jsonb ->> 'target_map_id')"),
             ),
         };
         on_pool!(self, |pool| {
@@ -208,9 +208,11 @@ impl Store {
                 };
                 if r.rows_affected() == 0 {
                     // Which bound: the tenant's when it alone is over.
-                    let tenant_queued: i64 = sqlx::query_scalar(
-                        "SELECT COUNT(*) FROM jobs WHERE state = 'queued' AND tenant_id = $1",
-                    )
+                    let tenant_queued: i64 = sqlx::query_scalar(concat!(
+                        "SELECT COUNT(*) FROM jobs WHERE state = ",
+                        sql_state!(queued),
+                        " AND tenant_id = $1"
+                    ))
                     .bind(tenant_id)
                     .fetch_one(&mut *tx)
                     .await?;
@@ -262,17 +264,17 @@ impl Store {
         macro_rules! claim_sql {
             ($lock:literal) => {
                 concat!(
-                    "UPDATE jobs SET state = 'running', lease_until = $1, \
+                    concat!("UPDATE jobs SET state = ", sql_state!(running), ", lease_until = $1, \
                      attempts = attempts + 1, updated_at = $2, \
                      claim_seq = (SELECT COALESCE(MAX(claim_seq), 0) + 1 FROM jobs) \
-                     WHERE id = (SELECT j.id FROM jobs j WHERE j.state = 'queued' \
-                                 OR (j.state = 'running' AND j.lease_until < $2) \
+                     WHERE id = (SELECT j.id FROM jobs j WHERE j.state = ", sql_state!(queued), " \
+                                 OR (j.state = ", sql_state!(running), " AND j.lease_until < $2) \
                                  ORDER BY (SELECT COUNT(*) FROM jobs r \
                                            WHERE r.tenant_id = j.tenant_id \
-                                           AND r.state = 'running' AND r.lease_until >= $2), \
+                                           AND r.state = ", sql_state!(running), " AND r.lease_until >= $2), \
                                           COALESCE((SELECT MAX(r.claim_seq) FROM jobs r \
                                                     WHERE r.tenant_id = j.tenant_id), 0), \
-                                          j.created_at, j.id LIMIT 1",
+                                          j.created_at, j.id LIMIT 1"),
                     $lock,
                     ") RETURNING *"
                 )
@@ -309,16 +311,18 @@ impl Store {
     ) -> Result<(), StoreError> {
         on_pool!(self, |pool| {
             let now = now_ms();
-            sqlx::query(
-            "UPDATE jobs SET lease_until = $1, updated_at = $2 WHERE id = $3 AND state = 'running' \
-             AND attempts = $4",
-        )
-        .bind(now + lease.as_millis() as i64)
-        .bind(now)
-        .bind(id)
-        .bind(attempt)
-        .execute(pool)
-        .await?;
+            sqlx::query(concat!(
+                "UPDATE jobs SET lease_until = $1, updated_at = $2 WHERE id = $3 AND state = ",
+                sql_state!(running),
+                " \
+             AND attempts = $4"
+            ))
+            .bind(now + lease.as_millis() as i64)
+            .bind(now)
+            .bind(id)
+            .bind(attempt)
+            .execute(pool)
+            .await?;
             Ok(())
         })
     }
@@ -358,16 +362,20 @@ impl Store {
     ) -> Result<bool, StoreError> {
         on_pool!(self, |pool| {
             let mut tx = pool.begin().await?;
-            let r = sqlx::query(
-            "UPDATE jobs SET state = 'done', registration_id = $1, lease_until = NULL, error = '', \
-             updated_at = $2 WHERE id = $3 AND state = 'running' AND attempts = $4",
-        )
-        .bind(&reg.id)
-        .bind(now_ms())
-        .bind(job_id)
-        .bind(attempt)
-        .execute(&mut *tx)
-        .await?;
+            let r = sqlx::query(concat!(
+                "UPDATE jobs SET state = ",
+                sql_state!(done),
+                ", registration_id = $1, lease_until = NULL, error = '', \
+             updated_at = $2 WHERE id = $3 AND state = ",
+                sql_state!(running),
+                " AND attempts = $4"
+            ))
+            .bind(&reg.id)
+            .bind(now_ms())
+            .bind(job_id)
+            .bind(attempt)
+            .execute(&mut *tx)
+            .await?;
             if r.rows_affected() == 0 {
                 tx.rollback().await?;
                 return Ok(false);
@@ -416,10 +424,14 @@ impl Store {
         map_id: &str,
     ) -> Result<i64, StoreError> {
         on_pool!(self, |pool| {
-            Ok(sqlx::query_scalar(
+            Ok(sqlx::query_scalar(concat!(
                 "SELECT COUNT(*) FROM jobs WHERE tenant_id = $1 AND source_map_id = $2 \
-                 AND state IN ('queued', 'running')",
-            )
+                 AND state IN (",
+                sql_state!(queued),
+                ", ",
+                sql_state!(running),
+                ")"
+            ))
             .bind(tenant_id)
             .bind(map_id)
             .fetch_one(pool)
@@ -439,11 +451,17 @@ impl Store {
     ) -> Result<(), StoreError> {
         on_pool!(self, |pool| {
             let mut tx = pool.begin().await?;
-            sqlx::query(
-                "UPDATE jobs SET state = CASE WHEN $1 AND attempts < max_attempts THEN 'queued' \
-             ELSE 'failed' END, error = $2, lease_until = NULL, updated_at = $3 \
-             WHERE id = $4 AND state = 'running' AND attempts = $5",
-            )
+            sqlx::query(concat!(
+                "UPDATE jobs SET state = CASE WHEN $1 AND attempts < max_attempts THEN ",
+                sql_state!(queued),
+                " \
+             ELSE ",
+                sql_state!(failed),
+                " END, error = $2, lease_until = NULL, updated_at = $3 \
+             WHERE id = $4 AND state = ",
+                sql_state!(running),
+                " AND attempts = $5"
+            ))
             .bind(retry)
             .bind(error)
             .bind(now_ms())
@@ -452,10 +470,11 @@ impl Store {
             .execute(&mut *tx)
             .await?;
             // A job that will not run again keeps no geometry.
-            sqlx::query(
+            sqlx::query(concat!(
                 "DELETE FROM job_clouds WHERE job_id = $1 \
-             AND (SELECT state FROM jobs WHERE id = $1) = 'failed'",
-            )
+             AND (SELECT state FROM jobs WHERE id = $1) = ",
+                sql_state!(failed)
+            ))
             .bind(job_id)
             .execute(&mut *tx)
             .await?;
@@ -468,12 +487,22 @@ impl Store {
     pub async fn requeue_job(&self, job_id: &str) -> Result<(), StoreError> {
         on_pool!(self, |pool| {
             sqlx::query(self.dialect(
-                "UPDATE jobs SET state = 'queued', lease_until = NULL, \
+                concat!(
+                    "UPDATE jobs SET state = ",
+                    sql_state!(queued),
+                    ", lease_until = NULL, \
                  attempts = MAX(attempts - 1, 0), updated_at = $1 \
-                 WHERE id = $2 AND state = 'running'",
-                "UPDATE jobs SET state = 'queued', lease_until = NULL, \
+                 WHERE id = $2 AND state = ",
+                    sql_state!(running)
+                ),
+                concat!(
+                    "UPDATE jobs SET state = ",
+                    sql_state!(queued),
+                    ", lease_until = NULL, \
                  attempts = GREATEST(attempts - 1, 0), updated_at = $1 \
-                 WHERE id = $2 AND state = 'running'",
+                 WHERE id = $2 AND state = ",
+                    sql_state!(running)
+                ),
             ))
             .bind(now_ms())
             .bind(job_id)
@@ -498,12 +527,15 @@ impl Store {
             let mut tx = pool.begin().await?;
             let now = now_ms();
             fail_spent!(tx, now, None, "the process stopped during its last attempt",).await?;
-            let r = sqlx::query(
-            "UPDATE jobs SET state = 'queued', lease_until = NULL, updated_at = $1 WHERE state = 'running'",
-        )
-        .bind(now)
-        .execute(&mut *tx)
-        .await?;
+            let r = sqlx::query(concat!(
+                "UPDATE jobs SET state = ",
+                sql_state!(queued),
+                ", lease_until = NULL, updated_at = $1 WHERE state = ",
+                sql_state!(running)
+            ))
+            .bind(now)
+            .execute(&mut *tx)
+            .await?;
             tx.commit().await?;
             Ok(r.rows_affected())
         })
@@ -591,10 +623,14 @@ impl Store {
     /// `(queued, running)` job counts.
     pub async fn job_counts(&self) -> Result<(i64, i64), StoreError> {
         on_pool!(self, |pool| {
-            let row = sqlx::query(
-                "SELECT COUNT(*) FILTER (WHERE state = 'queued'), \
-             COUNT(*) FILTER (WHERE state = 'running') FROM jobs",
-            )
+            let row = sqlx::query(concat!(
+                "SELECT COUNT(*) FILTER (WHERE state = ",
+                sql_state!(queued),
+                "), \
+             COUNT(*) FILTER (WHERE state = ",
+                sql_state!(running),
+                ") FROM jobs"
+            ))
             .fetch_one(pool)
             .await?;
             Ok((row.try_get(0)?, row.try_get(1)?))

@@ -151,10 +151,14 @@ impl Store {
                 }
             }
         });
-        let orphans: Vec<String> = on_pool!(self, |pool| sqlx::query_scalar(
+        let orphans: Vec<String> = on_pool!(self, |pool| sqlx::query_scalar(concat!(
             "SELECT DISTINCT c.job_id FROM job_clouds c JOIN jobs j ON j.id = c.job_id \
-             WHERE j.state IN ('done', 'failed')",
-        )
+             WHERE j.state IN (",
+            sql_state!(done),
+            ", ",
+            sql_state!(failed),
+            ")"
+        ),)
         .fetch_all(pool)
         .await?);
         bad.extend(

@@ -71,6 +71,24 @@ enum Pool {
 
 /// Evaluates `$body` with `$pool` bound to the store's connection pool. The body is compiled
 /// once per engine, so every query in it is typed for SQLite and for PostgreSQL.
+/// A job state as an SQL string literal, for `concat!` into a statement: each arm is
+/// [`JobState::as_str`] quoted, the one place SQL spells a state (checked against the enum by
+/// the test `sql_states_are_the_enum_s`).
+macro_rules! sql_state {
+    (queued) => {
+        "'queued'"
+    };
+    (running) => {
+        "'running'"
+    };
+    (done) => {
+        "'done'"
+    };
+    (failed) => {
+        "'failed'"
+    };
+}
+
 macro_rules! on_pool {
     ($store:expr, |$pool:ident| $body:expr) => {
         match &$store.pool {
@@ -192,9 +210,9 @@ macro_rules! fail_spent {
             let expired_before: Option<i64> = $expired_before;
             let error: &str = $error;
             let spent: Vec<String> = sqlx::query_scalar(
-                "UPDATE jobs SET state = 'failed', lease_until = NULL, updated_at = $1, \
-                 error = $2 WHERE state = 'running' AND attempts >= max_attempts \
-                 AND ($3 IS NULL OR lease_until < $3) RETURNING id",
+                concat!("UPDATE jobs SET state = ", sql_state!(failed), ", lease_until = NULL, updated_at = $1, \
+                 error = $2 WHERE state = ", sql_state!(running), " AND attempts >= max_attempts \
+                 AND ($3 IS NULL OR lease_until < $3) RETURNING id"),
             )
             .bind($now)
             .bind(error)

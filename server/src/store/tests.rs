@@ -900,3 +900,18 @@ async fn closures_are_stored_once_and_only_between_existing_maps() {
         );
     }
 }
+
+#[test]
+fn sql_states_are_the_enum_s() {
+    let sql = [
+        sql_state!(queued),
+        sql_state!(running),
+        sql_state!(done),
+        sql_state!(failed),
+    ];
+    let quoted: Vec<String> = JobState::ALL
+        .iter()
+        .map(|s| format!("'{}'", s.as_str()))
+        .collect();
+    assert_eq!(sql.to_vec(), quoted);
+}
