@@ -12,6 +12,8 @@ use anyhow::Context;
 use crate::config::{Config, ConfigFlags};
 use crate::domain::Role;
 use crate::store::{create_private, database_path, now_ms, Store};
+use model::merge::descriptor::GlobalDescriptor;
+use model::merge::retrieval::Vocabulary;
 
 /// Arguments of `colabsfm admin`.
 #[derive(Debug, Clone, clap::Args)]
@@ -77,6 +79,15 @@ pub enum AdminCommand {
         /// A file written by `admin backup`.
         #[arg(long)]
         from: PathBuf,
+    },
+    /// Recompute the descriptors (global shape and place words) of maps whose words are
+    /// missing or were counted under another vocabulary than this build's, e.g. maps stored
+    /// before place words existed; the server may keep running (its descriptor cache sees the
+    /// new ones). A map whose geometry cannot be read is named and skipped.
+    Redescribe {
+        /// Every map, not only those without this build's words.
+        #[arg(long)]
+        all: bool,
     },
 }
 
@@ -203,9 +214,45 @@ async fn command(store: &Store, cmd: AdminCommand) -> anyhow::Result<()> {
             let copy = checked_copy(&out).await?;
             println!("backup {}: {copy}", out.display());
         }
+        AdminCommand::Redescribe { all } => redescribe(store, all).await?,
         // `run` restores before opening a store: the target database must not exist.
         AdminCommand::Restore { .. } => anyhow::bail!("restore runs without an open store"),
     }
+    Ok(())
+}
+
+/// `admin redescribe`: every tenant's maps, one at a time (one map's geometry in memory).
+async fn redescribe(store: &Store, all: bool) -> anyhow::Result<()> {
+    let vocabulary = Vocabulary::bundled();
+    let (mut done, mut current, mut damaged) = (0usize, 0usize, 0usize);
+    for tenant in store.list_tenants().await? {
+        for (id, _) in store.map_ids(&tenant.id).await? {
+            let stored = store.map_descriptor(&tenant.id, &id).await?;
+            let parsed = stored.and_then(|d| serde_json::from_str::<GlobalDescriptor>(&d).ok());
+            if !all && parsed.is_some_and(|d| d.words_under(vocabulary).is_some()) {
+                current += 1;
+                continue;
+            }
+            let cloud = match store.load_cloud(&tenant.id, &id).await {
+                Ok(Some(cloud)) => cloud,
+                Ok(None) => continue,
+                Err(e) => {
+                    println!("damaged: map {id} of tenant {}: {e}", tenant.name);
+                    damaged += 1;
+                    continue;
+                }
+            };
+            let descriptor =
+                tokio::task::spawn_blocking(move || GlobalDescriptor::compute(&cloud)).await?;
+            store
+                .set_descriptor(&tenant.id, &id, &serde_json::to_string(&descriptor)?)
+                .await?;
+            done += 1;
+        }
+    }
+    println!(
+        "redescribed {done} maps; {current} already had this build's words; {damaged} damaged"
+    );
     Ok(())
 }
 

@@ -1,10 +1,11 @@
 //! The tenants' map descriptors in memory: what candidate choice (every upload) and the graph
 //! (every build) read, parsed once per map instead of once per read.
 //!
-//! A map's descriptor never changes once the map is stored (`PATCH` edits metadata only), so an
-//! entry keyed by map id stays true until the map is deleted. Each read lists the tenant's map
-//! ids from the store (one indexed query, so maps stored or deleted through another replica are
-//! seen), parses only the ids it has not seen and forgets those no longer listed: the store
+//! A map's descriptor changes only when `admin redescribe` rewrites it (`PATCH` edits metadata
+//! only). Each read lists the tenant's map ids with the length of each descriptor from the
+//! store (one indexed query, so maps stored, deleted or redescribed through another process
+//! are seen), parses only the ids it has not seen or whose length changed, and forgets those
+//! no longer listed: the store
 //! stays the one truth, shared by every replica, and a restarted server rebuilds its entries
 //! on first read. A read of a tenant with `N` maps, `k` of them new, costs the id listing
 //! (`O(N)`) plus `k` descriptor fetches and parses, instead of `N` parses.
@@ -38,7 +39,8 @@ struct Inner {
 
 #[derive(Debug, Default)]
 struct Tenant {
-    maps: HashMap<String, Arc<GlobalDescriptor>>,
+    /// By map id: the descriptor and the length of the JSON it was parsed from.
+    maps: HashMap<String, (Arc<GlobalDescriptor>, i64)>,
     last_read: u64,
 }
 
@@ -83,8 +85,12 @@ impl Descriptors {
             let inner = self.lock();
             let known = inner.tenants.get(tenant_id);
             ids.iter()
-                .filter(|id| known.is_none_or(|t| !t.maps.contains_key(*id)))
-                .cloned()
+                .filter(|(id, len)| {
+                    known
+                        .and_then(|t| t.maps.get(id))
+                        .is_none_or(|(_, seen)| seen != len)
+                })
+                .map(|(id, _)| id.clone())
                 .collect()
         };
         let fetched = self.fetch(store, tenant_id, &missing).await?;
@@ -93,24 +99,24 @@ impl Descriptors {
         let clock = inner.clock;
         let tenant = inner.tenants.entry(tenant_id.to_string()).or_default();
         tenant.last_read = clock;
-        let listed: HashSet<&String> = ids.iter().collect();
+        let listed: HashSet<&String> = ids.iter().map(|(id, _)| id).collect();
         tenant.maps.retain(|id, _| listed.contains(id));
-        tenant.maps.extend(fetched.iter().cloned());
+        tenant.maps.extend(fetched);
         let out = ids
             .iter()
-            .filter_map(|id| Some((id.clone(), tenant.maps.get(id)?.clone())))
+            .filter_map(|(id, _)| Some((id.clone(), tenant.maps.get(id)?.0.clone())))
             .collect();
         self.shrink(&mut inner, tenant_id);
         Ok(out)
     }
 
-    /// Parsed descriptors of `ids` (those that exist and parse).
+    /// Parsed descriptors of `ids` (those that exist and parse), with their JSON's length.
     async fn fetch(
         &self,
         store: &Store,
         tenant_id: &str,
         ids: &[String],
-    ) -> Result<Vec<(String, Arc<GlobalDescriptor>)>, StoreError> {
+    ) -> Result<Vec<(String, (Arc<GlobalDescriptor>, i64))>, StoreError> {
         let raw: Vec<(String, String)> = if ids.len() < FETCH_ONE_BY_ONE {
             let mut v = Vec::with_capacity(ids.len());
             for id in ids {
@@ -130,7 +136,10 @@ impl Descriptors {
         };
         Ok(raw
             .into_iter()
-            .filter_map(|(id, d)| Some((id, Arc::new(serde_json::from_str(&d).ok()?))))
+            .filter_map(|(id, d)| {
+                let len = d.chars().count() as i64;
+                Some((id, (Arc::new(serde_json::from_str(&d).ok()?), len)))
+            })
             .collect())
     }
 
@@ -216,6 +225,11 @@ mod tests {
         assert_eq!(ids, [m1.as_str(), m2.as_str()]);
         assert_eq!(*got[1].1, d2);
         assert_eq!(cache.len(), 2);
+        // A descriptor rewritten behind the cache (`admin redescribe`) is read again.
+        let (d3, j3) = json(7);
+        assert!(s.set_descriptor(&a, &m2, &j3).await.unwrap());
+        let got = cache.of_tenant(&s, &a).await.unwrap();
+        assert_eq!(*got[1].1, d3);
         assert!(s.delete_map(&a, &m1).await.unwrap());
         let got = cache.of_tenant(&s, &a).await.unwrap();
         assert_eq!(got.len(), 1);

@@ -446,6 +446,68 @@ async fn a_damaged_map_row_does_not_poison_backup_and_restore() {
     }
 }
 
+/// A map whose descriptor has no place words (stored before they existed) gets them from
+/// `admin redescribe` beside the running server; maps that have them are left alone, and a
+/// second run finds nothing to do.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn admin_redescribe_gives_old_maps_their_place_words() {
+    if sqlite_only("admin_redescribe_gives_old_maps_their_place_words") {
+        return;
+    }
+    let dir = tempfile::tempdir().expect("tempdir");
+    let k = key(dir.path(), "acme", false);
+    let s = Server::start(dir.path(), &[]);
+    let c = http();
+    let mut ids = Vec::new();
+    for i in 0..3u64 {
+        let r = upload_rest(
+            &c,
+            &s,
+            &k,
+            &format!("name=m{i}&auto_merge=false"),
+            ply(&map(i, pose(i as usize))),
+        )
+        .await;
+        assert_eq!(r.status(), 201);
+        ids.push(json(r).await["id"].as_str().expect("id").to_string());
+    }
+    let url = format!("sqlite://{}", dir.path().join("colabsfm.db").display());
+    let pool = sqlx::SqlitePool::connect(&url)
+        .await
+        .expect("open the store");
+    let descriptor = |id: String| {
+        let pool = pool.clone();
+        async move {
+            let d: String = sqlx::query_scalar("SELECT descriptor FROM maps WHERE id = ?")
+                .bind(id)
+                .fetch_one(&pool)
+                .await
+                .expect("descriptor");
+            serde_json::from_str::<serde_json::Value>(&d).expect("json")
+        }
+    };
+    let before = descriptor(ids[1].clone()).await;
+    assert!(before["vocabulary"].is_string(), "{before}");
+    sqlx::query("UPDATE maps SET descriptor = json_remove(descriptor, '$.words', '$.vocabulary') WHERE id = ?")
+        .bind(&ids[1])
+        .execute(&pool)
+        .await
+        .expect("strip the words");
+    assert!(descriptor(ids[1].clone()).await["words"].is_null());
+
+    let (out, _) = admin(dir.path(), &["redescribe"]);
+    assert!(
+        out.contains("redescribed 1 maps; 2 already had this build's words; 0 damaged"),
+        "{out}"
+    );
+    let after = descriptor(ids[1].clone()).await;
+    assert_eq!(after["vocabulary"], before["vocabulary"], "{after}");
+    assert_eq!(after["words"], before["words"]);
+    let (out, _) = admin(dir.path(), &["redescribe"]);
+    assert!(out.contains("redescribed 0 maps; 3 already"), "{out}");
+    pool.close().await;
+}
+
 /// Uploads two overlapping maps to `s` and waits for their merge: their ids and the graph.
 async fn two_merged_maps(
     c: &reqwest::Client,

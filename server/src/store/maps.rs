@@ -439,15 +439,36 @@ impl Store {
         })
     }
 
-    /// The ids of the tenant's maps, oldest first.
-    pub async fn map_ids(&self, tenant_id: &str) -> Result<Vec<String>, StoreError> {
+    /// The ids of the tenant's maps, oldest first, each with the length of its descriptor
+    /// JSON (characters), which tells a rewritten descriptor ([`Store::set_descriptor`]) from
+    /// the one a reader parsed before.
+    pub async fn map_ids(&self, tenant_id: &str) -> Result<Vec<(String, i64)>, StoreError> {
         on_pool!(self, |pool| {
-            Ok(
-                sqlx::query_scalar("SELECT id FROM maps WHERE tenant_id = $1 ORDER BY seq")
-                    .bind(tenant_id)
-                    .fetch_all(pool)
-                    .await?,
+            Ok(sqlx::query_as(
+                "SELECT id, CAST(length(descriptor) AS BIGINT) FROM maps \
+                 WHERE tenant_id = $1 ORDER BY seq",
             )
+            .bind(tenant_id)
+            .fetch_all(pool)
+            .await?)
+        })
+    }
+
+    /// Replaces a map's descriptor JSON (`admin redescribe`); false when there is no such map.
+    pub async fn set_descriptor(
+        &self,
+        tenant_id: &str,
+        id: &str,
+        descriptor: &str,
+    ) -> Result<bool, StoreError> {
+        on_pool!(self, |pool| {
+            let r = sqlx::query("UPDATE maps SET descriptor = $1 WHERE tenant_id = $2 AND id = $3")
+                .bind(descriptor)
+                .bind(tenant_id)
+                .bind(id)
+                .execute(pool)
+                .await?;
+            Ok(r.rows_affected() > 0)
         })
     }
 
