@@ -249,14 +249,14 @@ mod tests {
     fn later_upload_orders_cannot_write_order_zero_files() {
         let parse = |args: &[&str]| {
             Cli::try_parse_from(
-                ["colabsfm", "bench", "fleet", "--fleet", "/tmp/f"]
+                ["colabsfm", "bench", "fleet", "--fleet", "f"]
                     .iter()
                     .chain(args),
             )
         };
         assert!(parse(&["--first-seed", "1", "--seeds", "2"]).is_ok());
-        assert!(parse(&["--edges-out", "/tmp/e.jsonl"]).is_ok());
-        let refused = parse(&["--first-seed", "1", "--edges-out", "/tmp/e.jsonl"]).unwrap_err();
+        assert!(parse(&["--edges-out", "e.jsonl"]).is_ok());
+        let refused = parse(&["--first-seed", "1", "--edges-out", "e.jsonl"]).unwrap_err();
         assert_eq!(refused.kind(), clap::error::ErrorKind::ArgumentConflict);
     }
 }
