@@ -137,6 +137,7 @@ def main():
     server = Server(
         binary, work,
         "merge.auto=false", "limits.request_timeout_s=3", "limits.max_watchers_per_tenant=4",
+        "limits.min_body_grace_s=1",
         'http.cors_allowed_origins=["https://console.example"]',
     )
     if not server.wait_listening():
@@ -195,7 +196,32 @@ def main():
         for s in held:
             s.close()
 
-        # A 408 comes at the timeout (3 s), not after twice it.
+        # A 408 comes at the timeout (3 s), not after twice it: the body keeps up the minimum
+        # rate (1 KiB/s) at 4 KiB/s, so only the timeout ends it.
+        s = socket.create_connection(("127.0.0.1", PORT))
+        start = time.time()
+        s.sendall(
+            (
+                f"POST /v1/maps?format=ply HTTP/1.1\r\nhost: x\r\nauthorization: Bearer {a}\r\n"
+                "content-length: 1000000\r\n\r\nply\n"
+            ).encode()
+        )
+        s.settimeout(0.25)
+        reply = ""
+        while time.time() - start < 10 and not reply:
+            try:
+                reply = s.recv(200).decode(errors="replace")
+            except socket.timeout:
+                try:
+                    s.sendall(b"0" * 1024)
+                except OSError:
+                    break
+        took = time.time() - start
+        s.close()
+        case("slow upload, timeout 3 s", "408 after 3-4 s", f"{reply[9:12]} after 3-4 s"
+             if 2.9 <= took < 4 else f"{reply[9:12]} after {took:.1f} s")
+
+        # A body that stalls is cut at the minimum rate once the grace (1 s) has passed.
         s = socket.create_connection(("127.0.0.1", PORT))
         start = time.time()
         s.sendall(
@@ -207,9 +233,16 @@ def main():
         s.settimeout(10)
         reply = s.recv(200).decode(errors="replace")
         took = time.time() - start
+        while True:
+            more = s.recv(4096)
+            if not more:
+                break
+            reply += more.decode(errors="replace")
         s.close()
-        case("slow upload, timeout 3 s", "408 within 4 s", f"{reply[9:12]} after {took:.1f} s"
-             if took >= 4 else f"{reply[9:12]} within 4 s")
+        named = "min_body_bytes_per_s" in reply
+        case("stalled body, grace 1 s, 1 KiB/s", "408 within 2 s naming the key",
+             f"{reply[9:12]} within 2 s{' naming the key' if named else ''}"
+             if took < 2 else f"{reply[9:12]} after {took:.1f} s")
 
         # Watchers per tenant: the fifth stream of A is refused, B still watches.
         streams = []
