@@ -89,12 +89,13 @@ for name in "${NAMES[@]}"; do
     tar -C "$FLEET/maps/$name" -cf "$WORK/$name.tar" .
     # A full queue answers 429 with Retry-After: wait and send again, as a client should.
     while true; do
-        code=$(curl -s -o /dev/null -D "$WORK/headers" -w '%{http_code}' \
+        code=$(curl -s -o "$WORK/answer" -D "$WORK/headers" -w '%{http_code}' \
             -H "authorization: Bearer $KEY" --data-binary "@$WORK/$name.tar" \
             "$URL/maps?name=$name&format=colmap${HINT[$name]:-}")
         [ "$code" = 201 ] && break
-        if [ "$code" != 429 ]; then
-            echo "upload of $name answered $code" >&2
+        # A quota (`quota.*`) is not a busy server: waiting would not help.
+        if [ "$code" != 429 ] || grep -q "quota\." "$WORK/answer"; then
+            echo "upload of $name answered $code: $(cat "$WORK/answer")" >&2
             exit 1
         fi
         retries=$((retries + 1))
