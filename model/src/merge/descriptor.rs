@@ -90,6 +90,11 @@ pub struct GlobalDescriptor {
     /// another vocabulary are not compared.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub vocabulary: Option<String>,
+    /// `words`' unit TF-IDF vector ([`Vocabulary::weights`]), computed on first use by
+    /// [`GlobalDescriptor::weights_under`] (candidate choice ranks thousands of stored maps
+    /// per upload); not serialised.
+    #[serde(skip)]
+    weights: std::sync::OnceLock<Vec<(u32, f32)>>,
 }
 
 fn median(v: &mut [f64]) -> f64 {
@@ -177,7 +182,15 @@ impl GlobalDescriptor {
             local: local_shape(pts),
             vocabulary: (!words.is_empty()).then(|| vocabulary.fingerprint().to_string()),
             words,
+            weights: std::sync::OnceLock::new(),
         }
+    }
+
+    /// The words' unit TF-IDF vector, when they were counted with `vocabulary` (computed
+    /// once per descriptor).
+    pub fn weights_under(&self, vocabulary: &Vocabulary) -> Option<&[(u32, f32)]> {
+        let words = self.words_under(vocabulary)?;
+        Some(self.weights.get_or_init(|| vocabulary.weights(words)))
     }
 
     /// The words, when they were counted with `vocabulary`.

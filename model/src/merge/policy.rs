@@ -175,13 +175,26 @@ pub fn candidates(
         return (0..stored.len()).collect();
     }
     let vocabulary = Vocabulary::bundled();
-    let mine = new.words_under(vocabulary).map(|w| vocabulary.weights(w));
+    // The new map's vector, dense: each stored map's similarity is then one pass over its own
+    // words.
+    let mine: Option<Vec<f32>> = new.weights_under(vocabulary).map(|w| {
+        let mut dense = vec![0.0; vocabulary.len()];
+        for &(word, x) in w {
+            if let Some(slot) = dense.get_mut(word as usize) {
+                *slot = x;
+            }
+        }
+        dense
+    });
     let mut by_distance: Vec<(f64, usize)> = stored
         .iter()
         .enumerate()
         .map(|(i, d)| {
-            let similarity = match (&mine, d.words_under(vocabulary)) {
-                (Some(a), Some(b)) => retrieval::dot(a, &vocabulary.weights(b)),
+            let similarity = match (&mine, d.weights_under(vocabulary)) {
+                (Some(q), Some(b)) => b
+                    .iter()
+                    .map(|&(word, x)| q.get(word as usize).map_or(0.0, |y| x * y))
+                    .sum(),
                 _ => 0.0,
             };
             (retrieval::fused_distance(new.distance(d), similarity), i)

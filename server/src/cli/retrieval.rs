@@ -11,6 +11,7 @@ use std::time::Instant;
 use model::dataset::fleet::{self, FleetMap, FleetOptions};
 use model::dataset::synth::{self, SynthOptions};
 use model::merge::descriptor::GlobalDescriptor;
+use model::merge::policy::{self, CandidateOptions};
 use model::merge::retrieval::{
     fused_distance, local_features, PlaceWords, RetrievalOptions, Vocabulary, WordIndex,
 };
@@ -166,9 +167,10 @@ fn describe(maps: &[FleetMap], vocabulary: &Vocabulary) -> Vec<Described> {
     maps.par_iter()
         .filter_map(|m| {
             let cloud = m.reconstruction.to_cloud().ok()?;
-            Some(Described {
-                global: GlobalDescriptor::compute(&cloud),
-                words: vocabulary.describe(&cloud).ok()?,
+            let global = GlobalDescriptor::compute_with(&cloud, vocabulary);
+            (!global.words.is_empty()).then(|| Described {
+                words: global.words.clone(),
+                global,
             })
         })
         .collect()
@@ -184,18 +186,27 @@ enum Selector {
     /// The word index's best [`FUSE_POOL`], re-ranked by [`fused_distance`] (what the
     /// server's candidate choice ranks by).
     Fused,
+    /// What the server runs: [`policy::candidates`] over every stored map (a scan of the
+    /// cached descriptors, the fused ranking).
+    Server,
 }
 
 const FUSE_POOL: usize = 200;
 
 impl Selector {
-    const ALL: [Selector; 3] = [Selector::Descriptor, Selector::Words, Selector::Fused];
+    const ALL: [Selector; 4] = [
+        Selector::Descriptor,
+        Selector::Words,
+        Selector::Fused,
+        Selector::Server,
+    ];
 
     fn name(self) -> &'static str {
         match self {
             Selector::Descriptor => "global descriptor (scan)",
             Selector::Words => "words (inverted index)",
             Selector::Fused => "words + global descriptor",
+            Selector::Server => "server (policy::candidates)",
         }
     }
 }
@@ -338,7 +349,7 @@ fn measure(
     vocabulary: &Vocabulary,
 ) -> Tally {
     let k_max = KS[KS.len() - 1];
-    let index = (selector != Selector::Descriptor).then(|| {
+    let index = matches!(selector, Selector::Words | Selector::Fused).then(|| {
         let mut index = WordIndex::new();
         for (i, d) in db.iter().enumerate() {
             index.insert(i as u64, &d.words, vocabulary);
@@ -373,6 +384,19 @@ fn measure(
                 .filter(|&i| i != q)
                 .take(k_max)
                 .collect(),
+            None if selector == Selector::Server => {
+                let others: Vec<usize> = (0..db.len()).filter(|&i| i != q).collect();
+                let refs: Vec<&GlobalDescriptor> = others.iter().map(|&i| &db[i].global).collect();
+                let opts = CandidateOptions {
+                    all_candidates_up_to: 0,
+                    top_k: k_max,
+                    ..CandidateOptions::default()
+                };
+                policy::candidates(&db[q].global, &refs, &opts)
+                    .into_iter()
+                    .map(|k| others[k])
+                    .collect()
+            }
             None => {
                 let mut by: Vec<(f64, usize)> = db
                     .iter()
