@@ -112,6 +112,19 @@ def stalled_upload(key, results, hold):
     time.sleep(hold)
 
 
+def begin_upload(key):
+    """Opens an upload of 1 000 000 declared bytes and sends its first 4; the socket and when."""
+    s = socket.create_connection(("127.0.0.1", PORT))
+    start = time.time()
+    s.sendall(
+        (
+            f"POST /v1/maps?format=ply HTTP/1.1\r\nhost: x\r\nauthorization: Bearer {key}\r\n"
+            "content-length: 1000000\r\n\r\nply\n"
+        ).encode()
+    )
+    return s, start
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--bin", default=os.path.join(ROOT, "target/release/colabsfm"))
@@ -198,14 +211,7 @@ def main():
 
         # A 408 comes at the timeout (3 s), not after twice it: the body keeps up the minimum
         # rate (1 KiB/s) at 4 KiB/s, so only the timeout ends it.
-        s = socket.create_connection(("127.0.0.1", PORT))
-        start = time.time()
-        s.sendall(
-            (
-                f"POST /v1/maps?format=ply HTTP/1.1\r\nhost: x\r\nauthorization: Bearer {a}\r\n"
-                "content-length: 1000000\r\n\r\nply\n"
-            ).encode()
-        )
+        s, start = begin_upload(a)
         s.settimeout(0.25)
         reply = ""
         while time.time() - start < 10 and not reply:
@@ -222,14 +228,7 @@ def main():
              if 2.9 <= took < 4 else f"{reply[9:12]} after {took:.1f} s")
 
         # A body that stalls is cut at the minimum rate once the grace (1 s) has passed.
-        s = socket.create_connection(("127.0.0.1", PORT))
-        start = time.time()
-        s.sendall(
-            (
-                f"POST /v1/maps?format=ply HTTP/1.1\r\nhost: x\r\nauthorization: Bearer {a}\r\n"
-                "content-length: 1000000\r\n\r\nply\n"
-            ).encode()
-        )
+        s, start = begin_upload(a)
         s.settimeout(10)
         reply = s.recv(200).decode(errors="replace")
         took = time.time() - start

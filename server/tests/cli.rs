@@ -314,14 +314,8 @@ fn unrelated_sparse_clouds_exit_1() {
     assert!(stderr(&o).contains("no transform"), "{}", stderr(&o));
 }
 
-/// `dataset fleet` cuts two generated places into device maps, and `bench fleet` merges them
-/// in-process through the server's merge policy (shipped gate and graph rules): maps of
-/// different places never share a component, every linked pair is at the right pose, and some
-/// overlapping pairs are linked.
-#[test]
-fn a_generated_fleet_merges_without_false_or_wrong_links() {
-    let tmp = tempfile::tempdir().unwrap();
-    let fleet = tmp.path().join("fleet");
+/// `dataset fleet` of two generated places, three maps each, cut with `seed` into `out`.
+fn synth_fleet(seed: &str, out: &Path) {
     let o = colabsfm(&[
         "dataset",
         "fleet",
@@ -334,11 +328,22 @@ fn a_generated_fleet_merges_without_false_or_wrong_links() {
         "--max-images",
         "20",
         "--seed",
-        "5",
+        seed,
         "--out",
-        fleet.to_str().unwrap(),
+        out.to_str().unwrap(),
     ]);
     assert!(o.status.success(), "dataset fleet failed: {}", stderr(&o));
+}
+
+/// `dataset fleet` cuts two generated places into device maps, and `bench fleet` merges them
+/// in-process through the server's merge policy (shipped gate and graph rules): maps of
+/// different places never share a component, every linked pair is at the right pose, and some
+/// overlapping pairs are linked.
+#[test]
+fn a_generated_fleet_merges_without_false_or_wrong_links() {
+    let tmp = tempfile::tempdir().unwrap();
+    let fleet = tmp.path().join("fleet");
+    synth_fleet("5", &fleet);
     let scores = tmp.path().join("scores.json");
     let o = colabsfm(&[
         "bench",
@@ -372,28 +377,9 @@ fn a_generated_fleet_merges_without_false_or_wrong_links() {
 #[test]
 fn a_fleet_merges_into_a_tenant_holding_other_places() {
     let tmp = tempfile::tempdir().unwrap();
-    let cut = |seed: &str, out: &Path| {
-        let o = colabsfm(&[
-            "dataset",
-            "fleet",
-            "--synth",
-            "2",
-            "--maps-per-place",
-            "3",
-            "--min-images",
-            "12",
-            "--max-images",
-            "20",
-            "--seed",
-            seed,
-            "--out",
-            out.to_str().unwrap(),
-        ]);
-        assert!(o.status.success(), "dataset fleet failed: {}", stderr(&o));
-    };
     let (fleet, others) = (tmp.path().join("fleet"), tmp.path().join("others"));
-    cut("5", &fleet);
-    cut("9", &others);
+    synth_fleet("5", &fleet);
+    synth_fleet("9", &others);
     let scores = tmp.path().join("scores.json");
     let o = colabsfm(&[
         "bench",

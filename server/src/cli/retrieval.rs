@@ -1,7 +1,8 @@
 //! `colabsfm dataset vocabulary` (train the place-retrieval words on device cuts of some
 //! scenes) and `colabsfm bench retrieval` (how often a new map's overlapping partners are
-//! among its candidates when the tenant holds many maps of other places, for today's global
-//! descriptor and for the word index, in the same run).
+//! among its candidates when the tenant holds many maps of other places: the global
+//! descriptor alone, the word index, the two fused, and the server's own candidate choice,
+//! in the same run).
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
