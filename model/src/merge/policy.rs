@@ -315,6 +315,49 @@ mod tests {
         GlobalDescriptor::compute(&PointCloud::without_viewpoints(pts).unwrap())
     }
 
+    /// Beyond the limit, candidates are ranked by the fused distance of the global descriptor
+    /// and the words (the scan's dense scoring gives exactly [`Vocabulary::similarity`]); a
+    /// map without words counts as sharing none.
+    #[test]
+    fn candidates_rank_by_descriptor_and_words() {
+        use crate::dataset::synth::{generate, SynthOptions};
+        let v = Vocabulary::bundled();
+        let scene = |seed: u64| {
+            GlobalDescriptor::compute(
+                &generate(&SynthOptions::varied(seed), seed)
+                    .to_cloud()
+                    .expect("cloud"),
+            )
+        };
+        let mut stored: Vec<GlobalDescriptor> = (1..=6).map(scene).collect();
+        stored[3].words = Default::default();
+        let new = scene(7);
+        let refs: Vec<&GlobalDescriptor> = stored.iter().collect();
+        let opts = CandidateOptions {
+            all_candidates_up_to: 0,
+            top_k: 6,
+            ..CandidateOptions::default()
+        };
+        let got = candidates(&new, &refs, &opts);
+        let fused = |d: &GlobalDescriptor| {
+            let s = match (new.words_under(v), d.words_under(v)) {
+                (Some(a), Some(b)) if !b.is_empty() => v.similarity(a, b),
+                _ => 0.0,
+            };
+            retrieval::fused_distance(new.distance(d), s)
+        };
+        let mut expected: Vec<usize> = (0..stored.len()).collect();
+        expected.sort_by(|&a, &b| {
+            fused(&stored[a])
+                .total_cmp(&fused(&stored[b]))
+                .then(a.cmp(&b))
+        });
+        assert_eq!(got, expected);
+        assert!(stored
+            .iter()
+            .any(|d| fused(d) < 0.5 * new.distance(d) - 0.01));
+    }
+
     #[test]
     fn every_map_is_a_candidate_until_the_limit_then_the_nearest() {
         let stored: Vec<GlobalDescriptor> = [1.0, 8.0, 1.1, 4.0].map(descriptor).to_vec();
