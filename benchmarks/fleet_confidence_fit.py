@@ -13,7 +13,7 @@ The direction rule: where the registration's two directions agree within `--dire
 raised to the rule's precision on the fitting fleets, `(right + 1) / (agreeing + 2)`. The bound
 is fixed, not fitted: 1 means both estimates lie within the tolerance of each other.
 
-    python3 benchmarks/fleet_confidence_fit.py work/t?.jsonl --png benchmarks/fleet-confidence-pr.png \
+    python3 benchmarks/fleet_confidence_fit.py scratch/t?.jsonl --png benchmarks/fleet-confidence-pr.png \
         --out model/weights/merge-confidence.json
 
 Needs numpy and scikit-learn (and matplotlib for --png); the project's tests do not.

@@ -9,7 +9,7 @@ how many overlapping pairs (truth overlap >= 0.3) end up connected through right
 how many linked pairs are connected through a wrong edge, and false merges (components
 mixing places):
 
-    python3 benchmarks/fleet_policy.py work/t1 work/t1.jsonl work/t2 work/t2.jsonl ...
+    python3 benchmarks/fleet_policy.py scratch/t1 scratch/t1.jsonl scratch/t2 scratch/t2.jsonl ...
 
 The rules are those of model/src/merge/graph.rs, simplified: a registration is an edge when
 its score >= min_score, or >= min_cycle_score with a consistent triangle of such edges (5°,

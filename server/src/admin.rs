@@ -221,14 +221,14 @@ async fn command(store: &Store, cmd: AdminCommand) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// `admin redescribe`: every tenant's maps, one at a time (one map's geometry in memory).
+/// `admin redescribe`: every tenant's maps, one at a time (one map's geometry and one
+/// tenant's descriptors in memory).
 async fn redescribe(store: &Store, all: bool) -> anyhow::Result<()> {
     let vocabulary = Vocabulary::bundled();
     let (mut done, mut current, mut damaged) = (0usize, 0usize, 0usize);
     for tenant in store.list_tenants().await? {
-        for (id, _) in store.map_ids(&tenant.id).await? {
-            let stored = store.map_descriptor(&tenant.id, &id).await?;
-            let parsed = stored.and_then(|d| serde_json::from_str::<GlobalDescriptor>(&d).ok());
+        for (id, stored) in store.map_descriptors(&tenant.id).await? {
+            let parsed = serde_json::from_str::<GlobalDescriptor>(&stored).ok();
             if !all && parsed.is_some_and(|d| d.words_under(vocabulary).is_some()) {
                 current += 1;
                 continue;

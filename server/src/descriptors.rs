@@ -1,11 +1,12 @@
 //! The tenants' map descriptors in memory: what candidate choice (every upload) and the graph
 //! (every build) read, parsed once per map instead of once per read.
 //!
-//! A map's descriptor changes only when `admin redescribe` rewrites it (`PATCH` edits metadata
-//! only). Each read lists the tenant's map ids with the length of each descriptor from the
-//! store (one indexed query, so maps stored, deleted or redescribed through another process
-//! are seen), parses only the ids it has not seen or whose length changed, and forgets those
-//! no longer listed: the store
+//! A map's descriptor changes only when `admin redescribe` rewrites one that lacks this build's
+//! place words (`PATCH` edits metadata only; redescribing a current descriptor gives the same
+//! one). Each read lists the tenant's map ids from the store (one query on the `maps_tenant`
+//! index, so maps stored or deleted through another process are seen), parses only the ids it
+//! has not seen or whose cached descriptor lacks this build's words (a redescribe may have
+//! given them since), and forgets those no longer listed: the store
 //! stays the one truth, shared by every replica, and a restarted server rebuilds its entries
 //! on first read. A read of a tenant with `N` maps, `k` of them new, costs the id listing
 //! (`O(N)`) plus `k` descriptor fetches and parses, instead of `N` parses.
@@ -17,6 +18,7 @@ use std::collections::{HashMap, HashSet};
 use std::sync::{Arc, Mutex};
 
 use model::merge::descriptor::GlobalDescriptor;
+use model::merge::retrieval::Vocabulary;
 
 use crate::store::{Store, StoreError};
 
@@ -39,8 +41,7 @@ struct Inner {
 
 #[derive(Debug, Default)]
 struct Tenant {
-    /// By map id: the descriptor and the length of the JSON it was parsed from.
-    maps: HashMap<String, (Arc<GlobalDescriptor>, i64)>,
+    maps: HashMap<String, Arc<GlobalDescriptor>>,
     last_read: u64,
 }
 
@@ -81,16 +82,17 @@ impl Descriptors {
         tenant_id: &str,
     ) -> Result<Vec<(String, Arc<GlobalDescriptor>)>, StoreError> {
         let ids = store.map_ids(tenant_id).await?;
+        let vocabulary = Vocabulary::bundled();
         let missing: Vec<String> = {
             let inner = self.lock();
             let known = inner.tenants.get(tenant_id);
             ids.iter()
-                .filter(|(id, len)| {
+                .filter(|id| {
                     known
-                        .and_then(|t| t.maps.get(id))
-                        .is_none_or(|(_, seen)| seen != len)
+                        .and_then(|t| t.maps.get(*id))
+                        .is_none_or(|d| d.words_under(vocabulary).is_none())
                 })
-                .map(|(id, _)| id.clone())
+                .cloned()
                 .collect()
         };
         let fetched = self.fetch(store, tenant_id, &missing).await?;
@@ -99,24 +101,24 @@ impl Descriptors {
         let clock = inner.clock;
         let tenant = inner.tenants.entry(tenant_id.to_string()).or_default();
         tenant.last_read = clock;
-        let listed: HashSet<&String> = ids.iter().map(|(id, _)| id).collect();
+        let listed: HashSet<&String> = ids.iter().collect();
         tenant.maps.retain(|id, _| listed.contains(id));
         tenant.maps.extend(fetched);
         let out = ids
             .iter()
-            .filter_map(|(id, _)| Some((id.clone(), tenant.maps.get(id)?.0.clone())))
+            .filter_map(|id| Some((id.clone(), tenant.maps.get(id)?.clone())))
             .collect();
         self.shrink(&mut inner, tenant_id);
         Ok(out)
     }
 
-    /// Parsed descriptors of `ids` (those that exist and parse), with their JSON's length.
+    /// Parsed descriptors of `ids` (those that exist and parse).
     async fn fetch(
         &self,
         store: &Store,
         tenant_id: &str,
         ids: &[String],
-    ) -> Result<Vec<(String, (Arc<GlobalDescriptor>, i64))>, StoreError> {
+    ) -> Result<Vec<(String, Arc<GlobalDescriptor>)>, StoreError> {
         let raw: Vec<(String, String)> = if ids.len() < FETCH_ONE_BY_ONE {
             let mut v = Vec::with_capacity(ids.len());
             for id in ids {
@@ -136,10 +138,7 @@ impl Descriptors {
         };
         Ok(raw
             .into_iter()
-            .filter_map(|(id, d)| {
-                let len = d.chars().count() as i64;
-                Some((id, (Arc::new(serde_json::from_str(&d).ok()?), len)))
-            })
+            .filter_map(|(id, d)| Some((id, Arc::new(serde_json::from_str(&d).ok()?))))
             .collect())
     }
 
@@ -162,7 +161,7 @@ impl Descriptors {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::store::{Inserted, MapQuota, NewMap};
+    use crate::store::tests::stored_map_described;
     use model::PointCloud;
     use nalgebra::Point3;
 
@@ -177,30 +176,18 @@ mod tests {
     }
 
     async fn store_map(s: &Store, tenant: &str, seed: usize, descriptor: &str) -> String {
-        let Inserted::Map(m) = s
-            .insert_map(NewMap {
-                tenant_id: tenant,
-                name: "m",
-                format: "ply",
-                cloud: &cloud(seed),
-                descriptor,
-                labels: "{}",
-                geo: None,
-                device_frame: None,
-                idempotency: None,
-                quota: MapQuota::NONE,
-            })
+        stored_map_described(s, tenant, "m", &cloud(seed), descriptor)
             .await
-            .unwrap()
-        else {
-            panic!("no quota: stored")
-        };
-        m.id
+            .id
     }
 
     /// A descriptor as stored, and as it reads back.
     fn json(seed: usize) -> (GlobalDescriptor, String) {
-        let j = serde_json::to_string(&GlobalDescriptor::compute(&cloud(seed))).unwrap();
+        parsed(GlobalDescriptor::compute(&cloud(seed)))
+    }
+
+    fn parsed(d: GlobalDescriptor) -> (GlobalDescriptor, String) {
+        let j = serde_json::to_string(&d).unwrap();
         (serde_json::from_str(&j).unwrap(), j)
     }
 
@@ -218,18 +205,22 @@ mod tests {
         let got = cache.of_tenant(&s, &a).await.unwrap();
         assert_eq!(got.len(), 1);
         assert_eq!(*got[0].1, d1);
-        let m2 = store_map(&s, &a, 2, &j2).await;
+        // m2 is stored as before place words existed: no words, no vocabulary.
+        let mut old = d2.clone();
+        old.words = Default::default();
+        old.vocabulary = None;
+        let (old2, old_j2) = parsed(old);
+        let m2 = store_map(&s, &a, 2, &old_j2).await;
         let _bad = store_map(&s, &a, 3, "not json").await;
         let got = cache.of_tenant(&s, &a).await.unwrap();
         let ids: Vec<&str> = got.iter().map(|(id, _)| id.as_str()).collect();
         assert_eq!(ids, [m1.as_str(), m2.as_str()]);
-        assert_eq!(*got[1].1, d2);
+        assert_eq!(*got[1].1, old2);
         assert_eq!(cache.len(), 2);
         // A descriptor rewritten behind the cache (`admin redescribe`) is read again.
-        let (d3, j3) = json(7);
-        assert!(s.set_descriptor(&a, &m2, &j3).await.unwrap());
+        assert!(s.set_descriptor(&a, &m2, &j2).await.unwrap());
         let got = cache.of_tenant(&s, &a).await.unwrap();
-        assert_eq!(*got[1].1, d3);
+        assert_eq!(*got[1].1, d2);
         assert!(s.delete_map(&a, &m1).await.unwrap());
         let got = cache.of_tenant(&s, &a).await.unwrap();
         assert_eq!(got.len(), 1);

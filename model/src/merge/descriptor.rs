@@ -83,7 +83,8 @@ pub struct GlobalDescriptor {
     #[serde(default)]
     pub local: Vec<f64>,
     /// The map's bag of words under the vocabulary named by `vocabulary` (empty for maps
-    /// described before words existed, or when the map could not be prepared).
+    /// described before words existed, or, under a vocabulary, when the map could not be
+    /// prepared).
     #[serde(default, skip_serializing_if = "PlaceWords::is_empty")]
     pub words: PlaceWords,
     /// [`Vocabulary::fingerprint`] of the vocabulary `words` were counted with; words of
@@ -94,7 +95,18 @@ pub struct GlobalDescriptor {
     /// [`GlobalDescriptor::weights_under`] (candidate choice ranks thousands of stored maps
     /// per upload); not serialised.
     #[serde(skip)]
-    weights: std::sync::OnceLock<Vec<(u32, f32)>>,
+    weights: WeightsCache,
+}
+
+/// The cached word vector of a [`GlobalDescriptor`]: derived from its words, so it takes no
+/// part in comparing two descriptors.
+#[derive(Debug, Clone, Default)]
+struct WeightsCache(std::sync::OnceLock<Vec<(u32, f32)>>);
+
+impl PartialEq for WeightsCache {
+    fn eq(&self, _: &Self) -> bool {
+        true
+    }
 }
 
 fn median(v: &mut [f64]) -> f64 {
@@ -180,9 +192,9 @@ impl GlobalDescriptor {
             d2: histogram(&d2, d_med, D2_BINS),
             radial: histogram(&radial, r_med, RADIAL_BINS),
             local: local_shape(pts),
-            vocabulary: (!words.is_empty()).then(|| vocabulary.fingerprint().to_string()),
+            vocabulary: (!vocabulary.is_empty()).then(|| vocabulary.fingerprint().to_string()),
             words,
-            weights: std::sync::OnceLock::new(),
+            weights: WeightsCache::default(),
         }
     }
 
@@ -190,7 +202,19 @@ impl GlobalDescriptor {
     /// once per descriptor).
     pub fn weights_under(&self, vocabulary: &Vocabulary) -> Option<&[(u32, f32)]> {
         let words = self.words_under(vocabulary)?;
-        Some(self.weights.get_or_init(|| vocabulary.weights(words)))
+        Some(self.weights.0.get_or_init(|| vocabulary.weights(words)))
+    }
+
+    /// Cosine similarity of the two maps' words under `vocabulary` (0 when either has none
+    /// under it).
+    pub fn word_similarity(&self, other: &Self, vocabulary: &Vocabulary) -> f32 {
+        match (
+            self.weights_under(vocabulary),
+            other.weights_under(vocabulary),
+        ) {
+            (Some(a), Some(b)) => crate::merge::retrieval::dot(a, b),
+            _ => 0.0,
+        }
     }
 
     /// The words, when they were counted with `vocabulary`.
@@ -345,11 +369,7 @@ mod recall {
     /// The ranking candidate choice uses ([`crate::merge::policy::candidates`]): the global
     /// distance fused with the bundled vocabulary's word similarity.
     fn fused(a: &GlobalDescriptor, b: &GlobalDescriptor) -> f64 {
-        let v = Vocabulary::bundled();
-        let s = match (a.words_under(v), b.words_under(v)) {
-            (Some(x), Some(y)) => v.similarity(x, y),
-            _ => 0.0,
-        };
+        let s = a.word_similarity(b, Vocabulary::bundled());
         crate::merge::retrieval::fused_distance(a.distance(b), s)
     }
 

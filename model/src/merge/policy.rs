@@ -340,10 +340,7 @@ mod tests {
         };
         let got = candidates(&new, &refs, &opts);
         let fused = |d: &GlobalDescriptor| {
-            let s = match (new.words_under(v), d.words_under(v)) {
-                (Some(a), Some(b)) if !b.is_empty() => v.similarity(a, b),
-                _ => 0.0,
-            };
+            let s = v.similarity(new.words_under(v).expect("words"), &d.words);
             retrieval::fused_distance(new.distance(d), s)
         };
         let mut expected: Vec<usize> = (0..stored.len()).collect();

@@ -107,29 +107,22 @@ pub fn simulate_after(
     registrar: &mut Registrar,
     settings: &MergeSettings,
 ) -> Simulation {
-    let started = Instant::now();
     let _span = tracing::info_span!("simulate_fleet", maps = maps.len(), stored_first).entered();
     let auto = MergeSettings {
         register: policy::auto_register_options(&settings.register, &settings.candidates),
         ..settings.clone()
     };
     let settings = &auto;
-    let mut stored: Vec<Stored> = Vec::new();
-    let mut edges = Vec::new();
-    let first: Vec<Stored> = maps[..stored_first.min(maps.len())]
+    let mut stored: Vec<Stored> = maps[..stored_first.min(maps.len())]
         .par_iter()
         .map(|(_, cloud)| Stored {
             descriptor: GlobalDescriptor::compute(cloud),
             prepared: prepare(cloud, &settings.register.prepare).ok(),
         })
         .collect();
-    stored.extend(first);
+    let mut edges = Vec::new();
     // The maps held first were stored before the fleet's first upload: the clock starts now.
-    let started = if stored_first > 0 {
-        Instant::now()
-    } else {
-        started
-    };
+    let started = Instant::now();
     for (i, (id, cloud)) in maps.iter().enumerate().skip(stored.len()) {
         // `stored[k]` is `maps[k]`: maps are stored in upload order.
         let descriptor = GlobalDescriptor::compute(cloud);

@@ -15,7 +15,7 @@ trains a student r_θ with fewer layers, initialised from the teacher layers nam
 One command (from ``model/train``)::
 
     python -m colabsfm_train.distill --teacher $RUNS/v2/checkpoint-10000.pt \\
-        --data work/pairs --run runs/distil --refine-layers 2 --keep-layers 0 3 --steps 4000
+        --data scratch/pairs --run runs/distil --refine-layers 2 --keep-layers 0 3 --steps 4000
 
 writes ``RUN/checkpoint.pt`` in ``train``'s format (so ``export`` and ``fixture`` take it
 unchanged; its ``distillation`` entry records the teacher and the recipe), ``RUN/train.csv``

@@ -1,7 +1,7 @@
 """Export a trained checkpoint to ONNX, check ONNX Runtime against torch, write the manifest.
 
-    python -m colabsfm_train.export --run runs/main --data work/pairs --name refine-roitr-v1 \\
-        --out work/colabsfm-export
+    python -m colabsfm_train.export --run runs/main --data scratch/pairs --name refine-roitr-v1 \\
+        --out scratch/colabsfm-export
 
 writes ``OUT/<name>.encoder.onnx``, ``OUT/<name>.coarse.onnx``, ``OUT/<name>.fine.onnx``
 (opset 17, legacy TorchScript exporter, every size dynamic) and ``OUT/<name>.json``, the
@@ -197,7 +197,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--data", nargs="+", type=Path, required=True,
                    help="dataset folders (parity pairs are taken from them)")
     p.add_argument("--name", default="refine-roitr-v1")
-    p.add_argument("--out", type=Path, default=Path("work/colabsfm-export"))
+    p.add_argument("--out", type=Path, default=Path("scratch/colabsfm-export"))
     p.add_argument("--points", type=int, default=0, help="parity cloud size (0: as trained)")
     p.add_argument("--inference-points", type=int, default=0,
                    help="preprocessing.points_per_cloud the Rust side subsamples each cloud to "

@@ -1,6 +1,6 @@
 """Parity fixture for the Rust side: fixed inputs of the three graphs and torch's outputs.
 
-    python -m colabsfm_train.fixture --from-onnx --data work/val --onnx ../weights \\
+    python -m colabsfm_train.fixture --from-onnx --data scratch/val --onnx ../weights \\
         --name refine-roitr-v2-r2 --pair megadepth_5014_traj_000_se3 \\
         --out ../tests/fixtures/network-bundled
 

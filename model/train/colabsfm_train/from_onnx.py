@@ -1,7 +1,7 @@
 """The torch model of an exported manifest, rebuilt from its ONNX files' weights.
 
     python -m colabsfm_train.from_onnx --manifest ../weights/refine-roitr-v2-r2.json \\
-        --out work/r2/checkpoint.pt
+        --out scratch/r2/checkpoint.pt
 
 For when the training checkpoint of a shipped model is gone (the repository keeps only the
 ONNX files and the manifest): builds ``RefineRoITr`` from the manifest's ``config`` and fills

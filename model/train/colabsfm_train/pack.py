@@ -1,7 +1,7 @@
 """Pack training pairs into a folder small enough to travel (e.g. to a remote GPU machine).
 
-    python -m colabsfm_train.pack --data work/train11 work/train12 --val work/val \\
-        --init work/r2/checkpoint.pt --out ../../.pack --max-mib 40
+    python -m colabsfm_train.pack --data scratch/train11 scratch/train12 --val scratch/val \\
+        --init scratch/r2/checkpoint.pt --out ../../.pack --max-mib 40
 
 Writes ``OUT/train`` and ``OUT/val`` in the layout of ``colabsfm dataset make`` (``index.json``,
 one folder per pair, named ``<dataset folder>.<pair>``, with ``gt.json`` and the ``train/*.npy`` that :mod:`data` reads: points,

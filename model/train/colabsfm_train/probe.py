@@ -1,7 +1,7 @@
 """Overfit probe: can the network learn a few fixed pairs, and what does its fine stage do?
 
-    python -m colabsfm_train.probe --data work/pairs --pairs 1 --steps 200 --fine-labels pairs
-    python -m colabsfm_train.probe --data work/val --eval RUN_A/checkpoint.pt RUN_B/checkpoint.pt
+    python -m colabsfm_train.probe --data scratch/pairs --pairs 1 --steps 200 --fine-labels pairs
+    python -m colabsfm_train.probe --data scratch/val --eval RUN_A/checkpoint.pt RUN_B/checkpoint.pt
 
 Trains a fresh model (or ``--init`` weights) on the first ``--pairs`` training pairs of the
 folders, without augmentation, one thread, and every ``--every`` steps prints for the first pair,

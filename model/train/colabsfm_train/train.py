@@ -2,7 +2,7 @@
 
 One command (from ``model/train``; see README.md for the dataset commands)::
 
-    python -m colabsfm_train.train --data work/pairs work/synth --run runs/main \\
+    python -m colabsfm_train.train --data scratch/pairs scratch/synth --run runs/main \\
         --steps 20000 --points 4096 --threads 2
 
 writes ``RUN/checkpoint.pt`` (every ``--checkpoint-every`` steps and at the end; a copy

@@ -2,7 +2,7 @@
 //! `colabsfm bench fleet` (merge them in random upload orders through the server's merge
 //! policy, in-process, or score a graph a real server produced, and print the fleet scores).
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -234,10 +234,8 @@ fn distractor_maps(
     Ok(out)
 }
 
-/// Components of `graph` holding both a fleet map (a name of `truth`) and a distractor.
-fn joined_with_distractors(graph: &MapGraph, truth: &FleetTruth) -> usize {
-    let fleet: std::collections::BTreeSet<&str> =
-        truth.maps.iter().map(|m| m.name.as_str()).collect();
+/// Components of `graph` holding both a fleet map (one of `fleet`) and a distractor.
+fn joined_with_distractors(graph: &MapGraph, fleet: &BTreeSet<&str>) -> usize {
     let mut kinds: BTreeMap<&str, (bool, bool)> = BTreeMap::new();
     for n in &graph.nodes {
         let e = kinds.entry(n.component_id.as_str()).or_default();
@@ -435,10 +433,13 @@ pub fn bench(args: FleetBenchArgs) -> Result<ExitCode, Failure> {
             } else {
                 let all: Vec<_> = distractors.iter().cloned().chain(order).collect();
                 let sim = simulate_after(distractors.len(), &all, &mut registrar, &settings);
-                // Distractor names are `d<k>/<name>`; fleet map names hold no `/`.
-                let other = sim.edges.iter().filter(|e| e.target.contains('/'));
+                let fleet: BTreeSet<&str> = truth.maps.iter().map(|m| m.name.as_str()).collect();
+                let other = sim
+                    .edges
+                    .iter()
+                    .filter(|e| !fleet.contains(e.target.as_str()));
                 let accepted = other.clone().filter(|e| e.accepted).count();
-                let joined = joined_with_distractors(&sim.graph, &truth);
+                let joined = joined_with_distractors(&sim.graph, &fleet);
                 println!(
                     "  registrations onto maps of other places: {} ({accepted} accepted); \
                      components joining fleet maps with them: {joined}",

@@ -14,7 +14,7 @@ use model::dataset::synth::{self, SynthOptions};
 use model::merge::descriptor::GlobalDescriptor;
 use model::merge::policy::{self, CandidateOptions};
 use model::merge::retrieval::{
-    fused_distance, local_features, PlaceWords, RetrievalOptions, Vocabulary, WordIndex,
+    fused_distance, local_features, RetrievalOptions, Vocabulary, WordIndex,
 };
 use model::sfm::formats::colmap;
 use model::sfm::Reconstruction;
@@ -158,21 +158,13 @@ pub struct RetrievalBenchArgs {
     pub vocabulary: Option<PathBuf>,
 }
 
-/// One stored map's descriptors.
-struct Described {
-    global: GlobalDescriptor,
-    words: PlaceWords,
-}
-
-fn describe(maps: &[FleetMap], vocabulary: &Vocabulary) -> Vec<Described> {
+/// The maps' descriptors with `vocabulary`'s words (maps without words left out).
+fn describe(maps: &[FleetMap], vocabulary: &Vocabulary) -> Vec<GlobalDescriptor> {
     maps.par_iter()
         .filter_map(|m| {
             let cloud = m.reconstruction.to_cloud().ok()?;
-            let global = GlobalDescriptor::compute_with(&cloud, vocabulary);
-            (!global.words.is_empty()).then(|| Described {
-                words: global.words.clone(),
-                global,
-            })
+            let d = GlobalDescriptor::compute_with(&cloud, vocabulary);
+            (!d.words.is_empty()).then_some(d)
         })
         .collect()
 }
@@ -236,7 +228,7 @@ impl Tally {
 
 /// One query fleet: its maps, described, and each map's partners (indices into `maps`).
 struct QueryFleet {
-    maps: Vec<Described>,
+    maps: Vec<GlobalDescriptor>,
     partners: BTreeMap<usize, Vec<usize>>,
 }
 
@@ -312,7 +304,7 @@ pub fn bench(args: RetrievalBenchArgs) -> Result<ExitCode, Failure> {
         for selector in Selector::ALL {
             let mut t = Tally::default();
             for fleet in &fleets {
-                let db: Vec<&Described> = fleet
+                let db: Vec<&GlobalDescriptor> = fleet
                     .maps
                     .iter()
                     .chain(pool.iter().take(size.saturating_sub(fleet.maps.len())))
@@ -344,7 +336,7 @@ pub fn bench(args: RetrievalBenchArgs) -> Result<ExitCode, Failure> {
 /// Recall of `selector` over every query map (the first `queries` of `db`) with partners.
 fn measure(
     selector: Selector,
-    db: &[&Described],
+    db: &[&GlobalDescriptor],
     queries: usize,
     partners: &BTreeMap<usize, Vec<usize>>,
     vocabulary: &Vocabulary,
@@ -371,8 +363,10 @@ fn measure(
                     .map(|(k, _)| k as usize)
                     .filter(|&i| i != q)
                     .map(|i| {
+                        // Not `word_similarity`: its cached vectors would then be warm for the
+                        // server row, whose time includes computing them.
                         let s = vocabulary.similarity(&db[q].words, &db[i].words);
-                        (fused_distance(db[q].global.distance(&db[i].global), s), i)
+                        (fused_distance(db[q].distance(db[i]), s), i)
                     })
                     .collect();
                 by.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
@@ -387,13 +381,13 @@ fn measure(
                 .collect(),
             None if selector == Selector::Server => {
                 let others: Vec<usize> = (0..db.len()).filter(|&i| i != q).collect();
-                let refs: Vec<&GlobalDescriptor> = others.iter().map(|&i| &db[i].global).collect();
+                let refs: Vec<&GlobalDescriptor> = others.iter().map(|&i| db[i]).collect();
                 let opts = CandidateOptions {
                     all_candidates_up_to: 0,
                     top_k: k_max,
                     ..CandidateOptions::default()
                 };
-                policy::candidates(&db[q].global, &refs, &opts)
+                policy::candidates(db[q], &refs, &opts)
                     .into_iter()
                     .map(|k| others[k])
                     .collect()
@@ -403,7 +397,7 @@ fn measure(
                     .iter()
                     .enumerate()
                     .filter(|(i, _)| *i != q)
-                    .map(|(i, d)| (db[q].global.distance(&d.global), i))
+                    .map(|(i, d)| (db[q].distance(d), i))
                     .collect();
                 by.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
                 by.into_iter().take(k_max).map(|(_, i)| i).collect()
@@ -431,7 +425,7 @@ fn distractors(
     args: &RetrievalBenchArgs,
     vocabulary: &Vocabulary,
     needed: usize,
-) -> Result<Vec<Described>, Failure> {
+) -> Result<Vec<GlobalDescriptor>, Failure> {
     let mut places = read_scenes(&args.distractors)?;
     for i in 0..args.synth {
         let seed = args.seed.wrapping_add(5000 + i as u64);

@@ -439,18 +439,16 @@ impl Store {
         })
     }
 
-    /// The ids of the tenant's maps, oldest first, each with the length of its descriptor
-    /// JSON (characters), which tells a rewritten descriptor ([`Store::set_descriptor`]) from
-    /// the one a reader parsed before.
-    pub async fn map_ids(&self, tenant_id: &str) -> Result<Vec<(String, i64)>, StoreError> {
+    /// The ids of the tenant's maps, oldest first (from the `maps_tenant` index alone: no
+    /// row, geometry or descriptor is read).
+    pub async fn map_ids(&self, tenant_id: &str) -> Result<Vec<String>, StoreError> {
         on_pool!(self, |pool| {
-            Ok(sqlx::query_as(
-                "SELECT id, CAST(length(descriptor) AS BIGINT) FROM maps \
-                 WHERE tenant_id = $1 ORDER BY seq",
+            Ok(
+                sqlx::query_scalar("SELECT id FROM maps WHERE tenant_id = $1 ORDER BY seq")
+                    .bind(tenant_id)
+                    .fetch_all(pool)
+                    .await?,
             )
-            .bind(tenant_id)
-            .fetch_all(pool)
-            .await?)
         })
     }
 

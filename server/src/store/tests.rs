@@ -42,13 +42,24 @@ fn cloud(n: usize) -> PointCloud {
 
 /// Stores `cloud` as map `name` of `tenant_id`, with no key, labels or quota.
 async fn stored_map(s: &Store, tenant_id: &str, name: &str, cloud: &PointCloud) -> MapMeta {
+    stored_map_described(s, tenant_id, name, cloud, "[]").await
+}
+
+/// [`stored_map`] with `descriptor` as its descriptor JSON.
+pub(crate) async fn stored_map_described(
+    s: &Store,
+    tenant_id: &str,
+    name: &str,
+    cloud: &PointCloud,
+    descriptor: &str,
+) -> MapMeta {
     let Inserted::Map(m) = s
         .insert_map(NewMap {
             tenant_id,
             name,
             format: "ply",
             cloud,
-            descriptor: "[]",
+            descriptor,
             labels: "{}",
             geo: None,
             device_frame: None,
