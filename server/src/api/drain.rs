@@ -16,6 +16,7 @@
 //! client that stalls mid-upload frees its upload slot within seconds, not after
 //! `limits.request_timeout_s`.
 
+use std::future::Future;
 use std::pin::Pin;
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::task::{Context, Poll};
@@ -59,18 +60,19 @@ struct Rate {
     /// Bytes per second; 0: none.
     min_rate: f64,
     grace: Duration,
-    deadline: Pin<Box<tokio::time::Sleep>>,
+    /// Made the first time the body waits for bytes (most bodies never do), then moved to
+    /// [`Rate::due`] whenever it waits again.
+    deadline: Option<Pin<Box<tokio::time::Sleep>>>,
 }
 
 impl Rate {
     fn new(min_rate: f64, grace: Duration) -> Self {
-        let start = tokio::time::Instant::now();
         Self {
-            start,
+            start: tokio::time::Instant::now(),
             bytes: 0,
             min_rate,
             grace,
-            deadline: Box::pin(tokio::time::sleep_until(start + grace)),
+            deadline: None,
         }
     }
 
@@ -78,6 +80,19 @@ impl Rate {
     fn due(&self) -> tokio::time::Instant {
         let earned = Duration::from_secs_f64(self.bytes as f64 / self.min_rate);
         self.start + self.grace.max(earned)
+    }
+
+    /// Whether the body, waiting now, has fallen below the rate (else the waker is set for
+    /// when it would).
+    fn lapsed(&mut self, cx: &mut Context<'_>) -> bool {
+        let due = self.due();
+        let deadline = self
+            .deadline
+            .get_or_insert_with(|| Box::pin(tokio::time::sleep_until(due)));
+        if deadline.deadline() != due {
+            deadline.as_mut().reset(due);
+        }
+        deadline.as_mut().poll(cx).is_ready()
     }
 }
 
@@ -101,18 +116,15 @@ impl hyper::body::Body for Tap {
         match polled {
             Poll::Ready(Some(Ok(frame))) => {
                 rate.bytes += frame.data_ref().map_or(0, |d| d.len() as u64);
-                let due = rate.due();
-                rate.deadline.as_mut().reset(due);
                 Poll::Ready(Some(Ok(frame)))
             }
-            Poll::Pending => match std::future::Future::poll(rate.deadline.as_mut(), cx) {
-                Poll::Ready(()) => Poll::Ready(Some(Err(axum::Error::new(SlowBody {
+            Poll::Pending if rate.lapsed(cx) => {
+                Poll::Ready(Some(Err(axum::Error::new(SlowBody {
                     bytes: rate.bytes,
                     seconds: rate.start.elapsed().as_secs_f64(),
                     min_rate: rate.min_rate,
-                })))),
-                Poll::Pending => Poll::Pending,
-            },
+                }))))
+            }
             other => other,
         }
     }
