@@ -29,7 +29,7 @@ use tokio::runtime::Handle;
 use crate::app::{App, ChangeKind, TenantGraph};
 use crate::domain::Origin;
 use crate::error::ApiError;
-use crate::store::RegistrationRow;
+use crate::store::{RegistrationRow, StoredEvidence};
 
 /// Runs the pass for the stored map `map_id` after one of its registration jobs was stored;
 /// does nothing while other jobs of that map are pending, or with `merge.closures` 0.
@@ -125,8 +125,8 @@ fn close(app: &App, rt: &Handle, tenant_id: &str, map_id: &str) -> Result<usize,
         let row = closure_row(app, tenant_id, map_id, c, &members);
         if rt.block_on(app.store.insert_closure(&row))? {
             stored += 1;
-            tracing::debug!(registration_id = %row.id, reason = %row.reason, "loop closure stored");
-            if row.accepted {
+            tracing::debug!(registration_id = %row.id, reason = %row.quality.reason, "loop closure stored");
+            if row.quality.accepted {
                 app.emit(tenant_id, ChangeKind::RegistrationAdded, &c.source, &row.id);
             }
         }
@@ -165,13 +165,13 @@ fn closure_row(
     if let Some(t) = &c.target_from_source {
         row.set_transform(t);
     }
-    row.overlap = if c.overlap.is_finite() {
+    row.quality.overlap = if c.overlap.is_finite() {
         c.overlap
     } else {
         0.0
     };
-    row.accepted = c.accepted && c.target_from_source.is_some_and(|t| t.is_valid());
-    row.confidence = if row.accepted {
+    row.quality.accepted = c.accepted && c.target_from_source.is_some_and(|t| t.is_valid());
+    row.quality.confidence = if row.quality.accepted {
         app.config.merge.min_confidence
     } else {
         0.0
@@ -186,8 +186,8 @@ fn closure_row(
         stability: None,
         ..Evidence::none()
     };
-    row.evidence = serde_json::to_string(&evidence).unwrap_or_else(|_| "{}".into());
-    row.reason = c.reason.clone();
+    row.quality.evidence = StoredEvidence(Some(evidence));
+    row.quality.reason = c.reason.clone();
     row
 }
 

@@ -2,7 +2,6 @@
 
 use colabsfm_proto::v1 as pb;
 use model::geometry::cloud::{CloudError, PointCloud};
-use model::registration::pipeline::{Candidate, StageTiming};
 use model::Sim3;
 use nalgebra::{Point3, Quaternion, UnitQuaternion, Vector3};
 
@@ -124,16 +123,6 @@ pub fn sim3_from_pb(s: &pb::Sim3) -> Sim3 {
     Sim3::new(s.scale, q.to_rotation_matrix(), t)
 }
 
-/// The Sim3 stored in a registration row.
-pub fn row_sim3(r: &RegistrationRow) -> Sim3 {
-    let q = UnitQuaternion::from_quaternion(Quaternion::new(r.qw, r.qx, r.qy, r.qz));
-    Sim3::new(
-        r.scale,
-        q.to_rotation_matrix(),
-        Vector3::new(r.tx, r.ty, r.tz),
-    )
-}
-
 pub fn map_to_pb(m: &MapMeta, merge_job_ids: Vec<String>) -> pb::Map {
     pb::Map {
         id: m.id.clone(),
@@ -214,31 +203,27 @@ pub fn georeference_to_pb(g: &model::merge::georef::Georeference) -> pb::Georefe
 
 pub fn quality_to_pb(r: &RegistrationRow) -> pb::Quality {
     pb::Quality {
-        correspondences: r.correspondences.max(0) as u64,
-        inliers: r.inliers.max(0) as u64,
-        inlier_ratio: r.inlier_ratio,
-        estimated_overlap: r.overlap,
-        accepted: r.accepted,
-        reason: r.reason.clone(),
-        score: r.score,
-        tentative: r.tentative,
-        confidence: r.confidence,
-        evidence: serde_json::from_str::<model::merge::evidence::Evidence>(&r.evidence)
-            .ok()
-            .map(|e| pb::Evidence {
-                tight_score: e.tight_score,
-                normal_agreement: e.normal_agreement,
-                residual: e.residual,
-                free_space_violation: e.violation,
-                fitness: e.fitness,
-                direction_disagreement: e.direction_disagreement,
-            }),
+        correspondences: r.quality.correspondences.max(0) as u64,
+        inliers: r.quality.inliers.max(0) as u64,
+        inlier_ratio: r.quality.inlier_ratio,
+        estimated_overlap: r.quality.overlap,
+        accepted: r.quality.accepted,
+        reason: r.quality.reason.clone(),
+        score: r.quality.score,
+        tentative: r.quality.tentative,
+        confidence: r.quality.confidence,
+        evidence: r.quality.evidence.0.map(|e| pb::Evidence {
+            tight_score: e.tight_score,
+            normal_agreement: e.normal_agreement,
+            residual: e.residual,
+            free_space_violation: e.violation,
+            fitness: e.fitness,
+            direction_disagreement: e.direction_disagreement,
+        }),
     }
 }
 
 pub fn registration_to_pb(r: &RegistrationRow) -> pb::Registration {
-    let timings: Vec<StageTiming> = serde_json::from_str(&r.timings).unwrap_or_default();
-    let candidates: Vec<Candidate> = serde_json::from_str(&r.candidates).unwrap_or_default();
     pb::Registration {
         id: r.id.clone(),
         source_map_id: r.source_map_id.clone().unwrap_or_default(),
@@ -251,12 +236,14 @@ pub fn registration_to_pb(r: &RegistrationRow) -> pb::Registration {
             .map(|m| m.as_str().to_string())
             .unwrap_or_default(),
         model_version: r.model_version.clone(),
-        target_from_source: Some(sim3_to_pb(&row_sim3(r))),
+        target_from_source: Some(sim3_to_pb(&r.target_from_source)),
         quality: Some(quality_to_pb(r)),
-        timings: timings
-            .into_iter()
+        timings: r
+            .timings
+            .0
+            .iter()
             .map(|t| pb::Timing {
-                stage: t.stage,
+                stage: t.stage.clone(),
                 ms: t.ms,
             })
             .collect(),
@@ -264,14 +251,16 @@ pub fn registration_to_pb(r: &RegistrationRow) -> pb::Registration {
         target_points: r.target_points.max(0) as u64,
         created_at_ms: r.created_at,
         origin: r.origin.as_str().to_string(),
-        candidates: candidates
-            .into_iter()
+        candidates: r
+            .candidates
+            .0
+            .iter()
             .map(|c| pb::Candidate {
                 method: c.method.as_str().to_string(),
                 score: c.score,
                 fitness: c.fitness,
                 inliers: c.inliers as u64,
-                error: c.error.unwrap_or_default(),
+                error: c.error.clone().unwrap_or_default(),
                 kept: c.kept,
             })
             .collect(),

@@ -26,7 +26,7 @@ use crate::convert;
 use crate::domain::Origin;
 use crate::metrics::Cache;
 use crate::prepared::{prepare_options, prepared_map, PrepareError, Side};
-use crate::store::{JobRow, RegistrationRow};
+use crate::store::{Candidates, JobRow, RegistrationRow, StoredEvidence, Timings};
 
 /// How a job attempt ended without a registration.
 #[derive(Debug, thiserror::Error)]
@@ -186,7 +186,7 @@ fn run_job(app: &App, rt: &Handle, registrar: &mut Registrar, job: JobRow, lease
         Ok(Ok(row)) => match rt.block_on(app.store.complete_job(&job.id, job.attempts, &row)) {
             Ok(true) => {
                 app.metrics.registration_seconds.observe(seconds);
-                let counter = if row.accepted {
+                let counter = if row.quality.accepted {
                     &app.metrics.registrations_accepted
                 } else {
                     &app.metrics.registrations_rejected
@@ -194,9 +194,9 @@ fn run_job(app: &App, rt: &Handle, registrar: &mut Registrar, job: JobRow, lease
                 counter.fetch_add(1, Ordering::Relaxed);
                 tracing::info!(
                     registration_id = %row.id,
-                    accepted = row.accepted,
-                    inliers = row.inliers,
-                    reason = %row.reason,
+                    accepted = row.quality.accepted,
+                    inliers = row.quality.inliers,
+                    reason = %row.quality.reason,
                     seconds,
                     "registration done"
                 );
@@ -344,7 +344,7 @@ fn execute(
     let (src, tgt) = match sides {
         [Ok(s), Ok(t)] => (s, t),
         [Err(e), _] | [_, Err(e)] => {
-            row.reason = e;
+            row.quality.reason = e;
             return Ok(row);
         }
     };
@@ -374,7 +374,7 @@ fn execute(
             let verdict = policy::judge(&reg, &src, &tgt, &app.config.merge.gate());
             fill(&mut row, &reg, &verdict);
         }
-        Err(e) => row.reason = format!("registration failed: {e}"),
+        Err(e) => row.quality.reason = format!("registration failed: {e}"),
     }
     Ok(row)
 }
@@ -383,14 +383,14 @@ fn execute(
 fn fill(row: &mut RegistrationRow, reg: &Registration, verdict: &Verdict) {
     let overlap = verdict.overlap;
     row.set_transform(&reg.target_from_source);
-    row.correspondences = reg.correspondences as i64;
-    row.inliers = reg.inliers as i64;
-    row.inlier_ratio = if reg.inlier_ratio.is_finite() {
+    row.quality.correspondences = reg.correspondences as i64;
+    row.quality.inliers = reg.inliers as i64;
+    row.quality.inlier_ratio = if reg.inlier_ratio.is_finite() {
         reg.inlier_ratio
     } else {
         0.0
     };
-    row.overlap = if overlap.is_finite() { overlap } else { 0.0 };
+    row.quality.overlap = if overlap.is_finite() { overlap } else { 0.0 };
     row.method = if reg.candidates.is_empty() {
         RecordedMethod::new(match reg.method {
             MatcherKind::Fpfh => Method::Fpfh,
@@ -404,17 +404,17 @@ fn fill(row: &mut RegistrationRow, reg: &Registration, verdict: &Verdict) {
     };
     row.source_points = reg.source_points as i64;
     row.target_points = reg.target_points as i64;
-    row.timings = serde_json::to_string(&reg.timings).unwrap_or_else(|_| "[]".into());
-    row.candidates = serde_json::to_string(&reg.candidates).unwrap_or_else(|_| "[]".into());
-    row.score = if reg.score.is_finite() {
+    row.timings = Timings(reg.timings.clone());
+    row.candidates = Candidates(reg.candidates.clone());
+    row.quality.score = if reg.score.is_finite() {
         reg.score
     } else {
         0.0
     };
-    row.accepted = verdict.accepted();
-    row.tentative = verdict.tentative;
+    row.quality.accepted = verdict.accepted();
+    row.quality.tentative = verdict.tentative;
     // In [0, 1] (`model::merge::confidence::ConfidenceModel::probability`).
-    row.confidence = verdict.confidence;
-    row.evidence = serde_json::to_string(&verdict.evidence).unwrap_or_else(|_| "{}".into());
-    row.reason = verdict.reason();
+    row.quality.confidence = verdict.confidence;
+    row.quality.evidence = StoredEvidence(Some(verdict.evidence));
+    row.quality.reason = verdict.reason();
 }

@@ -228,7 +228,7 @@ impl AppState {
             .graph_registrations(tenant_id)
             .await?
             .into_iter()
-            .partition(|r| r.accepted || r.tentative);
+            .partition(|r| r.quality.accepted || r.quality.tentative);
         let edges = edges_in(&rows);
         let evidence = edges_in(&evidence_rows);
         let cfg = self.config.graph.clone();
@@ -480,14 +480,14 @@ fn edges_in(rows: &[RegistrationRow]) -> Vec<graph::EdgeIn> {
                 registration_id: r.id.clone(),
                 source: r.source_map_id.clone()?,
                 target: r.target_map_id.clone()?,
-                target_from_source: convert::row_sim3(r),
+                target_from_source: r.target_from_source,
                 // Rows stored before the confidence was recorded weigh by their score.
-                weight: policy::edge_weight(if r.confidence > 0.0 {
-                    r.confidence
+                weight: policy::edge_weight(if r.quality.confidence > 0.0 {
+                    r.quality.confidence
                 } else {
-                    r.score
+                    r.quality.score
                 }),
-                kind: graph::EdgeKind::of(r.origin == Origin::Closure, r.tentative),
+                kind: graph::EdgeKind::of(r.origin == Origin::Closure, r.quality.tentative),
             })
         })
         .collect()

@@ -396,8 +396,8 @@ impl Store {
             // A registration whose map vanished cannot be a graph edge.
             let both_kept = source.is_some() == reg.source_map_id.is_some()
                 && target.is_some() == reg.target_map_id.is_some();
-            let accepted = reg.accepted && both_kept;
-            let tentative = reg.tentative && both_kept;
+            let accepted = reg.quality.accepted && both_kept;
+            let tentative = reg.quality.tentative && both_kept;
             bind_registration!(
                 sqlx::query(registration_insert!()),
                 reg,

@@ -115,6 +115,8 @@ macro_rules! registration_insert {
 macro_rules! bind_registration {
     ($query:expr, $reg:expr, $source:expr, $target:expr, $accepted:expr, $tentative:expr) => {{
         let reg: &RegistrationRow = $reg;
+        let pose = PoseColumns::from(&reg.target_from_source);
+        let q = &reg.quality;
         $query
             .bind(&reg.id)
             .bind(&reg.tenant_id)
@@ -124,29 +126,29 @@ macro_rules! bind_registration {
             .bind(reg.mode.as_str())
             .bind(reg.method.encode())
             .bind(&reg.model_version)
-            .bind(reg.scale)
-            .bind(reg.qw)
-            .bind(reg.qx)
-            .bind(reg.qy)
-            .bind(reg.qz)
-            .bind(reg.tx)
-            .bind(reg.ty)
-            .bind(reg.tz)
-            .bind(reg.correspondences)
-            .bind(reg.inliers)
-            .bind(reg.inlier_ratio)
-            .bind(reg.overlap)
+            .bind(pose.scale)
+            .bind(pose.qw)
+            .bind(pose.qx)
+            .bind(pose.qy)
+            .bind(pose.qz)
+            .bind(pose.tx)
+            .bind(pose.ty)
+            .bind(pose.tz)
+            .bind(q.correspondences)
+            .bind(q.inliers)
+            .bind(q.inlier_ratio)
+            .bind(q.overlap)
             .bind($accepted)
-            .bind(&reg.reason)
+            .bind(&q.reason)
             .bind(reg.source_points)
             .bind(reg.target_points)
-            .bind(&reg.timings)
-            .bind(&reg.candidates)
+            .bind(reg.timings.to_json())
+            .bind(reg.candidates.to_json())
             .bind(reg.created_at)
-            .bind(reg.score)
+            .bind(q.score)
             .bind($tentative)
-            .bind(reg.confidence)
-            .bind(&reg.evidence)
+            .bind(q.confidence)
+            .bind(q.evidence.to_json())
     }};
 }
 

@@ -1,8 +1,15 @@
 //! Registrations: reads for the API and the graph, and the loop closures a worker stores.
 
+use model::merge::evidence::Evidence;
+use model::registration::pipeline::{Candidate, StageTiming};
+use model::Sim3;
+use nalgebra::{Quaternion, UnitQuaternion, Vector3};
+
 use super::*;
 
-/// A stored registration (one row of `registrations`).
+/// A stored registration (one row of `registrations`), in typed parts: what was registered
+/// (ids, origin, mode, method, model), its transform, its quality, point counts, timings and
+/// the hybrid's candidates.
 #[derive(Debug, Clone, PartialEq, sqlx::FromRow)]
 pub struct RegistrationRow {
     pub id: String,
@@ -17,6 +24,71 @@ pub struct RegistrationRow {
     #[sqlx(try_from = "String")]
     pub method: RecordedMethod,
     pub model_version: String,
+    /// Source map frame to target map frame, in map units (columns `scale`, `qw`, `qx`, `qy`,
+    /// `qz`, `tx`, `ty`, `tz`). Always finite: [`RegistrationRow::set_transform`] records a
+    /// non-finite estimate as identity (SQLite would store NaN as NULL), and such a row is
+    /// never accepted.
+    #[sqlx(flatten, try_from = "PoseColumns")]
+    pub target_from_source: Sim3,
+    #[sqlx(flatten)]
+    pub quality: Quality,
+    pub source_points: i64,
+    pub target_points: i64,
+    /// Wall time per pipeline stage (column `timings`, a JSON array of `{stage, ms}`).
+    #[sqlx(try_from = "String")]
+    pub timings: Timings,
+    /// The hybrid's two matchers' outcomes (column `candidates`; empty for other methods).
+    #[sqlx(try_from = "String")]
+    pub candidates: Candidates,
+    pub created_at: i64,
+}
+
+/// How good a stored registration is, and the gate's verdict on it.
+#[derive(Debug, Clone, PartialEq, sqlx::FromRow)]
+pub struct Quality {
+    pub correspondences: i64,
+    pub inliers: i64,
+    pub inlier_ratio: f64,
+    /// Estimated overlap, a fraction of the source points.
+    pub overlap: f64,
+    pub accepted: bool,
+    /// Why the gate refused it ("" when accepted).
+    pub reason: String,
+    /// Two-way overlap score of the transform (0 for rows stored before it was recorded).
+    pub score: f64,
+    /// Failed only `merge.min_score` and `merge.min_confidence`, neither below its cycle floor:
+    /// a graph edge only when a consistent triangle supports it.
+    pub tentative: bool,
+    /// Merge confidence (`model::merge::confidence`; the graph's edge weight; 0 for rows stored
+    /// before it was recorded, which the graph weighs by `score`).
+    pub confidence: f64,
+    /// What the transform does to the two maps (column `evidence`, JSON; `None` when none was
+    /// measured).
+    #[sqlx(try_from = "String")]
+    pub evidence: StoredEvidence,
+}
+
+impl Quality {
+    /// The quality of a registration that found nothing: no correspondences, not accepted.
+    pub fn none() -> Self {
+        Self {
+            correspondences: 0,
+            inliers: 0,
+            inlier_ratio: 0.0,
+            overlap: 0.0,
+            accepted: false,
+            reason: String::new(),
+            score: 0.0,
+            tentative: false,
+            confidence: 0.0,
+            evidence: StoredEvidence(None),
+        }
+    }
+}
+
+/// The pose columns of a row, as stored.
+#[derive(Debug, Clone, Copy, sqlx::FromRow)]
+pub struct PoseColumns {
     pub scale: f64,
     pub qw: f64,
     pub qx: f64,
@@ -25,51 +97,84 @@ pub struct RegistrationRow {
     pub tx: f64,
     pub ty: f64,
     pub tz: f64,
-    pub correspondences: i64,
-    pub inliers: i64,
-    pub inlier_ratio: f64,
-    pub overlap: f64,
-    pub accepted: bool,
-    pub reason: String,
-    /// Two-way overlap score of the transform (the gate's confidence; 0 for rows stored before
-    /// it was recorded).
-    pub score: f64,
-    /// Failed only `merge.min_score` and `merge.min_confidence`, neither below its cycle floor:
-    /// a graph edge only when a consistent triangle supports it.
-    pub tentative: bool,
-    /// Merge confidence (`model::merge::confidence`; the graph's edge weight; 0 for rows stored
-    /// before it was recorded, which the graph weighs by `score`).
-    pub confidence: f64,
-    /// JSON of `model::merge::evidence::Evidence` (`{}` when none was measured).
-    pub evidence: String,
-    pub source_points: i64,
-    pub target_points: i64,
-    /// JSON array of `{stage, ms}`.
-    pub timings: String,
-    /// JSON array of `model::registration::pipeline::Candidate` (hybrid registrations; `[]`
-    /// otherwise).
-    pub candidates: String,
-    pub created_at: i64,
 }
 
+impl From<&Sim3> for PoseColumns {
+    fn from(t: &Sim3) -> Self {
+        let q = t.quaternion();
+        Self {
+            scale: t.scale,
+            qw: q.w,
+            qx: q.i,
+            qy: q.j,
+            qz: q.k,
+            tx: t.translation.x,
+            ty: t.translation.y,
+            tz: t.translation.z,
+        }
+    }
+}
+
+impl From<PoseColumns> for Sim3 {
+    /// The stored quaternion is normalised on reading.
+    fn from(p: PoseColumns) -> Self {
+        let q = UnitQuaternion::from_quaternion(Quaternion::new(p.qw, p.qx, p.qy, p.qz));
+        Sim3::new(
+            p.scale,
+            q.to_rotation_matrix(),
+            Vector3::new(p.tx, p.ty, p.tz),
+        )
+    }
+}
+
+/// JSON columns the server writes and reads back: a value that does not parse reads as empty
+/// (`Default`), as an API read of a registration should not fail on its diagnostics.
+macro_rules! json_column {
+    ($(#[$doc:meta])* $name:ident($inner:ty), $empty:expr) => {
+        $(#[$doc])*
+        #[derive(Debug, Clone, PartialEq, Default)]
+        pub struct $name(pub $inner);
+
+        impl From<String> for $name {
+            fn from(text: String) -> Self {
+                Self(serde_json::from_str(&text).unwrap_or_default())
+            }
+        }
+
+        impl $name {
+            /// The stored text.
+            pub fn to_json(&self) -> String {
+                serde_json::to_string(&self.0).unwrap_or_else(|_| $empty.into())
+            }
+        }
+    };
+}
+
+json_column!(
+    /// Column `timings`: wall time per pipeline stage.
+    Timings(Vec<StageTiming>),
+    "[]"
+);
+json_column!(
+    /// Column `candidates`: the hybrid's two matchers' outcomes.
+    Candidates(Vec<Candidate>),
+    "[]"
+);
+json_column!(
+    /// Column `evidence` (`{}`, or anything that is not an evidence object, reads as `None`).
+    StoredEvidence(Option<Evidence>),
+    "{}"
+);
+
 impl RegistrationRow {
-    /// Records `target_from_source` in this row. SQLite stores NaN as NULL: a non-finite transform is
-    /// recorded as identity (and its row must not be accepted).
-    pub fn set_transform(&mut self, target_from_source: &model::Sim3) {
-        let t = if target_from_source.is_valid() {
+    /// Records `target_from_source` in this row: a non-finite transform is recorded as
+    /// identity (and its row must not be accepted).
+    pub fn set_transform(&mut self, target_from_source: &Sim3) {
+        self.target_from_source = if target_from_source.is_valid() {
             *target_from_source
         } else {
-            model::Sim3::identity()
+            Sim3::identity()
         };
-        let q = t.quaternion();
-        self.scale = t.scale;
-        self.qw = q.w;
-        self.qx = q.i;
-        self.qy = q.j;
-        self.qz = q.k;
-        self.tx = t.translation.x;
-        self.ty = t.translation.y;
-        self.tz = t.translation.z;
     }
 
     /// A new row (id `reg_…`, created now) of a registration that found nothing yet: no maps,
@@ -90,28 +195,12 @@ impl RegistrationRow {
             mode,
             method,
             model_version,
-            scale: 1.0,
-            qw: 1.0,
-            qx: 0.0,
-            qy: 0.0,
-            qz: 0.0,
-            tx: 0.0,
-            ty: 0.0,
-            tz: 0.0,
-            correspondences: 0,
-            inliers: 0,
-            inlier_ratio: 0.0,
-            overlap: 0.0,
-            accepted: false,
-            reason: String::new(),
-            score: 0.0,
-            tentative: false,
-            confidence: 0.0,
-            evidence: "{}".into(),
+            target_from_source: Sim3::identity(),
+            quality: Quality::none(),
             source_points: 0,
             target_points: 0,
-            timings: "[]".into(),
-            candidates: "[]".into(),
+            timings: Timings::default(),
+            candidates: Candidates::default(),
             created_at: now_ms(),
         }
     }
@@ -197,8 +286,8 @@ impl Store {
                 reg,
                 source,
                 target,
-                reg.accepted,
-                reg.tentative
+                reg.quality.accepted,
+                reg.quality.tentative
             )
             .execute(&mut *tx)
             .await?;

@@ -297,8 +297,19 @@ async fn registrations_from_before_candidates_survive_the_migration() {
     }
     let s = Store::open(&url).await.unwrap();
     let r = s.get_registration("t", "r").await.unwrap().expect("kept");
-    assert_eq!((r.scale, r.tz, r.inliers), (2.0, 3.0, 5));
-    assert_eq!(r.candidates, "[]");
+    assert_eq!(
+        (
+            r.target_from_source.scale,
+            r.target_from_source.translation.z,
+            r.quality.inliers
+        ),
+        (2.0, 3.0, 5)
+    );
+    assert!(r.candidates.0.is_empty());
+    assert_eq!(
+        r.quality.evidence.0, None,
+        "rows of before the evidence have none"
+    );
     assert_eq!(
         (r.origin, r.mode, r.method.encode().as_str()),
         (Origin::Request, Mode::Sim3, "fpfh")
@@ -849,8 +860,11 @@ async fn closures_are_stored_once_and_only_between_existing_maps() {
             id: id.into(),
             source_map_id: Some(source.into()),
             target_map_id: Some(target.into()),
-            accepted,
-            reason: "loop closure: test".into(),
+            quality: Quality {
+                accepted,
+                reason: "loop closure: test".into(),
+                ..Quality::none()
+            },
             ..RegistrationRow::unregistered(
                 &t.id,
                 Origin::Closure,
@@ -882,7 +896,7 @@ async fn closures_are_stored_once_and_only_between_existing_maps() {
         assert_eq!(pairs, want);
         let stored = s.get_registration(&t.id, "clo_1").await.unwrap().unwrap();
         assert_eq!(stored.origin, Origin::Closure);
-        assert!(stored.accepted);
+        assert!(stored.quality.accepted);
         assert_eq!(s.count_registrations(&t.id).await.unwrap(), 2);
 
         assert_eq!(s.pending_jobs_of_source(&t.id, &b.id).await.unwrap(), 0);
@@ -925,4 +939,121 @@ fn sql_states_are_the_enum_s() {
         .map(|s| format!("'{}'", s.as_str()))
         .collect();
     assert_eq!(sql.to_vec(), quoted);
+}
+
+/// A registration's typed parts (transform, quality, evidence, timings, candidates) read back as
+/// they were stored, on every engine; a JSON column that does not parse reads as empty instead
+/// of failing the read.
+#[tokio::test]
+async fn a_registrations_parts_survive_the_store() {
+    use model::merge::evidence::Evidence;
+    use model::registration::method::MatcherKind;
+    use model::registration::pipeline::{Candidate, StageTiming};
+    let t = model::Sim3::new(
+        1.7,
+        nalgebra::Rotation3::from_euler_angles(0.3, -1.1, 2.0),
+        nalgebra::Vector3::new(4.0, -5.5, 0.25),
+    );
+    let evidence = Evidence {
+        score: 0.8,
+        stability: Some(0.2),
+        direction_disagreement: Some(0.3),
+        ..Evidence::none()
+    };
+    for s in stores().await {
+        let tenant = s.create_tenant("acme").await.unwrap();
+        let a = stored_map(&s, &tenant.id, "a", &cloud(10)).await;
+        let b = stored_map(&s, &tenant.id, "b", &cloud(10)).await;
+        let mut row = RegistrationRow {
+            id: "clo_parts".into(),
+            source_map_id: Some(a.id.clone()),
+            target_map_id: Some(b.id.clone()),
+            source_points: 10,
+            target_points: 12,
+            quality: Quality {
+                inliers: 7,
+                score: 0.8,
+                confidence: 0.9,
+                tentative: true,
+                reason: "why".into(),
+                evidence: StoredEvidence(Some(evidence)),
+                ..Quality::none()
+            },
+            timings: Timings(vec![StageTiming {
+                stage: "match".into(),
+                ms: 12.5,
+            }]),
+            candidates: Candidates(vec![Candidate {
+                method: MatcherKind::Fpfh,
+                score: 0.4,
+                fitness: 0.5,
+                inliers: 3,
+                target_from_source: Some(t),
+                error: None,
+                kept: true,
+            }]),
+            ..RegistrationRow::unregistered(
+                &tenant.id,
+                Origin::Closure,
+                Mode::Sim3,
+                RecordedMethod::new(model::registration::method::Method::Auto),
+                String::new(),
+            )
+        };
+        row.set_transform(&t);
+        assert!(s.insert_closure(&row).await.unwrap());
+        let back = s
+            .get_registration(&tenant.id, "clo_parts")
+            .await
+            .unwrap()
+            .unwrap();
+        let d = back.target_from_source.inverse() * t;
+        assert!(
+            (d.scale - 1.0).abs() < 1e-12
+                && d.rotation.angle() < 1e-9
+                && d.translation.norm() < 1e-9,
+            "{:?}",
+            back.target_from_source
+        );
+        assert_eq!(back.quality, row.quality);
+        assert_eq!(back.timings, row.timings);
+        assert_eq!(back.candidates.0.len(), 1);
+        assert_eq!(back.candidates.0[0].inliers, 3);
+
+        let mut bad = row.clone();
+        bad.id = "clo_nan".into();
+        bad.set_transform(&model::Sim3::new(
+            f64::NAN,
+            nalgebra::Rotation3::identity(),
+            nalgebra::Vector3::zeros(),
+        ));
+        assert_eq!(bad.target_from_source, model::Sim3::identity());
+    }
+    let s = mem().await;
+    let tenant = s.create_tenant("acme").await.unwrap();
+    let a = stored_map(&s, &tenant.id, "a", &cloud(10)).await;
+    let b = stored_map(&s, &tenant.id, "b", &cloud(10)).await;
+    let mut row = RegistrationRow::unregistered(
+        &tenant.id,
+        Origin::Closure,
+        Mode::Sim3,
+        RecordedMethod::new(model::registration::method::Method::Auto),
+        String::new(),
+    );
+    row.id = "clo_x".into();
+    row.source_map_id = Some(a.id);
+    row.target_map_id = Some(b.id);
+    assert!(s.insert_closure(&row).await.unwrap());
+    sqlx::query("UPDATE registrations SET timings = 'not json', evidence = '[1]' WHERE id = ?")
+        .bind("clo_x")
+        .execute(s.sqlite_pool())
+        .await
+        .unwrap();
+    let back = s
+        .get_registration(&tenant.id, "clo_x")
+        .await
+        .unwrap()
+        .unwrap();
+    assert!(back.timings.0.is_empty());
+    assert_eq!(back.quality.evidence.0, None);
 }
