@@ -678,8 +678,16 @@ impl Config {
             })
     }
 
-    /// Checks values that serde cannot.
+    /// Checks values that serde cannot: every check names the key it refuses.
     pub fn validate(&self) -> Result<(), ConfigError> {
+        self.validate_urls()?;
+        self.validate_durations()?;
+        self.validate_limits()?;
+        self.validate_merge()
+    }
+
+    /// `database_url` and `storage.objects`.
+    fn validate_urls(&self) -> Result<(), ConfigError> {
         let bad = |m: String| Err(ConfigError::Invalid(m));
         if !self.database_url.is_empty()
             && crate::store::Backend::of_url(&self.database_url).is_none()
@@ -694,6 +702,12 @@ impl Config {
                 return bad(format!("storage.objects: {e}"));
             }
         }
+        Ok(())
+    }
+
+    /// Every `*_s` key.
+    fn validate_durations(&self) -> Result<(), ConfigError> {
+        let bad = |m: String| Err(ConfigError::Invalid(m));
         // Durations become `std::time::Duration`s: finite, at most a year, positive (the
         // shutdown grace may be 0: re-queue running jobs at once).
         for (key, seconds, zero_ok) in [
@@ -727,6 +741,12 @@ impl Config {
                 ));
             }
         }
+        Ok(())
+    }
+
+    /// `limits.*`, `quota.*`, the job counts and thread counts, and `http.*`.
+    fn validate_limits(&self) -> Result<(), ConfigError> {
+        let bad = |m: String| Err(ConfigError::Invalid(m));
         let rate = self.limits.min_body_bytes_per_s;
         if !(rate.is_finite() && rate >= 0.0) {
             return bad(format!(
@@ -810,6 +830,12 @@ impl Config {
         if self.jobs.max_attempts == 0 {
             return bad("jobs.max_attempts must be at least 1".into());
         }
+        Ok(())
+    }
+
+    /// `merge.*` and `graph.*`.
+    fn validate_merge(&self) -> Result<(), ConfigError> {
+        let bad = |m: String| Err(ConfigError::Invalid(m));
         self.merge.gate().validate().map_err(ConfigError::Invalid)?;
         for (key, v) in [
             (

@@ -55,14 +55,14 @@ pub struct WorkerPool {
 }
 
 impl WorkerPool {
-    /// Starts `app.workers` worker threads that use `rt` for database calls. The first worker
-    /// takes `first` (loaded by the caller, whose state `app.network` describes); the others
+    /// Starts `app.workers()` worker threads that use `rt` for database calls. The first worker
+    /// takes `first` (loaded by the caller, whose state `app.network()` describes); the others
     /// load their own network matcher when `first` has one.
     pub fn start(app: App, rt: Handle, first: Registrar) -> std::io::Result<Self> {
         let (tx, exited) = std::sync::mpsc::channel();
         let mut threads = Vec::new();
         let mut first = Some(first);
-        for i in 0..app.workers {
+        for i in 0..app.workers() {
             let app = app.clone();
             let rt = rt.clone();
             let tx = tx.clone();
@@ -74,7 +74,7 @@ impl WorkerPool {
                         // Each worker owns its ONNX sessions and its encoder and FPFH
                         // caches (Session::run takes &mut self).
                         let registrar = given.unwrap_or_else(|| {
-                            match &app.network.unavailable {
+                            match &app.network().unavailable {
                                 None => crate::network::registrar(&app.config.network.settings()),
                                 Some(why) => Registrar::without_network(why.clone()),
                             }
@@ -89,7 +89,7 @@ impl WorkerPool {
     }
 
     /// Waits up to `grace` for every worker to finish its current job (workers stop claiming
-    /// once `app.shutting_down` is set). True when all exited.
+    /// once shutdown begins, [`crate::app::AppState::is_shutting_down`]). True when all exited.
     pub fn wait(self, grace: Duration) -> bool {
         let deadline = Instant::now() + grace;
         let mut left = self.threads.len();
@@ -113,7 +113,7 @@ fn worker_loop(app: &App, rt: &Handle, index: usize, mut registrar: Registrar) {
     while !app.is_shutting_down() {
         // Register interest before claiming so a job queued in between wakes us.
         let claimed = rt.block_on(async {
-            let notified = app.queue_notify.notified();
+            let notified = app.next_queued();
             tokio::pin!(notified);
             notified.as_mut().enable();
             match app.store.claim_job(lease).await {
@@ -152,9 +152,7 @@ fn cache_stats(registrar: &Registrar) -> [(Cache, (u64, u64)); 2] {
 fn run_job(app: &App, rt: &Handle, registrar: &mut Registrar, job: JobRow, lease: Duration) {
     let span = tracing::info_span!("job", job_id = %job.id, tenant = %job.tenant_id, attempt = job.attempts);
     let _enter = span.enter();
-    if let Ok(mut r) = app.running.lock() {
-        r.push(job.id.clone());
-    }
+    app.started_running(&job.id);
     let (stop_tx, mut stop_rx) = tokio::sync::oneshot::channel::<()>();
     {
         let store = app.store.clone();
@@ -246,9 +244,7 @@ fn run_job(app: &App, rt: &Handle, registrar: &mut Registrar, job: JobRow, lease
             ));
         }
     }
-    if let Ok(mut r) = app.running.lock() {
-        r.retain(|x| x != &job.id);
-    }
+    app.stopped_running(&job.id);
     app.job_finished(&job.id);
 }
 

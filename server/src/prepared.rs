@@ -97,7 +97,7 @@ pub(crate) fn prepared_map(
     opts: &PrepareOptions,
 ) -> Result<Side, PrepareError> {
     let key = serde_json::to_string(opts).map_err(|e| PrepareError::Permanent(e.to_string()))?;
-    if let Some(p) = app.prepared.get(id, &key) {
+    if let Some(p) = app.prepared().get(id, &key) {
         return Ok(Ok(p));
     }
     let cloud = rt
@@ -106,7 +106,7 @@ pub(crate) fn prepared_map(
         .ok_or_else(|| PrepareError::Permanent(format!("map {id} no longer exists")))?;
     if let Some(p) = stored_prepared(app, rt, tenant, id, &key, &cloud)? {
         let p = Arc::new(p);
-        app.prepared.insert(id, &key, p.clone());
+        app.prepared().insert(id, &key, p.clone());
         return Ok(Ok(p));
     }
     let prepared = {
@@ -132,7 +132,7 @@ pub(crate) fn prepared_map(
         None => prepared,
     };
     let p = Arc::new(prepared);
-    app.prepared.insert(id, &key, p.clone());
+    app.prepared().insert(id, &key, p.clone());
     Ok(Ok(p))
 }
 

@@ -305,57 +305,17 @@ pub async fn run(args: ServeArgs) -> anyhow::Result<()> {
         Duration::from_secs_f64(app.config.limits.memory_trim_s),
     );
 
-    let grpc_max = usize::try_from(
-        config
-            .limits
-            .max_upload_bytes
-            .saturating_mul(2)
-            .saturating_add(1 << 20),
-    )
-    .unwrap_or(usize::MAX);
-    let map_service = MapServiceServer::new(GrpcService::new(app.clone()))
-        .max_decoding_message_size(grpc_max)
-        .max_encoding_message_size(grpc_max);
     let (health_reporter, health_service) = tonic_health::server::health_reporter();
     health_reporter
         .set_serving::<MapServiceServer<GrpcService>>()
         .await;
-    let reflection = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(colabsfm_proto::v1::FILE_DESCRIPTOR_SET)
-        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-        .build_v1()
-        .context("cannot build the reflection service")?;
-    let grpc = tonic::service::Routes::new(map_service)
-        .add_service(health_service)
-        .add_service(reflection)
-        .into_axum_router()
-        // gRPC-Web (`application/grpc-web*`, over HTTP/1.1 too) is translated to gRPC here, so
-        // browsers need no proxy; plain gRPC passes through unchanged.
-        .layer(tonic_web::GrpcWebLayer::new())
-        .layer(tower::util::option_layer(rest::grpc_web_cors(&config.http)))
-        .layer(axum::middleware::from_fn_with_state(
-            (app.clone(), true),
-            rest::refuse_preflight,
-        ))
-        .layer(axum::middleware::from_fn_with_state(
-            app.clone(),
-            crate::api::deadline::grpc_body_deadline,
-        ));
+    let grpc = grpc_router(&app, &config, health_service)?;
     let router = rest::router(app.clone())
         .merge(grpc)
         .fallback(no_route)
         .layer(axum::middleware::from_fn_with_state(app.clone(), track));
 
-    if let Some(files) = listener::raise_open_file_limit() {
-        let needed = config.limits.max_connections as u64 + 64;
-        if files < needed {
-            tracing::warn!(
-                open_files = files,
-                max_connections = config.limits.max_connections,
-                "the open-file limit is below limits.max_connections + 64: accept may fail"
-            );
-        }
-    }
+    warn_below_open_file_limit(&config);
     let listener = tokio::net::TcpListener::bind(&config.listen)
         .await
         .with_context(|| format!("cannot listen on {}", config.listen))?;
@@ -365,7 +325,7 @@ pub async fn run(args: ServeArgs) -> anyhow::Result<()> {
         tokio::runtime::Handle::current(),
         first_registrar,
     )?;
-    tracing::info!(%addr, workers = app.workers, database = %crate::store::redacted(&url), "colabsfm serving gRPC and REST");
+    tracing::info!(%addr, workers = app.workers(), database = %crate::store::redacted(&url), "colabsfm serving gRPC and REST");
     let signal = shutdown_signal();
     // Machine-readable line for scripts and tests.
     println!("colabsfm listening on {addr}");
@@ -394,11 +354,83 @@ pub async fn run(args: ServeArgs) -> anyhow::Result<()> {
     .await;
 
     app.begin_shutdown();
+    let finished = drain_workers(&app, &store, pool, grace).await;
+    store.close().await;
+    tracing::info!("stopped");
+    if !finished {
+        exit_under_workers();
+    }
+    Ok(())
+}
+
+/// The gRPC services (maps, health, reflection) as one axum router: gRPC-Web translated to
+/// gRPC, preflights refused unless CORS allows them, bodies under the request deadline.
+/// Messages may be up to twice `limits.max_upload_bytes` plus 1 MiB (a packed upload's
+/// framing).
+fn grpc_router(
+    app: &App,
+    config: &Config,
+    health_service: tonic_health::pb::health_server::HealthServer<
+        impl tonic_health::pb::health_server::Health,
+    >,
+) -> anyhow::Result<axum::Router> {
+    let grpc_max = usize::try_from(
+        config
+            .limits
+            .max_upload_bytes
+            .saturating_mul(2)
+            .saturating_add(1 << 20),
+    )
+    .unwrap_or(usize::MAX);
+    let map_service = MapServiceServer::new(GrpcService::new(app.clone()))
+        .max_decoding_message_size(grpc_max)
+        .max_encoding_message_size(grpc_max);
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(colabsfm_proto::v1::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()
+        .context("cannot build the reflection service")?;
+    Ok(tonic::service::Routes::new(map_service)
+        .add_service(health_service)
+        .add_service(reflection)
+        .into_axum_router()
+        // gRPC-Web (`application/grpc-web*`, over HTTP/1.1 too) is translated to gRPC here, so
+        // browsers need no proxy; plain gRPC passes through unchanged.
+        .layer(tonic_web::GrpcWebLayer::new())
+        .layer(tower::util::option_layer(rest::grpc_web_cors(&config.http)))
+        .layer(axum::middleware::from_fn_with_state(
+            (app.clone(), true),
+            rest::refuse_preflight,
+        ))
+        .layer(axum::middleware::from_fn_with_state(
+            app.clone(),
+            crate::api::deadline::grpc_body_deadline,
+        )))
+}
+
+/// Raises the open-file limit and warns when it stays below what `limits.max_connections`
+/// needs (each connection is a file, plus 64 for the database, logs and models).
+fn warn_below_open_file_limit(config: &Config) {
+    if let Some(files) = listener::raise_open_file_limit() {
+        let needed = config.limits.max_connections as u64 + 64;
+        if files < needed {
+            tracing::warn!(
+                open_files = files,
+                max_connections = config.limits.max_connections,
+                "the open-file limit is below limits.max_connections + 64: accept may fail"
+            );
+        }
+    }
+}
+
+/// Waits up to `grace` for the workers to finish their jobs; re-queues those still running when
+/// they do not. Returns whether they finished.
+async fn drain_workers(app: &App, store: &Store, pool: WorkerPool, grace: Duration) -> bool {
     let finished = tokio::task::spawn_blocking(move || pool.wait(grace))
         .await
         .unwrap_or(false);
     if !finished {
-        let running: Vec<String> = app.running.lock().map(|r| r.clone()).unwrap_or_default();
+        let running = app.running_jobs();
         for id in &running {
             if let Err(e) = store.requeue_job(id).await {
                 tracing::error!(job_id = %id, error = %e, "cannot re-queue job");
@@ -409,12 +441,7 @@ pub async fn run(args: ServeArgs) -> anyhow::Result<()> {
             "shutdown grace expired; running jobs re-queued"
         );
     }
-    store.close().await;
-    tracing::info!("stopped");
-    if !finished {
-        exit_under_workers();
-    }
-    Ok(())
+    finished
 }
 
 /// Ends the process at once, without running static destructors, because worker threads are

@@ -1133,6 +1133,8 @@ async fn readyz(State(app): State<App>) -> Response {
 async fn metrics(State(app): State<App>) -> Response {
     let (queued, running) = app.store.job_counts().await.unwrap_or((-1, -1));
     let (maps, regs) = app.store.totals().await.unwrap_or((-1, -1));
-    let text = app.metrics.render(queued, running, maps, regs, app.workers);
+    let text = app
+        .metrics
+        .render(queued, running, maps, regs, app.workers());
     ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], text).into_response()
 }

@@ -172,6 +172,34 @@ pub fn parse_geo(text: &str) -> Result<Option<pb::GeoHint>, ApiError> {
 
 /// The centroid of a map's camera centres (its points' centroid when no camera is known):
 /// where its geo hint is.
+/// An upload's checked metadata ([`AppState::upload_meta`]).
+struct UploadMeta {
+    name: String,
+    labels: String,
+    geo_point: Option<model::geometry::geo::GeoPoint>,
+    device_frame: Option<String>,
+    auto_merge: bool,
+}
+
+/// The stored geo hint (JSON) of an upload whose client gave `hint` at `position`, anchored at
+/// the cloud's [`geo_anchor`]; `None` without one.
+fn geo_hint_json(
+    position: Option<model::geometry::geo::GeoPoint>,
+    hint: Option<&pb::GeoHint>,
+    cloud: &PointCloud,
+) -> Result<Option<String>, ApiError> {
+    let (Some(position), Some(g)) = (position, hint) else {
+        return Ok(None);
+    };
+    serde_json::to_string(&model::merge::georef::GeoHint {
+        position,
+        accuracy_m: g.accuracy_m,
+        anchor: geo_anchor(cloud),
+    })
+    .map(Some)
+    .map_err(|e| ApiError::Internal(format!("cannot serialise a geo hint: {e}")))
+}
+
 fn geo_anchor(cloud: &PointCloud) -> [f64; 3] {
     let known: Vec<&nalgebra::Point3<f64>> = cloud
         .points()
@@ -304,28 +332,13 @@ impl AppState {
     /// Parses, validates and stores an upload, then queues automatic merging.
     pub async fn upload(&self, p: &Principal, input: UploadInput) -> Result<pb::Map, ApiError> {
         require_write(p)?;
-        let name = check_name(&input.name)?;
-        check_labels(&input.labels)?;
-        let labels = labels_json(&input.labels)?;
-        let geo_point = input.geo.as_ref().map(check_geo).transpose()?;
-        let device_frame = input
-            .device_frame
-            .as_ref()
-            .map(check_device_frame)
-            .transpose()?
-            .map(|f| serde_json::to_string(&f))
-            .transpose()
-            .map_err(|e| ApiError::Internal(format!("cannot serialise a device frame: {e}")))?;
-        let auto_merge = match (input.auto_merge, self.config.merge.auto) {
-            (Some(true), false) => {
-                return Err(ApiError::InvalidArgument(
-                    "auto_merge=true, but automatic merging is off on this server \
-                     (merge.auto = false)"
-                        .into(),
-                ))
-            }
-            (asked, default) => asked.unwrap_or(default),
-        };
+        let UploadMeta {
+            name,
+            labels,
+            geo_point,
+            device_frame,
+            auto_merge,
+        } = self.upload_meta(&input)?;
         let bytes = input.data.len() as u64;
         if bytes > self.config.limits.max_upload_bytes {
             self.metrics.upload_rejected.fetch_add(1, Ordering::Relaxed);
@@ -380,17 +393,7 @@ impl AppState {
         };
         let descriptor_json = serde_json::to_string(&descriptor)
             .map_err(|e| ApiError::Internal(format!("cannot serialise a descriptor: {e}")))?;
-        let geo_json = match (geo_point, &input.geo) {
-            (Some(position), Some(g)) => Some(
-                serde_json::to_string(&model::merge::georef::GeoHint {
-                    position,
-                    accuracy_m: g.accuracy_m,
-                    anchor: geo_anchor(&cloud),
-                })
-                .map_err(|e| ApiError::Internal(format!("cannot serialise a geo hint: {e}")))?,
-            ),
-            _ => None,
-        };
+        let geo_json = geo_hint_json(geo_point, input.geo.as_ref(), &cloud)?;
         let meta = self
             .store
             .insert_map(NewMap {
@@ -419,28 +422,75 @@ impl AppState {
             .upload_bytes
             .fetch_add(bytes, Ordering::Relaxed);
         let jobs = if auto_merge {
-            match self.queue_auto_merge(p, &meta, &descriptor).await {
-                Ok(jobs) => jobs,
-                Err(e) => {
-                    // Not acknowledged: the upload is undone, so a retry stores it once.
-                    if let Err(d) = self.store.delete_map(&p.tenant_id, &meta.id).await {
-                        tracing::error!(map_id = %meta.id, error = %d, "cannot undo an upload");
-                    }
-                    return Err(e);
-                }
-            }
+            self.merge_stored_upload(p, &meta, &descriptor, key.as_deref())
+                .await?
         } else {
             Vec::new()
         };
-        if let (Some(k), false) = (&key, jobs.is_empty()) {
+        tracing::info!(map_id = %meta.id, tenant = %p.tenant_name, points = meta.num_points, format, "map stored");
+        self.emit(&p.tenant_id, ChangeKind::MapAdded, &meta.id, "");
+        Ok(convert::map_to_pb(&meta, jobs))
+    }
+
+    /// An upload's metadata, checked (each refusal names its field): its name, labels (JSON),
+    /// geo position, device frame (JSON) and whether it merges automatically.
+    fn upload_meta(&self, input: &UploadInput) -> Result<UploadMeta, ApiError> {
+        let name = check_name(&input.name)?;
+        check_labels(&input.labels)?;
+        let labels = labels_json(&input.labels)?;
+        let geo_point = input.geo.as_ref().map(check_geo).transpose()?;
+        let device_frame = input
+            .device_frame
+            .as_ref()
+            .map(check_device_frame)
+            .transpose()?
+            .map(|f| serde_json::to_string(&f))
+            .transpose()
+            .map_err(|e| ApiError::Internal(format!("cannot serialise a device frame: {e}")))?;
+        let auto_merge = match (input.auto_merge, self.config.merge.auto) {
+            (Some(true), false) => {
+                return Err(ApiError::InvalidArgument(
+                    "auto_merge=true, but automatic merging is off on this server \
+                     (merge.auto = false)"
+                        .into(),
+                ))
+            }
+            (asked, default) => asked.unwrap_or(default),
+        };
+        Ok(UploadMeta {
+            name,
+            labels,
+            geo_point,
+            device_frame,
+            auto_merge,
+        })
+    }
+
+    /// Queues the merge of a stored upload and records its jobs under its idempotency `key`.
+    /// When queueing fails the upload is undone (not acknowledged, so a retry stores it once).
+    async fn merge_stored_upload(
+        &self,
+        p: &Principal,
+        meta: &MapMeta,
+        descriptor: &GlobalDescriptor,
+        key: Option<&str>,
+    ) -> Result<Vec<String>, ApiError> {
+        let jobs = match self.queue_auto_merge(p, meta, descriptor).await {
+            Ok(jobs) => jobs,
+            Err(e) => {
+                if let Err(d) = self.store.delete_map(&p.tenant_id, &meta.id).await {
+                    tracing::error!(map_id = %meta.id, error = %d, "cannot undo an upload");
+                }
+                return Err(e);
+            }
+        };
+        if let (Some(k), false) = (key, jobs.is_empty()) {
             // A failure here costs a replay only its job ids, not its map.
             if let Err(e) = self.store.set_upload_key_jobs(&p.tenant_id, k, &jobs).await {
                 tracing::error!(map_id = %meta.id, error = %e, "cannot record the merge jobs of an idempotency key");
             }
         }
-        tracing::info!(map_id = %meta.id, tenant = %p.tenant_name, points = meta.num_points, format, "map stored");
-        self.emit(&p.tenant_id, ChangeKind::MapAdded, &meta.id, "");
-        Ok(convert::map_to_pb(&meta, jobs))
+        Ok(jobs)
     }
 
     /// The 429 of an upload past the tenant's map quota.

@@ -92,40 +92,42 @@ pub struct GraphChange {
 
 /// Shared state of a running server.
 pub struct AppState {
+    // The configuration, the store and the counters are read everywhere; the rest is
+    // machinery that only `app/` touches, and its methods offer what other modules need.
     pub config: Config,
     pub store: Store,
     pub metrics: Metrics,
     /// Graph changes (for WatchGraph).
-    pub changes: broadcast::Sender<GraphChange>,
+    changes: broadcast::Sender<GraphChange>,
     /// Ids of jobs that reached done or failed.
-    pub job_finished: broadcast::Sender<String>,
+    job_finished: broadcast::Sender<String>,
     /// Wakes idle workers when a job is queued.
-    pub queue_notify: Notify,
+    queue_notify: Notify,
     /// Set when shutdown starts: workers stop claiming, readiness fails.
-    pub shutting_down: AtomicBool,
+    shutting_down: AtomicBool,
     /// Prepared maps the workers keep in memory (`registration.prepared_cache` of them).
-    pub prepared: PreparedMaps,
+    prepared: PreparedMaps,
     /// The tenants' map descriptors, parsed once (`merge.descriptor_cache` of them).
-    pub descriptors: crate::descriptors::Descriptors,
+    descriptors: crate::descriptors::Descriptors,
     /// Jobs the workers of this process are running now.
-    pub running: Mutex<Vec<String>>,
-    pub workers: usize,
+    running: Mutex<Vec<String>>,
+    workers: usize,
     /// Whether the learned matcher could be loaded at start-up.
-    pub network: NetworkStatus,
+    network: NetworkStatus,
     /// Becomes true at shutdown: long-lived streams and waits end.
-    pub shutdown: tokio::sync::watch::Sender<bool>,
+    shutdown: tokio::sync::watch::Sender<bool>,
     /// Uploads being received, parsed or stored (`limits.max_concurrent_uploads` permits): the
     /// bound on the memory uploads hold.
-    pub upload_slots: Arc<tokio::sync::Semaphore>,
+    upload_slots: Arc<tokio::sync::Semaphore>,
     /// Upload slots held per tenant (`limits.max_concurrent_uploads_per_tenant` each).
-    pub tenant_uploads: Arc<Mutex<std::collections::HashMap<String, usize>>>,
+    tenant_uploads: Arc<Mutex<std::collections::HashMap<String, usize>>>,
     /// Per-tenant request rate (`quota.requests_per_s`, `quota.burst`).
-    pub rate: RateLimiter,
+    rate: RateLimiter,
     /// The other replicas sharing the store (PostgreSQL), told of this one's changes.
-    pub peers: peers::Peers,
+    peers: peers::Peers,
     /// Per tenant with watchers: the channel its graph publisher sends each event on, once
     /// for all of the tenant's streams ([`graph::watch_graph`]).
-    pub publishers: Mutex<std::collections::HashMap<String, graph::Publisher>>,
+    publishers: Mutex<std::collections::HashMap<String, graph::Publisher>>,
 }
 
 pub type App = Arc<AppState>;
@@ -218,12 +220,50 @@ impl AppState {
         })
     }
 
-    /// A slot for one upload, held until it is stored or refused; 429 when
-    /// `limits.max_concurrent_uploads` uploads are in progress (taken before the body is read,
-    /// so a waiting client's bytes stay in its socket, not in memory).
+    /// Worker threads of this process (`jobs.workers`, or the CPU cores).
+    pub fn workers(&self) -> usize {
+        self.workers
+    }
+
+    /// Whether the learned matcher could be loaded at start-up.
+    pub fn network(&self) -> &NetworkStatus {
+        &self.network
+    }
+
+    /// The prepared maps the workers share.
+    pub fn prepared(&self) -> &PreparedMaps {
+        &self.prepared
+    }
+
+    /// Resolves once a job is queued (or shutdown begins) after this call; a
+    /// worker enables it before it claims, so that a job queued in between is not missed.
+    pub fn next_queued(&self) -> tokio::sync::futures::Notified<'_> {
+        self.queue_notify.notified()
+    }
+
+    /// Records that a worker of this process runs job `id` until [`AppState::stopped_running`].
+    pub fn started_running(&self, id: &str) {
+        if let Ok(mut r) = self.running.lock() {
+            r.push(id.to_string());
+        }
+    }
+
+    /// Job `id` no longer runs here.
+    pub fn stopped_running(&self, id: &str) {
+        if let Ok(mut r) = self.running.lock() {
+            r.retain(|x| x != id);
+        }
+    }
+
+    /// The jobs the workers of this process are running now.
+    pub fn running_jobs(&self) -> Vec<String> {
+        self.running.lock().map(|r| r.clone()).unwrap_or_default()
+    }
+
     /// One of the upload slots, for `tenant_id`: 429 when all are taken
     /// (`limits.max_concurrent_uploads`) or the tenant holds its share
-    /// (`limits.max_concurrent_uploads_per_tenant`). Held until the slot is dropped.
+    /// (`limits.max_concurrent_uploads_per_tenant`). Taken before the body is read, so a
+    /// waiting client's bytes stay in its socket, not in memory; held until it is dropped.
     pub fn upload_slot(&self, tenant_id: &str) -> Result<UploadSlot, ApiError> {
         let limits = &self.config.limits;
         let busy = |message: String| {

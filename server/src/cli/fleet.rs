@@ -260,247 +260,339 @@ fn options<T: serde::de::DeserializeOwned + Default>(
 }
 
 pub fn bench(args: FleetBenchArgs) -> Result<ExitCode, Failure> {
-    let (truth, dirs) = fleet::read_fleet(&args.fleet)
-        .map_err(|e| Failure::input(format!("{}: {e}", args.fleet.display())))?;
-    let clouds: Vec<(String, PointCloud)> = truth
-        .maps
-        .iter()
-        .zip(&dirs)
-        .map(|(m, d)| Ok((m.name.clone(), load_map(d)?)))
-        .collect::<Result<_, Failure>>()?;
-    let frames: BTreeMap<String, MapFrame> = clouds
-        .iter()
-        .filter_map(|(name, c)| {
-            let rs = robust_scale(c.points()).ok()?;
-            Some((
-                name.clone(),
-                MapFrame {
-                    centroid: rs.centroid,
-                    unit: rs.unit,
-                },
-            ))
-        })
-        .collect();
+    let fleet = LoadedFleet::read(&args)?;
     let graph_options: GraphOptions = options("graph-options", args.graph_options.as_deref())?;
     graph_options
         .validate()
         .map_err(|e| Failure::input(format!("--graph-options: {e}")))?;
-    let mut runs = Vec::new();
-    if let Some(path) = &args.graph {
+    let runs = if let Some(path) = &args.graph {
         let placements = read_graph(path)?;
-        let s = score(&truth, &placements, &frames, args.min_overlap);
+        let s = score(&fleet.truth, &placements, &fleet.frames, args.min_overlap);
         print_score("server graph", &s, None);
-        runs.push(json!({ "graph": path, "score": s }));
+        vec![json!({ "graph": path, "score": s })]
     } else if let Some(path) = &args.replay {
-        let gate: model::merge::gate::GateOptions = options("gate", args.gate.as_deref())?;
-        gate.validate()
-            .map_err(|e| Failure::input(format!("--gate: {e}")))?;
-        let confidence = match &args.confidence {
-            Some(file) => std::fs::read_to_string(file)
-                .map_err(|e| e.to_string())
-                .and_then(|text| ConfidenceModel::from_json(&text).map_err(|e| e.to_string()))
-                .map_err(|e| Failure::input(format!("--confidence {}: {e}", file.display())))?,
-            None => ConfidenceModel::bundled()
-                .map_err(|e| Failure::runtime(format!("bundled confidence model: {e}")))?
-                .clone(),
-        };
-        let edges = model::merge::simulate::rejudge(&read_edges(path)?, &gate, &confidence);
-        let mut order = clouds.clone();
-        order.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(0));
-        let started = std::time::Instant::now();
-        // The loop closures run with the gate the registrations were judged with.
-        let settings = MergeSettings {
-            graph: graph_options,
-            candidates: options("candidates", args.candidates.as_deref())?,
-            gate: gate.clone(),
-            ..MergeSettings::default()
-        };
-        let (graph, edges) = replay(&order, &edges, &settings);
-        let seconds = started.elapsed().as_secs_f64();
-        let s = score(&truth, &placements_of(&graph), &frames, args.min_overlap);
-        let (registrations, accepted) = registration_counts(&edges);
-        print_score(
-            "replayed order 0",
-            &s,
-            Some((registrations, accepted, seconds)),
-        );
-        print_closures(&truth, &frames, &edges);
-        let statuses = edge_statuses(&graph);
-        println!(
-            "  graph edges: {}",
-            statuses
-                .iter()
-                .map(|(k, n)| format!("{k} {n}"))
-                .collect::<Vec<_>>()
-                .join(", ")
-        );
-        runs.push(
-            json!({ "replay": path, "registrations": edges.len(), "accepted": accepted,
-            "seconds": seconds, "edges": statuses, "score": s }),
-        );
+        vec![replay_run(&args, &fleet, path, graph_options)?]
     } else {
-        let mut registrar = args.network.registrar_for(args.method);
-        let resolved = registrar
-            .resolve(args.method)
-            .map_err(|e| Failure::input(e.to_string()))?;
-        let mut settings = MergeSettings {
-            register: options("register", args.register.as_deref())?,
-            candidates: options("candidates", args.candidates.as_deref())?,
-            gate: options("gate", args.gate.as_deref())?,
-            graph: graph_options,
-            frames: if args.no_hints {
-                BTreeMap::new()
-            } else {
-                truth
-                    .maps
-                    .iter()
-                    .filter_map(|m| Some((m.name.clone(), m.device_frame?)))
-                    .collect()
-            },
-        };
-        settings
-            .gate
-            .validate()
-            .map_err(|e| Failure::input(format!("--gate: {e}")))?;
-        settings.register.mode = Mode::Sim3;
-        settings.register.method = args.method;
-        settings
-            .register
-            .validate()
-            .map_err(|e| Failure::input(format!("--register: {e}")))?;
-        println!(
-            "fleet {}: {} map(s), {} place(s), method {resolved}, {} with device frames",
-            args.fleet.display(),
-            truth.maps.len(),
-            places(&truth),
-            settings.frames.len()
-        );
-        if args.pairs {
-            let index: BTreeMap<&str, usize> = clouds
-                .iter()
-                .enumerate()
-                .map(|(i, (n, _))| (n.as_str(), i))
-                .collect();
-            let mut pairs: Vec<(usize, usize)> = truth
-                .pairs
-                .iter()
-                .filter(|p| p.overlap >= args.min_overlap)
-                .filter_map(|p| Some((*index.get(p.a.as_str())?, *index.get(p.b.as_str())?)))
-                .map(|(a, b)| {
-                    if args.reverse {
-                        (a.min(b), a.max(b))
-                    } else {
-                        (a.max(b), a.min(b))
-                    }
-                })
-                .collect();
-            pairs.sort_unstable();
-            let started = std::time::Instant::now();
-            let edges = register_pairs(&clouds, &pairs, &mut registrar, &settings);
-            let seconds = started.elapsed().as_secs_f64();
-            if let Some(path) = &args.edges_out {
-                write_edges(path, &truth, &frames, &edges)?;
-            }
-            let s = pair_summary(&truth, &frames, &edges);
-            println!(
-                "pairs: {} registered, {} right ({} accepted), {} wrong accepted, \
-                 {} near misses (rot < 5° but trans ≥ 0.05), median rot err of right {:.2}°, \
-                 {seconds:.1} s",
-                edges.len(),
-                s.right,
-                s.right_accepted,
-                s.wrong_accepted,
-                s.near_misses,
-                s.median_right_rot,
-            );
-            runs.push(json!({ "pairs": edges.len(), "right": s.right,
-                "right_accepted": s.right_accepted, "wrong_accepted": s.wrong_accepted,
-                "near_misses": s.near_misses, "seconds": seconds }));
-        }
-        let orders = if args.pairs { 0 } else { args.seeds.max(1) };
-        let distractors = distractor_maps(&args.distractors, args.distractor_count)?;
-        if !distractors.is_empty() {
-            println!(
-                "the tenant already holds {} map(s) of other places",
-                distractors.len()
-            );
-        }
-        for seed in args.first_seed..args.first_seed.saturating_add(orders) {
-            let mut order = clouds.clone();
-            order.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(seed));
-            let (sim, joined) = if distractors.is_empty() {
-                (simulate(&order, &mut registrar, &settings), None)
-            } else {
-                let all: Vec<_> = distractors.iter().cloned().chain(order).collect();
-                let sim = simulate_after(distractors.len(), &all, &mut registrar, &settings);
-                let fleet: BTreeSet<&str> = truth.maps.iter().map(|m| m.name.as_str()).collect();
-                let other = sim
-                    .edges
-                    .iter()
-                    .filter(|e| !fleet.contains(e.target.as_str()));
-                let accepted = other.clone().filter(|e| e.accepted).count();
-                let joined = joined_with_distractors(&sim.graph, &fleet);
-                println!(
-                    "  registrations onto maps of other places: {} ({accepted} accepted); \
-                     components joining fleet maps with them: {joined}",
-                    other.count(),
-                );
-                (sim, Some(joined))
-            };
-            let s = score(
-                &truth,
-                &placements_of(&sim.graph),
-                &frames,
-                args.min_overlap,
-            );
-            let (registrations, accepted) = registration_counts(&sim.edges);
-            if let (0, Some(path)) = (seed, &args.edges_out) {
-                write_edges(path, &truth, &frames, &sim.edges)?;
-            }
-            print_score(
-                &format!("order {seed}"),
-                &s,
-                Some((registrations, accepted, sim.seconds)),
-            );
-            print_closures(&truth, &frames, &sim.edges);
-            let via: Vec<_> = sim
-                .edges
-                .iter()
-                .filter(|e| e.via_component > 0)
-                .cloned()
-                .collect();
-            if !via.is_empty() {
-                let v = pair_summary(&truth, &frames, &via);
-                println!(
-                    "  against merged components: {} registrations, {} right ({} accepted), \
-                     {} wrong accepted",
-                    via.len(),
-                    v.right,
-                    v.right_accepted,
-                    v.wrong_accepted
-                );
-            }
-            runs.push(json!({
-                "seed": seed,
-                "stored_first": distractors.len(),
-                "joined_with_distractors": joined,
-                "registrations": registrations,
-                "closures": sim.edges.len() - registrations,
-                "accepted": accepted,
-                "seconds": sim.seconds,
-                "score": s,
-            }));
-        }
-        if !args.pairs {
-            print_mean(&runs);
-        }
-    }
+        simulated_runs(&args, &fleet, graph_options)?
+    };
     if let Some(path) = &args.json_out {
         let doc = json!({ "fleet": args.fleet, "method": args.method, "runs": runs });
         std::fs::write(path, format!("{doc:#}\n"))
             .map_err(|e| Failure::runtime(format!("{}: {e}", path.display())))?;
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// A fleet folder read for `bench fleet`: its truth, each map's cloud (truth's order) and each
+/// map's normalisation frame (the frame the scores measure translation errors in).
+struct LoadedFleet {
+    truth: FleetTruth,
+    clouds: Vec<(String, PointCloud)>,
+    frames: BTreeMap<String, MapFrame>,
+}
+
+impl LoadedFleet {
+    fn read(args: &FleetBenchArgs) -> Result<Self, Failure> {
+        let (truth, dirs) = fleet::read_fleet(&args.fleet)
+            .map_err(|e| Failure::input(format!("{}: {e}", args.fleet.display())))?;
+        let clouds: Vec<(String, PointCloud)> = truth
+            .maps
+            .iter()
+            .zip(&dirs)
+            .map(|(m, d)| Ok((m.name.clone(), load_map(d)?)))
+            .collect::<Result<_, Failure>>()?;
+        let frames = clouds
+            .iter()
+            .filter_map(|(name, c)| {
+                let rs = robust_scale(c.points()).ok()?;
+                Some((
+                    name.clone(),
+                    MapFrame {
+                        centroid: rs.centroid,
+                        unit: rs.unit,
+                    },
+                ))
+            })
+            .collect();
+        Ok(Self {
+            truth,
+            clouds,
+            frames,
+        })
+    }
+}
+
+/// `--replay`: the recorded registrations judged again by `--gate` / `--confidence` and merged
+/// in upload order 0 (no registration runs). Returns the run's JSON record.
+fn replay_run(
+    args: &FleetBenchArgs,
+    fleet: &LoadedFleet,
+    path: &std::path::Path,
+    graph_options: GraphOptions,
+) -> Result<serde_json::Value, Failure> {
+    let gate: model::merge::gate::GateOptions = options("gate", args.gate.as_deref())?;
+    gate.validate()
+        .map_err(|e| Failure::input(format!("--gate: {e}")))?;
+    let confidence = match &args.confidence {
+        Some(file) => std::fs::read_to_string(file)
+            .map_err(|e| e.to_string())
+            .and_then(|text| ConfidenceModel::from_json(&text).map_err(|e| e.to_string()))
+            .map_err(|e| Failure::input(format!("--confidence {}: {e}", file.display())))?,
+        None => ConfidenceModel::bundled()
+            .map_err(|e| Failure::runtime(format!("bundled confidence model: {e}")))?
+            .clone(),
+    };
+    let edges = model::merge::simulate::rejudge(&read_edges(path)?, &gate, &confidence);
+    let mut order = fleet.clouds.clone();
+    order.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(0));
+    let started = std::time::Instant::now();
+    // The loop closures run with the gate the registrations were judged with.
+    let settings = MergeSettings {
+        graph: graph_options,
+        candidates: options("candidates", args.candidates.as_deref())?,
+        gate: gate.clone(),
+        ..MergeSettings::default()
+    };
+    let (graph, edges) = replay(&order, &edges, &settings);
+    let seconds = started.elapsed().as_secs_f64();
+    let s = score(
+        &fleet.truth,
+        &placements_of(&graph),
+        &fleet.frames,
+        args.min_overlap,
+    );
+    let (registrations, accepted) = registration_counts(&edges);
+    print_score(
+        "replayed order 0",
+        &s,
+        Some((registrations, accepted, seconds)),
+    );
+    print_closures(&fleet.truth, &fleet.frames, &edges);
+    let statuses = edge_statuses(&graph);
+    println!(
+        "  graph edges: {}",
+        statuses
+            .iter()
+            .map(|(k, n)| format!("{k} {n}"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    Ok(
+        json!({ "replay": path, "registrations": edges.len(), "accepted": accepted,
+        "seconds": seconds, "edges": statuses, "score": s }),
+    )
+}
+
+/// The merge settings of a simulated run: `--register`, `--candidates`, `--gate` over the
+/// defaults (Sim(3), `--method`), and the truth's device frames unless `--no-hints`.
+fn simulation_settings(
+    args: &FleetBenchArgs,
+    truth: &FleetTruth,
+    graph_options: GraphOptions,
+) -> Result<MergeSettings, Failure> {
+    let mut settings = MergeSettings {
+        register: options("register", args.register.as_deref())?,
+        candidates: options("candidates", args.candidates.as_deref())?,
+        gate: options("gate", args.gate.as_deref())?,
+        graph: graph_options,
+        frames: if args.no_hints {
+            BTreeMap::new()
+        } else {
+            truth
+                .maps
+                .iter()
+                .filter_map(|m| Some((m.name.clone(), m.device_frame?)))
+                .collect()
+        },
+    };
+    settings
+        .gate
+        .validate()
+        .map_err(|e| Failure::input(format!("--gate: {e}")))?;
+    settings.register.mode = Mode::Sim3;
+    settings.register.method = args.method;
+    settings
+        .register
+        .validate()
+        .map_err(|e| Failure::input(format!("--register: {e}")))?;
+    Ok(settings)
+}
+
+/// Registrations run here: `--pairs` (every overlapping pair once), else `--seeds` upload
+/// orders merged through the policy (after the `--distractors`, when given). Returns each
+/// run's JSON record.
+fn simulated_runs(
+    args: &FleetBenchArgs,
+    fleet: &LoadedFleet,
+    graph_options: GraphOptions,
+) -> Result<Vec<serde_json::Value>, Failure> {
+    let mut registrar = args.network.registrar_for(args.method);
+    let resolved = registrar
+        .resolve(args.method)
+        .map_err(|e| Failure::input(e.to_string()))?;
+    let settings = simulation_settings(args, &fleet.truth, graph_options)?;
+    println!(
+        "fleet {}: {} map(s), {} place(s), method {resolved}, {} with device frames",
+        args.fleet.display(),
+        fleet.truth.maps.len(),
+        places(&fleet.truth),
+        settings.frames.len()
+    );
+    if args.pairs {
+        return Ok(vec![pairs_run(args, fleet, &mut registrar, &settings)?]);
+    }
+    let distractors = distractor_maps(&args.distractors, args.distractor_count)?;
+    if !distractors.is_empty() {
+        println!(
+            "the tenant already holds {} map(s) of other places",
+            distractors.len()
+        );
+    }
+    let mut runs = Vec::new();
+    for seed in args.first_seed..args.first_seed.saturating_add(args.seeds.max(1)) {
+        runs.push(order_run(
+            args,
+            fleet,
+            seed,
+            &distractors,
+            &mut registrar,
+            &settings,
+        )?);
+    }
+    print_mean(&runs);
+    Ok(runs)
+}
+
+/// `--pairs`: every pair of the truth overlapping by at least `--min-overlap`, registered once
+/// (the later map onto the earlier, or the other way with `--reverse`).
+fn pairs_run(
+    args: &FleetBenchArgs,
+    fleet: &LoadedFleet,
+    registrar: &mut model::registration::pipeline::Registrar,
+    settings: &MergeSettings,
+) -> Result<serde_json::Value, Failure> {
+    let index: BTreeMap<&str, usize> = fleet
+        .clouds
+        .iter()
+        .enumerate()
+        .map(|(i, (n, _))| (n.as_str(), i))
+        .collect();
+    let mut pairs: Vec<(usize, usize)> = fleet
+        .truth
+        .pairs
+        .iter()
+        .filter(|p| p.overlap >= args.min_overlap)
+        .filter_map(|p| Some((*index.get(p.a.as_str())?, *index.get(p.b.as_str())?)))
+        .map(|(a, b)| {
+            if args.reverse {
+                (a.min(b), a.max(b))
+            } else {
+                (a.max(b), a.min(b))
+            }
+        })
+        .collect();
+    pairs.sort_unstable();
+    let started = std::time::Instant::now();
+    let edges = register_pairs(&fleet.clouds, &pairs, registrar, settings);
+    let seconds = started.elapsed().as_secs_f64();
+    if let Some(path) = &args.edges_out {
+        write_edges(path, &fleet.truth, &fleet.frames, &edges)?;
+    }
+    let s = pair_summary(&fleet.truth, &fleet.frames, &edges);
+    println!(
+        "pairs: {} registered, {} right ({} accepted), {} wrong accepted, \
+         {} near misses (rot < 5° but trans ≥ 0.05), median rot err of right {:.2}°, \
+         {seconds:.1} s",
+        edges.len(),
+        s.right,
+        s.right_accepted,
+        s.wrong_accepted,
+        s.near_misses,
+        s.median_right_rot,
+    );
+    Ok(json!({ "pairs": edges.len(), "right": s.right,
+        "right_accepted": s.right_accepted, "wrong_accepted": s.wrong_accepted,
+        "near_misses": s.near_misses, "seconds": seconds }))
+}
+
+/// One upload order (`seed`) merged through the policy, after `distractors` when there are
+/// any; prints and returns its scores. Order 0's registrations go to `--edges-out`.
+fn order_run(
+    args: &FleetBenchArgs,
+    fleet: &LoadedFleet,
+    seed: u64,
+    distractors: &[(String, PointCloud)],
+    registrar: &mut model::registration::pipeline::Registrar,
+    settings: &MergeSettings,
+) -> Result<serde_json::Value, Failure> {
+    let mut order = fleet.clouds.clone();
+    order.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(seed));
+    let (sim, joined) = if distractors.is_empty() {
+        (simulate(&order, registrar, settings), None)
+    } else {
+        let all: Vec<_> = distractors.iter().cloned().chain(order).collect();
+        let sim = simulate_after(distractors.len(), &all, registrar, settings);
+        let names: BTreeSet<&str> = fleet.truth.maps.iter().map(|m| m.name.as_str()).collect();
+        let other = sim
+            .edges
+            .iter()
+            .filter(|e| !names.contains(e.target.as_str()));
+        let accepted = other.clone().filter(|e| e.accepted).count();
+        let joined = joined_with_distractors(&sim.graph, &names);
+        println!(
+            "  registrations onto maps of other places: {} ({accepted} accepted); \
+             components joining fleet maps with them: {joined}",
+            other.count(),
+        );
+        (sim, Some(joined))
+    };
+    let s = score(
+        &fleet.truth,
+        &placements_of(&sim.graph),
+        &fleet.frames,
+        args.min_overlap,
+    );
+    let (registrations, accepted) = registration_counts(&sim.edges);
+    if let (0, Some(path)) = (seed, &args.edges_out) {
+        write_edges(path, &fleet.truth, &fleet.frames, &sim.edges)?;
+    }
+    print_score(
+        &format!("order {seed}"),
+        &s,
+        Some((registrations, accepted, sim.seconds)),
+    );
+    print_closures(&fleet.truth, &fleet.frames, &sim.edges);
+    print_via_components(fleet, &sim.edges);
+    Ok(json!({
+        "seed": seed,
+        "stored_first": distractors.len(),
+        "joined_with_distractors": joined,
+        "registrations": registrations,
+        "closures": sim.edges.len() - registrations,
+        "accepted": accepted,
+        "seconds": sim.seconds,
+        "score": s,
+    }))
+}
+
+/// The registrations made against merged components (`candidates.components`), if any.
+fn print_via_components(fleet: &LoadedFleet, edges: &[SimEdge]) {
+    let via: Vec<_> = edges
+        .iter()
+        .filter(|e| e.via_component > 0)
+        .cloned()
+        .collect();
+    if !via.is_empty() {
+        let v = pair_summary(&fleet.truth, &fleet.frames, &via);
+        println!(
+            "  against merged components: {} registrations, {} right ({} accepted), \
+             {} wrong accepted",
+            via.len(),
+            v.right,
+            v.right_accepted,
+            v.wrong_accepted
+        );
+    }
 }
 
 struct PairSummary {

@@ -23,7 +23,7 @@ use model::registration::method::Method;
 use model::registration::pipeline::{RegisterError, RegisterOptions, Registrar, Registration};
 use model::registration::prepare::prepare;
 use model::{Mode, PointCloud, Sim3};
-use nalgebra::{Rotation3, Vector3};
+use nalgebra::{Point3, Rotation3, Vector3};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use serde_json::json;
@@ -275,9 +275,37 @@ pub fn run(args: SpeedArgs) -> Result<ExitCode, Failure> {
     );
     // The XR rows' truth is the metric pair's.
     let truth = |i: usize| if i >= 5 { gt_xr } else { gt };
+    let rows = result_rows(&results, src.points()[0], truth);
+    let threads = rayon::current_num_threads();
+    if args.json {
+        println!(
+            "{}",
+            json!({"points": args.points, "mode": args.mode.as_str(), "runs": args.runs,
+                   "threads": threads, "prepare_once_ms": prepare_ms, "results": rows})
+        );
+        return Ok(ExitCode::SUCCESS);
+    }
+    print_table(&args, threads, prepare_ms, &rows);
+    println!(
+        "XR hints (both maps gravity-aligned and metric: a yaw, a translation, a scale within \
+         ±10 %) against the full {} estimate, same matcher: fpfh ×{:.2}, hybrid ×{:.2}",
+        args.mode.as_str(),
+        results[5].median() / results[2].median(),
+        results[6].median() / results[4].median()
+    );
+    Ok(ExitCode::SUCCESS)
+}
 
+/// One JSON row per configuration: its median, its ratio to the first row (fpfh), its stages'
+/// medians, failures, and the last run's rotation error (degrees) and translation error at
+/// `point` (a source point, source map units) against `truth(row)`.
+fn result_rows(
+    results: &[Measured],
+    point: Point3<f64>,
+    truth: impl Fn(usize) -> Sim3,
+) -> Vec<serde_json::Value> {
     let base = results[0].median();
-    let rows: Vec<serde_json::Value> = results
+    results
         .iter()
         .enumerate()
         .map(|(i, m)| {
@@ -291,10 +319,9 @@ pub fn run(args: SpeedArgs) -> Result<ExitCode, Failure> {
                 .last
                 .as_ref()
                 .map(|r| {
-                    let centroid = src.points()[0];
                     (
                         metrics::rotation_error_deg(&r.target_from_source, &gt),
-                        (r.target_from_source.apply(&centroid) - gt.apply(&centroid)).norm(),
+                        (r.target_from_source.apply(&point) - gt.apply(&point)).norm(),
                     )
                 })
                 .unwrap_or((f64::NAN, f64::NAN));
@@ -308,16 +335,11 @@ pub fn run(args: SpeedArgs) -> Result<ExitCode, Failure> {
                 "translation_error_at_a_point": trans,
             })
         })
-        .collect();
-    let threads = rayon::current_num_threads();
-    if args.json {
-        println!(
-            "{}",
-            json!({"points": args.points, "mode": args.mode.as_str(), "runs": args.runs,
-                   "threads": threads, "prepare_once_ms": prepare_ms, "results": rows})
-        );
-        return Ok(ExitCode::SUCCESS);
-    }
+        .collect()
+}
+
+/// The human-readable table of [`result_rows`].
+fn print_table(args: &SpeedArgs, threads: usize, prepare_ms: f64, rows: &[serde_json::Value]) {
     println!(
         "two generated maps of {} points ({}), {} thread(s), median of {} runs after one warm-up",
         args.points,
@@ -325,7 +347,7 @@ pub fn run(args: SpeedArgs) -> Result<ExitCode, Failure> {
         threads,
         args.runs
     );
-    for r in &rows {
+    for r in rows {
         println!(
             "{:<34} {:>8.1} ms  ×{:.2} of fpfh  failures {}  rot err {:.2}°",
             r["config"].as_str().unwrap_or(""),
@@ -346,12 +368,4 @@ pub fn run(args: SpeedArgs) -> Result<ExitCode, Failure> {
         "(warm: both maps prepared once beforehand in {prepare_ms:.1} ms, and encoder outputs and \
          FPFH descriptors cached by the registrar, as the server's workers keep them)"
     );
-    println!(
-        "XR hints (both maps gravity-aligned and metric: a yaw, a translation, a scale within \
-         ±10 %) against the full {} estimate, same matcher: fpfh ×{:.2}, hybrid ×{:.2}",
-        args.mode.as_str(),
-        results[5].median() / results[2].median(),
-        results[6].median() / results[4].median()
-    );
-    Ok(ExitCode::SUCCESS)
 }

@@ -144,43 +144,7 @@ impl Store {
         });
         let now = now_ms();
         let ids: Vec<String> = batch.iter().map(|_| new_id("job")).collect();
-        // The first insert checks the bounds for the whole batch. SQLite generates the map
-        // columns from the request; PostgreSQL stores them with the insert (the migration says
-        // why), and takes the queue's advisory lock first, as its statements do not lock the
-        // table they count.
-        // Parameters: $1 id, $2 tenant, $3 kind, $4 request, $5 max attempts, $6 now, and in
-        // the first insert $7 the batch size, $8 the total bound, $9 the tenant's bound. The
-        // bounds count queued jobs of the batch's kind: automatic merges (`JobKind::Merge`,
-        // enqueued without bounds) never crowd out requested registrations.
-        let (first, rest) = match self.backend() {
-            Backend::Sqlite => (
-                concat!("INSERT INTO jobs (id, tenant_id, kind, state, request, attempts, max_attempts, \
-                 created_at, updated_at) \
-                 SELECT $1, $2, $3, ", sql_state!(queued), ", $4, 0, $5, $6, $6 \
-                 WHERE (SELECT COUNT(*) FROM jobs WHERE state = ", sql_state!(queued), " AND kind = $3) \
-                 + $7 <= $8 \
-                 AND (SELECT COUNT(*) FROM jobs WHERE state = ", sql_state!(queued), " AND kind = $3 \
-                      AND tenant_id = $2) + $7 <= $9"),
-                concat!("INSERT INTO jobs (id, tenant_id, kind, state, request, attempts, max_attempts, \
-                 created_at, updated_at) VALUES ($1, $2, $3, ", sql_state!(queued), ", $4, 0, $5, $6, $6)"),
-            ),
-            Backend::Postgres => (
-                concat!("INSERT INTO jobs (id, tenant_id, kind, state, request, attempts, max_attempts, \
-                 created_at, updated_at, source_map_id, target_map_id) \
-                 SELECT $1, $2, $3, ", sql_state!(queued), ", $4, 0, $5, $6, $6, \
-                 convert_from($4, 'UTF8')::jsonb ->> 'source_map_id', \
-                 convert_from($4, 'UTF8')::jsonb ->> 'target_map_id' \
-                 WHERE (SELECT COUNT(*) FROM jobs WHERE state = ", sql_state!(queued), " AND kind = $3) \
-                 + $7 <= $8 \
-                 AND (SELECT COUNT(*) FROM jobs WHERE state = ", sql_state!(queued), " AND kind = $3 \
-                      AND tenant_id = $2) + $7 <= $9"),
-                concat!("INSERT INTO jobs (id, tenant_id, kind, state, request, attempts, max_attempts, \
-                 created_at, updated_at, source_map_id, target_map_id) \
-                 VALUES ($1, $2, $3, ", sql_state!(queued), ", $4, 0, $5, $6, $6, \
-                 convert_from($4, 'UTF8')::jsonb ->> 'source_map_id', \
-                 convert_from($4, 'UTF8')::jsonb ->> 'target_map_id')"),
-            ),
-        };
+        let (first, rest) = self.job_insert_sql();
         on_pool!(self, |pool| {
             let mut tx = pool.begin().await?;
             if let Some(lock) = self.advisory_lock() {
@@ -244,6 +208,48 @@ impl Store {
             }
             Ok(Enqueued::Job(jobs))
         })
+    }
+
+    /// The two inserts of [`Store::enqueue_in`] in this store's dialect: the batch's first
+    /// (bounded) insert and the others.
+    fn job_insert_sql(&self) -> (&'static str, &'static str) {
+        // The first insert checks the bounds for the whole batch. SQLite generates the map
+        // columns from the request; PostgreSQL stores them with the insert (the migration says
+        // why), and takes the queue's advisory lock first, as its statements do not lock the
+        // table they count.
+        // Parameters: $1 id, $2 tenant, $3 kind, $4 request, $5 max attempts, $6 now, and in
+        // the first insert $7 the batch size, $8 the total bound, $9 the tenant's bound. The
+        // bounds count queued jobs of the batch's kind: automatic merges (`JobKind::Merge`,
+        // enqueued without bounds) never crowd out requested registrations.
+        match self.backend() {
+            Backend::Sqlite => (
+                concat!("INSERT INTO jobs (id, tenant_id, kind, state, request, attempts, max_attempts, \
+                 created_at, updated_at) \
+                 SELECT $1, $2, $3, ", sql_state!(queued), ", $4, 0, $5, $6, $6 \
+                 WHERE (SELECT COUNT(*) FROM jobs WHERE state = ", sql_state!(queued), " AND kind = $3) \
+                 + $7 <= $8 \
+                 AND (SELECT COUNT(*) FROM jobs WHERE state = ", sql_state!(queued), " AND kind = $3 \
+                      AND tenant_id = $2) + $7 <= $9"),
+                concat!("INSERT INTO jobs (id, tenant_id, kind, state, request, attempts, max_attempts, \
+                 created_at, updated_at) VALUES ($1, $2, $3, ", sql_state!(queued), ", $4, 0, $5, $6, $6)"),
+            ),
+            Backend::Postgres => (
+                concat!("INSERT INTO jobs (id, tenant_id, kind, state, request, attempts, max_attempts, \
+                 created_at, updated_at, source_map_id, target_map_id) \
+                 SELECT $1, $2, $3, ", sql_state!(queued), ", $4, 0, $5, $6, $6, \
+                 convert_from($4, 'UTF8')::jsonb ->> 'source_map_id', \
+                 convert_from($4, 'UTF8')::jsonb ->> 'target_map_id' \
+                 WHERE (SELECT COUNT(*) FROM jobs WHERE state = ", sql_state!(queued), " AND kind = $3) \
+                 + $7 <= $8 \
+                 AND (SELECT COUNT(*) FROM jobs WHERE state = ", sql_state!(queued), " AND kind = $3 \
+                      AND tenant_id = $2) + $7 <= $9"),
+                concat!("INSERT INTO jobs (id, tenant_id, kind, state, request, attempts, max_attempts, \
+                 created_at, updated_at, source_map_id, target_map_id) \
+                 VALUES ($1, $2, $3, ", sql_state!(queued), ", $4, 0, $5, $6, $6, \
+                 convert_from($4, 'UTF8')::jsonb ->> 'source_map_id', \
+                 convert_from($4, 'UTF8')::jsonb ->> 'target_map_id')"),
+            ),
+        }
     }
 
     /// Claims a queued job (or a running one whose lease expired): marks it running with a
