@@ -76,57 +76,77 @@ pub fn diagnose(
     target_prepared: &[Point3<f64>],
     gt: &Sim3,
 ) -> PairDiagnosis {
-    let net_points = |c: &EncodedCloud| -> Vec<Point3<f64>> {
-        let data = &c.input.points.data;
-        data.chunks_exact(3)
-            .map(|p| Point3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2])))
-            .collect()
-    };
     let src: Vec<Point3<f64>> = net_points(&inspection.source)
         .iter()
         .map(|p| gt.apply(p))
         .collect();
     let tgt = net_points(&inspection.target);
     let tgt_index = KdIndex::new(&tgt);
-    let largest = TAUS[TAUS.len() - 1];
+    let mut d = PairDiagnosis {
+        points: [src.len(), tgt.len()],
+        prepared_points: [source_prepared.len(), target_prepared.len()],
+        ..PairDiagnosis::default()
+    };
+    partners(&mut d, &src, &tgt, &tgt_index);
+    let src_prep: Vec<Point3<f64>> = source_prepared.iter().map(|p| gt.apply(p)).collect();
+    let nearest_prep = nearest_distances(&src_prep, &KdIndex::new(target_prepared));
+    d.partner_rate_prepared = TAUS.map(|t| rate(&nearest_prep, t));
+    let coarse_ok = coarse(&mut d, inspection, &src, tgt.len(), &tgt_index);
+    fine(&mut d, inspection, &src, &tgt, &coarse_ok);
+    d
+}
 
-    // Partners.
-    let nearest: Vec<f64> = src
+/// The points a network input holds (its cloud's normalised frame).
+fn net_points(c: &EncodedCloud) -> Vec<Point3<f64>> {
+    let data = &c.input.points.data;
+    data.chunks_exact(3)
+        .map(|p| Point3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2])))
+        .collect()
+}
+
+/// Fraction of the distances `d` below `tau`.
+fn rate(d: &[f64], tau: f64) -> f64 {
+    fraction(d.iter().filter(|x| **x < tau).count(), d.len())
+}
+
+/// Per point, the distance to its nearest point in `index` (infinite when it is empty).
+fn nearest_distances(points: &[Point3<f64>], index: &KdIndex) -> Vec<f64> {
+    points
         .iter()
-        .map(|p| {
-            tgt_index
-                .nearest(p)
-                .map_or(f64::INFINITY, |n| n.dist2.sqrt())
-        })
-        .collect();
-    let rate = |d: &[f64], tau: f64| fraction(d.iter().filter(|x| **x < tau).count(), d.len());
-    let partner_rate = TAUS.map(|t| rate(&nearest, t));
-    let partner_median = median(nearest.iter().copied().filter(|d| *d < largest));
-    let target_spacing = median(tgt.iter().map(|p| {
+        .map(|p| index.nearest(p).map_or(f64::INFINITY, |n| n.dist2.sqrt()))
+        .collect()
+}
+
+/// The partner figures of the network points: `src` (mapped by the ground truth) against
+/// `tgt`, in normalised target units.
+fn partners(d: &mut PairDiagnosis, src: &[Point3<f64>], tgt: &[Point3<f64>], tgt_index: &KdIndex) {
+    let largest = TAUS[TAUS.len() - 1];
+    let nearest = nearest_distances(src, tgt_index);
+    d.partner_rate = TAUS.map(|t| rate(&nearest, t));
+    d.partner_median = median(nearest.iter().copied().filter(|d| *d < largest));
+    d.target_spacing = median(tgt.iter().map(|p| {
         tgt_index
             .knn(p, 2)
             .get(1)
             .map_or(f64::INFINITY, |n| n.dist2.sqrt())
     }));
-    let src_prep: Vec<Point3<f64>> = source_prepared.iter().map(|p| gt.apply(p)).collect();
-    let prep_index = KdIndex::new(target_prepared);
-    let nearest_prep: Vec<f64> = src_prep
-        .iter()
-        .map(|p| {
-            prep_index
-                .nearest(p)
-                .map_or(f64::INFINITY, |n| n.dist2.sqrt())
-        })
-        .collect();
-    let partner_rate_prepared = TAUS.map(|t| rate(&nearest_prep, t));
+}
 
-    // Coarse: which target superpoints each source superpoint's patch comes close to.
+/// Per source superpoint and target superpoint, whether their patches come within
+/// [`PATCH_TAU`] of each other (`src` mapped by the ground truth, `tgt_len` target points).
+fn patch_correctness(
+    inspection: &Inspection,
+    src: &[Point3<f64>],
+    tgt_len: usize,
+    tgt_index: &KdIndex,
+) -> Vec<Vec<bool>> {
     let (sp, tp) = (
         &inspection.source.input.indices.patches,
         &inspection.target.input.indices.patches,
     );
     let (ms, mt) = (sp.rows, tp.rows);
-    let mut owners: Vec<Vec<usize>> = vec![Vec::new(); tgt.len()];
+    // Which target superpoints each target point belongs to.
+    let mut owners: Vec<Vec<usize>> = vec![Vec::new(); tgt_len];
     for j in 0..mt {
         for &q in tp.row(j) {
             if let Some(o) = usize::try_from(q).ok().and_then(|q| owners.get_mut(q)) {
@@ -134,7 +154,7 @@ pub fn diagnose(
             }
         }
     }
-    let correct: Vec<Vec<bool>> = (0..ms)
+    (0..ms)
         .map(|i| {
             let mut hit = vec![false; mt];
             for &p in sp.row(i) {
@@ -149,58 +169,71 @@ pub fn diagnose(
             }
             hit
         })
-        .collect();
+        .collect()
+}
+
+/// The coarse figures; returns, per selected coarse pair, whether it is correct.
+fn coarse(
+    d: &mut PairDiagnosis,
+    inspection: &Inspection,
+    src: &[Point3<f64>],
+    tgt_len: usize,
+    tgt_index: &KdIndex,
+) -> Vec<bool> {
+    let (ms, mt) = (
+        inspection.source.input.indices.patches.rows,
+        inspection.target.input.indices.patches.rows,
+    );
+    let correct = patch_correctness(inspection, src, tgt_len, tgt_index);
     let is_correct = |i: usize, j: usize| correct.get(i).and_then(|r| r.get(j)) == Some(&true);
     let all_correct: usize = correct
         .iter()
         .map(|r| r.iter().filter(|x| **x).count())
         .sum();
-    let coarse_chance = fraction(all_correct, ms * mt);
-    let coarse_matchable = fraction(correct.iter().filter(|r| r.contains(&true)).count(), ms);
+    d.superpoints = [ms, mt];
+    d.coarse_chance = fraction(all_correct, ms * mt);
+    d.coarse_matchable = fraction(correct.iter().filter(|r| r.contains(&true)).count(), ms);
     let coarse_ok: Vec<bool> = inspection
         .coarse
         .iter()
         .map(|&(i, j)| is_correct(i, j))
         .collect();
-    let coarse_precision = fraction(coarse_ok.iter().filter(|x| **x).count(), coarse_ok.len());
+    d.coarse_selected = coarse_ok.len();
+    d.coarse_precision = fraction(coarse_ok.iter().filter(|x| **x).count(), coarse_ok.len());
+    coarse_ok
+}
 
-    // Fine.
+/// The fine figures, given which selected coarse pairs are correct (`coarse_ok`).
+fn fine(
+    d: &mut PairDiagnosis,
+    inspection: &Inspection,
+    src: &[Point3<f64>],
+    tgt: &[Point3<f64>],
+    coarse_ok: &[bool],
+) {
     let dist = |m: &PointMatch| match (src.get(m.source), tgt.get(m.target)) {
         (Some(s), Some(t)) => (s - t).norm(),
         _ => f64::INFINITY,
     };
-    let d: Vec<f64> = inspection.fine.iter().map(dist).collect();
-    let fine_ir = TAUS.map(|t| rate(&d, t));
+    let dists: Vec<f64> = inspection.fine.iter().map(dist).collect();
     let from_correct: Vec<bool> = inspection
         .fine
         .iter()
         .map(|m| coarse_ok.get(m.patch) == Some(&true))
         .collect();
     let split = |want: bool| -> Vec<f64> {
-        d.iter()
+        dists
+            .iter()
             .zip(&from_correct)
             .filter(|(_, c)| **c == want)
             .map(|(d, _)| *d)
             .collect()
     };
-    PairDiagnosis {
-        points: [src.len(), tgt.len()],
-        prepared_points: [source_prepared.len(), target_prepared.len()],
-        target_spacing,
-        partner_median,
-        partner_rate,
-        partner_rate_prepared,
-        superpoints: [ms, mt],
-        coarse_chance,
-        coarse_matchable,
-        coarse_selected: coarse_ok.len(),
-        coarse_precision,
-        fine: d.len(),
-        fine_ir,
-        fine_ir_correct_coarse: rate(&split(true), 0.1),
-        fine_ir_wrong_coarse: rate(&split(false), 0.1),
-        fine_from_correct_coarse: fraction(from_correct.iter().filter(|x| **x).count(), d.len()),
-    }
+    d.fine = dists.len();
+    d.fine_ir = TAUS.map(|t| rate(&dists, t));
+    d.fine_ir_correct_coarse = rate(&split(true), 0.1);
+    d.fine_ir_wrong_coarse = rate(&split(false), 0.1);
+    d.fine_from_correct_coarse = fraction(from_correct.iter().filter(|x| **x).count(), dists.len());
 }
 
 #[cfg(test)]

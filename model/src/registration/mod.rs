@@ -9,6 +9,7 @@ pub mod cache;
 pub mod estimate;
 pub mod fpfh;
 pub mod gravity;
+pub mod hybrid;
 pub mod matching;
 pub mod method;
 pub mod network;

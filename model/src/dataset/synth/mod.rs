@@ -273,7 +273,39 @@ pub fn generate_scene(opts: &SynthOptions, seed: u64) -> SynthScene {
     );
 
     let cameras = make_cameras(opts, poses.len(), &mut rng);
-    let mut images: Vec<Image> = poses
+    let mut images = make_images(opts, &poses);
+    let observations = observe_all(opts, seed, &world, &samples, &cameras, &images);
+    let tracks = add_keypoints(
+        opts,
+        seed,
+        samples.len(),
+        &cameras,
+        &mut images,
+        &observations,
+    );
+
+    let image_index: BTreeMap<u32, usize> = images
+        .iter()
+        .enumerate()
+        .map(|(i, im)| (im.id, i))
+        .collect();
+    let triangulated = triangulate_all(opts, &cameras, &images, &image_index, &tracks);
+    let (points, true_points) = store_points(triangulated, &samples, &image_index, &mut images);
+
+    let reconstruction = Reconstruction {
+        cameras,
+        images: images.into_iter().map(|im| (im.id, im)).collect(),
+        points,
+    };
+    SynthScene {
+        reconstruction,
+        true_points,
+    }
+}
+
+/// One image per pose (`cam_from_world`), ids and frame names from 1, without keypoints.
+fn make_images(opts: &SynthOptions, poses: &[Pose]) -> Vec<Image> {
+    poses
         .iter()
         .enumerate()
         .map(|(i, (q, t))| Image {
@@ -284,10 +316,20 @@ pub fn generate_scene(opts: &SynthOptions, seed: u64) -> SynthScene {
             name: format!("frame_{:06}.png", i + 1),
             keypoints: Vec::new(),
         })
-        .collect();
+        .collect()
+}
 
-    // Visibility and noisy observations, one independent RNG stream per image.
-    let observations: Vec<Vec<(u32, Point2<f64>)>> = images
+/// Visibility and noisy observations (sample index, pixel) of every image, in image order;
+/// one independent RNG stream per image, so the result does not depend on the thread count.
+fn observe_all(
+    opts: &SynthOptions,
+    seed: u64,
+    world: &World,
+    samples: &[Sample],
+    cameras: &BTreeMap<u32, Camera>,
+    images: &[Image],
+) -> Vec<Vec<(u32, Point2<f64>)>> {
+    images
         .par_iter()
         .map(|im| {
             // Every image's camera was created above; a missing one would observe nothing.
@@ -295,13 +337,24 @@ pub fn generate_scene(opts: &SynthOptions, seed: u64) -> SynthScene {
                 return Vec::new();
             };
             let mut img_rng = ChaCha8Rng::seed_from_u64(mix(seed, u64::from(im.id)));
-            observe(opts, &world, &samples, cam, im, &mut img_rng)
+            observe(opts, world, samples, cam, im, &mut img_rng)
         })
-        .collect();
+        .collect()
+}
 
-    // Keypoints: observations (sample order) then clutter; tracks per sample.
-    let mut tracks: Vec<Vec<TrackElement>> = vec![Vec::new(); samples.len()];
-    for (im, obs) in images.iter_mut().zip(&observations) {
+/// Fills each image's keypoints: its observations (sample order), then clutter drawn
+/// uniformly over the image (pixels, one RNG stream per image). Returns the track of each of
+/// the `num_samples` samples, `point3d_id` still unset.
+fn add_keypoints(
+    opts: &SynthOptions,
+    seed: u64,
+    num_samples: usize,
+    cameras: &BTreeMap<u32, Camera>,
+    images: &mut [Image],
+    observations: &[Vec<(u32, Point2<f64>)>],
+) -> Vec<Vec<TrackElement>> {
+    let mut tracks: Vec<Vec<TrackElement>> = vec![Vec::new(); num_samples];
+    for (im, obs) in images.iter_mut().zip(observations) {
         let (w, h) = cameras
             .get(&im.camera_id)
             .map_or((1, 1), |c| (c.width, c.height));
@@ -329,14 +382,19 @@ pub fn generate_scene(opts: &SynthOptions, seed: u64) -> SynthScene {
             });
         }
     }
+    tracks
+}
 
-    // Triangulate every feature seen at least twice, from its noisy keypoints.
-    let image_index: BTreeMap<u32, usize> = images
-        .iter()
-        .enumerate()
-        .map(|(i, im)| (im.id, i))
-        .collect();
-    let triangulated: Vec<Option<TriangulatedTrack>> = tracks
+/// Triangulates every track seen in at least two images from its noisy keypoints (`None` for
+/// the others and those the triangulation thresholds reject), indexed like `tracks`.
+fn triangulate_all(
+    opts: &SynthOptions,
+    cameras: &BTreeMap<u32, Camera>,
+    images: &[Image],
+    image_index: &BTreeMap<u32, usize>,
+    tracks: &[Vec<TrackElement>],
+) -> Vec<Option<TriangulatedTrack>> {
+    tracks
         .par_iter()
         .map(|track| {
             if track.len() < 2 {
@@ -348,8 +406,21 @@ pub fn generate_scene(opts: &SynthOptions, seed: u64) -> SynthScene {
             };
             triangulate_track(track, lookup, &opts.triangulation)
         })
-        .collect();
+        .collect()
+}
 
+/// Turns the triangulated tracks into points with ids from 1 (in sample order), sets the
+/// `point3d_id` of their keypoints, and returns the points with the true (noise-free, metres)
+/// position of each.
+fn store_points(
+    triangulated: Vec<Option<TriangulatedTrack>>,
+    samples: &[Sample],
+    image_index: &BTreeMap<u32, usize>,
+    images: &mut [Image],
+) -> (
+    BTreeMap<Point3DId, Point3D>,
+    BTreeMap<Point3DId, Point3<f64>>,
+) {
     let mut points = BTreeMap::new();
     let mut true_points = BTreeMap::new();
     let mut next_id: Point3DId = 1;
@@ -383,16 +454,7 @@ pub fn generate_scene(opts: &SynthOptions, seed: u64) -> SynthScene {
         );
         true_points.insert(id, samples[j].p);
     }
-
-    let reconstruction = Reconstruction {
-        cameras,
-        images: images.into_iter().map(|im| (im.id, im)).collect(),
-        points,
-    };
-    SynthScene {
-        reconstruction,
-        true_points,
-    }
+    (points, true_points)
 }
 
 /// The observations of one image: (sample index, noisy pixel).

@@ -202,55 +202,116 @@ pub fn ransac(
         })?;
     let _span = tracing::debug_span!("ransac", corrs = corrs.len(), dof = ?dof).entered();
     let problem = Problem::new(source, target, corrs, dof, opts)?;
-    let th2 = opts.inlier_threshold * opts.inlier_threshold;
     let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
+    let mut search = Search::new(&problem, opts);
+    if opts.group_hypotheses {
+        search.start_from_groups();
+    }
+    search.sample(&mut rng);
+    search.finish()
+}
 
-    let stop_at = |required: usize| opts.max_iterations.min(opts.min_iterations.max(required));
-    let mut best: Option<(Sim3, Score)> = None;
-    let mut required = usize::MAX;
-    let mut drawn = 0usize;
-    let mut evaluated = 0usize;
-    let parallel = problem.len() >= PARALLEL_MIN_CORRS;
-    let mut pool = Pool::new(
-        opts.hypotheses,
-        problem.source_centroid(),
-        opts.inlier_threshold,
-    );
-    let polish = |(model, score): (Sim3, Score)| {
-        if opts.local_optimisation {
-            problem.local_optimise(model, score)
+/// The state of one [`ransac`] search: the best hypothesis so far (polished), the pool of
+/// distinct runners-up, the adaptive sample budget and the counters.
+struct Search<'p, 'a> {
+    problem: &'p Problem<'a>,
+    opts: &'a RansacOptions,
+    /// Squared inlier threshold (target normalised units²).
+    th2: f64,
+    /// Whether scoring may run on the rayon pool.
+    parallel: bool,
+    best: Option<(Sim3, Score)>,
+    /// Samples needed for the confidence bound, given the best hypothesis.
+    required: usize,
+    /// Minimal samples drawn.
+    drawn: usize,
+    /// Hypotheses scored.
+    evaluated: usize,
+    pool: Pool,
+}
+
+impl<'p, 'a> Search<'p, 'a> {
+    fn new(problem: &'p Problem<'a>, opts: &'a RansacOptions) -> Self {
+        Self {
+            problem,
+            opts,
+            th2: opts.inlier_threshold * opts.inlier_threshold,
+            parallel: problem.len() >= PARALLEL_MIN_CORRS,
+            best: None,
+            required: usize::MAX,
+            drawn: 0,
+            evaluated: 0,
+            pool: Pool::new(
+                opts.hypotheses,
+                problem.source_centroid(),
+                opts.inlier_threshold,
+            ),
+        }
+    }
+
+    /// Samples to draw in all: the confidence bound, clamped to the iteration limits.
+    fn stop_at(&self) -> usize {
+        self.opts
+            .max_iterations
+            .min(self.opts.min_iterations.max(self.required))
+    }
+
+    /// `h` after local optimisation, when enabled.
+    fn polish(&self, (model, score): (Sim3, Score)) -> (Sim3, Score) {
+        if self.opts.local_optimisation {
+            self.problem.local_optimise(model, score)
         } else {
             (model, score)
         }
-    };
-    if opts.group_hypotheses {
-        let local = problem.group_hypotheses(th2, parallel);
-        evaluated += local.len();
+    }
+
+    /// Polishes `h`, makes it the best and updates the sample budget from it.
+    fn set_best(&mut self, h: (Sim3, Score)) {
+        let polished = self.polish(h);
+        self.required = self.problem.required_iterations(&polished.0);
+        self.best = Some(polished);
+    }
+
+    /// Scores one hypothesis per correspondence group, offers them all to the pool and starts
+    /// from the best of them.
+    fn start_from_groups(&mut self) {
+        let local = self.problem.group_hypotheses(self.th2, self.parallel);
+        self.evaluated += local.len();
         let top = local
             .iter()
             .copied()
             .reduce(|a, b| if b.1.msac > a.1.msac { b } else { a });
         for h in local {
-            pool.offer(h);
+            self.pool.offer(h);
         }
         if let Some(h) = top {
-            let polished = polish(h);
-            required = problem.required_iterations(&polished.0);
-            best = Some(polished);
+            self.set_best(h);
         }
     }
-    let mut batch = 16usize;
 
-    'sampling: while drawn < stop_at(required) {
-        let size = batch.min(stop_at(required) - drawn);
-        batch = (batch * 2).min(MAX_BATCH);
+    /// Draws minimal samples in batches of growing size until the sample budget is spent.
+    fn sample(&mut self, rng: &mut ChaCha8Rng) {
+        let mut batch = 16usize;
+        while self.drawn < self.stop_at() {
+            let size = batch.min(self.stop_at() - self.drawn);
+            batch = (batch * 2).min(MAX_BATCH);
+            let solved = self.solve_batch(rng, size);
+            self.accept_batch(size, solved);
+        }
+    }
+
+    /// Draws `size` samples and returns the hypotheses of those that pass the pre-checks and
+    /// solve, with their index in the batch (ascending) and score.
+    fn solve_batch(&self, rng: &mut ChaCha8Rng, size: usize) -> Vec<(usize, Sim3, Score)> {
+        let problem = self.problem;
+        let th2 = self.th2;
         // Draws and the cheap geometric pre-checks run in draw order on this thread (most
         // samples fail them at the network's inlier ratios); only the survivors are solved and
         // scored, in parallel when there are enough of them to pay for the fork.
-        let k = dof.sample_size();
+        let k = problem.dof.sample_size();
         let survivors: Vec<(usize, [usize; 3])> = (0..size)
             .filter_map(|j| {
-                let sample = problem.draw(&mut rng)?;
+                let sample = problem.draw(rng)?;
                 problem.plausible(&sample[..k]).then_some((j, sample))
             })
             .collect();
@@ -258,66 +319,72 @@ pub fn ransac(
             let model = problem.solve(&sample[..k])?;
             Some((j, model, problem.score(&model, th2)))
         };
-        let solved: Vec<(usize, Sim3, Score)> =
-            if parallel && survivors.len() >= MIN_PARALLEL_SOLVES {
-                survivors.par_iter().filter_map(evaluate).collect()
-            } else {
-                survivors.iter().filter_map(evaluate).collect()
-            };
+        if self.parallel && survivors.len() >= MIN_PARALLEL_SOLVES {
+            survivors.par_iter().filter_map(evaluate).collect()
+        } else {
+            survivors.iter().filter_map(evaluate).collect()
+        }
+    }
+
+    /// Counts the batch's `size` samples in draw order, offering each hypothesis of `solved`
+    /// to the pool and polishing each new best; stops early once the budget is spent.
+    fn accept_batch(&mut self, size: usize, solved: Vec<(usize, Sim3, Score)>) {
         let mut solved = solved.into_iter().peekable();
         for j in 0..size {
-            drawn += 1;
+            self.drawn += 1;
             let hypothesis = solved.next_if(|h| h.0 == j).map(|(_, m, s)| (m, s));
             if let Some((model, score)) = hypothesis {
-                evaluated += 1;
-                pool.offer((model, score));
-                if best.as_ref().is_none_or(|(_, b)| score.msac > b.msac) {
-                    let polished = polish((model, score));
-                    required = problem.required_iterations(&polished.0);
-                    best = Some(polished);
+                self.evaluated += 1;
+                self.pool.offer((model, score));
+                if self.best.as_ref().is_none_or(|(_, b)| score.msac > b.msac) {
+                    self.set_best((model, score));
                 }
             }
-            if drawn >= stop_at(required) {
-                break 'sampling;
+            if self.drawn >= self.stop_at() {
+                return;
             }
         }
     }
 
-    let Some((model, score)) = best else {
-        return Err(EstimateError::NoModel);
-    };
-    let inliers = problem.inliers(&model, th2);
-    // Runners-up: polished, then kept only while still distinct from the best and each other.
-    let mut alternatives = Pool::new(opts.hypotheses, pool.centre, pool.threshold);
-    alternatives.members.push((model, score));
-    for h in pool.members {
-        if !alternatives.same(&h.0, &model) {
-            alternatives.offer(polish(h));
+    /// The result: the best hypothesis, its inliers and the polished distinct runners-up.
+    fn finish(mut self) -> Result<RansacResult, EstimateError> {
+        let Some((model, score)) = self.best else {
+            return Err(EstimateError::NoModel);
+        };
+        let inliers = self.problem.inliers(&model, self.th2);
+        // Runners-up: polished, then kept only while still distinct from the best and each other.
+        let mut alternatives =
+            Pool::new(self.opts.hypotheses, self.pool.centre, self.pool.threshold);
+        alternatives.members.push((model, score));
+        for h in std::mem::take(&mut self.pool.members) {
+            if !alternatives.same(&h.0, &model) {
+                alternatives.offer(self.polish(h));
+            }
         }
+        let alternatives: Vec<Sim3> = alternatives
+            .members
+            .into_iter()
+            .map(|(m, _)| m)
+            .filter(|m| *m != model)
+            .take(self.opts.hypotheses - 1)
+            .collect();
+        tracing::debug!(
+            iterations = self.drawn,
+            evaluated = self.evaluated,
+            inliers = inliers.len(),
+            msac = score.msac,
+            scale = model.scale,
+            alternatives = alternatives.len(),
+            "ransac done"
+        );
+        Ok(RansacResult {
+            target_from_source: model,
+            inliers,
+            iterations: self.drawn,
+            evaluated: self.evaluated,
+            alternatives,
+        })
     }
-    let alternatives: Vec<Sim3> = alternatives
-        .members
-        .into_iter()
-        .map(|(m, _)| m)
-        .filter(|m| *m != model)
-        .take(opts.hypotheses - 1)
-        .collect();
-    tracing::debug!(
-        iterations = drawn,
-        evaluated,
-        inliers = inliers.len(),
-        msac = score.msac,
-        scale = model.scale,
-        alternatives = alternatives.len(),
-        "ransac done"
-    );
-    Ok(RansacResult {
-        target_from_source: model,
-        inliers,
-        iterations: drawn,
-        evaluated,
-        alternatives,
-    })
 }
 
 /// The `capacity` best-scoring mutually distinct hypotheses seen so far, best first.

@@ -260,132 +260,179 @@ struct Header {
     lines: usize,
 }
 
+/// One header line being parsed: the file's name and the line's number (from 1), for errors.
+#[derive(Clone, Copy)]
+struct HeaderLine<'a> {
+    file: &'a str,
+    line: usize,
+}
+
+impl HeaderLine<'_> {
+    fn err(self, problem: String) -> FormatError {
+        FormatError::Text {
+            file: self.file.to_string(),
+            line: self.line,
+            problem,
+        }
+    }
+}
+
+/// The tokens of a header line after its keyword.
+type HeaderTokens<'t> = std::str::SplitAsciiWhitespace<'t>;
+
 fn parse_header(file: &str, data: &[u8]) -> Result<Header, FormatError> {
-    let err = |line: usize, problem: String| FormatError::Text {
-        file: file.to_string(),
-        line,
-        problem,
-    };
     let mut pos = 0;
     let mut line_no = 0;
     let mut encoding = None;
     let mut elements: Vec<Element> = Vec::new();
     loop {
         if pos >= data.len() || pos > MAX_HEADER_BYTES {
-            let problem = if pos > MAX_HEADER_BYTES {
-                format!("no end_header within the first {MAX_HEADER_BYTES} bytes")
-            } else {
-                "truncated header: no end_header line".to_string()
-            };
-            return Err(err(line_no.max(1), problem));
+            return Err(unterminated_header(file, pos, line_no));
         }
-        let end = data[pos..]
-            .iter()
-            .position(|&b| b == b'\n')
-            .map_or(data.len(), |i| pos + i);
-        let raw = &data[pos..end];
-        pos = (end + 1).min(data.len());
+        let raw = next_line(data, &mut pos);
         line_no += 1;
-        let line = String::from_utf8_lossy(raw.strip_suffix(b"\r").unwrap_or(raw));
+        let at = HeaderLine {
+            file,
+            line: line_no,
+        };
+        let line = String::from_utf8_lossy(raw);
         let mut tok = line.split_ascii_whitespace();
         let keyword = tok.next().unwrap_or("");
         if line_no == 1 {
             if line.trim_end() != "ply" {
-                return Err(err(1, "not a PLY file: first line is not 'ply'".into()));
+                return Err(at.err("not a PLY file: first line is not 'ply'".into()));
             }
             continue;
         }
         match keyword {
             "" | "comment" | "obj_info" => {}
-            "format" => {
-                if encoding.is_some() {
-                    return Err(err(line_no, "second format line".into()));
-                }
-                encoding = Some(match tok.next() {
-                    Some("ascii") => Encoding::Ascii,
-                    Some("binary_little_endian") => Encoding::BinaryLe,
-                    Some("binary_big_endian") => Encoding::BinaryBe,
-                    other => {
-                        return Err(err(
-                            line_no,
-                            format!("unknown format '{}'", clip(other.unwrap_or(""))),
-                        ))
-                    }
-                });
-            }
-            "element" => {
-                let name = tok
-                    .next()
-                    .ok_or_else(|| err(line_no, "element without a name".into()))?;
-                let count = tok
-                    .next()
-                    .and_then(|c| c.parse::<u64>().ok())
-                    .ok_or_else(|| {
-                        err(line_no, format!("element '{}' needs a count", clip(name)))
-                    })?;
-                if elements.len() >= MAX_PROPERTIES {
-                    return Err(err(line_no, "too many elements".into()));
-                }
-                elements.push(Element {
-                    name: name.to_string(),
-                    count,
-                    line: line_no,
-                    properties: Vec::new(),
-                });
-            }
-            "property" => {
-                let Some(element) = elements.last_mut() else {
-                    return Err(err(line_no, "property before any element".into()));
-                };
-                if element.properties.len() >= MAX_PROPERTIES {
-                    return Err(err(
-                        line_no,
-                        format!("more than {MAX_PROPERTIES} properties"),
-                    ));
-                }
-                let ty = tok.next().unwrap_or("");
-                let scalar = |t: Option<&str>| {
-                    let t = t.unwrap_or("");
-                    Scalar::parse(t)
-                        .ok_or_else(|| err(line_no, format!("unknown property type '{}'", clip(t))))
-                };
-                let kind = if ty == "list" {
-                    let count = scalar(tok.next())?;
-                    let item = scalar(tok.next())?;
-                    if !count.is_integer() {
-                        return Err(err(
-                            line_no,
-                            "list count type must be an integer type".into(),
-                        ));
-                    }
-                    Kind::List { count, item }
-                } else {
-                    Kind::Scalar(scalar(Some(ty))?)
-                };
-                let name = tok
-                    .next()
-                    .ok_or_else(|| err(line_no, "property without a name".into()))?;
-                element.properties.push(Property {
-                    name: name.to_string(),
-                    kind,
-                });
-            }
+            "format" => encoding = Some(parse_format(at, encoding, &mut tok)?),
+            "element" => parse_element(at, &mut elements, &mut tok)?,
+            "property" => parse_property(at, &mut elements, &mut tok)?,
             "end_header" => break,
             other => {
-                return Err(err(
-                    line_no,
-                    format!("unknown header keyword '{}'", clip(other)),
-                ))
+                return Err(at.err(format!("unknown header keyword '{}'", clip(other))));
             }
         }
     }
-    let encoding = encoding.ok_or_else(|| err(line_no, "header has no format line".into()))?;
+    let at = HeaderLine {
+        file,
+        line: line_no,
+    };
+    let encoding = encoding.ok_or_else(|| at.err("header has no format line".into()))?;
     Ok(Header {
         encoding,
         elements,
         body_start: pos,
         lines: line_no,
     })
+}
+
+/// The error for a header that ends, or passes [`MAX_HEADER_BYTES`], at byte `pos` after
+/// `line_no` lines without an `end_header` line.
+fn unterminated_header(file: &str, pos: usize, line_no: usize) -> FormatError {
+    let problem = if pos > MAX_HEADER_BYTES {
+        format!("no end_header within the first {MAX_HEADER_BYTES} bytes")
+    } else {
+        "truncated header: no end_header line".to_string()
+    };
+    HeaderLine {
+        file,
+        line: line_no.max(1),
+    }
+    .err(problem)
+}
+
+/// The line of `data` starting at byte `pos` (which must be in range), without its `\n` or
+/// `\r\n`; moves `pos` to the next line's start (or the end of `data`).
+fn next_line<'d>(data: &'d [u8], pos: &mut usize) -> &'d [u8] {
+    let end = data[*pos..]
+        .iter()
+        .position(|&b| b == b'\n')
+        .map_or(data.len(), |i| *pos + i);
+    let raw = &data[*pos..end];
+    *pos = (end + 1).min(data.len());
+    raw.strip_suffix(b"\r").unwrap_or(raw)
+}
+
+/// A `format` line's encoding; refuses a second format line (`seen` is the first one's).
+fn parse_format(
+    at: HeaderLine<'_>,
+    seen: Option<Encoding>,
+    tok: &mut HeaderTokens<'_>,
+) -> Result<Encoding, FormatError> {
+    if seen.is_some() {
+        return Err(at.err("second format line".into()));
+    }
+    Ok(match tok.next() {
+        Some("ascii") => Encoding::Ascii,
+        Some("binary_little_endian") => Encoding::BinaryLe,
+        Some("binary_big_endian") => Encoding::BinaryBe,
+        other => return Err(at.err(format!("unknown format '{}'", clip(other.unwrap_or(""))))),
+    })
+}
+
+/// An `element NAME COUNT` line: appends the element, without properties yet.
+fn parse_element(
+    at: HeaderLine<'_>,
+    elements: &mut Vec<Element>,
+    tok: &mut HeaderTokens<'_>,
+) -> Result<(), FormatError> {
+    let name = tok
+        .next()
+        .ok_or_else(|| at.err("element without a name".into()))?;
+    let count = tok
+        .next()
+        .and_then(|c| c.parse::<u64>().ok())
+        .ok_or_else(|| at.err(format!("element '{}' needs a count", clip(name))))?;
+    if elements.len() >= MAX_PROPERTIES {
+        return Err(at.err("too many elements".into()));
+    }
+    elements.push(Element {
+        name: name.to_string(),
+        count,
+        line: at.line,
+        properties: Vec::new(),
+    });
+    Ok(())
+}
+
+/// A `property TYPE NAME` or `property list COUNT_TYPE ITEM_TYPE NAME` line: appends the
+/// property to the last element.
+fn parse_property(
+    at: HeaderLine<'_>,
+    elements: &mut [Element],
+    tok: &mut HeaderTokens<'_>,
+) -> Result<(), FormatError> {
+    let Some(element) = elements.last_mut() else {
+        return Err(at.err("property before any element".into()));
+    };
+    if element.properties.len() >= MAX_PROPERTIES {
+        return Err(at.err(format!("more than {MAX_PROPERTIES} properties")));
+    }
+    let ty = tok.next().unwrap_or("");
+    let scalar = |t: Option<&str>| {
+        let t = t.unwrap_or("");
+        Scalar::parse(t).ok_or_else(|| at.err(format!("unknown property type '{}'", clip(t))))
+    };
+    let kind = if ty == "list" {
+        let count = scalar(tok.next())?;
+        let item = scalar(tok.next())?;
+        if !count.is_integer() {
+            return Err(at.err("list count type must be an integer type".into()));
+        }
+        Kind::List { count, item }
+    } else {
+        Kind::Scalar(scalar(Some(ty))?)
+    };
+    let name = tok
+        .next()
+        .ok_or_else(|| at.err("property without a name".into()))?;
+    element.properties.push(Property {
+        name: name.to_string(),
+        kind,
+    });
+    Ok(())
 }
 
 /// Where each role's value sits among the vertex properties.
