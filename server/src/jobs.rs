@@ -366,9 +366,11 @@ fn execute(
         policy::register_pair(registrar, &src, &tgt, &opts, both, prior.as_ref())
     };
     match result {
-        Ok(reg) => {
-            let verdict = policy::judge(&reg, &src, &tgt, &app.config.merge.gate());
-            fill(&mut row, &reg, &verdict);
+        Ok(pair) => {
+            let reg = &pair.registration;
+            let verdict =
+                policy::judge(reg, &src, &tgt, &pair.normalised, &app.config.merge.gate());
+            fill(&mut row, reg, &verdict);
         }
         Err(e) => row.quality.reason = format!("registration failed: {e}"),
     }

@@ -13,7 +13,7 @@ use crate::geometry::transform::Sim3;
 use crate::merge::gate::{direction_agreement, free_space_violation};
 use crate::registration::estimate::verify::mutual_overlap;
 use crate::registration::pipeline::Registration;
-use crate::registration::prepare::{normalise_pair, normalised_transform, Normalised, Prepared};
+use crate::registration::prepare::{Normalised, NormalisedPair, Prepared};
 
 /// Radius of [`Evidence::tight_score`], normalised target units: half the score's 0.1.
 pub const TIGHT_RADIUS: f64 = 0.05;
@@ -89,7 +89,12 @@ impl Evidence {
 
     /// The evidence of `reg`, a registration of `source` onto `target` (prepared, in their
     /// maps' frames). An invalid transform gives zero overlap figures and violation 1.
-    pub fn measure(reg: &Registration, source: &Prepared, target: &Prepared) -> Self {
+    pub fn measure(
+        reg: &Registration,
+        source: &Prepared,
+        target: &Prepared,
+        normalised: &NormalisedPair,
+    ) -> Self {
         let finite = |x: f64| if x.is_finite() { x } else { 0.0 };
         let mut e = Evidence {
             score: finite(reg.score),
@@ -103,8 +108,8 @@ impl Evidence {
             return e;
         }
         let _s = tracing::debug_span!("evidence").entered();
-        let (ns, nt) = normalise_pair(source, target, reg.mode);
-        let t = normalised_transform(&ns, &nt, &reg.target_from_source);
+        let (ns, nt) = (&normalised.source, &normalised.target);
+        let t = normalised.transform(&reg.target_from_source);
         e.tight_score = mutual_overlap(
             ns.cloud.points(),
             &ns.index,
@@ -115,7 +120,7 @@ impl Evidence {
             MAX_POINTS,
         )
         .score();
-        let surfaces = surface_agreement(&ns, &nt, &t);
+        let surfaces = surface_agreement(ns, nt, &t);
         e.normal_agreement = surfaces.normal_agreement;
         e.residual = surfaces.residual;
         e.stability = Some(surfaces.stability);
@@ -272,10 +277,15 @@ mod tests {
         }
     }
 
+    /// [`Evidence::measure`] of `reg` of `a` onto itself, in the pair's own normalisation.
+    fn measured(reg: &Registration, a: &Prepared) -> Evidence {
+        Evidence::measure(reg, a, a, &NormalisedPair::new(a, a, reg.mode))
+    }
+
     #[test]
     fn the_identity_agrees_and_a_flip_does_not() {
         let a = room();
-        let right = Evidence::measure(&registration(Sim3::identity()), &a, &a);
+        let right = measured(&registration(Sim3::identity()), &a);
         assert!(right.tight_score > 0.95, "{right:?}");
         assert_eq!(right.normal_agreement, 1.0, "{right:?}");
         assert!(right.residual < 0.05, "{right:?}");
@@ -285,7 +295,7 @@ mod tests {
             Rotation3::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI),
             Vector3::new(0.0, 4.0, 0.0),
         );
-        let wrong = Evidence::measure(&registration(flip), &a, &a);
+        let wrong = measured(&registration(flip), &a);
         assert!(
             wrong.normal_agreement < 0.5,
             "flipped floor agrees: {wrong:?}"
@@ -320,7 +330,7 @@ mod tests {
         ground.extend((0..4).map(|i| (Point3::new(9.0 + i as f64 * 0.2, 9.0, 0.1), Vector3::x())));
         assert!(stability(&ground) < s / 10.0, "{}", stability(&ground));
         assert_eq!(stability(&plane[..5]), 0.0);
-        let e = Evidence::measure(&registration(Sim3::identity()), &a, &a);
+        let e = measured(&registration(Sim3::identity()), &a);
         assert!(e.stability.is_some_and(|v| v > 0.02), "{e:?}");
     }
 
@@ -360,7 +370,7 @@ mod tests {
         reg.inlier_ratio = 0.23;
         reg.fitness = 0.77;
         reg.ambiguity = 0.42;
-        let e = Evidence::measure(&reg, &a, &a);
+        let e = measured(&reg, &a);
         assert_eq!(
             (e.score, e.inliers, e.inlier_ratio, e.fitness, e.ambiguity),
             (0.61, 37, 0.23, 0.77, 0.42)
@@ -385,7 +395,7 @@ mod tests {
         let a = room();
         let mut bad = Sim3::identity();
         bad.scale = f64::NAN;
-        let e = Evidence::measure(&registration(bad), &a, &a);
+        let e = measured(&registration(bad), &a);
         assert_eq!((e.tight_score, e.violation), (0.0, 1.0));
     }
 }

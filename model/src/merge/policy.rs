@@ -16,9 +16,10 @@ use crate::merge::gate::{
 use crate::merge::retrieval::{self, Vocabulary};
 use crate::registration::gravity::PairPrior;
 use crate::registration::pipeline::{
-    pair_score, HybridScreen, RegisterError, RegisterOptions, Registrar, Registration, StageTiming,
+    normalised_pair_score, Detailed, HybridScreen, RegisterError, RegisterOptions, Registrar,
+    Registration, StageTiming,
 };
-use crate::registration::prepare::Prepared;
+use crate::registration::prepare::{NormalisedPair, Prepared};
 
 /// How many stored maps a new map is registered against.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -84,8 +85,9 @@ pub fn auto_register_options(base: &RegisterOptions, opts: &CandidateOptions) ->
 /// with the higher score (the forward one on ties), with both runs' timings (the reverse one's
 /// stages prefixed `reverse `) and the other direction's estimate
 /// ([`Registration::other_direction`]); an error only when every direction failed (the
-/// forward one's). With a `prior` (both maps' device frames) both directions are
-/// gravity-aligned ([`Registrar::register_prepared_with`]).
+/// forward one's), together with the pair as the forward direction normalised it. With a
+/// `prior` (both maps' device frames) both directions are gravity-aligned
+/// ([`Registrar::register_prepared_with`]).
 pub fn register_pair(
     registrar: &mut Registrar,
     source: &Prepared,
@@ -93,50 +95,73 @@ pub fn register_pair(
     opts: &RegisterOptions,
     both_directions: bool,
     prior: Option<&PairPrior>,
-) -> Result<Registration, RegisterError> {
+) -> Result<PairRegistration, RegisterError> {
     let forward = {
         let _s = tracing::info_span!("forward").entered();
         registrar
             .register_prepared_with(source, target, opts, prior)
-            .map(|d| d.registration)
+            .map(Detailed::into_parts)
     };
     if !both_directions {
-        return forward;
+        return forward.map(PairRegistration::from);
     }
     let reverse = {
         let _s = tracing::info_span!("reverse").entered();
         let swapped = prior.map(PairPrior::swapped);
         registrar
             .register_prepared_with(target, source, opts, swapped.as_ref())
-            .map(|d| inverted(d.registration, source, target, opts))
+            .map(|d| d.registration)
     };
-    match (forward, reverse) {
+    // The reverse estimate is judged in the forward pair's frames (normalised here only when
+    // the forward direction found nothing).
+    let (forward, normalised) = match forward {
+        Ok((f, pair)) => (Ok(f), pair),
+        Err(e) => (Err(e), NormalisedPair::new(source, target, opts.mode)),
+    };
+    let reverse = reverse.map(|r| inverted(r, &normalised, opts));
+    let registration = match (forward, reverse) {
         (Ok(f), Ok(r)) => {
             let timings: Vec<StageTiming> = f.timings.iter().chain(&r.timings).cloned().collect();
             let (mut kept, other) = if r.score > f.score { (r, f) } else { (f, r) };
             kept.timings = timings;
             kept.other_direction = Some(other.target_from_source);
-            Ok(kept)
+            kept
         }
-        (Ok(f), Err(_)) => Ok(f),
-        (Err(_), Ok(r)) => Ok(r),
-        (Err(e), Err(_)) => Err(e),
+        (Ok(f), Err(_)) => f,
+        (Err(_), Ok(r)) => r,
+        (Err(e), Err(_)) => return Err(e),
+    };
+    Ok(PairRegistration {
+        registration,
+        normalised,
+    })
+}
+
+/// A registration of a pair ([`register_pair`]) and the pair normalised as the forward
+/// direction normalised it ([`crate::registration::prepare::normalise_pair`]): what the gate
+/// measures its evidence in ([`judge`]).
+pub struct PairRegistration {
+    pub registration: Registration,
+    pub normalised: NormalisedPair,
+}
+
+impl From<(Registration, NormalisedPair)> for PairRegistration {
+    fn from((registration, normalised): (Registration, NormalisedPair)) -> Self {
+        Self {
+            registration,
+            normalised,
+        }
     }
 }
 
 /// A registration of the target onto the source, as one of the source onto the target: its
 /// transforms (and its matchers') inverted, its score judged on the forward pair, point counts
 /// swapped, timings' stages prefixed `reverse `.
-fn inverted(
-    r: Registration,
-    source: &Prepared,
-    target: &Prepared,
-    opts: &RegisterOptions,
-) -> Registration {
+fn inverted(r: Registration, forward: &NormalisedPair, opts: &RegisterOptions) -> Registration {
     let target_from_source = r.target_from_source.inverse();
     Registration {
         target_from_source,
-        score: pair_score(source, target, &target_from_source, opts),
+        score: normalised_pair_score(forward, &target_from_source, opts),
         candidates: r
             .candidates
             .into_iter()
@@ -245,6 +270,7 @@ pub fn judge(
     reg: &Registration,
     source: &Prepared,
     target: &Prepared,
+    normalised: &NormalisedPair,
     gate: &GateOptions,
 ) -> Verdict {
     let overlap = estimate_overlap(
@@ -254,7 +280,7 @@ pub fn judge(
         gate.overlap_radius_spacings,
     );
     let agreement = matcher_agreement(reg, source, target);
-    let evidence = Evidence::measure(reg, source, target);
+    let evidence = Evidence::measure(reg, source, target, normalised);
     let confidence = confidence::confidence(&evidence);
     verdict(
         &reg.target_from_source,
@@ -405,8 +431,23 @@ mod tests {
             prepare(&b, &opts.prepare).unwrap(),
         );
         let mut registrar = Registrar::classical();
-        let one = register_pair(&mut registrar, &pb, &pa, &opts, false, None).unwrap();
-        let both = register_pair(&mut registrar, &pb, &pa, &opts, true, None).unwrap();
+        let one = register_pair(&mut registrar, &pb, &pa, &opts, false, None)
+            .unwrap()
+            .registration;
+        let pair = register_pair(&mut registrar, &pb, &pa, &opts, true, None).unwrap();
+        // The pair comes back normalised as the forward direction (and the gate) see it.
+        let fresh = NormalisedPair::new(&pb, &pa, opts.mode);
+        assert_eq!(
+            (
+                pair.normalised.source.normalised_from_map,
+                pair.normalised.target.normalised_from_map
+            ),
+            (
+                fresh.source.normalised_from_map,
+                fresh.target.normalised_from_map
+            )
+        );
+        let both = pair.registration;
         assert!(!one.reversed);
         assert_eq!(one.other_direction, None);
         // Both directions of this easy pair land on one pose.
@@ -429,7 +470,8 @@ mod tests {
         assert!(rot < 2.0, "rotation error {rot}°");
         assert!((both.target_from_source.scale / truth.scale - 1.0).abs() < 0.05);
         // The score of the kept estimate is the pair's, as the forward registration would have it.
-        let rescored = pair_score(&pb, &pa, &both.target_from_source, &opts);
+        let rescored =
+            crate::registration::pipeline::pair_score(&pb, &pa, &both.target_from_source, &opts);
         assert!(
             (rescored - both.score).abs() < 1e-9,
             "{rescored} vs {}",

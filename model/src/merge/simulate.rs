@@ -19,10 +19,10 @@ use crate::merge::descriptor::GlobalDescriptor;
 use crate::merge::evidence::Evidence;
 use crate::merge::gate::GateOptions;
 use crate::merge::graph::{self, EdgeIn, EdgeKind, GraphOptions, MapGraph, NodeIn};
-use crate::merge::policy::{self, CandidateOptions};
+use crate::merge::policy::{self, CandidateOptions, PairRegistration};
 use crate::registration::gravity::{DeviceFrame, PairPrior};
-use crate::registration::pipeline::{RegisterOptions, Registrar, Registration};
-use crate::registration::prepare::{prepare, Prepared};
+use crate::registration::pipeline::{RegisterOptions, Registrar};
+use crate::registration::prepare::{prepare, NormalisedPair, Prepared};
 
 /// The policy's settings (the server's `registration`, `merge` and `graph` sections).
 #[derive(Debug, Clone, Default)]
@@ -365,6 +365,11 @@ fn register_with_components(
         let (k, member, component_from_member) = members[anchor.member];
         let onto =
             component::onto_anchor(&reg, &anchor, &component_from_member, member.cloud.len());
+        // Judged on the pair (source, member), normalised as a pair registration would be.
+        let onto = PairRegistration {
+            registration: onto,
+            normalised: NormalisedPair::new(source, member, settings.register.mode),
+        };
         let mut edge = judged(
             SimEdge::unregistered(id, &maps[k].0),
             &onto,
@@ -521,21 +526,22 @@ fn register_one(
         settings.candidates.both_directions,
         prior.as_ref(),
     ) {
-        Ok(reg) => edge = judged(edge, &reg, source, target, settings),
+        Ok(pair) => edge = judged(edge, &pair, source, target, settings),
         Err(e) => edge.reason = format!("registration failed: {e}"),
     }
     edge
 }
 
-/// `edge` filled from the registration `reg` of `source` onto `target` and the gate's verdict.
+/// `edge` filled from the registration `pair` of `source` onto `target` and the gate's verdict.
 fn judged(
     mut edge: SimEdge,
-    reg: &Registration,
+    pair: &PairRegistration,
     source: &Prepared,
     target: &Prepared,
     settings: &MergeSettings,
 ) -> SimEdge {
-    let verdict = policy::judge(reg, source, target, &settings.gate);
+    let reg = &pair.registration;
+    let verdict = policy::judge(reg, source, target, &pair.normalised, &settings.gate);
     edge.target_from_source = Some(reg.target_from_source);
     edge.evidence = verdict.evidence;
     edge.overlap = verdict.overlap;

@@ -30,8 +30,8 @@ use crate::registration::matching::{Correspondence, MatchError, Matcher};
 use crate::registration::method::{MatcherKind, Method, ResolvedMethod, Unavailable};
 use crate::registration::network::{NetworkMatcher, NetworkOptions};
 use crate::registration::prepare::{
-    normalise_pair, normalised_transform, pair_units, prepare, Normalised, PrepareError,
-    PrepareOptions, Prepared,
+    normalise_pair, normalised_transform, pair_units, prepare, Normalised, NormalisedPair,
+    PrepareError, PrepareOptions, Prepared,
 };
 
 pub use super::hybrid::{Candidate, HybridScreen};
@@ -199,9 +199,25 @@ pub fn pair_score(
     if !target_from_source.is_valid() {
         return 0.0;
     }
-    let (ns, nt) = normalise_pair(source, target, opts.mode);
-    let t = normalised_transform(&ns, &nt, target_from_source);
-    opts.verify.score(&ns, &nt, &t, opts.verify.max_points)
+    normalised_pair_score(
+        &NormalisedPair::new(source, target, opts.mode),
+        target_from_source,
+        opts,
+    )
+}
+
+/// [`pair_score`] on a pair already normalised by `opts.mode` (the one its registration used).
+pub fn normalised_pair_score(
+    pair: &NormalisedPair,
+    target_from_source: &Sim3,
+    opts: &RegisterOptions,
+) -> f64 {
+    if !target_from_source.is_valid() {
+        return 0.0;
+    }
+    let t = pair.transform(target_from_source);
+    opts.verify
+        .score(&pair.source, &pair.target, &t, opts.verify.max_points)
 }
 
 /// Why registration failed.
@@ -603,6 +619,20 @@ pub struct Detailed {
     pub correspondences: Vec<Correspondence>,
     /// The estimate between the normalised frames.
     pub normalised_target_from_source: Sim3,
+}
+
+impl Detailed {
+    /// The registration and the pair as it normalised them ([`normalise_pair`] of its source and
+    /// target), for the stages that judge it.
+    pub fn into_parts(self) -> (Registration, NormalisedPair) {
+        (
+            self.registration,
+            NormalisedPair {
+                source: self.source,
+                target: self.target,
+            },
+        )
+    }
 }
 
 /// Wall time per stage, in the order the stages end. Shared (`&self`) so that a stage can

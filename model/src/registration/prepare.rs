@@ -304,6 +304,28 @@ pub fn normalise_pair(
     (source.normalise(us), target.normalise(ut))
 }
 
+/// A pair of prepared maps normalised together ([`normalise_pair`]): the frames in which one
+/// registration's estimate, score and evidence are all measured. Made once per registration
+/// and carried along, so that no later stage normalises the pair again.
+pub struct NormalisedPair {
+    pub source: Normalised,
+    pub target: Normalised,
+}
+
+impl NormalisedPair {
+    /// [`normalise_pair`] of `source` and `target` in `mode`.
+    pub fn new(source: &Prepared, target: &Prepared, mode: Mode) -> Self {
+        let (source, target) = normalise_pair(source, target, mode);
+        Self { source, target }
+    }
+
+    /// A map-frame `target_from_source` between this pair's normalised frames
+    /// ([`normalised_transform`]).
+    pub fn transform(&self, map_target_from_source: &Sim3) -> Sim3 {
+        normalised_transform(&self.source, &self.target, map_target_from_source)
+    }
+}
+
 /// A map-frame `target_from_source` expressed between the pair's normalised frames,
 /// `N_target ∘ T ∘ N_source⁻¹` (e.g. a ground truth, to compare with an estimate the
 /// estimators return).
