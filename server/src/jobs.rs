@@ -149,76 +149,20 @@ fn cache_stats(registrar: &Registrar) -> [(Cache, (u64, u64)); 2] {
     ]
 }
 
+/// One claimed job: its lease renewed while it runs ([`renew_lease`]), run
+/// ([`execute_counted`]), its result stored with its after-effects ([`store_result`]) or the
+/// attempt failed (retried when transient or a panic).
 fn run_job(app: &App, rt: &Handle, registrar: &mut Registrar, job: JobRow, lease: Duration) {
     let span = tracing::info_span!("job", job_id = %job.id, tenant = %job.tenant_id, attempt = job.attempts);
     let _enter = span.enter();
     app.started_running(&job.id);
-    let (stop_tx, mut stop_rx) = tokio::sync::oneshot::channel::<()>();
-    {
-        let store = app.store.clone();
-        let (id, attempt) = (job.id.clone(), job.attempts);
-        rt.spawn(async move {
-            loop {
-                tokio::select! {
-                    _ = &mut stop_rx => break,
-                    _ = tokio::time::sleep(lease / 3) => {
-                        if let Err(e) = store.extend_lease(&id, attempt, lease).await {
-                            tracing::warn!(job_id = %id, error = %e, "cannot renew lease");
-                        }
-                    }
-                }
-            }
-        });
-    }
+    let renewal = renew_lease(app, rt, &job, lease);
     let started = Instant::now();
-    let before = cache_stats(registrar);
-    let outcome = catch_unwind(AssertUnwindSafe(|| execute(app, rt, registrar, &job)));
-    let _ = stop_tx.send(());
-    let after = cache_stats(registrar);
-    for ((cache, (h0, m0)), (_, (h1, m1))) in before.into_iter().zip(after) {
-        app.metrics
-            .cache_lookups(cache, h1.saturating_sub(h0), m1.saturating_sub(m0));
-    }
+    let outcome = execute_counted(app, rt, registrar, &job);
+    let _ = renewal.send(());
     let seconds = started.elapsed().as_secs_f64();
     match outcome {
-        Ok(Ok(row)) => match rt.block_on(app.store.complete_job(&job.id, job.attempts, &row)) {
-            Ok(true) => {
-                app.metrics.registration_seconds.observe(seconds);
-                let counter = if row.quality.accepted {
-                    &app.metrics.registrations_accepted
-                } else {
-                    &app.metrics.registrations_rejected
-                };
-                counter.fetch_add(1, Ordering::Relaxed);
-                tracing::info!(
-                    registration_id = %row.id,
-                    accepted = row.quality.accepted,
-                    inliers = row.quality.inliers,
-                    reason = %row.quality.reason,
-                    seconds,
-                    "registration done"
-                );
-                if let (Some(source), Some(_)) = (&row.source_map_id, &row.target_map_id) {
-                    app.emit(
-                        &row.tenant_id,
-                        ChangeKind::RegistrationAdded,
-                        source,
-                        &row.id,
-                    );
-                    crate::closure::after_registration(app, rt, &row.tenant_id, source);
-                }
-            }
-            Ok(false) => tracing::warn!("job was no longer running; result dropped"),
-            Err(e) => {
-                tracing::error!(error = %e, "cannot store the result");
-                let _ = rt.block_on(app.store.fail_job(
-                    &job.id,
-                    job.attempts,
-                    &format!("cannot store result: {e}"),
-                    true,
-                ));
-            }
-        },
+        Ok(Ok(row)) => store_result(app, rt, &job, &row, seconds),
         Ok(Err(e)) => {
             app.metrics.jobs_failed.fetch_add(1, Ordering::Relaxed);
             let retry = matches!(e, JobError::Transient(_));
@@ -246,6 +190,93 @@ fn run_job(app: &App, rt: &Handle, registrar: &mut Registrar, job: JobRow, lease
     }
     app.stopped_running(&job.id);
     app.job_finished(&job.id);
+}
+
+/// Renews `job`'s lease every third of `lease` until the returned sender is used (or dropped).
+fn renew_lease(
+    app: &App,
+    rt: &Handle,
+    job: &JobRow,
+    lease: Duration,
+) -> tokio::sync::oneshot::Sender<()> {
+    let (stop_tx, mut stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let store = app.store.clone();
+    let (id, attempt) = (job.id.clone(), job.attempts);
+    rt.spawn(async move {
+        loop {
+            tokio::select! {
+                _ = &mut stop_rx => break,
+                _ = tokio::time::sleep(lease / 3) => {
+                    if let Err(e) = store.extend_lease(&id, attempt, lease).await {
+                        tracing::warn!(job_id = %id, error = %e, "cannot renew lease");
+                    }
+                }
+            }
+        }
+    });
+    stop_tx
+}
+
+/// [`execute`]s `job`, a panic caught as `Err`, and adds the registrar's cache hits and misses
+/// during the run to the metrics.
+fn execute_counted(
+    app: &App,
+    rt: &Handle,
+    registrar: &mut Registrar,
+    job: &JobRow,
+) -> std::thread::Result<Result<RegistrationRow, JobError>> {
+    let before = cache_stats(registrar);
+    let outcome = catch_unwind(AssertUnwindSafe(|| execute(app, rt, registrar, job)));
+    let after = cache_stats(registrar);
+    for ((cache, (h0, m0)), (_, (h1, m1))) in before.into_iter().zip(after) {
+        app.metrics
+            .cache_lookups(cache, h1.saturating_sub(h0), m1.saturating_sub(m0));
+    }
+    outcome
+}
+
+/// Stores a finished job's registration `row` (the attempt must still hold the job), counts
+/// it, and starts its after-effects: the graph change event and the source map's loop
+/// closures. A store failure fails the attempt (retried).
+fn store_result(app: &App, rt: &Handle, job: &JobRow, row: &RegistrationRow, seconds: f64) {
+    match rt.block_on(app.store.complete_job(&job.id, job.attempts, row)) {
+        Ok(true) => {
+            app.metrics.registration_seconds.observe(seconds);
+            let counter = if row.quality.accepted {
+                &app.metrics.registrations_accepted
+            } else {
+                &app.metrics.registrations_rejected
+            };
+            counter.fetch_add(1, Ordering::Relaxed);
+            tracing::info!(
+                registration_id = %row.id,
+                accepted = row.quality.accepted,
+                inliers = row.quality.inliers,
+                reason = %row.quality.reason,
+                seconds,
+                "registration done"
+            );
+            if let (Some(source), Some(_)) = (&row.source_map_id, &row.target_map_id) {
+                app.emit(
+                    &row.tenant_id,
+                    ChangeKind::RegistrationAdded,
+                    source,
+                    &row.id,
+                );
+                crate::closure::after_registration(app, rt, &row.tenant_id, source);
+            }
+        }
+        Ok(false) => tracing::warn!("job was no longer running; result dropped"),
+        Err(e) => {
+            tracing::error!(error = %e, "cannot store the result");
+            let _ = rt.block_on(app.store.fail_job(
+                &job.id,
+                job.attempts,
+                &format!("cannot store result: {e}"),
+                true,
+            ));
+        }
+    }
 }
 
 /// Both sides of a job prepared: stored maps through [`crate::prepared::prepared_map`], inline clouds (slot 0
