@@ -127,8 +127,8 @@ impl From<PoseColumns> for Sim3 {
     }
 }
 
-/// JSON columns the server writes and reads back: a value that does not parse reads as empty
-/// (`Default`), as an API read of a registration should not fail on its diagnostics.
+/// JSON array columns the server writes and reads back: a value that does not parse reads as
+/// empty, as an API read of a registration should not fail on its diagnostics.
 macro_rules! json_column {
     ($(#[$doc:meta])* $name:ident($inner:ty), $empty:expr) => {
         $(#[$doc])*
@@ -160,11 +160,26 @@ json_column!(
     Candidates(Vec<Candidate>),
     "[]"
 );
-json_column!(
-    /// Column `evidence` (`{}`, or anything that is not an evidence object, reads as `None`).
-    StoredEvidence(Option<Evidence>),
-    "{}"
-);
+/// Column `evidence`: what the transform does to the two maps. `None` is stored as `{}` (the
+/// column's default, which rows stored before the evidence have); `{}`, or anything else that
+/// is not an evidence object, reads as `None`.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct StoredEvidence(pub Option<Evidence>);
+
+impl From<String> for StoredEvidence {
+    fn from(text: String) -> Self {
+        Self(serde_json::from_str(&text).ok())
+    }
+}
+
+impl StoredEvidence {
+    /// The stored text.
+    pub fn to_json(&self) -> String {
+        self.0
+            .and_then(|e| serde_json::to_string(&e).ok())
+            .unwrap_or_else(|| "{}".into())
+    }
+}
 
 impl RegistrationRow {
     /// Records `target_from_source` in this row: a non-finite transform is recorded as

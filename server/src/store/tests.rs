@@ -1044,6 +1044,15 @@ async fn a_registrations_parts_survive_the_store() {
     row.source_map_id = Some(a.id);
     row.target_map_id = Some(b.id);
     assert!(s.insert_closure(&row).await.unwrap());
+    let stored: String = sqlx::query_scalar("SELECT evidence FROM registrations WHERE id = ?")
+        .bind("clo_x")
+        .fetch_one(s.sqlite_pool())
+        .await
+        .unwrap();
+    assert_eq!(
+        stored, "{}",
+        "no evidence is stored as the column's default"
+    );
     sqlx::query("UPDATE registrations SET timings = 'not json', evidence = '[1]' WHERE id = ?")
         .bind("clo_x")
         .execute(s.sqlite_pool())
