@@ -167,10 +167,7 @@ fn run_job(app: &App, rt: &Handle, registrar: &mut Registrar, job: JobRow, lease
             app.metrics.jobs_failed.fetch_add(1, Ordering::Relaxed);
             let retry = matches!(e, JobError::Transient(_));
             tracing::warn!(error = %e, retry, "job attempt failed");
-            let _ = rt.block_on(
-                app.store
-                    .fail_job(&job.id, job.attempts, &e.to_string(), retry),
-            );
+            fail_attempt(app, rt, &job, &e.to_string(), retry);
         }
         Err(panic) => {
             app.metrics.jobs_failed.fetch_add(1, Ordering::Relaxed);
@@ -180,16 +177,19 @@ fn run_job(app: &App, rt: &Handle, registrar: &mut Registrar, job: JobRow, lease
                 .or_else(|| panic.downcast_ref::<String>().cloned())
                 .unwrap_or_else(|| "unknown panic".into());
             tracing::error!(panic = %msg, "registration panicked");
-            let _ = rt.block_on(app.store.fail_job(
-                &job.id,
-                job.attempts,
-                &format!("internal error: {msg}"),
-                true,
-            ));
+            fail_attempt(app, rt, &job, &format!("internal error: {msg}"), true);
         }
     }
     app.stopped_running(&job.id);
     app.job_finished(&job.id);
+}
+
+/// Records that this attempt of `job` failed with `error`, to be retried when `retry` and
+/// attempts are left. A store that cannot record it leaves the job to its lease's expiry.
+fn fail_attempt(app: &App, rt: &Handle, job: &JobRow, error: &str, retry: bool) {
+    if let Err(e) = rt.block_on(app.store.fail_job(&job.id, job.attempts, error, retry)) {
+        tracing::error!(error = %e, "cannot record the failed attempt");
+    }
 }
 
 /// Renews `job`'s lease every third of `lease` until the returned sender is used (or dropped).
@@ -269,12 +269,7 @@ fn store_result(app: &App, rt: &Handle, job: &JobRow, row: &RegistrationRow, sec
         Ok(false) => tracing::warn!("job was no longer running; result dropped"),
         Err(e) => {
             tracing::error!(error = %e, "cannot store the result");
-            let _ = rt.block_on(app.store.fail_job(
-                &job.id,
-                job.attempts,
-                &format!("cannot store result: {e}"),
-                true,
-            ));
+            fail_attempt(app, rt, job, &format!("cannot store result: {e}"), true);
         }
     }
 }

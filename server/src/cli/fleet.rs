@@ -215,11 +215,12 @@ fn distractor_maps(
 ) -> Result<Vec<(String, PointCloud)>, Failure> {
     let mut out = Vec::new();
     for (k, dir) in dirs.iter().enumerate() {
-        let (truth, paths) = fleet::read_fleet(dir)
-            .map_err(|e| Failure::input(format!("{}: {e}", dir.display())))?;
-        for (m, path) in truth.maps.iter().zip(&paths) {
-            out.push((format!("d{k}/{}", m.name), load_map(path)?));
-        }
+        let (_, clouds) = read_fleet_maps(dir)?;
+        out.extend(
+            clouds
+                .into_iter()
+                .map(|(name, cloud)| (format!("d{k}/{name}"), cloud)),
+        );
     }
     out.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(0xd157));
     if let Some(n) = count {
@@ -293,14 +294,7 @@ struct LoadedFleet {
 
 impl LoadedFleet {
     fn read(args: &FleetBenchArgs) -> Result<Self, Failure> {
-        let (truth, dirs) = fleet::read_fleet(&args.fleet)
-            .map_err(|e| Failure::input(format!("{}: {e}", args.fleet.display())))?;
-        let clouds: Vec<(String, PointCloud)> = truth
-            .maps
-            .iter()
-            .zip(&dirs)
-            .map(|(m, d)| Ok((m.name.clone(), load_map(d)?)))
-            .collect::<Result<_, Failure>>()?;
+        let (truth, clouds) = read_fleet_maps(&args.fleet)?;
         let frames = clouds
             .iter()
             .filter_map(|(name, c)| {
@@ -320,6 +314,28 @@ impl LoadedFleet {
             frames,
         })
     }
+
+    /// The maps in upload order `seed` (a seeded shuffle; order 0 is the replays').
+    fn upload_order(&self, seed: u64) -> Vec<(String, PointCloud)> {
+        let mut order = self.clouds.clone();
+        order.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(seed));
+        order
+    }
+}
+
+/// A fleet folder's truth and its maps' clouds by name, in the truth's order.
+fn read_fleet_maps(
+    dir: &std::path::Path,
+) -> Result<(FleetTruth, Vec<(String, PointCloud)>), Failure> {
+    let (truth, paths) =
+        fleet::read_fleet(dir).map_err(|e| Failure::input(format!("{}: {e}", dir.display())))?;
+    let clouds = truth
+        .maps
+        .iter()
+        .zip(&paths)
+        .map(|(m, path)| Ok((m.name.clone(), load_map(path)?)))
+        .collect::<Result<_, Failure>>()?;
+    Ok((truth, clouds))
 }
 
 /// `--replay`: the recorded registrations judged again by `--gate` / `--confidence` and merged
@@ -343,8 +359,7 @@ fn replay_run(
             .clone(),
     };
     let edges = model::merge::simulate::rejudge(&read_edges(path)?, &gate, &confidence);
-    let mut order = fleet.clouds.clone();
-    order.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(0));
+    let order = fleet.upload_order(0);
     let started = std::time::Instant::now();
     // The loop closures run with the gate the registrations were judged with.
     let settings = MergeSettings {
@@ -525,8 +540,7 @@ fn order_run(
     registrar: &mut model::registration::pipeline::Registrar,
     settings: &MergeSettings,
 ) -> Result<serde_json::Value, Failure> {
-    let mut order = fleet.clouds.clone();
-    order.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(seed));
+    let order = fleet.upload_order(seed);
     let (sim, joined) = if distractors.is_empty() {
         (simulate(&order, registrar, settings), None)
     } else {
