@@ -4,13 +4,13 @@
 //! map is queued or running (the upload's last registration is done), it closes up to
 //! `merge.closures` loops in that map's component: pairs of its members nearest to the map
 //! ([`closure::nearest_members`], at most 16, so the work per upload is bounded) that no
-//! registration joins directly, refined by ICP from the pose the graph implies. Every closure tried is
-//! stored as a registration of origin `closure`, with its reason; a kept one is accepted, with
-//! the weight of the weakest accepted registration (`merge.min_confidence`), and the graph
-//! uses it only to close cycles ([`model::merge::graph::EdgeKind::Closure`]), so it never
-//! changes which maps are in a component — also after a deletion takes away the chain it
-//! closed. A rejected closure has score 0: it is no evidence against joins, and its pair is not
-//! tried again.
+//! registration joins directly and no queued or running job is about to register, refined by
+//! ICP from the pose the graph implies. Every closure tried is stored as a registration of
+//! origin `closure`, with its reason; a kept one is accepted, with the weight of the weakest
+//! accepted registration (`merge.min_confidence`), and the graph uses it only to close cycles
+//! ([`model::merge::graph::EdgeKind::Closure`]), so it never changes which maps are in a
+//! component — also after a deletion takes away the chain it closed. A rejected closure has
+//! score 0: it is no evidence against joins, and its pair is not tried again.
 //!
 //! A closure's id is derived from the tenant, the upload and the pair, so two workers that
 //! finish an upload's last jobs at once store each closure once. A failed pass is logged and
@@ -52,6 +52,9 @@ fn close(app: &App, rt: &Handle, tenant_id: &str, map_id: &str) -> Result<usize,
     if rt.block_on(app.store.pending_jobs_of_source(tenant_id, map_id))? > 0 {
         return Ok(0);
     }
+    // Read before the graph: a job not pending now has stored its registration by the time the
+    // graph is built, so no pair gets both a closure and, later, its own registration.
+    let pending = rt.block_on(app.store.pending_job_pairs(tenant_id))?;
     let TenantGraph {
         graph,
         metas,
@@ -75,6 +78,8 @@ fn close(app: &App, rt: &Handle, tenant_id: &str, map_id: &str) -> Result<usize,
         .map(|e| (e.edge.source.clone(), e.edge.target.clone()))
         .collect();
     joined.extend(rt.block_on(app.store.closure_pairs(tenant_id))?);
+    // A pair still queued or running (`close_loops` asks both directions).
+    joined.extend(pending);
     let seq: HashMap<&str, i64> = metas.iter().map(|m| (m.id.as_str(), m.seq)).collect();
     let prepare = crate::prepared::prepare_options(app);
     let near = closure::nearest_members(&graph, map_id);

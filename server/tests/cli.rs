@@ -316,7 +316,12 @@ fn unrelated_sparse_clouds_exit_1() {
 
 /// `dataset fleet` of two generated places, three maps each, cut with `seed` into `out`.
 fn synth_fleet(seed: &str, out: &Path) {
-    let o = colabsfm(&[
+    synth_fleet_with(seed, out, &[]);
+}
+
+/// [`synth_fleet`] with more `dataset fleet` flags (e.g. `--xr`).
+fn synth_fleet_with(seed: &str, out: &Path, extra: &[&str]) {
+    let mut args = vec![
         "dataset",
         "fleet",
         "--synth",
@@ -331,8 +336,46 @@ fn synth_fleet(seed: &str, out: &Path) {
         seed,
         "--out",
         out.to_str().unwrap(),
-    ]);
+    ];
+    args.extend_from_slice(extra);
+    let o = colabsfm(&args);
     assert!(o.status.success(), "dataset fleet failed: {}", stderr(&o));
+}
+
+/// The same generated fleet in XR device frames (`--xr`: gravity-aligned, metric, hints 0.7°
+/// off): merged with its hints, every registration is gravity-aligned and judged in the maps'
+/// own frames, so right registrations are accepted, no place is merged with another and no
+/// linked pair is at a wrong pose.
+#[test]
+fn an_xr_fleet_merges_with_its_hints() {
+    let tmp = tempfile::tempdir().unwrap();
+    let fleet = tmp.path().join("fleet");
+    synth_fleet_with("5", &fleet, &["--xr"]);
+    let scores = tmp.path().join("scores.json");
+    let o = colabsfm(&[
+        "bench",
+        "fleet",
+        "--fleet",
+        fleet.to_str().unwrap(),
+        "--method",
+        "fpfh",
+        "--seeds",
+        "1",
+        "--json-out",
+        scores.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "bench fleet failed: {}", stderr(&o));
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(out.contains("6 with device frames"), "{out}");
+    let doc: Value = serde_json::from_str(&std::fs::read_to_string(&scores).unwrap()).unwrap();
+    let run = &doc["runs"][0];
+    let s = &run["score"];
+    assert_eq!(s["false_merges"], 0, "{s}");
+    assert_eq!(s["wrong_pose_pairs"], 0, "{s}");
+    // Judged in the levelled frames with a map-frame pose (a wrong pose), the gate accepted one
+    // registration and linked one of the three overlapping pairs.
+    assert!(run["accepted"].as_u64().unwrap() >= 2, "{run}");
+    assert!(s["right_pairs"].as_u64().unwrap() >= 2, "{s}");
 }
 
 /// `dataset fleet` cuts two generated places into device maps, and `bench fleet` merges them

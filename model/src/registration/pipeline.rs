@@ -499,7 +499,9 @@ impl Registrar {
     /// frames: with a [`PairPrior`] both clouds are levelled (up = `+z`), only a yaw, a
     /// translation and a scale (near 1 for two metric maps, with no scale search) are
     /// estimated between them ([`Dof::Yaw`]), and the result is carried back to the maps' own
-    /// frames. The returned normalised clouds and estimate are those of the levelled frames.
+    /// frames. The returned normalised clouds and estimate are those of the levelled frames;
+    /// each cloud's `normalised_from_map` starts from its map's own frame (levelling included),
+    /// like every other registration's.
     /// `None`: the full estimate of `opts.mode`.
     pub fn register_prepared_with(
         &mut self,
@@ -534,6 +536,12 @@ impl Registrar {
         }
         r.mode = opts.mode;
         prepend_timings(clock, r);
+        // The normalised clouds stay levelled; their frames are now reached from the maps' own
+        // frames, as `target_from_source` is, so that whoever judges the registration on them
+        // (the merge gate's evidence, the reverse direction's score) compares like with like.
+        let level = |r: &nalgebra::Rotation3<f64>| Sim3::new(1.0, *r, nalgebra::Vector3::zeros());
+        d.source.normalised_from_map = d.source.normalised_from_map * level(&prior.source_level);
+        d.target.normalised_from_map = d.target.normalised_from_map * level(&prior.target_level);
         Ok(d)
     }
 

@@ -445,6 +445,27 @@ impl Store {
         })
     }
 
+    /// The (source, target) map pairs of the tenant's queued or running registration jobs: pairs
+    /// whose own registration is still to come, which the loop-closure pass leaves alone.
+    pub async fn pending_job_pairs(
+        &self,
+        tenant_id: &str,
+    ) -> Result<Vec<(String, String)>, StoreError> {
+        on_pool!(self, |pool| {
+            Ok(sqlx::query_as::<_, (String, String)>(concat!(
+                "SELECT source_map_id, target_map_id FROM jobs WHERE tenant_id = $1 \
+                 AND source_map_id IS NOT NULL AND target_map_id IS NOT NULL AND state IN (",
+                sql_state!(queued),
+                ", ",
+                sql_state!(running),
+                ")"
+            ))
+            .bind(tenant_id)
+            .fetch_all(pool)
+            .await?)
+        })
+    }
+
     /// Records a failed attempt: back to queued while attempts remain and `retry`, else failed.
     /// Like [`Store::complete_job`], only the claim that counted `attempt` may: a worker whose
     /// lease was taken over does not touch the job another worker now runs.

@@ -849,7 +849,7 @@ async fn only_the_current_claim_finishes_a_job() {
 
 /// A loop closure is stored once by its id, only while both its maps exist, and is listed
 /// by `closure_pairs` whether kept or not; `pending_jobs_of_source` counts the queued and
-/// running jobs of a source map.
+/// running jobs of a source map, and `pending_job_pairs` lists their pairs.
 #[tokio::test]
 async fn closures_are_stored_once_and_only_between_existing_maps() {
     for s in stores().await {
@@ -909,18 +909,25 @@ async fn closures_are_stored_once_and_only_between_existing_maps() {
             .unwrap();
         assert_eq!(s.pending_jobs_of_source(&t.id, &b.id).await.unwrap(), 1);
         assert_eq!(s.pending_jobs_of_source(&t.id, &a.id).await.unwrap(), 0);
+        let pair = vec![(b.id.clone(), a.id.clone())];
+        assert_eq!(s.pending_job_pairs(&t.id).await.unwrap(), pair, "queued");
         let job = s.claim_job(Duration::from_secs(60)).await.unwrap().unwrap();
         assert_eq!(
             s.pending_jobs_of_source(&t.id, &b.id).await.unwrap(),
             1,
             "running"
         );
+        assert_eq!(s.pending_job_pairs(&t.id).await.unwrap(), pair, "running");
         s.fail_job(&job.id, job.attempts, "no", false)
             .await
             .unwrap();
         assert_eq!(
             s.pending_jobs_of_source(&t.id, &b.id).await.unwrap(),
             0,
+            "failed"
+        );
+        assert!(
+            s.pending_job_pairs(&t.id).await.unwrap().is_empty(),
             "failed"
         );
     }

@@ -266,6 +266,18 @@ fn gravity_hints_register_a_yaw_between_levelled_maps() {
     assert!((r.target_from_source.scale / 1.01 - 1.0).abs() < 0.04);
     // The final full ICP may tilt within the hints' accuracies, no further.
     assert!(prior.tilt_deg(&r.target_from_source) <= prior.max_tilt_deg);
+    // The returned pair is reached from the maps' own frames: the map-frame estimate scores on
+    // it as the registration says (the merge gate judges it there).
+    let on_pair = normalised_transform(&d.source, &d.target, &r.target_from_source);
+    let rescored = ropts
+        .verify
+        .score(&d.source, &d.target, &on_pair, ropts.verify.max_points);
+    assert!(r.score > 0.5, "{}", r.score);
+    assert!(
+        (rescored - r.score).abs() < 1e-6,
+        "{rescored} against {}",
+        r.score
+    );
     assert!(r.timings.iter().any(|t| t.stage == "untilt"));
     assert_eq!(r.mode, Mode::Sim3);
     assert_eq!(r.timings[0].stage, "level");
