@@ -11,7 +11,8 @@
 # Environment: MUTANTS_RE (only mutants whose name matches), MUTANTS_TIMEOUT (seconds per
 # test run, default 120), MUTANTS_OUT (report folder, default target/mutants), MUTANTS_IN_PLACE
 # (set: mutate this checkout instead of a copy; faster, as it reuses target/, but never edit
-# or commit while it runs). The report is MUTANTS_OUT/mutants.out/{caught,missed,timeout,
+# or commit while it runs), MUTANTS_TESTS (the `cargo test` selection, default `--lib`: the
+# crate's unit tests; e.g. `--lib --test graph_fleets` adds an integration test). The report is MUTANTS_OUT/mutants.out/{caught,missed,timeout,
 # unviable}.txt; docs/mutants.md keeps the last run's survivors and what was done about each.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -24,4 +25,5 @@ for f in "${files[@]}"; do args+=(--file "$f"); done
 # Unit tests of the crate that holds the file: the library's for model/, the server's for server/.
 package=colabsfm-model
 case "${files[0]}" in server/*) package=colabsfm ;; esac
-cargo mutants "${args[@]}" --test-package "$package" -- --lib
+# shellcheck disable=SC2086 # MUTANTS_TESTS is a list of cargo flags
+cargo mutants "${args[@]}" --test-package "$package" -- ${MUTANTS_TESTS:---lib}
