@@ -21,6 +21,7 @@ use std::collections::{HashMap, HashSet};
 use model::merge::closure::{self, Closure, Member};
 use model::merge::evidence::Evidence;
 use model::merge::policy;
+use model::registration::gravity::DeviceFrame;
 use model::registration::method::RecordedMethod;
 use model::registration::pipeline::RegisterOptions;
 use sha2::{Digest, Sha256};
@@ -81,6 +82,10 @@ fn close(app: &App, rt: &Handle, tenant_id: &str, map_id: &str) -> Result<usize,
     // A pair still queued or running (`close_loops` asks both directions).
     joined.extend(pending);
     let seq: HashMap<&str, i64> = metas.iter().map(|m| (m.id.as_str(), m.seq)).collect();
+    let frames: HashMap<&str, DeviceFrame> = metas
+        .iter()
+        .filter_map(|m| Some((m.id.as_str(), crate::convert::device_frame(m)?)))
+        .collect();
     let prepare = crate::prepared::prepare_options(app);
     let near = closure::nearest_members(&graph, map_id);
     let mut prepared = Vec::new();
@@ -105,6 +110,7 @@ fn close(app: &App, rt: &Handle, tenant_id: &str, map_id: &str) -> Result<usize,
             component_from_map: *pose,
             centroid: d.centroid(),
             radius: d.radius,
+            device_frame: frames.get(id.as_str()).copied(),
         })
         .collect();
     #[allow(clippy::needless_update)]

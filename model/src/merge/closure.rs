@@ -22,7 +22,8 @@ use crate::geometry::transform::Mode;
 use crate::geometry::transform::Sim3;
 use crate::merge::gate::{estimate_overlap, GateOptions};
 use crate::merge::graph::{self, GraphOptions, MapGraph};
-use crate::registration::pipeline::{refine_prepared, RegisterOptions};
+use crate::registration::gravity::{DeviceFrame, PairPrior};
+use crate::registration::pipeline::{refine_prepared_with, RegisterOptions};
 use crate::registration::prepare::Prepared;
 
 /// How every closure's reason begins.
@@ -95,6 +96,9 @@ pub struct Member<'a> {
     /// move of ICP is measured.
     pub centroid: Point3<f64>,
     pub radius: f64,
+    /// What the map's device knows of its frame, if it said: a closure between two such maps
+    /// refines only the degrees of freedom the hints leave ([`refine_prepared_with`]).
+    pub device_frame: Option<DeviceFrame>,
 }
 
 /// One loop closure tried.
@@ -119,8 +123,10 @@ pub struct Closure {
 /// `joined` (called with both orders of a pair) does not report is a candidate. The
 /// candidates with the largest estimated overlap under the implied pose, at least
 /// `gate.min_overlap`, are refined by rigid ICP with `register`'s ICP options
-/// ([`refine_prepared`] in SE(3) mode, whatever `register.mode`: the implied scale is kept) and
-/// judged as the module docs say. Deterministic: ties go to the older maps.
+/// ([`refine_prepared_with`] in SE(3) mode, whatever `register.mode`: the implied scale is kept;
+/// between two maps with device frames a yaw and a translation only, and for two metric maps a
+/// scale within their accuracy) and judged as the module docs say. Deterministic: ties go to
+/// the older maps.
 ///
 /// Rigid because the chain's scale is the better estimate: replayed over nine fleets' recorded
 /// registrations (docs/merging.md), Sim(3) ICP let more wrong closures through.
@@ -193,9 +199,14 @@ fn judge(
         mode: Mode::Se3,
         ..register.clone()
     };
-    let Some((refined, fitness)) =
-        refine_prepared(source.prepared, target.prepared, implied, &register)
-    else {
+    let prior = PairPrior::of(source.device_frame.as_ref(), target.device_frame.as_ref());
+    let Some((refined, fitness)) = refine_prepared_with(
+        source.prepared,
+        target.prepared,
+        implied,
+        &register,
+        prior.as_ref(),
+    ) else {
         closure.reason = format!("{LOOP_CLOSURE}: ICP failed");
         return closure;
     };

@@ -419,6 +419,7 @@ fn close_loops(
             component_from_map,
             centroid: stored[k].descriptor.centroid(),
             radius: stored[k].descriptor.radius,
+            device_frame: settings.frames.get(&maps[k].0).copied(),
         })
         .collect();
     closure::close_loops(

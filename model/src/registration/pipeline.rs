@@ -914,6 +914,43 @@ pub fn refine_prepared(
     refine_normalised(&ns, &nt, init, opts)
 }
 
+/// [`refine_prepared`] with what the devices know of the two maps' frames: with a
+/// [`PairPrior`] both clouds are levelled and ICP may change only a yaw, the translation and
+/// (for two metric maps, within their accuracy) the scale ([`PairPrior::dof`]), so the result
+/// tilts one map against the other exactly as much as `init` does. `None` prior: as
+/// [`refine_prepared`].
+pub fn refine_prepared_with(
+    source: &Prepared,
+    target: &Prepared,
+    init: &Sim3,
+    opts: &RegisterOptions,
+    prior: Option<&PairPrior>,
+) -> Option<(Sim3, f64)> {
+    let Some(prior) = prior else {
+        return refine_prepared(source, target, init, opts);
+    };
+    let (ls, lt) = (
+        source.levelled(&prior.source_level),
+        target.levelled(&prior.target_level),
+    );
+    let mode = prior.mode(opts.mode);
+    let (ns, nt) = normalise_pair(&ls, &lt, mode);
+    let level = |r: &nalgebra::Rotation3<f64>| Sim3::new(1.0, *r, nalgebra::Vector3::zeros());
+    let init_levelled = level(&prior.target_level) * *init * level(&prior.source_level).inverse();
+    let init_n = normalised_transform(&ns, &nt, &init_levelled);
+    let icp_opts = IcpOptions {
+        enabled: true,
+        ..opts.icp.clone()
+    };
+    let (t, fitness) = refine_pair(&ns, &nt, prior.dof(mode, &opts.ransac), init_n, &icp_opts);
+    if fitness <= 0.0 {
+        return None;
+    }
+    let levelled = nt.normalised_from_map.inverse() * t * ns.normalised_from_map;
+    let refined = prior.unlevel(&levelled);
+    refined.is_valid().then_some((refined, fitness))
+}
+
 /// [`refine_prepared`] on a pair already normalised (by `opts.mode`).
 fn refine_normalised(
     ns: &Normalised,

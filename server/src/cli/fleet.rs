@@ -366,6 +366,7 @@ fn replay_run(
         graph: graph_options,
         candidates: options("candidates", args.candidates.as_deref())?,
         gate: gate.clone(),
+        frames: device_frames(args, &fleet.truth),
         ..MergeSettings::default()
     };
     let (graph, edges) = replay(&order, &edges, &settings);
@@ -398,6 +399,22 @@ fn replay_run(
     )
 }
 
+/// The truth's device frames by map name (the hints each map is uploaded with), none with
+/// `--no-hints`.
+fn device_frames(
+    args: &FleetBenchArgs,
+    truth: &FleetTruth,
+) -> BTreeMap<String, model::registration::gravity::DeviceFrame> {
+    if args.no_hints {
+        return BTreeMap::new();
+    }
+    truth
+        .maps
+        .iter()
+        .filter_map(|m| Some((m.name.clone(), m.device_frame?)))
+        .collect()
+}
+
 /// The merge settings of a simulated run: `--register`, `--candidates`, `--gate` over the
 /// defaults (Sim(3), `--method`), and the truth's device frames unless `--no-hints`.
 fn simulation_settings(
@@ -410,15 +427,7 @@ fn simulation_settings(
         candidates: options("candidates", args.candidates.as_deref())?,
         gate: options("gate", args.gate.as_deref())?,
         graph: graph_options,
-        frames: if args.no_hints {
-            BTreeMap::new()
-        } else {
-            truth
-                .maps
-                .iter()
-                .filter_map(|m| Some((m.name.clone(), m.device_frame?)))
-                .collect()
-        },
+        frames: device_frames(args, truth),
     };
     settings
         .gate

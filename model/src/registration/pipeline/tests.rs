@@ -296,6 +296,55 @@ fn gravity_hints_register_a_yaw_between_levelled_maps() {
     }
 }
 
+/// ICP between two maps with device frames refines a yaw and a translation only: from a pose
+/// a few degrees of yaw off it converges to the truth, and it never tilts one map against
+/// the other.
+#[test]
+fn refinement_with_device_frames_keeps_the_tilt() {
+    use crate::registration::gravity::{DeviceFrame, PairPrior};
+    let scene = structured_scene(3000, 2);
+    let source_from_world = Sim3::new(
+        1.0,
+        Rotation3::from_euler_angles(-std::f64::consts::FRAC_PI_2, 0.0, 0.9),
+        Vector3::new(1.0, 2.0, 3.0),
+    );
+    let target_from_world = Sim3::new(
+        1.0,
+        Rotation3::from_euler_angles(0.3, -0.2, 2.5),
+        Vector3::new(-4.0, 0.5, 1.0),
+    );
+    let truth = target_from_world * source_from_world.inverse();
+    let up = |f: &Sim3| (f.rotation * Vector3::z()).into();
+    let opts = PrepareOptions::default();
+    let ps = prepare(&scene.transformed(&source_from_world), &opts).unwrap();
+    let pt = prepare(&scene.transformed(&target_from_world), &opts).unwrap();
+    let hint = |f: &Sim3| DeviceFrame::new(up(f), true, 1.0, 0.02).unwrap();
+    let prior = PairPrior::between(&hint(&source_from_world), &hint(&target_from_world));
+    // 3° of yaw about the world's up, and a shift, in the target frame.
+    let world_yaw = Sim3::new(
+        1.0,
+        Rotation3::from_axis_angle(&Vector3::z_axis(), 3f64.to_radians()),
+        Vector3::new(0.05, -0.03, 0.0),
+    );
+    let init = target_from_world * world_yaw * source_from_world.inverse();
+    assert!(prior.tilt_deg(&init) < 1e-6);
+    let ropts = RegisterOptions::default();
+    let (refined, fitness) =
+        refine_prepared_with(&ps, &pt, &init, &ropts, Some(&prior)).expect("refines");
+    assert!(fitness > 0.5, "{fitness}");
+    assert!(rotation_error_deg(&refined, &truth) < 0.5, "{refined:?}");
+    assert!(
+        prior.tilt_deg(&refined) < 1e-6,
+        "{}",
+        prior.tilt_deg(&refined)
+    );
+    // Without a prior it is `refine_prepared`.
+    assert_eq!(
+        refine_prepared_with(&ps, &pt, &init, &ropts, None),
+        refine_prepared(&ps, &pt, &init, &ropts)
+    );
+}
+
 #[test]
 fn overlap_verification_overrules_a_larger_wrong_consensus() {
     let (ps, pt, map_t_from_s) = moved_pair();
