@@ -342,17 +342,12 @@ fn synth_fleet_with(seed: &str, out: &Path, extra: &[&str]) {
     assert!(o.status.success(), "dataset fleet failed: {}", stderr(&o));
 }
 
-/// The same generated fleet in XR device frames (`--xr`: gravity-aligned, metric, hints 0.7°
-/// off): merged with its hints, every registration is gravity-aligned and judged in the maps'
-/// own frames, so right registrations are accepted, no place is merged with another and no
-/// linked pair is at a wrong pose.
-#[test]
-fn an_xr_fleet_merges_with_its_hints() {
+/// `bench fleet --method fpfh --seeds 1` on `fleet` with `extra` flags; returns its stdout and
+/// its `--json-out` document's first run.
+fn bench_fleet_run(fleet: &Path, extra: &[&str]) -> (String, Value) {
     let tmp = tempfile::tempdir().unwrap();
-    let fleet = tmp.path().join("fleet");
-    synth_fleet_with("5", &fleet, &["--xr"]);
     let scores = tmp.path().join("scores.json");
-    let o = colabsfm(&[
+    let mut args = vec![
         "bench",
         "fleet",
         "--fleet",
@@ -363,12 +358,28 @@ fn an_xr_fleet_merges_with_its_hints() {
         "1",
         "--json-out",
         scores.to_str().unwrap(),
-    ]);
+    ];
+    args.extend_from_slice(extra);
+    let o = colabsfm(&args);
     assert!(o.status.success(), "bench fleet failed: {}", stderr(&o));
-    let out = String::from_utf8_lossy(&o.stdout);
-    assert!(out.contains("6 with device frames"), "{out}");
     let doc: Value = serde_json::from_str(&std::fs::read_to_string(&scores).unwrap()).unwrap();
-    let run = &doc["runs"][0];
+    (
+        String::from_utf8_lossy(&o.stdout).into_owned(),
+        doc["runs"][0].clone(),
+    )
+}
+
+/// The same generated fleet in XR device frames (`--xr`: gravity-aligned, metric, hints 0.7°
+/// off): merged with its hints, every registration is gravity-aligned and judged in the maps'
+/// own frames, so right registrations are accepted, no place is merged with another and no
+/// linked pair is at a wrong pose.
+#[test]
+fn an_xr_fleet_merges_with_its_hints() {
+    let tmp = tempfile::tempdir().unwrap();
+    let fleet = tmp.path().join("fleet");
+    synth_fleet_with("5", &fleet, &["--xr"]);
+    let (out, run) = bench_fleet_run(&fleet, &[]);
+    assert!(out.contains("6 with device frames"), "{out}");
     let s = &run["score"];
     assert_eq!(s["false_merges"], 0, "{s}");
     assert_eq!(s["wrong_pose_pairs"], 0, "{s}");
@@ -387,22 +398,7 @@ fn a_generated_fleet_merges_without_false_or_wrong_links() {
     let tmp = tempfile::tempdir().unwrap();
     let fleet = tmp.path().join("fleet");
     synth_fleet("5", &fleet);
-    let scores = tmp.path().join("scores.json");
-    let o = colabsfm(&[
-        "bench",
-        "fleet",
-        "--fleet",
-        fleet.to_str().unwrap(),
-        "--method",
-        "fpfh",
-        "--seeds",
-        "1",
-        "--json-out",
-        scores.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "bench fleet failed: {}", stderr(&o));
-    let doc: Value = serde_json::from_str(&std::fs::read_to_string(&scores).unwrap()).unwrap();
-    let run = &doc["runs"][0];
+    let (_, run) = bench_fleet_run(&fleet, &[]);
     let s = &run["score"];
     assert_eq!(s["maps"], 6, "{s}");
     assert_eq!(s["places"], 2, "{s}");
@@ -423,26 +419,15 @@ fn a_fleet_merges_into_a_tenant_holding_other_places() {
     let (fleet, others) = (tmp.path().join("fleet"), tmp.path().join("others"));
     synth_fleet("5", &fleet);
     synth_fleet("9", &others);
-    let scores = tmp.path().join("scores.json");
-    let o = colabsfm(&[
-        "bench",
-        "fleet",
-        "--fleet",
-        fleet.to_str().unwrap(),
-        "--method",
-        "fpfh",
-        "--seeds",
-        "1",
-        "--distractors",
-        others.to_str().unwrap(),
-        "--distractor-count",
-        "4",
-        "--json-out",
-        scores.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "bench fleet failed: {}", stderr(&o));
-    let doc: Value = serde_json::from_str(&std::fs::read_to_string(&scores).unwrap()).unwrap();
-    let run = &doc["runs"][0];
+    let (_, run) = bench_fleet_run(
+        &fleet,
+        &[
+            "--distractors",
+            others.to_str().unwrap(),
+            "--distractor-count",
+            "4",
+        ],
+    );
     assert_eq!(run["stored_first"], 4, "{run}");
     // Each of the six fleet maps against the four held first and the fleet maps before it.
     assert_eq!(run["registrations"], 4 + 5 + 6 + 7 + 8 + 9, "{run}");
