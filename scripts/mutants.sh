@@ -12,7 +12,9 @@
 # test run, default 120), MUTANTS_OUT (report folder, default target/mutants), MUTANTS_IN_PLACE
 # (set: mutate this checkout instead of a copy; faster, as it reuses target/, but never edit
 # or commit while it runs), MUTANTS_TESTS (the `cargo test` selection, default `--lib`: the
-# crate's unit tests; e.g. `--lib --test graph_fleets` adds an integration test). The report is MUTANTS_OUT/mutants.out/{caught,missed,timeout,
+# crate's unit tests; e.g. `--lib --test graph_fleets` adds an integration test), MUTANTS_SHARD
+# (`K/N`: only the K-th of N shards, for a weekly run that covers the whole set in N weeks).
+# The report is MUTANTS_OUT/mutants.out/{caught,missed,timeout,
 # unviable}.txt; docs/mutants.md keeps the last run's survivors and what was done about each.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -22,6 +24,7 @@ args=(--timeout "${MUTANTS_TIMEOUT:-120}" --output "${MUTANTS_OUT:-target/mutant
 for f in "${files[@]}"; do args+=(--file "$f"); done
 [ -n "${MUTANTS_RE:-}" ] && args+=(--re "$MUTANTS_RE")
 [ -n "${MUTANTS_IN_PLACE:-}" ] && args+=(--in-place)
+[ -n "${MUTANTS_SHARD:-}" ] && args+=(--shard "$MUTANTS_SHARD")
 # Unit tests of the crate that holds the file: the library's for model/, the server's for server/.
 package=colabsfm-model
 case "${files[0]}" in server/*) package=colabsfm ;; esac

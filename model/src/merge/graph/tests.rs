@@ -138,6 +138,53 @@ fn a_fooling_triangle_and_a_contradicted_join_keep_four_places_apart() {
     assert_eq!(status("c2d"), Some(EdgeStatus::Contradicted));
 }
 
+/// `max_conflict_ratio` is a strict bound: a contradicting registration that weighs exactly
+/// the ratio times the joining one does not refuse the join; a little more does.
+#[test]
+fn a_conflict_at_the_ratio_does_not_refuse_the_join() {
+    let w = truth();
+    let nodes = vec![node("a", 0), node("b", 1)];
+    let wrong = Sim3::new(
+        1.0,
+        Rotation3::from_euler_angles(0.0, 0.0, 1.0),
+        Vector3::new(3.0, 0.0, 0.0),
+    ) * rel(&w, 0, 1);
+    let cfg = GraphOptions::default();
+    for (conflict, joined) in [(cfg.max_conflict_ratio, true), (0.81, false)] {
+        let edges = vec![
+            edge("right", "b", "a", rel(&w, 0, 1), 1.0),
+            edge("wrong", "b", "a", wrong, conflict),
+        ];
+        let g = build(&nodes, &edges, &[], &cfg);
+        let same = g.node("a").unwrap().component_id == g.node("b").unwrap().component_id;
+        assert_eq!(same, joined, "conflict weight {conflict}: {:#?}", g.edges);
+    }
+}
+
+/// Three tentative registrations that agree with each other make one consistent triangle,
+/// but none of its sides is an accepted registration: not independent evidence, so no two of
+/// the maps are joined (two wrong registrations of one map onto a repetitive scene agree as
+/// easily).
+#[test]
+fn a_triangle_of_tentative_edges_joins_nothing() {
+    let w = truth();
+    let nodes = vec![node("a", 0), node("b", 1), node("c", 2)];
+    let edges = vec![
+        tentative(edge("ba", "b", "a", rel(&w, 0, 1), 0.6)),
+        tentative(edge("ca", "c", "a", rel(&w, 0, 2), 0.6)),
+        tentative(edge("cb", "c", "b", rel(&w, 1, 2), 0.6)),
+    ];
+    let g = build(&nodes, &edges, &[], &GraphOptions::default());
+    let component = |m: &str| g.node(m).unwrap().component_id.clone();
+    assert_ne!(component("a"), component("b"), "{:#?}", g.edges);
+    assert_ne!(component("a"), component("c"), "{:#?}", g.edges);
+    assert_ne!(component("b"), component("c"), "{:#?}", g.edges);
+    for e in &g.edges {
+        assert_eq!(e.support, 1, "{e:?}");
+        assert_eq!(e.status, EdgeStatus::Unconfirmed, "{e:?}");
+    }
+}
+
 fn node(id: &str, seq: i64) -> NodeIn {
     NodeIn {
         map_id: id.into(),
