@@ -196,6 +196,45 @@ mod tests {
         assert!((bad.translation - gt.translation).norm() > 0.1);
     }
 
+    /// Each bad weight is refused on its own (a wrong count, negative, NaN, infinite); three
+    /// positive weights are enough, two are not.
+    #[test]
+    fn weights_are_checked_one_by_one() {
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let s = random_points(&mut rng, 6);
+        let truth = random_sim3(&mut rng, 1.3);
+        let t: Vec<Point3<f64>> = s.iter().map(|p| truth.apply(p)).collect();
+        assert!(umeyama(&s, &t, Some(&[1.0; 5]), Mode::Sim3).is_none());
+        assert!(umeyama(&s, &t, Some(&[1.0; 7]), Mode::Sim3).is_none());
+        for bad in [-1e-3, f64::NAN, f64::INFINITY] {
+            let mut w = vec![1.0; 6];
+            w[2] = bad;
+            assert!(
+                umeyama(&s, &t, Some(&w), Mode::Sim3).is_none(),
+                "weight {bad}"
+            );
+        }
+        let three = [1.0, 0.0, 2.0, 0.0, 0.5, 0.0];
+        let m = umeyama(&s, &t, Some(&three), Mode::Sim3).expect("three positive weights");
+        assert_close(&m, &truth, 1e-9);
+        let two = [1.0, 0.0, 2.0, 0.0, 0.0, 0.0];
+        assert!(umeyama(&s, &t, Some(&two), Mode::Sim3).is_none());
+    }
+
+    /// A mirrored target has no rotation onto it; the answer is still a rotation (determinant
+    /// +1), the best proper one, not the reflection the SVD alone would give.
+    #[test]
+    fn a_mirrored_target_gives_a_proper_rotation() {
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        let s = random_points(&mut rng, 50);
+        let t: Vec<Point3<f64>> = s.iter().map(|p| Point3::new(-p.x, p.y, p.z)).collect();
+        for mode in [Mode::Se3, Mode::Sim3] {
+            let m = umeyama(&s, &t, None, mode).expect("an estimate");
+            let det = m.rotation.matrix().determinant();
+            assert!((det - 1.0).abs() < 1e-9, "{mode:?}: determinant {det}");
+        }
+    }
+
     #[test]
     fn degenerate_inputs_give_none() {
         let p = |x: f64, y: f64, z: f64| Point3::new(x, y, z);
