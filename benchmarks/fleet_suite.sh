@@ -7,7 +7,7 @@
 #   benchmarks/fleet_suite.sh [OUT_DIR]        # default scratch/fleet-suite
 #
 # The COLMAP reconstructions come from $COLABSFM_SFM_DATA (default ../shared/data/sfm, the data
-# folder beside the checkout). Which fleet is which (docs/figures.md, "The protocol"):
+# folder beside the checkout). Which fleet is which (docs/figures.md, "Evaluation protocol"):
 #   report   r8–r10 and the XR cuts xr8–xr9: the four report scenes, no setting chosen on them;
 #            e21, e22: the held-out and extra scenes, no setting chosen on them either;
 #            big: 11 places of those scenes, up to 9 maps each (≥ 60 maps);
