@@ -21,7 +21,6 @@ use std::collections::{HashMap, HashSet};
 use model::merge::closure::{self, Closure, Member};
 use model::merge::evidence::Evidence;
 use model::merge::policy;
-use model::registration::gravity::DeviceFrame;
 use model::registration::method::RecordedMethod;
 use model::registration::pipeline::RegisterOptions;
 use sha2::{Digest, Sha256};
@@ -30,7 +29,7 @@ use tokio::runtime::Handle;
 use crate::app::{App, ChangeKind, TenantGraph};
 use crate::domain::Origin;
 use crate::error::ApiError;
-use crate::store::{RegistrationRow, StoredEvidence};
+use crate::store::{MapMeta, RegistrationRow, StoredEvidence};
 
 /// Runs the pass for the stored map `map_id` after one of its registration jobs was stored;
 /// does nothing while other jobs of that map are pending, or with `merge.closures` 0.
@@ -81,36 +80,32 @@ fn close(app: &App, rt: &Handle, tenant_id: &str, map_id: &str) -> Result<usize,
     joined.extend(rt.block_on(app.store.closure_pairs(tenant_id))?);
     // A pair still queued or running (`close_loops` asks both directions).
     joined.extend(pending);
-    let seq: HashMap<&str, i64> = metas.iter().map(|m| (m.id.as_str(), m.seq)).collect();
-    let frames: HashMap<&str, DeviceFrame> = metas
-        .iter()
-        .filter_map(|m| Some((m.id.as_str(), crate::convert::device_frame(m)?)))
-        .collect();
+    let metas: HashMap<&str, &MapMeta> = metas.iter().map(|m| (m.id.as_str(), m)).collect();
     let prepare = crate::prepared::prepare_options(app);
     let near = closure::nearest_members(&graph, map_id);
     let mut prepared = Vec::new();
     for id in component.map_ids.iter().filter(|id| near.contains(id)) {
-        let (Some(&seq), Some(d), Some(node)) =
-            (seq.get(id.as_str()), descriptors.get(id), graph.node(id))
+        let (Some(&meta), Some(d), Some(node)) =
+            (metas.get(id.as_str()), descriptors.get(id), graph.node(id))
         else {
             continue;
         };
         match crate::prepared::prepared_map(app, rt, tenant_id, id, &prepare) {
-            Ok(Ok(p)) => prepared.push((id, seq, p, node.component_from_map, d)),
+            Ok(Ok(p)) => prepared.push((id, meta, p, node.component_from_map, d)),
             Ok(Err(why)) => tracing::debug!(map_id = %id, why, "not a closure member"),
             Err(e) => return Err(ApiError::Internal(e.to_string())),
         }
     }
     let members: Vec<Member<'_>> = prepared
         .iter()
-        .map(|(id, seq, p, pose, d)| Member {
+        .map(|(id, meta, p, pose, d)| Member {
             map_id: id.as_str(),
-            seq: *seq,
+            seq: meta.seq,
             prepared: p,
             component_from_map: *pose,
             centroid: d.centroid(),
             radius: d.radius,
-            device_frame: frames.get(id.as_str()).copied(),
+            device_frame: crate::convert::device_frame(meta),
         })
         .collect();
     #[allow(clippy::needless_update)]

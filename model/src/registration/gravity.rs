@@ -193,20 +193,29 @@ impl PairPrior {
         }
     }
 
+    /// The levellings as similarities: (`levelled_source_from_source`,
+    /// `levelled_target_from_target`).
+    pub fn levelling(&self) -> (Sim3, Sim3) {
+        let as_sim3 = |r: Rotation3<f64>| Sim3::new(1.0, r, Vector3::zeros());
+        (as_sim3(self.source_level), as_sim3(self.target_level))
+    }
+
+    /// A transform between the maps' own frames, as one between the levelled frames.
+    pub fn level(&self, target_from_source: &Sim3) -> Sim3 {
+        let (s, t) = self.levelling();
+        t * *target_from_source * s.inverse()
+    }
+
     /// A transform between the levelled frames, carried back into the maps' own frames.
     pub fn unlevel(&self, levelled: &Sim3) -> Sim3 {
-        let s = Sim3::new(1.0, self.source_level, Vector3::zeros());
-        let t = Sim3::new(1.0, self.target_level, Vector3::zeros());
+        let (s, t) = self.levelling();
         t.inverse() * *levelled * s
     }
 
     /// How far `target_from_source` (maps' own frames) tilts the source's up away from the
     /// target's (degrees): 0 for any yaw between levelled frames.
     pub fn tilt_deg(&self, target_from_source: &Sim3) -> f64 {
-        let levelled = Sim3::new(1.0, self.target_level, Vector3::zeros())
-            * *target_from_source
-            * Sim3::new(1.0, self.source_level, Vector3::zeros()).inverse();
-        crate::registration::estimate::dof::tilt_deg(&levelled.rotation)
+        crate::registration::estimate::dof::tilt_deg(&self.level(target_from_source).rotation)
     }
 }
 

@@ -539,9 +539,9 @@ impl Registrar {
         // The normalised clouds stay levelled; their frames are now reached from the maps' own
         // frames, as `target_from_source` is, so that whoever judges the registration on them
         // (the merge gate's evidence, the reverse direction's score) compares like with like.
-        let level = |r: &nalgebra::Rotation3<f64>| Sim3::new(1.0, *r, nalgebra::Vector3::zeros());
-        d.source.normalised_from_map = d.source.normalised_from_map * level(&prior.source_level);
-        d.target.normalised_from_map = d.target.normalised_from_map * level(&prior.target_level);
+        let (level_s, level_t) = prior.levelling();
+        d.source.normalised_from_map = d.source.normalised_from_map * level_s;
+        d.target.normalised_from_map = d.target.normalised_from_map * level_t;
         Ok(d)
     }
 
@@ -935,18 +935,8 @@ pub fn refine_prepared_with(
     );
     let mode = prior.mode(opts.mode);
     let (ns, nt) = normalise_pair(&ls, &lt, mode);
-    let level = |r: &nalgebra::Rotation3<f64>| Sim3::new(1.0, *r, nalgebra::Vector3::zeros());
-    let init_levelled = level(&prior.target_level) * *init * level(&prior.source_level).inverse();
-    let init_n = normalised_transform(&ns, &nt, &init_levelled);
-    let icp_opts = IcpOptions {
-        enabled: true,
-        ..opts.icp.clone()
-    };
-    let (t, fitness) = refine_pair(&ns, &nt, prior.dof(mode, &opts.ransac), init_n, &icp_opts);
-    if fitness <= 0.0 {
-        return None;
-    }
-    let levelled = nt.normalised_from_map.inverse() * t * ns.normalised_from_map;
+    let dof = prior.dof(mode, &opts.ransac);
+    let (levelled, fitness) = refine_normalised_with(&ns, &nt, &prior.level(init), opts, dof)?;
     let refined = prior.unlevel(&levelled);
     refined.is_valid().then_some((refined, fitness))
 }
@@ -958,12 +948,23 @@ fn refine_normalised(
     init: &Sim3,
     opts: &RegisterOptions,
 ) -> Option<(Sim3, f64)> {
+    refine_normalised_with(ns, nt, init, opts, opts.mode.into())
+}
+
+/// [`refine_normalised`] with the degrees of freedom `dof`.
+fn refine_normalised_with(
+    ns: &Normalised,
+    nt: &Normalised,
+    init: &Sim3,
+    opts: &RegisterOptions,
+    dof: Dof,
+) -> Option<(Sim3, f64)> {
     let init_n = normalised_transform(ns, nt, init);
     let icp_opts = IcpOptions {
         enabled: true,
         ..opts.icp.clone()
     };
-    let (t, fitness) = refine_pair(ns, nt, opts.mode.into(), init_n, &icp_opts);
+    let (t, fitness) = refine_pair(ns, nt, dof, init_n, &icp_opts);
     if fitness <= 0.0 {
         return None;
     }
