@@ -273,3 +273,109 @@ fn the_right_registrations_alone_merge_every_place() {
     components.dedup();
     assert_eq!(components.len(), PLACES);
 }
+
+/// Several generated fleets in one tenant (map ids prefixed `f<k>-`, sequence numbers
+/// interleaved), maps without edges, evidence within and across fleets, and an unusable edge.
+fn tenant(fleets: u64) -> (Vec<NodeIn>, Vec<EdgeIn>, Vec<EdgeIn>) {
+    let mut rng = ChaCha8Rng::seed_from_u64(99);
+    let (mut nodes, mut edges) = (Vec::new(), Vec::new());
+    let prefixed = |k: u64, id: &str| format!("f{k}-{id}");
+    for k in 0..fleets {
+        let fleet = Fleet::generate(k);
+        for (i, mut n) in fleet.nodes.into_iter().enumerate() {
+            n.map_id = prefixed(k, &n.map_id);
+            n.seq = (i as i64) * fleets as i64 + k as i64;
+            nodes.push(n);
+        }
+        for mut e in fleet.edges {
+            e.registration_id = prefixed(k, &e.registration_id);
+            e.source = prefixed(k, &e.source);
+            e.target = prefixed(k, &e.target);
+            edges.push(e);
+        }
+    }
+    for i in 0..5 {
+        let seq = 1_000 + i;
+        nodes.push(NodeIn {
+            map_id: format!("alone{i}"),
+            name: format!("alone{i}"),
+            seq,
+            centroid: Point3::origin(),
+            radius: 1.0,
+        });
+    }
+    let mut evidence = Vec::new();
+    for e in 0..40 {
+        let pick = |rng: &mut ChaCha8Rng| nodes[rng.random_range(0..nodes.len())].map_id.clone();
+        let (source, target) = (pick(&mut rng), pick(&mut rng));
+        evidence.push(EdgeIn {
+            registration_id: format!("ev{e}"),
+            source,
+            target,
+            target_from_source: random_pose(&mut rng),
+            weight: rng.random_range(0.1..0.9),
+            kind: EdgeKind::Registration,
+        });
+    }
+    edges.push(EdgeIn {
+        registration_id: "dangling".into(),
+        source: "f0-p0m0".into(),
+        target: "deleted".into(),
+        target_from_source: Sim3::identity(),
+        weight: 0.9,
+        kind: EdgeKind::Registration,
+    });
+    (nodes, edges, evidence)
+}
+
+/// The incremental build gives exactly the whole build's graph while registrations arrive
+/// one at a time in random order, and rebuilds only the region an arrival touches.
+#[test]
+fn the_incremental_graph_equals_the_whole_build_and_rebuilds_only_what_changed() {
+    use model::merge::graph::incremental::GraphCache;
+    let cfg = GraphOptions::default();
+    let (nodes, all_edges, evidence) = tenant(3);
+    let mut order: Vec<usize> = (0..all_edges.len()).collect();
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    for i in (1..order.len()).rev() {
+        order.swap(i, rng.random_range(0..=i));
+    }
+    let mut cache = GraphCache::default();
+    let mut arrived: Vec<usize> = Vec::new();
+    let mut reused_somewhere = false;
+    for &e in &order {
+        arrived.push(e);
+        arrived.sort_unstable();
+        let edges: Vec<EdgeIn> = arrived.iter().map(|&i| all_edges[i].clone()).collect();
+        let whole = build(&nodes, &edges, &evidence, &cfg);
+        let (incremental, stats) = cache.build(&nodes, &edges, &evidence, &cfg);
+        assert_eq!(incremental, whole, "after {} edges", edges.len());
+        // One new edge touches one region (two merged into one count as one): every other
+        // region is reused.
+        assert!(stats.built <= 1, "{stats:?} after {} edges", edges.len());
+        reused_somewhere |= stats.regions > stats.built;
+    }
+    assert!(reused_somewhere);
+    // Nothing changed: nothing built. A rename: nothing built, the new name shown.
+    let (again, stats) = cache.build(&nodes, &all_edges, &evidence, &cfg);
+    assert_eq!(stats.built, 0, "{stats:?}");
+    assert_eq!(again, build(&nodes, &all_edges, &evidence, &cfg));
+    let mut renamed = nodes.clone();
+    renamed[0].name = "a new name".into();
+    let (g, stats) = cache.build(&renamed, &all_edges, &evidence, &cfg);
+    assert_eq!(stats.built, 0);
+    assert_eq!(g.nodes[0].name, "a new name");
+    // A deleted map: its region is rebuilt, and the graph is the whole build's.
+    let fewer: Vec<NodeIn> = nodes[1..].to_vec();
+    let (g, stats) = cache.build(&fewer, &all_edges, &evidence, &cfg);
+    assert_eq!(stats.built, 1, "{stats:?}");
+    assert_eq!(g, build(&fewer, &all_edges, &evidence, &cfg));
+    // Other options: everything rebuilt.
+    let other = GraphOptions {
+        max_cycle_rotation_deg: cfg.max_cycle_rotation_deg * 2.0,
+        ..cfg.clone()
+    };
+    let (g, stats) = cache.build(&fewer, &all_edges, &evidence, &other);
+    assert_eq!(stats.built, stats.regions);
+    assert_eq!(g, build(&fewer, &all_edges, &evidence, &other));
+}

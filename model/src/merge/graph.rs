@@ -69,6 +69,8 @@ use nalgebra::{Point3, UnitQuaternion, Vector3, Vector4};
 
 use serde::{Deserialize, Serialize};
 
+pub mod incremental;
+
 /// Cycle-consistency thresholds and pose-graph averaging (the server's `[graph]` section).
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
@@ -210,7 +212,7 @@ pub struct NodeIn {
 }
 
 /// An accepted registration as a candidate edge.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct EdgeIn {
     pub registration_id: String,
     pub source: String,
@@ -222,7 +224,7 @@ pub struct EdgeIn {
 }
 
 /// Where an input edge comes from, and what it may do.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum EdgeKind {
     /// An accepted registration: may join components and close cycles.
     Registration,
@@ -291,7 +293,7 @@ pub struct Residual {
     pub log_scale: f64,
 }
 
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct NodeOut {
     pub map_id: String,
     pub name: String,
@@ -299,7 +301,7 @@ pub struct NodeOut {
     pub component_from_map: Sim3,
 }
 
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct EdgeOut {
     pub edge: EdgeIn,
     pub status: EdgeStatus,
@@ -310,7 +312,7 @@ pub struct EdgeOut {
     pub reason: String,
 }
 
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct ComponentOut {
     /// The anchor's map id.
     pub id: String,
@@ -321,7 +323,7 @@ pub struct ComponentOut {
 }
 
 /// The built graph.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone, Default, PartialEq)]
 pub struct MapGraph {
     /// In the order of the input nodes.
     pub nodes: Vec<NodeOut>,
@@ -785,7 +787,7 @@ impl Decisions {
     fn new(edges: usize) -> Self {
         Self {
             status: vec![EdgeStatus::Rejected; edges],
-            reason: vec![String::from("unusable: unknown map, invalid transform or weight"); edges],
+            reason: vec![String::from(UNUSABLE); edges],
         }
     }
 
@@ -808,6 +810,14 @@ fn anchor_and_average(
     decided: &mut Decisions,
     cfg: &GraphOptions,
 ) -> Vec<Component> {
+    // Each usable edge under its source's component label, in edge order: one pass over the
+    // edges, not one per component.
+    let mut by_label: Vec<Vec<usize>> = vec![Vec::new(); comps.members.len()];
+    for (e, end) in ends.iter().enumerate() {
+        if let Some((s, _)) = end {
+            by_label[comps.comp[*s]].push(e);
+        }
+    }
     let mut components = Vec::new();
     for label in 0..comps.members.len() {
         let mut m = comps.members[label].clone();
@@ -821,16 +831,16 @@ fn anchor_and_average(
             comps.pose[i] = anchor_inv * comps.pose[i];
         }
         comps.pose[anchor] = Sim3::identity();
-        let in_label = |e: usize| ends[e].is_some_and(|(s, _)| comps.comp[s] == label);
-        let has_loop =
-            (0..edges.len()).any(|e| decided.status[e] == EdgeStatus::Loop && in_label(e));
+        let in_component = &by_label[label];
+        let has_loop = in_component
+            .iter()
+            .any(|&e| decided.status[e] == EdgeStatus::Loop);
         if has_loop {
-            let in_component: Vec<usize> = (0..edges.len()).filter(|&e| in_label(e)).collect();
             average_with_switching(
                 &mut comps.pose,
                 &m,
                 anchor,
-                &in_component,
+                in_component,
                 nodes,
                 edges,
                 ends,
@@ -965,9 +975,15 @@ enum Reg {
     Evidence(usize),
 }
 
+/// The reason given for an edge [`usable_ends`] cannot use.
+pub(crate) const UNUSABLE: &str = "unusable: unknown map, invalid transform or weight";
+
 /// The (source, target) node indices of every usable edge: both maps known and distinct, a
 /// valid transform, a positive weight; `None` for the others (reported as rejected).
-fn usable_ends(index: &BTreeMap<&str, usize>, edges: &[EdgeIn]) -> Vec<Option<(usize, usize)>> {
+pub(crate) fn usable_ends(
+    index: &BTreeMap<&str, usize>,
+    edges: &[EdgeIn],
+) -> Vec<Option<(usize, usize)>> {
     edges
         .iter()
         .map(|edge| {
