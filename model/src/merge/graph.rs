@@ -819,7 +819,7 @@ fn anchor_and_average(
         }
     }
     let mut components = Vec::new();
-    for label in 0..comps.members.len() {
+    for (label, in_component) in by_label.iter().enumerate() {
         let mut m = comps.members[label].clone();
         if m.is_empty() {
             continue;
@@ -831,7 +831,6 @@ fn anchor_and_average(
             comps.pose[i] = anchor_inv * comps.pose[i];
         }
         comps.pose[anchor] = Sim3::identity();
-        let in_component = &by_label[label];
         let has_loop = in_component
             .iter()
             .any(|&e| decided.status[e] == EdgeStatus::Loop);

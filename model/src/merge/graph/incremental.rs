@@ -250,16 +250,17 @@ fn partition(
     }
     let mut slot: Vec<Option<usize>> = vec![None; n];
     let mut regions: Vec<Members> = Vec::new();
-    let mut region_of = vec![0usize; n];
-    for i in 0..n {
-        let r = root(&mut parent, i);
-        let k = *slot[r].get_or_insert_with(|| {
-            regions.push(Members::default());
-            regions.len() - 1
-        });
-        region_of[i] = k;
-        regions[k].nodes.push(i);
-    }
+    let region_of: Vec<usize> = (0..n)
+        .map(|i| {
+            let r = root(&mut parent, i);
+            let k = *slot[r].get_or_insert_with(|| {
+                regions.push(Members::default());
+                regions.len() - 1
+            });
+            regions[k].nodes.push(i);
+            k
+        })
+        .collect();
     for (e, end) in ends.iter().enumerate() {
         if let Some((s, _)) = end {
             regions[region_of[*s]].edges.push(e);
