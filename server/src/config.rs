@@ -411,6 +411,10 @@ pub struct MergeConfig {
     /// Map descriptors kept parsed in memory over all tenants (`crate::descriptors`; about
     /// 4 KB each; 0: parse from the store on every read).
     pub descriptor_cache: usize,
+    /// Registration rows kept in memory over all tenants for the graph, with its regions
+    /// (`crate::graphs`; about 1 KB per accepted or tentative row, 0.2 KB per rejected one;
+    /// 0: every build reads every row).
+    pub graph_cache: usize,
     /// Method hybrid: an automatic registration runs the network only when fpfh's score is at
     /// least this ...
     pub screen_min_fpfh_score: f64,
@@ -499,6 +503,7 @@ impl Default for MergeConfig {
             all_candidates_up_to: candidates.all_candidates_up_to,
             top_k: candidates.top_k,
             descriptor_cache: 20_000,
+            graph_cache: 200_000,
             screen_min_fpfh_score: candidates.screen.min_fpfh_score,
             screen_max_fpfh_score: candidates.screen.max_fpfh_score,
             both_directions: candidates.both_directions,

@@ -5,7 +5,7 @@
 //! use case) → [`store`] (SQLite) and [`jobs`] (workers running
 //! [`model::registration::pipeline`], gated by [`model::merge::gate`], then [`closure`]'s
 //! loop closures); the merged-map graph is built by [`model::merge::graph`] from the accepted
-//! registrations.
+//! registrations, rebuilt per changed region by [`graphs`].
 
 pub mod admin;
 pub mod api;
@@ -16,6 +16,7 @@ pub mod convert;
 pub mod descriptors;
 pub mod domain;
 pub mod error;
+pub mod graphs;
 pub mod ingest;
 pub mod jobs;
 pub mod listener;

@@ -8,14 +8,13 @@ use colabsfm_proto::v1 as pb;
 use model::geometry::cloud::PointCloud;
 use model::merge::descriptor::GlobalDescriptor;
 use model::merge::graph::{self, MapGraph};
-use model::merge::policy;
 
 use tokio::sync::broadcast;
 use tokio_stream::wrappers::ReceiverStream;
 
 use super::{App, AppState, ChangeKind, TenantScope};
 use crate::convert;
-use crate::domain::{Origin, Principal};
+use crate::domain::Principal;
 use crate::error::ApiError;
 use crate::store::RegistrationRow;
 
@@ -167,8 +166,8 @@ async fn publish(
 /// A tenant's graph with the store's rows it was built from.
 pub(crate) struct TenantGraph {
     pub graph: MapGraph,
-    /// The accepted and tentative registrations (the graph's input edges).
-    pub rows: Vec<RegistrationRow>,
+    /// The accepted and tentative registrations (the graph's input edges), in store order.
+    pub rows: Vec<std::sync::Arc<RegistrationRow>>,
     /// Every map of the tenant.
     pub metas: Vec<crate::store::MapMeta>,
     /// The maps' global descriptors (centroid and RMS radius of each node), by map id.
@@ -223,18 +222,19 @@ impl AppState {
                 }
             })
             .collect();
-        let (rows, evidence_rows): (Vec<_>, Vec<_>) = self
-            .store
-            .graph_registrations(tenant_id)
-            .await?
-            .into_iter()
-            .partition(|r| r.quality.accepted || r.quality.tentative);
-        let edges = edges_in(&rows);
-        let evidence = edges_in(&evidence_rows);
-        let cfg = self.config.graph.clone();
-        let g = tokio::task::spawn_blocking(move || graph::build(&nodes, &edges, &evidence, &cfg))
-            .await
-            .map_err(|e| ApiError::Internal(format!("graph build crashed: {e}")))?;
+        let built = self
+            .graphs
+            .build(&self.store, tenant_id, nodes, &self.config.graph)
+            .await?;
+        tracing::debug!(
+            regions = built.stats.regions,
+            built = built.stats.built,
+            built_maps = built.stats.built_maps,
+            fetched = built.fetched,
+            "graph built"
+        );
+        let g = built.graph;
+        let rows = built.rows;
         Ok(TenantGraph {
             graph: g,
             rows,
@@ -471,24 +471,3 @@ Not in it, because it was never stored:\n\
 - observations: each point keeps one track element (the camera that saw it, at its\n\
   projection through the placeholder camera); image names (images are viewpoint_<n>),\n\
   keypoints, descriptors, colours (points are grey) and reprojection errors are gone.\n";
-
-/// Registration rows as graph input (rows without both maps are left out).
-fn edges_in(rows: &[RegistrationRow]) -> Vec<graph::EdgeIn> {
-    rows.iter()
-        .filter_map(|r| {
-            Some(graph::EdgeIn {
-                registration_id: r.id.clone(),
-                source: r.source_map_id.clone()?,
-                target: r.target_map_id.clone()?,
-                target_from_source: r.target_from_source,
-                // Rows stored before the confidence was recorded weigh by their score.
-                weight: policy::edge_weight(if r.quality.confidence > 0.0 {
-                    r.quality.confidence
-                } else {
-                    r.quality.score
-                }),
-                kind: graph::EdgeKind::of(r.origin == Origin::Closure, r.quality.tentative),
-            })
-        })
-        .collect()
-}

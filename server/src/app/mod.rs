@@ -109,6 +109,8 @@ pub struct AppState {
     prepared: PreparedMaps,
     /// The tenants' map descriptors, parsed once (`merge.descriptor_cache` of them).
     descriptors: crate::descriptors::Descriptors,
+    /// The tenants' graph rows and regions, kept between builds (`merge.graph_cache` rows).
+    graphs: crate::graphs::Graphs,
     /// Jobs the workers of this process are running now.
     running: Mutex<Vec<String>>,
     workers: usize,
@@ -205,6 +207,7 @@ impl AppState {
             shutting_down: AtomicBool::new(false),
             prepared,
             descriptors: crate::descriptors::Descriptors::new(config.merge.descriptor_cache),
+            graphs: crate::graphs::Graphs::new(config.merge.graph_cache),
             running: Mutex::new(Vec::new()),
             workers,
             network,

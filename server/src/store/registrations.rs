@@ -7,6 +7,10 @@ use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 
 use super::*;
 
+/// Ids per statement in [`Store::registrations_by_ids`] (well under SQLite's and PostgreSQL's
+/// bound on bound parameters).
+const ROWS_PER_READ: usize = 500;
+
 /// A stored registration (one row of `registrations`), in typed parts: what was registered
 /// (ids, origin, mode, method, model), its transform, its quality, point counts, timings and
 /// the hybrid's candidates.
@@ -255,6 +259,53 @@ impl Store {
             .fetch_all(pool)
             .await?)
         })
+    }
+
+    /// The ids and creation times of the rows [`Store::graph_registrations`] reads, in no
+    /// particular order: one narrow read that tells a cached graph input which rows are new and
+    /// which are gone (`crate::graphs`; rows never change once stored).
+    pub async fn graph_registration_ids(
+        &self,
+        tenant_id: &str,
+    ) -> Result<Vec<(String, i64)>, StoreError> {
+        on_pool!(self, |pool| {
+            Ok(sqlx::query_as::<_, (String, i64)>(
+                "SELECT id, created_at FROM registrations WHERE tenant_id = $1 \
+             AND (accepted OR tentative OR score > 0) \
+             AND source_map_id IS NOT NULL AND target_map_id IS NOT NULL",
+            )
+            .bind(tenant_id)
+            .fetch_all(pool)
+            .await?)
+        })
+    }
+
+    /// The tenant's registrations with these ids (those that exist), in no particular order;
+    /// `ids` may be of any length (read in batches of [`ROWS_PER_READ`]).
+    pub async fn registrations_by_ids(
+        &self,
+        tenant_id: &str,
+        ids: &[String],
+    ) -> Result<Vec<RegistrationRow>, StoreError> {
+        let mut rows = Vec::with_capacity(ids.len());
+        for batch in ids.chunks(ROWS_PER_READ) {
+            let placeholders: Vec<String> =
+                (0..batch.len()).map(|i| format!("${}", i + 2)).collect();
+            let sql = format!(
+                "SELECT * FROM registrations WHERE tenant_id = $1 AND id IN ({})",
+                placeholders.join(", ")
+            );
+            on_pool!(self, |pool| {
+                // Only placeholders are formatted in: the ids are bound.
+                let mut q = sqlx::query_as::<_, RegistrationRow>(sqlx::AssertSqlSafe(sql.clone()))
+                    .bind(tenant_id);
+                for id in batch {
+                    q = q.bind(id);
+                }
+                rows.extend(q.fetch_all(pool).await?);
+            });
+        }
+        Ok(rows)
     }
 
     /// Counts of all registrations and accepted ones (for metrics/tests).

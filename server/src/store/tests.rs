@@ -1,7 +1,8 @@
 //! The store's tests, on SQLite, on PostgreSQL when `COLABSFM_TEST_POSTGRES` names a server,
 //! and with map geometry in an object store when one is configured.
 use super::*;
-use nalgebra::Point3;
+use model::Sim3;
+use nalgebra::{Point3, Vector3};
 
 async fn mem() -> Store {
     Store::open("sqlite::memory:").await.unwrap()
@@ -72,6 +73,37 @@ pub(crate) async fn stored_map_described(
         panic!("no key, no quota: always stored")
     };
     m
+}
+
+/// A registration of `source` onto `target` stored as a worker stores one (a job enqueued,
+/// claimed and completed with it): accepted, tentative or rejected, with this score.
+pub(crate) async fn stored_registration(
+    s: &Store,
+    tenant_id: &str,
+    (source, target): (&str, &str),
+    target_from_source: Sim3,
+    (accepted, tentative, score): (bool, bool, f64),
+) -> RegistrationRow {
+    s.enqueue_job(tenant_id, JobKind::Register, b"{}", &[], 3, None)
+        .await
+        .unwrap();
+    let job = s.claim_job(Duration::from_secs(60)).await.unwrap().unwrap();
+    let mut row = RegistrationRow::unregistered(
+        tenant_id,
+        Origin::Auto,
+        Mode::Sim3,
+        RecordedMethod::new(model::registration::method::Method::Fpfh),
+        String::new(),
+    );
+    row.source_map_id = Some(source.into());
+    row.target_map_id = Some(target.into());
+    row.target_from_source = target_from_source;
+    row.quality.accepted = accepted;
+    row.quality.tentative = tentative;
+    row.quality.score = score;
+    row.quality.confidence = score;
+    assert!(s.complete_job(&job.id, job.attempts, &row).await.unwrap());
+    row
 }
 
 fn cap(total: usize, per_tenant: usize) -> Capacity {
@@ -1072,4 +1104,76 @@ async fn a_registrations_parts_survive_the_store() {
         .unwrap();
     assert!(back.timings.0.is_empty());
     assert_eq!(back.quality.evidence.0, None);
+}
+
+/// The graph's rows are listed by id (rejected rows without a transform left out), read by id
+/// in batches, and go with their map.
+#[tokio::test]
+async fn graph_rows_are_listed_and_read_by_id() {
+    for s in stores().await {
+        let t = s.create_tenant("acme").await.unwrap();
+        let other = s.create_tenant("other").await.unwrap();
+        let a = stored_map(&s, &t.id, "a", &cloud(10)).await.id;
+        let b = stored_map(&s, &t.id, "b", &cloud(10)).await.id;
+        let c = stored_map(&s, &t.id, "c", &cloud(10)).await.id;
+        let x = stored_map(&s, &other.id, "x", &cloud(10)).await.id;
+        let y = stored_map(&s, &other.id, "y", &cloud(10)).await.id;
+        let pose = Sim3::new(
+            1.5,
+            nalgebra::Rotation3::identity(),
+            Vector3::new(1.0, 2.0, 3.0),
+        );
+        let ab = stored_registration(&s, &t.id, (&a, &b), pose, (true, false, 0.9)).await;
+        let bc = stored_registration(&s, &t.id, (&b, &c), pose, (false, true, 0.4)).await;
+        let ca = stored_registration(&s, &t.id, (&c, &a), pose, (false, false, 0.2)).await;
+        let _none = stored_registration(&s, &t.id, (&a, &c), pose, (false, false, 0.0)).await;
+        let xy = stored_registration(&s, &other.id, (&x, &y), pose, (true, false, 0.9)).await;
+        let mut ids: Vec<String> = s
+            .graph_registration_ids(&t.id)
+            .await
+            .unwrap()
+            .into_iter()
+            .map(|(id, _)| id)
+            .collect();
+        ids.sort();
+        let mut want = vec![ab.id.clone(), bc.id.clone(), ca.id.clone()];
+        want.sort();
+        assert_eq!(ids, want);
+        // By id: only this tenant's, only those that exist, as the whole read gives them.
+        let asked = [
+            ab.id.clone(),
+            "reg_missing".into(),
+            xy.id.clone(),
+            ca.id.clone(),
+        ];
+        let mut got = s.registrations_by_ids(&t.id, &asked).await.unwrap();
+        got.sort_by(|p, q| p.id.cmp(&q.id));
+        let mut whole: Vec<RegistrationRow> = s
+            .graph_registrations(&t.id)
+            .await
+            .unwrap()
+            .into_iter()
+            .filter(|r| r.id == ab.id || r.id == ca.id)
+            .collect();
+        whole.sort_by(|p, q| p.id.cmp(&q.id));
+        assert_eq!(got, whole);
+        assert_eq!(got.len(), 2);
+        // More ids than one statement takes.
+        let many: Vec<String> = (0..1_200)
+            .map(|i| format!("reg_{i}"))
+            .chain([bc.id.clone()])
+            .collect();
+        let got = s.registrations_by_ids(&t.id, &many).await.unwrap();
+        assert_eq!(got.len(), 1);
+        assert_eq!(got[0].id, bc.id);
+        assert!(s.delete_map(&t.id, &b).await.unwrap());
+        let ids: Vec<String> = s
+            .graph_registration_ids(&t.id)
+            .await
+            .unwrap()
+            .into_iter()
+            .map(|(id, _)| id)
+            .collect();
+        assert_eq!(ids, std::slice::from_ref(&ca.id));
+    }
 }
