@@ -164,7 +164,7 @@ async fn publish(
 }
 
 /// A tenant's graph with the store's rows it was built from.
-pub(crate) struct TenantGraph {
+pub struct TenantGraph {
     pub graph: MapGraph,
     /// The accepted and tentative registrations (the graph's input edges), in store order.
     pub rows: Vec<std::sync::Arc<RegistrationRow>>,
@@ -172,6 +172,10 @@ pub(crate) struct TenantGraph {
     pub metas: Vec<crate::store::MapMeta>,
     /// The maps' global descriptors (centroid and RMS radius of each node), by map id.
     pub descriptors: HashMap<String, std::sync::Arc<GlobalDescriptor>>,
+    /// What the build did: regions, and those rebuilt ([`crate::graphs`]).
+    pub stats: model::merge::graph::incremental::BuildStats,
+    /// Registration rows read from the store by this build.
+    pub fetched: usize,
 }
 
 impl AppState {
@@ -201,7 +205,7 @@ impl AppState {
     }
 
     /// The tenant's graph and what it was built from.
-    pub(crate) async fn build_graph(&self, tenant_id: &str) -> Result<TenantGraph, ApiError> {
+    pub async fn build_graph(&self, tenant_id: &str) -> Result<TenantGraph, ApiError> {
         let maps = self.descriptors.of_tenant(&self.store, tenant_id).await?;
         let metas = self.store.list_maps(tenant_id).await?;
         let desc: HashMap<String, std::sync::Arc<GlobalDescriptor>> = maps.into_iter().collect();
@@ -240,6 +244,8 @@ impl AppState {
             rows,
             metas,
             descriptors: desc,
+            stats: built.stats,
+            fetched: built.fetched,
         })
     }
 

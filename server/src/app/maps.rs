@@ -553,27 +553,22 @@ impl AppState {
         Ok(convert::map_to_pb(&meta, found.merge_job_ids))
     }
 
-    /// Queues registrations of a new map against candidate maps of its tenant: all of them
-    /// while there are at most `merge.all_candidates_up_to`, else the `merge.top_k` nearest by
-    /// descriptor and words ([`policy::candidates`]; descriptors from [`crate::descriptors`]). They are the server's backlog ([`JobKind::Merge`]): never refused for
-    /// a full queue, so an upload that storage and the per-upload limits allow is accepted
-    /// however many other maps are still merging.
-    async fn queue_auto_merge(
+    /// The maps a new map `meta` (already stored) is registered against: every other map of
+    /// the tenant while there are at most `merge.all_candidates_up_to`, else the `merge.top_k`
+    /// nearest by descriptor and words, leaving out maps whose geo hints are too far.
+    pub async fn merge_candidates(
         &self,
-        p: &Principal,
+        tenant_id: &str,
         meta: &MapMeta,
         descriptor: &GlobalDescriptor,
     ) -> Result<Vec<String>, ApiError> {
-        let all = self
-            .descriptors
-            .of_tenant(&self.store, &p.tenant_id)
-            .await?;
+        let all = self.descriptors.of_tenant(&self.store, tenant_id).await?;
         // Maps whose geo hints are too far from this one's cannot show its place.
         let far: std::collections::HashSet<String> = match convert::geo_hint(meta) {
             None => Default::default(),
             Some(here) => self
                 .store
-                .list_maps(&p.tenant_id)
+                .list_maps(tenant_id)
                 .await?
                 .iter()
                 .filter(|m| {
@@ -592,13 +587,29 @@ impl AppState {
         }
         let refs: Vec<&GlobalDescriptor> = others.iter().map(|(_, d)| d.as_ref()).collect();
         let chosen = policy::candidates(descriptor, &refs, &self.config.merge.candidates());
+        Ok(chosen.into_iter().map(|k| others[k].0.clone()).collect())
+    }
+
+    /// Queues registrations of a new map against its [`AppState::merge_candidates`]
+    /// ([`policy::candidates`]; descriptors from [`crate::descriptors`]). They are the server's
+    /// backlog ([`JobKind::Merge`]): never refused for a full queue, so an upload that storage
+    /// and the per-upload limits allow is accepted however many other maps are still merging.
+    async fn queue_auto_merge(
+        &self,
+        p: &Principal,
+        meta: &MapMeta,
+        descriptor: &GlobalDescriptor,
+    ) -> Result<Vec<String>, ApiError> {
+        let targets = self
+            .merge_candidates(&p.tenant_id, meta, descriptor)
+            .await?;
         let mode = self.config.registration.mode;
-        let requests = chosen
+        let requests = targets
             .into_iter()
-            .map(|k| {
+            .map(|target| {
                 serde_json::to_vec(&RegisterJob {
                     source_map_id: Some(meta.id.clone()),
-                    target_map_id: Some(others[k].0.clone()),
+                    target_map_id: Some(target),
                     mode,
                     method: self.config.registration.method,
                     origin: Origin::Auto,

@@ -43,6 +43,9 @@ pub enum BenchCommand {
     /// Candidate retrieval at scale: recall@1/8/16 of a query fleet's partners among N stored
     /// maps (distractors of other places), today's global descriptor beside the word index.
     Retrieval(Box<super::retrieval::RetrievalBenchArgs>),
+    /// What a new upload costs on its way to the graph in a tenant of many maps: store,
+    /// candidates, rows and the graph update, incremental beside a whole rebuild, in one run.
+    Graph(super::graph::GraphBenchArgs),
 }
 
 #[derive(Debug, clap::Args)]
@@ -105,6 +108,7 @@ pub fn run(cli: BenchCli) -> Result<ExitCode, Failure> {
         Some(BenchCommand::Codec(args)) => super::codec::bench(args),
         Some(BenchCommand::Diagnose(args)) => super::diagnose::run(*args),
         Some(BenchCommand::Retrieval(args)) => super::retrieval::bench(*args),
+        Some(BenchCommand::Graph(args)) => super::graph::bench(args),
         None => run_pairs(cli.pairs),
     }
 }

@@ -9,6 +9,7 @@ mod codec;
 mod dataset;
 mod diagnose;
 mod fleet;
+mod graph;
 mod register;
 mod retrieval;
 mod speed;

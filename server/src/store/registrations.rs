@@ -308,6 +308,29 @@ impl Store {
         Ok(rows)
     }
 
+    /// Stores registrations computed elsewhere, in one transaction, as they are (ids, maps,
+    /// flags): what `colabsfm bench graph` fills a tenant with. The server stores its own
+    /// through [`Store::complete_job`] and [`Store::insert_closure`], which check the maps.
+    pub async fn insert_registrations(&self, rows: &[RegistrationRow]) -> Result<(), StoreError> {
+        on_pool!(self, |pool| {
+            let mut tx = pool.begin().await?;
+            for reg in rows {
+                bind_registration!(
+                    sqlx::query(registration_insert!()),
+                    reg,
+                    &reg.source_map_id,
+                    &reg.target_map_id,
+                    reg.quality.accepted,
+                    reg.quality.tentative
+                )
+                .execute(&mut *tx)
+                .await?;
+            }
+            tx.commit().await?;
+            Ok(())
+        })
+    }
+
     /// Counts of all registrations and accepted ones (for metrics/tests).
     pub async fn count_registrations(&self, tenant_id: &str) -> Result<i64, StoreError> {
         on_pool!(self, |pool| {
