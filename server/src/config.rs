@@ -444,6 +444,9 @@ pub struct MergeConfig {
     pub min_confidence: f64,
     /// Quality gate: the confidence floor of a tentative registration.
     pub min_cycle_confidence: f64,
+    /// Quality gate: a metric pair's scale may be off 1 by at most this fraction of the scale
+    /// its device frames allow (`model::merge::gate`). 1: off.
+    pub metric_scale_margin: f64,
     /// Accepted scale range [1/max_scale_ratio, max_scale_ratio].
     pub max_scale_ratio: f64,
     /// Neighbour radius of the overlap estimate, in median point spacings of the target.
@@ -485,6 +488,7 @@ impl MergeConfig {
             min_cycle_score: self.min_cycle_score,
             min_confidence: self.min_confidence,
             min_cycle_confidence: self.min_cycle_confidence,
+            metric_scale_margin: self.metric_scale_margin,
             max_scale_ratio: self.max_scale_ratio,
             overlap_radius_spacings: self.overlap_radius_spacings,
             max_ambiguity: self.max_ambiguity,
@@ -515,6 +519,7 @@ impl Default for MergeConfig {
             min_cycle_score: gate.min_cycle_score,
             min_confidence: gate.min_confidence,
             min_cycle_confidence: gate.min_cycle_confidence,
+            metric_scale_margin: gate.metric_scale_margin,
             max_scale_ratio: gate.max_scale_ratio,
             overlap_radius_spacings: gate.overlap_radius_spacings,
             max_ambiguity: gate.max_ambiguity,

@@ -14,6 +14,7 @@ use std::sync::atomic::Ordering;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use model::merge::gate::PairHints;
 use model::merge::policy::{self, Verdict};
 use model::registration::gravity::{DeviceFrame, PairPrior};
 use model::registration::method::{MatcherKind, Method, RecordedMethod};
@@ -390,12 +391,13 @@ fn execute(
         let both = req.origin == Origin::Auto && app.config.merge.both_directions;
         let prior = pair_prior(app, rt, job, &req)?;
         policy::register_pair(registrar, &src, &tgt, &opts, both, prior.as_ref())
+            .map(|pair| (pair, PairHints::of(prior.as_ref())))
     };
     match result {
-        Ok(pair) => {
+        Ok((pair, hints)) => {
             let reg = &pair.registration;
-            let verdict =
-                policy::judge(reg, &src, &tgt, &pair.normalised, &app.config.merge.gate());
+            let gate = app.config.merge.gate();
+            let verdict = policy::judge(reg, &src, &tgt, &pair.normalised, &gate, hints);
             fill(&mut row, reg, &verdict);
         }
         Err(e) => row.quality.reason = format!("registration failed: {e}"),

@@ -13,6 +13,7 @@ use crate::geometry::pose_error::{RR_ROTATION_DEG, RR_TRANSLATION};
 use crate::geometry::spatial::KdIndex;
 use crate::geometry::transform::{angle_between, Sim3};
 use crate::merge::evidence::Evidence;
+use crate::registration::gravity::PairPrior;
 use crate::registration::pipeline::Registration;
 use crate::registration::prepare::Prepared;
 
@@ -44,6 +45,13 @@ pub struct GateOptions {
     pub min_confidence: f64,
     /// The confidence floor of a tentative registration (at most `min_confidence`).
     pub min_cycle_confidence: f64,
+    /// A metric pair's registration is refused when its scale is off 1 by more than this
+    /// fraction of the scale the pair allows (`|ln s| > margin · ln(1 + a)`, `a` the sum of the
+    /// two maps' scale accuracies): it leans on the bound of its scale search, which a right
+    /// registration does not. Default 0.7: on the XR tuning fleets xt1–xt5 the 99 right
+    /// registrations were at most 4.5 % off with `a` = 0.1, and 533 of 553 wrong ones between
+    /// different places beyond 7 % (docs/merging.md). 1: off.
+    pub metric_scale_margin: f64,
     /// Accepted scales are `[1 / max_scale_ratio, max_scale_ratio]` (≥ 1).
     pub max_scale_ratio: f64,
     /// Neighbour radius of the overlap estimate, in median point spacings of the target.
@@ -72,6 +80,7 @@ impl Default for GateOptions {
             min_cycle_score: 0.2,
             min_confidence: 0.95,
             min_cycle_confidence: 0.05,
+            metric_scale_margin: 0.7,
             max_scale_ratio: 1000.0,
             overlap_radius_spacings: 3.0,
             max_ambiguity: 1.0,
@@ -103,6 +112,12 @@ impl GateOptions {
             return Err(format!(
                 "merge.min_cycle_confidence ({}) must not exceed merge.min_confidence ({})",
                 self.min_cycle_confidence, self.min_confidence
+            ));
+        }
+        if !(self.metric_scale_margin > 0.0 && self.metric_scale_margin <= 1.0) {
+            return Err(format!(
+                "merge.metric_scale_margin must lie in (0, 1] (1: off), got {}",
+                self.metric_scale_margin
             ));
         }
         if self.min_cycle_score > self.min_score {
@@ -165,6 +180,13 @@ pub enum Rejection {
         confidence: f64,
         min: f64,
     },
+    /// A metric pair's scale too far from 1 (`merge.metric_scale_margin`).
+    MetricScale {
+        scale: f64,
+        /// The pair's scale accuracy (sum of both maps').
+        accuracy: f64,
+        margin: f64,
+    },
     Ambiguous {
         ambiguity: f64,
         max: f64,
@@ -213,6 +235,15 @@ impl fmt::Display for Rejection {
                     "confidence {confidence:.3} < merge.min_confidence = {min}"
                 )
             }
+            Self::MetricScale {
+                scale,
+                accuracy,
+                margin,
+            } => write!(
+                f,
+                "scale {scale:.4} of a metric pair is off 1 by more than \
+                 merge.metric_scale_margin = {margin} of its scale accuracy {accuracy}"
+            ),
             Self::Ambiguous { ambiguity, max } => {
                 write!(
                     f,
@@ -290,15 +321,33 @@ fn agreement_between(
     (agreement.rotation_deg.is_finite() && agreement.translation.is_finite()).then_some(agreement)
 }
 
+/// What the two maps' device frames tell the gate about a registration between them.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct PairHints {
+    /// Both maps are gravity-aligned and metric: the pair's scale accuracy (the sum of both
+    /// maps', as [`PairPrior::scale_accuracy`]); `None` otherwise.
+    pub metric_scale_accuracy: Option<f64>,
+}
+
+impl PairHints {
+    /// The hints of a pair registered with `prior` (`None`: no device frames, no hints).
+    pub fn of(prior: Option<&PairPrior>) -> Self {
+        Self {
+            metric_scale_accuracy: prior.filter(|p| p.metric).map(|p| p.scale_accuracy),
+        }
+    }
+}
+
 /// Every failed check of a registration's transform `t`, in a fixed order (empty: accepted).
-/// `evidence` is its [`Evidence`], `confidence` the merge confidence of that evidence and
-/// `overlap` [`estimate_overlap`]'s value.
+/// `evidence` is its [`Evidence`], `confidence` the merge confidence of that evidence,
+/// `overlap` [`estimate_overlap`]'s value and `hints` what the maps' device frames say.
 pub fn quality_gate(
     t: &Sim3,
     evidence: &Evidence,
     confidence: f64,
     overlap: f64,
     gate: &GateOptions,
+    hints: PairHints,
 ) -> Vec<Rejection> {
     let mut r = Vec::new();
     if !t.is_valid() {
@@ -332,6 +381,16 @@ pub fn quality_gate(
             score: evidence.score,
             min: gate.min_score,
         });
+    }
+    if let Some(accuracy) = hints.metric_scale_accuracy {
+        let allowed = gate.metric_scale_margin * accuracy.ln_1p();
+        if gate.metric_scale_margin < 1.0 && t.is_valid() && t.scale.ln().abs() > allowed {
+            r.push(Rejection::MetricScale {
+                scale: t.scale,
+                accuracy,
+                margin: gate.metric_scale_margin,
+            });
+        }
     }
     if confidence.is_nan() || confidence < gate.min_confidence {
         r.push(Rejection::LowConfidence {
@@ -502,6 +561,7 @@ pub fn estimate_overlap(
 mod tests {
     use super::*;
     use crate::geometry::cloud::PointCloud;
+    use crate::registration::gravity::DeviceFrame;
     use crate::registration::method::MatcherKind;
     use nalgebra::{Point3, Vector3};
 
@@ -613,7 +673,14 @@ mod tests {
             ambiguity: reg.ambiguity,
             stability: None,
         };
-        quality_gate(&reg.target_from_source, &e, confidence, overlap, gate)
+        quality_gate(
+            &reg.target_from_source,
+            &e,
+            confidence,
+            overlap,
+            gate,
+            PairHints::default(),
+        )
     }
 
     /// A registration whose overlap leaves the pose free is refused at `min_stability`,
@@ -634,24 +701,75 @@ mod tests {
             min_inliers: 0,
             ..GateOptions::default()
         };
-        assert!(quality_gate(&t, &e, 1.0, 1.0, &gate).is_empty());
+        assert!(quality_gate(&t, &e, 1.0, 1.0, &gate, PairHints::default()).is_empty());
         let asking = GateOptions {
             min_stability: 0.01,
             ..gate.clone()
         };
-        let refused = quality_gate(&t, &e, 1.0, 1.0, &asking);
+        let refused = quality_gate(&t, &e, 1.0, 1.0, &asking, PairHints::default());
         assert_eq!(refused.len(), 1, "{refused:?}");
         assert!(refused[0].to_string().contains("merge.min_stability"));
         let unmeasured = Evidence {
             stability: None,
             ..e
         };
-        assert!(quality_gate(&t, &unmeasured, 1.0, 1.0, &asking).is_empty());
+        assert!(quality_gate(&t, &unmeasured, 1.0, 1.0, &asking, PairHints::default()).is_empty());
         let pinned = Evidence {
             stability: Some(0.05),
             ..e
         };
-        assert!(quality_gate(&t, &pinned, 1.0, 1.0, &asking).is_empty());
+        assert!(quality_gate(&t, &pinned, 1.0, 1.0, &asking, PairHints::default()).is_empty());
+    }
+
+    /// A metric pair's registration whose scale uses more than `metric_scale_margin` of the
+    /// scale its device frames allow is refused, naming the key; within it, or without metric
+    /// hints, or with the rule off (1), the same scale passes.
+    #[test]
+    fn a_metric_pair_leaning_on_its_scale_bound_is_refused() {
+        let e = Evidence::none();
+        let gate = GateOptions {
+            min_score: 0.0,
+            min_cycle_score: 0.0,
+            min_confidence: 0.0,
+            min_cycle_confidence: 0.0,
+            min_overlap: 0.0,
+            min_inliers: 0,
+            min_stability: 0.0,
+            ..GateOptions::default()
+        };
+        let scaled = |s: f64| Sim3::new(s, nalgebra::Rotation3::identity(), Vector3::zeros());
+        let metric = |a: f64| PairHints {
+            metric_scale_accuracy: Some(a),
+        };
+        // Accuracy 0.1: the search allows [1/1.1, 1.1]; 0.7 of it is |ln s| <= 0.0667.
+        for s in [1.0, 1.04, 1.0 / 1.04, 1.068] {
+            assert!(
+                quality_gate(&scaled(s), &e, 1.0, 1.0, &gate, metric(0.1)).is_empty(),
+                "{s}"
+            );
+        }
+        for s in [1.07, 1.1, 1.0 / 1.07, 0.5] {
+            let refused = quality_gate(&scaled(s), &e, 1.0, 1.0, &gate, metric(0.1));
+            assert_eq!(refused.len(), 1, "{s}: {refused:?}");
+            assert!(refused[0].to_string().contains("merge.metric_scale_margin"));
+            assert!(!is_tentative(&refused, &gate));
+            assert!(quality_gate(&scaled(s), &e, 1.0, 1.0, &gate, PairHints::default()).is_empty());
+            let off = GateOptions {
+                metric_scale_margin: 1.0,
+                ..gate.clone()
+            };
+            assert!(quality_gate(&scaled(s), &e, 1.0, 1.0, &off, metric(0.1)).is_empty());
+        }
+        // The hints of a pair: metric only when both maps are.
+        let frame = |metric| DeviceFrame::new([0.0, 1.0, 0.0], metric, 0.0, 0.0).unwrap();
+        let both = PairPrior::between(&frame(true), &frame(true));
+        assert_eq!(
+            PairHints::of(Some(&both)).metric_scale_accuracy,
+            Some(both.scale_accuracy)
+        );
+        let one = PairPrior::between(&frame(true), &frame(false));
+        assert_eq!(PairHints::of(Some(&one)), PairHints::default());
+        assert_eq!(PairHints::of(None), PairHints::default());
     }
 
     /// A registration that a distinct pose explains nearly as well is refused at
@@ -712,7 +830,9 @@ mod tests {
             ..gate.clone()
         };
         let t = Sim3::identity();
-        assert!(quality_gate(&t, &stable_at, 0.9, 0.3, &with_floor).is_empty());
+        assert!(
+            quality_gate(&t, &stable_at, 0.9, 0.3, &with_floor, PairHints::default()).is_empty()
+        );
     }
 
     /// Options out of range are refused, each naming its key; the defaults and the edges of
@@ -742,6 +862,20 @@ mod tests {
                     ..d()
                 },
                 "merge.max_ambiguity",
+            ),
+            (
+                GateOptions {
+                    metric_scale_margin: 0.0,
+                    ..d()
+                },
+                "merge.metric_scale_margin",
+            ),
+            (
+                GateOptions {
+                    metric_scale_margin: 1.5,
+                    ..d()
+                },
+                "merge.metric_scale_margin",
             ),
             (
                 GateOptions {

@@ -11,7 +11,7 @@ use crate::merge::descriptor::GlobalDescriptor;
 use crate::merge::evidence::Evidence;
 use crate::merge::gate::{
     estimate_overlap, is_tentative, matcher_agreement, quality_gate, Agreement, GateOptions,
-    Rejection,
+    PairHints, Rejection,
 };
 use crate::merge::retrieval::{self, Vocabulary};
 use crate::registration::gravity::PairPrior;
@@ -265,13 +265,15 @@ impl Verdict {
     }
 }
 
-/// Gates a registration of `source` onto `target` (both prepared, in their maps' frames).
+/// Gates a registration of `source` onto `target` (both prepared, in their maps' frames), with
+/// what their device frames say (`hints`).
 pub fn judge(
     reg: &Registration,
     source: &Prepared,
     target: &Prepared,
     normalised: &NormalisedPair,
     gate: &GateOptions,
+    hints: PairHints,
 ) -> Verdict {
     let overlap = estimate_overlap(
         source,
@@ -289,6 +291,7 @@ pub fn judge(
         overlap,
         agreement,
         gate,
+        hints,
     )
 }
 
@@ -302,8 +305,16 @@ pub fn verdict(
     overlap: f64,
     agreement: Option<Agreement>,
     gate: &GateOptions,
+    hints: PairHints,
 ) -> Verdict {
-    let rejections = quality_gate(target_from_source, &evidence, confidence, overlap, gate);
+    let rejections = quality_gate(
+        target_from_source,
+        &evidence,
+        confidence,
+        overlap,
+        gate,
+        hints,
+    );
     let tentative = is_tentative(&rejections, gate);
     Verdict {
         overlap,
@@ -499,19 +510,19 @@ mod tests {
             stability: Some(0.05),
         };
         let t = Sim3::identity();
-        let accepted = verdict(&t, good, 0.99, 0.6, None, &gate);
+        let accepted = verdict(&t, good, 0.99, 0.6, None, &gate, PairHints::default());
         assert!(
             accepted.rejections.is_empty() && !accepted.tentative,
             "{accepted:?}"
         );
-        let doubtful = verdict(&t, good, 0.5, 0.6, None, &gate);
+        let doubtful = verdict(&t, good, 0.5, 0.6, None, &gate, PairHints::default());
         assert_eq!(doubtful.rejections.len(), 1, "{doubtful:?}");
         assert!(doubtful.tentative);
         let flat = Evidence {
             stability: Some(1e-6),
             ..good
         };
-        let refused = verdict(&t, flat, 0.99, 0.6, None, &gate);
+        let refused = verdict(&t, flat, 0.99, 0.6, None, &gate, PairHints::default());
         assert!(
             refused
                 .rejections

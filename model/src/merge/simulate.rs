@@ -370,12 +370,14 @@ fn register_with_components(
             registration: onto,
             normalised: NormalisedPair::new(source, member, settings.register.mode),
         };
+        // Registered without the device frames: judged without their hints.
         let mut edge = judged(
             SimEdge::unregistered(id, &maps[k].0),
             &onto,
             source,
             member,
             settings,
+            crate::merge::gate::PairHints::default(),
         );
         edge.via_component = members.len();
         out.push(edge);
@@ -527,7 +529,10 @@ fn register_one(
         settings.candidates.both_directions,
         prior.as_ref(),
     ) {
-        Ok(pair) => edge = judged(edge, &pair, source, target, settings),
+        Ok(pair) => {
+            let hints = crate::merge::gate::PairHints::of(prior.as_ref());
+            edge = judged(edge, &pair, source, target, settings, hints)
+        }
         Err(e) => edge.reason = format!("registration failed: {e}"),
     }
     edge
@@ -540,9 +545,10 @@ fn judged(
     source: &Prepared,
     target: &Prepared,
     settings: &MergeSettings,
+    hints: crate::merge::gate::PairHints,
 ) -> SimEdge {
     let reg = &pair.registration;
-    let verdict = policy::judge(reg, source, target, &pair.normalised, &settings.gate);
+    let verdict = policy::judge(reg, source, target, &pair.normalised, &settings.gate, hints);
     edge.target_from_source = Some(reg.target_from_source);
     edge.evidence = verdict.evidence;
     edge.overlap = verdict.overlap;
@@ -562,8 +568,14 @@ fn judged(
 
 /// Judges recorded registrations again with `gate` and the confidence `model` (from their
 /// recorded evidence, without registering anything), so that gate settings or a new
-/// confidence model can be compared on the same registrations ([`replay`]).
-pub fn rejudge(edges: &[SimEdge], gate: &GateOptions, model: &ConfidenceModel) -> Vec<SimEdge> {
+/// confidence model can be compared on the same registrations ([`replay`]); a pair whose maps
+/// both have a device frame in `frames` is judged with its hints, as it was registered.
+pub fn rejudge(
+    edges: &[SimEdge],
+    gate: &GateOptions,
+    model: &ConfidenceModel,
+    frames: &BTreeMap<String, DeviceFrame>,
+) -> Vec<SimEdge> {
     edges
         .iter()
         .map(|e| {
@@ -581,7 +593,11 @@ pub fn rejudge(edges: &[SimEdge], gate: &GateOptions, model: &ConfidenceModel) -
                         },
                     );
                 let confidence = model.probability(&e.evidence);
-                let v = policy::verdict(&t, e.evidence, confidence, e.overlap, agreement, gate);
+                let prior = PairPrior::of(frames.get(&e.source), frames.get(&e.target));
+                let hints = crate::merge::gate::PairHints::of(prior.as_ref());
+                let v = policy::verdict(
+                    &t, e.evidence, confidence, e.overlap, agreement, gate, hints,
+                );
                 e.accepted = v.accepted();
                 e.tentative = v.tentative;
                 e.confidence = v.confidence;

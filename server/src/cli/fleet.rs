@@ -358,7 +358,8 @@ fn replay_run(
             .map_err(|e| Failure::runtime(format!("bundled confidence model: {e}")))?
             .clone(),
     };
-    let edges = model::merge::simulate::rejudge(&read_edges(path)?, &gate, &confidence);
+    let frames = device_frames(args, &fleet.truth);
+    let edges = model::merge::simulate::rejudge(&read_edges(path)?, &gate, &confidence, &frames);
     let order = fleet.upload_order(0);
     let started = std::time::Instant::now();
     // The loop closures run with the gate the registrations were judged with.
@@ -366,7 +367,7 @@ fn replay_run(
         graph: graph_options,
         candidates: options("candidates", args.candidates.as_deref())?,
         gate: gate.clone(),
-        frames: device_frames(args, &fleet.truth),
+        frames,
         ..MergeSettings::default()
     };
     let (graph, edges) = replay(&order, &edges, &settings);
