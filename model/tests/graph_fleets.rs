@@ -353,9 +353,18 @@ fn the_incremental_graph_equals_the_whole_build_and_rebuilds_only_what_changed()
         // One new edge touches one region (two merged into one count as one): every other
         // region is reused.
         assert!(stats.built <= 1, "{stats:?} after {} edges", edges.len());
+        // A region is at most one fleet: its maps and edges, never the tenant's.
+        assert!(stats.built_maps <= PLACES * MAPS_PER_PLACE, "{stats:?}");
+        assert_eq!(stats.built == 0, stats.built_maps == 0, "{stats:?}");
         reused_somewhere |= stats.regions > stats.built;
     }
     assert!(reused_somewhere);
+    // Every edge in: the three fleets are three regions (their wrong edges join their places);
+    // the five maps without edges are none.
+    let (_, stats) = GraphCache::default().build(&nodes, &all_edges, &evidence, &cfg);
+    assert_eq!(stats.regions, 3, "{stats:?}");
+    assert_eq!(stats.built_maps, nodes.len() - 5, "{stats:?}");
+    assert_eq!(stats.built_edges, all_edges.len() - 1, "{stats:?}");
     // Nothing changed: nothing built. A rename: nothing built, the new name shown.
     let (again, stats) = cache.build(&nodes, &all_edges, &evidence, &cfg);
     assert_eq!(stats.built, 0, "{stats:?}");
@@ -369,6 +378,13 @@ fn the_incremental_graph_equals_the_whole_build_and_rebuilds_only_what_changed()
     let fewer: Vec<NodeIn> = nodes[1..].to_vec();
     let (g, stats) = cache.build(&fewer, &all_edges, &evidence, &cfg);
     assert_eq!(stats.built, 1, "{stats:?}");
+    assert_eq!(stats.built_maps, PLACES * MAPS_PER_PLACE - 1, "{stats:?}");
+    let touching = |e: &EdgeIn| e.source == nodes[0].map_id || e.target == nodes[0].map_id;
+    let fleet0 = all_edges
+        .iter()
+        .filter(|e| e.source.starts_with("f0-") && e.target.starts_with("f0-") && !touching(e))
+        .count();
+    assert_eq!(stats.built_edges, fleet0, "{stats:?}");
     assert_eq!(g, build(&fewer, &all_edges, &evidence, &cfg));
     // Other options: everything rebuilt.
     let other = GraphOptions {
