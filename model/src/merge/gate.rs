@@ -693,13 +693,8 @@ mod tests {
         };
         let t = Sim3::identity();
         let gate = GateOptions {
-            min_score: 0.0,
-            min_cycle_score: 0.0,
-            min_confidence: 0.0,
-            min_cycle_confidence: 0.0,
-            min_overlap: 0.0,
-            min_inliers: 0,
-            ..GateOptions::default()
+            min_stability: GateOptions::default().min_stability,
+            ..lenient()
         };
         assert!(quality_gate(&t, &e, 1.0, 1.0, &gate, PairHints::default()).is_empty());
         let asking = GateOptions {
@@ -721,13 +716,10 @@ mod tests {
         assert!(quality_gate(&t, &pinned, 1.0, 1.0, &asking, PairHints::default()).is_empty());
     }
 
-    /// A metric pair's registration whose scale uses more than `metric_scale_margin` of the
-    /// scale its device frames allow is refused, naming the key; within it, or without metric
-    /// hints, or with the rule off (1), the same scale passes.
-    #[test]
-    fn a_metric_pair_leaning_on_its_scale_bound_is_refused() {
-        let e = Evidence::none();
-        let gate = GateOptions {
+    /// A gate that passes every figure (no score, confidence, overlap, inlier or stability
+    /// floor), so that a test sees one rule at a time.
+    fn lenient() -> GateOptions {
+        GateOptions {
             min_score: 0.0,
             min_cycle_score: 0.0,
             min_confidence: 0.0,
@@ -736,7 +728,16 @@ mod tests {
             min_inliers: 0,
             min_stability: 0.0,
             ..GateOptions::default()
-        };
+        }
+    }
+
+    /// A metric pair's registration whose scale uses more than `metric_scale_margin` of the
+    /// scale its device frames allow is refused, naming the key; within it, or without metric
+    /// hints, or with the rule off (1), the same scale passes.
+    #[test]
+    fn a_metric_pair_leaning_on_its_scale_bound_is_refused() {
+        let e = Evidence::none();
+        let gate = lenient();
         let scaled = |s: f64| Sim3::new(s, nalgebra::Rotation3::identity(), Vector3::zeros());
         let metric = |a: f64| PairHints {
             metric_scale_accuracy: Some(a),

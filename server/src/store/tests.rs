@@ -1128,14 +1128,21 @@ async fn graph_rows_are_listed_and_read_by_id() {
         let ca = stored_registration(&s, &t.id, (&c, &a), pose, (false, false, 0.2)).await;
         let _none = stored_registration(&s, &t.id, (&a, &c), pose, (false, false, 0.0)).await;
         let xy = stored_registration(&s, &other.id, (&x, &y), pose, (true, false, 0.9)).await;
-        let mut ids: Vec<String> = s
-            .graph_registration_ids(&t.id)
-            .await
-            .unwrap()
-            .into_iter()
-            .map(|(id, _)| id)
-            .collect();
-        ids.sort();
+        let listed = |s: &Store| {
+            let (s, t) = (s.clone(), t.id.clone());
+            async move {
+                let mut ids: Vec<String> = s
+                    .graph_registration_ids(&t)
+                    .await
+                    .unwrap()
+                    .into_iter()
+                    .map(|(id, _)| id)
+                    .collect();
+                ids.sort();
+                ids
+            }
+        };
+        let ids = listed(&s).await;
         let mut want = vec![ab.id.clone(), bc.id.clone(), ca.id.clone()];
         want.sort();
         assert_eq!(ids, want);
@@ -1167,13 +1174,6 @@ async fn graph_rows_are_listed_and_read_by_id() {
         assert_eq!(got.len(), 1);
         assert_eq!(got[0].id, bc.id);
         assert!(s.delete_map(&t.id, &b).await.unwrap());
-        let ids: Vec<String> = s
-            .graph_registration_ids(&t.id)
-            .await
-            .unwrap()
-            .into_iter()
-            .map(|(id, _)| id)
-            .collect();
-        assert_eq!(ids, std::slice::from_ref(&ca.id));
+        assert_eq!(listed(&s).await, std::slice::from_ref(&ca.id));
     }
 }
