@@ -337,6 +337,7 @@ mod tests {
         );
         assert_eq!(first.rows.len(), 3);
         assert_eq!(g.len(), 4);
+        assert!(!g.is_empty());
         // A new registration in place b: one row fetched, one region built.
         register("b2", "b1", -0.7, (true, false, 0.9)).await;
         let next = cached(&g, &s, &t, &cfg).await;
@@ -363,5 +364,64 @@ mod tests {
             assert_eq!(b.fetched, 4);
             assert!(small.is_empty());
         }
+    }
+
+    /// A tenant of three maps with three graph rows; returns its id.
+    async fn tenant_of_three_rows(s: &Store, name: &str) -> String {
+        let t = s.create_tenant(name).await.unwrap().id;
+        let mut ids = Vec::new();
+        for m in ["m1", "m2", "m3"] {
+            ids.push(stored_map_described(s, &t, m, &cloud(), "{}").await.id);
+        }
+        let pose = Sim3::new(
+            1.1,
+            Rotation3::from_euler_angles(0.0, 0.4, 0.0),
+            Vector3::y(),
+        );
+        for (a, b) in [(0, 1), (1, 2), (0, 2)] {
+            stored_registration(s, &t, (&ids[a], &ids[b]), pose, (true, false, 0.9)).await;
+        }
+        t
+    }
+
+    /// Over capacity, the tenant built longest ago is dropped, not the one built again since:
+    /// with room for two tenants of three rows, building a, b, a, c drops b, and a is still
+    /// served from the cache. Each round uses a new cache (a new hash order of its tenants).
+    #[tokio::test]
+    async fn the_tenant_built_longest_ago_is_dropped_first() {
+        let s = Store::open("sqlite::memory:").await.unwrap();
+        let (a, b, c) = (
+            tenant_of_three_rows(&s, "a").await,
+            tenant_of_three_rows(&s, "b").await,
+            tenant_of_three_rows(&s, "c").await,
+        );
+        let cfg = GraphOptions::default();
+        for _ in 0..10 {
+            let g = Graphs::new(7);
+            for t in [&a, &b, &a, &c] {
+                cached(&g, &s, t, &cfg).await;
+            }
+            assert_eq!(g.len(), 6);
+            assert_eq!(
+                cached(&g, &s, &a, &cfg).await.fetched,
+                0,
+                "a was built last but one"
+            );
+            assert_eq!(cached(&g, &s, &b, &cfg).await.fetched, 3, "b was dropped");
+        }
+    }
+
+    /// A tenant with exactly as many rows as the cache holds is kept whole.
+    #[tokio::test]
+    async fn a_tenant_as_large_as_the_cache_is_kept() {
+        let s = Store::open("sqlite::memory:").await.unwrap();
+        let t = tenant_of_three_rows(&s, "a").await;
+        let cfg = GraphOptions::default();
+        let g = Graphs::new(3);
+        assert_eq!(cached(&g, &s, &t, &cfg).await.fetched, 3);
+        assert_eq!(g.len(), 3);
+        let again = cached(&g, &s, &t, &cfg).await;
+        assert_eq!((again.fetched, again.stats.built), (0, 0));
+        assert_eq!(again.graph, whole(&s, &t, &cfg).await);
     }
 }
