@@ -424,4 +424,30 @@ mod tests {
         assert_eq!((again.fetched, again.stats.built), (0, 0));
         assert_eq!(again.graph, whole(&s, &t, &cfg).await);
     }
+
+    /// A stored row as a graph edge: weighed by its confidence, or by its score where it was
+    /// stored before confidences were recorded (confidence 0); a closure row is a closure edge,
+    /// an accepted or tentative one a registration edge of that kind.
+    #[tokio::test]
+    async fn a_row_becomes_an_edge_of_its_kind_and_weight() {
+        let s = Store::open("sqlite::memory:").await.unwrap();
+        let t = s.create_tenant("acme").await.unwrap().id;
+        let a = stored_map_described(&s, &t, "a", &cloud(), "{}").await.id;
+        let b = stored_map_described(&s, &t, "b", &cloud(), "{}").await.id;
+        let mut row =
+            stored_registration(&s, &t, (&a, &b), Sim3::identity(), (true, false, 0.4)).await;
+        row.quality.confidence = 0.9;
+        let e = edge_in(&row).unwrap();
+        assert_eq!((e.weight, e.kind), (0.9, EdgeKind::Registration));
+        row.quality.confidence = 0.0;
+        assert_eq!(
+            edge_in(&row).unwrap().weight,
+            0.4,
+            "no confidence: the score"
+        );
+        row.quality.tentative = true;
+        assert_eq!(edge_in(&row).unwrap().kind, EdgeKind::Tentative);
+        row.origin = Origin::Closure;
+        assert_eq!(edge_in(&row).unwrap().kind, EdgeKind::Closure);
+    }
 }
