@@ -17,7 +17,7 @@ use crate::merge::component;
 use crate::merge::confidence::ConfidenceModel;
 use crate::merge::descriptor::GlobalDescriptor;
 use crate::merge::evidence::Evidence;
-use crate::merge::gate::GateOptions;
+use crate::merge::gate::{GateOptions, PairHints};
 use crate::merge::graph::{self, EdgeIn, EdgeKind, GraphOptions, MapGraph, NodeIn};
 use crate::merge::policy::{self, CandidateOptions, PairRegistration};
 use crate::registration::gravity::{DeviceFrame, PairPrior};
@@ -377,7 +377,7 @@ fn register_with_components(
             source,
             member,
             settings,
-            crate::merge::gate::PairHints::default(),
+            PairHints::default(),
         );
         edge.via_component = members.len();
         out.push(edge);
@@ -530,7 +530,7 @@ fn register_one(
         prior.as_ref(),
     ) {
         Ok(pair) => {
-            let hints = crate::merge::gate::PairHints::of(prior.as_ref());
+            let hints = PairHints::of(prior.as_ref());
             edge = judged(edge, &pair, source, target, settings, hints)
         }
         Err(e) => edge.reason = format!("registration failed: {e}"),
@@ -545,7 +545,7 @@ fn judged(
     source: &Prepared,
     target: &Prepared,
     settings: &MergeSettings,
-    hints: crate::merge::gate::PairHints,
+    hints: PairHints,
 ) -> SimEdge {
     let reg = &pair.registration;
     let verdict = policy::judge(reg, source, target, &pair.normalised, &settings.gate, hints);
@@ -594,7 +594,7 @@ pub fn rejudge(
                     );
                 let confidence = model.probability(&e.evidence);
                 let prior = PairPrior::of(frames.get(&e.source), frames.get(&e.target));
-                let hints = crate::merge::gate::PairHints::of(prior.as_ref());
+                let hints = PairHints::of(prior.as_ref());
                 let v = policy::verdict(
                     &t, e.evidence, confidence, e.overlap, agreement, gate, hints,
                 );
